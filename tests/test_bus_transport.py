@@ -212,6 +212,7 @@ def test_udp_datagrams_that_are_not_frames():
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
             raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))  # the bus is on lo
             raw.sendto(b"\x00garbage\xff", (MULTICAST_GROUP, port))
             raw.sendto(msgpack.packb({"not": "a frame"}), (MULTICAST_GROUP, port))
         for m in frames(RAW_COMMAND, encode_raw_command(CMD), 0):  # then a good transfer

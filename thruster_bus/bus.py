@@ -4,7 +4,9 @@
   ``ip link set up vcan0``);
 * otherwise python-can's ``udp_multicast`` on IPv4 group 239.74.163.2 with ``hop_limit=0`` (no
   frame leaves this host) and ``fd=False``, one UDP port per SIL run so that two runs on one host
-  never hear each other. Every member of the group hears every datagram, its own included;
+  never hear each other. Every member of the group hears every datagram, its own included. The
+  socket is bound to the group and joined on loopback only (`_loopback_only`): no datagram from
+  another host is taken for a frame;
 * ``virtual`` for in-process tests.
 
 Precedence: explicit arguments (command-line flags), then python-can's own configuration
@@ -15,9 +17,11 @@ Precedence: explicit arguments (command-line flags), then python-can's own confi
 from __future__ import annotations
 
 import argparse
+import fcntl
 import ipaddress
 import os
 import socket
+import struct
 import zlib
 from dataclasses import dataclass
 from enum import Enum
@@ -149,6 +153,7 @@ def open_bus(config: BusConfig) -> can.BusABC:
     if config.kind is BusKind.UDP_MULTICAST:
         bus = can.Bus(interface="udp_multicast", channel=config.channel, port=config.port,
                       hop_limit=0, fd=False)
+        _loopback_only(bus.fileno(), config.channel, config.port)
     elif config.kind is BusKind.SOCKETCAN:
         bus = can.Bus(interface="socketcan", channel=config.channel, fd=False, receive_own_messages=False)
     else:
@@ -156,6 +161,38 @@ def open_bus(config: BusConfig) -> can.BusABC:
     if config.receive_buffer_bytes and config.kind is not BusKind.VIRTUAL:
         _set_receive_buffer(bus.fileno(), config.receive_buffer_bytes)
     return bus
+
+
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; python-can asks for it when it can
+
+
+def _loopback_only(fd: int, group: str, port: int) -> None:
+    """Make the udp_multicast socket hear this host only.
+
+    python-can binds it to ("", port) and joins the group on the default interface, so a datagram
+    from another host (unicast to any of this host's addresses, or multicast on its LAN) would be
+    read as a CAN frame. Here a socket bound to (group, port), which takes no unicast, joined on
+    the loopback interface and sending through it (TTL 0), replaces it on the same descriptor
+    (dup2), so python-can's bus object goes on using it. Stock python-can tools on this host still
+    hear the run, and are heard (IP_MULTICAST_ALL stays at its default); while one runs, though,
+    it has joined the group on the default interface, and group traffic from that network reaches
+    this socket too.
+    """
+    with socket.socket(fileno=os.dup(fd)) as old:
+        timestamps = old.getsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS)
+        flags = fcntl.fcntl(fd, fcntl.F_GETFL)
+    loopback = socket.inet_aton("127.0.0.1")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, timestamps)  # python-can expects what it asked for
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        sock.bind((group, port))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + loopback)
+        fcntl.fcntl(sock.fileno(), fcntl.F_SETFL, flags)
+        os.dup2(sock.fileno(), fd)
 
 
 def _set_receive_buffer(fd: int, size: int) -> None:

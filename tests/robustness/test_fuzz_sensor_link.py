@@ -1,0 +1,139 @@
+"""The sensor link fuzzed: what the plant sends (HIL_SENSOR, ODOMETRY, VISION_POSITION_ESTIMATE,
+TIMESYNC) with extreme fields, mutated, mixed with junk, into the autopilot's decoder and on into
+the navigation filter (`targets.SensorLinkTarget`)."""
+
+from __future__ import annotations
+
+import random
+import socket
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from autopilot.app import AutopilotConfig, EstimatorKind, estimator_funnel
+from autopilot.control import PPATCGains
+from autopilot.guidance.mission import paper_spiral_items
+from autopilot.modes import FlightMode
+from autopilot.sensor_link import SensorLinkConfig
+from sil_plant.loopback import Loopback
+from sil_plant.scenario import load_scenario
+
+from .inputs import SENSOR_IDS, MavlinkInputs, sensor_datagram
+from .targets import SensorLinkTarget, Violation
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+
+CI = settings(derandomize=True, deadline=None, database=None, max_examples=60,
+              suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+SEEDS = st.integers(0, 2**64 - 1).map(random.Random)
+
+
+@CI
+@given(SEEDS)
+def test_fuzzed_sensor_frames_decode_to_records_or_are_dropped(rng):
+    target = SensorLinkTarget()
+    try:
+        for _ in range(40):
+            target.feed(sensor_datagram(rng, target.inputs))
+    finally:
+        target.close()
+
+
+def test_a_long_sensor_fuzz_reaches_every_record_kind():
+    target, rng = SensorLinkTarget(), random.Random(11)
+    try:
+        for _ in range(3000):
+            target.feed(sensor_datagram(rng, target.inputs))
+        s = target.receiver.stats
+        assert min(s.imu, s.heading, s.depth, s.dvl, s.usbl, s.perfect, s.frames) > 0 and s.bad > 0
+    finally:
+        target.close()
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError,
+                   reason="finding (autopilot/estimation, not fixed here): absurd but finite readings the "
+                          "decoder passes on (accelerations of 1e9 m/s², a USBL sigma of 1e-14 m) are fused "
+                          "after the gate's bypass, the state runs to 1e116 and a later update's "
+                          "np.linalg.inv raises LinAlgError out of NavFilter.feed (the app catches it, "
+                          "replaces the filter and surfaces: tests/test_sil_e2e.py)")  # fmt: skip
+def test_decoded_fuzz_into_the_navigation_filter_never_raises():
+    target, rng = SensorLinkTarget(estimate=True), random.Random(11)
+    try:
+        for _ in range(3000):
+            target.feed(sensor_datagram(rng, target.inputs))
+    finally:
+        target.close()
+
+
+@settings(CI, max_examples=20)
+@given(st.lists(st.binary(max_size=600), min_size=1, max_size=30), SEEDS)
+def test_datagrams_through_the_real_socket(junk, rng):
+    target = SensorLinkTarget()
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        datagrams = junk + [sensor_datagram(rng, target.inputs) for _ in range(10)]
+        for d in datagrams:
+            sender.sendto(d, target.receiver.address)
+        for _ in range(100):
+            if target.receiver.stats.datagrams >= len(datagrams):
+                break
+            target.receiver.poll(0.0)
+        assert target.receiver.stats.datagrams == len(datagrams)
+        target.receiver.take()
+    finally:
+        sender.close()
+        target.close()
+
+
+def _flying(sensors: str) -> Loopback:
+    """The app and the plant in lockstep (sil_plant.loopback: the real sensor link over UDP), armed
+    in AUTO on the paper's spiral, as tests/test_sil_e2e.py sets them up."""
+    sc = load_scenario(SCENARIOS / ("paper_abrupt.toml" if sensors == "perfect" else "default_usbl_outage.toml"))
+    perfect = sensors == "perfect"
+    app = AutopilotConfig(rate_hz=400.0 if perfect else 200.0,
+                          estimator=EstimatorKind.PERFECT if perfect else EstimatorKind.NAV_FILTER,
+                          gains=PPATCGains() if perfect else PPATCGains(funnel=estimator_funnel()))  # fmt: skip
+    lb = Loopback(replace(sc.plant, faults=()), app, (), SensorLinkConfig(surface_calibration_s=1.0))
+    lb.app.mission_changed(paper_spiral_items(1.0)[0 if perfect else 1 :])
+    lb.app.autostart = FlightMode.AUTO
+    for _ in range(int(10 * app.rate_hz)):
+        lb.step()
+        if lb.app.armed:
+            return lb
+    raise AssertionError(f"never armed: {lb.app.prearm_failures()}")
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("sensors", ["perfect", "default"])
+def test_fuzz_on_the_sensor_link_while_flying_never_reaches_the_thrusters(sensors):
+    """Fuzzed sensor datagrams into the autopilot's sensor socket, one per tick beside the plant's
+    real frames, for two seconds of the spiral: the loop never raises, and every command the
+    thruster bus is given is finite and in [-1, 1]."""
+    lb = _flying(sensors)
+    rng, inputs = random.Random(21), MavlinkInputs(SENSOR_IDS)
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent: list[np.ndarray] = []
+    send = lb.bus.send
+
+    def checked(u: np.ndarray) -> bool:
+        if not (np.isfinite(u).all() and np.abs(u).max() <= 1.0):
+            raise Violation(f"thruster command {u}")
+        sent.append(np.array(u))
+        return send(u)
+
+    lb.bus.send = checked  # type: ignore[method-assign]
+    try:
+        ticks = int(2 * lb.app.config.rate_hz)
+        for _ in range(ticks):
+            attacker.sendto(sensor_datagram(rng, inputs), lb.receiver.address)
+            lb.step()
+        assert len(sent) == ticks and lb.receiver.stats.bad > 0
+        assert max(np.abs(u).max() for u in sent) > 0.0  # it flew: not all-zero commands
+    finally:
+        attacker.close()
+        lb.close()

@@ -1,0 +1,65 @@
+"""SIL-level faults, on the real two-process SIL in real time (obfn-plant and obfn-autopilot over
+udp_multicast and the sensor link; a pymavlink ground station on the autopilot's MAVLink link):
+kill the plant mid-run, and the autopilot sees its sensors stop, surfaces and says so; restart it.
+
+(The estimator-divergence reaction is tests/test_sil_e2e.py::test_a_broken_estimator_never_stops_the_loop;
+killing the autopilot is test_faults.py's command-sender kill, with exact timing.)
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from autopilot.modes import FlightMode
+
+from .runs import DETECT_S, Sil, mavlink
+
+
+@pytest.fixture(scope="module")
+def sil(tmp_path_factory):
+    """Plant and autopilot in real time, default sensors at 200 Hz, armed in HOLD."""
+    s = Sil.start(tmp_path_factory.mktemp("sil-faults"))
+    try:
+        assert s.arm(), f"never armed: {s.texts()}"
+        s.listen(1.0)  # a second of flight in HOLD
+        yield s
+    finally:
+        s.close()
+
+
+def test_killing_the_plant_mid_run_the_autopilot_surfaces_and_says_so(sil):
+    assert sil.plant is not None
+    sil.plant.kill()
+    sil.plant.wait(10)
+    killed = time.monotonic()
+    sil.listen(4.0)
+    failsafe = [(t, text) for t, text in sil.texts() if text.startswith("Failsafe")]
+    # the state at the kill plus half a second: in failsafe (a stale-sensor one may already have
+    # been raised by real-time jitter just before the kill; see the report), and it stays raised
+    upto = [text for t, text in failsafe if t <= killed + DETECT_S]
+    assert upto and upto[-1].startswith("Failsafe: ") and "stale" in upto[-1], failsafe
+    assert not any(text.startswith("Failsafe cleared") for t, text in failsafe if t > killed + DETECT_S)
+    beats = [m for t, m in sil.heard if t > killed + DETECT_S and m.get_type() == "HEARTBEAT"
+             and m.type == mavlink.MAV_TYPE_SUBMARINE]  # fmt: skip
+    assert len(beats) >= 2
+    assert all(m.system_status == mavlink.MAV_STATE_CRITICAL and m.custom_mode == FlightMode.SURFACE for m in beats)
+    offline = {text for t, text in sil.texts(killed) if text.endswith("offline")}
+    assert offline == {f"ESC {k} offline" for k in range(1, 9)}  # a node silent 3 s is offline
+
+
+@pytest.mark.xfail(strict=True, reason="finding (autopilot/sensor_link.py, not fixed here): in real time the "
+                   "link maps plant stamps with the smallest local-minus-plant offset ever seen; a restarted "
+                   "plant's clock starts again at 0, so every new frame maps into the past, the sensors stay "
+                   "stale and the failsafe never clears (a backwards jump of the plant's clock should reset "
+                   "the offset)")  # fmt: skip
+def test_a_restarted_plant_is_picked_up_again(sil):
+    if sil.plant is not None and sil.plant.poll() is None:  # run alone: kill it first
+        sil.plant.kill()
+        sil.plant.wait(10)
+        sil.listen(1.0)
+    restarted = time.monotonic()
+    sil.start_plant()
+    cleared = sil.listen(10.0, lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("Failsafe cleared"))
+    assert cleared is not None, sil.texts(restarted)
