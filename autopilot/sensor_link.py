@@ -33,7 +33,8 @@ ArduSub assumes when it calibrates its pressure sensor at boot).
 
 Clocks: in lockstep the plant's time is the autopilot's time. In real time the link keeps the
 offset local − plant as the smallest seen at frame arrival (the lower envelope of a delay that is
-never negative) and maps every stamp with it.
+never negative) and maps every stamp with it. A plant clock that jumps back by more than
+`RESTART_JUMP_S` is a restarted plant: the offset is measured afresh from that frame.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ STANDARD_ATMOSPHERE_PA = 101_325.0  # default surface pressure (ArduSub calibrat
 SENSOR_COMPONENT_ID = mavlink.MAV_COMP_ID_IMU  # the plant's sensors speak as this component
 RECEIVE_BUFFER_BYTES = 1 << 20
 MAX_DATAGRAM = 65_535
+RESTART_JUMP_S = 0.5  # real time: a plant clock this far behind its last frame has restarted
 
 IMU_FIELDS = (mavlink.HIL_SENSOR_UPDATED_XACC | mavlink.HIL_SENSOR_UPDATED_YACC | mavlink.HIL_SENSOR_UPDATED_ZACC
               | mavlink.HIL_SENSOR_UPDATED_XGYRO | mavlink.HIL_SENSOR_UPDATED_YGYRO
@@ -153,6 +155,7 @@ class LinkStats:
     dvl: int = 0
     usbl: int = 0
     perfect: int = 0
+    clock_resets: int = 0  # real time: the plant's clock jumped back (a restarted plant)
 
 
 _KINDS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH, SensorKind.DVL, SensorKind.USBL)
@@ -266,7 +269,11 @@ class SensorLinkReceiver:
 
     def _close_frame(self, t_plant: float, now: float) -> int:
         if self.mode is ClockMode.REALTIME and math.isfinite(now):
-            self._offset = min(self._offset, now - t_plant)
+            if t_plant < self.frame_time - RESTART_JUMP_S:  # a restarted plant: its clock began again
+                self._offset = now - t_plant
+                self.stats.clock_resets += 1
+            else:
+                self._offset = min(self._offset, now - t_plant)
         self.frame_time = t_plant
         arrival = self._local(t_plant)
         for m in self._pending_usbl:
@@ -328,6 +335,9 @@ class SensorLinkReceiver:
             phi, theta, psi = quaternion_to_euler(*m.q)
             eta = np.array((m.x, m.y, m.z, phi, theta, psi))
             nu = np.array((m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed))
+            if not (np.isfinite(eta).all() and np.isfinite(nu).all()):
+                self.stats.bad += 1  # a perfect state that is not a state
+                return
             self._records.append(PerfectState(t, eta, kinematics(eta) @ nu))  # η̇ = J(η)ν (Fossen eq. 2.40)
             self._last_perfect = math.inf
             self.stats.perfect += 1

@@ -17,6 +17,7 @@ measurement time in which that sensor's records are not sent.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import socket
 from dataclasses import dataclass
@@ -59,6 +60,17 @@ from sil_plant.thrusters import WATER_TEMPERATURE_C
 SYSTEM_ID = 1  # the vehicle's: the sensors are its own
 NAN21 = [math.nan] * 21
 MILLI_G = 1000.0 / 9.80665  # m/s² → mG for HIL_STATE_QUATERNION
+
+
+def _source_host(*targets: tuple[str, int] | None) -> str:
+    """The address the sender binds: loopback when every target is on loopback (as the autopilot's
+    MAVLink links do), else any interface, because a remote target needs a routable source."""
+    hosts = [t[0] for t in targets if t is not None]
+    try:
+        local = all(ipaddress.ip_address(socket.gethostbyname(h)).is_loopback for h in hosts)
+    except (OSError, ValueError):
+        local = False
+    return "127.0.0.1" if local else "0.0.0.0"
 
 
 class LinkSensor(Enum):
@@ -116,6 +128,7 @@ class SensorLinkSender:
         self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=SENSOR_COMPONENT_ID)
         self._truth_mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=mavlink.MAV_COMP_ID_SYSTEM_CONTROL)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind((_source_host(target, truth_target), 0))  # never 0.0.0.0 by a first sendto
         self._sock.setblocking(False)
         self._last: dict[LinkSensor, object] = {}
         self._next_truth = 0.0

@@ -91,6 +91,11 @@ def _selection(block: slice) -> np.ndarray:
     return H
 
 
+def _within(v: np.ndarray, limit: float) -> bool:
+    """Every component finite and within ±limit (a sensor's full scale; NaN fails)."""
+    return bool(np.all(np.abs(v) <= limit))
+
+
 def _inverse(S: np.ndarray) -> np.ndarray:
     """S⁻¹ of a small innovation covariance (1x1 without LAPACK's call overhead)."""
     return 1.0 / S if S.shape[0] == 1 else np.linalg.inv(S)
@@ -213,10 +218,10 @@ class NavFilter:
         """Gyro and accelerometer, one 6-dimensional update (see the module docstring)."""
         self._require_initialized()
         ch = self._imu
-        if not (math.isfinite(s.t) and np.isfinite(s.gyro).all() and np.isfinite(s.accel).all()):
+        p = self.params
+        if not (math.isfinite(s.t) and _within(s.gyro, p.gyro_range_rad_s) and _within(s.accel, p.accel_range_m_s2)):
             ch.stats.invalid += 1
             return Outcome.INVALID
-        p = self.params
         lag = self._t - s.t
         if not -p.future_tolerance_s <= lag <= p.direct_max_lag_s:
             ch.stats.out_of_window += 1
@@ -255,7 +260,7 @@ class NavFilter:
 
     def update_depth(self, s: DepthSample) -> Outcome:
         self._require_initialized()
-        if not (math.isfinite(s.t) and math.isfinite(s.z)):
+        if not (math.isfinite(s.t) and -1e-3 * self.params.depth_range_m <= s.z <= self.params.depth_range_m):
             self._depth.stats.invalid += 1
             return Outcome.INVALID
         self._depth.z[0] = s.z
@@ -263,7 +268,7 @@ class NavFilter:
 
     def update_dvl(self, s: DvlSample) -> Outcome:
         self._require_initialized()
-        if not (s.valid and math.isfinite(s.t) and np.isfinite(s.velocity).all()):
+        if not (s.valid and math.isfinite(s.t) and _within(s.velocity, self.params.dvl_range_m_s)):
             self._dvl.stats.invalid += 1
             return Outcome.INVALID
         self._dvl.z[:] = s.velocity
@@ -277,7 +282,7 @@ class NavFilter:
             math.isfinite(s.t_measured)
             and math.isfinite(s.t_received)
             and s.t_received >= s.t_measured
-            and np.isfinite(s.position).all()
+            and _within(s.position, self.params.usbl_range_m)
             and math.isfinite(s.sigma)
             and s.sigma > 0.0
         )
@@ -285,7 +290,8 @@ class NavFilter:
             ch.stats.invalid += 1
             return Outcome.INVALID
         ch.z[:] = s.position
-        ch.R.flat[::4] = s.sigma * s.sigma
+        sigma = max(s.sigma, self.params.usbl_sigma_base_m)  # no fix is better than the floor
+        ch.R.flat[::4] = sigma * sigma
         return self._fuse_linear(ch, s.t_measured)
 
     def _fuse_linear(self, ch: _Channel, t_meas: float) -> Outcome:

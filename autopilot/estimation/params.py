@@ -79,6 +79,14 @@ class EstimatorParams:
     init_current_m_s: float = 0.2
     init_accel_bias_m_s2: float = 0.05
 
+    # --- plausibility: a reading outside its sensor's range is invalid, never fused -------------
+    accel_range_m_s2: float = 160.0  # ±16 g, a MEMS IMU's widest full scale
+    gyro_range_rad_s: float = math.radians(2000.0)  # ±2000 °/s full scale
+    dvl_range_m_s: float = 10.0  # bottom-track velocity limit of a DVL1000-class unit
+    depth_range_m: float = 11_000.0  # full ocean depth (readings above −depth_range_m/1000 too)
+    usbl_range_m: float = 10_000.0  # a fix farther than this from the origin is not a fix
+    # a USBL fix that claims to be better than usbl_sigma_base_m is fused at usbl_sigma_base_m
+
     # --- gating ----------------------------------------------------------------------------
     gate_probability: float = 0.9999  # chi-square gate: P(reject a good measurement) = 1e-4
     max_consecutive_gated: int = 5  # then the gate is bypassed once (recovery; counted)

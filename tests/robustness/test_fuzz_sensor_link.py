@@ -54,18 +54,15 @@ def test_a_long_sensor_fuzz_reaches_every_record_kind():
         target.close()
 
 
-@pytest.mark.filterwarnings("ignore::RuntimeWarning")
-@pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError,
-                   reason="finding (autopilot/estimation, not fixed here): absurd but finite readings the "
-                          "decoder passes on (accelerations of 1e9 m/s², a USBL sigma of 1e-14 m) are fused "
-                          "after the gate's bypass, the state runs to 1e116 and a later update's "
-                          "np.linalg.inv raises LinAlgError out of NavFilter.feed (the app catches it, "
-                          "replaces the filter and surfaces: tests/test_sil_e2e.py)")  # fmt: skip
 def test_decoded_fuzz_into_the_navigation_filter_never_raises():
+    """Readings beyond a sensor's full scale (1e9 m/s², a USBL claiming 1e-14 m) are refused as
+    invalid (EstimatorParams' plausibility limits), so the filter never diverges."""
     target, rng = SensorLinkTarget(estimate=True), random.Random(11)
     try:
         for _ in range(3000):
             target.feed(sensor_datagram(rng, target.inputs))
+        assert target.diverged == 0 and target.outcomes.get("INVALID", 0) > 0, target.outcomes
+        assert target.outcomes.get("ACCEPTED", 0) > 0, target.outcomes
     finally:
         target.close()
 

@@ -259,9 +259,6 @@ def test_the_autopilot_process_listens_on_loopback_only():
         gcs.close()
 
 
-@pytest.mark.xfail(strict=True, reason="finding (sil_plant/sensor_link.py, not fixed here): the plant's sensor-link "
-                   "sender never binds, so its first sendto binds it to 0.0.0.0:<ephemeral>; binding it to "
-                   "127.0.0.1:0 when the target is loopback (as autopilot/mavlink/links.py does) would fix it")
 def test_the_plant_process_listens_on_loopback_only():
     sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sensor.bind(("127.0.0.1", 0))

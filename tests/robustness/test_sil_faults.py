@@ -49,11 +49,6 @@ def test_killing_the_plant_mid_run_the_autopilot_surfaces_and_says_so(sil):
     assert offline == {f"ESC {k} offline" for k in range(1, 9)}  # a node silent 3 s is offline
 
 
-@pytest.mark.xfail(strict=True, reason="finding (autopilot/sensor_link.py, not fixed here): in real time the "
-                   "link maps plant stamps with the smallest local-minus-plant offset ever seen; a restarted "
-                   "plant's clock starts again at 0, so every new frame maps into the past, the sensors stay "
-                   "stale and the failsafe never clears (a backwards jump of the plant's clock should reset "
-                   "the offset)")  # fmt: skip
 def test_a_restarted_plant_is_picked_up_again(sil):
     if sil.plant is not None and sil.plant.poll() is None:  # run alone: kill it first
         sil.plant.kill()
