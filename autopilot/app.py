@@ -47,6 +47,7 @@ from autopilot.control import (
 )
 from autopilot.estimation import (
     DepthSample,
+    DEFAULT_SUITE_ESTIMATOR,
     EstimatorParams,
     HeadingSample,
     ImuSample,
@@ -131,18 +132,6 @@ class AutopilotConfig:
         if not (math.isfinite(self.ascent_m_s) and self.ascent_m_s > 0):
             raise ValueError(f"ascent_m_s must be positive, got {self.ascent_m_s!r}")
 
-
-# The navigation filter tuned to the default sensor suite and the paper's environment (it differs
-# from EstimatorParams' generic defaults where the suite or the sea does):
-# * direct_max_lag_s 0.12: the pressure (50 ms) and DVL (100 ms) samples are fused at once with
-#   their prediction aligned to first order; only the USBL (0.5 s) goes through the delay line. Two
-#   delayed channels interleaving (a depth sample measured before a DVL sample is fused) broke the
-#   delay line's one-fix-at-a-time assumption and drove the z variance negative.
-# * linear_accel_noise 0.1, angular_accel_noise 0.05: the Gauss-Markov current of eq. (31) (σ 0.41
-#   m/s, 0.33 s correlation) drags about 20 N of fast force onto 140-215 kg: ≈ 0.1 (m/s²)/√Hz.
-# * current_walk 0.02 (m/s)/√s; dvl_noise_m_s 0.005 (the DVL1000 class's ping noise).
-DEFAULT_SUITE_ESTIMATOR = EstimatorParams(direct_max_lag_s=0.12, linear_accel_noise=0.1, angular_accel_noise=0.05,
-                                          current_walk=0.02, dvl_noise_m_s=0.005)
 
 # The funnel for the real sensors (design.md: ρ∞ ≈ 10 σ with a symmetric funnel, δ = 1, held where
 # 3.5 mm broke under 1 mm of noise). σ per DOF is the estimate's accuracy on the default suite, as

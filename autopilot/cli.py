@@ -143,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             funnel = estimator_funnel()
         config = AutopilotConfig(rate_hz=rate, controller=kind, gains=gains_from_params(params, kind, funnel),
-                                 estimator=estimator, fault_allocation=FaultAllocation(args.fault_allocation))
+                                 estimator=estimator, estimator_params=P.estimator_params(params),
+                                 fault_allocation=FaultAllocation(args.fault_allocation))
         mission = from_wpl(args.mission.read_text(encoding="ascii"), str(args.mission)) if args.mission else None
         links = () if args.no_mavlink else (() if args.no_default_links else DEFAULT_LINKS)
         links += tuple(LinkSpec.parse(u) for u in args.mavlink)

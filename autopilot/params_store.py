@@ -22,14 +22,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Generic, TypeVar
 
 import numpy as np
 
 from autopilot.control import AdaptiveGains, ControllerKind, FunnelSpec, PPATCGains
-from autopilot.estimation.params import EstimatorParams
+from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR, EstimatorParams
 from thruster_bus.esc_node import ESC_PARAMS
 
 T = TypeVar("T", int, float)
@@ -78,7 +78,7 @@ def _int(name: str, default: int, lo: int, hi: int, units: str, text: str, **kw:
 # Defaults come from where each value already lives (one source): the controller's gain and
 # funnel dataclasses, the estimator's parameters, the ESC node's fault parameters. Per-DOF values
 # are set for all six DOF at once here; the default is the first DOF's.
-_ADAPT, _FUNNEL, _PPATC, _EST = AdaptiveGains(), FunnelSpec(), PPATCGains(), EstimatorParams()
+_ADAPT, _FUNNEL, _PPATC, _EST = AdaptiveGains(), FunnelSpec(), PPATCGains(), DEFAULT_SUITE_ESTIMATOR
 _ESC = {p.name: p for p in ESC_PARAMS}
 CONTROLLER_KINDS: tuple[ControllerKind, ...] = tuple(ControllerKind)  # CTL_TYPE value = index here
 
@@ -86,28 +86,35 @@ CONTROLLER_KINDS: tuple[ControllerKind, ...] = tuple(ControllerKind)  # CTL_TYPE
 # fmt: off
 # --- controller (paper eqs. 5, 13, 17, 20-22) -------------------------------------------------
 CTL_TYPE = _int("CTL_TYPE", CONTROLLER_KINDS.index(ControllerKind.PPATC), 0, len(CONTROLLER_KINDS) - 1, "",
-                "Position controller", values=tuple((i, k.value) for i, k in enumerate(CONTROLLER_KINDS)))
-PPA_LAMBDA = _real("PPA_LAMBDA", _ADAPT.lam[0], 0.0, 100.0, "1/s", "λ of the sliding variable s (eq. 13), all DOF")
-PPA_K2 = _real("PPA_K2", _ADAPT.k2[0], 0.0, 1000.0, "", "K2 feedback gain of the control law (eq. 20), all DOF")
-PPA_SIGMA = _real("PPA_SIGMA", _ADAPT.sigma, 1e-6, 10.0, "", "σ of the robust term (eq. 20)")
-PPA_TAU_W = _real("PPA_TAU_W", _ADAPT.tau_w[0], 0.0, 100.0, "", "τ_w adaptation gain of the RBF weights (eq. 21)")
-PPA_TAU_MU = _real("PPA_TAU_MU", _ADAPT.tau_mu, 0.0, 100.0, "", "τ_μ adaptation gain of the bound μ̂ (eq. 22)")
-PPA_BETA = _real("PPA_BETA", _ADAPT.beta, 0.0, 10.0, "", "β leakage of the RBF weights (eq. 21)")
-PPA_GAMMA = _real("PPA_GAMMA", _ADAPT.gamma, 0.0, 10.0, "", "γ leakage of μ̂ (eq. 22)")
-PPA_RBF_B = _real("PPA_RBF_B", _ADAPT.rbf.width, 1e-4, 100.0, "", "Width b of the seven Gaussian RBF nodes (eq. 17)")
-PPA_RHO_INF = _real("PPA_RHO_INF", _FUNNEL.rho_inf[0], 1e-5, 10.0, "m|rad", "Steady funnel half-width ρ∞ (eq. 5), all DOF")
-PPA_RHO_K = _real("PPA_RHO_K", _FUNNEL.k[0], 0.0, 10.0, "1/s", "Funnel convergence rate k of ρ(t) (eq. 5), all DOF")
-PPA_DELTA = _real("PPA_DELTA", _FUNNEL.delta[0], 1e-3, 1.0, "", "Overshoot fraction δ of the funnel (eq. 6); 1 = symmetric")
-PPA_MU_MAX = _real("PPA_MU_MAX", _PPATC.mu_max, 1e-3, 1000.0, "m/s/s", "Projection bound of μ̂ (discrete-time-safe form)")
-PPA_ZOH_GAIN = _real("PPA_ZOH_GAIN", _PPATC.zoh_gain_limit, 0.01, 1.99, "", "Per-sample loop-gain limit κ (ZOH stability)")
+                "Position controller", values=tuple((i, k.value) for i, k in enumerate(CONTROLLER_KINDS)), reboot_required=True)
+PPA_LAMBDA = _real("PPA_LAMBDA", _ADAPT.lam[0], 0.0, 100.0, "1/s", "λ of the sliding variable s (eq. 13), all DOF", reboot_required=True)
+PPA_K2 = _real("PPA_K2", _ADAPT.k2[0], 0.0, 1000.0, "", "K2 feedback gain of the control law (eq. 20), all DOF", reboot_required=True)
+PPA_SIGMA = _real("PPA_SIGMA", _ADAPT.sigma, 1e-6, 10.0, "", "σ of the robust term (eq. 20)", reboot_required=True)
+PPA_TAU_W = _real("PPA_TAU_W", _ADAPT.tau_w[0], 0.0, 100.0, "", "τ_w adaptation gain of the RBF weights (eq. 21)", reboot_required=True)
+PPA_TAU_MU = _real("PPA_TAU_MU", _ADAPT.tau_mu, 0.0, 100.0, "", "τ_μ adaptation gain of the bound μ̂ (eq. 22)", reboot_required=True)
+PPA_BETA = _real("PPA_BETA", _ADAPT.beta, 0.0, 10.0, "", "β leakage of the RBF weights (eq. 21)", reboot_required=True)
+PPA_GAMMA = _real("PPA_GAMMA", _ADAPT.gamma, 0.0, 10.0, "", "γ leakage of μ̂ (eq. 22)", reboot_required=True)
+PPA_RBF_B = _real("PPA_RBF_B", _ADAPT.rbf.width, 1e-4, 100.0, "", "Width b of the seven Gaussian RBF nodes (eq. 17)", reboot_required=True)
+PPA_RHO_INF = _real("PPA_RHO_INF", _FUNNEL.rho_inf[0], 1e-5, 10.0, "m|rad", "Steady funnel half-width ρ∞ (eq. 5), all DOF", reboot_required=True)
+PPA_RHO_K = _real("PPA_RHO_K", _FUNNEL.k[0], 0.0, 10.0, "1/s", "Funnel convergence rate k of ρ(t) (eq. 5), all DOF", reboot_required=True)
+PPA_DELTA = _real("PPA_DELTA", _FUNNEL.delta[0], 1e-3, 1.0, "", "Overshoot fraction δ of the funnel (eq. 6); 1 = symmetric", reboot_required=True)
+PPA_MU_MAX = _real("PPA_MU_MAX", _PPATC.mu_max, 1e-3, 1000.0, "m/s/s", "Projection bound of μ̂ (discrete-time-safe form)", reboot_required=True)
+PPA_ZOH_GAIN = _real("PPA_ZOH_GAIN", _PPATC.zoh_gain_limit, 0.01, 1.99, "", "Per-sample loop-gain limit κ (ZOH stability)", reboot_required=True)
 # --- estimator (issue 5): 1-sigma measurement noise the filter assumes ---------------------------
-EKF_ACC_NOISE = _real("EKF_ACC_NOISE", _EST.accel_noise_m_s2, 1e-6, 10.0, "m/s/s", "Accelerometer noise (1σ)")
-EKF_GYR_NOISE = _real("EKF_GYR_NOISE", _EST.gyro_noise_rad_s, 1e-7, 1.0, "rad/s", "Gyroscope noise (1σ)")
-EKF_HDG_NOISE = _real("EKF_HDG_NOISE", _EST.heading_noise_rad, 1e-6, 1.0, "rad", "Heading (magnetometer) noise (1σ)")
-EKF_DPTH_NOISE = _real("EKF_DPTH_NOISE", _EST.depth_noise_m, 1e-6, 10.0, "m", "Depth (pressure) noise (1σ)")
-EKF_DVL_NOISE = _real("EKF_DVL_NOISE", _EST.dvl_noise_m_s, 1e-6, 1.0, "m/s", "DVL velocity noise (1σ)")
-EKF_USBL_NOISE = _real("EKF_USBL_NOISE", _EST.usbl_sigma_base_m, 1e-4, 100.0, "m", "USBL position noise at zero range (1σ)")
-EKF_GATE_P = _real("EKF_GATE_P", _EST.gate_probability, 0.9, 0.999999, "", "Innovation gate: chi-square probability kept")
+EKF_ACC_NOISE = _real("EKF_ACC_NOISE", _EST.accel_noise_m_s2, 1e-6, 10.0, "m/s/s", "Accelerometer noise (1σ)",
+                    reboot_required=True)
+EKF_GYR_NOISE = _real("EKF_GYR_NOISE", _EST.gyro_noise_rad_s, 1e-7, 1.0, "rad/s", "Gyroscope noise (1σ)",
+                    reboot_required=True)
+EKF_HDG_NOISE = _real("EKF_HDG_NOISE", _EST.heading_noise_rad, 1e-6, 1.0, "rad", "Heading (magnetometer) noise (1σ)",
+                    reboot_required=True)
+EKF_DPTH_NOISE = _real("EKF_DPTH_NOISE", _EST.depth_noise_m, 1e-6, 10.0, "m", "Depth (pressure) noise (1σ)",
+                    reboot_required=True)
+EKF_DVL_NOISE = _real("EKF_DVL_NOISE", _EST.dvl_noise_m_s, 1e-6, 1.0, "m/s", "DVL velocity noise (1σ)",
+                    reboot_required=True)
+EKF_USBL_NOISE = _real("EKF_USBL_NOISE", _EST.usbl_sigma_base_m, 1e-4, 100.0, "m", "USBL position noise at zero range (1σ)",
+                    reboot_required=True)
+EKF_GATE_P = _real("EKF_GATE_P", _EST.gate_probability, 0.9, 0.999999, "", "Innovation gate: chi-square probability kept",
+                    reboot_required=True)
 # --- loop (autopilot.app.AutopilotConfig.rate_hz holds the same 400; it should read this one) ---------
 LOOP_RATE_HZ = _int("LOOP_RATE_HZ", 400, 50, 2000, "Hz", "Fixed loop rate (above the rate the funnel needs, with margin)",
                     reboot_required=True)
@@ -123,6 +130,14 @@ FI_TAU = _real("FI_TAU", _ESC["FAULT_TAU"].default, 0.01, 600.0, "s", "Time cons
 # --- MAVLink -------------------------------------------------------------------------------------
 MAV_SYSID = _int("MAV_SYSID", 1, 1, 250, "", "MAVLink system id of this vehicle", reboot_required=True)
 MAV_COMPID = _int("MAV_COMPID", 1, 1, 255, "", "MAVLink component id (1 = AUTOPILOT1)", reboot_required=True)
+
+def estimator_params(store: ParamStore, base: EstimatorParams = DEFAULT_SUITE_ESTIMATOR) -> EstimatorParams:
+    """The navigation filter's parameters with the EKF_* values of `store` (read at start)."""
+    return replace(base, accel_noise_m_s2=store.get(EKF_ACC_NOISE), gyro_noise_rad_s=store.get(EKF_GYR_NOISE),
+                   heading_noise_rad=store.get(EKF_HDG_NOISE), depth_noise_m=store.get(EKF_DPTH_NOISE),
+                   dvl_noise_m_s=store.get(EKF_DVL_NOISE), usbl_sigma_base_m=store.get(EKF_USBL_NOISE),
+                   gate_probability=store.get(EKF_GATE_P))
+
 
 REGISTRY: tuple[ParamDef, ...] = (
     CTL_TYPE, PPA_LAMBDA, PPA_K2, PPA_SIGMA, PPA_TAU_W, PPA_TAU_MU, PPA_BETA, PPA_GAMMA, PPA_RBF_B,

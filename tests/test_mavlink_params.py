@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import struct
+from dataclasses import astuple
 
 import numpy as np
 import pytest
@@ -162,3 +163,27 @@ def test_corrupt_file_at_start_keeps_defaults_and_says_so(tmp_path):
         assert text.startswith("Parameter file refused")
     finally:
         b.close()
+
+
+def test_estimator_parameters_default_to_the_suite_tuning_and_a_file_reaches_the_filter():
+    """EKF_* defaults are the filter's default-suite tuning (one source), and a loaded file's values
+    are what the autopilot builds its navigation filter with (autopilot.cli reads them at start)."""
+    from autopilot.estimation import DEFAULT_SUITE_ESTIMATOR
+
+    store = ParamStore()
+    as_real32 = [float(np.float32(v)) for v in astuple(DEFAULT_SUITE_ESTIMATOR)]  # what the wire can hold
+    assert astuple(P.estimator_params(store)) == pytest.approx(as_real32, rel=1e-7)
+    assert store.load_text("EKF_DVL_NOISE 0.02\nEKF_USBL_NOISE 0.3\nEKF_GATE_P 0.999\n") == []
+    got = P.estimator_params(store)
+    assert (got.dvl_noise_m_s, got.usbl_sigma_base_m) == pytest.approx((0.02, 0.3))
+    assert got.gate_probability == pytest.approx(0.999)
+    assert got.direct_max_lag_s == DEFAULT_SUITE_ESTIMATOR.direct_max_lag_s  # the rest of the tuning kept
+
+
+def test_a_gain_set_in_flight_says_it_applies_after_restart(bench):
+    """Gains and estimator noise are read at start: the vehicle says so instead of silently storing."""
+    g = bench.gcs[0]
+    g.mav.param_set_send(1, 1, b"PPA_K2", 0.3, REAL32)
+    assert value_of(bench, g, "PPA_K2").param_value == pytest.approx(0.3)
+    text = bench.expect(g, mavlink.MAVLINK_MSG_ID_STATUSTEXT).text
+    assert text == "PPA_K2 = 0.3 takes effect after restart"

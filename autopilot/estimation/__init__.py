@@ -14,7 +14,7 @@ from autopilot.estimation.measurements import (
     UsblFix,
 )
 from autopilot.estimation.nav_filter import NavFilter, coarse_alignment
-from autopilot.estimation.params import EstimatorParams
+from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR, EstimatorParams
 from autopilot.estimation.process_model import N_STATE, wrap_angle
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "DepthSample",
     "DvlSample",
     "Estimator",
+    "DEFAULT_SUITE_ESTIMATOR",
     "EstimatorParams",
     "HeadingSample",
     "ImuSample",

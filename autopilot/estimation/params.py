@@ -156,3 +156,16 @@ class EstimatorParams:
     def stale_after_s(self, kind: SensorKind) -> float:
         """Age beyond which a sensor counts as stale (pre-arm checks, health)."""
         return self.stale_periods / self.nominal_rate_hz(kind)
+
+
+# The navigation filter tuned to the default sensor suite and the paper's environment (it differs
+# from EstimatorParams' generic defaults where the suite or the sea does):
+# * direct_max_lag_s 0.12: the pressure (50 ms) and DVL (100 ms) samples are fused at once with
+#   their prediction aligned to first order; only the USBL (0.5 s) goes through the delay line. Two
+#   delayed channels interleaving (a depth sample measured before a DVL sample is fused) broke the
+#   delay line's one-fix-at-a-time assumption and drove the z variance negative.
+# * linear_accel_noise 0.1, angular_accel_noise 0.05: the Gauss-Markov current of eq. (31) (σ 0.41
+#   m/s, 0.33 s correlation) drags about 20 N of fast force onto 140-215 kg: ≈ 0.1 (m/s²)/√Hz.
+# * current_walk 0.02 (m/s)/√s; dvl_noise_m_s 0.005 (the DVL1000 class's ping noise).
+DEFAULT_SUITE_ESTIMATOR = EstimatorParams(direct_max_lag_s=0.12, linear_accel_noise=0.1, angular_accel_noise=0.05,
+                                          current_walk=0.02, dvl_noise_m_s=0.005)
