@@ -120,6 +120,10 @@ class AutopilotConfig:
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     fault_allocation: FaultAllocation = FaultAllocation.REALLOCATE
     ascent_m_s: float = 0.25  # SURFACE
+    # in flight, an essential sensor silent this long raises the SENSORS failsafe; shorter gaps (a
+    # scheduling hiccup of the host) are dead-reckoned. Arming needs every sensor within its own
+    # EstimatorParams.stale_after_s (a few periods).
+    sensor_timeout_s: float = 0.25
     vehicle: VehicleParams = DEFAULT_VEHICLE
 
     def __post_init__(self) -> None:
@@ -131,6 +135,8 @@ class AutopilotConfig:
                 raise ValueError(f"{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
         if not (math.isfinite(self.ascent_m_s) and self.ascent_m_s > 0):
             raise ValueError(f"ascent_m_s must be positive, got {self.ascent_m_s!r}")
+        if not (math.isfinite(self.sensor_timeout_s) and self.sensor_timeout_s > 0):
+            raise ValueError(f"sensor_timeout_s must be positive, got {self.sensor_timeout_s!r}")
 
 
 # The funnel for the real sensors (design.md: ρ∞ ≈ 10 σ with a symmetric funnel, δ = 1, held where
@@ -455,17 +461,19 @@ class Autopilot:
             failures.append("Mission: none loaded for AUTO")
         return failures
 
-    def _stale_sensors(self, now: float, kinds: tuple[SensorKind, ...] = ESTIMATED_SENSORS) -> list[str]:
+    def _stale_sensors(self, now: float, kinds: tuple[SensorKind, ...] = ESTIMATED_SENSORS,
+                       at_least_s: float = 0.0) -> list[str]:
+        """The sensors older than their stale age (and than `at_least_s`), described."""
         out = []
         if self.config.estimator is EstimatorKind.PERFECT:
             age = now - self.sensors.last_perfect_arrival
-            if age > 5.0 * self.dt:
+            if age > max(5.0 * self.dt, at_least_s):
                 out.append("Sensor perfect state: " + ("never received" if math.isinf(age) else f"stale ({age:.2f} s)"))
             return out
         p = self.config.estimator_params
         for kind in kinds:
             age = now - self.sensors.last_arrival(kind)
-            if age > p.stale_after_s(kind):
+            if age > max(p.stale_after_s(kind), at_least_s):
                 out.append(f"Sensor {kind.value}: " + ("never received" if math.isinf(age) else f"stale ({age:.2f} s)"))
         return out
 
@@ -483,7 +491,7 @@ class Autopilot:
                     self._announce(f"{kind.value.upper()} " + ("lost: dead reckoning" if stale else "back"))
         if not self.armed:
             return
-        stale = self._stale_sensors(now, ESSENTIAL_SENSORS)
+        stale = self._stale_sensors(now, ESSENTIAL_SENSORS, self.config.sensor_timeout_s)
         self._raise(Failsafe.SENSORS, bool(stale), "; ".join(stale))
         est = self._estimate
         bad = est is None or not est.healthy

@@ -8,6 +8,7 @@ through MAVLink: the tests here are about the loop, the links and the estimator.
 
 from __future__ import annotations
 
+import math
 import os
 import selectors
 import signal
@@ -24,13 +25,14 @@ from pymavlink.dialects.v20 import common as mavlink
 from scipy.stats import binom, chi2
 
 from autopilot.allocation import ThrustAllocator
-from autopilot.app import AutopilotConfig, EstimatorKind, estimator_funnel
+from autopilot.app import HEALTH_PERIOD_S, AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import ControllerKind, PPATCGains, VehicleState, make_controller
 from autopilot.control.types import tracking_error
 from autopilot.guidance.helix import paper_spiral
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import read_record_log
 from autopilot.mavlink.mission import to_wpl
+from autopilot.mavlink.vehicle_api import Failsafe
 from autopilot.modes import FlightMode
 from autopilot.vehicle.model import VehicleModel
 from sil_plant import campaign
@@ -348,6 +350,31 @@ def test_prearm_refuses_to_arm_with_a_stale_sensor(outage: SensorOutage, expecte
         assert any(f.startswith(expected) for f in failures), failures
         assert all(f.startswith("Sensor") or f.startswith("Estimator") for f in failures), failures
         assert list(lb.app.arm()) == failures and not lb.app.armed
+    finally:
+        lb.close()
+
+
+def test_in_flight_a_short_sensor_gap_is_dead_reckoned_and_a_long_one_surfaces() -> None:
+    """An IMU gap shorter than AutopilotConfig.sensor_timeout_s (a host's scheduling hiccup) raises
+    no failsafe; a longer one raises the SENSORS failsafe once the gap passes the time-out, checked
+    at HEALTH_PERIOD_S."""
+    short, long_ = SensorOutage(LinkSensor.IMU, 6.0, 6.2), SensorOutage(LinkSensor.IMU, 8.0, 1e3)
+    lb = _loopback("default", (short, long_))
+    try:
+        lb.app.mission_changed(paper_spiral_items(1.0)[1:])
+        _run(lb, 5.0)
+        assert list(lb.app.arm()) == [] and lb.app.armed
+        _run(lb, 2.5)  # through the 0.2 s gap at 6 s
+        assert not lb.app.failsafe and lb.app.mode is FlightMode.HOLD, lb.app.events
+        raised = math.nan
+        while lb.plant.t < 9.0 and math.isnan(raised):
+            lb.step()
+            if lb.app.failsafe & Failsafe.SENSORS:
+                raised = lb.plant.t
+        timeout = lb.app.config.sensor_timeout_s
+        assert 8.0 + timeout <= raised <= 8.0 + timeout + HEALTH_PERIOD_S + 2 * lb.dt, (raised, lb.app.events)
+        assert lb.app.mode is FlightMode.SURFACE
+        assert any(e.startswith("Failsafe: Sensor imu: stale") for e in lb.app.events), lb.app.events
     finally:
         lb.close()
 

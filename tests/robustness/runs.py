@@ -226,7 +226,7 @@ TLOG_BUFFER = io.DEFAULT_BUFFER_SIZE  # ground_tools' TlogWriter: a plain buffer
 
 # --- the two-process SIL in real time ---------------------------------------------------------------
 ROOT = Path(__file__).resolve().parents[2]
-DETECT_S = 0.5  # sensors stale (0.1 s at most) + the 10 Hz failsafe check + delivery, with margin
+DETECT_S = 0.5  # AutopilotConfig.sensor_timeout_s (0.25 s) + the 10 Hz failsafe check + delivery, with margin
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
