@@ -542,3 +542,15 @@ def test_a_run_of_gated_fixes_ends_in_a_reset_that_recovers_a_diverged_filter():
     assert np.all(np.abs(nav.state[:3] - _cruise_position(10.0)) < 3 * 0.08)
     health = nav.health()
     assert health.sensor(SensorKind.USBL).bypassed == 1 and health.healthy
+
+
+def test_a_negative_variance_reads_unhealthy_and_never_raises():
+    """A covariance driven negative (numerical breakdown) is reported as a problem by health() and
+    makes the estimate unhealthy, so the autopilot's estimator failsafe acts; sqrt never sees it."""
+    nav = _cruise_filter()
+    assert nav.estimate().healthy
+    nav._ekf.P[2, 2] = -1e-6  # what a broken delayed update can leave
+    assert not nav.estimate().healthy
+    h = nav.health()
+    assert not h.healthy and "covariance has a negative position or yaw variance" in h.problems
+    assert math.isfinite(h.position_sigma_m)

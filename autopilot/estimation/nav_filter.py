@@ -423,6 +423,8 @@ class NavFilter:
             return False
         if max(P[0, 0], P[1, 1], P[2, 2]) > self.params.max_position_sigma_m**2:
             return False
+        if min(P[0, 0], P[1, 1], P[2, 2], P[YAW, YAW]) < 0.0:
+            return False  # a negative variance is a broken filter, not a confident one
         for ch in self._channels:
             if not ch.stats.ok:
                 return False
@@ -434,12 +436,15 @@ class NavFilter:
         if not self._initialized:
             return NavHealth(math.nan, False, False, False, math.inf, math.inf, math.inf, (), ("not initialized",))
         P = self._ekf.P
-        pos_sigma = float(math.sqrt(max(P[0, 0], P[1, 1], P[2, 2])))
-        yaw_sigma = float(math.sqrt(P[YAW, YAW]))
+        variances = (P[0, 0], P[1, 1], P[2, 2], P[YAW, YAW])
+        pos_sigma = float(math.sqrt(max(max(variances[:3]), 0.0)))
+        yaw_sigma = float(math.sqrt(max(variances[3], 0.0)))
         sensors = tuple(ch.stats.snapshot(self._t, p.stale_after_s(ch.kind)) for ch in self._channels)
         problems: list[str] = []
         if not (np.isfinite(self._ekf.x).all() and np.isfinite(P).all()):
             problems.append("state or covariance is not finite")
+        elif min(variances) < 0.0:
+            problems.append("covariance has a negative position or yaw variance")
         if pos_sigma > p.max_position_sigma_m:
             problems.append(f"position sigma {pos_sigma:.2f} m above {p.max_position_sigma_m} m")
         for ch, s in zip(self._channels, sensors):
