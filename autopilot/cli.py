@@ -12,8 +12,9 @@ Clock: `--lockstep` (default) ticks once per sensor frame, on the plant's simula
 frame comes, its NodeStatus goes out every 0.5 s of wall time: the plant starts when it hears it);
 `--realtime` ticks every 1/rate s of the monotonic clock. `--arm auto|hold` arms in that mode as
 soon as the pre-arm checks pass (what a ground station would do with COMPONENT_ARM_DISARM and
-DO_SET_MODE); `--duration` stops after that much loop time. SIGINT and SIGTERM stop cleanly: the
-last command sent is zero thrust and the log is flushed.
+DO_SET_MODE); `--duration` stops after that much loop time. Between ticks (and frames) the loop waits on
+the MAVLink sockets and answers what arrives (`autopilot.loop.SocketWait`). SIGINT and SIGTERM stop
+cleanly: the last command sent is zero thrust and the log is flushed.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from autopilot.app import (
     estimator_funnel,
 )
 from autopilot.control import AdaptiveGains, ControllerKind, FunnelSpec, PIDGains, PPATCGains, RbfSpec
-from autopilot.loop import FixedRateLoop, LoopTiming, Stage, TickTimer, run_lockstep, set_realtime_priority
+from autopilot.loop import FixedRateLoop, LoopTiming, SocketWait, Stage, TickTimer, run_lockstep, set_realtime_priority
 from autopilot.mavlink.links import DEFAULT_LINKS, LinkSpec
 from autopilot.mavlink.mission import from_wpl
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
@@ -222,9 +223,11 @@ def main(argv: list[str] | None = None) -> int:
                 sim.now = t
                 return t
 
-            run_lockstep(wait_frame, app.tick, lambda: stop.is_set() or sim.now >= duration, timer)
-        else:
-            FixedRateLoop(rate, timer, clock=clock).run(app.tick, lambda: stop.is_set() or app.now >= duration)
+            between = SocketWait(server, frame_fd=receiver.fileno()) if server is not None else None
+            run_lockstep(wait_frame, app.tick, lambda: stop.is_set() or sim.now >= duration, timer, between=between)
+        else:  # between ticks: MAVLink answered as it arrives (a mission item per round trip, not per tick)
+            FixedRateLoop(rate, timer, clock=clock, between=SocketWait(server) if server is not None else None).run(
+                app.tick, lambda: stop.is_set() or app.now >= duration)
     finally:
         commander.send(np.zeros(8))
         app.close()

@@ -8,13 +8,24 @@ many µs of CPU per tick). A tick that ends after the next deadline is an overru
 the loop resumes at the next grid point still in the future (the missed ticks are counted too), so
 the schedule keeps its phase and never runs a burst of late ticks.
 
+Waiting on input (`between`, a `SocketWait` over the MAVLink server). Instead of sleeping, the loop
+can wait in select() on the server's sockets until `spin_s` before the deadline and service what
+arrives at once: the mission protocol is stop-and-wait, so an upload answered only at ticks takes
+a tick per item (1000 items: over 2.5 s at 400 Hz); answered on arrival, it takes the round trip.
+The work is bounded so that input cannot starve the tick: each wake-up services a bounded amount
+(the server reads at most `max_datagrams` per link), the clock is read before every wait, and
+after `max_wakeups` wake-ups in one period the loop sleeps the rest of it. A tick is therefore late
+by at most one wake-up's work, and a flood costs at most `max_wakeups` services per period.
+
 Measurement (`TickTimer`). Each tick records its start lateness against the deadline (jitter) and
 the compute time of every `Stage` in preallocated ring buffers (no allocation per tick);
 `TickTimer.summary()` makes the p50/p99/max figures from the last `capacity` ticks, off the hot path.
 
 Lockstep (`run_lockstep`): the tick is driven by the plant's sensor frames instead of the clock;
 the simulated time of each frame is the tick's time. Compute times are measured the same way;
-jitter and overruns have no meaning there and stay zero.
+jitter and overruns have no meaning there and stay zero. With `between` (a `SocketWait` that also
+watches the frame socket) it waits for a frame or input alike: input alone is serviced (on the last
+frame's time) and the wait resumes; a frame is ticked at once, its input left to the tick's poll.
 
 `set_realtime_priority` puts the process under SCHED_FIFO (PX4 and ArduPilot do so on Linux): on a
 machine shared with other work the scheduler's time slices (~4 ms) otherwise show up as jitter.
@@ -30,16 +41,19 @@ import json
 import math
 import os
 import queue
+import select
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from enum import IntEnum
+from enum import IntEnum, IntFlag
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 DEFAULT_SPIN_S = 2e-4  # busy-wait this long before each deadline
+DEFAULT_MAX_WAKEUPS = 64  # input services per period at most (then sleep): ~25 k/s at 400 Hz
 DEFAULT_TIMING_CAPACITY = 24_000  # ticks kept for the percentiles (60 s at 400 Hz)
 
 
@@ -166,21 +180,105 @@ Tick = Callable[[float], None]
 StopFlag = Callable[[], bool]
 
 
+class Ready(IntFlag):
+    """What a wait between ticks saw."""
+
+    NOTHING = 0
+    INPUT = 1  # the serviced sockets (MAVLink) are readable
+    FRAME = 2  # the frame socket (lockstep's sensor link) is readable
+
+
+class Between(Protocol):
+    """What a loop waits on instead of sleeping (`SocketWait`)."""
+
+    def wait(self, timeout_s: float) -> Ready:
+        """Block up to timeout_s until something is readable; what was."""
+        ...
+
+    def service(self, now: float) -> int:
+        """Handle what arrived, a bounded amount of work; messages handled."""
+        ...
+
+
+class PolledInput(Protocol):
+    """Input with sockets to wait on and bounded work to service them (`MavlinkServer`)."""
+
+    def fds(self) -> Sequence[int]: ...
+    @property
+    def fds_generation(self) -> int: ...
+    def service(self, now: float) -> int: ...
+
+
+class SocketWait:
+    """`Between` over a `PolledInput`: select() on its sockets (and on `frame_fd`, whose data is
+    only reported, never read). select() rather than poll/epoll: their timeouts are whole
+    milliseconds, select's microseconds, and the wait must end `spin_s` before a deadline."""
+
+    def __init__(self, source: PolledInput, frame_fd: int | None = None) -> None:
+        self.source = source
+        self.frame_fd = frame_fd
+        self._generation = -1
+        self._fds: list[int] = []
+
+    def _refresh(self) -> None:
+        self._generation = self.source.fds_generation
+        self._fds = [*self.source.fds(), *(() if self.frame_fd is None else (self.frame_fd,))]
+
+    def wait(self, timeout_s: float) -> Ready:
+        if self._generation != self.source.fds_generation:
+            self._refresh()
+        readable = select.select(self._fds, (), (), max(timeout_s, 0.0))[0]
+        if not readable:
+            return Ready.NOTHING
+        if self.frame_fd is None or self.frame_fd not in readable:
+            return Ready.INPUT
+        return Ready.FRAME | Ready.INPUT if len(readable) > 1 else Ready.FRAME
+
+    def service(self, now: float) -> int:
+        return self.source.service(now)
+
+
 class FixedRateLoop:
-    """Calls `tick(now)` every 1/rate_hz seconds of `clock`, deadline-scheduled (see module doc)."""
+    """Calls `tick(now)` every 1/rate_hz seconds of `clock`, deadline-scheduled (see module doc);
+    with `between`, waits on its input between ticks and services it instead of sleeping."""
 
     def __init__(self, rate_hz: float, timer: TickTimer | None = None, *, spin_s: float = DEFAULT_SPIN_S,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+                 between: Between | None = None, max_wakeups: int = DEFAULT_MAX_WAKEUPS) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be positive and finite, got {rate_hz!r}")
         if not (math.isfinite(spin_s) and spin_s >= 0):
             raise ValueError(f"spin_s must be non-negative, got {spin_s!r}")
+        if max_wakeups < 1:
+            raise ValueError(f"max_wakeups must be at least 1, got {max_wakeups!r}")
         self.rate_hz = float(rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self.timer = timer if timer is not None else TickTimer(rate_hz)
         self.spin_s = spin_s
         self.clock = clock
         self.sleep = sleep
+        self.between = between
+        self.max_wakeups = max_wakeups
+        self.services = 0  # input services between ticks, since start
+        self.capped = 0  # periods in which max_wakeups was reached
+
+    def _serve_until(self, until: float) -> None:
+        """Wait on `between` until `until`, servicing input as it comes (bounded, see module doc)."""
+        between, clock = self.between, self.clock
+        assert between is not None
+        wakeups = 0
+        left = until - clock()
+        while left > 0.0:
+            if wakeups == self.max_wakeups:
+                self.capped += 1
+                self.sleep(left)
+                return
+            if not between.wait(left):
+                return
+            between.service(clock())
+            wakeups += 1
+            self.services += 1
+            left = until - clock()
 
     def run(self, tick: Tick, stop: StopFlag, max_ticks: int | None = None) -> None:
         """Run until stop() is true (checked before every tick) or max_ticks ticks have run."""
@@ -192,7 +290,10 @@ class FixedRateLoop:
             deadline = t0 + k * period
             remaining = deadline - clock()
             if remaining > spin:
-                sleep(remaining - spin)
+                if self.between is None:
+                    sleep(remaining - spin)
+                else:
+                    self._serve_until(deadline - spin)
             now = clock()
             while now < deadline:
                 now = clock()
@@ -225,17 +326,27 @@ FrameWait = Callable[[float], float | None]
 
 
 def run_lockstep(wait_frame: FrameWait, tick: Tick, stop: StopFlag, timer: TickTimer,
-                 poll_s: float = 0.1, max_ticks: int | None = None) -> None:
+                 poll_s: float = 0.1, max_ticks: int | None = None, between: Between | None = None) -> None:
     """Lockstep: each frame's simulated time drives one tick. wait_frame(timeout) returns the
-    frame's time, or None when nothing came within timeout (then stop() is checked again)."""
+    frame's time, or None when nothing came within timeout (then stop() is checked again).
+    With `between` (watching the frame socket too) the wait is `between.wait(poll_s)`; input
+    without a frame is serviced on the last frame's time (0 before the first), then
+    wait_frame(0) looks for a frame without blocking."""
     ran = 0
+    last = 0.0
     while not stop() and (max_ticks is None or ran < max_ticks):
-        t = wait_frame(poll_s)
+        if between is None:
+            t = wait_frame(poll_s)
+        else:
+            if between.wait(poll_s) == Ready.INPUT:  # input and no frame: answer it now
+                between.service(last)
+            t = wait_frame(0.0)
         if t is None:
             continue
         timer.begin(0.0)
         tick(t)
         timer.end()
+        last = t
         ran += 1
 
 

@@ -1,20 +1,20 @@
 """MAVLink vehicle side (issue 6): mission upload time, telemetry rate, and the CPU cost of poll().
 
-The vehicle (a `MavlinkServer` over the stand-in vehicle) runs here, polled the way the loop polls
-it: once per tick at LOOP_HZ on a deadline schedule. The ground station is a pymavlink `mavutil`
-connection in a child process, as a real one would be. Upload time is measured by the ground
-station from its MISSION_COUNT to the vehicle's MISSION_ACK. The mission protocol is stop-and-wait
-(one MISSION_REQUEST_INT, one MISSION_ITEM_INT), so at a poll per tick an upload takes at least one
-tick per item; the "as fast as polled" figures poll back to back to show what the protocol code
-itself costs, and "waiting on the sockets" is a loop that, between its 400 Hz deadlines, waits in
-select() on `MavlinkServer.fds()` instead of sleeping and polls when a datagram arrives.
+The vehicle (a `MavlinkServer` over the stand-in vehicle) runs here in obfn-autopilot's real-time
+loop configuration: `autopilot.loop.FixedRateLoop` at LOOP_HZ with `SocketWait(server)` between
+ticks (as autopilot/cli.py builds it), the tick polling the server. The ground station is a
+pymavlink `mavutil` connection in a child process, as a real one would be. Upload time is measured
+by the ground station from its MISSION_COUNT to the vehicle's MISSION_ACK. The mission protocol is
+stop-and-wait (one MISSION_REQUEST_INT, one MISSION_ITEM_INT): "polled only in the tick" (the same
+loop sleeping between ticks, as it did before) takes at least one tick per item; the autopilot's
+loop answers each item as it arrives; "polled back to back" shows what the protocol code itself
+costs. The CPU figures count the tick's poll() and the services between ticks.
 """
 
 from __future__ import annotations
 
 import math
 import multiprocessing
-import select
 import time
 from enum import Enum
 
@@ -91,35 +91,57 @@ def _ground_station(conn) -> None:
 
 
 class Mode(Enum):
-    TICK = "at 400 Hz poll"  # one poll per tick, sleeping to the next deadline
-    TICK_WAIT = "at 400 Hz, waiting on the sockets"  # between ticks, select() on server.fds(); poll when readable
+    LOOP = "obfn-autopilot's 400 Hz loop"  # FixedRateLoop + SocketWait(server): input serviced as it arrives
+    TICK_ONLY = "400 Hz, polled only in the tick"  # the same loop sleeping between ticks (before issue 6's fix)
     BACK_TO_BACK = "polled back to back"  # no tick: what the protocol code itself costs
 
 
-def _poll_until(server, vehicle, conn, mode: Mode, durations: list[float] | None = None):
-    """Poll as `mode` says until the child answers; returns its answer."""
-    period = 1.0 / LOOP_HZ
-    deadline = time.monotonic()
-    fds = server.fds()
-    while True:
-        now = time.monotonic()
+class _Cpu:
+    """Thread CPU time of the tick's poll() (in all, and each in a preallocated ring for the
+    percentiles) and of the services between ticks."""
+
+    def __init__(self, capacity: int) -> None:
+        self.polls = np.zeros(capacity)
+        self.n = 0
+        self.poll_s = 0.0
+        self.service_s = 0.0
+
+    def poll_cost(self) -> np.ndarray:
+        return self.polls[: min(self.n, self.polls.shape[0])]
+
+
+def _run_until(server, vehicle, conn, mode: Mode, cpu: _Cpu | None = None):
+    """Run the vehicle as `mode` says until the child answers; returns its answer."""
+    from autopilot.loop import FixedRateLoop, SocketWait
+
+    if mode is Mode.BACK_TO_BACK:
+        while not conn.poll():
+            now = time.monotonic()
+            vehicle.time_s = now
+            server.poll(now)
+        return conn.recv()
+
+    class TimedWait(SocketWait):
+        def service(self, now: float) -> int:
+            c0 = time.thread_time()
+            handled = super().service(now)
+            if cpu is not None:
+                cpu.service_s += time.thread_time() - c0
+            return handled
+
+    def tick(now: float) -> None:
         vehicle.time_s = now
         c0 = time.thread_time()
         server.poll(now)
-        if durations is not None:
-            durations.append(time.thread_time() - c0)
-        if conn.poll():
-            return conn.recv()
-        if mode is Mode.BACK_TO_BACK:
-            continue
-        deadline += period
-        if deadline < time.monotonic():
-            deadline = time.monotonic()
-        while (pause := deadline - time.monotonic()) > 0:
-            if mode is Mode.TICK:
-                time.sleep(pause)
-            elif select.select(fds, [], [], pause)[0]:
-                server.poll(time.monotonic())
+        if cpu is not None:
+            dt = time.thread_time() - c0
+            cpu.polls[cpu.n % cpu.polls.shape[0]] = dt
+            cpu.poll_s += dt
+            cpu.n += 1
+
+    between = TimedWait(server) if mode is Mode.LOOP else None
+    FixedRateLoop(LOOP_HZ, between=between).run(tick, conn.poll)
+    return conn.recv()
 
 
 def run() -> list[Figure]:
@@ -143,20 +165,21 @@ def run() -> list[Figure]:
             label = mode.value
             for n in UPLOAD_SIZES:
                 parent.send(("upload", n))
-                _, seconds, result = _poll_until(server, vehicle, parent, mode)
+                _, seconds, result = _run_until(server, vehicle, parent, mode)
                 assert result == mavlink.MAV_MISSION_ACCEPTED and len(server.mission) == n
-                target = "<= 1 s" if n == 1000 and mode is not Mode.BACK_TO_BACK else ""
+                target = "<= 1 s" if n == 1000 and mode is Mode.LOOP else ""
                 figures.append(Figure(
                     f"upload {n} items, {label}", seconds, "s", target, (seconds <= 1.0) if target else None,
                     f"MISSION_COUNT to MISSION_ACK for {n} LOCAL_NED waypoints, pymavlink GCS in another process",
                 ))  # fmt: skip
         windows = []  # (cpu fraction, poll durations, per-link counts) per window
         for _ in range(STREAM_WINDOWS):
-            durations: list[float] = []
+            meter = _Cpu(int(LOOP_HZ * (STREAM_SECONDS + 1.0)))
             parent.send(("count", STREAM_SECONDS))
             t0 = time.monotonic()
-            _, counts = _poll_until(server, vehicle, parent, Mode.TICK, durations)
-            windows.append((float(np.sum(durations)) / (time.monotonic() - t0), np.array(durations), counts))
+            _, counts = _run_until(server, vehicle, parent, Mode.LOOP, meter)
+            d = meter.poll_cost()
+            windows.append(((meter.poll_s + meter.service_s) / (time.monotonic() - t0), d, counts))
         windows.sort(key=lambda w: w[0])
         cpu, d, counts = windows[len(windows) // 2]  # the median window: this machine is shared
         figures += [
@@ -164,10 +187,10 @@ def run() -> list[Figure]:
                    "messages a GCS receives at default rates (HEARTBEAT 1 Hz ... ATTITUDE 10 Hz)"),
             Figure("telemetry, both default links", sum(counts) / STREAM_SECONDS, "msg/s", "", None,
                    "the GCS link and the API link together"),
-            Figure("poll() CPU at 400 Hz, streaming", 100.0 * cpu, "% of a core", "<= 5 %", cpu <= 0.05,
-                   f"thread CPU time in poll() over wall time, median of {STREAM_WINDOWS} windows of "
-                   f"{STREAM_SECONDS:g} s; armed in AUTO, two links, GCS heartbeats"),
-            Figure("poll() CPU, least disturbed window", 100.0 * windows[0][0], "% of a core", "", None,
+            Figure("MAVLink CPU at 400 Hz, streaming", 100.0 * cpu, "% of a core", "<= 5 %", cpu <= 0.05,
+                   f"thread CPU time in the tick's poll() and the services between ticks over wall time, median "
+                   f"of {STREAM_WINDOWS} windows of {STREAM_SECONDS:g} s; armed in AUTO, two links, GCS heartbeats"),
+            Figure("MAVLink CPU, least disturbed window", 100.0 * windows[0][0], "% of a core", "", None,
                    "the same, the lowest window (other work on the machine only adds)"),
             Figure("poll() mean", 1e6 * float(d.mean()), "µs", "", None, "CPU time of one poll() (median window)"),
             Figure("poll() p99", 1e6 * float(np.percentile(d, 99)), "µs", "", None,

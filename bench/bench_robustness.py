@@ -360,7 +360,7 @@ def _empty_loop(seconds: float) -> LoopRun:
 
 
 def _loop(seconds: float, loaded: bool) -> LoopRun:
-    from autopilot.loop import FixedRateLoop, Stage, TickTimer, set_realtime_priority
+    from autopilot.loop import FixedRateLoop, SocketWait, Stage, TickTimer, set_realtime_priority
     from autopilot.mavlink.harness import StandInVehicle
     from autopilot.mavlink.links import LinkSpec
     from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
@@ -381,7 +381,7 @@ def _loop(seconds: float, loaded: bool) -> LoopRun:
         child.start()
         ready.wait(60.0)
     timer = TickTimer(400.0, capacity=int(400 * (seconds + 1.0)) + 10)
-    loop = FixedRateLoop(400.0, timer)
+    loop = FixedRateLoop(400.0, timer, between=SocketWait(server))  # obfn-autopilot's: input served between ticks
 
     def tick(now: float) -> None:
         vehicle.time_s = now

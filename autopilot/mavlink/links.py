@@ -99,6 +99,7 @@ class Link:
         self.sent = 0
         self.send_dropped = 0
         self.received = 0
+        self.generation = 0  # changes whenever the set of `fds()` does (a TCP client came or went)
 
     @property
     def is_stream(self) -> bool:
@@ -130,7 +131,7 @@ class Link:
         """Drop peers that fell silent (UDP)."""
 
     def fds(self) -> list[int]:
-        """Sockets with input to wait on."""
+        """Sockets with input to wait on (a new list whenever `generation` changed)."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -249,6 +250,13 @@ class TcpLink(Link):
     def _add(self, sock: socket.socket) -> None:
         self.conns[self._next_id] = _TcpConnection(sock)
         self._next_id += 1
+        self.generation += 1
+
+    def _drop(self, cid: int) -> None:
+        conn = self.conns.pop(cid, None)
+        if conn is not None:
+            conn.sock.close()
+            self.generation += 1
 
     def _connect(self, now: float) -> None:
         if self._connecting is None:
@@ -307,7 +315,7 @@ class TcpLink(Link):
             self.received += 1
             out.append((cid, data))
         for cid in dead:
-            self.conns.pop(cid).sock.close()
+            self._drop(cid)
         return out
 
     def send(self, address: Address, data: bytes) -> None:
@@ -338,14 +346,13 @@ class TcpLink(Link):
         return out
 
     def forget(self, address: Address) -> None:
-        conn = self.conns.pop(address, None)  # type: ignore[arg-type]
-        if conn is not None:
-            conn.sock.close()
+        self._drop(address)  # type: ignore[arg-type]
 
     def close(self) -> None:
         for conn in self.conns.values():
             conn.sock.close()
         self.conns.clear()
+        self.generation += 1
         if self._listener is not None:
             self._listener.close()
         if self._connecting is not None:

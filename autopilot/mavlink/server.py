@@ -2,11 +2,15 @@
 
     server = MavlinkServer(vehicle, MavlinkConfig(param_file=..., mission_file=...), ParamStore())
     every tick:  server.poll(time.monotonic())
+    between ticks, when `fds()` are readable:  server.service(time.monotonic())
     on events:   server.announce(MAV_SEVERITY_INFO, "..."); server.item_reached(seq)
 
 `poll` reads at most `max_datagrams` datagrams per link, answers them, sends what is due, and
 returns; it never blocks (sockets are non-blocking, files are written by a background thread).
-All time-outs run on the `now` given to it, so a test drives the clock explicitly.
+`service` is the receiving half alone (the same bound, the answers, no telemetry, no time-outs):
+the loop calls it while it waits for its next deadline (`autopilot.loop.SocketWait`), so a mission
+item is answered when it arrives rather than at the next tick. All time-outs run on the `now`
+given to it, so a test drives the clock explicitly.
 """
 
 from __future__ import annotations
@@ -191,23 +195,24 @@ class MavlinkServer:
 
     def fds(self) -> list[int]:
         """The sockets a loop may wait on (select/poll) instead of sleeping until its next
-        deadline, calling `poll` when one is readable: a mission item is then answered when it
-        arrives, not at the next tick."""
+        deadline, calling `service` when one is readable: a mission item is then answered when it
+        arrives, not at the next tick. Ask again when `fds_generation` changed."""
         return [fd for link in self.links for fd in link.fds()]
+
+    @property
+    def fds_generation(self) -> int:
+        """Changes whenever `fds()` would (a TCP client connected or left; UDP sockets are fixed)."""
+        g = 0
+        for link in self._other_links:
+            g += link.generation
+        return g
 
     def schedule(self, who: Partner) -> Schedule:
         return self.schedules[who.endpoint.link]
 
     def poll(self, now: float) -> int:
         """Bounded work: receive, answer, send what is due. Returns messages handled."""
-        if self.signing.enabled:
-            self.signing.tick(time.time())
-        handled = 0
-        ready = [self._udp_fds[fd] for fd, _ in self._readable.poll(0)] if self._udp_fds else []
-        for link in (*ready, *self._other_links) if self._other_links else ready:
-            codec = self.codecs[link.index]
-            for address, data in link.receive(now, self.config.max_datagrams):
-                handled += self._receive(link, codec, address, data, now)
+        handled = self._read(now)
         if now >= self._next_expiry:
             self._next_expiry = now + 1.0
             for link in self.links:
@@ -221,6 +226,13 @@ class MavlinkServer:
         self._flush_statustext()
         return handled
 
+    def service(self, now: float) -> int:
+        """Between ticks: receive (at most `max_datagrams` per link) and answer, nothing else
+        (telemetry, retries and time-outs stay with `poll`). Returns messages handled."""
+        handled = self._read(now)
+        self._flush_once()
+        return handled
+
     def close(self) -> None:
         """Flush pending files and close the sockets."""
         self.writer.close()
@@ -228,6 +240,18 @@ class MavlinkServer:
             link.close()
 
     # --- receive ---------------------------------------------------------------------------------
+    def _read(self, now: float) -> int:
+        """What arrived, at most `max_datagrams` per link, parsed and dispatched."""
+        if self.signing.enabled:
+            self.signing.tick(time.time())
+        handled = 0
+        ready = [self._udp_fds[fd] for fd, _ in self._readable.poll(0)] if self._udp_fds else []
+        for link in (*ready, *self._other_links) if self._other_links else ready:
+            codec = self.codecs[link.index]
+            for address, data in link.receive(now, self.config.max_datagrams):
+                handled += self._receive(link, codec, address, data, now)
+        return handled
+
     def _refused(self, kind: Refusal) -> None:
         self.stats.refused[kind] += 1
 
