@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
+import io
 import json
 import math
 import sys
@@ -25,7 +26,14 @@ from typing import TextIO
 from tqdm import tqdm
 
 from autopilot.modes import FlightMode
-from ground_tools.connection import DEFAULT_URL, ExitCode, GcsError, Refused, json_safe
+from ground_tools.connection import (
+    DEFAULT_TLOG_FLUSH_S,
+    DEFAULT_URL,
+    ExitCode,
+    GcsError,
+    Refused,
+    json_safe,
+)
 from ground_tools.faults import FaultType
 from ground_tools.missions import (
     SpiralSpec,
@@ -41,6 +49,7 @@ from ground_tools.station import GroundStation, load_or_create_key
 PROG = "obfn-gcs"
 
 EXIT_CODES = "\n".join(f"  {c.value:>3}  {c.name.lower()}" for c in ExitCode)
+EXIT_CODES_SHORT = ", ".join(f"{c.value} {c.name.lower()}" for c in ExitCode)
 
 
 class Output:
@@ -91,16 +100,15 @@ def cmd_watch(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
 
 
 def cmd_record(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
-    """Record until --duration (wall s) or Ctrl-C; first asks for the funnel's ρ∞ so the log has it."""
+    """Record until --duration (wall s) or Ctrl-C; first asks for the funnel's parameters so the
+    log has them (`report` and `plot` read them back)."""
     if args.rate is not None:
         from pymavlink.dialects.v20 import common as mavlink
 
         for msg_id in (mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                        mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW):  # fmt: skip
             gs.commands.set_message_interval(msg_id, args.rate)
-    from ground_tools.tlog import RHO_INF_PARAM
-
-    gs.params.get(RHO_INF_PARAM)
+    gs.fetch_run_parameters()
     end = time.monotonic() + args.duration
     with o.progress("recording", unit="s") as progress:
         try:
@@ -257,15 +265,35 @@ def offline_plot(args: argparse.Namespace, o: Output) -> None:
 
 
 # --- the parser -----------------------------------------------------------------------------------
+def _output_options() -> argparse.ArgumentParser:
+    """--json and --quiet, taken before or after the command (`obfn-gcs status --json`); SUPPRESS
+    keeps a command's parser from resetting what was given before it."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print one JSON object")
+    p.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
+    return p
+
+
+_OUTPUT_OPTIONS = _output_options()
+
+
 def _sub(sub, name: str, help_: str, example: str, **kw) -> argparse.ArgumentParser:
-    return sub.add_parser(name, help=help_, description=help_, epilog=f"example:\n  {example}",
-                          formatter_class=argparse.RawDescriptionHelpFormatter, **kw)  # fmt: skip
+    parents = [_OUTPUT_OPTIONS] if kw.get("add_help", True) else []
+    return sub.add_parser(name, help=help_, description=help_, epilog=f"example:\n  {example}\n\nexit codes: {EXIT_CODES_SHORT}",
+                          formatter_class=argparse.RawDescriptionHelpFormatter, parents=parents, **kw)  # fmt: skip
 
 
 def _finite(text: str) -> float:
     v = float(text)
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+    return v
+
+
+def _positive(text: str) -> float:
+    v = _finite(text)
+    if not v > 0.0:
+        raise argparse.ArgumentTypeError(f"{text} is not positive")
     return v
 
 
@@ -281,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--system", type=int, default=None, help="the vehicle's system id (default: the first heard)")
     p.add_argument("--source-system", type=int, default=255, help="this station's system id (default 255)")
     p.add_argument("--tlog", type=Path, default=None, help="record what this command sends and receives")
+    p.add_argument("--tlog-flush", type=_positive, default=DEFAULT_TLOG_FLUSH_S, metavar="S",
+                   help=f"write the tlog to disk at least this often, s (default {DEFAULT_TLOG_FLUSH_S:g}): "
+                        "a kill -9 loses at most the last S seconds")  # fmt: skip
     p.add_argument("--key-file", type=Path, default=None, help="sign with this key (64 hex digits)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -392,7 +423,8 @@ def _connect(args: argparse.Namespace) -> GroundStation:
         raise ValueError("record needs --tlog FILE")
     key = load_or_create_key(args.key_file, create=False) if args.key_file is not None and args.command != "signing" else None
     return GroundStation.connect(args.connect, args.timeout, system=args.system, tlog=tlog, key=key,
-                                 heartbeats=getattr(args, "heartbeats", False), source_system=args.source_system)  # fmt: skip
+                                 heartbeats=getattr(args, "heartbeats", False), source_system=args.source_system,
+                                 tlog_flush_s=args.tlog_flush)  # fmt: skip
 
 
 def _error(o: Output, exc: BaseException, code: ExitCode) -> int:
@@ -412,11 +444,20 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
         from thruster_bus.decode import main as can_decode
 
         return can_decode(argv[argv.index("can-decode") + 1 :])
+    wants_json = "--json" in argv[: argv.index("--")] if "--" in argv else "--json" in argv
+    usage = io.StringIO() if wants_json else err
     try:
-        with redirect_stdout(out), redirect_stderr(err):  # argparse prints help and usage errors itself
+        with redirect_stdout(out), redirect_stderr(usage):  # argparse prints help and usage errors itself
             args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
-        return int(exc.code or 0)
+        if exc.code in (0, None):
+            return int(ExitCode.OK)
+        if wants_json:  # --json: the usage error as one JSON object too
+            message = usage.getvalue().strip().splitlines()
+            print(json.dumps({"ok": False, "error": message[-1] if message else "usage error",
+                              "exit_code": int(ExitCode.USAGE), "exit": ExitCode.USAGE.name.lower()}),
+                  file=out, flush=True)  # fmt: skip
+        return int(ExitCode.USAGE)
     o = Output(args.json, args.quiet, out, err)
     code = ExitCode.OK
     try:

@@ -14,6 +14,8 @@ vehicle adds (`autopilot.mavlink.esc_messages`) are registered so they decode.
 The tlog is pymavlink's format (what `mavlogdump.py` and MAVProxy read): each frame as received
 or sent, after an 8-byte big-endian timestamp in µs since the Unix epoch, as `mavutil.recv_msg`
 writes it. Incoming and outgoing frames both go in, so a log shows what was asked and answered.
+A background thread hands the buffered frames to the OS every `tlog_flush_s` (default 1 s), so a
+kill -9 loses at most the frames of the last interval; the file always ends on a whole frame.
 
 Errors carry the exit code the command line returns (`ExitCode`); nothing here exits.
 """
@@ -24,6 +26,7 @@ import math
 import os
 import select
 import struct
+import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -49,6 +52,7 @@ GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
 HEARTBEAT_PERIOD_S = 1.0
 ANNOUNCE_PERIOD_S = 0.5  # udpout/tcp: ask for a heartbeat this often until one comes
 STATUSTEXT_KEEP = 64
+DEFAULT_TLOG_FLUSH_S = 1.0  # a kill -9 loses at most this much of the tlog
 _TLOG_STAMP = struct.Struct(">Q")
 
 Msg = mavlink.MAVLink_message
@@ -162,30 +166,61 @@ class StatusText:
 
 
 class TlogWriter:
-    """pymavlink's tlog: big-endian µs Unix timestamp, then the frame's bytes, per frame."""
+    """pymavlink's tlog: big-endian µs Unix timestamp, then the frame's bytes, per frame.
 
-    def __init__(self, path: Path) -> None:
+    Frames go into the file's buffer (`write` does no system call of its own until the buffer is
+    full); a daemon thread flushes the buffer to the OS every `flush_interval_s`, off the
+    per-frame path. What the OS has survives a kill -9 of this process (no fsync: that guards
+    against power loss, not kills). The buffer takes whole frames (io.BufferedWriter empties itself
+    before a frame that does not fit), so the file on disk always ends on a frame boundary.
+    """
+
+    def __init__(self, path: Path, flush_interval_s: float = DEFAULT_TLOG_FLUSH_S) -> None:
+        if not (math.isfinite(flush_interval_s) and flush_interval_s > 0.0):
+            raise ValueError(f"the tlog flush interval must be a positive number of seconds, got {flush_interval_s!r}")
         self.path = Path(path)
+        self.flush_interval_s = float(flush_interval_s)
         self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed by close())
         self.frames = 0
+        self.flush_error: OSError | None = None  # a failed background flush, raised by write and close
+        self._stop = threading.Event()
+        self._flusher = threading.Thread(target=self._flush_every_interval, name=f"tlog flush {self.path.name}",
+                                         daemon=True)  # fmt: skip
+        self._flusher.start()
+
+    def _flush_every_interval(self) -> None:
+        while not self._stop.wait(self.flush_interval_s):
+            try:
+                self._file.flush()  # io.BufferedWriter locks itself: safe against a concurrent write
+            except OSError as exc:  # e.g. disk full: the writer says so at its next write
+                self.flush_error = exc
+                return
 
     def write(self, frame: bytes, unix_s: float | None = None) -> None:
+        if self.flush_error is not None:
+            raise self.flush_error
         usec = int((time.time() if unix_s is None else unix_s) * 1e6) & ~3  # as mavutil writes it
         self._file.write(_TLOG_STAMP.pack(usec) + frame)
         self.frames += 1
 
     def close(self) -> None:
+        """Stop the flusher, then flush and close the file."""
+        self._stop.set()
+        self._flusher.join()
         self._file.close()
+        if self.flush_error is not None:
+            raise self.flush_error
 
 
 class Connection:
     """A pymavlink connection with deadline waits, STATUSTEXT history, hooks and a tlog."""
 
-    def __init__(self, conn: mavutil.mavfile, url: str, tlog: Path | None = None, heartbeats: bool = False) -> None:
+    def __init__(self, conn: mavutil.mavfile, url: str, tlog: Path | None = None, heartbeats: bool = False,
+                 tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S) -> None:  # fmt: skip
         self.url = url
         self.conn = conn
         self.mav: mavlink.MAVLink = conn.mav
-        self.tlog = TlogWriter(tlog) if tlog is not None else None
+        self.tlog = TlogWriter(tlog, tlog_flush_s) if tlog is not None else None
         self.heartbeats = heartbeats  # send a GCS heartbeat every second while polling
         self.vehicle: VehicleInfo | None = None
         self.statustexts: deque[StatusText] = deque(maxlen=STATUSTEXT_KEEP)
@@ -197,16 +232,22 @@ class Connection:
 
     @classmethod
     def open(cls, url: str = DEFAULT_URL, *, source_system: int = GCS_SYSTEM, source_component: int = GCS_COMPONENT,
-             tlog: Path | None = None, heartbeats: bool = False) -> Connection:  # fmt: skip
+             tlog: Path | None = None, heartbeats: bool = False, tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S) -> Connection:  # fmt: skip
         """Open `url`; ValueError for a URL pymavlink cannot open (the message says why)."""
         if not 1 <= source_system <= 255:
             raise ValueError(f"source system must be 1..255, got {source_system}")
+        if not (math.isfinite(tlog_flush_s) and tlog_flush_s > 0.0):
+            raise ValueError(f"the tlog flush interval must be a positive number of seconds, got {tlog_flush_s!r}")
         try:
             conn = mavutil.mavlink_connection(url, source_system=source_system, source_component=source_component,
                                               dialect="common", autoreconnect=True)  # fmt: skip
         except (OSError, ValueError) as exc:
             raise ValueError(f"cannot open {url!r}: {exc}") from None
-        return cls(conn, url, tlog, heartbeats)
+        try:
+            return cls(conn, url, tlog, heartbeats, tlog_flush_s)
+        except BaseException:
+            conn.close()
+            raise
 
     # --- identity --------------------------------------------------------------------------------
     @property

@@ -29,7 +29,8 @@ def report(run: TlogRun) -> dict:
         "t_start_s": float(rec.t[0]),
         "t_end_s": float(rec.t[-1]),
         "rho_inf": [float(v) for v in rec.rho_inf],
-        "rho_inf_source": run.rho_inf_source,
+        "rho_inf_source": str(run.rho_inf_source),
+        "funnel_source": str(run.funnel_source),
         "t_converged": rec.t_converged,
         "converged": run.converged,
         "fault_onsets": [{"t_s": t, "thruster": k + 1} for t, k in rec.fault_onsets],
@@ -39,6 +40,7 @@ def report(run: TlogRun) -> dict:
 
 def format_report(r: dict) -> str:
     lines = [
+        f"funnel: {r['funnel_source']}",
         f"{r['samples']} samples, t = {r['t_start_s']:.2f} .. {r['t_end_s']:.2f} s; ρ∞ from {r['rho_inf_source']}; "
         + (f"funnel within 10 % of ρ∞ from t = {r['t_converged']:.2f} s" if r["converged"] else "funnel never within 10 % of ρ∞"),
         f"funnel violations: {r['funnel_violations']}"

@@ -22,6 +22,7 @@ from autopilot.mavlink.codec import signing_timestamp
 from autopilot.mavlink.signing import KEY_FILE_MODE, KEY_LEN, read_key_file
 from ground_tools.commands import CommandClient
 from ground_tools.connection import (
+    DEFAULT_TLOG_FLUSH_S,
     DEFAULT_URL,
     GCS_COMPONENT,
     GCS_SYSTEM,
@@ -32,6 +33,7 @@ from ground_tools.connection import (
 from ground_tools.faults import FaultClient
 from ground_tools.missions import MissionClient
 from ground_tools.params_client import ParamClient
+from ground_tools.tlog import LOGGED_PARAMS
 from ground_tools.watch import WatchState
 
 SIGNED_HEARTBEAT_TIMEOUT_S = 3.0
@@ -60,10 +62,11 @@ class GroundStation:
     @classmethod
     def connect(cls, url: str = DEFAULT_URL, timeout_s: float = 5.0, *, system: int | None = None,
                 tlog: Path | None = None, key: bytes | None = None, heartbeats: bool = False,
-                source_system: int = GCS_SYSTEM, source_component: int = GCS_COMPONENT) -> GroundStation:  # fmt: skip
+                source_system: int = GCS_SYSTEM, source_component: int = GCS_COMPONENT,
+                tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S) -> GroundStation:  # fmt: skip
         """Open the link and wait for the vehicle's heartbeat (NoVehicle says what was heard)."""
         conn = Connection.open(url, source_system=source_system, source_component=source_component, tlog=tlog,
-                               heartbeats=heartbeats)  # fmt: skip
+                               heartbeats=heartbeats, tlog_flush_s=tlog_flush_s)  # fmt: skip
         try:
             if key is not None:
                 conn.sign_with(key)
@@ -77,6 +80,11 @@ class GroundStation:
     def vehicle(self) -> VehicleInfo:
         assert self.conn.vehicle is not None
         return self.conn.vehicle
+
+    def fetch_run_parameters(self) -> dict[str, float]:
+        """The funnel's parameters (`tlog.LOGGED_PARAMS`), read so that a tlog being recorded has
+        them: `report` and `plot` take ρ∞, k and δ from it."""
+        return {name: self.params.get(name) for name in LOGGED_PARAMS}
 
     def status(self, window_s: float = 1.2) -> Status:
         """What the vehicle streams within `window_s` (every default stream is at least 1 Hz)."""

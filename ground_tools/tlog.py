@@ -4,15 +4,24 @@ What the vehicle streams (autopilot/mavlink/README.md) and where it goes:
 - DEBUG_FLOAT_ARRAY "FUNNEL": one sample per message; t = time_usec (vehicle time), data[0:6]
   the error e = η − η_d, [6:12] the funnel's lower bound, [12:18] its upper bound. Samples before
   the funnel is engaged (bounds not lower < upper, e.g. disarmed) are left out.
-- LOCAL_POSITION_NED and ATTITUDE → η, interpolated to the FUNNEL times (angles unwrapped
-  first) and rounded to float32 as the wire carries it; η_d = η − e, so `RunRecord.error` is the
-  error the vehicle reported, exactly.
+- A controller without a funnel (ATC, PID) streams its error with bounds of zero (or NaN): when
+  no sample has an engaged funnel, the run starts at the first sample with a nonzero error (the
+  loop's error is exactly 0 until the controller first runs) and the funnel is the one PPATC
+  would have engaged there (`Funnel.reset`: ρ0 and branch from that error; ρ∞, k, δ from the
+  log's PARAM_VALUEs PPA_RHO_INF, PPA_RHO_K, PPA_DELTA, else the `FunnelSpec` defaults), as the
+  campaign judges every controller by the same funnel. `TlogRun.funnel_source` says which.
+- LOCAL_POSITION_NED and ATTITUDE → η, interpolated linearly to the FUNNEL times (angles
+  unwrapped first) and rounded to float32 as the wire carries it; η_d = η − e, so
+  `RunRecord.error` is the error the vehicle reported, exactly. FUNNEL samples before the first
+  or after the last pose sample (up to one pose period at either end of a log) get the line
+  through the two nearest pose samples, not the end pose held.
 - SERVO_OUTPUT_RAW → thruster commands (1500 + 400 u µs), held from the last message.
 - Fault onsets: a COMMAND_LONG MAV_CMD_INJECT_FAILURE that the log shows being sent, answered
   COMMAND_ACK ACCEPTED; its onset is the vehicle time of the last FUNNEL before that ACK, its
   thruster param3 (0: all eight). Clearing (FAILURE_TYPE_OK) is not an onset.
 - ρ∞: PARAM_VALUE PPA_RHO_INF when the log has it and the funnel agrees with it (its narrowest
-  half-width within [ρ∞, 1.1 ρ∞]); otherwise the narrowest half-width the funnel reached.
+  half-width within [ρ∞, 1.1 ρ∞]); otherwise the narrowest half-width the funnel reached. For the
+  drawn funnel: its own ρ∞ (the parameter, or the default when the log lacks it).
   t_converged: the first sample where every DOF's half-width is within 10 % of ρ∞ (as the campaign
   defines it, `sil_plant.campaign.convergence_time`).
 Delivered thrust and τ are not telemetry: NaN in the record, "n/a" in the report.
@@ -25,7 +34,8 @@ from __future__ import annotations
 import math
 import os
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +45,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot import params_store as P
+from autopilot.control.funnel import Funnel, FunnelSpec, performance
 from ground_tools.connection import FileFormatError
 from ground_tools.run_record import RunRecord
 from ground_tools.watch import funnel_arrays, is_funnel, pwm_to_command
@@ -43,17 +54,32 @@ N_DOF, N_THRUSTERS = 6, 8
 CONVERGED_WITHIN = 0.1  # ρ within 10 % of ρ∞
 F32_TOLERANCE = 1e-6
 RHO_INF_PARAM = P.PPA_RHO_INF.name
+LOGGED_PARAMS = (P.PPA_RHO_INF.name, P.PPA_RHO_K.name, P.PPA_DELTA.name)  # `record` asks for these
+MIN_DELTA = 1e-3  # δ = 0 has no funnel (Remark 3): the vehicle flies max(PPA_DELTA, 1e-3) too (autopilot.cli)
 _STAMP = 8
+
+
+class RhoInfSource(StrEnum):
+    PARAMETER = f"parameter {RHO_INF_PARAM}"
+    NARROWEST = "narrowest funnel"
+    DEFAULT = "FunnelSpec default"
+
+
+class FunnelSource(StrEnum):
+    STREAMED = "streamed by the vehicle"
+    DRAWN = "drawn around the error (the controller streams none): PPATC's, engaged at the first sample"
 
 
 @dataclass(frozen=True)
 class TlogRun:
     record: RunRecord
     converged: bool  # the funnel came within 10 % of ρ∞ during the log
-    rho_inf_source: str  # "parameter PPA_RHO_INF" or "narrowest funnel"
+    rho_inf_source: RhoInfSource
     has_pose: bool  # LOCAL_POSITION_NED and ATTITUDE were in the log
     vehicle_system: int
     messages: dict[str, int]  # frames per message type in the file
+    funnel_source: FunnelSource = FunnelSource.STREAMED
+    params: dict[str, float] = field(default_factory=dict)  # the last PARAM_VALUE of each of LOGGED_PARAMS
 
 
 def count_frames(data: bytes) -> Counter[int]:
@@ -104,6 +130,35 @@ def _unwrap_u32_us(t: np.ndarray) -> np.ndarray:
     return t + jumps * 2.0**32 * 1e-6
 
 
+def _interp_extended(t: np.ndarray, tp: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Piecewise-linear through (tp, v); beyond either end, the line through the two end samples
+    (np.interp alone would hold the end value)."""
+    out = np.interp(t, tp, v)
+    if tp.size < 2:
+        return out
+    for outside, (i, j) in ((t < tp[0], (0, 1)), (t > tp[-1], (-1, -2))):
+        span = tp[i] - tp[j]
+        if outside.any() and span != 0.0:
+            out[outside] = v[i] + (t[outside] - tp[i]) * (v[i] - v[j]) / span
+    return out
+
+
+def _drawn_funnel(t: np.ndarray, e: np.ndarray, params: dict[str, float]) -> tuple[np.ndarray, np.ndarray, FunnelSpec]:
+    """(lower, upper, spec): the funnel PPATC would have engaged at t[0] from e[0] (eqs. 5, 6)."""
+    default = FunnelSpec()
+    try:
+        spec = FunnelSpec(rho_inf=params.get(P.PPA_RHO_INF.name, default.rho_inf[0]),
+                          k=params.get(P.PPA_RHO_K.name, default.k[0]),
+                          delta=max(params.get(P.PPA_DELTA.name, default.delta[0]), MIN_DELTA))  # fmt: skip
+    except ValueError as exc:
+        raise FileFormatError(f"the log's funnel parameters {params} give no funnel: {exc}") from None
+    funnel = Funnel(spec)
+    funnel.reset(float(t[0]), e[0])
+    a, b = funnel.bounds
+    rho = performance((t - t[0])[:, None], funnel.rho0, np.asarray(spec.rho_inf), np.asarray(spec.k))[0]
+    return a * rho, b * rho, spec
+
+
 def read_tlog(path: Path, label: str | None = None) -> TlogRun:
     path = Path(path)
     try:
@@ -118,7 +173,7 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
     servo = _Series(counts[M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW], N_THRUSTERS)
     onsets: list[tuple[float, int]] = []  # a handful per run
     pending: dict[int, tuple[int, int]] = {}  # sender system → (type, instance) of its INJECT_FAILURE
-    rho_param = math.nan
+    params: dict[str, float] = {}
     vehicle: int | None = None
     last_t = math.nan
     log = mavutil.mavlink_connection(str(path), dialect="common", notimestamps=False)
@@ -145,8 +200,8 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
                 attitude.add(m.time_boot_ms * 1e-3, (m.roll, m.pitch, m.yaw))
             elif kind == "SERVO_OUTPUT_RAW":
                 servo.add(m.time_usec * 1e-6, [pwm_to_command(getattr(m, f"servo{k}_raw")) for k in range(1, 9)])
-            elif kind == "PARAM_VALUE" and m.param_id.rstrip("\x00") == RHO_INF_PARAM:
-                rho_param = float(m.param_value)
+            elif kind == "PARAM_VALUE" and (name := m.param_id.rstrip("\x00")) in LOGGED_PARAMS:
+                params[name] = float(m.param_value)
             elif kind == "COMMAND_ACK" and m.command == M.MAV_CMD_INJECT_FAILURE and m.result == M.MAV_RESULT_ACCEPTED:
                 request = pending.pop(m.target_system, None)
                 if request is not None and request[0] != M.FAILURE_TYPE_OK and math.isfinite(last_t):
@@ -158,19 +213,26 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
         raise FileFormatError(f"{path}: no vehicle HEARTBEAT in the log")
     names = {mid: (M.mavlink_map[mid].msgname if mid in M.mavlink_map else str(mid)) for mid in counts}
     messages = {names[mid]: n for mid, n in counts.items()}
-    return _assemble(path, label or path.stem, funnel, position, attitude, servo, tuple(onsets), rho_param, vehicle,
+    return _assemble(path, label or path.stem, funnel, position, attitude, servo, tuple(onsets), params, vehicle,
                      messages)  # fmt: skip
 
 
 def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitude: _Series, servo: _Series,
-              onsets: tuple[tuple[float, int], ...], rho_param: float, vehicle: int, messages: dict[str, int]) -> TlogRun:  # fmt: skip
+              onsets: tuple[tuple[float, int], ...], params: dict[str, float], vehicle: int,
+              messages: dict[str, int]) -> TlogRun:  # fmt: skip
     t_all, f = funnel.arrays()
     e_all, lo_all, hi_all = f[:, :N_DOF], f[:, N_DOF : 2 * N_DOF], f[:, 2 * N_DOF :]
     engaged = np.all((lo_all < hi_all) & np.isfinite(lo_all) & np.isfinite(hi_all), axis=1)
-    if not engaged.any():
-        raise FileFormatError(f"{path}: no DEBUG_FLOAT_ARRAY FUNNEL sample with an engaged funnel "
-                              f"({funnel.n} FUNNEL messages in the log)")  # fmt: skip
-    t, e, lower, upper = t_all[engaged], e_all[engaged], lo_all[engaged], hi_all[engaged]
+    drawn: FunnelSpec | None = None
+    if engaged.any():
+        t, e, lower, upper = t_all[engaged], e_all[engaged], lo_all[engaged], hi_all[engaged]
+    else:  # no funnel streamed (ATC, PID): from the controller's first error, in PPATC's funnel
+        running = np.flatnonzero(np.any(e_all != 0.0, axis=1) & np.all(np.isfinite(e_all), axis=1))
+        if running.size == 0:
+            raise FileFormatError(f"{path}: no DEBUG_FLOAT_ARRAY FUNNEL sample with an engaged funnel or a tracking "
+                                  f"error ({funnel.n} FUNNEL messages in the log)")  # fmt: skip
+        t, e = t_all[running[0] :], e_all[running[0] :]
+        lower, upper, drawn = _drawn_funnel(t, e, params)
     n = t.shape[0]
     tp, xyz = position.arrays()
     ta, rpy = attitude.arrays()
@@ -178,8 +240,8 @@ def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitu
     eta = np.empty((n, N_DOF))
     if has_pose:
         for k in range(3):
-            eta[:, k] = np.interp(t, tp, xyz[:, k])
-            eta[:, 3 + k] = np.interp(t, ta, np.unwrap(rpy[:, k]))
+            eta[:, k] = _interp_extended(t, tp, xyz[:, k])
+            eta[:, 3 + k] = _interp_extended(t, ta, np.unwrap(rpy[:, k]))
         eta = eta.astype(np.float32).astype(float)  # the wire's precision; e is float32 too, so η − e is
         eta_d = eta - e  # exact in float64 (for |η| < 2^29 |e|) and RunRecord.error gives back e itself
     else:  # no pose in the log: the record still carries the error exactly
@@ -194,15 +256,20 @@ def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitu
         commands[ok] = u[idx[ok]]
     half = np.maximum(upper, -lower)  # ρ(t): the bounds are ρ·(−δ, 1) or ρ·(−1, δ) (eq. 6)
     narrowest = half.min(axis=0)
-    if (math.isfinite(rho_param) and np.all(narrowest >= rho_param * (1 - F32_TOLERANCE))
+    rho_param = params.get(RHO_INF_PARAM, math.nan)
+    if drawn is not None:
+        rho_inf = np.asarray(drawn.rho_inf, dtype=float)
+        source = RhoInfSource.PARAMETER if RHO_INF_PARAM in params else RhoInfSource.DEFAULT
+    elif (math.isfinite(rho_param) and np.all(narrowest >= rho_param * (1 - F32_TOLERANCE))
             and np.all(narrowest <= (1 + CONVERGED_WITHIN) * rho_param * (1 + F32_TOLERANCE))):  # fmt: skip
-        rho_inf, source = np.full(N_DOF, rho_param), f"parameter {RHO_INF_PARAM}"
+        rho_inf, source = np.full(N_DOF, rho_param), RhoInfSource.PARAMETER
     else:
-        rho_inf, source = narrowest, "narrowest funnel"
+        rho_inf, source = narrowest, RhoInfSource.NARROWEST
     within = np.all(half <= (1 + CONVERGED_WITHIN) * rho_inf * (1 + F32_TOLERANCE), axis=1)
     converged = bool(within.any())
     t_conv = float(t[np.argmax(within)]) if converged else float(t[-1])
     nan6, nan8 = np.full((n, N_DOF), np.nan), np.full((n, N_THRUSTERS), np.nan)
     record = RunRecord(label, t, eta, eta_d, upper, lower, nan6, nan8, commands, rho_inf, t_conv, onsets)
-    return TlogRun(record, converged, source, has_pose, vehicle, messages)
+    funnel_source = FunnelSource.STREAMED if drawn is None else FunnelSource.DRAWN
+    return TlogRun(record, converged, source, has_pose, vehicle, messages, funnel_source, params)
 

@@ -3,9 +3,12 @@ with the stand-in vehicle, polled by a thread; the library API and `obfn-gcs` (m
 
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import math
+import re
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -230,15 +233,47 @@ def test_status_shows_mode_funnel_thrusters_and_loop(vehicle_url) -> None:
     assert status["funnel"]["upper"] == pytest.approx([0.0035] * 6) and status["position_ned_m"] == [1.0, 2.0, 3.0]
 
 
-def test_every_command_shows_an_example_in_its_help() -> None:
+def _commands(parser, path: tuple[str, ...] = ()):
+    """(command path, parser) of every command and action, nested ones too."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield (*path, name), sub
+                yield from _commands(sub, (*path, name))
+
+
+def test_every_command_shows_an_example_that_parses_and_the_exit_codes() -> None:
     parser = cli.build_parser()
-    sub = next(a for a in parser._actions if a.dest == "command")
-    for name, p in sub.choices.items():
-        if name == "can-decode":
+    commands = dict(_commands(parser))
+    assert {("mission", "spiral"), ("fault", "inject"), ("param", "load"), ("signing", "setup"), ("plot",)} <= set(commands)
+    for path, p in commands.items():
+        if path == ("can-decode",):  # thruster_bus.decode's own parser and help
             continue
-        assert "example:" in p.format_help(), name
+        text = p.format_help()
+        example = text.split("example:\n", 1)[1].splitlines()[0].strip()
+        words = shlex.split(example)
+        assert words[0] == "obfn-gcs" and path[0] in words, (path, example)
+        args = cli.build_parser().parse_args(words[1:])  # a usage error would raise SystemExit
+        assert args.command == path[0] and (len(path) == 1 or args.action == path[1]), (path, example)
+        assert "exit codes: 0 ok" in text and "--json" in text, path
     code, out, _ = run_cli("--help")
-    assert code == 0 and "exit codes" in out and "refused" in out
+    assert code == 0 and "exit codes" in out
+    for c in ExitCode:  # each code with its number and name, as the CLI returns them
+        assert re.search(rf"^\s+{c.value}\s+{c.name.lower()}$", out, re.MULTILINE), c
+
+
+def test_json_before_or_after_the_command_and_for_usage_errors(tmp_path: Path) -> None:
+    missing = str(tmp_path / "missing.tlog")
+    for argv in (("--json", "report", missing), ("report", missing, "--json")):
+        code, out, err = run_cli(*argv)
+        reply = json.loads(out)
+        assert code == ExitCode.BAD_FILE and reply == {"ok": False, "error": f"{missing}: cannot read: No such file or directory",
+                                                       "exit_code": 6, "exit": "bad_file"} and err == "", argv  # fmt: skip
+    code, out, _ = run_cli("--json", "fault", "inject", "--thruster", "1", "--type", "melted")
+    reply = json.loads(out)
+    assert code == ExitCode.USAGE == reply["exit_code"] and reply["exit"] == "usage" and "melted" in reply["error"]
+    code, out, err = run_cli("fault", "inject", "--type", "off")
+    assert code == ExitCode.USAGE and out == "" and "--thruster" in err  # without --json: argparse's usage text
 
 
 def test_signing_setup_on_a_trusted_link(tmp_path: Path) -> None:

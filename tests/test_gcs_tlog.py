@@ -1,27 +1,43 @@
 """Recording a tlog from a vehicle that streams a known series, then `report` and `plot` on it: the
-numbers are those of the known series at the instants the vehicle sampled it."""
+numbers are those of the known series at the instants the vehicle sampled it. Also: the pose past
+the last pose sample, a controller that streams no funnel (ATC, PID), and a recorder killed with
+SIGKILL (at most the last flush interval lost, the rest readable by pymavlink)."""
 
 from __future__ import annotations
 
 import io
 import json
 import math
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
 from pathlib import Path
 
 import matplotlib.image
 import numpy as np
 import pytest
-from gcs_support import SeriesVehicle, VehicleThread, spiral_pose, station_for
+from gcs_support import (
+    ConfirmingVehicle,
+    SeriesVehicle,
+    VehicleThread,
+    spiral_pose,
+    station_for,
+)
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.mavlink.esc_messages import register
 from ground_tools import cli
+from ground_tools.connection import Connection, ExitCode, TlogWriter
 from ground_tools.faults import FaultType
 from ground_tools.metrics import tracking_metrics
 from ground_tools.report import plot_run, report
 from ground_tools.run_record import RunRecord
-from ground_tools.tlog import count_frames, read_tlog
+from ground_tools.tlog import FunnelSource, count_frames, read_tlog
 from ground_tools.watch import is_funnel
+from thruster_bus.bus import free_udp_port
 
 RHO0, RHO_INF, K = 0.1, 0.0035, 1.0
 ENGAGE_S = 1.0  # before this the funnel is not engaged (bounds zero, as when disarmed)
@@ -157,3 +173,192 @@ def test_plot_run_figures_exist(recording, tmp_path: Path) -> None:
     path, _, _ = recording
     paths = plot_run(read_tlog(path), tmp_path)
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+# --- the end of a log: the pose is carried on, not held ------------------------------------------
+def _pose_times(path: Path) -> np.ndarray:
+    log = mavutil.mavlink_connection(str(path), dialect="common")
+    times = []
+    while (m := log.recv_match(type="LOCAL_POSITION_NED")) is not None:
+        times.append(m.time_boot_ms * 1e-3)
+    log.close()
+    return np.array(times)
+
+
+def test_samples_after_the_last_pose_continue_the_trajectory(recording) -> None:
+    """The log ends on a FUNNEL after the last LOCAL_POSITION_NED; there the pose is the line through
+    the last two pose samples: off the spiral by at most 2 a Δt² (a = 0.02 m/s² centripetal,
+    Δt = 0.1 s) plus what time_boot_ms's rounding (0.5 ms at 0.55 m/s) moves. Holding the last pose
+    would be off by the distance travelled since, 0.55 m/s × at least one 25 ms tick."""
+    path, _, _ = recording
+    rec = read_tlog(path).record
+    last_pose = _pose_times(path).max()
+    after = rec.t > last_pose
+    assert after.any() and rec.t[-1] - last_pose >= SIM_DT - 1e-9
+    truth = np.array([spiral_pose(s) for s in rec.t[after]])
+    tolerance = 2 * 0.02 * 0.1**2 + 0.55 * 0.5e-3 + 1e-5
+    assert np.abs(rec.eta[after] - truth).max() < tolerance
+    held = np.abs(spiral_pose(last_pose) - truth[-1])[:3].max()
+    assert held > 10 * tolerance  # the last pose held would be this far off (0.5144 m/s × the gap)
+
+
+# --- ATC and PID: no funnel streamed -------------------------------------------------------------
+ATC_ENGAGE_S, ATC_END_S = 2.0, 12.0
+
+
+def atc_error(t: float) -> np.ndarray:
+    return 0.02 * np.sin(0.7 * t + np.arange(6.0)) + np.array([0.01, -0.01, 0.005, 0.0, 0.0, 0.002])
+
+
+def atc_series(bound: float):
+    """A controller without a funnel: error 0 until it first runs, bounds always `bound`."""
+
+    def series(t: float) -> dict:
+        return {"armed": True, "eta": spiral_pose(t), "error": atc_error(t) if t >= ATC_ENGAGE_S else np.zeros(6),
+                "funnel_upper": np.full(6, bound), "funnel_lower": np.full(6, bound)}  # fmt: skip
+
+    return series
+
+
+@pytest.mark.parametrize(("bound", "params"), [(0.0, {"PPA_RHO_INF": 0.01, "PPA_RHO_K": 0.5, "PPA_DELTA": 0.2}),
+                                               (math.nan, {})])  # fmt: skip
+def test_a_run_without_a_streamed_funnel_is_judged_in_ppatcs_funnel(tmp_path: Path, bound: float, params: dict) -> None:
+    path = tmp_path / "atc.tlog"
+    vehicle = SeriesVehicle(atc_series(bound))
+    gs, vt = station_for(lambda url: VehicleThread(vehicle, [url], sim_dt=SIM_DT), tlog=path)
+    funnel_times: list[float] = []
+    gs.conn.hooks.append(lambda m: funnel_times.append(m.time_usec * 1e-6) if is_funnel(m) else None)
+    try:
+        for name, value in params.items():
+            gs.params.set(name, value)
+        gs.conn.wait(lambda m: is_funnel(m) and m.time_usec * 1e-6 >= ATC_END_S, 10.0, "FUNNEL at 12 s")
+    finally:
+        gs.close()
+        vt.stop()
+    run = read_tlog(path)
+    rec = run.record
+    assert run.funnel_source is FunnelSource.DRAWN
+    t0 = rec.t[0]
+    times = np.array(funnel_times)
+    assert t0 == times[times >= ATC_ENGAGE_S].min()  # the first sample with an error
+    e0 = f32(atc_error(t0))
+    assert np.allclose(rec.error, f32([atc_error(s) for s in rec.t]), rtol=0, atol=1e-15)
+    # eqs. (5)-(6), written out: ρ0 = max(|e0|/z, ρ0_min), branch from sign(e0), ρ∞ k δ as logged
+    logged = lambda name, default: f32(params[name]) if name in params else default  # PARAM_VALUE is float32
+    rho_inf, k, delta = logged("PPA_RHO_INF", 0.0035), logged("PPA_RHO_K", 0.15), logged("PPA_DELTA", 0.1)
+    rho0 = np.maximum(np.abs(e0) / 0.5, 0.05)
+    rho = (rho0 - rho_inf) * np.exp(-k * (rec.t - t0))[:, None] + rho_inf
+    a, b = np.where(e0 >= 0, -delta, -1.0), np.where(e0 >= 0, 1.0, delta)
+    assert np.allclose(rec.upper, b * rho, rtol=1e-12) and np.allclose(rec.lower, a * rho, rtol=1e-12)
+    assert np.all(rec.rho_inf == rho_inf)
+    assert run.rho_inf_source == ("parameter PPA_RHO_INF" if params else "FunnelSpec default")
+    r = report(run)
+    outside = (rec.error >= b * rho) | (rec.error <= a * rho)
+    assert r["funnel_violations"] == int(outside.sum()) > 0 and r["funnel_source"] == str(FunnelSource.DRAWN)
+
+
+def test_a_log_with_neither_funnel_nor_error_says_so(tmp_path: Path) -> None:
+    path = tmp_path / "idle.tlog"
+    gs, vt = station_for(lambda url: VehicleThread(SeriesVehicle(lambda t: {"error": np.zeros(6), "funnel_upper": np.zeros(6), "funnel_lower": np.zeros(6)}), [url], sim_dt=SIM_DT), tlog=path)
+    try:
+        gs.conn.wait(lambda m: is_funnel(m) and m.time_usec * 1e-6 >= 1.0, 10.0, "FUNNEL at 1 s")
+    finally:
+        gs.close()
+        vt.stop()
+    err = io.StringIO()
+    assert cli.main(["report", str(path)], io.StringIO(), err) == ExitCode.BAD_FILE
+    assert "no DEBUG_FLOAT_ARRAY FUNNEL sample with an engaged funnel or a tracking error" in err.getvalue()
+
+
+# --- nothing lost: kill -9 while recording -------------------------------------------------------
+FLUSH_S = 0.2  # `obfn-gcs --tlog-flush`
+WAKE_SLOP_S = 0.5  # the flusher thread's and the recorder's scheduling on a shared machine
+RECORD_S = 1.0
+MAVLOGDUMP = Path(sys.executable).with_name("mavlogdump.py")
+
+
+def _read_back(path: Path) -> tuple[Counter, list[float], int]:
+    """(frames per type, FUNNEL vehicle times, bytes in whole frames) as pymavlink reads the file."""
+    log = mavutil.mavlink_connection(str(path), dialect="common", notimestamps=False)
+    kinds: Counter = Counter()
+    funnel_times, size = [], 0
+    while (m := log.recv_msg()) is not None:
+        kinds[m.get_type()] += 1
+        size += 8 + len(m.get_msgbuf())
+        if is_funnel(m):
+            funnel_times.append(m.time_usec * 1e-6)
+    log.close()
+    return kinds, funnel_times, size
+
+
+def test_a_recording_killed_with_sigkill_keeps_all_but_the_last_flush_interval(tmp_path: Path) -> None:
+    """`obfn-gcs record` in its own process records a vehicle that then falls silent; once one
+    flush interval (plus scheduling slop) has passed it is SIGKILLed. Every frame the vehicle sent
+    is on disk, whole, and pymavlink (mavutil, mavlogdump.py) reads them all. A writer that only
+    buffers would still hold the last few kB (the file's buffer is 4-8 KiB, about a second of
+    this stream) and lose them; the silence keeps a full buffer from flushing them by chance.
+    A second vehicle, streaming to this test only, is the clock the test waits on."""
+    path = tmp_path / "killed.tlog"
+    watcher, clock = Connection.open("udpin:127.0.0.1:0"), Connection.open("udpin:127.0.0.1:0")
+    port = lambda c: c.conn.port.getsockname()[1]
+    recorder_port = free_udp_port()
+    recorded = VehicleThread(ConfirmingVehicle(), [f"udpout:127.0.0.1:{recorder_port}",
+                                                   f"udpout:127.0.0.1:{port(watcher)}"]).start()  # fmt: skip
+    ticking = VehicleThread(ConfirmingVehicle(), [f"udpout:127.0.0.1:{port(clock)}"]).start()
+    recorder = subprocess.Popen([sys.executable, "-m", "ground_tools.cli", "--connect", f"udpin:127.0.0.1:{recorder_port}",
+                                 "--timeout", "30", "--tlog-flush", str(FLUSH_S), "-q", "record", "--tlog", str(path)],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    sent: list[float] = []  # FUNNEL vehicle times, as the recorder was sent them too
+    stopped: list[None] = []
+    try:
+        watcher.wait_heartbeat(10.0)
+        watcher.hooks.append(lambda m: sent.append(m.time_usec * 1e-6) if is_funnel(m) else None)
+        watcher.wait(lambda m: recorded.server.failsafe.seen, 30.0, "the recorder's first GCS heartbeat")
+        started = recorded.server.failsafe.last_heartbeat  # vehicle time
+        watcher.wait(lambda m: is_funnel(m) and m.time_usec * 1e-6 >= started + RECORD_S, 10.0,
+                     f"FUNNEL {RECORD_S} s after the recorder connected")  # fmt: skip
+        stopped.append(recorded.stop())  # silence: nothing more is sent to the recorder
+        watcher.drain()
+        silent_at = time.time()
+        clock.wait_heartbeat(10.0)
+        clock.wait(lambda m: time.time() >= silent_at + FLUSH_S + WAKE_SLOP_S, 10.0, "one flush interval and its slop")
+        assert recorder.poll() is None, recorder.communicate()[0]
+        recorder.send_signal(signal.SIGKILL)
+        recorder.communicate(timeout=10.0)
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.communicate()
+        if not stopped:
+            recorded.stop()
+        ticking.stop()
+        watcher.close()
+        clock.close()
+    assert recorder.returncode == -signal.SIGKILL
+
+    data = path.read_bytes()
+    kinds, on_disk, size = _read_back(path)
+    assert "BAD_DATA" not in kinds and size == len(data)  # whole frames only
+    assert sum(kinds.values()) == sum(count_frames(data).values())
+    expected = [t for t in sent if t >= on_disk[0]]  # what the vehicle sent once the recorder was listening
+    assert len(expected) >= 10 and on_disk == expected  # all of it, the last frames too, in order
+    dump = subprocess.run([sys.executable, str(MAVLOGDUMP), "--dialect", "common", "--types", "DEBUG_FLOAT_ARRAY",
+                           str(path)], capture_output=True, text=True, timeout=60, check=True)  # fmt: skip
+    assert len(dump.stdout.splitlines()) == len(on_disk)
+
+
+def test_a_tlog_writer_does_not_flush_per_frame_and_close_writes_the_rest(tmp_path: Path) -> None:
+    """The flush is time-based, not on the per-frame path: within an interval a frame stays in the
+    buffer; close() writes it."""
+    path = tmp_path / "t.tlog"
+    writer = TlogWriter(path, flush_interval_s=3600.0)
+    frame = bytes(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(mavlink.MAVLink(None)))
+    try:
+        writer.write(frame)
+        assert path.stat().st_size == 0
+    finally:
+        writer.close()
+    assert path.stat().st_size == 8 + len(frame) and writer.frames == 1
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="positive"):
+            TlogWriter(tmp_path / "u.tlog", flush_interval_s=bad)

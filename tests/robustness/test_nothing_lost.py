@@ -4,8 +4,9 @@ missions are written atomically: a crash mid-write leaves the old or the new fil
 
 Flush intervals: the CAN log writes each frame through (line-buffered text); the autopilot's tick
 log hands over one block of `block_rows` rows at a time; the ground station's tlog (ground_tools)
-is a buffered binary file with no flush of its own, so it loses what its buffer held
-(io.DEFAULT_BUFFER_SIZE bytes at most) however long ago that was written (see the report).
+is a buffered binary file flushed every `flush_interval_s` (1 s) by a thread of its own, so it
+loses at most what its buffer held (io.DEFAULT_BUFFER_SIZE bytes) and nothing older than the last
+interval (that bound: tests/test_gcs_tlog.py, a recorder killed after a quiet interval).
 """
 
 from __future__ import annotations
