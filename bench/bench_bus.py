@@ -21,6 +21,7 @@ import can
 import numpy as np
 
 from bench.harness import Figure
+from autopilot.loop import set_realtime_priority
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.esc_node import SimulatedEscs
@@ -34,6 +35,7 @@ LATENCY_RATE_HZ = 400.0
 LATENCY_SECONDS = 5.0
 RATE_TRIALS_HZ = (1000.0, 2000.0, 4000.0, 8000.0)
 RATE_TRIAL_SECONDS = 1.0
+RT_PRIORITY = 50  # obfn-autopilot / obfn-plant --rt-priority, as bench_runtime measures the loop
 MAX_LAG_S = 0.05  # a rate is sustained if nothing is lost and the receiver is this close behind
 _BASE = 2 * COMMAND_SCALE + 1  # 16383 codes per int14 slot
 
@@ -82,7 +84,9 @@ class _Idle:
 _IDLE = _Idle()
 
 
-def _esc_process(config: BusConfig, capacity: int, ready, stop, conn) -> None:
+def _esc_process(config: BusConfig, capacity: int, ready, stop, conn, rt_priority: int = 0) -> None:
+    if rt_priority:
+        set_realtime_priority(rt_priority)  # as obfn-plant --rt-priority runs it
     stamp = _Stamp(capacity)
     escs = SimulatedEscs(open_bus(config), stamp)
     gc.freeze()  # start-up objects (dronecan's DSDL tables) out of the collector's way, as a plant does
@@ -121,18 +125,21 @@ def _send_paced(ap: ThrusterCommander, first_seq: int, count: int, rate_hz: floa
         ap.send(_seq_command(seq, u))
 
 
-def _cross_process() -> tuple[list[float], list[tuple[float, int, float]], float]:
+def _cross_process(rt_priority: int = 0, rate_trials: bool = True) -> tuple[list[float], list[tuple[float, int, float]], int]:
+    """Latencies (ms) at LATENCY_RATE_HZ, then the rate trials; both sides under SCHED_FIFO at
+    `rt_priority` if it is not 0 (and the host allows it)."""
     n_lat = int(LATENCY_RATE_HZ * LATENCY_SECONDS)
-    trials = [(r, int(r * RATE_TRIAL_SECONDS)) for r in RATE_TRIALS_HZ] + [(None, 20000)]
+    trials = ([(r, int(r * RATE_TRIAL_SECONDS)) for r in RATE_TRIALS_HZ] + [(None, 20000)]) if rate_trials else []
     total = n_lat + sum(c for _, c in trials)
     capacity = total + 1000  # the warm-up commands are stamped too
     config = BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, free_udp_port())
     ctx = multiprocessing.get_context("spawn")
     ready, stop = ctx.Event(), ctx.Event()
     parent_end, child_end = ctx.Pipe()
-    child = ctx.Process(target=_esc_process, args=(config, capacity, ready, stop, child_end), daemon=True)
+    child = ctx.Process(target=_esc_process, args=(config, capacity, ready, stop, child_end, rt_priority), daemon=True)
     child.start()
     ap = ThrusterCommander(open_bus(config))
+    refused = set_realtime_priority(rt_priority) if rt_priority else "normal scheduling"
     t_send = np.zeros(total, dtype=np.int64)
     gc.freeze()  # as the autopilot does after start-up
     try:
@@ -153,6 +160,8 @@ def _cross_process() -> tuple[list[float], list[tuple[float, int, float]], float
             seq += count
         ap.poll(timeout=0.3)
     finally:
+        if refused is None:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         stop.set()
         got = parent_end.recv() if parent_end.poll(30) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
         child.join(10)
@@ -337,6 +346,8 @@ def run() -> list[Figure]:
     load = os.getloadavg()[0]
     floor = _udp_floor()
     latencies, rates, lat_lost = _cross_process()
+    rt_latencies, _, rt_lost = _cross_process(RT_PRIORITY, rate_trials=False)
+    rt_p99 = float(np.percentile(rt_latencies, 99)) if rt_latencies else math.inf
     abrupt_s, incipient_s, alarms, thruster_seconds = _detection()
     p50 = float(np.percentile(latencies, 50)) if latencies else math.inf
     p99 = float(np.percentile(latencies, 99)) if latencies else math.inf
@@ -354,7 +365,11 @@ def run() -> list[Figure]:
                f"udp_multicast across processes at {LATENCY_RATE_HZ:.0f} Hz for {LATENCY_SECONDS:.0f} s: "
                "send() called to the 8th ESC node's backend"),
         Figure("command-to-ESC latency p99", p99, "ms", "<= 1 ms", p99 <= 1.0,
-               f"as p50; {lat_lost} of {int(LATENCY_RATE_HZ * LATENCY_SECONDS)} commands lost"),
+               f"as p50, normal scheduling; {lat_lost} of {int(LATENCY_RATE_HZ * LATENCY_SECONDS)} commands lost"),
+        Figure(f"command-to-ESC latency p99, SCHED_FIFO {RT_PRIORITY}", rt_p99, "ms", "<= 1 ms", rt_p99 <= 1.0,
+               f"the same with both processes under SCHED_FIFO {RT_PRIORITY} (--rt-priority, as PX4 and ArduPilot "
+               f"run on Linux); p50 {float(np.percentile(rt_latencies, 50)) if rt_latencies else math.inf:.3f} ms; "
+               f"{rt_lost} lost"),
         Figure("python-can udp_multicast alone, p50", float(np.percentile(floor, 50)), "ms", "", None,
                "floor: 3 raw frames per tick between two processes at the same rate, no DroneCAN, no ESC nodes"),
         Figure("python-can udp_multicast alone, p99", float(np.percentile(floor, 99)), "ms", "", None,

@@ -9,12 +9,17 @@ stop-and-wait (one MISSION_REQUEST_INT, one MISSION_ITEM_INT): "polled only in t
 loop sleeping between ticks, as it did before) takes at least one tick per item; the autopilot's
 loop answers each item as it arrives; "polled back to back" shows what the protocol code itself
 costs. The CPU figures count the tick's poll() and the services between ticks.
+
+Whole process: the real obfn-autopilot beside obfn-plant in real time (perfect sensors, default
+MAVLink links, udp_multicast CAN), its CPU time from /proc over a window, disarmed (idle: the loop,
+estimator and telemetry run, no mission flown) and armed in AUTO on the paper's spiral.
 """
 
 from __future__ import annotations
 
 import math
 import multiprocessing
+import os
 import time
 from enum import Enum
 
@@ -144,7 +149,64 @@ def _run_until(server, vehicle, conn, mode: Mode, cpu: _Cpu | None = None):
     return conn.recv()
 
 
+PROCESS_WARMUP_S = 6.0  # start-up, surface calibration and arming before the window opens
+PROCESS_WINDOW_S = 10.0
+
+
+def _cpu_seconds(pid: int) -> float:
+    """utime + stime of a process (/proc/PID/stat fields 14-15, in clock ticks)."""
+    with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _autopilot_cpu(armed: bool) -> float:
+    """obfn-autopilot's CPU over PROCESS_WINDOW_S of real time, as a fraction of one core."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from autopilot.guidance.mission import paper_spiral_items
+    from autopilot.mavlink.mission import to_wpl
+    from thruster_bus.bus import free_udp_port
+
+    with tempfile.TemporaryDirectory() as d:
+        mission = Path(d) / "spiral.waypoints"
+        mission.write_text(to_wpl(paper_spiral_items(1.0)), encoding="ascii")
+        common = ["--realtime", "--rate", str(LOOP_HZ), "--sensors", "perfect", "--sensor-port", str(free_udp_port()),
+                  "--can-interface", "udp_multicast", "--can-port", str(free_udp_port()),
+                  "--duration", str(PROCESS_WARMUP_S + PROCESS_WINDOW_S + 5.0)]  # fmt: skip
+        arm = ["--mission", str(mission), "--arm", "auto"] if armed else []
+        files = ["--param-file", str(Path(d) / "p.parm"), "--mission-file", str(Path(d) / "m.waypoints")]
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+        ap = subprocess.Popen([sys.executable, "-m", "autopilot.cli", *common, *arm, *files], **quiet)
+        plant = subprocess.Popen([sys.executable, "-m", "sil_plant.cli", *common, "--truth-port", "0"], **quiet)
+        try:
+            time.sleep(PROCESS_WARMUP_S)  # a benchmark's window, not a wait for an event
+            c0, t0 = _cpu_seconds(ap.pid), time.monotonic()
+            time.sleep(PROCESS_WINDOW_S)
+            return (_cpu_seconds(ap.pid) - c0) / (time.monotonic() - t0)
+        finally:
+            for p in (ap, plant):
+                p.kill()
+                p.wait(10)
+
+
 def run() -> list[Figure]:
+    figures = _server_figures()
+    idle, flying = _autopilot_cpu(False), _autopilot_cpu(True)
+    where = f"obfn-autopilot beside obfn-plant in real time at {LOOP_HZ:g} Hz, perfect sensors, default links; "
+    figures += [
+        Figure("obfn-autopilot CPU, idle (disarmed)", 100.0 * idle, "% of a core", "", None,
+               where + f"/proc utime+stime over {PROCESS_WINDOW_S:g} s; loop, estimator, telemetry, CAN"),
+        Figure("obfn-autopilot CPU, flying (AUTO, spiral)", 100.0 * flying, "% of a core", "", None,
+               where + "the same, armed: guidance, PPATC and allocation on top"),
+    ]
+    return figures
+
+
+def _server_figures() -> list[Figure]:
     from autopilot.mavlink import LinkSpec, MavlinkConfig, MavlinkServer
     from autopilot.mavlink.harness import StandInVehicle, mavlink
     from autopilot.modes import FlightMode
