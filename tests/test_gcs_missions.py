@@ -15,6 +15,7 @@ from pymavlink import mavwp
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.guidance.mission import (
+    GuidanceConfig,
     HelixLeg,
     MissionGuidance,
     State6,
@@ -68,7 +69,8 @@ def test_the_papers_spiral_is_flown_as_the_paper_writes_it() -> None:
     """x = 2 sin 0.1t, y = 2 cos 0.1t + 2, z = 0.5144t through standard items, to float32."""
     items = spiral_items(paper_spiral(120.0))
     assert all(validate(it) == mavlink.MAV_MISSION_ACCEPTED for it in items)
-    t = np.linspace(0.0, 119.0, 240)
+    braking_s = math.hypot(0.2, 0.5144) / GuidanceConfig().stop_accel_m_s2  # the stop onto the end point
+    t = np.linspace(0.0, 120.0 - braking_s - 1e-6, 240)  # (tests/test_mission_guidance.py: not past it)
     eta_d = fly(items, t)
     expected = np.column_stack((2 * np.sin(0.1 * t), 2 * np.cos(0.1 * t) + 2, 0.5144 * t))
     assert np.abs(eta_d[:, :3] - expected).max() < 1e-5  # float32 speeds: 0.2 m/s is 0.2 + 3e-9
@@ -96,9 +98,11 @@ def test_a_spiral_given_by_speed_turns_clockwise_and_ends_at_its_depth() -> None
     g = MissionGuidance(legs)
     bearing = [math.atan2(e[1] + 5.0, e[0] - 10.0) for e in (g.update(t)[0].eta_d for t in (1.0, 2.0))]
     assert bearing[1] > bearing[0]  # clockwise from above: the bearing grows
-    helix = next(p for p in legs if isinstance(p.leg, HelixLeg))
-    assert helix.t_end - helix.t_start == pytest.approx(60.0, rel=1e-6)  # 15 m at 0.25 m/s
-    assert helix.leg.reference(helix.t_end).eta_d[2] == pytest.approx(20.0, abs=1e-5)
+    helix, stop = legs[-3], legs[-2]  # the helix, then the stop onto its end point (cut T/2 early)
+    assert isinstance(helix.leg, HelixLeg) and stop.seq == helix.seq
+    own = stop.t_end - helix.t_start - 0.5 * (stop.t_end - stop.t_start)
+    assert own == pytest.approx(60.0, rel=1e-6)  # 15 m at 0.25 m/s
+    assert legs[-1].leg.reference(math.inf).eta_d[2] == pytest.approx(20.0, abs=1e-5)  # at rest at its depth
 
 
 @pytest.mark.parametrize("kw, message", [

@@ -18,6 +18,7 @@ from autopilot.guidance.mission import (
     HelixLeg,
     HoldLeg,
     MissionGuidance,
+    PlannedLeg,
     Quintic,
     State6,
     build_plan,
@@ -67,7 +68,10 @@ def test_the_paper_spiral_as_mission_items_is_the_paper_spiral() -> None:
     start = State6.moving(np.array([0.02, 3.98, 0.02, 0.01, -0.01, 0.01]), helix.reference(0.0).eta_d_dot)
     legs = build_plan(paper_spiral_items(2.0), 0.0, start)
     g = MissionGuidance(legs)
-    for t in np.linspace(0.0, 2 * 2 * math.pi / 0.1 - 1e-6, 997):
+    braking = legs[-2]  # the end: a stop onto the last point, not past it (test below)
+    assert isinstance(braking.leg, Quintic) and braking.seq == 3
+    assert braking.t_start == pytest.approx(2 * 2 * math.pi / 0.1 - 0.5 * braking.leg.duration)
+    for t in np.linspace(0.0, braking.t_start - 1e-6, 997):
         ref, progress = g.update(float(t))
         exact = helix.reference(float(t))
         assert progress.seq == 3 and not progress.complete
@@ -119,17 +123,21 @@ def test_a_helix_ends_at_its_depth_or_after_its_turns() -> None:
     # Descent speed 0.3 m/s from 1 m to 9 m is 26.7 s; half a turn at 0.4 m/s on r = 2 is 15.7 s.
     legs = build_plan((speed(1, 0.4), speed(3, 0.3), loiter(0.0, 0.0, 2.0, 0.5, 9.0)), 0.0, START)
     helix = next(p for p in legs if isinstance(p.leg, HelixLeg))
-    own_time = lambda p: p.t_end - p.t_start - 0.5 * p.leg.ramp_s  # noqa: E731 - the ramp flies ramp_s/2 of it
+
+    def own_time(p: PlannedLeg) -> float:
+        """The helix's own time: the ramp flies ramp_s/2 of it; the final stop, cut T/2 early, T/2."""
+        stop = legs[legs.index(p) + 1]
+        return stop.t_end - p.t_start - 0.5 * p.leg.ramp_s - 0.5 * (stop.t_end - stop.t_start)
+
     assert own_time(helix) == pytest.approx(0.5 * 2 * math.pi * 2.0 / 0.4)
     assert helix.leg.helix.rate_rad_s == pytest.approx(0.2)  # positive radius: clockwise, ω > 0
     legs = build_plan((speed(1, 0.4), speed(3, 0.3), loiter(0.0, 0.0, -2.0, 5.0, 9.0)), 0.0, START)
     helix = next(p for p in legs if isinstance(p.leg, HelixLeg))
     assert own_time(helix) == pytest.approx(8.0 / 0.3)  # the depth first (from 1 m)
-    assert helix.leg.reference(helix.t_end).eta_d[2] == pytest.approx(9.0)
+    assert legs[-1].leg.reference(math.inf).eta_d[2] == pytest.approx(9.0)  # at rest there
     assert helix.leg.helix.rate_rad_s == pytest.approx(-0.2)
     legs = build_plan((loiter(0.0, 0.0, 2.0, 1.0, 5.0),), 0.0, START)  # no vertical speed: spread over the turn
-    helix = next(p for p in legs if isinstance(p.leg, HelixLeg))
-    assert helix.leg.reference(helix.t_end).eta_d[2] == pytest.approx(5.0)
+    assert legs[-1].leg.reference(math.inf).eta_d[2] == pytest.approx(5.0)
 
 
 def test_a_helix_entered_from_rest_speeds_up_along_itself() -> None:
@@ -226,3 +234,37 @@ def test_the_app_re_arms_the_funnel_at_each_new_leg() -> None:
     jumps = np.flatnonzero(np.diff(upper) > 0) + 1
     assert np.array_equal(jumps, starts)  # ρ(t) only ever grows where a leg begins: re-armed there
     assert np.all(upper[1:] > 0)
+
+
+@pytest.mark.parametrize("turns", [0.5, 1.0, 10.0])
+def test_a_dive_comes_to_rest_at_its_end_depth_never_past_it(turns: float) -> None:
+    """The OBFN dives to a seabed target: the reference stops at the last item's end point (its
+    depth exactly, on the loiter circle about the item's centre) and never goes deeper; it decelerates within stop_accel; the item is reached
+    only once at rest there."""
+    items = paper_spiral_items(turns)
+    end = np.array(items[-1].north_east_down_m())
+    legs = build_plan(items, 0.0, State6.at_rest(np.array([0.0, 4.0, 0.0, 0.0, 0.0, 0.0])))
+    g = MissionGuidance(legs)
+    t = np.arange(0.0, legs[-1].t_start + 5.0, 0.005)
+    refs = [g.update(float(tk)) for tk in t]
+    z = np.array([r.eta_d[2] for r, _ in refs])
+    assert z.max() <= end[2] + 1e-9
+    rest = refs[-1][0]
+    assert rest.eta_d[2] == pytest.approx(end[2], abs=1e-9) and not np.any(rest.eta_d_dot)
+    assert np.linalg.norm(rest.eta_d[:2] - end[:2]) == pytest.approx(abs(items[-1].param3), abs=1e-9)  # on the circle
+    braking = legs[-2]
+    acc = np.array([np.linalg.norm(r.eta_d_ddot[:3]) for (r, _), tk in zip(refs, t) if tk >= braking.t_start])
+    assert acc.max() <= 0.75 * GuidanceConfig().stop_accel_m_s2 + 0.2**2 / 2.0 + 1e-6  # + the circle's own
+    reached = [(tk, p.reached) for (_, p), tk in zip(refs, t) if p.reached is not None]
+    assert [r for _, r in reached] == [0, 3] and reached[-1][0] >= braking.t_end
+
+
+def test_the_surface_failsafe_brakes_hard_before_it_rises() -> None:
+    """SURFACE from a full-speed descent: at failsafe_stop_accel the vehicle sinks only v_z·|v|/a
+    more (a smoothstep stop from steady speed), then rises to z = 0."""
+    v = np.array([0.2, 0.0, 0.5144, 0.0, 0.0, 0.0])
+    g = surface_plan(0.0, State6(np.array([0.0, 4.0, 30.0, 0.0, 0.0, 0.0]), v, np.zeros(6)), 0.25)
+    z = np.array([g.update(float(tk))[0].eta_d[2] for tk in np.arange(0.0, 400.0, 0.01)])
+    a = GuidanceConfig().failsafe_stop_accel_m_s2
+    assert z.max() - 30.0 == pytest.approx(v[2] * np.linalg.norm(v[:3]) / a, rel=1e-6)
+    assert z[-1] == pytest.approx(0.0, abs=1e-9)

@@ -52,6 +52,7 @@ class GuidanceConfig:
     vertical_speed_m_s: float = 0.25
     yaw_rate_rad_s: float = 0.2
     stop_accel_m_s2: float = 0.05  # braking to rest after the last leg
+    failsafe_stop_accel_m_s2: float = 0.25  # SURFACE: braking before the ascent (≈ ¼ of the heave authority)
     entry_accel_m_s2: float = 0.1  # speeding up from rest into a helix
     min_leg_s: float = 1.0  # shortest transit
     helix_entry_tolerance_m: float = 0.01  # at the entry already...
@@ -199,12 +200,12 @@ def _ramp_duration(entry: State6, cfg: GuidanceConfig) -> float:
     return max(1.5 * float(np.linalg.norm(entry.eta_dot[:3])) / cfg.entry_accel_m_s2, cfg.min_leg_s)
 
 
-def _stop(t0: float, start: State6, cfg: GuidanceConfig) -> Quintic | None:
-    """A quintic from a moving state to rest, braking at about stop_accel; None if at rest."""
+def _stop(t0: float, start: State6, cfg: GuidanceConfig, accel_m_s2: float) -> Quintic | None:
+    """A quintic from a moving state to rest, braking at about accel_m_s2; None if at rest."""
     speed = float(np.linalg.norm(start.eta_dot[:3]))
     if speed == 0.0 and not np.any(start.eta_dot) and not np.any(start.eta_ddot):
         return None
-    T = max(2.0 * speed / cfg.stop_accel_m_s2, cfg.min_leg_s)
+    T = max(2.0 * speed / accel_m_s2, cfg.min_leg_s)
     end = State6.at_rest(start.eta + 0.5 * T * start.eta_dot)  # the distance a steady braking covers
     end.eta[3:5] = 0.0
     return Quintic(t0, T, start, end)
@@ -264,12 +265,30 @@ def build_plan(items: tuple[MissionItem, ...], t_start: float, start: State6,
             state, moving = leg.state(t), True
         else:
             raise ValueError(f"item {seq}: command {cmd} is not one guidance flies")
-    stop = _stop(t, state, config)
-    if stop is not None:
-        legs.append(PlannedLeg(stop, -1, t, t + stop.duration))
-        t, state = t + stop.duration, stop.end
+    if moving and isinstance(legs[-1].leg, HelixLeg):  # still moving at the last item's end point
+        legs[-1], stop_leg = _brake_into_end(legs[-1], config)
+        legs.append(stop_leg)
+        t, state = stop_leg.t_end, stop_leg.leg.end
     legs.append(PlannedLeg(HoldLeg(t, state.eta), -1, t, math.inf))
     return tuple(legs)
+
+
+def _brake_into_end(last: PlannedLeg, cfg: GuidanceConfig) -> tuple[PlannedLeg, PlannedLeg]:
+    """A mission ending on the move comes to rest AT its last end point, never past it (a dive to
+    the seabed stops at its end depth): the last leg is cut T/2 early and a quintic from there to
+    rest on the end point (roll and pitch levelled) takes T = 2|v|/stop_accel. From a steady speed
+    v it covers v T/2, the distance the cut removed, so it decelerates as a smoothstep (peak
+    0.75 stop_accel) without overshoot. The item counts as reached when the vehicle has stopped."""
+    leg = last.leg
+    assert isinstance(leg, HelixLeg)
+    end = State6.at_rest(leg.state(last.t_end).eta)
+    end.eta[3:5] = 0.0
+    speed = float(np.linalg.norm(leg.state(last.t_end).eta_dot[:3]))
+    half = max(speed / cfg.stop_accel_m_s2, 0.5 * cfg.min_leg_s)
+    t_cut = max(last.t_end - half, last.t_start + leg.ramp_s)  # never inside the entry ramp
+    T = max(2.0 * (last.t_end - t_cut), cfg.min_leg_s)
+    stop = Quintic(t_cut, T, leg.state(t_cut), end)
+    return PlannedLeg(leg, last.seq, last.t_start, t_cut), PlannedLeg(stop, last.seq, t_cut, t_cut + T)
 
 
 class _Dwell(HoldLeg):
@@ -370,8 +389,9 @@ def hold_reference(eta: np.ndarray) -> Reference:
 
 def surface_plan(t0: float, start: State6, ascent_m_s: float,
                  config: GuidanceConfig = GuidanceConfig()) -> MissionGuidance:
-    """The SURFACE failsafe: stop, rise vertically to z = 0 at `ascent_m_s`, level, hold."""
-    stop = _stop(t0, start, config)
+    """The SURFACE failsafe: stop (at failsafe_stop_accel), rise vertically to z = 0 at
+    `ascent_m_s`, level, hold."""
+    stop = _stop(t0, start, config, config.failsafe_stop_accel_m_s2)
     legs: list[PlannedLeg] = []
     t, state = t0, start
     if stop is not None:
