@@ -255,6 +255,7 @@ class Autopilot:
         self._motor_test: tuple[MotorTest, float] | None = None
         self._next_health = 0.0
         self._next_stats = 0.0
+        self._stats_window = max(1, round(self.timer.rate_hz * STATS_PERIOD_S))  # ticks behind the telemetry figures
         self._loop_stats = LoopStats(rate_hz=c.rate_hz)
         self._offline_announced = [False] * N_THRUSTERS
         self._aiding_lost = {SensorKind.DVL: False, SensorKind.USBL: False}
@@ -655,9 +656,9 @@ class Autopilot:
     def snapshot(self) -> VehicleSnapshot:
         if self.now >= self._next_stats:
             self._next_stats = self.now + STATS_PERIOD_S
-            s = self.timer.summary()
-            self._loop_stats = LoopStats(s.rate_hz, s.compute.p50_s, s.compute.p99_s, s.compute.max_s,
-                                         s.jitter.p99_s, s.overruns)
+            compute, jitter = self.timer.recent(self._stats_window)  # the last second: not the whole ring
+            self._loop_stats = LoopStats(self.timer.rate_hz, compute.p50_s, compute.p99_s, compute.max_s,
+                                         jitter.p99_s, self.timer.overruns)
         est = self._estimate
         esc = tuple(self._esc_telemetry(k) for k in range(N_THRUSTERS))
         return VehicleSnapshot(

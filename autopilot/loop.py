@@ -157,6 +157,14 @@ class TickTimer:
         self.ticks += 1
         return self._last - self._t0
 
+    def recent(self, window: int) -> tuple[Percentiles, Percentiles]:
+        """(whole-tick compute, jitter) over the last `window` ticks only: cheap enough to call
+        from inside the loop at telemetry rate (sorting a full ring takes milliseconds)."""
+        cap = self._jitter.shape[0]
+        n = min(window, self._filled)
+        rows = (self._i - 1 - np.arange(n)) % cap  # newest first
+        return Percentiles.of(self._stage[rows].sum(axis=1)), Percentiles.of(self._jitter[rows])
+
     def summary(self) -> LoopTiming:
         """Percentiles over the filled part of the ring (allocates: call at a low rate)."""
         n = self._filled

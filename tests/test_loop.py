@@ -424,3 +424,18 @@ def test_record_log_refuses_a_file_that_is_not_one(tmp_path: Path) -> None:
     bad.write_bytes(b"no newline at all")
     with pytest.raises(ValueError, match="not a record log"):
         read_record_log(bad)
+
+
+def test_recent_covers_only_the_newest_ticks_across_the_ring_wrap():
+    """TickTimer.recent(n): the last n ticks' compute and jitter (what telemetry sends each second),
+    not the whole ring; correct when the ring has wrapped."""
+    clock = iter(np.arange(0.0, 100.0, 0.001)).__next__  # each reading 1 ms after the last
+    timer = TickTimer(400.0, capacity=10, clock=clock)
+    for k in range(25):  # wraps the 10-row ring twice; tick k lasts 1 ms and is k µs late
+        timer.begin(k * 1e-6)
+        timer.mark(Stage.CONTROLLER)
+        timer.end()
+    compute, jitter = timer.recent(4)
+    assert jitter.max_s == pytest.approx(24e-6) and jitter.p50_s == pytest.approx(22.5e-6)
+    assert compute.p50_s == pytest.approx(1e-3) and compute.max_s == pytest.approx(1e-3)
+    assert timer.recent(100)[1].p50_s == pytest.approx(19.5e-6)  # at most the ring: ticks 15..24

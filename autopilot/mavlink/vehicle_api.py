@@ -89,7 +89,8 @@ class EscTelemetry:
 
 @dataclass(frozen=True)
 class LoopStats:
-    """The loop's own timing (issue 5): compute time per tick and jitter against the deadline."""
+    """The loop's own timing (issue 5): compute time per tick and jitter against the deadline over
+    the last second (STATS_PERIOD_S of ticks); overruns since start."""
 
     rate_hz: float = 0.0
     compute_p50_s: float = 0.0
