@@ -5,6 +5,15 @@ station, over MAVLink with `ground_tools`: it uploads the paper's spiral, arms, 
 injects the abrupt 50 % loss of thruster T-1 (eq. 32, MAV_CMD_INJECT_FAILURE) 30 s in, and flies
 to the spiral's end, recording the tlog, the whole thruster bus (candump) and the autopilot's log.
 Then the same with ATC (eqs. 35-37) on the same seed: the autopilot boots with CTL_TYPE = ATC.
+Faults are left to the controller (`FaultAllocation.PAPER`), as in the paper's simulation and the
+in-process campaign (`obfn-sil paper`); `--fault-allocation reallocate` lets the ESC health drop a
+thruster it flags. (It flags T-1's 50 % loss as UNDERPERFORMING and drops the half it still gives:
+the surge authority left then saturates in the current's gusts, e.g. -1370 N asked for and -63 N
+attainable at 44.5 s on seed 1, and PPATC's surge funnel re-arms.)
+
+Each run is judged as a scenario: the autopilot must fly the exact state it is sent (perfect
+sensors), and PPATC must keep its funnel, never re-armed after engagement. A failed expectation is
+printed with the table and makes the exit code 1.
 
 The table is `ground_tools.metrics.tracking_metrics` of each run's ground truth (the plant's record
 of every frame) against the reference the autopilot flew (its log), on mission time (t = 0 at
@@ -30,8 +39,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from autopilot.app import FaultAllocation
 from autopilot.control import ControllerKind
 from autopilot.loop import read_record_log
+from autopilot.modes import FlightMode
 from autopilot.params_store import CONTROLLER_KINDS, CTL_TYPE
 from ground_tools.connection import json_safe
 from ground_tools.faults import FaultType
@@ -44,6 +55,8 @@ from sil_plant.scenario import parse_scenario
 from sil_plant.scenario_file import (
     Action,
     ActionKind,
+    Expectation,
+    Metric,
     MissionKind,
     MissionSpec,
     RunSettings,
@@ -51,6 +64,7 @@ from sil_plant.scenario_file import (
     to_toml,
 )
 from sil_plant.scenario_runner import (
+    Check,
     RunFailed,
     ScenarioResult,
     frame_keys,
@@ -62,9 +76,25 @@ PAPER_WORLD = Path(__file__).resolve().parents[1] / "scenarios" / "paper_abrupt.
 CONTROLLERS = (ControllerKind.PPATC, ControllerKind.ATC)
 FAULT_AT_S = 30.0  # the paper's case 1
 FAULT_LOSS = 0.5
+ALL_DOFS = tuple(range(6))
+EXACT_STATE_M = 1e-5  # perfect sensors: float32 on the sensor link is ~1e-6 m / rad
+FUNNEL_ENGAGED_S = 2.0  # re-arms before this are the mission's first legs (a re-arm at each leg)
 
 
-def demo_scenario(kind: ControllerKind, spiral_s: float, rate_hz: float = 400.0) -> SuiteScenario:
+def demo_expectations(kind: ControllerKind) -> tuple[Expectation, ...]:
+    """What each demo run must show: the exact state flown; for PPATC its funnel kept, never re-armed."""
+    exact = Expectation(Metric.ESTIMATE_ERROR, "the autopilot flies the exact state of each frame",
+                        maximum=EXACT_STATE_M, dofs=ALL_DOFS)  # fmt: skip
+    if kind is not ControllerKind.PPATC:
+        return (exact,)
+    return (exact,
+            Expectation(Metric.FUNNEL_VIOLATIONS, "funnel violations, all DOF", maximum=0.0, dofs=ALL_DOFS),
+            Expectation(Metric.FUNNEL_WIDENINGS, "the funnel never re-armed", maximum=0.0, from_s=FUNNEL_ENGAGED_S,
+                        dofs=ALL_DOFS))  # fmt: skip
+
+
+def demo_scenario(kind: ControllerKind, spiral_s: float, rate_hz: float = 400.0,
+                  allocation: FaultAllocation = FaultAllocation.PAPER) -> SuiteScenario:
     """The paper's case 1 for one controller (CTL_TYPE), as a scenario the runner flies."""
     if not spiral_s > FAULT_AT_S:
         raise ValueError(f"the spiral must last longer than the fault's {FAULT_AT_S:g} s, got {spiral_s:g} s")
@@ -74,9 +104,10 @@ def demo_scenario(kind: ControllerKind, spiral_s: float, rate_hz: float = 400.0)
     world = parse_scenario(to_toml(doc), f"{PAPER_WORLD} (no scheduled fault, at rest)")
     inject = Action(FAULT_AT_S, ActionKind.INJECT, thruster=1, fault=FaultType.ABRUPT, loss=FAULT_LOSS)
     return SuiteScenario(f"demo-{kind.value.lower()}", doc, world,
-                         RunSettings(spiral_s + 1.0, rate_hz, SensorChoice.PERFECT),
+                         RunSettings(spiral_s + 1.0, rate_hz, SensorChoice.PERFECT, allocation),
                          {CTL_TYPE.name: float(CONTROLLER_KINDS.index(kind)), "SYS_FAILURE_EN": 1.0},
-                         MissionSpec(MissionKind.PAPER_SPIRAL, spiral_s), (inject,), (), "<demo>")  # fmt: skip
+                         MissionSpec(MissionKind.PAPER_SPIRAL, spiral_s), (inject,), demo_expectations(kind),
+                         "<demo>")  # fmt: skip
 
 
 def truth_record(result: ScenarioResult, label: str, funnel: RunRecord | None, t0_funnel: float) -> RunRecord:
@@ -86,7 +117,8 @@ def truth_record(result: ScenarioResult, label: str, funnel: RunRecord | None, t
     truth, _ = read_record_log(result.paths.truth)
     log, _ = read_record_log(result.paths.autopilot_log)
     lo, hi = result.t0, result.t0 + (result.t_end - result.t0)
-    log = log[(log["t"] >= lo) & (log["t"] <= hi) & (log["armed"] == 1)]
+    flying = (log["armed"] == 1) & (log["mode"] == int(FlightMode.AUTO))  # not the HOLD tick of arming
+    log = log[(log["t"] >= lo) & (log["t"] <= hi) & flying]
     common, it, il = np.intersect1d(frame_keys(truth["t"]), frame_keys(log["t"]), return_indices=True)
     if common.size == 0:
         raise RunFailed(f"{label}: the plant's and the autopilot's records share no frame")
@@ -112,6 +144,10 @@ class DemoRun:
     metrics: TrackingMetrics
     after_fault_mm: float  # max true position error from the fault to the end
 
+    @property
+    def failed(self) -> tuple[Check, ...]:
+        return tuple(c for c in self.result.checks if not c.passed)
+
 
 def format_table(runs: list[DemoRun]) -> str:
     head = (f"{'controller':<10} {'violations':>10} {'max|e| after conv. (mm) x/y/z':>31} {'after fault (mm)':>16} "
@@ -127,11 +163,13 @@ def format_table(runs: list[DemoRun]) -> str:
 
 
 def run_demo(out: Path, spiral_s: float = 60.0, rate_hz: float = 400.0, can_log: bool = True,
-             show_progress: bool = True) -> list[DemoRun]:  # fmt: skip
+             show_progress: bool = True, allocation: FaultAllocation = FaultAllocation.PAPER) -> list[DemoRun]:  # fmt: skip
+    """Both runs; RunFailed if one could not be flown (the fault not injected included). Failed
+    expectations do not raise: they are in each DemoRun's `failed`."""
     out = Path(out)
     results: list[tuple[ControllerKind, ScenarioResult]] = []
     for kind in CONTROLLERS:
-        sc = demo_scenario(kind, spiral_s, rate_hz)
+        sc = demo_scenario(kind, spiral_s, rate_hz, allocation)
         with tqdm(total=sc.run.duration_s, desc=f"{kind.value:<6}", unit="sim s", disable=not show_progress,
                   bar_format="{desc} {bar} {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]") as bar:  # fmt: skip
 
@@ -140,7 +178,7 @@ def run_demo(out: Path, spiral_s: float = 60.0, rate_hz: float = 400.0, can_log:
                 bar.refresh()
 
             result = run_scenario(sc, out / kind.value.lower(), TimingMode.LOCKSTEP, can_log, progress)
-        failed = [c for c in result.checks if not c.passed]
+        failed = [c for c in result.checks if not c.passed and c.source == "gcs"]
         if failed:
             raise RunFailed(f"{kind.value}: " + "; ".join(f"{c.label}: {c.shown}" for c in failed))
         results.append((kind, result))
@@ -179,6 +217,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("out") / "demo", help="where everything goes (default out/demo)")
     p.add_argument("--spiral", type=float, default=60.0, help="the spiral's descent time, s (the paper: 200)")
     p.add_argument("--rate", type=float, default=400.0, help="loop rate, Hz")
+    p.add_argument("--fault-allocation", choices=[a.value for a in FaultAllocation], default=FaultAllocation.PAPER.value,
+                   help="paper: faults left to the controller, as the paper and `obfn-sil paper` (default); "
+                        "reallocate: the ESC health drops a flagged thruster")  # fmt: skip
     p.add_argument("--no-can-log", action="store_true", help="do not record the thruster bus")
     p.add_argument("--no-progress", action="store_true")
 
@@ -189,9 +230,11 @@ def main(args: argparse.Namespace) -> int:
         return 2
     wall0 = time.monotonic()
     print(f"obfn-sil demo: the paper's spiral ({args.spiral:g} s), abrupt 50 % loss of T-1 at {FAULT_AT_S:g} s, "
-          f"PPATC then ATC, lockstep at {args.rate:g} Hz, over MAVLink; output in {args.out}", flush=True)  # fmt: skip
+          f"PPATC then ATC, lockstep at {args.rate:g} Hz, fault allocation {args.fault_allocation}, over MAVLink; "
+          f"output in {args.out}", flush=True)  # fmt: skip
     try:
-        runs = run_demo(args.out, args.spiral, args.rate, not args.no_can_log, not args.no_progress)
+        runs = run_demo(args.out, args.spiral, args.rate, not args.no_can_log, not args.no_progress,
+                        FaultAllocation(args.fault_allocation))  # fmt: skip
     except RunFailed as exc:
         print(f"obfn-sil demo: FAIL: {exc}")
         return 1
@@ -210,4 +253,10 @@ def main(args: argparse.Namespace) -> int:
               f"truth {p.truth}")  # fmt: skip
     print(f"figures: {', '.join(str(p) for p in paths)}")
     print(f"summary: {args.out / 'summary.json'}; total {time.monotonic() - wall0:.0f} s wall")
-    return 0
+    print()
+    for r in runs:
+        for c in r.result.checks:
+            print(f"{r.kind.value:<6} {'PASS' if c.passed else 'FAIL'}  {c.label}: {c.shown} ({c.bound}) [{c.source}]")
+    failed = [c for r in runs for c in r.failed]
+    print(f"obfn-sil demo: {'FAIL' if failed else 'PASS'} ({len(failed)} expectation(s) failed)")
+    return 1 if failed else 0

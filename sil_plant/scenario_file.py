@@ -19,7 +19,7 @@ expectations, in one TOML file, strictly checked.
     [[gcs]]                              # the ground station's timeline, s after the mission start
     at_s = 30.0
     action = "inject"                    # ActionKind: inject, clear, param, upload, start, mode,
-    thruster = 1                         #   gcs_silent, gcs_back
+    thruster = 1                         #   gcs_silent, gcs_back, esc_offline
     type = "abrupt"                      # abrupt, incipient, off, stuck, intermittent
     expect = "accepted"                  # or "refused": either way it becomes an expectation
     [[expect]]
@@ -43,6 +43,7 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
+from autopilot.app import FaultAllocation
 from autopilot.modes import FlightMode
 from autopilot.params_store import REGISTRY, ParamStore
 from autopilot.vehicle.params import DOF_NAMES
@@ -71,6 +72,8 @@ class ActionKind(Enum):
     MODE = "mode"  # MAV_CMD_DO_SET_MODE
     GCS_SILENT = "gcs_silent"  # the ground station stops its heartbeats (link lost)
     GCS_BACK = "gcs_back"  # and starts them again
+    ESC_OFFLINE = "esc_offline"  # the thruster's simulated ESC node dies (GetSet FAULT_OFFLINE = 1 on
+    #   the CAN bus from a test tool's node, not through the autopilot: a cut cable is not commanded)
 
 
 class Metric(Enum):
@@ -85,12 +88,16 @@ class Metric(Enum):
     TRUE_DEPTH_END = "true_depth_end"  # truth: z (m, down) at the window's end
     MODE = "mode"  # link: the mode the HEARTBEAT reports at the window's end (1: it is `mode`)
     STATUSTEXT = "statustext"  # link: STATUSTEXTs containing `text` within the window (count)
+    TEXT_DELAY = "text_delay"  # link: s from from_s to the first STATUSTEXT containing `text` (a detection time)
+    THRUSTER_DROPPED = "thruster_dropped"  # log: s from from_s until `thruster` is out of the allocation
+    #   (its health weight 0 and its command exactly 0)
+    ESTIMATE_ERROR = "estimate_error"  # truth: max |η̂_i − η_i| of the autopilot's estimate, frame by frame
 
     @property
     def source(self) -> str:
         return {Metric.MAX_ERROR: "tlog", Metric.FUNNEL_VIOLATIONS: "tlog", Metric.FUNNEL_WIDENINGS: "tlog",
-                Metric.MODE: "link",
-                Metric.STATUSTEXT: "link"}.get(self, "truth")  # fmt: skip
+                Metric.MODE: "link", Metric.STATUSTEXT: "link", Metric.TEXT_DELAY: "link",
+                Metric.THRUSTER_DROPPED: "log"}.get(self, "truth")  # fmt: skip
 
 
 class Outcome(Enum):
@@ -123,6 +130,7 @@ class Action:
             ActionKind.INJECT: lambda: f" {self.fault.name.lower() if self.fault else ''} on T-{self.thruster}"
             + (f" loss {self.loss:g}" if self.loss is not None else ""),
             ActionKind.CLEAR: lambda: f" T-{self.thruster}",
+            ActionKind.ESC_OFFLINE: lambda: f" ESC of T-{self.thruster}",
             ActionKind.PARAM: lambda: f" {self.param} = {self.value:g}",
             ActionKind.UPLOAD: lambda: f" {self.mission.kind.value if self.mission else ''}",
             ActionKind.MODE: lambda: f" {self.mode.name if self.mode else ''}",
@@ -141,6 +149,7 @@ class Expectation:
     dofs: tuple[int, ...] = (0, 1, 2)
     mode: FlightMode | None = None
     text: str = ""
+    thruster: int = 0  # 1..8, THRUSTER_DROPPED's
 
 
 @dataclass(frozen=True)
@@ -148,7 +157,7 @@ class RunSettings:
     duration_s: float
     rate_hz: float = 400.0
     sensors: SensorChoice = SensorChoice.PERFECT
-    fault_allocation: str = "reallocate"
+    fault_allocation: FaultAllocation = FaultAllocation.REALLOCATE
     speedup: float = 0.0
 
 
@@ -172,7 +181,9 @@ class SuiteScenario:
 _TOP = ("name", "description", "world", "world_without", "world_merge", "run", "params", "mission", "gcs", "expect")
 _ACTION_KEYS = ("at_s", "action", "expect", "thruster", "type", "loss", "tau_s", "name", "value", "mission",
                 "duration_s", "mode")  # fmt: skip
-_EXPECT_KEYS = ("metric", "name", "min", "max", "from_s", "to_s", "dof", "mode", "text")
+_EXPECT_KEYS = ("metric", "name", "min", "max", "from_s", "to_s", "dof", "mode", "text", "thruster")
+_DOF_METRICS = (Metric.MAX_ERROR, Metric.FUNNEL_VIOLATIONS, Metric.FUNNEL_WIDENINGS, Metric.TRUE_ERROR,
+                Metric.ESTIMATE_ERROR)  # fmt: skip
 
 
 def load_suite_scenario(path: Path | str) -> SuiteScenario:
@@ -294,8 +305,8 @@ def _run(t: dict, source: str, world: Scenario) -> RunSettings:
     _check("duration_s" in t, f"{source}: [run] needs duration_s")
     sensors = _enum(SensorChoice, t["sensors"], f"{source}: run.sensors") if "sensors" in t else (
         SensorChoice.PERFECT if world.perfect else SensorChoice.DEFAULT)  # fmt: skip
-    allocation = t.get("fault_allocation", "reallocate")
-    _check(allocation in ("reallocate", "paper"), f"{source}: run.fault_allocation must be 'reallocate' or 'paper'")
+    allocation = _enum(FaultAllocation, t.get("fault_allocation", FaultAllocation.REALLOCATE.value),
+                       f"{source}: run.fault_allocation")  # fmt: skip
     return RunSettings(_number(t["duration_s"], f"{source}: run.duration_s", 1e-3, 1e5),
                        _number(t.get("rate_hz", 400.0), f"{source}: run.rate_hz", 50.0, 2000.0), sensors, allocation,
                        _number(t.get("speedup", 0.0), f"{source}: run.speedup", 0.0, 1e3))  # fmt: skip
@@ -331,13 +342,15 @@ def _action(t: dict, source: str, where: str, duration_s: float) -> Action:
                           "expect": _enum(Outcome, t.get("expect", "accepted"), f"{w}.expect")}  # fmt: skip
     allowed = {ActionKind.INJECT: ("thruster", "type", "loss", "tau_s"), ActionKind.CLEAR: ("thruster",),
                ActionKind.PARAM: ("name", "value"), ActionKind.UPLOAD: ("mission", "duration_s"),
-               ActionKind.MODE: ("mode",)}.get(kind, ())  # fmt: skip
+               ActionKind.MODE: ("mode",), ActionKind.ESC_OFFLINE: ("thruster",)}.get(kind, ())  # fmt: skip
     for k in t:
         _check(k in ("at_s", "action", "expect", *allowed), f"{w}: {k!r} does not apply to {kind.value}")
     if kind in (ActionKind.INJECT, ActionKind.CLEAR):
         n = t.get("thruster", 0 if kind is ActionKind.CLEAR else None)
         _check(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8, f"{w}.thruster must be 0..8, got {n!r}")
         kw["thruster"] = n
+    elif kind is ActionKind.ESC_OFFLINE:
+        kw["thruster"] = _thruster(t.get("thruster"), f"{w}.thruster")
     if kind is ActionKind.INJECT:
         _check("type" in t, f"{w} needs type")
         try:
@@ -363,6 +376,11 @@ def _action(t: dict, source: str, where: str, duration_s: float) -> Action:
     return Action(**kw)
 
 
+def _thruster(n: object, what: str) -> int:
+    _check(isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 8, f"{what} must be 1..8, got {n!r}")
+    return n  # type: ignore[return-value]
+
+
 def _expectation(t: dict, source: str, where: str) -> Expectation:
     _known(t, _EXPECT_KEYS, source, where)
     w = f"{source}: {where}"
@@ -382,8 +400,7 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
         dof = t["dof"]
         _check(isinstance(dof, list) and dof and all(d in DOF_NAMES for d in dof),
                f"{w}.dof must be a list of {list(DOF_NAMES)}, got {dof!r}")  # fmt: skip
-        _check(metric in (Metric.MAX_ERROR, Metric.FUNNEL_VIOLATIONS, Metric.FUNNEL_WIDENINGS, Metric.TRUE_ERROR),
-               f"{w}: dof does not apply to {metric.value}")  # fmt: skip
+        _check(metric in _DOF_METRICS, f"{w}: dof does not apply to {metric.value}")
         kw["dofs"] = tuple(DOF_NAMES.index(d) for d in dof)
     if metric is Metric.MODE:
         _check(isinstance(t.get("mode"), str) and t["mode"].upper() in FlightMode.__members__,
@@ -391,11 +408,15 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
         kw["mode"] = FlightMode[t["mode"].upper()]
     else:
         _check("mode" not in t, f"{w}: mode applies to the mode metric only")
-    if metric is Metric.STATUSTEXT:
+    if metric in (Metric.STATUSTEXT, Metric.TEXT_DELAY):
         _check(isinstance(t.get("text"), str) and t["text"], f"{w}.text must be a non-empty string")
         kw["text"] = t["text"]
     else:
-        _check("text" not in t, f"{w}: text applies to the statustext metric only")
+        _check("text" not in t, f"{w}: text applies to the statustext and text_delay metrics only")
+    if metric is Metric.THRUSTER_DROPPED:
+        kw["thruster"] = _thruster(t.get("thruster"), f"{w}.thruster")
+    else:
+        _check("thruster" not in t, f"{w}: thruster applies to the thruster_dropped metric only")
     label = t.get("name", metric.value)
     _check(isinstance(label, str), f"{w}.name must be a string")
     return Expectation(label=label, **kw)

@@ -11,11 +11,17 @@ stops both processes when the run's duration has passed.
 Where each expectation is measured (`Metric.source`):
 - tlog: the FUNNEL stream (error e and the funnel's bounds, 10 Hz) through `ground_tools.tlog`;
 - truth: the plant's ground-truth record of every frame (`obfn-plant --record`), never seen by
-  the autopilot; the reference η_d for TRUE_ERROR is the one the autopilot flew, from its own log
-  file after the run (as ArduPilot's autotest reads a DataFlash log), frame by frame;
+  the autopilot; the reference η_d for TRUE_ERROR (and the estimate for ESTIMATE_ERROR) is the
+  one the autopilot flew, from its own log file after the run (as ArduPilot's autotest reads a
+  DataFlash log), frame by frame;
+- log: the autopilot's log alone (the health weights its allocator was given);
 - link: HEARTBEAT modes and STATUSTEXTs as the ground station received them, stamped with the
   latest vehicle time it had heard;
 - each timeline action: its answer (accepted, or refused with the MAV_RESULT/MAV_MISSION_RESULT).
+  An `esc_offline` action is no MAVLink command: the runner joins the SIL's CAN bus for a moment
+  as a DroneCAN tool (node TOOL_NODE_ID) and writes FAULT_OFFLINE = 1 to that thruster's ESC node
+  with param.GetSet; the node answers, then dies (`thruster_bus.esc_node`). Its answer is the
+  action's.
 
 Exit codes: 0 every expectation passed, 1 one failed (or the run broke), 2 a bad scenario file.
 
@@ -57,6 +63,9 @@ from sil_plant.scenario_file import (
     load_suite_scenario,
 )
 from sil_plant.sil_launch import LaunchSpec, SilPaths, SilProcesses, TimingMode
+from thruster_bus.bus import open_bus
+from thruster_bus.commander import FaultInjection, ThrusterCommander
+from thruster_bus.nodes import TOOL_NODE_ID
 
 HEARTBEAT_PERIOD_S = 0.5  # vehicle time between the ground station's heartbeats
 START_TIMEOUT_S = 60.0  # wall: the autopilot's first heartbeat
@@ -65,6 +74,8 @@ ARM_RETRY_S = 0.3
 POLL_S = 0.05
 WIDENING_TOLERANCE = 1e-3  # relative growth of a funnel's half-width that counts (float32 on the wire)
 BAD_SPEED_TYPE = 7.0  # DO_CHANGE_SPEED param1 is 0..3: refused with MAV_MISSION_INVALID_PARAM1
+ESC_TOOL_TIMEOUT_S = 2.0  # wall: the ESC node's answer to the tool's GetSet (retried every 0.1 s)
+OFFLINE_PARAM = "FAULT_OFFLINE"
 
 Progress = Callable[[float, float], None]  # (simulated s since t0, duration)
 
@@ -154,6 +165,8 @@ class _Runner:
                  progress: Progress | None) -> None:  # fmt: skip
         self.sc, self.out, self.timing, self.record_can, self.progress = sc, out, timing, record_can, progress
         self.checks: list[Check] = []
+        self._tool: ThrusterCommander | None = None  # on the CAN bus while an esc_offline write is pending
+        self._esc_jobs: list[tuple[str, Action, FaultInjection]] = []  # (label, action, GetSet job)
 
     def run(self) -> ScenarioResult:
         sc, out = self.sc, self.out
@@ -203,17 +216,54 @@ class _Runner:
             t0 = watch.t
         pending = list(sc.actions)
         end = t0 + sc.run.duration_s
-        while watch.t < end:
-            if not sil.alive():
-                raise RunFailed(f"a process ended at vehicle t = {watch.t:.2f} s:\n{sil.console()}")
-            while pending and watch.t >= t0 + pending[0].at_s:
-                self._act(gs, watch, pending.pop(0), t0)
-            conn.poll(POLL_S)
-            if self.progress is not None:
-                self.progress(min(watch.t - t0, sc.run.duration_s), sc.run.duration_s)
+        try:
+            while watch.t < end:
+                if not sil.alive():
+                    raise RunFailed(f"a process ended at vehicle t = {watch.t:.2f} s:\n{sil.console()}")
+                while pending and watch.t >= t0 + pending[0].at_s:
+                    a = pending.pop(0)
+                    if a.kind is ActionKind.ESC_OFFLINE:
+                        self._esc_offline(sil, a, watch.t - t0)
+                    else:
+                        self._act(gs, watch, a, t0)
+                if self._tool is not None:
+                    self._poll_tool()
+                conn.poll(POLL_S)
+                if self.progress is not None:
+                    self.progress(min(watch.t - t0, sc.run.duration_s), sc.run.duration_s)
+        finally:
+            self._close_tool()
         for a in pending:  # due at the very end, after the last poll: not sent
             self.checks.append(Check(f"gcs: {a.describe()}", "gcs", math.nan, "not reached", a.expect.value, False))
         return t0
+
+    # -- the test tool on the CAN bus ---------------------------------------------------------------
+    def _esc_offline(self, sil: SilProcesses, a: Action, at: float) -> None:
+        """GetSet FAULT_OFFLINE = 1 to the ESC node of thruster a.thruster, from the tool's node."""
+        if self._tool is None:
+            self._tool = ThrusterCommander(open_bus(sil.bus), node_id=TOOL_NODE_ID)
+        job = self._tool.start_param_writes(a.thruster - 1, [(OFFLINE_PARAM, 1)], ESC_TOOL_TIMEOUT_S)
+        self._esc_jobs.append((f"gcs: {a.describe()} (sent at {at:.2f} s)", a, job))
+
+    def _poll_tool(self) -> None:
+        assert self._tool is not None
+        self._tool.poll()
+        for label, a, job in [j for j in self._esc_jobs if j[2].done]:
+            self._esc_jobs.remove((label, a, job))
+            result = Outcome.ACCEPTED if job.confirmed else Outcome.REFUSED
+            shown = "accepted" if job.confirmed else f"ESC {job.state.value}"
+            self.checks.append(Check(label, "gcs", float(result is a.expect), shown, a.expect.value,
+                                     result is a.expect))  # fmt: skip
+        if not self._esc_jobs:
+            self._close_tool()  # off the bus again: its traffic costs this process's CPU
+
+    def _close_tool(self) -> None:
+        for label, a, _ in self._esc_jobs:  # the run ended first
+            self.checks.append(Check(label, "gcs", math.nan, "no answer by the end", a.expect.value, False))
+        self._esc_jobs = []
+        if self._tool is not None:
+            self._tool.close()
+            self._tool = None
 
     def _arm(self, gs: GroundStation, sil: SilProcesses) -> None:
         deadline = time.monotonic() + ARM_TIMEOUT_S
@@ -316,6 +366,23 @@ def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndar
             return float(grew.sum()), f"{int(grew.sum())} of {grew.size}"
         outside = (e >= rec.upper[w][:, x.dofs]) | (e <= rec.lower[w][:, x.dofs])
         return float(outside.sum()), f"{int(outside.sum())} of {outside.size}"
+    if x.metric is Metric.THRUSTER_DROPPED:
+        w = (log["t"] >= lo) & (log["t"] <= hi) if log.size else np.zeros(0, bool)
+        k = x.thruster - 1  # dropped: health weight 0 and the allocator's command exactly 0 (its column out)
+        dropped = np.flatnonzero((log["weights"][w][:, k] == 0.0) & (log["commands"][w][:, k] == 0.0))
+        if not dropped.size:
+            return math.nan, "never dropped" if w.any() else "the autopilot's log does not cover the window"
+        v = float(log["t"][w][dropped[0]] - lo)
+        return v, f"{v:.3f} s"
+    if x.metric is Metric.ESTIMATE_ERROR:
+        w = (truth["t"] >= lo) & (truth["t"] <= hi)
+        tr = truth[w]
+        common, it, il = np.intersect1d(frame_keys(tr["t"]), frame_keys(log["t"]), return_indices=True)
+        if not common.size:
+            return math.nan, "no frame in both the truth and the autopilot's log"
+        e = _wrap_angles(log["eta"][il][:, x.dofs] - tr["eta"][it][:, x.dofs], x.dofs)
+        v = float(np.abs(e).max())
+        return v, f"{v:.3g}"
     if x.metric in (Metric.TRUE_ERROR, Metric.TRUE_DRIFT, Metric.TRUE_DEPTH_END):
         w = (truth["t"] >= lo) & (truth["t"] <= hi)
         if not w.any():
@@ -340,8 +407,12 @@ def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndar
         armed, mode = state
         name = FlightMode(mode).name if mode in FlightMode._value2member_map_ else str(mode)
         return float(armed and mode == x.mode), f"{name}{'' if armed else ' (disarmed)'}"
-    n = sum(1 for t, text in watch.texts if lo <= t <= hi and x.text in text)
-    return float(n), f"{n} × {x.text!r}"
+    hits = [t for t, text in watch.texts if lo <= t <= hi and x.text in text]
+    if x.metric is Metric.TEXT_DELAY:
+        if not hits:
+            return math.nan, f"no {x.text!r}"
+        return hits[0] - lo, f"{hits[0] - lo:.2f} s"
+    return float(len(hits)), f"{len(hits)} × {x.text!r}"
 
 
 def run_scenario(sc: SuiteScenario, out: Path, timing: TimingMode = TimingMode.LOCKSTEP, record_can: bool = False,

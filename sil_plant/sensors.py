@@ -263,7 +263,8 @@ class _Sensor:
         self.period = 1.0 / rate_hz
         self.latency = latency_s
         self.rng = rng
-        self.next_due = 0.0
+        self.next_due = 0.0  # = _index · period: on the grid, never an accumulated sum
+        self._index = 0  # samples taken (or skipped) so far
         self.latest: object | None = None
         self._line = _DelayLine(math.ceil(latency_s * rate_hz) + 2)
 
@@ -274,9 +275,14 @@ class _Sensor:
     def poll(self, truth: TruthState) -> None:
         if truth.t >= self.next_due - _DUE_EPS_S:
             self._line.push(truth.t + self.latency, self.measure(truth))
-            self.next_due += self.period
+            # k·period, not next_due += period: the sum drifts off the plant's frame times (by more
+            # than the plant's 1e-12 s step tolerance after ~8000 samples), and a sample due at a
+            # frame was then taken a step late: a stale pose every other frame from t ≈ 20 s at 400 Hz
+            self._index += 1
+            self.next_due = self._index * self.period
             if self.next_due <= truth.t:  # fell behind (a long step): resume on the grid
-                self.next_due += self.period * math.ceil((truth.t - self.next_due) / self.period + 1e-9)
+                self._index += math.ceil((truth.t - self.next_due) / self.period + 1e-9)
+                self.next_due = self._index * self.period
         ready = self._line.pop_ready(truth.t)
         if ready is not None:
             self.latest = ready

@@ -20,6 +20,7 @@ from enum import Enum
 from pathlib import Path
 from typing import IO, Self
 
+from autopilot.app import FaultAllocation
 from autopilot.control import ControllerKind
 from thruster_bus.bus import BusConfig, BusKind, free_udp_port
 from thruster_bus.recorder import BusRecorder
@@ -48,7 +49,7 @@ class LaunchSpec:
     speedup: float = 0.0  # lockstep pacing (0: as fast as the two processes go)
     param_file: Path | None = None  # the parameters the autopilot boots with
     controller: ControllerKind | None = None  # None: CTL_TYPE from the parameters
-    fault_allocation: str = "reallocate"
+    fault_allocation: FaultAllocation = FaultAllocation.REALLOCATE
     record_can: bool = False
 
     def __post_init__(self) -> None:
@@ -85,7 +86,7 @@ class SilProcesses:
                   "--sensor-port", str(sensor_port), "--can-interface", "udp_multicast", "--can-port", str(can_port)]  # fmt: skip
         autopilot = [sys.executable, "-m", "autopilot.cli", *common, "--no-default-links",
                      "--mavlink", f"udpout:127.0.0.1:{spec.mavlink_port}", "--log", str(self.paths.autopilot_log),
-                     "--fault-allocation", spec.fault_allocation, "--mission-file", str(d / "mission.waypoints")]  # fmt: skip
+                     "--fault-allocation", spec.fault_allocation.value, "--mission-file", str(d / "mission.waypoints")]  # fmt: skip
         if spec.param_file is not None:
             autopilot += ["--param-file", str(spec.param_file)]
         if spec.controller is not None:

@@ -14,14 +14,17 @@ import math
 import tomllib
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.mavlink.mission import validate
 from autopilot.modes import FlightMode
+from autopilot.vehicle.params import DEFAULT_VEHICLE
 from ground_tools.run_record import RunRecord
 from ground_tools.tlog import TlogRun
+from sil_plant.escs import plant_escs
 from sil_plant.scenario_file import (
     ActionKind,
     Expectation,
@@ -33,12 +36,24 @@ from sil_plant.scenario_file import (
     to_toml,
 )
 from sil_plant.scenario_runner import (
+    OFFLINE_PARAM,
     LinkWatch,
     format_result,
     measure,
     mission_items,
     run_scenario,
 )
+from sil_plant.thrusters import ThrusterBank
+from thruster_bus.commander import InjectionState, ThrusterCommander
+from thruster_bus.health import ThrusterHealth
+from thruster_bus.messages import ESC_STATUS
+from thruster_bus.nodes import (
+    ESC_NODE_IDS,
+    NODE_STATUS_PERIOD_S,
+    OFFLINE_TIMEOUT_S,
+    TOOL_NODE_ID,
+)
+from thruster_bus.transport import RxTransfer, Transport
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = sorted((ROOT / "scenarios" / "suite").glob("*.toml"))
@@ -108,6 +123,14 @@ def test_a_good_file_loads_with_its_world_checked_and_fault_injection_enabled() 
         (lambda s: s.replace("[run]", "[mission]\nkind = \"circle\"\n[run]"), "mission.kind must be one of"),
         (lambda s: s.replace("duration_s = 10.0", "duration_s = 10.0\n[[x]]"), "unknown key 'x'"),
         (lambda s: s + "[[expect]\n", "not valid TOML"),
+        (lambda s: s.replace('action = "inject"\nthruster = 1\ntype = "abrupt"', 'action = "esc_offline"\nthruster = 0'),
+         "gcs[0].thruster must be 1..8"),
+        (lambda s: s.replace('action = "inject"', 'action = "esc_offline"'), "'type' does not apply to esc_offline"),
+        (lambda s: s.replace('metric = "funnel_violations"', 'metric = "thruster_dropped"'),
+         "expect[0].thruster must be 1..8"),
+        (lambda s: s.replace('metric = "funnel_violations"', 'metric = "text_delay"'),
+         "text must be a non-empty string"),
+        (lambda s: s.replace("max = 0", "max = 0\nthruster = 2"), "thruster applies to the thruster_dropped metric only"),
     ],
 )
 def test_bad_files_get_a_clear_error_naming_the_key(edit, message: str) -> None:
@@ -122,6 +145,18 @@ def test_an_inline_world_is_checked_by_the_plants_own_loader() -> None:
     text += '\n[world]\nseed = 2\n[world.current]\nmu_per_s = -1.0\n'
     with pytest.raises(ScenarioFileError, match=r"bad.toml \[world\].*mu_per_s must be positive"):
         parse(text)
+
+
+def test_an_esc_offline_action_and_its_metrics_load() -> None:
+    sc = load_suite_scenario(ROOT / "scenarios" / "suite" / "esc_offline.toml")
+    (a,) = sc.actions
+    assert a.kind is ActionKind.ESC_OFFLINE and a.thruster == 5 and a.expect is Outcome.ACCEPTED
+    assert "SYS_FAILURE_EN" not in sc.params  # no MAVLink injection: the ESC node dies on the bus
+    by_metric = {x.metric: x for x in sc.expectations}
+    assert by_metric[Metric.THRUSTER_DROPPED].thruster == 5
+    assert by_metric[Metric.TEXT_DELAY].text == "ESC 5 offline"
+    # the detection bound brackets the DroneCAN 3 s NodeStatus timeout the autopilot applies
+    assert by_metric[Metric.TEXT_DELAY].minimum < OFFLINE_TIMEOUT_S < by_metric[Metric.TEXT_DELAY].maximum
 
 
 def test_world_without_and_world_merge_edit_the_world_file() -> None:
@@ -169,7 +204,8 @@ def test_suite_scenario_passes_over_the_full_sil_in_lockstep(path: Path, tmp_pat
 # -- the measurements, on known series --------------------------------------------------------------
 def _known_run():
     """10 Hz for 10 s: surge error 1 mm, then 5 mm from t = 6 s (outside a 4 mm funnel), the
-    funnel re-armed (widened) once at t = 7 s; truth drifting 1 cm/s north from t = 5 s."""
+    funnel re-armed (widened) once at t = 7 s; truth drifting 1 cm/s north from t = 5 s; the
+    logged estimate 1 mm off in heave for t in [4, 4.15); T-2 out of the allocation from 6.7 s."""
     t = np.arange(0.0, 10.0, 0.1)
     e = np.zeros((t.size, 6))
     e[:, 0] = np.where(t >= 6.0, 0.005, 0.001)
@@ -181,8 +217,14 @@ def _known_run():
     truth = np.zeros(t.size, dtype=[("t", "f8"), ("eta", "f8", (6,))])
     truth["t"] = t
     truth["eta"][:, 0] = np.where(t >= 5.0, 0.01 * (t - 5.0), 0.0)
-    log = np.zeros(t.size, dtype=[("t", "f8"), ("eta_d", "f8", (6,))])
+    log = np.zeros(t.size, dtype=[("t", "f8"), ("eta", "f8", (6,)), ("eta_d", "f8", (6,)), ("weights", "f8", (8,)),
+                                  ("commands", "f8", (8,))])  # fmt: skip
     log["t"] = t
+    log["eta"] = truth["eta"]
+    log["eta"][(t >= 4.0) & (t < 4.15), 2] += 1e-3  # the estimate one frame behind in heave, briefly
+    log["weights"] = np.where(t >= 6.5, 0.0, 1.0)[:, None] * (np.arange(8) == 1) + (np.arange(8) != 1)
+    log["commands"] = 0.3
+    log["commands"][t >= 6.7, 1] = 0.0  # T-2's health weight is 0 from 6.5 s, its column out from 6.7 s
     watch = LinkWatch(None)  # type: ignore[arg-type]
     watch.modes = [(0.0, True, int(FlightMode.AUTO)), (8.0, True, int(FlightMode.SURFACE))]
     watch.texts = [(8.0, "Failsafe: GCS heartbeat lost for 2 s: surface")]
@@ -202,13 +244,19 @@ def _known_run():
         (Metric.TRUE_DEPTH_END, 0.0, 9.0, 0.0),
         (Metric.STATUSTEXT, 7.0, 9.0, 1.0),
         (Metric.STATUSTEXT, 0.0, 7.9, 0.0),
+        (Metric.TEXT_DELAY, 5.0, 9.0, 3.0),
+        (Metric.TEXT_DELAY, 0.0, 7.9, math.nan),
+        (Metric.THRUSTER_DROPPED, 5.0, 9.0, 1.7),
+        (Metric.THRUSTER_DROPPED, 0.0, 6.6, math.nan),  # weight 0 alone is not out of the allocation
+        (Metric.ESTIMATE_ERROR, 0.0, 9.0, 1e-3),
+        (Metric.ESTIMATE_ERROR, 4.2, 9.0, 0.0),
     ],
 )
 def test_each_metric_measures_what_it_says(metric: Metric, lo: float, hi: float, value: float) -> None:
     tlog, truth, log, watch = _known_run()
-    x = Expectation(metric, "x", dofs=(0,), text="GCS heartbeat lost")
+    x = Expectation(metric, "x", dofs=(0, 2), text="GCS heartbeat lost", thruster=2)
     measured, _ = measure(x, tlog, truth, log, watch, lo, hi)
-    assert measured == pytest.approx(value, abs=1e-9)
+    assert measured == pytest.approx(value, abs=1e-9, nan_ok=True)
 
 
 def test_the_mode_metric_is_the_mode_at_the_windows_end() -> None:
@@ -216,3 +264,69 @@ def test_the_mode_metric_is_the_mode_at_the_windows_end() -> None:
     surface = Expectation(Metric.MODE, "x", minimum=1.0, mode=FlightMode.SURFACE)
     assert measure(surface, tlog, truth, log, watch, 0.0, 7.9)[0] == 0.0
     assert measure(surface, tlog, truth, log, watch, 0.0, 9.0) == (1.0, "SURFACE")
+
+
+# -- an ESC node dying on the bus (what the esc_offline action does), in process ----------------------
+DT = 0.0025  # one 400 Hz frame
+
+
+def test_an_esc_killed_over_getset_goes_silent_stops_its_thruster_and_is_flagged_offline(request) -> None:
+    """The plant's bank behind its ESC nodes, the autopilot's commander and a tool node on one virtual
+    bus, on one simulated clock: FAULT_OFFLINE = 1 is answered, then the node is never heard again,
+    its thruster delivers nothing whatever it is commanded, the others still follow their commands,
+    and the autopilot's health drops it at the Status timeout and flags it OFFLINE at the 3 s one."""
+    clock = {"t": 0.0}
+    now = lambda: clock["t"]
+    channel = request.node.name
+    bank = ThrusterBank(DEFAULT_VEHICLE.thruster, 8, time_constant_s=0.0)
+    escs = plant_escs(can.Bus(interface="virtual", channel=channel), bank, clock=now)
+    ap = ThrusterCommander(can.Bus(interface="virtual", channel=channel), clock=now)
+    tool = ThrusterCommander(can.Bus(interface="virtual", channel=channel), node_id=TOOL_NODE_ID, clock=now)
+    spy = Transport(can.Bus(interface="virtual", channel=channel), [], now)
+    heard: list[tuple[float, RxTransfer]] = []
+    spy.on_any(lambda rx: heard.append((clock["t"], rx)))
+    u = np.full(8, 0.4)
+    dead = 4  # T-5
+
+    def step() -> None:
+        clock["t"] += DT
+        ap.send(u)
+        escs.poll()
+        bank.step(DT, bank.t)
+        for node in (ap, tool):
+            node.poll()
+        spy.poll()
+
+    try:
+        for _ in range(int(1.0 / DT)):
+            step()
+        assert ap.state(dead).health == ThrusterHealth.OK and bank.thrust_N[dead] > 0
+        job = tool.start_param_writes(dead, [(OFFLINE_PARAM, 1)], timeout_s=1.0)
+        while not job.done:
+            step()
+        died = clock["t"]
+        assert job.state is InjectionState.CONFIRMED
+        flagged: dict[ThrusterHealth, float] = {}
+        while clock["t"] < died + OFFLINE_TIMEOUT_S + 2 * NODE_STATUS_PERIOD_S:
+            step()
+            for flag in (ThrusterHealth.NO_TELEMETRY, ThrusterHealth.OFFLINE):
+                if ap.state(dead).health & flag and flag not in flagged:
+                    flagged[flag] = clock["t"] - died
+        late = tool.start_param_writes(dead, [(OFFLINE_PARAM, 1)], timeout_s=0.5)  # a dead node answers nothing
+        while not late.done:
+            step()
+    finally:
+        for x in (escs, ap, tool, spy):
+            x.close()
+    assert late.state is InjectionState.TIMED_OUT
+    assert not [rx for t, rx in heard if t > died and rx.source == ESC_NODE_IDS[dead]]
+    assert bank.thrust_N[dead] == 0.0 and bank.commands[dead] == 0.0  # commanded 0.4 all along
+    others = np.arange(8) != dead
+    np.testing.assert_allclose(bank.commands[others], 0.4, atol=1e-3)  # int14 on the wire
+    assert all(ap.state(k).health == ThrusterHealth.OK for k in np.flatnonzero(others))
+    # Status (20 Hz) flowed until the death; its 0.5 s time-out, then 3 s of silence: OFFLINE
+    last = max(t for t, rx in heard if rx.source == ESC_NODE_IDS[dead] and rx.spec.dtid == ESC_STATUS.dtid)
+    assert died - last <= 1 / 20 + DT
+    assert 0.5 <= flagged[ThrusterHealth.NO_TELEMETRY] + died - last <= 0.5 + 2 * DT
+    assert OFFLINE_TIMEOUT_S <= flagged[ThrusterHealth.OFFLINE] + died - last <= OFFLINE_TIMEOUT_S + 2 * DT
+    assert ap.weights[dead] == 0.0 and ap.weights[others].min() == 1.0

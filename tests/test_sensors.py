@@ -8,7 +8,7 @@ import pytest
 
 from autopilot.vehicle.model import kinematics, rotation
 from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
-from sil_plant.plant import TruthState
+from sil_plant.plant import _STEP_EPS, PlantConfig, TruthState
 from sil_plant.sensors import (
     ATMOSPHERE_PA,
     DvlConfig,
@@ -144,6 +144,26 @@ def test_perfect_mode_is_exact_without_latency_and_gives_the_pose():
     assert np.array_equal(f.dvl.velocity_body_m_s, nu[:3]) and np.array_equal(f.usbl.position_ned_m, eta[:3])
     assert f.heading.heading_rad == pytest.approx(0.7, abs=1e-15)
     assert _suite().frame(0.0).pose is None  # no exact pose in realistic mode
+
+
+def test_the_exact_pose_is_the_frames_own_for_the_whole_paper_spiral():
+    """The plant polls its sensors when its time reaches next_event, to within _STEP_EPS of an
+    internal step, and its frames are at k/rate exactly. A pose due at every 400 Hz frame must be
+    sampled at that frame's instant for all 200 s of the paper's spiral. (next_due accumulated by
+    `+= period` drifted ~1e-11 s off the frame grid by t = 20 s; from then every other frame sent
+    the autopilot the previous frame's pose: a one-tick latency the in-process campaign never had.)"""
+    rate = 400.0
+    suite = _suite(replace(PERFECT, pose_rate_hz=rate))
+    truth = _truth()
+    dt, tol = 1.0 / rate, _STEP_EPS / PlantConfig().internal_rate_hz  # the plant's frame step and tolerance
+    stale = []
+    for k in range(int(200 * rate) + 1):
+        t = k * dt  # PlantProcess: plant.advance_to(k * dt)
+        if t >= suite.next_event - tol:
+            suite.poll(replace(truth, t=t))
+        if suite.frame(t).pose.t != t:
+            stale.append(t)
+    assert not stale, f"{len(stale)} frames with an older pose, the first at t = {stale[0]:.4f} s"
 
 
 def test_same_seed_same_readings():

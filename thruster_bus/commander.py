@@ -216,6 +216,15 @@ class ThrusterCommander:
             writes += [("FAULT_LOSS", float(loss)), ("FAULT_TAU", float(tau_s)), ("FAULT_PERIOD", float(period_s)),
                        ("FAULT_DUTY", float(duty))]
         writes.append(("FAULT_TYPE", int(kind)))
+        return self.start_param_writes(k, writes, timeout_s, on_done)
+
+    def start_param_writes(self, esc_index: int, writes: Sequence[tuple[str, ParamScalar]], timeout_s: float = 1.0,
+                           on_done: Callable[[FaultInjection], None] | None = None) -> FaultInjection:
+        """Begin writing ESC parameters in order with GetSet, each confirmed by its read-back (a
+        test harness's faults, e.g. FAULT_OFFLINE); it replaces a pending injection on that ESC."""
+        k = self._check_index(esc_index)
+        if not writes or not (timeout_s > 0 and math.isfinite(timeout_s)):
+            raise ValueError("need at least one write and a positive, finite timeout")
         now = self.clock()
         old = self._injections.pop(k, None)
         if old is not None:

@@ -7,7 +7,9 @@ included) and ``NodeStatus`` at 1 Hz. Faults arrive through ``uavcan.protocol.pa
 node's parameters: FAULT_LOSS, FAULT_TAU, FAULT_PERIOD and FAULT_DUTY are staged; writing
 FAULT_TYPE (a MAVLink FAILURE_TYPE number, 0 clears) applies the fault with the staged values from
 that instant. A rejected write (out of range, wrong type, a kind the backend refuses) leaves the
-value as it was, and the response shows it, as the GetSet spec asks.
+value as it was, and the response shows it, as the GetSet spec asks. Writing FAULT_OFFLINE = 1 kills
+the node (a lost power or CAN connection): it answers that write, sets its thruster to zero and from
+then on publishes nothing, applies no command and answers no request.
 
 The eight nodes of one plant share one bus connection and `Transport`; each still has its own node
 id, transfer ids, uptime and parameters, so on the wire they are eight nodes. A RawCommand whose
@@ -79,6 +81,7 @@ ESC_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("FAULT_TAU", 5.0, 0.01, 1000.0),
     ParamDef("FAULT_PERIOD", 2.0, 0.01, 1000.0),
     ParamDef("FAULT_DUTY", 0.5, 0.0, 1.0),
+    ParamDef("FAULT_OFFLINE", 0, 0, 1),  # 1: the node dies (after answering this write)
 )
 _PARAM_INDEX = {p.name: i for i, p in enumerate(ESC_PARAMS)}
 
@@ -95,13 +98,14 @@ class EscNode:
         self.last_command_time = -math.inf
         self.command = 0.0  # what the backend was last told
         self.timeouts = 0  # times the command timeout stopped the thruster: Status.error_count
+        self.offline = False  # FAULT_OFFLINE written: silent, thruster at zero, for good
         self.values: list[int | float] = [p.default for p in ESC_PARAMS]
         self._status_period = 1.0 / status_rate_hz
         self._next_status = now + self._status_period * (esc_index % N_ESCS) / N_ESCS  # staggered
         self._next_node_status = now
 
     def on_command(self, cmd: list[int], now: float) -> None:
-        if self.esc_index >= len(cmd):
+        if self.offline or self.esc_index >= len(cmd):
             return  # a shorter command does not address this ESC
         value = max(-1.0, cmd[self.esc_index] / COMMAND_SCALE)  # int14 reaches -8192
         self.backend.set_command(self.esc_index, value)
@@ -109,6 +113,8 @@ class EscNode:
         self.last_command_time = now
 
     def tick(self, now: float) -> None:
+        if self.offline:
+            return
         if now - self.last_command_time >= self.command_timeout_s and self.last_command_time > -math.inf:
             self.backend.set_command(self.esc_index, 0.0)
             self.command = 0.0
@@ -138,6 +144,8 @@ class EscNode:
 
     # --- parameters (uavcan.protocol.param.GetSet) -----------------------------------------
     def on_getset(self, rx: RxTransfer) -> None:
+        if self.offline:
+            return
         req = GetSetRequest.decode(rx.payload)
         i = _PARAM_INDEX.get(req.name) if req.name else (req.index if req.index < len(ESC_PARAMS) else None)
         if i is None:
@@ -149,6 +157,14 @@ class EscNode:
             resp = GetSetResponse(p.name, self.values[i], p.default, p.min, p.max)
         self.transport.respond(PARAM_GETSET, resp.encode(), self.node_id, rx.source, rx.transfer_id,
                                PRIORITY_SERVICE)
+        if self.param("FAULT_OFFLINE"):
+            self._die()
+
+    def _die(self) -> None:
+        """The node goes offline for good: its thruster stops, nothing more is heard from it."""
+        self.offline = True
+        self.backend.set_command(self.esc_index, 0.0)
+        self.command = 0.0
 
     def param(self, name: str) -> float:
         return float(self.values[_PARAM_INDEX[name]])
@@ -162,7 +178,7 @@ class EscNode:
         if not (math.isfinite(value) and p.min <= value <= p.max):
             return
         new = int(value) if p.is_integer else float(value)
-        if p.name != "FAULT_TYPE":
+        if p.name != "FAULT_TYPE":  # FAULT_OFFLINE takes effect once its write is answered
             self.values[i] = new
             return
         try:
