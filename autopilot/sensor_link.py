@@ -103,6 +103,10 @@ def quaternion_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, 
     return phi, theta, psi
 
 
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
 def heading_from_mag(mag_body: np.ndarray, phi: float, theta: float, declination_rad: float = 0.0) -> float:
     """Tilt-compensated heading: level m with R_y(θ) R_x(φ) (= rotation(φ, θ, 0)), ψ = atan2(−h_y, h_x)."""
     h = rotation(phi, theta, 0.0) @ mag_body
@@ -295,19 +299,21 @@ class SensorLinkReceiver:
     def _hil_sensor(self, m: mavlink.MAVLink_hil_sensor_message) -> None:
         t = self._local(m.time_usec * 1e-6)
         bits = m.fields_updated
-        if bits & IMU_FIELDS == IMU_FIELDS:
+        # a reading that is not a number is not a reading: it neither reaches the estimator nor
+        # keeps its sensor fresh (a compass sending NaN goes stale and the failsafe sees it)
+        if bits & IMU_FIELDS == IMU_FIELDS and _finite(m.xgyro, m.ygyro, m.zgyro, m.xacc, m.yacc, m.zacc):
             s = ImuSample(t, (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc))
             self._records.append(s)
             self._accel_tilt = tilt_from_accel(s.accel)
             self._last[SensorKind.IMU] = math.inf
             self.stats.imu += 1
-        if bits & MAG_FIELDS == MAG_FIELDS:
+        if bits & MAG_FIELDS == MAG_FIELDS and _finite(m.xmag, m.ymag, m.zmag):
             phi, theta = self._tilt if self._tilt is not None else self._accel_tilt
             yaw = heading_from_mag(np.array((m.xmag, m.ymag, m.zmag)), phi, theta, self.config.declination_rad)
             self._records.append(HeadingSample(t, yaw))
             self._last[SensorKind.HEADING] = math.inf
             self.stats.heading += 1
-        if bits & PRESSURE_FIELDS:
+        if bits & PRESSURE_FIELDS and math.isfinite(m.abs_pressure):
             pa = m.abs_pressure * PA_PER_HPA
             if not self.calibrated:
                 self._calibrate(m.time_usec * 1e-6, pa)

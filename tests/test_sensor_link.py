@@ -262,3 +262,28 @@ def test_euler_quaternion_round_trip(phi: float, theta: float, psi: float) -> No
     assert math.fsum(c * c for c in q) == pytest.approx(1.0)
     back = quaternion_to_euler(*q)
     assert back == pytest.approx((phi, theta, psi), abs=1e-9)
+
+
+def test_a_reading_that_is_not_a_number_neither_arrives_nor_keeps_its_sensor_fresh() -> None:
+    """A compass (or IMU, or pressure sensor) sending NaN is not heard: no record reaches the
+    estimator and its last arrival stays where it was, so the stale-sensor checks see it."""
+    rx = SensorLinkReceiver(SensorLinkConfig(port=0))
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+    nan = math.nan
+    every = 0x1FFF  # accelerometer, gyro, magnetometer and pressure fields updated
+    good = mavlink.MAVLink_hil_sensor_message(1_000_000, 0.0, 0.0, -9.8, 0, 0, 0, 0.2, 0.0, 0.4, 1013.25, 0, 0, 20.0,
+                                              every, 0)
+    bad = mavlink.MAVLink_hil_sensor_message(2_000_000, nan, 0.0, -9.8, 0, 0, 0, nan, 0.0, 0.4, nan, 0, 0, 20.0,
+                                             every, 0)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for m, t in ((good, 1.0), (bad, 2.0)):
+            sock.sendto(m.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t * 1e9)).pack(mav), rx.address)
+            assert rx.wait_frame(1.0) == pytest.approx(t)
+            kinds = {type(r) for r in rx.take()}
+            assert kinds == ({ImuSample, HeadingSample, DepthSample} if t == 1.0 else set()), kinds
+    finally:
+        sock.close()
+        rx.close()
+    for kind in (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH):
+        assert rx.last_arrival(kind) == pytest.approx(1.0)  # the good frame's, not the NaN one's
