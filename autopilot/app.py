@@ -164,6 +164,8 @@ class SensorSource(Protocol):
     def last_arrival(self, kind: SensorKind) -> float: ...
     @property
     def last_perfect_arrival(self) -> float: ...
+    @property
+    def clock_offset_s(self) -> float: ...  # local − plant clock (0 in lockstep)
 
 
 class ThrusterBus(Protocol):
@@ -194,6 +196,7 @@ LOG_DTYPE = np.dtype([
     ("eta_d", "f8", (6,)), ("eta_d_dot", "f8", (6,)), ("e", "f8", (6,)), ("lower", "f8", (6,)), ("upper", "f8", (6,)),
     ("tau", "f8", (6,)), ("achieved_tau", "f8", (6,)), ("commands", "f8", (8,)), ("weights", "f8", (8,)),
     ("mu_hat", "f8"), ("funnel_events", "i4"), ("stage_s", "f8", (8,)),
+    ("clock_offset", "f8"),  # the sensor link's local − plant clock: t − clock_offset is plant time
 ])  # fmt: skip
 
 
@@ -707,6 +710,7 @@ class Autopilot:
         r["mu_hat"] = self._mu_hat
         r["funnel_events"] = self._funnel_events
         r["stage_s"] = self.timer.current  # this tick's stage times so far
+        r["clock_offset"] = self.sensors.clock_offset_s
 
     def close(self) -> None:
         if self._log is not None:

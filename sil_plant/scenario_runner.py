@@ -198,8 +198,9 @@ class _Runner:
             conn.close()
         wall = time.monotonic() - wall0
         if sc.expectations:
-            self._evaluate(_read_tlog(tlog, sc.name), read_record_log(sil.paths.truth)[0],
-                           read_record_log(sil.paths.autopilot_log)[0], watch, t0)
+            log = read_record_log(sil.paths.autopilot_log)[0]
+            self._evaluate(_read_tlog(tlog, sc.name), on_vehicle_clock(read_record_log(sil.paths.truth)[0], log),
+                           log, watch, t0)
         return ScenarioResult(sc.name, tuple(self.checks), t0, t_end, wall, tlog, sil.paths)
 
     def _fly(self, conn: Connection, watch: LinkWatch, sil: SilProcesses) -> float:
@@ -341,6 +342,18 @@ def _wrap_angles(e: np.ndarray, dofs: tuple[int, ...]) -> np.ndarray:
     return e
 
 
+def on_vehicle_clock(truth: np.ndarray, log: np.ndarray) -> np.ndarray:
+    """The plant's truth with its times moved onto the autopilot's clock, as every window and the
+    reference are: in real time by the sensor link's measured offset (local − plant, its lower
+    envelope: the last tick's is the best), in lockstep by 0 (the clocks are one)."""
+    offsets = log["clock_offset"][np.isfinite(log["clock_offset"])] if log.size else log["clock_offset"]
+    if not offsets.size or offsets[-1] == 0.0:
+        return truth
+    out = truth.copy()
+    out["t"] += offsets[-1]
+    return out
+
+
 def frame_keys(t: np.ndarray) -> np.ndarray:
     """Frame times as integer µs, to join the plant's and the autopilot's records frame by frame."""
     return np.round(np.asarray(t) * 1e6).astype(np.int64)
@@ -393,7 +406,8 @@ def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndar
         elif x.metric is Metric.TRUE_DEPTH_END:
             v = float(eta[-1, 2])
         else:
-            # η_d at the truth's instants: the same frames in lockstep (exact), interpolated in real time
+            # η_d at the truth's instants: the same frames in lockstep (exact), interpolated in real
+            # time (the truth on the vehicle's clock, on_vehicle_clock)
             inside = (t >= log["t"][0]) & (t <= log["t"][-1]) if log.size else np.zeros(t.shape, bool)
             if not inside.any():
                 return math.nan, "the autopilot's log does not cover the window"

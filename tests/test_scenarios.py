@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot.loop import read_record_log
 from autopilot.mavlink.mission import validate
 from autopilot.modes import FlightMode
 from autopilot.vehicle.params import DEFAULT_VEHICLE
@@ -41,8 +42,10 @@ from sil_plant.scenario_runner import (
     format_result,
     measure,
     mission_items,
+    on_vehicle_clock,
     run_scenario,
 )
+from sil_plant.sil_launch import TimingMode
 from sil_plant.thrusters import ThrusterBank
 from thruster_bus.commander import InjectionState, ThrusterCommander
 from thruster_bus.health import ThrusterHealth
@@ -330,3 +333,25 @@ def test_an_esc_killed_over_getset_goes_silent_stops_its_thruster_and_is_flagged
     assert 0.5 <= flagged[ThrusterHealth.NO_TELEMETRY] + died - last <= 0.5 + 2 * DT
     assert OFFLINE_TIMEOUT_S <= flagged[ThrusterHealth.OFFLINE] + died - last <= OFFLINE_TIMEOUT_S + 2 * DT
     assert ap.weights[dead] == 0.0 and ap.weights[others].min() == 1.0
+
+
+def test_truth_goes_onto_the_vehicle_clock_by_the_logged_offset() -> None:
+    truth = np.zeros(3, dtype=[("t", "f8")])
+    truth["t"] = (1.0, 2.0, 3.0)
+    log = np.zeros(2, dtype=[("t", "f8"), ("clock_offset", "f8")])
+    log["clock_offset"] = (np.inf, 0.75)  # before the first frame, then measured
+    assert on_vehicle_clock(truth, log)["t"].tolist() == [1.75, 2.75, 3.75]
+    log["clock_offset"] = 0.0  # lockstep: one clock
+    assert on_vehicle_clock(truth, log) is truth
+
+
+def test_a_scenario_in_real_time_is_judged_on_one_clock(tmp_path: Path) -> None:
+    """`obfn-sil run --realtime`: both processes on their own clocks; the true error against the
+    reference at the same instant stays within real-time tracking (tests/data/realtime_spiral.toml)."""
+    sc = load_suite_scenario(ROOT / "tests" / "data" / "realtime_spiral.toml")
+    result = run_scenario(sc, tmp_path / sc.name, TimingMode.REALTIME)
+    text = format_result(result)
+    assert result.passed, text
+    log = read_record_log(result.paths.autopilot_log)[0]
+    offset = log["clock_offset"][-1]
+    assert math.isfinite(offset) and offset != 0.0, offset  # two clocks, and the link measured them
