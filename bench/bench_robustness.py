@@ -6,19 +6,19 @@ few thousand through hypothesis, this draws as many as asked from seeded RNGs. E
 checked against every invariant; a broken invariant or an exception is counted, its first
 examples kept, and the target rebuilt. Counts come from the environment:
 
-    OBFN_FUZZ_MAVLINK (100000)  MAVLink datagrams, half of them with a signing key set
-    OBFN_FUZZ_CAN     (20000)   CAN inputs (a frame, or a transfer's frames)
+    OBFN_FUZZ_MAVLINK (1000000) MAVLink datagrams, half of them with a signing key set
+    OBFN_FUZZ_CAN     (100000)  CAN inputs (a frame, or a transfer's frames)
     OBFN_FUZZ_SENSOR  (20000)   sensor-link datagrams (and 2000 on into the navigation filter)
     OBFN_FUZZ_FILES   (5000)    parameter files and as many mission files
     OBFN_LOAD_S       (10)      seconds of each of the quiet and loaded loop runs
 
-The long run (the issue's targets, ≥ 10⁶ MAVLink and ≥ 10⁵ CAN inputs):
-    OBFN_FUZZ_MAVLINK=1000000 OBFN_FUZZ_CAN=100000 python -m bench.run robustness
+The defaults are the long run of the issue's targets (≥ 10⁶ MAVLink and ≥ 10⁵ CAN inputs,
+about 4 min here); a quicker look: OBFN_FUZZ_MAVLINK=100000 OBFN_FUZZ_CAN=20000.
 
-Load is measured on a `MavlinkServer` over the stand-in vehicle in a 400 Hz deadline loop
-(`autopilot.loop.FixedRateLoop`), not on the flying SIL: in real time on this shared two-core host
-the SIL's stale-sensor checks fire on scheduling hiccups alone (see the report), so a tracking
-comparison there measures the host. Ten ground stations and the junk flood run in a child process.
+Load is measured here on a `MavlinkServer` over the stand-in vehicle in obfn-autopilot's 400 Hz
+loop (`autopilot.loop.FixedRateLoop` with `SocketWait`: MAVLink served between ticks); the same
+load on the flying SIL, with tracking error, is bench/bench_load.py. Ten ground stations and the
+junk flood run in a child process.
 """
 
 from __future__ import annotations
@@ -434,9 +434,9 @@ def _load(seconds: float, rounds: int = 2) -> list[Figure]:
                f"400 Hz deadline loop polling a MavlinkServer (stand-in vehicle): tick start minus deadline; {host}"),
         Figure("loop jitter p99, loaded", loaded.jitter_p99_us, "µs", "within 10 % of quiet", ratio <= 1.1,
                f"{load}; {ratio:.2f} × quiet"),
-        Figure("poll cost p50, quiet", quiet.cost_p50_us, "µs", "", None, "one MavlinkServer.poll per tick"),
+        Figure("poll cost p50, quiet", quiet.cost_p50_us, "µs", "", None, "one MavlinkServer.poll in the tick (input is served between ticks)"),
         Figure("poll cost p50, loaded", loaded.cost_p50_us, "µs", "", None,
-               "telemetry to 10 stations instead of 1, their requests, the junk scanned"),
+               "telemetry to 10 stations instead of 1 (requests and junk are read between ticks)"),
         Figure("poll cost p99, quiet", quiet.cost_p99_us, "µs", "", None, f"max {quiet.cost_max_us:.0f} µs"),
         Figure("poll cost p99, loaded", loaded.cost_p99_us, "µs", "", None, f"max {loaded.cost_max_us:.0f} µs"),
         Figure("loop overruns, quiet", quiet.overruns, "ticks", "0", quiet.overruns == 0,
@@ -479,7 +479,7 @@ def run() -> list[Figure]:
 
 
 def _run() -> list[Figure]:
-    n_mav, n_can = _count("OBFN_FUZZ_MAVLINK", 100_000), _count("OBFN_FUZZ_CAN", 20_000)
+    n_mav, n_can = _count("OBFN_FUZZ_MAVLINK", 1_000_000), _count("OBFN_FUZZ_CAN", 100_000)
     n_sensor, n_files = _count("OBFN_FUZZ_SENSOR", 20_000), _count("OBFN_FUZZ_FILES", 5_000)
     figs: list[Figure] = []
     plain, signed = _fuzz_mavlink(n_mav - n_mav // 2, False), _fuzz_mavlink(n_mav // 2, True)
