@@ -5,20 +5,26 @@ controller asks for the body force τ and this module finds the thrusts f with B
 (design.md, "Known slips"). It goes beyond the paper (faults left to the RBF network) and ArduSub
 (a fixed matrix) in three ways:
 
-1. Weighted pseudo-inverse (Fossen 2011, control allocation by the generalised inverse):
-   f0 = P τ, P = D^½ (B0 D^½)⁺, D = diag(weights · health), the thrust of least Σ f_i²/w_i with
-   B0 f = τ. A health of 0 drops the thruster's column (its thrust and command are exactly 0); a
-   fraction makes it take a smaller share. If the remaining columns lose rank, P is the
-   least-squares pseudo-inverse: the achieved τ is the orthogonal projection of the demand onto
-   what the remaining thrusters can produce, and `AllocationResult.full_rank` is False.
-   P, the null-space basis and the envelope below are built once per health vector and cached.
+1. Weighted pseudo-inverse (Fossen 2011, control allocation by the generalised inverse) on the
+   effective matrix of the paper's eq. (2), B = B0 (I − K) = B0 diag(health): `health` is each
+   thruster's effectiveness 1 − k_i ∈ [0, 1] (the share of its commanded thrust it delivers, as
+   the ESC health detector estimates it). f0 = P τ, P = D^½ (B D^½)⁺, D = diag(weights) over the
+   thrusters with health > 0: the commanded thrust of least Σ f_i²/w_i whose delivered thrust
+   B f = B0 (health · f) is τ. A health of 0 drops the thruster's column (its thrust and command
+   are exactly 0); a fraction shortens its column, so the thruster is still commanded (and can be
+   judged by the detector again) while the others make up what it no longer gives. If the
+   remaining columns lose rank, P is the least-squares pseudo-inverse: the achieved τ is the
+   orthogonal projection of the demand onto what the remaining thrusters can produce, and
+   `AllocationResult.full_rank` is False. P, the null-space basis and the envelope below are
+   built once per health vector and cached (the envelope's facet normals once per set of
+   working thrusters: scaling a column keeps its direction).
 2. Null space (PX4's sequential desaturation, done exactly): 8 thrusters, rank 6, leave a
    2-dimensional null space N. If f0 leaves [-max_reverse, +max_forward], f = f0 + N z with the
    least weighted norm inside the limits: the projection of z = 0 onto a polygon of 16 half-planes,
    found among a fixed candidate set (the origin, the foot on each constraint line, each vertex)
    whose thrusts are one precomputed affine map of τ.
 3. Scaling by priority groups: if the demand lies outside the attainable set (a zonotope,
-   Durham's "attainable moment subset", kept as its facets h·τ <= d), the groups are kept in
+   Durham's "attainable moment subset" of B, kept as its facets h·τ <= d), the groups are kept in
    order, each scaled along its own direction by the largest factor that still fits:
    `DEFAULT_PRIORITY` keeps heave, roll and pitch first (attitude and depth: a vehicle that rolls
    over or broaches is lost, one that falls behind on its path is not), then surge, sway and yaw.
@@ -83,8 +89,8 @@ class AllocationResult:
     projection onto what the working thrusters can produce."""
 
     commands: np.ndarray  # (n,) in [-1, 1]; ThrusterSpec.thrust_N(commands) == thrust_N
-    thrust_N: np.ndarray  # (n,) thrust wanted from each thruster [N]
-    achieved_tau: np.ndarray  # (6,) B0 @ thrust_N [N, N·m]
+    thrust_N: np.ndarray  # (n,) thrust commanded from each thruster [N] (a healthy one's output)
+    achieved_tau: np.ndarray  # (6,) B0 @ (health · thrust_N): what the thrusters deliver [N, N·m]
     saturated: bool  # achieved_tau differs from the demand (scaled, or rank lost)
     scale: float  # smallest group factor: 1 = the demand's direction kept in full
     stage: AllocationStage
@@ -109,6 +115,7 @@ class DofLimits:
 class _Layout:
     """Everything that depends on the health vector only (built on a cache miss)."""
 
+    B: np.ndarray  # (6, n) effective matrix B0 diag(health), eq. (2)
     P: np.ndarray  # (n, 6) weighted pseudo-inverse
     rank: int
     H: np.ndarray  # (F, 6) unit facet normals of the attainable set
@@ -151,7 +158,7 @@ def _unique_directions(normals: np.ndarray) -> np.ndarray:
 class ThrustAllocator:
     """τ -> thruster commands for one frame (B0, 6 x n with at most 3 redundant columns) and one
     thruster class (limits). Weights (n, positive, default 1) are a standing preference; health
-    multiplies them per call. Layouts are cached per health vector (the 16 most recent) and
+    (per call) is each thruster's effectiveness, a column scaling of B0 (eq. 2). Layouts are cached per health vector (the 16 most recent) and
     envelopes per set of working thrusters, so an ESC feed should send health in steps, not a
     value that drifts every tick. One allocator per loop: allocate() reuses a scratch buffer.
     """
@@ -197,7 +204,7 @@ class ThrustAllocator:
         self._ones = (1.0,) * len(self.priority)
         self._ratio = np.empty(0)  # scratch for the scaling ratios, sized per layout
         self._cache: dict[bytes, _Layout] = {}
-        self._facet_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}  # by active set (<= 2^n)
+        self._facet_cache: dict[bytes, np.ndarray] = {}  # facet normals by active set (<= 2^n)
         self._healthy = self._build(np.ones(n))
 
     @classmethod
@@ -224,11 +231,11 @@ class ThrustAllocator:
         return layout
 
     def _build(self, health: np.ndarray) -> _Layout:
-        n, B = self.n, self.B0
-        w = self.weights * health
-        active = w > 0.0
-        sw = np.sqrt(w[active])
-        # Weighted pseudo-inverse and null space from one SVD of the healthy columns of B0 D^½.
+        n = self.n
+        B = self.B0 * health  # eq. (2): B0 (I − K), the thrust each column delivers per commanded N
+        active = health > 0.0
+        sw = np.sqrt(self.weights[active])
+        # Weighted pseudo-inverse and null space from one SVD of the working columns of B D^½.
         U, sv, Vt = np.linalg.svd(B[:, active] * sw, full_matrices=True)
         rank = int(np.sum(sv > _RANK_TOL * sv[0])) if sv.size else 0
         Ur, Vr = U[:, :rank], Vt[:rank].T
@@ -236,30 +243,35 @@ class ThrustAllocator:
         P[active] = sw[:, None] * (Vr / sv[:rank]) @ Ur.T  # D^½ (B D^½)⁺, 0 for removed rows
         N = np.zeros((n, Vt.shape[0] - rank))
         N[active] = sw[:, None] * Vt[rank:].T  # null basis, orthonormal in u = D^-½ f
-        facets = self._facet_cache.get(active.tobytes())
-        if facets is None:  # the envelope depends on which thrusters are in, not on the weights
-            facets = self._facets(B[:, active], self._upper[active], self._lower[active])
-            self._facet_cache[active.tobytes()] = facets
-        H, d = facets
+        H = self._facet_cache.get(active.tobytes())
+        if H is None:  # facet normals depend on which thrusters are in, not on their effectiveness
+            H = self._facet_normals(self.B0[:, active])
+            self._facet_cache[active.tobytes()] = H
+        # Zonotope {B f : lo <= f <= hi}: centre c = B (hi+lo)/2, generators g_i = B_i (hi_i−lo_i)/2,
+        # so the facet with normal h has d = h·c + Σ|h·g_i|.
+        Ba = B[:, active]
+        HB = H @ Ba
+        d = HB @ ((self._upper[active] + self._lower[active]) / 2.0) + np.abs(HB) @ (
+            (self._upper[active] - self._lower[active]) / 2.0)
         A, c, n_cand = self._candidates(P, N)
         H_groups = (H[:, None, :] * self._groups.T[None, :, :]).reshape(-1, 6)
         self._ratio = np.empty(max(len(d), self._ratio.size))
-        return _Layout(P, rank, H, d, H_groups, A, c, n_cand, N.shape[1])
+        B.setflags(write=False)
+        return _Layout(B, P, rank, H, d, H_groups, A, c, n_cand, N.shape[1])
 
     @staticmethod
-    def _facets(B: np.ndarray, hi: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Facets h·τ <= d of the attainable set {B f : lo <= f <= hi}, a zonotope with centre
-        c = B(hi+lo)/2 and generators g_i = B_i (hi_i-lo_i)/2. In the r-dimensional range of B a
-        facet normal is orthogonal to r-1 independent generators, and d = h·c + Σ|h·g_i|."""
+    def _facet_normals(B: np.ndarray) -> np.ndarray:
+        """Unit facet normals (both signs, in 6-D) of a zonotope whose generators are the columns
+        of B (scaled by any positive factors): in the r-dimensional range of B a facet normal is
+        orthogonal to r-1 independent generators."""
         if B.shape[1] == 0:
-            return np.zeros((0, 6)), np.zeros(0)
+            return np.zeros((0, 6))
         U, sv, _ = np.linalg.svd(B, full_matrices=False)
         r = int(np.sum(sv > _RANK_TOL * sv[0]))
         if r == 0:
-            return np.zeros((0, 6)), np.zeros(0)
+            return np.zeros((0, 6))
         U = U[:, :r]  # orthonormal basis of the attainable subspace
-        G = U.T @ B * ((hi - lo) / 2.0)  # (r, m) generators in range coordinates
-        centre = U.T @ B @ ((hi + lo) / 2.0)
+        G = U.T @ B  # (r, m) generator directions in range coordinates
         if r == 1:
             normals = np.array([[1.0]])
         else:
@@ -268,9 +280,7 @@ class ThrustAllocator:
             _, sv, Vt = np.linalg.svd(stack)
             good = sv[:, -1] > _RANK_TOL * np.abs(G).max()
             normals = _unique_directions(Vt[good, -1, :])
-        normals = np.vstack([normals, -normals])
-        d = normals @ centre + np.abs(normals @ G).sum(axis=1)
-        return normals @ U.T, d
+        return np.vstack([normals, -normals]) @ U.T
 
     def _candidates(self, P: np.ndarray, N: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """Null-space candidates z_S = N_S⁺ (bound_S − f0_S) for every independent set S of at
@@ -308,7 +318,8 @@ class ThrustAllocator:
     # ---------------------------------------------------------------- hot path
 
     def allocate(self, tau: np.ndarray, health: np.ndarray | None = None) -> AllocationResult:
-        """Thruster commands for the demand τ [N, N·m] under the health weights (default all 1)."""
+        """Thruster commands for the demand τ [N, N·m] under the thrusters' effectiveness `health`
+        (default all 1): the delivered B0 (health · f) meets τ where it can."""
         tau = np.asarray(tau, dtype=float)
         if tau.shape != (6,) or not np.isfinite(tau).all():
             raise ValueError(f"tau must be 6 finite numbers [N, N·m], got {tau!r}")
@@ -364,7 +375,7 @@ class ThrustAllocator:
     ) -> AllocationResult:
         # Inverse of ThrusterSpec.thrust_N: f/max_forward for f >= 0, f/max_reverse for f < 0.
         commands = self._pick(f * self._inv_fwd, f * self._inv_rev)
-        achieved = self.B0 @ f
+        achieved = L.B @ f
         full_rank = L.rank == 6
         saturated = stage is AllocationStage.SCALED
         if not full_rank and not saturated:
@@ -383,19 +394,20 @@ class ThrustAllocator:
 
     def dof_limits(self, health: np.ndarray | None = None) -> DofLimits:
         """Each DOF's largest positive and negative force/moment with the other five held at
-        zero, by linear programming over the thrust limits (removed thrusters held at 0)."""
+        zero, by linear programming over the thrust limits on the effective B0 diag(health)
+        (removed thrusters held at 0)."""
         h = np.ones(self.n) if health is None else _as_vector(health, self.n, "health")
         self._layout(h)  # validates the range
+        B = self.B0 * h
         bounds = [(lo, hi) if hk > 0 else (0.0, 0.0) for lo, hi, hk in zip(self._lower, self._upper, h)]
         limits = np.zeros((2, 6))
         for j in range(6):
-            others = np.delete(self.B0, j, axis=0)
+            others = np.delete(B, j, axis=0)
             for row, sign in enumerate((1.0, -1.0)):
-                res = linprog(-sign * self.B0[j], A_eq=others, b_eq=np.zeros(5), bounds=bounds,
-                              method="highs")
+                res = linprog(-sign * B[j], A_eq=others, b_eq=np.zeros(5), bounds=bounds, method="highs")
                 if res.status != 0:
                     raise RuntimeError(f"linprog failed for DOF {DOF_NAMES[j]}: {res.message}")
-                limits[row, j] = float(self.B0[j] @ res.x)
+                limits[row, j] = float(B[j] @ res.x)
         return DofLimits(upper=limits[0], lower=limits[1])
 
 

@@ -16,8 +16,11 @@ Pre-arm checks (each failure named, for STATUSTEXT): the estimator converged; ei
 uses fresh (perfect mode: the exact state). Failsafes while armed: a stale sensor or an unhealthy
 estimator switches to SURFACE; an ESC offline is announced (the allocator already drops it).
 
-The allocator gets the ESC health as weights (`FaultAllocation.REALLOCATE`, the default) or none
-(`PAPER`: faults are left to the controller, as in the paper's simulation).
+The allocator gets the ESC health as each thruster's effectiveness, the diagonal of I − K in the
+paper's eq. (2) (`FaultAllocation.REALLOCATE`, the default: 0 for an ESC offline, in error or
+without telemetry; the delivered ratio the bus estimates for an underperforming one, which stays
+commanded and judged; else 1), or none (`PAPER`: faults are left to the controller, as in the
+paper's simulation).
 """
 
 from __future__ import annotations
@@ -106,7 +109,7 @@ class EstimatorKind(Enum):
 
 
 class FaultAllocation(Enum):
-    REALLOCATE = "reallocate"  # ESC health → allocator weights (a failed thruster is dropped)
+    REALLOCATE = "reallocate"  # ESC health → allocator effectiveness (a dead ESC dropped, a weak one scaled)
     PAPER = "paper"  # the allocator is not told; faults are the controller's (the paper)
 
 
@@ -422,9 +425,10 @@ class Autopilot:
             self._achieved[:] = 0.0
             self._u[:] = self._motor_test_command()
             return
+        # the bus's weights are each thruster's effectiveness (thruster_bus.health), in steps
         health = self.bus.weights if self.config.fault_allocation is FaultAllocation.REALLOCATE else None
         if health is not None and not health.any():
-            health = None  # every thruster flagged (e.g. before any ESC spoke): do not divide by zero
+            health = None  # every thruster dropped (e.g. before any ESC spoke): do not divide by zero
         res = self.allocator.allocate(self._tau, health)
         self._u[:] = res.commands
         self._achieved[:] = res.achieved_tau

@@ -49,10 +49,14 @@ from autopilot.params_store import ParamFileError, ParamStore
 from autopilot.sensor_link import DEFAULT_SENSOR_PORT, ClockMode, SensorLinkConfig, SensorLinkReceiver
 from thruster_bus.bus import BusConfig, BusKind, add_bus_arguments, config_from_args, open_bus
 from thruster_bus.commander import ThrusterCommander
+from thruster_bus.health import ThrusterCurve
 from thruster_bus.messages import NODE_STATUS, NodeStatus
 from thruster_bus.nodes import PRIORITY_NODE_STATUS
 
 log = logging.getLogger("obfn-autopilot")
+# The health detector's thruster: the T200's datasheet figures, its spin-up lag anywhere from 0 (a
+# SIL world's instantaneous thrusters, as the paper's τ = B0 u) to the datasheet's 50 ms.
+ESC_CURVE = ThrusterCurve(time_constant_min_s=0.0)
 
 IDLE_NODE_STATUS_S = 0.5  # lockstep, waiting for frames: NodeStatus on the wall clock (the plant waits for it)
 CONTROLLERS = {k.value: k for k in ControllerKind}
@@ -174,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"obfn-autopilot: cannot open the sensor link on udp {link_config.host}:{link_config.port}: {exc}")
         return 1
     try:
-        commander = ThrusterCommander(open_bus(bus_config), clock=clock)
+        commander = ThrusterCommander(open_bus(bus_config), clock=clock, curve=ESC_CURVE)
     except OSError as exc:
         receiver.close()
         print(f"obfn-autopilot: cannot open the thruster bus: {exc}")

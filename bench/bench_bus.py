@@ -16,6 +16,7 @@ import multiprocessing
 import os
 import statistics
 import time
+from dataclasses import dataclass
 
 import can
 import numpy as np
@@ -287,12 +288,30 @@ def _codec_cost() -> tuple[float, float, float]:
     return statistics.median(enc), statistics.median(dec), statistics.median(ref)
 
 
-def _detection() -> tuple[float, float, int, float]:
-    """Simulated time: abrupt 50 % loss detection delay, incipient (eq. 33) delay, and false alarms
-    in 60 s of full-thrust reversals on a healthy bank (plant's ThrusterBank, virtual bus)."""
+@dataclass(frozen=True)
+class _Detection:
+    abrupt_s: float  # 50 % loss (eq. 32) under a steady 0.6 command: onset to UNDERPERFORMING
+    abrupt_chatter_s: float  # the same under ±1 chatter at 100 Hz (mean thrust 0.56 of full)
+    incipient_s: float  # eq. (33), loss 0.5, τ 5 s, steady 0.6
+    effectiveness: float  # the allocator's weight for the abrupt thruster 2 s after onset
+    reversal_alarms: int  # UNDERPERFORMING raised on a healthy bank, full reversals
+    reversal_deficits: int  # healthy Status judged a deficit there (each one short of an alarm)
+    chatter_alarms: int  # the same under ±1 chatter at 80-100 Hz, eight duty patterns
+    chatter_deficits: int
+    status_judged: int  # healthy Status judged (the denominator of the deficit rate), both runs
+    thruster_seconds: float  # of each healthy run
+
+
+def _detection() -> _Detection:
+    """Simulated time (plant's ThrusterBank behind its ESC nodes, virtual bus, 400 Hz ticks):
+    detection delays of a 50 % abrupt loss (steady and under chatter) and of the incipient loss,
+    and false alarms of a healthy bank over 60 s of full-thrust reversals and 60 s of ±1 chatter."""
     from autopilot.vehicle.params import ThrusterSpec
     from sil_plant.escs import plant_escs
     from sil_plant.thrusters import ThrusterBank
+    from thruster_bus.health import ThrusterHealth
+
+    dt = 0.0025
 
     def setup(name: str):
         bank = ThrusterBank(ThrusterSpec(), 8)
@@ -303,42 +322,72 @@ def _detection() -> tuple[float, float, int, float]:
     def tick(bank, escs, ap, u):
         ap.send(u)
         escs.poll()
-        bank.step(0.0025, bank.t)
+        bank.step(dt, bank.t)
         ap.poll()
 
-    delays = []
-    for kind, shape in ((4, {"loss": 0.5}), (5, {"loss": 0.5, "tau_s": 5.0})):
-        bank, escs, ap = setup(f"bench-detect-{kind}")
-        u = np.full(8, 0.6)
+    def chatter(k: int, patterns: tuple[tuple[int, int], ...]) -> np.ndarray:
+        """±1 square waves: reverse for `neg` of every `period` ticks (PPATC-like chatter)."""
+        return np.array([-1.0 if k % period < neg else 1.0 for period, neg in patterns])
+
+    steady = lambda k: np.full(8, 0.6)  # noqa: E731
+    forward_chatter = lambda k: chatter(k, ((4, 1),) * 8)  # noqa: E731  100 Hz, 3/4 forward
+    delays, weight = [], math.nan
+    for label, kind, shape, command in (("abrupt", 4, {"loss": 0.5}, steady),
+                                        ("abrupt-chatter", 4, {"loss": 0.5}, forward_chatter),
+                                        ("incipient", 5, {"loss": 0.5, "tau_s": 5.0}, steady)):
+        bank, escs, ap = setup(f"bench-detect-{label}")
+        k = 0
         while bank.t < 1.0:
-            tick(bank, escs, ap, u)
+            tick(bank, escs, ap, command(k))
+            k += 1
         job = ap.start_fault_injection(3, kind, **shape)
         while not job.done:
-            tick(bank, escs, ap, u)
+            tick(bank, escs, ap, command(k))
+            k += 1
         onset = bank.fault(3).onset_s
         while ap.monitor.first_flagged_at[3] is None and bank.t < onset + 10.0:
-            tick(bank, escs, ap, u)
+            tick(bank, escs, ap, command(k))
+            k += 1
         delays.append((ap.monitor.first_flagged_at[3] or math.inf) - onset)
+        if label == "abrupt":
+            while bank.t < onset + 2.0:
+                tick(bank, escs, ap, command(k))
+                k += 1
+            weight = float(ap.weights[3])
         escs.close()
         ap.close()
 
-    bank, escs, ap = setup("bench-false-alarm")
-    rng = np.random.default_rng(11)
-    u, next_change = np.ones(8), np.zeros(8)
-    alarms, flagged = 0, np.zeros(8, dtype=bool)
     seconds = 60.0
-    while bank.t < seconds:
-        due = bank.t >= next_change
+    rng = np.random.default_rng(11)
+    next_change = np.zeros(8)
+    reversal_u = np.ones(8)
+
+    def reversals(k: int) -> np.ndarray:
+        nonlocal reversal_u, next_change
+        t = k * dt
+        due = t >= next_change
         if due.any():
-            u = np.where(due, -np.sign(u), u)  # full-thrust reversals every 0.1-0.5 s
-            next_change = np.where(due, bank.t + rng.uniform(0.1, 0.5, 8), next_change)
-        tick(bank, escs, ap, u)
-        now_flagged = ap.weights == 0.0
-        alarms += int(np.count_nonzero(now_flagged & ~flagged))
-        flagged = now_flagged
-    escs.close()
-    ap.close()
-    return delays[0], delays[1], alarms, seconds * 8
+            reversal_u = np.where(due, -np.sign(reversal_u), reversal_u)  # full-thrust reversals every 0.1-0.5 s
+            next_change = np.where(due, t + rng.uniform(0.1, 0.5, 8), next_change)
+        return reversal_u
+
+    patterns = ((4, 1), (4, 3), (5, 1), (5, 2), (5, 3), (5, 4), (4, 2), (8, 6))
+    counts = []
+    for label, command in (("reversals", reversals), ("chatter", lambda k: chatter(k, patterns))):
+        bank, escs, ap = setup(f"bench-false-alarm-{label}")
+        alarms, flagged, k = 0, np.zeros(8, dtype=bool), 0
+        while bank.t < seconds:
+            tick(bank, escs, ap, command(k))
+            k += 1
+            now_flagged = np.array([bool(ap.state(i).health & ThrusterHealth.UNDERPERFORMING) for i in range(8)])
+            alarms += int(np.count_nonzero(now_flagged & ~flagged))
+            flagged = now_flagged
+        counts.append((alarms, int(ap.monitor.deficits.sum()), int(ap.monitor.judged.sum())))
+        escs.close()
+        ap.close()
+    (rev_alarms, rev_deficits, rev_judged), (ch_alarms, ch_deficits, ch_judged) = counts
+    return _Detection(delays[0], delays[1], delays[2], weight, rev_alarms, rev_deficits, ch_alarms, ch_deficits,
+                      rev_judged + ch_judged, seconds * 8)
 
 
 def run() -> list[Figure]:
@@ -348,7 +397,7 @@ def run() -> list[Figure]:
     latencies, rates, lat_lost = _cross_process()
     rt_latencies, _, rt_lost = _cross_process(RT_PRIORITY, rate_trials=False)
     rt_p99 = float(np.percentile(rt_latencies, 99)) if rt_latencies else math.inf
-    abrupt_s, incipient_s, alarms, thruster_seconds = _detection()
+    det = _detection()
     p50 = float(np.percentile(latencies, 50)) if latencies else math.inf
     p99 = float(np.percentile(latencies, 99)) if latencies else math.inf
     sustained = [r for r, lost, lag in rates if lost == 0 and lag <= MAX_LAG_S]
@@ -377,12 +426,27 @@ def run() -> list[Figure]:
         Figure("command rate sustained without loss", best, "commands/s", ">= 1000/s", best >= 1000.0,
                "highest of " + ", ".join(f"{r:.0f}/s (lost {lost}, lag {lag * 1e3:.1f} ms)" for r, lost, lag in rates)
                + f"; the last trial unpaced; sustained = no loss and <= {MAX_LAG_S * 1e3:.0f} ms behind"),
-        Figure("abrupt 50 % loss detection", abrupt_s, "s", "", None,
-               "simulated: GetSet fault onset to UNDERPERFORMING (hold time 0.3 s, Status at 20 Hz)"),
-        Figure("incipient loss detection (eq. 33)", incipient_s, "s", "", None,
+        Figure("abrupt 50 % loss detection", det.abrupt_s, "s", "", None,
+               "simulated: GetSet fault onset to UNDERPERFORMING under a steady 0.6 command (hold time 0.3 s, "
+               "Status at 20 Hz: bound 0.3 s + 2 Status periods + a tick)"),
+        Figure("abrupt 50 % loss detection, ±1 chatter", det.abrupt_chatter_s, "s", "", None,
+               "the same under a 100 Hz ±1 square wave, 3/4 forward (0.56 of full thrust on average)"),
+        Figure("effectiveness given to the allocator, 50 % loss", det.effectiveness, "", "", None,
+               "the flagged thruster's weight 2 s after onset: its estimated delivered ratio in 0.1 steps "
+               "(B0 (I − K), eq. 2), not 0: still commanded, still judged"),
+        Figure("incipient loss detection (eq. 33)", det.incipient_s, "s", "", None,
                f"loss 0.5, τ 5 s; the deficit crosses the 70 % line at {t_cross:.2f} s, then the 0.3 s hold"),
-        Figure("false alarms, healthy, full reversals", alarms / thruster_seconds * 3600, "per thruster-hour",
-               "", None, f"{alarms} alarms in {thruster_seconds:.0f} thruster-seconds of full-thrust reversals "
-               "every 0.1-0.5 s (simulated)"),
+        Figure("false alarms, healthy, full reversals", det.reversal_alarms / det.thruster_seconds * 3600,
+               "per thruster-hour", "", None,
+               f"{det.reversal_alarms} UNDERPERFORMING in {det.thruster_seconds:.0f} thruster-seconds of full-thrust "
+               f"reversals every 0.1-0.5 s (simulated); {det.reversal_deficits} Status judged a deficit"),
+        Figure("false alarms, healthy, ±1 chatter at 80-100 Hz", det.chatter_alarms / det.thruster_seconds * 3600,
+               "per thruster-hour", "", None,
+               f"{det.chatter_alarms} UNDERPERFORMING in {det.thruster_seconds:.0f} thruster-seconds of eight ±1 "
+               f"duty patterns sampled at a fixed phase by 20 Hz Status; {det.chatter_deficits} deficit Status"),
+        Figure("healthy Status judged a deficit", (det.reversal_deficits + det.chatter_deficits)
+               / max(det.status_judged, 1) * 1000, "per 1000 judged", "", None,
+               f"both healthy runs: {det.reversal_deficits + det.chatter_deficits} of {det.status_judged} judged "
+               "Status below r_min of the least expected thrust in the 10 ms sample window"),
     ]
     return figures

@@ -2,7 +2,8 @@
 
 Independent references: scipy's linprog (attainable scale, per-DOF limits), the closed-form
 weighted generalised inverse, scipy's SLSQP (least-norm feasible thrusts), and demands built as
-B0 f from thrusts f inside the limits (so known to be attainable).
+B0 f from thrusts f inside the limits (so known to be attainable). Health is each thruster's
+effectiveness: the thrusters deliver B0 (health · f), the paper's B0 (I − K) of eq. (2).
 """
 
 from __future__ import annotations
@@ -34,13 +35,13 @@ def allocator() -> ThrustAllocator:
 def lp_max_scale(
     direction: np.ndarray, base: np.ndarray | None = None, health: np.ndarray | None = None, B: np.ndarray = B0
 ) -> float:
-    """max s with base + s·direction = B f for some f inside the limits (removed thrusters 0)."""
+    """max s with base + s·direction = B diag(health) f for some f inside the limits."""
     h = np.ones(8) if health is None else health
     base = np.zeros(6) if base is None else base
     bounds = [(lo, hi) if hk > 0 else (0.0, 0.0) for lo, hi, hk in zip(LO, HI, h)] + [(0.0, None)]
     res = linprog(
         np.r_[np.zeros(8), -1.0],
-        A_eq=np.hstack([B, -direction[:, None]]),
+        A_eq=np.hstack([B * h, -direction[:, None]]),
         b_eq=base,
         bounds=bounds,
         method="highs",
@@ -59,11 +60,12 @@ def inside_demands(rng: np.random.Generator, count: int, removed: int | None = N
     return f @ B0.T
 
 
-def assert_valid(result: allocation.AllocationResult) -> None:
+def assert_valid(result: allocation.AllocationResult, health: np.ndarray | None = None) -> None:
+    h = np.ones(8) if health is None else health
     assert np.all(np.isfinite(result.commands)) and np.all(np.isfinite(result.achieved_tau))
     assert np.abs(result.commands).max() <= 1.0
     np.testing.assert_allclose(SPEC.thrust_N(result.commands), result.thrust_N, atol=1e-9)
-    np.testing.assert_allclose(B0 @ result.thrust_N, result.achieved_tau, atol=1e-9)
+    np.testing.assert_allclose(B0 @ (h * result.thrust_N), result.achieved_tau, atol=1e-9)  # eq. (2)
 
 
 def test_b0_rank_six_with_two_dimensional_null_space(allocator: ThrustAllocator) -> None:
@@ -92,22 +94,52 @@ def test_pseudo_inverse_is_the_minimum_weighted_norm_solution() -> None:
     health = np.array([1.0, 0.6, 1.0, 0.3, 1.0, 1.0, 0.9, 1.0])
     a = ThrustAllocator(B0, SPEC, weights=weights)
     tau = np.array([10.0, -8.0, 15.0, 2.0, -3.0, 4.0])
-    w_inv = np.diag(weights * health)  # cost Σ f²/w: f = W⁻¹Bᵀ(B W⁻¹ Bᵀ)⁻¹ τ
-    expected = w_inv @ B0.T @ np.linalg.solve(B0 @ w_inv @ B0.T, tau)
+    w_inv = np.diag(weights)  # cost Σ f²/w on B = B0 diag(health): f = W⁻¹Bᵀ(B W⁻¹ Bᵀ)⁻¹ τ
+    B = B0 * health
+    expected = w_inv @ B.T @ np.linalg.solve(B @ w_inv @ B.T, tau)
     r = a.allocate(tau, health)
     assert r.stage is AllocationStage.PSEUDO_INVERSE
     np.testing.assert_allclose(r.thrust_N, expected, atol=1e-9)
+    assert_valid(r, health)
+    np.testing.assert_allclose(r.achieved_tau, tau, atol=1e-9)
 
 
-def test_fractional_health_shifts_share_to_the_others(allocator: ThrustAllocator) -> None:
+def test_a_partly_failed_thruster_is_still_used_and_the_delivered_thrust_meets_the_demand(
+    allocator: ThrustAllocator,
+) -> None:
+    """The paper's abrupt fault (eq. 32), a 50 % loss of T-1: delivered thrust B0 (I − K) f."""
     tau = np.array([60.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     healthy = allocator.allocate(tau)
     health = np.ones(8)
-    health[0] = 0.3
+    health[0] = 0.5
     weak = allocator.allocate(tau, health)
-    np.testing.assert_allclose(weak.achieved_tau, tau, atol=1e-9)
-    assert abs(weak.thrust_N[0]) < 0.7 * abs(healthy.thrust_N[0])
-    assert np.abs(weak.thrust_N[1:4]).max() > np.abs(healthy.thrust_N[1:4]).max()
+    assert_valid(weak, health)
+    np.testing.assert_allclose(B0 @ (health * weak.thrust_N), tau, atol=1e-9)  # what the plant gets
+    # T-1 is still commanded, at no less than a healthy one's share (so the ESC detector keeps
+    # judging it at the same command), delivers less than a healthy one would, and the other
+    # horizontal thrusters make up the difference.
+    assert abs(weak.thrust_N[0]) >= abs(healthy.thrust_N[0])
+    assert abs(health[0] * weak.thrust_N[0]) < 0.6 * abs(healthy.thrust_N[0])
+    assert np.abs(weak.thrust_N[1:4]).sum() > np.abs(healthy.thrust_N[1:4]).sum()
+    # The same commands taken as a healthy thruster's (the old drop-or-keep view) would miss.
+    assert np.abs(B0 @ (health * healthy.thrust_N) - tau).max() > 5.0
+
+
+def test_fractional_health_envelope_lies_between_the_healthy_and_the_removed_one(
+    allocator: ThrustAllocator,
+) -> None:
+    half, removed = np.ones(8), np.ones(8)
+    half[0], removed[0] = 0.5, 0.0
+    full, mid, out = (allocator.dof_limits(h) for h in (None, half, removed))
+    assert np.all(out.upper <= mid.upper + 1e-9) and np.all(mid.upper <= full.upper + 1e-9)
+    assert mid.upper[0] < full.upper[0] - 1.0 and mid.upper[0] > out.upper[0] + 1.0  # surge
+    rng = np.random.default_rng(8)
+    for tau in rng.normal(0.0, 150.0, size=(10, 6)):
+        assert allocator.max_scale(tau, half) == pytest.approx(lp_max_scale(tau, health=half), rel=1e-9)
+        r = allocator.allocate(tau, half)
+        assert_valid(r, half)
+        if not r.saturated:
+            np.testing.assert_allclose(r.achieved_tau, tau, atol=1e-7)
 
 
 @pytest.mark.parametrize("removed", range(8))
@@ -120,7 +152,7 @@ def test_seven_thrusters_meet_any_demand_inside_their_envelope(allocator: Thrust
     assert np.all(reduced.upper <= full.upper + 1e-9) and np.any(reduced.upper < full.upper - 1.0)
     for tau in inside_demands(rng, 60, removed):
         r = allocator.allocate(tau, health)
-        assert_valid(r)
+        assert_valid(r, health)
         assert r.commands[removed] == 0.0 and r.thrust_N[removed] == 0.0
         np.testing.assert_allclose(r.achieved_tau, tau, rtol=0, atol=1e-7)
         assert r.full_rank and not r.saturated
@@ -189,7 +221,7 @@ def test_single_group_scaling_is_maximal_and_parallel() -> None:
     for h in (None, health):
         for tau in rng.normal(0.0, 200.0, size=(15, 6)):
             r = a.allocate(tau, h)
-            assert_valid(r)
+            assert_valid(r, h)
             assert r.scale == pytest.approx(min(1.0, lp_max_scale(tau, health=h)), abs=1e-6)
             np.testing.assert_allclose(r.achieved_tau, r.scale * tau, atol=1e-7)
             assert a.max_scale(tau, h) == pytest.approx(lp_max_scale(tau, health=h), rel=1e-9)
@@ -222,32 +254,38 @@ def test_null_space_resolves_a_feasible_demand_the_pseudo_inverse_saturates(allo
     np.testing.assert_allclose(r.thrust_N, ref.x, atol=1e-4)
 
 
-def test_null_space_shift_is_least_weighted_norm_under_fractional_health(allocator: ThrustAllocator) -> None:
+def least_norm_inside_limits(f0: np.ndarray, null: np.ndarray) -> np.ndarray:
+    """f0 + N z of least norm inside [LO, HI], over the null coordinates z (SLSQP)."""
+    ref = minimize(
+        lambda z: (f0 + null @ z) @ (f0 + null @ z) / 1e3,
+        np.zeros(null.shape[1]),
+        jac=lambda z: 2 * null.T @ (f0 + null @ z) / 1e3,
+        constraints=[
+            {"type": "ineq", "fun": lambda z: HI - f0 - null @ z, "jac": lambda z: -null},
+            {"type": "ineq", "fun": lambda z: f0 + null @ z - LO, "jac": lambda z: null},
+        ],
+        method="SLSQP",
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
+    assert ref.success, ref.message
+    return f0 + null @ ref.x
+
+
+def test_null_space_shift_is_least_norm_under_fractional_health(allocator: ThrustAllocator) -> None:
     rng = np.random.default_rng(5)
-    null = null_space(B0)  # (8, 2)
     checked = 0
     for tau in inside_demands(rng, 120)[1::2]:  # uniform thrusts: interior demands
-        health = rng.uniform(0.3, 1.0, 8)
+        health = rng.uniform(0.5, 1.0, 8)
         r = allocator.allocate(tau, health)
         if r.stage is not AllocationStage.NULL_SPACE:
             continue
+        assert_valid(r, health)
         np.testing.assert_allclose(r.achieved_tau, tau, rtol=0, atol=1e-7)
-        # Reference: the same QP over the two null coordinates, f = f0 + N z, by SLSQP.
-        w = np.diag(health)
-        f0 = w @ B0.T @ np.linalg.solve(B0 @ w @ B0.T, tau)
-        ref = minimize(
-            lambda z: (f0 + null @ z) @ ((f0 + null @ z) / health) / 1e3,
-            np.zeros(2),
-            jac=lambda z: 2 * null.T @ ((f0 + null @ z) / health) / 1e3,
-            constraints=[
-                {"type": "ineq", "fun": lambda z: HI - f0 - null @ z, "jac": lambda z: -null},
-                {"type": "ineq", "fun": lambda z: f0 + null @ z - LO, "jac": lambda z: null},
-            ],
-            method="SLSQP",
-            options={"ftol": 1e-14, "maxiter": 500},
-        )
-        assert ref.success, ref.message
-        np.testing.assert_allclose(r.thrust_N, f0 + null @ ref.x, atol=1e-4)
+        # Reference: the same QP on B = B0 diag(health) over its two null coordinates,
+        # f = f0 + N z, by SLSQP.
+        B = B0 * health
+        np.testing.assert_allclose(r.thrust_N, least_norm_inside_limits(np.linalg.pinv(B) @ tau, null_space(B)),
+                                   atol=1e-4)
         checked += 1
         if checked == 10:
             break
@@ -301,7 +339,7 @@ def test_rank_loss_gives_the_least_squares_best(allocator: ThrustAllocator) -> N
     health = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0])  # one horizontal thruster left
     tau = np.array([12.0, 5.0, 30.0, 4.0, -3.0, 6.0])
     r = allocator.allocate(tau, health)
-    assert_valid(r)
+    assert_valid(r, health)
     assert not r.full_rank and r.saturated
     assert np.all(r.commands[:3] == 0.0)
     active = B0[:, 3:]

@@ -41,7 +41,7 @@ class Loop:
         self.escs.poll()
         self.bank.step(DT, self.bank.t)
         self.ap.poll()
-        self.ever_flagged |= self.ap.weights == 0.0
+        self.ever_flagged |= [bool(self.ap.state(k).health & ThrusterHealth.UNDERPERFORMING) for k in range(8)]
 
     def run_until(self, t_end: float, command) -> None:
         while self.bank.t < t_end - 1e-9:
@@ -85,6 +85,7 @@ def test_abrupt_partial_loss_is_flagged_within_the_hold_time(loop):
     assert CFG.trip_time_s <= detected - onset <= CFG.trip_time_s + 2 * STATUS_PERIOD + DT
     assert loop.ap.state(2).health == ThrusterHealth.UNDERPERFORMING
     assert loop.ap.state(2).delivered_ratio == pytest.approx(0.5, abs=0.02)
+    assert loop.ap.weights[2] == pytest.approx(0.5)  # kept in the allocation at its effectiveness
     assert list(np.flatnonzero(loop.ever_flagged)) == [2]  # no other thruster was ever flagged
 
 
@@ -104,18 +105,19 @@ def test_total_loss_and_intermittent_stay_flagged_and_clearing_restores(loop):
     loop.inject(0, FaultKind.OFF, cruise)
     loop.inject(7, FaultKind.INTERMITTENT, cruise, period_s=2.0, duty=0.5)
     loop.run_until(1.5, cruise)
-    assert loop.ap.weights[0] == 0.0 and loop.ap.weights[7] == 0.0
+    assert loop.ever_flagged[0] and loop.ever_flagged[7]
+    assert loop.ap.weights[0] == CFG.min_effectiveness  # nothing delivered, the ESC alive: the floor
     flagged_7 = []
     while loop.bank.t < 7.5:
         loop.tick(cruise(loop.bank.t))
-        flagged_7.append(loop.ap.weights[7] == 0.0)
+        flagged_7.append(bool(loop.ap.state(7).health & ThrusterHealth.UNDERPERFORMING))
     assert all(flagged_7)  # healthy half-periods (1 s) are shorter than clear_time_s (2 s)
     job = loop.ap.start_fault_injection(0, 0)  # clear T-1
     while not job.done:
         loop.tick(cruise(loop.bank.t))
     assert job.confirmed and loop.bank.fault(0) is None
     loop.run_until(loop.bank.t + CFG.clear_time_s + 0.2, cruise)
-    assert loop.ap.weights[0] == 1.0 and loop.ap.weights[7] == 0.0
+    assert loop.ap.weights[0] == 1.0 and loop.ap.state(7).health == ThrusterHealth.UNDERPERFORMING
 
 
 def test_a_healthy_bank_under_hard_manoeuvres_raises_no_alarm(loop):
@@ -136,13 +138,10 @@ def test_a_healthy_bank_under_hard_manoeuvres_raises_no_alarm(loop):
     assert not loop.ever_flagged.any()
     r = np.array(ratios)
     assert np.count_nonzero(~np.isnan(r)) > 100
-    # The reversals do dip below the line (a lagged command is not exactly the lagged asymmetric
-    # thrust), but never for as long as the hold time: that is what keeps them from being alarms.
-    low = np.nan_to_num(r, nan=1.0) < CFG.min_delivered_ratio
-    assert low.any()
-    edges = np.flatnonzero(np.diff(np.concatenate(([0], low.astype(int), [0]))))
-    longest = (edges[1::2] - edges[::2]).max() * DT
-    assert longest < CFG.trip_time_s / 2, longest
+    # The expected thrust is the lagged asymmetric thrust the plant delivers, taken over the Status'
+    # sample window: reversals no longer dip below the line, and no Status is judged a deficit.
+    assert np.nanmin(r) > CFG.min_delivered_ratio
+    assert loop.ap.monitor.deficits.sum() == 0
     assert loop.ap.transport.errors.total == 0 and loop.escs.transport.errors.total == 0
 
 

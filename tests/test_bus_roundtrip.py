@@ -8,6 +8,7 @@ import time
 
 import can
 import numpy as np
+import pytest
 
 from autopilot.vehicle.params import ThrusterSpec
 from sil_plant.escs import plant_escs, run_realtime
@@ -79,7 +80,8 @@ def test_across_two_processes_on_udp_multicast():
         flagged = lambda: ap.state(5).health & ThrusterHealth.UNDERPERFORMING  # noqa: E731
         assert drive(ap, U, flagged, 5.0)
         assert abs(rpms(ap)[5] - expected_rpm(U, loss)[5]) < 0.02 * MAX_RPM
-        assert [k for k in range(8) if ap.weights[k] == 0.0] == [5]
+        assert [k for k in range(8) if ap.weights[k] < 1.0] == [5]  # scaled by what it still delivers
+        assert ap.weights[5] == pytest.approx(0.5, abs=0.1)
 
         assert not ap.inject_fault(5, 3, timeout_s=2.0)  # FAILURE_TYPE 3 (GARBAGE): the plant refuses
 

@@ -168,7 +168,8 @@ def test_progress_reports_each_item_once_and_the_end() -> None:
         if p.reached is not None:
             reached.append(p.reached)
     assert reached == [0, 2, 4, 5] and p.complete  # the NAV items, in order; DO_CHANGE_SPEED have no leg
-    assert new_legs == len(legs)
+    flown = [q for q in legs if q.t_end > q.t_start]  # a leg of no duration is passed in the same call
+    assert new_legs == 1 + sum(a.seq != b.seq for a, b in zip(flown, flown[1:]))  # a new item: a new leg
 
 
 def test_quintic_meets_its_boundary_states_exactly() -> None:

@@ -150,7 +150,8 @@ class ThrusterCommander:
 
     @property
     def weights(self) -> np.ndarray:
-        """Allocator health weights: 1 for a healthy thruster, 0 for a failed one (read-only)."""
+        """Each thruster's effectiveness for the allocator (thruster_bus.health): 1 healthy, the delivered
+        ratio for an underperforming one, 0 offline, in error or without telemetry (read-only)."""
         return self.monitor.weights
 
     def state(self, esc_index: int) -> EscState:

@@ -2,33 +2,67 @@
 
 PX4 flags a motor whose ESC current is too low for its throttle (FD_ACT_MOT_C2T) while the throttle
 is above FD_ACT_MOT_THR, once that has lasted FD_ACT_MOT_TOUT. Here the same test runs on the
-thrust a thruster delivers as seen from its rpm and its current, against the thrust its command
-asks for:
+thrust a thruster delivers as seen from its rpm and its current, against the thrust a healthy
+thruster would deliver for the commands sent:
 
-    s_exp  = |x|, x the command through the thruster's first-order lag τ (what a healthy thruster
-             delivers now, as a share of full thrust)
+    y*(u)  = u for u >= 0, ρ u for u < 0   (thrust over full forward thrust; ρ = full reverse /
+                                            full forward: the thruster's asymmetric map)
+    y(t)   : y* through the thruster's first-order lag τ, stepped exactly between commands:
+             y(t) = y* + (y(t_j) − y*) e^{−(t − t_j)/τ}  (the plant lags thrust, not the command:
+             a command chattering between +1 and −1 gives the mean thrust of its duty, not of
+             its mean, and that mean is biased forward)
+    s(y)   = y for y >= 0, −y/ρ for y < 0   (share of that direction's full thrust)
     s_rpm  = (|rpm| / rpm_full)^(1/rpm_exponent)        (rpm ∝ √T: momentum theory)
     s_cur  = ((I − I_idle) / I_full)^(1/current_exponent)   (P ∝ T^{3/2})
-    ratio  = max(s_rpm, s_cur) / s_exp   (rpm of the wrong sign counts as 0; the larger share so
-                                          that one bad sensor alone raises no alarm)
+    m      = max(s_rpm, s_cur)   (rpm of the wrong sign counts as 0; the larger share so that one
+                                  bad sensor alone raises no alarm)
 
-A thruster is judged only while s_exp ≥ `command_threshold` and its last command is fresh. A ratio
-below `min_delivered_ratio` for `trip_time_s` sets UNDERPERFORMING; a good ratio for
-`clear_time_s` clears it. Besides: OFFLINE (node silent for 3 s), ERROR (NodeStatus health ERROR
-or CRITICAL), NO_TELEMETRY (no Status for `status_timeout_s`). The allocator's weight is 1 for a
-thruster with no flag, else 0.
+Like with like: a Status' rpm and current describe some instant in the `sample_window_s` before it
+arrived (the ESC's sample, the bus delay, a loop tick), not the instant it arrived. The commands
+can chatter faster than Status comes (PPATC at ~100 Hz against Status at 20 Hz), so the Status
+samples that chatter at a fixed phase and an instantaneous comparison is off by the chatter's
+ripple, every time. So the expected share is taken over that window: its mean s̄ for the ratio
+m/s̄ (the delivered share, the effectiveness estimate), its lowest s_lo and highest s_hi for the
+decisions, which then hold whatever the sample's phase:
+
+Where the lag itself is uncertain (`ThrusterCurve.time_constant_min_s`: anywhere from τ_min to
+τ; a SIL world's thrusters are instantaneous while a T200 spins up in ~50 ms), y is computed for
+both lags, s_lo and s_hi span both, and ê learns only from Status whose two means agree within
+`STEADY_TOLERANCE` (a command steady enough for the ratio to mean one thing):
+
+    judged   while s_lo >= `command_threshold` (the window never near zero, no reversal in it)
+             and the last command is fresh
+    deficit  m < r_min s_lo     (less than r_min of the least a healthy thruster gave)
+    good     m >= r_min s_hi    (at least r_min of the most it gave)
+    (between the two, or not judged: no evidence either way; both timers restart)
+
+A deficit for `trip_time_s` sets UNDERPERFORMING; good for `clear_time_s` clears it. Besides:
+OFFLINE (node silent for 3 s), ERROR (NodeStatus health ERROR or CRITICAL), NO_TELEMETRY (no Status
+for `status_timeout_s`).
+
+The allocator's weight is the thruster's effectiveness, the diagonal of I − K in the paper's eq. (2)
+B0 (I − K): 0 for OFFLINE, ERROR or NO_TELEMETRY (nothing known, or nothing delivered: its column
+out); for UNDERPERFORMING the estimated delivered ratio ê (an exponential average of m/s̄ over the
+judged, steady Status, time constant `effectiveness_time_s`), published in steps of `effectiveness_step`
+(it moves only once ê is ¾ of a step away, so the allocator sees a few health vectors, not a drift)
+and never below `min_effectiveness`, so a weak thruster is still commanded, still judged and can
+clear; 1 otherwise.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import IntFlag
+from enum import Enum, IntFlag
 
 import numpy as np
 
 from thruster_bus.messages import EscStatus, NodeHealth, NodeStatus
 from thruster_bus.nodes import ESC_COMMAND_TIMEOUT_S, OFFLINE_TIMEOUT_S
+
+HISTORY = 64  # commands kept for the sample window (16 ms at 4 kHz; 160 ms at the loop's 400 Hz)
+_STEP_HYSTERESIS = 0.75  # a published effectiveness moves once the estimate is this many steps away
+STEADY_TOLERANCE = 0.1  # ê learns only where the two lag models' mean thrusts agree this closely
 
 
 class ThrusterHealth(IntFlag):
@@ -39,14 +73,26 @@ class ThrusterHealth(IntFlag):
     UNDERPERFORMING = 8
 
 
+_DROPPED = ThrusterHealth.OFFLINE | ThrusterHealth.ERROR | ThrusterHealth.NO_TELEMETRY
+
+
+class Evidence(Enum):
+    """What one Status says about a thruster's delivered thrust."""
+
+    NONE = 0  # not judged, or between the deficit and the good line
+    DEFICIT = 1
+    GOOD = 2
+
+
 @dataclass(frozen=True)
 class ThrusterCurve:
     """A healthy thruster's steady telemetry against its share of full thrust s ∈ [0, 1].
 
-    Defaults: Blue Robotics T200 on 16 V from its published performance data (about 3500 rpm and
-    24 A at full throttle either way; thrust linear in command, ThrusterSpec.thrust_N). The
-    autopilot holds its own copy of these datasheet figures on purpose: it must not read the
-    plant's truth (sil_plant/thrusters.py models the same published thruster).
+    Defaults: Blue Robotics T200 from its published performance data (about 3500 rpm and 24 A at
+    full throttle either way at 16 V; 6.7 kgf forward and 5.05 kgf reverse at 20 V, the vehicle's
+    ThrusterSpec; thrust linear in command). The autopilot holds its own copy of these datasheet
+    figures on purpose: it must not read the plant's truth (sil_plant/thrusters.py models the
+    same published thruster).
     """
 
     rpm_full: float = 3500.0
@@ -54,50 +100,86 @@ class ThrusterCurve:
     current_full_A: float = 24.0
     current_idle_A: float = 0.1
     current_exponent: float = 1.5
-    time_constant_s: float = 0.05
+    time_constant_s: float = 0.05  # the thruster's first-order lag τ (the slowest it may be)
+    # The fastest it may be: None, exactly τ; 0 where the thrust may follow the command at once (a
+    # plant configured instantaneous, as the paper's τ = B0 u). Decisions then hold for any lag in
+    # between, and the effectiveness is estimated only where the two agree (a steady command).
+    time_constant_min_s: float | None = None
+    reverse_ratio: float = 5.05 / 6.7  # ρ: full reverse thrust over full forward thrust
 
     def __post_init__(self) -> None:
-        if min(self.rpm_full, self.rpm_exponent, self.current_full_A, self.current_exponent) <= 0:
+        if min(self.rpm_full, self.rpm_exponent, self.current_full_A, self.current_exponent,
+               self.reverse_ratio) <= 0:
             raise ValueError("thruster curve figures must be positive")
         if self.current_idle_A < 0 or self.time_constant_s < 0:
             raise ValueError("idle current and time constant must be non-negative")
+        if self.time_constant_min_s is not None and not 0 <= self.time_constant_min_s <= self.time_constant_s:
+            raise ValueError("time_constant_min_s must be in [0, time_constant_s]")
+
+    @property
+    def lags_s(self) -> tuple[float, float]:
+        """(slowest, fastest) lag the expected thrust is modelled with."""
+        fast = self.time_constant_s if self.time_constant_min_s is None else self.time_constant_min_s
+        return self.time_constant_s, fast
 
     def share_from_rpm(self, rpm: float, direction: float) -> float:
+        """s_rpm = (|rpm| / rpm_full)^(1/rpm_exponent); 0 when spinning against `direction`."""
         if rpm * direction < 0:
             return 0.0
         return (abs(rpm) / self.rpm_full) ** (1.0 / self.rpm_exponent)
 
     def share_from_current(self, current_A: float) -> float:
+        """s_cur = ((I − I_idle) / I_full)^(1/current_exponent)."""
         return (max(current_A - self.current_idle_A, 0.0) / self.current_full_A) ** (1.0 / self.current_exponent)
 
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    command_threshold: float = 0.2  # s_exp below this is not judged (PX4 FD_ACT_MOT_THR)
+    command_threshold: float = 0.2  # s_lo below this is not judged (PX4 FD_ACT_MOT_THR)
     min_delivered_ratio: float = 0.7  # delivering less than 70 % of the expected thrust is a deficit
     trip_time_s: float = 0.3  # deficit this long flags the thruster (PX4 FD_ACT_MOT_TOUT is 0.1 s)
     clear_time_s: float = 2.0  # good this long clears the flag (longer than an intermittent off-time)
     status_timeout_s: float = 0.5  # ten missed Status at 20 Hz
     offline_timeout_s: float = OFFLINE_TIMEOUT_S
     command_timeout_s: float = ESC_COMMAND_TIMEOUT_S  # older commands: the ESC has stopped, not judged
+    # A Status describes some instant this long before its arrival: the simulated ESC's sample,
+    # the bus delay (p99 under 1 ms) and the lockstep loop's tick (2.5 ms at 400 Hz); a full
+    # 100 Hz chatter period, so that its ripple is inside the window whatever the phase.
+    sample_window_s: float = 0.01
+    effectiveness_time_s: float = 0.15  # ê's time constant: three Status at 20 Hz
+    effectiveness_step: float = 0.1  # the allocator sees ê in these steps
+    min_effectiveness: float = 0.2  # a live thruster's floor: still commanded, judged, able to clear
 
     def __post_init__(self) -> None:
         if not 0 < self.command_threshold <= 1 or not 0 < self.min_delivered_ratio < 1:
             raise ValueError("command_threshold must be in (0, 1] and min_delivered_ratio in (0, 1)")
         if min(self.trip_time_s, self.clear_time_s, self.status_timeout_s, self.offline_timeout_s,
-               self.command_timeout_s) <= 0:
+               self.command_timeout_s, self.effectiveness_time_s) <= 0:
             raise ValueError("detector times must be positive")
+        if self.sample_window_s < 0:
+            raise ValueError("sample_window_s must be non-negative")
+        if not 0 < self.effectiveness_step <= 1 or not 0 < self.min_effectiveness <= 1:
+            raise ValueError("effectiveness_step and min_effectiveness must be in (0, 1]")
 
 
 class HealthMonitor:
-    """Per-thruster health flags and allocator weights; fed by commands, Status and NodeStatus."""
+    """Per-thruster health flags and allocator weights (effectiveness); fed by commands, Status and
+    NodeStatus. `on_command` runs every tick and allocates nothing."""
 
     def __init__(self, n: int, start_time: float, curve: ThrusterCurve = ThrusterCurve(),
                  config: DetectorConfig = DetectorConfig()) -> None:
         self.n, self.curve, self.config = n, curve, config
-        self._x = np.zeros(n)  # lagged command at _t_cmd
-        self._held = np.zeros(n)  # command held since _t_cmd
-        self._t_cmd = -math.inf
+        rho = curve.reverse_ratio
+        self._to_thrust = np.maximum if rho <= 1.0 else np.minimum  # y* = u or ρu, whichever applies
+        # The last HISTORY commands as segments: from _seg_t[j] the target _seg_h[j] is held and
+        # the expected thrust of lag model m (0: τ, 1: τ_min) starts at _seg_y[m, j] (rows of a
+        # ring, _head the latest).
+        self._lags = curve.lags_s
+        self._seg_t = np.full(HISTORY, -math.inf)
+        self._seg_y = np.zeros((2, HISTORY, n))
+        self._seg_h = np.zeros((HISTORY, n))
+        self._head = 0
+        self._count = 0
         self._last_heard = np.full(n, start_time)  # offline clock starts at start-up
         self._last_status = np.full(n, start_time)
         self._node_error = np.zeros(n, dtype=bool)
@@ -105,28 +187,95 @@ class HealthMonitor:
         self._good_since = np.full(n, math.nan)
         self._under = np.zeros(n, dtype=bool)
         self._ratio = np.full(n, math.nan)
+        self._estimate = np.ones(n)  # ê: the delivered ratio, averaged over judged Status
+        self._published = np.ones(n)  # ê in steps, what an UNDERPERFORMING thruster's weight is
         self._flags = [ThrusterHealth.OK] * n
         self._weights = np.ones(n)
         self.first_flagged_at: list[float | None] = [None] * n  # when UNDERPERFORMING first set
+        self.judged = np.zeros(n, dtype=np.int64)  # Status judged (deficit, good or between), per thruster
+        self.deficits = np.zeros(n, dtype=np.int64)  # of those, judged a deficit
 
+    # --- commands: the expected thrust -----------------------------------------------------
     def on_command(self, u: np.ndarray, now: float) -> None:
-        """The command vector just sent (already clipped to [-1, 1])."""
-        if self._t_cmd > -math.inf and self.curve.time_constant_s > 0:  # x(t) = held + (x − held) e^{−Δt/τ}
-            a = math.exp(-(now - self._t_cmd) / self.curve.time_constant_s)
-            self._x -= self._held
-            self._x *= a
-            self._x += self._held
-        self._held[:] = u
-        self._t_cmd = now
+        """The command vector just sent (already clipped to [-1, 1]): a new segment of y(t)."""
+        prev, new = self._head, (self._head + 1) % HISTORY
+        h = self._seg_h[new]
+        for model in (0, 1):
+            y = self._seg_y[model, new]
+            if self._count:  # y(now) = y* + (y(t_j) − y*) e^{−(now − t_j)/τ}
+                np.subtract(self._seg_y[model, prev], self._seg_h[prev], out=y)
+                y *= self._decay(now - self._seg_t[prev], model)
+                y += self._seg_h[prev]
+            else:
+                y.fill(0.0)
+        np.multiply(u, self.curve.reverse_ratio, out=h)
+        self._to_thrust(u, h, out=h)  # y*(u)
+        self._seg_t[new] = now
+        self._head = new
+        self._count = min(self._count + 1, HISTORY)
+
+    def _decay(self, dt: float, model: int = 0) -> float:
+        tc = self._lags[model]
+        return math.exp(-dt / tc) if tc > 0 else 0.0
 
     def expected(self, i: int, now: float) -> float:
-        """The signed lagged command of thruster i at `now`."""
-        if self._t_cmd == -math.inf:
+        """y_i(now): the thrust a healthy thruster i delivers at `now`, over full forward thrust."""
+        j = self._segment_at(now)
+        if j is None:
             return 0.0
-        tc = self.curve.time_constant_s
-        a = math.exp(-(now - self._t_cmd) / tc) if tc > 0 else 0.0
-        return float(self._held[i] + (self._x[i] - self._held[i]) * a)
+        return self._value(j, i, now)
 
+    def _segment_at(self, t: float) -> int | None:
+        """The ring row whose segment holds time t (the latest starting at or before t)."""
+        j = self._head
+        for _ in range(self._count):
+            if self._seg_t[j] <= t:
+                return j
+            j = (j - 1) % HISTORY
+        return None
+
+    def _value(self, j: int, i: int, t: float, model: int = 0) -> float:
+        h = self._seg_h[j, i]
+        return float(h + (self._seg_y[model, j, i] - h) * self._decay(t - self._seg_t[j], model))
+
+    def _window(self, i: int, now: float) -> tuple[float, float, float, float] | None:
+        """Over [now − sample_window_s, now] (the history's part of it): the mean y_i of each lag
+        model (τ, τ_min) and the lowest and highest y_i of either; None before any command. A
+        segment's y is monotone, so its extremes are at its ends; its integral over
+        [t_j + a, t_j + b] is h (b − a) + (y_j − h) τ (e^{−a/τ} − e^{−b/τ})."""
+        j = self._segment_at(now)
+        if j is None:
+            return None
+        start = now - self.config.sample_window_s
+        lo, hi = math.inf, -math.inf
+        area = [0.0, 0.0]
+        end = now
+        for _ in range(self._count):
+            t_j = float(self._seg_t[j])
+            a = max(t_j, start)
+            h = float(self._seg_h[j, i])
+            for model in (0, 1):
+                y_end = self._value(j, i, end, model)
+                lo, hi = min(lo, y_end), max(hi, y_end)
+                if end > a:
+                    y_a = self._value(j, i, a, model)
+                    lo, hi = min(lo, y_a), max(hi, y_a)
+                    area[model] += h * (end - a)
+                    tc = self._lags[model]
+                    if tc > 0:
+                        y0 = float(self._seg_y[model, j, i])
+                        area[model] += (y0 - h) * tc * (math.exp(-(a - t_j) / tc) - math.exp(-(end - t_j) / tc))
+            end = a
+            if t_j <= start:
+                break
+            j = (j - 1) % HISTORY
+        span = now - end  # `end` is where the covered part of the window begins
+        if span <= 0:
+            j = self._segment_at(now)
+            return self._value(j, i, now, 0), self._value(j, i, now, 1), lo, hi
+        return area[0] / span, area[1] / span, lo, hi
+
+    # --- telemetry: the delivered thrust ---------------------------------------------------
     def heard(self, i: int, now: float) -> None:
         self._last_heard[i] = now
 
@@ -135,28 +284,23 @@ class HealthMonitor:
         self._node_error[i] = status.health >= NodeHealth.ERROR
 
     def on_status(self, status: EscStatus, now: float) -> None:
-        i, cfg = status.esc_index, self.config
+        i = status.esc_index
+        since_last = now - self._last_status[i]
         self._last_heard[i] = now
         self._last_status[i] = now
-        x = self.expected(i, now)
-        s_exp = abs(x)
-        if s_exp < cfg.command_threshold or now - self._t_cmd > cfg.command_timeout_s:
-            self._deficit_since[i] = math.nan  # no evidence either way
-            self._good_since[i] = math.nan
-            self._ratio[i] = math.nan
-            return
-        c = self.curve
-        ratio = max(c.share_from_rpm(status.rpm, x), c.share_from_current(status.current_A)) / s_exp
-        self._ratio[i] = ratio
-        if ratio < cfg.min_delivered_ratio:
+        evidence = self._judge(status, i, now, since_last)
+        cfg = self.config
+        if evidence is Evidence.DEFICIT:
+            self.deficits[i] += 1
             self._good_since[i] = math.nan
             if math.isnan(self._deficit_since[i]):
                 self._deficit_since[i] = now
             if not self._under[i] and now - self._deficit_since[i] >= cfg.trip_time_s:
                 self._under[i] = True
+                self._published[i] = self._step(self._estimate[i])
                 if self.first_flagged_at[i] is None:
                     self.first_flagged_at[i] = now
-        else:
+        elif evidence is Evidence.GOOD:
             self._deficit_since[i] = math.nan
             if self._under[i]:
                 if math.isnan(self._good_since[i]):
@@ -164,7 +308,50 @@ class HealthMonitor:
                 if now - self._good_since[i] >= cfg.clear_time_s:
                     self._under[i] = False
                     self._good_since[i] = math.nan
+        else:
+            self._deficit_since[i] = math.nan  # a deficit or a recovery must be unbroken
+            self._good_since[i] = math.nan
+        if self._under[i] and abs(self._estimate[i] - self._published[i]) >= _STEP_HYSTERESIS * cfg.effectiveness_step:
+            self._published[i] = self._step(self._estimate[i])
 
+    def _judge(self, status: EscStatus, i: int, now: float, since_last: float) -> Evidence:
+        """The Status' evidence (module docstring), with the ratio m/s̄ and ê updated if judged."""
+        cfg, c = self.config, self.curve
+        window = self._window(i, now) if now - self._seg_t[self._head] <= cfg.command_timeout_s else None
+        if window is None:
+            self._ratio[i] = math.nan
+            return Evidence.NONE
+        mean, mean_fast, lo, hi = window
+        if lo * hi <= 0.0:  # at or through zero in the window: no direction to judge
+            self._ratio[i] = math.nan
+            return Evidence.NONE
+        direction = 1.0 if lo > 0.0 else -1.0
+        scale = 1.0 if lo > 0.0 else 1.0 / c.reverse_ratio  # reverse: share of full reverse thrust
+        s_mean, s_lo, s_hi = abs(mean) * scale, min(abs(lo), abs(hi)) * scale, max(abs(lo), abs(hi)) * scale
+        if s_lo < cfg.command_threshold:
+            self._ratio[i] = math.nan  # too small to judge: no evidence either way
+            return Evidence.NONE
+        self.judged[i] += 1
+        m = max(c.share_from_rpm(status.rpm, direction), c.share_from_current(status.current_A))
+        ratio = m / s_mean
+        self._ratio[i] = ratio
+        if abs(mean_fast - mean) <= STEADY_TOLERANCE * abs(mean):  # either lag: the same thrust
+            alpha = 1.0 - math.exp(-max(since_last, 0.0) / cfg.effectiveness_time_s)  # ê += α (r − ê)
+            self._estimate[i] += alpha * (min(ratio, 1.0) - self._estimate[i])
+        r_min = cfg.min_delivered_ratio
+        if m < r_min * s_lo:
+            return Evidence.DEFICIT
+        if m >= r_min * s_hi:
+            return Evidence.GOOD
+        return Evidence.NONE
+
+    def _step(self, estimate: float) -> float:
+        """ê to the nearest effectiveness step, within [min_effectiveness, 1]."""
+        cfg = self.config
+        stepped = round(estimate / cfg.effectiveness_step) * cfg.effectiveness_step
+        return min(max(stepped, cfg.min_effectiveness), 1.0)
+
+    # --- flags and weights -------------------------------------------------------------------
     def update(self, now: float) -> None:
         """Recompute flags and weights (time-outs) at `now`."""
         cfg = self.config
@@ -179,17 +366,27 @@ class HealthMonitor:
             if self._under[i]:
                 f |= ThrusterHealth.UNDERPERFORMING
             self._flags[i] = f
-            self._weights[i] = 1.0 if f == ThrusterHealth.OK else 0.0
+            if f & _DROPPED:
+                self._weights[i] = 0.0
+            elif f & ThrusterHealth.UNDERPERFORMING:
+                self._weights[i] = self._published[i]
+            else:
+                self._weights[i] = 1.0
 
     def flags(self, i: int) -> ThrusterHealth:
         return self._flags[i]
 
     def ratio(self, i: int) -> float:
-        """The last delivered/expected thrust ratio (NaN when not judged)."""
+        """The last delivered/expected thrust ratio m/s̄ (NaN when not judged)."""
         return float(self._ratio[i])
+
+    def effectiveness(self, i: int) -> float:
+        """ê: thruster i's delivered ratio averaged over its judged Status (1 until judged)."""
+        return float(self._estimate[i])
 
     @property
     def weights(self) -> np.ndarray:
+        """The allocator's health: each thruster's effectiveness (module docstring), read-only."""
         view = self._weights.view()
         view.flags.writeable = False
         return view

@@ -343,7 +343,8 @@ def _with_start(h: Helix, t0: float) -> Helix:
 class MissionProgress:
     leg_index: int
     seq: int
-    new_leg: bool  # this call entered a new leg (re-arm the funnel)
+    new_leg: bool  # this call entered the leg of another item (re-arm the funnel); an item's own
+    #                continuation (its dwell, the final stop onto its end point) is C2-joined: not new
     reached: int | None  # a mission item completed in this call (MISSION_ITEM_REACHED)
     complete: bool  # the last item is done (holding at the end)
 
@@ -372,9 +373,9 @@ class MissionGuidance:
             nxt = self.legs[self._i].seq
             if done >= 0 and done != nxt:
                 reached = done
-        new_leg = self._i != i0 or not self._started
-        self._started = True
         p = self.legs[self._i]
+        new_leg = (self._i != i0 and p.seq != self.legs[i0].seq) or not self._started
+        self._started = True
         complete = p.seq < 0
         return p.leg.reference(t), MissionProgress(self._i, p.seq, new_leg, reached, complete)
 

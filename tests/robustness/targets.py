@@ -27,7 +27,7 @@ finite is never reported healthy (absurd but finite readings can make the EKF di
 `ThrusterCommander` on one virtual bus, the commander sending a new command every 2.5 ms:
 - what reaches the ESC backend is finite, in [-1, 1], for thrusters 0..7 in order, and each
   8-vector is one that was sent (or zero: the 200 ms timeout); fault writes are in range;
-- the commander's health weights are 0 or 1 and its per-ESC state always readable.
+- the commander's health weights lie in [0, 1] and its per-ESC state is always readable.
 
 `check_param_text`, `check_mission_text` — the file loaders: refused whole with a ValueError that
 names the file and line, and the store unchanged; or every value loaded valid.
@@ -515,7 +515,7 @@ class CanTarget:
 
     def _check_commander(self) -> None:
         w = self.commander.weights
-        if not np.isin(w, (0.0, 1.0)).all():
+        if not (np.isfinite(w).all() and (w >= 0.0).all() and (w <= 1.0).all()):
             raise Violation(f"health weights {w}")
         for k in range(N_THRUSTERS):
             st = self.commander.state(k)
