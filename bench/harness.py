@@ -95,6 +95,12 @@ def render(data: dict) -> str:
         "Each section names the machine, the date and the command that made its figures;",
         "'met' compares a figure with the goal its issue names.",
         "",
+        "Read the tail figures (p99, max, overruns) with this machine in mind: a 2-core VM whose host",
+        "stalls every process, SCHED_FIFO or not, for 10-200 ms, at times several a second. A 400 Hz loop",
+        "that does nothing has a jitter p99 of 1.8-5.8 ms here (bench_robustness, bench_load: 'empty",
+        "loop'), so a p99 target below that cannot be shown on this host, and two runs of the same",
+        "condition differ by more than 10 %. Medians and CPU-time figures are not affected that way.",
+        "",
     ]
     for module, entry in sorted(data["benchmarks"].items()):
         m = entry["machine"]
