@@ -5,8 +5,10 @@ Definitions (per DOF i, e = η − η_d, angles wrapped):
   prescribed bounds of eq. (6). For ATC and PID the same funnel as PPATC's is drawn around them.
 - max_abs_error_after_convergence: max |e_i| over t ≥ t_converged, where ρ(t) has come within
   10 % of ρ∞ (m, rad).
-- overshoot: the largest excursion past zero to the side opposite e_i(0), max(0, −sign(e_i(0))·e_i)
-  (m, rad); eq. (6) allows δ_i·ρ_i(t) of it.
+- overshoot: the largest excursion past zero to the side opposite the error's start, max(0,
+  −s_i·e_i) with s_i the sign of the first e_i larger than ρ∞_i/10 (an error that starts at zero,
+  as on a mission's first tick, takes its side from where it first goes); 0 for an error that never
+  gets that large (m, rad); eq. (6) allows δ_i·ρ_i(t) of it.
 - time_to_band: first time after which |e_i| < ρ∞_i holds to the end of the run (s); None when the
   last sample is still outside.
 - peak_force: max |τ_i| delivered (N, N·m).
@@ -49,6 +51,17 @@ def _time_to_band(t: np.ndarray, inside: np.ndarray) -> float | None:
     return float(t[0]) if outside.size == 0 else float(t[outside[-1] + 1])
 
 
+def _overshoot(e: np.ndarray, rho_inf: np.ndarray) -> np.ndarray:
+    """Per DOF: the excursion past zero opposite the side the error starts on (module doc)."""
+    out = np.zeros(e.shape[1])
+    for i in range(e.shape[1]):
+        big = np.flatnonzero(np.abs(e[:, i]) > 0.1 * rho_inf[i])
+        if big.size:
+            k = big[0]
+            out[i] = max(0.0, float((-np.sign(e[k, i]) * e[k:, i]).max()))
+    return out
+
+
 def tracking_metrics(run: RunRecord) -> TrackingMetrics:
     e = run.error
     t = run.t
@@ -57,8 +70,7 @@ def tracking_metrics(run: RunRecord) -> TrackingMetrics:
     after = t >= run.t_converged
     if not after.any():
         raise ValueError(f"run {run.label!r} ends at {t[-1]:.1f} s, before convergence at {run.t_converged:.1f} s")
-    sign0 = np.where(e[0] >= 0.0, 1.0, -1.0)
-    overshoot = np.maximum(0.0, (-sign0 * e).max(axis=0))
+    overshoot = _overshoot(e, run.rho_inf)
     band = np.abs(e) < run.rho_inf
     return TrackingMetrics(
         funnel_violations=int(outside.sum()),

@@ -58,3 +58,20 @@ def test_angle_errors_wrap():
 def test_a_run_that_ends_before_convergence_is_refused():
     with pytest.raises(ValueError, match="before convergence"):
         tracking_metrics(_run(lambda t: np.zeros(6), n=10, t_conv=5.0))
+
+
+def test_an_error_that_starts_at_zero_takes_its_side_from_where_it_goes():
+    """A mission's first tick can hold the old reference (e = 0, or a float's −1e-7), then the
+    reference steps to the mission's start 2 cm away: that 2 cm is the initial error, not an
+    overshoot; a later excursion past zero is."""
+    def err(t):
+        e = np.zeros(6)
+        if t > 0.0:
+            e[2] = 0.02 * np.exp(-t) - (0.004 * np.exp(-(t - 3.0) ** 2) if t > 1.0 else 0.0)
+        else:
+            e[2] = -1.6e-7
+        return e
+
+    m = tracking_metrics(_run(err))
+    assert m.overshoot[2] == pytest.approx(0.004 - 0.02 * np.exp(-3.0), abs=2e-4)  # the dip past zero near 3 s
+    assert m.overshoot[0] == 0.0  # never off zero at all
