@@ -56,7 +56,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import read_record_log
 from autopilot.mavlink.mission import to_wpl
-from bench.harness import Figure
+from bench.harness import Figure, sil_flags
 from ground_tools.run_record import RunRecord
 from sil_plant.scenario_file import to_toml
 from thruster_bus.bus import free_udp_port
@@ -212,9 +212,7 @@ def _fly(tmp: Path, loaded: bool) -> Flight:
     gcs_port = free_udp_port()
     watch = ClockWatch(gcs_port)
     duration = LEAD_S + SPIRAL_S
-    common = ["--realtime", "--rate", str(RATE_HZ), "--sensors", "perfect", "--sensor-port", str(free_udp_port()),
-              "--can-interface", "udp_multicast", "--can-port", str(free_udp_port()),
-              "--rt-priority", str(RT_PRIORITY)]  # fmt: skip
+    common = sil_flags(True, RATE_HZ, "perfect", "--rt-priority", str(RT_PRIORITY))
     ap = _spawn(["autopilot.cli", *common, "--mission", str(mission), "--arm", "auto",
                  "--no-default-links", "--mavlink", f"udpin:127.0.0.1:{gcs_port}",
                  "--timing-json", str(tmp / "timing.json"), "--log", str(tmp / "autopilot.log")],

@@ -25,7 +25,7 @@ from enum import Enum
 
 import numpy as np
 
-from bench.harness import Figure
+from bench.harness import Figure, sil_flags
 
 TITLE = "MAVLink vehicle side: missions, telemetry, poll cost (issue 6)"
 
@@ -169,14 +169,11 @@ def _autopilot_cpu(armed: bool) -> float:
 
     from autopilot.guidance.mission import paper_spiral_items
     from autopilot.mavlink.mission import to_wpl
-    from thruster_bus.bus import free_udp_port
 
     with tempfile.TemporaryDirectory() as d:
         mission = Path(d) / "spiral.waypoints"
         mission.write_text(to_wpl(paper_spiral_items(1.0)), encoding="ascii")
-        common = ["--realtime", "--rate", str(LOOP_HZ), "--sensors", "perfect", "--sensor-port", str(free_udp_port()),
-                  "--can-interface", "udp_multicast", "--can-port", str(free_udp_port()),
-                  "--duration", str(PROCESS_WARMUP_S + PROCESS_WINDOW_S + 5.0)]  # fmt: skip
+        common = sil_flags(True, LOOP_HZ, "perfect", "--duration", str(PROCESS_WARMUP_S + PROCESS_WINDOW_S + 5.0))
         arm = ["--mission", str(mission), "--arm", "auto"] if armed else []
         files = ["--param-file", str(Path(d) / "p.parm"), "--mission-file", str(Path(d) / "m.waypoints")]
         quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}

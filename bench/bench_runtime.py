@@ -26,10 +26,9 @@ from autopilot.loop import CORE_STAGES, Stage
 from autopilot.mavlink.mission import to_wpl
 from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig
-from bench.harness import Figure
+from bench.harness import Figure, sil_flags
 from sil_plant.loopback import Loopback
 from sil_plant.scenario import load_scenario
-from thruster_bus.bus import free_udp_port
 
 TITLE = "Autopilot runtime: tick cost, real-time jitter, lockstep speed (issue 5)"
 
@@ -87,10 +86,7 @@ def _two_processes(tmp: Path, realtime: bool, duration: float, sensors: str, sce
                    extra: tuple[str, ...] = (), priority: int = 0) -> tuple[dict, dict]:
     mission = tmp / "mission.waypoints"
     mission.write_text(to_wpl(items), encoding="ascii")
-    timing = ["--realtime" if realtime else "--lockstep"]
-    common = [*timing, "--rate", str(RATE_HZ), "--sensors", sensors, "--sensor-port", str(free_udp_port()),
-              "--can-interface", "udp_multicast", "--can-port", str(free_udp_port()), "--duration", str(duration),
-              "--rt-priority", str(priority)]
+    common = sil_flags(realtime, RATE_HZ, sensors, "--duration", str(duration), "--rt-priority", str(priority))
     ap = _spawn(["autopilot.cli", *common, "--mission", str(mission), "--arm", "auto", "--no-mavlink",
                  "--timing-json", str(tmp / "timing.json"), *extra])
     plant = _spawn(["sil_plant.cli", *common, "--scenario", str(scenario), "--truth-port", "0",

@@ -33,6 +33,16 @@ class Figure:
     meaning: str = ""  # one sentence: what the number is
 
 
+def sil_flags(realtime: bool, rate_hz: float, sensors: str, *more: str) -> list[str]:
+    """The flags obfn-plant and obfn-autopilot share for one two-process run: the timing, loop
+    rate and sensor suite, and a sensor-link and udp_multicast CAN port of its own."""
+    from thruster_bus.bus import free_udp_port
+
+    return ["--realtime" if realtime else "--lockstep", "--rate", str(rate_hz), "--sensors", sensors,
+            "--sensor-port", str(free_udp_port()), "--can-interface", "udp_multicast",
+            "--can-port", str(free_udp_port()), *more]  # fmt: skip
+
+
 def machine() -> dict[str, str]:
     cpu = platform.processor() or ""
     try:
