@@ -14,7 +14,9 @@ then for k = 0, 1, ... publishes the ESCs' telemetry at t_k, sends the sensor fr
 for the RawCommand that answers it, and integrates to t_k+1 = (k+1)/rate. Frame 0 is repeated every
 50 ms until the first command comes (the autopilot may start later; it drops repeated frames); no
 later frame is ever repeated, so a command always answers the frame just sent. `--speedup X` paces
-that at X times real time (0: as fast as the two processes go). Real time (`--realtime`): every
+that at X times real time (0: as fast as the two processes go). `--hold-fd` puts the run behind a
+scenario runner's clock gate (`sil_plant.sim_gate`): it holds at the frames the runner names, so
+the runner's MAVLink actions land on exact frames. Real time (`--realtime`): every
 1/rate s of the monotonic clock the plant takes the commands that arrived, integrates to the
 elapsed time and sends a frame; nothing waits.
 
@@ -55,6 +57,7 @@ from sil_plant.scenario import (
 )
 from sil_plant.sensor_link import SensorLinkSender
 from sil_plant.sensors import SensorMode
+from sil_plant.sim_gate import PlantGate
 from thruster_bus.bus import add_bus_arguments, config_from_args, open_bus
 from thruster_bus.esc_node import SimulatedEscs
 from thruster_bus.messages import NODE_STATUS
@@ -64,6 +67,7 @@ from thruster_bus.transport import RxTransfer
 log = logging.getLogger("obfn-plant")
 
 STALL_WARN_S = 5.0  # lockstep: say so when the autopilot has not answered for this long
+HOLD_POLL_S = 0.005  # lockstep, held by the gate: the bus is answered at least this often
 
 TRUTH_DTYPE = np.dtype([
     ("t", "f8"), ("eta", "f8", (6,)), ("nu", "f8", (6,)), ("eta_dot", "f8", (6,)), ("thrust", "f8", (8,)),
@@ -93,7 +97,7 @@ class PlantProcess:
     """The plant, its ESC nodes and its sensor link, stepped by frames."""
 
     def __init__(self, scenario: Scenario, escs_bus_factory, sender: SensorLinkSender, rate_hz: float,
-                 record: Path | None = None) -> None:
+                 record: Path | None = None, gate: PlantGate | None = None) -> None:
         cfg = scenario.plant
         if cfg.sensors.mode is SensorMode.PERFECT and cfg.sensors.pose_rate_hz < rate_hz:
             cfg = replace(cfg, sensors=replace(cfg.sensors, pose_rate_hz=rate_hz))
@@ -107,6 +111,7 @@ class PlantProcess:
         self.k = 0
         self.lockstep_started = math.nan
         self.autopilot_heard = threading.Event()
+        self.gate = gate  # lockstep: a scenario runner holds the run at the frames it names
         self.escs.transport.on_message(NODE_STATUS, self._on_node_status)
         meta = {"scenario": scenario.name, "rate_hz": rate_hz}
         self._log = RecordLog(record, TRUTH_DTYPE, meta=meta) if record is not None else None
@@ -164,9 +169,23 @@ class PlantProcess:
                     log.warning("lockstep: no thruster command for frame t = %.4f s after %.0f s", self.plant.t,
                                 STALL_WARN_S)
                     warned = True
+            if self.gate is not None and self.gate.must_hold(self.k):
+                if not self._hold(stop):
+                    return False
+                wall0 = time.monotonic() - self.plant.t / speedup if speedup > 0 else wall0
             self.k += 1
             self._backend.flush()
             self.plant.advance_to(self.k * self.dt)
+
+    def _hold(self, stop: threading.Event) -> bool:
+        """Stay at frame k (published, answered) while the gate says so, the ESC nodes answering
+        the bus (a fault injection's GetSet); False if stopped meanwhile."""
+        assert self.gate is not None
+        while self.gate.must_hold(self.k):
+            if stop.is_set():
+                return False
+            self.escs.transport.poll(timeout=HOLD_POLL_S)
+        return True
 
     def run_realtime(self, duration_s: float, stop: threading.Event) -> bool:
         loop = FixedRateLoop(self.rate_hz)
@@ -186,6 +205,8 @@ class PlantProcess:
             self._log.close()
         self.escs.close()
         self.sender.close()
+        if self.gate is not None:
+            self.gate.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -205,6 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth-rate", type=float, default=50.0, help="ground-truth messages per second")
     p.add_argument("--record", type=Path, default=None, help="write the truth of every frame here")
     p.add_argument("--stats-json", type=Path, default=None, help="write the run's frame count and speed here")
+    p.add_argument("--hold-fd", type=int, default=None, metavar="FD",
+                   help="lockstep: hold at the frames a scenario runner names on this inherited socket "
+                        "(sil_plant.sim_gate); the run holds at frame 0 until told more")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run under SCHED_FIFO at priority N (1..99; needs CAP_SYS_NICE); 0: normal scheduling")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -226,7 +250,10 @@ def main(argv: list[str] | None = None) -> int:
         if not (math.isfinite(args.speedup) and args.speedup >= 0):
             raise ValueError(f"--speedup must be >= 0, got {args.speedup}")
         bus_config = config_from_args(args)
-    except (ScenarioError, ValueError) as exc:
+        if args.hold_fd is not None and args.realtime:
+            raise ValueError("--hold-fd is for lockstep runs")
+        gate = PlantGate.from_fd(args.hold_fd) if args.hold_fd is not None else None
+    except (ScenarioError, ValueError, OSError) as exc:
         print(f"obfn-plant: {exc}")
         return 2
     if args.rt_priority:
@@ -240,9 +267,11 @@ def main(argv: list[str] | None = None) -> int:
     sender = SensorLinkSender(("127.0.0.1", args.sensor_port), truth, args.truth_rate, scenario.outages,
                               sensors=scenario.plant.sensors)
     try:
-        proc = PlantProcess(scenario, lambda: open_bus(bus_config), sender, args.rate, args.record)
+        proc = PlantProcess(scenario, lambda: open_bus(bus_config), sender, args.rate, args.record, gate)
     except OSError as exc:
         sender.close()
+        if gate is not None:
+            gate.close()
         print(f"obfn-plant: cannot open the thruster bus ({bus_config.kind.value} {bus_config.channel}): {exc}")
         return 1
     mode = "real time" if args.realtime else "lockstep" + (f" x{args.speedup:g}" if args.speedup else "")

@@ -91,13 +91,15 @@ class Metric(Enum):
     TEXT_DELAY = "text_delay"  # link: s from from_s to the first STATUSTEXT containing `text` (a detection time)
     THRUSTER_DROPPED = "thruster_dropped"  # log: s from from_s until `thruster` is out of the allocation
     #   (its health weight 0 and its command exactly 0)
+    THRUSTER_FLAGGED = "thruster_flagged"  # log: s from from_s until `thruster`'s health weight first
+    #   drops below 1 (the ESC health flagged it, UNDERPERFORMING or worse: a detection time)
     ESTIMATE_ERROR = "estimate_error"  # truth: max |η̂_i − η_i| of the autopilot's estimate, frame by frame
 
     @property
     def source(self) -> str:
         return {Metric.MAX_ERROR: "tlog", Metric.FUNNEL_VIOLATIONS: "tlog", Metric.FUNNEL_WIDENINGS: "tlog",
                 Metric.MODE: "link", Metric.STATUSTEXT: "link", Metric.TEXT_DELAY: "link",
-                Metric.THRUSTER_DROPPED: "log"}.get(self, "truth")  # fmt: skip
+                Metric.THRUSTER_DROPPED: "log", Metric.THRUSTER_FLAGGED: "log"}.get(self, "truth")  # fmt: skip
 
 
 class Outcome(Enum):
@@ -149,7 +151,7 @@ class Expectation:
     dofs: tuple[int, ...] = (0, 1, 2)
     mode: FlightMode | None = None
     text: str = ""
-    thruster: int = 0  # 1..8, THRUSTER_DROPPED's
+    thruster: int = 0  # 1..8, THRUSTER_DROPPED's and THRUSTER_FLAGGED's
 
 
 @dataclass(frozen=True)
@@ -413,10 +415,10 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
         kw["text"] = t["text"]
     else:
         _check("text" not in t, f"{w}: text applies to the statustext and text_delay metrics only")
-    if metric is Metric.THRUSTER_DROPPED:
+    if metric in (Metric.THRUSTER_DROPPED, Metric.THRUSTER_FLAGGED):
         kw["thruster"] = _thruster(t.get("thruster"), f"{w}.thruster")
     else:
-        _check("thruster" not in t, f"{w}: thruster applies to the thruster_dropped metric only")
+        _check("thruster" not in t, f"{w}: thruster applies to the thruster_dropped and thruster_flagged metrics only")
     label = t.get("name", metric.value)
     _check(isinstance(label, str), f"{w}.name must be a string")
     return Expectation(label=label, **kw)

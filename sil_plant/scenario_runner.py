@@ -63,19 +63,23 @@ from sil_plant.scenario_file import (
     load_suite_scenario,
 )
 from sil_plant.sil_launch import LaunchSpec, SilPaths, SilProcesses, TimingMode
+from sil_plant.sim_gate import RunnerGate
 from thruster_bus.bus import open_bus
 from thruster_bus.commander import FaultInjection, ThrusterCommander
 from thruster_bus.nodes import TOOL_NODE_ID
 
 HEARTBEAT_PERIOD_S = 0.5  # vehicle time between the ground station's heartbeats
 START_TIMEOUT_S = 60.0  # wall: the autopilot's first heartbeat
-ARM_TIMEOUT_S = 120.0  # wall: the pre-arm checks passing
-ARM_RETRY_S = 0.3
+ARM_TIMEOUT_S = 120.0  # wall (lockstep: vehicle) time for the pre-arm checks to pass
+ARM_RETRY_S = 0.3  # wall (lockstep: vehicle) time between tries
+GATE_TIMEOUT_S = 60.0  # wall: lockstep, the plant reaching the frame it was told to hold at, plus
+GATE_WALL_PER_S = 20.0  # wall seconds per simulated second to get there (20x slower than real time)
 POLL_S = 0.05
 WIDENING_TOLERANCE = 1e-3  # relative growth of a funnel's half-width that counts (float32 on the wire)
 BAD_SPEED_TYPE = 7.0  # DO_CHANGE_SPEED param1 is 0..3: refused with MAV_MISSION_INVALID_PARAM1
 ESC_TOOL_TIMEOUT_S = 2.0  # wall: the ESC node's answer to the tool's GetSet (retried every 0.1 s)
 OFFLINE_PARAM = "FAULT_OFFLINE"
+BARRIER_PARAM = "PPA_RHO_INF"  # a read of it answered: what was sent before it has been handled
 
 Progress = Callable[[float, float], None]  # (simulated s since t0, duration)
 
@@ -167,6 +171,8 @@ class _Runner:
         self.checks: list[Check] = []
         self._tool: ThrusterCommander | None = None  # on the CAN bus while an esc_offline write is pending
         self._esc_jobs: list[tuple[str, Action, FaultInjection]] = []  # (label, action, GetSet job)
+        self._gate: RunnerGate | None = None  # lockstep: the plant's clock gate
+        self._watch: LinkWatch | None = None
 
     def run(self) -> ScenarioResult:
         sc, out = self.sc, self.out
@@ -190,7 +196,7 @@ class _Runner:
                     t0 = self._fly(conn, watch, sil)
                 except GcsError as exc:  # a timeout or refusal outside the timeline: the run is broken
                     raise RunFailed(f"ground station at vehicle t = {watch.t:.2f} s: {exc}\n{sil.console()}") from None
-                t_end = watch.t
+                t_end = self._now(watch)
                 codes = sil.stop()
                 if any(c not in (0, None) for c in codes):
                     raise RunFailed(f"a process failed (exit codes {codes}):\n{sil.console()}")
@@ -204,39 +210,75 @@ class _Runner:
         return ScenarioResult(sc.name, tuple(self.checks), t0, t_end, wall, tlog, sil.paths)
 
     def _fly(self, conn: Connection, watch: LinkWatch, sil: SilProcesses) -> float:
+        """Set-up, then the timeline; the mission's start time (vehicle clock). In lockstep every
+        step happens with the run held at its frame (`sil_plant.sim_gate`): the same frames for a
+        seed on any host. In real time the timeline follows the vehicle time heard on the link."""
         sc = self.sc
+        self._gate, self._watch = sil.gate, watch
         conn.wait_heartbeat(START_TIMEOUT_S)
+        self._run_to(conn, sil, 0.0)
         gs = GroundStation(conn)
         gs.params.get("PPA_RHO_INF")  # in the tlog: the report reads ρ∞ from it
         if sc.mission is not None:
             gs.missions.upload(mission_items(sc.mission))
         self._arm(gs, sil)
-        t0 = watch.t
         if sc.mission is not None:
             gs.commands.start_mission()
-            t0 = watch.t
-        pending = list(sc.actions)
+        t0 = self._now(watch)
         end = t0 + sc.run.duration_s
         try:
-            while watch.t < end:
-                if not sil.alive():
-                    raise RunFailed(f"a process ended at vehicle t = {watch.t:.2f} s:\n{sil.console()}")
-                while pending and watch.t >= t0 + pending[0].at_s:
-                    a = pending.pop(0)
-                    if a.kind is ActionKind.ESC_OFFLINE:
-                        self._esc_offline(sil, a, watch.t - t0)
-                    else:
-                        self._act(gs, watch, a, t0)
-                if self._tool is not None:
-                    self._poll_tool()
-                conn.poll(POLL_S)
-                if self.progress is not None:
-                    self.progress(min(watch.t - t0, sc.run.duration_s), sc.run.duration_s)
+            for a in sc.actions:
+                if a.at_s >= sc.run.duration_s:  # due at or after the end: never sent
+                    self.checks.append(Check(f"gcs: {a.describe()}", "gcs", math.nan, "not reached",
+                                             a.expect.value, False))  # fmt: skip
+                    continue
+                self._run_to(conn, sil, t0 + a.at_s, t0)
+                if a.kind is ActionKind.ESC_OFFLINE:
+                    self._esc_offline(sil, a, self._now(watch) - t0)
+                    while self._gate is not None and self._tool is not None:  # held until the ESC answered
+                        if not sil.alive():
+                            raise RunFailed(f"a process ended at vehicle t = {watch.t:.2f} s:\n{sil.console()}")
+                        self._poll_tool()
+                        conn.poll(POLL_S)
+                else:
+                    self._act(gs, watch, a, t0)
+            self._run_to(conn, sil, end, t0)
         finally:
             self._close_tool()
-        for a in pending:  # due at the very end, after the last poll: not sent
-            self.checks.append(Check(f"gcs: {a.describe()}", "gcs", math.nan, "not reached", a.expect.value, False))
         return t0
+
+    def _now(self, watch: LinkWatch) -> float:
+        """The vehicle's time: the frame the run holds at, or (real time) the latest heard."""
+        return self._gate.t if self._gate is not None else watch.t
+
+    def _run_to(self, conn: Connection, sil: SilProcesses, t: float, t0: float = 0.0) -> None:
+        """Let the run reach vehicle time t (held there in lockstep), serving the link meanwhile;
+        a RunFailed if a process ends or the plant stops short. Held, the vehicle's clock is known
+        exactly: what it says now (a STATUSTEXT) is stamped with the held frame's time."""
+        gate, watch = self._gate, self._watch
+        assert watch is not None
+        if gate is not None:
+            k = gate.frame_at(t)
+            if k != gate.held or gate.requested != k:
+                gate.request(k)
+            deadline = time.monotonic() + GATE_TIMEOUT_S + GATE_WALL_PER_S * max(t - gate.t, 0.0)
+        while True:
+            if not sil.alive():
+                raise RunFailed(f"a process ended at vehicle t = {watch.t:.2f} s:\n{sil.console()}")
+            if gate is not None:
+                if gate.poll():
+                    watch.t = max(watch.t, gate.t)
+                    return
+                if gate.closed or time.monotonic() > deadline:
+                    raise RunFailed(f"the plant did not reach t = {t:.3f} s (held at {gate.t:.3f} s):\n"
+                                    f"{sil.console()}")
+            elif watch.t >= t:
+                return
+            if self._tool is not None:
+                self._poll_tool()
+            conn.poll(POLL_S)
+            if self.progress is not None:
+                self.progress(min(max(watch.t - t0, 0.0), self.sc.run.duration_s), self.sc.run.duration_s)
 
     # -- the test tool on the CAN bus ---------------------------------------------------------------
     def _esc_offline(self, sil: SilProcesses, a: Action, at: float) -> None:
@@ -267,9 +309,16 @@ class _Runner:
             self._tool = None
 
     def _arm(self, gs: GroundStation, sil: SilProcesses) -> None:
-        deadline = time.monotonic() + ARM_TIMEOUT_S
+        """Arm, retrying while the pre-arm checks refuse: every ARM_RETRY_S of wall time, or in
+        lockstep of vehicle time (the run moves on by that much between tries, and only then)."""
+        gate = self._gate
+        first = gate.t if gate is not None else time.monotonic()
+
+        def waited() -> float:
+            return gate.t - first if gate is not None else time.monotonic() - first
+
         last = ""
-        while time.monotonic() < deadline:
+        while waited() < ARM_TIMEOUT_S:
             if not sil.alive():
                 raise RunFailed(f"a process ended before arming:\n{sil.console()}")
             try:
@@ -277,13 +326,16 @@ class _Runner:
                 return
             except Refused as exc:
                 last = str(exc)
+            if gate is not None:
+                self._run_to(gs.conn, sil, gate.t + ARM_RETRY_S)
+                continue
             retry = time.monotonic() + ARM_RETRY_S
             while time.monotonic() < retry:
                 gs.conn.poll(retry - time.monotonic())
         raise RunFailed(f"the vehicle did not arm within {ARM_TIMEOUT_S:g} s: {last}")
 
     def _act(self, gs: GroundStation, watch: LinkWatch, a: Action, t0: float) -> None:
-        at = watch.t - t0
+        at = self._now(watch) - t0
         result, shown = Outcome.ACCEPTED, "accepted"
         try:
             if a.kind is ActionKind.INJECT:
@@ -302,6 +354,9 @@ class _Runner:
                 assert a.mode is not None
                 gs.commands.set_mode(a.mode)
             else:
+                if self._gate is not None:  # the last heartbeat before the silence (or the first after
+                    gs.conn.send_heartbeat()  # it) lands on the held frame: the failsafe's timer starts
+                    gs.params.get(BARRIER_PARAM)  # there; the answer says it was read (MAVLink in order)
                 watch.silent = a.kind is ActionKind.GCS_SILENT
         except Refused as exc:
             result, shown = Outcome.REFUSED, f"refused {exc.result_name}"
@@ -379,13 +434,18 @@ def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndar
             return float(grew.sum()), f"{int(grew.sum())} of {grew.size}"
         outside = (e >= rec.upper[w][:, x.dofs]) | (e <= rec.lower[w][:, x.dofs])
         return float(outside.sum()), f"{int(outside.sum())} of {outside.size}"
-    if x.metric is Metric.THRUSTER_DROPPED:
+    if x.metric in (Metric.THRUSTER_DROPPED, Metric.THRUSTER_FLAGGED):
         w = (log["t"] >= lo) & (log["t"] <= hi) if log.size else np.zeros(0, bool)
         k = x.thruster - 1  # dropped: health weight 0 and the allocator's command exactly 0 (its column out)
-        dropped = np.flatnonzero((log["weights"][w][:, k] == 0.0) & (log["commands"][w][:, k] == 0.0))
-        if not dropped.size:
-            return math.nan, "never dropped" if w.any() else "the autopilot's log does not cover the window"
-        v = float(log["t"][w][dropped[0]] - lo)
+        weight = log["weights"][w][:, k]
+        if x.metric is Metric.THRUSTER_DROPPED:
+            hit = np.flatnonzero((weight == 0.0) & (log["commands"][w][:, k] == 0.0))
+        else:
+            hit = np.flatnonzero(weight < 1.0)
+        if not hit.size:
+            what = "never dropped" if x.metric is Metric.THRUSTER_DROPPED else "never flagged"
+            return math.nan, what if w.any() else "the autopilot's log does not cover the window"
+        v = float(log["t"][w][hit[0]] - lo)
         return v, f"{v:.3f} s"
     if x.metric is Metric.ESTIMATE_ERROR:
         w = (truth["t"] >= lo) & (truth["t"] <= hi)

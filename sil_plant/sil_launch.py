@@ -3,6 +3,9 @@ run or the demo (as tests/test_gcs_sil.py does): a private udp_multicast CAN por
 link port, MAVLink to one ground station (udpout to its port, no default links), optionally the
 whole thruster bus recorded in candump format (`thruster_bus.recorder.BusRecorder`).
 
+In lockstep the plant is behind a clock gate (`sil_plant.sim_gate`) whose other end is
+`SilProcesses.gate`: the run holds at frame 0 until the caller names a later frame.
+
 Each child writes its console to a file in the run's directory (never a pipe that could fill);
 `stop()` sends SIGTERM (the plant first: it ends the run, the autopilot then stops), kills after
 a grace period, and returns the exit codes.
@@ -13,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -22,6 +26,7 @@ from typing import IO, Self
 
 from autopilot.app import FaultAllocation
 from autopilot.control import ControllerKind
+from sil_plant.sim_gate import RunnerGate
 from thruster_bus.bus import BusConfig, BusKind, free_udp_port
 from thruster_bus.recorder import BusRecorder
 
@@ -93,8 +98,12 @@ class SilProcesses:
             autopilot += ["--controller", spec.controller.value]
         plant = [sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(spec.world), "--truth-port", "0",
                  "--record", str(self.paths.truth)]  # fmt: skip
+        self.gate: RunnerGate | None = None
+        plant_end: socket.socket | None = None
         if spec.timing is TimingMode.LOCKSTEP:
-            plant += ["--speedup", str(spec.speedup)]
+            ours, plant_end = socket.socketpair()
+            self.gate = RunnerGate(ours, spec.rate_hz)
+            plant += ["--speedup", str(spec.speedup), "--hold-fd", str(plant_end.fileno())]
         self.recorder = BusRecorder(self.bus, self.paths.can_log) if self.paths.can_log else None
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self._consoles: list[IO[str]] = []
@@ -103,10 +112,15 @@ class SilProcesses:
             for cmd, out in ((autopilot, self.paths.autopilot_console), (plant, self.paths.plant_console)):
                 f = open(out, "w", encoding="utf-8")  # noqa: SIM115 (closed in stop())
                 self._consoles.append(f)
-                self.procs.append(subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env))
+                inherit = (plant_end.fileno(),) if cmd is plant and plant_end is not None else ()
+                self.procs.append(subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env,
+                                                   pass_fds=inherit))  # fmt: skip
         except BaseException:
             self.stop()
             raise
+        finally:
+            if plant_end is not None:
+                plant_end.close()  # the plant holds its own copy
 
     def alive(self) -> bool:
         return all(p.poll() is None for p in self.procs)
@@ -132,6 +146,9 @@ class SilProcesses:
         if self.recorder is not None:
             self.recorder.stop()
             self.recorder = None
+        if self.gate is not None:
+            self.gate.close()
+            self.gate = None
         for f in self._consoles:
             f.close()
         self._consoles = []

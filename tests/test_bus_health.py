@@ -113,6 +113,43 @@ def test_a_short_dip_or_a_small_loss_is_not_a_failure():
     assert m.weights[0] == 1.0
 
 
+def test_a_loss_is_flagged_though_most_status_cannot_be_judged():
+    """PPATC's commands cross zero several times a second: here 0.2 s at 0.6, then 0.1 s at 0.05
+    (too small to judge), over and over, so no 0.3 s of deficits is ever unbroken. Status without
+    evidence neither extend nor end a run: the 50 % loss from t = 2 is flagged within the trip
+    time plus one unjudged gap, the same pattern healthy before it never is."""
+    m = HealthMonitor(1, 0.0, CURVE, CFG)
+    flagged = None
+    for k in range(80):  # 4 s of Status at 20 Hz
+        t = k * STATUS_PERIOD
+        u = np.array([0.6 if k % 6 < 4 else 0.05])
+        m.on_command(u, t)
+        m.on_status(status(0, u[0] * (0.5 if t >= 2.0 else 1.0)), t)
+        m.on_node_status(0, NodeStatus(int(t)), t)
+        m.update(t)
+        if flagged is None and m.flags(0) & ThrusterHealth.UNDERPERFORMING:
+            flagged = t
+    assert flagged is not None and m.judged[0] < 0.7 * 80  # a third of the Status had no evidence
+    assert 2.0 + CFG.trip_time_s <= flagged <= 2.0 + DETECTION_BOUND_S + 2 * STATUS_PERIOD
+    assert m.weights[0] == pytest.approx(0.5)
+
+
+def test_stray_deficits_far_apart_never_make_a_run():
+    """One deficit Status now and then, with only unjudged ones between (more than the evidence
+    gap apart): each starts a run of one, and nothing is flagged."""
+    m = HealthMonitor(1, 0.0, CURVE, CFG)
+    every = int(round((CFG.evidence_gap_s + 0.1) / STATUS_PERIOD))
+    for k in range(200):
+        t = k * STATUS_PERIOD
+        deficit = k % every == 0
+        u = np.array([0.6 if deficit else 0.05])
+        m.on_command(u, t - CFG.sample_window_s - 1e-3)  # the window holds one command only
+        m.on_status(status(0, 0.1 if deficit else 0.05), t)
+        m.on_node_status(0, NodeStatus(int(t)), t)
+        m.update(t)
+    assert m.deficits[0] >= 200 // every - 1 and m.first_flagged_at[0] is None
+
+
 def test_not_judged_below_the_command_threshold_or_on_a_stale_command():
     m = HealthMonitor(1, 0.0, CURVE, CFG)
     assert run(m, np.array([0.15]), lambda t: 0.0, 0.0, 3.0) is None
@@ -169,6 +206,8 @@ def test_bad_configuration():
         DetectorConfig(min_delivered_ratio=1.2)
     with pytest.raises(ValueError):
         DetectorConfig(trip_time_s=0.0)
+    with pytest.raises(ValueError):
+        DetectorConfig(min_evidence=0)
     with pytest.raises(ValueError):
         DetectorConfig(sample_window_s=-0.01)
     with pytest.raises(ValueError):

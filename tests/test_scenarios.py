@@ -133,7 +133,7 @@ def test_a_good_file_loads_with_its_world_checked_and_fault_injection_enabled() 
          "expect[0].thruster must be 1..8"),
         (lambda s: s.replace('metric = "funnel_violations"', 'metric = "text_delay"'),
          "text must be a non-empty string"),
-        (lambda s: s.replace("max = 0", "max = 0\nthruster = 2"), "thruster applies to the thruster_dropped metric only"),
+        (lambda s: s.replace("max = 0", "max = 0\nthruster = 2"), "thruster applies to the thruster_dropped and thruster_flagged metrics only"),
     ],
 )
 def test_bad_files_get_a_clear_error_naming_the_key(edit, message: str) -> None:
@@ -251,6 +251,8 @@ def _known_run():
         (Metric.TEXT_DELAY, 0.0, 7.9, math.nan),
         (Metric.THRUSTER_DROPPED, 5.0, 9.0, 1.7),
         (Metric.THRUSTER_DROPPED, 0.0, 6.6, math.nan),  # weight 0 alone is not out of the allocation
+        (Metric.THRUSTER_FLAGGED, 5.0, 9.0, 1.5),  # weight below 1 from 6.5 s, commanded or not
+        (Metric.THRUSTER_FLAGGED, 0.0, 6.4, math.nan),
         (Metric.ESTIMATE_ERROR, 0.0, 9.0, 1e-3),
         (Metric.ESTIMATE_ERROR, 4.2, 9.0, 0.0),
     ],

@@ -34,9 +34,14 @@ both lags, s_lo and s_hi span both, and ê learns only from Status whose two mea
              and the last command is fresh
     deficit  m < r_min s_lo     (less than r_min of the least a healthy thruster gave)
     good     m >= r_min s_hi    (at least r_min of the most it gave)
-    (between the two, or not judged: no evidence either way; both timers restart)
+    (between the two, or not judged: no evidence either way)
 
-A deficit for `trip_time_s` sets UNDERPERFORMING; good for `clear_time_s` clears it. Besides:
+A run of deficits lasting `trip_time_s` with at least `min_evidence` deficit Status in it sets
+UNDERPERFORMING; a run of good ones lasting `clear_time_s` (as many Status) clears it. A good Status
+ends a deficit run and a deficit a good run; a Status with no evidence ends neither, unless the
+run's last evidence is older than `evidence_gap_s`. (PX4 restarts its timer whenever the throttle
+is below FD_ACT_MOT_THR; PPATC's commands cross zero several times a second, so most Status are
+not judged, and a restarting timer let a 50 % loss go unflagged for seconds.) Besides:
 OFFLINE (node silent for 3 s), ERROR (NodeStatus health ERROR or CRITICAL), NO_TELEMETRY (no Status
 for `status_timeout_s`).
 
@@ -139,6 +144,8 @@ class DetectorConfig:
     min_delivered_ratio: float = 0.7  # delivering less than 70 % of the expected thrust is a deficit
     trip_time_s: float = 0.3  # deficit this long flags the thruster (PX4 FD_ACT_MOT_TOUT is 0.1 s)
     clear_time_s: float = 2.0  # good this long clears the flag (longer than an intermittent off-time)
+    min_evidence: int = 4  # deficit (good) Status a run needs to flag (clear): one stray one is not enough
+    evidence_gap_s: float = 0.5  # a run survives Status without evidence for this long (ten at 20 Hz)
     status_timeout_s: float = 0.5  # ten missed Status at 20 Hz
     offline_timeout_s: float = OFFLINE_TIMEOUT_S
     command_timeout_s: float = ESC_COMMAND_TIMEOUT_S  # older commands: the ESC has stopped, not judged
@@ -154,8 +161,10 @@ class DetectorConfig:
         if not 0 < self.command_threshold <= 1 or not 0 < self.min_delivered_ratio < 1:
             raise ValueError("command_threshold must be in (0, 1] and min_delivered_ratio in (0, 1)")
         if min(self.trip_time_s, self.clear_time_s, self.status_timeout_s, self.offline_timeout_s,
-               self.command_timeout_s, self.effectiveness_time_s) <= 0:
+               self.command_timeout_s, self.effectiveness_time_s, self.evidence_gap_s) <= 0:
             raise ValueError("detector times must be positive")
+        if self.min_evidence < 1:
+            raise ValueError("min_evidence must be at least 1")
         if self.sample_window_s < 0:
             raise ValueError("sample_window_s must be non-negative")
         if not 0 < self.effectiveness_step <= 1 or not 0 < self.min_effectiveness <= 1:
@@ -183,8 +192,12 @@ class HealthMonitor:
         self._last_heard = np.full(n, start_time)  # offline clock starts at start-up
         self._last_status = np.full(n, start_time)
         self._node_error = np.zeros(n, dtype=bool)
-        self._deficit_since = np.full(n, math.nan)
-        self._good_since = np.full(n, math.nan)
+        self._deficit_since = np.full(n, math.nan)  # the deficit run: its start, last Status, count
+        self._deficit_last = np.full(n, math.nan)
+        self._deficit_count = np.zeros(n, dtype=np.int64)
+        self._good_since = np.full(n, math.nan)  # the good run, the same
+        self._good_last = np.full(n, math.nan)
+        self._good_count = np.zeros(n, dtype=np.int64)
         self._under = np.zeros(n, dtype=bool)
         self._ratio = np.full(n, math.nan)
         self._estimate = np.ones(n)  # ê: the delivered ratio, averaged over judged Status
@@ -293,26 +306,36 @@ class HealthMonitor:
         if evidence is Evidence.DEFICIT:
             self.deficits[i] += 1
             self._good_since[i] = math.nan
-            if math.isnan(self._deficit_since[i]):
-                self._deficit_since[i] = now
-            if not self._under[i] and now - self._deficit_since[i] >= cfg.trip_time_s:
-                self._under[i] = True
-                self._published[i] = self._step(self._estimate[i])
-                if self.first_flagged_at[i] is None:
-                    self.first_flagged_at[i] = now
+            if self._extend(self._deficit_since, self._deficit_last, self._deficit_count, i, now, cfg.trip_time_s):
+                if not self._under[i]:
+                    self._under[i] = True
+                    self._published[i] = self._step(self._estimate[i])
+                    if self.first_flagged_at[i] is None:
+                        self.first_flagged_at[i] = now
         elif evidence is Evidence.GOOD:
             self._deficit_since[i] = math.nan
-            if self._under[i]:
-                if math.isnan(self._good_since[i]):
-                    self._good_since[i] = now
-                if now - self._good_since[i] >= cfg.clear_time_s:
-                    self._under[i] = False
-                    self._good_since[i] = math.nan
-        else:
-            self._deficit_since[i] = math.nan  # a deficit or a recovery must be unbroken
-            self._good_since[i] = math.nan
+            if self._under[i] and self._extend(self._good_since, self._good_last, self._good_count, i, now,
+                                               cfg.clear_time_s):  # fmt: skip
+                self._under[i] = False
+                self._good_since[i] = math.nan
+        else:  # no evidence: a run holds, for evidence_gap_s since its last Status
+            if now - self._deficit_last[i] > cfg.evidence_gap_s:
+                self._deficit_since[i] = math.nan
+            if now - self._good_last[i] > cfg.evidence_gap_s:
+                self._good_since[i] = math.nan
         if self._under[i] and abs(self._estimate[i] - self._published[i]) >= _STEP_HYSTERESIS * cfg.effectiveness_step:
             self._published[i] = self._step(self._estimate[i])
+
+    def _extend(self, since: np.ndarray, last: np.ndarray, count: np.ndarray, i: int, now: float,
+                duration_s: float) -> bool:  # fmt: skip
+        """One more Status in thruster i's run (a new run if it had none, or its last evidence is
+        older than evidence_gap_s); True once the run is long enough and has min_evidence Status."""
+        cfg = self.config
+        if math.isnan(since[i]) or now - last[i] > cfg.evidence_gap_s:
+            since[i], count[i] = now, 0
+        last[i] = now
+        count[i] += 1
+        return bool(now - since[i] >= duration_s and count[i] >= cfg.min_evidence)
 
     def _judge(self, status: EscStatus, i: int, now: float, since_last: float) -> Evidence:
         """The Status' evidence (module docstring), with the ratio m/s̄ and ê updated if judged."""

@@ -30,7 +30,8 @@ def esc_process(port: int, times, ready, commanded, zeroed, stop, rt_priority: i
     """The plant's eight simulated ESC nodes over a ThrusterBank on the udp_multicast bus, on the
     wall clock, polled every millisecond. times[k] is when ESC k last received a command (the
     node's own stamp, which its 200 ms time-out counts from), times[N + k] when the time-out set
-    its output to zero. With `rt_priority`, it runs under SCHED_FIFO if allowed (`obfn-plant
+    its output to zero, times[2N + k] when the poll before that one began (the ESC's last chance
+    to stop earlier: it must lie before the time-out, or the stop came a poll late). With `rt_priority`, it runs under SCHED_FIFO if allowed (`obfn-plant
     --rt-priority` does the same); `realtime` says whether it does."""
     from autopilot.loop import set_realtime_priority
     from autopilot.vehicle.params import ThrusterSpec
@@ -41,6 +42,7 @@ def esc_process(port: int, times, ready, commanded, zeroed, stop, rt_priority: i
 
     running = [False] * N
     stopped = [False] * N
+    polls = [0.0, 0.0]  # when the previous and the present poll began
 
     class Watched(BankEscBackend):
         def set_command(self, index: int, value: float) -> None:
@@ -53,6 +55,7 @@ def esc_process(port: int, times, ready, commanded, zeroed, stop, rt_priority: i
             elif running[index]:
                 running[index], stopped[index] = False, True
                 times[N + index] = now
+                times[2 * N + index] = polls[0]
                 if all(stopped):
                     zeroed.set()
 
@@ -63,6 +66,7 @@ def esc_process(port: int, times, ready, commanded, zeroed, stop, rt_priority: i
                          clock=time.monotonic)  # fmt: skip
     ready.set()
     while not stop.is_set():
+        polls[0], polls[1] = polls[1], time.monotonic()
         escs.poll(timeout=0.001)
         for k, node in enumerate(escs.nodes):
             if node.last_command_time > -math.inf:  # -inf once the time-out has stopped it

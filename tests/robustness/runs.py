@@ -55,6 +55,7 @@ class SenderKill:
     last_command: np.ndarray  # per ESC, s before the kill
     zeroed: np.ndarray  # per ESC, s after the kill
     realtime: bool  # the ESC process ran under SCHED_FIFO
+    poll_before: np.ndarray  # per ESC, s after the kill: when the poll before the stopping one began
 
 
 def sender_kill(rt_priority: int = 10, timeout_s: float = 60.0) -> SenderKill:
@@ -62,7 +63,7 @@ def sender_kill(rt_priority: int = 10, timeout_s: float = 60.0) -> SenderKill:
     processes on udp_multicast; SIGKILL the commander and time each ESC's stop. The ESC process
     asks for SCHED_FIFO `rt_priority` (0: normal scheduling), as a real-time plant would."""
     port = free_udp_port()
-    times, realtime = SPAWN.Array("d", 2 * N), SPAWN.Value("b", 0)
+    times, realtime = SPAWN.Array("d", 3 * N), SPAWN.Value("b", 0)
     ready, commanded, zeroed, stop, sending = (SPAWN.Event() for _ in range(5))
     escs = SPAWN.Process(target=esc_process, args=(port, times, ready, commanded, zeroed, stop, rt_priority,
                                                    realtime), daemon=True)  # fmt: skip
@@ -78,7 +79,8 @@ def sender_kill(rt_priority: int = 10, timeout_s: float = 60.0) -> SenderKill:
         kill(sender)
         if not zeroed.wait(5.0):
             raise RuntimeError("some ESC kept its command after the sender died")
-        return SenderKill(kill_at - np.array(times[:N]), np.array(times[N:]) - kill_at, bool(realtime.value))
+        return SenderKill(kill_at - np.array(times[:N]), np.array(times[N : 2 * N]) - kill_at, bool(realtime.value),
+                          np.array(times[2 * N :]) - kill_at)
     finally:
         stop.set()
         if sender.is_alive():

@@ -17,21 +17,24 @@ from .procs import N
 from .runs import sender_kill
 from .targets import LossyRig as Rig
 
-ESC_POLL_S = 0.001  # the ESC process's poll period: the time-out is seen within one
-# What this shared virtual machine may add to the ESC process's wake-up: usually under a
-# millisecond, but up to about 25 ms when the VM's vCPU is not running (steal time), which even
-# SCHED_FIFO inside the guest cannot prevent. The benchmark reports the median and the worst.
-SCHEDULING_S = 0.050
+# This shared virtual machine stops running a process now and then (its vCPU not scheduled: 10 to
+# 200 ms, see BENCHMARKS.md), which even SCHED_FIFO inside the guest cannot prevent. The ESC's own
+# part is judged here: it stops at its first poll after the time-out, never a poll late. The wall
+# time from the kill to the stop, the host's wake-up included, is the benchmark's (median, worst).
+STALL_LIMIT_S = 1.0
 
 
-def test_killing_the_command_sender_stops_every_esc_within_200_ms():
+def test_killing_the_command_sender_stops_every_esc_at_its_first_poll_after_200_ms():
     """Two real processes on udp_multicast: the ESC nodes over the plant's thruster bank, and the
-    autopilot's commander at 400 Hz. SIGKILL the commander: each ESC's output is zero 200 ms
-    after the last command it had, so at most 200 ms (plus one poll) after the kill."""
+    autopilot's commander at 400 Hz. SIGKILL the commander: each ESC's output goes to zero 200 ms
+    after the last command it had, at the first poll after that (the poll before it began before
+    the time-out ran out), so 200 ms plus one poll after the kill when the host runs the process."""
     k = sender_kill()
     assert np.all(k.last_command >= 0.0)
-    assert np.all(k.zeroed + k.last_command >= ESC_COMMAND_TIMEOUT_S)  # the full time-out: no early stop
-    assert np.all(k.zeroed <= ESC_COMMAND_TIMEOUT_S + ESC_POLL_S + SCHEDULING_S), k
+    deadline = ESC_COMMAND_TIMEOUT_S - k.last_command  # per ESC, s after the kill
+    assert np.all(k.zeroed >= deadline)  # the full time-out: no early stop
+    assert np.all(k.poll_before < deadline), k  # and not a poll late
+    assert np.all(k.zeroed <= ESC_COMMAND_TIMEOUT_S + STALL_LIMIT_S), k
 
 
 def test_lost_repeated_and_reordered_frames_are_counted_and_never_make_a_wrong_command(request):

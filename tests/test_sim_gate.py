@@ -1,0 +1,126 @@
+"""The lockstep clock gate (`sil_plant.sim_gate`): its protocol between the two ends, and what it
+is for: a scenario run over the full SIL (two processes, MAVLink, CAN) is the same, frame for
+frame, every time it runs on one seed, whatever the host's speed did to the ground station's
+round trips.
+"""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autopilot.loop import read_record_log
+from sil_plant.scenario_file import parse_suite_scenario
+from sil_plant.scenario_runner import format_result, run_scenario
+from sil_plant.sim_gate import RELEASED, GateError, PlantGate, RunnerGate
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+@pytest.fixture
+def ends():
+    a, b = socket.socketpair()
+    runner, plant = RunnerGate(a, rate_hz=400.0), PlantGate(b)
+    yield runner, plant
+    runner.close()
+    plant.close()
+
+
+def test_the_plant_holds_at_frame_0_until_told_and_then_at_the_frame_named(ends) -> None:
+    runner, plant = ends
+    assert plant.must_hold(0)
+    assert runner.poll() and runner.held == 0 and runner.t == 0.0  # "held 0" came back
+    runner.request(runner.frame_at(0.5))  # 0.5 s at 400 Hz: frame 200
+    assert not any(plant.must_hold(k) for k in range(1, 200))
+    assert not runner.poll()  # not there yet
+    assert plant.must_hold(200) and plant.must_hold(200)  # it stays, and says so once
+    assert runner.poll() and runner.held == 200 and runner.t == pytest.approx(0.5)
+    assert plant.must_hold(200)
+    assert runner._lines.read() == []  # held at 200 is said once, however often the plant asks
+
+
+def test_a_time_between_frames_holds_at_the_next_frame_and_never_behind(ends) -> None:
+    runner, _ = ends
+    assert runner.frame_at(0.0) == 0
+    assert runner.frame_at(1.0) == 400  # exact, despite 1.0 * 400 in floating point
+    assert runner.frame_at(1.0001) == 401
+    assert runner.frame_at(-3.0) == 0
+    runner.held = 10
+    with pytest.raises(ValueError, match="behind"):
+        runner.request(5)
+
+
+def test_released_never_holds_again_and_a_closed_runner_releases(ends) -> None:
+    runner, plant = ends
+    runner.request(RELEASED)
+    assert not plant.must_hold(0) and not plant.must_hold(10**6)
+    a, b = socket.socketpair()
+    lone = PlantGate(b)
+    assert lone.must_hold(0)
+    a.close()  # the runner went away: the plant runs on
+    assert not lone.must_hold(0)
+    lone.close()
+
+
+def test_garbage_on_the_gate_is_a_clear_error(ends) -> None:
+    runner, plant = ends
+    runner._lines.send("walk 3")
+    with pytest.raises(GateError, match="expected 'run K'"):
+        plant.update()
+    runner._lines.send("run three")
+    with pytest.raises(GateError, match="not an integer"):
+        plant.update()
+    runner._lines.sock.sendall(b"x" * 100)
+    with pytest.raises(GateError, match="longer than"):
+        plant.update()
+
+
+SHORT_RUN = """
+name = "gate-determinism"
+world = "paper_abrupt.toml"
+world_without = ["faults", "initial.nu"]
+[run]
+duration_s = 4.0
+[mission]
+kind = "paper_spiral"
+[[gcs]]
+at_s = 1.5
+action = "inject"
+thruster = 1
+type = "abrupt"
+[[gcs]]
+at_s = 2.5
+action = "param"
+name = "SYS_FAILURE_EN"
+value = 1
+[[expect]]
+metric = "funnel_violations"
+max = 0
+"""
+
+
+@pytest.mark.slow
+def test_a_lockstep_scenario_run_is_the_same_frame_for_frame_every_time(tmp_path: Path) -> None:
+    """Two runs of one scenario (spiral, a fault injected and a parameter set over MAVLink at set
+    times) over the full SIL: the plant's truth and the autopilot's commands are bit-identical."""
+    sc = parse_suite_scenario(SHORT_RUN, "gate-determinism", base=SCENARIOS)
+    runs = [run_scenario(sc, tmp_path / f"run{i}") for i in (1, 2)]
+    for r in runs:
+        assert r.passed, format_result(r)
+        assert r.t0 == 0.0  # the mission starts on frame 0: set-up took no simulated time
+        assert [c.shown for c in r.checks if c.source == "gcs"] == ["accepted", "accepted"], format_result(r)
+    truth = [read_record_log(r.paths.truth)[0] for r in runs]
+    logs = [read_record_log(r.paths.autopilot_log)[0] for r in runs]
+    n = min(len(truth[0]), len(truth[1]))
+    assert n >= 4.0 * 400  # every frame of the 4 s
+    assert np.array_equal(truth[0][:n], truth[1][:n])
+    m = min(len(logs[0]), len(logs[1]))
+    assert np.array_equal(logs[0]["commands"][:m], logs[1]["commands"][:m])
+    assert np.array_equal(logs[0]["t"][:m], logs[1]["t"][:m])
+    # and the fault landed on its frame: T-1's effectiveness leaves 1 at mission time 1.5 s
+    t, eff = truth[0]["t"], truth[0]["effectiveness"][:, 0]
+    first = t[np.flatnonzero(eff < 1.0)[0]]
+    assert first == pytest.approx(1.5, abs=1.5 / 400)
