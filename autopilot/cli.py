@@ -20,12 +20,9 @@ cleanly: the last command sent is zero thrust and the log is flushed.
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import logging
 import math
-import signal
-import threading
 import time
 from pathlib import Path
 
@@ -39,15 +36,46 @@ from autopilot.app import (
     FaultAllocation,
     estimator_funnel,
 )
-from autopilot.control import AdaptiveGains, ControllerKind, FunnelSpec, PIDGains, PPATCGains, RbfSpec
-from autopilot.loop import FixedRateLoop, LoopTiming, SocketWait, Stage, TickTimer, run_lockstep, set_realtime_priority
+from autopilot.control import (
+    AdaptiveGains,
+    ControllerKind,
+    FunnelSpec,
+    PIDGains,
+    PPATCGains,
+    RbfSpec,
+)
+from autopilot.loop import (
+    FixedRateLoop,
+    LoopTiming,
+    SocketWait,
+    Stage,
+    TickTimer,
+    run_lockstep,
+)
 from autopilot.mavlink.links import DEFAULT_LINKS, LinkSpec
 from autopilot.mavlink.mission import from_wpl
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.modes import FlightMode
 from autopilot.params_store import ParamFileError, ParamStore
-from autopilot.sensor_link import DEFAULT_SENSOR_PORT, ClockMode, SensorLinkConfig, SensorLinkReceiver
-from thruster_bus.bus import BusConfig, BusKind, add_bus_arguments, config_from_args, open_bus
+from autopilot.process import (
+    add_process_arguments,
+    configure_logging,
+    freeze_heap,
+    start_process,
+)
+from autopilot.sensor_link import (
+    DEFAULT_SENSOR_PORT,
+    ClockMode,
+    SensorLinkConfig,
+    SensorLinkReceiver,
+)
+from thruster_bus.bus import (
+    BusConfig,
+    BusKind,
+    add_bus_arguments,
+    config_from_args,
+    open_bus,
+)
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.health import ThrusterCurve
 from thruster_bus.messages import NODE_STATUS, NodeStatus
@@ -124,16 +152,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-default-links", action="store_true", help="only the --mavlink links")
     p.add_argument("--param-file", type=Path, default=None)
     p.add_argument("--mission-file", type=Path, default=None, help="where uploaded missions are kept")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="run under SCHED_FIFO at priority N (1..99; needs CAP_SYS_NICE); 0: normal scheduling")
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_process_arguments(p)
     add_bus_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
+    configure_logging(args)
     params = ParamStore()
     try:
         if args.param_file is not None and args.param_file.exists():
@@ -161,13 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"obfn-autopilot: {exc}")
         return 2
     lockstep = not args.realtime
-    if args.rt_priority:
-        refused = set_realtime_priority(args.rt_priority)
-        if refused:
-            log.warning("%s; running with normal scheduling", refused)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = start_process(args, log)
 
     sim = SimClock()
     t_start = time.monotonic()
@@ -201,8 +221,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{describe_bus(bus_config)}; MAVLink {', '.join(s.url for s in links) or 'off'}", flush=True)
 
     duration = args.duration
-    gc.collect()
-    gc.freeze()  # everything built so far is permanent: the loop's collections stay small
+    freeze_heap()
     try:
         if lockstep:
             last = -math.inf

@@ -30,11 +30,9 @@ pose_rate_hz is raised to it), so every tick gets the state of its own instant.
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import logging
 import math
-import signal
 import threading
 import time
 from dataclasses import replace
@@ -43,7 +41,13 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.cli import describe_bus
-from autopilot.loop import FixedRateLoop, RecordLog, set_realtime_priority
+from autopilot.loop import FixedRateLoop, RecordLog
+from autopilot.process import (
+    add_process_arguments,
+    configure_logging,
+    freeze_heap,
+    start_process,
+)
 from autopilot.sensor_link import DEFAULT_SENSOR_PORT, DEFAULT_TRUTH_PORT
 from sil_plant.escs import BankEscBackend
 from sil_plant.plant import Plant
@@ -229,16 +233,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hold-fd", type=int, default=None, metavar="FD",
                    help="lockstep: hold at the frames a scenario runner names on this inherited socket "
                         "(sil_plant.sim_gate); the run holds at frame 0 until told more")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="run under SCHED_FIFO at priority N (1..99; needs CAP_SYS_NICE); 0: normal scheduling")
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_process_arguments(p)
     add_bus_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
+    configure_logging(args)
     try:
         scenario = load_scenario(args.scenario) if args.scenario is not None else default_scenario()
         if args.sensors is not None:
@@ -256,13 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"obfn-plant: {exc}")
         return 2
-    if args.rt_priority:
-        refused = set_realtime_priority(args.rt_priority)
-        if refused:
-            log.warning("%s; running with normal scheduling", refused)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = start_process(args, log)
     truth = ("127.0.0.1", args.truth_port) if args.truth_port else None
     sender = SensorLinkSender(("127.0.0.1", args.sensor_port), truth, args.truth_rate, scenario.outages,
                               sensors=scenario.plant.sensors)
@@ -279,8 +275,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{'perfect' if scenario.perfect else 'default'}; sensor link udp 127.0.0.1:{args.sensor_port}, "
           f"truth {f'udp 127.0.0.1:{args.truth_port}' if truth else 'off'}, CAN {describe_bus(bus_config)}",
           flush=True)
-    gc.collect()
-    gc.freeze()  # the plant's objects are permanent: the loop's collections stay small
+    freeze_heap()
     try:
         if args.realtime:
             done = proc.run_realtime(args.duration, stop)

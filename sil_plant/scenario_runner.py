@@ -4,9 +4,15 @@ autotest: pass or fail per expectation, with the value measured.
 The plant and the autopilot run as two processes (`sil_plant.sil_launch`); this process is the
 ground station (`ground_tools.GroundStation`, MAVLink only, recording the tlog): it boots the
 autopilot with the scenario's parameters, uploads the mission, arms (retrying while the pre-arm
-checks refuse), starts the mission, plays the timeline on the vehicle's clock (simulated time in
-lockstep), sends its heartbeats every 0.5 s of vehicle time unless the timeline silences it, and
-stops both processes when the run's duration has passed.
+checks refuse), starts the mission, plays the timeline on the vehicle's clock, sends its
+heartbeats every 0.5 s of vehicle time unless the timeline silences it, and stops both processes
+when the run's duration has passed.
+
+In lockstep all of that happens with the run held (`sil_plant.sim_gate`): the plant stops at
+frame 0 for the set-up (the mission starts on frame 0), at each action's frame until the action
+is answered, between arming tries (ARM_RETRY_S of simulated time apart) and at the end. So every
+action lands on its frame and a run is the same, bit for bit, for a seed, whatever the host's
+speed (tests/test_sim_gate.py). In real time the timeline follows the vehicle time heard.
 
 Where each expectation is measured (`Metric.source`):
 - tlog: the FUNNEL stream (error e and the funnel's bounds, 10 Hz) through `ground_tools.tlog`;

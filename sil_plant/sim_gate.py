@@ -41,7 +41,6 @@ class _Lines:
         self.closed = False
 
     def read(self) -> list[str]:
-        lines: list[str] = []
         while not self.closed:
             try:
                 data = self.sock.recv(4096)

@@ -306,12 +306,12 @@ class HealthMonitor:
         if evidence is Evidence.DEFICIT:
             self.deficits[i] += 1
             self._good_since[i] = math.nan
-            if self._extend(self._deficit_since, self._deficit_last, self._deficit_count, i, now, cfg.trip_time_s):
-                if not self._under[i]:
-                    self._under[i] = True
-                    self._published[i] = self._step(self._estimate[i])
-                    if self.first_flagged_at[i] is None:
-                        self.first_flagged_at[i] = now
+            tripped = self._extend(self._deficit_since, self._deficit_last, self._deficit_count, i, now, cfg.trip_time_s)
+            if tripped and not self._under[i]:
+                self._under[i] = True
+                self._published[i] = self._step(self._estimate[i])
+                if self.first_flagged_at[i] is None:
+                    self.first_flagged_at[i] = now
         elif evidence is Evidence.GOOD:
             self._deficit_since[i] = math.nan
             if self._under[i] and self._extend(self._good_since, self._good_last, self._good_count, i, now,
