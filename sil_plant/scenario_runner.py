@@ -172,8 +172,9 @@ class LinkWatch:
 
 class _Runner:
     def __init__(self, sc: SuiteScenario, out: Path, timing: TimingMode, record_can: bool,
-                 progress: Progress | None) -> None:  # fmt: skip
+                 progress: Progress | None, extra_links: tuple[str, ...] = ()) -> None:  # fmt: skip
         self.sc, self.out, self.timing, self.record_can, self.progress = sc, out, timing, record_can, progress
+        self.extra_links = extra_links
         self.checks: list[Check] = []
         self._tool: ThrusterCommander | None = None  # on the CAN bus while an esc_offline write is pending
         self._esc_jobs: list[tuple[str, Action, FaultInjection]] = []  # (label, action, GetSet job)
@@ -195,7 +196,8 @@ class _Runner:
         watch = LinkWatch(conn)
         conn.hooks.append(watch)
         spec = LaunchSpec(world, out, conn.conn.port.getsockname()[1], sc.run.rate_hz, sc.run.sensors, self.timing,
-                          sc.run.speedup, params, None, sc.run.fault_allocation, self.record_can)  # fmt: skip
+                          sc.run.speedup, params, None, sc.run.fault_allocation, self.record_can,
+                          self.extra_links)  # fmt: skip
         try:
             with SilProcesses(spec) as sil:
                 try:
@@ -496,9 +498,10 @@ def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndar
 
 
 def run_scenario(sc: SuiteScenario, out: Path, timing: TimingMode = TimingMode.LOCKSTEP, record_can: bool = False,
-                 progress: Progress | None = None) -> ScenarioResult:  # fmt: skip
-    """Run one scenario; RunFailed if the SIL could not be run to its end."""
-    return _Runner(sc, Path(out), timing, record_can, progress).run()
+                 progress: Progress | None = None, extra_links: tuple[str, ...] = ()) -> ScenarioResult:  # fmt: skip
+    """Run one scenario; RunFailed if the SIL could not be run to its end. `extra_links`: more
+    MAVLink links the autopilot opens besides the runner's (other ground stations, a load)."""
+    return _Runner(sc, Path(out), timing, record_can, progress, extra_links).run()
 
 
 def format_result(r: ScenarioResult) -> str:

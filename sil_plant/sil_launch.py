@@ -56,6 +56,7 @@ class LaunchSpec:
     controller: ControllerKind | None = None  # None: CTL_TYPE from the parameters
     fault_allocation: FaultAllocation = FaultAllocation.REALLOCATE
     record_can: bool = False
+    extra_links: tuple[str, ...] = ()  # more MAVLink links for the autopilot (`--mavlink URL` each)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -96,6 +97,8 @@ class SilProcesses:
             autopilot += ["--param-file", str(spec.param_file)]
         if spec.controller is not None:
             autopilot += ["--controller", spec.controller.value]
+        for url in spec.extra_links:
+            autopilot += ["--mavlink", url]
         plant = [sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(spec.world), "--truth-port", "0",
                  "--record", str(self.paths.truth)]  # fmt: skip
         self.gate: RunnerGate | None = None

@@ -13,12 +13,9 @@ import numpy as np
 import pytest
 
 from autopilot.loop import read_record_log
-from sil_plant.scenario_file import parse_suite_scenario
+from sil_plant.scenario_file import load_suite_scenario
 from sil_plant.scenario_runner import format_result, run_scenario
 from sil_plant.sim_gate import RELEASED, GateError, PlantGate, RunnerGate
-
-SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
-
 
 @pytest.fixture
 def ends():
@@ -78,35 +75,14 @@ def test_garbage_on_the_gate_is_a_clear_error(ends) -> None:
         plant.update()
 
 
-SHORT_RUN = """
-name = "gate-determinism"
-world = "paper_abrupt.toml"
-world_without = ["faults", "initial.nu"]
-[run]
-duration_s = 4.0
-[mission]
-kind = "paper_spiral"
-[[gcs]]
-at_s = 1.5
-action = "inject"
-thruster = 1
-type = "abrupt"
-[[gcs]]
-at_s = 2.5
-action = "param"
-name = "SYS_FAILURE_EN"
-value = 1
-[[expect]]
-metric = "funnel_violations"
-max = 0
-"""
+SHORT_RUN = Path(__file__).resolve().parent / "data" / "short_spiral_fault.toml"
 
 
 @pytest.mark.slow
 def test_a_lockstep_scenario_run_is_the_same_frame_for_frame_every_time(tmp_path: Path) -> None:
     """Two runs of one scenario (spiral, a fault injected and a parameter set over MAVLink at set
     times) over the full SIL: the plant's truth and the autopilot's commands are bit-identical."""
-    sc = parse_suite_scenario(SHORT_RUN, "gate-determinism", base=SCENARIOS)
+    sc = load_suite_scenario(SHORT_RUN)
     runs = [run_scenario(sc, tmp_path / f"run{i}") for i in (1, 2)]
     for r in runs:
         assert r.passed, format_result(r)

@@ -1,17 +1,28 @@
 """Load: ten ground stations at once and a flood of junk at the vehicle's ground-station port while
-it streams and polls at 400 Hz. Functional invariants only (timing is the benchmark's): every
-ground station still gets its heartbeats and its answers, and junk earns no one telemetry."""
+it streams and polls at 400 Hz. Functional invariants (timing in real time is the benchmark's):
+every ground station still gets its heartbeats and its answers, junk earns no one telemetry, and
+over the full SIL in lockstep the flight under that load is the quiet flight, frame for frame."""
 
 from __future__ import annotations
 
 import random
 import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
 
 from autopilot.mavlink.codec import Refusal
 from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import MAX_PEERS, LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 
+from autopilot.loop import read_record_log
+from sil_plant.scenario_file import load_suite_scenario
+from sil_plant.scenario_runner import format_result, run_scenario
+from thruster_bus.bus import free_udp_port
+
+from .procs import SPAWN, load_process
 from .targets import count_heartbeats, drain
 
 LOOP_HZ = 400
@@ -109,3 +120,41 @@ def test_junk_from_many_addresses_neither_crowds_out_a_ground_station_nor_gets_t
         for s in junk:
             s.close()
         rig.close()
+
+
+SHORT_RUN = Path(__file__).resolve().parents[1] / "data" / "short_spiral_fault.toml"
+
+
+@pytest.mark.slow
+def test_in_lockstep_the_flight_under_load_is_the_quiet_flight_bit_for_bit(tmp_path: Path) -> None:
+    """The short spiral with its fault over the full SIL (two processes, MAVLink, CAN), twice on one
+    seed with the same links: quiet, then with ten ground stations and 1000 junk datagrams a second
+    at the autopilot's second udpin port from a process of their own. MAVLink is served between
+    ticks and changes nothing the loop computes: the plant's truth and every command are the same.
+    (What the load costs in real time, jitter and tracking, is bench/bench_load.py's.)"""
+    sc = load_suite_scenario(SHORT_RUN)
+    port = free_udp_port()
+    links = (f"udpin:127.0.0.1:{port}",)
+    quiet = run_scenario(sc, tmp_path / "quiet", extra_links=links)
+    heard, asked, answered = (SPAWN.Array("q", N_GCS) for _ in range(3))
+    ready = SPAWN.Event()
+    load = SPAWN.Process(target=load_process, args=(port, 600.0, N_GCS, JUNK_PER_S, ready, heard, asked, answered),
+                         daemon=True)  # fmt: skip
+    load.start()
+    try:
+        assert ready.wait(60.0), "the load process did not start"
+        loaded = run_scenario(sc, tmp_path / "loaded", extra_links=links)
+    finally:
+        load.terminate()
+        load.join(10.0)
+    for r in (quiet, loaded):
+        assert r.passed, format_result(r)
+    # the load reached the vehicle: every station heard it and had its parameter reads answered
+    assert min(heard) >= 1 and min(answered) >= 1, (list(heard), list(answered))
+    truth = [read_record_log(r.paths.truth)[0] for r in (quiet, loaded)]
+    logs = [read_record_log(r.paths.autopilot_log)[0] for r in (quiet, loaded)]
+    n = min(map(len, truth))
+    assert n >= sc.run.duration_s * sc.run.rate_hz
+    assert np.array_equal(truth[0][:n], truth[1][:n])
+    m = min(map(len, logs))
+    assert np.array_equal(logs[0]["commands"][:m], logs[1]["commands"][:m])
