@@ -17,6 +17,7 @@ from sil_plant.scenario_file import load_suite_scenario
 from sil_plant.scenario_runner import format_result, run_scenario
 from sil_plant.sim_gate import RELEASED, GateError, PlantGate, RunnerGate
 
+
 @pytest.fixture
 def ends():
     a, b = socket.socketpair()
