@@ -408,8 +408,8 @@ def run() -> list[Figure]:
         Figure("spiral, loaded: overruns", ld.overruns, "ticks", "", None,
                f"of {ld.ticks}; {ld.missed} deadlines skipped"),
         Figure("loaded / quiet: overruns", r_over, "×", within, r_over <= TARGET_RATIO,
-               "the issue's third timing figure against quiet; about one a second is the tick's own "
-               "TickTimer.summary() for telemetry's loop statistics (2-4 ms here), most of the rest stalls of the host"),
+               "the issue's third timing figure against quiet; most are stalls of the host (the tick's own loop "
+               "statistics for telemetry, TickTimer.recent over the last second once a second, take about 0.15 ms)"),
         Figure("spiral, quiet: tick compute p99", q.compute_p99_s * 1e6, "µs", "", None,
                f"the whole tick (sensors to log); p50 {q.compute_p50_s * 1e6:.0f} µs"),
         Figure("spiral, loaded: tick compute p99", ld.compute_p99_s * 1e6, "µs", "", None,
