@@ -293,6 +293,7 @@ class _Detection:
     abrupt_s: float  # 50 % loss (eq. 32) under a steady 0.6 command: onset to UNDERPERFORMING
     abrupt_chatter_s: float  # the same under ±1 chatter at 100 Hz (mean thrust 0.56 of full)
     incipient_s: float  # eq. (33), loss 0.5, τ 5 s, steady 0.6
+    abrupt_gaps_s: float  # the abrupt loss under 0.6 for 0.2 s, 0.05 (too small to judge) for 0.1 s, repeating
     effectiveness: float  # the allocator's weight for the abrupt thruster 2 s after onset
     reversal_alarms: int  # UNDERPERFORMING raised on a healthy bank, full reversals
     reversal_deficits: int  # healthy Status judged a deficit there (each one short of an alarm)
@@ -331,10 +332,12 @@ def _detection() -> _Detection:
 
     steady = lambda k: np.full(8, 0.6)  # noqa: E731
     forward_chatter = lambda k: chatter(k, ((4, 1),) * 8)  # noqa: E731  100 Hz, 3/4 forward
+    gaps = lambda k: np.full(8, 0.6 if k % 120 < 80 else 0.05)  # noqa: E731  a third of the time unjudged
     delays, weight = [], math.nan
     for label, kind, shape, command in (("abrupt", 4, {"loss": 0.5}, steady),
                                         ("abrupt-chatter", 4, {"loss": 0.5}, forward_chatter),
-                                        ("incipient", 5, {"loss": 0.5, "tau_s": 5.0}, steady)):
+                                        ("incipient", 5, {"loss": 0.5, "tau_s": 5.0}, steady),
+                                        ("abrupt-gaps", 4, {"loss": 0.5}, gaps)):
         bank, escs, ap = setup(f"bench-detect-{label}")
         k = 0
         while bank.t < 1.0:
@@ -386,7 +389,7 @@ def _detection() -> _Detection:
         escs.close()
         ap.close()
     (rev_alarms, rev_deficits, rev_judged), (ch_alarms, ch_deficits, ch_judged) = counts
-    return _Detection(delays[0], delays[1], delays[2], weight, rev_alarms, rev_deficits, ch_alarms, ch_deficits,
+    return _Detection(delays[0], delays[1], delays[2], delays[3], weight, rev_alarms, rev_deficits, ch_alarms, ch_deficits,
                       rev_judged + ch_judged, seconds * 8)
 
 
@@ -431,6 +434,11 @@ def run() -> list[Figure]:
                "Status at 20 Hz: bound 0.3 s + 2 Status periods + a tick)"),
         Figure("abrupt 50 % loss detection, ±1 chatter", det.abrupt_chatter_s, "s", "", None,
                "the same under a 100 Hz ±1 square wave, 3/4 forward (0.56 of full thrust on average)"),
+        Figure("abrupt 50 % loss detection, a third of the Status unjudged", det.abrupt_gaps_s, "s", "", None,
+               "the command 0.6 for 0.2 s, then 0.05 (below the judging threshold) for 0.1 s, repeating, as "
+               "PPATC's zero crossings leave most Status without evidence: a deficit run holds through them "
+               "(evidence_gap_s 0.5 s), so no 0.3 s of deficits need be unbroken (at 3a1f79d, where each unjudged Status "
+               "restarted the trip timer, this loss was not flagged within 10 s)"),
         Figure("effectiveness given to the allocator, 50 % loss", det.effectiveness, "", "", None,
                "the flagged thruster's weight 2 s after onset: its estimated delivered ratio in 0.1 steps "
                "(B0 (I − K), eq. 2), not 0: still commanded, still judged"),
