@@ -273,6 +273,7 @@ def _codec_cost() -> tuple[float, float, float]:
                 out = rx.feed(f, 0.0)
             assert decode_raw_command(out.payload) == cmd
         dec.append((time.perf_counter() - t0) / per * 1e6)
+    bus.shutdown()
     import dronecan
     from dronecan.transport import Frame, Transfer
 
