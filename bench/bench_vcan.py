@@ -120,6 +120,7 @@ def _time_make(extra: list[str]) -> tuple[float, str, tuple[float, float] | None
 def run() -> list[Figure]:
     figures: list[Figure] = []
     missing = vcan_image.missing_host_packages()
+    (ROOT / ".cache").mkdir(exist_ok=True)  # a fresh clone has none yet
     cold_cache = Path(tempfile.mkdtemp(prefix="vcan-cold-", dir=ROOT / ".cache"))
     try:
         cold, load, _ = _time_make([f"VCAN_CACHE={cold_cache}"])
