@@ -107,9 +107,10 @@ def render(data: dict) -> str:
         "",
         "Read the tail figures (p99, max, overruns) with this machine in mind: a 2-core VM whose host",
         "stalls every process, SCHED_FIFO or not, for 10-200 ms, at times several a second. A 400 Hz loop",
-        "that does nothing has a jitter p99 of 1.8-5.8 ms here (bench_robustness, bench_load: 'empty",
-        "loop'), so a p99 target below that cannot be shown on this host, and two runs of the same",
-        "condition differ by more than 10 %. Medians and CPU-time figures are not affected that way.",
+        "that does nothing has a jitter p99 of 0.8 to 9.7 ms here from one run to the next",
+        "(bench_robustness, bench_load: 'empty loop'), so a p99 target below that cannot be shown on",
+        "this host, and two runs of the same condition can differ by more than 10 %. Medians and",
+        "CPU-time figures are not affected that way.",
         "",
     ]
     for module, entry in sorted(data["benchmarks"].items()):
