@@ -174,8 +174,7 @@ def run_demo(out: Path, spiral_s: float = 60.0, rate_hz: float = 400.0, can_log:
                   bar_format="{desc} {bar} {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]") as bar:  # fmt: skip
 
             def progress(t: float, total: float) -> None:
-                bar.n = max(t, 0.0)
-                bar.refresh()
+                bar.update(max(t, 0.0) - bar.n)  # redrawn at tqdm's own pace (mininterval), not every message
 
             result = run_scenario(sc, out / kind.value.lower(), TimingMode.LOCKSTEP, can_log, progress)
         failed = [c for c in result.checks if not c.passed and c.source == "gcs"]
