@@ -243,11 +243,8 @@ class _Runner:
                 self._run_to(conn, sil, t0 + a.at_s, t0)
                 if a.kind is ActionKind.ESC_OFFLINE:
                     self._esc_offline(sil, a, self._now(watch) - t0)
-                    while self._gate is not None and self._tool is not None:  # held until the ESC answered
-                        if not sil.alive():
-                            raise RunFailed(f"a process ended at vehicle t = {watch.t:.2f} s:\n{sil.console()}")
-                        self._poll_tool()
-                        conn.poll(POLL_S)
+                    if self._gate is not None:  # held until the ESC answered (the tool then leaves)
+                        self._serve(conn, sil, lambda: self._tool is None, t0)
                 else:
                     self._act(gs, watch, a, t0)
             self._run_to(conn, sil, end, t0)
@@ -265,23 +262,34 @@ class _Runner:
         exactly: what it says now (a STATUSTEXT) is stamped with the held frame's time."""
         gate, watch = self._gate, self._watch
         assert watch is not None
-        if gate is not None:
-            k = gate.frame_at(t)
-            if k != gate.held or gate.requested != k:
-                gate.request(k)
-            deadline = time.monotonic() + GATE_TIMEOUT_S + GATE_WALL_PER_S * max(t - gate.t, 0.0)
-        while True:
+        if gate is None:
+            self._serve(conn, sil, lambda: watch.t >= t, t0)
+            return
+        k = gate.frame_at(t)
+        if k != gate.requested:
+            gate.request(k)
+        deadline = time.monotonic() + GATE_TIMEOUT_S + GATE_WALL_PER_S * max(t - gate.t, 0.0)
+
+        def stuck() -> str | None:
+            if gate.closed or time.monotonic() > deadline:
+                return f"the plant did not reach t = {t:.3f} s (held at {gate.t:.3f} s)"
+            return None
+
+        self._serve(conn, sil, gate.poll, t0, stuck)
+        watch.t = max(watch.t, gate.t)
+
+    def _serve(self, conn: Connection, sil: SilProcesses, done: Callable[[], bool], t0: float = 0.0,
+               stuck: Callable[[], str | None] = lambda: None) -> None:  # fmt: skip
+        """Serve the link (and the CAN tool) until done(); a RunFailed if a process ends or stuck()
+        says why the wait is over."""
+        watch = self._watch
+        assert watch is not None
+        while not done():
             if not sil.alive():
                 raise RunFailed(f"a process ended at vehicle t = {watch.t:.2f} s:\n{sil.console()}")
-            if gate is not None:
-                if gate.poll():
-                    watch.t = max(watch.t, gate.t)
-                    return
-                if gate.closed or time.monotonic() > deadline:
-                    raise RunFailed(f"the plant did not reach t = {t:.3f} s (held at {gate.t:.3f} s):\n"
-                                    f"{sil.console()}")
-            elif watch.t >= t:
-                return
+            why = stuck()
+            if why is not None:
+                raise RunFailed(f"{why}:\n{sil.console()}")
             if self._tool is not None:
                 self._poll_tool()
             conn.poll(POLL_S)

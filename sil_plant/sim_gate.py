@@ -12,7 +12,8 @@ frame by frame, `tests/test_sim_gate.py`).
 
 The two ends share a stream socket pair that `SilProcesses` creates (the plant's end is inherited:
 `obfn-plant --hold-fd N`). On it, one ASCII line per message:
-    runner → plant   ``run K``    integrate up to frame K and hold there (K = -1: never hold again)
+    runner → plant   ``run K``    integrate up to frame K and hold there (K = -1: never hold again);
+                                 K never goes back, so the plant reads the socket only once there
     plant  → runner  ``held K``   frame K is published and answered; the plant holds
 A plant started with the gate holds at frame 0 until it is told more. If the runner's end closes,
 the plant runs on (`stop()` of the processes ends it).
@@ -99,7 +100,10 @@ class PlantGate:
             self.hold_at = RELEASED
 
     def must_hold(self, k: int) -> bool:
-        """Frame k is published and answered: stay at it? Says `held k` once when it does."""
+        """Frame k is published and answered: stay at it? Says `held k` once when it does. Before
+        the frame to hold at (requests only move forward) and once released, no system call."""
+        if self.hold_at == RELEASED or k < self.hold_at:
+            return False
         self.update()
         if self.hold_at == RELEASED or k < self.hold_at:
             return False
@@ -134,9 +138,10 @@ class RunnerGate:
         return self.time_of(self.held) if self.held >= 0 else math.nan
 
     def request(self, k: int) -> None:
-        """Run to frame k and hold there (RELEASED: run on)."""
-        if k != RELEASED and k < self.held:
-            raise ValueError(f"gate: frame {k} is behind the held frame {self.held}")
+        """Run to frame k and hold there (RELEASED: run on). Requests only move forward."""
+        if self.requested == RELEASED or (k != RELEASED and k < max(self.requested, self.held)):
+            raise ValueError(f"gate: frame {k} is behind the requested frame {self.requested} "
+                             f"(held at {self.held})")
         self.requested = k
         self._lines.send(f"run {k}")
 

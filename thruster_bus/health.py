@@ -171,6 +171,30 @@ class DetectorConfig:
             raise ValueError("effectiveness_step and min_effectiveness must be in (0, 1]")
 
 
+class _EvidenceRun:
+    """Per thruster, an unbroken run of one kind of evidence (deficit or good): when it began, its
+    last Status and how many it has had. Status without evidence neither extend nor end it."""
+
+    def __init__(self, n: int, config: DetectorConfig) -> None:
+        self.config = config
+        self._since = np.full(n, math.nan)
+        self._last = np.full(n, math.nan)
+        self._count = np.zeros(n, dtype=np.int64)
+
+    def end(self, i: int) -> None:
+        self._since[i] = math.nan
+
+    def extend(self, i: int, now: float, duration_s: float) -> bool:
+        """One more Status in thruster i's run (a new run if it had none, or its last Status is
+        older than evidence_gap_s); True once it has lasted duration_s with min_evidence Status."""
+        cfg = self.config
+        if math.isnan(self._since[i]) or now - self._last[i] > cfg.evidence_gap_s:
+            self._since[i], self._count[i] = now, 0
+        self._last[i] = now
+        self._count[i] += 1
+        return bool(now - self._since[i] >= duration_s and self._count[i] >= cfg.min_evidence)
+
+
 class HealthMonitor:
     """Per-thruster health flags and allocator weights (effectiveness); fed by commands, Status and
     NodeStatus. `on_command` runs every tick and allocates nothing."""
@@ -192,12 +216,8 @@ class HealthMonitor:
         self._last_heard = np.full(n, start_time)  # offline clock starts at start-up
         self._last_status = np.full(n, start_time)
         self._node_error = np.zeros(n, dtype=bool)
-        self._deficit_since = np.full(n, math.nan)  # the deficit run: its start, last Status, count
-        self._deficit_last = np.full(n, math.nan)
-        self._deficit_count = np.zeros(n, dtype=np.int64)
-        self._good_since = np.full(n, math.nan)  # the good run, the same
-        self._good_last = np.full(n, math.nan)
-        self._good_count = np.zeros(n, dtype=np.int64)
+        self._deficit_run = _EvidenceRun(n, config)
+        self._good_run = _EvidenceRun(n, config)
         self._under = np.zeros(n, dtype=bool)
         self._ratio = np.full(n, math.nan)
         self._estimate = np.ones(n)  # ê: the delivered ratio, averaged over judged Status
@@ -305,37 +325,21 @@ class HealthMonitor:
         cfg = self.config
         if evidence is Evidence.DEFICIT:
             self.deficits[i] += 1
-            self._good_since[i] = math.nan
-            tripped = self._extend(self._deficit_since, self._deficit_last, self._deficit_count, i, now, cfg.trip_time_s)
-            if tripped and not self._under[i]:
+            self._good_run.end(i)
+            if self._deficit_run.extend(i, now, cfg.trip_time_s) and not self._under[i]:
                 self._under[i] = True
                 self._published[i] = self._step(self._estimate[i])
                 if self.first_flagged_at[i] is None:
                     self.first_flagged_at[i] = now
         elif evidence is Evidence.GOOD:
-            self._deficit_since[i] = math.nan
-            if self._under[i] and self._extend(self._good_since, self._good_last, self._good_count, i, now,
-                                               cfg.clear_time_s):  # fmt: skip
+            self._deficit_run.end(i)
+            if self._under[i] and self._good_run.extend(i, now, cfg.clear_time_s):
                 self._under[i] = False
-                self._good_since[i] = math.nan
-        else:  # no evidence: a run holds, for evidence_gap_s since its last Status
-            if now - self._deficit_last[i] > cfg.evidence_gap_s:
-                self._deficit_since[i] = math.nan
-            if now - self._good_last[i] > cfg.evidence_gap_s:
-                self._good_since[i] = math.nan
+                self._good_run.end(i)
+        # no evidence: both runs hold (one whose last Status is older than evidence_gap_s is over,
+        # which its next extend() sees)
         if self._under[i] and abs(self._estimate[i] - self._published[i]) >= _STEP_HYSTERESIS * cfg.effectiveness_step:
             self._published[i] = self._step(self._estimate[i])
-
-    def _extend(self, since: np.ndarray, last: np.ndarray, count: np.ndarray, i: int, now: float,
-                duration_s: float) -> bool:  # fmt: skip
-        """One more Status in thruster i's run (a new run if it had none, or its last evidence is
-        older than evidence_gap_s); True once the run is long enough and has min_evidence Status."""
-        cfg = self.config
-        if math.isnan(since[i]) or now - last[i] > cfg.evidence_gap_s:
-            since[i], count[i] = now, 0
-        last[i] = now
-        count[i] += 1
-        return bool(now - since[i] >= duration_s and count[i] >= cfg.min_evidence)
 
     def _judge(self, status: EscStatus, i: int, now: float, since_last: float) -> Evidence:
         """The Status' evidence (module docstring), with the ratio m/s̄ and ê updated if judged."""
