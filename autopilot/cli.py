@@ -238,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
                         announced = wall
                         commander.transport.broadcast(NODE_STATUS, NodeStatus(uptime_sec=int(sim.now)).encode(),
                                                       commander.node_id, PRIORITY_NODE_STATUS)
-                    commander.poll()
+                    commander.poll(defer_telemetry=True)  # ESC telemetry waits for the tick it belongs to
                     if server is not None:
                         server.poll(sim.now)
                     return None

@@ -229,3 +229,28 @@ def test_fault_injection_completes_when_the_round_trip_is_longer_than_the_retry(
             x.close()
         relay_esc.shutdown()
         relay_ap.shutdown()
+
+
+def test_between_lockstep_ticks_esc_telemetry_waits_for_the_tick_and_getset_does_not(sim):
+    """The lockstep autopilot polls the bus between ticks too (to answer a fault injection while
+    the plant is held). ESC telemetry read there is kept and judged on the next tick's clock, so
+    the health monitor's input does not depend on when the host woke the process; the GetSet
+    answer is handled at once."""
+    for _ in range(40):  # 0.1 s: Status heard from every ESC
+        sim.step(np.full(8, 0.5))
+    heard = [sim.ap.state(k).status for k in range(8)]
+    assert all(s is not None for s in heard)
+    job = sim.ap.start_fault_injection(2, 4, loss=0.5)
+    sim.t += 0.05  # the ESCs' next Status is due
+    between = sim.t
+    for _ in range(20):  # between ticks, the clock still: the Status goes out, each GetSet is answered
+        sim.escs.poll()
+        sim.ap.poll(defer_telemetry=True)
+    assert job.confirmed
+    assert [sim.ap.state(k).status for k in range(8)] == heard  # no Status taken in yet
+    assert all(sim.ap.state(k).status is heard[k] for k in range(8))
+    assert (sim.ap.monitor._last_status < between).all()
+    sim.t += DT  # the next tick
+    sim.ap.poll()
+    assert all(sim.ap.state(k).status is not heard[k] for k in range(8))
+    assert (sim.ap.monitor._last_status == sim.t).all()  # judged on the tick's clock, not the arrival's

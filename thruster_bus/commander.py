@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -31,6 +32,7 @@ from thruster_bus.nodes import (
 from thruster_bus.transport import RxTransfer, Transport
 
 PARAM_RETRY_S = 0.1  # a GetSet request with no response by then is sent again
+MAX_DEFERRED = 256  # ESC telemetry kept between ticks (poll(defer_telemetry=True)): many frames' worth
 
 
 class InjectionState(Enum):
@@ -115,8 +117,10 @@ class ThrusterCommander:
         self._injections: dict[int, FaultInjection] = {}
         self._next_node_status = now
         self.commands_sent = 0
-        self.transport.on_message(ESC_STATUS, self._on_status)
-        self.transport.on_message(NODE_STATUS, self._on_node_status)
+        self._deferring = False
+        self._deferred: deque[RxTransfer] = deque(maxlen=MAX_DEFERRED)  # ESC telemetry kept for the next poll
+        self.transport.on_message(ESC_STATUS, self._on_telemetry)
+        self.transport.on_message(NODE_STATUS, self._on_telemetry)
         self.transport.on_response(PARAM_GETSET, self._on_getset_response)
 
     # --- hot path ------------------------------------------------------------------------
@@ -136,9 +140,23 @@ class ThrusterCommander:
         return self.transport.broadcast(RAW_COMMAND, encode_raw_command(self._scaled.tolist()), self.node_id,
                                         PRIORITY_COMMAND)
 
-    def poll(self, timeout: float = 0.0) -> None:
-        """Take in what the ESCs sent, advance fault injections, update health (non-blocking)."""
-        self.transport.poll(timeout)
+    def poll(self, timeout: float = 0.0, defer_telemetry: bool = False) -> None:
+        """Take in what the ESCs sent, advance fault injections, update health (non-blocking).
+
+        With `defer_telemetry` (lockstep, between ticks: the plant's next frame is on its way) ESC
+        Status and NodeStatus are kept and handed to the health monitor by the next poll without
+        it, on that poll's clock: the tick's, as if they had come a moment later. Otherwise what
+        arrived between ticks would be judged at the last frame's time or the next one's,
+        whichever the host's timing chose. Service responses (GetSet) are handled at once."""
+        if not defer_telemetry:
+            while self._deferred:
+                rx = self._deferred.popleft()
+                self._telemetry(rx, self.clock())
+        self._deferring = defer_telemetry
+        try:
+            self.transport.poll(timeout)
+        finally:
+            self._deferring = False
         now = self.clock()
         if self._injections:
             self._advance_injections(now)
@@ -161,19 +179,26 @@ class ThrusterCommander:
                         self._node_status[k])
 
     # --- receive handlers -----------------------------------------------------------------
-    def _on_status(self, rx: RxTransfer) -> None:
-        status = EscStatus.decode(rx.payload)
-        k = status.esc_index
-        if k < self.n and self._index_of_node.get(rx.source) == k:  # the ESC node of that index
-            self._status[k] = status
-            self.monitor.on_status(status, rx.timestamp)
+    def _on_telemetry(self, rx: RxTransfer) -> None:
+        if self._deferring:
+            self._deferred.append(rx)
+        else:
+            self._telemetry(rx, rx.timestamp)
 
-    def _on_node_status(self, rx: RxTransfer) -> None:
+    def _telemetry(self, rx: RxTransfer, now: float) -> None:
+        """An ESC Status or NodeStatus from the node of its thruster, to the health monitor at `now`."""
         k = self._index_of_node.get(rx.source)
-        if k is not None:
-            status = NodeStatus.decode(rx.payload)
-            self._node_status[k] = status
-            self.monitor.on_node_status(k, status, rx.timestamp)
+        if k is None:
+            return
+        if rx.spec is ESC_STATUS:
+            status = EscStatus.decode(rx.payload)
+            if status.esc_index == k:  # the ESC node of that index
+                self._status[k] = status
+                self.monitor.on_status(status, now)
+        else:
+            node_status = NodeStatus.decode(rx.payload)
+            self._node_status[k] = node_status
+            self.monitor.on_node_status(k, node_status, now)
 
     def _on_getset_response(self, rx: RxTransfer) -> None:
         k = self._index_of_node.get(rx.source)
