@@ -30,8 +30,12 @@ SERVO_OUTPUT_RAW, ESC_*), each clock's zero the lower envelope of arrival (CLOCK
 per host) minus stamp. With perfect sensors each tick's η is one plant frame's (float32 on the
 wire), so the age of the state a tick used is measured too.
 
+The quiet flights are also compared with one another (the largest over the smallest of their
+jitter p99, overruns and position RMS): two flights of the same condition differ by that much on this host,
+the resolution against which the 10 % margin is read.
+
 Environment: OBFN_LOAD_SPIRAL_S (30) seconds of the spiral per flight (the plant's --duration is
-one more); OBFN_LOAD_ROUNDS (2) quiet/loaded pairs.
+one more); OBFN_LOAD_ROUNDS (3) quiet/loaded pairs.
 """
 
 from __future__ import annotations
@@ -67,7 +71,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper_abrupt.toml"
 RATE_HZ = 400.0
 SPIRAL_S = float(os.environ.get("OBFN_LOAD_SPIRAL_S", "30"))
-ROUNDS = int(os.environ.get("OBFN_LOAD_ROUNDS", "2"))
+ROUNDS = int(os.environ.get("OBFN_LOAD_ROUNDS", "3"))
 LEAD_S = 1.0  # plant time before the spiral: the autopilot arms and starts it on the first frames
 EMPTY_S = 5.0  # seconds of the empty loop (the host's floor) before each pair of flights
 SETTLE_S = 10.0  # of the spiral before the error counts: the controller's transient after engagement
@@ -351,6 +355,11 @@ class Condition:
                    sum(f.rcvbuf_errors for f in flights), spread)  # fmt: skip
 
 
+def _spread(values: list[float]) -> float:
+    """Largest over smallest: how far apart flights of one condition are."""
+    return _ratio(max(values), min(values))
+
+
 def _dofs(flights: list[Flight], field: str, how) -> str:
     """Per DOF over the flights, mm for x, y, z and mrad for φ, θ, ψ."""
     v = how(np.array([getattr(f.tracking, field) for f in flights]), axis=0) * 1e3
@@ -390,6 +399,11 @@ def run() -> list[Figure]:
     window = (f"ground truth against the flown reference, ‖position error‖ over the spiral after its first "
               f"{SETTLE_S:g} s ({q.window_s:.1f} s a flight); perfect sensors, so the error is timing's, not the "
               "estimator's")
+    aa_jit = _spread([f.jitter_p99_s for f in qf])
+    aa_rms = _spread([f.tracking.pos_rms for f in qf])
+    aa_over = _spread([f.overruns for f in qf])
+    aa = (f"the {len(qf)} quiet flights against one another (largest over smallest): what two flights of one "
+          "condition differ by on this host, so the resolution the 10 % margin is read against")
     hb = min(f.heartbeats_min_per_s for f in lf)
     answered = min(f.answered for f in lf)
     return [
@@ -431,6 +445,9 @@ def run() -> list[Figure]:
                f"max |e| per DOF {_dofs(lf, 'max', np.max)}"),
         Figure("loaded / quiet: position error max", r_max, "×", within, r_max <= TARGET_RATIO,
                "a maximum follows the single worst stall of the host in either condition"),
+        Figure("quiet / quiet: loop jitter p99", aa_jit, "×", "", None, aa),
+        Figure("quiet / quiet: overruns", aa_over, "×", "", None, aa),
+        Figure("quiet / quiet: position error RMS", aa_rms, "×", "", None, aa),
         Figure("loaded: heartbeats heard per ground station", hb, "per s (min of 10)", "≥ 0.9", hb >= 0.9,
                "every station still hears the 1 Hz heartbeat (worst flight; a station's first second has none)"),
         Figure("loaded: parameter reads answered", answered * 100, "%", "≥ 99", answered >= 0.99,

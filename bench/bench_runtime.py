@@ -7,17 +7,27 @@
   default sensor suite, for OBFN_BENCH_RT_S seconds (default 60); jitter is the tick's start
   minus its deadline on the monotonic clock, from the autopilot's own `--timing-json`.
 * Lockstep: the two processes over udp_multicast CAN and the sensor link, perfect sensors, the
-  paper's spiral; frames (= autopilot ticks) per wall second from the plant's `--stats-json`.
+  paper's spiral; frames (= autopilot ticks) per wall second from the plant's `--stats-json`, and
+  the autopilot's tick in that run from its `--timing-json`.
+* Lockstep transport floor: the same exchange with nothing computed, two processes passing one
+  frame's traffic back and forth: a sensor datagram of a perfect-sensor frame's size (ODOMETRY
+  and TIMESYNC) over UDP one way, a RawCommand's three CAN frames over udp_multicast (hop_limit 0)
+  the other. What the transports alone allow; the rest of a lockstep frame is the two programs.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
+import socket
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+
+import can
 
 from autopilot.app import AutopilotConfig, EstimatorKind, FaultAllocation, estimator_funnel
 from autopilot.control import PPATCGains
@@ -29,6 +39,7 @@ from autopilot.sensor_link import SensorLinkConfig
 from bench.harness import Figure, sil_flags
 from sil_plant.loopback import Loopback
 from sil_plant.scenario import load_scenario
+from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 
 TITLE = "Autopilot runtime: tick cost, real-time jitter, lockstep speed (issue 5)"
 
@@ -43,6 +54,10 @@ CORE_TARGET_S = 0.3e-3
 JITTER_TARGET_S = 0.5e-3
 LOCKSTEP_TARGET = 2500.0
 RT_PRIORITY = 50  # SCHED_FIFO for both processes in the second real-time run (needs CAP_SYS_NICE)
+FLOOR_FRAMES = 5000
+SENSOR_DATAGRAM_BYTES = 272  # ODOMETRY (232-byte payload) and TIMESYNC (16), each with its 12 bytes of MAVLink 2 framing
+RAW_COMMAND_FRAMES = 3  # eight int14 values, tail bytes and the transfer CRC in classic CAN frames
+_FLOOR_ID = 0x1F000002
 
 
 def _tick_costs(perfect: bool):
@@ -104,6 +119,58 @@ def _two_processes(tmp: Path, realtime: bool, duration: float, sensors: str, sce
     return json.loads((tmp / "timing.json").read_text()), json.loads((tmp / "stats.json").read_text())
 
 
+def _floor_autopilot(config: BusConfig, port: int, ready) -> None:
+    """The autopilot's side of the floor: each datagram answered with RAW_COMMAND_FRAMES frames."""
+    bus = open_bus(config)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    frames = [can.Message(arbitration_id=_FLOOR_ID, data=bytes([k, 0, 0, 0, 0, 0, 0, 0]), is_extended_id=True)
+              for k in range(RAW_COMMAND_FRAMES)]  # fmt: skip
+    ready.set()
+    try:
+        while sock.recv(2048) != b"stop":
+            for f in frames:
+                bus.send(f, timeout=0)
+            while bus.recv(0.0) is not None:  # its own frames, looped back by multicast
+                pass
+    finally:
+        sock.close()
+        bus.shutdown()
+
+
+def _lockstep_floor() -> float:
+    """Frames per wall second of the lockstep's traffic alone (the module docstring)."""
+    config = BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, free_udp_port())
+    port = free_udp_port()
+    ctx = multiprocessing.get_context("spawn")
+    ready = ctx.Event()
+    child = ctx.Process(target=_floor_autopilot, args=(config, port, ready), daemon=True)
+    child.start()
+    bus = open_bus(config)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    datagram = bytes(SENSOR_DATAGRAM_BYTES)
+    try:
+        if not ready.wait(60):
+            raise RuntimeError("the floor's autopilot side did not start")
+        t0 = time.perf_counter()
+        for _ in range(FLOOR_FRAMES):
+            sock.sendto(datagram, ("127.0.0.1", port))
+            got = 0
+            while got < RAW_COMMAND_FRAMES:
+                if bus.recv(10.0) is None:
+                    raise RuntimeError("the floor's autopilot side stopped answering")
+                got += 1
+        elapsed = time.perf_counter() - t0
+        sock.sendto(b"stop", ("127.0.0.1", port))
+    finally:
+        sock.close()
+        bus.shutdown()
+        child.join(10)
+        if child.is_alive():
+            child.kill()
+    return FLOOR_FRAMES / elapsed
+
+
 def run() -> list[Figure]:
     figs: list[Figure] = []
     figs += _stage_figures("perfect sensors", _tick_costs(True))
@@ -124,12 +191,23 @@ def run() -> list[Figure]:
             Figure(f"real time ({how}): tick compute p50", rt["compute"]["p50"] * 1e6, "µs",
                    meaning=f"p99 {rt['compute']['p99'] * 1e6:.0f} µs, max {rt['compute']['max'] * 1e6:.0f} µs"),
         ]
-    for rate in (RATE_HZ,):
-        with tempfile.TemporaryDirectory() as d:
-            _, stats = _two_processes(Path(d), False, LOCKSTEP_S, "perfect", PAPER, paper_spiral_items(1.0),
-                                      ("--fault-allocation", "paper"))
-        speed = stats["ticks_per_wall_s"]
-        figs.append(Figure(f"lockstep at {rate:g} Hz", speed, "ticks/s", ">= 2500 ticks/s", speed >= LOCKSTEP_TARGET,
-                           f"two processes over udp_multicast CAN and the sensor link, perfect sensors, "
-                           f"{LOCKSTEP_S:g} s of the spiral ({speed / rate:.1f}x real time)"))
+    with tempfile.TemporaryDirectory() as d:
+        timing, stats = _two_processes(Path(d), False, LOCKSTEP_S, "perfect", PAPER, paper_spiral_items(1.0),
+                                       ("--fault-allocation", "paper"))
+    speed = stats["ticks_per_wall_s"]
+    floor = _lockstep_floor()
+    tick = timing["compute"]["p50"]
+    per_frame = 1.0 / speed
+    figs += [
+        Figure(f"lockstep at {RATE_HZ:g} Hz", speed, "ticks/s", ">= 2500 ticks/s", speed >= LOCKSTEP_TARGET,
+               f"two processes over udp_multicast CAN and the sensor link, perfect sensors, {LOCKSTEP_S:g} s of the "
+               f"spiral ({speed / RATE_HZ:.1f}x real time): {per_frame * 1e6:.0f} µs a frame, of which the "
+               f"autopilot's tick (sensors to log, p50) {tick * 1e6:.0f} µs, the transports (floor below) "
+               f"{1e6 / floor:.0f} µs, the plant's frame (ESC nodes, RK4 to the next frame, sensors) and the "
+               f"wake-ups the rest"),
+        Figure("lockstep transport floor", floor, "frames/s", "", None,
+               f"{FLOOR_FRAMES} frames of the lockstep's traffic with nothing computed: a {SENSOR_DATAGRAM_BYTES}-byte "
+               f"datagram one way, {RAW_COMMAND_FRAMES} udp_multicast CAN frames back, two processes; "
+               f"{1e6 / floor:.0f} µs of the 400 µs a frame that 2500 ticks/s allows"),
+    ]  # fmt: skip
     return figs

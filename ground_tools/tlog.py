@@ -17,8 +17,11 @@ What the vehicle streams (autopilot/mavlink/README.md) and where it goes:
   through the two nearest pose samples, not the end pose held.
 - SERVO_OUTPUT_RAW → thruster commands (1500 + 400 u µs), held from the last message.
 - Fault onsets: a COMMAND_LONG MAV_CMD_INJECT_FAILURE that the log shows being sent, answered
-  COMMAND_ACK ACCEPTED; its onset is the vehicle time of the last FUNNEL before that ACK, its
-  thruster param3 (0: all eight). Clearing (FAILURE_TYPE_OK) is not an onset.
+  COMMAND_ACK ACCEPTED; its onset is the vehicle time of the last FUNNEL before that ACK (the
+  vehicle sends one just before it, stamped when the ESC confirmed: autopilot/mavlink/README.md,
+  "Commands"; a vehicle that does not is up to one FUNNEL period early), its thruster param3
+  (0: all eight). Clearing (FAILURE_TYPE_OK) is not an onset. A FUNNEL repeating the time of
+  the one before it is read once.
 - ρ∞: PARAM_VALUE PPA_RHO_INF when the log has it and the funnel agrees with it (its narrowest
   half-width within [ρ∞, 1.1 ρ∞]); otherwise the narrowest half-width the funnel reached. For the
   drawn funnel: its own ρ∞ (the parameter, or the default when the log lacks it).
@@ -191,9 +194,11 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
             if vehicle is None or src != vehicle:
                 continue
             if is_funnel(m):
-                last_t = m.time_usec * 1e-6
-                e, lo, hi = funnel_arrays(m)
-                funnel.add(last_t, np.concatenate((e, lo, hi)))
+                t = m.time_usec * 1e-6
+                if t != last_t:  # a fault's mark may repeat the tick's scheduled sample
+                    e, lo, hi = funnel_arrays(m)
+                    funnel.add(t, np.concatenate((e, lo, hi)))
+                last_t = t
             elif kind == "LOCAL_POSITION_NED":
                 position.add(m.time_boot_ms * 1e-3, (m.x, m.y, m.z))
             elif kind == "ATTITUDE":

@@ -270,10 +270,15 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     tol = truth.e_tolerance
     assert tol < 1e-6
 
-    # the samples: every FUNNEL from the controller's engagement to the end of the run, at 10 Hz
+    # the samples: every FUNNEL from the controller's engagement to the end of the run, at 10 Hz,
+    # and off that grid at most the two marks of the accepted injections (T-1 from the CLI, T-3
+    # from this station; a mark on a scheduled tick is read once)
     armed = flight.log["t"][np.flatnonzero(flight.log["armed"])[0]]
     assert armed <= rec.t[0] <= armed + 0.1 + 1e-9 and rec.t[-1] >= DURATION_S - 0.1 - 1e-9
-    assert np.allclose(np.diff(rec.t), 0.1, atol=1.5 / RATE_HZ) and r["samples"] == len(rec.t)
+    tenth = np.isclose(np.diff(rec.t), 0.1, atol=1.5 / RATE_HZ)
+    scheduled = np.concatenate((tenth, [False])) | np.concatenate(([False], tenth))  # 0.1 s from a neighbour
+    assert np.allclose(np.diff(rec.t[scheduled]), 0.1, atol=1.5 / RATE_HZ) and (~scheduled).sum() <= 2
+    assert r["samples"] == len(rec.t)
 
     # the error the tlog carries is the truth's: plant pose minus the reference flown
     e_truth = truth.record.error
@@ -300,11 +305,13 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     half = np.maximum(truth.record.upper, -truth.record.lower)
     first = np.flatnonzero(np.all(half <= 1.1 * rec.rho_inf * (1 + 1e-6), axis=1))[0]
     assert r["t_converged"] == pytest.approx(rec.t[first])
-    # the fault on T-3 (sent by the recording station) where the plant's truth has it
+    # the fault on T-3 (sent by the recording station) where the plant's truth has it: the vehicle's
+    # mark (the FUNNEL sent with the ACK) is the tick it handled the ESC's confirmation in, within a
+    # few frames of the first faulted truth row (the ESC applies it while the plant waits for a command)
     eff3 = flight.truth["effectiveness"][:, 2]
     t3 = flight.truth["t"][onset_index(eff3)]
     (onset,) = r["fault_onsets"]
-    assert onset["thruster"] == 3 and t3 - 0.1 - 1.0 / RATE_HZ <= onset["t_s"] <= flight.w3[1]
+    assert onset["thruster"] == 3 and abs(onset["t_s"] - t3) <= 3.0 / RATE_HZ, (onset, t3)
 
     # the pose (for the trajectory): interpolated from 10 Hz samples whose time_boot_ms is rounded to
     # the ms, carried on past the last one: within v·0.5 ms + 2·a·(0.1 s)² of the plant's pose

@@ -115,6 +115,7 @@ def test_the_record_read_back_is_the_streamed_series(recording) -> None:
     path, times, vehicle = recording
     run = read_tlog(path)
     rec = run.record
+    times = np.unique(times)  # the fault's mark may repeat a scheduled sample's time: read once
     sampled = times[(times >= ENGAGE_S) & (times <= rec.t[-1])]
     assert np.array_equal(rec.t, sampled)  # every FUNNEL sample, none before the funnel engaged
     # float32 of the series at its instants (RunRecord.error wraps the angles: 1e-17 of rounding)
@@ -126,7 +127,9 @@ def test_the_record_read_back_is_the_streamed_series(recording) -> None:
     commands = np.array([series(s)["thruster_command"] for s in rec.t])
     assert np.abs(rec.commands - commands).max() < 1.0 / 400 + 0.1 * 0.2 * 0.5 * 2  # µs steps, 5 Hz hold
     (onset, thruster), = rec.fault_onsets
-    assert thruster == 1 and abs(onset - vehicle.injected_at[0][0]) < 0.25
+    # the vehicle's mark: the FUNNEL it sends with the ACK, at the tick the completion is handled in
+    injected = vehicle.injected_at[0][0]
+    assert thruster == 1 and injected - 1e-6 <= onset <= injected + SIM_DT + 1e-6, (onset, injected)  # µs stamps
     assert run.rho_inf_source == "parameter PPA_RHO_INF" and run.converged
 
 

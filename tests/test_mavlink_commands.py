@@ -13,6 +13,7 @@ from autopilot.modes import FlightMode
 
 ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 STATUSTEXT = mavlink.MAVLINK_MSG_ID_STATUSTEXT
+FLOAT_ARRAY = mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
 
 
 @pytest.fixture
@@ -158,6 +159,44 @@ def test_inject_failure_accepted_only_once_the_esc_confirmed(bench):
     t0 = bench.now
     final = ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE, sim_dt=0.1)
     assert final.result == mavlink.MAV_RESULT_FAILED and bench.now - t0 >= INJECT_TIMEOUT_S
+
+
+def _funnel_before_final_ack(bench, g) -> list:
+    """The FUNNEL samples that arrive before INJECT_FAILURE's final ACK, and that ACK."""
+    seen: list = []
+    ack = bench.wait(g, lambda m: m.get_msgId() == ACK and m.command == mavlink.MAV_CMD_INJECT_FAILURE,
+                     on_message=lambda m: seen.append(m) if m.get_msgId() == FLOAT_ARRAY else None)
+    return seen, ack
+
+
+def test_an_accepted_fault_is_marked_by_a_funnel_sample_at_the_vehicles_time_just_before_the_ack(bench):
+    """The tlog's onset (ground_tools.tlog: the last FUNNEL before the ACK) is the vehicle time the
+    ESC confirmed at, not the stream's previous 10 Hz sample up to 0.1 s before it."""
+    server, g = bench.server, bench.gcs[0]
+    server.params.set("SYS_FAILURE_EN", 1)
+    bench.step(0.05)  # a FUNNEL sample went out at 100.0 s; the next is due at 100.1 s
+    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_WRONG, 3)
+    assert ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE).result == mavlink.MAV_RESULT_IN_PROGRESS
+    bench.step(0.02)
+    confirmed_at = bench.now  # 100.07 s: between two scheduled samples
+    bench.vehicle.confirm_injections(ok=True)
+    seen, ack = _funnel_before_final_ack(bench, g)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert seen and seen[-1].time_usec == round(confirmed_at * 1e6)
+    # the clock holds at 100.07 s from here on, where no scheduled sample is due: a FAILED injection
+    # is not marked, and neither is one on a link that turned FUNNEL off
+    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_OFF, 2)
+    ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE)
+    bench.vehicle.confirm_injections(ok=False)
+    seen, ack = _funnel_before_final_ack(bench, g)
+    assert ack.result == mavlink.MAV_RESULT_FAILED and seen == []
+    g.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, FLOAT_ARRAY, -1)
+    ack_for(bench, g, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)
+    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_WRONG, 4)
+    ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE)
+    bench.vehicle.confirm_injections(ok=True)
+    seen, ack = _funnel_before_final_ack(bench, g)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and seen == []
 
 
 def test_retry_of_a_pending_command_is_told_in_progress_not_rerun(bench):

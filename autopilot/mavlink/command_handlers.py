@@ -10,7 +10,7 @@
 | REQUEST_MESSAGE (512), REQUEST_AUTOPILOT_CAPABILITIES (520) | ACCEPTED, then the message; DENIED for one it cannot send |
 | SET_MESSAGE_INTERVAL (511), GET_MESSAGE_INTERVAL (510) | ACCEPTED (per link); DENIED for HEARTBEAT, an unknown stream, or an interval under 10 ms or beyond MESSAGE_INTERVAL's int32 µs |
 | PREFLIGHT_STORAGE (245) | param1 0 load, 1 save (IN_PROGRESS, then ACCEPTED once on disk), 2 defaults; TEMPORARILY_REJECTED for load/defaults while armed |
-| INJECT_FAILURE (420) | DENIED unless SYS_FAILURE_EN = 1; UNSUPPORTED for a unit other than FAILURE_UNIT_SYSTEM_MOTOR or a type a thruster has not; DENIED for an instance outside 0..8; else IN_PROGRESS, then ACCEPTED when the ESC confirmed, FAILED after INJECT_TIMEOUT_S |
+| INJECT_FAILURE (420) | DENIED unless SYS_FAILURE_EN = 1; UNSUPPORTED for a unit other than FAILURE_UNIT_SYSTEM_MOTOR or a type a thruster has not; DENIED for an instance outside 0..8; else IN_PROGRESS, then ACCEPTED when the ESC confirmed (a FUNNEL sample just before it marks the onset), FAILED after INJECT_TIMEOUT_S |
 | anything else | UNSUPPORTED |
 """
 
@@ -238,4 +238,6 @@ class VehicleCommands:
         ))  # fmt: skip
         if reasons:
             return self._refused(R.MAV_RESULT_TEMPORARILY_REJECTED, "INJECT_FAILURE", reasons)
-        return Outcome(R.MAV_RESULT_IN_PROGRESS, timeout_s=INJECT_TIMEOUT_S, token=token)
+        # the FUNNEL sample just before ACCEPTED stamps the onset on the vehicle's clock (ground_tools.tlog)
+        return Outcome(R.MAV_RESULT_IN_PROGRESS, timeout_s=INJECT_TIMEOUT_S, token=token,
+                       mark=mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY)

@@ -8,6 +8,9 @@
 - A handler may answer `Outcome.later(timeout)`: the vehicle sends COMMAND_ACK(IN_PROGRESS) at once
   and the final ACCEPTED or FAILED when `complete` is called (from any thread) or FAILED when the
   timeout passes, as the command protocol describes for long-running commands.
+- Such an outcome may name a telemetry stream to `mark` the event with: the stream's message goes
+  out at once, stamped with the vehicle's present time, just before the final ACCEPTED, so that a
+  log places the event on the vehicle's clock (a fault's onset) and not at the stream's next sample.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ class Outcome:
     reason: str = ""  # sent as STATUSTEXT when the result is not ACCEPTED
     timeout_s: float = 0.0  # > 0: pending, completed later through `CommandService.complete`
     token: int = 0
+    mark: int | None = None  # pending: message id of the stream sent just before the final ACCEPTED
 
     @classmethod
     def done(cls, result: int, reason: str = "") -> Outcome:
@@ -71,14 +75,17 @@ class _Pending:
     key: tuple[int, int, int]
     deadline: float
     what: str
+    mark: int | None
 
 
 Handler = Callable[[CommandArgs, Partner, float], Outcome]
 
 
 class CommandService:
-    def __init__(self, send_ack: Callable[[Partner, int, int], None], announce: Callable[[int, str], None]) -> None:
+    def __init__(self, send_ack: Callable[[Partner, int, int], None], announce: Callable[[int, str], None],
+                 send_stream: Callable[[int], None] = lambda msg_id: None) -> None:
         self._send_ack = send_ack
+        self._send_stream = send_stream
         self._announce = announce
         self.handlers: dict[int, Handler] = {}
         self._records: dict[tuple[int, int, int], _Record] = {}
@@ -118,7 +125,8 @@ class CommandService:
                 if args.command in mavlink.enums["MAV_CMD"]
                 else str(args.command)
             )
-            self._pending[outcome.token] = _Pending(partner, args.command, key, now + outcome.timeout_s, name)
+            self._pending[outcome.token] = _Pending(partner, args.command, key, now + outcome.timeout_s, name,
+                                                    outcome.mark)
             result = IN_PROGRESS
         else:
             result = outcome.result
@@ -134,6 +142,8 @@ class CommandService:
             record.result = result
         if reason:
             self._announce(mavlink.MAV_SEVERITY_INFO if result == ACCEPTED else mavlink.MAV_SEVERITY_WARNING, reason)
+        if result == ACCEPTED and p.mark is not None:
+            self._send_stream(p.mark)
         self._send_ack(p.partner, p.command, result)
 
     def poll(self, now: float) -> None:

@@ -144,7 +144,7 @@ class MavlinkServer:
             self.params, self.send, self.broadcast, self.announce, lambda _r: self.save_params()
         )
         self.missions = MissionService(self._load_mission(), self.send, self._commit_mission, self.announce)
-        self.commands = CommandService(self._send_ack, self.announce)
+        self.commands = CommandService(self._send_ack, self.announce, self._send_stream_now)
         self.commands.handlers.update(VehicleCommands(self).table)
         M = mavlink
         self._handlers: dict[int, Callable[[mavlink.MAVLink_message, Partner, float], None]] = {
@@ -352,6 +352,15 @@ class MavlinkServer:
 
     def _send_ack(self, who: Partner, command: int, result: int) -> None:
         self.send(who.endpoint, mavlink.MAVLink_command_ack_message(command, result, 0, 0, who.system, who.component))
+
+    def _send_stream_now(self, msg_id: int) -> None:
+        """`msg_id`'s stream at once, from a fresh snapshot, on every link that streams it."""
+        messages: tuple = ()
+        for link, codec, schedule in zip(self.links, self.codecs, self.schedules):
+            if link.has_peers() and schedule.has(msg_id) and schedule.interval_us(msg_id) > 0:
+                messages = messages or self.encoder.streams[msg_id][1](self.vehicle.snapshot())
+                for m in messages:
+                    link.broadcast(codec.encode(m))
 
     def can_send_once(self, msg_id: int) -> bool:
         return msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION or msg_id in self.encoder.streams
