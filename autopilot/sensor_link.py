@@ -33,8 +33,9 @@ ArduSub assumes when it calibrates its pressure sensor at boot).
 
 Clocks: in lockstep the plant's time is the autopilot's time. In real time the link keeps the
 offset local − plant as the smallest seen at frame arrival (the lower envelope of a delay that is
-never negative) and maps every stamp with it. A plant clock that jumps back by more than
-`RESTART_JUMP_S` is a restarted plant: the offset is measured afresh from that frame.
+never negative) and maps every stamp with it, a frame's own included (its TIMESYNC is read first).
+A plant clock that jumps back by more than `RESTART_JUMP_S` is a restarted plant: the offset is
+measured afresh from that frame.
 """
 
 from __future__ import annotations
@@ -253,6 +254,10 @@ class SensorLinkReceiver:
         except mavlink.MAVError:
             self.stats.bad += 1
             return 0
+        if self.mode is ClockMode.REALTIME and math.isfinite(now):
+            for m in msgs:  # the frame's TIMESYNC (its last message) sets the clock its records are read on
+                if isinstance(m, mavlink.MAVLink_timesync_message):
+                    self._measure_offset(m.ts1 * 1e-9, now)
         frames = 0
         for m in msgs:
             if m.get_type() == "BAD_DATA":
@@ -260,7 +265,7 @@ class SensorLinkReceiver:
                 continue
             self.stats.messages += 1
             if isinstance(m, mavlink.MAVLink_timesync_message):
-                frames += self._close_frame(m.ts1 * 1e-9, now)
+                frames += self._close_frame(m.ts1 * 1e-9)
             elif isinstance(m, mavlink.MAVLink_hil_sensor_message):
                 self._hil_sensor(m)
             elif isinstance(m, mavlink.MAVLink_odometry_message):
@@ -271,13 +276,15 @@ class SensorLinkReceiver:
                 self.stats.ignored += 1
         return frames
 
-    def _close_frame(self, t_plant: float, now: float) -> int:
-        if self.mode is ClockMode.REALTIME and math.isfinite(now):
-            if t_plant < self.frame_time - RESTART_JUMP_S:  # a restarted plant: its clock began again
-                self._offset = now - t_plant
-                self.stats.clock_resets += 1
-            else:
-                self._offset = min(self._offset, now - t_plant)
+    def _measure_offset(self, t_plant: float, now: float) -> None:
+        """Real time: local − plant from a frame that arrived by `now` (the least seen)."""
+        if t_plant < self.frame_time - RESTART_JUMP_S:  # a restarted plant: its clock began again
+            self._offset = now - t_plant
+            self.stats.clock_resets += 1
+        else:
+            self._offset = min(self._offset, now - t_plant)
+
+    def _close_frame(self, t_plant: float) -> int:
         self.frame_time = t_plant
         arrival = self._local(t_plant)
         for m in self._pending_usbl:

@@ -245,7 +245,29 @@ def test_real_time_stamps_are_mapped_by_the_smallest_offset_seen() -> None:
         sock.close()
         rx.close()
     assert rx.clock_offset_s == pytest.approx(100.0015, abs=1e-9)  # the 1.5 ms delay: the least seen
-    assert records[-1].t == pytest.approx(1.005 + 100.0015, abs=1e-9)  # stamps on the local clock
+    # every stamp on the local clock, with the offset as its own frame left it (the first frame's
+    # too, though its TIMESYNC comes after its records)
+    offsets = (100.003, 100.0015, 100.0015)
+    assert [r.t for r in records] == pytest.approx([t + o for t, o in zip((1.0, 1.0025, 1.005), offsets)], abs=1e-9)
+
+
+def test_a_restarted_plants_first_frame_is_read_on_its_new_clock() -> None:
+    rx = SensorLinkReceiver(SensorLinkConfig(port=0), ClockMode.REALTIME)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for t_plant, now in ((30.0, 130.002), (0.0, 200.002)):  # the plant restarted: its clock began again
+            imu = mavlink.MAVLink_hil_sensor_message(round(t_plant * 1e6), 0.0, 0.0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                     0x3F, 0)
+            sock.sendto(imu.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t_plant * 1e9)).pack(mav), rx.address)
+            assert select.select([rx.fileno()], [], [], 1.0)[0]
+            assert rx.poll(now) == 1
+        records = rx.take()
+    finally:
+        sock.close()
+        rx.close()
+    assert rx.stats.clock_resets == 1 and rx.clock_offset_s == pytest.approx(200.002, abs=1e-9)
+    assert [r.t for r in records] == pytest.approx([130.002, 200.002], abs=1e-9)  # not 0 + the old offset
 
 
 def test_bad_configuration_is_refused() -> None:
