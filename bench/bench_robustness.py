@@ -342,12 +342,13 @@ class LoopRun:
     realtime: bool = False  # the loop ran under SCHED_FIFO
 
 
-def _empty_loop(seconds: float) -> LoopRun:
-    """The same loop with nothing in its tick: this host's own jitter floor."""
+def _empty_loop(seconds: float, rt_priority: int = LOOP_RT_PRIORITY) -> LoopRun:
+    """The same loop with nothing in its tick: this host's own jitter floor (`rt_priority` 0:
+    normal scheduling)."""
     from autopilot.loop import FixedRateLoop, Stage, TickTimer, set_realtime_priority
 
     timer = TickTimer(400.0, capacity=int(400 * seconds) + 10)
-    refused = set_realtime_priority(LOOP_RT_PRIORITY)
+    refused = set_realtime_priority(rt_priority) if rt_priority else "normal scheduling asked"
     try:
         FixedRateLoop(400.0, timer).run(lambda now: timer.mark(Stage.TELEMETRY), stop=lambda: False,
                                         max_ticks=int(400 * seconds))  # fmt: skip

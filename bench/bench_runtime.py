@@ -5,7 +5,8 @@
   sensors (PPATC on the exact state) and the default suite (the navigation filter).
 * Real time: obfn-plant and obfn-autopilot as two processes, both --realtime at 400 Hz, the
   default sensor suite, for OBFN_BENCH_RT_S seconds (default 60); jitter is the tick's start
-  minus its deadline on the monotonic clock, from the autopilot's own `--timing-json`.
+  minus its deadline on the monotonic clock, from the autopilot's own `--timing-json`. Before
+  each run an empty 400 Hz loop under the same scheduling measures what the host itself gives.
 * Lockstep: the two processes over udp_multicast CAN and the sensor link, perfect sensors, the
   paper's spiral; frames (= autopilot ticks) per wall second from the plant's `--stats-json`, and
   the autopilot's tick in that run from its `--timing-json`.
@@ -36,6 +37,7 @@ from autopilot.loop import CORE_STAGES, Stage
 from autopilot.mavlink.mission import to_wpl
 from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig
+from bench.bench_robustness import _empty_loop
 from bench.harness import Figure, sil_flags
 from sil_plant.loopback import Loopback
 from sil_plant.scenario import load_scenario
@@ -55,6 +57,7 @@ JITTER_TARGET_S = 0.5e-3
 LOCKSTEP_TARGET = 2500.0
 RT_PRIORITY = 50  # SCHED_FIFO for both processes in the second real-time run (needs CAP_SYS_NICE)
 FLOOR_FRAMES = 5000
+FLOOR_LOOP_S = 10.0  # the empty loop before each real-time run
 SENSOR_DATAGRAM_BYTES = 272  # ODOMETRY (232-byte payload) and TIMESYNC (16), each with its 12 bytes of MAVLink 2 framing
 RAW_COMMAND_FRAMES = 3  # eight int14 values, tail bytes and the transfer CRC in classic CAN frames
 _FLOOR_ID = 0x1F000002
@@ -176,6 +179,7 @@ def run() -> list[Figure]:
     figs += _stage_figures("perfect sensors", _tick_costs(True))
     figs += _stage_figures("default sensors", _tick_costs(False))
     for priority, how in ((0, "normal scheduling"), (RT_PRIORITY, f"SCHED_FIFO {RT_PRIORITY}")):
+        floor = _empty_loop(FLOOR_LOOP_S, priority)
         with tempfile.TemporaryDirectory() as d:
             rt, _ = _two_processes(Path(d), True, RT_S, "default", DEFAULT_SUITE, paper_spiral_items(1.0)[1:],
                                    priority=priority)
@@ -184,7 +188,10 @@ def run() -> list[Figure]:
         figs += [
             Figure(f"real time ({how}): jitter p50", j["p50"] * 1e6, "µs",
                    meaning=f"start of tick − deadline; {where}"),
-            Figure(f"real time ({how}): jitter p99", j["p99"] * 1e6, "µs", "<= 500 µs", j["p99"] <= JITTER_TARGET_S),
+            Figure(f"real time ({how}): jitter p99", j["p99"] * 1e6, "µs", "<= 500 µs", j["p99"] <= JITTER_TARGET_S,
+                   f"this host's floor just before, a 400 Hz loop doing nothing for {FLOOR_LOOP_S:g} s under the "
+                   f"same scheduling (bench_robustness's empty loop): p99 {floor.jitter_p99_us:.0f} µs, "
+                   f"{floor.overruns} overruns"),
             Figure(f"real time ({how}): jitter max", j["max"] * 1e6, "µs"),
             Figure(f"real time ({how}): overruns", rt["overruns"], "ticks", "0", rt["overruns"] == 0,
                    f"ticks that ended after the next deadline ({rt['missed']} deadlines skipped)"),
