@@ -52,7 +52,7 @@ BLOCK_ROWS = 400  # RecordLog's default block, which the app uses: one second at
 
 @dataclass(frozen=True)
 class SenderKill:
-    last_command: np.ndarray  # per ESC, s before the kill
+    last_command: np.ndarray  # per ESC, s before the kill was asked for (negative: one landed just after)
     zeroed: np.ndarray  # per ESC, s after the kill
     realtime: bool  # the ESC process ran under SCHED_FIFO
     poll_before: np.ndarray  # per ESC, s after the kill: when the poll before the stopping one began

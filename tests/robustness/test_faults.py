@@ -30,7 +30,9 @@ def test_killing_the_command_sender_stops_every_esc_at_its_first_poll_after_200_
     after the last command it had, at the first poll after that (the poll before it began before
     the time-out ran out), so 200 ms plus one poll after the kill when the host runs the process."""
     k = sender_kill()
-    assert np.all(k.last_command >= 0.0)
+    # commanded up to the kill: each ESC's last command at most a host stall before it was asked
+    # for, or just after (the sender runs until the signal lands, the ESC stamps at its next poll)
+    assert np.all(np.abs(k.last_command) <= STALL_LIMIT_S), k
     deadline = ESC_COMMAND_TIMEOUT_S - k.last_command  # per ESC, s after the kill
     assert np.all(k.zeroed >= deadline)  # the full time-out: no early stop
     assert np.all(k.poll_before < deadline), k  # and not a poll late
