@@ -229,21 +229,27 @@ def test_bad_datagrams_are_counted_and_cost_only_themselves() -> None:
     assert records[0].t == pytest.approx(1.0) and records[0].accel[2] == pytest.approx(-9.8, rel=F32)
 
 
-def test_real_time_stamps_are_mapped_by_the_smallest_offset_seen() -> None:
+def _real_time_frames(frames: tuple[tuple[float, float], ...]) -> tuple[SensorLinkReceiver, list]:
+    """A real-time receiver fed one IMU frame (HIL_SENSOR, then TIMESYNC) per (plant time, local
+    arrival time); the receiver (closed) and the records it made."""
     rx = SensorLinkReceiver(SensorLinkConfig(port=0), ClockMode.REALTIME)
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        for t_plant, now in ((1.0, 101.003), (1.0025, 101.0040), (1.005, 101.0095)):  # delays 3, 1.5, 4.5 ms
+        for t_plant, now in frames:
             imu = mavlink.MAVLink_hil_sensor_message(round(t_plant * 1e6), 0.0, 0.0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
                                                      0x3F, 0)
             sock.sendto(imu.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t_plant * 1e9)).pack(mav), rx.address)
             assert select.select([rx.fileno()], [], [], 1.0)[0]
             assert rx.poll(now) == 1
-        records = rx.take()
+        return rx, list(rx.take())
     finally:
         sock.close()
         rx.close()
+
+
+def test_real_time_stamps_are_mapped_by_the_smallest_offset_seen() -> None:
+    rx, records = _real_time_frames(((1.0, 101.003), (1.0025, 101.0040), (1.005, 101.0095)))  # delays 3, 1.5, 4.5 ms
     assert rx.clock_offset_s == pytest.approx(100.0015, abs=1e-9)  # the 1.5 ms delay: the least seen
     # every stamp on the local clock, with the offset as its own frame left it (the first frame's
     # too, though its TIMESYNC comes after its records)
@@ -252,20 +258,7 @@ def test_real_time_stamps_are_mapped_by_the_smallest_offset_seen() -> None:
 
 
 def test_a_restarted_plants_first_frame_is_read_on_its_new_clock() -> None:
-    rx = SensorLinkReceiver(SensorLinkConfig(port=0), ClockMode.REALTIME)
-    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        for t_plant, now in ((30.0, 130.002), (0.0, 200.002)):  # the plant restarted: its clock began again
-            imu = mavlink.MAVLink_hil_sensor_message(round(t_plant * 1e6), 0.0, 0.0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
-                                                     0x3F, 0)
-            sock.sendto(imu.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t_plant * 1e9)).pack(mav), rx.address)
-            assert select.select([rx.fileno()], [], [], 1.0)[0]
-            assert rx.poll(now) == 1
-        records = rx.take()
-    finally:
-        sock.close()
-        rx.close()
+    rx, records = _real_time_frames(((30.0, 130.002), (0.0, 200.002)))  # the plant restarted: its clock began again
     assert rx.stats.clock_resets == 1 and rx.clock_offset_s == pytest.approx(200.002, abs=1e-9)
     assert [r.t for r in records] == pytest.approx([130.002, 200.002], abs=1e-9)  # not 0 + the old offset
 
