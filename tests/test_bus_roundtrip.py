@@ -15,7 +15,7 @@ from sil_plant.escs import plant_escs, run_realtime
 from sil_plant.thrusters import MAX_RPM, ThrusterBank
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.commander import ThrusterCommander
-from thruster_bus.health import ThrusterHealth
+from thruster_bus.health import DetectorConfig, ThrusterHealth
 from thruster_bus.messages import COMMAND_SCALE
 
 U = np.array([-0.9, -0.6, -0.3, 0.25, 0.4, 0.6, 0.8, 1.0])  # a different command per thruster
@@ -81,7 +81,8 @@ def test_across_two_processes_on_udp_multicast():
         assert drive(ap, U, flagged, 5.0)
         assert abs(rpms(ap)[5] - expected_rpm(U, loss)[5]) < 0.02 * MAX_RPM
         assert [k for k in range(8) if ap.weights[k] < 1.0] == [5]  # scaled by what it still delivers
-        assert ap.weights[5] == pytest.approx(0.5, abs=0.1)
+        # within one published step (0.1) of the half it delivers: 0.6 is one step, in float 0.6000000000000001
+        assert ap.weights[5] == pytest.approx(0.5, abs=DetectorConfig().effectiveness_step + 1e-9)
 
         assert not ap.inject_fault(5, 3, timeout_s=2.0)  # FAILURE_TYPE 3 (GARBAGE): the plant refuses
 
