@@ -11,9 +11,10 @@
   paper's spiral; frames (= autopilot ticks) per wall second from the plant's `--stats-json`, and
   the autopilot's tick in that run from its `--timing-json`.
 * Lockstep transport floor: the same exchange with nothing computed, two processes passing one
-  frame's traffic back and forth: a sensor datagram of a perfect-sensor frame's size (ODOMETRY
-  and TIMESYNC) over UDP one way, a RawCommand's three CAN frames over udp_multicast (hop_limit 0)
-  the other. What the transports alone allow; the rest of a lockstep frame is the two programs.
+  frame's traffic back and forth: the plant's perfect-sensor frames of the spiral's first seconds
+  (encoded beforehand by `SensorLinkSender`, sent byte for byte) over UDP one way, a RawCommand's
+  three CAN frames over udp_multicast (hop_limit 0) the other. What the transports alone allow; the
+  rest of a lockstep frame is the two programs.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 
 from autopilot.app import AutopilotConfig, EstimatorKind, FaultAllocation, estimator_funnel
 from autopilot.control import PPATCGains
@@ -40,7 +42,10 @@ from autopilot.sensor_link import SensorLinkConfig
 from bench.bench_robustness import _empty_loop
 from bench.harness import Figure, sil_flags
 from sil_plant.loopback import Loopback
-from sil_plant.scenario import load_scenario
+from sil_plant.plant import Plant
+from sil_plant.scenario import load_scenario, with_sensor_mode
+from sil_plant.sensor_link import SensorLinkSender
+from sil_plant.sensors import SensorMode
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 
 TITLE = "Autopilot runtime: tick cost, real-time jitter, lockstep speed (issue 5)"
@@ -58,7 +63,6 @@ LOCKSTEP_TARGET = 2500.0
 RT_PRIORITY = 50  # SCHED_FIFO for both processes in the second real-time run (needs CAP_SYS_NICE)
 FLOOR_FRAMES = 5000
 FLOOR_LOOP_S = 10.0  # the empty loop before each real-time run
-SENSOR_DATAGRAM_BYTES = 272  # ODOMETRY (232-byte payload) and TIMESYNC (16), each with its 12 bytes of MAVLink 2 framing
 RAW_COMMAND_FRAMES = 3  # eight int14 values, tail bytes and the transfer CRC in classic CAN frames
 _FLOOR_ID = 0x1F000002
 
@@ -141,8 +145,25 @@ def _floor_autopilot(config: BusConfig, port: int, ready) -> None:
         bus.shutdown()
 
 
-def _lockstep_floor() -> float:
-    """Frames per wall second of the lockstep's traffic alone (the module docstring)."""
+def _sensor_frames(n: int) -> list[bytes]:
+    """The plant's first `n` perfect-sensor datagrams at RATE_HZ in the paper's world."""
+    plant = Plant(with_sensor_mode(load_scenario(PAPER), SensorMode.PERFECT).plant)
+    sender = SensorLinkSender(("127.0.0.1", free_udp_port()), None)  # nobody listens there
+    try:
+        frames = []
+        for k in range(n):
+            sender.send_frame(plant.t, plant.sensor_frame())
+            frames.append(sender.last_frame)
+            plant.advance_to((k + 1) / RATE_HZ)
+        return frames
+    finally:
+        sender.close()
+
+
+def _lockstep_floor() -> tuple[float, float]:
+    """Frames per wall second of the lockstep's traffic alone (the module docstring), and the
+    sensor datagrams' median size in bytes."""
+    frames = _sensor_frames(FLOOR_FRAMES)
     config = BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, free_udp_port())
     port = free_udp_port()
     ctx = multiprocessing.get_context("spawn")
@@ -151,12 +172,11 @@ def _lockstep_floor() -> float:
     child.start()
     bus = open_bus(config)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    datagram = bytes(SENSOR_DATAGRAM_BYTES)
     try:
         if not ready.wait(60):
             raise RuntimeError("the floor's autopilot side did not start")
         t0 = time.perf_counter()
-        for _ in range(FLOOR_FRAMES):
+        for datagram in frames:
             sock.sendto(datagram, ("127.0.0.1", port))
             got = 0
             while got < RAW_COMMAND_FRAMES:
@@ -171,7 +191,7 @@ def _lockstep_floor() -> float:
         child.join(10)
         if child.is_alive():
             child.kill()
-    return FLOOR_FRAMES / elapsed
+    return len(frames) / elapsed, float(np.median([len(f) for f in frames]))
 
 
 def run() -> list[Figure]:
@@ -202,7 +222,7 @@ def run() -> list[Figure]:
         timing, stats = _two_processes(Path(d), False, LOCKSTEP_S, "perfect", PAPER, paper_spiral_items(1.0),
                                        ("--fault-allocation", "paper"))
     speed = stats["ticks_per_wall_s"]
-    floor = _lockstep_floor()
+    floor, datagram_bytes = _lockstep_floor()
     tick = timing["compute"]["p50"]
     per_frame = 1.0 / speed
     figs += [
@@ -213,8 +233,9 @@ def run() -> list[Figure]:
                f"{1e6 / floor:.0f} µs, the plant's frame (ESC nodes, RK4 to the next frame, sensors) and the "
                f"wake-ups the rest"),
         Figure("lockstep transport floor", floor, "frames/s", "", None,
-               f"{FLOOR_FRAMES} frames of the lockstep's traffic with nothing computed: a {SENSOR_DATAGRAM_BYTES}-byte "
-               f"datagram one way, {RAW_COMMAND_FRAMES} udp_multicast CAN frames back, two processes; "
+               f"{FLOOR_FRAMES} frames of the lockstep's traffic with nothing computed: the plant's "
+               f"perfect-sensor datagrams (median {datagram_bytes:.0f} bytes) one way, {RAW_COMMAND_FRAMES} "
+               f"udp_multicast CAN frames back, two processes; "
                f"{1e6 / floor:.0f} µs of the 400 µs a frame that 2500 ticks/s allows"),
     ]  # fmt: skip
     return figs

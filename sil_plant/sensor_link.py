@@ -170,6 +170,11 @@ class SensorLinkSender:
         self._send(out, self.target)
         self.frames_sent += 1
 
+    @property
+    def last_frame(self) -> bytes:
+        """The last frame's datagram, as sent."""
+        return bytes(self._out)
+
     def resend(self) -> None:
         """The last frame again, byte for byte (lockstep start-up: the autopilot drops repeats)."""
         self._send(self._out, self.target)
