@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import os
 import socket
+from pathlib import Path
 
 import can
 import pytest
 
 from thruster_bus.bus import (
-    MULTICAST_GROUP, RUN_PORT_RANGE, BusConfig, BusKind, add_bus_arguments, config_from_args, default_kind,
+    FREE_PORT_LOW, MULTICAST_GROUP, RUN_PORT_RANGE, BusConfig, BusKind, add_bus_arguments, config_from_args, default_kind,
     free_udp_port, open_bus, port_for_run)
 
 
@@ -74,6 +75,9 @@ def test_run_ports():
     port = free_udp_port()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))  # it was free
+    # and below the kernel's ephemeral range: no socket bound to port 0 can be handed it meanwhile
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    assert FREE_PORT_LOW <= port < low
     a, b = port_for_run("sil-2024-01"), port_for_run("sil-2024-02")
     assert a == port_for_run("sil-2024-01") and a != b
     assert all(RUN_PORT_RANGE[0] <= p <= RUN_PORT_RANGE[1] for p in (a, b))

@@ -20,6 +20,7 @@ import argparse
 import fcntl
 import ipaddress
 import os
+import random
 import socket
 import struct
 import zlib
@@ -36,6 +37,8 @@ VCAN_CHANNEL = "vcan0"
 VIRTUAL_CHANNEL = "obfn-thrusters"
 DEFAULT_UDP_PORT = 43113  # python-can's udp_multicast default, so stock tools hear a default run
 RUN_PORT_RANGE = (43200, 48999)  # where port_for_run() puts a SIL run
+FREE_PORT_LOW = 20000  # free_udp_port() looks in [FREE_PORT_LOW, the ephemeral range's start)
+FREE_PORT_TRIES = 64
 DEFAULT_RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024  # ~1 s of a saturated bus; capped by net.core.rmem_max
 
 
@@ -133,8 +136,29 @@ def default_kind() -> BusKind:
     return BusKind.SOCKETCAN if vcan_available() else BusKind.UDP_MULTICAST
 
 
+def _ephemeral_ports() -> tuple[int, int]:
+    """The range the kernel picks a port from for a socket bound to port 0 (Linux's default if unreadable)."""
+    try:
+        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return low, high
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
 def free_udp_port() -> int:
-    """A UDP port nobody on this host has bound now (the kernel picks it), for one SIL run."""
+    """A UDP port nobody on this host has bound now, for one SIL run: below the kernel's ephemeral
+    range, so that no socket bound to port 0 meanwhile (a ground station, the other process's
+    links) can be handed it before the run binds it. The kernel's own pick if none is found."""
+    low = min(_ephemeral_ports()[0], 65536)
+    rng = random.SystemRandom()
+    for _ in range(FREE_PORT_TRIES if low > FREE_PORT_LOW else 0):
+        port = rng.randrange(FREE_PORT_LOW, low)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return int(probe.getsockname()[1])
