@@ -10,6 +10,11 @@
 * Lockstep: the two processes over udp_multicast CAN and the sensor link, perfect sensors, the
   paper's spiral; frames (= autopilot ticks) per wall second from the plant's `--stats-json`, and
   the autopilot's tick in that run from its `--timing-json`.
+* Lockstep compute floor: design.md's lockstep is serial (the plant integrates to t_k+1 only once
+  the command for t_k has come), so one frame costs at least the plant's own work (from its
+  `--stats-json`: integrating, ESC telemetry, the sensor frame) plus the autopilot's tick. Below
+  both, the paper campaign's in-process loop (`sil_plant.campaign.run`: the same plant, PPATC and
+  allocator, one process, no I/O, no estimator or ESC nodes) on one core.
 * Lockstep transport floor: the same exchange with nothing computed, two processes passing one
   frame's traffic back and forth: the plant's perfect-sensor frames of the spiral's first seconds
   (encoded beforehand by `SensorLinkSender`, sent byte for byte) over UDP one way, a RawCommand's
@@ -33,7 +38,7 @@ import can
 import numpy as np
 
 from autopilot.app import AutopilotConfig, EstimatorKind, FaultAllocation, estimator_funnel
-from autopilot.control import PPATCGains
+from autopilot.control import ControllerKind, PPATCGains
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import CORE_STAGES, Stage
 from autopilot.mavlink.mission import to_wpl
@@ -41,6 +46,8 @@ from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig
 from bench.bench_robustness import _empty_loop
 from bench.harness import Figure, sil_flags
+from sil_plant.campaign import PaperCase, RunSpec
+from sil_plant.campaign import run as campaign_run
 from sil_plant.loopback import Loopback
 from sil_plant.plant import Plant
 from sil_plant.scenario import load_scenario, with_sensor_mode
@@ -194,6 +201,13 @@ def _lockstep_floor() -> tuple[float, float]:
     return len(frames) / elapsed, float(np.median([len(f) for f in frames]))
 
 
+def _in_process_speed() -> float:
+    """Ticks per wall second of the paper's spiral with PPATC in one process, no I/O."""
+    t0 = time.perf_counter()
+    record = campaign_run(RunSpec(PaperCase.ABRUPT, ControllerKind.PPATC, RATE_HZ, LOCKSTEP_S))
+    return record.t.shape[0] / (time.perf_counter() - t0)
+
+
 def run() -> list[Figure]:
     figs: list[Figure] = []
     figs += _stage_figures("perfect sensors", _tick_costs(True))
@@ -223,7 +237,10 @@ def run() -> list[Figure]:
                                        ("--fault-allocation", "paper"))
     speed = stats["ticks_per_wall_s"]
     floor, datagram_bytes = _lockstep_floor()
+    in_process = _in_process_speed()
     tick = timing["compute"]["p50"]
+    plant_work = stats["frame_work"]["p50"]
+    serial = tick + plant_work
     per_frame = 1.0 / speed
     figs += [
         Figure(f"lockstep at {RATE_HZ:g} Hz", speed, "ticks/s", ">= 2500 ticks/s", speed >= LOCKSTEP_TARGET,
@@ -237,5 +254,16 @@ def run() -> list[Figure]:
                f"perfect-sensor datagrams (median {datagram_bytes:.0f} bytes) one way, {RAW_COMMAND_FRAMES} "
                f"udp_multicast CAN frames back, two processes; "
                f"{1e6 / floor:.0f} µs of the 400 µs a frame that 2500 ticks/s allows"),
+        Figure("lockstep: the plant's frame work p50", plant_work * 1e6, "µs", "", None,
+               f"from the command in hand to the next sensor frame sent (RK4 to t_k+1, ESC telemetry, the "
+               f"sensor frame), in the lockstep run above; p99 {stats['frame_work']['p99'] * 1e6:.0f} µs"),
+        Figure("lockstep compute bound", 1.0 / serial, "ticks/s", "", None,
+               f"1 / (the plant's frame work + the autopilot's tick, p50s: {plant_work * 1e6:.0f} + "
+               f"{tick * 1e6:.0f} µs): the most the two programs allow one after the other, with the "
+               f"transports and wake-ups free"),
+        Figure("in-process loop, one core", in_process, "ticks/s", "", None,
+               f"sil_plant.campaign.run, the paper's spiral with PPATC for {LOCKSTEP_S:g} s at {RATE_HZ:g} Hz: the "
+               f"plant, controller and allocator alone in one process ({1e6 / in_process:.0f} µs a tick), "
+               f"no sensor link, CAN, ESC nodes or estimator"),
     ]  # fmt: skip
     return figs

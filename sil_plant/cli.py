@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.cli import describe_bus
-from autopilot.loop import FixedRateLoop, RecordLog
+from autopilot.loop import DEFAULT_TIMING_CAPACITY, FixedRateLoop, Percentiles, RecordLog
 from autopilot.process import (
     add_process_arguments,
     configure_logging,
@@ -114,6 +114,10 @@ class PlantProcess:
         self.dt = 1.0 / rate_hz
         self.k = 0
         self.lockstep_started = math.nan
+        # lockstep: each frame's own work, the command in hand to the next sensor frame sent
+        self._frame_work = np.zeros(DEFAULT_TIMING_CAPACITY)
+        self._frames_timed = 0
+        self.frame_sent = 0.0  # perf_counter when the last sensor frame went out
         self.autopilot_heard = threading.Event()
         self.gate = gate  # lockstep: a scenario runner holds the run at the frames it names
         self.escs.transport.on_message(NODE_STATUS, self._on_node_status)
@@ -131,6 +135,7 @@ class PlantProcess:
         self.escs.poll()
         t = p.t
         self.sender.send_frame(t, p.sensor_frame())
+        self.frame_sent = time.perf_counter()  # the autopilot's tick starts; what follows overlaps it
         if self._log is not None or self.sender.truth_due(t):
             truth = p.truth()
             if self.sender.truth_due(t):
@@ -150,6 +155,7 @@ class PlantProcess:
         n = math.inf if not math.isfinite(duration_s) else int(round(duration_s * self.rate_hz))
         wall0 = time.monotonic()
         escs = self.escs
+        work = 0.0
         while True:
             if self.k == 1:
                 self.lockstep_started = time.monotonic()  # frame 0 waited for the autopilot to start
@@ -157,7 +163,12 @@ class PlantProcess:
                 wait = wall0 + self.plant.t / speedup - time.monotonic()
                 if wait > 0:
                     stop.wait(wait)
+            started = time.perf_counter()
             self.publish()
+            if self.k > 0:
+                work += self.frame_sent - started
+                self._frame_work[self._frames_timed % self._frame_work.size] = work
+                self._frames_timed += 1
             if self.k >= n or stop.is_set():
                 return self.k >= n
             before = escs.commands_received
@@ -177,9 +188,18 @@ class PlantProcess:
                 if not self._hold(stop):
                     return False
                 wall0 = time.monotonic() - self.plant.t / speedup if speedup > 0 else wall0
+            started = time.perf_counter()
             self.k += 1
             self._backend.flush()
             self.plant.advance_to(self.k * self.dt)
+            work = time.perf_counter() - started
+
+    def frame_work(self) -> Percentiles:
+        """Lockstep: the plant's own work per frame [s] before the autopilot can start its tick
+        (integrating to t_k+1, the ESCs' telemetry, the sensor frame), over the last frames kept. Its
+        wait for the command (the autopilot's tick, the transports, reading the command off the bus)
+        is not in it, nor the truth and record that follow the frame."""
+        return Percentiles.of(self._frame_work[: min(self._frames_timed, self._frame_work.size)])
 
     def _hold(self, stop: threading.Event) -> bool:
         """Stay at frame k (published, answered) while the gate says so, the ESC nodes answering
@@ -289,8 +309,11 @@ def main(argv: list[str] | None = None) -> int:
         speed = f", lockstep {rate:.0f} ticks per wall second ({rate / args.rate:.1f}x real time)"
     if args.stats_json is not None:
         args.stats_json.parent.mkdir(parents=True, exist_ok=True)
-        args.stats_json.write_text(json.dumps({"frames": proc.k, "t": proc.plant.t, "ticks_per_wall_s": rate,
-                                               "finished": done}) + "\n")
+        work = proc.frame_work()
+        args.stats_json.write_text(json.dumps({
+            "frames": proc.k, "t": proc.plant.t, "ticks_per_wall_s": rate, "finished": done,
+            "frame_work": {"p50": work.p50_s, "p99": work.p99_s, "max": work.max_s},
+        }) + "\n")  # fmt: skip
     print(f"obfn-plant: {'finished' if done else 'stopped'} at t = {proc.plant.t:.3f} s "
           f"({proc.escs.commands_received} commands received{speed})", flush=True)
     return 0

@@ -8,6 +8,7 @@ through MAVLink: the tests here are about the loop, the links and the estimator.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import selectors
@@ -63,6 +64,7 @@ class SilRun:
     log: np.ndarray  # the autopilot's tick log (autopilot.app.LOG_DTYPE)
     plant_out: str
     autopilot_out: str
+    stats: dict  # the plant's --stats-json
 
 
 class Sil:
@@ -90,7 +92,7 @@ class Sil:
         self.procs.append(autopilot)
         plant = subprocess.Popen(
             [sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(scenario), "--rate", str(rate),
-             "--truth-port", "0", "--record", str(d / "truth.log")],
+             "--truth-port", "0", "--record", str(d / "truth.log"), "--stats-json", str(d / "stats.json")],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
         self.procs.append(plant)
         plant_out, _ = plant.communicate(timeout=WALL_TIMEOUT_S)
@@ -99,7 +101,7 @@ class Sil:
         assert autopilot.returncode == 0, autopilot_out
         truth, _ = read_record_log(d / "truth.log")
         log, _ = read_record_log(d / "autopilot.log")
-        return SilRun(truth, log, plant_out, autopilot_out)
+        return SilRun(truth, log, plant_out, autopilot_out, json.loads((d / "stats.json").read_text()))
 
     def close(self) -> None:
         for p in self.procs:
@@ -212,6 +214,15 @@ def test_same_seed_same_result_run_after_run(sil_module: Sil, paper_run: SilRun)
     assert n == int(REPEAT_DURATION_S * RATE_HZ) + 1
     assert np.array_equal(again.truth["eta"], paper_run.truth["eta"][:n])
     assert np.array_equal(again.log["commands"], paper_run.log["commands"][:n])
+
+
+def test_the_plant_reports_its_frames_and_its_own_work_per_frame(paper_run: SilRun) -> None:
+    stats = paper_run.stats
+    assert stats["finished"] and stats["frames"] == int(PAPER_DURATION_S * RATE_HZ)
+    work = stats["frame_work"]
+    assert 0.0 < work["p50"] <= work["p99"] <= work["max"]
+    # its own work is a part of each frame, which the frames per wall second bound from above
+    assert work["p50"] < 1.0 / stats["ticks_per_wall_s"]
 
 
 # -- the default sensor suite ---------------------------------------------------------------------------
