@@ -10,11 +10,12 @@
 * Lockstep: the two processes over udp_multicast CAN and the sensor link, perfect sensors, the
   paper's spiral; frames (= autopilot ticks) per wall second from the plant's `--stats-json`, and
   the autopilot's tick in that run from its `--timing-json`.
-* Lockstep compute floor: design.md's lockstep is serial (the plant integrates to t_k+1 only once
+* Lockstep bounds: design.md's lockstep is serial (the plant integrates to t_k+1 only once
   the command for t_k has come), so one frame costs at least the plant's own work (from its
   `--stats-json`: integrating, ESC telemetry, the sensor frame) plus the autopilot's tick. Below
   both, the paper campaign's in-process loop (`sil_plant.campaign.run`: the same plant, PPATC and
-  allocator, one process, no I/O, no estimator or ESC nodes) on one core.
+  allocator, one process, no I/O, no estimator or ESC nodes) on one core; that tick plus the
+  transport floor below is a frame's least possible length.
 * Lockstep transport floor: the same exchange with nothing computed, two processes passing one
   frame's traffic back and forth: the plant's perfect-sensor frames of the spiral's first seconds
   (encoded beforehand by `SensorLinkSender`, sent byte for byte) over UDP one way, a RawCommand's
@@ -241,14 +242,15 @@ def run() -> list[Figure]:
     tick = timing["compute"]["p50"]
     plant_work = stats["frame_work"]["p50"]
     serial = tick + plant_work
+    bound = 1.0 / (1.0 / in_process + 1.0 / floor)
     per_frame = 1.0 / speed
     figs += [
         Figure(f"lockstep at {RATE_HZ:g} Hz", speed, "ticks/s", ">= 2500 ticks/s", speed >= LOCKSTEP_TARGET,
                f"two processes over udp_multicast CAN and the sensor link, perfect sensors, {LOCKSTEP_S:g} s of the "
                f"spiral ({speed / RATE_HZ:.1f}x real time): {per_frame * 1e6:.0f} µs a frame, of which the "
-               f"autopilot's tick (sensors to log, p50) {tick * 1e6:.0f} µs, the transports (floor below) "
-               f"{1e6 / floor:.0f} µs, the plant's frame (ESC nodes, RK4 to the next frame, sensors) and the "
-               f"wake-ups the rest"),
+               f"autopilot's tick (sensors to log, p50) {tick * 1e6:.0f} µs, the plant's own work (below) "
+               f"{plant_work * 1e6:.0f} µs, the transports (floor below) {1e6 / floor:.0f} µs, and reading each "
+               f"other's messages and the wake-ups the rest"),
         Figure("lockstep transport floor", floor, "frames/s", "", None,
                f"{FLOOR_FRAMES} frames of the lockstep's traffic with nothing computed: the plant's "
                f"perfect-sensor datagrams (median {datagram_bytes:.0f} bytes) one way, {RAW_COMMAND_FRAMES} "
@@ -265,5 +267,10 @@ def run() -> list[Figure]:
                f"sil_plant.campaign.run, the paper's spiral with PPATC for {LOCKSTEP_S:g} s at {RATE_HZ:g} Hz: the "
                f"plant, controller and allocator alone in one process ({1e6 / in_process:.0f} µs a tick), "
                f"no sensor link, CAN, ESC nodes or estimator"),
+        Figure("lockstep lower bound", bound, "ticks/s", "", None,
+               f"1 / (the in-process tick + the transport floor: {1e6 / in_process:.0f} + {1e6 / floor:.0f} µs): "
+               f"the lockstep is serial, so no frame is shorter than the arithmetic alone plus the traffic alone, "
+               f"before any message is encoded or read; {LOCKSTEP_TARGET:g} ticks/s needs "
+               f"{1e6 / LOCKSTEP_TARGET:.0f} µs"),
     ]  # fmt: skip
     return figs
