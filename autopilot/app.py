@@ -13,7 +13,8 @@ it engages (arming, a mode change); at each new mission leg only PPATC's funnel 
 
 Pre-arm checks (each failure named, for STATUSTEXT): the estimator converged; eight ESCs online
 (a NodeStatus heard, none silent for 3 s) and none reporting an error; every sensor the estimator
-uses fresh (perfect mode: the exact state). Failsafes while armed: a stale sensor or an unhealthy
+uses fresh (perfect mode: the exact state). While `autostart` waits on them, each failure goes out
+as a "PreArm: ..." STATUSTEXT every PREARM_REPORT_S. Failsafes while armed: a stale sensor or an unhealthy
 estimator switches to SURFACE; an ESC offline is announced (the allocator already drops it).
 
 The allocator gets the ESC health as each thruster's effectiveness, the diagonal of I − K in the
@@ -100,6 +101,7 @@ ESTIMATED_SENSORS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH, Senso
 ESSENTIAL_SENSORS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH)
 EVENTS_KEPT = 256
 HEALTH_PERIOD_S = 0.1  # failsafe checks that allocate run at 10 Hz
+PREARM_REPORT_S = 30.0  # --arm waiting: why, every this long (ArduPilot's PreArm display period)
 STATS_PERIOD_S = 1.0  # loop percentiles for telemetry
 
 
@@ -267,6 +269,7 @@ class Autopilot:
         self._aiding_lost = {SensorKind.DVL: False, SensorKind.USBL: False}
         self.events: deque[str] = deque(maxlen=EVENTS_KEPT)  # the latest announcements
         self.autostart: FlightMode | None = None  # arm in this mode once the pre-arm checks pass
+        self._prearm_report_at = math.nan  # autostart: when to say next what stops it
         self.estimator_failures = 0
 
     # ------------------------------------------------------------------------------ the tick
@@ -304,9 +307,17 @@ class Autopilot:
         mode = self.autostart
         assert mode is not None
         self.mode = mode
-        if not self.prearm_failures():
+        failures = self.prearm_failures()
+        if not failures:
             self.autostart = None
             self.arm()
+            return
+        if math.isnan(self._prearm_report_at):
+            self._prearm_report_at = self.now + PREARM_REPORT_S
+        elif self.now >= self._prearm_report_at:  # still waiting: one "PreArm: ..." per failed check
+            self._prearm_report_at = self.now + PREARM_REPORT_S
+            for reason in failures:
+                self._announce(f"PreArm: {reason}")
 
     def _estimate_state(self, now: float, records: list[Measurement]) -> NavEstimate | None:
         est = self.estimator
@@ -519,7 +530,8 @@ class Autopilot:
         self.events.append(text)
         log.info("%s", text)
         if self.telemetry is not None:
-            severity = mavlink.MAV_SEVERITY_CRITICAL if text.startswith("Failsafe") else mavlink.MAV_SEVERITY_INFO
+            critical = text.startswith(("Failsafe", "PreArm"))
+            severity = mavlink.MAV_SEVERITY_CRITICAL if critical else mavlink.MAV_SEVERITY_INFO
             self.telemetry.announce(severity, text)
 
     # ------------------------------------------------------------------------ modes

@@ -12,7 +12,8 @@ Clock: `--lockstep` (default) ticks once per sensor frame, on the plant's simula
 frame comes, its NodeStatus goes out every 0.5 s of wall time: the plant starts when it hears it);
 `--realtime` ticks every 1/rate s of the monotonic clock. `--arm auto|hold` arms in that mode as
 soon as the pre-arm checks pass (what a ground station would do with COMPONENT_ARM_DISARM and
-DO_SET_MODE); `--duration` stops after that much loop time. Between ticks (and frames) the loop waits on
+DO_SET_MODE); while they fail, every 30 s it says why, one `PreArm: ...` STATUSTEXT per failed
+check, as ArduPilot does; `--duration` stops after that much loop time. Between ticks (and frames) the loop waits on
 the MAVLink sockets and answers what arrives (`autopilot.loop.SocketWait`). SIGINT and SIGTERM stop
 cleanly: the last command sent is zero thrust and the log is flushed.
 """

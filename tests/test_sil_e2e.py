@@ -25,6 +25,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from scipy.stats import binom, chi2
 
+import autopilot.app as app_module
 from autopilot.allocation import ThrustAllocator
 from autopilot.app import HEALTH_PERIOD_S, AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import ControllerKind, PPATCGains, VehicleState, make_controller
@@ -345,6 +346,21 @@ def test_prearm_refuses_to_arm_with_an_esc_offline() -> None:
         assert full.app.prearm_failures() == [] and list(full.app.arm()) == [] and full.app.armed
     finally:
         full.close()
+
+
+def test_waiting_to_arm_it_says_why_at_the_prearm_report_period(monkeypatch) -> None:
+    monkeypatch.setattr(app_module, "PREARM_REPORT_S", 0.5)  # 30 s in flight; the same clock
+    lb = _loopback("perfect", esc_indices=tuple(range(7)), channel="prearm-report")  # ESC 8 never speaks
+    try:
+        lb.app.mission_changed(paper_spiral_items(1.0))
+        lb.app.autostart = FlightMode.AUTO
+        _run(lb, 0.45)
+        assert not [e for e in lb.app.events if e.startswith("PreArm")]  # not at once: it may yet arm
+        _run(lb, 0.8)  # to 1.25 s: the reports due at 0.5 s and 1.0 s
+        assert [e for e in lb.app.events if e.startswith("PreArm")] == ["PreArm: ESC 8 (node 27): offline"] * 2
+        assert not lb.app.armed
+    finally:
+        lb.close()
 
 
 @pytest.mark.parametrize(("outage", "expected"), [
