@@ -276,7 +276,7 @@ class Autopilot:
     def tick(self, now: float) -> None:
         T = self.timer
         self.now = now
-        self.sensors.poll(now)
+        self.sensors.poll()
         records = self.sensors.take()
         self.bus.poll()  # ESC Status and NodeStatus in (our NodeStatus out); in lockstep the plant waits
         T.mark(Stage.SENSORS)  # for our command now, so what the bus holds is exactly what it sent by t_k

@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.monotonic()
     clock = sim if lockstep else (lambda: time.monotonic() - t_start)
     try:
-        receiver = SensorLinkReceiver(link_config, ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME)
+        receiver = SensorLinkReceiver(link_config, ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME, clock)
     except OSError as exc:
         print(f"obfn-autopilot: cannot open the sensor link on udp {link_config.host}:{link_config.port}: {exc}")
         return 1

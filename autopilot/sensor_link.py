@@ -34,6 +34,10 @@ ArduSub assumes when it calibrates its pressure sensor at boot).
 Clocks: in lockstep the plant's time is the autopilot's time. In real time the link keeps the
 offset local − plant as the smallest seen at frame arrival (the lower envelope of a delay that is
 never negative) and maps every stamp with it, a frame's own included (its TIMESYNC is read first).
+Arrival is the local clock read just after the datagram was, never a time taken before the read:
+a process stalled between the two would see the frame early, and the smallest offset keeps such a
+sample for good (every later stamp mapped early by the stall, sensors stale, the filter's
+measurements out of their window).
 A plant clock that jumps back by more than `RESTART_JUMP_S` is a restarted plant: the offset is
 measured afresh from that frame.
 """
@@ -43,6 +47,7 @@ from __future__ import annotations
 import math
 import select
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 
@@ -169,9 +174,13 @@ _KINDS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH, SensorKind.DVL, 
 class SensorLinkReceiver:
     """Reads the sensor link; `poll()` or `wait_frame()`, then `take()` the new records."""
 
-    def __init__(self, config: SensorLinkConfig = SensorLinkConfig(), mode: ClockMode = ClockMode.LOCKSTEP) -> None:
+    def __init__(self, config: SensorLinkConfig = SensorLinkConfig(), mode: ClockMode = ClockMode.LOCKSTEP,
+                 clock: Callable[[], float] | None = None) -> None:
+        if mode is ClockMode.REALTIME and clock is None:
+            raise ValueError("a real-time sensor link needs the loop's clock, which its frames arrive on")
         self.config = config
         self.mode = mode
+        self._clock = clock  # real time: the loop's clock, which frames arrive on
         self.stats = LinkStats()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -212,9 +221,9 @@ class SensorLinkReceiver:
             self._tilt = (phi, theta)
 
     # -- receiving ---------------------------------------------------------------------------------
-    def poll(self, now: float = math.nan) -> int:
-        """Read every waiting datagram (never blocks); returns the frames closed. `now` (local clock)
-        is needed in real time to measure the clock offset."""
+    def poll(self) -> int:
+        """Read every waiting datagram (never blocks); returns the frames closed. In real time each
+        datagram's arrival is the clock read just after it was (the module doc)."""
         frames = 0
         view = memoryview(self._buf)
         while True:
@@ -225,7 +234,8 @@ class SensorLinkReceiver:
             except OSError:  # e.g. ICMP errors surfacing on a UDP socket: not data
                 return frames
             self.stats.datagrams += 1
-            frames += self._datagram(bytes(view[:n]), now)
+            received = self._clock() if self._clock is not None and self.mode is ClockMode.REALTIME else math.nan
+            frames += self._datagram(bytes(view[:n]), received)
 
     def wait_frame(self, timeout: float) -> float | None:
         """Lockstep: wait up to `timeout` s for a frame; its plant time, or None."""
@@ -245,7 +255,7 @@ class SensorLinkReceiver:
         self._records, self._spare = self._spare, out
         return out
 
-    def _datagram(self, data: bytes, now: float) -> int:
+    def _datagram(self, data: bytes, received: float) -> int:
         """A datagram is parsed on its own (a fresh parse state), so a bad one costs only itself."""
         p = mavlink.MAVLink(None)
         p.robust_parsing = True
@@ -254,10 +264,10 @@ class SensorLinkReceiver:
         except mavlink.MAVError:
             self.stats.bad += 1
             return 0
-        if self.mode is ClockMode.REALTIME and math.isfinite(now):
+        if self.mode is ClockMode.REALTIME and math.isfinite(received):
             for m in msgs:  # the frame's TIMESYNC (its last message) sets the clock its records are read on
                 if isinstance(m, mavlink.MAVLink_timesync_message):
-                    self._measure_offset(m.ts1 * 1e-9, now)
+                    self._measure_offset(m.ts1 * 1e-9, received)
         frames = 0
         for m in msgs:
             if m.get_type() == "BAD_DATA":
@@ -276,13 +286,13 @@ class SensorLinkReceiver:
                 self.stats.ignored += 1
         return frames
 
-    def _measure_offset(self, t_plant: float, now: float) -> None:
-        """Real time: local − plant from a frame that arrived by `now` (the least seen)."""
+    def _measure_offset(self, t_plant: float, received: float) -> None:
+        """Real time: local − plant from a frame read at `received` (the least seen)."""
         if t_plant < self.frame_time - RESTART_JUMP_S:  # a restarted plant: its clock began again
-            self._offset = now - t_plant
+            self._offset = received - t_plant
             self.stats.clock_resets += 1
         else:
-            self._offset = min(self._offset, now - t_plant)
+            self._offset = min(self._offset, received - t_plant)
 
     def _close_frame(self, t_plant: float) -> int:
         self.frame_time = t_plant

@@ -231,8 +231,9 @@ def test_bad_datagrams_are_counted_and_cost_only_themselves() -> None:
 
 def _real_time_frames(frames: tuple[tuple[float, float], ...]) -> tuple[SensorLinkReceiver, list]:
     """A real-time receiver fed one IMU frame (HIL_SENSOR, then TIMESYNC) per (plant time, local
-    arrival time); the receiver (closed) and the records it made."""
-    rx = SensorLinkReceiver(SensorLinkConfig(port=0), ClockMode.REALTIME)
+    arrival time, which the receiver's clock reads); the receiver (closed) and the records it made."""
+    arrival = [math.nan]
+    rx = SensorLinkReceiver(SensorLinkConfig(port=0), ClockMode.REALTIME, clock=lambda: arrival[0])
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -241,7 +242,8 @@ def _real_time_frames(frames: tuple[tuple[float, float], ...]) -> tuple[SensorLi
                                                      0x3F, 0)
             sock.sendto(imu.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t_plant * 1e9)).pack(mav), rx.address)
             assert select.select([rx.fileno()], [], [], 1.0)[0]
-            assert rx.poll(now) == 1
+            arrival[0] = now
+            assert rx.poll() == 1
         return rx, list(rx.take())
     finally:
         sock.close()
@@ -255,6 +257,31 @@ def test_real_time_stamps_are_mapped_by_the_smallest_offset_seen() -> None:
     # too, though its TIMESYNC comes after its records)
     offsets = (100.003, 100.0015, 100.0015)
     assert [r.t for r in records] == pytest.approx([t + o for t, o in zip((1.0, 1.0025, 1.005), offsets)], abs=1e-9)
+
+
+def test_real_time_arrival_is_the_clock_read_once_the_datagram_is_in_hand() -> None:
+    """A time taken before the read (a tick's start) would make a frame that came during a stall
+    look early, and the least offset would keep that for good: every later stamp early by the stall."""
+    still_waiting: list[bool] = []
+
+    def clock() -> float:
+        still_waiting.append(bool(select.select([rx.fileno()], [], [], 0.0)[0]))
+        return 101.003
+
+    rx = SensorLinkReceiver(SensorLinkConfig(port=0), ClockMode.REALTIME, clock=clock)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.sendto(mavlink.MAVLink_timesync_message(0, round(1.0 * 1e9)).pack(mav), rx.address)
+        assert select.select([rx.fileno()], [], [], 1.0)[0]
+        assert rx.poll() == 1
+    finally:
+        sock.close()
+        rx.close()
+    assert still_waiting == [False]  # read after the datagram, once
+    assert rx.clock_offset_s == pytest.approx(100.003, abs=1e-9)
+    with pytest.raises(ValueError, match="loop's clock"):  # none by default: it must be the loop's
+        SensorLinkReceiver(SensorLinkConfig(port=0), ClockMode.REALTIME)
 
 
 def test_a_restarted_plants_first_frame_is_read_on_its_new_clock() -> None:

@@ -79,7 +79,7 @@ def test_datagrams_through_the_real_socket(junk, rng):
         for _ in range(100):
             if target.receiver.stats.datagrams >= len(datagrams):
                 break
-            target.receiver.poll(0.0)
+            target.receiver.poll()
         assert target.receiver.stats.datagrams == len(datagrams)
         target.receiver.take()
     finally:
