@@ -317,7 +317,7 @@ class Autopilot:
         elif self.now >= self._prearm_report_at:  # still waiting: one "PreArm: ..." per failed check
             self._prearm_report_at = self.now + PREARM_REPORT_S
             for reason in failures:
-                self._announce(f"PreArm: {reason}")
+                self._announce(f"PreArm: {reason}", mavlink.MAV_SEVERITY_CRITICAL)
 
     def _estimate_state(self, now: float, records: list[Measurement]) -> NavEstimate | None:
         est = self.estimator
@@ -347,7 +347,8 @@ class Autopilot:
         """The filter broke (a singular innovation covariance, a non-finite state): start a fresh
         one, which aligns again from the next samples, and let the failsafe act on the gap."""
         self.estimator_failures += 1
-        self._announce(f"Failsafe: estimator failed ({type(exc).__name__}: {exc}): restarting it")
+        self._announce(f"Failsafe: estimator failed ({type(exc).__name__}: {exc}): restarting it",
+                       mavlink.MAV_SEVERITY_CRITICAL)
         self._estimate = None
         self._latest = _Latest()
         if isinstance(self.estimator, NavFilter):
@@ -519,19 +520,17 @@ class Autopilot:
     def _raise(self, kind: Failsafe, active: bool, reason: str) -> None:
         if active and not self.failsafe & kind:
             self.failsafe |= kind
-            self._announce(f"Failsafe: {reason}: surfacing")
+            self._announce(f"Failsafe: {reason}: surfacing", mavlink.MAV_SEVERITY_CRITICAL)
             if self.mode is not FlightMode.SURFACE:
                 self._enter(FlightMode.SURFACE)
         elif not active and self.failsafe & kind:
             self.failsafe &= ~kind
-            self._announce(f"Failsafe cleared: {kind.name.lower()}")
+            self._announce(f"Failsafe cleared: {kind.name.lower()}", mavlink.MAV_SEVERITY_CRITICAL)
 
-    def _announce(self, text: str) -> None:
+    def _announce(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         self.events.append(text)
         log.info("%s", text)
         if self.telemetry is not None:
-            critical = text.startswith(("Failsafe", "PreArm"))
-            severity = mavlink.MAV_SEVERITY_CRITICAL if critical else mavlink.MAV_SEVERITY_INFO
             self.telemetry.announce(severity, text)
 
     # ------------------------------------------------------------------------ modes

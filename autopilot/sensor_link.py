@@ -180,7 +180,7 @@ class SensorLinkReceiver:
             raise ValueError("a real-time sensor link needs the loop's clock, which its frames arrive on")
         self.config = config
         self.mode = mode
-        self._clock = clock  # real time: the loop's clock, which frames arrive on
+        self._clock = clock if mode is ClockMode.REALTIME else None  # the loop's, which frames arrive on
         self.stats = LinkStats()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -234,7 +234,7 @@ class SensorLinkReceiver:
             except OSError:  # e.g. ICMP errors surfacing on a UDP socket: not data
                 return frames
             self.stats.datagrams += 1
-            received = self._clock() if self._clock is not None and self.mode is ClockMode.REALTIME else math.nan
+            received = self._clock() if self._clock is not None else math.nan
             frames += self._datagram(bytes(view[:n]), received)
 
     def wait_frame(self, timeout: float) -> float | None:
@@ -264,7 +264,7 @@ class SensorLinkReceiver:
         except mavlink.MAVError:
             self.stats.bad += 1
             return 0
-        if self.mode is ClockMode.REALTIME and math.isfinite(received):
+        if math.isfinite(received):  # real time
             for m in msgs:  # the frame's TIMESYNC (its last message) sets the clock its records are read on
                 if isinstance(m, mavlink.MAVLink_timesync_message):
                     self._measure_offset(m.ts1 * 1e-9, received)
