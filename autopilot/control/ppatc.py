@@ -81,6 +81,8 @@ class PPATCGains:
     zoh_gain_limit: float = 1.0  # κ, dimensionless per-sample loop gain, in (0, 2)
     mu_max: float = 1.0  # μ̂ projection bound, m/s² / rad/s²
     limit_k2: bool = True  # rule (i); False keeps the paper's K2 (for the loop-rate study)
+    use_robust_term: bool = True  # False: the ablation without the robust term (μ̂ kept at 0)
+    use_rbf: bool = True  # False: the ablation without the RBF network (D̂ = 0, Ŵ not adapted)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.zoh_gain_limit < 2.0:
@@ -104,6 +106,8 @@ class PPATC:
         self._sigma = g.sigma
         self._safe = form is RobustForm.ZOH_SAFE
         self._limit_k2 = self.gains.limit_k2
+        self._use_robust = self.gains.use_robust_term
+        self._use_rbf = self.gains.use_rbf
         self.funnel = Funnel(self.gains.funnel)
         self.rbf = RbfNetwork(g.rbf, g.tau_w, g.beta)
         self.mu_hat = g.mu0
@@ -132,7 +136,7 @@ class PPATC:
         s = f.s
         s_norm = math.sqrt(float(s @ s))
         h = self.rbf.basis(x)
-        mu = self.mu_hat
+        mu = self.mu_hat if self._use_robust else 0.0
         if self._safe:
             cap = self.gains.zoh_gain_limit / (dt * f.r)  # κ/(T r_i)
             k2 = np.minimum(self._k2, cap) if self._limit_k2 else self._k2  # rule (i)
@@ -144,16 +148,19 @@ class PPATC:
         else:
             k2 = self._k2
             robust = robust_term(s, s_norm, mu, self._sigma)
-        a = -f.r_inv_L - self.rbf.estimate(h) - robust - k2 * s  # eq. (20), desired η̈
+        d_hat = self.rbf.estimate(h) if self._use_rbf else self._zero6
+        a = -f.r_inv_L - d_hat - robust - k2 * s  # eq. (20), desired η̈
         A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
         tau = M_eta @ (a - A)
         if not math.isfinite(float(tau.sum())):
             raise ValueError("PPATC produced a non-finite force from finite input (error beyond float range?)")
         w_norm = self.rbf.norm
-        self.rbf.adapt(h, s, dt)  # eq. (21)
-        g = self.gains.adaptive
-        mu_next = adapt_bound(mu, s_norm, g.tau_mu, g.gamma, dt)  # eq. (22)
-        self.mu_hat = min(mu_next, self.gains.mu_max) if self._safe else mu_next  # rule (iii)
+        if self._use_rbf:
+            self.rbf.adapt(h, s, dt)  # eq. (21)
+        if self._use_robust:
+            g = self.gains.adaptive
+            mu_next = adapt_bound(mu, s_norm, g.tau_mu, g.gamma, dt)  # eq. (22)
+            self.mu_hat = min(mu_next, self.gains.mu_max) if self._safe else mu_next  # rule (iii)
         return ControlOutput(
             tau=tau,
             e=e,
