@@ -41,6 +41,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.allocation import ThrustAllocator
 from autopilot.control import (
     PPATC,
+    LoopSpec,
     ControllerKind,
     FunnelSpec,
     Gains,
@@ -144,6 +145,12 @@ class AutopilotConfig:
             raise ValueError(f"sensor_timeout_s must be positive, got {self.sensor_timeout_s!r}")
 
 
+# What the controller is told of the loop (autopilot/control/actuator.py): the thrusters' lag is the
+# vehicle's (ThrusterSpec.time_constant_s, inverted by the controller), and a command may land up to
+# one tick after it is computed (real time: the CAN frame and the ESC; in lockstep it lands at once,
+# so this is margin, and the lockstep's emulated timing of 0-2 ticks is held with it).
+VEHICLE_LOOP = LoopSpec(command_delay_ticks=1)
+
 # The funnel for the real sensors (design.md: ρ∞ ≈ 10 σ with a symmetric funnel, δ = 1, held where
 # 3.5 mm broke under 1 mm of noise). σ per DOF is the estimate's accuracy on the default suite, as
 # the two-process SIL measured it (RMS error over 50 s of the spiral, USBL outage included): x, y
@@ -227,7 +234,7 @@ class Autopilot:
         self.dt = 1.0 / c.rate_hz
         self.timer = timer if timer is not None else TickTimer(c.rate_hz)
         self.model = VehicleModel(c.vehicle)
-        self.controller = make_controller(c.controller, self.model, c.gains)
+        self.controller = make_controller(c.controller, self.model, c.gains, VEHICLE_LOOP)
         self.allocator = ThrustAllocator.for_vehicle(c.vehicle)
         self.estimator: NavFilter | PerfectStateEstimator
         if c.estimator is EstimatorKind.PERFECT:
@@ -442,6 +449,7 @@ class Autopilot:
         if health is not None and not health.any():
             health = None  # every thruster dropped (e.g. before any ESC spoke): do not divide by zero
         res = self.allocator.allocate(self._tau, health)
+        self.controller.actuated(res.achieved_tau)  # the lag model and the anti-windup (control/actuator.py)
         self._u[:] = res.commands
         self._achieved[:] = res.achieved_tau
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from test_ppatc import NOMINAL, closed_loop
 
-from autopilot.control import ATC, PID, PIDGains, Reference, VehicleState
+from autopilot.control import PAPER_LOOP, ATC, PID, PIDGains, Reference, VehicleState
 from autopilot.control.rbf import robust_term
 from autopilot.guidance import Helix, paper_spiral
 
@@ -30,7 +30,7 @@ def eta_ddot_under(tau: np.ndarray, state: VehicleState) -> np.ndarray:
 
 def test_atc_first_sample_gives_s_e_dot_equal_minus_k2_s_e() -> None:
     state, ref = sample()
-    atc = ATC(NOMINAL)
+    atc = ATC(NOMINAL, loop=PAPER_LOOP)
     atc.reset(state, ref)
     out = atc.update(state, ref, 0.0025)
     e_dot = state.eta_dot - ref.eta_d_dot
@@ -44,7 +44,7 @@ def test_atc_first_sample_gives_s_e_dot_equal_minus_k2_s_e() -> None:
 
 def test_atc_subtracts_the_rbf_estimate_and_the_robust_term() -> None:
     state, ref = sample()
-    atc = ATC(NOMINAL)
+    atc = ATC(NOMINAL, loop=PAPER_LOOP)
     atc.reset(state, ref)
     atc.mu_hat = 0.8
     atc.rbf.weights[:] = np.linspace(-0.2, 0.3, 42).reshape(7, 6)
@@ -62,7 +62,7 @@ def test_atc_subtracts_the_rbf_estimate_and_the_robust_term() -> None:
 
 def test_atc_refuses_bad_input_and_use_before_reset() -> None:
     state, ref = sample()
-    atc = ATC(NOMINAL)
+    atc = ATC(NOMINAL, loop=PAPER_LOOP)
     with pytest.raises(RuntimeError):
         atc.update(state, ref, 0.0025)
     atc.reset(state, ref)
@@ -74,7 +74,7 @@ def test_atc_refuses_bad_input_and_use_before_reset() -> None:
 
 def test_pid_one_step_by_hand() -> None:
     state, ref = sample()
-    pid = PID(NOMINAL)
+    pid = PID(NOMINAL, loop=PAPER_LOOP)
     pid.reset(state, ref)
     dt = 0.01
     out = pid.update(state, ref, dt)
@@ -91,7 +91,7 @@ def test_pid_one_step_by_hand() -> None:
 def test_pid_integrator_is_clamped_and_unwinds_at_once() -> None:
     state, ref = sample()
     far = VehicleState(state.t, state.eta + np.array([5.0, -5.0, 5.0, 1.0, -1.0, 1.0]), state.eta_dot)
-    pid = PID(NOMINAL)
+    pid = PID(NOMINAL, loop=PAPER_LOOP)
     pid.reset(far, ref)
     for _ in range(500):
         pid.update(far, ref, 0.01)
@@ -107,12 +107,12 @@ def test_pid_integrator_takes_the_steady_load_of_a_current() -> None:
     """Station keeping in a 0.2 m/s current: drag the PID has no model of, removed by I."""
     hold = Helix(centre_north_m=0.0, centre_east_m=0.0, radius_m=0.0, rate_rad_s=0.0, start_depth_m=20.0)
     current = np.array([0.2, -0.1, 0.0])
-    run = closed_loop(PID(NOMINAL), 100.0, 40.0, reference=hold, current_ned=current, e0=(0.0,) * 6)
+    run = closed_loop(PID(NOMINAL, loop=PAPER_LOOP), 100.0, 40.0, reference=hold, current_ned=current, e0=(0.0,) * 6)
     assert not run.failed
     late = run.t > 35.0
     assert np.max(np.abs(run.e[late])) < 1e-3
     no_i = closed_loop(
-        PID(NOMINAL, PIDGains(ki_vel=0.0)), 100.0, 40.0, reference=hold, current_ned=current, e0=(0.0,) * 6
+        PID(NOMINAL, PIDGains(ki_vel=0.0), PAPER_LOOP), 100.0, 40.0, reference=hold, current_ned=current, e0=(0.0,) * 6
     )
     assert np.max(np.abs(no_i.e[late, :2])) > 5e-3  # without I, drag/(M K_p,vel K_p,pos) ≈ 1 cm remains
 

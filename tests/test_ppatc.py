@@ -15,6 +15,7 @@ import pytest
 
 from autopilot.control import (
     ATC,
+    PAPER_LOOP,
     PPATC,
     AdaptiveGains,
     Controller,
@@ -176,7 +177,7 @@ def test_robust_term_hand_value_and_relay_limit() -> None:
 def engaged(form: RobustForm, e0: np.ndarray, gains: PPATCGains | None = None) -> tuple[PPATC, VehicleState, Reference]:
     ref = paper_spiral().reference(3.0)
     state = VehicleState(3.0, ref.eta_d + e0, ref.eta_d_dot + np.array([0.01, -0.02, 0.0, 0.01, 0.0, -0.01]))
-    ctrl = PPATC(NOMINAL, gains, form)
+    ctrl = PPATC(NOMINAL, gains, form, PAPER_LOOP)
     ctrl.reset(state, ref)
     return ctrl, state, ref
 
@@ -217,7 +218,7 @@ def test_rule_i_caps_the_per_sample_gain_where_r_is_large() -> None:
 
 
 def test_update_before_reset_and_bad_input_are_refused() -> None:
-    ctrl = PPATC(NOMINAL)
+    ctrl = PPATC(NOMINAL, loop=PAPER_LOOP)
     ref = paper_spiral().reference(0.0)
     state = VehicleState(0.0, ref.eta_d.copy(), ref.eta_d_dot.copy())
     with pytest.raises(RuntimeError):
@@ -266,7 +267,7 @@ def test_factory_picks_the_robust_form_and_checks_gains() -> None:
 
 
 def test_ppatc_holds_the_funnel_and_rho_inf_on_the_spiral_at_400_hz() -> None:
-    run = closed_loop(PPATC(NOMINAL), 400.0, 36.0)
+    run = closed_loop(PPATC(NOMINAL, loop=PAPER_LOOP), 400.0, 36.0)
     assert not run.failed and run.funnel_events == 0
     assert run.inside()  # −δρ < e < ρ (or −ρ < e < δρ): no overshoot beyond δρ, all run long
     late = run.t >= t_converged(0.05)  # ρ0 = ρ0_min = 0.05 for these small initial errors
@@ -281,7 +282,7 @@ def settled_loop(rate_hz: float, rho_inf: float, limit_k2: bool) -> Run:
     """Engaged at the settling point of a funnel already at ≈ ρ∞, so r ≈ 2/((1 + δ) ρ∞) throughout."""
     spec = FunnelSpec(rho_inf=rho_inf, rho0_min=1.01 * rho_inf, z_engage=0.45)
     gains = PPATCGains(funnel=spec, limit_k2=limit_k2)
-    return closed_loop(PPATC(NOMINAL, gains), rate_hz, 10.0, e0=(0.45 * 1.1 * rho_inf,) * 6)
+    return closed_loop(PPATC(NOMINAL, gains, loop=PAPER_LOOP), rate_hz, 10.0, e0=(0.45 * 1.1 * rho_inf,) * 6)
 
 
 @pytest.mark.parametrize("rho_inf", [RHO_INF, 2 * RHO_INF])
@@ -300,7 +301,7 @@ def test_paper_gain_needs_f_above_r_k2_over_2_and_rule_i_removes_that_need(rho_i
 def test_a_sample_forced_outside_gives_finite_force_one_event_and_recovery() -> None:
     """The vehicle is displaced 0.3 m in sway at t = 3 s (far outside ρ ≈ 0.03 m)."""
     jump = np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0])
-    run = closed_loop(PPATC(NOMINAL), 400.0, 12.0, jump=(3.0, jump))
+    run = closed_loop(PPATC(NOMINAL, loop=PAPER_LOOP), 400.0, 12.0, jump=(3.0, jump))
     assert not run.failed
     assert np.all(np.isfinite(run.tau))
     assert run.funnel_events == 1
@@ -324,7 +325,7 @@ def perturbed_runs() -> dict[ControllerKind, Run]:
     current = np.array([0.3, 0.0, 0.0])  # m/s north, as the paper's current (along +x)
     return {
         kind: closed_loop(
-            make_controller(kind, NOMINAL), 400.0, 40.0, truth=truth, current_ned=current, e0=(0.01,) * 6
+            make_controller(kind, NOMINAL, loop=PAPER_LOOP), 400.0, 40.0, truth=truth, current_ned=current, e0=(0.01,) * 6
         )
         for kind in (ControllerKind.PPATC, ControllerKind.PPATC_PAPER, ControllerKind.ATC)
     }

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from autopilot.control.actuator import ControlLoop, LoopSpec
 from autopilot.control.rbf import AdaptiveGains, RbfNetwork, adapt_bound, robust_term
 from autopilot.control.types import (
     ControlOutput,
@@ -33,8 +34,9 @@ from autopilot.vehicle.model import VehicleModel
 class ATC:
     """Eqs. (35)-(37) with the paper's gains (AdaptiveGains, as PPATC uses)."""
 
-    def __init__(self, model: VehicleModel, gains: AdaptiveGains | None = None) -> None:
+    def __init__(self, model: VehicleModel, gains: AdaptiveGains | None = None, loop: LoopSpec | None = None) -> None:
         self.model = model
+        self.loop = ControlLoop(loop if loop is not None else LoopSpec(), model.params.thruster.time_constant_s)
         self.gains = gains if gains is not None else AdaptiveGains()
         self._lam = np.array(self.gains.lam)
         self._k2 = np.array(self.gains.k2)
@@ -48,7 +50,12 @@ class ATC:
         check_step(state, ref)
         self.rbf.reset()
         self.mu_hat = self.gains.mu0
+        self.loop.reset()
         self.engaged = True
+
+    def actuated(self, achieved: np.ndarray) -> None:
+        """The body force the allocator achieved for the last command (the lag model's input)."""
+        self.loop.actuated(achieved)
 
     def update(self, state: VehicleState, ref: Reference, dt: float) -> ControlOutput:
         """τ for this sample, then one exact step of laws (36), (37) over dt."""
@@ -60,6 +67,8 @@ class ATC:
         e_dot = np.subtract(state.eta_dot, ref.eta_d_dot, out=x[6:])
         if not inputs_finite(x, ref, state.t, dt):
             check_step(state, ref, dt)  # raises ValueError naming the bad input
+        self.loop.predict_error(e, state.eta_dot, dt)  # the state's age (actuator.LoopSpec)
+        x[:6] = e
         g = self.gains
         s_e = self._lam * e + e_dot
         s_norm = math.sqrt(float(s_e @ s_e))
@@ -73,7 +82,7 @@ class ATC:
             - self._k2 * s_e
         )  # eq. (35)
         A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = M_eta @ (a - A)
+        tau = self.loop.demand(M_eta @ (a - A), dt)  # the thrusters' lag inverted (actuator.py)
         if not math.isfinite(float(tau.sum())):
             raise ValueError("ATC produced a non-finite force from finite input (error beyond float range?)")
         w_norm = self.rbf.norm

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from autopilot.control.actuator import ControlLoop, LoopSpec
 from autopilot.control.types import (
     ControlOutput,
     Reference,
@@ -57,8 +58,9 @@ class PIDGains:
 class PID:
     """The cascade of the module docstring; output via the nominal M_η of eq. (14)."""
 
-    def __init__(self, model: VehicleModel, gains: PIDGains | None = None) -> None:
+    def __init__(self, model: VehicleModel, gains: PIDGains | None = None, loop: LoopSpec | None = None) -> None:
         self.model = model
+        self.loop = ControlLoop(loop if loop is not None else LoopSpec(), model.params.thruster.time_constant_s)
         self.gains = gains if gains is not None else PIDGains()
         self._kp_pos = np.array(self.gains.kp_pos)
         self._kp_vel = np.array(self.gains.kp_vel)
@@ -73,7 +75,12 @@ class PID:
         """Engage with the integrator at zero."""
         check_step(state, ref)
         self.integrator[:] = 0.0
+        self.loop.reset()
         self.engaged = True
+
+    def actuated(self, achieved: np.ndarray) -> None:
+        """The body force the allocator achieved for the last command (the lag model's input)."""
+        self.loop.actuated(achieved)
 
     def update(self, state: VehicleState, ref: Reference, dt: float) -> ControlOutput:
         if not self.engaged:
@@ -84,11 +91,13 @@ class PID:
         e_dot = np.subtract(state.eta_dot, ref.eta_d_dot, out=x[6:])
         if not inputs_finite(x, ref, state.t, dt):
             check_step(state, ref, dt)  # raises ValueError naming the bad input
+        self.loop.predict_error(e, state.eta_dot, dt)  # the state's age (actuator.LoopSpec)
+        x[:6] = e
         vel_err = -(self._kp_pos * e) - e_dot  # v_t − η̇ = K_p,pos(η_d − η) + η̇_d − η̇
         integ = np.clip(self.integrator + self._ki_vel * vel_err * dt, -self._i_max, self._i_max)
         a = self._ff * ref.eta_d_ddot + self._kp_vel * vel_err + integ
         _, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = M_eta @ a
+        tau = self.loop.demand(M_eta @ a, dt)  # the thrusters' lag inverted (actuator.py)
         if not math.isfinite(float(tau.sum())):
             raise ValueError("PID produced a non-finite force from finite input (error beyond float range?)")
         self.integrator = integ

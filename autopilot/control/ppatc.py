@@ -41,6 +41,29 @@ model (20 Hz with 20 % model error and a current), but below f = r K2/κ (312 Hz
 longer the paper's even at the funnel's centre. The recommended loop rate, 400 Hz, keeps eq. (20)'s
 K2 for 0.19 < z < 0.71 around the settling point z = 0.45 and is 2.6x the literal law's limit.
 
+The loop around it (issue 16). Rules (i)-(iii) were derived for a loop whose force acts the instant
+it is asked for. The plant's thrusters lag (T200: 50 ms) and a real loop is late by a sample or
+two; with both, the rule's per-sample gain of 1 left a loop s[k+1] = s[k] − s[k−2] (unstable) and
+the abrupt case lost its funnel 0.3 s after the fault. The ZOH_SAFE form now takes the loop into
+the design (`actuator.py`, `LoopSpec`):
+  (iv)  the lag is inverted, (L1)-(L2) of `actuator.py`, on the force the allocator achieved, so
+        the thrust lands one sample after it is asked for instead of 50 ms later;
+  (v)   κ of rules (i)-(ii) is the gain-margin-2 limit of the loop with its delay, (L3):
+        κ = (zoh_gain_limit/2) · 2 sin(π/(2(2d + 1))), d = the command delay + the state's age +
+        the sample (iv) leaves (d = 0 gives κ = zoh_gain_limit, the rule as it was). With the
+        T200's lag and one sample of delay (d = 2) κ = 0.31: r_i K2_eff,i ≤ 124 s⁻¹ at 400 Hz.
+        The ε-loop's pole is then the loop's to give, not the paper's r K2 ≈ 300 s⁻¹;
+  (vi)  a state older than its reference by θ is predicted forward, e ← e + θ η̇ (at the spiral's
+        0.51 m/s dive one 2.5 ms sample is a 1.3 mm bias in heave);
+  (vii) no wind-up under saturation: μ̂ keeps its projection (iii), and for a DOF whose last force
+        the allocator could not achieve, s_i is taken out of laws (21) and (22) for that sample
+        (conditional integration; the leaks β, γ still act), so the adaptive states do not
+        integrate an error the thrusters could not have removed.
+Stability: with (iv) the force lands one sample late where the thrusters are not saturated, so
+near a sample each DOF's ε-loop is the delayed integrator of (L3) with its gain at half its bound:
+s decays without oscillation growing, and the proof's bound (27)-(30) holds with σ_eff as before.
+RobustForm.PAPER is eq. (20) literally and ignores the loop (no (iv)-(vii)).
+
 Funnel edge: see `funnel.py` (the event is counted and the DOF re-armed at that instant; ε, r, L
 and τ stay finite). Non-finite input: ValueError, and the controller's state is left unchanged;
 what is safe to command then is the caller's decision (hold, surface), not the controller's.
@@ -54,6 +77,7 @@ from enum import Enum
 
 import numpy as np
 
+from autopilot.control.actuator import PAPER_LOOP, ControlLoop, LoopSpec, loop_gain_limit
 from autopilot.control.funnel import Funnel, FunnelSpec
 from autopilot.control.rbf import AdaptiveGains, RbfNetwork, adapt_bound, robust_term
 from autopilot.control.types import (
@@ -78,11 +102,12 @@ class PPATCGains:
 
     adaptive: AdaptiveGains = field(default_factory=AdaptiveGains)
     funnel: FunnelSpec = field(default_factory=FunnelSpec)
-    zoh_gain_limit: float = 1.0  # κ, dimensionless per-sample loop gain, in (0, 2)
+    zoh_gain_limit: float = 1.0  # κ with no delay, dimensionless per-sample loop gain, in (0, 2); rule (v)
     mu_max: float = 1.0  # μ̂ projection bound, m/s² / rad/s²
     limit_k2: bool = True  # rule (i); False keeps the paper's K2 (for the loop-rate study)
     use_robust_term: bool = True  # False: the ablation without the robust term (μ̂ kept at 0)
     use_rbf: bool = True  # False: the ablation without the RBF network (D̂ = 0, Ŵ not adapted)
+    anti_windup: bool = True  # rule (vii); False integrates s whatever the thrusters achieved
 
     def __post_init__(self) -> None:
         if not 0.0 < self.zoh_gain_limit < 2.0:
@@ -95,11 +120,18 @@ class PPATC:
     """Eqs. (5)-(22); `form` picks the literal robust term or the discrete-time-safe one."""
 
     def __init__(
-        self, model: VehicleModel, gains: PPATCGains | None = None, form: RobustForm = RobustForm.ZOH_SAFE
+        self,
+        model: VehicleModel,
+        gains: PPATCGains | None = None,
+        form: RobustForm = RobustForm.ZOH_SAFE,
+        loop: LoopSpec | None = None,
     ) -> None:
         self.model = model
         self.gains = gains if gains is not None else PPATCGains()
         self.form = form
+        spec = PAPER_LOOP if form is RobustForm.PAPER else (loop if loop is not None else LoopSpec())
+        self.loop = ControlLoop(spec, model.params.thruster.time_constant_s)
+        self._kappa = loop_gain_limit(self.loop.delay_ticks, 0.5 * self.gains.zoh_gain_limit)  # rule (v)
         g = self.gains.adaptive
         self._lam = np.array(g.lam)
         self._k2 = np.array(g.k2)
@@ -108,6 +140,7 @@ class PPATC:
         self._limit_k2 = self.gains.limit_k2
         self._use_robust = self.gains.use_robust_term
         self._use_rbf = self.gains.use_rbf
+        self._anti_windup = self._safe and self.gains.anti_windup
         self.funnel = Funnel(self.gains.funnel)
         self.rbf = RbfNetwork(g.rbf, g.tau_w, g.beta)
         self.mu_hat = g.mu0
@@ -121,6 +154,11 @@ class PPATC:
         self.funnel.reset(state.t, tracking_error(state.eta, ref.eta_d))
         self.rbf.reset()
         self.mu_hat = self.gains.adaptive.mu0
+        self.loop.reset()
+
+    def actuated(self, achieved: np.ndarray) -> None:
+        """The body force the allocator achieved for the last command (rules (iv) and (vii))."""
+        self.loop.actuated(achieved)
 
     def update(self, state: VehicleState, ref: Reference, dt: float) -> ControlOutput:
         """τ for this sample, then one exact step of laws (21), (22) over dt."""
@@ -132,13 +170,15 @@ class PPATC:
         e_dot = np.subtract(state.eta_dot, ref.eta_d_dot, out=x[6:])
         if not inputs_finite(x, ref, state.t, dt):
             check_step(state, ref, dt)  # raises ValueError naming the bad input
+        self.loop.predict_error(e, state.eta_dot, dt)  # rule (vi); x[:6] is a copy, so set it again
+        x[:6] = e
         f = self.funnel.evaluate(state.t, e, e_dot, ref.eta_d_ddot, self._lam)
         s = f.s
         s_norm = math.sqrt(float(s @ s))
         h = self.rbf.basis(x)
         mu = self.mu_hat if self._use_robust else 0.0
         if self._safe:
-            cap = self.gains.zoh_gain_limit / (dt * f.r)  # κ/(T r_i)
+            cap = self._kappa / (dt * f.r)  # κ/(T r_i), rule (v)
             k2 = np.minimum(self._k2, cap) if self._limit_k2 else self._k2  # rule (i)
             slope = float((cap - k2).min())  # rule (ii)
             if slope > 0.0 and mu > 0.0:
@@ -151,15 +191,19 @@ class PPATC:
         d_hat = self.rbf.estimate(h) if self._use_rbf else self._zero6
         a = -f.r_inv_L - d_hat - robust - k2 * s  # eq. (20), desired η̈
         A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = M_eta @ (a - A)
+        tau = self.loop.demand(M_eta @ (a - A), dt)  # rule (iv)
         if not math.isfinite(float(tau.sum())):
             raise ValueError("PPATC produced a non-finite force from finite input (error beyond float range?)")
         w_norm = self.rbf.norm
+        s_adapt, s_adapt_norm = s, s_norm
+        if self._anti_windup and self.loop.saturated.any():  # rule (vii): conditional integration
+            s_adapt = np.where(self.loop.saturated, 0.0, s)
+            s_adapt_norm = math.sqrt(float(s_adapt @ s_adapt))
         if self._use_rbf:
-            self.rbf.adapt(h, s, dt)  # eq. (21)
+            self.rbf.adapt(h, s_adapt, dt)  # eq. (21)
         if self._use_robust:
             g = self.gains.adaptive
-            mu_next = adapt_bound(mu, s_norm, g.tau_mu, g.gamma, dt)  # eq. (22)
+            mu_next = adapt_bound(mu, s_adapt_norm, g.tau_mu, g.gamma, dt)  # eq. (22)
             self.mu_hat = min(mu_next, self.gains.mu_max) if self._safe else mu_next  # rule (iii)
         return ControlOutput(
             tau=tau,

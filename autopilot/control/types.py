@@ -102,6 +102,12 @@ class Controller(Protocol):
         """One step; dt (s) is the sample period the output will be held for."""
         ...
 
+    def actuated(self, achieved: np.ndarray) -> None:
+        """The body force the allocator achieved for the last output (saturation included): the
+        thruster-lag model and the anti-windup of `actuator.py` run on it. Call it after each
+        allocation; a caller that never does leaves the model on the unsaturated demand."""
+        ...
+
 
 class ControllerKind(Enum):
     """The controllers the campaign compares; the value is the name results.json uses."""
