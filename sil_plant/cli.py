@@ -20,6 +20,14 @@ the runner's MAVLink actions land on exact frames. Real time (`--realtime`): eve
 1/rate s of the monotonic clock the plant takes the commands that arrived, integrates to the
 elapsed time and sends a frame; nothing waits.
 
+Emulated real-time timing (lockstep only; `sil_plant.command_timing`): with the scenario's
+[plant] command_delay_ticks / dropped_command_rate / timing_seed, or `--command-delay-ticks MIN
+MAX`, `--dropped-command-rate P`, `--timing-seed N` (which override them), the command answering
+frame k still arrives before the plant integrates from t_k (the handshake is unchanged), but the
+ESC nodes hear it only at frame k + d_k, d_k seeded per command, or never (dropped). The counts
+go to `--stats-json` ("command_timing") and the settings to the truth record's header. Real time
+refuses them: it has timing of its own.
+
 In perfect-sensor mode the exact pose is sampled at least at the frame rate (the scenario's
 pose_rate_hz is raised to it), so every tick gets the state of its own instant.
 
@@ -49,6 +57,7 @@ from autopilot.process import (
     start_process,
 )
 from autopilot.sensor_link import DEFAULT_SENSOR_PORT, DEFAULT_TRUTH_PORT
+from sil_plant.command_timing import CommandTiming, DelayedCommands
 from sil_plant.escs import BankEscBackend
 from sil_plant.plant import Plant
 from sil_plant.scenario import (
@@ -122,6 +131,11 @@ class PlantProcess:
         self.gate = gate  # lockstep: a scenario runner holds the run at the frames it names
         self.escs.transport.on_message(NODE_STATUS, self._on_node_status)
         meta = {"scenario": scenario.name, "rate_hz": rate_hz}
+        self.delayed: DelayedCommands | None = None  # lockstep: the emulated real-time timing
+        if scenario.command_timing is not None:
+            self.delayed = DelayedCommands(scenario.command_timing, cfg.seed, self.escs.hear, lambda: self.k)
+            self.escs.intercept = self.delayed.receive
+            meta["command_timing"] = self.delayed.stats()
         self._log = RecordLog(record, TRUTH_DTYPE, meta=meta) if record is not None else None
 
     def _on_node_status(self, rx: RxTransfer) -> None:
@@ -189,6 +203,8 @@ class PlantProcess:
                     return False
                 wall0 = time.monotonic() - self.plant.t / speedup if speedup > 0 else wall0
             started = time.perf_counter()
+            if self.delayed is not None:  # the ESCs hear what is due from frame k (it acts from t_k)
+                self.delayed.release(self.k, self.escs.clock())
             self.k += 1
             self._backend.flush()
             self.plant.advance_to(self.k * self.dt)
@@ -212,6 +228,8 @@ class PlantProcess:
         return True
 
     def run_realtime(self, duration_s: float, stop: threading.Event) -> bool:
+        if self.delayed is not None:
+            raise ValueError("emulated command timing is for lockstep runs; real time has its own")
         loop = FixedRateLoop(self.rate_hz)
         t0 = loop.clock()
 
@@ -253,9 +271,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hold-fd", type=int, default=None, metavar="FD",
                    help="lockstep: hold at the frames a scenario runner names on this inherited socket "
                         "(sil_plant.sim_gate); the run holds at frame 0 until told more")
+    emu = p.add_argument_group("emulated real-time timing (lockstep; overrides the scenario's [plant] keys)")
+    emu.add_argument("--command-delay-ticks", type=int, nargs=2, metavar=("MIN", "MAX"), default=None,
+                     help="each command is heard MIN..MAX frames after the frame it answers (seeded)")
+    emu.add_argument("--dropped-command-rate", type=float, default=None, metavar="P",
+                     help="probability that a command is lost (the ESCs keep the last one heard)")
+    emu.add_argument("--timing-seed", type=int, default=None, metavar="N",
+                     help="seed of the delay and drop draws (default: the scenario's seed, own stream)")
     add_process_arguments(p)
     add_bus_arguments(p)
     return p
+
+
+def with_timing_overrides(scenario: Scenario, args: argparse.Namespace) -> Scenario:
+    """The scenario with the command-line timing flags applied over its own [plant] keys."""
+    flags = {"delay_ticks": None if args.command_delay_ticks is None else tuple(args.command_delay_ticks),
+             "dropped_rate": args.dropped_command_rate, "seed": args.timing_seed}
+    flags = {k: v for k, v in flags.items() if v is not None}
+    if not flags:
+        return scenario
+    base = scenario.command_timing if scenario.command_timing is not None else CommandTiming()
+    try:
+        return replace(scenario, command_timing=replace(base, **flags))
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("command_delay_ticks", "--command-delay-ticks")
+                         .replace("dropped_command_rate", "--dropped-command-rate")
+                         .replace("timing_seed", "--timing-seed")) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,6 +306,10 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario) if args.scenario is not None else default_scenario()
         if args.sensors is not None:
             scenario = with_sensor_mode(scenario, sensor_mode(args.sensors))
+        scenario = with_timing_overrides(scenario, args)
+        if args.realtime and scenario.command_timing is not None:
+            raise ValueError(f"{scenario.source}: emulated command timing (command_delay_ticks, dropped_command_rate, "
+                             "timing_seed) is for lockstep runs; real time has timing of its own")
         if not (math.isfinite(args.rate) and args.rate > 0):
             raise ValueError(f"--rate must be positive, got {args.rate}")
         if not (args.duration > 0):
@@ -291,6 +336,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"obfn-plant: cannot open the thruster bus ({bus_config.kind.value} {bus_config.channel}): {exc}")
         return 1
     mode = "real time" if args.realtime else "lockstep" + (f" x{args.speedup:g}" if args.speedup else "")
+    if proc.delayed is not None:
+        mode += f" with emulated timing ({scenario.command_timing.describe()}, seed {proc.delayed.seed})"
     print(f"obfn-plant: scenario {scenario.name!r}, {mode} at {args.rate:g} Hz, sensors "
           f"{'perfect' if scenario.perfect else 'default'}; sensor link udp 127.0.0.1:{args.sensor_port}, "
           f"truth {f'udp 127.0.0.1:{args.truth_port}' if truth else 'off'}, CAN {describe_bus(bus_config)}",
@@ -313,9 +360,15 @@ def main(argv: list[str] | None = None) -> int:
         args.stats_json.write_text(json.dumps({
             "frames": proc.k, "t": proc.plant.t, "ticks_per_wall_s": rate, "finished": done,
             "frame_work": {"p50": work.p50_s, "p99": work.p99_s, "max": work.max_s},
+            "command_timing": proc.delayed.stats() if proc.delayed is not None else None,
         }) + "\n")  # fmt: skip
+    heard = ""
+    if proc.delayed is not None:
+        st = proc.delayed.stats()
+        heard = (f"; emulated timing: {st['applied']} heard, {st['dropped']} dropped, {st['superseded']} superseded, "
+                 f"applied delay {st['applied_delay']}")
     print(f"obfn-plant: {'finished' if done else 'stopped'} at t = {proc.plant.t:.3f} s "
-          f"({proc.escs.commands_received} commands received{speed})", flush=True)
+          f"({proc.escs.commands_received} commands received{speed}{heard})", flush=True)
     return 0
 
 

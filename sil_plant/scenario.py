@@ -9,6 +9,9 @@
 
     [plant]                         # PlantConfig: internal_rate_hz, model_error, thruster_time_constant_s
     model_error = 0.2
+    command_delay_ticks = [0, 2]    # lockstep only: emulated real-time timing (sil_plant.command_timing),
+    dropped_command_rate = 0.01     #   each command heard 0..2 frames late, 1 % lost; the draws'
+    timing_seed = 7                 #   seed (default: the scenario's seed, on a stream of its own)
 
     [current]                       # CurrentConfig (eq. 31): enabled, direction_ned, mu_per_s, ...
 
@@ -41,6 +44,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
+from sil_plant.command_timing import CommandTiming
 from sil_plant.current import CurrentConfig
 from sil_plant.plant import PlantConfig
 from sil_plant.sensor_link import LinkSensor, SensorOutage
@@ -58,7 +62,8 @@ from sil_plant.thrusters import FaultKind, ThrusterFault
 SENSOR_MODES = {"default": SensorMode.REALISTIC, "perfect": SensorMode.PERFECT}
 _SENSOR_TABLES = {"imu": ImuConfig, "heading": HeadingConfig, "depth": DepthConfig, "dvl": DvlConfig,
                   "usbl": UsblConfig}  # fmt: skip
-_PLANT_KEYS = ("internal_rate_hz", "model_error", "thruster_time_constant_s")
+_TIMING_KEYS = ("command_delay_ticks", "dropped_command_rate", "timing_seed")  # → CommandTiming
+_PLANT_KEYS = ("internal_rate_hz", "model_error", "thruster_time_constant_s", *_TIMING_KEYS)
 _TOP_KEYS = ("name", "seed", "initial", "plant", "current", "sensors", "faults")
 
 
@@ -72,6 +77,7 @@ class Scenario:
     plant: PlantConfig
     outages: tuple[SensorOutage, ...] = ()
     source: str = "<scenario>"
+    command_timing: CommandTiming | None = None  # None: no emulated timing (any [plant] timing key sets it)
 
     @property
     def perfect(self) -> bool:
@@ -119,12 +125,13 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         raise ScenarioError(f"{source}: 'seed' must be a non-negative integer, got {seed!r}")
     initial = _table(doc, "initial", source)
     _known(initial, ("eta", "nu"), source, "initial")
-    plant_table = _table(doc, "plant", source)
+    plant_table = dict(_table(doc, "plant", source))
     _known(plant_table, _PLANT_KEYS, source, "plant")
     kwargs: dict[str, Any] = {"seed": seed}
     for key in ("eta", "nu"):
         if key in initial:
             kwargs[key + "0"] = _numbers(initial[key], 6, f"{source}: initial.{key}")
+    timing = _command_timing({k: plant_table.pop(k) for k in _TIMING_KEYS if k in plant_table}, source)
     hints = typing.get_type_hints(PlantConfig)
     for key, value in plant_table.items():
         kwargs[key] = _convert(value, hints[key], f"{source}: plant.{key}")
@@ -136,7 +143,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         plant = PlantConfig(**kwargs)
     except ValueError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
-    return Scenario(name, plant, outages, source)
+    return Scenario(name, plant, outages, source, timing)
 
 
 # -- pieces -------------------------------------------------------------------------------------------
@@ -256,6 +263,28 @@ def _sensors(table: dict, source: str) -> tuple[SensorSuiteConfig, tuple[SensorO
         except ValueError as exc:
             raise ScenarioError(f"{source}: {where}: {exc}") from None
     return suite, tuple(outages)
+
+
+def _command_timing(t: dict, source: str) -> CommandTiming | None:
+    """[plant] command_delay_ticks = [min, max], dropped_command_rate, timing_seed → CommandTiming."""
+    if not t:
+        return None
+    kwargs: dict[str, Any] = {}
+    if "command_delay_ticks" in t:
+        d = t["command_delay_ticks"]
+        if (not isinstance(d, list) or len(d) != 2
+                or any(isinstance(v, bool) or not isinstance(v, int) for v in d)):  # fmt: skip
+            raise ScenarioError(f"{source}: plant.command_delay_ticks must be two integers [min, max] (ticks), "
+                                f"got {d!r}")
+        kwargs["delay_ticks"] = tuple(d)
+    if "dropped_command_rate" in t:
+        kwargs["dropped_rate"] = _float(t["dropped_command_rate"], f"{source}: plant.dropped_command_rate")
+    if "timing_seed" in t:
+        kwargs["seed"] = _convert(t["timing_seed"], int, f"{source}: plant.timing_seed")
+    try:
+        return CommandTiming(**kwargs)
+    except ValueError as exc:
+        raise ScenarioError(f"{source}: plant.{exc}") from None
 
 
 _FAULT_KINDS = {k.name.lower(): k for k in FaultKind}

@@ -74,6 +74,7 @@ class SilPaths:
     can_log: Path | None  # candump .log of the whole bus
     plant_console: Path
     autopilot_console: Path
+    plant_stats: Path | None = None  # the plant's --stats-json (frames, speed, emulated command timing)
 
 
 class SilProcesses:
@@ -84,7 +85,7 @@ class SilProcesses:
         d = spec.workdir
         d.mkdir(parents=True, exist_ok=True)
         self.paths = SilPaths(d / "truth.log", d / "autopilot.log", d / "can.log" if spec.record_can else None,
-                              d / "plant.out", d / "autopilot.out")  # fmt: skip
+                              d / "plant.out", d / "autopilot.out", d / "plant_stats.json")  # fmt: skip
         can_port, sensor_port = free_udp_port(), free_udp_port()
         self.bus = BusConfig(BusKind.UDP_MULTICAST, BusKind.UDP_MULTICAST.default_channel, can_port)
         timing = ["--realtime"] if spec.timing is TimingMode.REALTIME else ["--lockstep"]
@@ -100,7 +101,7 @@ class SilProcesses:
         for url in spec.extra_links:
             autopilot += ["--mavlink", url]
         plant = [sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(spec.world), "--truth-port", "0",
-                 "--record", str(self.paths.truth)]  # fmt: skip
+                 "--record", str(self.paths.truth), "--stats-json", str(self.paths.plant_stats)]  # fmt: skip
         self.gate: RunnerGate | None = None
         plant_end: socket.socket | None = None
         if spec.timing is TimingMode.LOCKSTEP:

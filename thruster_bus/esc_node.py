@@ -13,7 +13,10 @@ then on publishes nothing, applies no command and answers no request.
 
 The eight nodes of one plant share one bus connection and `Transport`; each still has its own node
 id, transfer ids, uptime and parameters, so on the wire they are eight nodes. A RawCommand whose
-length is not the vehicle's thruster count is refused (counted MALFORMED_PAYLOAD).
+length is not the vehicle's thruster count is refused (counted MALFORMED_PAYLOAD). A RawCommand
+is counted as it arrives (`commands_received`) and the nodes hear it at once, unless
+`SimulatedEscs.intercept` is set: then it gets the command instead, and the nodes hear it when
+that calls `hear(cmd, now)` (the plant's emulated command delay, `sil_plant.command_timing`).
 """
 
 from __future__ import annotations
@@ -215,6 +218,8 @@ class SimulatedEscs:
         self.transport.on_message(RAW_COMMAND, self._on_command)
         self.transport.on_request(PARAM_GETSET, self._on_getset)
         self.commands_received = 0
+        # None: the nodes hear each RawCommand as it arrives; else it gets (cmd, arrival time)
+        self.intercept: Callable[[list[int], float], None] | None = None
 
     def _on_command(self, rx: RxTransfer) -> None:
         cmd = decode_raw_command(rx.payload)
@@ -223,8 +228,15 @@ class SimulatedEscs:
             # (CAN's frame CRC covers them), so a damaged frame could pass as a short command.
             raise PayloadError(f"RawCommand with {len(cmd)} entries; this vehicle has {self.command_length}")
         self.commands_received += 1
+        if self.intercept is not None:
+            self.intercept(cmd, rx.timestamp)
+        else:
+            self.hear(cmd, rx.timestamp)
+
+    def hear(self, cmd: list[int], now: float) -> None:
+        """Every node takes its entry of a RawCommand at `now` (its time-out counts from then)."""
         for node in self.nodes:
-            node.on_command(cmd, rx.timestamp)
+            node.on_command(cmd, now)
 
     def _on_getset(self, rx: RxTransfer) -> None:
         node = self._by_node_id.get(rx.dest) if rx.dest is not None else None
