@@ -47,6 +47,7 @@ import numpy as np
 
 TIMING_STREAM = 3  # the child of SeedSequence(timing_seed) the draws come from (0..2: the plant's)
 MAX_DELAY_TICKS = 1000  # a bound to catch typos (2.5 s at 400 Hz); the ring is d_max + 1 slots
+AGE_BINS_PAST_MAX = 32  # command_age counts up to d_max + 31 frames, older ones in one last bin
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,13 @@ class DelayedCommands:
     `receive(cmd)` takes each RawCommand as it arrives (stamped with the plant's frame `frame()`),
     `release(k, now)` hands the ESCs, through `hear(cmd, now)`, the newest command due at or before
     frame k; the plant calls it once per frame, before it integrates from t_k.
+
+    Counts (`stats()`): received, dropped (never heard), superseded (heard at the same frame as a
+    newer one, so never in effect), applied; `delay_drawn` the draws d of the commands not
+    dropped, `applied_delay` the frames from answered to heard of those applied (FIFO makes this
+    shorter than drawn for some and supersedes others), and `command_age` per frame released, how
+    many frames old the command in effect is (what the controller's loop really sees; a drop
+    makes it older than d_max).
     """
 
     def __init__(self, timing: CommandTiming, scenario_seed: int, hear: Callable[[Sequence[int], float], None],
@@ -114,6 +122,8 @@ class DelayedCommands:
         self.applied = 0
         self.drawn = np.zeros(self._hi - self._lo + 1, dtype=np.int64)  # by d - d_min, dropped ones excluded
         self.applied_delay = np.zeros(self._hi + 1, dtype=np.int64)  # frames from answered to heard
+        self.age = np.zeros(self._hi + AGE_BINS_PAST_MAX, dtype=np.int64)  # per frame: k − the in-effect one's
+        self._in_effect = -1  # the frame whose command the ESCs heard last (-1: none yet)
 
     @property
     def pending(self) -> int:
@@ -154,14 +164,16 @@ class DelayedCommands:
             newest = self._head
             self._head = (self._head + 1) % n
             self._count -= 1
-        if newest < 0:
-            return False
-        cmd = self._cmd[newest]
-        self._cmd[newest] = None
-        self.applied += 1
-        self.applied_delay[k - self._sent[newest]] += 1
-        self._hear(cmd, now)
-        return True
+        if newest >= 0:
+            cmd = self._cmd[newest]
+            self._cmd[newest] = None
+            self.applied += 1
+            self._in_effect = self._sent[newest]
+            self.applied_delay[k - self._in_effect] += 1
+            self._hear(cmd, now)
+        if self._in_effect >= 0:
+            self.age[min(k - self._in_effect, self.age.size - 1)] += 1
+        return newest >= 0
 
     def stats(self) -> dict:
         """For the plant's --stats-json: the configuration and what the draws did."""
@@ -172,4 +184,6 @@ class DelayedCommands:
             "applied": self.applied, "pending": self._count,
             "delay_drawn": {str(lo + i): int(c) for i, c in enumerate(self.drawn)},
             "applied_delay": {str(i): int(c) for i, c in enumerate(self.applied_delay) if i >= lo},
+            "command_age": {str(i) + ("+" if i == self.age.size - 1 else ""): int(c)
+                            for i, c in enumerate(self.age) if c},
         }  # fmt: skip

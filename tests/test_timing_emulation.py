@@ -105,6 +105,9 @@ def test_each_command_is_heard_at_its_drawn_frame_in_order_and_the_counts_are_th
     assert ring.applied + ring.superseded + ring.pending == n - ring.dropped
     assert sum(ring.stats()["applied_delay"].values()) == ring.applied
     assert all(lo <= int(a) <= hi for a, c in ring.stats()["applied_delay"].items() if c)  # FIFO keeps the bound
+    age = np.arange(n) - src  # frames since the command in effect answered its frame
+    want_age = {str(a): int(np.sum(age[src >= 0] == a)) for a in np.unique(age[src >= 0])}
+    assert ring.stats()["command_age"] == want_age
     if hi == 0 and p == 0.0:
         assert np.array_equal(src, np.arange(n))  # emulation at zero: every command at its own frame
     if p > 0:
