@@ -135,7 +135,9 @@ class PlantProcess:
         if scenario.command_timing is not None:
             self.delayed = DelayedCommands(scenario.command_timing, cfg.seed, self.escs.hear, lambda: self.k)
             self.escs.intercept = self.delayed.receive
-            meta["command_timing"] = self.delayed.stats()
+            lo, hi = scenario.command_timing.delay_ticks
+            meta["command_timing"] = {"delay_ticks": [lo, hi], "dropped_rate": scenario.command_timing.dropped_rate,
+                                      "timing_seed": self.delayed.seed}  # fmt: skip
         self._log = RecordLog(record, TRUTH_DTYPE, meta=meta) if record is not None else None
 
     def _on_node_status(self, rx: RxTransfer) -> None:

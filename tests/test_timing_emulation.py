@@ -341,3 +341,6 @@ def test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_to
     d, lost = replicate(5, st["received"], 0, 2, 0.01)
     assert st["received"] == n - 1 and st["dropped"] == int(lost.sum())
     assert st["delay_drawn"] == {str(v): int(np.sum((d == v) & ~lost)) for v in range(3)}
+    meta = read_record_log(tmp_path / "a1" / "truth.log")[1]
+    assert meta["command_timing"] == {"delay_ticks": [0, 2], "dropped_rate": 0.01, "timing_seed": 5}
+    assert "command_timing" not in read_record_log(tmp_path / "today" / "truth.log")[1]
