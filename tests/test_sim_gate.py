@@ -6,6 +6,7 @@ round trips.
 
 from __future__ import annotations
 
+import json
 import socket
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from autopilot.loop import read_record_log
-from sil_plant.scenario_file import load_suite_scenario
+from sil_plant.scenario_file import load_suite_scenario, parse_suite_scenario
 from sil_plant.scenario_runner import format_result, run_scenario
 from sil_plant.sim_gate import RELEASED, GateError, PlantGate, RunnerGate
 
@@ -101,3 +102,24 @@ def test_a_lockstep_scenario_run_is_the_same_frame_for_frame_every_time(tmp_path
     t, eff = truth[0]["t"], truth[0]["effectiveness"][:, 0]
     first = t[np.flatnonzero(eff < 1.0)[0]]
     assert first == pytest.approx(1.5, abs=1.5 / 400)
+
+
+@pytest.mark.slow
+def test_behind_the_gate_emulated_command_timing_is_the_same_run_every_time(tmp_path: Path) -> None:
+    """The same short run with emulated real-time timing (sil_plant.command_timing: commands heard
+    0-2 frames late, 5 % lost): the ground station's actions land on their frames, the truth is
+    bit-identical run after run, and the plant's stats (plant_stats.json) count the draws."""
+    text = SHORT_RUN.read_text(encoding="utf-8") + (
+        "\n[world_merge.plant]\ncommand_delay_ticks = [0, 2]\ndropped_command_rate = 0.05\ntiming_seed = 3\n")
+    sc = parse_suite_scenario(text, str(SHORT_RUN), SHORT_RUN.parent)
+    assert sc.world.command_timing is not None
+    runs = [run_scenario(sc, tmp_path / f"run{i}") for i in (1, 2)]
+    for r in runs:
+        assert r.t0 == 0.0 and [c.shown for c in r.checks if c.source == "gcs"] == ["accepted", "accepted"]
+    truth = [read_record_log(r.paths.truth)[0] for r in runs]
+    n = min(len(truth[0]), len(truth[1]))
+    assert n >= 4.0 * 400 and np.array_equal(truth[0][:n], truth[1][:n])
+    stats = [json.loads(r.paths.plant_stats.read_text())["command_timing"] for r in runs]
+    assert stats[0] == stats[1]
+    assert stats[0]["received"] >= n - 1 and 0 < stats[0]["dropped"] < 0.1 * stats[0]["received"]
+    assert stats[0]["applied"] + stats[0]["superseded"] + stats[0]["dropped"] + stats[0]["pending"] == stats[0]["received"]
