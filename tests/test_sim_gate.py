@@ -122,4 +122,5 @@ def test_behind_the_gate_emulated_command_timing_is_the_same_run_every_time(tmp_
     stats = [json.loads(r.paths.plant_stats.read_text())["command_timing"] for r in runs]
     assert stats[0] == stats[1]
     assert stats[0]["received"] >= n - 1 and 0 < stats[0]["dropped"] < 0.1 * stats[0]["received"]
-    assert stats[0]["applied"] + stats[0]["superseded"] + stats[0]["dropped"] + stats[0]["pending"] == stats[0]["received"]
+    st = stats[0]
+    assert st["applied"] + st["superseded"] + st["dropped"] + st["pending"] == st["received"]
