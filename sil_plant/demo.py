@@ -6,20 +6,33 @@ injects the abrupt 50 % loss of thruster T-1 (eq. 32, MAV_CMD_INJECT_FAILURE) 30
 to the spiral's end, recording the tlog, the whole thruster bus (candump) and the autopilot's log.
 Then the same with ATC (eqs. 35-37) on the same seed: the autopilot boots with CTL_TYPE = ATC.
 Faults are left to the controller (`FaultAllocation.PAPER`), as in the paper's simulation and the
-in-process campaign (`obfn-sil paper`); `--fault-allocation reallocate` lets the ESC health drop a
-thruster it flags. (It flags T-1's 50 % loss as UNDERPERFORMING and drops the half it still gives:
-the surge authority left then saturates in the current's gusts, e.g. -1370 N asked for and -63 N
-attainable at 44.5 s on seed 1, and PPATC's surge funnel re-arms.)
+in-process campaign (`obfn-sil paper`); `--fault-allocation reallocate` hands the allocator the ESC
+health's view instead: T-1's 50 % loss is flagged UNDERPERFORMING and its weight becomes the
+estimated effectiveness (the delivered share, in steps of 0.1, never below 0.2: thruster_bus/health.py),
+so the allocator shortens T-1's column of B = B0 diag(health), still commands it (it can be judged
+again, and cleared) and the other seven make up what it no longer gives (autopilot/allocation.py);
+only a thruster flagged OFFLINE or without telemetry is dropped (weight 0, command exactly 0).
 
-Each run is judged as a scenario: the autopilot must fly the exact state it is sent (perfect
-sensors), and PPATC must keep its funnel, never re-armed after engagement. A failed expectation is
-printed with the table and makes the exit code 1.
+The loop is the realistic one: the plant's T200 thrusters with their 50 ms spin-up lag (the world
+file sets no lag), the CAN bus and the ESCs; the paper's instantaneous thrust is only the in-process
+campaign's idealisation.
 
-The table is `ground_tools.metrics.tracking_metrics` of each run's ground truth (the plant's record
-of every frame) against the reference the autopilot flew (its log), on mission time (t = 0 at
-MISSION_START), both judged against PPATC's funnel as the paper's campaign does; the PPATC run's
-tlog report (what the ground station saw) is printed too. The world is scenarios/paper_abrupt.toml
-without its scheduled fault, starting at rest (the vehicle waits for the ground station to arm it).
+Each run is judged as a scenario on one yardstick (`ground_tools.yardstick`): the true error (the
+plant's record of every frame against the reference the autopilot flew, its log) against the funnel
+the paper's targets declare before the run (FunnelSpec's defaults: ρ0 = ρ0_min 0.05, k 0.15,
+ρ∞ 3.5 mm, δ 0.1, engaged at the mission start), never moved, every re-arm of the vehicle's own
+funnel after engagement counted as a violation. PPATC and ATC are judged on the same declared
+funnel; PPATC must hold it (true_funnel_violations = 0, rearms = 0) and fly the exact state it is
+sent (perfect sensors); ATC's verdict is reported. A failed expectation is printed with the table
+and makes the exit code 1. OUT/results.json has, per controller, the interface fields of issue 16
+(declared_funnel, violations, rearms, max_true_error_after_convergence) with the table's other
+figures; each run's own OUT/<controller>/results.json has its checks.
+
+The table's other columns are `ground_tools.metrics.tracking_metrics` of the same truth drawn in
+the declared funnel, on mission time (t = 0 at MISSION_START); the PPATC run's tlog report (the
+error the vehicle estimated, against the same declared funnel) is printed too. The world is
+scenarios/paper_abrupt.toml without its scheduled fault, starting at rest (the vehicle waits for
+the ground station to arm it).
 
 example:
   obfn-sil demo --out out/demo                    # a 60 s spiral, both controllers
@@ -49,10 +62,12 @@ from ground_tools.faults import FaultType
 from ground_tools.metrics import TrackingMetrics, tracking_metrics
 from ground_tools.plots import plot_commands, plot_errors, plot_trajectory
 from ground_tools.report import format_report, plot_run, report
+from ground_tools.yardstick import DeclaredFunnel, Verdict
 from ground_tools.run_record import RunRecord
 from ground_tools.tlog import read_tlog
 from sil_plant.scenario import parse_scenario
 from sil_plant.scenario_file import (
+    DEFAULT_FUNNEL,
     Action,
     ActionKind,
     Expectation,
@@ -67,6 +82,7 @@ from sil_plant.scenario_runner import (
     Check,
     RunFailed,
     ScenarioResult,
+    describe_verdict,
     frame_keys,
     run_scenario,
 )
@@ -78,19 +94,20 @@ FAULT_AT_S = 30.0  # the paper's case 1
 FAULT_LOSS = 0.5
 ALL_DOFS = tuple(range(6))
 EXACT_STATE_M = 1e-5  # perfect sensors: float32 on the sensor link is ~1e-6 m / rad
-FUNNEL_ENGAGED_S = 2.0  # re-arms before this are the mission's first legs (a re-arm at each leg)
+DECLARED = DEFAULT_FUNNEL  # the paper's targets, engaged at the mission start: both controllers' yardstick
 
 
 def demo_expectations(kind: ControllerKind) -> tuple[Expectation, ...]:
-    """What each demo run must show: the exact state flown; for PPATC its funnel kept, never re-armed."""
+    """What each demo run must show: the exact state flown; for PPATC the declared funnel held on the
+    truth, never re-armed after engagement (ATC's verdict on the same funnel is reported, not expected)."""
     exact = Expectation(Metric.ESTIMATE_ERROR, "the autopilot flies the exact state of each frame",
                         maximum=EXACT_STATE_M, dofs=ALL_DOFS)  # fmt: skip
     if kind is not ControllerKind.PPATC:
         return (exact,)
     return (exact,
-            Expectation(Metric.FUNNEL_VIOLATIONS, "funnel violations, all DOF", maximum=0.0, dofs=ALL_DOFS),
-            Expectation(Metric.FUNNEL_WIDENINGS, "the funnel never re-armed", maximum=0.0, from_s=FUNNEL_ENGAGED_S,
-                        dofs=ALL_DOFS))  # fmt: skip
+            Expectation(Metric.TRUE_FUNNEL_VIOLATIONS, "true error inside the declared funnel, all DOF",
+                        maximum=0.0, dofs=ALL_DOFS),
+            Expectation(Metric.REARMS, "no re-arm after engagement", maximum=0.0, dofs=ALL_DOFS))  # fmt: skip
 
 
 def demo_scenario(kind: ControllerKind, spiral_s: float, rate_hz: float = 400.0,
@@ -107,13 +124,14 @@ def demo_scenario(kind: ControllerKind, spiral_s: float, rate_hz: float = 400.0,
                          RunSettings(spiral_s + 1.0, rate_hz, SensorChoice.PERFECT, allocation),
                          {CTL_TYPE.name: float(CONTROLLER_KINDS.index(kind)), "SYS_FAILURE_EN": 1.0},
                          MissionSpec(MissionKind.PAPER_SPIRAL, spiral_s), (inject,), demo_expectations(kind),
-                         "<demo>")  # fmt: skip
+                         "<demo>", DECLARED)  # fmt: skip
 
 
-def truth_record(result: ScenarioResult, label: str, funnel: RunRecord | None, t0_funnel: float) -> RunRecord:
+def truth_record(result: ScenarioResult, label: str, declared: DeclaredFunnel,
+                 onsets: tuple[tuple[float, int], ...] = ()) -> RunRecord:  # fmt: skip
     """A RunRecord on mission time: the plant's true η, τ and thrust against the reference and the
-    commands the autopilot logged, on the same frames; the funnel is `funnel`'s (PPATC's) when
-    given, shifted to mission time, else the run's own."""
+    commands the autopilot logged, on the same frames, drawn in the declared funnel (engaged_at_s
+    after the mission start; its branch from the true error there), never the vehicle's own."""
     truth, _ = read_record_log(result.paths.truth)
     log, _ = read_record_log(result.paths.autopilot_log)
     lo, hi = result.t0, result.t0 + (result.t_end - result.t0)
@@ -124,16 +142,12 @@ def truth_record(result: ScenarioResult, label: str, funnel: RunRecord | None, t
         raise RunFailed(f"{label}: the plant's and the autopilot's records share no frame")
     tr, lg = truth[it], log[il]
     t = tr["t"] - result.t0
-    if funnel is not None:
-        upper = np.column_stack([np.interp(t, funnel.t - t0_funnel, funnel.upper[:, i]) for i in range(6)])
-        lower = np.column_stack([np.interp(t, funnel.t - t0_funnel, funnel.lower[:, i]) for i in range(6)])
-        rho_inf, t_conv = funnel.rho_inf, funnel.t_converged - t0_funnel
-    else:
-        upper, lower = lg["upper"], lg["lower"]
-        rho_inf, t_conv = np.maximum(upper, -lower).min(axis=0), 0.0
-    onsets = tuple((float(tt - t0_funnel), k) for tt, k in funnel.fault_onsets) if funnel is not None else ()
+    e = tr["eta"] - lg["eta_d"]
+    e[:, 3:] = np.angle(np.exp(1j * e[:, 3:]))
+    first = min(int(np.searchsorted(t, declared.engaged_at_s)), t.size - 1)
+    lower, upper = declared.bounds(t, e[first])
     return RunRecord(label, t, tr["eta"], lg["eta_d"], upper, lower, tr["tau"], tr["thrust"], lg["commands"],
-                     rho_inf, max(t_conv, float(t[0])), onsets)  # fmt: skip
+                     np.asarray(declared.rho_inf), max(declared.t_converged, float(t[0])), onsets)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -141,8 +155,9 @@ class DemoRun:
     kind: ControllerKind
     result: ScenarioResult
     record: RunRecord
-    metrics: TrackingMetrics
+    metrics: TrackingMetrics  # of the truth drawn in the declared funnel (its violations without re-arms)
     after_fault_mm: float  # max true position error from the fault to the end
+    verdict: Verdict  # the yardstick: true error against the declared funnel, re-arms counted
 
     @property
     def failed(self) -> tuple[Check, ...]:
@@ -150,15 +165,16 @@ class DemoRun:
 
 
 def format_table(runs: list[DemoRun]) -> str:
-    head = (f"{'controller':<10} {'violations':>10} {'max|e| after conv. (mm) x/y/z':>31} {'after fault (mm)':>16} "
-            f"{'overshoot x/y/z (mm)':>22} {'peak |τ| (N)':>12} {'wall':>7} {'speed':>6}")  # fmt: skip
+    head = (f"{'controller':<10} {'violations':>10} {'re-arms':>7} {'first (s)':>9} {'max|e| after conv. (mm) x/y/z':>31} "
+            f"{'after fault (mm)':>16} {'overshoot x/y/z (mm)':>22} {'peak |τ| (N)':>12} {'wall':>7} {'speed':>6}")  # fmt: skip
     lines = [head, "-" * len(head)]
     for r in runs:
-        m = r.metrics
-        e = "/".join(f"{1e3 * v:.2f}" for v in m.max_abs_error_after_convergence[:3])
-        o = "/".join(f"{1e3 * v:.2f}" for v in m.overshoot[:3])
-        lines.append(f"{r.kind.value:<10} {m.funnel_violations:>10} {e:>31} {r.after_fault_mm:>16.2f} {o:>22} "
-                     f"{max(m.peak_force[:3]):>12.1f} {r.result.wall_s:>6.1f}s {r.result.speedup:>5.1f}x")  # fmt: skip
+        m, v = r.metrics, r.verdict
+        e = "/".join(f"{1e3 * x:.2f}" for x in v.max_true_error_after_convergence[:3])
+        o = "/".join(f"{1e3 * x:.2f}" for x in m.overshoot[:3])
+        first = "-" if v.first_violation_s is None else f"{v.first_violation_s:.2f}"
+        lines.append(f"{r.kind.value:<10} {v.violations:>10} {v.rearms:>7} {first:>9} {e:>31} {r.after_fault_mm:>16.2f} "
+                     f"{o:>22} {max(m.peak_force[:3]):>12.1f} {r.result.wall_s:>6.1f}s {r.result.speedup:>5.1f}x")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -182,13 +198,16 @@ def run_demo(out: Path, spiral_s: float = 60.0, rate_hz: float = 400.0, can_log:
             raise RunFailed(f"{kind.value}: " + "; ".join(f"{c.label}: {c.shown}" for c in failed))
         results.append((kind, result))
     ppatc_tlog = read_tlog(results[0][1].tlog, "PPATC")
-    funnel, t0 = ppatc_tlog.record, results[0][1].t0
+    t0 = results[0][1].t0
+    onsets = tuple((float(tt - t0), k) for tt, k in ppatc_tlog.record.fault_onsets)
     runs = []
     for kind, result in results:
-        rec = truth_record(result, kind.value, funnel, t0)
+        if result.verdict is None:
+            raise RunFailed(f"{kind.value}: no armed frame to judge")
+        rec = truth_record(result, kind.value, DECLARED, onsets)
         after = rec.t >= FAULT_AT_S
         err = np.abs(rec.error[after, :3]).max() if after.any() else math.nan
-        runs.append(DemoRun(kind, result, rec, tracking_metrics(rec), 1e3 * float(err)))
+        runs.append(DemoRun(kind, result, rec, tracking_metrics(rec), 1e3 * float(err), result.verdict))
     return runs
 
 
@@ -203,12 +222,17 @@ def write_outputs(runs: list[DemoRun], out: Path) -> list[Path]:
         paths.append(plot_commands(r.record, figs / f"commands_{r.kind.value.lower()}.png",
                                    f"Thruster commands, {r.kind.value}"))  # fmt: skip
     paths += plot_run(read_tlog(runs[0].result.tlog, "PPATC (tlog)"), figs / "ppatc_tlog")
-    summary = {r.kind.value: {**r.metrics.as_json(), "max_true_position_error_after_fault_mm": r.after_fault_mm,
-                              "wall_s": r.result.wall_s, "speedup": r.result.speedup, "t0_s": r.result.t0,
-                              "tlog": str(r.result.tlog), "can_log": str(r.result.paths.can_log),
-                              "autopilot_log": str(r.result.paths.autopilot_log), "truth": str(r.result.paths.truth)}
-               for r in runs}  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n", encoding="utf-8")
+    doc = {"declared_funnel": DECLARED.as_json(), "controllers": {r.kind.value: {
+        **r.verdict.as_json(), "passed": not r.failed,
+        "checks": [{"label": c.label, "measured": c.measured, "shown": c.shown, "bound": c.bound, "passed": c.passed}
+                   for c in r.result.checks],
+        "overshoot": list(r.metrics.overshoot), "time_to_band": list(r.metrics.time_to_band),
+        "peak_force": list(r.metrics.peak_force), "max_true_position_error_after_fault_mm": r.after_fault_mm,
+        "wall_s": r.result.wall_s, "speedup": r.result.speedup, "t0_s": r.result.t0,
+        "tlog": str(r.result.tlog), "can_log": str(r.result.paths.can_log),
+        "autopilot_log": str(r.result.paths.autopilot_log), "truth": str(r.result.paths.truth)}
+        for r in runs}}  # fmt: skip
+    (out / "results.json").write_text(json.dumps(json_safe(doc), indent=2) + "\n", encoding="utf-8")
     return paths
 
 
@@ -239,11 +263,12 @@ def main(args: argparse.Namespace) -> int:
         return 1
     paths = write_outputs(runs, args.out)
     print()
-    print("Ground truth against the flown reference, mission time, both in PPATC's funnel "
-          f"(ρ∞ = {1e3 * runs[0].record.rho_inf[0]:.2f} mm):")
+    print("Ground truth against the flown reference, mission time, both judged on the funnel declared before "
+          f"the run (ρ0 {DECLARED.rho0[0]:g}, k {DECLARED.k[0]:g}, ρ∞ {1e3 * DECLARED.rho_inf[0]:.2f} mm, "
+          f"δ {DECLARED.delta[0]:g}, engaged at the mission start; violations = samples x DOF outside + re-arms):")
     print(format_table(runs))
     print()
-    print("PPATC as the ground station saw it (tlog):")
+    print("PPATC as the ground station saw it (tlog: the error the vehicle estimated):")
     print(format_report(report(read_tlog(runs[0].result.tlog, "PPATC"))))
     print()
     for r in runs:
@@ -251,7 +276,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"{r.kind.value}: tlog {r.result.tlog}; CAN log {p.can_log}; autopilot log {p.autopilot_log}; "
               f"truth {p.truth}")  # fmt: skip
     print(f"figures: {', '.join(str(p) for p in paths)}")
-    print(f"summary: {args.out / 'summary.json'}; total {time.monotonic() - wall0:.0f} s wall")
+    print(f"results: {args.out / 'results.json'}; total {time.monotonic() - wall0:.0f} s wall")
     print()
     for r in runs:
         for c in r.result.checks:

@@ -22,14 +22,24 @@ expectations, in one TOML file, strictly checked.
     thruster = 1                         #   gcs_silent, gcs_back, esc_offline
     type = "abrupt"                      # abrupt, incipient, off, stuck, intermittent
     expect = "accepted"                  # or "refused": either way it becomes an expectation
+    [funnel]                             # the funnel declared before the run (ground_tools.yardstick);
+    rho_inf = 0.0035                     #   rho0, k, rho_inf, delta: one number or six (m, rad, 1/s);
+    engaged_at_s = 0.0                   #   omitted: FunnelSpec's defaults (the paper's targets),
+                                         #   rho0 = rho0_min, engaged at t0 (required with default sensors)
     [[expect]]
-    metric = "max_error"                 # Metric
+    metric = "true_funnel_violations"    # Metric
+    max = 0
+    [[expect]]
+    metric = "max_error"
     dof = ["surge", "sway", "heave"]
     from_s = 5.0
     max = 0.0035
 
 Times are the vehicle's (simulated) seconds after t0, the MISSION_START's acknowledgement (or
-the arming's, without a mission). Every table and key is checked: an unknown one, a value of the
+the arming's, without a mission). The true error is judged against the declared funnel from its
+engagement (t0 + engaged_at_s) to the window's end (`true_funnel_violations`: its to_s; from_s does
+not apply), re-arms included (`rearms`): the vehicle's own moving bounds are never a yardstick.
+Every table and key is checked: an unknown one, a value of the
 wrong type or out of range is a `ScenarioFileError` (a ValueError) naming the file and the key.
 """
 
@@ -44,14 +54,19 @@ from pathlib import Path
 from typing import Any
 
 from autopilot.app import FaultAllocation
+from autopilot.control.funnel import FunnelSpec
 from autopilot.modes import FlightMode
 from autopilot.params_store import REGISTRY, ParamStore
 from autopilot.vehicle.params import DOF_NAMES
 from ground_tools.faults import FaultType
+from ground_tools.yardstick import DeclaredFunnel
 from sil_plant.scenario import Scenario, ScenarioError, parse_scenario
 from sil_plant.sil_launch import SensorChoice
 
 POSITION_DOFS = DOF_NAMES[:3]
+_SPEC = FunnelSpec()
+# the funnel the paper's targets declare (README, "funnel"): ρ0 = ρ0_min, engaged at t0
+DEFAULT_FUNNEL = DeclaredFunnel(_SPEC.rho0_min, _SPEC.k, _SPEC.rho_inf, _SPEC.delta, 0.0)
 
 
 class ScenarioFileError(ValueError):
@@ -80,9 +95,13 @@ class Metric(Enum):
     """What an expectation measures, and where from."""
 
     MAX_ERROR = "max_error"  # tlog: max |e_i| the vehicle reported (FUNNEL), over DOFs and window
-    FUNNEL_VIOLATIONS = "funnel_violations"  # tlog: (sample, DOF) pairs outside the funnel
-    FUNNEL_WIDENINGS = "funnel_widenings"  # tlog: samples where a DOF's funnel grew (re-armed, eq. 5
-    #   only shrinks): the controller's answer to an error that left it, caught between samples
+    TRUE_FUNNEL_VIOLATIONS = "true_funnel_violations"  # truth: (sample, DOF) pairs of the true error
+    #   (true pose against the reference flown, frame by frame) outside the DECLARED funnel ([funnel]),
+    #   plus every re-arm after its engagement (`ground_tools.yardstick.judge`); from the engagement
+    #   to the window's end; dof: the DOFs judged (default all six; re-arms count whatever dof says)
+    REARMS = "rearms"  # log: the vehicle's funnel re-arms after the declared engagement (the autopilot
+    #   log's per-DOF rearms column, or in an older log its funnel_events and whole-funnel resets at a
+    #   new mission leg: sil_plant.scenario_runner.rearm_times); dof selects where the log says which
     TRUE_ERROR = "true_error"  # truth: max |η_i − η_d,i|, true pose against the reference flown
     TRUE_DRIFT = "true_drift"  # truth: max distance of the true position from where it was at from_s
     TRUE_DEPTH_END = "true_depth_end"  # truth: z (m, down) at the window's end
@@ -97,7 +116,7 @@ class Metric(Enum):
 
     @property
     def source(self) -> str:
-        return {Metric.MAX_ERROR: "tlog", Metric.FUNNEL_VIOLATIONS: "tlog", Metric.FUNNEL_WIDENINGS: "tlog",
+        return {Metric.MAX_ERROR: "tlog", Metric.REARMS: "log",
                 Metric.MODE: "link", Metric.STATUSTEXT: "link", Metric.TEXT_DELAY: "link",
                 Metric.THRUSTER_DROPPED: "log", Metric.THRUSTER_FLAGGED: "log"}.get(self, "truth")  # fmt: skip
 
@@ -174,18 +193,22 @@ class SuiteScenario:
     actions: tuple[Action, ...]
     expectations: tuple[Expectation, ...]
     source: str = "<scenario>"
+    funnel: DeclaredFunnel = DEFAULT_FUNNEL  # declared before the run; engaged_at_s after t0
 
     def world_toml(self) -> str:
         return to_toml(self.world_doc)
 
 
 # -- loading ----------------------------------------------------------------------------------------
-_TOP = ("name", "description", "world", "world_without", "world_merge", "run", "params", "mission", "gcs", "expect")
+_TOP = ("name", "description", "world", "world_without", "world_merge", "run", "params", "mission", "gcs", "funnel",
+        "expect")
 _ACTION_KEYS = ("at_s", "action", "expect", "thruster", "type", "loss", "tau_s", "name", "value", "mission",
                 "duration_s", "mode")  # fmt: skip
 _EXPECT_KEYS = ("metric", "name", "min", "max", "from_s", "to_s", "dof", "mode", "text", "thruster")
-_DOF_METRICS = (Metric.MAX_ERROR, Metric.FUNNEL_VIOLATIONS, Metric.FUNNEL_WIDENINGS, Metric.TRUE_ERROR,
+_DOF_METRICS = (Metric.MAX_ERROR, Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS, Metric.TRUE_ERROR,
                 Metric.ESTIMATE_ERROR)  # fmt: skip
+_FUNNEL_METRICS = (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS)  # judged from the declared engagement
+_FUNNEL_KEYS = ("rho0", "k", "rho_inf", "delta", "engaged_at_s")
 
 
 def load_suite_scenario(path: Path | str) -> SuiteScenario:
@@ -216,10 +239,38 @@ def parse_suite_scenario(text: str, source: str = "<scenario>", base: Path = Pat
     actions = tuple(_action(a, source, f"gcs[{i}]", run.duration_s) for i, a in enumerate(_array(doc, "gcs", source)))
     expectations = tuple(_expectation(e, source, f"expect[{i}]") for i, e in enumerate(_array(doc, "expect", source)))
     _check(bool(expectations), f"{source}: a scenario needs at least one [[expect]]")
+    funnel = _funnel(doc, source, run)
     if any(a.kind in (ActionKind.INJECT, ActionKind.CLEAR) and a.expect is Outcome.ACCEPTED for a in actions):
         params.setdefault("SYS_FAILURE_EN", 1.0)
     return SuiteScenario(name, world_doc, world, run, params, mission, tuple(sorted(actions, key=lambda a: a.at_s)),
-                         expectations, source)  # fmt: skip
+                         expectations, source, funnel)  # fmt: skip
+
+
+def _funnel(doc: dict, source: str, run: RunSettings) -> DeclaredFunnel:
+    """[funnel]: the declared funnel (its engagement in s after t0), over FunnelSpec's defaults."""
+    if "funnel" not in doc:
+        _check(run.sensors is not SensorChoice.DEFAULT,
+               f"{source}: a scenario with the default sensors must declare its funnel in a [funnel] table "
+               "(rho0, k, rho_inf, delta, engaged_at_s): what the navigation can support is not the paper's "
+               "3.5 mm")  # fmt: skip
+        return DEFAULT_FUNNEL
+    t = _table(doc, "funnel", source)
+    _known(t, _FUNNEL_KEYS, source, "funnel")
+    base = DEFAULT_FUNNEL
+    kw: dict[str, Any] = {}
+    for key in ("rho0", "k", "rho_inf", "delta"):
+        if key not in t:
+            kw[key] = getattr(base, key)
+            continue
+        v = t[key]
+        values = v if isinstance(v, list) else [v]
+        _check(len(values) in (1, 6), f"{source}: funnel.{key} must be one number or six, got {v!r}")
+        kw[key] = tuple(_number(x, f"{source}: funnel.{key}", 0.0) for x in values) * (6 // len(values))
+    engaged = _number(t.get("engaged_at_s", 0.0), f"{source}: funnel.engaged_at_s", 0.0, run.duration_s)
+    try:
+        return DeclaredFunnel(kw["rho0"], kw["k"], kw["rho_inf"], kw["delta"], engaged)
+    except ValueError as exc:
+        raise ScenarioFileError(f"{source}: [funnel] {exc}") from None
 
 
 def _check(ok: bool, message: str) -> None:
@@ -397,6 +448,10 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
                           "from_s": _number(t.get("from_s", 0.0), f"{w}.from_s", 0.0)}  # fmt: skip
     if "to_s" in t:
         kw["to_s"] = _number(t["to_s"], f"{w}.to_s", kw["from_s"])
+    if metric in _FUNNEL_METRICS:
+        _check("from_s" not in t, f"{w}: from_s does not apply to {metric.value}: it is judged from the declared "
+                                  "funnel's engagement ([funnel] engaged_at_s)")  # fmt: skip
+        kw["dofs"] = tuple(range(6))  # all six unless dof says otherwise
     _check(kw["minimum"] <= kw["maximum"], f"{w}: min {kw['minimum']:g} is above max {kw['maximum']:g}")
     if "dof" in t:
         dof = t["dof"]

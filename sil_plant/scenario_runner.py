@@ -15,12 +15,17 @@ action lands on its frame and a run is the same, bit for bit, for a seed, whatev
 speed (tests/test_sim_gate.py). In real time the timeline follows the vehicle time heard.
 
 Where each expectation is measured (`Metric.source`):
-- tlog: the FUNNEL stream (error e and the funnel's bounds, 10 Hz) through `ground_tools.tlog`;
+- tlog: the FUNNEL stream (the error the vehicle reported, 10 Hz) through `ground_tools.tlog`;
+  its bounds are the vehicle's own, moved at every re-arm, and judge nothing;
 - truth: the plant's ground-truth record of every frame (`obfn-plant --record`), never seen by
-  the autopilot; the reference η_d for TRUE_ERROR (and the estimate for ESTIMATE_ERROR) is the
-  one the autopilot flew, from its own log file after the run (as ArduPilot's autotest reads a
-  DataFlash log), frame by frame;
-- log: the autopilot's log alone (the health weights its allocator was given);
+  the autopilot; the reference η_d for TRUE_ERROR and TRUE_FUNNEL_VIOLATIONS (and the estimate
+  for ESTIMATE_ERROR) is the one the autopilot flew, from its own log file after the run (as
+  ArduPilot's autotest reads a DataFlash log), frame by frame. TRUE_FUNNEL_VIOLATIONS is the
+  yardstick (`ground_tools.yardstick.judge`): that true error against the scenario's declared
+  funnel ([funnel], engaged at t0 + engaged_at_s, never moved), every re-arm after the
+  engagement counted as a violation;
+- log: the autopilot's log alone (the health weights its allocator was given; the funnel's
+  re-arms, `rearm_times`);
 - link: HEARTBEAT modes and STATUSTEXTs as the ground station received them, stamped with the
   latest vehicle time it had heard;
 - each timeline action: its answer (accepted, or refused with the MAV_RESULT/MAV_MISSION_RESULT).
@@ -28,6 +33,11 @@ Where each expectation is measured (`Metric.source`):
   as a DroneCAN tool (node TOOL_NODE_ID) and writes FAULT_OFFLINE = 1 to that thruster's ESC node
   with param.GetSet; the node answers, then dies (`thruster_bus.esc_node`). Its answer is the
   action's.
+
+Every run writes OUT/results.json: the scenario's name, its checks (label, measured, bound, passed)
+and the yardstick's verdict of the whole flight (t0 + engaged_at_s to the end, all six DOFs), on
+mission time (s after t0): declared_funnel, violations, rearms, max_true_error_after_convergence
+(`Verdict.as_json`), whether or not an expectation asks for it.
 
 Exit codes: 0 every expectation passed, 1 one failed (or the run broke), 2 a bad scenario file.
 
@@ -39,6 +49,7 @@ example:
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 from collections.abc import Callable
@@ -51,11 +62,12 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.loop import read_record_log
 from autopilot.mavlink.mission import MissionItem
 from autopilot.modes import FlightMode
-from ground_tools.connection import Connection, FileFormatError, GcsError, Msg, Refused
+from ground_tools.connection import Connection, FileFormatError, GcsError, Msg, Refused, json_safe
 from ground_tools.missions import paper_spiral, spiral_items
 from ground_tools.params_client import to_text
 from ground_tools.station import GroundStation
 from ground_tools.tlog import TlogRun, read_tlog
+from ground_tools.yardstick import N_DOF, DeclaredFunnel, Verdict, judge, wrap_angles
 from sil_plant.scenario_file import (
     Action,
     ActionKind,
@@ -81,7 +93,6 @@ ARM_RETRY_S = 0.3  # wall (lockstep: vehicle) time between tries
 GATE_TIMEOUT_S = 60.0  # wall: lockstep, the plant reaching the frame it was told to hold at, plus
 GATE_WALL_PER_S = 20.0  # wall seconds per simulated second to get there (20x slower than real time)
 POLL_S = 0.05
-WIDENING_TOLERANCE = 1e-3  # relative growth of a funnel's half-width that counts (float32 on the wire)
 BAD_SPEED_TYPE = 7.0  # DO_CHANGE_SPEED param1 is 0..3: refused with MAV_MISSION_INVALID_PARAM1
 ESC_TOOL_TIMEOUT_S = 2.0  # wall: the ESC node's answer to the tool's GetSet (retried every 0.1 s)
 OFFLINE_PARAM = "FAULT_OFFLINE"
@@ -113,6 +124,7 @@ class ScenarioResult:
     wall_s: float  # from launch to stop
     tlog: Path
     paths: SilPaths
+    verdict: Verdict | None = None  # the whole flight on the yardstick, mission time (None: nothing flown)
 
     @property
     def passed(self) -> bool:
@@ -211,11 +223,15 @@ class _Runner:
         finally:
             conn.close()
         wall = time.monotonic() - wall0
+        log = read_record_log(sil.paths.autopilot_log)[0]
+        truth = on_vehicle_clock(read_record_log(sil.paths.truth)[0], log)
         if sc.expectations:
-            log = read_record_log(sil.paths.autopilot_log)[0]
-            self._evaluate(_read_tlog(tlog, sc.name), on_vehicle_clock(read_record_log(sil.paths.truth)[0], log),
-                           log, watch, t0)
-        return ScenarioResult(sc.name, tuple(self.checks), t0, t_end, wall, tlog, sil.paths)
+            self._evaluate(_read_tlog(tlog, sc.name), truth, log, watch, t0)
+        verdict = judge_flight(truth, log, t0, sc.funnel, t_end - t0)
+        result = ScenarioResult(sc.name, tuple(self.checks), t0, t_end, wall, tlog, sil.paths,
+                                verdict if verdict.samples else None)  # fmt: skip
+        write_results(result, out / "results.json")
+        return result
 
     def _fly(self, conn: Connection, watch: LinkWatch, sil: SilProcesses) -> float:
         """Set-up, then the timeline; the mission's start time (vehicle clock). In lockstep every
@@ -385,9 +401,11 @@ class _Runner:
     def _evaluate(self, tlog: TlogRun | str, truth: np.ndarray, log: np.ndarray, watch: LinkWatch, t0: float) -> None:
         for x in self.sc.expectations:
             lo, hi = t0 + x.from_s, t0 + min(x.to_s, self.sc.run.duration_s)
-            value, shown = measure(x, tlog, truth, log, watch, lo, hi)
+            if x.metric in (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS):  # from the declared engagement
+                lo = t0 + self.sc.funnel.engaged_at_s
+            value, shown = measure(x, tlog, truth, log, watch, lo, hi, t0, self.sc.funnel)
             ok = bool(np.isfinite(value) and x.minimum <= value <= x.maximum)
-            self.checks.append(Check(f"{x.label} [{x.from_s:g} s, {min(x.to_s, self.sc.run.duration_s):g} s]",
+            self.checks.append(Check(f"{x.label} [{lo - t0:g} s, {min(x.to_s, self.sc.run.duration_s):g} s]",
                                      x.metric.source, value, shown, bound_text(x), ok))  # fmt: skip
 
 
@@ -430,26 +448,107 @@ def frame_keys(t: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(t) * 1e6).astype(np.int64)
 
 
+def rearm_times(log: np.ndarray, dofs: tuple[int, ...] = tuple(range(N_DOF))) -> np.ndarray:
+    """Vehicle times of the funnel's re-arms in the autopilot's log, one per DOF re-armed.
+
+    A log with the per-DOF `rearms` column (DOF re-arms since arming: edge events and new-leg
+    re-arms, counted by the vehicle) gives each increment of the DOFs in `dofs`. An older log has
+    only `funnel_events`, PPATC's cumulative edge-event count since the controller's last reset
+    (all DOFs together, so `dofs` cannot select): each increment, and a reset of the whole funnel at
+    a new mission leg (the `leg` column changes in a row where the half-width grows and no event was
+    counted: one per DOF whose funnel grew). A controller engagement (arming, a mode change: the row
+    after the one that logged the new state) resets the funnel too, but is no re-arm: it is where the
+    ground station (or a failsafe) asked for a new start. Only armed rows are read; a controller
+    without a funnel (ATC, PID) logs no re-arm.
+    """
+    if not log.size:
+        return np.zeros(0)
+    rows = log[log["armed"] == 1]
+    if rows.size < 2:
+        return np.zeros(0)
+    t = rows["t"]
+    gap = np.concatenate(([True], np.diff(t) > 1.5 * np.median(np.diff(t))))  # a disarmed stretch between
+    if "rearms" in (log.dtype.names or ()):
+        count = rows["rearms"][:, list(dofs)].astype(np.int64)
+        d = np.diff(count, axis=0)
+        inc = np.where((d >= 0) & ~gap[1:, None], d, count[1:])  # re-armed: counted from 0 again
+        return np.repeat(t[1:], inc.sum(axis=1))
+    ev, leg = rows["funnel_events"].astype(np.int64), rows["leg"]
+    width = rows["upper"] - rows["lower"]
+    state = rows["mode"].astype(np.int64)
+    changed = np.concatenate(([True], state[1:] != state[:-1])) | gap
+    engaged = changed | np.concatenate(([True], changed[:-1]))  # the new state's row and the next
+    d = np.diff(ev)
+    inc = np.where(d >= 0, d, ev[1:])  # a reset zeroes the count: what it counts since is new
+    grew = (np.diff(width, axis=0) > 1e-9 * np.abs(width[:-1])).sum(axis=1)
+    new_leg = (leg[1:] != leg[:-1]) & (inc == 0)
+    n = np.where(engaged[1:], 0, inc + np.where(new_leg, grew, 0))
+    return np.repeat(t[1:], np.maximum(n, 0))
+
+
+def true_error_series(truth: np.ndarray, log: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t, e): the true error η − η_d (N, 6), angles wrapped, at the truth's instants in [lo, hi]
+    where the autopilot was armed, against the reference it flew (its log; the same frames in
+    lockstep, interpolated in real time: the truth is on the vehicle's clock, on_vehicle_clock)."""
+    armed = log[log["armed"] == 1] if log.size else log
+    w = (truth["t"] >= lo) & (truth["t"] <= hi)
+    if armed.size:
+        w &= (truth["t"] >= armed["t"][0]) & (truth["t"] <= armed["t"][-1])
+    else:
+        w[:] = False
+    t = truth["t"][w]
+    if not t.size:
+        return t, np.zeros((0, N_DOF))
+    eta_d = np.column_stack([np.interp(t, armed["t"], armed["eta_d"][:, d]) for d in range(N_DOF)])
+    return t, wrap_angles(truth["eta"][w] - eta_d)
+
+
+def judge_flight(truth: np.ndarray, log: np.ndarray, t0: float, funnel: DeclaredFunnel, hi_s: float,
+                 dofs: tuple[int, ...] = tuple(range(N_DOF))) -> Verdict:  # fmt: skip
+    """The yardstick on mission time (s after t0): the true error from the declared engagement to
+    hi_s against `funnel` (engaged_at_s after t0), the re-arms counted; DOFs not in `dofs` are
+    not judged (their error taken as 0, inside any funnel), nor their re-arms where the log says
+    which DOF re-armed (`rearm_times`)."""
+    t, e = true_error_series(truth, log, t0 + funnel.engaged_at_s, t0 + hi_s)
+    if len(dofs) < N_DOF:
+        e = e.copy()
+        e[:, [d for d in range(N_DOF) if d not in dofs]] = 0.0
+    rearms = rearm_times(log, dofs) - t0
+    return judge(t - t0, e, funnel, rearms[rearms <= hi_s + 1e-9])
+
+
+def describe_verdict(v: Verdict) -> str:
+    first = f", first at {v.first_violation_s:.3f} s" if v.first_violation_s is not None else ""
+    peak = max(v.max_true_error_after_convergence)
+    after = f"; max |e| after conv. {peak:.3g}" if math.isfinite(peak) else ""
+    return f"{v.violations} ({v.outside} outside of {v.samples}x6, {v.rearms} re-arms{first}{after})"
+
+
 def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndarray, watch: LinkWatch, lo: float,
-            hi: float) -> tuple[float, str]:  # fmt: skip
-    """The expectation's value over vehicle times [lo, hi] (NaN with the reason when it has none)."""
-    if x.metric in (Metric.MAX_ERROR, Metric.FUNNEL_VIOLATIONS, Metric.FUNNEL_WIDENINGS):
+            hi: float, t0: float = 0.0, funnel: DeclaredFunnel | None = None) -> tuple[float, str]:  # fmt: skip
+    """The expectation's value over vehicle times [lo, hi] (NaN with the reason when it has none).
+    TRUE_FUNNEL_VIOLATIONS and REARMS are judged from the declared funnel's engagement (`funnel`,
+    engaged_at_s after the mission start t0; default: the paper's, at t0) to hi."""
+    if x.metric in (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS):
+        declared = funnel if funnel is not None else DeclaredFunnel(0.05, 0.15, 0.0035, 0.1)
+        if x.metric is Metric.REARMS:
+            r = rearm_times(log, x.dofs)
+            r = r[(r >= t0 + declared.engaged_at_s) & (r <= hi)]
+            first = f", first at {r[0] - t0:.3f} s" if r.size else ""
+            return float(r.size), f"{r.size}{first}"
+        v = judge_flight(truth, log, t0, declared, hi - t0, x.dofs)
+        if not v.samples:
+            return math.nan, "no truth samples while armed in the window"
+        return float(v.violations), describe_verdict(v)
+    if x.metric is Metric.MAX_ERROR:
         if isinstance(tlog, str):
             return math.nan, "no funnel in the tlog"
         rec = tlog.record
         w = (rec.t >= lo) & (rec.t <= hi)
         if not w.any():
             return math.nan, "no FUNNEL samples in the window"
-        e = rec.error[w][:, x.dofs]
-        if x.metric is Metric.MAX_ERROR:
-            v = float(np.abs(e).max())
-            return v, f"{v:.4g}"
-        if x.metric is Metric.FUNNEL_WIDENINGS:
-            half = np.maximum(rec.upper[w][:, x.dofs], -rec.lower[w][:, x.dofs])
-            grew = (np.diff(half, axis=0) > WIDENING_TOLERANCE * half[:-1]).any(axis=1)
-            return float(grew.sum()), f"{int(grew.sum())} of {grew.size}"
-        outside = (e >= rec.upper[w][:, x.dofs]) | (e <= rec.lower[w][:, x.dofs])
-        return float(outside.sum()), f"{int(outside.sum())} of {outside.size}"
+        v = float(np.abs(rec.error[w][:, x.dofs]).max())
+        return v, f"{v:.4g}"
     if x.metric in (Metric.THRUSTER_DROPPED, Metric.THRUSTER_FLAGGED):
         w = (log["t"] >= lo) & (log["t"] <= hi) if log.size else np.zeros(0, bool)
         k = x.thruster - 1  # dropped: health weight 0 and the allocator's command exactly 0 (its column out)
@@ -505,6 +604,21 @@ def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndar
     return float(len(hits)), f"{len(hits)} × {x.text!r}"
 
 
+def results_json(r: ScenarioResult) -> dict:
+    """OUT/results.json: the checks and the yardstick's verdict of the flight (issue 16's fields)."""
+    doc = {"scenario": r.name, "passed": r.passed, "t0_s": r.t0, "t_end_s": r.t_end, "wall_s": r.wall_s,
+           "checks": [{"label": c.label, "source": c.source, "measured": c.measured, "shown": c.shown,
+                       "bound": c.bound, "passed": c.passed} for c in r.checks],
+           "tlog": str(r.tlog), "truth": str(r.paths.truth), "autopilot_log": str(r.paths.autopilot_log)}  # fmt: skip
+    if r.verdict is not None:
+        doc.update(r.verdict.as_json())
+    return json_safe(doc)
+
+
+def write_results(r: ScenarioResult, path: Path) -> None:
+    Path(path).write_text(json.dumps(results_json(r), indent=2) + "\n", encoding="utf-8")
+
+
 def run_scenario(sc: SuiteScenario, out: Path, timing: TimingMode = TimingMode.LOCKSTEP, record_can: bool = False,
                  progress: Progress | None = None, extra_links: tuple[str, ...] = ()) -> ScenarioResult:  # fmt: skip
     """Run one scenario; RunFailed if the SIL could not be run to its end. `extra_links`: more
@@ -520,8 +634,13 @@ def format_result(r: ScenarioResult) -> str:
         lines.append(f"  {'PASS' if c.passed else 'FAIL'}  {c.label:<{width}}  {c.shown:>22}  {c.bound:<18} [{c.source}]")
     n = sum(c.passed for c in r.checks)
     lines.append(f"{n}/{len(r.checks)} passed: {'PASS' if r.passed else 'FAIL'}")
+    if r.verdict is not None:
+        f = r.verdict.declared
+        lines.append(f"yardstick, the whole flight from {f.engaged_at_s:g} s (declared ρ∞ "
+                     f"{'/'.join(f'{v:g}' for v in f.rho_inf)}): violations {describe_verdict(r.verdict)}")  # fmt: skip
     lines.append(f"tlog: {r.tlog}; truth: {r.paths.truth}; autopilot log: {r.paths.autopilot_log}"
-                 + (f"; CAN log: {r.paths.can_log}" if r.paths.can_log else ""))  # fmt: skip
+                 + (f"; CAN log: {r.paths.can_log}" if r.paths.can_log else "")
+                 + f"; results: {r.tlog.parent / 'results.json'}")  # fmt: skip
     return "\n".join(lines)
 
 

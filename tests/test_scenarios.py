@@ -25,6 +25,7 @@ from autopilot.modes import FlightMode
 from autopilot.vehicle.params import DEFAULT_VEHICLE
 from ground_tools.run_record import RunRecord
 from ground_tools.tlog import TlogRun
+from ground_tools.yardstick import DeclaredFunnel
 from sil_plant.escs import plant_escs
 from sil_plant.scenario_file import (
     ActionKind,
@@ -40,9 +41,11 @@ from sil_plant.scenario_runner import (
     OFFLINE_PARAM,
     LinkWatch,
     format_result,
+    judge_flight,
     measure,
     mission_items,
     on_vehicle_clock,
+    rearm_times,
     run_scenario,
 )
 from sil_plant.sil_launch import TimingMode
@@ -74,7 +77,7 @@ action = "inject"
 thruster = 1
 type = "abrupt"
 [[expect]]
-metric = "funnel_violations"
+metric = "true_funnel_violations"
 max = 0
 """
 
@@ -90,7 +93,25 @@ def test_a_good_file_loads_with_its_world_checked_and_fault_injection_enabled() 
     assert sc.world.plant.seed == 1 and sc.world.perfect
     assert sc.actions[0].kind is ActionKind.INJECT and sc.actions[0].expect is Outcome.ACCEPTED
     assert sc.params["SYS_FAILURE_EN"] == 1.0  # an accepted injection needs it
-    assert sc.expectations[0].metric is Metric.FUNNEL_VIOLATIONS and sc.expectations[0].maximum == 0
+    assert sc.expectations[0].metric is Metric.TRUE_FUNNEL_VIOLATIONS and sc.expectations[0].maximum == 0
+    assert sc.expectations[0].dofs == tuple(range(6))  # the yardstick judges all six unless told
+    # no [funnel]: the paper's targets, declared before the run (FunnelSpec defaults, ρ0 = ρ0_min, at t0)
+    assert sc.funnel == DeclaredFunnel(0.05, 0.15, 0.0035, 0.1, 0.0)
+
+
+def test_a_declared_funnel_takes_one_number_or_six_per_key_over_the_papers() -> None:
+    sc = parse(GOOD + "[funnel]\nrho_inf = [0.05, 0.0035, 0.0035, 0.0035, 0.0035, 0.0035]\nrho0 = 0.1\n"
+                      "delta = [1.0, 0.1, 0.1, 0.1, 0.1, 0.1]\nengaged_at_s = 2.0\n")
+    assert sc.funnel.rho_inf[:2] == (0.05, 0.0035) and sc.funnel.rho0 == (0.1,) * 6
+    assert sc.funnel.delta[0] == 1.0 and sc.funnel.k == (0.15,) * 6 and sc.funnel.engaged_at_s == 2.0
+
+
+def test_the_self_referential_funnel_metrics_are_gone() -> None:
+    """The vehicle's estimated error against its own moving bounds cannot fail (it re-arms at the
+    edge): no check may pass on it, so the loader refuses the old names."""
+    for old in ("funnel_violations", "funnel_widenings"):
+        with pytest.raises(ScenarioFileError, match="metric must be one of"):
+            parse(GOOD.replace('"true_funnel_violations"', f'"{old}"'))
 
 
 @pytest.mark.parametrize(
@@ -100,7 +121,7 @@ def test_a_good_file_loads_with_its_world_checked_and_fault_injection_enabled() 
         (lambda s: s.replace("[run]\nduration_s = 10.0", "[run]"), "[run] needs duration_s"),
         (lambda s: s.replace("duration_s = 10.0", "duration_s = -1.0"), "run.duration_s must be finite and within"),
         (lambda s: s.replace("duration_s = 10.0", "duration_s = 10.0\nrate = 3"), "[run] unknown key 'rate'"),
-        (lambda s: s.replace('metric = "funnel_violations"', 'metric = "vibes"'), "expect[0].metric must be one of"),
+        (lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "vibes"'), "expect[0].metric must be one of"),
         (lambda s: s.replace('action = "inject"', 'action = "explode"'), "gcs[0].action must be one of"),
         (lambda s: s.replace("at_s = 2.0", "at_s = 11.0"), "gcs[0].at_s must be finite and within [0, 10]"),
         (lambda s: s.replace('type = "abrupt"', 'type = "gentle"'), "gcs[0].type: fault type 'gentle'"),
@@ -112,11 +133,11 @@ def test_a_good_file_loads_with_its_world_checked_and_fault_injection_enabled() 
         (lambda s: s.replace("max = 0", ""), "needs a bound"),
         (lambda s: s.replace("max = 0", "min = 2\nmax = 1"), "min 2 is above max 1"),
         (lambda s: s.replace("max = 0", 'max = 0\ndof = ["sideways"]'), "dof must be a list of"),
-        (lambda s: s.replace('metric = "funnel_violations"\nmax = 0', 'metric = "mode"\nmode = "AUTO"\nmax = 1'),
+        (lambda s: s.replace('metric = "true_funnel_violations"\nmax = 0', 'metric = "mode"\nmode = "AUTO"\nmax = 1'),
          "the mode metric takes no bound"),
-        (lambda s: s.replace('metric = "funnel_violations"\nmax = 0', 'metric = "mode"\nmode = "FLYING"'),
+        (lambda s: s.replace('metric = "true_funnel_violations"\nmax = 0', 'metric = "mode"\nmode = "FLYING"'),
          "mode must be one of"),
-        (lambda s: s.replace('metric = "funnel_violations"\nmax = 0', 'metric = "statustext"'),
+        (lambda s: s.replace('metric = "true_funnel_violations"\nmax = 0', 'metric = "statustext"'),
          "text must be a non-empty string"),
         (lambda s: s.replace('world = "paper_abrupt.toml"', 'world = "nowhere.toml"'), "cannot read"),
         (lambda s: s.replace('world_without = ["faults"]', 'world_without = ["current.gusts"]'),
@@ -129,11 +150,21 @@ def test_a_good_file_loads_with_its_world_checked_and_fault_injection_enabled() 
         (lambda s: s.replace('action = "inject"\nthruster = 1\ntype = "abrupt"', 'action = "esc_offline"\nthruster = 0'),
          "gcs[0].thruster must be 1..8"),
         (lambda s: s.replace('action = "inject"', 'action = "esc_offline"'), "'type' does not apply to esc_offline"),
-        (lambda s: s.replace('metric = "funnel_violations"', 'metric = "thruster_dropped"'),
+        (lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "thruster_dropped"'),
          "expect[0].thruster must be 1..8"),
-        (lambda s: s.replace('metric = "funnel_violations"', 'metric = "text_delay"'),
+        (lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "text_delay"'),
          "text must be a non-empty string"),
         (lambda s: s.replace("max = 0", "max = 0\nthruster = 2"), "thruster applies to the thruster_dropped and thruster_flagged metrics only"),
+        (lambda s: s.replace("max = 0", "max = 0\nfrom_s = 3.0"), "from_s does not apply to true_funnel_violations"),
+        (lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "rearms"').replace("max = 0", "max = 0\nfrom_s = 1.0"),
+         "from_s does not apply to rearms"),
+        (lambda s: s + "[funnel]\nrho_infinity = 0.1\n", "[funnel] unknown key 'rho_infinity'"),
+        (lambda s: s + "[funnel]\nrho_inf = [0.1, 0.1]\n", "funnel.rho_inf must be one number or six"),
+        (lambda s: s + "[funnel]\nrho_inf = 0.1\n", "[funnel] declared funnel: rho0 must be at least rho_inf"),
+        (lambda s: s + "[funnel]\ndelta = 0.0\n", "[funnel] declared funnel: delta must lie in (0, 1]"),
+        (lambda s: s + "[funnel]\nk = \"fast\"\n", "funnel.k must be a number"),
+        (lambda s: s + "[funnel]\nengaged_at_s = 11.0\n", "funnel.engaged_at_s must be finite and within [0, 10]"),
+        (lambda s: s + "[world_merge.sensors]\nmode = \"default\"\n", "default sensors must declare its funnel"),
     ],
 )
 def test_bad_files_get_a_clear_error_naming_the_key(edit, message: str) -> None:
@@ -206,8 +237,7 @@ def test_suite_scenario_passes_over_the_full_sil_in_lockstep(path: Path, tmp_pat
 
 # -- the measurements, on known series --------------------------------------------------------------
 def _known_run():
-    """10 Hz for 10 s: surge error 1 mm, then 5 mm from t = 6 s (outside a 4 mm funnel), the
-    funnel re-armed (widened) once at t = 7 s; truth drifting 1 cm/s north from t = 5 s; the
+    """10 Hz for 10 s: surge error 1 mm (the tlog's), then 5 mm from t = 6 s; truth drifting 1 cm/s north from t = 5 s; the
     logged estimate 1 mm off in heave for t in [4, 4.15); T-2 out of the allocation from 6.7 s."""
     t = np.arange(0.0, 10.0, 0.1)
     e = np.zeros((t.size, 6))
@@ -239,9 +269,6 @@ def _known_run():
     [
         (Metric.MAX_ERROR, 0.0, 5.0, 0.001),
         (Metric.MAX_ERROR, 0.0, 9.9, 0.005),
-        (Metric.FUNNEL_VIOLATIONS, 0.0, 9.9, 10.0),  # t = 6.0 .. 6.9 outside 4 mm, inside 20 mm after
-        (Metric.FUNNEL_WIDENINGS, 0.0, 9.9, 1.0),
-        (Metric.FUNNEL_WIDENINGS, 0.0, 6.9, 0.0),
         (Metric.TRUE_DRIFT, 5.0, 9.0, 0.04),
         (Metric.TRUE_ERROR, 0.0, 9.0, 0.04),
         (Metric.TRUE_DEPTH_END, 0.0, 9.0, 0.0),
@@ -357,3 +384,118 @@ def test_a_scenario_in_real_time_is_judged_on_one_clock(tmp_path: Path) -> None:
     log = read_record_log(result.paths.autopilot_log)[0]
     offset = log["clock_offset"][-1]
     assert math.isfinite(offset) and offset != 0.0, offset  # two clocks, and the link measured them
+
+
+# -- the yardstick in a scenario: true error against the declared funnel, re-arms counted ----------------
+LOG_COLUMNS = [("t", "f8"), ("armed", "u1"), ("mode", "u1"), ("leg", "i2"), ("eta", "f8", (6,)),
+               ("eta_d", "f8", (6,)), ("lower", "f8", (6,)), ("upper", "f8", (6,)), ("funnel_events", "i4"),
+               ("weights", "f8", (8,)), ("commands", "f8", (8,)), ("clock_offset", "f8")]  # fmt: skip
+PAPER_FUNNEL = DeclaredFunnel(0.05, 0.15, 0.0035, 0.1, 0.0)
+
+
+def _flight(scale: float = 0.45, rate_hz: float = 100.0, duration_s: float = 40.0):
+    """A flight on mission time (t0 = 0): armed in AUTO from t = 0 on leg 1, the true error `scale`
+    of the paper's declared funnel in every DOF (inside for scale < 1), the reference a slow ramp;
+    the vehicle's funnel shrinking from 0.05 m as eq. (5), never re-armed."""
+    t = np.arange(0.0, duration_s, 1.0 / rate_hz)
+    rho = PAPER_FUNNEL.rho(t)
+    log = np.zeros(t.size, dtype=LOG_COLUMNS)
+    log["t"], log["armed"], log["mode"], log["leg"] = t, 1, int(FlightMode.AUTO), 1
+    log["eta_d"] = 0.1 * t[:, None] * np.ones(6)
+    log["upper"], log["lower"] = rho, -0.1 * rho
+    truth = np.zeros(t.size, dtype=[("t", "f8"), ("eta", "f8", (6,))])
+    truth["t"] = t
+    truth["eta"] = log["eta_d"] + scale * rho
+    log["eta"] = truth["eta"]
+    return truth, log
+
+
+def _expect(metric: Metric, dofs: tuple[int, ...] = tuple(range(6))) -> Expectation:
+    return Expectation(metric, "x", maximum=0.0, dofs=dofs)
+
+
+def _measure(metric: Metric, truth, log, funnel: DeclaredFunnel = PAPER_FUNNEL, hi: float = 39.0,
+             dofs: tuple[int, ...] = tuple(range(6))) -> float:  # fmt: skip
+    return measure(_expect(metric, dofs), "no tlog", truth, log, LinkWatch(None), 0.0, hi, 0.0, funnel)[0]  # type: ignore[arg-type]
+
+
+def test_true_funnel_violations_hold_inside_the_declared_funnel_and_fail_it_tightened() -> None:
+    truth, log = _flight(0.45)
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log) == 0.0
+    assert _measure(Metric.REARMS, truth, log) == 0.0
+    tight = DeclaredFunnel(0.05, 0.15, 0.0035 * 0.4, 0.1, 0.0)  # ρ∞ below the 0.45 ρ∞ flown
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log, tight) > 0
+    # outside in one DOF (1.1 ρ from 20 s): counted there only, and only when that DOF is judged
+    truth["eta"][truth["t"] >= 20.0, 4] = log["eta_d"][truth["t"] >= 20.0, 4] + 1.1 * PAPER_FUNNEL.rho(
+        truth["t"][truth["t"] >= 20.0])[:, 4]
+    n = int(np.count_nonzero((truth["t"] >= 20.0) & (truth["t"] <= 39.0)))
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log) == n
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log, dofs=(0, 1, 2, 3, 5)) == 0.0
+    # the window ends at hi (e.g. a failsafe's mode change)
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log, hi=19.9) == 0.0
+
+
+def test_the_declared_funnel_never_moves_whatever_the_vehicle_does_with_its_own() -> None:
+    """An error far outside the declared funnel fails even when the vehicle's own bounds (re-armed,
+    wide) say inside: only the declared funnel and the truth are read."""
+    truth, log = _flight(0.45)
+    late = truth["t"] >= 25.0
+    truth["eta"][late, 0] = log["eta_d"][late, 0] + 0.02  # 2 cm, against ρ(25 s) ≈ 4.6 mm
+    log["upper"][late], log["lower"][late] = 0.1, -0.1  # the vehicle's own funnel, wide open
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log) > 0
+    v = judge_flight(truth, log, 0.0, PAPER_FUNNEL, 39.0)
+    assert v.first_violation_s == pytest.approx(25.0) and v.outside > 0 and v.rearms == 0
+
+
+def test_every_rearm_after_engagement_is_counted_and_fails_the_check_with_the_error_inside() -> None:
+    truth, log = _flight(0.45)
+    t = log["t"]
+    # an edge event at 12 s (one DOF) and two at 15 s (two DOFs): the cumulative count 1, then 3
+    log["funnel_events"][t >= 12.0] = 1
+    log["funnel_events"][t >= 15.0] = 3
+    # a new leg at 20 s: the whole funnel reset (all six grow), the count zeroed; an event at 22 s
+    leg = t >= 20.0
+    log["leg"][leg] = 2
+    log["upper"][leg] = DeclaredFunnel(0.05, 0.15, 0.0035, 0.1, 20.0).rho(t[leg])
+    log["funnel_events"][leg] = 0
+    log["funnel_events"][t >= 22.0] = 1
+    # a mode change at 30 s (HOLD, the controller re-engaged: funnel reset in the next row): no re-arm
+    hold = t >= 30.0
+    log["mode"][hold] = int(FlightMode.HOLD)
+    log["upper"][t >= 30.005] = 0.05  # reset in the row after the one that logged HOLD
+    log["funnel_events"][hold] = 0
+    times = rearm_times(log)
+    assert times.tolist() == pytest.approx([12.0, 15.0, 15.0] + [20.0] * 6 + [22.0])
+    assert _measure(Metric.REARMS, truth, log) == 10.0
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log) == 10.0  # all inside: the re-arms alone
+    assert _measure(Metric.REARMS, truth, log, hi=14.0) == 1.0
+    # re-arms before the declared engagement are not judged
+    assert _measure(Metric.REARMS, truth, log, DeclaredFunnel(0.05, 0.15, 0.0035, 0.1, 16.0)) == 7.0
+
+
+def test_a_controller_without_a_funnel_has_no_rearms_and_is_judged_on_the_same_declared_funnel() -> None:
+    truth, log = _flight(0.45)
+    log["upper"], log["lower"], log["funnel_events"] = 0.0, 0.0, 0  # ATC, PID: no funnel streamed
+    assert rearm_times(log).size == 0
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log) == 0.0
+    truth2, log2 = _flight(1.2)
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth2, log2) > 0
+
+
+def test_a_log_with_per_dof_rearms_says_which_dof_rearmed() -> None:
+    """The vehicle's per-DOF `rearms` column (re-arms since arming, new legs included): each increment
+    is a re-arm of that DOF, so a check on some DOFs counts theirs only."""
+    truth, log = _flight(0.45)
+    columns = log.dtype.descr + [("rearms", "<i4", (6,))]
+    full = np.zeros(log.size, dtype=columns)
+    for name in log.dtype.names:
+        full[name] = log[name]
+    t = full["t"]
+    full["rearms"][t >= 11.0, 0] = 1  # surge at 11 s
+    full["rearms"][t >= 13.0, 0] = 2  # and again at 13 s
+    full["rearms"][t >= 13.0, 5] = 1  # yaw at 13 s
+    assert rearm_times(full).tolist() == pytest.approx([11.0, 13.0, 13.0])
+    assert _measure(Metric.REARMS, truth, full, dofs=(1, 2, 3, 4)) == 0.0
+    assert _measure(Metric.REARMS, truth, full, dofs=(5,)) == 1.0
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, full) == 3.0
+    assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, full, dofs=(1, 2, 3, 4)) == 0.0
