@@ -247,10 +247,21 @@ def offline_spiral(args: argparse.Namespace, o: Output) -> None:
 
 
 def offline_report(args: argparse.Namespace, o: Output) -> None:
+    from ground_tools.connection import FileFormatError
     from ground_tools.report import format_report, report
     from ground_tools.tlog import read_tlog
 
-    r = report(read_tlog(args.tlog))
+    truth = None
+    if args.truth is not None:
+        from autopilot.loop import read_record_log
+
+        try:
+            truth = read_record_log(args.truth)[0]
+        except (OSError, ValueError) as exc:
+            raise FileFormatError(f"{args.truth}: not a truth record: {exc}") from None
+        if not truth.size or "eta" not in (truth.dtype.names or ()):
+            raise FileFormatError(f"{args.truth}: not a plant truth record (no rows with eta)")
+    r = report(read_tlog(args.tlog), truth)
     o.put(report=r)
     o.say(format_report(r))
 
@@ -408,8 +419,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("tlog", type=Path)
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(offline=offline_plot)
-    s = _sub(sub, "report", "tracking metrics from a tlog (the campaign's results.json fields)", f"{PROG} report dive.tlog --json")
+    s = _sub(sub, "report", "the run judged against the funnel its parameters declare (re-arms counted)",
+             f"{PROG} report dive.tlog --json\n  {PROG} report run/gcs.tlog --truth run/truth.log")  # fmt: skip
     s.add_argument("tlog", type=Path)
+    s.add_argument("--truth", type=Path, default=None,
+                   help="the plant's truth record (obfn-plant --record): judge the true error, not the estimated one")  # fmt: skip
     s.set_defaults(offline=offline_report)
     s = _sub(sub, "can-decode", "print a CAN log as DroneCAN transfers (thruster_bus.decode)", f"{PROG} can-decode run/can.log",
              add_help=False)  # fmt: skip

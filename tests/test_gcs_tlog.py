@@ -30,12 +30,13 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.mavlink.esc_messages import register
 from ground_tools import cli
-from ground_tools.connection import Connection, ExitCode, TlogWriter
+from ground_tools.connection import Connection, ExitCode, TlogWriter, json_safe
 from ground_tools.faults import FaultType
-from ground_tools.metrics import tracking_metrics
-from ground_tools.report import plot_run, report
+from autopilot.control.funnel import FunnelSpec
+from ground_tools.report import format_report, plot_run, rearm_times, report
+from ground_tools.yardstick import DeclaredFunnel, judge
 from ground_tools.run_record import RunRecord
-from ground_tools.tlog import FunnelSource, count_frames, read_tlog
+from ground_tools.tlog import FunnelSource, RhoInfSource, TlogRun, count_frames, read_tlog
 from ground_tools.watch import is_funnel
 from thruster_bus.bus import free_udp_port
 
@@ -133,20 +134,46 @@ def test_the_record_read_back_is_the_streamed_series(recording) -> None:
     assert run.rho_inf_source == "parameter PPA_RHO_INF" and run.converged
 
 
-def test_report_numbers_are_those_of_the_known_series(recording) -> None:
+def test_report_judges_the_error_against_the_funnel_the_parameters_declare(recording) -> None:
+    """Not the streamed bounds (ρ0 0.1, k 1, δ up to 1 here): the funnel of the run's parameters as
+    the log has them (PPA_RHO_INF; k and δ not logged: FunnelSpec's), ρ0 = ρ0_min, engaged at the
+    first FUNNEL sample, never moved, judged by the yardstick; the streamed funnel never grew: no re-arm."""
     path, _, _ = recording
     run = read_tlog(path)
-    expected = tracking_metrics(expected_record(run.record.t))
+    rec = run.record
+    spec = FunnelSpec()
+    declared = DeclaredFunnel(spec.rho0_min, spec.k, float(np.float32(RHO_INF)), spec.delta, float(rec.t[0]))
+    e = expected_record(rec.t).error
+    expected = judge(rec.t, e, declared)
     r = report(run)
-    in_breakout = np.count_nonzero((run.record.t >= BREAKOUT[0]) & (run.record.t < BREAKOUT[1]))
-    assert r["funnel_violations"] == expected.funnel_violations == in_breakout >= 9
-    assert r["first_violation_s"] == pytest.approx(expected.first_violation_s) and r["first_violation_s"] >= BREAKOUT[0]
-    assert r["max_abs_error_after_convergence"] == pytest.approx(list(expected.max_abs_error_after_convergence), rel=1e-12)
-    assert r["overshoot"] == pytest.approx(list(expected.overshoot), rel=1e-12)
-    assert r["time_to_band"] == pytest.approx(list(expected.time_to_band))
+    assert r["error"].startswith("estimated error")
+    assert r["declared_funnel"] == declared.as_json() and ENGAGE_S <= r["declared_funnel"]["engaged_at_s"] <= ENGAGE_S + 0.1
+    assert r["rearms"] == 0 and r["rearm_times_s"] == []
+    assert r["violations"] == r["outside_samples"] == expected.outside > 0  # δ 0.1 and ρ0 0.05: the series leaves it
+    assert r["first_violation_s"] == pytest.approx(expected.first_violation_s)
+    assert r["max_true_error_after_convergence"] == json_safe(list(expected.max_true_error_after_convergence))
     assert r["peak_force"] == [None] * 6  # not telemetry
-    assert r["t_converged"] == pytest.approx(ENGAGE_S + math.log((RHO0 - RHO_INF) / (0.1 * RHO_INF)) / K, abs=0.11)
+    assert r["t_converged"] == pytest.approx(declared.t_converged)
     assert [o["thruster"] for o in r["fault_onsets"]] == [2]
+    # a funnel declared wide enough for the series holds it: the same judge, not the stream's bounds
+    wide = DeclaredFunnel(0.1, K, float(np.float32(RHO_INF)), 1.0, float(rec.t[0]))
+    lenient = judge(rec.t, e, wide)
+    in_breakout = np.count_nonzero((rec.t >= BREAKOUT[0]) & (rec.t < BREAKOUT[1]))
+    assert lenient.outside == in_breakout >= 9  # heave at 1.2 ρ: outside the declared funnel too
+
+
+def test_a_growth_of_the_streamed_funnel_is_a_rearm_and_a_violation() -> None:
+    t = np.arange(0.0, 10.0, 0.1)
+    half = np.where(t >= 4.0, 0.05, 0.04 - 0.001 * t)[:, None] * np.ones(6)
+    half[t >= 4.0, 1:] = (0.04 - 0.001 * t[t >= 4.0])[:, None]  # only surge re-armed, at 4 s
+    e = np.zeros((t.size, 6))
+    rec = RunRecord("x", t, e, np.zeros((t.size, 6)), half, -half, np.full((t.size, 6), np.nan),
+                    np.full((t.size, 8), np.nan), np.full((t.size, 8), np.nan), np.full(6, 0.0035), 0.0)  # fmt: skip
+    run = TlogRun(rec, False, RhoInfSource.DEFAULT, False, 1, {})
+    assert rearm_times(run).tolist() == pytest.approx([4.0])
+    r = report(run)
+    assert r["rearms"] == 1 and r["violations"] == 1 and r["outside_samples"] == 0
+    assert r["first_violation_s"] == pytest.approx(4.0) and "1 re-arms" in format_report(r)
 
 
 def test_cli_report_and_plot(recording, tmp_path: Path) -> None:
@@ -156,7 +183,8 @@ def test_cli_report_and_plot(recording, tmp_path: Path) -> None:
     assert json.loads(out.getvalue())["report"] == report(read_tlog(path))
     out = io.StringIO()
     assert cli.main(["report", str(path)], out, err) == 0
-    assert "funnel violations" in out.getvalue() and "fault onset: thruster 2" in out.getvalue()
+    assert "violations:" in out.getvalue() and "estimated error" in out.getvalue()
+    assert "fault onset: thruster 2" in out.getvalue()
     assert cli.main(["-q", "plot", str(path), "--out", str(tmp_path / "fig")], io.StringIO(), err) == 0
     names = sorted(p.name for p in (tmp_path / "fig").iterdir())
     assert names == ["commands.png", "errors.png", "trajectory.png"]
@@ -257,7 +285,10 @@ def test_a_run_without_a_streamed_funnel_is_judged_in_ppatcs_funnel(tmp_path: Pa
     assert run.rho_inf_source == ("parameter PPA_RHO_INF" if params else "FunnelSpec default")
     r = report(run)
     outside = (rec.error >= b * rho) | (rec.error <= a * rho)
-    assert r["funnel_violations"] == int(outside.sum()) > 0 and r["funnel_source"] == str(FunnelSource.DRAWN)
+    # the report judges it on the same declared funnel as PPATC: the logged ρ∞ k δ, ρ0 = ρ0_min, at t0
+    expected = judge(rec.t, rec.error, DeclaredFunnel(0.05, k, rho_inf, delta, t0))
+    assert r["violations"] == expected.violations >= int(outside.sum()) > 0 and r["rearms"] == 0  # ρ0 declared, not |e0|/z
+    assert r["funnel_source"] == str(FunnelSource.DRAWN)
 
 
 def test_a_log_with_neither_funnel_nor_error_says_so(tmp_path: Path) -> None:
