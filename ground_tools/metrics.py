@@ -1,8 +1,11 @@
 """Tracking metrics of one run, as the paper's Figures 4-20 are read (and results.json reports).
 
 Definitions (per DOF i, e = η − η_d, angles wrapped):
-- funnel_violations: number of (sample, DOF) pairs with e_i outside (lower_i, upper_i), the
-  prescribed bounds of eq. (6). For ATC and PID the same funnel as PPATC's is drawn around them.
+- funnel_violations: number of (sample, DOF) pairs with e_i outside (lower_i, upper_i), the bounds
+  the record carries. Those must be a funnel declared before the run (the demo and `obfn-gcs report`
+  draw `ground_tools.yardstick.DeclaredFunnel.bounds`), never the vehicle's own re-armed ones, and
+  this count has no re-arms in it: a pass/fail check is `ground_tools.yardstick.judge`'s
+  `violations` (samples outside + re-arms after engagement), not this field.
 - max_abs_error_after_convergence: max |e_i| over t ≥ t_converged, where ρ(t) has come within
   10 % of ρ∞ (m, rad).
 - overshoot: the largest excursion past zero to the side opposite the error's start, max(0,
