@@ -82,7 +82,6 @@ from sil_plant.scenario_runner import (
     Check,
     RunFailed,
     ScenarioResult,
-    describe_verdict,
     frame_keys,
     run_scenario,
 )

@@ -33,7 +33,8 @@ from autopilot.modes import FlightMode
 from ground_tools import cli
 from ground_tools.connection import Connection, ExitCode
 from ground_tools.faults import FaultType
-from ground_tools.metrics import tracking_metrics
+from ground_tools.report import rearm_times
+from ground_tools.yardstick import DeclaredFunnel, judge
 from ground_tools.missions import SpiralSpec, read_mission, spiral_items
 from ground_tools.run_record import RunRecord
 from ground_tools.station import GroundStation
@@ -285,26 +286,49 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     assert np.abs(rec.error - e_truth).max() <= tol
     assert np.abs(rec.upper - truth.record.upper).max() <= 2 * F32 * np.abs(truth.record.upper).max()
 
-    # so the report's numbers are the truth's metrics at the same instants
-    expected = tracking_metrics(truth.record)
-    assert r["max_abs_error_after_convergence"] == pytest.approx(list(expected.max_abs_error_after_convergence),
-                                                                  abs=tol)  # fmt: skip
-    assert r["overshoot"] == pytest.approx(list(expected.overshoot), abs=tol)
-    # a count or a first time can differ only by samples within the rounding of a bound
-    e, lo, hi = e_truth, truth.record.lower, truth.record.upper
+    # the report judges that (estimated) error against the funnel the run's parameters declare (the
+    # tlog's PARAM_VALUEs: PPA_RHO_K 2, ρ∞ and δ at their defaults; ρ0 = ρ0_min), engaged at the first
+    # sample, never moved, the streamed funnel's growths counted as re-arms: the yardstick's numbers
+    # on the truth at the same instants, a count differing only by samples within the rounding of a bound
+    assert r["error"].startswith("estimated error")
+    declared = DeclaredFunnel(0.05, float(np.float32(RHO_K)), float(np.float32(P.PPA_RHO_INF.default)),
+                              float(np.float32(P.PPA_DELTA.default)), float(rec.t[0]))  # fmt: skip
+    assert r["declared_funnel"] == declared.as_json()
+    rearms = rearm_times(run)
+    assert r["rearms"] == rearms.size and r["rearm_times_s"] == pytest.approx(rearms.tolist())
+    expected = judge(rec.t, e_truth, declared, rearms)
+    lo, hi = declared.bounds(rec.t, e_truth[0])
+    e = e_truth
     surely, maybe = (e >= hi + tol) | (e <= lo - tol), (e >= hi - tol) | (e <= lo + tol)
-    assert surely.sum() <= r["funnel_violations"] <= maybe.sum()
+    assert surely.sum() <= r["outside_samples"] <= maybe.sum()
+    assert r["violations"] == r["outside_samples"] + r["rearms"]
+    assert r["max_true_error_after_convergence"] == pytest.approx(list(expected.max_true_error_after_convergence),
+                                                                  abs=tol)  # fmt: skip
     for i, got in enumerate(r["time_to_band"]):
-        latest = settles(rec.t, np.abs(e[:, i]) < rec.rho_inf[i] - tol)
-        earliest = settles(rec.t, np.abs(e[:, i]) < rec.rho_inf[i] + tol)
+        latest = settles(rec.t, np.abs(e[:, i]) < declared.rho_inf[i] - tol)
+        earliest = settles(rec.t, np.abs(e[:, i]) < declared.rho_inf[i] + tol)
         assert earliest <= (math.inf if got is None else got) <= latest, (i, got, earliest, latest)
-    # the funnel converged within the flight as PPA_RHO_K prescribes, ρ∞ as the parameter says
     assert r["funnel_source"] == "streamed by the vehicle"
     assert run.converged and r["rho_inf_source"] == "parameter PPA_RHO_INF"
     assert r["rho_inf"] == pytest.approx([float(np.float32(P.PPA_RHO_INF.default))] * 6)
-    half = np.maximum(truth.record.upper, -truth.record.lower)
-    first = np.flatnonzero(np.all(half <= 1.1 * rec.rho_inf * (1 + 1e-6), axis=1))[0]
-    assert r["t_converged"] == pytest.approx(rec.t[first])
+    assert r["t_converged"] == pytest.approx(declared.t_converged)
+
+    # with --truth, the plant's pose against the reference the tlog shows flown (η − e of its 10 Hz
+    # pose telemetry, interpolated: within pose_tol below of the reference the autopilot logged)
+    out = io.StringIO()
+    path = flight.tlog.parent / "truth.log"
+    assert cli.main(["report", str(flight.tlog), "--truth", str(path), "--json"], out, err) == ExitCode.OK, err.getvalue()
+    rt = json.loads(out.getvalue())["report"]
+    assert rt["error"].startswith("true error") and rt["declared_funnel"] == declared.as_json()
+    assert rt["rearms"] == r["rearms"]
+    v = np.abs(flight.truth["eta_dot"]).max(axis=0)
+    a = np.abs(np.diff(flight.truth["eta_dot"], axis=0)).max(axis=0) * RATE_HZ
+    ref_tol = float((v * 0.5e-3 + 2 * a * 0.1**2).max()) + tol
+    surely, maybe = (e >= hi + ref_tol) | (e <= lo - ref_tol), (e >= hi - ref_tol) | (e <= lo + ref_tol)
+    assert surely.sum() <= rt["outside_samples"] <= maybe.sum()
+    bad = io.StringIO()
+    assert cli.main(["report", str(flight.tlog), "--truth", str(flight.tlog)], bad, err) != ExitCode.OK  # not a record
+
     # the fault on T-3 (sent by the recording station) where the plant's truth has it: the vehicle's
     # mark (the FUNNEL sent with the ACK) is the tick it handled the ESC's confirmation in, within a
     # few frames of the first faulted truth row (the ESC applies it while the plant waits for a command)
