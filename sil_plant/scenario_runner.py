@@ -69,6 +69,7 @@ from ground_tools.station import GroundStation
 from ground_tools.tlog import TlogRun, read_tlog
 from ground_tools.yardstick import N_DOF, DeclaredFunnel, Verdict, judge, wrap_angles
 from sil_plant.scenario_file import (
+    DEFAULT_FUNNEL,
     Action,
     ActionKind,
     Expectation,
@@ -530,7 +531,7 @@ def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndar
     TRUE_FUNNEL_VIOLATIONS and REARMS are judged from the declared funnel's engagement (`funnel`,
     engaged_at_s after the mission start t0; default: the paper's, at t0) to hi."""
     if x.metric in (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS):
-        declared = funnel if funnel is not None else DeclaredFunnel(0.05, 0.15, 0.0035, 0.1)
+        declared = funnel if funnel is not None else DEFAULT_FUNNEL
         if x.metric is Metric.REARMS:
             r = rearm_times(log, x.dofs)
             r = r[(r >= t0 + declared.engaged_at_s) & (r <= hi)]
