@@ -222,7 +222,7 @@ def write_outputs(runs: list[DemoRun], out: Path) -> list[Path]:
                                    f"Thruster commands, {r.kind.value}"))  # fmt: skip
     paths += plot_run(read_tlog(runs[0].result.tlog, "PPATC (tlog)"), figs / "ppatc_tlog")
     doc = {"declared_funnel": DECLARED.as_json(), "controllers": {r.kind.value: {
-        **r.verdict.as_json(), "passed": not r.failed,
+        **r.verdict.as_json(), "checks_passed": not r.failed,  # its expectations (ATC has no funnel one)
         "checks": [{"label": c.label, "measured": c.measured, "shown": c.shown, "bound": c.bound, "passed": c.passed}
                    for c in r.result.checks],
         "overshoot": list(r.metrics.overshoot), "time_to_band": list(r.metrics.time_to_band),
