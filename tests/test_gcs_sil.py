@@ -278,7 +278,8 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     assert armed <= rec.t[0] <= armed + 0.1 + 1e-9 and rec.t[-1] >= DURATION_S - 0.1 - 1e-9
     tenth = np.isclose(np.diff(rec.t), 0.1, atol=1.5 / RATE_HZ)
     scheduled = np.concatenate((tenth, [False])) | np.concatenate(([False], tenth))  # 0.1 s from a neighbour
-    assert np.allclose(np.diff(rec.t[scheduled]), 0.1, atol=1.5 / RATE_HZ) and (~scheduled).sum() <= 2
+    # (the first sample has one neighbour only: a mark within 0.1 s after it leaves it off the grid too)
+    assert np.allclose(np.diff(rec.t[scheduled]), 0.1, atol=1.5 / RATE_HZ) and (~scheduled[1:]).sum() <= 2
     assert r["samples"] == len(rec.t)
 
     # the error the tlog carries is the truth's: plant pose minus the reference flown
