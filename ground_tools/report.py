@@ -39,7 +39,7 @@ from autopilot.vehicle.params import DOF_NAMES
 from ground_tools.connection import json_safe
 from ground_tools.metrics import tracking_metrics
 from ground_tools.plots import ERROR_UNITS, plot_commands, plot_errors, plot_trajectory
-from ground_tools.tlog import MIN_DELTA, TlogRun
+from ground_tools.tlog import MIN_DELTA, RhoInfSource, TlogRun
 from ground_tools.yardstick import DeclaredFunnel, judge, wrap_angles
 
 GROWTH_TOLERANCE = 1e-3  # relative growth of a streamed half-width that is a re-arm (float32 on the wire)
@@ -98,7 +98,7 @@ def report(run: TlogRun, truth: np.ndarray | None = None) -> dict:
         "t_start_s": float(rec.t[0]),
         "t_end_s": float(rec.t[-1]),
         "rho_inf": [float(v) for v in declared.rho_inf],
-        "rho_inf_source": str(run.rho_inf_source),
+        "rho_inf_source": str(RhoInfSource.PARAMETER if P.PPA_RHO_INF.name in run.params else RhoInfSource.DEFAULT),
         "funnel_source": str(run.funnel_source),
         "t_converged": declared.t_converged,
         "converged": bool(rec.t[-1] >= declared.t_converged),
