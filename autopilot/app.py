@@ -8,8 +8,26 @@ z = 0, level, hold). A thruster command is sent every tick in every state: in lo
 integrates on only when it arrives, and a real ESC stops 200 ms after the last one.
 
 Engagement: the controller is reset (funnel from the current error, adaptive states cleared) when
-it engages (arming, a mode change); at each new mission leg only PPATC's funnel is re-armed
-(`Funnel.reset`), so the adaptive estimate learnt so far is kept.
+it engages (arming, a mode change). PPATC's funnel is then sized (`flight_funnel`): the requested
+PPA_RHO_INF, PPA_RHO_K, PPA_DELTA in every sensor mode, and with the navigation filter each DOF's
+ρ∞ (and the width of the funnel's narrow side, δρ∞) at least PPA_RHO_NSIG (n_σ, 3) times the
+filter's steady σ (the largest σ over the last SIGMA_WINDOW_S): widened to it (PPA_RHO_NAV = 1,
+the default, announced) or refused (PPA_RHO_NAV = 0: arming, a mode change and a PARAM_SET are
+refused with the figure, "PPA_RHO_INF 0.0035 m tighter than 3 sigma = 0.072 m of the navigation
+in x"). At a new mission leg only the DOFs whose error under the new reference lies outside the
+current funnel are re-engaged (`Funnel.engage`, counted as events); the others keep their funnel,
+and the adaptive estimate learnt so far is kept.
+
+Re-arms are events. PPATC's funnel re-engages a DOF in the sample its error reaches the edge
+(`Funnel.events`); each such sample is counted per DOF since arming (with the new-leg re-arms:
+the log's `funnel_events` and `rearms`, the FUNNEL stream's data[18:25]) and announced by a
+WARNING STATUSTEXT ("Funnel: surge, pitch left the funnel at t=31.20 s, re-armed (3 since
+engagement)"), at most one per REARM_TEXT_PERIOD_S; the ones held back are counted in the next,
+or in a summary within HEALTH_PERIOD_S once the period is over. Funnel loss is a failsafe
+(FS_FUNNEL): 0 warn and re-arm (the default), 1 HOLD at the pose the vehicle is at, 2 SURFACE; 1
+and 2 are announced at CRITICAL, set Failsafe.FUNNEL (HEARTBEAT CRITICAL), act once, and clear on
+disarm or on the operator's next mode change or mission start. A new-leg re-arm is a reference
+jump, not a loss of control: counted and announced, never a failsafe.
 
 Pre-arm checks (each failure named, for STATUSTEXT): the estimator converged; eight ESCs online
 (a NodeStatus heard, none silent for 3 s) and none reporting an error; every sensor the estimator
@@ -39,11 +57,14 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.allocation import ThrustAllocator
+from autopilot import params_store as P
 from autopilot.control import (
     PPATC,
     ControllerKind,
+    Funnel,
     FunnelSpec,
     Gains,
+    PPATCGains,
     Reference,
     VehicleState,
     make_controller,
@@ -78,6 +99,7 @@ from autopilot.mavlink.vehicle_api import (
     Failsafe,
     FailsafeEvent,
     FaultInjection,
+    FunnelFailsafeAction,
     GcsFailsafeAction,
     InjectDone,
     LoopStats,
@@ -87,7 +109,8 @@ from autopilot.mavlink.vehicle_api import (
 )
 from autopilot.modes import FlightMode
 from autopilot.vehicle.model import VehicleModel
-from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
+from autopilot.params_store import ParamDef, ParamStore
+from autopilot.vehicle.params import DEFAULT_VEHICLE, DOF_NAMES, VehicleParams
 from thruster_bus.commander import EscState, FaultInjection as BusInjection
 from thruster_bus.health import ThrusterHealth
 from thruster_bus.messages import KELVIN_OFFSET
@@ -103,6 +126,10 @@ EVENTS_KEPT = 256
 HEALTH_PERIOD_S = 0.1  # failsafe checks that allocate run at 10 Hz
 PREARM_REPORT_S = 30.0  # --arm waiting: why, every this long (ArduPilot's PreArm display period)
 STATS_PERIOD_S = 1.0  # loop percentiles for telemetry
+REARM_TEXT_PERIOD_S = 1.0  # at most one "Funnel: ... re-armed" STATUSTEXT this often
+SIGMA_WINDOW_S = 5.0  # the filter's steady σ: the largest σ per DOF over this long (sampled at 10 Hz)
+DOF_AXES = ("x", "y", "z", "roll", "pitch", "yaw")  # how a refusal names the navigation's DOF
+DOF_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 
 
 class EstimatorKind(Enum):
@@ -130,6 +157,11 @@ class AutopilotConfig:
     # EstimatorParams.stale_after_s (a few periods).
     sensor_timeout_s: float = 0.25
     vehicle: VehicleParams = DEFAULT_VEHICLE
+    # funnel loss and sizing (FS_FUNNEL, PPA_RHO_NSIG, PPA_RHO_NAV); `Autopilot.params`, when set,
+    # overrides these three live
+    fs_funnel: FunnelFailsafeAction = FunnelFailsafeAction.WARN
+    funnel_nsigma: float = 3.0
+    funnel_widen: bool = True  # False: a requested ρ∞ tighter than n_σ σ is refused
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -142,6 +174,10 @@ class AutopilotConfig:
             raise ValueError(f"ascent_m_s must be positive, got {self.ascent_m_s!r}")
         if not (math.isfinite(self.sensor_timeout_s) and self.sensor_timeout_s > 0):
             raise ValueError(f"sensor_timeout_s must be positive, got {self.sensor_timeout_s!r}")
+        if not isinstance(self.fs_funnel, FunnelFailsafeAction):
+            raise ValueError(f"fs_funnel must be a FunnelFailsafeAction, got {self.fs_funnel!r}")
+        if not (math.isfinite(self.funnel_nsigma) and self.funnel_nsigma >= 0):
+            raise ValueError(f"funnel_nsigma must be non-negative, got {self.funnel_nsigma!r}")
 
 
 # The funnel for the real sensors (design.md: ρ∞ ≈ 10 σ with a symmetric funnel, δ = 1, held where
@@ -155,9 +191,42 @@ FUNNEL_SIGMAS = 10.0
 
 
 def estimator_funnel(sigma: tuple[float, ...] = ESTIMATOR_SIGMA) -> FunnelSpec:
-    """ρ∞ = 10 σ per DOF, δ = 1, ρ0 at least 3 ρ∞ (the funnel the default sensor suite flies in)."""
+    """ρ∞ = 10 σ per DOF, δ = 1, ρ0 at least 3 ρ∞ (the fixed funnel the default sensor suite flew
+    in before the funnel was sized from the filter's covariance; kept for the in-process tests)."""
     rho_inf = tuple(FUNNEL_SIGMAS * s for s in sigma)
     return FunnelSpec(rho_inf=rho_inf, delta=1.0, rho0_min=tuple(3.0 * r for r in rho_inf))
+
+
+def flight_funnel(requested: FunnelSpec, sigma: np.ndarray, nsigma: float, widen: bool = True) -> FunnelSpec:
+    """The funnel flown for a requested one and the navigation's σ per DOF: with `widen`, per DOF
+    ρ∞ = max(requested, n_σ σ) and δ raised so that the narrow side δρ∞ is at least n_σ σ too
+    (δ ≤ 1); ρ0_min kept above 3ρ∞ where ρ∞ grew. Without `widen` (or σ = 0) the request as given."""
+    floor = nsigma * np.nan_to_num(np.asarray(sigma, dtype=float), nan=0.0)
+    rho = np.asarray(requested.rho_inf, dtype=float)
+    if not widen or not (floor > rho * np.asarray(requested.delta)).any():
+        return requested
+    rho_inf = np.maximum(rho, floor)
+    delta = np.maximum(np.asarray(requested.delta), np.minimum(1.0, floor / rho_inf))
+    rho0_min = np.asarray(requested.rho0_min, dtype=float)
+    rho0_min = np.where(rho_inf > rho, np.maximum(rho0_min, 3.0 * rho_inf), rho0_min)
+    return FunnelSpec(rho_inf=tuple(rho_inf.tolist()), k=requested.k, delta=tuple(delta.tolist()),
+                      z_engage=requested.z_engage, rho0_min=tuple(rho0_min.tolist()),
+                      edge_margin=requested.edge_margin)
+
+
+def funnel_refusal(rho_inf: float | Sequence[float], sigma: np.ndarray, nsigma: float) -> str:
+    """Why a requested ρ∞ cannot be flown on this navigation ("" when it can): the first DOF where
+    it is tighter than n_σ σ, named with the figure, and the others."""
+    req = np.broadcast_to(np.asarray(rho_inf, dtype=float), (6,))
+    floor = nsigma * np.nan_to_num(np.asarray(sigma, dtype=float), nan=0.0)
+    bad = np.flatnonzero(req < floor)
+    if bad.size == 0:
+        return ""
+    i = int(bad[0])
+    n = f"{nsigma:g} sigma"
+    more = f" (and in {', '.join(DOF_AXES[j] for j in bad[1:])})" if bad.size > 1 else ""
+    return (f"PPA_RHO_INF {req[i]:.4g} {DOF_UNITS[i]} tighter than {n} = {floor[i]:.3g} {DOF_UNITS[i]} "
+            f"of the navigation in {DOF_AXES[i]}{more}")
 
 
 class SensorSource(Protocol):
@@ -200,7 +269,10 @@ LOG_DTYPE = np.dtype([
     ("cov_pos", "f8", (3, 3)), ("cov_vel", "f8", (3, 3)),  # of the NED position and of its rate
     ("eta_d", "f8", (6,)), ("eta_d_dot", "f8", (6,)), ("e", "f8", (6,)), ("lower", "f8", (6,)), ("upper", "f8", (6,)),
     ("tau", "f8", (6,)), ("achieved_tau", "f8", (6,)), ("commands", "f8", (8,)), ("weights", "f8", (8,)),
-    ("mu_hat", "f8"), ("funnel_events", "i4"), ("stage_s", "f8", (8,)),
+    # funnel_events: DOF re-arms since arming (edge events and new-leg re-arms), rearms per DOF;
+    # rho_inf: the ρ∞ per DOF of the funnel flown (0 without one)
+    ("mu_hat", "f8"), ("funnel_events", "i4"), ("rearms", "i4", (6,)), ("rho_inf", "f8", (6,)),
+    ("stage_s", "f8", (8,)),
     ("clock_offset", "f8"),  # the sensor link's local − plant clock: t − clock_offset is plant time
 ])  # fmt: skip
 
@@ -259,7 +331,20 @@ class Autopilot:
         self._lower = np.zeros(6)
         self._upper = np.zeros(6)
         self._mu_hat = 0.0
-        self._funnel_events = 0
+        self.params: ParamStore | None = None  # live FS_FUNNEL, PPA_RHO_NSIG, PPA_RHO_NAV (else the config's)
+        self._requested_funnel = (c.gains.funnel if isinstance(c.gains, PPATCGains) else
+                                  self.controller.funnel.spec if isinstance(self.controller, PPATC) else FunnelSpec())
+        self._rearms = np.zeros(6, dtype=np.int64)  # DOF re-arms since arming, per DOF
+        self._rearms_total = 0
+        self._ctl_events = np.zeros(6, dtype=np.int64)  # the controller's Funnel.events as last seen
+        self._ctl_events_total = 0
+        self._rearm_text_next = -math.inf
+        self._rearm_held = 0  # re-arms not announced yet (rate limit)
+        self._rearm_held_mask = np.zeros(6, dtype=bool)
+        self._rearm_held_t = math.nan
+        self._rho_inf = np.zeros(6)  # of the funnel flown
+        self._sigma_ring = np.full((max(1, round(SIGMA_WINDOW_S / HEALTH_PERIOD_S)), 6), np.nan)
+        self._sigma_n = 0
         self._motor_test: tuple[MotorTest, float] | None = None
         self._next_health = 0.0
         self._next_stats = 0.0
@@ -411,11 +496,11 @@ class Autopilot:
         state = VehicleState(now, est.eta, est.eta_dot)
         ctl = self.controller
         if self._engage:
-            ctl.reset(state, ref)
+            self._engage_controller(state, ref)
             self._engage = self._rearm = False
         elif self._rearm:
             if isinstance(ctl, PPATC):
-                ctl.funnel.reset(now, tracking_error(state.eta, ref.eta_d))
+                self._new_leg(now, state, ref, ctl.funnel)
             self._rearm = False
         try:
             out = ctl.update(state, ref, self.dt)
@@ -430,7 +515,165 @@ class Autopilot:
             self._lower[:] = out.lower
             self._upper[:] = out.upper
         self._mu_hat = out.mu_hat
-        self._funnel_events = out.funnel_events
+        if out.funnel_events != self._ctl_events_total and isinstance(ctl, PPATC):  # an int compare a tick
+            self._edge_events(now, est, ctl.funnel)
+
+    # ------------------------------------------------------------------------ the funnel
+    def _param(self, definition: ParamDef, default):
+        return self.params.get(definition) if self.params is not None else default
+
+    def _nsigma(self) -> float:
+        return float(self._param(P.PPA_RHO_NSIG, self.config.funnel_nsigma))
+
+    def _widen(self) -> bool:
+        return bool(self._param(P.PPA_RHO_NAV, int(self.config.funnel_widen)))
+
+    def steady_sigma(self) -> np.ndarray | None:
+        """The navigation's steady σ per DOF (the largest over the last SIGMA_WINDOW_S; zeros with
+        perfect state), or None before the filter has given one."""
+        if self.config.estimator is EstimatorKind.PERFECT:
+            return np.zeros(6)
+        if self._sigma_n == 0:
+            return None
+        return np.nanmax(self._sigma_ring[: min(self._sigma_n, len(self._sigma_ring))], axis=0)
+
+    def _sample_sigma(self) -> None:
+        est = self._estimate
+        if est is None or self.config.estimator is EstimatorKind.PERFECT:
+            return
+        ring = self._sigma_ring
+        ring[self._sigma_n % len(ring)] = np.sqrt(np.maximum(np.diag(est.covariance)[:6], 0.0))
+        self._sigma_n += 1
+
+    def funnel_failures(self, rho_inf: float | None = None, nsigma: float | None = None,
+                        widen: bool | None = None) -> list[str]:
+        """Why the requested funnel cannot be flown on this navigation (PPA_RHO_NAV = 0 only):
+        [] when it can, when the controller has no funnel, or before the filter gives a σ."""
+        widen = self._widen() if widen is None else widen
+        sigma = self.steady_sigma()
+        if widen or sigma is None or not isinstance(self.controller, PPATC):
+            return []
+        req = self._requested_funnel.rho_inf if rho_inf is None else rho_inf
+        reason = funnel_refusal(req, sigma, self._nsigma() if nsigma is None else nsigma)
+        return [reason] if reason else []
+
+    def check_param(self, name: str, value: float) -> str:
+        """A PARAM_SET the navigation cannot support, refused with the figure ("" to accept)."""
+        if name == P.PPA_RHO_INF.name:
+            failures = self.funnel_failures(rho_inf=value)
+        elif name == P.PPA_RHO_NSIG.name:
+            failures = self.funnel_failures(nsigma=value)
+        elif name == P.PPA_RHO_NAV.name:
+            failures = self.funnel_failures(widen=bool(value))
+        else:
+            return ""
+        return f"{name} = {value:g}: {failures[0]}" if failures else ""
+
+    def _engage_controller(self, state: VehicleState, ref: Reference) -> None:
+        ctl = self.controller
+        if isinstance(ctl, PPATC):
+            sigma = self.steady_sigma()
+            spec = self._requested_funnel
+            if sigma is not None and self._widen():
+                spec = flight_funnel(spec, sigma, self._nsigma())
+            if spec != ctl.funnel.spec:
+                ctl.funnel = Funnel(spec)
+                wide = np.flatnonzero(np.asarray(spec.rho_inf) > np.asarray(self._requested_funnel.rho_inf))
+                if wide.size:
+                    self._announce("Funnel: rho_inf widened to " + ", ".join(
+                        f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g} {DOF_UNITS[i]}" for i in wide)
+                        + f" ({self._nsigma():g} sigma of the navigation)")
+            self._rho_inf[:] = spec.rho_inf
+        ctl.reset(state, ref)
+        self._ctl_events[:] = 0
+        self._ctl_events_total = 0
+
+    def _new_leg(self, now: float, state: VehicleState, ref: Reference, f: Funnel) -> None:
+        """Re-engage only the DOFs whose error under the new reference lies outside the funnel
+        (the edge test of `Funnel.evaluate`, with ρ(now) from the last tick's bound); counted."""
+        e = tracking_error(state.eta, ref.eta_d)
+        spec = f.spec
+        a, b = f.bounds
+        rho_inf, k = np.asarray(spec.rho_inf), np.asarray(spec.k)
+        rho = rho_inf + (self._upper / b - rho_inf) * np.exp(-k * self.dt)  # ρ(now): one tick of eq. (5)
+        z = e / rho
+        m, width = spec.edge_margin, b - a
+        outside = (z - a) * (b - z) <= m * (1.0 - m) * width * width
+        if not outside.any():
+            return
+        f.engage(now, e, outside)
+        f.events += outside
+        f.events_total = int(f.events.sum())
+        self._ctl_events[:] = f.events
+        self._ctl_events_total = f.events_total
+        self._count_rearms(now, outside.astype(np.int64), "outside the funnel at a new leg")
+
+    def _edge_events(self, now: float, est: NavEstimate, f: Funnel) -> None:
+        new = f.events - self._ctl_events
+        self._ctl_events[:] = f.events
+        self._ctl_events_total = f.events_total
+        self._count_rearms(now, new, "left the funnel")
+        self._funnel_lost(now, est, new > 0)
+
+    def _count_rearms(self, now: float, new: np.ndarray, why: str) -> None:
+        n = int(new.sum())
+        self._rearms += new
+        self._rearms_total += n
+        if now < self._rearm_text_next:  # rate limit: held for the next message
+            self._rearm_held += n
+            self._rearm_held_mask |= new > 0
+            self._rearm_held_t = now
+            return
+        more = ""
+        if self._rearm_held:
+            more = f"; {self._rearm_held} more since the last message ({self._dof_list(self._rearm_held_mask)})"
+        self._rearm_text_next = now + REARM_TEXT_PERIOD_S
+        self._rearm_held = 0
+        self._rearm_held_mask[:] = False
+        self._announce(f"Funnel: {self._dof_list(new > 0)} {why} at t={now:.2f} s, re-armed "
+                       f"({self._rearms_total} since engagement{more})", mavlink.MAV_SEVERITY_WARNING)
+
+    def _flush_rearms(self, now: float) -> None:
+        """The re-arms held back by the rate limit, once it allows (HEALTH_PERIOD_S)."""
+        if self._rearm_held and now >= self._rearm_text_next:
+            self._rearm_text_next = now + REARM_TEXT_PERIOD_S
+            text = (f"Funnel: {self._rearm_held} more re-arms ({self._dof_list(self._rearm_held_mask)}), the last at "
+                    f"t={self._rearm_held_t:.2f} s ({self._rearms_total} since engagement)")
+            self._rearm_held = 0
+            self._rearm_held_mask[:] = False
+            self._announce(text, mavlink.MAV_SEVERITY_WARNING)
+
+    @staticmethod
+    def _dof_list(mask: np.ndarray) -> str:
+        return ", ".join(DOF_NAMES[i] for i in np.flatnonzero(mask))
+
+    def _fs_funnel(self) -> FunnelFailsafeAction:
+        return FunnelFailsafeAction(self._param(P.FS_FUNNEL, int(self.config.fs_funnel)))
+
+    def _funnel_lost(self, now: float, est: NavEstimate, mask: np.ndarray) -> None:
+        """FS_FUNNEL: hold at the pose the vehicle is at, or surface; once, until cleared."""
+        action = self._fs_funnel()
+        if action is FunnelFailsafeAction.WARN or self.failsafe & Failsafe.FUNNEL:
+            return
+        self.failsafe |= Failsafe.FUNNEL
+        dofs = self._dof_list(mask)
+        if action is FunnelFailsafeAction.HOLD:
+            self._announce(f"Failsafe: funnel lost ({dofs}) at t={now:.2f} s: holding position",
+                           mavlink.MAV_SEVERITY_CRITICAL)
+            if self.mode is not FlightMode.SURFACE:  # already surfacing: that is safer still
+                self._enter(FlightMode.HOLD)
+                self._hold = hold_reference(est.eta)  # where it is, not the reference it lost
+        else:
+            self._announce(f"Failsafe: funnel lost ({dofs}) at t={now:.2f} s: surfacing",
+                           mavlink.MAV_SEVERITY_CRITICAL)
+            if self.mode is not FlightMode.SURFACE:
+                self._enter(FlightMode.SURFACE)
+
+    def _clear_funnel_failsafe(self) -> None:
+        """The operator's mode change or mission start acknowledges a funnel failsafe."""
+        if self.failsafe & Failsafe.FUNNEL:
+            self.failsafe &= ~Failsafe.FUNNEL
+            self._announce("Failsafe cleared: funnel", mavlink.MAV_SEVERITY_CRITICAL)
 
     def _allocate(self) -> None:
         if not self.armed:
@@ -477,6 +720,7 @@ class Autopilot:
             elif s.health & ThrusterHealth.ERROR:
                 failures.append(f"ESC {k + 1} (node {s.node_id}): reports an error")
         failures += self._stale_sensors(self.now)
+        failures += self.funnel_failures()
         if self.mode is FlightMode.AUTO and not self.mission:
             failures.append("Mission: none loaded for AUTO")
         return failures
@@ -498,6 +742,8 @@ class Autopilot:
         return out
 
     def _check_failsafes(self, now: float) -> None:
+        self._sample_sigma()
+        self._flush_rearms(now)
         for k in range(N_THRUSTERS):
             offline = bool(self.bus.state(k).health & ThrusterHealth.OFFLINE)
             if offline and not self._offline_announced[k]:
@@ -577,6 +823,11 @@ class Autopilot:
             return failures
         self.armed = True
         self._motor_test = None
+        self._rearms[:] = 0
+        self._rearms_total = 0
+        self._rearm_held = 0
+        self._rearm_held_mask[:] = False
+        self._rearm_text_next = -math.inf
         reasons = self._enter(self.mode)
         if reasons:  # e.g. AUTO without a flyable mission: arm in HOLD instead
             self._enter(FlightMode.HOLD)
@@ -602,6 +853,10 @@ class Autopilot:
                 return ["AUTO: no mission loaded"]
             self.mode = mode
             return []
+        refused = self.funnel_failures() if mode is FlightMode.AUTO else []  # never refuse HOLD, SURFACE
+        if refused:
+            return refused
+        self._clear_funnel_failsafe()
         if mode is self.mode:
             return []
         return self._enter(mode, self.mission_seq if mode is FlightMode.AUTO else 0)
@@ -613,6 +868,10 @@ class Autopilot:
             return [f"MISSION_START: first item {first} outside 0..{len(self.mission) - 1}"]
         if not self.armed:
             return ["MISSION_START: arm first"]
+        refused = self.funnel_failures()
+        if refused:
+            return refused
+        self._clear_funnel_failsafe()
         return self._enter(FlightMode.AUTO, first)
 
     def set_mission_current(self, seq: int) -> Sequence[str]:
@@ -684,6 +943,7 @@ class Autopilot:
             eta=est.eta if est is not None else np.zeros(6),
             eta_dot=est.eta_dot if est is not None else np.zeros(6),
             error=self._e.copy(), funnel_lower=self._lower.copy(), funnel_upper=self._upper.copy(),
+            funnel_rearms=self._rearms.astype(float), funnel_rho_inf=self._rho_inf.copy(),
             thruster_command=self._u.copy(), esc=esc, loop=self._loop_stats, mission_seq=self.mission_seq,
             mission_state=self.mission_state, sensors_healthy=not self.failsafe & Failsafe.SENSORS,
         )  # fmt: skip
@@ -723,7 +983,9 @@ class Autopilot:
         r["commands"] = self._u
         r["weights"] = self.bus.weights
         r["mu_hat"] = self._mu_hat
-        r["funnel_events"] = self._funnel_events
+        r["funnel_events"] = self._rearms_total
+        r["rearms"] = self._rearms
+        r["rho_inf"] = self._rho_inf
         r["stage_s"] = self.timer.current  # this tick's stage times so far
         r["clock_offset"] = self.sensors.clock_offset_s
 

@@ -35,8 +35,8 @@ from autopilot.app import (
     AutopilotConfig,
     EstimatorKind,
     FaultAllocation,
-    estimator_funnel,
 )
+from autopilot.mavlink.vehicle_api import FunnelFailsafeAction
 from autopilot.control import (
     AdaptiveGains,
     ControllerKind,
@@ -114,6 +114,14 @@ def gains_from_params(store: ParamStore, kind: ControllerKind, funnel: FunnelSpe
     return PPATCGains(adaptive=adaptive, funnel=funnel)
 
 
+def funnel_from_params(store: ParamStore) -> FunnelSpec:
+    """The requested funnel: PPA_RHO_INF, PPA_RHO_K, PPA_DELTA (δ at least 1e-3, Remark 3) for
+    every DOF, ρ0_min at least 3 ρ∞ (eq. 5 must decrease from the smallest ρ0)."""
+    rho_inf = store.get(P.PPA_RHO_INF)
+    return FunnelSpec(rho_inf=rho_inf, k=store.get(P.PPA_RHO_K), delta=max(store.get(P.PPA_DELTA), 1e-3),
+                      rho0_min=max(FunnelSpec().rho0_min[0], 3.0 * rho_inf))
+
+
 def describe_bus(config: BusConfig) -> str:
     """'udp_multicast 239.74.163.2:43210', 'socketcan vcan0', ..."""
     port = f":{config.port}" if config.kind is BusKind.UDP_MULTICAST else ""
@@ -169,14 +177,12 @@ def main(argv: list[str] | None = None) -> int:
         rate = float(args.rate) if args.rate is not None else float(params.get(P.LOOP_RATE_HZ))
         kind = CONTROLLERS[args.controller] if args.controller else CTL_TYPE_KINDS[params.get(P.CTL_TYPE)]
         estimator = EstimatorKind.PERFECT if args.sensors == "perfect" else EstimatorKind.NAV_FILTER
-        if estimator is EstimatorKind.PERFECT:
-            funnel = FunnelSpec(rho_inf=params.get(P.PPA_RHO_INF), k=params.get(P.PPA_RHO_K),
-                                delta=max(params.get(P.PPA_DELTA), 1e-3))
-        else:
-            funnel = estimator_funnel()
+        funnel = funnel_from_params(params)  # every sensor mode; the loop widens it to the navigation's σ
         config = AutopilotConfig(rate_hz=rate, controller=kind, gains=gains_from_params(params, kind, funnel),
                                  estimator=estimator, estimator_params=P.estimator_params(params),
-                                 fault_allocation=FaultAllocation(args.fault_allocation))
+                                 fault_allocation=FaultAllocation(args.fault_allocation),
+                                 fs_funnel=FunnelFailsafeAction(params.get(P.FS_FUNNEL)),
+                                 funnel_nsigma=params.get(P.PPA_RHO_NSIG), funnel_widen=bool(params.get(P.PPA_RHO_NAV)))
         mission = from_wpl(args.mission.read_text(encoding="ascii"), str(args.mission)) if args.mission else None
         links = () if args.no_mavlink else (() if args.no_default_links else DEFAULT_LINKS)
         links += tuple(LinkSpec.parse(u) for u in args.mavlink)
@@ -206,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     timer = TickTimer(rate)
     app = Autopilot(config, receiver, commander, timer, args.log)
+    app.params = params  # FS_FUNNEL, PPA_RHO_NSIG, PPA_RHO_NAV live (the server holds the same store)
     server = None
     if links:
         server = MavlinkServer(app, MavlinkConfig(links=links, param_file=args.param_file,

@@ -98,6 +98,9 @@ PPA_RBF_B = _real("PPA_RBF_B", _ADAPT.rbf.width, 1e-4, 100.0, "", "Width b of th
 PPA_RHO_INF = _real("PPA_RHO_INF", _FUNNEL.rho_inf[0], 1e-5, 10.0, "m|rad", "Steady funnel half-width ρ∞ (eq. 5), all DOF", reboot_required=True)
 PPA_RHO_K = _real("PPA_RHO_K", _FUNNEL.k[0], 0.0, 10.0, "1/s", "Funnel convergence rate k of ρ(t) (eq. 5), all DOF", reboot_required=True)
 PPA_DELTA = _real("PPA_DELTA", _FUNNEL.delta[0], 1e-3, 1.0, "", "Overshoot fraction δ of the funnel (eq. 6); 1 = symmetric", reboot_required=True)
+PPA_RHO_NSIG = _real("PPA_RHO_NSIG", 3.0, 0.0, 100.0, "", "n_σ: the funnel's ρ∞ (and each side) at least n_σ x the navigation filter's steady σ, per DOF (0: off)")
+PPA_RHO_NAV = _int("PPA_RHO_NAV", 1, 0, 1, "", "A PPA_RHO_INF tighter than PPA_RHO_NSIG·σ of the navigation is",
+                   values=((0, "refused (arming, mode change, PARAM_SET)"), (1, "widened to PPA_RHO_NSIG·σ in that DOF")))
 PPA_MU_MAX = _real("PPA_MU_MAX", _PPATC.mu_max, 1e-3, 1000.0, "m/s/s", "Projection bound of μ̂ (discrete-time-safe form)", reboot_required=True)
 PPA_ZOH_GAIN = _real("PPA_ZOH_GAIN", _PPATC.zoh_gain_limit, 0.01, 1.99, "", "Per-sample loop-gain limit κ (ZOH stability)", reboot_required=True)
 # --- estimator (issue 5): 1-sigma measurement noise the filter assumes ---------------------------
@@ -122,6 +125,8 @@ LOOP_RATE_HZ = _int("LOOP_RATE_HZ", 400, 50, 2000, "Hz", "Fixed loop rate (above
 FS_GCS_ENABLE = _int("FS_GCS_ENABLE", 0, 0, 3, "", "Ground station heartbeat loss action (after one was seen)",
                      values=((0, "disabled"), (1, "warn only"), (2, "hold position"), (3, "surface")))
 FS_GCS_TIMEOUT = _real("FS_GCS_TIMEOUT", 5.0, 0.1, 120.0, "s", "GCS heartbeat silence that triggers the failsafe")
+FS_FUNNEL = _int("FS_FUNNEL", 0, 0, 2, "", "Funnel loss (the error left the funnel; the DOF is re-armed) action",
+                 values=((0, "warn and re-arm"), (1, "hold position"), (2, "surface")))
 # --- fault injection (design guide: MAV_CMD_INJECT_FAILURE) ------------------------------------
 SYS_FAILURE_EN = _int("SYS_FAILURE_EN", 0, 0, 1, "", "Allow MAV_CMD_INJECT_FAILURE (simulation only)",
                       values=((0, "refused"), (1, "allowed")))
@@ -144,6 +149,7 @@ REGISTRY: tuple[ParamDef, ...] = (
     PPA_RHO_INF, PPA_RHO_K, PPA_DELTA, PPA_MU_MAX, PPA_ZOH_GAIN,
     EKF_ACC_NOISE, EKF_GYR_NOISE, EKF_HDG_NOISE, EKF_DPTH_NOISE, EKF_DVL_NOISE, EKF_USBL_NOISE, EKF_GATE_P,
     LOOP_RATE_HZ, FS_GCS_ENABLE, FS_GCS_TIMEOUT, SYS_FAILURE_EN, FI_SEVERITY, FI_TAU, MAV_SYSID, MAV_COMPID,
+    PPA_RHO_NSIG, PPA_RHO_NAV, FS_FUNNEL,
 )
 # fmt: on
 

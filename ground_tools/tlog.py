@@ -3,7 +3,10 @@
 What the vehicle streams (autopilot/mavlink/README.md) and where it goes:
 - DEBUG_FLOAT_ARRAY "FUNNEL": one sample per message; t = time_usec (vehicle time), data[0:6]
   the error e = η − η_d, [6:12] the funnel's lower bound, [12:18] its upper bound. Samples before
-  the funnel is engaged (bounds not lower < upper, e.g. disarmed) are left out.
+  the funnel is engaged (bounds not lower < upper, e.g. disarmed) are left out. From a vehicle
+  that sends them (data[31] = 2): [19:25] the re-arms per DOF since arming (cumulative; edge
+  events and new-leg re-arms) and [25:31] the ρ∞ it flies per DOF: `TlogRun.rearms` and
+  `TlogRun.rho_inf_flown` at the record's samples (None for an older log).
 - A controller without a funnel (ATC, PID) streams its error with bounds of zero (or NaN): when
   no sample has an engaged funnel, the run starts at the first sample with a nonzero error (the
   loop's error is exactly 0 until the controller first runs) and the funnel is the one PPATC
@@ -51,7 +54,7 @@ from autopilot import params_store as P
 from autopilot.control.funnel import Funnel, FunnelSpec, performance
 from ground_tools.connection import FileFormatError
 from ground_tools.run_record import RunRecord
-from ground_tools.watch import funnel_arrays, is_funnel, pwm_to_command
+from ground_tools.watch import funnel_arrays, funnel_rearms, is_funnel, pwm_to_command
 
 N_DOF, N_THRUSTERS = 6, 8
 CONVERGED_WITHIN = 0.1  # ρ within 10 % of ρ∞
@@ -60,6 +63,7 @@ RHO_INF_PARAM = P.PPA_RHO_INF.name
 LOGGED_PARAMS = (P.PPA_RHO_INF.name, P.PPA_RHO_K.name, P.PPA_DELTA.name)  # `record` asks for these
 MIN_DELTA = 1e-3  # δ = 0 has no funnel (Remark 3): the vehicle flies max(PPA_DELTA, 1e-3) too (autopilot.cli)
 _STAMP = 8
+_NAN6 = np.full(N_DOF, np.nan)
 
 
 class RhoInfSource(StrEnum):
@@ -83,6 +87,13 @@ class TlogRun:
     messages: dict[str, int]  # frames per message type in the file
     funnel_source: FunnelSource = FunnelSource.STREAMED
     params: dict[str, float] = field(default_factory=dict)  # the last PARAM_VALUE of each of LOGGED_PARAMS
+    rearms: np.ndarray | None = None  # (n, 6) re-arms since arming per DOF, cumulative; None: not in the log
+    rho_inf_flown: np.ndarray | None = None  # (n, 6) the ρ∞ the vehicle flew per DOF; None: not in the log
+
+    @property
+    def rearms_total(self) -> int | None:
+        """Re-arms (DOF events) since arming at the end of the log, or None when not logged."""
+        return None if self.rearms is None or not len(self.rearms) else int(self.rearms[-1].sum())
 
 
 def count_frames(data: bytes) -> Counter[int]:
@@ -170,7 +181,7 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
         raise FileFormatError(f"{path}: cannot read: {exc.strerror or exc}") from None
     counts = count_frames(data)
     M = mavlink
-    funnel = _Series(counts[M.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY], 3 * N_DOF)
+    funnel = _Series(counts[M.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY], 5 * N_DOF)  # e, lower, upper, re-arms, ρ∞
     position = _Series(counts[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED], 3)
     attitude = _Series(counts[M.MAVLINK_MSG_ID_ATTITUDE], 3)
     servo = _Series(counts[M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW], N_THRUSTERS)
@@ -197,7 +208,8 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
                 t = m.time_usec * 1e-6
                 if t != last_t:  # a fault's mark may repeat the tick's scheduled sample
                     e, lo, hi = funnel_arrays(m)
-                    funnel.add(t, np.concatenate((e, lo, hi)))
+                    extra = funnel_rearms(m)
+                    funnel.add(t, np.concatenate((e, lo, hi, *(extra if extra is not None else (_NAN6, _NAN6)))))
                 last_t = t
             elif kind == "LOCAL_POSITION_NED":
                 position.add(m.time_boot_ms * 1e-3, (m.x, m.y, m.z))
@@ -226,17 +238,20 @@ def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitu
               onsets: tuple[tuple[float, int], ...], params: dict[str, float], vehicle: int,
               messages: dict[str, int]) -> TlogRun:  # fmt: skip
     t_all, f = funnel.arrays()
-    e_all, lo_all, hi_all = f[:, :N_DOF], f[:, N_DOF : 2 * N_DOF], f[:, 2 * N_DOF :]
+    e_all, lo_all, hi_all = f[:, :N_DOF], f[:, N_DOF : 2 * N_DOF], f[:, 2 * N_DOF : 3 * N_DOF]
+    rearms_all, rho_flown_all = f[:, 3 * N_DOF : 4 * N_DOF], f[:, 4 * N_DOF :]
     engaged = np.all((lo_all < hi_all) & np.isfinite(lo_all) & np.isfinite(hi_all), axis=1)
     drawn: FunnelSpec | None = None
     if engaged.any():
         t, e, lower, upper = t_all[engaged], e_all[engaged], lo_all[engaged], hi_all[engaged]
+        rearms, rho_flown = rearms_all[engaged], rho_flown_all[engaged]
     else:  # no funnel streamed (ATC, PID): from the controller's first error, in PPATC's funnel
         running = np.flatnonzero(np.any(e_all != 0.0, axis=1) & np.all(np.isfinite(e_all), axis=1))
         if running.size == 0:
             raise FileFormatError(f"{path}: no DEBUG_FLOAT_ARRAY FUNNEL sample with an engaged funnel or a tracking "
                                   f"error ({funnel.n} FUNNEL messages in the log)")  # fmt: skip
         t, e = t_all[running[0] :], e_all[running[0] :]
+        rearms, rho_flown = rearms_all[running[0] :], rho_flown_all[running[0] :]
         lower, upper, drawn = _drawn_funnel(t, e, params)
     n = t.shape[0]
     tp, xyz = position.arrays()
@@ -276,5 +291,7 @@ def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitu
     nan6, nan8 = np.full((n, N_DOF), np.nan), np.full((n, N_THRUSTERS), np.nan)
     record = RunRecord(label, t, eta, eta_d, upper, lower, nan6, nan8, commands, rho_inf, t_conv, onsets)
     funnel_source = FunnelSource.STREAMED if drawn is None else FunnelSource.DRAWN
-    return TlogRun(record, converged, source, has_pose, vehicle, messages, funnel_source, params)
+    logged = rearms.size > 0 and bool(np.isfinite(rearms).all())
+    return TlogRun(record, converged, source, has_pose, vehicle, messages, funnel_source, params,
+                   rearms.astype(np.int64) if logged else None, rho_flown if logged else None)
 

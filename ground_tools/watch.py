@@ -51,6 +51,18 @@ def funnel_arrays(m: Msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return d[0:6], d[6:12], d[12:18]
 
 
+FUNNEL_LAYOUT_REARMS = 2  # data[31] of a FUNNEL that carries re-arms and ρ∞ (autopilot/mavlink/telemetry.py)
+
+
+def funnel_rearms(m: Msg) -> tuple[np.ndarray, np.ndarray] | None:
+    """(re-arms since arming per DOF, ρ∞ flown per DOF) of a FUNNEL (data[19:25], [25:31]), or
+    None for one from a vehicle that did not send them (data[31] is not 2)."""
+    d = m.data
+    if len(d) < 32 or d[31] != FUNNEL_LAYOUT_REARMS:
+        return None
+    return np.asarray(d[19:25], dtype=float), np.asarray(d[25:31], dtype=float)
+
+
 def is_funnel(m: Msg) -> bool:
     if m.get_type() != "DEBUG_FLOAT_ARRAY":
         return False
@@ -120,14 +132,16 @@ class WatchState:
         e, lo, hi = funnel_arrays(self.funnel)
         if not np.all(lo < hi):
             return ["funnel    not engaged (disarmed or not flying)"]
-        rows = [f"{'DOF':<7} {'error':>11} {'lower':>11} {'upper':>11}   use"]
+        extra = funnel_rearms(self.funnel)
+        rows = [f"{'DOF':<7} {'error':>11} {'lower':>11} {'upper':>11}   use" + ("        re-arms" if extra else "")]
         for i, name in enumerate(DOF_NAMES):
             bound = hi[i] if e[i] >= 0 else lo[i]
             use = e[i] / bound if bound != 0 and math.isfinite(bound) else math.nan
             filled = 0 if not math.isfinite(use) else int(round(min(max(use, 0.0), 1.0) * BAR))
             flag = "  OUTSIDE" if not lo[i] < e[i] < hi[i] else ""
             bar = "█" * filled + "░" * (BAR - filled)
-            rows.append(f"{name:<7} {e[i]:+11.5f} {lo[i]:+11.5f} {hi[i]:+11.5f}   {bar} {100 * use:4.0f}%{flag}")
+            count = f"   {extra[0][i]:5.0f}" if extra is not None else ""
+            rows.append(f"{name:<7} {e[i]:+11.5f} {lo[i]:+11.5f} {hi[i]:+11.5f}   {bar} {100 * use:4.0f}%{count}{flag}")
         return rows
 
     def _thrusters(self) -> list[str]:

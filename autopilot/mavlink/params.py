@@ -3,7 +3,9 @@
 PARAM_REQUEST_LIST streams every PARAM_VALUE to the requester, a few per poll; PARAM_REQUEST_READ
 answers by name or by index (an unknown one gets no answer, as the spec says); PARAM_SET sets or
 refuses, and either way PARAM_VALUE goes to every link with the value now held, so a refused set
-echoes the old value; a STATUSTEXT says why it was refused. Every value is sent as
+echoes the old value; a STATUSTEXT says why it was refused. Besides the registry's range, the
+vehicle may refuse a value it cannot fly (`validate`: e.g. a PPA_RHO_INF tighter than the
+navigation supports, with the figure). Every value is sent as
 MAV_PARAM_TYPE_REAL32 (see `autopilot.params_store`); a PARAM_SET of another type is refused,
 since its bytes could mean two different numbers (byte-wise or C-cast).
 """
@@ -26,8 +28,10 @@ Send = Callable[[Endpoint, mavlink.MAVLink_message], None]
 
 class ParamService:
     def __init__(self, store: ParamStore, send: Send, broadcast: Callable[[mavlink.MAVLink_message], None],
-                 announce: Callable[[int, str], None], changed: Callable[[SetResult], None]) -> None:  # fmt: skip
+                 announce: Callable[[int, str], None], changed: Callable[[SetResult], None],
+                 validate: Callable[[str, float], str] | None = None) -> None:  # fmt: skip
         self.store = store
+        self._validate = validate
         self._send = send
         self._broadcast = broadcast
         self._announce = announce
@@ -64,6 +68,9 @@ class ParamService:
             result = SetResult(
                 False, self.store.raw(index), f"{name}: send as REAL32 (type 9), got type {msg.param_type}"
             )
+        elif self.store.check(self.store.registry[index], float(msg.param_value)) == "" and self._validate is not None \
+                and (reason := self._validate(name, float(msg.param_value))):
+            result = SetResult(False, self.store.raw(index), reason)
         else:
             result = self.store.set(name, msg.param_value)
         self._broadcast(self.value_message(index))

@@ -141,7 +141,8 @@ class MavlinkServer:
         self._next_expiry = 0.0
         self.failsafe = GcsFailsafe()
         self.params_service = ParamService(
-            self.params, self.send, self.broadcast, self.announce, lambda _r: self.save_params()
+            self.params, self.send, self.broadcast, self.announce, lambda _r: self.save_params(),
+            getattr(vehicle, "check_param", None),
         )
         self.missions = MissionService(self._load_mission(), self.send, self._commit_mission, self.announce)
         self.commands = CommandService(self._send_ack, self.announce, self._send_stream_now)

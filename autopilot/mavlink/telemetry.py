@@ -11,7 +11,7 @@
 | ESC_STATUS | 5 Hz | rpm, voltage, current; two messages (index 0 and 4) |
 | ESC_INFO | 1 Hz | online bits, failure flags, error counts, temperature; two messages |
 | MISSION_CURRENT | 1 Hz | seq, total, mission_state, mission_mode (1 in AUTO, else 2) |
-| DEBUG_FLOAT_ARRAY "FUNNEL" | 10 Hz | data[0:6] error e, [6:12] lower bound, [12:18] upper bound (surge, sway, heave, roll, pitch, yaw; m and rad) |
+| DEBUG_FLOAT_ARRAY "FUNNEL" | 10 Hz | data[0:6] error e, [6:12] lower bound, [12:18] upper bound (surge, sway, heave, roll, pitch, yaw; m and rad), [18] re-arms since arming (all DOF), [19:25] per DOF, [25:31] ρ∞ flown per DOF, [31] layout (2; 0 in a log from before) |
 | NAMED_VALUE_FLOAT | 1 Hz | LOOP_HZ, LOOP_P50, LOOP_P99, LOOP_MAX, LOOP_JIT99 (µs), LOOP_OVRN (count) |
 
 SET_MESSAGE_INTERVAL changes a rate on the link it came from; REQUEST_MESSAGE sends one now.
@@ -44,6 +44,7 @@ Msg = mavlink.MAVLink_message
 WGS84_A_M = 6378137.0
 WGS84_E2 = 6.69437999014e-3
 FUNNEL_ARRAY_ID = 1
+FUNNEL_LAYOUT = 2  # data[31]: 2 = with re-arms and ρ∞ (a log from before has 0 there)
 MIN_INTERVAL_S = 0.01  # 100 Hz: the fastest any stream may be asked for
 BASE_PERIOD_S = 0.1  # every default stream period is a multiple of this
 SLOTS = 4  # ticks per base period that carry telemetry
@@ -215,6 +216,10 @@ class Encoder:
         data[0:6] = snap.error.tolist()
         data[6:12] = snap.funnel_lower.tolist()
         data[12:18] = snap.funnel_upper.tolist()
+        data[18] = float(snap.funnel_rearms.sum())
+        data[19:25] = snap.funnel_rearms.tolist()
+        data[25:31] = snap.funnel_rho_inf.tolist()
+        data[31] = float(FUNNEL_LAYOUT)
         return (mavlink.MAVLink_debug_float_array_message(time_usec(snap), b"FUNNEL", FUNNEL_ARRAY_ID, data),)
 
     def loop_stats(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:

@@ -55,6 +55,7 @@ class Failsafe(IntFlag):
     SENSORS = 2  # sensor data stale
     ESTIMATOR = 4  # estimator diverged or unhealthy
     THRUSTERS = 8  # an ESC offline or failed
+    FUNNEL = 16  # the tracking error left the funnel (FS_FUNNEL hold or surface)
 
 
 class GcsFailsafeAction(IntEnum):
@@ -64,6 +65,14 @@ class GcsFailsafeAction(IntEnum):
     WARN = 1
     HOLD = 2
     SURFACE = 3
+
+
+class FunnelFailsafeAction(IntEnum):
+    """FS_FUNNEL values: what the vehicle does when its error leaves the funnel (a re-arm)."""
+
+    WARN = 0  # announce (WARNING, rate-limited) and re-arm the DOF: fly on
+    HOLD = 1  # HOLD at the pose the vehicle is at when it happened (CRITICAL)
+    SURFACE = 2  # SURFACE, as the sensor and estimator failsafes do (CRITICAL)
 
 
 @dataclass(frozen=True)
@@ -111,7 +120,9 @@ class VehicleSnapshot:
     """What the loop knows at one tick, in SI units, NED earth frame (z down), ZYX Euler angles.
 
     error = η − η_d per DOF; the funnel keeps funnel_lower < error < funnel_upper (paper eq. 6).
-    thruster_command is each thruster's normalised command in [-1, 1].
+    thruster_command is each thruster's normalised command in [-1, 1]. funnel_rearms: the DOFs
+    re-armed since the flight's engagement (arming), per DOF (a sample where two DOFs leave counts
+    2; new-leg re-arms included); funnel_rho_inf: the ρ∞ per DOF the funnel flies (0: no funnel).
     """
 
     time_s: float = 0.0  # since the autopilot started
@@ -123,6 +134,8 @@ class VehicleSnapshot:
     error: np.ndarray = field(default_factory=lambda: _zeros(N_DOF))
     funnel_lower: np.ndarray = field(default_factory=lambda: _zeros(N_DOF))
     funnel_upper: np.ndarray = field(default_factory=lambda: _zeros(N_DOF))
+    funnel_rearms: np.ndarray = field(default_factory=lambda: _zeros(N_DOF))
+    funnel_rho_inf: np.ndarray = field(default_factory=lambda: _zeros(N_DOF))
     thruster_command: np.ndarray = field(default_factory=lambda: _zeros(N_THRUSTERS))
     esc: tuple[EscTelemetry, ...] = (EscTelemetry(),) * N_THRUSTERS
     loop: LoopStats = LoopStats()
@@ -132,7 +145,8 @@ class VehicleSnapshot:
 
     def __post_init__(self) -> None:
         for name, n in (("eta", N_DOF), ("eta_dot", N_DOF), ("error", N_DOF), ("funnel_lower", N_DOF),
-                        ("funnel_upper", N_DOF), ("thruster_command", N_THRUSTERS)):  # fmt: skip
+                        ("funnel_upper", N_DOF), ("funnel_rearms", N_DOF), ("funnel_rho_inf", N_DOF),
+                        ("thruster_command", N_THRUSTERS)):  # fmt: skip
             if np.shape(getattr(self, name)) != (n,):
                 raise ValueError(f"VehicleSnapshot.{name} must have shape ({n},)")
         if len(self.esc) != N_THRUSTERS:
