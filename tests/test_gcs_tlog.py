@@ -365,3 +365,29 @@ def test_a_tlog_writer_does_not_flush_per_frame_and_close_writes_the_rest(tmp_pa
     for bad in (0.0, -1.0, math.inf, math.nan):
         with pytest.raises(ValueError, match="positive"):
             TlogWriter(tmp_path / "u.tlog", flush_interval_s=bad)
+
+
+def _funnel_tlog(path: Path, layout: int) -> None:
+    """A vehicle HEARTBEAT and three FUNNEL samples, re-arms in data[18:25] from `layout` 2 on."""
+    import struct
+
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames = [mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0, 3)]
+    for k, rearms in enumerate(([0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0], [2, 0, 0, 0, 1, 0])):
+        data = [0.001] * 6 + [-0.01] * 6 + [0.01] * 6 + [0.0] * 40
+        if layout == 2:
+            data[18], data[19:25], data[25:31], data[31] = float(sum(rearms)), rearms, [0.07] * 6, 2.0
+        frames.append(mavlink.MAVLink_debug_float_array_message(100_000 * (k + 1), b"FUNNEL", 1, data))
+    with open(path, "wb") as f:
+        for k, m in enumerate(frames):
+            f.write(struct.pack(">Q", 1_700_000_000_000_000 + k) + m.pack(mav))
+
+
+def test_the_funnel_streams_rearms_and_an_older_log_reads_without_them(tmp_path: Path) -> None:
+    _funnel_tlog(tmp_path / "new.tlog", 2)
+    run = read_tlog(tmp_path / "new.tlog")
+    assert run.rearms.tolist() == [[0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0], [2, 0, 0, 0, 1, 0]]
+    assert run.rearms_total == 3 and np.allclose(run.rho_inf_flown, 0.07)
+    _funnel_tlog(tmp_path / "old.tlog", 1)
+    old = read_tlog(tmp_path / "old.tlog")
+    assert old.rearms is None and old.rearms_total is None and old.record.t.size == 3
