@@ -22,6 +22,7 @@ from autopilot.app import (
 )
 from autopilot.control import FunnelSpec, PPATCGains
 from autopilot.estimation import NavEstimate
+from autopilot.estimation.health import NavHealth
 from autopilot.guidance.mission import hold_reference
 from autopilot.mavlink.telemetry import FUNNEL_LAYOUT, Encoder, GeoOrigin
 from autopilot.mavlink.vehicle_api import Failsafe, FunnelFailsafeAction
@@ -87,8 +88,8 @@ class Estimator:
     def estimate(self) -> NavEstimate:
         return NavEstimate(self.t, self.eta.copy(), np.zeros(6), self.cov, True)
 
-    def health(self):
-        raise AssertionError("not asked when armed with force")
+    def health(self) -> NavHealth:
+        return NavHealth(self.t, True, True, True, 0.0, 0.0, 0.0, (), ())
 
 
 class Announcements:
@@ -278,6 +279,12 @@ def test_a_funnel_tighter_than_the_navigation_is_refused_with_the_figure() -> No
     assert app.check_param("PPA_RHO_INF", 0.08) == ""
     assert app.check_param("PPA_RHO_NSIG", 0.1) == ""  # 0.1 σ = 2.4 mm: 3.5 mm is wide enough
     assert app.check_param("FS_FUNNEL", 1) == ""
+    assert app.funnel_failures()[0] in app.arm()  # PreArm (the stand-in ESCs are silent too)
+    app.mission_changed(spiral_items(paper_spiral(30.0)))
+    assert app.arm(force=True) == []
+    assert app.set_mode(FlightMode.AUTO) == app.funnel_failures()  # engaging AUTO refused, with the figure
+    assert app.start_mission() == app.funnel_failures()
+    assert app.set_mode(FlightMode.SURFACE) == [] and app.mode is FlightMode.SURFACE  # never a safe mode
     wide, est2, _ = vehicle(sigma=0.024)  # PPA_RHO_NAV = 1: widened, announced, never refused
     run(wide, est2, 0.0, 0.2)
     assert wide.funnel_failures() == [] and wide.check_param("PPA_RHO_INF", 0.001) == ""
