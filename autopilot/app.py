@@ -12,7 +12,12 @@ it engages (arming, a mode change). PPATC's funnel is then sized (`flight_funnel
 PPA_RHO_INF, PPA_RHO_K, PPA_DELTA in every sensor mode, and with the navigation filter each DOF's
 ρ∞ (and the width of the funnel's narrow side, δρ∞) at least PPA_RHO_NSIG (n_σ, 3) times the
 filter's steady σ (the largest σ over the last SIGMA_WINDOW_S): widened to it (PPA_RHO_NAV = 1,
-the default, announced) or refused (PPA_RHO_NAV = 0: arming, a mode change and a PARAM_SET are
+the default, announced). A filter that has just converged is not steady yet (its x, y σ falls
+from about 0.065 m at arming to 0.023 m 10 s later): a funnel engaged before the σ has stopped
+falling (`navigation_settled`) is provisional, and once it has, the funnel is sized from the
+settled σ and engaged from the error then, announced with its time ("Funnel: engaged at t=...
+on the settled navigation: rho_inf ..."): that is the funnel's declaration; the adaptive states
+are kept. PPA_RHO_NAV = 0: refused (PPA_RHO_NAV = 0: arming, a mode change and a PARAM_SET are
 refused with the figure, "PPA_RHO_INF 0.0035 m tighter than 3 sigma = 0.072 m of the navigation
 in x"). At a new mission leg only the DOFs whose error under the new reference lies outside the
 current funnel are re-engaged (`Funnel.engage`, counted as events); the others keep their funnel,
@@ -127,7 +132,8 @@ HEALTH_PERIOD_S = 0.1  # failsafe checks that allocate run at 10 Hz
 PREARM_REPORT_S = 30.0  # --arm waiting: why, every this long (ArduPilot's PreArm display period)
 STATS_PERIOD_S = 1.0  # loop percentiles for telemetry
 REARM_TEXT_PERIOD_S = 1.0  # at most one "Funnel: ... re-armed" STATUSTEXT this often
-SIGMA_WINDOW_S = 5.0  # the filter's steady σ: the largest σ per DOF over this long (sampled at 10 Hz)
+SIGMA_WINDOW_S = 2.0  # the filter's steady σ: the largest σ per DOF over this long (sampled at 10 Hz;
+SETTLED_FALL = 0.1  # two USBL periods): settled once no DOF's fell by more than this fraction from the window before
 DOF_AXES = ("x", "y", "z", "roll", "pitch", "yaw")  # how a refusal names the navigation's DOF
 DOF_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 
@@ -343,8 +349,11 @@ class Autopilot:
         self._rearm_held_mask = np.zeros(6, dtype=bool)
         self._rearm_held_t = math.nan
         self._rho_inf = np.zeros(6)  # of the funnel flown
-        self._sigma_ring = np.full((max(1, round(SIGMA_WINDOW_S / HEALTH_PERIOD_S)), 6), np.nan)
+        self._sigma_window = max(1, round(SIGMA_WINDOW_S / HEALTH_PERIOD_S))
+        self._sigma_ring = np.full((2 * self._sigma_window, 6), np.nan)  # this window and the one before
         self._sigma_n = 0
+        self._funnel_provisional = False  # engaged before the navigation settled: declared once it has
+        self._declare = False  # size and engage the funnel at the next armed tick
         self._motor_test: tuple[MotorTest, float] | None = None
         self._next_health = 0.0
         self._next_stats = 0.0
@@ -498,6 +507,10 @@ class Autopilot:
         if self._engage:
             self._engage_controller(state, ref)
             self._engage = self._rearm = False
+        elif self._declare:
+            self._declare = self._rearm = False
+            if isinstance(ctl, PPATC):
+                self._declare_funnel(now, state, ref, ctl)
         elif self._rearm:
             if isinstance(ctl, PPATC):
                 self._new_leg(now, state, ref, ctl.funnel)
@@ -535,7 +548,22 @@ class Autopilot:
             return np.zeros(6)
         if self._sigma_n == 0:
             return None
-        return np.nanmax(self._sigma_ring[: min(self._sigma_n, len(self._sigma_ring))], axis=0)
+        return np.nanmax(self._window(0), axis=0)
+
+    def _window(self, back: int) -> np.ndarray:
+        """The σ samples of the window `back` windows ago (0: the newest), fewer at the start."""
+        w, n = self._sigma_window, self._sigma_n
+        stop, start = n - back * w, max(0, n - (back + 1) * w)
+        return self._sigma_ring[[k % len(self._sigma_ring) for k in range(start, max(start, stop))]]
+
+    def navigation_settled(self) -> bool:
+        """The filter's σ has stopped falling: no DOF's steady σ fell by more than SETTLED_FALL
+        from the window before (always with perfect state)."""
+        if self.config.estimator is EstimatorKind.PERFECT:
+            return True
+        if self._sigma_n < 2 * self._sigma_window:
+            return False
+        return bool(np.all(np.nanmax(self._window(0), axis=0) >= (1.0 - SETTLED_FALL) * np.nanmax(self._window(1), axis=0)))
 
     def _sample_sigma(self) -> None:
         est = self._estimate
@@ -569,24 +597,43 @@ class Autopilot:
             return ""
         return f"{name} = {value:g}: {failures[0]}" if failures else ""
 
+    def _sized_funnel(self, ctl: PPATC, settled: bool) -> FunnelSpec:
+        """The requested funnel, widened to n_σ σ of the navigation; a new `Funnel` when it differs."""
+        sigma = self.steady_sigma()
+        spec = self._requested_funnel
+        if sigma is not None and self._widen():
+            spec = flight_funnel(spec, sigma, self._nsigma())
+        if spec != ctl.funnel.spec:
+            ctl.funnel = Funnel(spec)
+            wide = np.flatnonzero(np.asarray(spec.rho_inf) > np.asarray(self._requested_funnel.rho_inf))
+            if wide.size:
+                self._announce(f"Funnel: {'' if settled else 'provisional until the navigation settles: '}"
+                               "rho_inf widened to " + ", ".join(
+                                   f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g} {DOF_UNITS[i]}" for i in wide)
+                               + f" ({self._nsigma():g} sigma of the navigation)")
+        self._rho_inf[:] = spec.rho_inf
+        return spec
+
     def _engage_controller(self, state: VehicleState, ref: Reference) -> None:
         ctl = self.controller
         if isinstance(ctl, PPATC):
-            sigma = self.steady_sigma()
-            spec = self._requested_funnel
-            if sigma is not None and self._widen():
-                spec = flight_funnel(spec, sigma, self._nsigma())
-            if spec != ctl.funnel.spec:
-                ctl.funnel = Funnel(spec)
-                wide = np.flatnonzero(np.asarray(spec.rho_inf) > np.asarray(self._requested_funnel.rho_inf))
-                if wide.size:
-                    self._announce("Funnel: rho_inf widened to " + ", ".join(
-                        f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g} {DOF_UNITS[i]}" for i in wide)
-                        + f" ({self._nsigma():g} sigma of the navigation)")
-            self._rho_inf[:] = spec.rho_inf
+            settled = self.navigation_settled()
+            self._sized_funnel(ctl, settled)
+            self._funnel_provisional = not settled and self._widen()
+            self._declare = False
         ctl.reset(state, ref)
         self._ctl_events[:] = 0
         self._ctl_events_total = 0
+
+    def _declare_funnel(self, now: float, state: VehicleState, ref: Reference, ctl: PPATC) -> None:
+        """The navigation has settled: the funnel sized from its steady σ, engaged from the error
+        now (the adaptive states kept); announced with the time, the funnel's engagement."""
+        spec = self._sized_funnel(ctl, True)
+        ctl.funnel.reset(now, tracking_error(state.eta, ref.eta_d))
+        self._ctl_events[:] = 0
+        self._ctl_events_total = 0
+        self._announce(f"Funnel: engaged at t={now:.2f} s on the settled navigation: rho_inf " + ", ".join(
+            f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g}" for i in range(6)) + f", delta {min(spec.delta):.2g}..{max(spec.delta):.2g}")
 
     def _new_leg(self, now: float, state: VehicleState, ref: Reference, f: Funnel) -> None:
         """Re-engage only the DOFs whose error under the new reference lies outside the funnel
@@ -744,6 +791,9 @@ class Autopilot:
     def _check_failsafes(self, now: float) -> None:
         self._sample_sigma()
         self._flush_rearms(now)
+        if self._funnel_provisional and self.armed and self.navigation_settled():
+            self._funnel_provisional = False
+            self._declare = True
         for k in range(N_THRUSTERS):
             offline = bool(self.bus.state(k).health & ThrusterHealth.OFFLINE)
             if offline and not self._offline_announced[k]:

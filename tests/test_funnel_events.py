@@ -292,6 +292,17 @@ def test_a_funnel_tighter_than_the_navigation_is_refused_with_the_figure() -> No
     run(wide, est2, 0.2, 0.3)
     assert wide.controller.funnel.spec.rho_inf == pytest.approx([0.072] * 6)
     assert wide.snapshot().funnel_rho_inf == pytest.approx([0.072] * 6)
+    assert tel2_texts(wide)[-1].startswith("Funnel: provisional until the navigation settles: rho_inf widened")
+    est2.cov = np.eye(12) * 0.02**2  # the filter settles at a smaller σ: the funnel is declared on it
+    run(wide, est2, 0.3, 6.0)
+    assert wide.navigation_settled() and not wide._funnel_provisional
+    assert wide.controller.funnel.spec.rho_inf == pytest.approx([0.06] * 6)
+    assert tel2_texts(wide)[-1].startswith("Funnel: engaged at t=")
+    assert wide.snapshot().funnel_rearms.sum() == 0
+
+
+def tel2_texts(app: Autopilot) -> list[str]:
+    return [t for _, t in app.telemetry.texts if t.startswith("Funnel:")]
 
 
 def test_a_param_set_the_navigation_cannot_fly_is_refused_over_mavlink() -> None:
