@@ -554,3 +554,13 @@ def test_a_negative_variance_reads_unhealthy_and_never_raises():
     h = nav.health()
     assert not h.healthy and "covariance has a negative position or yaw variance" in h.problems
     assert math.isfinite(h.position_sigma_m)
+
+
+def test_the_reported_yaw_variance_carries_the_compass_residual_the_filter_cannot_see():
+    """A consider term: the filter's own P is untouched; the yaw variance it reports adds
+    heading_bias_rad² (the compass calibration residual, a per-run constant no sensor observes)."""
+    for bias in (0.0, math.radians(0.5)):
+        nav = NavFilter(replace(EstimatorParams(), heading_bias_rad=bias))
+        nav.initialize(0.0, np.zeros(6))
+        P = nav._ekf.P
+        assert nav.estimate().covariance[5, 5] == pytest.approx(P[5, 5] + bias**2, rel=1e-12)

@@ -110,6 +110,7 @@ class NavFilter:
 
     def __init__(self, params: EstimatorParams | None = None, vehicle: VehicleParams = DEFAULT_VEHICLE) -> None:
         self.params = p = params if params is not None else EstimatorParams()
+        self._heading_bias_var = p.heading_bias_rad**2
         self.model = VehicleModel(vehicle)
         self._ekf = ModelAidedEKF(self.model, p)
         self._t = math.nan
@@ -409,6 +410,7 @@ class NavFilter:
         G[6:, :6] = ekf.Fc[:6, :6]
         G[6:, 6:] = J
         cov = G @ ekf.P[:12, :12] @ G.T
+        cov[YAW, YAW] += self._heading_bias_var  # the compass residual it cannot observe (params.heading_bias_rad)
         eta = x[:6].copy()
         eta_dot = J @ x[6:12]
         for a in (eta, eta_dot, cov):

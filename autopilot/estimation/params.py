@@ -29,7 +29,7 @@ _MAY_BE_ZERO = frozenset(
     {
         "accel_model_error_m_s2", "usbl_sigma_range_fraction", "usbl_latency_s",
         "position_noise_m", "attitude_noise_rad", "linear_accel_noise", "angular_accel_noise",
-        "gyro_bias_walk", "current_walk", "accel_bias_walk", "future_tolerance_s",
+        "gyro_bias_walk", "current_walk", "accel_bias_walk", "future_tolerance_s", "heading_bias_rad",
     }
 )  # fmt: skip
 
@@ -46,6 +46,12 @@ class EstimatorParams:
     accel_model_error_m_s2: float = 0.01
     accel_model_error_time_s: float = 1.0
     heading_noise_rad: float = math.radians(1.0)
+    # the compass's calibration residual, a per-run constant (hard/soft iron; the plant's
+    # HeadingConfig.bias_sigma_rad, 0.5°): no sensor here observes it, so the filter cannot
+    # estimate it; its variance is added to the reported yaw variance (a consider term, P itself is
+    # untouched) so that the yaw σ says what the heading can be trusted to (issue 16: without it the
+    # yaw error was 2.7x the reported σ RMS, 6.9x at its largest)
+    heading_bias_rad: float = math.radians(0.5)
     depth_noise_m: float = 0.01
     dvl_noise_m_s: float = 0.01
     usbl_sigma_base_m: float = 0.05
