@@ -600,6 +600,8 @@ class Autopilot:
     def _sized_funnel(self, ctl: PPATC, settled: bool) -> FunnelSpec:
         """The requested funnel, widened to n_σ σ of the navigation; a new `Funnel` when it differs."""
         sigma = self.steady_sigma()
+        if not settled and sigma is not None and self._sigma_n:  # still falling: its newest σ, not the window's
+            sigma = self._sigma_ring[(self._sigma_n - 1) % len(self._sigma_ring)]  # largest (pre-convergence)
         spec = self._requested_funnel
         if sigma is not None and self._widen():
             spec = flight_funnel(spec, sigma, self._nsigma())
