@@ -646,20 +646,12 @@ class Autopilot:
 
     def _new_leg(self, now: float, state: VehicleState, ref: Reference, f: Funnel) -> None:
         """Re-engage only the DOFs whose error under the new reference lies outside the funnel
-        (the edge test of `Funnel.evaluate`, with ρ(now) from the last tick's bound); counted."""
+        (`Funnel.outside`, the edge test of `Funnel.evaluate`); counted."""
         e = tracking_error(state.eta, ref.eta_d)
-        spec = f.spec
-        a, b = f.bounds
-        rho_inf, k = np.asarray(spec.rho_inf), np.asarray(spec.k)
-        rho = rho_inf + (self._upper / b - rho_inf) * np.exp(-k * self.dt)  # ρ(now): one tick of eq. (5)
-        z = e / rho
-        m, width = spec.edge_margin, b - a
-        outside = (z - a) * (b - z) <= m * (1.0 - m) * width * width
+        outside = f.outside(now, e)
         if not outside.any():
             return
-        f.engage(now, e, outside)
-        f.events += outside
-        f.events_total = int(f.events.sum())
+        f.rearm(now, e, outside)
         self._ctl_events[:] = f.events
         self._ctl_events_total = f.events_total
         self._count_rearms(now, outside.astype(np.int64), "outside the funnel at a new leg")

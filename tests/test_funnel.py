@@ -244,3 +244,15 @@ def test_nan_error_never_rearms() -> None:
 def test_spec_refuses_bad_values(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         FunnelSpec(**kwargs)
+
+
+def test_outside_is_the_edge_test_of_evaluate_and_rearm_counts_what_it_re_engages() -> None:
+    f = Funnel(FunnelSpec())
+    f.reset(0.0, np.zeros(6))  # e(0) = 0: branch (−δ, 1), ρ0 = 0.05
+    e = np.zeros(6)
+    e[2] = 0.0499999  # at the upper edge (within the margin)
+    e[4] = -0.2 * 0.05  # past −δρ
+    assert f.outside(0.0, e).tolist() == [False, False, True, False, True, False]
+    f.rearm(0.0, e, f.outside(0.0, e))
+    assert f.events.tolist() == [0, 0, 1, 0, 1, 0] and f.events_total == 2
+    assert not f.outside(0.0, e).any()  # re-engaged around the error, as evaluate does

@@ -161,6 +161,18 @@ class Funnel:
         m = spec.edge_margin
         self._edge[mask] = m * (1.0 - m) * width * width
 
+    def outside(self, t: float, e: np.ndarray) -> np.ndarray:
+        """Per DOF: e at time t lies at or beyond the funnel's edge (the test `evaluate` re-arms on)."""
+        rho = performance(t - self._t0, self._rho0, self._rho_inf, self._k)[0]  # eq. (5)
+        z = e / rho
+        return (z - self._a) * (self._b - z) <= self._edge
+
+    def rearm(self, t: float, e: np.ndarray, mask: np.ndarray) -> None:
+        """Re-engage the DOFs in mask at t from e and count each as an event."""
+        self.events += mask
+        self.events_total = int(self.events.sum())
+        self.engage(t, e, mask)
+
     def evaluate(
         self, t: float, e: np.ndarray, e_dot: np.ndarray, eta_d_ddot: np.ndarray, lam: np.ndarray
     ) -> FunnelTerms:
@@ -176,9 +188,7 @@ class Funnel:
         pq = p * q
         outside = pq <= self._edge
         if outside.any():
-            self.events += outside
-            self.events_total = int(self.events.sum())
-            self.engage(t, e, outside)
+            self.rearm(t, e, outside)
             rho, rho_d, rho_dd = performance(t - self._t0, self._rho0, self._rho_inf, self._k)
             z = e / rho
             p = z - self._a

@@ -1,0 +1,121 @@
+"""Prescribed performance in the realistic loop (issue 16): the true error against a funnel declared
+before each run (ground_tools/yardstick.py), re-arms counted as violations.
+
+* Lockstep SIL, perfect sensors, the plant's 50 ms T200 lag, 400 Hz, the paper's 60 s spiral:
+  abrupt (eq. 32 at 30 s), incipient (eq. 33 from 15 s) and half gains, each judged on the paper's
+  funnel (ρ0 0.05, k 0.15 s⁻¹, ρ∞ 3.5 mm/mrad, δ 0.1, engaged at the mission start). Target 0.
+* The same abrupt flight with emulated real-time timing in the lockstep: each command heard 0-2
+  frames late, 1 % of them lost (scenarios/suite/paper_abrupt_timing.toml). Target 0.
+* Default sensors (IMU, compass, depth, DVL, USBL through the navigation filter), the whole spiral
+  with the abrupt fault, judged on a funnel declared from the filter's own steady σ
+  (`NAV_SIGMA`, measured once on this spiral): ρ∞ = 3σ per DOF, engaged when the navigation has
+  settled, 15 s after the start (bench/default_sensors_abrupt.toml declares it). Target 0.
+* In process, the realistic loop (lag + one sample of state delay): PPATC against the
+  bandwidth-matched PID and ATC on the same declared funnel, abrupt and incipient.
+* Real time (two processes, each on its own clock): violations and re-arms per minute of flight,
+  beside the lockstep's, and this host's floor (an empty 400 Hz loop's overruns just before).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+from bench.harness import Figure
+
+TITLE = "Prescribed performance in the realistic loop (issue 16)"
+ROOT = Path(__file__).resolve().parents[1]
+SUITE = ROOT / "scenarios" / "suite"
+FLIGHT_S = 60.0  # the paper's spiral flown to 60 s (the campaign's duration)
+REALTIME_S = 30.0
+# The navigation filter's own steady σ on the spiral (median of its covariance over a 45 s
+# default-sensor flight at 15 s and later; autopilot log column `sigma`), m and rad.
+NAV_SIGMA = (0.027, 0.026, 0.0031, 0.0047, 0.0050, 0.0090)
+DEFAULT_SENSORS = Path(__file__).resolve().parent / "default_sensors_abrupt.toml"  # declares ρ∞ = 3 NAV_SIGMA
+FLOOR_S = 10.0
+
+
+def _flight(path: Path, out: Path, *, duration: float = FLIGHT_S, realtime: bool = False):
+    """One scenario file flown to `duration` with its declared funnel and no expectations."""
+    from sil_plant.scenario_file import load_suite_scenario
+    from sil_plant.scenario_runner import run_scenario
+    from sil_plant.sil_launch import TimingMode
+
+    sc = load_suite_scenario(path)
+    sc = replace(sc, run=replace(sc.run, duration_s=duration), expectations=())
+    r = run_scenario(sc, out / sc.name, TimingMode.REALTIME if realtime else TimingMode.LOCKSTEP)
+    if r.verdict is None:
+        raise RuntimeError(f"{path.name}: nothing flown to judge")
+    return r
+
+
+def _verdict_figures(label: str, r, target: str = "= 0") -> list[Figure]:
+    v = r.verdict
+    f = v.declared
+    peak = max(v.max_true_error_after_convergence[:3]) * 1e3
+    return [
+        Figure(f"{label}: violations", float(v.violations), "samples×DOF", target, v.violations == 0,
+               f"true error outside the declared funnel (ρ∞ {'/'.join(f'{x * 1e3:g}' for x in f.rho_inf)} mm|mrad, "
+               f"δ {f.delta[0]:g}) plus re-arms, over {v.samples} samples of {r.t_end - r.t0:.0f} s; "
+               f"{v.rearms} re-arms; first at {v.first_violation_s}; max position error after convergence "
+               f"{peak:.2f} mm; {r.wall_s:.0f} s wall"),  # fmt: skip
+    ]
+
+
+def _campaign_figures() -> list[Figure]:
+    from autopilot.control import ControllerKind
+    from sil_plant.campaign import PaperCase, RunSpec, run_many
+
+    try:
+        kinds = [ControllerKind.PPATC, ControllerKind("PID-matched"), ControllerKind.ATC]
+    except ValueError:
+        return []
+    specs = [RunSpec(c, k, duration_s=FLIGHT_S, loop="realistic") for c in (PaperCase.ABRUPT, PaperCase.INCIPIENT)
+             for k in kinds]  # fmt: skip
+    records = run_many(specs, workers=2)
+    figures = []
+    for case in (PaperCase.ABRUPT, PaperCase.INCIPIENT):
+        rows = {s.controller.value: r for s, r in zip(specs, records) if s.case is case}
+        v = {k: rows[k].verdict.violations for k in rows}
+        beats = v["PPATC"] < min(v["PID-matched"], v["ATC"])
+        figures.append(Figure(
+            f"in process, realistic loop, {case.value}: PPATC violations", float(v["PPATC"]), "samples×DOF",
+            "< PID-matched and ATC", beats,
+            f"the same declared funnel for all three: PID-matched {v['PID-matched']}, ATC {v['ATC']} "
+            "(lag 50 ms, one sample of state delay, 60 s)"))  # fmt: skip
+    return figures
+
+
+def run() -> list[Figure]:
+    from bench.bench_robustness import _empty_loop
+
+    figures: list[Figure] = []
+    with tempfile.TemporaryDirectory(prefix="bench_funnel_") as tmp:
+        out = Path(tmp)
+        lock = {}
+        for name, label in (("paper_abrupt", "lockstep, 50 ms lag, abrupt"),
+                            ("paper_incipient", "lockstep, 50 ms lag, incipient"),
+                            ("half_gains", "lockstep, 50 ms lag, half gains"),
+                            ("paper_abrupt_timing", "lockstep, emulated timing (0-2 ticks, 1 % lost), abrupt")):  # fmt: skip
+            lock[name] = _flight(SUITE / f"{name}.toml", out)
+            figures += _verdict_figures(label, lock[name])
+        nav = _flight(DEFAULT_SENSORS, out)
+        declared = nav.verdict.declared.rho_inf
+        wide = all(r <= 3.0 * s + 1e-12 for r, s in zip(declared, NAV_SIGMA))
+        figures += _verdict_figures(f"lockstep, default sensors, abrupt, ρ∞ = 3σ of the filter{'' if wide else ' (WIDER)'}",
+                                    nav)  # fmt: skip
+        figures += _campaign_figures()
+        floor = _empty_loop(FLOOR_S, 0)
+        rt = _flight(SUITE / "paper_abrupt.toml", out / "rt", duration=REALTIME_S, realtime=True)
+        minutes = (rt.t_end - rt.t0) / 60.0
+        v, lv = rt.verdict, lock["paper_abrupt"].verdict
+        figures.append(Figure(
+            "real time, abrupt: violations per minute", v.violations / minutes if minutes > 0 else math.nan, "/min", "",
+            None, f"two processes on their own clocks, perfect sensors, 50 ms lag, {rt.t_end - rt.t0:.0f} s: "
+            f"{v.outside} samples×DOF outside the declared funnel and {v.rearms} re-arms ({v.rearms / minutes:.1f}"
+            f"/min); lockstep's, same flight: {lv.violations / (FLIGHT_S / 60.0):.1f}/min; this host's floor just "
+            f"before, an empty 400 Hz loop: {floor.overruns} overruns in {FLOOR_S:g} s, jitter p99 "
+            f"{floor.jitter_p99_us:.0f} µs"))  # fmt: skip
+    return figures
