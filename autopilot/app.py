@@ -192,6 +192,10 @@ class AutopilotConfig:
 # one tick after it is computed (real time: the CAN frame and the ESC; in lockstep it lands at once,
 # so this is margin, and the lockstep's emulated timing of 0-2 ticks is held with it).
 VEHICLE_LOOP = LoopSpec(command_delay_ticks=1)
+# With an estimated state the lag is compensated with a bounded gain (LagCompensator's (L2')): the
+# full inversion multiplies the estimate's noise in τ* by 20 at 400 Hz (the heave demand then rang
+# at thousands of newtons on the default sensors); 4 shortens the T200's 50 ms to 11.5 ms.
+ESTIMATED_STATE_LOOP = LoopSpec(command_delay_ticks=1, compensation_gain_max=4.0)
 
 # The funnel for the real sensors (design.md: ρ∞ ≈ 10 σ with a symmetric funnel, δ = 1, held where
 # 3.5 mm broke under 1 mm of noise). σ per DOF is the estimate's accuracy on the default suite, as
@@ -312,7 +316,8 @@ class Autopilot:
         self.dt = 1.0 / c.rate_hz
         self.timer = timer if timer is not None else TickTimer(c.rate_hz)
         self.model = VehicleModel(c.vehicle)
-        self.controller = make_controller(c.controller, self.model, c.gains, VEHICLE_LOOP)
+        loop = VEHICLE_LOOP if c.estimator is EstimatorKind.PERFECT else ESTIMATED_STATE_LOOP
+        self.controller = make_controller(c.controller, self.model, c.gains, loop)
         self.allocator = ThrustAllocator.for_vehicle(c.vehicle)
         self.estimator: NavFilter | PerfectStateEstimator
         if c.estimator is EstimatorKind.PERFECT:

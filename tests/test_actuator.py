@@ -84,7 +84,7 @@ def test_a_shortfall_of_the_achieved_force_marks_that_dof_saturated() -> None:
 def test_no_lag_passes_the_demand_through() -> None:
     comp = LagCompensator(0.0)
     tau = np.arange(6.0)
-    assert np.array_equal(comp.demand(tau, 0.0025), tau) and comp.delay_ticks == 0
+    assert np.array_equal(comp.demand(tau, 0.0025), tau) and comp.delay_ticks(0.0025) == 0
 
 
 def _saturated_run(anti_windup: bool, achieved_share: np.ndarray, ticks: int = 800) -> PPATC:
@@ -114,3 +114,23 @@ def test_only_the_saturated_dofs_stop_adapting() -> None:
     ctl = _saturated_run(True, share, ticks=200)
     w = ctl.rbf.weights
     assert np.abs(w[:, 0]).max() < 0.01 * np.abs(w[:, 1:]).max()  # surge: only its first sample
+
+
+def test_a_bounded_gain_shortens_the_lag_to_t_d_and_counts_it_as_delay() -> None:
+    spec = DEFAULT_VEHICLE.thruster
+    dt = 1.0 / 400.0
+    comp = LagCompensator(spec.time_constant_s, gain_max=4.0)
+    bank = ThrusterBank(spec, n=6)
+    alpha = np.exp(-dt / spec.time_constant_s)
+    beta = 1.0 - 4.0 * (1.0 - alpha)
+    step = np.full(6, 10.0)  # asks 4 × 10 = 40 N at first: inside the T200's 65.7 N
+    for k in range(40):
+        bank.set_commands(comp.demand(step, dt) / spec.max_forward_N)
+        comp.actuated(spec.thrust_N(bank.commands))
+        bank.step(dt, k * dt)
+        np.testing.assert_allclose(bank.thrust_N, 10.0 * (1.0 - beta ** (k + 1)), rtol=1e-9)  # lag T_d
+    t_d = -dt / np.log(beta)
+    assert t_d == pytest.approx(0.0115, abs=5e-4) and comp.delay_ticks(dt) == 1 + round(t_d / dt)
+    assert LagCompensator(0.05, gain_max=1.0).demand(step, dt).tolist() == step.tolist()  # G = 1: none
+    with pytest.raises(ValueError):
+        LagCompensator(0.05, gain_max=0.5)

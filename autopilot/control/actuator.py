@@ -54,12 +54,27 @@ def loop_gain_limit(delay_ticks: int, fraction: float = 0.5) -> float:
 
 
 class LagCompensator:
-    """(L1) and (L2) for six DOFs of body force; T_a = 0 passes the demand through (the paper's τ = B0u)."""
+    """(L1) and (L2) for six DOFs of body force; T_a = 0 passes the demand through (the paper's τ = B0u).
 
-    def __init__(self, time_constant_s: float) -> None:
+    `gain_max` bounds (L2)'s high-frequency gain, (τ_c − α τ̂_a)/(τ* − α τ̂_a) = 1/(1 − α) (20.5 for
+    the T200 at 400 Hz), which amplifies whatever noise τ* carries from an estimated state. With a
+    bound G < 1/(1 − α) the compensator asks for a first-order lag T_d instead of none (L2'):
+
+        τ_c = ((β − α) τ̂_a + (1 − β) τ*)/(1 − α),   1 − β = G (1 − α),   T_d = −T/ln β
+
+    so τ_a[k+1] = β τ_a[k] + (1 − β) τ*[k]: the lag shortened from T_a to T_d. G = 1 is no
+    compensation (β = α); None is (L2), β = 0. The delay counted in (L3) is then 1 + round(T_d/T)
+    samples (a first-order lag's phase near the loop's crossover, read as delay).
+    """
+
+    def __init__(self, time_constant_s: float, gain_max: float | None = None) -> None:
         if not (math.isfinite(time_constant_s) and time_constant_s >= 0.0):
             raise ValueError(f"thruster time constant must be non-negative and finite, got {time_constant_s!r}")
+        if gain_max is not None and not (math.isfinite(gain_max) and gain_max >= 1.0):
+            raise ValueError(f"the compensator's gain bound must be at least 1 (no compensation), got {gain_max!r}")
         self.time_constant_s = float(time_constant_s)
+        self.gain_max = gain_max
+        self._beta = 0.0
         self.tau_delivered = np.zeros(6)  # τ̂_a, the model's delivered body force [N, N·m]
         self.saturated = np.zeros(6, dtype=bool)  # DOFs whose last demand was not achieved
         self._demand = np.zeros(6)  # the last τ_c handed to the allocator
@@ -70,10 +85,25 @@ class LagCompensator:
     def active(self) -> bool:
         return self.time_constant_s > 0.0
 
-    @property
-    def delay_ticks(self) -> int:
-        """Samples of delay (L2) leaves of the lag: 1 when it inverts a lag, else 0."""
-        return 1 if self.active else 0
+    def delay_ticks(self, dt: float) -> int:
+        """Samples of delay the compensated lag leaves at sample period dt: 0 without a lag, 1 for
+        (L2), 1 + round(T_d/T) for (L2')."""
+        if not self.active:
+            return 0
+        self._factors(dt)
+        if self._beta <= 0.0:
+            return 1
+        return 1 + round(-1.0 / math.log(self._beta))  # T_d/T = −1/ln β
+
+    def _factors(self, dt: float) -> None:
+        if dt != self._dt:
+            if not (dt > 0.0 and math.isfinite(dt)):
+                raise ValueError(f"sample period must be positive and finite, got {dt!r}")
+            self._alpha = math.exp(-dt / self.time_constant_s)
+            full = 1.0 / (1.0 - self._alpha)
+            g = full if self.gain_max is None else min(self.gain_max, full)
+            self._beta = max(0.0, 1.0 - g * (1.0 - self._alpha))
+            self._dt = dt
 
     def reset(self, tau_delivered: np.ndarray | None = None) -> None:
         """Start from a delivered force (default 0: the thrusters at rest) with nothing saturated."""
@@ -86,11 +116,9 @@ class LagCompensator:
         if not self.active:
             tau = np.array(tau_wanted, dtype=float)
         else:
-            if dt != self._dt:
-                self._alpha = math.exp(-dt / self.time_constant_s)
-                self._dt = dt
-            a = self._alpha
-            tau = (tau_wanted - a * self.tau_delivered) / (1.0 - a)
+            self._factors(dt)
+            a, b = self._alpha, self._beta
+            tau = ((b - a) * self.tau_delivered + (1.0 - b) * tau_wanted) / (1.0 - a)  # (L2), (L2')
         self._demand[:] = tau
         return tau
 
@@ -118,16 +146,22 @@ class LoopSpec:
     command_delay_ticks: samples from a command's computation to its arrival at the thrusters
     (counted in (L3) only: with the state fresh and the reference at the same instant, the error's
     own change over a few samples is negligible).
+    compensation_gain_max: the lag compensator's high-frequency gain bound (`LagCompensator`): None
+    inverts the lag fully, right for an exact state; an estimated state's noise wants a bound.
     """
 
     actuator_lag_s: float | None = None
     state_delay_ticks: int = 0
     command_delay_ticks: int = 0
+    compensation_gain_max: float | None = None  # (L2') of LagCompensator; None: the full (L2)
 
     def __post_init__(self) -> None:
         lag = self.actuator_lag_s
         if lag is not None and not (math.isfinite(lag) and lag >= 0.0):
             raise ValueError(f"actuator_lag_s must be None or non-negative, got {lag!r}")
+        g = self.compensation_gain_max
+        if g is not None and not (math.isfinite(g) and g >= 1.0):
+            raise ValueError(f"compensation_gain_max must be None or at least 1, got {g!r}")
         for name in ("state_delay_ticks", "command_delay_ticks"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= MAX_DELAY_TICKS:
@@ -142,9 +176,13 @@ class ControlLoop:
 
     def __init__(self, spec: LoopSpec, vehicle_lag_s: float) -> None:
         self.spec = spec
-        self.compensator = LagCompensator(vehicle_lag_s if spec.actuator_lag_s is None else spec.actuator_lag_s)
+        lag = vehicle_lag_s if spec.actuator_lag_s is None else spec.actuator_lag_s
+        self.compensator = LagCompensator(lag, spec.compensation_gain_max)
         self.state_delay_ticks = spec.state_delay_ticks
-        self.delay_ticks = spec.state_delay_ticks + spec.command_delay_ticks + self.compensator.delay_ticks
+
+    def delay_ticks(self, dt: float) -> int:
+        """d of (L3) at sample period dt: the state's age, the command delay and the compensated lag."""
+        return self.spec.state_delay_ticks + self.spec.command_delay_ticks + self.compensator.delay_ticks(dt)
 
     def predict_error(self, e: np.ndarray, eta_dot: np.ndarray, dt: float) -> None:
         """e ← e + θ η̇ in place: the error of the pose θ = state_delay_ticks · T later."""

@@ -131,7 +131,8 @@ class PPATC:
         self.form = form
         spec = PAPER_LOOP if form is RobustForm.PAPER else (loop if loop is not None else LoopSpec())
         self.loop = ControlLoop(spec, model.params.thruster.time_constant_s)
-        self._kappa = loop_gain_limit(self.loop.delay_ticks, 0.5 * self.gains.zoh_gain_limit)  # rule (v)
+        self._kappa = math.nan  # rule (v)'s κ for the sample period in _kappa_dt
+        self._kappa_dt = math.nan
         g = self.gains.adaptive
         self._lam = np.array(g.lam)
         self._k2 = np.array(g.k2)
@@ -178,6 +179,9 @@ class PPATC:
         h = self.rbf.basis(x)
         mu = self.mu_hat if self._use_robust else 0.0
         if self._safe:
+            if dt != self._kappa_dt:
+                self._kappa = loop_gain_limit(self.loop.delay_ticks(dt), 0.5 * self.gains.zoh_gain_limit)
+                self._kappa_dt = dt
             cap = self._kappa / (dt * f.r)  # κ/(T r_i), rule (v)
             k2 = np.minimum(self._k2, cap) if self._limit_k2 else self._k2  # rule (i)
             slope = float((cap - k2).min())  # rule (ii)
