@@ -1,22 +1,38 @@
-"""The paper's simulation campaign, in process (issue 3): plant, controller, allocator, perfect
-sensors, no network, at the autopilot's loop rate.
+"""The paper's simulation campaign, in process (issues 3 and 16): plant, controller, allocator,
+perfect sensors, no network, at the autopilot's loop rate.
 
 Cases ("Numerical simulations and comparisons"): the paper's spiral with the Gauss–Markov current
 of eq. (31), 20 % model error, and a fault on thruster T-1:
 - abrupt:    eq. (32), 50 % loss of effectiveness from t = 30 s;
 - incipient: eq. (33), 50 % · (1 − e^(−(t − 15)/5)) from t = 15 s;
 - low-gain:  the abrupt case with the control gains λ and K2 halved (Figures 15-20).
-Controllers: PPATC (discrete-time-safe robust term), PPATC-paper (eq. 20 + 22 literally), ATC
-(eqs. 35-37) and PID.
+Controllers (`RunSpec.label`, the name results.json uses): PPATC (discrete-time-safe robust
+term), PPATC-paper (eq. 20 + 22 literally), ATC (eqs. 35-37), PID (the stock ArduSub-style gains),
+PID-matched (`PIDGains.bandwidth_matched`: the PID with PPATC's closed-loop bandwidth), and the
+ablation rows PPATC-no-robust (`PPATCGains.use_robust_term = False`) and PPATC-no-rbf
+(`use_rbf = False`). Every PPATC variant starts from the controller's DEFAULT gains
+(`PPATCGains()`), so a redesign of the defaults reaches the campaign without an edit here.
+
+The loop (issue 16, item 2). `LOOPS["ideal"]` is the paper's idealisation: thrust instantaneous
+(τ = B0 u, thruster time constant 0) and the exact state of this very instant. `LOOPS["realistic"]`
+is the plant's own default thruster spin-up lag (`ThrusterSpec.time_constant_s` of DEFAULT_VEHICLE,
+50 ms) and one tick of state delay: at tick i the controller is handed the truth of tick
+i − delay_ticks (stamped with the current time, as a loop that reads its last estimate does; a
+fixed ring buffer holds the states in flight, and the first ticks see the initial state).
+
+The yardstick (ground_tools/yardstick.py). Before a run starts its funnel is declared from the
+spec alone: FunnelSpec()'s k and δ, ρ∞ (the default, or `RunSpec.rho_inf`), and
+ρ0 = max(|e0|/z_engage, ρ0_min) from the campaign's fixed initial offset, engaged at t = 0, never
+moved. PPATC flies that same funnel (its ρ∞ is overridden with the declared one); every other
+controller is judged on it. The true error against it, plus every re-arm of PPATC's own funnel
+(`ControlOutput.funnel_events`, timed), is the run's `Verdict`. ATC and PID have no funnel: 0
+re-arms.
 
 Choices the paper leaves open (its Table 3 of initial values is missing):
 - the vehicle starts 2 cm / 0.01 rad off the reference pose, moving with the reference's
   velocity: the node is already on its glide when the controller engages. (Engaging from rest
   while the reference moves at 0.55 m/s asks for well over 1 kN in heave for an instant.)
-- thrust is instantaneous (thruster time constant 0), as in the paper's model τ = B0 u; thrust
-  limits are the T200's, through the allocator.
-- every controller is judged against the same funnel: the one PPATC engages at t = 0 (ρ0 from the
-  initial error by `FunnelSpec`'s rule), never re-armed, so a re-arm cannot hide a violation.
+- thrust limits are the T200's, through the allocator.
 """
 
 from __future__ import annotations
@@ -44,6 +60,7 @@ from autopilot.guidance.helix import paper_spiral
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
 from ground_tools.run_record import RunRecord, RunRecorder
+from ground_tools.yardstick import DeclaredFunnel, Verdict, judge
 from sil_plant.plant import Plant, PlantConfig
 from sil_plant.sensors import SensorMode, SensorSuiteConfig
 from sil_plant.thrusters import FaultKind, ThrusterFault
@@ -51,6 +68,24 @@ from sil_plant.thrusters import FaultKind, ThrusterFault
 DEFAULT_LOOP_RATE_HZ = 400.0  # see autopilot/control/ppatc.py: 2.6x the paper gain's ZOH limit
 INITIAL_OFFSET = (0.02, -0.02, 0.02, 0.01, -0.01, 0.01)  # m, m, m, rad, rad, rad
 FAULTED_THRUSTER = 0  # T-1
+PLANT_DEFAULT_LAG_S = DEFAULT_VEHICLE.thruster.time_constant_s  # 0.05 s: the T200 spin-up lag
+
+
+@dataclass(frozen=True)
+class Loop:
+    """What stands between the controller and the plant: thruster lag (s) and state delay (ticks)."""
+
+    name: str
+    lag_s: float
+    delay_ticks: int
+
+
+LOOPS = {
+    "ideal": Loop("ideal", 0.0, 0),  # the paper's: τ = B0 u, exact state without delay
+    "realistic": Loop("realistic", PLANT_DEFAULT_LAG_S, 1),  # the plant's lag, one tick of delay
+}
+SENSOR_MODES = ("perfect",)  # "default" (noisy sensors + NavFilter) is not wired in process yet
+ABLATIONS = {"robust": "PPATC-no-robust", "rbf": "PPATC-no-rbf"}
 
 
 class PaperCase(Enum):
@@ -61,7 +96,18 @@ class PaperCase(Enum):
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One closed-loop run. `thrust_scale` shrinks every thruster's limits (Remark 5's sweep)."""
+    """One closed-loop run. `thrust_scale` shrinks every thruster's limits (Remark 5's sweep).
+
+    lag_s: thruster first-order time constant (s; 0 = instantaneous, the paper's).
+    delay_ticks: the controller sees the state of that many ticks ago (0 = the paper's).
+    ablate: None, "robust" (PPATC without its robust term) or "rbf" (without its RBF network).
+    rho_inf: None (FunnelSpec's default) or ρ∞ for all six DOFs (m and rad), or six values: the
+      funnel PPATC flies and the declared one every controller is judged on.
+    sensors: "perfect" (the only mode in process today).
+    pid_tuning: "stock" (PIDGains()) or "matched" (PIDGains.bandwidth_matched).
+    stop_on_violation: end the run at the first sample outside the declared funnel or the first
+      re-arm (the feasibility sweep needs only held / not held).
+    """
 
     case: PaperCase
     controller: ControllerKind
@@ -70,6 +116,13 @@ class RunSpec:
     seed: int = 1
     thrust_scale: float = 1.0
     limit_k2: bool = True  # False: PPATC with the paper's K2 uncapped (loop-rate study)
+    lag_s: float = 0.0
+    delay_ticks: int = 0
+    ablate: str | None = None
+    rho_inf: float | tuple[float, ...] | None = None
+    sensors: str = "perfect"
+    pid_tuning: str = "stock"
+    stop_on_violation: bool = False
 
     def __post_init__(self) -> None:
         if not (self.loop_rate_hz > 0 and math.isfinite(self.loop_rate_hz)):
@@ -78,10 +131,56 @@ class RunSpec:
             raise ValueError(f"duration must be positive, got {self.duration_s!r}")
         if not 0 < self.thrust_scale <= 10:
             raise ValueError(f"thrust_scale must lie in (0, 10], got {self.thrust_scale!r}")
+        if not (isinstance(self.lag_s, float | int) and math.isfinite(self.lag_s) and 0.0 <= self.lag_s <= 1.0):
+            raise ValueError(f"lag_s must be a thruster time constant in [0, 1] s, got {self.lag_s!r}")
+        d = self.delay_ticks
+        if isinstance(d, bool) or not isinstance(d, int | np.integer) or not 0 <= d <= 1000:
+            raise ValueError(f"delay_ticks must be an integer in 0..1000, got {d!r}")
+        if self.ablate is not None:
+            if self.ablate not in ABLATIONS:
+                raise ValueError(f"ablate must be None or one of {sorted(ABLATIONS)}, got {self.ablate!r}")
+            if self.controller is not ControllerKind.PPATC:
+                raise ValueError(f"the ablation is of PPATC, not of {self.controller.value}")
+        if self.rho_inf is not None:
+            values = np.atleast_1d(np.asarray(self.rho_inf, dtype=float))
+            if values.shape not in ((1,), (6,)) or not np.all(np.isfinite(values)) or values.min() <= 0:
+                raise ValueError(f"rho_inf must be None or one positive number or six, got {self.rho_inf!r}")
+        if self.sensors not in SENSOR_MODES:
+            raise ValueError(f"sensors must be one of {SENSOR_MODES} in process (the noisy sensors and "
+                             f"the navigation filter are not wired into the campaign), got {self.sensors!r}")
+        if self.pid_tuning not in ("stock", "matched"):
+            raise ValueError(f"pid_tuning must be 'stock' or 'matched', got {self.pid_tuning!r}")
+        if self.pid_tuning == "matched" and self.controller is not ControllerKind.PID:
+            raise ValueError("pid_tuning='matched' is a PID tuning")
 
     @property
     def label(self) -> str:
+        if self.ablate is not None:
+            return ABLATIONS[self.ablate]
+        if self.controller is ControllerKind.PID and self.pid_tuning == "matched":
+            return "PID-matched"
         return self.controller.value
+
+    @property
+    def loop(self) -> str:
+        """"ideal", "realistic", or "custom" for any other lag/delay pair."""
+        for loop in LOOPS.values():
+            if self.lag_s == loop.lag_s and self.delay_ticks == loop.delay_ticks:
+                return loop.name
+        return "custom"
+
+    @classmethod
+    def for_label(cls, label: str, case: PaperCase, **kwargs) -> RunSpec:
+        """The spec of a campaign label (`CONTROLLER_LABELS`)."""
+        if label == "PID-matched":
+            return cls(case, ControllerKind.PID, pid_tuning="matched", **kwargs)
+        for key, name in ABLATIONS.items():
+            if label == name:
+                return cls(case, ControllerKind.PPATC, ablate=key, **kwargs)
+        return cls(case, ControllerKind(label), **kwargs)
+
+
+CONTROLLER_LABELS = tuple(k.value for k in ControllerKind) + ("PID-matched",) + tuple(ABLATIONS.values())
 
 
 def case_fault(case: PaperCase) -> ThrusterFault:
@@ -103,14 +202,36 @@ def vehicle_for(spec: RunSpec) -> VehicleParams:
     )
 
 
+def funnel_for(spec: RunSpec) -> FunnelSpec:
+    """FunnelSpec's defaults with the spec's ρ∞, if it sets one (ρ0_min raised to 2 ρ∞ where it
+    would not exceed it, as eq. 5 needs)."""
+    base = PPATCGains().funnel
+    if spec.rho_inf is None:
+        return base
+    rho_inf = np.broadcast_to(np.asarray(spec.rho_inf, dtype=float), (6,))
+    rho0_min = np.maximum(np.asarray(base.rho0_min), 2.0 * rho_inf)
+    return replace(base, rho_inf=tuple(float(v) for v in rho_inf), rho0_min=tuple(float(v) for v in rho0_min))
+
+
 def gains_for(spec: RunSpec) -> PPATCGains | PIDGains:
-    """The paper's gains, λ and K2 halved in the low-gain case; PID has neither, so it keeps its
-    own gains in every case (it is the field's baseline, not one of the paper's controllers)."""
-    if spec.controller is ControllerKind.PID:
-        return PIDGains()
-    gains = PPATCGains(limit_k2=spec.limit_k2)
+    """The controller's DEFAULT gains, λ and K2 halved in the low-gain case, the spec's funnel and
+    ablation applied. PID has neither λ nor K2: the stock PID keeps its own gains in every case;
+    PID-matched is matched to PPATC's gains of the case (so the low-gain case halves it too)."""
+    gains = PPATCGains()
     if spec.case is PaperCase.LOW_GAIN:
         gains = replace(gains, adaptive=gains.adaptive.scaled(0.5))
+    if spec.rho_inf is not None:
+        gains = replace(gains, funnel=funnel_for(spec))
+    if spec.controller is ControllerKind.PID:
+        if spec.pid_tuning == "matched":
+            return PIDGains.bandwidth_matched(gains.funnel, gains.adaptive)
+        return PIDGains()
+    if not spec.limit_k2:
+        gains = replace(gains, limit_k2=False)
+    if spec.ablate == "robust":
+        gains = replace(gains, use_robust_term=False)
+    elif spec.ablate == "rbf":
+        gains = replace(gains, use_rbf=False)
     return gains
 
 
@@ -123,10 +244,20 @@ def initial_state(ref: Reference) -> tuple[tuple[float, ...], tuple[float, ...]]
 
 def observer_funnel(spec: FunnelSpec, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The funnel PPATC engages at t = 0: ρ0 per DOF, and the branch (a, b) of eq. (6)."""
-    rho_inf = np.asarray(spec.rho_inf)
     rho0 = np.maximum(np.abs(e0) / spec.z_engage, np.asarray(spec.rho0_min))
     a, b = branch_bounds(np.asarray(spec.delta), e0)
     return rho0, a, b
+
+
+def declared_funnel(spec: RunSpec) -> DeclaredFunnel:
+    """The funnel the run is judged on, from the spec alone, before the run: FunnelSpec's k, δ and
+    ρ∞ (or the spec's), ρ0 = max(|e0|/z_engage, ρ0_min) from the fixed initial offset, t_e = 0."""
+    funnel = funnel_for(spec)
+    ref0 = paper_spiral().reference(0.0)
+    eta0, _ = initial_state(ref0)
+    e0 = tracking_error(np.asarray(eta0), ref0.eta_d)
+    rho0, _, _ = observer_funnel(funnel, e0)
+    return DeclaredFunnel(rho0=tuple(rho0), k=funnel.k, rho_inf=funnel.rho_inf, delta=funnel.delta, engaged_at_s=0.0)
 
 
 def convergence_time(spec: FunnelSpec, rho0: np.ndarray) -> float:
@@ -135,8 +266,29 @@ def convergence_time(spec: FunnelSpec, rho0: np.ndarray) -> float:
     return float(np.max(np.log(np.maximum(rho0 - rho_inf, 1e-300) / (0.1 * rho_inf)) / k).clip(min=0.0))
 
 
-def run(spec: RunSpec) -> RunRecord:
-    """One closed-loop run of the paper's spiral; returns the record at the loop rate."""
+@dataclass(frozen=True)
+class Flight:
+    """One run: its record, its verdict on the declared funnel and PPATC's re-arm times (s)."""
+
+    spec: RunSpec
+    record: RunRecord
+    verdict: Verdict
+    rearm_times: tuple[float, ...]
+    stopped_early: bool = False
+
+    def as_json(self) -> dict:
+        """The yardstick's interface fields and what was flown."""
+        doc = self.verdict.as_json()
+        doc["loop"] = {"name": self.spec.loop, "thruster_lag_s": self.spec.lag_s,
+                       "state_delay_ticks": self.spec.delay_ticks, "loop_rate_hz": self.spec.loop_rate_hz,
+                       "sensors": self.spec.sensors}
+        doc["rearm_times_s"] = list(self.rearm_times[:100])
+        doc["stopped_early_at_s"] = float(self.record.t[-1]) if self.stopped_early else None
+        return doc
+
+
+def fly(spec: RunSpec) -> Flight:
+    """One closed-loop run of the paper's spiral, judged on its declared funnel."""
     helix = paper_spiral()
     ref0 = helix.reference(0.0)
     eta0, nu0 = initial_state(ref0)
@@ -148,7 +300,7 @@ def run(spec: RunSpec) -> RunRecord:
             eta0=eta0,
             nu0=nu0,
             sensors=SensorSuiteConfig(mode=SensorMode.PERFECT),
-            thruster_time_constant_s=0.0,
+            thruster_time_constant_s=float(spec.lag_s),
             faults=((FAULTED_THRUSTER, fault),),
             vehicle=vehicle,
         )
@@ -157,41 +309,79 @@ def run(spec: RunSpec) -> RunRecord:
     nominal = VehicleModel(vehicle)
     controller = make_controller(spec.controller, nominal, gains)
     allocator = ThrustAllocator.for_vehicle(vehicle)
-    funnel_spec = FunnelSpec()  # the yardstick every controller is judged by
+    declared = declared_funnel(spec)  # written down before the first tick
     e0 = tracking_error(np.asarray(eta0), ref0.eta_d)
-    rho0, a, b = observer_funnel(funnel_spec, e0)
-    rho_inf, k = np.asarray(funnel_spec.rho_inf), np.asarray(funnel_spec.k)
+    lower_f, upper_f = branch_bounds(np.asarray(declared.delta), e0)  # eq. (6): a ρ < e < b ρ
+    rho0 = np.asarray(declared.rho0)
+    rho_inf, k = np.asarray(declared.rho_inf), np.asarray(declared.k)
 
     dt = 1.0 / spec.loop_rate_hz
     n = int(round(spec.duration_s * spec.loop_rate_hz)) + 1
-    rec = RunRecorder(spec.label, n, rho_inf, convergence_time(funnel_spec, rho0))
+    rec = RunRecorder(spec.label, n, rho_inf, declared.t_converged)
+    d = int(spec.delay_ticks)
+    ring_eta = np.empty((d + 1, 6))  # the states in flight: slot i % (d + 1) holds tick i's
+    ring_eta_dot = np.empty((d + 1, 6))
+    rearms: list[float] = []
+    events_seen = 0
+    stopped = False
     for i in range(n):
         t = i * dt
         truth = plant.truth()
-        state = VehicleState(t, truth.eta, truth.eta_dot)
-        ref = helix.reference(t)
+        if i == 0:  # until tick d the controller sees the initial state
+            ring_eta[:] = truth.eta
+            ring_eta_dot[:] = truth.eta_dot
+        else:
+            ring_eta[i % (d + 1)] = truth.eta
+            ring_eta_dot[i % (d + 1)] = truth.eta_dot
+        seen = (i - d) % (d + 1)  # tick i − d's slot (for i < d a slot still holding the initial state)
+        state = VehicleState(t, ring_eta[seen].copy(), ring_eta_dot[seen].copy())
         if i == 0:
-            controller.reset(state, ref)
+            controller.reset(state, ref0)
+        ref = helix.reference(t)
         out = controller.update(state, ref, dt)
+        if out.funnel_events > events_seen:
+            rearms.extend([t] * (out.funnel_events - events_seen))
+            events_seen = out.funnel_events
         alloc = allocator.allocate(out.tau)
         plant.set_commands(alloc.commands)
         rho = performance(t, rho0, rho_inf, k)[0]
-        rec.add(t, truth.eta, ref.eta_d, b * rho, a * rho, truth.tau, truth.thrust_N,
-                alloc.commands, out.mu_hat)
+        lo, hi = lower_f * rho, upper_f * rho
+        rec.add(t, truth.eta, ref.eta_d, hi, lo, truth.tau, truth.thrust_N, alloc.commands, out.mu_hat)
+        if spec.stop_on_violation:
+            e = tracking_error(truth.eta, ref.eta_d)
+            if rearms or not (np.all(e > lo) and np.all(e < hi)):
+                stopped = i + 1 < n
+                break
         if i + 1 < n:
             plant.advance_to((i + 1) * dt)
-    return rec.finish(fault_onsets=((fault.onset_s, FAULTED_THRUSTER),))
+    record = rec.finish(fault_onsets=((fault.onset_s, FAULTED_THRUSTER),))
+    verdict = judge(record.t, record.error, declared, np.asarray(rearms))
+    return Flight(spec, record, verdict, tuple(rearms), stopped)
 
 
-def run_many(specs: list[RunSpec], workers: int = 2, progress: bool = False) -> list[RunRecord]:
-    """Runs in a process pool (one run per task); results in the order of `specs`."""
+def run(spec: RunSpec) -> RunRecord:
+    """One closed-loop run of the paper's spiral; returns the record at the loop rate."""
+    return fly(spec).record
+
+
+def _pool_map(fn, specs: list[RunSpec], workers: int, progress: bool) -> list:
     if workers <= 1 or len(specs) == 1:
-        return [run(s) for s in specs]
+        return [fn(s) for s in specs]
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(run, s) for s in specs]
+        futures = [pool.submit(fn, s) for s in specs]
         if progress:
             from tqdm import tqdm
 
             for _ in tqdm(futures, desc="runs", unit="run"):
                 _.result()
         return [f.result() for f in futures]
+
+
+def run_many(specs: list[RunSpec], workers: int = 2, progress: bool = False) -> list[RunRecord]:
+    """Runs in a process pool (one run per task); records in the order of `specs`."""
+    return _pool_map(run, specs, workers, progress)
+
+
+def fly_many(specs: list[RunSpec], workers: int = 2, progress: bool = False) -> list[Flight]:
+    """`fly` in a process pool; flights in the order of `specs`."""
+    return _pool_map(fly, specs, workers, progress)
