@@ -125,3 +125,49 @@ def plot_commands(run: RunRecord, path: Path, title: str) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_feasibility(doc: dict, path: Path) -> Path:
+    """The feasibility sweep (sil_plant/feasibility.py): tightest ρ∞ held against each factor, one
+    panel per factor varied around the baseline; the ideal loop as a dashed line; a point where no
+    rung held is drawn above the ladder's top, marked ×."""
+    rows = doc["points"]
+    top = max(doc["ladder_mm"]) * 1.6
+    ideal = next((r["tightest_held_mm"] for r in rows if r["factor"] == "ideal"), None)
+    panels = (("lag", "thruster lag (ms)", lambda r: 1e3 * r["thruster_lag_s"]),
+              ("delay", "state delay (ticks)", lambda r: r["state_delay_ticks"]),
+              ("rate", "loop rate (Hz)", lambda r: r["loop_rate_hz"]),
+              ("sensors", "sensors", None))  # fmt: skip
+    fig, axes = plt.subplots(1, 4, figsize=(15, 4.2), sharey=True)
+    for ax, (factor, xlabel, xof) in zip(axes, panels):
+        pts = [r for r in rows if r["factor"] == factor]
+        xs = list(range(len(pts))) if xof is None else [xof(r) for r in pts]
+        for x, r in zip(xs, pts):
+            if r["not_run"]:
+                ax.annotate("not run", (x, doc["ladder_mm"][0]), ha="center", fontsize=8, color="0.4")
+            elif r["tightest_held_mm"] is None:
+                ax.plot(x, top, "rx", markersize=9)
+            else:
+                ax.plot(x, r["tightest_held_mm"], "o", color="C0", markersize=7)
+        held = [(x, r["tightest_held_mm"]) for x, r in zip(xs, pts) if r["tightest_held_mm"] is not None]
+        if held and xof is not None:
+            ax.plot(*zip(*sorted(held)), "-", color="C0", alpha=0.5)
+        if xof is None:
+            ax.set_xticks(xs, [r["sensors"] for r in pts])
+            ax.set_xlim(-0.7, len(pts) - 0.3)
+        if ideal is not None:
+            ax.axhline(ideal, color="g", linestyle="--", linewidth=1, label=f"ideal loop {ideal:g}")
+        ax.axhline(3.5, color="0.5", linestyle=":", linewidth=1, label="paper 3.5")
+        ax.set_xlabel(xlabel)
+        ax.set_yscale("log")
+        ax.grid(True, alpha=0.3, which="both")
+    axes[0].set_ylabel("tightest ρ∞ held (mm | mrad)")
+    axes[0].legend(fontsize=8)
+    b = doc["baseline"]
+    fig.suptitle(f"PPATC, abrupt case: tightest funnel held with 0 violations and 0 re-arms; around the baseline "
+                 f"{1e3 * b['thruster_lag_s']:g} ms lag, {b['state_delay_ticks']} tick delay, {b['sensors']}, "
+                 f"{b['loop_rate_hz']:g} Hz (× none held)", fontsize=10)  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

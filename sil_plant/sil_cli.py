@@ -4,6 +4,7 @@
     obfn-sil up --lockstep --sensors perfect      plant and autopilot as two processes (issue 5)
     obfn-sil run scenarios/suite/hold_current.toml one scenario, pass/fail per expectation (issue 8)
     obfn-sil demo --out out/demo                   PPATC against ATC over the full SIL (issue 8)
+    obfn-sil feasibility --out out/feasibility     the tightest funnel held against lag, delay, rate (issue 16)
 
 Each subcommand module adds its own arguments and returns an exit code; nothing here exits the
 interpreter but `main`.
@@ -14,7 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sil_plant import demo, paper_cli, scenario_runner, sil_up
+from sil_plant import demo, feasibility, paper_cli, scenario_runner, sil_up
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
                             description=demo.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     demo.add_arguments(demo_p)
     demo_p.set_defaults(func=demo.main)
+    feas = sub.add_parser("feasibility", help="tightest ρ∞ held against thruster lag, state delay, sensors, loop rate",
+                          description=feasibility.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    feasibility.add_arguments(feas)
+    feas.set_defaults(func=feasibility.main)
     return parser
 
 

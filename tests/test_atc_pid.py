@@ -124,3 +124,33 @@ def test_pid_gains_refuse_bad_values() -> None:
         PIDGains(ki_vel=-1.0)
     with pytest.raises(ValueError):
         PIDGains(i_max=(0.5,) * 4)
+
+
+def test_bandwidth_matched_pid_has_ppatcs_closed_loop_polynomial() -> None:
+    """PIDGains.bandwidth_matched: r = 2/((1 + δ) ρ∞) at the settling point; K_p,vel = λ + K2 r and
+    (K_p,pos, K_i) so that s³ + K_p,vel s² + (K_p,vel K_p,pos + K_i) s + K_i K_p,pos is PPATC's
+    s³ + (λ + K2 r) s² + (K2 r λ + τ_w H r) s + τ_w H r λ, H = Σ h_j(0)² of the RBF network."""
+    from autopilot.control import FunnelSpec
+    from autopilot.control.rbf import AdaptiveGains
+
+    funnel, adaptive = FunnelSpec(), AdaptiveGains()
+    g = PIDGains.bandwidth_matched(funnel, adaptive)
+    r = 2.0 / (1.1 * 0.0035)
+    assert r == pytest.approx(519.48, abs=0.01)
+    c = adaptive.rbf.centres()
+    H = float(np.sum(np.exp(-2.0 * np.sum(c * c, axis=1) / (2.0 * 0.09**2))))
+    assert H == pytest.approx(1.049, abs=1e-3)
+    kv, kp, ki = np.array(g.kp_vel), np.array(g.kp_pos), np.array(g.ki_vel)
+    np.testing.assert_allclose(kv, LAM + K2 * r)
+    np.testing.assert_allclose(kv * kp + ki, K2 * r * LAM + 0.5 * H * r, rtol=1e-9)
+    np.testing.assert_allclose(ki * kp, 0.5 * H * r * LAM, rtol=1e-9)
+    assert kv[0] == pytest.approx(311.81, abs=0.01) and kp[0] == pytest.approx(0.125, abs=1e-4)
+    assert ki[0] == pytest.approx(272.5, abs=0.1)
+    poles = np.sort(np.roots([1.0, kv[0], kv[0] * kp[0] + ki[0], ki[0] * kp[0]]).real)
+    np.testing.assert_allclose(poles, [-310.81, -0.877, -0.125], atol=5e-3)
+    # the stock gains stay the default; the low-gain case halves the match; rule (i) caps K2 r at κ f
+    assert PIDGains().kp_vel[0] == 4.0
+    half = PIDGains.bandwidth_matched(funnel, adaptive.scaled(0.5))
+    assert half.kp_vel[0] == pytest.approx(0.0625 + 0.3 * r)
+    capped = PIDGains.bandwidth_matched(funnel, adaptive, loop_rate_hz=100.0)
+    assert capped.kp_vel[0] == pytest.approx(LAM + 100.0)
