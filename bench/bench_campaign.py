@@ -1,30 +1,41 @@
-"""The paper's campaign wall time (issue 3): three cases x four controllers, 60 s each, 400 Hz."""
+"""The paper's campaign wall time (issues 3, 16): three cases x every campaign row, 60 s each,
+400 Hz, the ideal loop; and the same PPATC rows in the realistic loop, judged on the yardstick."""
 
 from __future__ import annotations
 
 import time
 
-from autopilot.control import ControllerKind
 from bench.harness import Figure
-from sil_plant.campaign import PaperCase, RunSpec, run_many
+from sil_plant.campaign import CONTROLLER_LABELS, LOOPS, PaperCase, RunSpec, fly_many
 
-TITLE = "Paper campaign wall time (issue 3)"
+TITLE = "Paper campaign wall time (issues 3, 16)"
 WORKERS = 2
 
 
 def run() -> list[Figure]:
-    specs = [RunSpec(case, kind) for case in PaperCase for kind in ControllerKind]
+    specs = [RunSpec.for_label(label, case) for case in PaperCase for label in CONTROLLER_LABELS]
     t0 = time.perf_counter()
-    records = run_many(specs, workers=WORKERS)
+    flights = fly_many(specs, workers=WORKERS)
     wall = time.perf_counter() - t0
-    ticks = sum(r.t.shape[0] for r in records)
-    simulated = sum(float(r.t[-1]) for r in records)
+    ticks = sum(f.record.t.shape[0] for f in flights)
+    simulated = sum(float(f.record.t[-1]) for f in flights)
+    realistic = LOOPS["realistic"]
+    real = fly_many([RunSpec.for_label("PPATC", case, lag_s=realistic.lag_s, delay_ticks=realistic.delay_ticks)
+                     for case in PaperCase], workers=WORKERS)  # fmt: skip
+    ideal_ppatc = [f for f in flights if f.spec.label == "PPATC"]
     return [
         Figure("campaign wall time", wall, "s", "<= 180 s", wall <= 180.0,
-               f"{len(specs)} closed-loop runs (3 cases x 4 controllers) of 60 s simulated at 400 Hz, "
+               f"{len(specs)} closed-loop runs (3 cases x {len(CONTROLLER_LABELS)} rows: "
+               f"{', '.join(CONTROLLER_LABELS)}) of 60 s simulated at 400 Hz, ideal loop, "
                f"{WORKERS} worker processes, no sweeps"),
         Figure("in-process loop speed", ticks / wall, "ticks/s", "", None,
                "controller + allocator + plant ticks per wall second, both workers together"),
         Figure("speed-up over real time", simulated / wall, "x", "", None,
                "simulated seconds per wall second, both workers together"),
+        Figure("PPATC violations, ideal loop", sum(f.verdict.violations for f in ideal_ppatc), "samples x DOF",
+               "0", all(f.verdict.held for f in ideal_ppatc),
+               "abrupt + incipient + low-gain, declared funnel rho_inf 3.5 mm, re-arms included"),
+        Figure("PPATC violations, realistic loop", sum(f.verdict.violations for f in real), "samples x DOF",
+               "0", all(f.verdict.held for f in real),
+               "same, with the plant's 50 ms thruster lag and one tick of state delay"),
     ]

@@ -160,6 +160,8 @@ def plot_feasibility(doc: dict, path: Path) -> Path:
         ax.axhline(3.5, color="0.5", linestyle=":", linewidth=1, label="paper 3.5")
         ax.set_xlabel(xlabel)
         ax.set_yscale("log")
+        ax.set_ylim(min(doc["ladder_mm"]) / 1.5, top * 1.4)
+        ax.set_title(f"{factor} varied", fontsize=9)
         ax.grid(True, alpha=0.3, which="both")
     axes[0].set_ylabel("tightest ρ∞ held (mm | mrad)")
     axes[0].legend(fontsize=8)
