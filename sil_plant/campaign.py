@@ -11,14 +11,18 @@ term), PPATC-paper (eq. 20 + 22 literally), ATC (eqs. 35-37), PID (the stock Ard
 PID-matched (`PIDGains.bandwidth_matched`: the PID with PPATC's closed-loop bandwidth), and the
 ablation rows PPATC-no-robust (`PPATCGains.use_robust_term = False`) and PPATC-no-rbf
 (`use_rbf = False`). Every PPATC variant starts from the controller's DEFAULT gains
-(`PPATCGains()`), so a redesign of the defaults reaches the campaign without an edit here.
+(`PPATCGains()`), so a redesign of the defaults reaches the campaign without an edit here. Every
+controller is told the loop it flies (`loop_spec`: the lag and the state delay as flown, through
+`autopilot.control.actuator.LoopSpec`) and is handed the force the allocator achieved after each
+allocation (`Controller.actuated`), as autopilot/app.py does.
 
 The loop (issue 16, item 2). `LOOPS["ideal"]` is the paper's idealisation: thrust instantaneous
 (τ = B0 u, thruster time constant 0) and the exact state of this very instant. `LOOPS["realistic"]`
 is the plant's own default thruster spin-up lag (`ThrusterSpec.time_constant_s` of DEFAULT_VEHICLE,
 50 ms) and one tick of state delay: at tick i the controller is handed the truth of tick
 i − delay_ticks (stamped with the current time, as a loop that reads its last estimate does; a
-fixed ring buffer holds the states in flight, and the first ticks see the initial state).
+fixed ring buffer holds the states in flight; the first d ticks see the node on its glide before
+engagement, η0 − k T η̇0, k = d − i).
 
 The yardstick (ground_tools/yardstick.py). Before a run starts its funnel is declared from the
 spec alone: FunnelSpec()'s k and δ, ρ∞ (the default, or `RunSpec.rho_inf`), and
@@ -48,12 +52,14 @@ from autopilot.allocation import ThrustAllocator
 from autopilot.control import (
     ControllerKind,
     FunnelSpec,
+    LoopSpec,
     PIDGains,
     PPATCGains,
     Reference,
     VehicleState,
     make_controller,
 )
+from autopilot.control.actuator import MAX_DELAY_TICKS
 from autopilot.control.funnel import branch_bounds, performance
 from autopilot.control.types import tracking_error
 from autopilot.guidance.helix import paper_spiral
@@ -134,8 +140,8 @@ class RunSpec:
         if not (isinstance(self.lag_s, float | int) and math.isfinite(self.lag_s) and 0.0 <= self.lag_s <= 1.0):
             raise ValueError(f"lag_s must be a thruster time constant in [0, 1] s, got {self.lag_s!r}")
         d = self.delay_ticks
-        if isinstance(d, bool) or not isinstance(d, int | np.integer) or not 0 <= d <= 1000:
-            raise ValueError(f"delay_ticks must be an integer in 0..1000, got {d!r}")
+        if isinstance(d, bool) or not isinstance(d, int | np.integer) or not 0 <= d <= MAX_DELAY_TICKS:
+            raise ValueError(f"delay_ticks must be an integer in 0..{MAX_DELAY_TICKS}, got {d!r}")
         if self.ablate is not None:
             if self.ablate not in ABLATIONS:
                 raise ValueError(f"ablate must be None or one of {sorted(ABLATIONS)}, got {self.ablate!r}")
@@ -235,6 +241,12 @@ def gains_for(spec: RunSpec) -> PPATCGains | PIDGains:
     return gains
 
 
+def loop_spec(spec: RunSpec) -> LoopSpec:
+    """What the controller is told of the loop it flies: the plant's thruster lag and the state's
+    age, exactly as flown (`autopilot.control.actuator.LoopSpec`; PPATC-paper ignores it)."""
+    return LoopSpec(actuator_lag_s=float(spec.lag_s), state_delay_ticks=int(spec.delay_ticks))
+
+
 def initial_state(ref: Reference) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """η0 = η_d(0) + offset and ν0 = J(η0)⁻¹ η̇_d(0)."""
     eta0 = ref.eta_d + np.asarray(INITIAL_OFFSET)
@@ -307,7 +319,7 @@ def fly(spec: RunSpec) -> Flight:
     )
     gains = gains_for(spec)
     nominal = VehicleModel(vehicle)
-    controller = make_controller(spec.controller, nominal, gains)
+    controller = make_controller(spec.controller, nominal, gains, loop_spec(spec))
     allocator = ThrustAllocator.for_vehicle(vehicle)
     declared = declared_funnel(spec)  # written down before the first tick
     e0 = tracking_error(np.asarray(eta0), ref0.eta_d)
@@ -327,13 +339,13 @@ def fly(spec: RunSpec) -> Flight:
     for i in range(n):
         t = i * dt
         truth = plant.truth()
-        if i == 0:  # until tick d the controller sees the initial state
-            ring_eta[:] = truth.eta
-            ring_eta_dot[:] = truth.eta_dot
-        else:
-            ring_eta[i % (d + 1)] = truth.eta
-            ring_eta_dot[i % (d + 1)] = truth.eta_dot
-        seen = (i - d) % (d + 1)  # tick i − d's slot (for i < d a slot still holding the initial state)
+        if i == 0:  # ticks −d..−1: the node on its glide before engagement, η0 − k T η̇0
+            for back in range(1, d + 1):
+                ring_eta[-back % (d + 1)] = truth.eta - (back * dt) * truth.eta_dot
+                ring_eta_dot[-back % (d + 1)] = truth.eta_dot
+        ring_eta[i % (d + 1)] = truth.eta
+        ring_eta_dot[i % (d + 1)] = truth.eta_dot
+        seen = (i - d) % (d + 1)  # tick i − d's slot
         state = VehicleState(t, ring_eta[seen].copy(), ring_eta_dot[seen].copy())
         if i == 0:
             controller.reset(state, ref0)
@@ -344,6 +356,7 @@ def fly(spec: RunSpec) -> Flight:
             events_seen = out.funnel_events
         alloc = allocator.allocate(out.tau)
         plant.set_commands(alloc.commands)
+        controller.actuated(alloc.achieved_tau)  # the lag model and the anti-windup (control/actuator.py)
         rho = performance(t, rho0, rho_inf, k)[0]
         lo, hi = lower_f * rho, upper_f * rho
         rec.add(t, truth.eta, ref.eta_d, hi, lo, truth.tau, truth.thrust_N, alloc.commands, out.mu_hat)

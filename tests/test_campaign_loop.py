@@ -43,9 +43,9 @@ def _spy(monkeypatch) -> dict:
     seen: dict = {"states": [], "gains": None, "plant": None}
     real_make, real_plant = campaign.make_controller, campaign.Plant
 
-    def make(kind, model, gains=None):
-        seen["gains"] = gains
-        ctl = real_make(kind, model, gains)
+    def make(kind, model, gains=None, loop=None):
+        seen["gains"], seen["loop"] = gains, loop
+        ctl = real_make(kind, model, gains, loop)
         update = ctl.update
 
         def spy_update(state, ref, dt):
@@ -57,6 +57,7 @@ def _spy(monkeypatch) -> dict:
 
     def plant(config):
         seen["plant"] = p = real_plant(config)
+        seen["plant0_eta_dot"] = p.truth().eta_dot.copy()
         return p
 
     monkeypatch.setattr(campaign, "make_controller", make)
@@ -69,7 +70,10 @@ def test_the_controller_sees_the_state_of_delay_ticks_ago(monkeypatch) -> None:
     f = fly(RunSpec(A, P, duration_s=0.5, delay_ticks=3))
     states = np.array(seen["states"])
     np.testing.assert_array_equal(states[3:], f.record.eta[:-3])  # tick i sees tick i − 3
-    np.testing.assert_array_equal(states[:3], np.repeat(f.record.eta[:1], 3, axis=0))  # the initial state
+    eta0, eta_dot0 = f.record.eta[0], seen["plant0_eta_dot"]
+    back = np.array([3, 2, 1])[:, None] * (1.0 / 400.0)
+    np.testing.assert_allclose(states[:3], eta0 - back * eta_dot0, rtol=0, atol=1e-12)  # on its glide before t = 0
+    assert seen["loop"].state_delay_ticks == 3 and seen["loop"].actuator_lag_s == 0.0
     undelayed = fly(RunSpec(A, P, duration_s=0.5))
     assert np.abs(undelayed.record.eta - f.record.eta).max() > 1e-9
 
@@ -79,6 +83,7 @@ def test_the_lag_reaches_the_plant(monkeypatch) -> None:
     lagged = fly(RunSpec(A, P, duration_s=0.2, lag_s=0.05))
     assert seen["plant"].config.thruster_time_constant_s == 0.05
     assert seen["plant"].thrusters.time_constant_s == 0.05
+    assert seen["loop"].actuator_lag_s == 0.05 and seen["loop"].state_delay_ticks == 0  # the controller is told
     ideal = fly(RunSpec(A, P, duration_s=0.2))
     assert seen["plant"].thrusters.time_constant_s == 0.0
     # one tick after the first command, the lagged thrust is a fraction of the instantaneous one
@@ -121,7 +126,7 @@ def test_the_declared_funnel_is_written_from_the_spec_before_the_run() -> None:
 
 
 def test_stop_on_violation_ends_a_lost_run_early() -> None:
-    f = fly(RunSpec(A, P, duration_s=3.0, lag_s=0.05, delay_ticks=20, stop_on_violation=True))
+    f = fly(RunSpec(A, P, duration_s=3.0, thrust_scale=0.02, stop_on_violation=True))  # 2 % of the thrust
     assert f.stopped_early and f.verdict.violations > 0 and f.record.t[-1] < 3.0
 
 

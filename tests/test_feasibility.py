@@ -24,10 +24,10 @@ def test_the_points_vary_one_factor_at_a_time_around_the_baseline() -> None:
 
 
 def test_a_tiny_sweep_writes_its_json_and_figure_and_never_holds_a_violated_rung(tmp_path) -> None:
-    """Two loops, two rungs, 2 s: a 20-tick (50 ms) state delay loses both rungs at once; the
-    undelayed loop holds both in 2 s (the funnel is still wide)."""
+    """Two rungs, 2 s: a 20-tick (50 ms) state delay loses both rungs at once; a 1 s thruster lag
+    loses 2 mm and holds 50 mm; the undelayed loop holds both in 2 s (the funnel is still wide)."""
     rc = sil_cli.main(["feasibility", "--out", str(tmp_path), "--duration", "2", "--ladder", "2", "50",
-                       "--lags-ms", "50", "--delays", "0", "20", "--rates", "400", "--sensors", "perfect",
+                       "--lags-ms", "50", "1000", "--delays", "0", "20", "--rates", "400", "--sensors", "perfect",
                        "default", "--full-ladder"])  # fmt: skip
     assert rc == 0 and (tmp_path / "feasibility.png").stat().st_size > 0
     doc = json.loads((tmp_path / "feasibility.json").read_text())
@@ -44,6 +44,8 @@ def test_a_tiny_sweep_writes_its_json_and_figure_and_never_holds_a_violated_rung
     assert [r["held"] for r in lost["rungs"]] == [False, False] and lost["tightest_held_mm"] is None
     assert all(r["violations"] > 0 and r["flown_to_s"] < 2.0 for r in lost["rungs"])
     assert rows[("delay", 0, "perfect")]["tightest_held_mm"] == 2.0
+    slow = next(r for r in doc["points"] if r["factor"] == "lag" and r["thruster_lag_s"] == 1.0)
+    assert [r["held"] for r in slow["rungs"]] == [False, True] and slow["tightest_held_mm"] == 50.0
     assert rows[("sensors", 1, "default")]["not_run"] and rows[("sensors", 1, "default")]["rungs"] == []
 
 
