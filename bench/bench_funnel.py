@@ -65,26 +65,22 @@ def _verdict_figures(label: str, r, target: str = "= 0") -> list[Figure]:
 
 
 def _campaign_figures() -> list[Figure]:
-    from autopilot.control import ControllerKind
-    from sil_plant.campaign import PaperCase, RunSpec, run_many
+    from sil_plant.campaign import LOOPS, PaperCase, RunSpec, fly_many
 
-    try:
-        kinds = [ControllerKind.PPATC, ControllerKind("PID-matched"), ControllerKind.ATC]
-    except ValueError:
-        return []
-    specs = [RunSpec(c, k, duration_s=FLIGHT_S, loop="realistic") for c in (PaperCase.ABRUPT, PaperCase.INCIPIENT)
-             for k in kinds]  # fmt: skip
-    records = run_many(specs, workers=2)
+    real = LOOPS["realistic"]
+    labels = ("PPATC", "PID-matched", "ATC")
+    cases = (PaperCase.ABRUPT, PaperCase.INCIPIENT)
+    specs = [RunSpec.for_label(k, c, duration_s=FLIGHT_S, lag_s=real.lag_s, delay_ticks=real.delay_ticks)
+             for c in cases for k in labels]  # fmt: skip
+    flights = fly_many(specs, workers=2)
     figures = []
-    for case in (PaperCase.ABRUPT, PaperCase.INCIPIENT):
-        rows = {s.controller.value: r for s, r in zip(specs, records) if s.case is case}
-        v = {k: rows[k].verdict.violations for k in rows}
-        beats = v["PPATC"] < min(v["PID-matched"], v["ATC"])
+    for i, case in enumerate(cases):
+        v = {k: flights[i * len(labels) + j].verdict.violations for j, k in enumerate(labels)}
         figures.append(Figure(
             f"in process, realistic loop, {case.value}: PPATC violations", float(v["PPATC"]), "samples×DOF",
-            "< PID-matched and ATC", beats,
+            "< PID-matched and ATC", v["PPATC"] < min(v["PID-matched"], v["ATC"]),
             f"the same declared funnel for all three: PID-matched {v['PID-matched']}, ATC {v['ATC']} "
-            "(lag 50 ms, one sample of state delay, 60 s)"))  # fmt: skip
+            f"(lag {real.lag_s * 1e3:g} ms, {real.delay_ticks} tick of state delay, {FLIGHT_S:g} s)"))  # fmt: skip
     return figures
 
 

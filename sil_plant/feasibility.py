@@ -38,7 +38,7 @@ from pathlib import Path
 from autopilot.control import ControllerKind
 from sil_plant.campaign import PLANT_DEFAULT_LAG_S, Flight, PaperCase, RunSpec, fly_many
 
-LADDER_MM = (2.0, 3.5, 5.0, 7.0, 10.0, 15.0, 25.0, 50.0)
+LADDER_MM = (1.0, 1.5, 2.0, 2.5, 3.5, 5.0, 7.0, 10.0, 15.0, 25.0, 50.0)
 LAGS_MS = (0.0, 25.0, 50.0, 100.0)
 DELAYS_TICKS = (0, 1, 2, 4)
 RATES_HZ = (100.0, 200.0, 400.0)
