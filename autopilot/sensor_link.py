@@ -29,7 +29,13 @@ accelerometer's tilt), ψ = atan2(−h_y, h_x) with h = R_y(θ) R_x(φ) m (decli
 
 Depth: (p − p_surface)/(ρ g) with p_surface the standard atmosphere, or, with
 `surface_calibration_s` > 0, the mean of the first readings (the vehicle boots at the surface, as
-ArduSub assumes when it calibrates its pressure sensor at boot).
+ArduSub assumes when it calibrates its pressure sensor at boot), each taken back to the surface by
+the vertical displacement the vehicle's own accelerometer measured since the first reading, from
+rest there: a disarmed OBFN is positively buoyant and rises ~13 mm in the first second, and the
+plain mean of those readings read every later depth ~4.5 mm too deep (issue 16: the navigation's
+whole heave bias on the default sensors). The vertical acceleration is g − |f| (f the specific
+force; exact for a vertical acceleration, tilt-free, off by a_h²/2g for a horizontal one). Without
+IMU samples in the window the readings are taken as they are (the plain mean).
 
 Clocks: in lockstep the plant's time is the autopilot's time. In real time the link keeps the
 offset local − plant as the smallest seen at frame arrival (the lower envelope of a delay that is
@@ -47,6 +53,7 @@ from __future__ import annotations
 import math
 import select
 import socket
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
@@ -202,8 +209,13 @@ class SensorLinkReceiver:
         self._accel_tilt = (0.0, 0.0)
         self._pa_per_m = config.water_density_kg_m3 * GRAVITY_M_S2
         self.surface_pressure_pa = config.surface_pressure_pa
-        self._cal_sum = 0.0
-        self._cal_n = 0
+        self._cal_t: list[float] = []  # plant time and absolute pressure of each calibration reading
+        self._cal_pa: list[float] = []
+        # plant time and vertical acceleration g − |f| of each IMU sample during the calibration (its
+        # rise is taken out); bounded, should no pressure reading ever come (1 kHz over the window + 1 s)
+        keep = math.ceil((config.surface_calibration_s + 1.0) * 1000.0)
+        self._cal_imu_t: deque[float] = deque(maxlen=keep)
+        self._cal_imu_az: deque[float] = deque(maxlen=keep)
         self._cal_until = math.nan  # plant time the calibration ends (set by the first reading)
         self.calibrated = config.surface_calibration_s == 0.0
 
@@ -322,6 +334,9 @@ class SensorLinkReceiver:
             s = ImuSample(t, (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc))
             self._records.append(s)
             self._accel_tilt = tilt_from_accel(s.accel)
+            if not self.calibrated:
+                self._cal_imu_t.append(m.time_usec * 1e-6)
+                self._cal_imu_az.append(GRAVITY_M_S2 - math.hypot(m.xacc, m.yacc, m.zacc))
             self._last[SensorKind.IMU] = math.inf
             self.stats.imu += 1
         if bits & MAG_FIELDS == MAG_FIELDS and _finite(m.xmag, m.ymag, m.zmag):
@@ -342,15 +357,34 @@ class SensorLinkReceiver:
 
     def _calibrate(self, t: float, pa: float) -> None:
         """Average the first readings as the surface pressure (ArduSub's calibration at boot: the
-        vehicle starts at the surface); their depth samples are withheld meanwhile."""
+        vehicle starts at the surface), each less ρ g times the depth the vehicle moved to since the
+        first reading (the module doc); their depth samples are withheld meanwhile."""
         if math.isnan(self._cal_until):
             self._cal_until = t + self.config.surface_calibration_s
         if math.isfinite(pa):
-            self._cal_sum += pa
-            self._cal_n += 1
-        if t >= self._cal_until and self._cal_n:
-            self.surface_pressure_pa = self._cal_sum / self._cal_n
+            self._cal_t.append(t)
+            self._cal_pa.append(pa)
+        if t >= self._cal_until and self._cal_pa:
+            moved = self._displacement_since_rest(np.array(self._cal_t))
+            self.surface_pressure_pa = float(np.mean(np.array(self._cal_pa) - self._pa_per_m * moved))
             self.calibrated = True
+            self._cal_imu_t.clear()
+            self._cal_imu_az.clear()
+
+    def _displacement_since_rest(self, times: np.ndarray) -> np.ndarray:
+        """Depth gained [m] at `times` since times[0], where the vehicle was at rest: the IMU's
+        vertical acceleration integrated twice (trapezoids); held at the last IMU sample after it,
+        zero without IMU samples."""
+        ti, az = np.array(self._cal_imu_t), np.array(self._cal_imu_az)
+        keep = ti > times[0]
+        if not keep.any():
+            return np.zeros(times.size)
+        ti = np.concatenate(([times[0]], ti[keep]))
+        az = np.concatenate(([np.interp(times[0], self._cal_imu_t, self._cal_imu_az)], az[keep]))
+        dt = np.diff(ti)
+        v = np.concatenate(([0.0], np.cumsum(0.5 * (az[1:] + az[:-1]) * dt)))
+        d = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)))
+        return np.interp(times, ti, d)
 
     def _odometry(self, m: mavlink.MAVLink_odometry_message) -> None:
         t = self._local(m.time_usec * 1e-6)

@@ -564,3 +564,52 @@ def test_the_reported_yaw_variance_carries_the_compass_residual_the_filter_canno
         nav.initialize(0.0, np.zeros(6))
         P = nav._ekf.P
         assert nav.estimate().covariance[5, 5] == pytest.approx(P[5, 5] + bias**2, rel=1e-12)
+
+
+DESCENT_W = 0.5144  # m/s: the paper spiral's descent rate
+DESCENT_ETA0 = np.array([0.0, 3.0, 2.0, 0.0, 0.0, 0.0])
+DESCENT_NU = np.array([0.0, 0.0, DESCENT_W, 0.0, 0.0, 0.0])
+DESCENT_TAU = -CRUISE_MODEL.M @ CRUISE_MODEL.body_acceleration(DESCENT_ETA0, DESCENT_NU, np.zeros(6))
+DEPTH_LATENCY_S = 0.05  # the plant's pressure sensor (sil_plant DepthConfig): sampled at 20 Hz, 50 ms late
+
+
+def _descent_depth_error(stamp_at_arrival: bool) -> tuple[float, float]:
+    """Mean and σ of the filter's z error over 10-40 s of a level constant-rate descent, its depth
+    sample (6 mm noise, the plant's) stamped with its sample time and delivered 50 ms late, as the
+    sensor link does; or, `stamp_at_arrival`, stamped when it arrives (a link that lost the stamp)."""
+    from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR
+
+    rng = np.random.default_rng(16)
+    nav = NavFilter(DEFAULT_SUITE_ESTIMATOR)
+    nav.initialize(0.0, DESCENT_ETA0, DESCENT_NU)
+    f = np.array([0.0, 0.0, -GRAVITY_M_S2])
+    late = round(DEPTH_LATENCY_S * RATE_HZ)
+    errors = []
+    for k in range(1, round(40.0 * RATE_HZ) + 1):
+        t = k * DT
+        nav.predict(t, DESCENT_TAU)
+        records = [ImuSample(t, rng.normal(0, 0.01, 3), f + rng.normal(0, 0.02, 3))]
+        if k % 5 == 0:
+            records.append(HeadingSample(t, rng.normal(0, 0.005)))
+        if k % 50 == 0:
+            records.append(DvlSample(t, DESCENT_NU[:3] + rng.normal(0, 0.005, 3)))
+        m = k - late  # the depth sample that arrives now was taken at tick m
+        if m > 0 and m % 12 == 0:  # 20.8 Hz, off the other sensors' grid
+            z = DESCENT_ETA0[2] + DESCENT_W * m * DT + rng.normal(0, 0.006)
+            records.append(DepthSample(t if stamp_at_arrival else m * DT, z))
+        for r in records:
+            nav.feed(r)
+        if t >= 10.0:
+            errors.append(nav.estimate().eta[2] - (DESCENT_ETA0[2] + DESCENT_W * t))
+    e = np.array(errors)
+    return float(e.mean()), float(math.sqrt(nav.estimate().covariance[2, 2]))
+
+
+def test_depth_measured_50_ms_before_it_arrives_gives_no_heave_bias_on_a_constant_descent():
+    """The filter fuses the late depth sample at its own time (first-order aligned): on a 0.51 m/s
+    descent its mean z error stays below 0.5 mm and a fifth of its σ, where the same samples
+    stamped at arrival (a 50 ms lag) put it ~25 mm behind."""
+    mean, sigma = _descent_depth_error(stamp_at_arrival=False)
+    assert abs(mean) < min(5e-4, sigma / 5)
+    lagged, _ = _descent_depth_error(stamp_at_arrival=True)
+    assert lagged < -0.5 * DESCENT_W * DEPTH_LATENCY_S

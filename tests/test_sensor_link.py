@@ -147,15 +147,18 @@ def test_an_outage_withholds_exactly_the_records_measured_in_it() -> None:
 def test_surface_calibration_takes_the_first_second_of_pressure_as_the_surface() -> None:
     """ArduSub calibrates its pressure sensor at boot, at the surface: the mean of the first
     second's readings becomes the surface pressure (no depth sample is given out meanwhile), which
-    takes the sensor's per-run offset out of every later depth."""
+    takes the sensor's per-run offset out of every later depth. Each reading is first taken back
+    by the depth the vehicle moved since the first one (it rises from rest here, disarmed)."""
     sensors = SensorSuiteConfig(depth=replace(SensorSuiteConfig().depth, offset_sigma_m=0.2))
     config = PlantConfig(seed=11, eta0=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), sensors=sensors)
     plant, rx, tx = _link(config, link=SensorLinkConfig(port=0, surface_calibration_s=1.0))
     plant.set_commands(np.zeros(8))
     readings, depths, last = [], [], None
+    true_z = {0: float(plant.state[2])}
     try:
         for k in range(1, int(3.0 * RATE_HZ) + 1):
             plant.advance_to(k / RATE_HZ)
+            true_z[round(plant.t * 1e6)] = float(plant.state[2])
             frame = plant.sensor_frame()
             if frame.depth is not None and frame.depth is not last:
                 readings.append(frame.depth)
@@ -167,13 +170,18 @@ def test_surface_calibration_takes_the_first_second_of_pressure_as_the_surface()
         rx.close()
         tx.close()
     window = [r for r in readings if r.t <= readings[0].t + 1.0]
-    surface = np.mean([r.pressure_Pa for r in window])
-    assert rx.calibrated and rx.surface_pressure_pa == pytest.approx(surface, rel=1e-7)
+    pa_per_m = SEA_WATER_DENSITY_KG_M3 * GRAVITY_M_S2
+    z0 = true_z[round(window[0].t * 1e6)]
+    rise = [true_z[round(r.t * 1e6)] - z0 for r in window]
+    assert -rise[-1] > 0.01  # the vehicle rose by more than a centimetre meanwhile
+    surface = np.mean([r.pressure_Pa - pa_per_m * d for r, d in zip(window, rise)])
+    # to the accelerometer's turn-on bias (1e-3 m/s², 1σ), ½ b t² averaged over the second: b/6 ≈ 0.2 mm
+    assert rx.calibrated and rx.surface_pressure_pa == pytest.approx(surface, abs=5e-4 * pa_per_m)
+    surface = rx.surface_pressure_pa
     assert min(d.t for d in depths) > window[-1].t - 1e-9 and len(depths) == len(readings) - len(window)
     offset = plant.sensors.depth.offset
     assert abs(offset) > 0.01  # the uncalibrated sensor would be this far off
     by_t = {round(r.t, 6): r for r in readings}
-    pa_per_m = SEA_WATER_DENSITY_KG_M3 * GRAVITY_M_S2
     for d in depths:
         assert d.z == pytest.approx((by_t[round(d.t, 6)].pressure_Pa - surface) / pa_per_m, abs=2e-4)
 
@@ -329,3 +337,32 @@ def test_a_reading_that_is_not_a_number_neither_arrives_nor_keeps_its_sensor_fre
         rx.close()
     for kind in (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH):
         assert rx.last_arrival(kind) == pytest.approx(1.0)  # the good frame's, not the NaN one's
+
+
+def test_surface_calibration_of_a_vehicle_rising_at_boot_reads_true_depth_afterwards() -> None:
+    """Disarmed at the surface the OBFN is positively buoyant: from rest it rises about 13 mm in
+    the calibration's first second (this plant has no free surface to stop it). A calibration
+    that averaged those readings as 'the surface' put every later depth ~4.5 mm too deep, the
+    navigation's whole heave bias on the default sensors (issue 16). The link takes the rise out
+    with its own accelerometer, from rest at the first reading: with a noiseless pressure sensor
+    the depths it gives out afterwards are the truth to within 0.5 mm."""
+    sensors = SensorSuiteConfig(depth=replace(SensorSuiteConfig().depth, offset_sigma_m=0.2, noise_m=0.0))
+    config = PlantConfig(seed=11, eta0=(0.0, 3.0, 0.0, 0.0, 0.0, 0.0), sensors=sensors)
+    plant, rx, tx = _link(config, link=SensorLinkConfig(port=0, surface_calibration_s=1.0))
+    plant.set_commands(np.zeros(8))
+    true_z: dict[int, float] = {}
+    depths: list[DepthSample] = []
+    try:
+        for k in range(1, int(3.0 * RATE_HZ) + 1):
+            plant.advance_to(k / RATE_HZ)
+            true_z[round(plant.t * 1e6)] = float(plant.state[2])
+            tx.send_frame(plant.t, plant.sensor_frame())
+            assert rx.wait_frame(1.0) is not None
+            depths += [r for r in rx.take() if isinstance(r, DepthSample)]
+    finally:
+        rx.close()
+        tx.close()
+    rise = -true_z[round(1.0e6)]
+    assert rx.calibrated and rise > 0.01  # the vehicle did rise during the calibration
+    err = np.array([d.z - true_z[round(d.t * 1e6)] for d in depths])
+    assert len(err) >= 35 and abs(err.mean()) < 5e-4 and np.abs(err).max() < 1e-3
