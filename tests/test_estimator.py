@@ -103,7 +103,7 @@ def simulate(
         "dvl": rng.normal(0.0, 0.01, (n, 3)),
         "usbl": rng.normal(0.0, 1.0, (n, 3)),  # scaled by each fix's sigma
         "turbulence": rng.normal(0.0, 1.0, (n, 6))
-        * np.r_[[params.linear_accel_noise] * 3, [params.angular_accel_noise] * 3]
+        * np.r_[[params.linear_accel_noise] * 2, params.heave_accel_noise, [params.angular_accel_noise] * 3]
         / math.sqrt(DT),
         "align": rng.normal(0.0, 1.0, 6),
     }

@@ -10,11 +10,12 @@ Sensor defaults are realistic classes, not a particular unit's datasheet:
 Process noise is continuous white noise, given as the standard deviation of its spectral density
 (unit per √s): the filter adds Q = diag(q²)·dt each step. Slow model error (the plant's parameters
 are 20 % off, thruster lag) is not process noise here but the filter's acceleration-bias state d;
-`linear_accel_noise` and `angular_accel_noise` are the fast, unpredictable part (turbulence,
-the unsteady current). The defaults (0.02 (m/s²)/√Hz, 0.01 (rad/s²)/√Hz) suit a steady current;
-the Gauss–Markov current of eq. (31) (μ = 3, unit white noise) is much rougher: its fluctuation,
-through the surge drag slope (X_u + 2 X_u|u| |u_r|)/(m + X_u̇) ≈ 0.26 s⁻¹, acts as about
-0.09 (m/s²)/√Hz, so use linear_accel_noise ≈ 0.1 with it.
+`linear_accel_noise` (surge, sway), `heave_accel_noise` and `angular_accel_noise` are the fast,
+unpredictable part (turbulence, the unsteady current). The defaults (0.02 (m/s²)/√Hz, 0.01
+(rad/s²)/√Hz) suit a steady current; the Gauss–Markov current of eq. (31) (μ = 3, unit white noise)
+is much rougher: its fluctuation, through the surge drag slope (X_u + 2 X_u|u| |u_r|)/(m + X_u̇)
+≈ 0.26 s⁻¹, acts as about 0.09 (m/s²)/√Hz, so use linear_accel_noise ≈ 0.1 with it; being
+horizontal, it leaves heave_accel_noise at 0.02.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from autopilot.estimation.measurements import SensorKind
 _MAY_BE_ZERO = frozenset(
     {
         "accel_model_error_m_s2", "usbl_sigma_range_fraction", "usbl_latency_s",
-        "position_noise_m", "attitude_noise_rad", "linear_accel_noise", "angular_accel_noise",
+        "position_noise_m", "attitude_noise_rad", "linear_accel_noise", "heave_accel_noise", "angular_accel_noise",
         "gyro_bias_walk", "current_walk", "accel_bias_walk", "future_tolerance_s", "heading_bias_rad",
     }
 )  # fmt: skip
@@ -69,7 +70,8 @@ class EstimatorParams:
     # --- process noise (spectral density, 1 sigma per √s) ---------------------------------
     position_noise_m: float = 1e-3  # m/√s, unmodelled kinematics
     attitude_noise_rad: float = 1e-4  # rad/√s
-    linear_accel_noise: float = 0.02  # (m/s²)/√Hz on u̇, v̇, ẇ
+    linear_accel_noise: float = 0.02  # (m/s²)/√Hz on u̇, v̇
+    heave_accel_noise: float = 0.02  # (m/s²)/√Hz on ẇ (the paper's current is horizontal)
     angular_accel_noise: float = 0.01  # (rad/s²)/√Hz on ṗ, q̇, ṙ
     gyro_bias_walk: float = 1e-4  # (rad/s)/√s
     current_walk: float = 0.01  # (m/s)/√s, horizontal NED current
@@ -172,6 +174,10 @@ class EstimatorParams:
 #   delay line's one-fix-at-a-time assumption and drove the z variance negative.
 # * linear_accel_noise 0.1, angular_accel_noise 0.05: the Gauss-Markov current of eq. (31) (σ 0.41
 #   m/s, 0.33 s correlation) drags about 20 N of fast force onto 140-215 kg: ≈ 0.1 (m/s²)/√Hz.
+# * heave_accel_noise 0.02: that current is horizontal (along +x of NED), so ẇ does not take its
+#   0.1; with 0.1 on ẇ too the heave velocity σ was 25 mm/s against a true error of 6 mm/s and the
+#   z σ 3.1 mm against a 2.2 mm RMS error (issue 16, default_sensors_abrupt); with 0.02, 6.5 mm/s
+#   against 4.3 and 2.3 mm against 2.2 (max 3.2σ, 0.06 % of samples outside 3σ).
 # * current_walk 0.02 (m/s)/√s; dvl_noise_m_s 0.005 (the DVL1000 class's ping noise).
-DEFAULT_SUITE_ESTIMATOR = EstimatorParams(direct_max_lag_s=0.12, linear_accel_noise=0.1, angular_accel_noise=0.05,
-                                          current_walk=0.02, dvl_noise_m_s=0.005)
+DEFAULT_SUITE_ESTIMATOR = EstimatorParams(direct_max_lag_s=0.12, linear_accel_noise=0.1, heave_accel_noise=0.02,
+                                          angular_accel_noise=0.05, current_walk=0.02, dvl_noise_m_s=0.005)

@@ -80,7 +80,7 @@ class ModelAidedEKF(ExtendedKalmanFilter):
             [
                 np.full(3, p.position_noise_m),
                 np.full(3, p.attitude_noise_rad),
-                np.full(3, p.linear_accel_noise),
+                [p.linear_accel_noise, p.linear_accel_noise, p.heave_accel_noise],
                 np.full(3, p.angular_accel_noise),
                 np.full(3, p.gyro_bias_walk),
                 np.full(2, p.current_walk),
