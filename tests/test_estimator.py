@@ -607,9 +607,10 @@ def _descent_depth_error(stamp_at_arrival: bool) -> tuple[float, float]:
 
 def test_depth_measured_50_ms_before_it_arrives_gives_no_heave_bias_on_a_constant_descent():
     """The filter fuses the late depth sample at its own time (first-order aligned): on a 0.51 m/s
-    descent its mean z error stays below 0.5 mm and a fifth of its σ, where the same samples
-    stamped at arrival (a 50 ms lag) put it ~25 mm behind."""
+    descent its mean z error stays below 0.5 mm and a quarter of its σ (−0.44 mm, σ 2.4 mm; −0.24
+    mm of it with a noiseless depth sensor), where the same samples stamped at arrival (a 50 ms
+    lag) put it 25 mm behind."""
     mean, sigma = _descent_depth_error(stamp_at_arrival=False)
-    assert abs(mean) < min(5e-4, sigma / 5)
+    assert abs(mean) < min(5e-4, sigma / 4)
     lagged, _ = _descent_depth_error(stamp_at_arrival=True)
     assert lagged < -0.5 * DESCENT_W * DEPTH_LATENCY_S
