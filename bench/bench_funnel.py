@@ -31,8 +31,8 @@ SUITE = ROOT / "scenarios" / "suite"
 FLIGHT_S = 60.0  # the paper's spiral flown to 60 s (the campaign's duration)
 REALTIME_S = 30.0
 # The navigation filter's own steady σ on the spiral (median of its covariance over a 45 s
-# default-sensor flight at 15 s and later; autopilot log column `sigma`), m and rad.
-NAV_SIGMA = (0.027, 0.026, 0.0031, 0.0047, 0.0050, 0.0090)
+# default-sensor flight; autopilot log column `sigma`; after the depth calibration fix), m and rad.
+NAV_SIGMA = (0.0278, 0.0267, 0.0023, 0.0044, 0.0046, 0.0090)
 DEFAULT_SENSORS = Path(__file__).resolve().parent / "default_sensors_abrupt.toml"  # declares ρ∞ = 3 NAV_SIGMA
 FLOOR_S = 10.0
 
