@@ -210,9 +210,10 @@ def test_items_guidance_cannot_fly_are_refused_with_the_reason() -> None:
         GuidanceConfig(horizontal_speed_m_s=0.0)
 
 
-def test_the_app_re_arms_the_funnel_at_each_new_leg() -> None:
-    """Flying two waypoints: the funnel's half-width ρ(t) shrinks along each leg (eq. 5) and is
-    set up afresh from the error when the next leg starts."""
+def test_the_app_keeps_the_funnel_across_legs_that_join() -> None:
+    """Flying two waypoints: the legs join continuously (C2), so a new leg re-engages only the DOFs
+    whose error lies outside the funnel (issue 16) — none here: ρ(t) shrinks along the whole flight
+    (eq. 5) and never grows, at a leg's start or anywhere."""
     plant = PlantConfig(seed=4, eta0=(0.0, 0.0, 1.0, 0.0, 0.0, 0.0), current=PlantConfig().current,
                         sensors=SensorSuiteConfig(mode=SensorMode.PERFECT, pose_rate_hz=400.0))
     app = AutopilotConfig(estimator=EstimatorKind.PERFECT, fault_allocation=FaultAllocation.PAPER)
@@ -232,9 +233,9 @@ def test_the_app_re_arms_the_funnel_at_each_new_leg() -> None:
         lb.close()
     starts = np.flatnonzero(np.diff(legs) != 0) + 1
     assert len(starts) == 2  # leg 0 → 1 (the second waypoint), then → 2 (the hold at the end)
-    jumps = np.flatnonzero(np.diff(upper) > 0) + 1
-    assert np.array_equal(jumps, starts)  # ρ(t) only ever grows where a leg begins: re-armed there
-    assert np.all(upper[1:] > 0)
+    armed = np.flatnonzero(upper > 0)[0]
+    assert np.all(np.diff(upper[armed:]) <= 0.0)  # never re-armed, new legs included
+    assert np.all(upper[armed:] > 0)
 
 
 @pytest.mark.parametrize("turns", [0.5, 1.0, 10.0])

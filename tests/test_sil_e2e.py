@@ -27,7 +27,7 @@ from scipy.stats import binom, chi2
 
 import autopilot.app as app_module
 from autopilot.allocation import ThrustAllocator
-from autopilot.app import HEALTH_PERIOD_S, AutopilotConfig, EstimatorKind, estimator_funnel
+from autopilot.app import HEALTH_PERIOD_S, VEHICLE_LOOP, AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import ControllerKind, PPATCGains, VehicleState, make_controller
 from autopilot.control.types import tracking_error
 from autopilot.guidance.helix import paper_spiral
@@ -52,7 +52,6 @@ RATE_HZ = 400.0
 PAPER_DURATION_S = 32.0  # the abrupt fault of eq. (32) at 30 s, and 2 s of its aftermath
 REPEAT_DURATION_S = 4.0
 EARLY_S = 15.0
-CHECK_S = 2.0  # the campaign's own run, for this file's copy of its loop
 DEFAULT_RATE_HZ = 200.0  # the default suite's funnel (ρ∞ = 3σ of the navigation, cm) needs far less than 3.5 mm's 400 Hz
 DEFAULT_DURATION_S = 50.0
 OUTAGE_S = (12.0, 42.0)  # the scenario's USBL outage
@@ -132,15 +131,18 @@ def default_run(sil_module: Sil) -> SilRun:
 
 # -- the in-process reference -------------------------------------------------------------------------
 def in_process(duration: float, delay_ticks: int) -> np.ndarray:
-    """sil_plant.campaign.run's loop, with the thruster commands held back `delay_ticks` ticks:
-    0 is the campaign exactly (checked below), 1 is what one tick of latency does. Returns η per tick."""
+    """sil_plant.campaign.run's loop as the SIL flies it (the plant's 50 ms thruster lag, the
+    autopilot's own `VEHICLE_LOOP`, the achieved force handed back), with the thruster commands held
+    back `delay_ticks` ticks: 0 is what the SIL should give, 1 is what one tick of latency does.
+    Returns η per tick."""
     spec = campaign.RunSpec(campaign.PaperCase.ABRUPT, ControllerKind.PPATC, RATE_HZ, duration)
     helix = paper_spiral()
     eta0, nu0 = campaign.initial_state(helix.reference(0.0))
     fault = campaign.case_fault(spec.case)
-    plant = Plant(PlantConfig(seed=spec.seed, eta0=eta0, nu0=nu0, thruster_time_constant_s=0.0,
+    plant = Plant(PlantConfig(seed=spec.seed, eta0=eta0, nu0=nu0, thruster_time_constant_s=None,
                               faults=((campaign.FAULTED_THRUSTER, fault),), vehicle=campaign.vehicle_for(spec)))
-    controller = make_controller(spec.controller, VehicleModel(plant.nominal_params), campaign.gains_for(spec))
+    controller = make_controller(spec.controller, VehicleModel(plant.nominal_params), campaign.gains_for(spec),
+                                 VEHICLE_LOOP)
     allocator = ThrustAllocator.for_vehicle(plant.nominal_params)
     dt = 1.0 / RATE_HZ
     n = int(round(duration * RATE_HZ)) + 1
@@ -154,7 +156,9 @@ def in_process(duration: float, delay_ticks: int) -> np.ndarray:
         ref = helix.reference(t)
         if i == 0:
             controller.reset(state, ref)
-        queue.append(allocator.allocate(controller.update(state, ref, dt).tau).commands)
+        res = allocator.allocate(controller.update(state, ref, dt).tau)
+        controller.actuated(res.achieved_tau)
+        queue.append(res.commands)
         plant.set_commands(queue.popleft())
         if i + 1 < n:
             plant.advance_to((i + 1) * dt)
@@ -177,8 +181,6 @@ def test_perfect_sensors_give_the_in_process_ppatc_run_to_within_one_tick_of_lat
     pose, int14 RawCommand), it is far closer than the delayed run: the SIL adds no tick of its own."""
     sil = paper_run.truth["eta"]
     reference = in_process(PAPER_DURATION_S, 0)
-    check = campaign.run(campaign.RunSpec(campaign.PaperCase.ABRUPT, ControllerKind.PPATC, RATE_HZ, CHECK_S))
-    assert np.array_equal(reference[: len(check.t)], check.eta)  # this test's loop is the campaign's
     n = len(reference)
     assert len(sil) == n and np.allclose(paper_run.truth["t"], np.arange(n) / RATE_HZ, atol=1e-9)
     early = int(EARLY_S * RATE_HZ) + 1
