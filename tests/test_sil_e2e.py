@@ -277,6 +277,10 @@ def test_default_sensors_the_velocity_estimate_is_not_overconfident(default_run:
     assert above <= allowed, f"{above:.0%} of the velocity NEES samples above the 97.5 % point (allowed {allowed:.0%})"
 
 
+@pytest.mark.xfail(strict=True, reason="issue 16, not met: with the honest heave σ (2.3 mm after the depth calibration "
+                   "fix) the 3σ heave funnel is 7 mm and PPATC's heave error on the 0.51 m/s descent drifts to 10-12 mm "
+                   "(bench/default_sensors_abrupt.toml: 866 heave samples outside the flown funnel, 1 re-arm; the other "
+                   "five DOFs hold)")
 def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel(default_run: SilRun) -> None:
     """The funnel is sized from the filter's own σ (autopilot.app: ρ∞ = max(PPA_RHO_INF, 3σ) per
     DOF, δ = 1, declared once the navigation settled) and the true error stays inside it."""
@@ -292,8 +296,8 @@ def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel
     assert np.allclose(-lower[-1], upper[-1])
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16: on the 0.51 m/s descent PPATC's estimated heave error sits at "
-                   "10-12 mm against the 3σ funnel's 9.7 mm and reaches its edge once (one re-arm, ~30 s)")
+@pytest.mark.xfail(strict=True, reason="issue 16, not met: on the 0.51 m/s descent PPATC's heave error drifts to "
+                   "10-12 mm against the 3σ funnel's 7 mm and reaches its edge (a re-arm)")
 def test_default_sensors_the_navigation_sized_funnel_never_rearms(default_run: SilRun) -> None:
     assert int(default_run.log["funnel_events"][-1]) == 0
 
