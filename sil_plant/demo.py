@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 import tomllib
 from dataclasses import dataclass
@@ -94,6 +95,8 @@ FAULT_LOSS = 0.5
 ALL_DOFS = tuple(range(6))
 EXACT_STATE_M = 1e-5  # perfect sensors: float32 on the sensor link is ~1e-6 m / rad
 DECLARED = DEFAULT_FUNNEL  # the paper's targets, engaged at the mission start: both controllers' yardstick
+PROGRESS_S = 0.1  # the bar's redraw period on a terminal (tqdm's default)
+PROGRESS_LOG_S = 15.0  # and into a log (not a terminal): a line now and then, not thousands
 
 
 def demo_expectations(kind: ControllerKind) -> tuple[Expectation, ...]:
@@ -186,6 +189,7 @@ def run_demo(out: Path, spiral_s: float = 60.0, rate_hz: float = 400.0, can_log:
     for kind in CONTROLLERS:
         sc = demo_scenario(kind, spiral_s, rate_hz, allocation)
         with tqdm(total=sc.run.duration_s, desc=f"{kind.value:<6}", unit="sim s", disable=not show_progress,
+                  mininterval=PROGRESS_S if sys.stderr.isatty() else PROGRESS_LOG_S,
                   bar_format="{desc} {bar} {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]") as bar:  # fmt: skip
 
             def progress(t: float, total: float) -> None:
