@@ -18,7 +18,8 @@ import time
 
 import numpy as np
 
-from autopilot.control import ControllerKind, FunnelSpec, PPATCGains, VehicleState, make_controller
+from autopilot.app import VEHICLE_LOOP
+from autopilot.control import PAPER_LOOP, ControllerKind, FunnelSpec, PPATCGains, VehicleState, make_controller
 from autopilot.control.ppatc import PPATC
 from autopilot.guidance import paper_spiral
 from autopilot.vehicle import DEFAULT_VEHICLE, VehicleModel, kinematics
@@ -71,7 +72,7 @@ def _fly(controller, rate_hz: float, duration_s: float, truth: VehicleModel, cur
 def _step_costs_us(states: list) -> dict[ControllerKind, np.ndarray]:
     costs = {}
     for kind in ControllerKind:
-        ctrl = make_controller(kind, NOMINAL)
+        ctrl = make_controller(kind, NOMINAL, loop=VEHICLE_LOOP)  # as the vehicle flies it (lag model included)
         ctrl.reset(*states[0])
         dt = 1.0 / 400.0
         ns = np.empty(len(states))
@@ -86,7 +87,7 @@ def _step_costs_us(states: list) -> dict[ControllerKind, np.ndarray]:
 
 def _holds(rate_hz: float, limit_k2: bool, truth: VehicleModel, current) -> bool:
     spec = FunnelSpec(rho_inf=RHO_INF, rho0_min=1.01 * RHO_INF, z_engage=0.45)
-    ctrl = PPATC(NOMINAL, PPATCGains(funnel=spec, limit_k2=limit_k2))
+    ctrl = PPATC(NOMINAL, PPATCGains(funnel=spec, limit_k2=limit_k2), loop=PAPER_LOOP)  # _fly: instant thrust
     worst, events, done = _fly(ctrl, rate_hz, 10.0, truth, current, (0.45 * 1.1 * RHO_INF,) * 6)
     return done and events == 0 and worst.max() < RHO_INF
 
@@ -102,7 +103,7 @@ def _lowest_rate(limit_k2: bool, truth: VehicleModel, current) -> float:
 
 def run() -> list[Figure]:
     states: list = []
-    _fly(make_controller(ControllerKind.PPATC, NOMINAL), 400.0, 15.0, TRUTH, CURRENT, (0.02,) * 6, states)
+    _fly(make_controller(ControllerKind.PPATC, NOMINAL, loop=PAPER_LOOP), 400.0, 15.0, TRUTH, CURRENT, (0.02,) * 6, states)
     costs = _step_costs_us(states)
     figures = []
     for kind, us in costs.items():
