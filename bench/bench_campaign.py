@@ -1,19 +1,23 @@
-"""The paper's campaign wall time (issues 3, 16): three cases x every campaign row, 60 s each,
-400 Hz, the ideal loop; and the same PPATC rows in the realistic loop, judged on the yardstick."""
+"""The paper's campaign wall time (issues 3, 16): three cases x the four controllers of issue 3
+(PPATC, PPATC-paper, ATC, PID), 60 s each, 400 Hz, the ideal loop, against issue 3's target; and
+the PPATC rows in the realistic loop, judged on the yardstick. (`obfn-sil paper` now flies seven
+rows a case: PID-matched and the two ablations too; they are not part of the timed target.)"""
 
 from __future__ import annotations
 
 import time
 
 from bench.harness import Figure
-from sil_plant.campaign import CONTROLLER_LABELS, LOOPS, PaperCase, RunSpec, fly_many
+from autopilot.control import ControllerKind
+from sil_plant.campaign import LOOPS, PaperCase, RunSpec, fly_many
 
 TITLE = "Paper campaign wall time (issues 3, 16)"
 WORKERS = 2
 
 
 def run() -> list[Figure]:
-    specs = [RunSpec.for_label(label, case) for case in PaperCase for label in CONTROLLER_LABELS]
+    labels = tuple(k.value for k in ControllerKind)  # issue 3's campaign: the four controllers
+    specs = [RunSpec.for_label(label, case) for case in PaperCase for label in labels]
     t0 = time.perf_counter()
     flights = fly_many(specs, workers=WORKERS)
     wall = time.perf_counter() - t0
@@ -25,8 +29,8 @@ def run() -> list[Figure]:
     ideal_ppatc = [f for f in flights if f.spec.label == "PPATC"]
     return [
         Figure("campaign wall time", wall, "s", "<= 180 s", wall <= 180.0,
-               f"{len(specs)} closed-loop runs (3 cases x {len(CONTROLLER_LABELS)} rows: "
-               f"{', '.join(CONTROLLER_LABELS)}) of 60 s simulated at 400 Hz, ideal loop, "
+               f"{len(specs)} closed-loop runs (3 cases x {len(labels)} rows: "
+               f"{', '.join(labels)}) of 60 s simulated at 400 Hz, ideal loop, "
                f"{WORKERS} worker processes, no sweeps"),
         Figure("in-process loop speed", ticks / wall, "ticks/s", "", None,
                "controller + allocator + plant ticks per wall second, both workers together"),

@@ -103,7 +103,7 @@ def run() -> list[Figure]:
         figures += _verdict_figures(f"lockstep, default sensors, abrupt, ρ∞ = 3σ of the filter{'' if wide else ' (WIDER)'}",
                                     nav)  # fmt: skip
         figures += _campaign_figures()
-        floor = _empty_loop(FLOOR_S, 0)
+        floor = _empty_loop(FLOOR_S)  # as bench_load measures it
         rt = _flight(SUITE / "paper_abrupt.toml", out / "rt", duration=REALTIME_S, realtime=True)
         minutes = (rt.t_end - rt.t0) / 60.0
         v, lv = rt.verdict, lock["paper_abrupt"].verdict
