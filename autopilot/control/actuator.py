@@ -178,7 +178,6 @@ class ControlLoop:
         self.spec = spec
         lag = vehicle_lag_s if spec.actuator_lag_s is None else spec.actuator_lag_s
         self.compensator = LagCompensator(lag, spec.compensation_gain_max)
-        self.state_delay_ticks = spec.state_delay_ticks
 
     def delay_ticks(self, dt: float) -> int:
         """d of (L3) at sample period dt: the state's age, the command delay and the compensated lag."""
@@ -186,8 +185,8 @@ class ControlLoop:
 
     def predict_error(self, e: np.ndarray, eta_dot: np.ndarray, dt: float) -> None:
         """e ← e + θ η̇ in place: the error of the pose θ = state_delay_ticks · T later."""
-        if self.state_delay_ticks:
-            e += (self.state_delay_ticks * dt) * eta_dot
+        if self.spec.state_delay_ticks:
+            e += (self.spec.state_delay_ticks * dt) * eta_dot
 
     def reset(self) -> None:
         self.compensator.reset()
