@@ -208,7 +208,7 @@ class ThrustAllocator:
         self._healthy = self._build(np.ones(n))
 
     @classmethod
-    def for_vehicle(cls, params: VehicleParams = DEFAULT_VEHICLE, **kwargs: object) -> "ThrustAllocator":
+    def for_vehicle(cls, params: VehicleParams = DEFAULT_VEHICLE, **kwargs: object) -> ThrustAllocator:
         return cls(allocation_matrix(params.frame), params.thruster, **kwargs)
 
     # ---------------------------------------------------------------- cached layout
@@ -252,7 +252,8 @@ class ThrustAllocator:
         Ba = B[:, active]
         HB = H @ Ba
         d = HB @ ((self._upper[active] + self._lower[active]) / 2.0) + np.abs(HB) @ (
-            (self._upper[active] - self._lower[active]) / 2.0)
+            (self._upper[active] - self._lower[active]) / 2.0
+        )
         A, c, n_cand = self._candidates(P, N)
         H_groups = (H[:, None, :] * self._groups.T[None, :, :]).reshape(-1, 6)
         self._ratio = np.empty(max(len(d), self._ratio.size))

@@ -61,15 +61,15 @@ from typing import Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.allocation import ThrustAllocator
 from autopilot import params_store as P
+from autopilot.allocation import ThrustAllocator
 from autopilot.control import (
     PPATC,
-    LoopSpec,
     ControllerKind,
     Funnel,
     FunnelSpec,
     Gains,
+    LoopSpec,
     PPATCGains,
     Reference,
     VehicleState,
@@ -77,8 +77,8 @@ from autopilot.control import (
     tracking_error,
 )
 from autopilot.estimation import (
-    DepthSample,
     DEFAULT_SUITE_ESTIMATOR,
+    DepthSample,
     EstimatorParams,
     HeadingSample,
     ImuSample,
@@ -114,10 +114,11 @@ from autopilot.mavlink.vehicle_api import (
     VehicleSnapshot,
 )
 from autopilot.modes import FlightMode
-from autopilot.vehicle.model import VehicleModel
 from autopilot.params_store import ParamDef, ParamStore
+from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE, DOF_NAMES, VehicleParams
-from thruster_bus.commander import EscState, FaultInjection as BusInjection
+from thruster_bus.commander import EscState
+from thruster_bus.commander import FaultInjection as BusInjection
 from thruster_bus.health import ThrusterHealth
 from thruster_bus.messages import KELVIN_OFFSET
 
@@ -134,7 +135,9 @@ PREARM_REPORT_S = 30.0  # --arm waiting: why, every this long (ArduPilot's PreAr
 STATS_PERIOD_S = 1.0  # loop percentiles for telemetry
 REARM_TEXT_PERIOD_S = 1.0  # at most one "Funnel: ... re-armed" STATUSTEXT this often
 SIGMA_WINDOW_S = 2.0  # the filter's steady σ: the largest σ per DOF over this long (sampled at 10 Hz;
-SETTLED_FALL = 0.1  # two USBL periods): settled once no DOF's fell by more than this fraction from the window before
+SETTLED_FALL = (
+    0.1  # two USBL periods): settled once no DOF's fell by more than this fraction from the window before
+)
 DOF_AXES = ("x", "y", "z", "roll", "pitch", "yaw")  # how a refusal names the navigation's DOF
 DOF_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 
@@ -173,8 +176,11 @@ class AutopilotConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be positive and finite, got {self.rate_hz!r}")
-        for name, kind in (("controller", ControllerKind), ("estimator", EstimatorKind),
-                           ("fault_allocation", FaultAllocation)):  # fmt: skip
+        for name, kind in (
+            ("controller", ControllerKind),
+            ("estimator", EstimatorKind),
+            ("fault_allocation", FaultAllocation),
+        ):
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
         if not (math.isfinite(self.ascent_m_s) and self.ascent_m_s > 0):
@@ -226,9 +232,14 @@ def flight_funnel(requested: FunnelSpec, sigma: np.ndarray, nsigma: float, widen
     delta = np.maximum(np.asarray(requested.delta), np.minimum(1.0, floor / rho_inf))
     rho0_min = np.asarray(requested.rho0_min, dtype=float)
     rho0_min = np.where(rho_inf > rho, np.maximum(rho0_min, 3.0 * rho_inf), rho0_min)
-    return FunnelSpec(rho_inf=tuple(rho_inf.tolist()), k=requested.k, delta=tuple(delta.tolist()),
-                      z_engage=requested.z_engage, rho0_min=tuple(rho0_min.tolist()),
-                      edge_margin=requested.edge_margin)
+    return FunnelSpec(
+        rho_inf=tuple(rho_inf.tolist()),
+        k=requested.k,
+        delta=tuple(delta.tolist()),
+        z_engage=requested.z_engage,
+        rho0_min=tuple(rho0_min.tolist()),
+        edge_margin=requested.edge_margin,
+    )
 
 
 def funnel_refusal(rho_inf: float | Sequence[float], sigma: np.ndarray, nsigma: float) -> str:
@@ -242,8 +253,10 @@ def funnel_refusal(rho_inf: float | Sequence[float], sigma: np.ndarray, nsigma: 
     i = int(bad[0])
     n = f"{nsigma:g} sigma"
     more = f" (and in {', '.join(DOF_AXES[j] for j in bad[1:])})" if bad.size > 1 else ""
-    return (f"PPA_RHO_INF {req[i]:.4g} {DOF_UNITS[i]} tighter than {n} = {floor[i]:.3g} {DOF_UNITS[i]} "
-            f"of the navigation in {DOF_AXES[i]}{more}")
+    return (
+        f"PPA_RHO_INF {req[i]:.4g} {DOF_UNITS[i]} tighter than {n} = {floor[i]:.3g} {DOF_UNITS[i]} "
+        f"of the navigation in {DOF_AXES[i]}{more}"
+    )
 
 
 class SensorSource(Protocol):
@@ -267,9 +280,17 @@ class ThrusterBus(Protocol):
     @property
     def weights(self) -> np.ndarray: ...
     def state(self, esc_index: int) -> EscState: ...
-    def start_fault_injection(self, esc_index: int, kind: int, loss: float = 0.5, tau_s: float = 5.0,
-                              period_s: float = 2.0, duty: float = 0.5, timeout_s: float = 1.0,
-                              on_done: Callable[[BusInjection], None] | None = None) -> BusInjection: ...
+    def start_fault_injection(
+        self,
+        esc_index: int,
+        kind: int,
+        loss: float = 0.5,
+        tau_s: float = 5.0,
+        period_s: float = 2.0,
+        duty: float = 0.5,
+        timeout_s: float = 1.0,
+        on_done: Callable[[BusInjection], None] | None = None,
+    ) -> BusInjection: ...
 
 
 class Telemetry(Protocol):
@@ -280,18 +301,37 @@ class Telemetry(Protocol):
     def item_reached(self, seq: int) -> None: ...
 
 
-LOG_DTYPE = np.dtype([
-    ("t", "f8"), ("armed", "u1"), ("mode", "u1"), ("failsafe", "u1"), ("leg", "i2"),
-    ("eta", "f8", (6,)), ("eta_dot", "f8", (6,)), ("sigma", "f8", (6,)),
-    ("cov_pos", "f8", (3, 3)), ("cov_vel", "f8", (3, 3)),  # of the NED position and of its rate
-    ("eta_d", "f8", (6,)), ("eta_d_dot", "f8", (6,)), ("e", "f8", (6,)), ("lower", "f8", (6,)), ("upper", "f8", (6,)),
-    ("tau", "f8", (6,)), ("achieved_tau", "f8", (6,)), ("commands", "f8", (8,)), ("weights", "f8", (8,)),
-    # funnel_events: DOF re-arms since arming (edge events and new-leg re-arms), rearms per DOF;
-    # rho_inf: the ρ∞ per DOF of the funnel flown (0 without one)
-    ("mu_hat", "f8"), ("funnel_events", "i4"), ("rearms", "i4", (6,)), ("rho_inf", "f8", (6,)),
-    ("stage_s", "f8", (8,)),
-    ("clock_offset", "f8"),  # the sensor link's local − plant clock: t − clock_offset is plant time
-])  # fmt: skip
+LOG_DTYPE = np.dtype(
+    [
+        ("t", "f8"),
+        ("armed", "u1"),
+        ("mode", "u1"),
+        ("failsafe", "u1"),
+        ("leg", "i2"),
+        ("eta", "f8", (6,)),
+        ("eta_dot", "f8", (6,)),
+        ("sigma", "f8", (6,)),
+        ("cov_pos", "f8", (3, 3)),
+        ("cov_vel", "f8", (3, 3)),  # of the NED position and of its rate
+        ("eta_d", "f8", (6,)),
+        ("eta_d_dot", "f8", (6,)),
+        ("e", "f8", (6,)),
+        ("lower", "f8", (6,)),
+        ("upper", "f8", (6,)),
+        ("tau", "f8", (6,)),
+        ("achieved_tau", "f8", (6,)),
+        ("commands", "f8", (8,)),
+        ("weights", "f8", (8,)),
+        # funnel_events: DOF re-arms since arming (edge events and new-leg re-arms), rearms per DOF;
+        # rho_inf: the ρ∞ per DOF of the funnel flown (0 without one)
+        ("mu_hat", "f8"),
+        ("funnel_events", "i4"),
+        ("rearms", "i4", (6,)),
+        ("rho_inf", "f8", (6,)),
+        ("stage_s", "f8", (8,)),
+        ("clock_offset", "f8"),  # the sensor link's local − plant clock: t − clock_offset is plant time
+    ]
+)
 
 
 @dataclass
@@ -307,8 +347,14 @@ class _Latest:
 class Autopilot:
     """The vehicle program's loop body. `tick(now)` once per period (or per lockstep frame)."""
 
-    def __init__(self, config: AutopilotConfig, sensors: SensorSource, bus: ThrusterBus,
-                 timer: TickTimer | None = None, log_path: Path | None = None) -> None:
+    def __init__(
+        self,
+        config: AutopilotConfig,
+        sensors: SensorSource,
+        bus: ThrusterBus,
+        timer: TickTimer | None = None,
+        log_path: Path | None = None,
+    ) -> None:
         self.config = c = config
         self.sensors = sensors
         self.bus = bus
@@ -324,7 +370,9 @@ class Autopilot:
             self.estimator = PerfectStateEstimator()
         else:
             self.estimator = NavFilter(c.estimator_params, c.vehicle)
-        self._log = RecordLog(log_path, LOG_DTYPE, meta={"rate_hz": c.rate_hz}) if log_path is not None else None
+        self._log = (
+            RecordLog(log_path, LOG_DTYPE, meta={"rate_hz": c.rate_hz}) if log_path is not None else None
+        )
 
         self.now = 0.0
         self.armed = False
@@ -350,8 +398,13 @@ class Autopilot:
         self._upper = np.zeros(6)
         self._mu_hat = 0.0
         self.params: ParamStore | None = None  # live FS_FUNNEL, PPA_RHO_NSIG, PPA_RHO_NAV (else the config's)
-        self._requested_funnel = (c.gains.funnel if isinstance(c.gains, PPATCGains) else
-                                  self.controller.funnel.spec if isinstance(self.controller, PPATC) else FunnelSpec())
+        self._requested_funnel = (
+            c.gains.funnel
+            if isinstance(c.gains, PPATCGains)
+            else self.controller.funnel.spec
+            if isinstance(self.controller, PPATC)
+            else FunnelSpec()
+        )
         self._rearms = np.zeros(6, dtype=np.int64)  # DOF re-arms since arming, per DOF
         self._rearms_total = 0
         self._ctl_events = np.zeros(6, dtype=np.int64)  # the controller's Funnel.events as last seen
@@ -369,7 +422,9 @@ class Autopilot:
         self._motor_test: tuple[MotorTest, float] | None = None
         self._next_health = 0.0
         self._next_stats = 0.0
-        self._stats_window = max(1, round(self.timer.rate_hz * STATS_PERIOD_S))  # ticks behind the telemetry figures
+        self._stats_window = max(
+            1, round(self.timer.rate_hz * STATS_PERIOD_S)
+        )  # ticks behind the telemetry figures
         self._loop_stats = LoopStats(rate_hz=c.rate_hz)
         self._offline_announced = [False] * N_THRUSTERS
         self._aiding_lost = {SensorKind.DVL: False, SensorKind.USBL: False}
@@ -453,8 +508,10 @@ class Autopilot:
         """The filter broke (a singular innovation covariance, a non-finite state): start a fresh
         one, which aligns again from the next samples, and let the failsafe act on the gap."""
         self.estimator_failures += 1
-        self._announce(f"Failsafe: estimator failed ({type(exc).__name__}: {exc}): restarting it",
-                       mavlink.MAV_SEVERITY_CRITICAL)
+        self._announce(
+            f"Failsafe: estimator failed ({type(exc).__name__}: {exc}): restarting it",
+            mavlink.MAV_SEVERITY_CRITICAL,
+        )
         self._estimate = None
         self._latest = _Latest()
         if isinstance(self.estimator, NavFilter):
@@ -575,7 +632,12 @@ class Autopilot:
             return True
         if self._sigma_n < 2 * self._sigma_window:
             return False
-        return bool(np.all(np.nanmax(self._window(0), axis=0) >= (1.0 - SETTLED_FALL) * np.nanmax(self._window(1), axis=0)))
+        return bool(
+            np.all(
+                np.nanmax(self._window(0), axis=0)
+                >= (1.0 - SETTLED_FALL) * np.nanmax(self._window(1), axis=0)
+            )
+        )
 
     def _sample_sigma(self) -> None:
         est = self._estimate
@@ -585,8 +647,9 @@ class Autopilot:
         ring[self._sigma_n % len(ring)] = np.sqrt(np.maximum(np.diag(est.covariance)[:6], 0.0))
         self._sigma_n += 1
 
-    def funnel_failures(self, rho_inf: float | None = None, nsigma: float | None = None,
-                        widen: bool | None = None) -> list[str]:
+    def funnel_failures(
+        self, rho_inf: float | None = None, nsigma: float | None = None, widen: bool | None = None
+    ) -> list[str]:
         """Why the requested funnel cannot be flown on this navigation (PPA_RHO_NAV = 0 only):
         [] when it can, when the controller has no funnel, or before the filter gives a σ."""
         widen = self._widen() if widen is None else widen
@@ -612,7 +675,9 @@ class Autopilot:
     def _sized_funnel(self, ctl: PPATC, settled: bool) -> FunnelSpec:
         """The requested funnel, widened to n_σ σ of the navigation; a new `Funnel` when it differs."""
         sigma = self.steady_sigma()
-        if not settled and sigma is not None and self._sigma_n:  # still falling: its newest σ, not the window's
+        if (
+            not settled and sigma is not None and self._sigma_n
+        ):  # still falling: its newest σ, not the window's
             sigma = self._sigma_ring[(self._sigma_n - 1) % len(self._sigma_ring)]  # largest (pre-convergence)
         spec = self._requested_funnel
         if sigma is not None and self._widen():
@@ -621,10 +686,12 @@ class Autopilot:
             ctl.funnel = Funnel(spec)
             wide = np.flatnonzero(np.asarray(spec.rho_inf) > np.asarray(self._requested_funnel.rho_inf))
             if wide.size:
-                self._announce(f"Funnel: {'' if settled else 'provisional until the navigation settles: '}"
-                               "rho_inf widened to " + ", ".join(
-                                   f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g} {DOF_UNITS[i]}" for i in wide)
-                               + f" ({self._nsigma():g} sigma of the navigation)")
+                self._announce(
+                    f"Funnel: {'' if settled else 'provisional until the navigation settles: '}"
+                    "rho_inf widened to "
+                    + ", ".join(f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g} {DOF_UNITS[i]}" for i in wide)
+                    + f" ({self._nsigma():g} sigma of the navigation)"
+                )
         self._rho_inf[:] = spec.rho_inf
         return spec
 
@@ -646,8 +713,11 @@ class Autopilot:
         ctl.funnel.reset(now, tracking_error(state.eta, ref.eta_d))
         self._ctl_events[:] = 0
         self._ctl_events_total = 0
-        self._announce(f"Funnel: engaged at t={now:.2f} s on the settled navigation: rho_inf " + ", ".join(
-            f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g}" for i in range(6)) + f", delta {min(spec.delta):.2g}..{max(spec.delta):.2g}")
+        self._announce(
+            f"Funnel: engaged at t={now:.2f} s on the settled navigation: rho_inf "
+            + ", ".join(f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g}" for i in range(6))
+            + f", delta {min(spec.delta):.2g}..{max(spec.delta):.2g}"
+        )
 
     def _new_leg(self, now: float, state: VehicleState, ref: Reference, f: Funnel) -> None:
         """Re-engage only the DOFs whose error under the new reference lies outside the funnel
@@ -679,19 +749,26 @@ class Autopilot:
             return
         more = ""
         if self._rearm_held:
-            more = f"; {self._rearm_held} more since the last message ({self._dof_list(self._rearm_held_mask)})"
+            more = (
+                f"; {self._rearm_held} more since the last message ({self._dof_list(self._rearm_held_mask)})"
+            )
         self._rearm_text_next = now + REARM_TEXT_PERIOD_S
         self._rearm_held = 0
         self._rearm_held_mask[:] = False
-        self._announce(f"Funnel: {self._dof_list(new > 0)} {why} at t={now:.2f} s, re-armed "
-                       f"({self._rearms_total} since engagement{more})", mavlink.MAV_SEVERITY_WARNING)
+        self._announce(
+            f"Funnel: {self._dof_list(new > 0)} {why} at t={now:.2f} s, re-armed "
+            f"({self._rearms_total} since engagement{more})",
+            mavlink.MAV_SEVERITY_WARNING,
+        )
 
     def _flush_rearms(self, now: float) -> None:
         """The re-arms held back by the rate limit, once it allows (HEALTH_PERIOD_S)."""
         if self._rearm_held and now >= self._rearm_text_next:
             self._rearm_text_next = now + REARM_TEXT_PERIOD_S
-            text = (f"Funnel: {self._rearm_held} more re-arms ({self._dof_list(self._rearm_held_mask)}), the last at "
-                    f"t={self._rearm_held_t:.2f} s ({self._rearms_total} since engagement)")
+            text = (
+                f"Funnel: {self._rearm_held} more re-arms ({self._dof_list(self._rearm_held_mask)}), the last at "
+                f"t={self._rearm_held_t:.2f} s ({self._rearms_total} since engagement)"
+            )
             self._rearm_held = 0
             self._rearm_held_mask[:] = False
             self._announce(text, mavlink.MAV_SEVERITY_WARNING)
@@ -711,14 +788,17 @@ class Autopilot:
         self.failsafe |= Failsafe.FUNNEL
         dofs = self._dof_list(mask)
         if action is FunnelFailsafeAction.HOLD:
-            self._announce(f"Failsafe: funnel lost ({dofs}) at t={now:.2f} s: holding position",
-                           mavlink.MAV_SEVERITY_CRITICAL)
+            self._announce(
+                f"Failsafe: funnel lost ({dofs}) at t={now:.2f} s: holding position",
+                mavlink.MAV_SEVERITY_CRITICAL,
+            )
             if self.mode is not FlightMode.SURFACE:  # already surfacing: that is safer still
                 self._enter(FlightMode.HOLD)
                 self._hold = hold_reference(est.eta)  # where it is, not the reference it lost
         else:
-            self._announce(f"Failsafe: funnel lost ({dofs}) at t={now:.2f} s: surfacing",
-                           mavlink.MAV_SEVERITY_CRITICAL)
+            self._announce(
+                f"Failsafe: funnel lost ({dofs}) at t={now:.2f} s: surfacing", mavlink.MAV_SEVERITY_CRITICAL
+            )
             if self.mode is not FlightMode.SURFACE:
                 self._enter(FlightMode.SURFACE)
 
@@ -764,7 +844,9 @@ class Autopilot:
         failures: list[str] = []
         h = self.estimator.health()
         if not h.initialized:
-            failures.append("Estimator: not initialised" + (f" ({'; '.join(h.problems)})" if h.problems else ""))
+            failures.append(
+                "Estimator: not initialised" + (f" ({'; '.join(h.problems)})" if h.problems else "")
+            )
         elif not h.converged:
             failures.append("Estimator: not converged (" + "; ".join(h.problems) + ")")
         for k in range(N_THRUSTERS):
@@ -779,20 +861,27 @@ class Autopilot:
             failures.append("Mission: none loaded for AUTO")
         return failures
 
-    def _stale_sensors(self, now: float, kinds: tuple[SensorKind, ...] = ESTIMATED_SENSORS,
-                       at_least_s: float = 0.0) -> list[str]:
+    def _stale_sensors(
+        self, now: float, kinds: tuple[SensorKind, ...] = ESTIMATED_SENSORS, at_least_s: float = 0.0
+    ) -> list[str]:
         """The sensors older than their stale age (and than `at_least_s`), described."""
         out = []
         if self.config.estimator is EstimatorKind.PERFECT:
             age = now - self.sensors.last_perfect_arrival
             if age > max(5.0 * self.dt, at_least_s):
-                out.append("Sensor perfect state: " + ("never received" if math.isinf(age) else f"stale ({age:.2f} s)"))
+                out.append(
+                    "Sensor perfect state: "
+                    + ("never received" if math.isinf(age) else f"stale ({age:.2f} s)")
+                )
             return out
         p = self.config.estimator_params
         for kind in kinds:
             age = now - self.sensors.last_arrival(kind)
             if age > max(p.stale_after_s(kind), at_least_s):
-                out.append(f"Sensor {kind.value}: " + ("never received" if math.isinf(age) else f"stale ({age:.2f} s)"))
+                out.append(
+                    f"Sensor {kind.value}: "
+                    + ("never received" if math.isinf(age) else f"stale ({age:.2f} s)")
+                )
         return out
 
     def _check_failsafes(self, now: float) -> None:
@@ -852,7 +941,9 @@ class Autopilot:
             if not self.mission:
                 return ["AUTO: no mission loaded"]
             try:
-                legs = build_plan(self.mission[first:], self.now, start, self.config.guidance, first_seq=first)
+                legs = build_plan(
+                    self.mission[first:], self.now, start, self.config.guidance, first_seq=first
+                )
             except ValueError as exc:
                 return [f"AUTO: mission cannot be flown: {exc}"]
             self._guidance = MissionGuidance(legs)
@@ -951,7 +1042,9 @@ class Autopilot:
         if self.armed:
             return ["Motor test: disarmed only"]
         if not (test.thruster >= 1 and test.thruster + test.count - 1 <= N_THRUSTERS):
-            return [f"Motor test: thrusters {test.thruster}..{test.thruster + test.count - 1} outside 1..{N_THRUSTERS}"]
+            return [
+                f"Motor test: thrusters {test.thruster}..{test.thruster + test.count - 1} outside 1..{N_THRUSTERS}"
+            ]
         if not (math.isfinite(test.command) and -1.0 <= test.command <= 1.0 and test.duration_s > 0):
             return ["Motor test: command must be in [-1, 1] and duration positive"]
         self._motor_test = (test, self.now + test.duration_s)
@@ -971,8 +1064,13 @@ class Autopilot:
                 done(not failed, "; ".join(failed))
 
         for k in request.thrusters:
-            self.bus.start_fault_injection(k - 1, int(request.kind), loss=request.severity,
-                                           tau_s=max(request.time_constant_s, 1e-3), on_done=finished)
+            self.bus.start_fault_injection(
+                k - 1,
+                int(request.kind),
+                loss=request.severity,
+                tau_s=max(request.time_constant_s, 1e-3),
+                on_done=finished,
+            )
         return []
 
     def on_failsafe(self, event: FailsafeEvent) -> None:
@@ -991,19 +1089,35 @@ class Autopilot:
         if self.now >= self._next_stats:
             self._next_stats = self.now + STATS_PERIOD_S
             compute, jitter = self.timer.recent(self._stats_window)  # the last second: not the whole ring
-            self._loop_stats = LoopStats(self.timer.rate_hz, compute.p50_s, compute.p99_s, compute.max_s,
-                                         jitter.p99_s, self.timer.overruns)
+            self._loop_stats = LoopStats(
+                self.timer.rate_hz,
+                compute.p50_s,
+                compute.p99_s,
+                compute.max_s,
+                jitter.p99_s,
+                self.timer.overruns,
+            )
         est = self._estimate
         esc = tuple(self._esc_telemetry(k) for k in range(N_THRUSTERS))
         return VehicleSnapshot(
-            time_s=self.now, armed=self.armed, mode=self.mode, failsafe=self.failsafe,
+            time_s=self.now,
+            armed=self.armed,
+            mode=self.mode,
+            failsafe=self.failsafe,
             eta=est.eta if est is not None else np.zeros(6),
             eta_dot=est.eta_dot if est is not None else np.zeros(6),
-            error=self._e.copy(), funnel_lower=self._lower.copy(), funnel_upper=self._upper.copy(),
-            funnel_rearms=self._rearms.astype(float), funnel_rho_inf=self._rho_inf.copy(),
-            thruster_command=self._u.copy(), esc=esc, loop=self._loop_stats, mission_seq=self.mission_seq,
-            mission_state=self.mission_state, sensors_healthy=not self.failsafe & Failsafe.SENSORS,
-        )  # fmt: skip
+            error=self._e.copy(),
+            funnel_lower=self._lower.copy(),
+            funnel_upper=self._upper.copy(),
+            funnel_rearms=self._rearms.astype(float),
+            funnel_rho_inf=self._rho_inf.copy(),
+            thruster_command=self._u.copy(),
+            esc=esc,
+            loop=self._loop_stats,
+            mission_seq=self.mission_seq,
+            mission_state=self.mission_state,
+            sensors_healthy=not self.failsafe & Failsafe.SENSORS,
+        )
 
     def _esc_telemetry(self, k: int) -> EscTelemetry:
         s = self.bus.state(k)
@@ -1011,8 +1125,15 @@ class Autopilot:
         st = s.status
         if st is None:
             return EscTelemetry(online=online, healthy=online and s.health == ThrusterHealth.OK)
-        return EscTelemetry(float(st.rpm), st.voltage_V, st.current_A, st.temperature_K - KELVIN_OFFSET,
-                            st.error_count, online, s.health == ThrusterHealth.OK)
+        return EscTelemetry(
+            float(st.rpm),
+            st.voltage_V,
+            st.current_A,
+            st.temperature_K - KELVIN_OFFSET,
+            st.error_count,
+            online,
+            s.health == ThrusterHealth.OK,
+        )
 
     # ------------------------------------------------------------------------ log
     def _log_row(self, now: float) -> None:

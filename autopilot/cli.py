@@ -36,7 +36,6 @@ from autopilot.app import (
     EstimatorKind,
     FaultAllocation,
 )
-from autopilot.mavlink.vehicle_api import FunnelFailsafeAction
 from autopilot.control import (
     AdaptiveGains,
     ControllerKind,
@@ -56,6 +55,7 @@ from autopilot.loop import (
 from autopilot.mavlink.links import DEFAULT_LINKS, LinkSpec
 from autopilot.mavlink.mission import from_wpl
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
+from autopilot.mavlink.vehicle_api import FunnelFailsafeAction
 from autopilot.modes import FlightMode
 from autopilot.params_store import ParamFileError, ParamStore
 from autopilot.process import (
@@ -87,7 +87,9 @@ log = logging.getLogger("obfn-autopilot")
 # SIL world's instantaneous thrusters, as the paper's τ = B0 u) to the datasheet's 50 ms.
 ESC_CURVE = ThrusterCurve(time_constant_min_s=0.0)
 
-IDLE_NODE_STATUS_S = 0.5  # lockstep, waiting for frames: NodeStatus on the wall clock (the plant waits for it)
+IDLE_NODE_STATUS_S = (
+    0.5  # lockstep, waiting for frames: NodeStatus on the wall clock (the plant waits for it)
+)
 CONTROLLERS = {k.value: k for k in ControllerKind}
 CTL_TYPE_KINDS = (ControllerKind.PPATC, ControllerKind.PPATC_PAPER, ControllerKind.ATC, ControllerKind.PID)
 
@@ -107,10 +109,15 @@ def gains_from_params(store: ParamStore, kind: ControllerKind, funnel: FunnelSpe
     if kind is ControllerKind.PID:
         return PIDGains()
     adaptive = AdaptiveGains(
-        lam=store.get(P.PPA_LAMBDA), k2=store.get(P.PPA_K2), sigma=store.get(P.PPA_SIGMA),
-        tau_w=store.get(P.PPA_TAU_W), tau_mu=store.get(P.PPA_TAU_MU), beta=store.get(P.PPA_BETA),
-        gamma=store.get(P.PPA_GAMMA), rbf=RbfSpec(width=store.get(P.PPA_RBF_B)),
-    )  # fmt: skip
+        lam=store.get(P.PPA_LAMBDA),
+        k2=store.get(P.PPA_K2),
+        sigma=store.get(P.PPA_SIGMA),
+        tau_w=store.get(P.PPA_TAU_W),
+        tau_mu=store.get(P.PPA_TAU_MU),
+        beta=store.get(P.PPA_BETA),
+        gamma=store.get(P.PPA_GAMMA),
+        rbf=RbfSpec(width=store.get(P.PPA_RBF_B)),
+    )
     return PPATCGains(adaptive=adaptive, funnel=funnel)
 
 
@@ -118,8 +125,12 @@ def funnel_from_params(store: ParamStore) -> FunnelSpec:
     """The requested funnel: PPA_RHO_INF, PPA_RHO_K, PPA_DELTA (δ at least 1e-3, Remark 3) for
     every DOF, ρ0_min at least 3 ρ∞ (eq. 5 must decrease from the smallest ρ0)."""
     rho_inf = store.get(P.PPA_RHO_INF)
-    return FunnelSpec(rho_inf=rho_inf, k=store.get(P.PPA_RHO_K), delta=max(store.get(P.PPA_DELTA), 1e-3),
-                      rho0_min=max(FunnelSpec().rho0_min[0], 3.0 * rho_inf))
+    return FunnelSpec(
+        rho_inf=rho_inf,
+        k=store.get(P.PPA_RHO_K),
+        delta=max(store.get(P.PPA_DELTA), 1e-3),
+        rho0_min=max(FunnelSpec().rho0_min[0], 3.0 * rho_inf),
+    )
 
 
 def describe_bus(config: BusConfig) -> str:
@@ -130,10 +141,18 @@ def describe_bus(config: BusConfig) -> str:
 
 def write_timing(path: Path, s: LoopTiming) -> None:
     """The loop's figures as JSON (seconds): per stage, core, whole tick, jitter, overruns."""
-    pct = lambda p: {"p50": p.p50_s, "p99": p.p99_s, "max": p.max_s}  # noqa: E731
-    doc = {"rate_hz": s.rate_hz, "ticks": s.ticks, "window": s.window, "overruns": s.overruns, "missed": s.missed,
-           "stages": {st.name.lower(): pct(s.stage(st)) for st in Stage}, "core": pct(s.core),
-           "compute": pct(s.compute), "jitter": pct(s.jitter)}  # fmt: skip
+    pct = lambda p: {"p50": p.p50_s, "p99": p.p99_s, "max": p.max_s}
+    doc = {
+        "rate_hz": s.rate_hz,
+        "ticks": s.ticks,
+        "window": s.window,
+        "overruns": s.overruns,
+        "missed": s.missed,
+        "stages": {st.name.lower(): pct(s.stage(st)) for st in Stage},
+        "core": pct(s.core),
+        "compute": pct(s.compute),
+        "jitter": pct(s.jitter),
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(doc, indent=1) + "\n")
 
@@ -144,18 +163,31 @@ def build_parser() -> argparse.ArgumentParser:
     timing.add_argument("--lockstep", action="store_true", help="tick on the plant's sensor frames (default)")
     timing.add_argument("--realtime", action="store_true", help="tick on the monotonic clock")
     p.add_argument("--rate", type=float, default=None, help="loop rate, Hz (default: LOOP_RATE_HZ, 400)")
-    p.add_argument("--sensors", choices=("perfect", "default"), default="default",
-                   help="perfect: the plant's exact state; default: the navigation filter")
+    p.add_argument(
+        "--sensors",
+        choices=("perfect", "default"),
+        default="default",
+        help="perfect: the plant's exact state; default: the navigation filter",
+    )
     p.add_argument("--sensor-port", type=int, default=DEFAULT_SENSOR_PORT)
-    p.add_argument("--surface-calibration", type=float, default=1.0, metavar="S",
-                   help="take the mean pressure of the first S seconds as the surface (0: standard atmosphere)")
+    p.add_argument(
+        "--surface-calibration",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="take the mean pressure of the first S seconds as the surface (0: standard atmosphere)",
+    )
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default=None, help="default: CTL_TYPE")
     p.add_argument("--fault-allocation", choices=[f.value for f in FaultAllocation], default="reallocate")
     p.add_argument("--mission", type=Path, default=None, help="QGC WPL 110 mission to load at start")
     p.add_argument("--arm", choices=("auto", "hold"), default=None, help="arm in this mode once ready")
     p.add_argument("--duration", type=float, default=math.inf, help="stop after this much loop time, s")
-    p.add_argument("--log", type=Path, default=None, help="tick log (read with autopilot.loop.read_record_log)")
-    p.add_argument("--timing-json", type=Path, default=None, help="write the loop's timing figures here at exit")
+    p.add_argument(
+        "--log", type=Path, default=None, help="tick log (read with autopilot.loop.read_record_log)"
+    )
+    p.add_argument(
+        "--timing-json", type=Path, default=None, help="write the loop's timing figures here at exit"
+    )
     p.add_argument("--mavlink", action="append", default=[], metavar="URL", help="another MAVLink link")
     p.add_argument("--no-mavlink", action="store_true", help="no MAVLink links at all")
     p.add_argument("--no-default-links", action="store_true", help="only the --mavlink links")
@@ -178,12 +210,20 @@ def main(argv: list[str] | None = None) -> int:
         kind = CONTROLLERS[args.controller] if args.controller else CTL_TYPE_KINDS[params.get(P.CTL_TYPE)]
         estimator = EstimatorKind.PERFECT if args.sensors == "perfect" else EstimatorKind.NAV_FILTER
         funnel = funnel_from_params(params)  # every sensor mode; the loop widens it to the navigation's σ
-        config = AutopilotConfig(rate_hz=rate, controller=kind, gains=gains_from_params(params, kind, funnel),
-                                 estimator=estimator, estimator_params=P.estimator_params(params),
-                                 fault_allocation=FaultAllocation(args.fault_allocation),
-                                 fs_funnel=FunnelFailsafeAction(params.get(P.FS_FUNNEL)),
-                                 funnel_nsigma=params.get(P.PPA_RHO_NSIG), funnel_widen=bool(params.get(P.PPA_RHO_NAV)))
-        mission = from_wpl(args.mission.read_text(encoding="ascii"), str(args.mission)) if args.mission else None
+        config = AutopilotConfig(
+            rate_hz=rate,
+            controller=kind,
+            gains=gains_from_params(params, kind, funnel),
+            estimator=estimator,
+            estimator_params=P.estimator_params(params),
+            fault_allocation=FaultAllocation(args.fault_allocation),
+            fs_funnel=FunnelFailsafeAction(params.get(P.FS_FUNNEL)),
+            funnel_nsigma=params.get(P.PPA_RHO_NSIG),
+            funnel_widen=bool(params.get(P.PPA_RHO_NAV)),
+        )
+        mission = (
+            from_wpl(args.mission.read_text(encoding="ascii"), str(args.mission)) if args.mission else None
+        )
         links = () if args.no_mavlink else (() if args.no_default_links else DEFAULT_LINKS)
         links += tuple(LinkSpec.parse(u) for u in args.mavlink)
         bus_config = config_from_args(args)
@@ -200,9 +240,13 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.monotonic()
     clock = sim if lockstep else (lambda: time.monotonic() - t_start)
     try:
-        receiver = SensorLinkReceiver(link_config, ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME, clock)
+        receiver = SensorLinkReceiver(
+            link_config, ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME, clock
+        )
     except OSError as exc:
-        print(f"obfn-autopilot: cannot open the sensor link on udp {link_config.host}:{link_config.port}: {exc}")
+        print(
+            f"obfn-autopilot: cannot open the sensor link on udp {link_config.host}:{link_config.port}: {exc}"
+        )
         return 1
     try:
         commander = ThrusterCommander(open_bus(bus_config), clock=clock, curve=ESC_CURVE)
@@ -215,8 +259,11 @@ def main(argv: list[str] | None = None) -> int:
     app.params = params  # FS_FUNNEL, PPA_RHO_NSIG, PPA_RHO_NAV live (the server holds the same store)
     server = None
     if links:
-        server = MavlinkServer(app, MavlinkConfig(links=links, param_file=args.param_file,
-                                                  mission_file=args.mission_file), params)
+        server = MavlinkServer(
+            app,
+            MavlinkConfig(links=links, param_file=args.param_file, mission_file=args.mission_file),
+            params,
+        )
         app.telemetry = server
         if server.mission:
             app.mission_changed(server.mission)
@@ -224,9 +271,12 @@ def main(argv: list[str] | None = None) -> int:
         app.mission_changed(mission)
     if args.arm is not None:
         app.autostart = FlightMode.AUTO if args.arm == "auto" else FlightMode.HOLD
-    print(f"obfn-autopilot: {'lockstep' if lockstep else 'real time'} at {rate:g} Hz, {kind.value}, sensors "
-          f"{args.sensors}; sensor link udp {receiver.address[0]}:{receiver.address[1]}, CAN "
-          f"{describe_bus(bus_config)}; MAVLink {', '.join(s.url for s in links) or 'off'}", flush=True)
+    print(
+        f"obfn-autopilot: {'lockstep' if lockstep else 'real time'} at {rate:g} Hz, {kind.value}, sensors "
+        f"{args.sensors}; sensor link udp {receiver.address[0]}:{receiver.address[1]}, CAN "
+        f"{describe_bus(bus_config)}; MAVLink {', '.join(s.url for s in links) or 'off'}",
+        flush=True,
+    )
 
     duration = args.duration
     freeze_heap()
@@ -244,8 +294,12 @@ def main(argv: list[str] | None = None) -> int:
                     wall = time.monotonic()
                     if wall - announced >= IDLE_NODE_STATUS_S:  # the plant starts when it hears us
                         announced = wall
-                        commander.transport.broadcast(NODE_STATUS, NodeStatus(uptime_sec=int(sim.now)).encode(),
-                                                      commander.node_id, PRIORITY_NODE_STATUS)
+                        commander.transport.broadcast(
+                            NODE_STATUS,
+                            NodeStatus(uptime_sec=int(sim.now)).encode(),
+                            commander.node_id,
+                            PRIORITY_NODE_STATUS,
+                        )
                     commander.poll(defer_telemetry=True)  # ESC telemetry waits for the tick it belongs to
                     if server is not None:
                         server.poll(sim.now)
@@ -255,10 +309,13 @@ def main(argv: list[str] | None = None) -> int:
                 return t
 
             between = SocketWait(server, frame_fd=receiver.fileno()) if server is not None else None
-            run_lockstep(wait_frame, app.tick, lambda: stop.is_set() or sim.now >= duration, timer, between=between)
+            run_lockstep(
+                wait_frame, app.tick, lambda: stop.is_set() or sim.now >= duration, timer, between=between
+            )
         else:  # between ticks: MAVLink answered as it arrives (a mission item per round trip, not per tick)
-            FixedRateLoop(rate, timer, clock=clock, between=SocketWait(server) if server is not None else None).run(
-                app.tick, lambda: stop.is_set() or app.now >= duration)
+            FixedRateLoop(
+                rate, timer, clock=clock, between=SocketWait(server) if server is not None else None
+            ).run(app.tick, lambda: stop.is_set() or app.now >= duration)
     finally:
         commander.send(np.zeros(8))
         app.close()
@@ -270,9 +327,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.timing_json is not None:
         write_timing(args.timing_json, s)
     stages = ", ".join(f"{st.name.lower()} {s.stage(st).p50_s * 1e6:.0f}" for st in Stage)
-    print(f"obfn-autopilot: stopped at t = {app.now:.3f} s after {s.ticks} ticks; tick p50 "
-          f"{s.compute.p50_s * 1e6:.0f} µs ({stages} µs), core p99 {s.core.p99_s * 1e6:.0f} µs; "
-          f"jitter p99 {s.jitter.p99_s * 1e6:.0f} µs; overruns {s.overruns}", flush=True)
+    print(
+        f"obfn-autopilot: stopped at t = {app.now:.3f} s after {s.ticks} ticks; tick p50 "
+        f"{s.compute.p50_s * 1e6:.0f} µs ({stages} µs), core p99 {s.core.p99_s * 1e6:.0f} µs; "
+        f"jitter p99 {s.jitter.p99_s * 1e6:.0f} µs; overruns {s.overruns}",
+        flush=True,
+    )
     return 0
 
 

@@ -112,8 +112,12 @@ class TickTimer:
 
     begin(deadline) → mark(Stage) after each stage → end(). Stages not marked in a tick count 0."""
 
-    def __init__(self, rate_hz: float, capacity: int = DEFAULT_TIMING_CAPACITY,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self,
+        rate_hz: float,
+        capacity: int = DEFAULT_TIMING_CAPACITY,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be positive and finite, got {rate_hz!r}")
         if capacity < 1:
@@ -250,9 +254,17 @@ class FixedRateLoop:
     """Calls `tick(now)` every 1/rate_hz seconds of `clock`, deadline-scheduled (see module doc);
     with `between`, waits on its input between ticks and services it instead of sleeping."""
 
-    def __init__(self, rate_hz: float, timer: TickTimer | None = None, *, spin_s: float = DEFAULT_SPIN_S,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
-                 between: Between | None = None, max_wakeups: int = DEFAULT_MAX_WAKEUPS) -> None:
+    def __init__(
+        self,
+        rate_hz: float,
+        timer: TickTimer | None = None,
+        *,
+        spin_s: float = DEFAULT_SPIN_S,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        between: Between | None = None,
+        max_wakeups: int = DEFAULT_MAX_WAKEUPS,
+    ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be positive and finite, got {rate_hz!r}")
         if not (math.isfinite(spin_s) and spin_s >= 0):
@@ -333,8 +345,15 @@ def set_realtime_priority(priority: int) -> str | None:
 FrameWait = Callable[[float], float | None]
 
 
-def run_lockstep(wait_frame: FrameWait, tick: Tick, stop: StopFlag, timer: TickTimer,
-                 poll_s: float = 0.1, max_ticks: int | None = None, between: Between | None = None) -> None:
+def run_lockstep(
+    wait_frame: FrameWait,
+    tick: Tick,
+    stop: StopFlag,
+    timer: TickTimer,
+    poll_s: float = 0.1,
+    max_ticks: int | None = None,
+    between: Between | None = None,
+) -> None:
     """Lockstep: each frame's simulated time drives one tick. wait_frame(timeout) returns the
     frame's time, or None when nothing came within timeout (then stop() is checked again).
     With `between` (watching the frame socket too) the wait is `between.wait(poll_s)`; input
@@ -370,8 +389,14 @@ class RecordLog:
     are preallocated: 4 s of slack at 400 Hz by default; if the disk falls further behind, whole
     blocks are dropped and counted, never waited for). `close()` writes what is left and joins the writer."""
 
-    def __init__(self, path: Path, dtype: np.dtype, block_rows: int = 400, meta: dict | None = None,
-                 spare_blocks: int = 4) -> None:
+    def __init__(
+        self,
+        path: Path,
+        dtype: np.dtype,
+        block_rows: int = 400,
+        meta: dict | None = None,
+        spare_blocks: int = 4,
+    ) -> None:
         if block_rows < 1 or spare_blocks < 1:
             raise ValueError("block_rows and spare_blocks must be at least 1")
         self.path = Path(path)
@@ -381,7 +406,7 @@ class RecordLog:
         self.written_rows = 0
         header = {"dtype": self.dtype.descr, "meta": meta or {}}
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")  # noqa: SIM115 - owned by the writer thread until close()
+        self._file = open(self.path, "wb")
         self._file.write(json.dumps(header).encode() + _HEADER_END)
         self._file.flush()
         self._free: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
@@ -463,7 +488,9 @@ def read_record_log(path: Path) -> tuple[np.ndarray, dict]:
         raise ValueError(f"{path}: not a record log (no header line)")
     try:
         header = json.loads(data[:end])
-        dtype = np.dtype([(f[0], f[1]) if len(f) == 2 else (f[0], f[1], tuple(f[2])) for f in header["dtype"]])
+        dtype = np.dtype(
+            [(f[0], f[1]) if len(f) == 2 else (f[0], f[1], tuple(f[2])) for f in header["dtype"]]
+        )
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: bad record log header: {exc}") from exc
     body = data[end + 1 :]

@@ -14,8 +14,10 @@ class FlightMode(IntEnum):
     HOLD = 16  # station keeping at the pose held when entered (ArduSub POSHOLD = 16)
 
     @classmethod
-    def from_custom_mode(cls, number: int) -> "FlightMode":
+    def from_custom_mode(cls, number: int) -> FlightMode:
         try:
             return cls(int(number))
         except ValueError:
-            raise ValueError(f"unknown custom mode {number}; known: {[f'{m.name}={m.value}' for m in cls]}") from None
+            raise ValueError(
+                f"unknown custom mode {number}; known: {[f'{m.name}={m.value}' for m in cls]}"
+            ) from None

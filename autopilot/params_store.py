@@ -58,7 +58,9 @@ class ParamDef(Generic[T]):
 
     def __post_init__(self) -> None:
         if not (0 < len(self.name) <= PARAM_NAME_MAX) or not self.name.isascii() or " " in self.name:
-            raise ValueError(f"parameter name {self.name!r} must be 1..{PARAM_NAME_MAX} ASCII characters, no spaces")
+            raise ValueError(
+                f"parameter name {self.name!r} must be 1..{PARAM_NAME_MAX} ASCII characters, no spaces"
+            )
         if self.type not in (int, float):
             raise ValueError(f"{self.name}: type must be int or float")
         if not (self.minimum <= self.default <= self.maximum):
@@ -67,7 +69,9 @@ class ParamDef(Generic[T]):
             raise ValueError(f"{self.name}: integer range must stay below 2**24 to be exact as REAL32")
 
 
-def _real(name: str, default: float, lo: float, hi: float, units: str, text: str, **kw: object) -> ParamDef[float]:
+def _real(
+    name: str, default: float, lo: float, hi: float, units: str, text: str, **kw: object
+) -> ParamDef[float]:
     return ParamDef(name, float, float(default), float(lo), float(hi), units, text, **kw)  # type: ignore[arg-type]
 
 
@@ -288,5 +292,7 @@ class ParamStore:
         try:
             text = Path(path).read_text(encoding="ascii")
         except UnicodeDecodeError as exc:
-            raise ParamFileError(f"{path}: not an ASCII parameter file ({exc.reason} at byte {exc.start})") from None
+            raise ParamFileError(
+                f"{path}: not an ASCII parameter file ({exc.reason} at byte {exc.start})"
+            ) from None
         return self.load_text(text, str(path))

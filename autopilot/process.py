@@ -14,13 +14,20 @@ from autopilot.loop import set_realtime_priority
 
 
 def add_process_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="run under SCHED_FIFO at priority N (1..99; needs CAP_SYS_NICE); 0: normal scheduling")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run under SCHED_FIFO at priority N (1..99; needs CAP_SYS_NICE); 0: normal scheduling",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
 
 
 def configure_logging(args: argparse.Namespace) -> None:
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s"
+    )
 
 
 def start_process(args: argparse.Namespace, log: logging.Logger) -> threading.Event:

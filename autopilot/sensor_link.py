@@ -82,10 +82,17 @@ RECEIVE_BUFFER_BYTES = 1 << 20
 MAX_DATAGRAM = 65_535
 RESTART_JUMP_S = 0.5  # real time: a plant clock this far behind its last frame has restarted
 
-IMU_FIELDS = (mavlink.HIL_SENSOR_UPDATED_XACC | mavlink.HIL_SENSOR_UPDATED_YACC | mavlink.HIL_SENSOR_UPDATED_ZACC
-              | mavlink.HIL_SENSOR_UPDATED_XGYRO | mavlink.HIL_SENSOR_UPDATED_YGYRO
-              | mavlink.HIL_SENSOR_UPDATED_ZGYRO)  # fmt: skip
-MAG_FIELDS = mavlink.HIL_SENSOR_UPDATED_XMAG | mavlink.HIL_SENSOR_UPDATED_YMAG | mavlink.HIL_SENSOR_UPDATED_ZMAG
+IMU_FIELDS = (
+    mavlink.HIL_SENSOR_UPDATED_XACC
+    | mavlink.HIL_SENSOR_UPDATED_YACC
+    | mavlink.HIL_SENSOR_UPDATED_ZACC
+    | mavlink.HIL_SENSOR_UPDATED_XGYRO
+    | mavlink.HIL_SENSOR_UPDATED_YGYRO
+    | mavlink.HIL_SENSOR_UPDATED_ZGYRO
+)
+MAG_FIELDS = (
+    mavlink.HIL_SENSOR_UPDATED_XMAG | mavlink.HIL_SENSOR_UPDATED_YMAG | mavlink.HIL_SENSOR_UPDATED_ZMAG
+)
 PRESSURE_FIELDS = mavlink.HIL_SENSOR_UPDATED_ABS_PRESSURE
 DVL_ESTIMATOR_TYPE = mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN
 PERFECT_ESTIMATOR_TYPE = mavlink.MAV_ESTIMATOR_TYPE_MOCAP
@@ -100,8 +107,12 @@ def euler_to_quaternion(phi: float, theta: float, psi: float) -> tuple[float, fl
     cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
     cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
     cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)  # fmt: skip
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
 
 
 def quaternion_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
@@ -181,8 +192,12 @@ _KINDS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH, SensorKind.DVL, 
 class SensorLinkReceiver:
     """Reads the sensor link; `poll()` or `wait_frame()`, then `take()` the new records."""
 
-    def __init__(self, config: SensorLinkConfig = SensorLinkConfig(), mode: ClockMode = ClockMode.LOCKSTEP,
-                 clock: Callable[[], float] | None = None) -> None:
+    def __init__(
+        self,
+        config: SensorLinkConfig = SensorLinkConfig(),
+        mode: ClockMode = ClockMode.LOCKSTEP,
+        clock: Callable[[], float] | None = None,
+    ) -> None:
         if mode is ClockMode.REALTIME and clock is None:
             raise ValueError("a real-time sensor link needs the loop's clock, which its frames arrive on")
         self.config = config
@@ -341,7 +356,9 @@ class SensorLinkReceiver:
             self.stats.imu += 1
         if bits & MAG_FIELDS == MAG_FIELDS and _finite(m.xmag, m.ymag, m.zmag):
             phi, theta = self._tilt if self._tilt is not None else self._accel_tilt
-            yaw = heading_from_mag(np.array((m.xmag, m.ymag, m.zmag)), phi, theta, self.config.declination_rad)
+            yaw = heading_from_mag(
+                np.array((m.xmag, m.ymag, m.zmag)), phi, theta, self.config.declination_rad
+            )
             self._records.append(HeadingSample(t, yaw))
             self._last[SensorKind.HEADING] = math.inf
             self.stats.heading += 1

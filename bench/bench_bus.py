@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from bench.harness import Figure
 from autopilot.loop import set_realtime_priority
+from bench.harness import Figure
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.esc_node import SimulatedEscs
@@ -95,11 +95,12 @@ def _esc_process(config: BusConfig, capacity: int, ready, stop, conn, rt_priorit
     while not stop.is_set():
         escs.poll(timeout=0.05)  # waits on the socket
     escs.close()
-    conn.send((stamp.seq[:stamp.n].copy(), stamp.t_ns[:stamp.n].copy()))
+    conn.send((stamp.seq[: stamp.n].copy(), stamp.t_ns[: stamp.n].copy()))
 
 
-def _send_paced(ap: ThrusterCommander, first_seq: int, count: int, rate_hz: float | None,
-                t_send: np.ndarray, spin: bool) -> None:
+def _send_paced(
+    ap: ThrusterCommander, first_seq: int, count: int, rate_hz: float | None, t_send: np.ndarray, spin: bool
+) -> None:
     """Send `count` commands at `rate_hz` (None: as fast as possible), stamping each send.
 
     Without `spin` the gaps are slept (an autopilot loop sleeps to its deadline and leaves the CPU
@@ -126,18 +127,24 @@ def _send_paced(ap: ThrusterCommander, first_seq: int, count: int, rate_hz: floa
         ap.send(_seq_command(seq, u))
 
 
-def _cross_process(rt_priority: int = 0, rate_trials: bool = True) -> tuple[list[float], list[tuple[float, int, float]], int]:
+def _cross_process(
+    rt_priority: int = 0, rate_trials: bool = True
+) -> tuple[list[float], list[tuple[float, int, float]], int]:
     """Latencies (ms) at LATENCY_RATE_HZ, then the rate trials; both sides under SCHED_FIFO at
     `rt_priority` if it is not 0 (and the host allows it)."""
     n_lat = int(LATENCY_RATE_HZ * LATENCY_SECONDS)
-    trials = ([(r, int(r * RATE_TRIAL_SECONDS)) for r in RATE_TRIALS_HZ] + [(None, 20000)]) if rate_trials else []
+    trials = (
+        ([(r, int(r * RATE_TRIAL_SECONDS)) for r in RATE_TRIALS_HZ] + [(None, 20000)]) if rate_trials else []
+    )
     total = n_lat + sum(c for _, c in trials)
     capacity = total + 1000  # the warm-up commands are stamped too
     config = BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, free_udp_port())
     ctx = multiprocessing.get_context("spawn")
     ready, stop = ctx.Event(), ctx.Event()
     parent_end, child_end = ctx.Pipe()
-    child = ctx.Process(target=_esc_process, args=(config, capacity, ready, stop, child_end, rt_priority), daemon=True)
+    child = ctx.Process(
+        target=_esc_process, args=(config, capacity, ready, stop, child_end, rt_priority), daemon=True
+    )
     child.start()
     ap = ThrusterCommander(open_bus(config))
     refused = set_realtime_priority(rt_priority) if rt_priority else "normal scheduling"
@@ -178,7 +185,7 @@ def _cross_process(rt_priority: int = 0, rate_trials: bool = True) -> tuple[list
     lat_lost = int(np.count_nonzero(lat < 0))
     results = []
     for rate, s0, count, wall in spans:
-        rx = first_rx[s0:s0 + count]
+        rx = first_rx[s0 : s0 + count]
         lost = int(np.count_nonzero(rx < 0))
         lag = (rx[rx >= 0].max() - t_send[s0 + count - 1]) * 1e-9 if lost < count else math.inf
         achieved = count / wall
@@ -230,9 +237,17 @@ def _udp_floor() -> list[float]:
                 pass
             t_send[k] = time.monotonic_ns()
             for part in range(3):
-                bus.send(can.Message(arbitration_id=_FLOOR_ID, data=bytes([part]) + k.to_bytes(4, "little"),
-                                     is_extended_id=True), timeout=0)
-        seq, t_rx = parent_end.recv() if parent_end.poll(30) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+                bus.send(
+                    can.Message(
+                        arbitration_id=_FLOOR_ID,
+                        data=bytes([part]) + k.to_bytes(4, "little"),
+                        is_extended_id=True,
+                    ),
+                    timeout=0,
+                )
+        seq, t_rx = (
+            parent_end.recv() if parent_end.poll(30) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        )
     finally:
         bus.shutdown()
         child.join(10)
@@ -281,8 +296,9 @@ def _codec_cost() -> tuple[float, float, float]:
     for _ in range(20):
         t0 = time.perf_counter()
         for _ in range(50):
-            fr = Transfer(transfer_id=1, source_node_id=10, payload=dronecan.uavcan.equipment.esc.RawCommand(
-                cmd=cmd)).to_frames()
+            fr = Transfer(
+                transfer_id=1, source_node_id=10, payload=dronecan.uavcan.equipment.esc.RawCommand(cmd=cmd)
+            ).to_frames()
             t = Transfer()
             t.from_frames([Frame(f.message_id, f.bytes) for f in fr])
         ref.append((time.perf_counter() - t0) / 50 * 1e6)
@@ -294,7 +310,9 @@ class _Detection:
     abrupt_s: float  # 50 % loss (eq. 32) under a steady 0.6 command: onset to UNDERPERFORMING
     abrupt_chatter_s: float  # the same under ±1 chatter at 100 Hz (mean thrust 0.56 of full)
     incipient_s: float  # eq. (33), loss 0.5, τ 5 s, steady 0.6
-    abrupt_gaps_s: float  # the abrupt loss under 0.6 for 0.2 s, 0.05 (too small to judge) for 0.1 s, repeating
+    abrupt_gaps_s: (
+        float  # the abrupt loss under 0.6 for 0.2 s, 0.05 (too small to judge) for 0.1 s, repeating
+    )
     effectiveness: float  # the allocator's weight for the abrupt thruster 2 s after onset
     reversal_alarms: int  # UNDERPERFORMING raised on a healthy bank, full reversals
     reversal_deficits: int  # healthy Status judged a deficit there (each one short of an alarm)
@@ -331,14 +349,16 @@ def _detection() -> _Detection:
         """±1 square waves: reverse for `neg` of every `period` ticks (PPATC-like chatter)."""
         return np.array([-1.0 if k % period < neg else 1.0 for period, neg in patterns])
 
-    steady = lambda k: np.full(8, 0.6)  # noqa: E731
-    forward_chatter = lambda k: chatter(k, ((4, 1),) * 8)  # noqa: E731  100 Hz, 3/4 forward
-    gaps = lambda k: np.full(8, 0.6 if k % 120 < 80 else 0.05)  # noqa: E731  a third of the time unjudged
+    steady = lambda k: np.full(8, 0.6)
+    forward_chatter = lambda k: chatter(k, ((4, 1),) * 8)
+    gaps = lambda k: np.full(8, 0.6 if k % 120 < 80 else 0.05)
     delays, weight = [], math.nan
-    for label, kind, shape, command in (("abrupt", 4, {"loss": 0.5}, steady),
-                                        ("abrupt-chatter", 4, {"loss": 0.5}, forward_chatter),
-                                        ("incipient", 5, {"loss": 0.5, "tau_s": 5.0}, steady),
-                                        ("abrupt-gaps", 4, {"loss": 0.5}, gaps)):
+    for label, kind, shape, command in (
+        ("abrupt", 4, {"loss": 0.5}, steady),
+        ("abrupt-chatter", 4, {"loss": 0.5}, forward_chatter),
+        ("incipient", 5, {"loss": 0.5, "tau_s": 5.0}, steady),
+        ("abrupt-gaps", 4, {"loss": 0.5}, gaps),
+    ):
         bank, escs, ap = setup(f"bench-detect-{label}")
         k = 0
         while bank.t < 1.0:
@@ -371,7 +391,9 @@ def _detection() -> _Detection:
         t = k * dt
         due = t >= next_change
         if due.any():
-            reversal_u = np.where(due, -np.sign(reversal_u), reversal_u)  # full-thrust reversals every 0.1-0.5 s
+            reversal_u = np.where(
+                due, -np.sign(reversal_u), reversal_u
+            )  # full-thrust reversals every 0.1-0.5 s
             next_change = np.where(due, t + rng.uniform(0.1, 0.5, 8), next_change)
         return reversal_u
 
@@ -383,15 +405,28 @@ def _detection() -> _Detection:
         while bank.t < seconds:
             tick(bank, escs, ap, command(k))
             k += 1
-            now_flagged = np.array([bool(ap.state(i).health & ThrusterHealth.UNDERPERFORMING) for i in range(8)])
+            now_flagged = np.array(
+                [bool(ap.state(i).health & ThrusterHealth.UNDERPERFORMING) for i in range(8)]
+            )
             alarms += int(np.count_nonzero(now_flagged & ~flagged))
             flagged = now_flagged
         counts.append((alarms, int(ap.monitor.deficits.sum()), int(ap.monitor.judged.sum())))
         escs.close()
         ap.close()
     (rev_alarms, rev_deficits, rev_judged), (ch_alarms, ch_deficits, ch_judged) = counts
-    return _Detection(delays[0], delays[1], delays[2], delays[3], weight, rev_alarms, rev_deficits, ch_alarms, ch_deficits,
-                      rev_judged + ch_judged, seconds * 8)
+    return _Detection(
+        delays[0],
+        delays[1],
+        delays[2],
+        delays[3],
+        weight,
+        rev_alarms,
+        rev_deficits,
+        ch_alarms,
+        ch_deficits,
+        rev_judged + ch_judged,
+        seconds * 8,
+    )
 
 
 def run() -> list[Figure]:
@@ -408,54 +443,148 @@ def run() -> list[Figure]:
     best = max(sustained) if sustained else 0.0
     t_cross = 5.0 * math.log(0.5 / 0.2)  # eq. (33): delivered share 1 − k falls below 0.7
     figures = [
-        Figure("RawCommand encode + decode", enc_us + dec_us, "µs", "<= 50 µs", enc_us + dec_us <= 50.0,
-               "payload (DSDL-compiled codec) + dronecan framing into 3 CAN frames, then reassembly, CRC, decode"),
+        Figure(
+            "RawCommand encode + decode",
+            enc_us + dec_us,
+            "µs",
+            "<= 50 µs",
+            enc_us + dec_us <= 50.0,
+            "payload (DSDL-compiled codec) + dronecan framing into 3 CAN frames, then reassembly, CRC, decode",
+        ),
         Figure("RawCommand encode", enc_us, "µs", "", None, "median of 100 batches of 100, no bus I/O"),
         Figure("RawCommand decode", dec_us, "µs", "", None, "median of 100 batches of 100, no bus I/O"),
-        Figure("pydronecan encode + decode (reference)", ref_us, "µs", "", None,
-               "dronecan's own serialiser and Transfer.to_frames/from_frames, for scale"),
-        Figure("command-to-ESC latency p50", p50, "ms", "", None,
-               f"udp_multicast across processes at {LATENCY_RATE_HZ:.0f} Hz for {LATENCY_SECONDS:.0f} s: "
-               "send() called to the 8th ESC node's backend"),
-        Figure("command-to-ESC latency p99", p99, "ms", "<= 1 ms", p99 <= 1.0,
-               f"as p50, normal scheduling; {lat_lost} of {int(LATENCY_RATE_HZ * LATENCY_SECONDS)} commands lost"),
-        Figure(f"command-to-ESC latency p99, SCHED_FIFO {RT_PRIORITY}", rt_p99, "ms", "<= 1 ms", rt_p99 <= 1.0,
-               f"the same with both processes under SCHED_FIFO {RT_PRIORITY} (--rt-priority, as PX4 and ArduPilot "
-               f"run on Linux); p50 {float(np.percentile(rt_latencies, 50)) if rt_latencies else math.inf:.3f} ms; "
-               f"{rt_lost} lost"),
-        Figure("python-can udp_multicast alone, p50", float(np.percentile(floor, 50)), "ms", "", None,
-               "floor: 3 raw frames per tick between two processes at the same rate, no DroneCAN, no ESC nodes"),
-        Figure("python-can udp_multicast alone, p99", float(np.percentile(floor, 99)), "ms", "", None,
-               f"as above: the tail the machine and python-can give (2 shared cores, 1-min load {load:.2f})"),
-        Figure("command rate sustained without loss", best, "commands/s", ">= 1000/s", best >= 1000.0,
-               "highest of " + ", ".join(f"{r:.0f}/s (lost {lost}, lag {lag * 1e3:.1f} ms)" for r, lost, lag in rates)
-               + f"; the last trial unpaced; sustained = no loss and <= {MAX_LAG_S * 1e3:.0f} ms behind"),
-        Figure("abrupt 50 % loss detection", det.abrupt_s, "s", "", None,
-               "simulated: GetSet fault onset to UNDERPERFORMING under a steady 0.6 command (hold time 0.3 s, "
-               "Status at 20 Hz: bound 0.3 s + 2 Status periods + a tick)"),
-        Figure("abrupt 50 % loss detection, ±1 chatter", det.abrupt_chatter_s, "s", "", None,
-               "the same under a 100 Hz ±1 square wave, 3/4 forward (0.56 of full thrust on average)"),
-        Figure("abrupt 50 % loss detection, a third of the Status unjudged", det.abrupt_gaps_s, "s", "", None,
-               "the command 0.6 for 0.2 s, then 0.05 (below the judging threshold) for 0.1 s, repeating, as "
-               "PPATC's zero crossings leave most Status without evidence: a deficit run holds through them "
-               "(evidence_gap_s 0.5 s), so no 0.3 s of deficits need be unbroken (at 3a1f79d, where each unjudged Status "
-               "restarted the trip timer, this loss was not flagged within 10 s)"),
-        Figure("effectiveness given to the allocator, 50 % loss", det.effectiveness, "", "", None,
-               "the flagged thruster's weight 2 s after onset: its estimated delivered ratio in 0.1 steps "
-               "(B0 (I − K), eq. 2), not 0: still commanded, still judged"),
-        Figure("incipient loss detection (eq. 33)", det.incipient_s, "s", "", None,
-               f"loss 0.5, τ 5 s; the deficit crosses the 70 % line at {t_cross:.2f} s, then the 0.3 s hold"),
-        Figure("false alarms, healthy, full reversals", det.reversal_alarms / det.thruster_seconds * 3600,
-               "per thruster-hour", "", None,
-               f"{det.reversal_alarms} UNDERPERFORMING in {det.thruster_seconds:.0f} thruster-seconds of full-thrust "
-               f"reversals every 0.1-0.5 s (simulated); {det.reversal_deficits} Status judged a deficit"),
-        Figure("false alarms, healthy, ±1 chatter at 80-100 Hz", det.chatter_alarms / det.thruster_seconds * 3600,
-               "per thruster-hour", "", None,
-               f"{det.chatter_alarms} UNDERPERFORMING in {det.thruster_seconds:.0f} thruster-seconds of eight ±1 "
-               f"duty patterns sampled at a fixed phase by 20 Hz Status; {det.chatter_deficits} deficit Status"),
-        Figure("healthy Status judged a deficit", (det.reversal_deficits + det.chatter_deficits)
-               / max(det.status_judged, 1) * 1000, "per 1000 judged", "", None,
-               f"both healthy runs: {det.reversal_deficits + det.chatter_deficits} of {det.status_judged} judged "
-               "Status below r_min of the least expected thrust in the 10 ms sample window"),
+        Figure(
+            "pydronecan encode + decode (reference)",
+            ref_us,
+            "µs",
+            "",
+            None,
+            "dronecan's own serialiser and Transfer.to_frames/from_frames, for scale",
+        ),
+        Figure(
+            "command-to-ESC latency p50",
+            p50,
+            "ms",
+            "",
+            None,
+            f"udp_multicast across processes at {LATENCY_RATE_HZ:.0f} Hz for {LATENCY_SECONDS:.0f} s: "
+            "send() called to the 8th ESC node's backend",
+        ),
+        Figure(
+            "command-to-ESC latency p99",
+            p99,
+            "ms",
+            "<= 1 ms",
+            p99 <= 1.0,
+            f"as p50, normal scheduling; {lat_lost} of {int(LATENCY_RATE_HZ * LATENCY_SECONDS)} commands lost",
+        ),
+        Figure(
+            f"command-to-ESC latency p99, SCHED_FIFO {RT_PRIORITY}",
+            rt_p99,
+            "ms",
+            "<= 1 ms",
+            rt_p99 <= 1.0,
+            f"the same with both processes under SCHED_FIFO {RT_PRIORITY} (--rt-priority, as PX4 and ArduPilot "
+            f"run on Linux); p50 {float(np.percentile(rt_latencies, 50)) if rt_latencies else math.inf:.3f} ms; "
+            f"{rt_lost} lost",
+        ),
+        Figure(
+            "python-can udp_multicast alone, p50",
+            float(np.percentile(floor, 50)),
+            "ms",
+            "",
+            None,
+            "floor: 3 raw frames per tick between two processes at the same rate, no DroneCAN, no ESC nodes",
+        ),
+        Figure(
+            "python-can udp_multicast alone, p99",
+            float(np.percentile(floor, 99)),
+            "ms",
+            "",
+            None,
+            f"as above: the tail the machine and python-can give (2 shared cores, 1-min load {load:.2f})",
+        ),
+        Figure(
+            "command rate sustained without loss",
+            best,
+            "commands/s",
+            ">= 1000/s",
+            best >= 1000.0,
+            "highest of "
+            + ", ".join(f"{r:.0f}/s (lost {lost}, lag {lag * 1e3:.1f} ms)" for r, lost, lag in rates)
+            + f"; the last trial unpaced; sustained = no loss and <= {MAX_LAG_S * 1e3:.0f} ms behind",
+        ),
+        Figure(
+            "abrupt 50 % loss detection",
+            det.abrupt_s,
+            "s",
+            "",
+            None,
+            "simulated: GetSet fault onset to UNDERPERFORMING under a steady 0.6 command (hold time 0.3 s, "
+            "Status at 20 Hz: bound 0.3 s + 2 Status periods + a tick)",
+        ),
+        Figure(
+            "abrupt 50 % loss detection, ±1 chatter",
+            det.abrupt_chatter_s,
+            "s",
+            "",
+            None,
+            "the same under a 100 Hz ±1 square wave, 3/4 forward (0.56 of full thrust on average)",
+        ),
+        Figure(
+            "abrupt 50 % loss detection, a third of the Status unjudged",
+            det.abrupt_gaps_s,
+            "s",
+            "",
+            None,
+            "the command 0.6 for 0.2 s, then 0.05 (below the judging threshold) for 0.1 s, repeating, as "
+            "PPATC's zero crossings leave most Status without evidence: a deficit run holds through them "
+            "(evidence_gap_s 0.5 s), so no 0.3 s of deficits need be unbroken (at 3a1f79d, where each unjudged Status "
+            "restarted the trip timer, this loss was not flagged within 10 s)",
+        ),
+        Figure(
+            "effectiveness given to the allocator, 50 % loss",
+            det.effectiveness,
+            "",
+            "",
+            None,
+            "the flagged thruster's weight 2 s after onset: its estimated delivered ratio in 0.1 steps "
+            "(B0 (I − K), eq. 2), not 0: still commanded, still judged",
+        ),
+        Figure(
+            "incipient loss detection (eq. 33)",
+            det.incipient_s,
+            "s",
+            "",
+            None,
+            f"loss 0.5, τ 5 s; the deficit crosses the 70 % line at {t_cross:.2f} s, then the 0.3 s hold",
+        ),
+        Figure(
+            "false alarms, healthy, full reversals",
+            det.reversal_alarms / det.thruster_seconds * 3600,
+            "per thruster-hour",
+            "",
+            None,
+            f"{det.reversal_alarms} UNDERPERFORMING in {det.thruster_seconds:.0f} thruster-seconds of full-thrust "
+            f"reversals every 0.1-0.5 s (simulated); {det.reversal_deficits} Status judged a deficit",
+        ),
+        Figure(
+            "false alarms, healthy, ±1 chatter at 80-100 Hz",
+            det.chatter_alarms / det.thruster_seconds * 3600,
+            "per thruster-hour",
+            "",
+            None,
+            f"{det.chatter_alarms} UNDERPERFORMING in {det.thruster_seconds:.0f} thruster-seconds of eight ±1 "
+            f"duty patterns sampled at a fixed phase by 20 Hz Status; {det.chatter_deficits} deficit Status",
+        ),
+        Figure(
+            "healthy Status judged a deficit",
+            (det.reversal_deficits + det.chatter_deficits) / max(det.status_judged, 1) * 1000,
+            "per 1000 judged",
+            "",
+            None,
+            f"both healthy runs: {det.reversal_deficits + det.chatter_deficits} of {det.status_judged} judged "
+            "Status below r_min of the least expected thrust in the 10 ms sample window",
+        ),
     ]
     return figures

@@ -19,7 +19,14 @@ import time
 import numpy as np
 
 from autopilot.app import VEHICLE_LOOP
-from autopilot.control import PAPER_LOOP, ControllerKind, FunnelSpec, PPATCGains, VehicleState, make_controller
+from autopilot.control import (
+    PAPER_LOOP,
+    ControllerKind,
+    FunnelSpec,
+    PPATCGains,
+    VehicleState,
+    make_controller,
+)
 from autopilot.control.ppatc import PPATC
 from autopilot.guidance import paper_spiral
 from autopilot.vehicle import DEFAULT_VEHICLE, VehicleModel, kinematics
@@ -47,7 +54,7 @@ def _fly(controller, rate_hz: float, duration_s: float, truth: VehicleModel, cur
     f = truth.state_derivative
     worst = np.zeros(6)
     out = None
-    for k in range(int(round(duration_s * rate_hz))):
+    for k in range(round(duration_s * rate_hz)):
         t = k * dt
         ref = helix.reference(t)
         state = VehicleState(t, x[:6].copy(), kinematics(x[:6]) @ x[6:])
@@ -72,7 +79,9 @@ def _fly(controller, rate_hz: float, duration_s: float, truth: VehicleModel, cur
 def _step_costs_us(states: list) -> dict[ControllerKind, np.ndarray]:
     costs = {}
     for kind in ControllerKind:
-        ctrl = make_controller(kind, NOMINAL, loop=VEHICLE_LOOP)  # as the vehicle flies it (lag model included)
+        ctrl = make_controller(
+            kind, NOMINAL, loop=VEHICLE_LOOP
+        )  # as the vehicle flies it (lag model included)
         ctrl.reset(*states[0])
         dt = 1.0 / 400.0
         ns = np.empty(len(states))
@@ -103,7 +112,15 @@ def _lowest_rate(limit_k2: bool, truth: VehicleModel, current) -> float:
 
 def run() -> list[Figure]:
     states: list = []
-    _fly(make_controller(ControllerKind.PPATC, NOMINAL, loop=PAPER_LOOP), 400.0, 15.0, TRUTH, CURRENT, (0.02,) * 6, states)
+    _fly(
+        make_controller(ControllerKind.PPATC, NOMINAL, loop=PAPER_LOOP),
+        400.0,
+        15.0,
+        TRUTH,
+        CURRENT,
+        (0.02,) * 6,
+        states,
+    )
     costs = _step_costs_us(states)
     figures = []
     for kind, us in costs.items():
@@ -120,11 +137,21 @@ def run() -> list[Figure]:
             )
         )
         figures.append(
-            Figure(f"{kind.value} step, p99", float(np.percentile(us, 99)), "µs", meaning="99th percentile of the same steps")
+            Figure(
+                f"{kind.value} step, p99",
+                float(np.percentile(us, 99)),
+                "µs",
+                meaning="99th percentile of the same steps",
+            )
         )
     f_zoh = (2.0 / (1.1 * RHO_INF)) * 0.6 / 2.0
     figures.append(
-        Figure("ZOH estimate r K2/2", f_zoh, "Hz", meaning="design.md's f > r K2/2 with r = 2/((1+δ)ρ∞) at the settling point")
+        Figure(
+            "ZOH estimate r K2/2",
+            f_zoh,
+            "Hz",
+            meaning="design.md's f > r K2/2 with r = 2/((1+δ)ρ∞) at the settling point",
+        )
     )
     for name, limit_k2, truth, current in (
         ("PPATC, paper K2 (rule i off), nominal", False, NOMINAL, None),

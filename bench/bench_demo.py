@@ -29,10 +29,26 @@ def run() -> list[Figure]:
         runs = run_demo(Path(tmp) / "demo", DEMO_SPIRAL_S, show_progress=False)
         wall = time.perf_counter() - t0
         simulated = sum(r.result.t_end for r in runs)
-        figures.append(Figure("demo wall time (PPATC + ATC)", wall, "s", f"<= {DEMO_TARGET_S:g} s", wall <= DEMO_TARGET_S,
-                              f"both runs of a {DEMO_SPIRAL_S:g} s spiral at 400 Hz with CAN logging, set-up included"))  # fmt: skip
-        figures.append(Figure("demo speed-up over real time", simulated / wall, "x", "", None,
-                              "simulated seconds per wall second over the two demo runs, set-up included"))  # fmt: skip
+        figures.append(
+            Figure(
+                "demo wall time (PPATC + ATC)",
+                wall,
+                "s",
+                f"<= {DEMO_TARGET_S:g} s",
+                wall <= DEMO_TARGET_S,
+                f"both runs of a {DEMO_SPIRAL_S:g} s spiral at 400 Hz with CAN logging, set-up included",
+            )
+        )
+        figures.append(
+            Figure(
+                "demo speed-up over real time",
+                simulated / wall,
+                "x",
+                "",
+                None,
+                "simulated seconds per wall second over the two demo runs, set-up included",
+            )
+        )
         total = 0.0
         for path in sorted(SUITE.glob("*.toml")):
             sc = load_suite_scenario(path)
@@ -40,9 +56,25 @@ def run() -> list[Figure]:
             result = run_scenario(sc, Path(tmp) / sc.name)
             w = time.perf_counter() - t1
             total += w
-            figures.append(Figure(f"scenario {sc.name}", w, "s", "", None,
-                                  f"{sc.run.duration_s:g} s simulated at {sc.run.rate_hz:g} Hz, {result.speedup:.2f}x "
-                                  f"real time, {'passed' if result.passed else 'FAILED'}"))  # fmt: skip
-        figures.append(Figure("suite wall time", total, "s", "<= 180 s", total <= 180.0,
-                              "every scenarios/suite file in turn, as CI runs them"))  # fmt: skip
+            figures.append(
+                Figure(
+                    f"scenario {sc.name}",
+                    w,
+                    "s",
+                    "",
+                    None,
+                    f"{sc.run.duration_s:g} s simulated at {sc.run.rate_hz:g} Hz, {result.speedup:.2f}x "
+                    f"real time, {'passed' if result.passed else 'FAILED'}",
+                )
+            )
+        figures.append(
+            Figure(
+                "suite wall time",
+                total,
+                "s",
+                "<= 180 s",
+                total <= 180.0,
+                "every scenarios/suite file in turn, as CI runs them",
+            )
+        )
     return figures

@@ -41,9 +41,15 @@ TICK_TARGET_US = 150.0
 def _tau(t: float) -> np.ndarray:
     """Open-loop body force for a spiral-like dive: surge, heave and yaw with slow variations."""
     return np.array(
-        [6 + 2 * math.sin(0.3 * t), 1.5 * math.sin(0.2 * t), 42 + 3 * math.sin(0.25 * t),
-         math.sin(0.5 * t), math.cos(0.4 * t), 9 + 2 * math.sin(0.15 * t)]
-    )  # fmt: skip
+        [
+            6 + 2 * math.sin(0.3 * t),
+            1.5 * math.sin(0.2 * t),
+            42 + 3 * math.sin(0.25 * t),
+            math.sin(0.5 * t),
+            math.cos(0.4 * t),
+            9 + 2 * math.sin(0.15 * t),
+        ]
+    )
 
 
 def _records(params: EstimatorParams, seed: int = 7) -> tuple[list[list], list[np.ndarray], np.ndarray]:
@@ -135,18 +141,48 @@ def run() -> list[Figure]:
     wall = measure(time.perf_counter_ns)["tick"]
     med, p99 = float(np.median(m["tick"])), float(np.percentile(m["tick"], 99))
     figures = [
-        Figure("tick median", med, "µs", f"<= {TICK_TARGET_US:.0f} µs", med <= TICK_TARGET_US,
-               "CPU time of predict + the updates that fall on the tick + estimate(), 250 Hz, realistic sensor rates"),
+        Figure(
+            "tick median",
+            med,
+            "µs",
+            f"<= {TICK_TARGET_US:.0f} µs",
+            med <= TICK_TARGET_US,
+            "CPU time of predict + the updates that fall on the tick + estimate(), 250 Hz, realistic sensor rates",
+        ),
         Figure("tick p99", p99, "µs", "", None, "99th percentile of the same"),
-        Figure("tick with a USBL fix, median", float(np.median(m["usbl_tick"])), "µs", "", None,
-               "the heaviest regular tick (1 Hz): a fix 0.5 s late fused through the 125-tick history"),
-        Figure("tick max", float(m["tick"].max()), "µs", "", None,
-               "worst tick; on this shared VM set by the host descheduling the vCPU, not by the filter"),
-        Figure("tick median (wall)", float(np.median(wall)), "µs", "", None,
-               "the same by the wall clock, on a machine shared with other jobs"),
-        Figure("tick p99 (wall)", float(np.percentile(wall, 99)), "µs", "", None,
-               "includes preemption by other processes"),
-    ]  # fmt: skip
+        Figure(
+            "tick with a USBL fix, median",
+            float(np.median(m["usbl_tick"])),
+            "µs",
+            "",
+            None,
+            "the heaviest regular tick (1 Hz): a fix 0.5 s late fused through the 125-tick history",
+        ),
+        Figure(
+            "tick max",
+            float(m["tick"].max()),
+            "µs",
+            "",
+            None,
+            "worst tick; on this shared VM set by the host descheduling the vCPU, not by the filter",
+        ),
+        Figure(
+            "tick median (wall)",
+            float(np.median(wall)),
+            "µs",
+            "",
+            None,
+            "the same by the wall clock, on a machine shared with other jobs",
+        ),
+        Figure(
+            "tick p99 (wall)",
+            float(np.percentile(wall, 99)),
+            "µs",
+            "",
+            None,
+            "includes preemption by other processes",
+        ),
+    ]
     meaning = {
         "predict": "Euler step of eq. (1), 1 Jacobian column by differences, F P Fᵀ + Q (20 states)",
         "estimate": "η̇ = J(η)ν and Cov[η; η̇] for the controller",

@@ -56,11 +56,17 @@ def _verdict_figures(label: str, r, target: str = "= 0") -> list[Figure]:
     f = v.declared
     peak = max(v.max_true_error_after_convergence[:3]) * 1e3
     return [
-        Figure(f"{label}: violations", float(v.violations), "samples×DOF", target, v.violations == 0,
-               f"true error outside the declared funnel (ρ∞ {'/'.join(f'{x * 1e3:g}' for x in f.rho_inf)} mm|mrad, "
-               f"δ {f.delta[0]:g}) plus re-arms, over {v.samples} samples of {r.t_end - r.t0:.0f} s; "
-               f"{v.rearms} re-arms; first at {v.first_violation_s}; max position error after convergence "
-               f"{peak:.2f} mm; {r.wall_s:.0f} s wall"),  # fmt: skip
+        Figure(
+            f"{label}: violations",
+            float(v.violations),
+            "samples×DOF",
+            target,
+            v.violations == 0,
+            f"true error outside the declared funnel (ρ∞ {'/'.join(f'{x * 1e3:g}' for x in f.rho_inf)} mm|mrad, "
+            f"δ {f.delta[0]:g}) plus re-arms, over {v.samples} samples of {r.t_end - r.t0:.0f} s; "
+            f"{v.rearms} re-arms; first at {v.first_violation_s}; max position error after convergence "
+            f"{peak:.2f} mm; {r.wall_s:.0f} s wall",
+        ),
     ]
 
 
@@ -70,17 +76,26 @@ def _campaign_figures() -> list[Figure]:
     real = LOOPS["realistic"]
     labels = ("PPATC", "PID-matched", "ATC")
     cases = (PaperCase.ABRUPT, PaperCase.INCIPIENT)
-    specs = [RunSpec.for_label(k, c, duration_s=FLIGHT_S, lag_s=real.lag_s, delay_ticks=real.delay_ticks)
-             for c in cases for k in labels]  # fmt: skip
+    specs = [
+        RunSpec.for_label(k, c, duration_s=FLIGHT_S, lag_s=real.lag_s, delay_ticks=real.delay_ticks)
+        for c in cases
+        for k in labels
+    ]
     flights = fly_many(specs, workers=2)
     figures = []
     for i, case in enumerate(cases):
         v = {k: flights[i * len(labels) + j].verdict.violations for j, k in enumerate(labels)}
-        figures.append(Figure(
-            f"in process, realistic loop, {case.value}: PPATC violations", float(v["PPATC"]), "samples×DOF",
-            "< PID-matched and ATC", v["PPATC"] < min(v["PID-matched"], v["ATC"]),
-            f"the same declared funnel for all three: PID-matched {v['PID-matched']}, ATC {v['ATC']} "
-            f"(lag {real.lag_s * 1e3:g} ms, {real.delay_ticks} tick of state delay, {FLIGHT_S:g} s)"))  # fmt: skip
+        figures.append(
+            Figure(
+                f"in process, realistic loop, {case.value}: PPATC violations",
+                float(v["PPATC"]),
+                "samples×DOF",
+                "< PID-matched and ATC",
+                v["PPATC"] < min(v["PID-matched"], v["ATC"]),
+                f"the same declared funnel for all three: PID-matched {v['PID-matched']}, ATC {v['ATC']} "
+                f"(lag {real.lag_s * 1e3:g} ms, {real.delay_ticks} tick of state delay, {FLIGHT_S:g} s)",
+            )
+        )
     return figures
 
 
@@ -91,27 +106,37 @@ def run() -> list[Figure]:
     with tempfile.TemporaryDirectory(prefix="bench_funnel_") as tmp:
         out = Path(tmp)
         lock = {}
-        for name, label in (("paper_abrupt", "lockstep, 50 ms lag, abrupt"),
-                            ("paper_incipient", "lockstep, 50 ms lag, incipient"),
-                            ("half_gains", "lockstep, 50 ms lag, half gains"),
-                            ("paper_abrupt_timing", "lockstep, emulated timing (0-2 ticks, 1 % lost), abrupt")):  # fmt: skip
+        for name, label in (
+            ("paper_abrupt", "lockstep, 50 ms lag, abrupt"),
+            ("paper_incipient", "lockstep, 50 ms lag, incipient"),
+            ("half_gains", "lockstep, 50 ms lag, half gains"),
+            ("paper_abrupt_timing", "lockstep, emulated timing (0-2 ticks, 1 % lost), abrupt"),
+        ):
             lock[name] = _flight(SUITE / f"{name}.toml", out)
             figures += _verdict_figures(label, lock[name])
         nav = _flight(DEFAULT_SENSORS, out)
         declared = nav.verdict.declared.rho_inf
         wide = all(r <= 3.0 * s + 1e-12 for r, s in zip(declared, NAV_SIGMA))
-        figures += _verdict_figures(f"lockstep, default sensors, abrupt, ρ∞ = 3σ of the filter{'' if wide else ' (WIDER)'}",
-                                    nav)  # fmt: skip
+        figures += _verdict_figures(
+            f"lockstep, default sensors, abrupt, ρ∞ = 3σ of the filter{'' if wide else ' (WIDER)'}", nav
+        )
         figures += _campaign_figures()
         floor = _empty_loop(FLOOR_S)  # as bench_load measures it
         rt = _flight(SUITE / "paper_abrupt.toml", out / "rt", duration=REALTIME_S, realtime=True)
         minutes = (rt.t_end - rt.t0) / 60.0
         v, lv = rt.verdict, lock["paper_abrupt"].verdict
-        figures.append(Figure(
-            "real time, abrupt: violations per minute", v.violations / minutes if minutes > 0 else math.nan, "/min", "",
-            None, f"two processes on their own clocks, perfect sensors, 50 ms lag, {rt.t_end - rt.t0:.0f} s: "
-            f"{v.outside} samples×DOF outside the declared funnel and {v.rearms} re-arms ({v.rearms / minutes:.1f}"
-            f"/min); lockstep's, same flight: {lv.violations / (FLIGHT_S / 60.0):.1f}/min; this host's floor just "
-            f"before, an empty 400 Hz loop: {floor.overruns} overruns in {FLOOR_S:g} s, jitter p99 "
-            f"{floor.jitter_p99_us:.0f} µs"))  # fmt: skip
+        figures.append(
+            Figure(
+                "real time, abrupt: violations per minute",
+                v.violations / minutes if minutes > 0 else math.nan,
+                "/min",
+                "",
+                None,
+                f"two processes on their own clocks, perfect sensors, 50 ms lag, {rt.t_end - rt.t0:.0f} s: "
+                f"{v.outside} samples×DOF outside the declared funnel and {v.rearms} re-arms ({v.rearms / minutes:.1f}"
+                f"/min); lockstep's, same flight: {lv.violations / (FLIGHT_S / 60.0):.1f}/min; this host's floor just "
+                f"before, an empty 400 Hz loop: {floor.overruns} overruns in {FLOOR_S:g} s, jitter p99 "
+                f"{floor.jitter_p99_us:.0f} µs",
+            )
+        )
     return figures

@@ -110,7 +110,9 @@ class Flight:
     tracking: Tracking
     failsafe_ticks: int  # ticks with a failsafe active while on the spiral
     realtime: bool  # both processes under SCHED_FIFO
-    rcvbuf_errors: int  # UDP datagrams this host's kernel dropped for a full receive buffer, during the flight
+    rcvbuf_errors: (
+        int  # UDP datagrams this host's kernel dropped for a full receive buffer, during the flight
+    )
     heartbeats_min_per_s: float = math.nan  # loaded: heartbeats heard by the station that heard fewest
     answered: float = math.nan  # loaded: share of the stations' parameter reads answered
 
@@ -132,7 +134,9 @@ class ClockWatch:
         self.autopilot_zero = math.inf
         self.heard = threading.Event()  # the autopilot has answered
         self.plant_heard = threading.Event()  # the plant's loop is running
-        self._out = mavlink.MAVLink(None, srcSystem=BENCH_SYSTEM, srcComponent=mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        self._out = mavlink.MAVLink(
+            None, srcSystem=BENCH_SYSTEM, srcComponent=mavlink.MAV_COMP_ID_MISSIONPLANNER
+        )
         self._parse = {self.truth: mavlink.MAVLink(None), self.gcs: mavlink.MAVLink(None)}
         for p in self._parse.values():
             p.robust_parsing = True
@@ -146,8 +150,9 @@ class ClockWatch:
         while not self._stop.is_set():
             if time.monotonic() >= next_heartbeat:
                 next_heartbeat = time.monotonic() + 1.0
-                hb = self._out.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                mavlink.MAV_STATE_ACTIVE)  # fmt: skip
+                hb = self._out.heartbeat_encode(
+                    mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+                )
                 self.gcs.sendto(hb.pack(self._out), self.target)
             for s in select.select(socks, (), (), 0.1)[0]:
                 try:
@@ -190,8 +195,12 @@ def _world(tmp: Path) -> Path:
 
 def _spawn(args: list[str], console: Path) -> subprocess.Popen:
     with open(console, "w", encoding="utf-8") as out:  # the child keeps its own descriptor
-        return subprocess.Popen([sys.executable, "-m", *args], stdout=out, stderr=subprocess.STDOUT,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
+        return subprocess.Popen(
+            [sys.executable, "-m", *args],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
 
 
 def _fifo(p: subprocess.Popen) -> bool:
@@ -217,10 +226,24 @@ def _fly(tmp: Path, loaded: bool) -> Flight:
     watch = ClockWatch(gcs_port)
     duration = LEAD_S + SPIRAL_S
     common = sil_flags(True, RATE_HZ, "perfect", "--rt-priority", str(RT_PRIORITY))
-    ap = _spawn(["autopilot.cli", *common, "--mission", str(mission), "--arm", "auto",
-                 "--no-default-links", "--mavlink", f"udpin:127.0.0.1:{gcs_port}",
-                 "--timing-json", str(tmp / "timing.json"), "--log", str(tmp / "autopilot.log")],
-                tmp / "autopilot.out")  # fmt: skip
+    ap = _spawn(
+        [
+            "autopilot.cli",
+            *common,
+            "--mission",
+            str(mission),
+            "--arm",
+            "auto",
+            "--no-default-links",
+            "--mavlink",
+            f"udpin:127.0.0.1:{gcs_port}",
+            "--timing-json",
+            str(tmp / "timing.json"),
+            "--log",
+            str(tmp / "autopilot.log"),
+        ],
+        tmp / "autopilot.out",
+    )
     plant = None
     heard, asked, answered = SPAWN.Array("q", N_GCS), SPAWN.Array("q", N_GCS), SPAWN.Array("q", N_GCS)
     child = None
@@ -229,17 +252,32 @@ def _fly(tmp: Path, loaded: bool) -> Flight:
     try:
         if not watch.heard.wait(START_TIMEOUT_S):
             raise RuntimeError(f"the autopilot never answered:\n{_consoles(tmp)}")
-        plant = _spawn(["sil_plant.cli", *common, "--duration", str(duration), "--scenario", str(world),
-                        "--truth-port", str(watch.truth_port), "--record", str(tmp / "truth.log")],
-                       tmp / "plant.out")  # fmt: skip
+        plant = _spawn(
+            [
+                "sil_plant.cli",
+                *common,
+                "--duration",
+                str(duration),
+                "--scenario",
+                str(world),
+                "--truth-port",
+                str(watch.truth_port),
+                "--record",
+                str(tmp / "truth.log"),
+            ],
+            tmp / "plant.out",
+        )
         if not watch.plant_heard.wait(START_TIMEOUT_S):
             raise RuntimeError(f"the plant never sent its truth:\n{_consoles(tmp)}")
         realtime = _fifo(ap) and _fifo(plant)
         if loaded:  # the spiral's first SETTLE_S seconds cover the child's start-up
             load_s = math.ceil(watch.plant_zero + duration - time.monotonic())
             ready = SPAWN.Event()
-            child = SPAWN.Process(target=load_process, args=(gcs_port, load_s, N_GCS, JUNK_PER_S, ready, heard,
-                                                             asked, answered), daemon=True)  # fmt: skip
+            child = SPAWN.Process(
+                target=load_process,
+                args=(gcs_port, load_s, N_GCS, JUNK_PER_S, ready, heard, asked, answered),
+                daemon=True,
+            )
             child.start()
             ready.wait(START_TIMEOUT_S)
         if plant.wait(timeout=duration + START_TIMEOUT_S) or ap.poll() is not None:
@@ -267,9 +305,22 @@ def _fly(tmp: Path, loaded: bool) -> Flight:
     tracking, failsafe = _tracking(truth, log, offset, len(items) - 1)
     hb_rate = min(heard) / load_s if loaded else math.nan
     answer_rate = sum(answered) / max(sum(asked), 1) if loaded else math.nan
-    return Flight(loaded, timing["jitter"]["p99"], timing["jitter"]["max"], timing["compute"]["p50"],
-                  timing["compute"]["p99"], timing["overruns"], timing["missed"], timing["ticks"], tracking, failsafe,
-                  realtime, drops, hb_rate, answer_rate)  # fmt: skip
+    return Flight(
+        loaded,
+        timing["jitter"]["p99"],
+        timing["jitter"]["max"],
+        timing["compute"]["p50"],
+        timing["compute"]["p99"],
+        timing["overruns"],
+        timing["missed"],
+        timing["ticks"],
+        tracking,
+        failsafe,
+        realtime,
+        drops,
+        hb_rate,
+        answer_rate,
+    )
 
 
 def _udp_rcvbuf_errors() -> int:
@@ -279,7 +330,9 @@ def _udp_rcvbuf_errors() -> int:
 
 
 def _consoles(tmp: Path) -> str:
-    return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(tmp.glob("*.out")))
+    return "\n".join(
+        f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(tmp.glob("*.out"))
+    )
 
 
 def _tracking(truth: np.ndarray, log: np.ndarray, offset: float, spiral_seq: int) -> tuple[Tracking, int]:
@@ -289,7 +342,10 @@ def _tracking(truth: np.ndarray, log: np.ndarray, offset: float, spiral_seq: int
     if not on_spiral.any():
         raise RuntimeError("the autopilot never flew the spiral leg")
     t_log = log["t"]
-    lo, hi = float(t_log[on_spiral][0]) + SETTLE_S, min(float(t_log[on_spiral][-1]), float(truth["t"][-1]) + offset)
+    lo, hi = (
+        float(t_log[on_spiral][0]) + SETTLE_S,
+        min(float(t_log[on_spiral][-1]), float(truth["t"][-1]) + offset),
+    )
     t = truth["t"] + offset
     w = (t >= lo) & (t <= hi)
     if not w.any():
@@ -306,9 +362,15 @@ def _tracking(truth: np.ndarray, log: np.ndarray, offset: float, spiral_seq: int
     dist = np.abs(truth["eta"][cand] - log["eta"][lw][:, None, :]).sum(axis=2)
     used = cand[np.arange(cand.shape[0]), dist.argmin(axis=1)]
     age = float(np.median(t_log[lw] - (truth["t"][used] + offset)))
-    tr = Tracking(tuple(float(v) for v in np.sqrt(np.mean(e**2, axis=0))),
-                  tuple(float(v) for v in np.abs(e).max(axis=0)), float(np.sqrt(np.mean(pos**2))),
-                  float(pos.max()), hi - lo, age, int(log["funnel_events"][lw][-1] - log["funnel_events"][lw][0]))  # fmt: skip
+    tr = Tracking(
+        tuple(float(v) for v in np.sqrt(np.mean(e**2, axis=0))),
+        tuple(float(v) for v in np.abs(e).max(axis=0)),
+        float(np.sqrt(np.mean(pos**2))),
+        float(pos.max()),
+        hi - lo,
+        age,
+        int(log["funnel_events"][lw][-1] - log["funnel_events"][lw][0]),
+    )
     flown = on_spiral & (t_log <= hi)
     return tr, int((log["failsafe"][flown] != 0).sum())
 
@@ -345,14 +407,26 @@ class Condition:
     @classmethod
     def of(cls, flights: list[Flight]) -> Condition:
         tr = [f.tracking for f in flights]
-        spread = "; ".join(f"{f.jitter_p99_s * 1e6:.0f} µs, {f.tracking.pos_rms * 1e3:.1f} mm" for f in flights)
-        return cls(_mean([f.jitter_p99_s for f in flights]), max(f.jitter_max_s for f in flights),
-                   _mean([f.compute_p50_s for f in flights]), _mean([f.compute_p99_s for f in flights]),
-                   sum(f.overruns for f in flights), sum(f.missed for f in flights), sum(f.ticks for f in flights),
-                   math.sqrt(_mean([t.pos_rms**2 for t in tr])), max(t.pos_max for t in tr),
-                   _mean([t.window_s for t in tr]), _mean([t.state_age_s for t in tr]),
-                   sum(t.funnel_rearms for t in tr), sum(f.failsafe_ticks for f in flights),
-                   sum(f.rcvbuf_errors for f in flights), spread)  # fmt: skip
+        spread = "; ".join(
+            f"{f.jitter_p99_s * 1e6:.0f} µs, {f.tracking.pos_rms * 1e3:.1f} mm" for f in flights
+        )
+        return cls(
+            _mean([f.jitter_p99_s for f in flights]),
+            max(f.jitter_max_s for f in flights),
+            _mean([f.compute_p50_s for f in flights]),
+            _mean([f.compute_p99_s for f in flights]),
+            sum(f.overruns for f in flights),
+            sum(f.missed for f in flights),
+            sum(f.ticks for f in flights),
+            math.sqrt(_mean([t.pos_rms**2 for t in tr])),
+            max(t.pos_max for t in tr),
+            _mean([t.window_s for t in tr]),
+            _mean([t.state_age_s for t in tr]),
+            sum(t.funnel_rearms for t in tr),
+            sum(f.failsafe_ticks for f in flights),
+            sum(f.rcvbuf_errors for f in flights),
+            spread,
+        )
 
 
 def _spread(values: list[float]) -> float:
@@ -382,76 +456,185 @@ def run() -> list[Figure]:
     q, ld = Condition.of(qf), Condition.of(lf)
     floor_p99 = _mean([r.jitter_p99_us for r in floors])
     floor_over = sum(r.overruns for r in floors)
-    fifo = (f"both processes under SCHED_FIFO {RT_PRIORITY}" if all(f.realtime for f in flights)
-            else "normal scheduling (SCHED_FIFO refused in some flight)")  # fmt: skip
-    host = (f"{fifo}; host load average up to {load_avg:.1f} on {os.cpu_count()} cores shared with other work; "
-            f"{ROUNDS} quiet and {ROUNDS} loaded flights interleaved, {LEAD_S + SPIRAL_S:g} s of plant time each")
-    load = (f"{N_GCS} ground stations (a heartbeat and 10 parameter reads a second each) and {JUNK_PER_S} junk "
-            "datagrams/s at the autopilot's udpin port, generated on the same two cores")
+    fifo = (
+        f"both processes under SCHED_FIFO {RT_PRIORITY}"
+        if all(f.realtime for f in flights)
+        else "normal scheduling (SCHED_FIFO refused in some flight)"
+    )
+    host = (
+        f"{fifo}; host load average up to {load_avg:.1f} on {os.cpu_count()} cores shared with other work; "
+        f"{ROUNDS} quiet and {ROUNDS} loaded flights interleaved, {LEAD_S + SPIRAL_S:g} s of plant time each"
+    )
+    load = (
+        f"{N_GCS} ground stations (a heartbeat and 10 parameter reads a second each) and {JUNK_PER_S} junk "
+        "datagrams/s at the autopilot's udpin port, generated on the same two cores"
+    )
     r_jit = _ratio(ld.jitter_p99_s, q.jitter_p99_s)
     r_over = _ratio(ld.overruns, q.overruns)
     r_rms = _ratio(ld.pos_rms, q.pos_rms)
     r_max = _ratio(ld.pos_max, q.pos_max)
     within = f"≤ {TARGET_RATIO:g} (within 10 % of quiet)"
-    floor_note = (f"the host's floor (empty loop p99) was {floor_p99:.0f} µs: where quiet and loaded are near it, "
-                  "their ratio measures the host more than the autopilot; per flight (jitter p99, position RMS): "
-                  f"quiet {q.per_flight}; loaded {ld.per_flight}")
-    window = (f"ground truth against the flown reference, ‖position error‖ over the spiral after its first "
-              f"{SETTLE_S:g} s ({q.window_s:.1f} s a flight); perfect sensors, so the error is timing's, not the "
-              "estimator's")
+    floor_note = (
+        f"the host's floor (empty loop p99) was {floor_p99:.0f} µs: where quiet and loaded are near it, "
+        "their ratio measures the host more than the autopilot; per flight (jitter p99, position RMS): "
+        f"quiet {q.per_flight}; loaded {ld.per_flight}"
+    )
+    window = (
+        f"ground truth against the flown reference, ‖position error‖ over the spiral after its first "
+        f"{SETTLE_S:g} s ({q.window_s:.1f} s a flight); perfect sensors, so the error is timing's, not the "
+        "estimator's"
+    )
     aa_jit = _spread([f.jitter_p99_s for f in qf])
     aa_rms = _spread([f.tracking.pos_rms for f in qf])
     aa_over = _spread([f.overruns for f in qf])
-    aa = (f"the {len(qf)} quiet flights against one another (largest over smallest): what two flights of one "
-          "condition differ by on this host, so the resolution the 10 % margin is read against")
+    aa = (
+        f"the {len(qf)} quiet flights against one another (largest over smallest): what two flights of one "
+        "condition differ by on this host, so the resolution the 10 % margin is read against"
+    )
     hb = min(f.heartbeats_min_per_s for f in lf)
     answered = min(f.answered for f in lf)
     return [
-        Figure("empty loop jitter p99 (this host's floor)", floor_p99, "µs", "", None,
-               f"a 400 Hz FixedRateLoop doing nothing, in the bench process under SCHED_FIFO, {EMPTY_S:g} s before "
-               f"each quiet/loaded pair (bench_robustness's empty loop): {floor_over} overruns of "
-               f"{int(ROUNDS * EMPTY_S * RATE_HZ)} ticks"),
-        Figure("spiral, quiet: loop jitter p99", q.jitter_p99_s * 1e6, "µs", "", None,
-               f"obfn-autopilot's tick start minus deadline (--timing-json, every tick of its run), real time at "
-               f"400 Hz with obfn-plant and one ground station; max {q.jitter_max_s * 1e3:.0f} ms; {host}"),
-        Figure("spiral, loaded: loop jitter p99", ld.jitter_p99_s * 1e6, "µs", "", None,
-               f"{load}; max {ld.jitter_max_s * 1e3:.0f} ms"),
+        Figure(
+            "empty loop jitter p99 (this host's floor)",
+            floor_p99,
+            "µs",
+            "",
+            None,
+            f"a 400 Hz FixedRateLoop doing nothing, in the bench process under SCHED_FIFO, {EMPTY_S:g} s before "
+            f"each quiet/loaded pair (bench_robustness's empty loop): {floor_over} overruns of "
+            f"{int(ROUNDS * EMPTY_S * RATE_HZ)} ticks",
+        ),
+        Figure(
+            "spiral, quiet: loop jitter p99",
+            q.jitter_p99_s * 1e6,
+            "µs",
+            "",
+            None,
+            f"obfn-autopilot's tick start minus deadline (--timing-json, every tick of its run), real time at "
+            f"400 Hz with obfn-plant and one ground station; max {q.jitter_max_s * 1e3:.0f} ms; {host}",
+        ),
+        Figure(
+            "spiral, loaded: loop jitter p99",
+            ld.jitter_p99_s * 1e6,
+            "µs",
+            "",
+            None,
+            f"{load}; max {ld.jitter_max_s * 1e3:.0f} ms",
+        ),
         Figure("loaded / quiet: loop jitter p99", r_jit, "×", within, r_jit <= TARGET_RATIO, floor_note),
-        Figure("spiral, quiet: overruns", q.overruns, "ticks", "", None,
-               f"ticks that ended after the next deadline, of {q.ticks}; {q.missed} deadlines skipped"),
-        Figure("spiral, loaded: overruns", ld.overruns, "ticks", "", None,
-               f"of {ld.ticks}; {ld.missed} deadlines skipped"),
-        Figure("loaded / quiet: overruns", r_over, "×", within, r_over <= TARGET_RATIO,
-               "the issue's third timing figure against quiet; most are stalls of the host (the tick's own loop "
-               "statistics for telemetry, TickTimer.recent over the last second once a second, take about 0.15 ms)"),
-        Figure("spiral, quiet: tick compute p99", q.compute_p99_s * 1e6, "µs", "", None,
-               f"the whole tick (sensors to log); p50 {q.compute_p50_s * 1e6:.0f} µs"),
-        Figure("spiral, loaded: tick compute p99", ld.compute_p99_s * 1e6, "µs", "", None,
-               f"p50 {ld.compute_p50_s * 1e6:.0f} µs; input is served between ticks (SocketWait), telemetry to "
-               "11 stations instead of 1 in the tick"),
-        Figure("spiral, quiet: position error RMS", q.pos_rms * 1e3, "mm", "", None,
-               f"{window}; RMS per DOF (mm, mrad) {_dofs(qf, 'rms', np.mean)}; the state a tick used was "
-               f"{q.state_age_s * 1e3:.1f} ms old (median; set by the two loops' phase); {q.funnel_rearms} samples "
-               f"outside the funnel (each re-arms it), {q.failsafe_ticks} failsafe ticks"),
-        Figure("spiral, loaded: position error RMS", ld.pos_rms * 1e3, "mm", "", None,
-               f"RMS per DOF {_dofs(lf, 'rms', np.mean)}; state {ld.state_age_s * 1e3:.1f} ms old; "
-               f"{ld.funnel_rearms} samples outside the funnel, {ld.failsafe_ticks} failsafe ticks"),
-        Figure("loaded / quiet: position error RMS", r_rms, "×", within, r_rms <= TARGET_RATIO,
-               "in real time on this host the funnel (ρ∞ 3.5 mm) is left and re-armed in quiet flights too "
-               "(counts above), so these errors stay well above ρ∞ in both conditions"),
-        Figure("spiral, quiet: position error max", q.pos_max * 1e3, "mm", "", None,
-               f"max |e| per DOF {_dofs(qf, 'max', np.max)}"),
-        Figure("spiral, loaded: position error max", ld.pos_max * 1e3, "mm", "", None,
-               f"max |e| per DOF {_dofs(lf, 'max', np.max)}"),
-        Figure("loaded / quiet: position error max", r_max, "×", within, r_max <= TARGET_RATIO,
-               "a maximum follows the single worst stall of the host in either condition"),
+        Figure(
+            "spiral, quiet: overruns",
+            q.overruns,
+            "ticks",
+            "",
+            None,
+            f"ticks that ended after the next deadline, of {q.ticks}; {q.missed} deadlines skipped",
+        ),
+        Figure(
+            "spiral, loaded: overruns",
+            ld.overruns,
+            "ticks",
+            "",
+            None,
+            f"of {ld.ticks}; {ld.missed} deadlines skipped",
+        ),
+        Figure(
+            "loaded / quiet: overruns",
+            r_over,
+            "×",
+            within,
+            r_over <= TARGET_RATIO,
+            "the issue's third timing figure against quiet; most are stalls of the host (the tick's own loop "
+            "statistics for telemetry, TickTimer.recent over the last second once a second, take about 0.15 ms)",
+        ),
+        Figure(
+            "spiral, quiet: tick compute p99",
+            q.compute_p99_s * 1e6,
+            "µs",
+            "",
+            None,
+            f"the whole tick (sensors to log); p50 {q.compute_p50_s * 1e6:.0f} µs",
+        ),
+        Figure(
+            "spiral, loaded: tick compute p99",
+            ld.compute_p99_s * 1e6,
+            "µs",
+            "",
+            None,
+            f"p50 {ld.compute_p50_s * 1e6:.0f} µs; input is served between ticks (SocketWait), telemetry to "
+            "11 stations instead of 1 in the tick",
+        ),
+        Figure(
+            "spiral, quiet: position error RMS",
+            q.pos_rms * 1e3,
+            "mm",
+            "",
+            None,
+            f"{window}; RMS per DOF (mm, mrad) {_dofs(qf, 'rms', np.mean)}; the state a tick used was "
+            f"{q.state_age_s * 1e3:.1f} ms old (median; set by the two loops' phase); {q.funnel_rearms} samples "
+            f"outside the funnel (each re-arms it), {q.failsafe_ticks} failsafe ticks",
+        ),
+        Figure(
+            "spiral, loaded: position error RMS",
+            ld.pos_rms * 1e3,
+            "mm",
+            "",
+            None,
+            f"RMS per DOF {_dofs(lf, 'rms', np.mean)}; state {ld.state_age_s * 1e3:.1f} ms old; "
+            f"{ld.funnel_rearms} samples outside the funnel, {ld.failsafe_ticks} failsafe ticks",
+        ),
+        Figure(
+            "loaded / quiet: position error RMS",
+            r_rms,
+            "×",
+            within,
+            r_rms <= TARGET_RATIO,
+            "in real time on this host the funnel (ρ∞ 3.5 mm) is left and re-armed in quiet flights too "
+            "(counts above), so these errors stay well above ρ∞ in both conditions",
+        ),
+        Figure(
+            "spiral, quiet: position error max",
+            q.pos_max * 1e3,
+            "mm",
+            "",
+            None,
+            f"max |e| per DOF {_dofs(qf, 'max', np.max)}",
+        ),
+        Figure(
+            "spiral, loaded: position error max",
+            ld.pos_max * 1e3,
+            "mm",
+            "",
+            None,
+            f"max |e| per DOF {_dofs(lf, 'max', np.max)}",
+        ),
+        Figure(
+            "loaded / quiet: position error max",
+            r_max,
+            "×",
+            within,
+            r_max <= TARGET_RATIO,
+            "a maximum follows the single worst stall of the host in either condition",
+        ),
         Figure("quiet / quiet: loop jitter p99", aa_jit, "×", "", None, aa),
         Figure("quiet / quiet: overruns", aa_over, "×", "", None, aa),
         Figure("quiet / quiet: position error RMS", aa_rms, "×", "", None, aa),
-        Figure("loaded: heartbeats heard per ground station", hb, "per s (min of 10)", "≥ 0.9", hb >= 0.9,
-               "every station still hears the 1 Hz heartbeat (worst flight; a station's first second has none)"),
-        Figure("loaded: parameter reads answered", answered * 100, "%", "≥ 99", answered >= 0.99,
-               f"PARAM_REQUEST_READ → PARAM_VALUE, all stations (worst flight); the kernel dropped "
-               f"{ld.rcvbuf_errors} UDP datagrams for full receive buffers in the loaded flights, "
-               f"{q.rcvbuf_errors} in the quiet"),
-    ]  # fmt: skip
+        Figure(
+            "loaded: heartbeats heard per ground station",
+            hb,
+            "per s (min of 10)",
+            "≥ 0.9",
+            hb >= 0.9,
+            "every station still hears the 1 Hz heartbeat (worst flight; a station's first second has none)",
+        ),
+        Figure(
+            "loaded: parameter reads answered",
+            answered * 100,
+            "%",
+            "≥ 99",
+            answered >= 0.99,
+            f"PARAM_REQUEST_READ → PARAM_VALUE, all stations (worst flight); the kernel dropped "
+            f"{ld.rcvbuf_errors} UDP datagrams for full receive buffers in the loaded flights, "
+            f"{q.rcvbuf_errors} in the quiet",
+        ),
+    ]

@@ -39,8 +39,20 @@ def _items(n: int):
     from autopilot.mavlink.harness import mavlink
     from autopilot.mavlink.mission import MissionItem
 
-    return [MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_LOCAL_NED, 1.0, 0.5, 0.0, math.nan,
-                        10_000 * k, -5_000 * k, float(k % 100)) for k in range(n)]  # fmt: skip
+    return [
+        MissionItem(
+            mavlink.MAV_CMD_NAV_WAYPOINT,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            1.0,
+            0.5,
+            0.0,
+            math.nan,
+            10_000 * k,
+            -5_000 * k,
+            float(k % 100),
+        )
+        for k in range(n)
+    ]
 
 
 def _ground_station(conn) -> None:
@@ -62,7 +74,9 @@ def _ground_station(conn) -> None:
             t0 = time.perf_counter()
             gcs.mav.mission_count_send(1, 1, len(items), 0)
             while True:
-                m = gcs.conn.recv_match(type=["MISSION_REQUEST_INT", "MISSION_ACK"], blocking=True, timeout=10)
+                m = gcs.conn.recv_match(
+                    type=["MISSION_REQUEST_INT", "MISSION_ACK"], blocking=True, timeout=10
+                )
                 if m is None:
                     conn.send(("upload", math.inf, -1))
                     break
@@ -70,8 +84,23 @@ def _ground_station(conn) -> None:
                     conn.send(("upload", time.perf_counter() - t0, m.type))
                     break
                 it = items[m.seq]
-                gcs.mav.mission_item_int_send(1, 1, m.seq, it.frame, it.command, 0, 1, it.param1, it.param2,
-                                              it.param3, it.param4, it.x, it.y, it.z, 0)  # fmt: skip
+                gcs.mav.mission_item_int_send(
+                    1,
+                    1,
+                    m.seq,
+                    it.frame,
+                    it.command,
+                    0,
+                    1,
+                    it.param1,
+                    it.param2,
+                    it.param3,
+                    it.param4,
+                    it.x,
+                    it.y,
+                    it.z,
+                    0,
+                )
         if order[0] == "count":
             for x in g:  # what queued up during the uploads is not part of the rate
                 while x.conn.recv_msg() is not None:
@@ -97,7 +126,9 @@ def _ground_station(conn) -> None:
 
 class Mode(Enum):
     LOOP = "obfn-autopilot's 400 Hz loop"  # FixedRateLoop + SocketWait(server): input serviced as it arrives
-    TICK_ONLY = "400 Hz, polled only in the tick"  # the same loop sleeping between ticks (before issue 6's fix)
+    TICK_ONLY = (
+        "400 Hz, polled only in the tick"  # the same loop sleeping between ticks (before issue 6's fix)
+    )
     BACK_TO_BACK = "polled back to back"  # no tick: what the protocol code itself costs
 
 
@@ -173,12 +204,16 @@ def _autopilot_cpu(armed: bool) -> float:
     with tempfile.TemporaryDirectory() as d:
         mission = Path(d) / "spiral.waypoints"
         mission.write_text(to_wpl(paper_spiral_items(1.0)), encoding="ascii")
-        common = sil_flags(True, LOOP_HZ, "perfect", "--duration", str(PROCESS_WARMUP_S + PROCESS_WINDOW_S + 5.0))
+        common = sil_flags(
+            True, LOOP_HZ, "perfect", "--duration", str(PROCESS_WARMUP_S + PROCESS_WINDOW_S + 5.0)
+        )
         arm = ["--mission", str(mission), "--arm", "auto"] if armed else []
         files = ["--param-file", str(Path(d) / "p.parm"), "--mission-file", str(Path(d) / "m.waypoints")]
         quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
         ap = subprocess.Popen([sys.executable, "-m", "autopilot.cli", *common, *arm, *files], **quiet)
-        plant = subprocess.Popen([sys.executable, "-m", "sil_plant.cli", *common, "--truth-port", "0"], **quiet)
+        plant = subprocess.Popen(
+            [sys.executable, "-m", "sil_plant.cli", *common, "--truth-port", "0"], **quiet
+        )
         try:
             time.sleep(PROCESS_WARMUP_S)  # a benchmark's window, not a wait for an event
             c0, t0 = _cpu_seconds(ap.pid), time.monotonic()
@@ -193,12 +228,26 @@ def _autopilot_cpu(armed: bool) -> float:
 def run() -> list[Figure]:
     figures = _server_figures()
     idle, flying = _autopilot_cpu(False), _autopilot_cpu(True)
-    where = f"obfn-autopilot beside obfn-plant in real time at {LOOP_HZ:g} Hz, perfect sensors, default links; "
+    where = (
+        f"obfn-autopilot beside obfn-plant in real time at {LOOP_HZ:g} Hz, perfect sensors, default links; "
+    )
     figures += [
-        Figure("obfn-autopilot CPU, idle (disarmed)", 100.0 * idle, "% of a core", "", None,
-               where + f"/proc utime+stime over {PROCESS_WINDOW_S:g} s; loop, estimator, telemetry, CAN"),
-        Figure("obfn-autopilot CPU, flying (AUTO, spiral)", 100.0 * flying, "% of a core", "", None,
-               where + "the same, armed: guidance, PPATC and allocation on top"),
+        Figure(
+            "obfn-autopilot CPU, idle (disarmed)",
+            100.0 * idle,
+            "% of a core",
+            "",
+            None,
+            where + f"/proc utime+stime over {PROCESS_WINDOW_S:g} s; loop, estimator, telemetry, CAN",
+        ),
+        Figure(
+            "obfn-autopilot CPU, flying (AUTO, spiral)",
+            100.0 * flying,
+            "% of a core",
+            "",
+            None,
+            where + "the same, armed: guidance, PPATC and allocation on top",
+        ),
     ]
     return figures
 
@@ -227,10 +276,16 @@ def _server_figures() -> list[Figure]:
                 _, seconds, result = _run_until(server, vehicle, parent, mode)
                 assert result == mavlink.MAV_MISSION_ACCEPTED and len(server.mission) == n
                 target = "<= 1 s" if n == 1000 and mode is Mode.LOOP else ""
-                figures.append(Figure(
-                    f"upload {n} items, {label}", seconds, "s", target, (seconds <= 1.0) if target else None,
-                    f"MISSION_COUNT to MISSION_ACK for {n} LOCAL_NED waypoints, pymavlink GCS in another process",
-                ))  # fmt: skip
+                figures.append(
+                    Figure(
+                        f"upload {n} items, {label}",
+                        seconds,
+                        "s",
+                        target,
+                        (seconds <= 1.0) if target else None,
+                        f"MISSION_COUNT to MISSION_ACK for {n} LOCAL_NED waypoints, pymavlink GCS in another process",
+                    )
+                )
         windows = []  # (cpu fraction, poll durations, per-link counts) per window
         for _ in range(STREAM_WINDOWS):
             meter = _Cpu(int(LOOP_HZ * (STREAM_SECONDS + 1.0)))
@@ -242,19 +297,51 @@ def _server_figures() -> list[Figure]:
         windows.sort(key=lambda w: w[0])
         cpu, d, counts = windows[len(windows) // 2]  # the median window: this machine is shared
         figures += [
-            Figure("telemetry per link", counts[0] / STREAM_SECONDS, "msg/s", "", None,
-                   "messages a GCS receives at default rates (HEARTBEAT 1 Hz ... ATTITUDE 10 Hz)"),
-            Figure("telemetry, both default links", sum(counts) / STREAM_SECONDS, "msg/s", "", None,
-                   "the GCS link and the API link together"),
-            Figure("MAVLink CPU at 400 Hz, streaming", 100.0 * cpu, "% of a core", "<= 5 %", cpu <= 0.05,
-                   f"thread CPU time in the tick's poll() and the services between ticks over wall time, median "
-                   f"of {STREAM_WINDOWS} windows of {STREAM_SECONDS:g} s; armed in AUTO, two links, GCS heartbeats"),
-            Figure("MAVLink CPU, least disturbed window", 100.0 * windows[0][0], "% of a core", "", None,
-                   "the same, the lowest window (other work on the machine only adds)"),
-            Figure("poll() mean", 1e6 * float(d.mean()), "µs", "", None, "CPU time of one poll() (median window)"),
-            Figure("poll() p99", 1e6 * float(np.percentile(d, 99)), "µs", "", None,
-                   "99th percentile of one poll()'s CPU time (ticks that send telemetry)"),
-        ]  # fmt: skip
+            Figure(
+                "telemetry per link",
+                counts[0] / STREAM_SECONDS,
+                "msg/s",
+                "",
+                None,
+                "messages a GCS receives at default rates (HEARTBEAT 1 Hz ... ATTITUDE 10 Hz)",
+            ),
+            Figure(
+                "telemetry, both default links",
+                sum(counts) / STREAM_SECONDS,
+                "msg/s",
+                "",
+                None,
+                "the GCS link and the API link together",
+            ),
+            Figure(
+                "MAVLink CPU at 400 Hz, streaming",
+                100.0 * cpu,
+                "% of a core",
+                "<= 5 %",
+                cpu <= 0.05,
+                f"thread CPU time in the tick's poll() and the services between ticks over wall time, median "
+                f"of {STREAM_WINDOWS} windows of {STREAM_SECONDS:g} s; armed in AUTO, two links, GCS heartbeats",
+            ),
+            Figure(
+                "MAVLink CPU, least disturbed window",
+                100.0 * windows[0][0],
+                "% of a core",
+                "",
+                None,
+                "the same, the lowest window (other work on the machine only adds)",
+            ),
+            Figure(
+                "poll() mean", 1e6 * float(d.mean()), "µs", "", None, "CPU time of one poll() (median window)"
+            ),
+            Figure(
+                "poll() p99",
+                1e6 * float(np.percentile(d, 99)),
+                "µs",
+                "",
+                None,
+                "99th percentile of one poll()'s CPU time (ticks that send telemetry)",
+            ),
+        ]
     finally:
         parent.send(("stop",))
         proc.join(5)

@@ -52,12 +52,36 @@ def run() -> list[Figure]:
     rtf = sim_s / wall
     all_in_us = wall / (sim_s * plant.config.internal_rate_hz) * 1e6
     return [
-        Figure("RK4 plant step", step_us, "µs", "<= 100 µs", step_us <= 100.0,
-               "median over 200 batches of 100 steps: thrusters, current, 4 evaluations of eq. (1)"),
-        Figure("eq. (1) state derivative", deriv_us, "µs", "", None,
-               "one VehicleModel.state_derivative call (median over batches)"),
-        Figure("plant step, all in", all_in_us, "µs", "", None,
-               "wall time per internal step of a 20 s run in 5 ms lockstep ticks, sensors and truth included"),
-        Figure("real-time factor at 1 kHz", rtf, "x", ">= 10x", rtf >= 10.0,
-               "simulated seconds per wall second on one core, default config, realistic sensors"),
-    ]  # fmt: skip
+        Figure(
+            "RK4 plant step",
+            step_us,
+            "µs",
+            "<= 100 µs",
+            step_us <= 100.0,
+            "median over 200 batches of 100 steps: thrusters, current, 4 evaluations of eq. (1)",
+        ),
+        Figure(
+            "eq. (1) state derivative",
+            deriv_us,
+            "µs",
+            "",
+            None,
+            "one VehicleModel.state_derivative call (median over batches)",
+        ),
+        Figure(
+            "plant step, all in",
+            all_in_us,
+            "µs",
+            "",
+            None,
+            "wall time per internal step of a 20 s run in 5 ms lockstep ticks, sensors and truth included",
+        ),
+        Figure(
+            "real-time factor at 1 kHz",
+            rtf,
+            "x",
+            ">= 10x",
+            rtf >= 10.0,
+            "simulated seconds per wall second on one core, default config, realistic sensors",
+        ),
+    ]

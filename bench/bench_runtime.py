@@ -97,30 +97,82 @@ def _tick_costs(perfect: bool):
 
 
 def _stage_figures(label: str, s) -> list[Figure]:
-    figs = [Figure(f"{label}: estimator + guidance + controller + allocation, median", s.core.p50_s * 1e6, "µs",
-                   "<= 300 µs", s.core.p50_s <= CORE_TARGET_S, "per tick, in process at 400 Hz on the spiral"),
-            Figure(f"{label}: estimator + guidance + controller + allocation, p99", s.core.p99_s * 1e6, "µs",
-                   meaning="per tick")]  # fmt: skip
+    figs = [
+        Figure(
+            f"{label}: estimator + guidance + controller + allocation, median",
+            s.core.p50_s * 1e6,
+            "µs",
+            "<= 300 µs",
+            s.core.p50_s <= CORE_TARGET_S,
+            "per tick, in process at 400 Hz on the spiral",
+        ),
+        Figure(
+            f"{label}: estimator + guidance + controller + allocation, p99",
+            s.core.p99_s * 1e6,
+            "µs",
+            meaning="per tick",
+        ),
+    ]
     for st in Stage:
         p = s.stage(st)
-        figs.append(Figure(f"{label}: {st.name.lower()} p50 / p99", round(p.p50_s * 1e6, 1), "µs",
-                           meaning=f"p99 {p.p99_s * 1e6:.1f} µs" + (" (core)" if st in CORE_STAGES else "")))
+        figs.append(
+            Figure(
+                f"{label}: {st.name.lower()} p50 / p99",
+                round(p.p50_s * 1e6, 1),
+                "µs",
+                meaning=f"p99 {p.p99_s * 1e6:.1f} µs" + (" (core)" if st in CORE_STAGES else ""),
+            )
+        )
     return figs
 
 
 def _spawn(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
-def _two_processes(tmp: Path, realtime: bool, duration: float, sensors: str, scenario: Path, items,
-                   extra: tuple[str, ...] = (), priority: int = 0) -> tuple[dict, dict]:
+def _two_processes(
+    tmp: Path,
+    realtime: bool,
+    duration: float,
+    sensors: str,
+    scenario: Path,
+    items,
+    extra: tuple[str, ...] = (),
+    priority: int = 0,
+) -> tuple[dict, dict]:
     mission = tmp / "mission.waypoints"
     mission.write_text(to_wpl(items), encoding="ascii")
-    common = sil_flags(realtime, RATE_HZ, sensors, "--duration", str(duration), "--rt-priority", str(priority))
-    ap = _spawn(["autopilot.cli", *common, "--mission", str(mission), "--arm", "auto", "--no-mavlink",
-                 "--timing-json", str(tmp / "timing.json"), *extra])
-    plant = _spawn(["sil_plant.cli", *common, "--scenario", str(scenario), "--truth-port", "0",
-                    "--stats-json", str(tmp / "stats.json")])
+    common = sil_flags(
+        realtime, RATE_HZ, sensors, "--duration", str(duration), "--rt-priority", str(priority)
+    )
+    ap = _spawn(
+        [
+            "autopilot.cli",
+            *common,
+            "--mission",
+            str(mission),
+            "--arm",
+            "auto",
+            "--no-mavlink",
+            "--timing-json",
+            str(tmp / "timing.json"),
+            *extra,
+        ]
+    )
+    plant = _spawn(
+        [
+            "sil_plant.cli",
+            *common,
+            "--scenario",
+            str(scenario),
+            "--truth-port",
+            "0",
+            "--stats-json",
+            str(tmp / "stats.json"),
+        ]
+    )
     try:
         out_plant, _ = plant.communicate(timeout=duration * 20 + 120)
         out_ap, _ = ap.communicate(timeout=60)
@@ -139,8 +191,10 @@ def _floor_autopilot(config: BusConfig, port: int, ready) -> None:
     bus = open_bus(config)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", port))
-    frames = [can.Message(arbitration_id=_FLOOR_ID, data=bytes([k, 0, 0, 0, 0, 0, 0, 0]), is_extended_id=True)
-              for k in range(RAW_COMMAND_FRAMES)]  # fmt: skip
+    frames = [
+        can.Message(arbitration_id=_FLOOR_ID, data=bytes([k, 0, 0, 0, 0, 0, 0, 0]), is_extended_id=True)
+        for k in range(RAW_COMMAND_FRAMES)
+    ]
     ready.set()
     try:
         while sock.recv(2048) != b"stop":
@@ -216,26 +270,54 @@ def run() -> list[Figure]:
     for priority, how in ((0, "normal scheduling"), (RT_PRIORITY, f"SCHED_FIFO {RT_PRIORITY}")):
         floor = _empty_loop(FLOOR_LOOP_S, priority)
         with tempfile.TemporaryDirectory() as d:
-            rt, _ = _two_processes(Path(d), True, RT_S, "default", DEFAULT_SUITE, paper_spiral_items(1.0)[1:],
-                                   priority=priority)
+            rt, _ = _two_processes(
+                Path(d), True, RT_S, "default", DEFAULT_SUITE, paper_spiral_items(1.0)[1:], priority=priority
+            )
         j = rt["jitter"]
         where = f"{how}, {RT_S:g} s, {rt['ticks']} ticks, two processes at 400 Hz, default sensors"
         figs += [
-            Figure(f"real time ({how}): jitter p50", j["p50"] * 1e6, "µs",
-                   meaning=f"start of tick − deadline; {where}"),
-            Figure(f"real time ({how}): jitter p99", j["p99"] * 1e6, "µs", "<= 500 µs", j["p99"] <= JITTER_TARGET_S,
-                   f"this host's floor just before, a 400 Hz loop doing nothing for {FLOOR_LOOP_S:g} s under the "
-                   f"same scheduling (bench_robustness's empty loop): p99 {floor.jitter_p99_us:.0f} µs, "
-                   f"{floor.overruns} overruns"),
+            Figure(
+                f"real time ({how}): jitter p50",
+                j["p50"] * 1e6,
+                "µs",
+                meaning=f"start of tick − deadline; {where}",
+            ),
+            Figure(
+                f"real time ({how}): jitter p99",
+                j["p99"] * 1e6,
+                "µs",
+                "<= 500 µs",
+                j["p99"] <= JITTER_TARGET_S,
+                f"this host's floor just before, a 400 Hz loop doing nothing for {FLOOR_LOOP_S:g} s under the "
+                f"same scheduling (bench_robustness's empty loop): p99 {floor.jitter_p99_us:.0f} µs, "
+                f"{floor.overruns} overruns",
+            ),
             Figure(f"real time ({how}): jitter max", j["max"] * 1e6, "µs"),
-            Figure(f"real time ({how}): overruns", rt["overruns"], "ticks", "0", rt["overruns"] == 0,
-                   f"ticks that ended after the next deadline ({rt['missed']} deadlines skipped)"),
-            Figure(f"real time ({how}): tick compute p50", rt["compute"]["p50"] * 1e6, "µs",
-                   meaning=f"p99 {rt['compute']['p99'] * 1e6:.0f} µs, max {rt['compute']['max'] * 1e6:.0f} µs"),
+            Figure(
+                f"real time ({how}): overruns",
+                rt["overruns"],
+                "ticks",
+                "0",
+                rt["overruns"] == 0,
+                f"ticks that ended after the next deadline ({rt['missed']} deadlines skipped)",
+            ),
+            Figure(
+                f"real time ({how}): tick compute p50",
+                rt["compute"]["p50"] * 1e6,
+                "µs",
+                meaning=f"p99 {rt['compute']['p99'] * 1e6:.0f} µs, max {rt['compute']['max'] * 1e6:.0f} µs",
+            ),
         ]
     with tempfile.TemporaryDirectory() as d:
-        timing, stats = _two_processes(Path(d), False, LOCKSTEP_S, "perfect", PAPER, paper_spiral_items(1.0),
-                                       ("--fault-allocation", "paper"))
+        timing, stats = _two_processes(
+            Path(d),
+            False,
+            LOCKSTEP_S,
+            "perfect",
+            PAPER,
+            paper_spiral_items(1.0),
+            ("--fault-allocation", "paper"),
+        )
     speed = stats["ticks_per_wall_s"]
     floor, datagram_bytes = _lockstep_floor()
     in_process = _in_process_speed()
@@ -245,32 +327,68 @@ def run() -> list[Figure]:
     bound = 1.0 / (1.0 / in_process + 1.0 / floor)
     per_frame = 1.0 / speed
     figs += [
-        Figure(f"lockstep at {RATE_HZ:g} Hz", speed, "ticks/s", ">= 2500 ticks/s", speed >= LOCKSTEP_TARGET,
-               f"two processes over udp_multicast CAN and the sensor link, perfect sensors, {LOCKSTEP_S:g} s of the "
-               f"spiral ({speed / RATE_HZ:.1f}x real time): {per_frame * 1e6:.0f} µs a frame, of which the "
-               f"autopilot's tick (sensors to log, p50) {tick * 1e6:.0f} µs, the plant's own work (below) "
-               f"{plant_work * 1e6:.0f} µs, the transports (floor below) {1e6 / floor:.0f} µs, and reading each "
-               f"other's messages and the wake-ups the rest"),
-        Figure("lockstep transport floor", floor, "frames/s", "", None,
-               f"{FLOOR_FRAMES} frames of the lockstep's traffic with nothing computed: the plant's "
-               f"perfect-sensor datagrams (median {datagram_bytes:.0f} bytes) one way, {RAW_COMMAND_FRAMES} "
-               f"udp_multicast CAN frames back, two processes; "
-               f"{1e6 / floor:.0f} µs of the 400 µs a frame that 2500 ticks/s allows"),
-        Figure("lockstep: the plant's frame work p50", plant_work * 1e6, "µs", "", None,
-               f"from the command in hand to the next sensor frame sent (RK4 to t_k+1, ESC telemetry, the "
-               f"sensor frame), in the lockstep run above; p99 {stats['frame_work']['p99'] * 1e6:.0f} µs"),
-        Figure("lockstep compute bound", 1.0 / serial, "ticks/s", "", None,
-               f"1 / (the plant's frame work + the autopilot's tick, p50s: {plant_work * 1e6:.0f} + "
-               f"{tick * 1e6:.0f} µs): the most the two programs allow one after the other, with the "
-               f"transports and wake-ups free"),
-        Figure("in-process loop, one core", in_process, "ticks/s", "", None,
-               f"sil_plant.campaign.run, the paper's spiral with PPATC for {LOCKSTEP_S:g} s at {RATE_HZ:g} Hz: the "
-               f"plant, controller and allocator alone in one process ({1e6 / in_process:.0f} µs a tick), "
-               f"no sensor link, CAN, ESC nodes or estimator"),
-        Figure("lockstep lower bound", bound, "ticks/s", "", None,
-               f"1 / (the in-process tick + the transport floor: {1e6 / in_process:.0f} + {1e6 / floor:.0f} µs): "
-               f"the lockstep is serial, so no frame is shorter than the arithmetic alone plus the traffic alone, "
-               f"before any message is encoded or read; {LOCKSTEP_TARGET:g} ticks/s needs "
-               f"{1e6 / LOCKSTEP_TARGET:.0f} µs"),
-    ]  # fmt: skip
+        Figure(
+            f"lockstep at {RATE_HZ:g} Hz",
+            speed,
+            "ticks/s",
+            ">= 2500 ticks/s",
+            speed >= LOCKSTEP_TARGET,
+            f"two processes over udp_multicast CAN and the sensor link, perfect sensors, {LOCKSTEP_S:g} s of the "
+            f"spiral ({speed / RATE_HZ:.1f}x real time): {per_frame * 1e6:.0f} µs a frame, of which the "
+            f"autopilot's tick (sensors to log, p50) {tick * 1e6:.0f} µs, the plant's own work (below) "
+            f"{plant_work * 1e6:.0f} µs, the transports (floor below) {1e6 / floor:.0f} µs, and reading each "
+            f"other's messages and the wake-ups the rest",
+        ),
+        Figure(
+            "lockstep transport floor",
+            floor,
+            "frames/s",
+            "",
+            None,
+            f"{FLOOR_FRAMES} frames of the lockstep's traffic with nothing computed: the plant's "
+            f"perfect-sensor datagrams (median {datagram_bytes:.0f} bytes) one way, {RAW_COMMAND_FRAMES} "
+            f"udp_multicast CAN frames back, two processes; "
+            f"{1e6 / floor:.0f} µs of the 400 µs a frame that 2500 ticks/s allows",
+        ),
+        Figure(
+            "lockstep: the plant's frame work p50",
+            plant_work * 1e6,
+            "µs",
+            "",
+            None,
+            f"from the command in hand to the next sensor frame sent (RK4 to t_k+1, ESC telemetry, the "
+            f"sensor frame), in the lockstep run above; p99 {stats['frame_work']['p99'] * 1e6:.0f} µs",
+        ),
+        Figure(
+            "lockstep compute bound",
+            1.0 / serial,
+            "ticks/s",
+            "",
+            None,
+            f"1 / (the plant's frame work + the autopilot's tick, p50s: {plant_work * 1e6:.0f} + "
+            f"{tick * 1e6:.0f} µs): the most the two programs allow one after the other, with the "
+            f"transports and wake-ups free",
+        ),
+        Figure(
+            "in-process loop, one core",
+            in_process,
+            "ticks/s",
+            "",
+            None,
+            f"sil_plant.campaign.run, the paper's spiral with PPATC for {LOCKSTEP_S:g} s at {RATE_HZ:g} Hz: the "
+            f"plant, controller and allocator alone in one process ({1e6 / in_process:.0f} µs a tick), "
+            f"no sensor link, CAN, ESC nodes or estimator",
+        ),
+        Figure(
+            "lockstep lower bound",
+            bound,
+            "ticks/s",
+            "",
+            None,
+            f"1 / (the in-process tick + the transport floor: {1e6 / in_process:.0f} + {1e6 / floor:.0f} µs): "
+            f"the lockstep is serial, so no frame is shorter than the arithmetic alone plus the traffic alone, "
+            f"before any message is encoded or read; {LOCKSTEP_TARGET:g} ticks/s needs "
+            f"{1e6 / LOCKSTEP_TARGET:.0f} µs",
+        ),
+    ]
     return figs

@@ -55,13 +55,17 @@ DRAIN_S = 3.0
 _GUEST_LINE = re.compile(r"guest: job started ([\d.]+) s after boot, ran ([\d.]+) s")
 
 
-def latency_ms(config: BusConfig, rate_hz: float = RATE_HZ, seconds: float = SECONDS) -> tuple[np.ndarray, int]:
+def latency_ms(
+    config: BusConfig, rate_hz: float = RATE_HZ, seconds: float = SECONDS
+) -> tuple[np.ndarray, int]:
     """Command-to-ESC latencies (ms) of `rate_hz * seconds` paced commands, and how many were lost."""
     n = int(rate_hz * seconds)
     ctx = multiprocessing.get_context("spawn")
     ready, stop = ctx.Event(), ctx.Event()
     parent_end, child_end = ctx.Pipe()
-    child = ctx.Process(target=bench_bus._esc_process, args=(config, n + 1000, ready, stop, child_end), daemon=True)
+    child = ctx.Process(
+        target=bench_bus._esc_process, args=(config, n + 1000, ready, stop, child_end), daemon=True
+    )
     child.start()
     ap = ThrusterCommander(open_bus(config))
     t_send = np.zeros(n, dtype=np.int64)
@@ -89,8 +93,12 @@ def latency_ms(config: BusConfig, rate_hz: float = RATE_HZ, seconds: float = SEC
 
 
 def _summary(lat: np.ndarray, lost: int) -> dict[str, float]:
-    return {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)), "lost": lost,
-            "n": int(lat.size)}
+    return {
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "lost": lost,
+        "n": int(lat.size),
+    }
 
 
 def guest_main(out: Path) -> int:
@@ -109,10 +117,14 @@ def _time_make(extra: list[str]) -> tuple[float, str, tuple[float, float] | None
     """Wall time of `make test-vcan` (it must pass), its host load, and the guest's (boot, job) s."""
     load = _load()
     t0 = time.monotonic()
-    done = subprocess.run(["make", "test-vcan", *extra], cwd=ROOT, capture_output=True, text=True, check=False)
+    done = subprocess.run(
+        ["make", "test-vcan", *extra], cwd=ROOT, capture_output=True, text=True, check=False
+    )
     wall = time.monotonic() - t0
     if done.returncode != 0:
-        raise RuntimeError(f"make test-vcan {' '.join(extra)} failed:\n{done.stdout[-3000:]}\n{done.stderr[-2000:]}")
+        raise RuntimeError(
+            f"make test-vcan {' '.join(extra)} failed:\n{done.stdout[-3000:]}\n{done.stderr[-2000:]}"
+        )
     m = _GUEST_LINE.search(done.stdout)
     return wall, load, (float(m[1]), float(m[2])) if m else None
 
@@ -126,36 +138,76 @@ def run() -> list[Figure]:
         cold, load, _ = _time_make([f"VCAN_CACHE={cold_cache}"])
     finally:
         shutil.rmtree(cold_cache, ignore_errors=True)
-    what = (f"installing {' '.join(missing)} from Debian, " if missing else "host packages already installed; ")
-    figures.append(Figure("make test-vcan from nothing", cold, "s", "", None,
-                          f"{what}kernel download, unpack, initramfs, boot, tests/vcan ({load})"))
+    what = f"installing {' '.join(missing)} from Debian, " if missing else "host packages already installed; "
+    figures.append(
+        Figure(
+            "make test-vcan from nothing",
+            cold,
+            "s",
+            "",
+            None,
+            f"{what}kernel download, unpack, initramfs, boot, tests/vcan ({load})",
+        )
+    )
     vcan_image.ensure_image(ROOT / ".cache" / "vcan")
     warm, load, guest = _time_make([])
-    figures.append(Figure("make test-vcan, warm cache", warm, "s", f"<= {WARM_TARGET_S:.0f} s", warm <= WARM_TARGET_S,
-                          f"host reference run, boot, the whole tests/vcan suite in the guest, power-off ({load})"))
+    figures.append(
+        Figure(
+            "make test-vcan, warm cache",
+            warm,
+            "s",
+            f"<= {WARM_TARGET_S:.0f} s",
+            warm <= WARM_TARGET_S,
+            f"host reference run, boot, the whole tests/vcan suite in the guest, power-off ({load})",
+        )
+    )
     if guest is not None:
-        figures.append(Figure("guest boot to job", guest[0], "s", "", None,
-                              "kernel, modules, 9p root and overlay, vcan0 up (guest uptime at job start)"))
-        figures.append(Figure("guest job (tests/vcan)", guest[1], "s", "", None, "pytest in the guest, emulated"))
+        figures.append(
+            Figure(
+                "guest boot to job",
+                guest[0],
+                "s",
+                "",
+                None,
+                "kernel, modules, 9p root and overlay, vcan0 up (guest uptime at job start)",
+            )
+        )
+        figures.append(
+            Figure("guest job (tests/vcan)", guest[1], "s", "", None, "pytest in the guest, emulated")
+        )
 
     cache = ROOT / ".cache" / "vcan"
     img = vcan_image.ensure_image(cache)
     run_dir = vcan_run.new_run_dir(cache)
     vcan_run.precompile()
-    outcome = vcan_run.run_vm(".venv/bin/python -m bench.bench_vcan --latency /run/obfn-vcan/latency.json",
-                              run_dir, img, vcan_run.VmConfig())
+    outcome = vcan_run.run_vm(
+        ".venv/bin/python -m bench.bench_vcan --latency /run/obfn-vcan/latency.json",
+        run_dir,
+        img,
+        vcan_run.VmConfig(),
+    )
     if not outcome.verdict.ok:
         raise RuntimeError(f"the latency run in the guest failed: {outcome.message}")
     inside = json.loads((run_dir / "latency.json").read_text())
     outside = _summary(*latency_ms(BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, free_udp_port())))
     emulated = "inside the VM (software-emulated CPU, not real time)"
-    for label, where, result in (("socketcan vcan0, guest", emulated, inside["socketcan"]),
-                                 ("udp_multicast, guest", emulated, inside["udp_multicast"]),
-                                 ("udp_multicast, host", "on the host, for comparison", outside)):
+    for label, where, result in (
+        ("socketcan vcan0, guest", emulated, inside["socketcan"]),
+        ("udp_multicast, guest", emulated, inside["udp_multicast"]),
+        ("udp_multicast, host", "on the host, for comparison", outside),
+    ):
         for q in ("p50", "p99"):
-            figures.append(Figure(f"command-to-ESC latency {q}, {label}", result[f"{q}_ms"], "ms", "", None,
-                                  f"{RATE_HZ:g} Hz for {SECONDS:g} s, {result['n']} commands, {result['lost']} lost; "
-                                  f"{where}"))
+            figures.append(
+                Figure(
+                    f"command-to-ESC latency {q}, {label}",
+                    result[f"{q}_ms"],
+                    "ms",
+                    "",
+                    None,
+                    f"{RATE_HZ:g} Hz for {SECONDS:g} s, {result['n']} commands, {result['lost']} lost; "
+                    f"{where}",
+                )
+            )
     return figures
 
 

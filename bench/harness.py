@@ -38,9 +38,20 @@ def sil_flags(realtime: bool, rate_hz: float, sensors: str, *more: str) -> list[
     rate and sensor suite, and a sensor-link and udp_multicast CAN port of its own."""
     from thruster_bus.bus import free_udp_port
 
-    return ["--realtime" if realtime else "--lockstep", "--rate", str(rate_hz), "--sensors", sensors,
-            "--sensor-port", str(free_udp_port()), "--can-interface", "udp_multicast",
-            "--can-port", str(free_udp_port()), *more]  # fmt: skip
+    return [
+        "--realtime" if realtime else "--lockstep",
+        "--rate",
+        str(rate_hz),
+        "--sensors",
+        sensors,
+        "--sensor-port",
+        str(free_udp_port()),
+        "--can-interface",
+        "udp_multicast",
+        "--can-port",
+        str(free_udp_port()),
+        *more,
+    ]
 
 
 def machine() -> dict[str, str]:
@@ -63,7 +74,11 @@ def machine() -> dict[str, str]:
 def _git_rev() -> str:
     try:
         return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=BENCH_DIR, check=False
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=BENCH_DIR,
+            check=False,
         ).stdout.strip()
     except OSError:
         return ""
@@ -79,7 +94,7 @@ def record(module: str, title: str, figures: list[Figure], command: str) -> dict
     data = load()
     data["benchmarks"][module] = {
         "title": title,
-        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "commit": _git_rev(),
         "machine": machine(),
         "command": command,
@@ -113,7 +128,7 @@ def render(data: dict) -> str:
         "CPU-time figures are not affected that way.",
         "",
     ]
-    for module, entry in sorted(data["benchmarks"].items()):
+    for _module, entry in sorted(data["benchmarks"].items()):
         m = entry["machine"]
         lines += [
             f"## {entry['title']}",

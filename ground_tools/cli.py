@@ -105,8 +105,12 @@ def cmd_record(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
     if args.rate is not None:
         from pymavlink.dialects.v20 import common as mavlink
 
-        for msg_id in (mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                       mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW):  # fmt: skip
+        for msg_id in (
+            mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE,
+            mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+        ):
             gs.commands.set_message_interval(msg_id, args.rate)
     gs.fetch_run_parameters()
     end = time.monotonic() + args.duration
@@ -176,8 +180,10 @@ def cmd_fault(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
     else:
         r = gs.faults.clear(args.thruster)
     o.put(**r.as_json())
-    o.say(f"fault {args.action} on thruster {args.thruster or 'all'}: {r.command.result_name}"
-          + "".join(f"\n  {t}" for t in r.command.statustexts))  # fmt: skip
+    o.say(
+        f"fault {args.action} on thruster {args.thruster or 'all'}: {r.command.result_name}"
+        + "".join(f"\n  {t}" for t in r.command.statustexts)
+    )
 
 
 def cmd_param(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
@@ -227,13 +233,24 @@ def _spiral(args: argparse.Namespace):
         return spiral_items(paper_spiral(args.paper))
     missing = [n for n in ("radius", "descent", "end_depth") if getattr(args, n) is None]
     if missing:
-        raise ValueError("mission spiral needs " + ", ".join("--" + m.replace("_", "-") for m in missing)
-                         + " (or --paper)")  # fmt: skip
-    return spiral_items(SpiralSpec(
-        args.centre[0], args.centre[1], args.radius, args.descent, args.end_depth,
-        angular_rate_rad_s=args.rate, speed_m_s=args.speed, clockwise=args.turn == "cw",
-        start_depth_m=args.start_depth, entry_bearing_deg=args.entry_bearing, yaw_deg=args.yaw,
-    ))  # fmt: skip
+        raise ValueError(
+            "mission spiral needs " + ", ".join("--" + m.replace("_", "-") for m in missing) + " (or --paper)"
+        )
+    return spiral_items(
+        SpiralSpec(
+            args.centre[0],
+            args.centre[1],
+            args.radius,
+            args.descent,
+            args.end_depth,
+            angular_rate_rad_s=args.rate,
+            speed_m_s=args.speed,
+            clockwise=args.turn == "cw",
+            start_depth_m=args.start_depth,
+            entry_bearing_deg=args.entry_bearing,
+            yaw_deg=args.yaw,
+        )
+    )
 
 
 def offline_spiral(args: argparse.Namespace, o: Output) -> None:
@@ -290,8 +307,15 @@ _OUTPUT_OPTIONS = _output_options()
 
 def _sub(sub, name: str, help_: str, example: str, **kw) -> argparse.ArgumentParser:
     parents = [_OUTPUT_OPTIONS] if kw.get("add_help", True) else []
-    return sub.add_parser(name, help=help_, description=help_, epilog=f"example:\n  {example}\n\nexit codes: {EXIT_CODES_SHORT}",
-                          formatter_class=argparse.RawDescriptionHelpFormatter, parents=parents, **kw)  # fmt: skip
+    return sub.add_parser(
+        name,
+        help=help_,
+        description=help_,
+        epilog=f"example:\n  {example}\n\nexit codes: {EXIT_CODES_SHORT}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        parents=parents,
+        **kw,
+    )
 
 
 def _finite(text: str) -> float:
@@ -310,25 +334,40 @@ def _positive(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog=PROG, description=__doc__.split("\n\n")[0].split(": ", 1)[1],
+        prog=PROG,
+        description=__doc__.split("\n\n")[0].split(": ", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=f"examples:\n  {PROG} status\n  {PROG} --connect udpin:127.0.0.1:14551 --tlog dive.tlog mission spiral --paper 200"
-               f"\n  {PROG} report dive.tlog\n\nexit codes:\n{EXIT_CODES}",
-    )  # fmt: skip
-    p.add_argument("--connect", default=DEFAULT_URL, metavar="URL", help=f"MAVLink link (default {DEFAULT_URL})")
+        f"\n  {PROG} report dive.tlog\n\nexit codes:\n{EXIT_CODES}",
+    )
+    p.add_argument(
+        "--connect", default=DEFAULT_URL, metavar="URL", help=f"MAVLink link (default {DEFAULT_URL})"
+    )
     p.add_argument("--timeout", type=_finite, default=5.0, help="seconds to wait for the vehicle's heartbeat")
-    p.add_argument("--system", type=int, default=None, help="the vehicle's system id (default: the first heard)")
+    p.add_argument(
+        "--system", type=int, default=None, help="the vehicle's system id (default: the first heard)"
+    )
     p.add_argument("--source-system", type=int, default=255, help="this station's system id (default 255)")
     p.add_argument("--tlog", type=Path, default=None, help="record what this command sends and receives")
-    p.add_argument("--tlog-flush", type=_positive, default=DEFAULT_TLOG_FLUSH_S, metavar="S",
-                   help=f"write the tlog to disk at least this often, s (default {DEFAULT_TLOG_FLUSH_S:g}): "
-                        "a kill -9 loses at most the last S seconds")  # fmt: skip
+    p.add_argument(
+        "--tlog-flush",
+        type=_positive,
+        default=DEFAULT_TLOG_FLUSH_S,
+        metavar="S",
+        help=f"write the tlog to disk at least this often, s (default {DEFAULT_TLOG_FLUSH_S:g}): "
+        "a kill -9 loses at most the last S seconds",
+    )
     p.add_argument("--key-file", type=Path, default=None, help="sign with this key (64 hex digits)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    s = _sub(sub, "status", "the vehicle's mode, pose, funnel, thrusters and last messages", f"{PROG} status --json")
+    s = _sub(
+        sub,
+        "status",
+        "the vehicle's mode, pose, funnel, thrusters and last messages",
+        f"{PROG} status --json",
+    )
     s.add_argument("--window", type=_finite, default=1.2, help="seconds of telemetry to gather")
     s.set_defaults(run=cmd_status)
     s = _sub(sub, "watch", "live terminal view, redrawn in place", f"{PROG} watch --refresh 2")
@@ -336,18 +375,41 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=_finite, default=math.inf, help="stop after this many seconds")
     s.add_argument("--plain", action="store_true", help="no ANSI screen clearing (frames one after another)")
     s.set_defaults(run=cmd_watch, heartbeats=True)
-    s = _sub(sub, "record", "record a tlog until --duration or Ctrl-C", f"{PROG} record --tlog dive.tlog --duration 120 --rate 50")
+    s = _sub(
+        sub,
+        "record",
+        "record a tlog until --duration or Ctrl-C",
+        f"{PROG} record --tlog dive.tlog --duration 120 --rate 50",
+    )
     s.add_argument("--tlog", dest="record_tlog", type=Path, default=None, help="the tlog to write")
     s.add_argument("--duration", type=_finite, default=math.inf, help="wall seconds to record")
-    s.add_argument("--rate", type=_finite, default=None, help="ask for FUNNEL, pose and thrusters at this rate, Hz")
+    s.add_argument(
+        "--rate", type=_finite, default=None, help="ask for FUNNEL, pose and thrusters at this rate, Hz"
+    )
     s.set_defaults(run=cmd_record, heartbeats=True)
 
-    m = _sub(sub, "mission", "build, upload, download, clear and show missions", f"{PROG} mission upload dive.waypoints")
+    m = _sub(
+        sub,
+        "mission",
+        "build, upload, download, clear and show missions",
+        f"{PROG} mission upload dive.waypoints",
+    )
     msub = m.add_subparsers(dest="action", required=True, metavar="ACTION")
-    s = _sub(msub, "spiral", "a descending spiral as standard items (uploads unless --out)",
-             f"{PROG} mission spiral --centre 0 2 --radius 2 --rate 0.1 --turn ccw --descent 0.5144 --end-depth 102.88 --entry-bearing 90")  # fmt: skip
-    s.add_argument("--paper", type=_finite, nargs="?", const=200.0, default=None, metavar="SECONDS",
-                   help="the paper's spiral x = 2 sin 0.1t, y = 2 cos 0.1t + 2, z = 0.5144t (default 200 s)")
+    s = _sub(
+        msub,
+        "spiral",
+        "a descending spiral as standard items (uploads unless --out)",
+        f"{PROG} mission spiral --centre 0 2 --radius 2 --rate 0.1 --turn ccw --descent 0.5144 --end-depth 102.88 --entry-bearing 90",
+    )
+    s.add_argument(
+        "--paper",
+        type=_finite,
+        nargs="?",
+        const=200.0,
+        default=None,
+        metavar="SECONDS",
+        help="the paper's spiral x = 2 sin 0.1t, y = 2 cos 0.1t + 2, z = 0.5144t (default 200 s)",
+    )
     s.add_argument("--centre", type=_finite, nargs=2, default=(0.0, 0.0), metavar=("NORTH", "EAST"), help="m")
     s.add_argument("--radius", type=_finite, help="m")
     rate = s.add_mutually_exclusive_group()
@@ -357,12 +419,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--descent", type=_finite, help="descent rate, m/s")
     s.add_argument("--end-depth", type=_finite, help="m")
     s.add_argument("--start-depth", type=_finite, default=0.0, help="m (default 0)")
-    s.add_argument("--entry-bearing", type=_finite, default=None, help="a waypoint on the circle at this bearing first, deg")
-    s.add_argument("--yaw", type=_finite, default=math.nan, help="heading at the entry waypoint, deg (default: keep)")
-    s.add_argument("--out", type=Path, default=None, help="write a .waypoints or .plan file instead of uploading")
-    s = _sub(msub, "upload", "upload a .waypoints (QGC WPL 110) or .plan file", f"{PROG} mission upload dive.plan")
+    s.add_argument(
+        "--entry-bearing",
+        type=_finite,
+        default=None,
+        help="a waypoint on the circle at this bearing first, deg",
+    )
+    s.add_argument(
+        "--yaw", type=_finite, default=math.nan, help="heading at the entry waypoint, deg (default: keep)"
+    )
+    s.add_argument(
+        "--out", type=Path, default=None, help="write a .waypoints or .plan file instead of uploading"
+    )
+    s = _sub(
+        msub, "upload", "upload a .waypoints (QGC WPL 110) or .plan file", f"{PROG} mission upload dive.plan"
+    )
     s.add_argument("file", type=Path)
-    s = _sub(msub, "download", "download the vehicle's mission (to FILE, .plan or .waypoints)", f"{PROG} mission download stored.waypoints")
+    s = _sub(
+        msub,
+        "download",
+        "download the vehicle's mission (to FILE, .plan or .waypoints)",
+        f"{PROG} mission download stored.waypoints",
+    )
     s.add_argument("file", type=Path, nargs="?", default=None)
     _sub(msub, "clear", "clear the vehicle's mission", f"{PROG} mission clear")
     _sub(msub, "show", "download and print the vehicle's mission", f"{PROG} mission show")
@@ -380,10 +458,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--last", type=int, default=-1, help="-1: to the end")
     s.set_defaults(run=cmd_start)
 
-    f = _sub(sub, "fault", "inject or clear a thruster fault (needs SYS_FAILURE_EN = 1 on the vehicle)",
-             f"{PROG} fault inject --thruster 1 --type incipient --loss 0.5 --tau 5")  # fmt: skip
+    f = _sub(
+        sub,
+        "fault",
+        "inject or clear a thruster fault (needs SYS_FAILURE_EN = 1 on the vehicle)",
+        f"{PROG} fault inject --thruster 1 --type incipient --loss 0.5 --tau 5",
+    )
     fsub = f.add_subparsers(dest="action", required=True, metavar="ACTION")
-    s = _sub(fsub, "inject", "MAV_CMD_INJECT_FAILURE on a thruster", f"{PROG} fault inject --thruster 1 --type abrupt --loss 0.5")
+    s = _sub(
+        fsub,
+        "inject",
+        "MAV_CMD_INJECT_FAILURE on a thruster",
+        f"{PROG} fault inject --thruster 1 --type abrupt --loss 0.5",
+    )
     s.add_argument("--thruster", type=int, required=True, help="1..8, 0 = all")
     s.add_argument("--type", required=True, choices=[t.name.lower() for t in FaultType], type=str.lower)
     s.add_argument("--loss", type=_finite, default=None, help="thrust fraction lost, sets FI_SEVERITY first")
@@ -392,13 +479,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--thruster", type=int, default=0, help="1..8, 0 = all (default)")
     f.set_defaults(run=cmd_fault)
 
-    pr = _sub(sub, "param", "list, get, set, save and load parameters (MAVProxy's file format)", f"{PROG} param set PPA_K2 40")
+    pr = _sub(
+        sub,
+        "param",
+        "list, get, set, save and load parameters (MAVProxy's file format)",
+        f"{PROG} param set PPA_K2 40",
+    )
     psub = pr.add_subparsers(dest="action", required=True, metavar="ACTION")
     s = _sub(psub, "list", "every parameter, or those matching PATTERN", f"{PROG} param list 'PPA_*'")
     s.add_argument("pattern", nargs="?", default="*")
     s = _sub(psub, "get", "one parameter", f"{PROG} param get SYS_FAILURE_EN")
     s.add_argument("name")
-    s = _sub(psub, "set", "set one parameter (a refusal shows the vehicle's reason)", f"{PROG} param set SYS_FAILURE_EN 1")
+    s = _sub(
+        psub,
+        "set",
+        "set one parameter (a refusal shows the vehicle's reason)",
+        f"{PROG} param set SYS_FAILURE_EN 1",
+    )
     s.add_argument("name")
     s.add_argument("value", type=_finite)
     s = _sub(psub, "save", "write every parameter to FILE", f"{PROG} param save vehicle.parm")
@@ -409,24 +506,43 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = _sub(sub, "signing", "MAVLink 2 signing", f"{PROG} signing setup --key-file obfn.key --generate")
     ssub = s.add_subparsers(dest="action", required=True, metavar="ACTION")
-    t = _sub(ssub, "setup", "send the key (SETUP_SIGNING, trusted link) and check the vehicle signs with it",
-             f"{PROG} signing setup --key-file obfn.key")  # fmt: skip
+    t = _sub(
+        ssub,
+        "setup",
+        "send the key (SETUP_SIGNING, trusted link) and check the vehicle signs with it",
+        f"{PROG} signing setup --key-file obfn.key",
+    )
     t.add_argument("--key-file", dest="key_file", type=Path, required=True)
-    t.add_argument("--generate", action="store_true", help="write a new random key if the file does not exist")
+    t.add_argument(
+        "--generate", action="store_true", help="write a new random key if the file does not exist"
+    )
     s.set_defaults(run=cmd_signing)
 
     s = _sub(sub, "plot", "the paper's figures from a tlog", f"{PROG} plot dive.tlog --out figures/")
     s.add_argument("tlog", type=Path)
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(offline=offline_plot)
-    s = _sub(sub, "report", "the run judged against the funnel its parameters declare (re-arms counted)",
-             f"{PROG} report dive.tlog --json\n  {PROG} report run/gcs.tlog --truth run/truth.log")  # fmt: skip
+    s = _sub(
+        sub,
+        "report",
+        "the run judged against the funnel its parameters declare (re-arms counted)",
+        f"{PROG} report dive.tlog --json\n  {PROG} report run/gcs.tlog --truth run/truth.log",
+    )
     s.add_argument("tlog", type=Path)
-    s.add_argument("--truth", type=Path, default=None,
-                   help="the plant's truth record (obfn-plant --record): judge the true error, not the estimated one")  # fmt: skip
+    s.add_argument(
+        "--truth",
+        type=Path,
+        default=None,
+        help="the plant's truth record (obfn-plant --record): judge the true error, not the estimated one",
+    )
     s.set_defaults(offline=offline_report)
-    s = _sub(sub, "can-decode", "print a CAN log as DroneCAN transfers (thruster_bus.decode)", f"{PROG} can-decode run/can.log",
-             add_help=False)  # fmt: skip
+    s = _sub(
+        sub,
+        "can-decode",
+        "print a CAN log as DroneCAN transfers (thruster_bus.decode)",
+        f"{PROG} can-decode run/can.log",
+        add_help=False,
+    )
     s.add_argument("rest", nargs=argparse.REMAINDER)
     return p
 
@@ -435,10 +551,21 @@ def _connect(args: argparse.Namespace) -> GroundStation:
     tlog = getattr(args, "record_tlog", None) or args.tlog
     if args.command == "record" and tlog is None:
         raise ValueError("record needs --tlog FILE")
-    key = load_or_create_key(args.key_file, create=False) if args.key_file is not None and args.command != "signing" else None
-    return GroundStation.connect(args.connect, args.timeout, system=args.system, tlog=tlog, key=key,
-                                 heartbeats=getattr(args, "heartbeats", False), source_system=args.source_system,
-                                 tlog_flush_s=args.tlog_flush)  # fmt: skip
+    key = (
+        load_or_create_key(args.key_file, create=False)
+        if args.key_file is not None and args.command != "signing"
+        else None
+    )
+    return GroundStation.connect(
+        args.connect,
+        args.timeout,
+        system=args.system,
+        tlog=tlog,
+        key=key,
+        heartbeats=getattr(args, "heartbeats", False),
+        source_system=args.source_system,
+        tlog_flush_s=args.tlog_flush,
+    )
 
 
 def _error(o: Output, exc: BaseException, code: ExitCode) -> int:
@@ -468,9 +595,18 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
             return int(ExitCode.OK)
         if wants_json:  # --json: the usage error as one JSON object too
             message = usage.getvalue().strip().splitlines()
-            print(json.dumps({"ok": False, "error": message[-1] if message else "usage error",
-                              "exit_code": int(ExitCode.USAGE), "exit": ExitCode.USAGE.name.lower()}),
-                  file=out, flush=True)  # fmt: skip
+            print(
+                json.dumps(
+                    {
+                        "ok": False,
+                        "error": message[-1] if message else "usage error",
+                        "exit_code": int(ExitCode.USAGE),
+                        "exit": ExitCode.USAGE.name.lower(),
+                    }
+                ),
+                file=out,
+                flush=True,
+            )
         return int(ExitCode.USAGE)
     o = Output(args.json, args.quiet, out, err)
     code = ExitCode.OK

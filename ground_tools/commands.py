@@ -38,7 +38,11 @@ class CommandResult:
         return enum_name("MAV_RESULT", self.result)
 
     def as_json(self) -> dict:
-        return {"command": self.command_name, "result": self.result_name, "statustext": list(self.statustexts)}
+        return {
+            "command": self.command_name,
+            "result": self.result_name,
+            "statustext": list(self.statustexts),
+        }
 
 
 class CommandClient:
@@ -56,8 +60,13 @@ class CommandClient:
         # an ACK addressed to someone else (another station's command) is not ours
         return getattr(m, "target_system", 0) in (0, mav.srcSystem)
 
-    def run(self, command: int, *params: float, what: str | None = None,
-            in_progress_timeout_s: float = IN_PROGRESS_TIMEOUT_S) -> CommandResult:  # fmt: skip
+    def run(
+        self,
+        command: int,
+        *params: float,
+        what: str | None = None,
+        in_progress_timeout_s: float = IN_PROGRESS_TIMEOUT_S,
+    ) -> CommandResult:
         """Send `command` and return its ACCEPTED result; Refused or WaitTimeout otherwise."""
         if len(params) > 7:
             raise ValueError("a command has at most seven parameters")
@@ -69,16 +78,22 @@ class CommandClient:
         for confirmation in range(self.tries):
             self.conn.send(mavlink.MAVLink_command_long_message(system, component, command, confirmation, *p))
             try:
-                ack = self.conn.wait(lambda m: self._is_ack(m, command), self.ack_timeout_s, f"COMMAND_ACK for {name}")
+                ack = self.conn.wait(
+                    lambda m: self._is_ack(m, command), self.ack_timeout_s, f"COMMAND_ACK for {name}"
+                )
                 break
             except WaitTimeout:
                 continue
         if ack is None:
-            raise WaitTimeout(f"COMMAND_ACK for {name}", self.ack_timeout_s * self.tries,
-                              f"sent {self.tries} times")  # fmt: skip
+            raise WaitTimeout(
+                f"COMMAND_ACK for {name}", self.ack_timeout_s * self.tries, f"sent {self.tries} times"
+            )
         if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
-            ack = self.conn.wait(lambda m: self._is_ack(m, command) and m.result != mavlink.MAV_RESULT_IN_PROGRESS,
-                                 in_progress_timeout_s, f"the final COMMAND_ACK for {name} (IN_PROGRESS so far)")  # fmt: skip
+            ack = self.conn.wait(
+                lambda m: self._is_ack(m, command) and m.result != mavlink.MAV_RESULT_IN_PROGRESS,
+                in_progress_timeout_s,
+                f"the final COMMAND_ACK for {name} (IN_PROGRESS so far)",
+            )
         if ack.result != mavlink.MAV_RESULT_ACCEPTED:
             texts = self.conn.settle_texts(mark)
             raise Refused(name, enum_name("MAV_RESULT", ack.result), texts)
@@ -87,15 +102,23 @@ class CommandClient:
 
     # --- what an operator asks -------------------------------------------------------------------
     def arm(self, force: bool = False) -> CommandResult:
-        return self.run(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, ARM_FORCE_MAGIC if force else 0.0, what="arm")
+        return self.run(
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, ARM_FORCE_MAGIC if force else 0.0, what="arm"
+        )
 
     def disarm(self, force: bool = False) -> CommandResult:
-        return self.run(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, ARM_FORCE_MAGIC if force else 0.0, what="disarm")
+        return self.run(
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, ARM_FORCE_MAGIC if force else 0.0, what="disarm"
+        )
 
     def set_mode(self, mode: FlightMode) -> CommandResult:
         """DO_SET_MODE with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and the mode's custom number."""
-        return self.run(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, float(mode),
-                        what=f"mode {mode.name}")  # fmt: skip
+        return self.run(
+            mavlink.MAV_CMD_DO_SET_MODE,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            float(mode),
+            what=f"mode {mode.name}",
+        )
 
     def start_mission(self, first: int = 0, last: int = -1) -> CommandResult:
         """MISSION_START from item `first` to `last` (-1: to the end)."""
@@ -114,5 +137,9 @@ class CommandClient:
     def set_message_interval(self, msg_id: int, rate_hz: float) -> CommandResult:
         """SET_MESSAGE_INTERVAL; rate 0 restores the default, a negative rate stops the stream."""
         interval = 0.0 if rate_hz == 0 else (-1.0 if rate_hz < 0 else 1e6 / rate_hz)
-        return self.run(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval,
-                        what=f"message {msg_id} at {rate_hz:g} Hz")  # fmt: skip
+        return self.run(
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+            float(msg_id),
+            interval,
+            what=f"message {msg_id} at {rate_hz:g} Hz",
+        )

@@ -84,7 +84,9 @@ class WaitTimeout(GcsError):
 
     def __init__(self, what: str, seconds: float, detail: str = "") -> None:
         self.what, self.seconds = what, seconds
-        super().__init__(f"timed out after {seconds:g} s waiting for {what}" + (f" ({detail})" if detail else ""))
+        super().__init__(
+            f"timed out after {seconds:g} s waiting for {what}" + (f" ({detail})" if detail else "")
+        )
 
 
 class NoVehicle(WaitTimeout):
@@ -148,14 +150,23 @@ class VehicleInfo:
             return f"custom mode {self.custom_mode}"
 
     def describe(self) -> str:
-        return (f"system {self.system} component {self.component}: {enum_name('MAV_TYPE', self.mav_type)}, "
-                f"{enum_name('MAV_AUTOPILOT', self.autopilot)}, {'armed' if self.armed else 'disarmed'}, "
-                f"{self.mode_name}, {enum_name('MAV_STATE', self.system_status)}")  # fmt: skip
+        return (
+            f"system {self.system} component {self.component}: {enum_name('MAV_TYPE', self.mav_type)}, "
+            f"{enum_name('MAV_AUTOPILOT', self.autopilot)}, {'armed' if self.armed else 'disarmed'}, "
+            f"{self.mode_name}, {enum_name('MAV_STATE', self.system_status)}"
+        )
 
     @classmethod
     def from_heartbeat(cls, m: Msg) -> VehicleInfo:
-        return cls(m.get_srcSystem(), m.get_srcComponent(), m.type, m.autopilot,
-                   bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), m.custom_mode, m.system_status)  # fmt: skip
+        return cls(
+            m.get_srcSystem(),
+            m.get_srcComponent(),
+            m.type,
+            m.autopilot,
+            bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+            m.custom_mode,
+            m.system_status,
+        )
 
 
 @dataclass(frozen=True)
@@ -177,15 +188,18 @@ class TlogWriter:
 
     def __init__(self, path: Path, flush_interval_s: float = DEFAULT_TLOG_FLUSH_S) -> None:
         if not (math.isfinite(flush_interval_s) and flush_interval_s > 0.0):
-            raise ValueError(f"the tlog flush interval must be a positive number of seconds, got {flush_interval_s!r}")
+            raise ValueError(
+                f"the tlog flush interval must be a positive number of seconds, got {flush_interval_s!r}"
+            )
         self.path = Path(path)
         self.flush_interval_s = float(flush_interval_s)
-        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed by close())
+        self._file: BinaryIO = open(self.path, "wb")
         self.frames = 0
         self.flush_error: OSError | None = None  # a failed background flush, raised by write and close
         self._stop = threading.Event()
-        self._flusher = threading.Thread(target=self._flush_every_interval, name=f"tlog flush {self.path.name}",
-                                         daemon=True)  # fmt: skip
+        self._flusher = threading.Thread(
+            target=self._flush_every_interval, name=f"tlog flush {self.path.name}", daemon=True
+        )
         self._flusher.start()
 
     def _flush_every_interval(self) -> None:
@@ -215,8 +229,14 @@ class TlogWriter:
 class Connection:
     """A pymavlink connection with deadline waits, STATUSTEXT history, hooks and a tlog."""
 
-    def __init__(self, conn: mavutil.mavfile, url: str, tlog: Path | None = None, heartbeats: bool = False,
-                 tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S) -> None:  # fmt: skip
+    def __init__(
+        self,
+        conn: mavutil.mavfile,
+        url: str,
+        tlog: Path | None = None,
+        heartbeats: bool = False,
+        tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S,
+    ) -> None:
         self.url = url
         self.conn = conn
         self.mav: mavlink.MAVLink = conn.mav
@@ -231,16 +251,31 @@ class Connection:
         self.received = 0
 
     @classmethod
-    def open(cls, url: str = DEFAULT_URL, *, source_system: int = GCS_SYSTEM, source_component: int = GCS_COMPONENT,
-             tlog: Path | None = None, heartbeats: bool = False, tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S) -> Connection:  # fmt: skip
+    def open(
+        cls,
+        url: str = DEFAULT_URL,
+        *,
+        source_system: int = GCS_SYSTEM,
+        source_component: int = GCS_COMPONENT,
+        tlog: Path | None = None,
+        heartbeats: bool = False,
+        tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S,
+    ) -> Connection:
         """Open `url`; ValueError for a URL pymavlink cannot open (the message says why)."""
         if not 1 <= source_system <= 255:
             raise ValueError(f"source system must be 1..255, got {source_system}")
         if not (math.isfinite(tlog_flush_s) and tlog_flush_s > 0.0):
-            raise ValueError(f"the tlog flush interval must be a positive number of seconds, got {tlog_flush_s!r}")
+            raise ValueError(
+                f"the tlog flush interval must be a positive number of seconds, got {tlog_flush_s!r}"
+            )
         try:
-            conn = mavutil.mavlink_connection(url, source_system=source_system, source_component=source_component,
-                                              dialect="common", autoreconnect=True)  # fmt: skip
+            conn = mavutil.mavlink_connection(
+                url,
+                source_system=source_system,
+                source_component=source_component,
+                dialect="common",
+                autoreconnect=True,
+            )
         except (OSError, ValueError) as exc:
             raise ValueError(f"cannot open {url!r}: {exc}") from None
         try:
@@ -269,8 +304,11 @@ class Connection:
             self.tlog.write(bytes(msg.get_msgbuf()))
 
     def send_heartbeat(self) -> None:
-        self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                    mavlink.MAV_STATE_ACTIVE, 3))  # fmt: skip
+        self.send(
+            mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
+            )
+        )
 
     # --- receiving -------------------------------------------------------------------------------
     def _take(self) -> Msg | None:
@@ -343,8 +381,13 @@ class Connection:
             return
         select.select([fd], [], [], timeout)
 
-    def wait(self, match: Callable[[Msg], bool], timeout: float, what: str,
-             on_message: Callable[[Msg], None] | None = None) -> Msg:  # fmt: skip
+    def wait(
+        self,
+        match: Callable[[Msg], bool],
+        timeout: float,
+        what: str,
+        on_message: Callable[[Msg], None] | None = None,
+    ) -> Msg:
         """The first message satisfying `match` within `timeout` s; WaitTimeout naming `what`."""
         deadline = time.monotonic() + timeout
         while True:
@@ -374,26 +417,48 @@ class Connection:
         NoVehicle says what was heard instead, so a wrong port or system id is obvious."""
 
         def is_vehicle(m: Msg) -> bool:
-            return (m.get_type() == "HEARTBEAT" and m.type != mavlink.MAV_TYPE_GCS
-                    and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID
-                    and (system is None or m.get_srcSystem() == system))  # fmt: skip
+            return (
+                m.get_type() == "HEARTBEAT"
+                and m.type != mavlink.MAV_TYPE_GCS
+                and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+                and (system is None or m.get_srcSystem() == system)
+            )
 
         deadline = time.monotonic() + timeout
         m: Msg | None = None
         try:
             while m is None:
                 if self.must_speak_first:  # udpout / tcp: the vehicle learns of us only when we speak
-                    self.send(mavlink.MAVLink_command_long_message(
-                        0, 0, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0))
+                    self.send(
+                        mavlink.MAVLink_command_long_message(
+                            0,
+                            0,
+                            mavlink.MAV_CMD_REQUEST_MESSAGE,
+                            0,
+                            mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+                            0,
+                            0,
+                            0,
+                            0,
+                            0,
+                            0,
+                        )
+                    )
                 try:
-                    m = self.wait(is_vehicle, min(ANNOUNCE_PERIOD_S, max(deadline - time.monotonic(), 0.0)),
-                                  f"a vehicle HEARTBEAT on {self.url}")  # fmt: skip
+                    m = self.wait(
+                        is_vehicle,
+                        min(ANNOUNCE_PERIOD_S, max(deadline - time.monotonic(), 0.0)),
+                        f"a vehicle HEARTBEAT on {self.url}",
+                    )
                 except WaitTimeout:
                     if time.monotonic() >= deadline:
                         raise
         except WaitTimeout:
-            raise NoVehicle(f"a vehicle HEARTBEAT on {self.url}" + (f" from system {system}" if system else ""),
-                            timeout, self.heard_summary()) from None  # fmt: skip
+            raise NoVehicle(
+                f"a vehicle HEARTBEAT on {self.url}" + (f" from system {system}" if system else ""),
+                timeout,
+                self.heard_summary(),
+            ) from None
         self.vehicle = VehicleInfo.from_heartbeat(m)
         self.conn.target_system, self.conn.target_component = self.vehicle.system, self.vehicle.component
         return self.vehicle
@@ -409,7 +474,9 @@ class Connection:
         kinds: dict[tuple[int, int], list[str]] = {}
         for (s, c, kind), n in sorted(self.heard.items()):
             kinds.setdefault((s, c), []).append(f"{n} {kind}")
-        return "heard " + "; ".join(f"system {s} component {c}: {', '.join(v[:4])}" for (s, c), v in kinds.items())
+        return "heard " + "; ".join(
+            f"system {s} component {c}: {', '.join(v[:4])}" for (s, c), v in kinds.items()
+        )
 
     def texts_since(self, mark: float) -> tuple[str, ...]:
         """STATUSTEXTs received since monotonic time `mark`."""

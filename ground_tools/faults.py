@@ -41,7 +41,9 @@ class FaultType(Enum):
         try:
             return cls[word.upper()]
         except KeyError:
-            raise ValueError(f"fault type {word!r}: use one of {', '.join(t.name.lower() for t in cls)}") from None
+            raise ValueError(
+                f"fault type {word!r}: use one of {', '.join(t.name.lower() for t in cls)}"
+            ) from None
 
 
 @dataclass(frozen=True)
@@ -53,8 +55,13 @@ class FaultResult:
     command: CommandResult
 
     def as_json(self) -> dict:
-        return {"thruster": self.thruster, "type": self.kind, "loss": self.severity, "tau_s": self.tau_s,
-                **self.command.as_json()}  # fmt: skip
+        return {
+            "thruster": self.thruster,
+            "type": self.kind,
+            "loss": self.severity,
+            "tau_s": self.tau_s,
+            **self.command.as_json(),
+        }
 
 
 def _check_thruster(thruster: int) -> None:
@@ -67,7 +74,9 @@ class FaultClient:
         self.commands = commands
         self.params = params
 
-    def inject(self, thruster: int, kind: FaultType, loss: float | None = None, tau_s: float | None = None) -> FaultResult:
+    def inject(
+        self, thruster: int, kind: FaultType, loss: float | None = None, tau_s: float | None = None
+    ) -> FaultResult:
         """Set FI_SEVERITY / FI_TAU if given, then MAV_CMD_INJECT_FAILURE."""
         _check_thruster(thruster)
         if loss is not None and not 0.0 <= loss <= 1.0:
@@ -76,15 +85,25 @@ class FaultClient:
             raise ValueError(f"--tau must be a positive time constant in seconds, got {tau_s}")
         severity = self.params.set(SEVERITY_PARAM, loss) if loss is not None else None
         tau = self.params.set(TAU_PARAM, tau_s) if tau_s is not None else None
-        result = self.commands.run(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, kind.value,
-                                   float(thruster), what=f"fault {kind.name.lower()} on {_which(thruster)}")  # fmt: skip
+        result = self.commands.run(
+            mavlink.MAV_CMD_INJECT_FAILURE,
+            mavlink.FAILURE_UNIT_SYSTEM_MOTOR,
+            kind.value,
+            float(thruster),
+            what=f"fault {kind.name.lower()} on {_which(thruster)}",
+        )
         return FaultResult(thruster, mavlink.enums["FAILURE_TYPE"][kind.value].name, severity, tau, result)
 
     def clear(self, thruster: int = 0) -> FaultResult:
         """FAILURE_TYPE_OK: the thruster (0: all) works again."""
         _check_thruster(thruster)
-        result = self.commands.run(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR,
-                                   mavlink.FAILURE_TYPE_OK, float(thruster), what=f"fault clear on {_which(thruster)}")  # fmt: skip
+        result = self.commands.run(
+            mavlink.MAV_CMD_INJECT_FAILURE,
+            mavlink.FAILURE_UNIT_SYSTEM_MOTOR,
+            mavlink.FAILURE_TYPE_OK,
+            float(thruster),
+            what=f"fault clear on {_which(thruster)}",
+        )
         return FaultResult(thruster, "FAILURE_TYPE_OK", None, None, result)
 
 

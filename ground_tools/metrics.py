@@ -72,7 +72,9 @@ def tracking_metrics(run: RunRecord) -> TrackingMetrics:
     any_outside = np.flatnonzero(outside.any(axis=1))
     after = t >= run.t_converged
     if not after.any():
-        raise ValueError(f"run {run.label!r} ends at {t[-1]:.1f} s, before convergence at {run.t_converged:.1f} s")
+        raise ValueError(
+            f"run {run.label!r} ends at {t[-1]:.1f} s, before convergence at {run.t_converged:.1f} s"
+        )
     overshoot = _overshoot(e, run.rho_inf)
     band = np.abs(e) < run.rho_inf
     return TrackingMetrics(

@@ -51,11 +51,18 @@ from ground_tools.connection import (
 WPL_HEADER = "QGC WPL 110"
 GLOBAL_XY_SCALE = 1e7
 MISSION = mavlink.MAV_MISSION_TYPE_MISSION
-LOCAL_FRAMES = frozenset({
-    mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
-    mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED, mavlink.MAV_FRAME_BODY_FRD,
-    mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_LOCAL_FLU,
-})  # fmt: skip
+LOCAL_FRAMES = frozenset(
+    {
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mavlink.MAV_FRAME_LOCAL_ENU,
+        mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+        mavlink.MAV_FRAME_BODY_NED,
+        mavlink.MAV_FRAME_BODY_OFFSET_NED,
+        mavlink.MAV_FRAME_BODY_FRD,
+        mavlink.MAV_FRAME_LOCAL_FRD,
+        mavlink.MAV_FRAME_LOCAL_FLU,
+    }
+)
 SPEED_GROUND, SPEED_DESCENT = 1, 3  # DO_CHANGE_SPEED param1
 COUNT_TIMEOUT_S = 1.5  # no MISSION_REQUEST after MISSION_COUNT: send it again
 ITEM_TIMEOUT_S = 2.0  # the vehicle re-requests every 250 ms, 5 times; past that it gave up
@@ -95,21 +102,32 @@ class SpiralSpec:
     yaw_deg: float = math.nan  # heading at the entry (NaN: keep)
 
     def __post_init__(self) -> None:
-        for name in ("centre_north_m", "centre_east_m", "radius_m", "descent_m_s", "end_depth_m", "start_depth_m",
-                     "entry_acceptance_m"):  # fmt: skip
+        for name in (
+            "centre_north_m",
+            "centre_east_m",
+            "radius_m",
+            "descent_m_s",
+            "end_depth_m",
+            "start_depth_m",
+            "entry_acceptance_m",
+        ):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"spiral {name} must be finite, got {getattr(self, name)!r}")
         if (self.angular_rate_rad_s is None) == (self.speed_m_s is None):
             raise ValueError("give the spiral's angular rate or its speed, not both")
         rate = self.speed_m_s if self.angular_rate_rad_s is None else self.angular_rate_rad_s
         if not (math.isfinite(rate) and rate > 0):
-            raise ValueError(f"the spiral's angular rate or speed must be positive (set the sense with clockwise), got {rate!r}")
+            raise ValueError(
+                f"the spiral's angular rate or speed must be positive (set the sense with clockwise), got {rate!r}"
+            )
         if not self.radius_m > 0:
             raise ValueError(f"spiral radius must be positive, got {self.radius_m!r}")
         if not self.descent_m_s > 0:
             raise ValueError(f"descent rate must be positive, got {self.descent_m_s!r}")
         if not self.end_depth_m > self.start_depth_m:
-            raise ValueError(f"end depth {self.end_depth_m} m must be below the start depth {self.start_depth_m} m")
+            raise ValueError(
+                f"end depth {self.end_depth_m} m must be below the start depth {self.start_depth_m} m"
+            )
         if self.entry_bearing_deg is not None and not math.isfinite(self.entry_bearing_deg):
             raise ValueError("entry bearing must be finite")
 
@@ -133,8 +151,17 @@ class SpiralSpec:
 
 def paper_spiral(duration_s: float = 200.0) -> SpiralSpec:
     """x = 2 sin 0.1t, y = 2 cos 0.1t + 2, z = 0.5144t for t in [0, duration_s]."""
-    return SpiralSpec(0.0, 2.0, 2.0, 0.5144, 0.5144 * duration_s, angular_rate_rad_s=0.1, clockwise=False,
-                      entry_bearing_deg=90.0, yaw_deg=0.0)  # fmt: skip
+    return SpiralSpec(
+        0.0,
+        2.0,
+        2.0,
+        0.5144,
+        0.5144 * duration_s,
+        angular_rate_rad_s=0.1,
+        clockwise=False,
+        entry_bearing_deg=90.0,
+        yaw_deg=0.0,
+    )
 
 
 def spiral_items(spec: SpiralSpec) -> tuple[MissionItem, ...]:
@@ -144,44 +171,77 @@ def spiral_items(spec: SpiralSpec) -> tuple[MissionItem, ...]:
         b = math.radians(spec.entry_bearing_deg)
         north = spec.centre_north_m + spec.radius_m * math.cos(b)
         east = spec.centre_east_m + spec.radius_m * math.sin(b)
-        items.append(MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, frame, 0.0, f32(spec.entry_acceptance_m), 0.0,
-                                 f32(spec.yaw_deg), _scaled(north, frame), _scaled(east, frame), f32(spec.start_depth_m)))  # fmt: skip
+        items.append(
+            MissionItem(
+                mavlink.MAV_CMD_NAV_WAYPOINT,
+                frame,
+                0.0,
+                f32(spec.entry_acceptance_m),
+                0.0,
+                f32(spec.yaw_deg),
+                _scaled(north, frame),
+                _scaled(east, frame),
+                f32(spec.start_depth_m),
+            )
+        )
     radius = spec.radius_m if spec.clockwise else -spec.radius_m
     items += [
         MissionItem(mavlink.MAV_CMD_DO_CHANGE_SPEED, frame, SPEED_GROUND, f32(spec.speed), -1.0),
         MissionItem(mavlink.MAV_CMD_DO_CHANGE_SPEED, frame, SPEED_DESCENT, f32(spec.descent_m_s), -1.0),
-        MissionItem(mavlink.MAV_CMD_NAV_LOITER_TURNS, frame, f32(spec.turns), 0.0, f32(radius), 0.0,
-                    _scaled(spec.centre_north_m, frame), _scaled(spec.centre_east_m, frame), f32(spec.end_depth_m)),
-    ]  # fmt: skip
+        MissionItem(
+            mavlink.MAV_CMD_NAV_LOITER_TURNS,
+            frame,
+            f32(spec.turns),
+            0.0,
+            f32(radius),
+            0.0,
+            _scaled(spec.centre_north_m, frame),
+            _scaled(spec.centre_east_m, frame),
+            f32(spec.end_depth_m),
+        ),
+    ]
     return tuple(items)
 
 
 def _scaled(value: float, frame: int) -> int:
     scaled = value * xy_scale(frame)
     if not (math.isfinite(scaled) and -(2**31) <= round(scaled) < 2**31):
-        raise ValueError(f"coordinate {value} does not fit MISSION_ITEM_INT in frame {enum_name('MAV_FRAME', frame)}")
-    return int(round(scaled))
+        raise ValueError(
+            f"coordinate {value} does not fit MISSION_ITEM_INT in frame {enum_name('MAV_FRAME', frame)}"
+        )
+    return round(scaled)
 
 
 # --- showing items --------------------------------------------------------------------------------
 def item_as_json(seq: int, it: MissionItem) -> dict:
     s = xy_scale(it.frame)
-    return {"seq": seq, "command": enum_name("MAV_CMD", it.command), "frame": enum_name("MAV_FRAME", it.frame),
-            "params": [_json_number(p) for p in (it.param1, it.param2, it.param3, it.param4)],
-            "x": it.x / s, "y": it.y / s, "z": _json_number(it.z), "autocontinue": it.autocontinue}  # fmt: skip
+    return {
+        "seq": seq,
+        "command": enum_name("MAV_CMD", it.command),
+        "frame": enum_name("MAV_FRAME", it.frame),
+        "params": [_json_number(p) for p in (it.param1, it.param2, it.param3, it.param4)],
+        "x": it.x / s,
+        "y": it.y / s,
+        "z": _json_number(it.z),
+        "autocontinue": it.autocontinue,
+    }
 
 
 def describe_items(items: Sequence[MissionItem]) -> str:
     if not items:
         return "no mission items"
-    rows = [f"{'seq':>4}  {'command':<28} {'frame':<20} {'param1':>10} {'param2':>10} {'param3':>10} "
-            f"{'param4':>8} {'x':>11} {'y':>11} {'z':>10}"]  # fmt: skip
+    rows = [
+        f"{'seq':>4}  {'command':<28} {'frame':<20} {'param1':>10} {'param2':>10} {'param3':>10} "
+        f"{'param4':>8} {'x':>11} {'y':>11} {'z':>10}"
+    ]
     for seq, it in enumerate(items):
         s = xy_scale(it.frame)
         cmd = enum_name("MAV_CMD", it.command).removeprefix("MAV_CMD_")
         frame = enum_name("MAV_FRAME", it.frame).removeprefix("MAV_FRAME_")
-        rows.append(f"{seq:>4}  {cmd:<28} {frame:<20} {it.param1:>10.6g} {it.param2:>10.6g} {it.param3:>10.6g} "
-                    f"{it.param4:>8.4g} {it.x / s:>11.4f} {it.y / s:>11.4f} {it.z:>10.4f}")  # fmt: skip
+        rows.append(
+            f"{seq:>4}  {cmd:<28} {frame:<20} {it.param1:>10.6g} {it.param2:>10.6g} {it.param3:>10.6g} "
+            f"{it.param4:>8.4g} {it.x / s:>11.4f} {it.y / s:>11.4f} {it.z:>10.4f}"
+        )
     return "\n".join(rows)
 
 
@@ -200,13 +260,24 @@ def to_waypoints(items: Sequence[MissionItem]) -> str:
     lines = [WPL_HEADER]
     for seq, it in enumerate(items):
         s = xy_scale(it.frame)
-        cols = [str(seq), "0", str(it.frame), str(it.command), *(_text32(p) for p in (it.param1, it.param2, it.param3, it.param4)),
-                repr(it.x / s), repr(it.y / s), _text32(it.z), str(int(it.autocontinue))]  # fmt: skip
+        cols = [
+            str(seq),
+            "0",
+            str(it.frame),
+            str(it.command),
+            *(_text32(p) for p in (it.param1, it.param2, it.param3, it.param4)),
+            repr(it.x / s),
+            repr(it.y / s),
+            _text32(it.z),
+            str(int(it.autocontinue)),
+        ]
         lines.append("\t".join(cols))
     return "\n".join(lines) + "\n"
 
 
-def _item_from_floats(source: str, frame: int, command: int, p: Sequence[float], autocontinue: bool) -> MissionItem:
+def _item_from_floats(
+    source: str, frame: int, command: int, p: Sequence[float], autocontinue: bool
+) -> MissionItem:
     try:
         x, y = _scaled(p[4], frame), _scaled(p[5], frame)
     except ValueError as exc:
@@ -244,18 +315,33 @@ def to_plan(items: Sequence[MissionItem], home: tuple[float, float, float] = (0.
         s = xy_scale(it.frame)
         params = [_json_number(p) for p in (it.param1, it.param2, it.param3, it.param4)]
         params += [it.x / s, it.y / s, _json_number(it.z)]
-        out.append({"autoContinue": it.autocontinue, "command": it.command, "doJumpId": seq + 1,
-                    "frame": it.frame, "params": params, "type": "SimpleItem"})  # fmt: skip
+        out.append(
+            {
+                "autoContinue": it.autocontinue,
+                "command": it.command,
+                "doJumpId": seq + 1,
+                "frame": it.frame,
+                "params": params,
+                "type": "SimpleItem",
+            }
+        )
     plan = {
         "fileType": "Plan",
         "geoFence": {"circles": [], "polygons": [], "version": 2},
         "groundStation": "obfn-gcs",
-        "mission": {"cruiseSpeed": 0.5, "firmwareType": mavlink.MAV_AUTOPILOT_GENERIC, "globalPlanAltitudeMode": 1,
-                    "hoverSpeed": 0.5, "items": out, "plannedHomePosition": list(home),
-                    "vehicleType": mavlink.MAV_TYPE_SUBMARINE, "version": 2},
+        "mission": {
+            "cruiseSpeed": 0.5,
+            "firmwareType": mavlink.MAV_AUTOPILOT_GENERIC,
+            "globalPlanAltitudeMode": 1,
+            "hoverSpeed": 0.5,
+            "items": out,
+            "plannedHomePosition": list(home),
+            "vehicleType": mavlink.MAV_TYPE_SUBMARINE,
+            "version": 2,
+        },
         "rallyPoints": {"points": [], "version": 2},
         "version": 1,
-    }  # fmt: skip
+    }
     return json.dumps(plan, indent=4) + "\n"
 
 
@@ -266,7 +352,7 @@ def from_plan(text: str, source: str = "<plan>") -> tuple[MissionItem, ...]:
     except json.JSONDecodeError as exc:
         raise FileFormatError(f"{source}: not JSON ({exc.msg} at line {exc.lineno})") from None
     if not isinstance(plan, dict) or plan.get("fileType") != "Plan":
-        raise FileFormatError(f"{source}: not a QGroundControl plan (fileType must be \"Plan\")")
+        raise FileFormatError(f'{source}: not a QGroundControl plan (fileType must be "Plan")')
     mission = plan.get("mission")
     if not isinstance(mission, dict) or not isinstance(mission.get("items"), list):
         raise FileFormatError(f"{source}: no mission.items list")
@@ -276,8 +362,10 @@ def from_plan(text: str, source: str = "<plan>") -> tuple[MissionItem, ...]:
         if not isinstance(entry, dict):
             raise FileFormatError(f"{where}: not an object")
         if entry.get("type") != "SimpleItem":
-            raise FileFormatError(f"{where}: type {entry.get('type')!r}; only SimpleItem is supported "
-                                  "(a survey or other complex item must be converted to plain items first)")  # fmt: skip
+            raise FileFormatError(
+                f"{where}: type {entry.get('type')!r}; only SimpleItem is supported "
+                "(a survey or other complex item must be converted to plain items first)"
+            )
         params = entry.get("params")
         if not isinstance(params, list) or len(params) != 7:
             raise FileFormatError(f"{where}: params must be a list of 7 numbers")
@@ -316,8 +404,11 @@ class MissionClient:
         self.conn = conn
 
     def _for_us(self, m: Msg, kind: str) -> bool:
-        return self.conn.is_vehicle_message(m, kind) and getattr(m, "target_system", 0) in (0, self.conn.mav.srcSystem) \
-            and getattr(m, "mission_type", MISSION) == MISSION  # fmt: skip
+        return (
+            self.conn.is_vehicle_message(m, kind)
+            and getattr(m, "target_system", 0) in (0, self.conn.mav.srcSystem)
+            and getattr(m, "mission_type", MISSION) == MISSION
+        )
 
     def _refused(self, what: str, result: int, mark: float) -> Refused:
         return Refused(what, enum_name("MAV_MISSION_RESULT", result), self.conn.settle_texts(mark))
@@ -369,18 +460,48 @@ class MissionClient:
         system, component = self.conn.target
         if as_float:  # a vehicle that asks with the deprecated MISSION_REQUEST gets MISSION_ITEM
             s = xy_scale(it.frame)
-            return mavlink.MAVLink_mission_item_message(system, component, seq, it.frame, it.command, 0,
-                                                        int(it.autocontinue), it.param1, it.param2, it.param3,
-                                                        it.param4, it.x / s, it.y / s, it.z, MISSION)  # fmt: skip
-        return mavlink.MAVLink_mission_item_int_message(system, component, seq, it.frame, it.command, 0,
-                                                        int(it.autocontinue), it.param1, it.param2, it.param3,
-                                                        it.param4, it.x, it.y, it.z, MISSION)  # fmt: skip
+            return mavlink.MAVLink_mission_item_message(
+                system,
+                component,
+                seq,
+                it.frame,
+                it.command,
+                0,
+                int(it.autocontinue),
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                it.x / s,
+                it.y / s,
+                it.z,
+                MISSION,
+            )
+        return mavlink.MAVLink_mission_item_int_message(
+            system,
+            component,
+            seq,
+            it.frame,
+            it.command,
+            0,
+            int(it.autocontinue),
+            it.param1,
+            it.param2,
+            it.param3,
+            it.param4,
+            it.x,
+            it.y,
+            it.z,
+            MISSION,
+        )
 
     def _request(self, message: Msg, match: Callable[[Msg], bool], what: str, mark: float) -> Msg:
         for _ in range(TRIES):
             self.conn.send(message)
             try:
-                m = self.conn.wait(lambda m: match(m) or self._for_us(m, "MISSION_ACK"), REQUEST_TIMEOUT_S, what)
+                m = self.conn.wait(
+                    lambda m: match(m) or self._for_us(m, "MISSION_ACK"), REQUEST_TIMEOUT_S, what
+                )
             except WaitTimeout:
                 continue
             if m.get_type() == "MISSION_ACK" and not match(m):
@@ -392,25 +513,50 @@ class MissionClient:
         """MISSION_REQUEST_LIST → MISSION_COUNT; MISSION_REQUEST_INT for each; MISSION_ACK."""
         system, component = self.conn.target
         mark = time.monotonic()
-        count = self._request(mavlink.MAVLink_mission_request_list_message(system, component, MISSION),
-                              lambda m: self._for_us(m, "MISSION_COUNT"), "MISSION_COUNT", mark).count  # fmt: skip
+        count = self._request(
+            mavlink.MAVLink_mission_request_list_message(system, component, MISSION),
+            lambda m: self._for_us(m, "MISSION_COUNT"),
+            "MISSION_COUNT",
+            mark,
+        ).count
         items: list[MissionItem] = []
         for seq in range(count):
-            m = self._request(mavlink.MAVLink_mission_request_int_message(system, component, seq, MISSION),
-                              lambda m, s=seq: self._for_us(m, "MISSION_ITEM_INT") and m.seq == s,
-                              f"MISSION_ITEM_INT {seq} of {count}", mark)  # fmt: skip
-            items.append(MissionItem(m.command, m.frame, m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z,
-                                     bool(m.autocontinue)))  # fmt: skip
+            m = self._request(
+                mavlink.MAVLink_mission_request_int_message(system, component, seq, MISSION),
+                lambda m, s=seq: self._for_us(m, "MISSION_ITEM_INT") and m.seq == s,
+                f"MISSION_ITEM_INT {seq} of {count}",
+                mark,
+            )
+            items.append(
+                MissionItem(
+                    m.command,
+                    m.frame,
+                    m.param1,
+                    m.param2,
+                    m.param3,
+                    m.param4,
+                    m.x,
+                    m.y,
+                    m.z,
+                    bool(m.autocontinue),
+                )
+            )
             if progress is not None:
                 progress(seq + 1, count)
-        self.conn.send(mavlink.MAVLink_mission_ack_message(system, component, mavlink.MAV_MISSION_ACCEPTED, MISSION))
+        self.conn.send(
+            mavlink.MAVLink_mission_ack_message(system, component, mavlink.MAV_MISSION_ACCEPTED, MISSION)
+        )
         return tuple(items)
 
     def clear(self) -> None:
         system, component = self.conn.target
         mark = time.monotonic()
-        ack = self._request(mavlink.MAVLink_mission_clear_all_message(system, component, MISSION),
-                            lambda m: self._for_us(m, "MISSION_ACK"), "MISSION_ACK for MISSION_CLEAR_ALL", mark)  # fmt: skip
+        ack = self._request(
+            mavlink.MAVLink_mission_clear_all_message(system, component, MISSION),
+            lambda m: self._for_us(m, "MISSION_ACK"),
+            "MISSION_ACK for MISSION_CLEAR_ALL",
+            mark,
+        )
         if ack.type != mavlink.MAV_MISSION_ACCEPTED:
             raise self._refused("mission clear", ack.type, mark)
 

@@ -96,8 +96,11 @@ class LoadReport:
     unknown: tuple[str, ...] = ()
 
     def as_json(self) -> dict:
-        return {"changed": {k: {"old": o, "new": n} for k, (o, n) in self.changed.items()},
-                "unchanged": self.unchanged, "unknown": list(self.unknown)}  # fmt: skip
+        return {
+            "changed": {k: {"old": o, "new": n} for k, (o, n) in self.changed.items()},
+            "unchanged": self.unchanged,
+            "unknown": list(self.unknown),
+        }
 
 
 class ParamClient:
@@ -115,7 +118,9 @@ class ParamClient:
         self.count = m.param_count
         return name
 
-    def fetch_all(self, progress: Progress | None = None, timeout_s: float = LIST_TIMEOUT_S) -> dict[str, float]:
+    def fetch_all(
+        self, progress: Progress | None = None, timeout_s: float = LIST_TIMEOUT_S
+    ) -> dict[str, float]:
         """Every parameter, in the vehicle's index order."""
         system, component = self.conn.target
         self.conn.send(mavlink.MAVLink_param_request_list_message(system, component))
@@ -152,14 +157,18 @@ class ParamClient:
         for _ in range(TRIES):
             self.conn.send(mavlink.MAVLink_param_request_read_message(system, component, name.encode(), -1))
             try:
-                m = self.conn.wait(lambda m: self._is_value(m) and _name(m) == name, REQUEST_TIMEOUT_S,
-                                   f"PARAM_VALUE {name}")  # fmt: skip
+                m = self.conn.wait(
+                    lambda m: self._is_value(m) and _name(m) == name, REQUEST_TIMEOUT_S, f"PARAM_VALUE {name}"
+                )
             except WaitTimeout:
                 continue
             self._seen(m)
             return float(m.param_value)
-        raise WaitTimeout(f"PARAM_VALUE {name}", REQUEST_TIMEOUT_S * TRIES,
-                          "the vehicle does not answer a name it does not have")  # fmt: skip
+        raise WaitTimeout(
+            f"PARAM_VALUE {name}",
+            REQUEST_TIMEOUT_S * TRIES,
+            "the vehicle does not answer a name it does not have",
+        )
 
     def set(self, name: str, value: float) -> float:
         """Set `name`; returns the value the vehicle now holds. Refused if it kept another."""
@@ -170,21 +179,32 @@ class ParamClient:
         system, component = self.conn.target
         mark = time.monotonic()
         for _ in range(TRIES):
-            self.conn.send(mavlink.MAVLink_param_set_message(system, component, name.encode(), wanted, WIRE_TYPE))
+            self.conn.send(
+                mavlink.MAVLink_param_set_message(system, component, name.encode(), wanted, WIRE_TYPE)
+            )
             try:
-                m = self.conn.wait(lambda m: self._is_value(m) and _name(m) == name, REQUEST_TIMEOUT_S,
-                                   f"PARAM_VALUE {name} after PARAM_SET")  # fmt: skip
+                m = self.conn.wait(
+                    lambda m: self._is_value(m) and _name(m) == name,
+                    REQUEST_TIMEOUT_S,
+                    f"PARAM_VALUE {name} after PARAM_SET",
+                )
             except WaitTimeout:
                 continue
             self._seen(m)
             held = float(m.param_value)
             if held != wanted:
-                raise Refused(f"set {name} = {format_value(wanted)}", f"value kept at {format_value(held)}",
-                              self.conn.settle_texts(mark))  # fmt: skip
+                raise Refused(
+                    f"set {name} = {format_value(wanted)}",
+                    f"value kept at {format_value(held)}",
+                    self.conn.settle_texts(mark),
+                )
             return held
         texts = self.conn.settle_texts(mark, 0.0)
-        raise WaitTimeout(f"PARAM_VALUE {name} after PARAM_SET", REQUEST_TIMEOUT_S * TRIES,
-                          "; ".join(texts) or "the vehicle does not answer a name it does not have")  # fmt: skip
+        raise WaitTimeout(
+            f"PARAM_VALUE {name} after PARAM_SET",
+            REQUEST_TIMEOUT_S * TRIES,
+            "; ".join(texts) or "the vehicle does not answer a name it does not have",
+        )
 
     def save(self, path: Path, progress: Progress | None = None) -> dict[str, float]:
         """Fetch every parameter and write them in MAVProxy's format."""

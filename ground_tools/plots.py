@@ -8,11 +8,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (backend chosen first)
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from autopilot.vehicle.params import DOF_NAMES, DOF_UNITS  # noqa: E402
-from ground_tools.run_record import RunRecord  # noqa: E402
+from autopilot.vehicle.params import DOF_NAMES, DOF_UNITS
+from ground_tools.run_record import RunRecord
 
 ERROR_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 
@@ -91,8 +91,15 @@ def plot_control(run: RunRecord, path: Path, title: str) -> Path:
     return path
 
 
-def plot_sweep(x: np.ndarray, y: np.ndarray, path: Path, xlabel: str, ylabel: str, title: str,
-               threshold: float | None = None) -> Path:
+def plot_sweep(
+    x: np.ndarray,
+    y: np.ndarray,
+    path: Path,
+    xlabel: str,
+    ylabel: str,
+    title: str,
+    threshold: float | None = None,
+) -> Path:
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ax.plot(x, y, "o-")
     if threshold is not None:
@@ -134,10 +141,12 @@ def plot_feasibility(doc: dict, path: Path) -> Path:
     rows = doc["points"]
     top = max(doc["ladder_mm"]) * 1.6
     ideal = next((r["tightest_held_mm"] for r in rows if r["factor"] == "ideal"), None)
-    panels = (("lag", "thruster lag (ms)", lambda r: 1e3 * r["thruster_lag_s"]),
-              ("delay", "state delay (ticks)", lambda r: r["state_delay_ticks"]),
-              ("rate", "loop rate (Hz)", lambda r: r["loop_rate_hz"]),
-              ("sensors", "sensors", None))  # fmt: skip
+    panels = (
+        ("lag", "thruster lag (ms)", lambda r: 1e3 * r["thruster_lag_s"]),
+        ("delay", "state delay (ticks)", lambda r: r["state_delay_ticks"]),
+        ("rate", "loop rate (Hz)", lambda r: r["loop_rate_hz"]),
+        ("sensors", "sensors", None),
+    )
     fig, axes = plt.subplots(1, 4, figsize=(15, 4.2), sharey=True)
     for ax, (factor, xlabel, xof) in zip(axes, panels):
         pts = [r for r in rows if r["factor"] == factor]
@@ -166,9 +175,12 @@ def plot_feasibility(doc: dict, path: Path) -> Path:
     axes[0].set_ylabel("tightest ρ∞ held (mm | mrad)")
     axes[0].legend(fontsize=8)
     b = doc["baseline"]
-    fig.suptitle(f"PPATC, abrupt case: tightest funnel held with 0 violations and 0 re-arms; around the baseline "
-                 f"{1e3 * b['thruster_lag_s']:g} ms lag, {b['state_delay_ticks']} tick delay, {b['sensors']}, "
-                 f"{b['loop_rate_hz']:g} Hz (× none held)", fontsize=10)  # fmt: skip
+    fig.suptitle(
+        f"PPATC, abrupt case: tightest funnel held with 0 violations and 0 re-arms; around the baseline "
+        f"{1e3 * b['thruster_lag_s']:g} ms lag, {b['state_delay_ticks']} tick delay, {b['sensors']}, "
+        f"{b['loop_rate_hz']:g} Hz (× none held)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

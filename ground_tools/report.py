@@ -84,27 +84,37 @@ def report(run: TlogRun, truth: np.ndarray | None = None) -> dict:
     rearms = rearm_times(run)
     verdict = judge(rec.t, e, declared, rearms)
     lower, upper = declared.bounds(rec.t, e[0])
-    drawn = replace(rec, eta=rec.eta_d + e, upper=upper, lower=lower, rho_inf=np.asarray(declared.rho_inf),
-                    t_converged=declared.t_converged)  # fmt: skip
+    drawn = replace(
+        rec,
+        eta=rec.eta_d + e,
+        upper=upper,
+        lower=lower,
+        rho_inf=np.asarray(declared.rho_inf),
+        t_converged=declared.t_converged,
+    )
     metrics = tracking_metrics(drawn) if rec.t[-1] >= declared.t_converged else None
-    return json_safe({
-        "error": ESTIMATED if truth is None else TRUE,
-        **verdict.as_json(),
-        "rearm_times_s": [float(t) for t in rearms],
-        "overshoot": list(metrics.overshoot) if metrics else [None] * 6,
-        "time_to_band": list(metrics.time_to_band) if metrics else [None] * 6,
-        "peak_force": [None] * 6,
-        "samples": int(rec.t.shape[0]),
-        "t_start_s": float(rec.t[0]),
-        "t_end_s": float(rec.t[-1]),
-        "rho_inf": [float(v) for v in declared.rho_inf],
-        "rho_inf_source": str(RhoInfSource.PARAMETER if P.PPA_RHO_INF.name in run.params else RhoInfSource.DEFAULT),
-        "funnel_source": str(run.funnel_source),
-        "t_converged": declared.t_converged,
-        "converged": bool(rec.t[-1] >= declared.t_converged),
-        "fault_onsets": [{"t_s": t, "thruster": k + 1} for t, k in rec.fault_onsets],
-        "peak_force_note": "delivered force is not in the telemetry",
-    })
+    return json_safe(
+        {
+            "error": ESTIMATED if truth is None else TRUE,
+            **verdict.as_json(),
+            "rearm_times_s": [float(t) for t in rearms],
+            "overshoot": list(metrics.overshoot) if metrics else [None] * 6,
+            "time_to_band": list(metrics.time_to_band) if metrics else [None] * 6,
+            "peak_force": [None] * 6,
+            "samples": int(rec.t.shape[0]),
+            "t_start_s": float(rec.t[0]),
+            "t_end_s": float(rec.t[-1]),
+            "rho_inf": [float(v) for v in declared.rho_inf],
+            "rho_inf_source": str(
+                RhoInfSource.PARAMETER if P.PPA_RHO_INF.name in run.params else RhoInfSource.DEFAULT
+            ),
+            "funnel_source": str(run.funnel_source),
+            "t_converged": declared.t_converged,
+            "converged": bool(rec.t[-1] >= declared.t_converged),
+            "fault_onsets": [{"t_s": t, "thruster": k + 1} for t, k in rec.fault_onsets],
+            "peak_force_note": "delivered force is not in the telemetry",
+        }
+    )
 
 
 def format_report(r: dict) -> str:
@@ -116,18 +126,23 @@ def format_report(r: dict) -> str:
         f"k {one(f['k'])}, ρ∞ {one(f['rho_inf'])} from {r['rho_inf_source']}, δ {one(f['delta'])}), engaged at "
         f"t = {f['engaged_at_s']:.2f} s (the first FUNNEL sample), never moved",
         f"{r['samples']} samples, t = {r['t_start_s']:.2f} .. {r['t_end_s']:.2f} s; "
-        + (f"the declared funnel within 10 % of ρ∞ from t = {r['t_converged']:.2f} s" if r["converged"]
-           else f"the declared funnel reaches 10 % of ρ∞ at t = {r['t_converged']:.2f} s, after the log"),
+        + (
+            f"the declared funnel within 10 % of ρ∞ from t = {r['t_converged']:.2f} s"
+            if r["converged"]
+            else f"the declared funnel reaches 10 % of ρ∞ at t = {r['t_converged']:.2f} s, after the log"
+        ),
         f"violations: {r['violations']} ({r['outside_samples']} samples x DOF outside, {r['rearms']} re-arms of the "
         f"vehicle's funnel){first}",
         f"vehicle's funnel: {r['funnel_source']} (not a yardstick)",
         f"{'DOF':<7} {'unit':<4} {'ρ∞':>10} {'max|e| conv':>12} {'overshoot':>11} {'t to band':>10}",
-    ]  # fmt: skip
+    ]
     for i, name in enumerate(DOF_NAMES):
         ttb, peak, over = r["time_to_band"][i], r["max_true_error_after_convergence"][i], r["overshoot"][i]
-        lines.append(f"{name:<7} {ERROR_UNITS[i]:<4} {r['rho_inf'][i]:>10.3g} "
-                     f"{'n/a' if peak is None else f'{peak:.4g}':>12} {'n/a' if over is None else f'{over:.4g}':>11} "
-                     f"{'never' if ttb is None else f'{ttb:.2f} s':>10}")  # fmt: skip
+        lines.append(
+            f"{name:<7} {ERROR_UNITS[i]:<4} {r['rho_inf'][i]:>10.3g} "
+            f"{'n/a' if peak is None else f'{peak:.4g}':>12} {'n/a' if over is None else f'{over:.4g}':>11} "
+            f"{'never' if ttb is None else f'{ttb:.2f} s':>10}"
+        )
     for onset in r["fault_onsets"]:
         lines.append(f"fault onset: thruster {onset['thruster']} at t = {onset['t_s']:.2f} s")
     return "\n".join(lines)

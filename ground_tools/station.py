@@ -60,13 +60,28 @@ class GroundStation:
         conn.hooks.append(self.watch.update)
 
     @classmethod
-    def connect(cls, url: str = DEFAULT_URL, timeout_s: float = 5.0, *, system: int | None = None,
-                tlog: Path | None = None, key: bytes | None = None, heartbeats: bool = False,
-                source_system: int = GCS_SYSTEM, source_component: int = GCS_COMPONENT,
-                tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S) -> GroundStation:  # fmt: skip
+    def connect(
+        cls,
+        url: str = DEFAULT_URL,
+        timeout_s: float = 5.0,
+        *,
+        system: int | None = None,
+        tlog: Path | None = None,
+        key: bytes | None = None,
+        heartbeats: bool = False,
+        source_system: int = GCS_SYSTEM,
+        source_component: int = GCS_COMPONENT,
+        tlog_flush_s: float = DEFAULT_TLOG_FLUSH_S,
+    ) -> GroundStation:
         """Open the link and wait for the vehicle's heartbeat (NoVehicle says what was heard)."""
-        conn = Connection.open(url, source_system=source_system, source_component=source_component, tlog=tlog,
-                               heartbeats=heartbeats, tlog_flush_s=tlog_flush_s)  # fmt: skip
+        conn = Connection.open(
+            url,
+            source_system=source_system,
+            source_component=source_component,
+            tlog=tlog,
+            heartbeats=heartbeats,
+            tlog_flush_s=tlog_flush_s,
+        )
         try:
             if key is not None:
                 conn.sign_with(key)
@@ -102,9 +117,11 @@ class GroundStation:
         stamp = signing_timestamp(time.time())
         self.conn.send(mavlink.MAVLink_setup_signing_message(system, component, list(key), stamp))
         self.conn.sign_with(key)
-        self.conn.wait(lambda m: self.conn.is_vehicle_message(m, "HEARTBEAT") and m.get_signed(),
-                       SIGNED_HEARTBEAT_TIMEOUT_S,
-                       "a HEARTBEAT signed with the new key (the vehicle takes SETUP_SIGNING only on a trusted link)")  # fmt: skip
+        self.conn.wait(
+            lambda m: self.conn.is_vehicle_message(m, "HEARTBEAT") and m.get_signed(),
+            SIGNED_HEARTBEAT_TIMEOUT_S,
+            "a HEARTBEAT signed with the new key (the vehicle takes SETUP_SIGNING only on a trusted link)",
+        )
 
     def close(self) -> None:
         self.conn.close()

@@ -140,7 +140,7 @@ def _unwrap_u32_us(t: np.ndarray) -> np.ndarray:
     """SERVO_OUTPUT_RAW.time_usec is 32 bits: undo its wrap every 4295 s."""
     if t.size < 2:
         return t
-    jumps = np.concatenate(([0.0], np.cumsum(np.diff(t) < -2.0**31 * 1e-6)))
+    jumps = np.concatenate(([0.0], np.cumsum(np.diff(t) < -(2.0**31) * 1e-6)))
     return t + jumps * 2.0**32 * 1e-6
 
 
@@ -157,13 +157,17 @@ def _interp_extended(t: np.ndarray, tp: np.ndarray, v: np.ndarray) -> np.ndarray
     return out
 
 
-def _drawn_funnel(t: np.ndarray, e: np.ndarray, params: dict[str, float]) -> tuple[np.ndarray, np.ndarray, FunnelSpec]:
+def _drawn_funnel(
+    t: np.ndarray, e: np.ndarray, params: dict[str, float]
+) -> tuple[np.ndarray, np.ndarray, FunnelSpec]:
     """(lower, upper, spec): the funnel PPATC would have engaged at t[0] from e[0] (eqs. 5, 6)."""
     default = FunnelSpec()
     try:
-        spec = FunnelSpec(rho_inf=params.get(P.PPA_RHO_INF.name, default.rho_inf[0]),
-                          k=params.get(P.PPA_RHO_K.name, default.k[0]),
-                          delta=max(params.get(P.PPA_DELTA.name, default.delta[0]), MIN_DELTA))  # fmt: skip
+        spec = FunnelSpec(
+            rho_inf=params.get(P.PPA_RHO_INF.name, default.rho_inf[0]),
+            k=params.get(P.PPA_RHO_K.name, default.k[0]),
+            delta=max(params.get(P.PPA_DELTA.name, default.delta[0]), MIN_DELTA),
+        )
     except ValueError as exc:
         raise FileFormatError(f"the log's funnel parameters {params} give no funnel: {exc}") from None
     funnel = Funnel(spec)
@@ -209,17 +213,25 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
                 if t != last_t:  # a fault's mark may repeat the tick's scheduled sample
                     e, lo, hi = funnel_arrays(m)
                     extra = funnel_rearms(m)
-                    funnel.add(t, np.concatenate((e, lo, hi, *(extra if extra is not None else (_NAN6, _NAN6)))))
+                    funnel.add(
+                        t, np.concatenate((e, lo, hi, *(extra if extra is not None else (_NAN6, _NAN6))))
+                    )
                 last_t = t
             elif kind == "LOCAL_POSITION_NED":
                 position.add(m.time_boot_ms * 1e-3, (m.x, m.y, m.z))
             elif kind == "ATTITUDE":
                 attitude.add(m.time_boot_ms * 1e-3, (m.roll, m.pitch, m.yaw))
             elif kind == "SERVO_OUTPUT_RAW":
-                servo.add(m.time_usec * 1e-6, [pwm_to_command(getattr(m, f"servo{k}_raw")) for k in range(1, 9)])
+                servo.add(
+                    m.time_usec * 1e-6, [pwm_to_command(getattr(m, f"servo{k}_raw")) for k in range(1, 9)]
+                )
             elif kind == "PARAM_VALUE" and (name := m.param_id.rstrip("\x00")) in LOGGED_PARAMS:
                 params[name] = float(m.param_value)
-            elif kind == "COMMAND_ACK" and m.command == M.MAV_CMD_INJECT_FAILURE and m.result == M.MAV_RESULT_ACCEPTED:
+            elif (
+                kind == "COMMAND_ACK"
+                and m.command == M.MAV_CMD_INJECT_FAILURE
+                and m.result == M.MAV_RESULT_ACCEPTED
+            ):
                 request = pending.pop(m.target_system, None)
                 if request is not None and request[0] != M.FAILURE_TYPE_OK and math.isfinite(last_t):
                     thrusters = range(N_THRUSTERS) if request[1] == 0 else (request[1] - 1,)
@@ -230,13 +242,23 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
         raise FileFormatError(f"{path}: no vehicle HEARTBEAT in the log")
     names = {mid: (M.mavlink_map[mid].msgname if mid in M.mavlink_map else str(mid)) for mid in counts}
     messages = {names[mid]: n for mid, n in counts.items()}
-    return _assemble(path, label or path.stem, funnel, position, attitude, servo, tuple(onsets), params, vehicle,
-                     messages)  # fmt: skip
+    return _assemble(
+        path, label or path.stem, funnel, position, attitude, servo, tuple(onsets), params, vehicle, messages
+    )
 
 
-def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitude: _Series, servo: _Series,
-              onsets: tuple[tuple[float, int], ...], params: dict[str, float], vehicle: int,
-              messages: dict[str, int]) -> TlogRun:  # fmt: skip
+def _assemble(
+    path: Path,
+    label: str,
+    funnel: _Series,
+    position: _Series,
+    attitude: _Series,
+    servo: _Series,
+    onsets: tuple[tuple[float, int], ...],
+    params: dict[str, float],
+    vehicle: int,
+    messages: dict[str, int],
+) -> TlogRun:
     t_all, f = funnel.arrays()
     e_all, lo_all, hi_all = f[:, :N_DOF], f[:, N_DOF : 2 * N_DOF], f[:, 2 * N_DOF : 3 * N_DOF]
     rearms_all, rho_flown_all = f[:, 3 * N_DOF : 4 * N_DOF], f[:, 4 * N_DOF :]
@@ -248,8 +270,10 @@ def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitu
     else:  # no funnel streamed (ATC, PID): from the controller's first error, in PPATC's funnel
         running = np.flatnonzero(np.any(e_all != 0.0, axis=1) & np.all(np.isfinite(e_all), axis=1))
         if running.size == 0:
-            raise FileFormatError(f"{path}: no DEBUG_FLOAT_ARRAY FUNNEL sample with an engaged funnel or a tracking "
-                                  f"error ({funnel.n} FUNNEL messages in the log)")  # fmt: skip
+            raise FileFormatError(
+                f"{path}: no DEBUG_FLOAT_ARRAY FUNNEL sample with an engaged funnel or a tracking "
+                f"error ({funnel.n} FUNNEL messages in the log)"
+            )
         t, e = t_all[running[0] :], e_all[running[0] :]
         rearms, rho_flown = rearms_all[running[0] :], rho_flown_all[running[0] :]
         lower, upper, drawn = _drawn_funnel(t, e, params)
@@ -280,8 +304,11 @@ def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitu
     if drawn is not None:
         rho_inf = np.asarray(drawn.rho_inf, dtype=float)
         source = RhoInfSource.PARAMETER if RHO_INF_PARAM in params else RhoInfSource.DEFAULT
-    elif (math.isfinite(rho_param) and np.all(narrowest >= rho_param * (1 - F32_TOLERANCE))
-            and np.all(narrowest <= (1 + CONVERGED_WITHIN) * rho_param * (1 + F32_TOLERANCE))):  # fmt: skip
+    elif (
+        math.isfinite(rho_param)
+        and np.all(narrowest >= rho_param * (1 - F32_TOLERANCE))
+        and np.all(narrowest <= (1 + CONVERGED_WITHIN) * rho_param * (1 + F32_TOLERANCE))
+    ):
         rho_inf, source = np.full(N_DOF, rho_param), RhoInfSource.PARAMETER
     else:
         rho_inf, source = narrowest, RhoInfSource.NARROWEST
@@ -292,6 +319,15 @@ def _assemble(path: Path, label: str, funnel: _Series, position: _Series, attitu
     record = RunRecord(label, t, eta, eta_d, upper, lower, nan6, nan8, commands, rho_inf, t_conv, onsets)
     funnel_source = FunnelSource.STREAMED if drawn is None else FunnelSource.DRAWN
     logged = rearms.size > 0 and bool(np.isfinite(rearms).all())
-    return TlogRun(record, converged, source, has_pose, vehicle, messages, funnel_source, params,
-                   rearms.astype(np.int64) if logged else None, rho_flown if logged else None)
-
+    return TlogRun(
+        record,
+        converged,
+        source,
+        has_pose,
+        vehicle,
+        messages,
+        funnel_source,
+        params,
+        rearms.astype(np.int64) if logged else None,
+        rho_flown if logged else None,
+    )

@@ -113,17 +113,25 @@ class WatchState:
         t = f"t = {pos.time_boot_ms / 1000.0:.1f} s" if pos is not None else "t = ?"
         loop = ""
         if "LOOP_HZ" in self.loop:
-            loop = (f"   loop {self.loop['LOOP_HZ']:.0f} Hz p99 {self.loop.get('LOOP_P99', math.nan):.0f} µs"
-                    f" overruns {self.loop.get('LOOP_OVRN', 0):.0f}")  # fmt: skip
+            loop = (
+                f"   loop {self.loop['LOOP_HZ']:.0f} Hz p99 {self.loop.get('LOOP_P99', math.nan):.0f} µs"
+                f" overruns {self.loop.get('LOOP_OVRN', 0):.0f}"
+            )
         return f"OBFN  system {hb.get_srcSystem()}  {mode}  {armed}  {state}   {t}{loop}"
 
     def _position(self) -> str:
         pos, att = self.latest.get("LOCAL_POSITION_NED"), self.latest.get("ATTITUDE")
-        p = f"N {pos.x:8.3f}  E {pos.y:8.3f}  D {pos.z:8.3f} m" if pos is not None else "no LOCAL_POSITION_NED"
+        p = (
+            f"N {pos.x:8.3f}  E {pos.y:8.3f}  D {pos.z:8.3f} m"
+            if pos is not None
+            else "no LOCAL_POSITION_NED"
+        )
         a = ""
         if att is not None:
-            a = (f"   roll {math.degrees(att.roll):6.2f}  pitch {math.degrees(att.pitch):6.2f}"
-                 f"  yaw {math.degrees(att.yaw):7.2f} deg")  # fmt: skip
+            a = (
+                f"   roll {math.degrees(att.roll):6.2f}  pitch {math.degrees(att.pitch):6.2f}"
+                f"  yaw {math.degrees(att.yaw):7.2f} deg"
+            )
         return f"position  {p}{a}"
 
     def _funnel(self) -> list[str]:
@@ -133,15 +141,20 @@ class WatchState:
         if not np.all(lo < hi):
             return ["funnel    not engaged (disarmed or not flying)"]
         extra = funnel_rearms(self.funnel)
-        rows = [f"{'DOF':<7} {'error':>11} {'lower':>11} {'upper':>11}   use" + ("        re-arms" if extra else "")]
+        rows = [
+            f"{'DOF':<7} {'error':>11} {'lower':>11} {'upper':>11}   use"
+            + ("        re-arms" if extra else "")
+        ]
         for i, name in enumerate(DOF_NAMES):
             bound = hi[i] if e[i] >= 0 else lo[i]
             use = e[i] / bound if bound != 0 and math.isfinite(bound) else math.nan
-            filled = 0 if not math.isfinite(use) else int(round(min(max(use, 0.0), 1.0) * BAR))
+            filled = 0 if not math.isfinite(use) else round(min(max(use, 0.0), 1.0) * BAR)
             flag = "  OUTSIDE" if not lo[i] < e[i] < hi[i] else ""
             bar = "█" * filled + "░" * (BAR - filled)
             count = f"   {extra[0][i]:5.0f}" if extra is not None else ""
-            rows.append(f"{name:<7} {e[i]:+11.5f} {lo[i]:+11.5f} {hi[i]:+11.5f}   {bar} {100 * use:4.0f}%{count}{flag}")
+            rows.append(
+                f"{name:<7} {e[i]:+11.5f} {lo[i]:+11.5f} {hi[i]:+11.5f}   {bar} {100 * use:4.0f}%{count}{flag}"
+            )
         return rows
 
     def _thrusters(self) -> list[str]:
@@ -163,7 +176,9 @@ class WatchState:
             health = "ok" if online and info.failure_flags[j] == 0 else ("FAIL" if online else "OFFLINE")
             rpm = f" {status.rpm[j]:.0f}rpm {status.current[j]:.1f}A" if status is not None else ""
             temp = info.temperature[j]
-            cells.append(f"T{k + 1} {health}{rpm} {temp / 100.0:.0f}°C" if temp != 32767 else f"T{k + 1} {health}{rpm}")
+            cells.append(
+                f"T{k + 1} {health}{rpm} {temp / 100.0:.0f}°C" if temp != 32767 else f"T{k + 1} {health}{rpm}"
+            )
         out.append("ESC       " + "  ".join(cells))
         return out
 
@@ -176,8 +191,18 @@ class WatchState:
         return f"mission   item {mc.seq} of {getattr(mc, 'total', '?')}, {name}"
 
     def render(self) -> str:
-        lines = [self._header(), self._position(), *self._funnel(), *self._thrusters(), self._mission(), "STATUSTEXT"]
-        lines += [f"  [{mavlink.enums['MAV_SEVERITY'][s].name.removeprefix('MAV_SEVERITY_')}] {t}" for s, t in self.texts]
+        lines = [
+            self._header(),
+            self._position(),
+            *self._funnel(),
+            *self._thrusters(),
+            self._mission(),
+            "STATUSTEXT",
+        ]
+        lines += [
+            f"  [{mavlink.enums['MAV_SEVERITY'][s].name.removeprefix('MAV_SEVERITY_')}] {t}"
+            for s, t in self.texts
+        ]
         return "\n".join(lines) + "\n"
 
     def as_json(self) -> dict:
@@ -206,8 +231,14 @@ class WatchState:
         return out
 
 
-def run_watch(poll: Callable[[float], object], state: WatchState, out: TextIO, refresh_hz: float = 4.0,
-              duration_s: float = math.inf, ansi: bool = True) -> int:
+def run_watch(
+    poll: Callable[[float], object],
+    state: WatchState,
+    out: TextIO,
+    refresh_hz: float = 4.0,
+    duration_s: float = math.inf,
+    ansi: bool = True,
+) -> int:
     """Redraw `state` every 1/refresh_hz s while `poll(timeout)` reads messages; frames drawn."""
     if not refresh_hz > 0:
         raise ValueError(f"refresh rate must be positive, got {refresh_hz}")

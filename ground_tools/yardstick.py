@@ -86,8 +86,13 @@ class DeclaredFunnel:
         return self.engaged_at_s + max(worst, 0.0)
 
     def as_json(self) -> dict:
-        return {"rho0": list(self.rho0), "k": list(self.k), "rho_inf": list(self.rho_inf),
-                "delta": list(self.delta), "engaged_at_s": self.engaged_at_s}  # fmt: skip
+        return {
+            "rho0": list(self.rho0),
+            "k": list(self.k),
+            "rho_inf": list(self.rho_inf),
+            "delta": list(self.delta),
+            "engaged_at_s": self.engaged_at_s,
+        }
 
     @classmethod
     def from_json(cls, doc: dict) -> DeclaredFunnel:
@@ -133,8 +138,9 @@ def wrap_angles(e: np.ndarray) -> np.ndarray:
     return out
 
 
-def judge(t: np.ndarray, e: np.ndarray, declared: DeclaredFunnel,
-          rearm_times: np.ndarray | tuple[float, ...] = ()) -> Verdict:  # fmt: skip
+def judge(
+    t: np.ndarray, e: np.ndarray, declared: DeclaredFunnel, rearm_times: np.ndarray | tuple[float, ...] = ()
+) -> Verdict:
     """The true error e (N, 6) at times t (N,) against the declared funnel; re-arms at rearm_times."""
     t = np.asarray(t, dtype=float)
     e = np.asarray(e, dtype=float)
@@ -145,13 +151,25 @@ def judge(t: np.ndarray, e: np.ndarray, declared: DeclaredFunnel,
     rearms = np.asarray(rearm_times, dtype=float)
     rearms = rearms[rearms >= declared.engaged_at_s]
     if not tw.size:
-        return Verdict(declared, 0, int(rearms.size), float(rearms.min()) if rearms.size else None,
-                       (math.nan,) * N_DOF, 0)  # fmt: skip
+        return Verdict(
+            declared,
+            0,
+            int(rearms.size),
+            float(rearms.min()) if rearms.size else None,
+            (math.nan,) * N_DOF,
+            0,
+        )
     lower, upper = declared.bounds(tw, ew[0])
     bad = ~((ew > lower) & (ew < upper))  # NaN is outside
     rows = np.flatnonzero(bad.any(axis=1))
     firsts = ([float(tw[rows[0]])] if rows.size else []) + ([float(rearms.min())] if rearms.size else [])
     after = tw >= declared.t_converged
     peak = np.abs(ew[after]).max(axis=0) if after.any() else np.full(N_DOF, math.nan)
-    return Verdict(declared, int(bad.sum()), int(rearms.size), min(firsts) if firsts else None,
-                   tuple(float(v) for v in peak), int(tw.size))  # fmt: skip
+    return Verdict(
+        declared,
+        int(bad.sum()),
+        int(rearms.size),
+        min(firsts) if firsts else None,
+        tuple(float(v) for v in peak),
+        int(tw.size),
+    )

@@ -137,7 +137,9 @@ class RunSpec:
             raise ValueError(f"duration must be positive, got {self.duration_s!r}")
         if not 0 < self.thrust_scale <= 10:
             raise ValueError(f"thrust_scale must lie in (0, 10], got {self.thrust_scale!r}")
-        if not (isinstance(self.lag_s, float | int) and math.isfinite(self.lag_s) and 0.0 <= self.lag_s <= 1.0):
+        if not (
+            isinstance(self.lag_s, float | int) and math.isfinite(self.lag_s) and 0.0 <= self.lag_s <= 1.0
+        ):
             raise ValueError(f"lag_s must be a thruster time constant in [0, 1] s, got {self.lag_s!r}")
         d = self.delay_ticks
         if isinstance(d, bool) or not isinstance(d, int | np.integer) or not 0 <= d <= MAX_DELAY_TICKS:
@@ -152,8 +154,10 @@ class RunSpec:
             if values.shape not in ((1,), (6,)) or not np.all(np.isfinite(values)) or values.min() <= 0:
                 raise ValueError(f"rho_inf must be None or one positive number or six, got {self.rho_inf!r}")
         if self.sensors not in SENSOR_MODES:
-            raise ValueError(f"sensors must be one of {SENSOR_MODES} in process (the noisy sensors and "
-                             f"the navigation filter are not wired into the campaign), got {self.sensors!r}")
+            raise ValueError(
+                f"sensors must be one of {SENSOR_MODES} in process (the noisy sensors and "
+                f"the navigation filter are not wired into the campaign), got {self.sensors!r}"
+            )
         if self.pid_tuning not in ("stock", "matched"):
             raise ValueError(f"pid_tuning must be 'stock' or 'matched', got {self.pid_tuning!r}")
         if self.pid_tuning == "matched" and self.controller is not ControllerKind.PID:
@@ -169,7 +173,7 @@ class RunSpec:
 
     @property
     def loop(self) -> str:
-        """"ideal", "realistic", or "custom" for any other lag/delay pair."""
+        """ "ideal", "realistic", or "custom" for any other lag/delay pair."""
         for loop in LOOPS.values():
             if self.lag_s == loop.lag_s and self.delay_ticks == loop.delay_ticks:
                 return loop.name
@@ -269,7 +273,9 @@ def declared_funnel(spec: RunSpec) -> DeclaredFunnel:
     eta0, _ = initial_state(ref0)
     e0 = tracking_error(np.asarray(eta0), ref0.eta_d)
     rho0, _, _ = observer_funnel(funnel, e0)
-    return DeclaredFunnel(rho0=tuple(rho0), k=funnel.k, rho_inf=funnel.rho_inf, delta=funnel.delta, engaged_at_s=0.0)
+    return DeclaredFunnel(
+        rho0=tuple(rho0), k=funnel.k, rho_inf=funnel.rho_inf, delta=funnel.delta, engaged_at_s=0.0
+    )
 
 
 def convergence_time(spec: FunnelSpec, rho0: np.ndarray) -> float:
@@ -291,9 +297,13 @@ class Flight:
     def as_json(self) -> dict:
         """The yardstick's interface fields and what was flown."""
         doc = self.verdict.as_json()
-        doc["loop"] = {"name": self.spec.loop, "thruster_lag_s": self.spec.lag_s,
-                       "state_delay_ticks": self.spec.delay_ticks, "loop_rate_hz": self.spec.loop_rate_hz,
-                       "sensors": self.spec.sensors}
+        doc["loop"] = {
+            "name": self.spec.loop,
+            "thruster_lag_s": self.spec.lag_s,
+            "state_delay_ticks": self.spec.delay_ticks,
+            "loop_rate_hz": self.spec.loop_rate_hz,
+            "sensors": self.spec.sensors,
+        }
         doc["rearm_times_s"] = list(self.rearm_times[:100])
         doc["stopped_early_at_s"] = float(self.record.t[-1]) if self.stopped_early else None
         return doc
@@ -328,7 +338,7 @@ def fly(spec: RunSpec) -> Flight:
     rho_inf, k = np.asarray(declared.rho_inf), np.asarray(declared.k)
 
     dt = 1.0 / spec.loop_rate_hz
-    n = int(round(spec.duration_s * spec.loop_rate_hz)) + 1
+    n = round(spec.duration_s * spec.loop_rate_hz) + 1
     rec = RunRecorder(spec.label, n, rho_inf, declared.t_converged)
     d = int(spec.delay_ticks)
     ring_eta = np.empty((d + 1, 6))  # the states in flight: slot i % (d + 1) holds tick i's

@@ -82,10 +82,19 @@ log = logging.getLogger("obfn-plant")
 STALL_WARN_S = 5.0  # lockstep: say so when the autopilot has not answered for this long
 HOLD_POLL_S = 0.005  # lockstep, held by the gate: the bus is answered at least this often
 
-TRUTH_DTYPE = np.dtype([
-    ("t", "f8"), ("eta", "f8", (6,)), ("nu", "f8", (6,)), ("eta_dot", "f8", (6,)), ("thrust", "f8", (8,)),
-    ("tau", "f8", (6,)), ("effectiveness", "f8", (8,)), ("commands", "f8", (8,)), ("current", "f8", (3,)),
-])  # fmt: skip
+TRUTH_DTYPE = np.dtype(
+    [
+        ("t", "f8"),
+        ("eta", "f8", (6,)),
+        ("nu", "f8", (6,)),
+        ("eta_dot", "f8", (6,)),
+        ("thrust", "f8", (8,)),
+        ("tau", "f8", (6,)),
+        ("effectiveness", "f8", (8,)),
+        ("commands", "f8", (8,)),
+        ("current", "f8", (3,)),
+    ]
+)
 
 
 class _BatchedBackend(BankEscBackend):
@@ -109,8 +118,15 @@ class _BatchedBackend(BankEscBackend):
 class PlantProcess:
     """The plant, its ESC nodes and its sensor link, stepped by frames."""
 
-    def __init__(self, scenario: Scenario, escs_bus_factory, sender: SensorLinkSender, rate_hz: float,
-                 record: Path | None = None, gate: PlantGate | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        escs_bus_factory,
+        sender: SensorLinkSender,
+        rate_hz: float,
+        record: Path | None = None,
+        gate: PlantGate | None = None,
+    ) -> None:
         cfg = scenario.plant
         if cfg.sensors.mode is SensorMode.PERFECT and cfg.sensors.pose_rate_hz < rate_hz:
             cfg = replace(cfg, sensors=replace(cfg.sensors, pose_rate_hz=rate_hz))
@@ -136,8 +152,11 @@ class PlantProcess:
             self.delayed = DelayedCommands(scenario.command_timing, cfg.seed, self.escs.hear, lambda: self.k)
             self.escs.intercept = self.delayed.receive
             lo, hi = scenario.command_timing.delay_ticks
-            meta["command_timing"] = {"delay_ticks": [lo, hi], "dropped_rate": scenario.command_timing.dropped_rate,
-                                      "timing_seed": self.delayed.seed}  # fmt: skip
+            meta["command_timing"] = {
+                "delay_ticks": [lo, hi],
+                "dropped_rate": scenario.command_timing.dropped_rate,
+                "timing_seed": self.delayed.seed,
+            }
         self._log = RecordLog(record, TRUTH_DTYPE, meta=meta) if record is not None else None
 
     def _on_node_status(self, rx: RxTransfer) -> None:
@@ -168,7 +187,7 @@ class PlantProcess:
             if stop.is_set():
                 return False
             self.escs.transport.poll(timeout=0.05)
-        n = math.inf if not math.isfinite(duration_s) else int(round(duration_s * self.rate_hz))
+        n = math.inf if not math.isfinite(duration_s) else round(duration_s * self.rate_hz)
         wall0 = time.monotonic()
         escs = self.escs
         work = 0.0
@@ -197,8 +216,11 @@ class PlantProcess:
                 if self.k == 0 and escs.commands_received == before:
                     self.sender.resend()  # until the autopilot is up (it ignores repeated frames)
                 if not warned and time.monotonic() - asked > STALL_WARN_S:
-                    log.warning("lockstep: no thruster command for frame t = %.4f s after %.0f s", self.plant.t,
-                                STALL_WARN_S)
+                    log.warning(
+                        "lockstep: no thruster command for frame t = %.4f s after %.0f s",
+                        self.plant.t,
+                        STALL_WARN_S,
+                    )
                     warned = True
             if self.gate is not None and self.gate.must_hold(self.k):
                 if not self._hold(stop):
@@ -255,31 +277,63 @@ class PlantProcess:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="obfn-plant", description="The simulated OBFN: physics, ESCs, sensors.")
-    p.add_argument("--scenario", type=Path, default=None,
-                   help="scenario TOML (see sil_plant/scenario.py); default: the built-in one")
-    p.add_argument("--sensors", choices=("perfect", "default"), default=None,
-                   help="override the scenario's sensor mode")
+    p.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        help="scenario TOML (see sil_plant/scenario.py); default: the built-in one",
+    )
+    p.add_argument(
+        "--sensors", choices=("perfect", "default"), default=None, help="override the scenario's sensor mode"
+    )
     timing = p.add_mutually_exclusive_group()
     timing.add_argument("--lockstep", action="store_true", help="step with the autopilot (default)")
     timing.add_argument("--realtime", action="store_true", help="run on the wall clock")
     p.add_argument("--speedup", type=float, default=0.0, help="lockstep pacing: X times real time (0: free)")
     p.add_argument("--rate", type=float, default=400.0, help="frame rate, Hz (the autopilot's loop rate)")
-    p.add_argument("--duration", type=float, default=math.inf, help="simulated seconds (default: until stopped)")
-    p.add_argument("--sensor-port", type=int, default=DEFAULT_SENSOR_PORT, help="autopilot's sensor link port")
-    p.add_argument("--truth-port", type=int, default=DEFAULT_TRUTH_PORT, help="ground-truth output port (0: off)")
+    p.add_argument(
+        "--duration", type=float, default=math.inf, help="simulated seconds (default: until stopped)"
+    )
+    p.add_argument(
+        "--sensor-port", type=int, default=DEFAULT_SENSOR_PORT, help="autopilot's sensor link port"
+    )
+    p.add_argument(
+        "--truth-port", type=int, default=DEFAULT_TRUTH_PORT, help="ground-truth output port (0: off)"
+    )
     p.add_argument("--truth-rate", type=float, default=50.0, help="ground-truth messages per second")
     p.add_argument("--record", type=Path, default=None, help="write the truth of every frame here")
     p.add_argument("--stats-json", type=Path, default=None, help="write the run's frame count and speed here")
-    p.add_argument("--hold-fd", type=int, default=None, metavar="FD",
-                   help="lockstep: hold at the frames a scenario runner names on this inherited socket "
-                        "(sil_plant.sim_gate); the run holds at frame 0 until told more")
+    p.add_argument(
+        "--hold-fd",
+        type=int,
+        default=None,
+        metavar="FD",
+        help="lockstep: hold at the frames a scenario runner names on this inherited socket "
+        "(sil_plant.sim_gate); the run holds at frame 0 until told more",
+    )
     emu = p.add_argument_group("emulated real-time timing (lockstep; overrides the scenario's [plant] keys)")
-    emu.add_argument("--command-delay-ticks", type=int, nargs=2, metavar=("MIN", "MAX"), default=None,
-                     help="each command is heard MIN..MAX frames after the frame it answers (seeded)")
-    emu.add_argument("--dropped-command-rate", type=float, default=None, metavar="P",
-                     help="probability that a command is lost (the ESCs keep the last one heard)")
-    emu.add_argument("--timing-seed", type=int, default=None, metavar="N",
-                     help="seed of the delay and drop draws (default: the scenario's seed, own stream)")
+    emu.add_argument(
+        "--command-delay-ticks",
+        type=int,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        default=None,
+        help="each command is heard MIN..MAX frames after the frame it answers (seeded)",
+    )
+    emu.add_argument(
+        "--dropped-command-rate",
+        type=float,
+        default=None,
+        metavar="P",
+        help="probability that a command is lost (the ESCs keep the last one heard)",
+    )
+    emu.add_argument(
+        "--timing-seed",
+        type=int,
+        default=None,
+        metavar="N",
+        help="seed of the delay and drop draws (default: the scenario's seed, own stream)",
+    )
     add_process_arguments(p)
     add_bus_arguments(p)
     return p
@@ -287,8 +341,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def with_timing_overrides(scenario: Scenario, args: argparse.Namespace) -> Scenario:
     """The scenario with the command-line timing flags applied over its own [plant] keys."""
-    flags = {"delay_ticks": None if args.command_delay_ticks is None else tuple(args.command_delay_ticks),
-             "dropped_rate": args.dropped_command_rate, "seed": args.timing_seed}
+    flags = {
+        "delay_ticks": None if args.command_delay_ticks is None else tuple(args.command_delay_ticks),
+        "dropped_rate": args.dropped_command_rate,
+        "seed": args.timing_seed,
+    }
     flags = {k: v for k, v in flags.items() if v is not None}
     if not flags:
         return scenario
@@ -296,9 +353,12 @@ def with_timing_overrides(scenario: Scenario, args: argparse.Namespace) -> Scena
     try:
         return replace(scenario, command_timing=replace(base, **flags))
     except ValueError as exc:
-        raise ValueError(str(exc).replace("command_delay_ticks", "--command-delay-ticks")
-                         .replace("dropped_command_rate", "--dropped-command-rate")
-                         .replace("timing_seed", "--timing-seed")) from None
+        raise ValueError(
+            str(exc)
+            .replace("command_delay_ticks", "--command-delay-ticks")
+            .replace("dropped_command_rate", "--dropped-command-rate")
+            .replace("timing_seed", "--timing-seed")
+        ) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -310,8 +370,10 @@ def main(argv: list[str] | None = None) -> int:
             scenario = with_sensor_mode(scenario, sensor_mode(args.sensors))
         scenario = with_timing_overrides(scenario, args)
         if args.realtime and scenario.command_timing is not None:
-            raise ValueError(f"{scenario.source}: emulated command timing (command_delay_ticks, dropped_command_rate, "
-                             "timing_seed) is for lockstep runs; real time has timing of its own")
+            raise ValueError(
+                f"{scenario.source}: emulated command timing (command_delay_ticks, dropped_command_rate, "
+                "timing_seed) is for lockstep runs; real time has timing of its own"
+            )
         if not (math.isfinite(args.rate) and args.rate > 0):
             raise ValueError(f"--rate must be positive, got {args.rate}")
         if not (args.duration > 0):
@@ -327,23 +389,32 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = start_process(args, log)
     truth = ("127.0.0.1", args.truth_port) if args.truth_port else None
-    sender = SensorLinkSender(("127.0.0.1", args.sensor_port), truth, args.truth_rate, scenario.outages,
-                              sensors=scenario.plant.sensors)
+    sender = SensorLinkSender(
+        ("127.0.0.1", args.sensor_port),
+        truth,
+        args.truth_rate,
+        scenario.outages,
+        sensors=scenario.plant.sensors,
+    )
     try:
         proc = PlantProcess(scenario, lambda: open_bus(bus_config), sender, args.rate, args.record, gate)
     except OSError as exc:
         sender.close()
         if gate is not None:
             gate.close()
-        print(f"obfn-plant: cannot open the thruster bus ({bus_config.kind.value} {bus_config.channel}): {exc}")
+        print(
+            f"obfn-plant: cannot open the thruster bus ({bus_config.kind.value} {bus_config.channel}): {exc}"
+        )
         return 1
     mode = "real time" if args.realtime else "lockstep" + (f" x{args.speedup:g}" if args.speedup else "")
     if proc.delayed is not None:
         mode += f" with emulated timing ({scenario.command_timing.describe()}, seed {proc.delayed.seed})"
-    print(f"obfn-plant: scenario {scenario.name!r}, {mode} at {args.rate:g} Hz, sensors "
-          f"{'perfect' if scenario.perfect else 'default'}; sensor link udp 127.0.0.1:{args.sensor_port}, "
-          f"truth {f'udp 127.0.0.1:{args.truth_port}' if truth else 'off'}, CAN {describe_bus(bus_config)}",
-          flush=True)
+    print(
+        f"obfn-plant: scenario {scenario.name!r}, {mode} at {args.rate:g} Hz, sensors "
+        f"{'perfect' if scenario.perfect else 'default'}; sensor link udp 127.0.0.1:{args.sensor_port}, "
+        f"truth {f'udp 127.0.0.1:{args.truth_port}' if truth else 'off'}, CAN {describe_bus(bus_config)}",
+        flush=True,
+    )
     freeze_heap()
     try:
         if args.realtime:
@@ -359,18 +430,31 @@ def main(argv: list[str] | None = None) -> int:
     if args.stats_json is not None:
         args.stats_json.parent.mkdir(parents=True, exist_ok=True)
         work = proc.frame_work()
-        args.stats_json.write_text(json.dumps({
-            "frames": proc.k, "t": proc.plant.t, "ticks_per_wall_s": rate, "finished": done,
-            "frame_work": {"p50": work.p50_s, "p99": work.p99_s, "max": work.max_s},
-            "command_timing": proc.delayed.stats() if proc.delayed is not None else None,
-        }) + "\n")  # fmt: skip
+        args.stats_json.write_text(
+            json.dumps(
+                {
+                    "frames": proc.k,
+                    "t": proc.plant.t,
+                    "ticks_per_wall_s": rate,
+                    "finished": done,
+                    "frame_work": {"p50": work.p50_s, "p99": work.p99_s, "max": work.max_s},
+                    "command_timing": proc.delayed.stats() if proc.delayed is not None else None,
+                }
+            )
+            + "\n"
+        )
     heard = ""
     if proc.delayed is not None:
         st = proc.delayed.stats()
-        heard = (f"; emulated timing: {st['applied']} heard, {st['dropped']} dropped, {st['superseded']} superseded, "
-                 f"applied delay {st['applied_delay']}")
-    print(f"obfn-plant: {'finished' if done else 'stopped'} at t = {proc.plant.t:.3f} s "
-          f"({proc.escs.commands_received} commands received{speed}{heard})", flush=True)
+        heard = (
+            f"; emulated timing: {st['applied']} heard, {st['dropped']} dropped, {st['superseded']} superseded, "
+            f"applied delay {st['applied_delay']}"
+        )
+    print(
+        f"obfn-plant: {'finished' if done else 'stopped'} at t = {proc.plant.t:.3f} s "
+        f"({proc.escs.commands_received} commands received{speed}{heard})",
+        flush=True,
+    )
     return 0
 
 

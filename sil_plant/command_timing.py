@@ -60,13 +60,18 @@ class CommandTiming:
 
     def __post_init__(self) -> None:
         d = self.delay_ticks
-        if (not isinstance(d, tuple | list) or len(d) != 2
-                or any(isinstance(v, bool) or not isinstance(v, int | np.integer) for v in d)):  # fmt: skip
+        if (
+            not isinstance(d, tuple | list)
+            or len(d) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int | np.integer) for v in d)
+        ):
             raise ValueError(f"command_delay_ticks must be two integers [min, max], got {d!r}")
         lo, hi = int(d[0]), int(d[1])
         if not 0 <= lo <= hi <= MAX_DELAY_TICKS:
-            raise ValueError(f"command_delay_ticks must be [min, max] with 0 <= min <= max <= {MAX_DELAY_TICKS}, "
-                             f"got {list(d)!r}")
+            raise ValueError(
+                f"command_delay_ticks must be [min, max] with 0 <= min <= max <= {MAX_DELAY_TICKS}, "
+                f"got {list(d)!r}"
+            )
         object.__setattr__(self, "delay_ticks", (lo, hi))
         p = self.dropped_rate
         if isinstance(p, bool) or not isinstance(p, int | float) or not (math.isfinite(p) and 0.0 <= p < 1.0):
@@ -101,8 +106,13 @@ class DelayedCommands:
     makes it older than d_max).
     """
 
-    def __init__(self, timing: CommandTiming, scenario_seed: int, hear: Callable[[Sequence[int], float], None],
-                 frame: Callable[[], int]) -> None:
+    def __init__(
+        self,
+        timing: CommandTiming,
+        scenario_seed: int,
+        hear: Callable[[Sequence[int], float], None],
+        frame: Callable[[], int],
+    ) -> None:
         self.timing = timing
         self.seed = scenario_seed if timing.seed is None else timing.seed  # the one in effect
         self._rng = timing.rng(scenario_seed)
@@ -122,7 +132,9 @@ class DelayedCommands:
         self.applied = 0
         self.drawn = np.zeros(self._hi - self._lo + 1, dtype=np.int64)  # by d - d_min, dropped ones excluded
         self.applied_delay = np.zeros(self._hi + 1, dtype=np.int64)  # frames from answered to heard
-        self.age = np.zeros(self._hi + AGE_BINS_PAST_MAX, dtype=np.int64)  # per frame: k − the in-effect one's
+        self.age = np.zeros(
+            self._hi + AGE_BINS_PAST_MAX, dtype=np.int64
+        )  # per frame: k − the in-effect one's
         self._in_effect = -1  # the frame whose command the ESCs heard last (-1: none yet)
 
     @property
@@ -146,7 +158,9 @@ class DelayedCommands:
             i = (self._head + self._count - 1) % n  # heard at the same frame: the newer wins
             self.superseded += 1
         else:
-            if self._count == n:  # cannot happen with one release per frame (dues distinct, in [k, k + d_max])
+            if (
+                self._count == n
+            ):  # cannot happen with one release per frame (dues distinct, in [k, k + d_max])
                 raise RuntimeError("command timing: the ring is full; release() must run every frame")
             i = (self._head + self._count) % n
             self._count += 1
@@ -179,11 +193,17 @@ class DelayedCommands:
         """For the plant's --stats-json: the configuration and what the draws did."""
         lo, hi = self.timing.delay_ticks
         return {
-            "delay_ticks": [lo, hi], "dropped_rate": self.timing.dropped_rate, "timing_seed": self.seed,
-            "received": self.received, "dropped": self.dropped, "superseded": self.superseded,
-            "applied": self.applied, "pending": self._count,
+            "delay_ticks": [lo, hi],
+            "dropped_rate": self.timing.dropped_rate,
+            "timing_seed": self.seed,
+            "received": self.received,
+            "dropped": self.dropped,
+            "superseded": self.superseded,
+            "applied": self.applied,
+            "pending": self._count,
             "delay_drawn": {str(lo + i): int(c) for i, c in enumerate(self.drawn)},
             "applied_delay": {str(i): int(c) for i, c in enumerate(self.applied_delay) if i >= lo},
-            "command_age": {str(i) + ("+" if i == self.age.size - 1 else ""): int(c)
-                            for i, c in enumerate(self.age) if c},
-        }  # fmt: skip
+            "command_age": {
+                str(i) + ("+" if i == self.age.size - 1 else ""): int(c) for i, c in enumerate(self.age) if c
+            },
+        }

@@ -43,7 +43,9 @@ class CurrentConfig:
     def __post_init__(self) -> None:
         d = np.asarray(self.direction_ned, dtype=float)
         if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.linalg.norm(d) > 0:
-            raise ValueError(f"current direction must be a non-zero finite 3-vector, got {self.direction_ned!r}")
+            raise ValueError(
+                f"current direction must be a non-zero finite 3-vector, got {self.direction_ned!r}"
+            )
         if not (math.isfinite(self.mu_per_s) and self.mu_per_s > 0):
             raise ValueError(f"mu_per_s must be positive and finite, got {self.mu_per_s!r}")
         if not math.isfinite(self.noise_mean):

@@ -39,13 +39,17 @@ class BankEscBackend:
     def telemetry(self, index: int) -> ThrusterTelemetry:
         return self.bank.telemetry(index)
 
-    def set_fault(self, index: int, kind: int, loss: float, tau_s: float, period_s: float, duty: float) -> None:
+    def set_fault(
+        self, index: int, kind: int, loss: float, tau_s: float, period_s: float, duty: float
+    ) -> None:
         """Raises ValueError for a kind FaultKind does not have (the ESC then refuses the write)."""
         fault = ThrusterFault(FaultKind(kind), self.bank.t, loss, tau_s, period_s, duty)
         self.bank.set_fault(index, fault)
 
 
-def plant_escs(bus: can.BusABC, bank: ThrusterBank, clock: Callable[[], float] | None = None) -> SimulatedEscs:
+def plant_escs(
+    bus: can.BusABC, bank: ThrusterBank, clock: Callable[[], float] | None = None
+) -> SimulatedEscs:
     """The bank's ESC nodes (ids 20..27) on `bus`; `clock` defaults to the bank's simulated time."""
     return SimulatedEscs(bus, BankEscBackend(bank), range(bank.n), clock=clock or (lambda: bank.t))
 
@@ -55,8 +59,14 @@ class _Event(Protocol):
     def set(self) -> None: ...
 
 
-def run_realtime(config: BusConfig, stop: _Event, ready: _Event | None = None, step_s: float = 0.001,
-                 spec: ThrusterSpec = ThrusterSpec(), n: int = 8) -> None:
+def run_realtime(
+    config: BusConfig,
+    stop: _Event,
+    ready: _Event | None = None,
+    step_s: float = 0.001,
+    spec: ThrusterSpec = ThrusterSpec(),
+    n: int = 8,
+) -> None:
     """Step a bank of `n` thrusters in real time with its ESC nodes on the bus until `stop` is set.
 
     Between steps the loop waits on the bus socket (frames are handled as they come), so a command

@@ -43,7 +43,9 @@ LAGS_MS = (0.0, 25.0, 50.0, 100.0)
 DELAYS_TICKS = (0, 1, 2, 4)
 RATES_HZ = (100.0, 200.0, 400.0)
 SENSORS = ("perfect", "default")
-NOT_IN_PROCESS = {"default": "the noisy sensors and the navigation filter are not wired into the in-process loop"}
+NOT_IN_PROCESS = {
+    "default": "the noisy sensors and the navigation filter are not wired into the in-process loop"
+}
 
 
 @dataclass(frozen=True)
@@ -58,9 +60,14 @@ class Point:
     rate_hz: float
 
     def as_json(self) -> dict:
-        return {"factor": self.factor, "thruster_lag_s": self.lag_s, "state_delay_ticks": self.delay_ticks,
-                "state_delay_s": self.delay_ticks / self.rate_hz, "sensors": self.sensors,
-                "loop_rate_hz": self.rate_hz}  # fmt: skip
+        return {
+            "factor": self.factor,
+            "thruster_lag_s": self.lag_s,
+            "state_delay_ticks": self.delay_ticks,
+            "state_delay_s": self.delay_ticks / self.rate_hz,
+            "sensors": self.sensors,
+            "loop_rate_hz": self.rate_hz,
+        }
 
 
 BASELINE = Point("baseline", PLANT_DEFAULT_LAG_S, 1, "perfect", 400.0)
@@ -81,20 +88,42 @@ def _same_loop(a: Point, b: Point) -> bool:
 
 
 def spec_for(p: Point, rung_mm: float, duration_s: float, seed: int = 1) -> RunSpec:
-    return RunSpec(PaperCase.ABRUPT, ControllerKind.PPATC, loop_rate_hz=p.rate_hz, duration_s=duration_s, seed=seed,
-                   lag_s=p.lag_s, delay_ticks=p.delay_ticks, sensors=p.sensors, rho_inf=rung_mm / 1e3,
-                   stop_on_violation=True)  # fmt: skip
+    return RunSpec(
+        PaperCase.ABRUPT,
+        ControllerKind.PPATC,
+        loop_rate_hz=p.rate_hz,
+        duration_s=duration_s,
+        seed=seed,
+        lag_s=p.lag_s,
+        delay_ticks=p.delay_ticks,
+        sensors=p.sensors,
+        rho_inf=rung_mm / 1e3,
+        stop_on_violation=True,
+    )
 
 
 def _rung_json(rung_mm: float, f: Flight) -> dict:
     v = f.verdict
-    return {"rho_inf_mm": rung_mm, "held": v.held, "violations": v.violations, "rearms": v.rearms,
-            "first_violation_s": v.first_violation_s, "flown_to_s": float(f.record.t[-1]),
-            "max_true_error_after_convergence": list(v.max_true_error_after_convergence)}  # fmt: skip
+    return {
+        "rho_inf_mm": rung_mm,
+        "held": v.held,
+        "violations": v.violations,
+        "rearms": v.rearms,
+        "first_violation_s": v.first_violation_s,
+        "flown_to_s": float(f.record.t[-1]),
+        "max_true_error_after_convergence": list(v.max_true_error_after_convergence),
+    }
 
 
-def sweep(pts: list[Point], ladder_mm=LADDER_MM, duration_s: float = 45.0, workers: int = 1, seed: int = 1,
-          full_ladder: bool = False, progress: bool = False) -> dict:  # fmt: skip
+def sweep(
+    pts: list[Point],
+    ladder_mm=LADDER_MM,
+    duration_s: float = 45.0,
+    workers: int = 1,
+    seed: int = 1,
+    full_ladder: bool = False,
+    progress: bool = False,
+) -> dict:
     """Every point's ladder; returns the feasibility document (see `main`)."""
     ladder = sorted(float(v) for v in ladder_mm)
     unique: list[Point] = []  # loops to fly (the baseline recurs in every factor)
@@ -130,18 +159,24 @@ def sweep(pts: list[Point], ladder_mm=LADDER_MM, duration_s: float = 45.0, worke
             row.update(rungs=rungs[i], tightest_held_mm=min(held) if held else None, not_run=None)
         rows.append(row)
     return {
-        "case": "abrupt", "seed": seed, "controller": "PPATC (default gains)", "duration_s": duration_s,
+        "case": "abrupt",
+        "seed": seed,
+        "controller": "PPATC (default gains)",
+        "duration_s": duration_s,
         "ladder_mm": ladder,
         "scaling": "rung L: rho_inf = L mm in x, y, z and L mrad in roll, pitch, yaw",
         "held_means": "0 violations of the declared funnel (engaged at 0, never moved) and 0 re-arms",
-        "baseline": BASELINE.as_json(), "points": rows,
-    }  # fmt: skip
+        "baseline": BASELINE.as_json(),
+        "points": rows,
+    }
 
 
 def table(doc: dict) -> str:
-    lines = [f"tightest ρ∞ held (mm | mrad), abrupt case, seed {doc['seed']}, {doc['duration_s']:g} s, "
-             f"ladder {', '.join(f'{v:g}' for v in doc['ladder_mm'])}",
-             f"  {'factor':<9} {'lag ms':>6} {'delay':>9} {'sensors':>8} {'rate Hz':>7} {'tightest held':>14}  rungs"]
+    lines = [
+        f"tightest ρ∞ held (mm | mrad), abrupt case, seed {doc['seed']}, {doc['duration_s']:g} s, "
+        f"ladder {', '.join(f'{v:g}' for v in doc['ladder_mm'])}",
+        f"  {'factor':<9} {'lag ms':>6} {'delay':>9} {'sensors':>8} {'rate Hz':>7} {'tightest held':>14}  rungs",
+    ]
     for row in doc["points"]:
         held = row["tightest_held_mm"]
         if row["not_run"]:
@@ -150,22 +185,30 @@ def table(doc: dict) -> str:
             held_s = "none" if held is None else f"{held:g}"
             rungs = " ".join(f"{r['rho_inf_mm']:g}:{'ok' if r['held'] else 'x'}" for r in row["rungs"])
         delay = f"{row['state_delay_ticks']} ({1e3 * row['state_delay_s']:.1f} ms)"
-        lines.append(f"  {row['factor']:<9} {1e3 * row['thruster_lag_s']:>6g} {delay:>9} {row['sensors']:>8} "
-                     f"{row['loop_rate_hz']:>7g} {held_s:>14}  {rungs}")
+        lines.append(
+            f"  {row['factor']:<9} {1e3 * row['thruster_lag_s']:>6g} {delay:>9} {row['sensors']:>8} "
+            f"{row['loop_rate_hz']:>7g} {held_s:>14}  {rungs}"
+        )
     return "\n".join(lines)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/feasibility"), help="output folder (created)")
-    parser.add_argument("--duration", type=float, default=45.0, help="simulated seconds per run (fault at 30 s)")
+    parser.add_argument(
+        "--duration", type=float, default=45.0, help="simulated seconds per run (fault at 30 s)"
+    )
     parser.add_argument("--workers", type=int, default=1, help="parallel processes")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--ladder", type=float, nargs="+", default=list(LADDER_MM), help="ρ∞ rungs, mm | mrad")
+    parser.add_argument(
+        "--ladder", type=float, nargs="+", default=list(LADDER_MM), help="ρ∞ rungs, mm | mrad"
+    )
     parser.add_argument("--lags-ms", type=float, nargs="+", default=list(LAGS_MS))
     parser.add_argument("--delays", type=int, nargs="+", default=list(DELAYS_TICKS))
     parser.add_argument("--rates", type=float, nargs="+", default=list(RATES_HZ))
     parser.add_argument("--sensors", nargs="+", choices=list(SENSORS), default=list(SENSORS))
-    parser.add_argument("--full-ladder", action="store_true", help="fly every rung, not only up to the first held")
+    parser.add_argument(
+        "--full-ladder", action="store_true", help="fly every rung, not only up to the first held"
+    )
 
 
 def main(args: argparse.Namespace) -> int:

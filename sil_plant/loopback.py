@@ -68,21 +68,36 @@ class Loopback:
     python-can `virtual` channel, the app's `ThrusterCommander` and the plant's ESC nodes for those
     thruster indices only (the others are silent: offline)."""
 
-    def __init__(self, plant_config: PlantConfig, app_config: AutopilotConfig,
-                 outages: tuple[SensorOutage, ...] = (), link: SensorLinkConfig | None = None,
-                 esc_indices: tuple[int, ...] | None = None, channel: str = "loopback") -> None:
-        if plant_config.sensors.mode is SensorMode.PERFECT and plant_config.sensors.pose_rate_hz < app_config.rate_hz:
-            plant_config = replace(plant_config, sensors=replace(plant_config.sensors, pose_rate_hz=app_config.rate_hz))
+    def __init__(
+        self,
+        plant_config: PlantConfig,
+        app_config: AutopilotConfig,
+        outages: tuple[SensorOutage, ...] = (),
+        link: SensorLinkConfig | None = None,
+        esc_indices: tuple[int, ...] | None = None,
+        channel: str = "loopback",
+    ) -> None:
+        if (
+            plant_config.sensors.mode is SensorMode.PERFECT
+            and plant_config.sensors.pose_rate_hz < app_config.rate_hz
+        ):
+            plant_config = replace(
+                plant_config, sensors=replace(plant_config.sensors, pose_rate_hz=app_config.rate_hz)
+            )
         self.plant = Plant(plant_config)
         self.receiver = SensorLinkReceiver(replace(link or SensorLinkConfig(), port=0), ClockMode.LOCKSTEP)
-        self.sender = SensorLinkSender(self.receiver.address, None, outages=outages, sensors=plant_config.sensors)
+        self.sender = SensorLinkSender(
+            self.receiver.address, None, outages=outages, sensors=plant_config.sensors
+        )
         self.escs: SimulatedEscs | None = None
         bank = self.plant.thrusters
         if esc_indices is None:
             self.bus: DirectBus | ThrusterCommander = DirectBus(self.plant)
         else:
             config = BusConfig(BusKind.VIRTUAL, channel)
-            self.escs = SimulatedEscs(open_bus(config), BankEscBackend(bank), esc_indices, clock=lambda: bank.t)
+            self.escs = SimulatedEscs(
+                open_bus(config), BankEscBackend(bank), esc_indices, clock=lambda: bank.t
+            )
             self.bus = ThrusterCommander(open_bus(config), clock=lambda: bank.t)
         self.timer = TickTimer(app_config.rate_hz)
         self.app = Autopilot(app_config, self.receiver, self.bus, self.timer)

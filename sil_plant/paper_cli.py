@@ -55,16 +55,36 @@ SETTLED_Z = 0.45  # where PPATC's error settles, z = e/ρ (design.md: (1 − δ)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--case", choices=[c.value for c in PaperCase] + ["all"], default="all")
-    parser.add_argument("--controllers", nargs="+", choices=list(CONTROLLER_LABELS), default=list(CONTROLLER_LABELS),
-                        help="rows to fly (default: all)")
-    parser.add_argument("--ablate", nargs="+", choices=sorted(ABLATIONS), default=[],
-                        help="add PPATC without its robust term and/or without its RBF network")
-    parser.add_argument("--loop", choices=sorted(LOOPS), default="ideal",
-                        help="ideal: the paper's (no lag, no delay); realistic: 50 ms thruster lag, 1 tick delay")
-    parser.add_argument("--lag-ms", type=float, default=None, help="thruster time constant, ms (overrides --loop)")
+    parser.add_argument(
+        "--controllers",
+        nargs="+",
+        choices=list(CONTROLLER_LABELS),
+        default=list(CONTROLLER_LABELS),
+        help="rows to fly (default: all)",
+    )
+    parser.add_argument(
+        "--ablate",
+        nargs="+",
+        choices=sorted(ABLATIONS),
+        default=[],
+        help="add PPATC without its robust term and/or without its RBF network",
+    )
+    parser.add_argument(
+        "--loop",
+        choices=sorted(LOOPS),
+        default="ideal",
+        help="ideal: the paper's (no lag, no delay); realistic: 50 ms thruster lag, 1 tick delay",
+    )
+    parser.add_argument(
+        "--lag-ms", type=float, default=None, help="thruster time constant, ms (overrides --loop)"
+    )
     parser.add_argument("--delay-ticks", type=int, default=None, help="state delay, ticks (overrides --loop)")
-    parser.add_argument("--rho-inf", type=float, default=None,
-                        help="ρ∞ of the flown and declared funnel, m and rad for all six DOFs (default FunnelSpec's)")
+    parser.add_argument(
+        "--rho-inf",
+        type=float,
+        default=None,
+        help="ρ∞ of the flown and declared funnel, m and rad for all six DOFs (default FunnelSpec's)",
+    )
     parser.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder (created)")
     parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds per run")
     parser.add_argument("--rate", type=float, default=DEFAULT_LOOP_RATE_HZ, help="controller loop rate, Hz")
@@ -81,7 +101,9 @@ def holds(m: TrackingMetrics, rho_inf: float) -> bool:
 
 def flight_holds(f: Flight) -> bool:
     """The yardstick held (0 violations, re-arms included) and the steady error stayed inside ρ∞."""
-    return f.verdict.held and max(f.verdict.max_true_error_after_convergence) < min(f.verdict.declared.rho_inf)
+    return f.verdict.held and max(f.verdict.max_true_error_after_convergence) < min(
+        f.verdict.declared.rho_inf
+    )
 
 
 def loop_of(args: argparse.Namespace) -> dict:
@@ -138,11 +160,16 @@ def _table(case: str, rows: dict[str, tuple[TrackingMetrics, Flight]]) -> str:
 def _campaign(args: argparse.Namespace, out: Path) -> dict:
     cases = list(PaperCase) if args.case == "all" else [PaperCase(args.case)]
     labels = _labels(args)
-    specs = [RunSpec.for_label(label, c, duration_s=args.duration, **_spec_kwargs(args))
-             for c in cases for label in labels]
+    specs = [
+        RunSpec.for_label(label, c, duration_s=args.duration, **_spec_kwargs(args))
+        for c in cases
+        for label in labels
+    ]
     loop = loop_of(args)
-    print(f"loop flown: {specs[0].loop} (thruster lag {1e3 * loop['lag_s']:g} ms, state delay "
-          f"{loop['delay_ticks']} tick(s) at {args.rate:g} Hz, perfect sensors)")
+    print(
+        f"loop flown: {specs[0].loop} (thruster lag {1e3 * loop['lag_s']:g} ms, state delay "
+        f"{loop['delay_ticks']} tick(s) at {args.rate:g} Hz, perfect sensors)"
+    )
     t0 = time.perf_counter()
     flights = fly_many(specs, workers=args.workers, progress=True)
     wall = time.perf_counter() - t0
@@ -163,70 +190,117 @@ def _campaign(args: argparse.Namespace, out: Path) -> dict:
         plot_errors(runs, out / f"errors_{case.value}.png", f"Tracking error, {case.value} fault on T-1")
         plot_trajectory(runs, out / f"trajectory_{case.value}.png", f"3-D trajectory, {case.value} case")
         first = recs[0][1].record
-        plot_control(first, out / f"control_{case.value}_{recs[0][0].label}.png",
-                     f"Control input, {recs[0][0].label}, {case.value} case")
+        plot_control(
+            first,
+            out / f"control_{case.value}_{recs[0][0].label}.png",
+            f"Control input, {recs[0][0].label}, {case.value} case",
+        )
     results["wall_time_s"] = wall
-    print(f"campaign: {len(specs)} runs of {args.duration:g} s in {wall:.1f} s wall on {args.workers} workers")
+    print(
+        f"campaign: {len(specs)} runs of {args.duration:g} s in {wall:.1f} s wall on {args.workers} workers"
+    )
     return results
 
 
 def _saturation_sweep(args: argparse.Namespace, out: Path) -> dict:
-    specs = [RunSpec(PaperCase.ABRUPT, ControllerKind.PPATC, duration_s=args.sweep_duration, thrust_scale=s,
-                     **_spec_kwargs(args)) for s in SATURATION_SCALES]
+    specs = [
+        RunSpec(
+            PaperCase.ABRUPT,
+            ControllerKind.PPATC,
+            duration_s=args.sweep_duration,
+            thrust_scale=s,
+            **_spec_kwargs(args),
+        )
+        for s in SATURATION_SCALES
+    ]
     flights = fly_many(specs, workers=args.workers, progress=True)
     limits = ThrustAllocator.for_vehicle(DEFAULT_VEHICLE).dof_limits().symmetric
     rho_inf = min(flights[0].verdict.declared.rho_inf)
     rows = []
     for s, f in zip(specs, flights):
         m = tracking_metrics(f.record)
-        rows.append({
-            "thrust_scale": s.thrust_scale,
-            "dof_capacity": [float(v) for v in s.thrust_scale * limits],
-            "funnel_violations": m.funnel_violations,
-            "violations": f.verdict.violations,
-            "rearms": f.verdict.rearms,
-            "max_abs_error_after_convergence": max(m.max_abs_error_after_convergence),
-            "peak_force": list(m.peak_force),
-            "holds": flight_holds(f),
-        })
+        rows.append(
+            {
+                "thrust_scale": s.thrust_scale,
+                "dof_capacity": [float(v) for v in s.thrust_scale * limits],
+                "funnel_violations": m.funnel_violations,
+                "violations": f.verdict.violations,
+                "rearms": f.verdict.rearms,
+                "max_abs_error_after_convergence": max(m.max_abs_error_after_convergence),
+                "peak_force": list(m.peak_force),
+                "holds": flight_holds(f),
+            }
+        )
     held = [row for row in rows if row["holds"]]
     lowest = min(held, key=lambda row: row["thrust_scale"]) if held else None
-    plot_sweep(np.array([row["thrust_scale"] for row in rows]) * limits.min(),
-               np.array([row["max_abs_error_after_convergence"] for row in rows]),
-               out / "sweep_saturation.png", "smallest per-DOF capacity (N·m)",
-               "max |e| after convergence (m, rad)", "PPATC, abrupt case: thrust saturation", rho_inf)
+    plot_sweep(
+        np.array([row["thrust_scale"] for row in rows]) * limits.min(),
+        np.array([row["max_abs_error_after_convergence"] for row in rows]),
+        out / "sweep_saturation.png",
+        "smallest per-DOF capacity (N·m)",
+        "max |e| after convergence (m, rad)",
+        "PPATC, abrupt case: thrust saturation",
+        rho_inf,
+    )
     print("saturation sweep (PPATC, abrupt):")
     for row in rows:
         cap = ", ".join(f"{n} {c:.0f}" for n, c in zip(DOF_NAMES, row["dof_capacity"]))
-        print(f"  scale {row['thrust_scale']:.2f}: capacity {cap}; violations {row['funnel_violations']}, "
-              f"re-arms {row['rearms']}, max|e| {1e3 * row['max_abs_error_after_convergence']:.2f} mm -> "
-              f"{'holds' if row['holds'] else 'LOST'}")
-    return {"runs": rows, "lowest_scale_holding": None if lowest is None else lowest["thrust_scale"],
-            "lowest_capacity_holding": None if lowest is None else lowest["dof_capacity"],
-            "paper_remark5_N": 370.0}
+        print(
+            f"  scale {row['thrust_scale']:.2f}: capacity {cap}; violations {row['funnel_violations']}, "
+            f"re-arms {row['rearms']}, max|e| {1e3 * row['max_abs_error_after_convergence']:.2f} mm -> "
+            f"{'holds' if row['holds'] else 'LOST'}"
+        )
+    return {
+        "runs": rows,
+        "lowest_scale_holding": None if lowest is None else lowest["thrust_scale"],
+        "lowest_capacity_holding": None if lowest is None else lowest["dof_capacity"],
+        "paper_remark5_N": 370.0,
+    }
 
 
 def _rate_sweep(args: argparse.Namespace, out: Path) -> dict:
     variants = (("PPATC", True), ("PPATC, paper K2 (no cap)", False))
     kw = _spec_kwargs(args)
     kw.pop("loop_rate_hz")
-    specs = [RunSpec(PaperCase.ABRUPT, ControllerKind.PPATC, loop_rate_hz=f, duration_s=args.sweep_duration,
-                     limit_k2=cap, **kw) for _, cap in variants for f in SWEEP_RATES_HZ]
+    specs = [
+        RunSpec(
+            PaperCase.ABRUPT,
+            ControllerKind.PPATC,
+            loop_rate_hz=f,
+            duration_s=args.sweep_duration,
+            limit_k2=cap,
+            **kw,
+        )
+        for _, cap in variants
+        for f in SWEEP_RATES_HZ
+    ]
     flights = fly_many(specs, workers=args.workers, progress=True)
     spec = FunnelSpec()
     rho_inf = min(flights[0].verdict.declared.rho_inf)
-    result: dict = {"rates_hz": list(SWEEP_RATES_HZ), "zoh_estimate_hz": zoh_rate_estimate(spec, 0.6),
-                    "default_rate_hz": DEFAULT_LOOP_RATE_HZ, "variants": {}}
-    print(f"loop-rate sweep (abrupt case); zero-order-hold estimate f > r·K2/2 = {result['zoh_estimate_hz']:.0f} Hz")
+    result: dict = {
+        "rates_hz": list(SWEEP_RATES_HZ),
+        "zoh_estimate_hz": zoh_rate_estimate(spec, 0.6),
+        "default_rate_hz": DEFAULT_LOOP_RATE_HZ,
+        "variants": {},
+    }
+    print(
+        f"loop-rate sweep (abrupt case); zero-order-hold estimate f > r·K2/2 = {result['zoh_estimate_hz']:.0f} Hz"
+    )
     curves = []
     for v, (name, _) in enumerate(variants):
         rows = []
-        for f, fl in zip(SWEEP_RATES_HZ, flights[v * len(SWEEP_RATES_HZ):(v + 1) * len(SWEEP_RATES_HZ)]):
+        for f, fl in zip(SWEEP_RATES_HZ, flights[v * len(SWEEP_RATES_HZ) : (v + 1) * len(SWEEP_RATES_HZ)]):
             m = tracking_metrics(fl.record)
-            rows.append({"rate_hz": f, "funnel_violations": m.funnel_violations,
-                         "violations": fl.verdict.violations, "rearms": fl.verdict.rearms,
-                         "max_abs_error_after_convergence": max(m.max_abs_error_after_convergence),
-                         "holds": flight_holds(fl)})
+            rows.append(
+                {
+                    "rate_hz": f,
+                    "funnel_violations": m.funnel_violations,
+                    "violations": fl.verdict.violations,
+                    "rearms": fl.verdict.rearms,
+                    "max_abs_error_after_convergence": max(m.max_abs_error_after_convergence),
+                    "holds": flight_holds(fl),
+                }
+            )
         # the lowest rate from which every higher rate also holds
         lowest = None
         for row in reversed(rows):
@@ -235,10 +309,20 @@ def _rate_sweep(args: argparse.Namespace, out: Path) -> dict:
             lowest = row["rate_hz"]
         result["variants"][name] = {"runs": rows, "lowest_rate_holding_hz": lowest}
         curves.append(np.array([row["max_abs_error_after_convergence"] for row in rows]))
-        print(f"  {name}: " + ", ".join(f"{row['rate_hz']:.0f} Hz {'ok' if row['holds'] else 'LOST'}" for row in rows)
-              + f"; lowest holding {lowest} Hz")
-    plot_sweep(np.array(SWEEP_RATES_HZ), curves[1], out / "sweep_rate.png", "loop rate (Hz)",
-               "max |e| after convergence (m, rad)", "PPATC with the paper's K2: loop rate", rho_inf)
+        print(
+            f"  {name}: "
+            + ", ".join(f"{row['rate_hz']:.0f} Hz {'ok' if row['holds'] else 'LOST'}" for row in rows)
+            + f"; lowest holding {lowest} Hz"
+        )
+    plot_sweep(
+        np.array(SWEEP_RATES_HZ),
+        curves[1],
+        out / "sweep_rate.png",
+        "loop rate (Hz)",
+        "max |e| after convergence (m, rad)",
+        "PPATC with the paper's K2: loop rate",
+        rho_inf,
+    )
     return result
 
 
@@ -255,14 +339,20 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     results = _campaign(args, out)
     loop = loop_of(args)
-    results["config"] = {"loop_rate_hz": args.rate, "duration_s": args.duration, "seed": args.seed,
-                         "loop": RunSpec(PaperCase.ABRUPT, ControllerKind.PPATC, **loop).loop,
-                         "thruster_lag_s": loop["lag_s"], "state_delay_ticks": loop["delay_ticks"],
-                         "sensors": "perfect", "rho_inf": args.rho_inf,
-                         "controllers": _labels(args),
-                         "yardstick": "true error against the funnel declared before the run (engaged at 0, "
-                                      "never moved); violations = samples x DOF outside + re-arms",
-                         "units": "errors m and rad, forces N and N·m, times s"}
+    results["config"] = {
+        "loop_rate_hz": args.rate,
+        "duration_s": args.duration,
+        "seed": args.seed,
+        "loop": RunSpec(PaperCase.ABRUPT, ControllerKind.PPATC, **loop).loop,
+        "thruster_lag_s": loop["lag_s"],
+        "state_delay_ticks": loop["delay_ticks"],
+        "sensors": "perfect",
+        "rho_inf": args.rho_inf,
+        "controllers": _labels(args),
+        "yardstick": "true error against the funnel declared before the run (engaged at 0, "
+        "never moved); violations = samples x DOF outside + re-arms",
+        "units": "errors m and rad, forces N and N·m, times s",
+    }
     if not args.no_sweeps:
         results["sweeps"] = {"saturation": _saturation_sweep(args, out), "loop_rate": _rate_sweep(args, out)}
     path = out / "results.json"
@@ -271,5 +361,3 @@ def main(args: argparse.Namespace) -> int:
     tmp.replace(path)
     print(f"results: {path}; figures: {sorted(p.name for p in out.glob('*.png'))}")
     return 0
-
-

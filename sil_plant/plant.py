@@ -66,8 +66,11 @@ class PlantConfig:
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        if not (isinstance(self.internal_rate_hz, float | int) and math.isfinite(self.internal_rate_hz)
-                and self.internal_rate_hz > 0):  # fmt: skip
+        if not (
+            isinstance(self.internal_rate_hz, float | int)
+            and math.isfinite(self.internal_rate_hz)
+            and self.internal_rate_hz > 0
+        ):
             raise ValueError(f"internal_rate_hz must be positive and finite, got {self.internal_rate_hz!r}")
         object.__setattr__(self, "eta0", _six("eta0", self.eta0))
         object.__setattr__(self, "nu0", _six("nu0", self.nu0))

@@ -60,8 +60,13 @@ from sil_plant.sensors import (
 from sil_plant.thrusters import FaultKind, ThrusterFault
 
 SENSOR_MODES = {"default": SensorMode.REALISTIC, "perfect": SensorMode.PERFECT}
-_SENSOR_TABLES = {"imu": ImuConfig, "heading": HeadingConfig, "depth": DepthConfig, "dvl": DvlConfig,
-                  "usbl": UsblConfig}  # fmt: skip
+_SENSOR_TABLES = {
+    "imu": ImuConfig,
+    "heading": HeadingConfig,
+    "depth": DepthConfig,
+    "dvl": DvlConfig,
+    "usbl": UsblConfig,
+}
 _TIMING_KEYS = ("command_delay_ticks", "dropped_command_rate", "timing_seed")  # → CommandTiming
 _PLANT_KEYS = ("internal_rate_hz", "model_error", "thruster_time_constant_s", *_TIMING_KEYS)
 _TOP_KEYS = ("name", "seed", "initial", "plant", "current", "sensors", "faults")
@@ -99,7 +104,9 @@ def sensor_mode(name: str) -> SensorMode:
 
 
 def with_sensor_mode(scenario: Scenario, mode: SensorMode) -> Scenario:
-    return replace(scenario, plant=replace(scenario.plant, sensors=replace(scenario.plant.sensors, mode=mode)))
+    return replace(
+        scenario, plant=replace(scenario.plant, sensors=replace(scenario.plant.sensors, mode=mode))
+    )
 
 
 def load_scenario(path: Path | str) -> Scenario:
@@ -255,11 +262,18 @@ def _sensors(table: dict, source: str) -> tuple[SensorSuiteConfig, tuple[SensorO
         try:
             sensor = LinkSensor(o["sensor"])
         except ValueError:
-            raise ScenarioError(f"{source}: {where}.sensor must be one of {[s.value for s in LinkSensor]}, "
-                                f"got {o['sensor']!r}") from None
+            raise ScenarioError(
+                f"{source}: {where}.sensor must be one of {[s.value for s in LinkSensor]}, "
+                f"got {o['sensor']!r}"
+            ) from None
         try:
-            outages.append(SensorOutage(sensor, _float(o["start_s"], f"{source}: {where}.start_s"),
-                                        _float(o["end_s"], f"{source}: {where}.end_s")))
+            outages.append(
+                SensorOutage(
+                    sensor,
+                    _float(o["start_s"], f"{source}: {where}.start_s"),
+                    _float(o["end_s"], f"{source}: {where}.end_s"),
+                )
+            )
         except ValueError as exc:
             raise ScenarioError(f"{source}: {where}: {exc}") from None
     return suite, tuple(outages)
@@ -272,10 +286,14 @@ def _command_timing(t: dict, source: str) -> CommandTiming | None:
     kwargs: dict[str, Any] = {}
     if "command_delay_ticks" in t:
         d = t["command_delay_ticks"]
-        if (not isinstance(d, list) or len(d) != 2
-                or any(isinstance(v, bool) or not isinstance(v, int) for v in d)):  # fmt: skip
-            raise ScenarioError(f"{source}: plant.command_delay_ticks must be two integers [min, max] (ticks), "
-                                f"got {d!r}")
+        if (
+            not isinstance(d, list)
+            or len(d) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int) for v in d)
+        ):
+            raise ScenarioError(
+                f"{source}: plant.command_delay_ticks must be two integers [min, max] (ticks), got {d!r}"
+            )
         kwargs["delay_ticks"] = tuple(d)
     if "dropped_command_rate" in t:
         kwargs["dropped_rate"] = _float(t["dropped_command_rate"], f"{source}: plant.dropped_command_rate")
@@ -308,8 +326,12 @@ def _faults(raw: object, source: str) -> tuple[tuple[int, ThrusterFault], ...]:
             raise ScenarioError(f"{source}: {where}.thruster must be an integer 1..8, got {n!r}")
         kind = _FAULT_KINDS.get(f["kind"]) if isinstance(f["kind"], str) else None
         if kind is None:
-            raise ScenarioError(f"{source}: {where}.kind must be one of {sorted(_FAULT_KINDS)}, got {f['kind']!r}")
-        shape = {k: _float(v, f"{source}: {where}.{k}") for k, v in f.items() if k not in ("thruster", "kind")}
+            raise ScenarioError(
+                f"{source}: {where}.kind must be one of {sorted(_FAULT_KINDS)}, got {f['kind']!r}"
+            )
+        shape = {
+            k: _float(v, f"{source}: {where}.{k}") for k, v in f.items() if k not in ("thruster", "kind")
+        }
         try:
             out.append((n - 1, ThrusterFault(kind, **shape)))
         except ValueError as exc:

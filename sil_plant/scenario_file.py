@@ -107,7 +107,9 @@ class Metric(Enum):
     TRUE_DEPTH_END = "true_depth_end"  # truth: z (m, down) at the window's end
     MODE = "mode"  # link: the mode the HEARTBEAT reports at the window's end (1: it is `mode`)
     STATUSTEXT = "statustext"  # link: STATUSTEXTs containing `text` within the window (count)
-    TEXT_DELAY = "text_delay"  # link: s from from_s to the first STATUSTEXT containing `text` (a detection time)
+    TEXT_DELAY = (
+        "text_delay"  # link: s from from_s to the first STATUSTEXT containing `text` (a detection time)
+    )
     THRUSTER_DROPPED = "thruster_dropped"  # log: s from from_s until `thruster` is out of the allocation
     #   (its health weight 0 and its command exactly 0)
     THRUSTER_FLAGGED = "thruster_flagged"  # log: s from from_s until `thruster`'s health weight first
@@ -116,9 +118,15 @@ class Metric(Enum):
 
     @property
     def source(self) -> str:
-        return {Metric.MAX_ERROR: "tlog", Metric.REARMS: "log",
-                Metric.MODE: "link", Metric.STATUSTEXT: "link", Metric.TEXT_DELAY: "link",
-                Metric.THRUSTER_DROPPED: "log", Metric.THRUSTER_FLAGGED: "log"}.get(self, "truth")  # fmt: skip
+        return {
+            Metric.MAX_ERROR: "tlog",
+            Metric.REARMS: "log",
+            Metric.MODE: "link",
+            Metric.STATUSTEXT: "link",
+            Metric.TEXT_DELAY: "link",
+            Metric.THRUSTER_DROPPED: "log",
+            Metric.THRUSTER_FLAGGED: "log",
+        }.get(self, "truth")
 
 
 class Outcome(Enum):
@@ -148,8 +156,10 @@ class Action:
 
     def describe(self) -> str:
         detail = {
-            ActionKind.INJECT: lambda: f" {self.fault.name.lower() if self.fault else ''} on T-{self.thruster}"
-            + (f" loss {self.loss:g}" if self.loss is not None else ""),
+            ActionKind.INJECT: lambda: (
+                f" {self.fault.name.lower() if self.fault else ''} on T-{self.thruster}"
+                + (f" loss {self.loss:g}" if self.loss is not None else "")
+            ),
             ActionKind.CLEAR: lambda: f" T-{self.thruster}",
             ActionKind.ESC_OFFLINE: lambda: f" ESC of T-{self.thruster}",
             ActionKind.PARAM: lambda: f" {self.param} = {self.value:g}",
@@ -200,13 +210,41 @@ class SuiteScenario:
 
 
 # -- loading ----------------------------------------------------------------------------------------
-_TOP = ("name", "description", "world", "world_without", "world_merge", "run", "params", "mission", "gcs", "funnel",
-        "expect")
-_ACTION_KEYS = ("at_s", "action", "expect", "thruster", "type", "loss", "tau_s", "name", "value", "mission",
-                "duration_s", "mode")  # fmt: skip
+_TOP = (
+    "name",
+    "description",
+    "world",
+    "world_without",
+    "world_merge",
+    "run",
+    "params",
+    "mission",
+    "gcs",
+    "funnel",
+    "expect",
+)
+_ACTION_KEYS = (
+    "at_s",
+    "action",
+    "expect",
+    "thruster",
+    "type",
+    "loss",
+    "tau_s",
+    "name",
+    "value",
+    "mission",
+    "duration_s",
+    "mode",
+)
 _EXPECT_KEYS = ("metric", "name", "min", "max", "from_s", "to_s", "dof", "mode", "text", "thruster")
-_DOF_METRICS = (Metric.MAX_ERROR, Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS, Metric.TRUE_ERROR,
-                Metric.ESTIMATE_ERROR)  # fmt: skip
+_DOF_METRICS = (
+    Metric.MAX_ERROR,
+    Metric.TRUE_FUNNEL_VIOLATIONS,
+    Metric.REARMS,
+    Metric.TRUE_ERROR,
+    Metric.ESTIMATE_ERROR,
+)
 _FUNNEL_METRICS = (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS)  # judged from the declared engagement
 _FUNNEL_KEYS = ("rho0", "k", "rho_inf", "delta", "engaged_at_s")
 
@@ -236,23 +274,39 @@ def parse_suite_scenario(text: str, source: str = "<scenario>", base: Path = Pat
     run = _run(_table(doc, "run", source, required=True), source, world)
     params = _params(_table(doc, "params", source), source)
     mission = _mission(doc["mission"], source, "mission") if "mission" in doc else None
-    actions = tuple(_action(a, source, f"gcs[{i}]", run.duration_s) for i, a in enumerate(_array(doc, "gcs", source)))
-    expectations = tuple(_expectation(e, source, f"expect[{i}]") for i, e in enumerate(_array(doc, "expect", source)))
+    actions = tuple(
+        _action(a, source, f"gcs[{i}]", run.duration_s) for i, a in enumerate(_array(doc, "gcs", source))
+    )
+    expectations = tuple(
+        _expectation(e, source, f"expect[{i}]") for i, e in enumerate(_array(doc, "expect", source))
+    )
     _check(bool(expectations), f"{source}: a scenario needs at least one [[expect]]")
     funnel = _funnel(doc, source, run)
     if any(a.kind in (ActionKind.INJECT, ActionKind.CLEAR) and a.expect is Outcome.ACCEPTED for a in actions):
         params.setdefault("SYS_FAILURE_EN", 1.0)
-    return SuiteScenario(name, world_doc, world, run, params, mission, tuple(sorted(actions, key=lambda a: a.at_s)),
-                         expectations, source, funnel)  # fmt: skip
+    return SuiteScenario(
+        name,
+        world_doc,
+        world,
+        run,
+        params,
+        mission,
+        tuple(sorted(actions, key=lambda a: a.at_s)),
+        expectations,
+        source,
+        funnel,
+    )
 
 
 def _funnel(doc: dict, source: str, run: RunSettings) -> DeclaredFunnel:
     """[funnel]: the declared funnel (its engagement in s after t0), over FunnelSpec's defaults."""
     if "funnel" not in doc:
-        _check(run.sensors is not SensorChoice.DEFAULT,
-               f"{source}: a scenario with the default sensors must declare its funnel in a [funnel] table "
-               "(rho0, k, rho_inf, delta, engaged_at_s): what the navigation can support is not the paper's "
-               "3.5 mm")  # fmt: skip
+        _check(
+            run.sensors is not SensorChoice.DEFAULT,
+            f"{source}: a scenario with the default sensors must declare its funnel in a [funnel] table "
+            "(rho0, k, rho_inf, delta, engaged_at_s): what the navigation can support is not the paper's "
+            "3.5 mm",
+        )
         return DEFAULT_FUNNEL
     t = _table(doc, "funnel", source)
     _known(t, _FUNNEL_KEYS, source, "funnel")
@@ -281,8 +335,9 @@ def _check(ok: bool, message: str) -> None:
 def _known(table: dict, keys: tuple[str, ...], source: str, where: str) -> None:
     for k in table:
         if k not in keys:
-            raise ScenarioFileError(f"{source}: {f'[{where}] ' if where else ''}unknown key {k!r} "
-                                    f"(known: {', '.join(keys)})")  # fmt: skip
+            raise ScenarioFileError(
+                f"{source}: {f'[{where}] ' if where else ''}unknown key {k!r} (known: {', '.join(keys)})"
+            )
 
 
 def _table(doc: dict, key: str, source: str, required: bool = False) -> dict:
@@ -294,15 +349,23 @@ def _table(doc: dict, key: str, source: str, required: bool = False) -> dict:
 
 def _array(doc: dict, key: str, source: str) -> list[dict]:
     value = doc.get(key, [])
-    _check(isinstance(value, list) and all(isinstance(v, dict) for v in value),
-           f"{source}: [[{key}]] must be an array of tables")  # fmt: skip
+    _check(
+        isinstance(value, list) and all(isinstance(v, dict) for v in value),
+        f"{source}: [[{key}]] must be an array of tables",
+    )
     return value
 
 
 def _number(value: object, what: str, lo: float = -math.inf, hi: float = math.inf) -> float:
-    _check(not isinstance(value, bool) and isinstance(value, int | float), f"{what} must be a number, got {value!r}")
+    _check(
+        not isinstance(value, bool) and isinstance(value, int | float),
+        f"{what} must be a number, got {value!r}",
+    )
     v = float(value)  # type: ignore[arg-type]
-    _check(math.isfinite(v) and lo <= v <= hi, f"{what} must be finite and within [{lo:g}, {hi:g}], got {value!r}")
+    _check(
+        math.isfinite(v) and lo <= v <= hi,
+        f"{what} must be finite and within [{lo:g}, {hi:g}], got {value!r}",
+    )
     return v
 
 
@@ -321,7 +384,9 @@ def _world(doc: dict, source: str, base: Path) -> dict:
         try:
             world = tomllib.loads(path.read_text(encoding="utf-8"))
         except OSError as exc:
-            raise ScenarioFileError(f"{source}: world {raw!r}: cannot read {path}: {exc.strerror or exc}") from None
+            raise ScenarioFileError(
+                f"{source}: world {raw!r}: cannot read {path}: {exc.strerror or exc}"
+            ) from None
         except tomllib.TOMLDecodeError as exc:
             raise ScenarioFileError(f"{source}: world {path}: not valid TOML: {exc}") from None
     elif isinstance(raw, dict):
@@ -329,8 +394,10 @@ def _world(doc: dict, source: str, base: Path) -> dict:
     else:
         raise ScenarioFileError(f"{source}: 'world' must be a file name or a table, got {raw!r}")
     without = doc.get("world_without", [])
-    _check(isinstance(without, list) and all(isinstance(k, str) for k in without),
-           f"{source}: 'world_without' must be a list of dotted keys")  # fmt: skip
+    _check(
+        isinstance(without, list) and all(isinstance(k, str) for k in without),
+        f"{source}: 'world_without' must be a list of dotted keys",
+    )
     for dotted in without:
         *parents, leaf = dotted.split(".")
         t = world
@@ -356,13 +423,23 @@ def _merge(into: dict, extra: dict) -> None:
 def _run(t: dict, source: str, world: Scenario) -> RunSettings:
     _known(t, ("duration_s", "rate_hz", "sensors", "fault_allocation", "speedup"), source, "run")
     _check("duration_s" in t, f"{source}: [run] needs duration_s")
-    sensors = _enum(SensorChoice, t["sensors"], f"{source}: run.sensors") if "sensors" in t else (
-        SensorChoice.PERFECT if world.perfect else SensorChoice.DEFAULT)  # fmt: skip
-    allocation = _enum(FaultAllocation, t.get("fault_allocation", FaultAllocation.REALLOCATE.value),
-                       f"{source}: run.fault_allocation")  # fmt: skip
-    return RunSettings(_number(t["duration_s"], f"{source}: run.duration_s", 1e-3, 1e5),
-                       _number(t.get("rate_hz", 400.0), f"{source}: run.rate_hz", 50.0, 2000.0), sensors, allocation,
-                       _number(t.get("speedup", 0.0), f"{source}: run.speedup", 0.0, 1e3))  # fmt: skip
+    sensors = (
+        _enum(SensorChoice, t["sensors"], f"{source}: run.sensors")
+        if "sensors" in t
+        else (SensorChoice.PERFECT if world.perfect else SensorChoice.DEFAULT)
+    )
+    allocation = _enum(
+        FaultAllocation,
+        t.get("fault_allocation", FaultAllocation.REALLOCATE.value),
+        f"{source}: run.fault_allocation",
+    )
+    return RunSettings(
+        _number(t["duration_s"], f"{source}: run.duration_s", 1e-3, 1e5),
+        _number(t.get("rate_hz", 400.0), f"{source}: run.rate_hz", 50.0, 2000.0),
+        sensors,
+        allocation,
+        _number(t.get("speedup", 0.0), f"{source}: run.speedup", 0.0, 1e3),
+    )
 
 
 def _params(t: dict, source: str) -> dict[str, float]:
@@ -391,16 +468,27 @@ def _action(t: dict, source: str, where: str, duration_s: float) -> Action:
     w = f"{source}: {where}"
     _check("at_s" in t and "action" in t, f"{w} needs at_s and action")
     kind = _enum(ActionKind, t["action"], f"{w}.action")
-    kw: dict[str, Any] = {"at_s": _number(t["at_s"], f"{w}.at_s", 0.0, duration_s), "kind": kind,
-                          "expect": _enum(Outcome, t.get("expect", "accepted"), f"{w}.expect")}  # fmt: skip
-    allowed = {ActionKind.INJECT: ("thruster", "type", "loss", "tau_s"), ActionKind.CLEAR: ("thruster",),
-               ActionKind.PARAM: ("name", "value"), ActionKind.UPLOAD: ("mission", "duration_s"),
-               ActionKind.MODE: ("mode",), ActionKind.ESC_OFFLINE: ("thruster",)}.get(kind, ())  # fmt: skip
+    kw: dict[str, Any] = {
+        "at_s": _number(t["at_s"], f"{w}.at_s", 0.0, duration_s),
+        "kind": kind,
+        "expect": _enum(Outcome, t.get("expect", "accepted"), f"{w}.expect"),
+    }
+    allowed = {
+        ActionKind.INJECT: ("thruster", "type", "loss", "tau_s"),
+        ActionKind.CLEAR: ("thruster",),
+        ActionKind.PARAM: ("name", "value"),
+        ActionKind.UPLOAD: ("mission", "duration_s"),
+        ActionKind.MODE: ("mode",),
+        ActionKind.ESC_OFFLINE: ("thruster",),
+    }.get(kind, ())
     for k in t:
         _check(k in ("at_s", "action", "expect", *allowed), f"{w}: {k!r} does not apply to {kind.value}")
     if kind in (ActionKind.INJECT, ActionKind.CLEAR):
         n = t.get("thruster", 0 if kind is ActionKind.CLEAR else None)
-        _check(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8, f"{w}.thruster must be 0..8, got {n!r}")
+        _check(
+            isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8,
+            f"{w}.thruster must be 0..8, got {n!r}",
+        )
         kw["thruster"] = n
     elif kind is ActionKind.ESC_OFFLINE:
         kw["thruster"] = _thruster(t.get("thruster"), f"{w}.thruster")
@@ -420,11 +508,14 @@ def _action(t: dict, source: str, where: str, duration_s: float) -> Action:
         _check(any(d.name == t["name"] for d in REGISTRY), f"{w}.name: unknown parameter {t['name']!r}")
         kw["value"] = _number(t["value"], f"{w}.value")
     elif kind is ActionKind.UPLOAD:
-        kw["mission"] = _mission({"kind": t.get("mission", "paper_spiral"), "duration_s": t.get("duration_s", 60.0)},
-                                 source, where)  # fmt: skip
+        kw["mission"] = _mission(
+            {"kind": t.get("mission", "paper_spiral"), "duration_s": t.get("duration_s", 60.0)}, source, where
+        )
     elif kind is ActionKind.MODE:
-        _check(isinstance(t.get("mode"), str) and t["mode"].upper() in FlightMode.__members__,
-               f"{w}.mode must be one of {list(FlightMode.__members__)}, got {t.get('mode')!r}")  # fmt: skip
+        _check(
+            isinstance(t.get("mode"), str) and t["mode"].upper() in FlightMode.__members__,
+            f"{w}.mode must be one of {list(FlightMode.__members__)}, got {t.get('mode')!r}",
+        )
         kw["mode"] = FlightMode[t["mode"].upper()]
     return Action(**kw)
 
@@ -441,27 +532,39 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
     metric = _enum(Metric, t["metric"], f"{w}.metric")
     counted = metric in (Metric.MODE, Metric.STATUSTEXT)  # default bound: at least once / is the mode
     _check("min" in t or "max" in t or counted, f"{w} needs a bound: min, max or both")
-    _check(metric is not Metric.MODE or ("min" not in t and "max" not in t), f"{w}: the mode metric takes no bound")
-    kw: dict[str, Any] = {"metric": metric,
-                          "minimum": _number(t["min"], f"{w}.min") if "min" in t else (1.0 if counted else -math.inf),
-                          "maximum": _number(t["max"], f"{w}.max") if "max" in t else math.inf,
-                          "from_s": _number(t.get("from_s", 0.0), f"{w}.from_s", 0.0)}  # fmt: skip
+    _check(
+        metric is not Metric.MODE or ("min" not in t and "max" not in t),
+        f"{w}: the mode metric takes no bound",
+    )
+    kw: dict[str, Any] = {
+        "metric": metric,
+        "minimum": _number(t["min"], f"{w}.min") if "min" in t else (1.0 if counted else -math.inf),
+        "maximum": _number(t["max"], f"{w}.max") if "max" in t else math.inf,
+        "from_s": _number(t.get("from_s", 0.0), f"{w}.from_s", 0.0),
+    }
     if "to_s" in t:
         kw["to_s"] = _number(t["to_s"], f"{w}.to_s", kw["from_s"])
     if metric in _FUNNEL_METRICS:
-        _check("from_s" not in t, f"{w}: from_s does not apply to {metric.value}: it is judged from the declared "
-                                  "funnel's engagement ([funnel] engaged_at_s)")  # fmt: skip
+        _check(
+            "from_s" not in t,
+            f"{w}: from_s does not apply to {metric.value}: it is judged from the declared "
+            "funnel's engagement ([funnel] engaged_at_s)",
+        )
         kw["dofs"] = tuple(range(6))  # all six unless dof says otherwise
     _check(kw["minimum"] <= kw["maximum"], f"{w}: min {kw['minimum']:g} is above max {kw['maximum']:g}")
     if "dof" in t:
         dof = t["dof"]
-        _check(isinstance(dof, list) and dof and all(d in DOF_NAMES for d in dof),
-               f"{w}.dof must be a list of {list(DOF_NAMES)}, got {dof!r}")  # fmt: skip
+        _check(
+            isinstance(dof, list) and dof and all(d in DOF_NAMES for d in dof),
+            f"{w}.dof must be a list of {list(DOF_NAMES)}, got {dof!r}",
+        )
         _check(metric in _DOF_METRICS, f"{w}: dof does not apply to {metric.value}")
         kw["dofs"] = tuple(DOF_NAMES.index(d) for d in dof)
     if metric is Metric.MODE:
-        _check(isinstance(t.get("mode"), str) and t["mode"].upper() in FlightMode.__members__,
-               f"{w}.mode must be one of {list(FlightMode.__members__)}, got {t.get('mode')!r}")  # fmt: skip
+        _check(
+            isinstance(t.get("mode"), str) and t["mode"].upper() in FlightMode.__members__,
+            f"{w}.mode must be one of {list(FlightMode.__members__)}, got {t.get('mode')!r}",
+        )
         kw["mode"] = FlightMode[t["mode"].upper()]
     else:
         _check("mode" not in t, f"{w}: mode applies to the mode metric only")
@@ -473,7 +576,10 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
     if metric in (Metric.THRUSTER_DROPPED, Metric.THRUSTER_FLAGGED):
         kw["thruster"] = _thruster(t.get("thruster"), f"{w}.thruster")
     else:
-        _check("thruster" not in t, f"{w}: thruster applies to the thruster_dropped and thruster_flagged metrics only")
+        _check(
+            "thruster" not in t,
+            f"{w}: thruster applies to the thruster_dropped and thruster_flagged metrics only",
+        )
     label = t.get("name", metric.value)
     _check(isinstance(label, str), f"{w}.name must be a string")
     return Expectation(label=label, **kw)
@@ -502,7 +608,11 @@ def _toml_value(v: object) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int | float):
-        return repr(v) if not isinstance(v, float) or math.isfinite(v) else ("inf" if v > 0 else "-inf" if v < 0 else "nan")
+        return (
+            repr(v)
+            if not isinstance(v, float) or math.isfinite(v)
+            else ("inf" if v > 0 else "-inf" if v < 0 else "nan")
+        )
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, list):

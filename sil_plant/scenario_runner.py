@@ -184,8 +184,15 @@ class LinkWatch:
 
 
 class _Runner:
-    def __init__(self, sc: SuiteScenario, out: Path, timing: TimingMode, record_can: bool,
-                 progress: Progress | None, extra_links: tuple[str, ...] = ()) -> None:  # fmt: skip
+    def __init__(
+        self,
+        sc: SuiteScenario,
+        out: Path,
+        timing: TimingMode,
+        record_can: bool,
+        progress: Progress | None,
+        extra_links: tuple[str, ...] = (),
+    ) -> None:
         self.sc, self.out, self.timing, self.record_can, self.progress = sc, out, timing, record_can, progress
         self.extra_links = extra_links
         self.checks: list[Check] = []
@@ -208,15 +215,28 @@ class _Runner:
         conn = Connection.open("udpin:127.0.0.1:0", tlog=tlog)
         watch = LinkWatch(conn)
         conn.hooks.append(watch)
-        spec = LaunchSpec(world, out, conn.conn.port.getsockname()[1], sc.run.rate_hz, sc.run.sensors, self.timing,
-                          sc.run.speedup, params, None, sc.run.fault_allocation, self.record_can,
-                          self.extra_links)  # fmt: skip
+        spec = LaunchSpec(
+            world,
+            out,
+            conn.conn.port.getsockname()[1],
+            sc.run.rate_hz,
+            sc.run.sensors,
+            self.timing,
+            sc.run.speedup,
+            params,
+            None,
+            sc.run.fault_allocation,
+            self.record_can,
+            self.extra_links,
+        )
         try:
             with SilProcesses(spec) as sil:
                 try:
                     t0 = self._fly(conn, watch, sil)
                 except GcsError as exc:  # a timeout or refusal outside the timeline: the run is broken
-                    raise RunFailed(f"ground station at vehicle t = {watch.t:.2f} s: {exc}\n{sil.console()}") from None
+                    raise RunFailed(
+                        f"ground station at vehicle t = {watch.t:.2f} s: {exc}\n{sil.console()}"
+                    ) from None
                 t_end = self._now(watch)
                 codes = sil.stop()
                 if any(c not in (0, None) for c in codes):
@@ -229,8 +249,16 @@ class _Runner:
         if sc.expectations:
             self._evaluate(_read_tlog(tlog, sc.name), truth, log, watch, t0)
         verdict = judge_flight(truth, log, t0, sc.funnel, t_end - t0)
-        result = ScenarioResult(sc.name, tuple(self.checks), t0, t_end, wall, tlog, sil.paths,
-                                verdict if verdict.samples else None)  # fmt: skip
+        result = ScenarioResult(
+            sc.name,
+            tuple(self.checks),
+            t0,
+            t_end,
+            wall,
+            tlog,
+            sil.paths,
+            verdict if verdict.samples else None,
+        )
         write_results(result, out / "results.json")
         return result
 
@@ -254,8 +282,9 @@ class _Runner:
         try:
             for a in sc.actions:
                 if a.at_s >= sc.run.duration_s:  # due at or after the end: never sent
-                    self.checks.append(Check(f"gcs: {a.describe()}", "gcs", math.nan, "not reached",
-                                             a.expect.value, False))  # fmt: skip
+                    self.checks.append(
+                        Check(f"gcs: {a.describe()}", "gcs", math.nan, "not reached", a.expect.value, False)
+                    )
                     continue
                 self._run_to(conn, sil, t0 + a.at_s, t0)
                 if a.kind is ActionKind.ESC_OFFLINE:
@@ -295,8 +324,14 @@ class _Runner:
         self._serve(conn, sil, gate.poll, t0, stuck)
         watch.t = max(watch.t, gate.t)
 
-    def _serve(self, conn: Connection, sil: SilProcesses, done: Callable[[], bool], t0: float = 0.0,
-               stuck: Callable[[], str | None] = lambda: None) -> None:  # fmt: skip
+    def _serve(
+        self,
+        conn: Connection,
+        sil: SilProcesses,
+        done: Callable[[], bool],
+        t0: float = 0.0,
+        stuck: Callable[[], str | None] = lambda: None,
+    ) -> None:
         """Serve the link (and the CAN tool) until done(); a RunFailed if a process ends or stuck()
         says why the wait is over."""
         watch = self._watch
@@ -328,8 +363,9 @@ class _Runner:
             self._esc_jobs.remove((label, a, job))
             result = Outcome.ACCEPTED if job.confirmed else Outcome.REFUSED
             shown = "accepted" if job.confirmed else f"ESC {job.state.value}"
-            self.checks.append(Check(label, "gcs", float(result is a.expect), shown, a.expect.value,
-                                     result is a.expect))  # fmt: skip
+            self.checks.append(
+                Check(label, "gcs", float(result is a.expect), shown, a.expect.value, result is a.expect)
+            )
         if not self._esc_jobs:
             self._close_tool()  # off the bus again: its traffic costs this process's CPU
 
@@ -395,19 +431,37 @@ class _Runner:
             result, shown = Outcome.REFUSED, f"refused {exc.result_name}"
         except GcsError as exc:
             result, shown = None, f"failed: {exc}"
-        self.checks.append(Check(f"gcs: {a.describe()} (sent at {at:.2f} s)", "gcs", float(result is a.expect),
-                                 shown, a.expect.value, result is a.expect))  # fmt: skip
+        self.checks.append(
+            Check(
+                f"gcs: {a.describe()} (sent at {at:.2f} s)",
+                "gcs",
+                float(result is a.expect),
+                shown,
+                a.expect.value,
+                result is a.expect,
+            )
+        )
 
     # -- expectations ---------------------------------------------------------------------------------
-    def _evaluate(self, tlog: TlogRun | str, truth: np.ndarray, log: np.ndarray, watch: LinkWatch, t0: float) -> None:
+    def _evaluate(
+        self, tlog: TlogRun | str, truth: np.ndarray, log: np.ndarray, watch: LinkWatch, t0: float
+    ) -> None:
         for x in self.sc.expectations:
             lo, hi = t0 + x.from_s, t0 + min(x.to_s, self.sc.run.duration_s)
             if x.metric in (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS):  # from the declared engagement
                 lo = t0 + self.sc.funnel.engaged_at_s
             value, shown = measure(x, tlog, truth, log, watch, lo, hi, t0, self.sc.funnel)
             ok = bool(np.isfinite(value) and x.minimum <= value <= x.maximum)
-            self.checks.append(Check(f"{x.label} [{lo - t0:g} s, {min(x.to_s, self.sc.run.duration_s):g} s]",
-                                     x.metric.source, value, shown, bound_text(x), ok))  # fmt: skip
+            self.checks.append(
+                Check(
+                    f"{x.label} [{lo - t0:g} s, {min(x.to_s, self.sc.run.duration_s):g} s]",
+                    x.metric.source,
+                    value,
+                    shown,
+                    bound_text(x),
+                    ok,
+                )
+            )
 
 
 def _read_tlog(path: Path, label: str) -> TlogRun | str:
@@ -421,7 +475,9 @@ def _read_tlog(path: Path, label: str) -> TlogRun | str:
 def bound_text(x: Expectation) -> str:
     if x.metric is Metric.MODE:
         return f"= {x.mode.name}" if x.mode else "?"
-    parts = ([f">= {x.minimum:g}"] if math.isfinite(x.minimum) else []) + ([f"<= {x.maximum:g}"] if math.isfinite(x.maximum) else [])
+    parts = ([f">= {x.minimum:g}"] if math.isfinite(x.minimum) else []) + (
+        [f"<= {x.maximum:g}"] if math.isfinite(x.maximum) else []
+    )
     return ", ".join(parts)
 
 
@@ -487,7 +543,9 @@ def rearm_times(log: np.ndarray, dofs: tuple[int, ...] = tuple(range(N_DOF))) ->
     return np.repeat(t[1:], np.maximum(n, 0))
 
 
-def true_error_series(truth: np.ndarray, log: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+def true_error_series(
+    truth: np.ndarray, log: np.ndarray, lo: float, hi: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(t, e): the true error η − η_d (N, 6), angles wrapped, at the truth's instants in [lo, hi]
     where the autopilot was armed, against the reference it flew (its log; the same frames in
     lockstep, interpolated in real time: the truth is on the vehicle's clock, on_vehicle_clock)."""
@@ -504,8 +562,14 @@ def true_error_series(truth: np.ndarray, log: np.ndarray, lo: float, hi: float) 
     return t, wrap_angles(truth["eta"][w] - eta_d)
 
 
-def judge_flight(truth: np.ndarray, log: np.ndarray, t0: float, funnel: DeclaredFunnel, hi_s: float,
-                 dofs: tuple[int, ...] = tuple(range(N_DOF))) -> Verdict:  # fmt: skip
+def judge_flight(
+    truth: np.ndarray,
+    log: np.ndarray,
+    t0: float,
+    funnel: DeclaredFunnel,
+    hi_s: float,
+    dofs: tuple[int, ...] = tuple(range(N_DOF)),
+) -> Verdict:
     """The yardstick on mission time (s after t0): the true error from the declared engagement to
     hi_s against `funnel` (engaged_at_s after t0), the re-arms counted; DOFs not in `dofs` are
     not judged (their error taken as 0, inside any funnel), nor their re-arms where the log says
@@ -525,8 +589,17 @@ def describe_verdict(v: Verdict) -> str:
     return f"{v.violations} ({v.outside} outside of {v.samples}x6, {v.rearms} re-arms{first}{after})"
 
 
-def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndarray, watch: LinkWatch, lo: float,
-            hi: float, t0: float = 0.0, funnel: DeclaredFunnel | None = None) -> tuple[float, str]:  # fmt: skip
+def measure(
+    x: Expectation,
+    tlog: TlogRun | str,
+    truth: np.ndarray,
+    log: np.ndarray,
+    watch: LinkWatch,
+    lo: float,
+    hi: float,
+    t0: float = 0.0,
+    funnel: DeclaredFunnel | None = None,
+) -> tuple[float, str]:
     """The expectation's value over vehicle times [lo, hi] (NaN with the reason when it has none).
     TRUE_FUNNEL_VIOLATIONS and REARMS are judged from the declared funnel's engagement (`funnel`,
     engaged_at_s after the mission start t0; default: the paper's, at t0) to hi."""
@@ -607,10 +680,27 @@ def measure(x: Expectation, tlog: TlogRun | str, truth: np.ndarray, log: np.ndar
 
 def results_json(r: ScenarioResult) -> dict:
     """OUT/results.json: the checks and the yardstick's verdict of the flight (issue 16's fields)."""
-    doc = {"scenario": r.name, "passed": r.passed, "t0_s": r.t0, "t_end_s": r.t_end, "wall_s": r.wall_s,
-           "checks": [{"label": c.label, "source": c.source, "measured": c.measured, "shown": c.shown,
-                       "bound": c.bound, "passed": c.passed} for c in r.checks],
-           "tlog": str(r.tlog), "truth": str(r.paths.truth), "autopilot_log": str(r.paths.autopilot_log)}  # fmt: skip
+    doc = {
+        "scenario": r.name,
+        "passed": r.passed,
+        "t0_s": r.t0,
+        "t_end_s": r.t_end,
+        "wall_s": r.wall_s,
+        "checks": [
+            {
+                "label": c.label,
+                "source": c.source,
+                "measured": c.measured,
+                "shown": c.shown,
+                "bound": c.bound,
+                "passed": c.passed,
+            }
+            for c in r.checks
+        ],
+        "tlog": str(r.tlog),
+        "truth": str(r.paths.truth),
+        "autopilot_log": str(r.paths.autopilot_log),
+    }
     if r.verdict is not None:
         doc.update(r.verdict.as_json())
     return json_safe(doc)
@@ -620,35 +710,55 @@ def write_results(r: ScenarioResult, path: Path) -> None:
     Path(path).write_text(json.dumps(results_json(r), indent=2) + "\n", encoding="utf-8")
 
 
-def run_scenario(sc: SuiteScenario, out: Path, timing: TimingMode = TimingMode.LOCKSTEP, record_can: bool = False,
-                 progress: Progress | None = None, extra_links: tuple[str, ...] = ()) -> ScenarioResult:  # fmt: skip
+def run_scenario(
+    sc: SuiteScenario,
+    out: Path,
+    timing: TimingMode = TimingMode.LOCKSTEP,
+    record_can: bool = False,
+    progress: Progress | None = None,
+    extra_links: tuple[str, ...] = (),
+) -> ScenarioResult:
     """Run one scenario; RunFailed if the SIL could not be run to its end. `extra_links`: more
     MAVLink links the autopilot opens besides the runner's (other ground stations, a load)."""
     return _Runner(sc, Path(out), timing, record_can, progress, extra_links).run()
 
 
 def format_result(r: ScenarioResult) -> str:
-    lines = [(f"scenario {r.name!r}: t0 = {r.t0:.2f} s, stopped at {r.t_end:.2f} s (vehicle time); "
-              f"{r.wall_s:.1f} s wall, {r.speedup:.1f}x real time")]  # fmt: skip
+    lines = [
+        (
+            f"scenario {r.name!r}: t0 = {r.t0:.2f} s, stopped at {r.t_end:.2f} s (vehicle time); "
+            f"{r.wall_s:.1f} s wall, {r.speedup:.1f}x real time"
+        )
+    ]
     width = max((len(c.label) for c in r.checks), default=0)
     for c in r.checks:
-        lines.append(f"  {'PASS' if c.passed else 'FAIL'}  {c.label:<{width}}  {c.shown:>22}  {c.bound:<18} [{c.source}]")
+        lines.append(
+            f"  {'PASS' if c.passed else 'FAIL'}  {c.label:<{width}}  {c.shown:>22}  {c.bound:<18} [{c.source}]"
+        )
     n = sum(c.passed for c in r.checks)
     lines.append(f"{n}/{len(r.checks)} passed: {'PASS' if r.passed else 'FAIL'}")
     if r.verdict is not None:
         f = r.verdict.declared
-        lines.append(f"yardstick, the whole flight from {f.engaged_at_s:g} s (declared ρ∞ "
-                     f"{'/'.join(f'{v:g}' for v in f.rho_inf)}): violations {describe_verdict(r.verdict)}")  # fmt: skip
-    lines.append(f"tlog: {r.tlog}; truth: {r.paths.truth}; autopilot log: {r.paths.autopilot_log}"
-                 + (f"; CAN log: {r.paths.can_log}" if r.paths.can_log else "")
-                 + f"; results: {r.tlog.parent / 'results.json'}")  # fmt: skip
+        lines.append(
+            f"yardstick, the whole flight from {f.engaged_at_s:g} s (declared ρ∞ "
+            f"{'/'.join(f'{v:g}' for v in f.rho_inf)}): violations {describe_verdict(r.verdict)}"
+        )
+    lines.append(
+        f"tlog: {r.tlog}; truth: {r.paths.truth}; autopilot log: {r.paths.autopilot_log}"
+        + (f"; CAN log: {r.paths.can_log}" if r.paths.can_log else "")
+        + f"; results: {r.tlog.parent / 'results.json'}"
+    )
     return "\n".join(lines)
 
 
 # -- obfn-sil run ---------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", type=Path, help="scenario TOML (see sil_plant/scenario_file.py; scenarios/suite/)")
-    p.add_argument("--realtime", action="store_true", help="each process on its own clock (default: lockstep)")
+    p.add_argument(
+        "scenario", type=Path, help="scenario TOML (see sil_plant/scenario_file.py; scenarios/suite/)"
+    )
+    p.add_argument(
+        "--realtime", action="store_true", help="each process on its own clock (default: lockstep)"
+    )
     p.add_argument("--out", type=Path, default=None, help="run directory (default: out/run/NAME)")
     p.add_argument("--can-log", action="store_true", help="record the thruster bus (candump can.log)")
 
@@ -661,8 +771,11 @@ def main(args: argparse.Namespace) -> int:
         return 2
     out = args.out if args.out is not None else Path("out") / "run" / sc.name
     timing = TimingMode.REALTIME if args.realtime else TimingMode.LOCKSTEP
-    print(f"obfn-sil run: {sc.name!r} ({timing.value}, {sc.run.rate_hz:g} Hz, {sc.run.sensors.value} sensors, "
-          f"{sc.run.duration_s:g} s) in {out}", flush=True)  # fmt: skip
+    print(
+        f"obfn-sil run: {sc.name!r} ({timing.value}, {sc.run.rate_hz:g} Hz, {sc.run.sensors.value} sensors, "
+        f"{sc.run.duration_s:g} s) in {out}",
+        flush=True,
+    )
     try:
         result = run_scenario(sc, out, timing, args.can_log)
     except RunFailed as exc:

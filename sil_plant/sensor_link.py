@@ -103,16 +103,21 @@ class SensorOutage:
 
 
 def _usec(t: float) -> int:
-    return max(0, int(round(t * 1e6)))
+    return max(0, round(t * 1e6))
 
 
 class SensorLinkSender:
     """Encodes sensor frames for the autopilot and truth for scoring; sends, never blocks."""
 
-    def __init__(self, target: tuple[str, int] = ("127.0.0.1", DEFAULT_SENSOR_PORT),
-                 truth_target: tuple[str, int] | None = ("127.0.0.1", DEFAULT_TRUTH_PORT),
-                 truth_rate_hz: float = 50.0, outages: tuple[SensorOutage, ...] = (),
-                 origin: GeoOrigin | None = None, sensors: SensorSuiteConfig | None = None) -> None:
+    def __init__(
+        self,
+        target: tuple[str, int] = ("127.0.0.1", DEFAULT_SENSOR_PORT),
+        truth_target: tuple[str, int] | None = ("127.0.0.1", DEFAULT_TRUTH_PORT),
+        truth_rate_hz: float = 50.0,
+        outages: tuple[SensorOutage, ...] = (),
+        origin: GeoOrigin | None = None,
+        sensors: SensorSuiteConfig | None = None,
+    ) -> None:
         """`sensors` (the suite's configuration) gives the accuracy the DVL and USBL state with
         each record, as real units do; without it the covariances are sent as unknown (NaN)."""
         if not (math.isfinite(truth_rate_hz) and truth_rate_hz > 0):
@@ -126,7 +131,9 @@ class SensorLinkSender:
         self._usbl_noise = (c.usbl.noise_fraction_of_range, c.usbl.noise_floor_m) if c is not None else None
         self._outages = {s: tuple(o for o in outages if o.sensor is s) for s in LinkSensor}
         self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=SENSOR_COMPONENT_ID)
-        self._truth_mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=mavlink.MAV_COMP_ID_SYSTEM_CONTROL)
+        self._truth_mav = mavlink.MAVLink(
+            None, srcSystem=SYSTEM_ID, srcComponent=mavlink.MAV_COMP_ID_SYSTEM_CONTROL
+        )
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((_source_host(target, truth_target), 0))  # never 0.0.0.0 by a first sendto
         self._sock.setblocking(False)
@@ -166,7 +173,7 @@ class SensorLinkSender:
             out += self._usbl(frame.usbl).pack(mav)  # type: ignore[arg-type]
         if self._new(LinkSensor.POSE, frame.pose):
             out += self._pose(frame.pose).pack(mav)  # type: ignore[arg-type]
-        out += mavlink.MAVLink_timesync_message(0, int(round(t * 1e9))).pack(mav)
+        out += mavlink.MAVLink_timesync_message(0, round(t * 1e9)).pack(mav)
         self._send(out, self.target)
         self.frames_sent += 1
 
@@ -193,11 +200,19 @@ class SensorLinkSender:
         v_ned = truth.eta_dot[:3]
         accel = truth.nu_dot[:3] * MILLI_G
         hsq = mavlink.MAVLink_hil_state_quaternion_message(
-            _usec(truth.t), q, float(nu[3]), float(nu[4]), float(nu[5]), int(round(lat * 1e7)),
-            int(round(lon * 1e7)), int(round((self.origin.alt_m - float(eta[2])) * 1000.0)),
-            *(int(np.clip(round(v * 100.0), -32767, 32767)) for v in v_ned), 0, 0,
+            _usec(truth.t),
+            q,
+            float(nu[3]),
+            float(nu[4]),
+            float(nu[5]),
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round((self.origin.alt_m - float(eta[2])) * 1000.0),
+            *(int(np.clip(round(v * 100.0), -32767, 32767)) for v in v_ned),
+            0,
+            0,
             *(int(np.clip(round(a), -32767, 32767)) for a in accel),
-        )  # fmt: skip
+        )
         odo = self._odometry(truth.t, eta, nu, np.zeros(21), mavlink.MAV_FRAME_LOCAL_NED, 100)
         self._send(hsq.pack(self._truth_mav) + odo.pack(self._truth_mav), self.truth_target)
 
@@ -211,32 +226,65 @@ class SensorLinkSender:
     @staticmethod
     def _imu(r: ImuRecord) -> mavlink.MAVLink_message:
         a, g = r.accel_m_s2.tolist(), r.gyro_rad_s.tolist()
-        return mavlink.MAVLink_hil_sensor_message(_usec(r.t), *a, *g, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                                                  IMU_FIELDS, 0)
+        return mavlink.MAVLink_hil_sensor_message(
+            _usec(r.t), *a, *g, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, IMU_FIELDS, 0
+        )
 
     @staticmethod
     def _compass(r: HeadingRecord) -> mavlink.MAVLink_message:
         m = r.mag_body_gauss.tolist()
-        return mavlink.MAVLink_hil_sensor_message(_usec(r.t), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *m, 0.0, 0.0, 0.0, 0.0,
-                                                  MAG_FIELDS, 0)
+        return mavlink.MAVLink_hil_sensor_message(
+            _usec(r.t), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *m, 0.0, 0.0, 0.0, 0.0, MAG_FIELDS, 0
+        )
 
     @staticmethod
     def _pressure(r: DepthRecord) -> mavlink.MAVLink_message:
         hpa = r.pressure_Pa / PA_PER_HPA
         alt = -r.depth_m  # pressure altitude: up is positive
-        bits = PRESSURE_FIELDS | mavlink.HIL_SENSOR_UPDATED_PRESSURE_ALT | mavlink.HIL_SENSOR_UPDATED_TEMPERATURE
-        return mavlink.MAVLink_hil_sensor_message(_usec(r.t), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, hpa, 0.0,
-                                                  alt, WATER_TEMPERATURE_C, bits, 0)
+        bits = (
+            PRESSURE_FIELDS | mavlink.HIL_SENSOR_UPDATED_PRESSURE_ALT | mavlink.HIL_SENSOR_UPDATED_TEMPERATURE
+        )
+        return mavlink.MAVLink_hil_sensor_message(
+            _usec(r.t),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            hpa,
+            0.0,
+            alt,
+            WATER_TEMPERATURE_C,
+            bits,
+            0,
+        )
 
     def _dvl(self, r: DvlRecord) -> mavlink.MAVLink_message:
         v = r.velocity_body_m_s.tolist()
         cov = list(NAN21)
         cov[COV_XX] = cov[COV_YY] = cov[COV_ZZ] = self._dvl_var
         return mavlink.MAVLink_odometry_message(
-            _usec(r.t), mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_BODY_FRD, math.nan, math.nan, math.nan,
-            [math.nan] * 4, *v, math.nan, math.nan, math.nan, NAN21, cov, 0, DVL_ESTIMATOR_TYPE,
+            _usec(r.t),
+            mavlink.MAV_FRAME_BODY_FRD,
+            mavlink.MAV_FRAME_BODY_FRD,
+            math.nan,
+            math.nan,
+            math.nan,
+            [math.nan] * 4,
+            *v,
+            math.nan,
+            math.nan,
+            math.nan,
+            NAN21,
+            cov,
+            0,
+            DVL_ESTIMATOR_TYPE,
             100 if r.valid else DVL_NO_LOCK_QUALITY,
-        )  # fmt: skip
+        )
 
     def _usbl(self, r: UsblRecord) -> mavlink.MAVLink_message:
         p = r.position_ned_m.tolist()
@@ -245,7 +293,9 @@ class SensorLinkSender:
             fraction, floor = self._usbl_noise
             sd = fraction * r.slant_range_m + floor
             cov[COV_XX] = cov[COV_YY] = cov[COV_ZZ] = sd * sd
-        return mavlink.MAVLink_vision_position_estimate_message(_usec(r.t), *p, math.nan, math.nan, math.nan, cov, 0)
+        return mavlink.MAVLink_vision_position_estimate_message(
+            _usec(r.t), *p, math.nan, math.nan, math.nan, cov, 0
+        )
 
     def _pose(self, r: PoseRecord) -> mavlink.MAVLink_message:
         eta = r.eta
@@ -256,14 +306,24 @@ class SensorLinkSender:
         return self._odometry(r.t, eta, nu, np.zeros(21), mavlink.MAV_FRAME_LOCAL_NED, 100)
 
     @staticmethod
-    def _odometry(t: float, eta: np.ndarray, nu: np.ndarray, cov: np.ndarray, frame: int,
-                  quality: int) -> mavlink.MAVLink_message:
+    def _odometry(
+        t: float, eta: np.ndarray, nu: np.ndarray, cov: np.ndarray, frame: int, quality: int
+    ) -> mavlink.MAVLink_message:
         q = euler_to_quaternion(*eta[3:6].tolist())
         c = cov.tolist()
         return mavlink.MAVLink_odometry_message(
-            _usec(t), frame, mavlink.MAV_FRAME_BODY_FRD, *eta[:3].tolist(), list(q), *nu.tolist(), c, c, 0,
-            PERFECT_ESTIMATOR_TYPE, quality,
-        )  # fmt: skip
+            _usec(t),
+            frame,
+            mavlink.MAV_FRAME_BODY_FRD,
+            *eta[:3].tolist(),
+            list(q),
+            *nu.tolist(),
+            c,
+            c,
+            0,
+            PERFECT_ESTIMATOR_TYPE,
+            quality,
+        )
 
     def close(self) -> None:
         self._sock.close()

@@ -36,7 +36,9 @@ _SIGNED_FIELDS = frozenset({"inclination_rad", "seabed_depth_m", "transceiver_ne
 def _check(name: str, value: float, *, positive: bool) -> None:
     ok = math.isfinite(value) and (value > 0 if positive else value >= 0)
     if not ok:
-        raise ValueError(f"{name} must be {'positive' if positive else 'non-negative'} and finite, got {value!r}")
+        raise ValueError(
+            f"{name} must be {'positive' if positive else 'non-negative'} and finite, got {value!r}"
+        )
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -155,13 +157,21 @@ class SensorSuiteConfig:
         zero = {"latency_s": 0.0}
         return replace(
             self,
-            imu=replace(self.imu, gyro_noise_density=0.0, gyro_bias_sigma=0.0, gyro_bias_walk=0.0,
-                        accel_noise_density=0.0, accel_bias_sigma=0.0, accel_bias_walk=0.0, **zero),
+            imu=replace(
+                self.imu,
+                gyro_noise_density=0.0,
+                gyro_bias_sigma=0.0,
+                gyro_bias_walk=0.0,
+                accel_noise_density=0.0,
+                accel_bias_sigma=0.0,
+                accel_bias_walk=0.0,
+                **zero,
+            ),
             heading=replace(self.heading, noise_rad=0.0, bias_sigma_rad=0.0, **zero),
             depth=replace(self.depth, noise_m=0.0, offset_sigma_m=0.0, **zero),
             dvl=replace(self.dvl, noise_m_s=0.0, scale_sigma=0.0, **zero),
             usbl=replace(self.usbl, noise_fraction_of_range=0.0, noise_floor_m=0.0, **zero),
-        )  # fmt: skip
+        )
 
 
 # -- records --------------------------------------------------------------------------------------

@@ -34,20 +34,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     paper_cli.add_arguments(paper)
     paper.set_defaults(func=paper_cli.main)
-    up = sub.add_parser("up", help="start plant and autopilot as processes, on links of their own",
-                        description=sil_up.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    up = sub.add_parser(
+        "up",
+        help="start plant and autopilot as processes, on links of their own",
+        description=sil_up.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sil_up.add_arguments(up)
     up.set_defaults(func=sil_up.main)
-    run = sub.add_parser("run", help="run one scenario file and judge its expectations",
-                         description=scenario_runner.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    run = sub.add_parser(
+        "run",
+        help="run one scenario file and judge its expectations",
+        description=scenario_runner.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     scenario_runner.add_arguments(run)
     run.set_defaults(func=scenario_runner.main)
-    demo_p = sub.add_parser("demo", help="the paper's spiral with the abrupt fault, PPATC then ATC, over MAVLink",
-                            description=demo.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    demo_p = sub.add_parser(
+        "demo",
+        help="the paper's spiral with the abrupt fault, PPATC then ATC, over MAVLink",
+        description=demo.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     demo.add_arguments(demo_p)
     demo_p.set_defaults(func=demo.main)
-    feas = sub.add_parser("feasibility", help="tightest ρ∞ held against thruster lag, state delay, sensors, loop rate",
-                          description=feasibility.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    feas = sub.add_parser(
+        "feasibility",
+        help="tightest ρ∞ held against thruster lag, state delay, sensors, loop rate",
+        description=feasibility.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     feasibility.add_arguments(feas)
     feas.set_defaults(func=feasibility.main)
     return parser

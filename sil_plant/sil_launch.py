@@ -84,24 +84,65 @@ class SilProcesses:
         self.spec = spec
         d = spec.workdir
         d.mkdir(parents=True, exist_ok=True)
-        self.paths = SilPaths(d / "truth.log", d / "autopilot.log", d / "can.log" if spec.record_can else None,
-                              d / "plant.out", d / "autopilot.out", d / "plant_stats.json")  # fmt: skip
+        self.paths = SilPaths(
+            d / "truth.log",
+            d / "autopilot.log",
+            d / "can.log" if spec.record_can else None,
+            d / "plant.out",
+            d / "autopilot.out",
+            d / "plant_stats.json",
+        )
         can_port, sensor_port = free_udp_port(), free_udp_port()
         self.bus = BusConfig(BusKind.UDP_MULTICAST, BusKind.UDP_MULTICAST.default_channel, can_port)
         timing = ["--realtime"] if spec.timing is TimingMode.REALTIME else ["--lockstep"]
-        common = [*timing, "--rate", str(spec.rate_hz), "--sensors", spec.sensors.value,
-                  "--sensor-port", str(sensor_port), "--can-interface", "udp_multicast", "--can-port", str(can_port)]  # fmt: skip
-        autopilot = [sys.executable, "-m", "autopilot.cli", *common, "--no-default-links",
-                     "--mavlink", f"udpout:127.0.0.1:{spec.mavlink_port}", "--log", str(self.paths.autopilot_log),
-                     "--fault-allocation", spec.fault_allocation.value, "--mission-file", str(d / "mission.waypoints")]  # fmt: skip
+        common = [
+            *timing,
+            "--rate",
+            str(spec.rate_hz),
+            "--sensors",
+            spec.sensors.value,
+            "--sensor-port",
+            str(sensor_port),
+            "--can-interface",
+            "udp_multicast",
+            "--can-port",
+            str(can_port),
+        ]
+        autopilot = [
+            sys.executable,
+            "-m",
+            "autopilot.cli",
+            *common,
+            "--no-default-links",
+            "--mavlink",
+            f"udpout:127.0.0.1:{spec.mavlink_port}",
+            "--log",
+            str(self.paths.autopilot_log),
+            "--fault-allocation",
+            spec.fault_allocation.value,
+            "--mission-file",
+            str(d / "mission.waypoints"),
+        ]
         if spec.param_file is not None:
             autopilot += ["--param-file", str(spec.param_file)]
         if spec.controller is not None:
             autopilot += ["--controller", spec.controller.value]
         for url in spec.extra_links:
             autopilot += ["--mavlink", url]
-        plant = [sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(spec.world), "--truth-port", "0",
-                 "--record", str(self.paths.truth), "--stats-json", str(self.paths.plant_stats)]  # fmt: skip
+        plant = [
+            sys.executable,
+            "-m",
+            "sil_plant.cli",
+            *common,
+            "--scenario",
+            str(spec.world),
+            "--truth-port",
+            "0",
+            "--record",
+            str(self.paths.truth),
+            "--stats-json",
+            str(self.paths.plant_stats),
+        ]
         self.gate: RunnerGate | None = None
         plant_end: socket.socket | None = None
         if spec.timing is TimingMode.LOCKSTEP:
@@ -114,11 +155,12 @@ class SilProcesses:
         self.procs: list[subprocess.Popen] = []
         try:
             for cmd, out in ((autopilot, self.paths.autopilot_console), (plant, self.paths.plant_console)):
-                f = open(out, "w", encoding="utf-8")  # noqa: SIM115 (closed in stop())
+                f = open(out, "w", encoding="utf-8")
                 self._consoles.append(f)
                 inherit = (plant_end.fileno(),) if cmd is plant and plant_end is not None else ()
-                self.procs.append(subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env,
-                                                   pass_fds=inherit))  # fmt: skip
+                self.procs.append(
+                    subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, pass_fds=inherit)
+                )
         except BaseException:
             self.stop()
             raise

@@ -25,33 +25,48 @@ import threading
 import time
 from pathlib import Path
 
-from pymavlink.dialects.v20 import common as mavlink
-
 import can
 import can.util
+from pymavlink.dialects.v20 import common as mavlink
 
 from thruster_bus.bus import MULTICAST_GROUP, BusKind, free_udp_port
 
 HEARTBEAT_TIMEOUT_S = 30.0
 STOP_GRACE_S = 5.0
-GCS_LINKS = ("127.0.0.1:14550 (ground station, udpout from the vehicle)", "127.0.0.1:14540 (API, MAVSDK's default)")
+GCS_LINKS = (
+    "127.0.0.1:14550 (ground station, udpout from the vehicle)",
+    "127.0.0.1:14540 (API, MAVSDK's default)",
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: the built-in one)")
+    parser.add_argument(
+        "--scenario", type=Path, default=None, help="scenario TOML (default: the built-in one)"
+    )
     timing = parser.add_mutually_exclusive_group()
     timing.add_argument("--lockstep", action="store_true", help="plant and autopilot step together (default)")
     timing.add_argument("--realtime", action="store_true", help="each on its own clock")
-    parser.add_argument("--speedup", type=float, default=1.0,
-                        help="lockstep: simulated seconds per wall second (0: as fast as possible)")
+    parser.add_argument(
+        "--speedup",
+        type=float,
+        default=1.0,
+        help="lockstep: simulated seconds per wall second (0: as fast as possible)",
+    )
     parser.add_argument("--sensors", choices=("perfect", "default"), default="default")
     parser.add_argument("--rate", type=float, default=400.0, help="loop rate, Hz")
     parser.add_argument("--mission", type=Path, default=None, help="QGC WPL 110 mission for the autopilot")
-    parser.add_argument("--arm", choices=("auto", "hold"), default=None, help="arm once the pre-arm checks pass")
+    parser.add_argument(
+        "--arm", choices=("auto", "hold"), default=None, help="arm once the pre-arm checks pass"
+    )
     parser.add_argument("--mavlink", action="append", default=[], metavar="URL", help="another MAVLink link")
-    parser.add_argument("--no-default-links", action="store_true",
-                        help="not the default 127.0.0.1:14550 and :14540, only the --mavlink links")
-    parser.add_argument("--log-dir", type=Path, default=None, help="autopilot tick log and plant truth record here")
+    parser.add_argument(
+        "--no-default-links",
+        action="store_true",
+        help="not the default 127.0.0.1:14550 and :14540, only the --mavlink links",
+    )
+    parser.add_argument(
+        "--log-dir", type=Path, default=None, help="autopilot tick log and plant truth record here"
+    )
     parser.add_argument("--heartbeat-timeout", type=float, default=HEARTBEAT_TIMEOUT_S)
     group = parser.add_argument_group("thruster bus (default: a private udp_multicast port)")
     group.add_argument("--can-interface", choices=[k.value for k in BusKind], default=None)
@@ -61,8 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _python_can_configured() -> bool:
     """python-can's own configuration names an interface (can.rc, CAN_* variables, ~/.canrc)."""
-    return any(source.get("interface") or source.get("bustype")
-               for source in (can.rc, can.util.load_environment_config(), can.util.load_file_config()))
+    return any(
+        source.get("interface") or source.get("bustype")
+        for source in (can.rc, can.util.load_environment_config(), can.util.load_file_config())
+    )
 
 
 def _bus_args(args: argparse.Namespace) -> tuple[list[str], str]:
@@ -70,17 +87,26 @@ def _bus_args(args: argparse.Namespace) -> tuple[list[str], str]:
     named = args.can_interface or args.can_channel or args.can_port or _python_can_configured()
     if named:
         flags = []
-        for flag, value in (("--can-interface", args.can_interface), ("--can-channel", args.can_channel),
-                            ("--can-port", args.can_port)):  # fmt: skip
+        for flag, value in (
+            ("--can-interface", args.can_interface),
+            ("--can-channel", args.can_channel),
+            ("--can-port", args.can_port),
+        ):
             if value is not None:
                 flags += [flag, str(value)]
         return flags, "as configured (" + (" ".join(flags) or "python-can environment") + ")"
     port = free_udp_port()
-    return ["--can-interface", "udp_multicast", "--can-port", str(port)], f"udp_multicast {MULTICAST_GROUP}:{port}"
+    return [
+        "--can-interface",
+        "udp_multicast",
+        "--can-port",
+        str(port),
+    ], f"udp_multicast {MULTICAST_GROUP}:{port}"
 
 
-def _wait_heartbeat(sock: socket.socket, timeout: float, children: list[subprocess.Popen],
-                    stop: threading.Event) -> bool:
+def _wait_heartbeat(
+    sock: socket.socket, timeout: float, children: list[subprocess.Popen], stop: threading.Event
+) -> bool:
     deadline = time.monotonic() + timeout
     while not stop.is_set() and time.monotonic() < deadline:
         if any(c.poll() is not None for c in children):
@@ -114,7 +140,9 @@ def _stop(children: list[subprocess.Popen]) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    if not (math.isfinite(args.rate) and args.rate > 0) or not (math.isfinite(args.speedup) and args.speedup >= 0):
+    if not (math.isfinite(args.rate) and args.rate > 0) or not (
+        math.isfinite(args.speedup) and args.speedup >= 0
+    ):
         print("obfn-sil up: --rate must be positive and --speedup non-negative")
         return 2
     can_flags, can_text = _bus_args(args)
@@ -123,8 +151,16 @@ def main(args: argparse.Namespace) -> int:
     watch.bind(("127.0.0.1", 0))
     watch_url = f"udpout:127.0.0.1:{watch.getsockname()[1]}"
     timing = ["--realtime"] if args.realtime else ["--lockstep"]
-    common = [*timing, "--rate", str(args.rate), "--sensors", args.sensors, "--sensor-port", str(sensor_port),
-              *can_flags]
+    common = [
+        *timing,
+        "--rate",
+        str(args.rate),
+        "--sensors",
+        args.sensors,
+        "--sensor-port",
+        str(sensor_port),
+        *can_flags,
+    ]
     autopilot = [sys.executable, "-m", "autopilot.cli", *common, "--mavlink", watch_url]
     if args.no_default_links:
         autopilot.append("--no-default-links")
@@ -154,14 +190,25 @@ def main(args: argparse.Namespace) -> int:
         if not _wait_heartbeat(watch, args.heartbeat_timeout, children, stop):
             if stop.is_set():
                 return 0
-            print(f"obfn-sil up: no HEARTBEAT from the autopilot within {args.heartbeat_timeout:g} s", flush=True)
+            print(
+                f"obfn-sil up: no HEARTBEAT from the autopilot within {args.heartbeat_timeout:g} s",
+                flush=True,
+            )
             return 1
         links = ([] if args.no_default_links else list(GCS_LINKS)) + list(args.mavlink)
         print("obfn-sil up: autopilot is up. MAVLink: " + "; ".join(links), flush=True)
-        print(f"obfn-sil up: thruster bus {can_text}; sensor link udp 127.0.0.1:{sensor_port}; "
-              f"ground truth udp 127.0.0.1:{truth_port}; "
-              + ("real time" if args.realtime else f"lockstep x{args.speedup:g}" if args.speedup else "lockstep"),
-              flush=True)
+        print(
+            f"obfn-sil up: thruster bus {can_text}; sensor link udp 127.0.0.1:{sensor_port}; "
+            f"ground truth udp 127.0.0.1:{truth_port}; "
+            + (
+                "real time"
+                if args.realtime
+                else f"lockstep x{args.speedup:g}"
+                if args.speedup
+                else "lockstep"
+            ),
+            flush=True,
+        )
         while not stop.is_set():
             if any(c.poll() is not None for c in children):
                 break

@@ -140,8 +140,9 @@ class RunnerGate:
     def request(self, k: int) -> None:
         """Run to frame k and hold there (RELEASED: run on). Requests only move forward."""
         if self.requested == RELEASED or (k != RELEASED and k < max(self.requested, self.held)):
-            raise ValueError(f"gate: frame {k} is behind the requested frame {self.requested} "
-                             f"(held at {self.held})")
+            raise ValueError(
+                f"gate: frame {k} is behind the requested frame {self.requested} (held at {self.held})"
+            )
         self.requested = k
         self._lines.send(f"run {k}")
 

@@ -122,7 +122,10 @@ class ThrusterBank:
         self._alpha = 0.0  # e^{−h/τ_T}
         self._mean_gain = 0.0  # (τ_T/h)(1 − e^{−h/τ_T}): the step mean of the decaying part
         # Telemetry constants: rpm = k √|T| and current ∝ |T|^{3/2} (momentum theory, P ∝ T^{3/2}).
-        self._rpm_k = (spec.max_rpm / math.sqrt(spec.max_forward_N), spec.max_rpm / math.sqrt(spec.max_reverse_N))
+        self._rpm_k = (
+            spec.max_rpm / math.sqrt(spec.max_forward_N),
+            spec.max_rpm / math.sqrt(spec.max_reverse_N),
+        )
         self._limits = (spec.max_forward_N, spec.max_reverse_N)
 
     # -- commands and faults ---------------------------------------------------------------------

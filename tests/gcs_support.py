@@ -55,11 +55,23 @@ class SeriesVehicle(ConfirmingVehicle):
 
 
 class VehicleThread:
-    def __init__(self, vehicle: StandInVehicle, links: Sequence[str | LinkSpec], sim_dt: float | None = None,
-                 param_file: Path | None = None, mission_file: Path | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        vehicle: StandInVehicle,
+        links: Sequence[str | LinkSpec],
+        sim_dt: float | None = None,
+        param_file: Path | None = None,
+        mission_file: Path | None = None,
+    ) -> None:
         self.vehicle = vehicle
-        self.server = MavlinkServer(vehicle, MavlinkConfig(links=tuple(u if isinstance(u, LinkSpec) else LinkSpec.parse(u) for u in links),
-                                                           param_file=param_file, mission_file=mission_file))  # fmt: skip
+        self.server = MavlinkServer(
+            vehicle,
+            MavlinkConfig(
+                links=tuple(u if isinstance(u, LinkSpec) else LinkSpec.parse(u) for u in links),
+                param_file=param_file,
+                mission_file=mission_file,
+            ),
+        )
         self.sim_dt = sim_dt
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="vehicle", daemon=True)
@@ -95,8 +107,9 @@ class VehicleThread:
             raise self.error
 
 
-def station_for(make_vehicle: Callable[[str], VehicleThread], tlog: Path | None = None,
-                timeout_s: float = 5.0) -> tuple[GroundStation, VehicleThread]:  # fmt: skip
+def station_for(
+    make_vehicle: Callable[[str], VehicleThread], tlog: Path | None = None, timeout_s: float = 5.0
+) -> tuple[GroundStation, VehicleThread]:
     """A GroundStation listening (udpin) on a free loopback port and a vehicle sending to it."""
     conn = Connection.open("udpin:127.0.0.1:0", tlog=tlog)
     port = conn.conn.port.getsockname()[1]

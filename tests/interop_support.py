@@ -51,12 +51,33 @@ def real_autopilot(workdir: Path) -> Iterator[RunningAutopilot]:
     client_port, can_port, sensor_port = free_udp_port(), free_udp_port(), free_udp_port()
     param_file, mission_file = workdir / "vehicle.parm", workdir / "vehicle.waypoints"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "autopilot.cli", "--realtime", "--sensors", "perfect", "--no-default-links",
-         "--mavlink", f"udpout:127.0.0.1:{client_port}", "--mavlink", f"udpout:127.0.0.1:{station.port}",
-         "--can-interface", "udp_multicast", "--can-port", str(can_port), "--sensor-port", str(sensor_port),
-         "--param-file", str(param_file), "--mission-file", str(mission_file)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "autopilot.cli",
+            "--realtime",
+            "--sensors",
+            "perfect",
+            "--no-default-links",
+            "--mavlink",
+            f"udpout:127.0.0.1:{client_port}",
+            "--mavlink",
+            f"udpout:127.0.0.1:{station.port}",
+            "--can-interface",
+            "udp_multicast",
+            "--can-port",
+            str(can_port),
+            "--sensor-port",
+            str(sensor_port),
+            "--param-file",
+            str(param_file),
+            "--mission-file",
+            str(mission_file),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         assert station.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=START_TIMEOUT_S) is not None
         yield RunningAutopilot(proc, station, client_port, param_file, mission_file)
@@ -69,8 +90,9 @@ def real_autopilot(workdir: Path) -> Iterator[RunningAutopilot]:
 
 def wait_param_value(station: Gcs, name: str) -> float:
     """The next PARAM_VALUE for `name` on this link (every value goes out as REAL32)."""
-    m = station.conn.recv_match(type="PARAM_VALUE", condition=f"PARAM_VALUE.param_id=={name!r}", blocking=True,
-                                timeout=STEP_TIMEOUT_S)  # fmt: skip
+    m = station.conn.recv_match(
+        type="PARAM_VALUE", condition=f"PARAM_VALUE.param_id=={name!r}", blocking=True, timeout=STEP_TIMEOUT_S
+    )
     assert m is not None, f"no PARAM_VALUE for {name}"
     assert m.param_type == mavlink.MAV_PARAM_TYPE_REAL32
     return float(m.param_value)
@@ -90,8 +112,12 @@ def download_mission(station: Gcs) -> list[MissionItem]:
     items = []
     for seq in range(count.count):
         station.mav.mission_request_int_send(*VEHICLE, seq, mavlink.MAV_MISSION_TYPE_MISSION)
-        m = station.conn.recv_match(type="MISSION_ITEM_INT", condition=f"MISSION_ITEM_INT.seq=={seq}",
-                                    blocking=True, timeout=STEP_TIMEOUT_S)  # fmt: skip
+        m = station.conn.recv_match(
+            type="MISSION_ITEM_INT",
+            condition=f"MISSION_ITEM_INT.seq=={seq}",
+            blocking=True,
+            timeout=STEP_TIMEOUT_S,
+        )
         assert m is not None, f"no MISSION_ITEM_INT {seq}"
         items.append(from_item_int(m))
     station.mav.mission_ack_send(*VEHICLE, mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_MISSION)

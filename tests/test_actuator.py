@@ -33,7 +33,9 @@ def test_the_bound_L3_is_where_the_delayed_loop_loses_stability(d: int) -> None:
 
 def test_with_no_delay_the_rule_is_the_zero_order_hold_gain_it_was() -> None:
     assert loop_gain_limit(0) == pytest.approx(1.0)
-    assert loop_gain_limit(1) == pytest.approx(0.5) and loop_gain_limit(2) == pytest.approx(0.309017, abs=1e-6)
+    assert loop_gain_limit(1) == pytest.approx(0.5) and loop_gain_limit(2) == pytest.approx(
+        0.309017, abs=1e-6
+    )
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError):
             loop_gain_limit(bad)  # type: ignore[arg-type]
@@ -105,7 +107,9 @@ def test_adaptation_does_not_wind_up_while_the_thrusters_are_saturated() -> None
     none = np.zeros(6)
     held = _saturated_run(True, none)
     wound = _saturated_run(False, none)
-    assert held.rbf.norm < 0.01 * wound.rbf.norm and held.mu_hat < 0.01 * wound.mu_hat  # only the first sample adapted
+    assert (
+        held.rbf.norm < 0.01 * wound.rbf.norm and held.mu_hat < 0.01 * wound.mu_hat
+    )  # only the first sample adapted
     assert wound.rbf.norm > 0.03 and wound.mu_hat > 0.03  # the same run without rule (vii) winds up (2 s)
 
 

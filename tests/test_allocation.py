@@ -33,7 +33,10 @@ def allocator() -> ThrustAllocator:
 
 
 def lp_max_scale(
-    direction: np.ndarray, base: np.ndarray | None = None, health: np.ndarray | None = None, B: np.ndarray = B0
+    direction: np.ndarray,
+    base: np.ndarray | None = None,
+    health: np.ndarray | None = None,
+    B: np.ndarray = B0,
 ) -> float:
     """max s with base + s·direction = B diag(health) f for some f inside the limits."""
     h = np.ones(8) if health is None else health
@@ -70,7 +73,7 @@ def assert_valid(result: allocation.AllocationResult, health: np.ndarray | None 
 
 def test_b0_rank_six_with_two_dimensional_null_space(allocator: ThrustAllocator) -> None:
     assert np.linalg.matrix_rank(B0) == 6
-    u, sv, vt = np.linalg.svd(B0)
+    _u, _sv, vt = np.linalg.svd(B0)
     null = vt[6:].T
     assert null.shape == (8, 2) and np.abs(B0 @ null).max() < 1e-12
     assert allocator.allocate(np.zeros(6)).full_rank
@@ -143,7 +146,9 @@ def test_fractional_health_envelope_lies_between_the_healthy_and_the_removed_one
 
 
 @pytest.mark.parametrize("removed", range(8))
-def test_seven_thrusters_meet_any_demand_inside_their_envelope(allocator: ThrustAllocator, removed: int) -> None:
+def test_seven_thrusters_meet_any_demand_inside_their_envelope(
+    allocator: ThrustAllocator, removed: int
+) -> None:
     rng = np.random.default_rng(10 + removed)
     health = np.ones(8)
     health[removed] = 0.0
@@ -227,7 +232,9 @@ def test_single_group_scaling_is_maximal_and_parallel() -> None:
             assert a.max_scale(tau, h) == pytest.approx(lp_max_scale(tau, health=h), rel=1e-9)
 
 
-def test_null_space_resolves_a_feasible_demand_the_pseudo_inverse_saturates(allocator: ThrustAllocator) -> None:
+def test_null_space_resolves_a_feasible_demand_the_pseudo_inverse_saturates(
+    allocator: ThrustAllocator,
+) -> None:
     # Vertical thrusters only: heave with some roll and pitch, scaled so that the pseudo-inverse
     # asks 8 % more than the forward limit of the most loaded thruster (T7). The null direction
     # (+1, -1, -1, +1) on T5..T8 moves T7 down and T5 up, and a shift of about 5-10 % of the limit
@@ -284,8 +291,9 @@ def test_null_space_shift_is_least_norm_under_fractional_health(allocator: Thrus
         # Reference: the same QP on B = B0 diag(health) over its two null coordinates,
         # f = f0 + N z, by SLSQP.
         B = B0 * health
-        np.testing.assert_allclose(r.thrust_N, least_norm_inside_limits(np.linalg.pinv(B) @ tau, null_space(B)),
-                                   atol=1e-4)
+        np.testing.assert_allclose(
+            r.thrust_N, least_norm_inside_limits(np.linalg.pinv(B) @ tau, null_space(B)), atol=1e-4
+        )
         checked += 1
         if checked == 10:
             break

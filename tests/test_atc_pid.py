@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from test_ppatc import NOMINAL, closed_loop
 
-from autopilot.control import PAPER_LOOP, ATC, PID, PIDGains, Reference, VehicleState
+from autopilot.control import ATC, PAPER_LOOP, PID, PIDGains, Reference, VehicleState
 from autopilot.control.rbf import robust_term
 from autopilot.guidance import Helix, paper_spiral
 
@@ -107,12 +107,19 @@ def test_pid_integrator_takes_the_steady_load_of_a_current() -> None:
     """Station keeping in a 0.2 m/s current: drag the PID has no model of, removed by I."""
     hold = Helix(centre_north_m=0.0, centre_east_m=0.0, radius_m=0.0, rate_rad_s=0.0, start_depth_m=20.0)
     current = np.array([0.2, -0.1, 0.0])
-    run = closed_loop(PID(NOMINAL, loop=PAPER_LOOP), 100.0, 40.0, reference=hold, current_ned=current, e0=(0.0,) * 6)
+    run = closed_loop(
+        PID(NOMINAL, loop=PAPER_LOOP), 100.0, 40.0, reference=hold, current_ned=current, e0=(0.0,) * 6
+    )
     assert not run.failed
     late = run.t > 35.0
     assert np.max(np.abs(run.e[late])) < 1e-3
     no_i = closed_loop(
-        PID(NOMINAL, PIDGains(ki_vel=0.0), PAPER_LOOP), 100.0, 40.0, reference=hold, current_ned=current, e0=(0.0,) * 6
+        PID(NOMINAL, PIDGains(ki_vel=0.0), PAPER_LOOP),
+        100.0,
+        40.0,
+        reference=hold,
+        current_ned=current,
+        e0=(0.0,) * 6,
     )
     assert np.max(np.abs(no_i.e[late, :2])) > 5e-3  # without I, drag/(M K_p,vel K_p,pos) ≈ 1 cm remains
 
@@ -139,7 +146,7 @@ def test_bandwidth_matched_pid_has_ppatcs_closed_loop_polynomial() -> None:
     assert r == pytest.approx(519.48, abs=0.01)
     c = adaptive.rbf.centres()
     H = float(np.sum(np.exp(-2.0 * np.sum(c * c, axis=1) / (2.0 * 0.09**2))))
-    assert H == pytest.approx(1.049, abs=1e-3)
+    assert pytest.approx(1.049, abs=1e-3) == H
     kv, kp, ki = np.array(g.kp_vel), np.array(g.kp_pos), np.array(g.ki_vel)
     np.testing.assert_allclose(kv, LAM + K2 * r)
     np.testing.assert_allclose(kv * kp + ki, K2 * r * LAM + 0.5 * H * r, rtol=1e-9)

@@ -17,8 +17,19 @@ from hypothesis import strategies as st
 from thruster_bus.codec import CompiledCodec, PayloadError
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.messages import (
-    COMMAND_SCALE, PARAM_GETSET, RAW_COMMAND, EscStatus, GetSetRequest, GetSetResponse, NodeHealth, NodeMode,
-    NodeStatus, decode_raw_command, dronecan_parse, encode_raw_command)
+    COMMAND_SCALE,
+    PARAM_GETSET,
+    RAW_COMMAND,
+    EscStatus,
+    GetSetRequest,
+    GetSetResponse,
+    NodeHealth,
+    NodeMode,
+    NodeStatus,
+    decode_raw_command,
+    dronecan_parse,
+    encode_raw_command,
+)
 from thruster_bus.nodes import AUTOPILOT_NODE_ID, ESC_NODE_IDS
 
 esc = dronecan.uavcan.equipment.esc
@@ -51,28 +62,56 @@ finite16 = st.floats(-70000, 70000, allow_nan=False, width=32)
 
 
 @settings(max_examples=200, deadline=None, derandomize=True)
-@given(st.integers(0, 2**32 - 1), finite16, finite16, finite16, st.integers(-140000, 140000),
-       st.integers(0, 127), st.integers(0, 31))
+@given(
+    st.integers(0, 2**32 - 1),
+    finite16,
+    finite16,
+    finite16,
+    st.integers(-140000, 140000),
+    st.integers(0, 127),
+    st.integers(0, 31),
+)
 def test_esc_status_matches_dronecan(errors, volts, amps, kelvin, rpm, power, index):
     ours = EscStatus(index, rpm, amps, volts, kelvin, power, errors).encode()
-    ref = esc.Status(error_count=errors, voltage=volts, current=amps, temperature=kelvin, rpm=rpm,
-                     power_rating_pct=power, esc_index=index)
+    ref = esc.Status(
+        error_count=errors,
+        voltage=volts,
+        current=amps,
+        temperature=kelvin,
+        rpm=rpm,
+        power_rating_pct=power,
+        esc_index=index,
+    )
     assert ours == reference_bytes(ref)
     back = EscStatus.decode(ours)
     theirs = reference_decode("uavcan.equipment.esc.Status", ours)
     assert (back.error_count, back.rpm, back.power_rating_pct, back.esc_index) == (
-        theirs.error_count, theirs.rpm, theirs.power_rating_pct, theirs.esc_index)
-    assert (back.voltage_V, back.current_A, back.temperature_K) == (theirs.voltage, theirs.current, theirs.temperature)
+        theirs.error_count,
+        theirs.rpm,
+        theirs.power_rating_pct,
+        theirs.esc_index,
+    )
+    assert (back.voltage_V, back.current_A, back.temperature_K) == (
+        theirs.voltage,
+        theirs.current,
+        theirs.temperature,
+    )
     assert back.rpm == min(max(rpm, -131072), 131071)
 
 
 @settings(max_examples=100, deadline=None, derandomize=True)
-@given(st.integers(0, 2**32 - 1), st.sampled_from(list(NodeHealth)), st.sampled_from(list(NodeMode)),
-       st.integers(0, 7), st.integers(0, 65535))
+@given(
+    st.integers(0, 2**32 - 1),
+    st.sampled_from(list(NodeHealth)),
+    st.sampled_from(list(NodeMode)),
+    st.integers(0, 7),
+    st.integers(0, 65535),
+)
 def test_node_status_matches_dronecan(uptime, health, mode, sub_mode, vendor):
     ours = NodeStatus(uptime, health, mode, sub_mode, vendor).encode()
-    ref = dronecan.uavcan.protocol.NodeStatus(uptime_sec=uptime, health=health, mode=mode, sub_mode=sub_mode,
-                                              vendor_specific_status_code=vendor)
+    ref = dronecan.uavcan.protocol.NodeStatus(
+        uptime_sec=uptime, health=health, mode=mode, sub_mode=sub_mode, vendor_specific_status_code=vendor
+    )
     assert ours == reference_bytes(ref)
     assert NodeStatus.decode(ours) == NodeStatus(uptime, health, mode, sub_mode, vendor)
 
@@ -150,14 +189,28 @@ def test_a_dronecan_encoded_esc_status_decodes_right():
     ap_bus = can.Bus(interface="virtual", channel="codec-status")
     esc_bus = can.Bus(interface="virtual", channel="codec-status")
     commander = ThrusterCommander(ap_bus)
-    status = esc.Status(error_count=3, voltage=15.5, current=-7.25, temperature=301.5, rpm=-2400,
-                        power_rating_pct=41, esc_index=5)
+    status = esc.Status(
+        error_count=3,
+        voltage=15.5,
+        current=-7.25,
+        temperature=301.5,
+        rpm=-2400,
+        power_rating_pct=41,
+        esc_index=5,
+    )
     for f in Transfer(transfer_id=9, source_node_id=ESC_NODE_IDS[5], payload=status).to_frames():
         esc_bus.send(can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True))
     commander.poll(timeout=1.0)
     got = commander.state(5).status
-    assert got == EscStatus(esc_index=5, rpm=-2400, current_A=-7.25, voltage_V=15.5, temperature_K=301.5,
-                            power_rating_pct=41, error_count=3)
+    assert got == EscStatus(
+        esc_index=5,
+        rpm=-2400,
+        current_A=-7.25,
+        voltage_V=15.5,
+        temperature_K=301.5,
+        power_rating_pct=41,
+        error_count=3,
+    )
     assert commander.transport.errors.total == 0
     commander.close()
     esc_bus.shutdown()

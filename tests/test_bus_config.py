@@ -11,8 +11,18 @@ import can
 import pytest
 
 from thruster_bus.bus import (
-    FREE_PORT_LOW, MULTICAST_GROUP, RUN_PORT_RANGE, BusConfig, BusKind, add_bus_arguments, config_from_args, default_kind,
-    free_udp_port, open_bus, port_for_run)
+    FREE_PORT_LOW,
+    MULTICAST_GROUP,
+    RUN_PORT_RANGE,
+    BusConfig,
+    BusKind,
+    add_bus_arguments,
+    config_from_args,
+    default_kind,
+    free_udp_port,
+    open_bus,
+    port_for_run,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -36,7 +46,11 @@ def test_environment_chooses_interface_channel_and_port(monkeypatch):
     monkeypatch.setenv("CAN_CONFIG", '{"port": 43999, "receive_buffer_bytes": 65536}')
     cfg = BusConfig.resolve()
     assert (cfg.kind, cfg.channel, cfg.port, cfg.receive_buffer_bytes) == (
-        BusKind.UDP_MULTICAST, MULTICAST_GROUP, 43999, 65536)
+        BusKind.UDP_MULTICAST,
+        MULTICAST_GROUP,
+        43999,
+        65536,
+    )
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
     monkeypatch.setenv("CAN_CHANNEL", "bench")
     cfg = BusConfig.resolve()
@@ -57,13 +71,16 @@ def test_command_line_flags():
     assert (cfg.kind, cfg.port) == (BusKind.UDP_MULTICAST, 44002)
 
 
-@pytest.mark.parametrize("env", [
-    {"CAN_INTERFACE": "udp_multicast", "CAN_CONFIG": '{"hop_limit": 1}'},  # frames would leave the host
-    {"CAN_INTERFACE": "udp_multicast", "CAN_CONFIG": '{"fd": true}'},
-    {"CAN_INTERFACE": "pcan"},  # a real python-can interface, not one this bus supports
-    {"CAN_INTERFACE": "no-such-interface"},
-    {"CAN_INTERFACE": "udp_multicast", "CAN_CHANNEL": "127.0.0.1"},  # not a multicast group
-])
+@pytest.mark.parametrize(
+    "env",
+    [
+        {"CAN_INTERFACE": "udp_multicast", "CAN_CONFIG": '{"hop_limit": 1}'},  # frames would leave the host
+        {"CAN_INTERFACE": "udp_multicast", "CAN_CONFIG": '{"fd": true}'},
+        {"CAN_INTERFACE": "pcan"},  # a real python-can interface, not one this bus supports
+        {"CAN_INTERFACE": "no-such-interface"},
+        {"CAN_INTERFACE": "udp_multicast", "CAN_CHANNEL": "127.0.0.1"},  # not a multicast group
+    ],
+)
 def test_bad_configuration_is_a_value_error(monkeypatch, env):
     for k, v in env.items():
         monkeypatch.setenv(k, v)

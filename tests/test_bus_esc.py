@@ -12,8 +12,18 @@ import pytest
 from thruster_bus.commander import InjectionState, ThrusterCommander
 from thruster_bus.esc_node import ESC_PARAMS, SimulatedEscs
 from thruster_bus.messages import (
-    ESC_STATUS, KELVIN_OFFSET, NODE_STATUS, PARAM_GETSET, RAW_COMMAND, EscStatus, GetSetRequest, GetSetResponse,
-    NodeHealth, NodeStatus, encode_raw_command)
+    ESC_STATUS,
+    KELVIN_OFFSET,
+    NODE_STATUS,
+    PARAM_GETSET,
+    RAW_COMMAND,
+    EscStatus,
+    GetSetRequest,
+    GetSetResponse,
+    NodeHealth,
+    NodeStatus,
+    encode_raw_command,
+)
 from thruster_bus.nodes import AUTOPILOT_NODE_ID, ESC_COMMAND_TIMEOUT_S, ESC_NODE_IDS, PRIORITY_SERVICE
 from thruster_bus.transport import RxError, RxTransfer, Transport
 
@@ -33,8 +43,13 @@ class FakeBackend:
 
     def telemetry(self, index: int):
         s = abs(self.u[index])
-        return SimpleNamespace(rpm=math.copysign(3500.0 * math.sqrt(s), self.u[index]), current_A=0.1 + 24 * s**1.5,
-                               voltage_V=16.0, temperature_C=12.5 + index, power_pct=100 * s**1.5)
+        return SimpleNamespace(
+            rpm=math.copysign(3500.0 * math.sqrt(s), self.u[index]),
+            current_A=0.1 + 24 * s**1.5,
+            voltage_V=16.0,
+            temperature_C=12.5 + index,
+            power_pct=100 * s**1.5,
+        )
 
     def set_fault(self, index, kind, loss, tau_s, period_s, duty) -> None:
         if kind not in KNOWN_KINDS:
@@ -47,7 +62,7 @@ class Sim:
 
     def __init__(self, channel: str) -> None:
         self.t = 0.0
-        clock = lambda: self.t  # noqa: E731
+        clock = lambda: self.t
         self.backend = FakeBackend()
         self.escs = SimulatedEscs(can.Bus(interface="virtual", channel=channel), self.backend, clock=clock)
         self.ap = ThrusterCommander(can.Bus(interface="virtual", channel=channel), clock=clock)
@@ -110,7 +125,7 @@ def test_stop_sending_and_the_escs_stop_within_200_ms_plus_a_tick(sim):
 
 def test_status_and_node_status_rates_and_content(sim):
     u = np.linspace(-0.8, 0.8, 8)
-    steps = int(round(3.0 / DT))
+    steps = round(3.0 / DT)
     for _ in range(steps):
         sim.step(u)
     for k, node_id in enumerate(ESC_NODE_IDS):
@@ -121,7 +136,9 @@ def test_status_and_node_status_rates_and_content(sim):
         s = EscStatus.decode(statuses[-1].payload)
         t = sim.backend.telemetry(k)
         assert s.esc_index == k and abs(s.rpm - t.rpm) <= 0.5
-        assert s.temperature_K == pytest.approx(t.temperature_C + KELVIN_OFFSET, abs=0.125)  # float16 step 0.25
+        assert s.temperature_K == pytest.approx(
+            t.temperature_C + KELVIN_OFFSET, abs=0.125
+        )  # float16 step 0.25
         assert s.current_A == pytest.approx(t.current_A, rel=1e-3)
         assert NodeStatus.decode(node_statuses[-1].payload).uptime_sec == 2
     ap_status = [r for r in sim.heard if r.spec is NODE_STATUS and r.source == AUTOPILOT_NODE_ID]
@@ -131,8 +148,9 @@ def test_status_and_node_status_rates_and_content(sim):
 
 
 def getset(sim: Sim, esc: int, req: GetSetRequest) -> GetSetResponse:
-    tid = sim.ap.transport.request(PARAM_GETSET, req.encode(), AUTOPILOT_NODE_ID, ESC_NODE_IDS[esc],
-                                   PRIORITY_SERVICE)
+    tid = sim.ap.transport.request(
+        PARAM_GETSET, req.encode(), AUTOPILOT_NODE_ID, ESC_NODE_IDS[esc], PRIORITY_SERVICE
+    )
     sim.escs.poll()
     sim.monitor.poll()
     answer = [r for r in sim.heard if r.spec is PARAM_GETSET and not r.is_request and r.transfer_id == tid]
@@ -201,7 +219,7 @@ def test_fault_injection_completes_when_the_round_trip_is_longer_than_the_retry(
     """A slow link (here 0.15 s from ESC to autopilot, longer than the 0.1 s retry): the answer
     that arrives is to an earlier copy of the request; it must still count (writes are idempotent)."""
     t = [0.0]
-    clock = lambda: t[0]  # noqa: E731
+    clock = lambda: t[0]
     esc_side, ap_side = f"{request.node.name}-esc", f"{request.node.name}-ap"
     backend = FakeBackend()
     escs = SimulatedEscs(can.Bus(interface="virtual", channel=esc_side), backend, clock=clock)

@@ -39,11 +39,19 @@ DETECTION_BOUND_S = CFG.trip_time_s + 2 * STATUS_PERIOD + DT
 def status(k: int, share: float, sign: float = 1.0, current_share: float | None = None) -> EscStatus:
     """What a thruster delivering `share` of full thrust reports."""
     c = share if current_share is None else current_share
-    return EscStatus(k, round(math.copysign(CURVE.rpm_full * math.sqrt(share), sign)),
-                     CURVE.current_idle_A + CURVE.current_full_A * c**1.5, 16.0, 290.0, 0)
+    return EscStatus(
+        k,
+        round(math.copysign(CURVE.rpm_full * math.sqrt(share), sign)),
+        CURVE.current_idle_A + CURVE.current_full_A * c**1.5,
+        16.0,
+        290.0,
+        0,
+    )
 
 
-def run(monitor: HealthMonitor, u: np.ndarray, shares, t0: float, t1: float, dt: float = 0.05) -> float | None:
+def run(
+    monitor: HealthMonitor, u: np.ndarray, shares, t0: float, t1: float, dt: float = 0.05
+) -> float | None:
     """Command u and report `shares(t)` for thruster 0 every dt; returns when it was first flagged."""
     t = t0
     flagged = None
@@ -89,13 +97,13 @@ def test_the_effectiveness_weight_moves_in_steps_and_not_on_small_changes():
     u = np.array([0.8])
     run(m, u, lambda t: 0.8, 0.0, 1.0)
     published = []
-    wobble = lambda t: 0.8 * (0.5 + 0.03 * math.sin(7.0 * t))  # noqa: E731  a 50 % loss, ±3 %
+    wobble = lambda t: 0.8 * (0.5 + 0.03 * math.sin(7.0 * t))
     t = 1.0
     while t < 6.0:
         run(m, u, wobble, t, t + 0.05)
         published.append(float(m.weights[0]))
         t += 0.05
-    after_trip = published[int(1.0 / 0.05):]
+    after_trip = published[int(1.0 / 0.05) :]
     assert set(after_trip) == {0.5}  # one health vector for the allocator, not a drift
     run(m, u, lambda t: 0.8 * 0.3, 6.0, 8.0)  # the loss grows to 70 %
     assert m.weights[0] == pytest.approx(0.3) and m.flags(0) is ThrusterHealth.UNDERPERFORMING
@@ -107,7 +115,7 @@ def test_the_effectiveness_weight_moves_in_steps_and_not_on_small_changes():
 def test_a_short_dip_or_a_small_loss_is_not_a_failure():
     m = HealthMonitor(1, 0.0, CURVE, CFG)
     u = np.array([0.6])
-    dip = lambda t: 0.0 if 1.0 <= t < 1.0 + CFG.trip_time_s - 0.1 else 0.6  # noqa: E731
+    dip = lambda t: 0.0 if 1.0 <= t < 1.0 + CFG.trip_time_s - 0.1 else 0.6
     assert run(m, u, dip, 0.0, 3.0) is None
     assert run(m, u, lambda t: 0.6 * 0.75, 3.0, 6.0) is None  # 25 % loss: above the 70 % line
     assert m.weights[0] == 1.0
@@ -138,7 +146,7 @@ def test_stray_deficits_far_apart_never_make_a_run():
     """One deficit Status now and then, with only unjudged ones between (more than the evidence
     gap apart): each starts a run of one, and nothing is flagged."""
     m = HealthMonitor(1, 0.0, CURVE, CFG)
-    every = int(round((CFG.evidence_gap_s + 0.1) / STATUS_PERIOD))
+    every = round((CFG.evidence_gap_s + 0.1) / STATUS_PERIOD)
     for k in range(200):
         t = k * STATUS_PERIOD
         deficit = k % every == 0
@@ -224,12 +232,17 @@ def test_the_expected_thrust_is_the_lagged_asymmetric_thrust_of_the_plant():
     the ThrusterBank's thrust (first-order lag of the asymmetric map, eq. 2 with K = 0), exactly."""
     spec = ThrusterSpec()
     bank = ThrusterBank(spec, 8)
-    m = HealthMonitor(8, 0.0, ThrusterCurve(time_constant_s=spec.time_constant_s,
-                                            reverse_ratio=spec.max_reverse_N / spec.max_forward_N))
+    m = HealthMonitor(
+        8,
+        0.0,
+        ThrusterCurve(
+            time_constant_s=spec.time_constant_s, reverse_ratio=spec.max_reverse_N / spec.max_forward_N
+        ),
+    )
     rng = np.random.default_rng(3)
     u = np.zeros(8)
     worst = 0.0
-    for k in range(2000):
+    for _k in range(2000):
         u = np.where(rng.random(8) < 0.3, rng.choice([-1.0, 1.0], 8) * rng.uniform(0.2, 1.0, 8), u)
         bank.set_commands(u)
         m.on_command(u, bank.t)
@@ -246,7 +259,7 @@ class Loop:
 
     def __init__(self, channel: str) -> None:
         self.bank = ThrusterBank(ThrusterSpec(), 8)
-        clock = lambda: self.bank.t  # noqa: E731
+        clock = lambda: self.bank.t
         self.escs = plant_escs(can.Bus(interface="virtual", channel=channel), self.bank)
         self.ap = ThrusterCommander(can.Bus(interface="virtual", channel=channel), clock=clock)
         self.ever_flagged = np.zeros(8, dtype=bool)
@@ -370,9 +383,15 @@ def test_a_partly_failed_thruster_stays_commanded_and_judged_and_clears_when_it_
     assert list(np.flatnonzero(loop.ever_flagged)) == [0]
 
 
-def _chattering_bank(config: DetectorConfig, lag_ticks: int, seconds: float, loss: float = 0.0,
-                     curve: ThrusterCurve = DATASHEET, plant_lag_s: float | None = None,
-                     command=chatter) -> HealthMonitor:
+def _chattering_bank(
+    config: DetectorConfig,
+    lag_ticks: int,
+    seconds: float,
+    loss: float = 0.0,
+    curve: ThrusterCurve = DATASHEET,
+    plant_lag_s: float | None = None,
+    command=chatter,
+) -> HealthMonitor:
     """The plant's bank (its lag `plant_lag_s`, default the ThrusterSpec's) under `command(k)` at
     400 Hz, each thruster's telemetry sampled at 20 Hz and handed to the monitor `lag_ticks` later
     (bus delay, plant step); a loss on T-1 from t = 1 s."""

@@ -75,6 +75,7 @@ def test_decoder_counts_bad_input_in_a_log(tmp_path, capsys):
     t = Transport(can.Bus(interface="virtual", channel="unused"), [10])
     good = []
     with can.Logger(str(path)) as log:
+
         class Tap(can.BusABC):  # the transport writes straight into the log
             def __init__(self) -> None:
                 super().__init__(channel="tap")
@@ -89,10 +90,15 @@ def test_decoder_counts_bad_input_in_a_log(tmp_path, capsys):
 
         t.bus = Tap()
         t.broadcast(RAW_COMMAND, encode_raw_command([1, 2, 3, 4, 5, 6, 7, 8]), 10, 8)
-        log.on_message_received(can.Message(timestamp=1001.0, arbitration_id=0x7FF, data=b"\x00", is_extended_id=False))
+        log.on_message_received(
+            can.Message(timestamp=1001.0, arbitration_id=0x7FF, data=b"\x00", is_extended_id=False)
+        )
         first = good[0]
-        log.on_message_received(can.Message(timestamp=1002.0, arbitration_id=first.arbitration_id,
-                                            data=first.data, is_extended_id=True))  # a start never finished
+        log.on_message_received(
+            can.Message(
+                timestamp=1002.0, arbitration_id=first.arbitration_id, data=first.data, is_extended_id=True
+            )
+        )  # a start never finished
         t.broadcast(NODE_STATUS, NodeStatus(5).encode(), 10, 30)
     assert decode.main([str(path)]) == 0
     out = capsys.readouterr().out.splitlines()
@@ -106,8 +112,23 @@ def test_live_decoding(request, capsys):
     channel = request.node.name
     tx = Transport(can.Bus(interface="virtual", channel=channel), [10])
     result: list[int] = []
-    worker = threading.Thread(target=lambda: result.append(decode.main(
-        ["--live", "--can-interface", "virtual", "--can-channel", channel, "--count", "5", "--timeout", "5"])))
+    worker = threading.Thread(
+        target=lambda: result.append(
+            decode.main(
+                [
+                    "--live",
+                    "--can-interface",
+                    "virtual",
+                    "--can-channel",
+                    channel,
+                    "--count",
+                    "5",
+                    "--timeout",
+                    "5",
+                ]
+            )
+        )
+    )
     worker.start()
     uptime = 0
     while worker.is_alive():  # keep talking until the decoder has heard five frames
@@ -131,8 +152,18 @@ def test_a_killed_recorder_keeps_its_frames(tmp_path, capsys):
     """The recorder process is SIGKILLed mid-run: every frame it had logged reads back."""
     port = free_udp_port()
     path = tmp_path / "killed.log"
-    proc = subprocess.Popen([sys.executable, "-m", "thruster_bus.recorder", str(path), "--can-interface",
-                             "udp_multicast", "--can-port", str(port)])
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "thruster_bus.recorder",
+            str(path),
+            "--can-interface",
+            "udp_multicast",
+            "--can-port",
+            str(port),
+        ]
+    )
     tx = Transport(open_bus(BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, port)), [10])
     try:
         deadline = time.monotonic() + 30.0

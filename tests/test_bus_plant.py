@@ -30,7 +30,7 @@ class Loop:
 
     def __init__(self, channel: str) -> None:
         self.bank = ThrusterBank(ThrusterSpec(), 8)
-        clock = lambda: self.bank.t  # noqa: E731
+        clock = lambda: self.bank.t
         self.escs = plant_escs(can.Bus(interface="virtual", channel=channel), self.bank)
         self.ap = ThrusterCommander(can.Bus(interface="virtual", channel=channel), clock=clock)
         self.ever_flagged = np.zeros(8, dtype=bool)
@@ -41,7 +41,9 @@ class Loop:
         self.escs.poll()
         self.bank.step(DT, self.bank.t)
         self.ap.poll()
-        self.ever_flagged |= [bool(self.ap.state(k).health & ThrusterHealth.UNDERPERFORMING) for k in range(8)]
+        self.ever_flagged |= [
+            bool(self.ap.state(k).health & ThrusterHealth.UNDERPERFORMING) for k in range(8)
+        ]
 
     def run_until(self, t_end: float, command) -> None:
         while self.bank.t < t_end - 1e-9:
@@ -96,7 +98,9 @@ def test_incipient_loss_is_flagged_when_it_crosses_the_line(loop):
     # delivered/expected = 1 − k(t) = 1 − 0.5(1 − e^{−t/5}) falls below 0.7 at t* = 5 ln(0.5/0.2)
     t_cross = 5.0 * math.log(0.5 / (0.5 - (1 - CFG.min_delivered_ratio)))
     detected = loop.ap.monitor.first_flagged_at[5] - onset
-    assert t_cross + CFG.trip_time_s - STATUS_PERIOD <= detected <= t_cross + CFG.trip_time_s + 2 * STATUS_PERIOD
+    assert (
+        t_cross + CFG.trip_time_s - STATUS_PERIOD <= detected <= t_cross + CFG.trip_time_s + 2 * STATUS_PERIOD
+    )
     assert list(np.flatnonzero(loop.ever_flagged)) == [5]
 
 

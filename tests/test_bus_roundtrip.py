@@ -71,13 +71,13 @@ def test_across_two_processes_on_udp_multicast():
     ap = ThrusterCommander(open_bus(config))
     try:
         assert ready.wait(30.0), "the plant process did not come up"
-        settled = lambda: np.allclose(rpms(ap), expected_rpm(U), atol=2.0)  # noqa: E731
+        settled = lambda: np.allclose(rpms(ap), expected_rpm(U), atol=2.0)
         assert drive(ap, U, settled, 10.0), rpms(ap)
 
         assert ap.inject_fault(5, 4, loss=0.5, timeout_s=2.0)  # ABRUPT, confirmed over GetSet
         loss = np.zeros(8)
         loss[5] = 0.5
-        flagged = lambda: ap.state(5).health & ThrusterHealth.UNDERPERFORMING  # noqa: E731
+        flagged = lambda: ap.state(5).health & ThrusterHealth.UNDERPERFORMING
         assert drive(ap, U, flagged, 5.0)
         assert abs(rpms(ap)[5] - expected_rpm(U, loss)[5]) < 0.02 * MAX_RPM
         assert [k for k in range(8) if ap.weights[k] < 1.0] == [5]  # scaled by what it still delivers
@@ -86,7 +86,7 @@ def test_across_two_processes_on_udp_multicast():
 
         assert not ap.inject_fault(5, 3, timeout_s=2.0)  # FAILURE_TYPE 3 (GARBAGE): the plant refuses
 
-        stopped = lambda: np.all(np.abs(rpms(ap)) < 1.0)  # noqa: E731
+        stopped = lambda: np.all(np.abs(rpms(ap)) < 1.0)
         assert not stopped()
         t0 = time.monotonic()
         while not stopped():  # no more commands: the ESCs stop by themselves (200 ms), the rpm decays

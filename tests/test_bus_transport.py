@@ -16,18 +16,29 @@ from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port,
 from thruster_bus.codec import CompiledCodec
 from thruster_bus.esc_node import SimulatedEscs
 from thruster_bus.messages import (
-    COMMAND_SCALE, NODE_STATUS, RAW_COMMAND, DataTypeSpec, NodeStatus, decode_raw_command, encode_raw_command)
+    COMMAND_SCALE,
+    NODE_STATUS,
+    RAW_COMMAND,
+    DataTypeSpec,
+    NodeStatus,
+    decode_raw_command,
+    encode_raw_command,
+)
 from thruster_bus.nodes import AUTOPILOT_NODE_ID, TRANSFER_TIMEOUT_S
 from thruster_bus.transport import RxError, RxTransfer, Transport
 
 CMD = [100, -200, 8191, -8191, 0, 1, 2, 3]
 
 
-def frames(spec: DataTypeSpec, payload: bytes, tid: int, source: int = AUTOPILOT_NODE_ID) -> list[can.Message]:
+def frames(
+    spec: DataTypeSpec, payload: bytes, tid: int, source: int = AUTOPILOT_NODE_ID
+) -> list[can.Message]:
     """A transfer framed by dronecan (tail bytes, toggle, transfer id, CRC)."""
     t = Transfer(transfer_id=tid, source_node_id=source, transfer_priority=8)
     t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
-    return [can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True) for f in t.to_frames()]
+    return [
+        can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True) for f in t.to_frames()
+    ]
 
 
 def edited(msg: can.Message, index: int, xor: int) -> can.Message:
@@ -76,14 +87,18 @@ def test_a_clean_transfer_arrives(rig):
     rig.only(RxError.GARBAGE_FRAME, 0)
 
 
-@pytest.mark.parametrize("msg", [
-    can.Message(arbitration_id=0x123, data=b"\x01\x02\xc0", is_extended_id=False),  # 11-bit id
-    can.Message(arbitration_id=0x1F04060A, is_remote_frame=True, dlc=3, is_extended_id=True),
-    can.Message(arbitration_id=0x1F04060A, is_error_frame=True, is_extended_id=True),
-    can.Message(arbitration_id=0x1F04060A, data=b"", is_extended_id=True),  # no tail byte
-    can.Message(arbitration_id=0x1F04060A, data=bytes(12) + b"\xc0", is_fd=True, is_extended_id=True),
-    can.Message(arbitration_id=0x1F040680, data=b"\x01\xc0", is_extended_id=True),  # service from node 0
-], ids=["std-id", "remote", "error", "empty", "fd", "anonymous-service"])
+@pytest.mark.parametrize(
+    "msg",
+    [
+        can.Message(arbitration_id=0x123, data=b"\x01\x02\xc0", is_extended_id=False),  # 11-bit id
+        can.Message(arbitration_id=0x1F04060A, is_remote_frame=True, dlc=3, is_extended_id=True),
+        can.Message(arbitration_id=0x1F04060A, is_error_frame=True, is_extended_id=True),
+        can.Message(arbitration_id=0x1F04060A, data=b"", is_extended_id=True),  # no tail byte
+        can.Message(arbitration_id=0x1F04060A, data=bytes(12) + b"\xc0", is_fd=True, is_extended_id=True),
+        can.Message(arbitration_id=0x1F040680, data=b"\x01\xc0", is_extended_id=True),  # service from node 0
+    ],
+    ids=["std-id", "remote", "error", "empty", "fd", "anonymous-service"],
+)
 def test_garbage_frames(rig, msg):
     rig.send(msg)
     rig.only(RxError.GARBAGE_FRAME, 1)
@@ -195,8 +210,8 @@ def test_random_corruption_never_delivers_a_wrong_command(request):
         escs.poll()
     calls = backend.calls
     assert len(calls) % 8 == 0 and escs.commands_received >= 100, "the clean transfers got through"
-    delivered = [tuple(v for _, v in calls[k:k + 8]) for k in range(0, len(calls), 8)]
-    assert all([i for i, _ in calls[k:k + 8]] == list(range(8)) for k in range(0, len(calls), 8))
+    delivered = [tuple(v for _, v in calls[k : k + 8]) for k in range(0, len(calls), 8)]
+    assert all([i for i, _ in calls[k : k + 8]] == list(range(8)) for k in range(0, len(calls), 8))
     assert all(vector in sent for vector in delivered)
     assert escs.transport.errors.total > 0
     tx.shutdown()
@@ -212,7 +227,9 @@ def test_udp_datagrams_that_are_not_frames():
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
             raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-            raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))  # the bus is on lo
+            raw.setsockopt(
+                socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1")
+            )  # the bus is on lo
             raw.sendto(b"\x00garbage\xff", (MULTICAST_GROUP, port))
             raw.sendto(msgpack.packb({"not": "a frame"}), (MULTICAST_GROUP, port))
         for m in frames(RAW_COMMAND, encode_raw_command(CMD), 0):  # then a good transfer

@@ -16,12 +16,21 @@ from sil_plant.campaign import LOOPS, PLANT_DEFAULT_LAG_S, PaperCase, RunSpec, d
 A, P = PaperCase.ABRUPT, ControllerKind.PPATC
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(lag_s=-0.01), "lag_s"), (dict(lag_s=float("nan")), "lag_s"), (dict(delay_ticks=-1), "delay_ticks"),
-    (dict(delay_ticks=1.5), "delay_ticks"), (dict(delay_ticks=True), "delay_ticks"), (dict(ablate="mu"), "ablate"),
-    (dict(rho_inf=0.0), "rho_inf"), (dict(rho_inf=(0.01, 0.02)), "rho_inf"), (dict(sensors="default"), "sensors"),
-    (dict(pid_tuning="matched"), "PID tuning"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(lag_s=-0.01), "lag_s"),
+        (dict(lag_s=float("nan")), "lag_s"),
+        (dict(delay_ticks=-1), "delay_ticks"),
+        (dict(delay_ticks=1.5), "delay_ticks"),
+        (dict(delay_ticks=True), "delay_ticks"),
+        (dict(ablate="mu"), "ablate"),
+        (dict(rho_inf=0.0), "rho_inf"),
+        (dict(rho_inf=(0.01, 0.02)), "rho_inf"),
+        (dict(sensors="default"), "sensors"),
+        (dict(pid_tuning="matched"), "PID tuning"),
+    ],
+)
 def test_runspec_refuses_bad_loop_fields(kwargs, match) -> None:
     with pytest.raises(ValueError, match=match):
         RunSpec(A, P, **kwargs)
@@ -72,7 +81,9 @@ def test_the_controller_sees_the_state_of_delay_ticks_ago(monkeypatch) -> None:
     np.testing.assert_array_equal(states[3:], f.record.eta[:-3])  # tick i sees tick i − 3
     eta0, eta_dot0 = f.record.eta[0], seen["plant0_eta_dot"]
     back = np.array([3, 2, 1])[:, None] * (1.0 / 400.0)
-    np.testing.assert_allclose(states[:3], eta0 - back * eta_dot0, rtol=0, atol=1e-12)  # on its glide before t = 0
+    np.testing.assert_allclose(
+        states[:3], eta0 - back * eta_dot0, rtol=0, atol=1e-12
+    )  # on its glide before t = 0
     assert seen["loop"].state_delay_ticks == 3 and seen["loop"].actuator_lag_s == 0.0
     undelayed = fly(RunSpec(A, P, duration_s=0.5))
     assert np.abs(undelayed.record.eta - f.record.eta).max() > 1e-9
@@ -83,7 +94,9 @@ def test_the_lag_reaches_the_plant(monkeypatch) -> None:
     lagged = fly(RunSpec(A, P, duration_s=0.2, lag_s=0.05))
     assert seen["plant"].config.thruster_time_constant_s == 0.05
     assert seen["plant"].thrusters.time_constant_s == 0.05
-    assert seen["loop"].actuator_lag_s == 0.05 and seen["loop"].state_delay_ticks == 0  # the controller is told
+    assert (
+        seen["loop"].actuator_lag_s == 0.05 and seen["loop"].state_delay_ticks == 0
+    )  # the controller is told
     ideal = fly(RunSpec(A, P, duration_s=0.2))
     assert seen["plant"].thrusters.time_constant_s == 0.0
     # one tick after the first command, the lagged thrust is a fraction of the instantaneous one
@@ -114,7 +127,9 @@ def test_pid_matched_and_rho_inf_reach_the_controller(monkeypatch) -> None:
     funnel = replace(g.funnel, rho_inf=(0.01,) * 6)
     assert seen["gains"] == PIDGains.bandwidth_matched(funnel, g.adaptive)
     fly(RunSpec(A, P, duration_s=0.1, rho_inf=0.06))
-    assert seen["gains"].funnel.rho_inf == (0.06,) * 6 and min(seen["gains"].funnel.rho0_min) == pytest.approx(0.12)
+    assert seen["gains"].funnel.rho_inf == (0.06,) * 6 and min(
+        seen["gains"].funnel.rho0_min
+    ) == pytest.approx(0.12)
 
 
 def test_the_declared_funnel_is_written_from_the_spec_before_the_run() -> None:
@@ -132,9 +147,27 @@ def test_stop_on_violation_ends_a_lost_run_early() -> None:
 
 def test_results_json_carries_the_interface_fields(tmp_path) -> None:
     """A short campaign (ρ∞ 40 mm so that the funnel converges within 16 s) through the CLI."""
-    rc = sil_cli.main(["paper", "--case", "abrupt", "--controllers", "PPATC", "PID-matched", "--no-sweeps",
-                       "--duration", "16", "--rho-inf", "0.04", "--workers", "1", "--loop", "realistic",
-                       "--out", str(tmp_path)])  # fmt: skip
+    rc = sil_cli.main(
+        [
+            "paper",
+            "--case",
+            "abrupt",
+            "--controllers",
+            "PPATC",
+            "PID-matched",
+            "--no-sweeps",
+            "--duration",
+            "16",
+            "--rho-inf",
+            "0.04",
+            "--workers",
+            "1",
+            "--loop",
+            "realistic",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert rc == 0
     doc = json.loads((tmp_path / "results.json").read_text())
     assert doc["config"]["loop"] == "realistic" and doc["config"]["thruster_lag_s"] == 0.05
@@ -142,7 +175,10 @@ def test_results_json_carries_the_interface_fields(tmp_path) -> None:
     for name in ("PPATC", "PID-matched"):
         run_ = doc["cases"]["abrupt"][name]
         assert set(run_["declared_funnel"]) == {"rho0", "k", "rho_inf", "delta", "engaged_at_s"}
-        assert run_["declared_funnel"]["rho_inf"] == [0.04] * 6 and run_["declared_funnel"]["engaged_at_s"] == 0.0
+        assert (
+            run_["declared_funnel"]["rho_inf"] == [0.04] * 6
+            and run_["declared_funnel"]["engaged_at_s"] == 0.0
+        )
         assert isinstance(run_["violations"], int) and isinstance(run_["rearms"], int)
         assert len(run_["max_true_error_after_convergence"]) == 6
         assert run_["loop"]["name"] == "realistic"

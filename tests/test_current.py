@@ -80,9 +80,16 @@ def test_disabled_current_is_zero_and_noise_free_current_relaxes_to_its_mean():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"mu_per_s": 0.0}, {"mu_per_s": float("nan")}, {"noise_variance": -1.0}, {"bound_m_s": 0.0},
-     {"direction_ned": (0.0, 0.0, 0.0)}, {"direction_ned": (1.0, 0.0)}, {"initial_m_s": float("inf")}],
-)  # fmt: skip
+    [
+        {"mu_per_s": 0.0},
+        {"mu_per_s": float("nan")},
+        {"noise_variance": -1.0},
+        {"bound_m_s": 0.0},
+        {"direction_ned": (0.0, 0.0, 0.0)},
+        {"direction_ned": (1.0, 0.0)},
+        {"initial_m_s": float("inf")},
+    ],
+)
 def test_bad_config_is_refused(kwargs):
     with pytest.raises(ValueError):
         CurrentConfig(**kwargs)

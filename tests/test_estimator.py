@@ -53,9 +53,15 @@ def _tau_command(t: float) -> np.ndarray:
     """Surge, heave and yaw make a descending spiral (≈0.3 m/s, 0.5 m/s down, ≈0.1 rad/s);
     the slow sinusoids excite every degree of freedom."""
     return np.array(
-        [6 + 2 * math.sin(0.3 * t), 1.5 * math.sin(0.2 * t), 42 + 3 * math.sin(0.25 * t),
-         math.sin(0.5 * t), math.cos(0.4 * t), 9 + 2 * math.sin(0.15 * t)]
-    )  # fmt: skip
+        [
+            6 + 2 * math.sin(0.3 * t),
+            1.5 * math.sin(0.2 * t),
+            42 + 3 * math.sin(0.25 * t),
+            math.sin(0.5 * t),
+            math.cos(0.4 * t),
+            9 + 2 * math.sin(0.15 * t),
+        ]
+    )
 
 
 @dataclass
@@ -77,8 +83,13 @@ class Run:
         return self.t >= t0
 
 
-_KIND = {ImuSample: SensorKind.IMU, HeadingSample: SensorKind.HEADING, DepthSample: SensorKind.DEPTH,
-         DvlSample: SensorKind.DVL, UsblFix: SensorKind.USBL}  # fmt: skip
+_KIND = {
+    ImuSample: SensorKind.IMU,
+    HeadingSample: SensorKind.HEADING,
+    DepthSample: SensorKind.DEPTH,
+    DvlSample: SensorKind.DVL,
+    UsblFix: SensorKind.USBL,
+}
 
 
 def simulate(
@@ -195,8 +206,20 @@ def simulate(
         x = x + DT / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         tau_applied = tau_applied + lag * (tau_prev - tau_applied)
 
-    return Run(out_t, truth, eta_err, eta_dot_err, cov_diag, nees_pos, nees_vel, np.array(raw), outcomes,
-               extra_out, healthy, nav)  # fmt: skip
+    return Run(
+        out_t,
+        truth,
+        eta_err,
+        eta_dot_err,
+        cov_diag,
+        nees_pos,
+        nees_vel,
+        np.array(raw),
+        outcomes,
+        extra_out,
+        healthy,
+        nav,
+    )
 
 
 # Outliers injected into the first Monte Carlo run, on top of the normal records:
@@ -217,7 +240,8 @@ def _inject_outliers(k: int, truth: np.ndarray, _nav: NavFilter) -> list:
 @pytest.fixture(scope="module")
 def monte_carlo() -> list[Run]:
     return [
-        simulate(seed, MC_DURATION_S, inject=_inject_outliers if seed == MC_SEEDS[0] else None) for seed in MC_SEEDS
+        simulate(seed, MC_DURATION_S, inject=_inject_outliers if seed == MC_SEEDS[0] else None)
+        for seed in MC_SEEDS
     ]
 
 
@@ -244,16 +268,22 @@ def test_nees_is_within_its_chi_square_bounds(monte_carlo, quantity):
     USBL averaging; velocity ~0.2 s: every 1 Hz sample counts). Two checks: ε̄ inside the
     two-sided 95 % interval, and the single samples inside theirs in at least 90 % of cases
     (95 % expected)."""
-    nees = np.array([(r.nees_pos if quantity == "position" else r.nees_vel)[_sample_ticks(r)] for r in monte_carlo])
+    nees = np.array(
+        [(r.nees_pos if quantity == "position" else r.nees_vel)[_sample_ticks(r)] for r in monte_carlo]
+    )
     err = [r.eta_err[:, :3] if quantity == "position" else r.eta_dot_err[:, :3] for r in monte_carlo]
-    tau = max(_correlation_time_s(e[r.after(SETTLE_S), i]) for e, r in zip(err, monte_carlo) for i in range(3))
+    tau = max(
+        _correlation_time_s(e[r.after(SETTLE_S), i]) for e, r in zip(err, monte_carlo) for i in range(3)
+    )
     m, samples = nees.shape
     n_eff = min(samples, max(1, int((MC_DURATION_S - SETTLE_S) / (2.0 * tau))))
     dof = 3 * m * n_eff
     lo, hi = chi2.ppf(0.025, dof) / (m * n_eff), chi2.ppf(0.975, dof) / (m * n_eff)
     inside = np.mean((nees >= chi2.ppf(0.025, 3)) & (nees <= chi2.ppf(0.975, 3)))
-    print(f"\n{quantity} NEES: mean {nees.mean():.2f} (95 % bounds {lo:.2f}..{hi:.2f}, tau {tau:.2f} s, "
-          f"{m} runs x {n_eff} independent samples); single samples inside their bounds: {inside:.1%}")  # fmt: skip
+    print(
+        f"\n{quantity} NEES: mean {nees.mean():.2f} (95 % bounds {lo:.2f}..{hi:.2f}, tau {tau:.2f} s, "
+        f"{m} runs x {n_eff} independent samples); single samples inside their bounds: {inside:.1%}"
+    )
     assert lo <= nees.mean() <= hi
     assert inside >= 0.90
 
@@ -266,16 +296,25 @@ def test_position_accuracy_meets_the_sensor_physics_bound(monte_carlo):
     bound ignores turbulence and heading error) and at least 3x better than the raw USBL fixes."""
     p = PARAMS
     q = p.dvl_noise_m_s**2 / p.dvl_rate_hz
-    usbl_sigma = np.sqrt(np.mean([p.usbl_sigma_m(float(np.linalg.norm(r.truth[k, :3])))**2
-                                  for r in monte_carlo for k in _sample_ticks(r)]))  # fmt: skip
+    usbl_sigma = np.sqrt(
+        np.mean(
+            [
+                p.usbl_sigma_m(float(np.linalg.norm(r.truth[k, :3]))) ** 2
+                for r in monte_carlo
+                for k in _sample_ticks(r)
+            ]
+        )
+    )
     bound_h = (q * usbl_sigma**2 / p.usbl_rate_hz) ** 0.25
     bound_z = (q * p.depth_noise_m**2 / p.depth_rate_hz) ** 0.25
     err = np.concatenate([r.eta_err[r.after(SETTLE_S), :3] for r in monte_carlo])
     rms = np.sqrt(np.mean(err**2, axis=0))
     raw = np.sqrt(np.mean(np.concatenate([r.usbl_raw_err for r in monte_carlo])[:, :2] ** 2))
-    print(f"\nposition RMS x {100 * rms[0]:.2f} cm, y {100 * rms[1]:.2f} cm, z {100 * rms[2]:.2f} cm; "
-          f"bound (q r)^1/4: horizontal {100 * bound_h:.2f} cm, vertical {100 * bound_z:.2f} cm; "
-          f"raw USBL RMS {100 * raw:.1f} cm")  # fmt: skip
+    print(
+        f"\nposition RMS x {100 * rms[0]:.2f} cm, y {100 * rms[1]:.2f} cm, z {100 * rms[2]:.2f} cm; "
+        f"bound (q r)^1/4: horizontal {100 * bound_h:.2f} cm, vertical {100 * bound_z:.2f} cm; "
+        f"raw USBL RMS {100 * raw:.1f} cm"
+    )
     assert rms[0] <= 2.0 * bound_h and rms[1] <= 2.0 * bound_h
     assert rms[2] <= 2.0 * bound_z
     assert max(rms[:2]) <= raw / 3.0

@@ -26,16 +26,49 @@ def test_the_points_vary_one_factor_at_a_time_around_the_baseline() -> None:
 def test_a_tiny_sweep_writes_its_json_and_figure_and_never_holds_a_violated_rung(tmp_path) -> None:
     """Two rungs, 2 s: a 20-tick (50 ms) state delay loses both rungs at once; a 1 s thruster lag
     loses 2 mm and holds 50 mm; the undelayed loop holds both in 2 s (the funnel is still wide)."""
-    rc = sil_cli.main(["feasibility", "--out", str(tmp_path), "--duration", "2", "--ladder", "2", "50",
-                       "--lags-ms", "50", "1000", "--delays", "0", "20", "--rates", "400", "--sensors", "perfect",
-                       "default", "--full-ladder"])  # fmt: skip
+    rc = sil_cli.main(
+        [
+            "feasibility",
+            "--out",
+            str(tmp_path),
+            "--duration",
+            "2",
+            "--ladder",
+            "2",
+            "50",
+            "--lags-ms",
+            "50",
+            "1000",
+            "--delays",
+            "0",
+            "20",
+            "--rates",
+            "400",
+            "--sensors",
+            "perfect",
+            "default",
+            "--full-ladder",
+        ]
+    )
     assert rc == 0 and (tmp_path / "feasibility.png").stat().st_size > 0
     doc = json.loads((tmp_path / "feasibility.json").read_text())
-    assert doc["ladder_mm"] == [2.0, 50.0] and doc["case"] == "abrupt" and doc["baseline"]["state_delay_ticks"] == 1
+    assert (
+        doc["ladder_mm"] == [2.0, 50.0]
+        and doc["case"] == "abrupt"
+        and doc["baseline"]["state_delay_ticks"] == 1
+    )
     rows = {(r["factor"], r["state_delay_ticks"], r["sensors"]): r for r in doc["points"]}
     for row in doc["points"]:
-        assert {"factor", "thruster_lag_s", "state_delay_ticks", "sensors", "loop_rate_hz", "rungs",
-                "tightest_held_mm", "not_run"} <= set(row)  # fmt: skip
+        assert {
+            "factor",
+            "thruster_lag_s",
+            "state_delay_ticks",
+            "sensors",
+            "loop_rate_hz",
+            "rungs",
+            "tightest_held_mm",
+            "not_run",
+        } <= set(row)
         for rung in row["rungs"]:
             assert rung["held"] == (rung["violations"] == 0 and rung["rearms"] == 0)
         held = [r["rho_inf_mm"] for r in row["rungs"] if r["held"]]

@@ -65,7 +65,9 @@ def test_transform_matches_eq7_and_hand_value() -> None:
         for positive in (True, False):
             a, b = branch_bounds(np.array([delta]), np.array([1.0 if positive else -1.0]))
             for eps in (-3.0, -0.4, 0.0, 0.7, 2.5):
-                assert transform(np.array([eps]), a, b)[0] == pytest.approx(paper_S(eps, delta, positive), abs=1e-14)
+                assert transform(np.array([eps]), a, b)[0] == pytest.approx(
+                    paper_S(eps, delta, positive), abs=1e-14
+                )
 
 
 def test_inverse_matches_eq10_and_hand_values() -> None:
@@ -76,7 +78,9 @@ def test_inverse_matches_eq10_and_hand_values() -> None:
     assert inverse(np.array([0.45]), a[:1], b[:1])[0] == pytest.approx(0.0, abs=1e-15)
     for z in (-0.09, 0.0, 0.3, 0.99):
         assert inverse(np.array([z]), a[:1], b[:1])[0] == pytest.approx(paper_S_inv(z, 0.1, True), abs=1e-14)
-        assert inverse(np.array([-z]), a[1:], b[1:])[0] == pytest.approx(paper_S_inv(-z, 0.1, False), abs=1e-14)
+        assert inverse(np.array([-z]), a[1:], b[1:])[0] == pytest.approx(
+            paper_S_inv(-z, 0.1, False), abs=1e-14
+        )
 
 
 @settings(max_examples=200, deadline=None)
@@ -108,7 +112,7 @@ def test_slope_at_the_settling_point_gives_r_of_design_md() -> None:
     """r = 2/((1 + δ) ρ∞) = 519 /m at ε = 0 with the paper's ρ∞ (design.md: r ≈ 500)."""
     a, b = branch_bounds(np.array([0.1]), np.array([1.0]))
     assert inverse_slope(np.array([0.45]), a, b)[0] / 0.0035 == pytest.approx(2.0 / (1.1 * 0.0035))
-    assert 2.0 / (1.1 * 0.0035) == pytest.approx(519.48, abs=0.01)
+    assert pytest.approx(519.48, abs=0.01) == 2.0 / (1.1 * 0.0035)
 
 
 def test_engagement_sets_rho0_and_branch_from_the_error() -> None:

@@ -109,11 +109,16 @@ class Announcements:
         return [t for t in self.texts if word in t[1]]
 
 
-def vehicle(fs: FunnelFailsafeAction = FunnelFailsafeAction.WARN, funnel: FunnelSpec = FunnelSpec(),
-            sigma: float = 0.0, widen: bool = True) -> tuple[Autopilot, Estimator, Announcements]:
+def vehicle(
+    fs: FunnelFailsafeAction = FunnelFailsafeAction.WARN,
+    funnel: FunnelSpec = FunnelSpec(),
+    sigma: float = 0.0,
+    widen: bool = True,
+) -> tuple[Autopilot, Estimator, Announcements]:
     estimator = EstimatorKind.PERFECT if sigma == 0.0 else EstimatorKind.NAV_FILTER
-    config = AutopilotConfig(rate_hz=RATE, gains=PPATCGains(funnel=funnel), estimator=estimator, fs_funnel=fs,
-                             funnel_widen=widen)
+    config = AutopilotConfig(
+        rate_hz=RATE, gains=PPATCGains(funnel=funnel), estimator=estimator, fs_funnel=fs, funnel_widen=widen
+    )
     app = Autopilot(config, Sensors(), Bus())
     est = Estimator(sigma)
     app.estimator = est  # type: ignore[assignment]
@@ -142,8 +147,12 @@ def test_a_rearm_is_announced_at_warning_counted_per_dof_and_rate_limited() -> N
     est.eta[0] = 0.3  # surge far outside the funnel: the sample leaves it, the DOF is re-armed
     run(app, est, 1.0, 1.2)
     texts = tel.containing("Funnel:")
-    assert texts == [(mavlink.MAV_SEVERITY_WARNING,
-                      "Funnel: surge left the funnel at t=1.00 s, re-armed (1 since engagement)")]
+    assert texts == [
+        (
+            mavlink.MAV_SEVERITY_WARNING,
+            "Funnel: surge left the funnel at t=1.00 s, re-armed (1 since engagement)",
+        )
+    ]
     est.eta[4] = 0.4  # pitch too, within the second: counted, held back
     run(app, est, 1.2, 1.5)
     assert len(tel.containing("Funnel:")) == 1
@@ -163,9 +172,11 @@ def test_held_rearms_are_counted_in_the_next_message() -> None:
     app._count_rearms(2.5, np.array([0, 1, 1, 0, 0, 0]), "left the funnel")
     app._count_rearms(3.1, np.array([0, 0, 0, 0, 0, 1]), "left the funnel")
     texts = [t for _, t in tel.containing("Funnel:")]
-    assert texts == ["Funnel: surge left the funnel at t=2.00 s, re-armed (1 since engagement)",
-                     "Funnel: yaw left the funnel at t=3.10 s, re-armed (4 since engagement; 2 more since the last "
-                     "message (sway, heave))"]
+    assert texts == [
+        "Funnel: surge left the funnel at t=2.00 s, re-armed (1 since engagement)",
+        "Funnel: yaw left the funnel at t=3.10 s, re-armed (4 since engagement; 2 more since the last "
+        "message (sway, heave))",
+    ]
 
 
 def test_the_funnel_stream_and_the_log_carry_the_cumulative_count(tmp_path) -> None:
@@ -184,8 +195,13 @@ def test_the_funnel_stream_and_the_log_carry_the_cumulative_count(tmp_path) -> N
     assert funnel_rearms(old) is None  # a FUNNEL from before the layout: no count, not a count of 0
 
 
-@pytest.mark.parametrize(("fs", "mode", "word"), [(FunnelFailsafeAction.HOLD, FlightMode.HOLD, "holding position"),
-                                                  (FunnelFailsafeAction.SURFACE, FlightMode.SURFACE, "surfacing")])
+@pytest.mark.parametrize(
+    ("fs", "mode", "word"),
+    [
+        (FunnelFailsafeAction.HOLD, FlightMode.HOLD, "holding position"),
+        (FunnelFailsafeAction.SURFACE, FlightMode.SURFACE, "surfacing"),
+    ],
+)
 def test_fs_funnel_holds_or_surfaces_once_at_critical(fs, mode, word) -> None:
     app, est, tel = vehicle(fs)
     app.mission_changed(spiral_items(paper_spiral(60.0)))
@@ -204,7 +220,9 @@ def test_fs_funnel_holds_or_surfaces_once_at_critical(fs, mode, word) -> None:
     est.eta[2] = 1.0  # another loss: announced, no second failsafe
     run(app, est, 1.5, 2.0)
     assert len([t for s, t in tel.texts if s == mavlink.MAV_SEVERITY_CRITICAL]) == 1
-    assert app.set_mode(FlightMode.HOLD) == [] and not app.failsafe & Failsafe.FUNNEL  # the operator clears it
+    assert (
+        app.set_mode(FlightMode.HOLD) == [] and not app.failsafe & Failsafe.FUNNEL
+    )  # the operator clears it
     assert tel.texts[-1] == (mavlink.MAV_SEVERITY_CRITICAL, "Failsafe cleared: funnel")
 
 
@@ -212,7 +230,7 @@ def test_fs_funnel_is_a_validated_parameter_read_live() -> None:
     store = ParamStore()
     assert store.get(P.FS_FUNNEL) == 0
     assert not store.set("FS_FUNNEL", 3).ok and not store.set("FS_FUNNEL", 1.5).ok
-    app, est, tel = vehicle()
+    app, est, _tel = vehicle()
     app.params = store
     assert store.set("FS_FUNNEL", 2).ok
     armed_in_hold(app, est)
@@ -229,9 +247,13 @@ def test_a_new_leg_rearms_only_the_dofs_outside_the_funnel_and_is_no_failsafe() 
     ref = hold_reference(np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0]))  # the new leg's reference: sway jumps
     app._new_leg(1.0, type("S", (), {"eta": est.eta})(), ref, f)
     assert f.events.tolist() == [0, 1, 0, 0, 0, 0]
-    assert f.rho0[1] == pytest.approx(0.3 / f.spec.z_engage) and np.delete(f.rho0, 1) == pytest.approx(np.delete(rho0, 1))
+    assert f.rho0[1] == pytest.approx(0.3 / f.spec.z_engage) and np.delete(f.rho0, 1) == pytest.approx(
+        np.delete(rho0, 1)
+    )
     assert app.snapshot().funnel_rearms.tolist() == [0, 1, 0, 0, 0, 0]
-    assert tel.containing("Funnel:")[-1][1].startswith("Funnel: sway outside the funnel at a new leg at t=1.00 s")
+    assert tel.containing("Funnel:")[-1][1].startswith(
+        "Funnel: sway outside the funnel at a new leg at t=1.00 s"
+    )
     assert not app.failsafe and app.mode is FlightMode.HOLD
     app._new_leg(1.01, type("S", (), {"eta": est.eta})(), hold_reference(est.eta), f)  # continuous: nothing
     assert f.events.tolist() == [0, 1, 0, 0, 0, 0]
@@ -269,13 +291,17 @@ def test_flight_funnel_widens_to_n_sigma_per_dof() -> None:
 
 def test_a_funnel_tighter_than_the_navigation_is_refused_with_the_figure() -> None:
     sigma = np.array([0.024, 0.024, 0.004, 0.002, 0.002, 0.01])
-    assert funnel_refusal(0.0035, sigma, 3.0) == ("PPA_RHO_INF 0.0035 m tighter than 3 sigma = 0.072 m of the "
-                                                  "navigation in x (and in y, z, roll, pitch, yaw)")
+    assert funnel_refusal(0.0035, sigma, 3.0) == (
+        "PPA_RHO_INF 0.0035 m tighter than 3 sigma = 0.072 m of the "
+        "navigation in x (and in y, z, roll, pitch, yaw)"
+    )
     assert funnel_refusal(0.1, sigma, 3.0) == ""
-    app, est, tel = vehicle(sigma=0.024, widen=False)
+    app, est, _tel = vehicle(sigma=0.024, widen=False)
     run(app, est, 0.0, 0.2)  # the filter's σ sampled
     assert app.funnel_failures() == [funnel_refusal(0.0035, np.full(6, 0.024), 3.0)]
-    assert app.check_param("PPA_RHO_INF", 0.001).startswith("PPA_RHO_INF = 0.001: PPA_RHO_INF 0.001 m tighter")
+    assert app.check_param("PPA_RHO_INF", 0.001).startswith(
+        "PPA_RHO_INF = 0.001: PPA_RHO_INF 0.001 m tighter"
+    )
     assert app.check_param("PPA_RHO_INF", 0.08) == ""
     assert app.check_param("PPA_RHO_NSIG", 0.1) == ""  # 0.1 σ = 2.4 mm: 3.5 mm is wide enough
     assert app.check_param("FS_FUNNEL", 1) == ""
@@ -292,7 +318,9 @@ def test_a_funnel_tighter_than_the_navigation_is_refused_with_the_figure() -> No
     run(wide, est2, 0.2, 0.3)
     assert wide.controller.funnel.spec.rho_inf == pytest.approx([0.072] * 6)
     assert wide.snapshot().funnel_rho_inf == pytest.approx([0.072] * 6)
-    assert tel2_texts(wide)[-1].startswith("Funnel: provisional until the navigation settles: rho_inf widened")
+    assert tel2_texts(wide)[-1].startswith(
+        "Funnel: provisional until the navigation settles: rho_inf widened"
+    )
     est2.cov = np.eye(12) * 0.02**2  # the filter settles at a smaller σ: the funnel is declared on it
     run(wide, est2, 0.3, 6.0)
     assert wide.navigation_settled() and not wide._funnel_provisional
@@ -310,8 +338,14 @@ def test_a_param_set_the_navigation_cannot_fly_is_refused_over_mavlink() -> None
 
     store = ParamStore()
     sent, texts = [], []
-    service = ParamService(store, lambda e, m: None, sent.append, lambda s, t: texts.append(t), lambda r: None,
-                           lambda name, value: "too tight" if name == "PPA_RHO_INF" and value < 0.01 else "")
+    service = ParamService(
+        store,
+        lambda e, m: None,
+        sent.append,
+        lambda s, t: texts.append(t),
+        lambda r: None,
+        lambda name, value: "too tight" if name == "PPA_RHO_INF" and value < 0.01 else "",
+    )
     service.set(mavlink.MAVLink_param_set_message(1, 1, b"PPA_RHO_INF", 0.001, mavlink.MAV_PARAM_TYPE_REAL32))
     assert store.get(P.PPA_RHO_INF) == pytest.approx(0.0035) and texts == ["Refused too tight"]
     assert sent[-1].param_value == pytest.approx(0.0035)  # the old value echoed

@@ -81,8 +81,21 @@ def test_the_builder_gives_the_vehicles_own_paper_spiral_items() -> None:
     turns = 3.0
     spec = paper_spiral(turns * 2 * math.pi / 0.1)
     ours = spiral_items(spec)
-    theirs = tuple(MissionItem(it.command, it.frame, f32(it.param1), f32(it.param2), f32(it.param3), f32(it.param4),
-                               it.x, it.y, f32(it.z), it.autocontinue) for it in paper_spiral_items(turns))  # fmt: skip
+    theirs = tuple(
+        MissionItem(
+            it.command,
+            it.frame,
+            f32(it.param1),
+            f32(it.param2),
+            f32(it.param3),
+            f32(it.param4),
+            it.x,
+            it.y,
+            f32(it.z),
+            it.autocontinue,
+        )
+        for it in paper_spiral_items(turns)
+    )
     assert ours[0].param4 == theirs[0].param4 == 0.0
     assert same_items(ours, theirs)
 
@@ -105,14 +118,17 @@ def test_a_spiral_given_by_speed_turns_clockwise_and_ends_at_its_depth() -> None
     assert legs[-1].leg.reference(math.inf).eta_d[2] == pytest.approx(20.0, abs=1e-5)  # at rest at its depth
 
 
-@pytest.mark.parametrize("kw, message", [
-    (dict(angular_rate_rad_s=0.1, speed_m_s=0.2), "not both"),
-    (dict(), "not both"),
-    (dict(angular_rate_rad_s=-0.1), "positive"),
-    (dict(angular_rate_rad_s=0.1, end_depth_m=-1.0), "below the start depth"),
-    (dict(angular_rate_rad_s=math.nan), "positive"),
-    (dict(angular_rate_rad_s=0.1, radius_m=0.0), "radius"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        (dict(angular_rate_rad_s=0.1, speed_m_s=0.2), "not both"),
+        (dict(), "not both"),
+        (dict(angular_rate_rad_s=-0.1), "positive"),
+        (dict(angular_rate_rad_s=0.1, end_depth_m=-1.0), "below the start depth"),
+        (dict(angular_rate_rad_s=math.nan), "positive"),
+        (dict(angular_rate_rad_s=0.1, radius_m=0.0), "radius"),
+    ],
+)
 def test_a_spiral_that_cannot_be_flown_is_refused_with_its_reason(kw: dict, message: str) -> None:
     args = dict(centre_north_m=0.0, centre_east_m=0.0, radius_m=2.0, descent_m_s=0.5, end_depth_m=10.0) | kw
     with pytest.raises(ValueError, match=message):
@@ -156,25 +172,34 @@ def test_the_plan_we_write_has_qgroundcontrols_structure() -> None:
     assert len(first["params"]) == 7 and first["params"][5] == 4.0
 
 
-@pytest.mark.parametrize("text, where", [
-    ("QGC WPL 100\n", "QGC WPL 110"),
-    ("QGC WPL 110\n0\t0\t1\t16\t0\t0\t0\t0\t0\t0\t0\n", "line 2: expected 12"),
-    ("QGC WPL 110\n1\t0\t1\t16\t0\t0\t0\t0\t0\t0\t0\t1\n", "line 2: item number 1, expected 0"),
-    ("QGC WPL 110\n0\t0\t1\t16\tx\t0\t0\t0\t0\t0\t0\t1\n", "line 2: a column is not a number"),
-    ("QGC WPL 110\n0\t0\t1\t16\t0\t0\t0\t0\t1e12\t0\t0\t1\n", "line 2: coordinate"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "text, where",
+    [
+        ("QGC WPL 100\n", "QGC WPL 110"),
+        ("QGC WPL 110\n0\t0\t1\t16\t0\t0\t0\t0\t0\t0\t0\n", "line 2: expected 12"),
+        ("QGC WPL 110\n1\t0\t1\t16\t0\t0\t0\t0\t0\t0\t0\t1\n", "line 2: item number 1, expected 0"),
+        ("QGC WPL 110\n0\t0\t1\t16\tx\t0\t0\t0\t0\t0\t0\t1\n", "line 2: a column is not a number"),
+        ("QGC WPL 110\n0\t0\t1\t16\t0\t0\t0\t0\t1e12\t0\t0\t1\n", "line 2: coordinate"),
+    ],
+)
 def test_a_bad_waypoints_file_names_its_line(text: str, where: str) -> None:
     with pytest.raises(FileFormatError, match=where):
         from_waypoints(text, "bad.waypoints")
 
 
-@pytest.mark.parametrize("text, where", [
-    ("{", "not JSON"),
-    ('{"fileType": "Mission"}', "fileType"),
-    ('{"fileType": "Plan", "mission": {}}', "mission.items"),
-    ('{"fileType": "Plan", "mission": {"items": [{"type": "ComplexItem"}]}}', "item 1: type 'ComplexItem'"),
-    ('{"fileType": "Plan", "mission": {"items": [{"type": "SimpleItem", "params": [1]}]}}', "7 numbers"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "text, where",
+    [
+        ("{", "not JSON"),
+        ('{"fileType": "Mission"}', "fileType"),
+        ('{"fileType": "Plan", "mission": {}}', "mission.items"),
+        (
+            '{"fileType": "Plan", "mission": {"items": [{"type": "ComplexItem"}]}}',
+            "item 1: type 'ComplexItem'",
+        ),
+        ('{"fileType": "Plan", "mission": {"items": [{"type": "SimpleItem", "params": [1]}]}}', "7 numbers"),
+    ],
+)
 def test_a_bad_plan_file_says_what_is_wrong(text: str, where: str) -> None:
     with pytest.raises(FileFormatError, match=where):
         from_plan(text, "bad.plan")

@@ -30,8 +30,11 @@ LOCAL = mavlink.MAV_FRAME_LOCAL_NED
 
 @pytest.fixture
 def station(tmp_path: Path):
-    gs, vt = station_for(lambda url: VehicleThread(ConfirmingVehicle(), [url], param_file=tmp_path / "v.parm",
-                                                   mission_file=tmp_path / "v.waypoints"))  # fmt: skip
+    gs, vt = station_for(
+        lambda url: VehicleThread(
+            ConfirmingVehicle(), [url], param_file=tmp_path / "v.parm", mission_file=tmp_path / "v.waypoints"
+        )
+    )
     yield gs, vt
     gs.close()
     vt.stop()
@@ -65,10 +68,20 @@ def test_a_spiral_uploaded_and_downloaded_again_is_the_same_item_for_item(statio
 def test_a_long_mission_with_nan_yaws_comes_back_exactly(station) -> None:
     gs, _ = station
     rng = np.random.default_rng(7)
-    items = tuple(MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, LOCAL, float(np.float32(rng.uniform(0, 10))), float(np.float32(0.1)), 0.0,
-                              math.nan if k % 3 == 0 else float(np.float32(rng.uniform(-180, 180))),
-                              int(rng.integers(-10**6, 10**6)), int(rng.integers(-10**6, 10**6)),
-                              float(np.float32(rng.uniform(0, 100)))) for k in range(200))  # fmt: skip
+    items = tuple(
+        MissionItem(
+            mavlink.MAV_CMD_NAV_WAYPOINT,
+            LOCAL,
+            float(np.float32(rng.uniform(0, 10))),
+            float(np.float32(0.1)),
+            0.0,
+            math.nan if k % 3 == 0 else float(np.float32(rng.uniform(-180, 180))),
+            int(rng.integers(-(10**6), 10**6)),
+            int(rng.integers(-(10**6), 10**6)),
+            float(np.float32(rng.uniform(0, 100))),
+        )
+        for k in range(200)
+    )
     gs.missions.upload(items)
     assert same_items(gs.missions.download(), items)
 
@@ -87,17 +100,44 @@ def test_a_bad_item_is_refused_by_name_and_the_old_mission_stays(station) -> Non
 
 def test_cli_mission_spiral_download_show_and_clear(vehicle_url, tmp_path: Path) -> None:
     url, vt = vehicle_url
-    code, out, _ = run_cli("--connect", url, "-q", "mission", "spiral", "--centre", "0", "2", "--radius", "2", "--rate",
-                           "0.1", "--turn", "ccw", "--descent", "0.5144", "--end-depth", "102.88", "--entry-bearing", "90",
-                           "--yaw", "0")  # fmt: skip
+    code, out, _ = run_cli(
+        "--connect",
+        url,
+        "-q",
+        "mission",
+        "spiral",
+        "--centre",
+        "0",
+        "2",
+        "--radius",
+        "2",
+        "--rate",
+        "0.1",
+        "--turn",
+        "ccw",
+        "--descent",
+        "0.5144",
+        "--end-depth",
+        "102.88",
+        "--entry-bearing",
+        "90",
+        "--yaw",
+        "0",
+    )
     assert code == ExitCode.OK, out
-    assert same_items(vt.vehicle.missions[-1], spiral_items(paper_spiral(200.0)))  # the paper's, by its numbers
+    assert same_items(
+        vt.vehicle.missions[-1], spiral_items(paper_spiral(200.0))
+    )  # the paper's, by its numbers
     code, out, _ = run_cli("--connect", url, "-q", "mission", "download", str(tmp_path / "back.plan"))
     assert code == ExitCode.OK and same_items(read_mission(tmp_path / "back.plan"), vt.vehicle.missions[-1])
     code, out, _ = run_cli("--connect", url, "--json", "mission", "show")
     shown = json.loads(out)
     assert shown["ok"] and [i["command"] for i in shown["items"]] == [
-        "MAV_CMD_NAV_WAYPOINT", "MAV_CMD_DO_CHANGE_SPEED", "MAV_CMD_DO_CHANGE_SPEED", "MAV_CMD_NAV_LOITER_TURNS"]
+        "MAV_CMD_NAV_WAYPOINT",
+        "MAV_CMD_DO_CHANGE_SPEED",
+        "MAV_CMD_DO_CHANGE_SPEED",
+        "MAV_CMD_NAV_LOITER_TURNS",
+    ]
     assert shown["items"][3]["params"][2] == -2.0 and shown["items"][3]["y"] == 2.0
     assert run_cli("--connect", url, "mission", "clear")[0] == ExitCode.OK
     assert vt.vehicle.missions[-1] == ()
@@ -135,7 +175,9 @@ def test_mode_start_and_disarm_through_the_library(station) -> None:
     gs.commands.set_mode(FlightMode.HOLD)
     assert gs.commands.start_mission().result_name == "MAV_RESULT_ACCEPTED"
     assert vt.vehicle.mode is FlightMode.AUTO
-    hb = gs.conn.wait(lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == FlightMode.AUTO, 3.0, "AUTO heartbeat")
+    hb = gs.conn.wait(
+        lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == FlightMode.AUTO, 3.0, "AUTO heartbeat"
+    )
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     gs.commands.disarm()
     assert not vt.vehicle.armed
@@ -146,24 +188,44 @@ def test_fault_inject_is_refused_while_disabled_and_accepted_once_enabled(vehicl
     code, _, err = run_cli("--connect", url, "fault", "inject", "--thruster", "1", "--type", "abrupt")
     assert code == ExitCode.REFUSED == 4
     assert "MAV_RESULT_DENIED" in err and "SYS_FAILURE_EN = 1" in err
-    code, out, _ = run_cli("--connect", url, "--json", "fault", "inject", "--thruster", "1", "--type", "abrupt")
+    code, out, _ = run_cli(
+        "--connect", url, "--json", "fault", "inject", "--thruster", "1", "--type", "abrupt"
+    )
     refusal = json.loads(out)
     assert code == 4 and refusal["result"] == "MAV_RESULT_DENIED" and refusal["exit"] == "refused"
     assert vt.vehicle.injected_at == []
 
     assert run_cli("--connect", url, "param", "set", "SYS_FAILURE_EN", "1")[0] == ExitCode.OK
-    code, out, err = run_cli("--connect", url, "--json", "fault", "inject", "--thruster", "3", "--type", "incipient",
-                             "--loss", "0.25", "--tau", "2")  # fmt: skip
+    code, out, err = run_cli(
+        "--connect",
+        url,
+        "--json",
+        "fault",
+        "inject",
+        "--thruster",
+        "3",
+        "--type",
+        "incipient",
+        "--loss",
+        "0.25",
+        "--tau",
+        "2",
+    )
     assert code == ExitCode.OK, err
     assert json.loads(out)["result"] == "MAV_RESULT_ACCEPTED"
-    (_, request), = vt.vehicle.injected_at
+    ((_, request),) = vt.vehicle.injected_at
     assert request.thrusters == (3,) and request.kind is FailureType.SLOW
     assert request.severity == 0.25 and request.time_constant_s == 2.0
     assert run_cli("--connect", url, "fault", "clear")[0] == ExitCode.OK
-    assert vt.vehicle.injected_at[-1][1].kind is FailureType.OK and vt.vehicle.injected_at[-1][1].thrusters == tuple(range(1, 9))
+    assert vt.vehicle.injected_at[-1][1].kind is FailureType.OK and vt.vehicle.injected_at[-1][
+        1
+    ].thrusters == tuple(range(1, 9))
     code, _, err = run_cli("--connect", url, "fault", "inject", "--thruster", "9", "--type", "off")
     assert code == ExitCode.USAGE and "1..8" in err
-    assert run_cli("--connect", url, "fault", "inject", "--thruster", "1", "--type", "melted")[0] == ExitCode.USAGE
+    assert (
+        run_cli("--connect", url, "fault", "inject", "--thruster", "1", "--type", "melted")[0]
+        == ExitCode.USAGE
+    )
 
 
 # --- parameters -----------------------------------------------------------------------------------
@@ -185,12 +247,16 @@ def test_param_set_get_save_and_load(vehicle_url, tmp_path: Path) -> None:
     assert reread == {d.name: params.raw(i) for i, d in enumerate(params.registry)}  # exact as float32
 
     edited = saved.read_text().replace("PPA_K2           40", "PPA_K2           35.5")
-    (tmp_path / "edited.parm").write_text(edited + "FS_GCS_TIMEOUT,7.5  # MAVProxy accepts commas\nNOT_A_PARAM 1\n")
+    (tmp_path / "edited.parm").write_text(
+        edited + "FS_GCS_TIMEOUT,7.5  # MAVProxy accepts commas\nNOT_A_PARAM 1\n"
+    )
     code, out, _ = run_cli("--connect", url, "--json", "param", "load", str(tmp_path / "edited.parm"))
     report = json.loads(out)
     assert code == ExitCode.OK and set(report["changed"]) == {"PPA_K2", "FS_GCS_TIMEOUT"}
     assert report["unknown"] == ["NOT_A_PARAM"]
-    assert params.raw(params.index_of("PPA_K2")) == 35.5 and params.raw(params.index_of("FS_GCS_TIMEOUT")) == 7.5
+    assert (
+        params.raw(params.index_of("PPA_K2")) == 35.5 and params.raw(params.index_of("FS_GCS_TIMEOUT")) == 7.5
+    )
     (tmp_path / "broken.parm").write_text("PPA_K2 forty\n")
     code, _, err = run_cli("--connect", url, "param", "load", str(tmp_path / "broken.parm"))
     assert code == ExitCode.BAD_FILE and "line 1" in err
@@ -215,7 +281,9 @@ def test_no_vehicle_says_what_was_heard_instead() -> None:
         with pytest.raises(NoVehicle) as info:
             conn.wait_heartbeat(0.3)
         assert info.value.exit_code == ExitCode.NO_VEHICLE
-        assert "vehicle HEARTBEAT" in str(info.value) and "system 200 component 190: 3 HEARTBEAT" in str(info.value)
+        assert "vehicle HEARTBEAT" in str(info.value) and "system 200 component 190: 3 HEARTBEAT" in str(
+            info.value
+        )
     finally:
         conn.close()
         other.close()
@@ -230,7 +298,11 @@ def test_status_shows_mode_funnel_thrusters_and_loop(vehicle_url) -> None:
     assert "HOLD  disarmed" in out and "surge" in out and "T8 +1.00" in out and "loop 400 Hz" in out
     code, out, _ = run_cli("--connect", url, "--json", "status")
     status = json.loads(out)["status"]
-    assert status["funnel"]["upper"] == pytest.approx([0.0035] * 6) and status["position_ned_m"] == [1.0, 2.0, 3.0]
+    assert status["funnel"]["upper"] == pytest.approx([0.0035] * 6) and status["position_ned_m"] == [
+        1.0,
+        2.0,
+        3.0,
+    ]
 
 
 def _commands(parser, path: tuple[str, ...] = ()):
@@ -245,7 +317,13 @@ def _commands(parser, path: tuple[str, ...] = ()):
 def test_every_command_shows_an_example_that_parses_and_the_exit_codes() -> None:
     parser = cli.build_parser()
     commands = dict(_commands(parser))
-    assert {("mission", "spiral"), ("fault", "inject"), ("param", "load"), ("signing", "setup"), ("plot",)} <= set(commands)
+    assert {
+        ("mission", "spiral"),
+        ("fault", "inject"),
+        ("param", "load"),
+        ("signing", "setup"),
+        ("plot",),
+    } <= set(commands)
     for path, p in commands.items():
         if path == ("can-decode",):  # thruster_bus.decode's own parser and help
             continue
@@ -267,25 +345,48 @@ def test_json_before_or_after_the_command_and_for_usage_errors(tmp_path: Path) -
     for argv in (("--json", "report", missing), ("report", missing, "--json")):
         code, out, err = run_cli(*argv)
         reply = json.loads(out)
-        assert code == ExitCode.BAD_FILE and reply == {"ok": False, "error": f"{missing}: cannot read: No such file or directory",
-                                                       "exit_code": 6, "exit": "bad_file"} and err == "", argv  # fmt: skip
+        assert (
+            code == ExitCode.BAD_FILE
+            and reply
+            == {
+                "ok": False,
+                "error": f"{missing}: cannot read: No such file or directory",
+                "exit_code": 6,
+                "exit": "bad_file",
+            }
+            and err == ""
+        ), argv
     code, out, _ = run_cli("--json", "fault", "inject", "--thruster", "1", "--type", "melted")
     reply = json.loads(out)
-    assert code == ExitCode.USAGE == reply["exit_code"] and reply["exit"] == "usage" and "melted" in reply["error"]
+    assert (
+        code == ExitCode.USAGE == reply["exit_code"]
+        and reply["exit"] == "usage"
+        and "melted" in reply["error"]
+    )
     code, out, err = run_cli("fault", "inject", "--type", "off")
-    assert code == ExitCode.USAGE and out == "" and "--thruster" in err  # without --json: argparse's usage text
+    assert (
+        code == ExitCode.USAGE and out == "" and "--thruster" in err
+    )  # without --json: argparse's usage text
 
 
 def test_signing_setup_on_a_trusted_link(tmp_path: Path) -> None:
     key_file = tmp_path / "obfn.key"
-    vt = VehicleThread(ConfirmingVehicle(), [LinkSpec.parse("udpin:127.0.0.1:0", trusted=True)],
-                       param_file=tmp_path / "v.parm").start()  # fmt: skip
+    vt = VehicleThread(
+        ConfirmingVehicle(),
+        [LinkSpec.parse("udpin:127.0.0.1:0", trusted=True)],
+        param_file=tmp_path / "v.parm",
+    ).start()
     url = f"udpout:127.0.0.1:{vt.port}"
     try:
-        code, _, err = run_cli("--connect", url, "signing", "setup", "--key-file", str(key_file), "--generate")
+        code, _, err = run_cli(
+            "--connect", url, "signing", "setup", "--key-file", str(key_file), "--generate"
+        )
         assert code == ExitCode.OK, err
         assert vt.server.signing.enabled and len(bytes.fromhex(key_file.read_text())) == 32
-        assert run_cli("--connect", url, "--key-file", str(key_file), "param", "get", "MAV_SYSID")[0] == ExitCode.OK
+        assert (
+            run_cli("--connect", url, "--key-file", str(key_file), "param", "get", "MAV_SYSID")[0]
+            == ExitCode.OK
+        )
         # unsigned: the vehicle refuses every frame, so this station never becomes one of its peers
         # and hears nothing at all (not even a heartbeat): the tool says no vehicle answered
         code, _, err = run_cli("--connect", url, "param", "get", "MAV_SYSID")

@@ -33,13 +33,13 @@ from autopilot.modes import FlightMode
 from ground_tools import cli
 from ground_tools.connection import Connection, ExitCode
 from ground_tools.faults import FaultType
-from ground_tools.report import rearm_times
-from ground_tools.yardstick import DeclaredFunnel, judge
 from ground_tools.missions import SpiralSpec, read_mission, spiral_items
+from ground_tools.report import rearm_times
 from ground_tools.run_record import RunRecord
 from ground_tools.station import GroundStation
 from ground_tools.tlog import TlogRun, read_tlog
 from ground_tools.watch import is_funnel
+from ground_tools.yardstick import DeclaredFunnel, judge
 from thruster_bus.bus import free_udp_port
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper_abrupt.toml"
@@ -50,10 +50,39 @@ RHO_K = 2.0  # PPA_RHO_K: the funnel converges within the flight (ρ0 0.05 → 1
 LOSS_1, TAU_1 = 0.5, 1.0  # incipient on T-1: k = 0.5 (1 - exp(-(t - t0)/1 s)), eq. (33)
 LOSS_3 = 0.3  # abrupt on T-3: k = 0.3 from t0, eq. (32)
 # `mission spiral` as typed, and the same spiral built by the library: what must come back
-SPIRAL_ARGS = ("--centre", "0", "2", "--radius", "2", "--speed", "0.2", "--turn", "ccw", "--descent", "0.5",
-               "--start-depth", "1", "--end-depth", "30", "--entry-bearing", "90", "--yaw", "0")  # fmt: skip
-SPIRAL = SpiralSpec(0.0, 2.0, 2.0, 0.5, 30.0, speed_m_s=0.2, clockwise=False, start_depth_m=1.0,
-                    entry_bearing_deg=90.0, yaw_deg=0.0)  # fmt: skip
+SPIRAL_ARGS = (
+    "--centre",
+    "0",
+    "2",
+    "--radius",
+    "2",
+    "--speed",
+    "0.2",
+    "--turn",
+    "ccw",
+    "--descent",
+    "0.5",
+    "--start-depth",
+    "1",
+    "--end-depth",
+    "30",
+    "--entry-bearing",
+    "90",
+    "--yaw",
+    "0",
+)
+SPIRAL = SpiralSpec(
+    0.0,
+    2.0,
+    2.0,
+    0.5,
+    30.0,
+    speed_m_s=0.2,
+    clockwise=False,
+    start_depth_m=1.0,
+    entry_bearing_deg=90.0,
+    yaw_deg=0.0,
+)
 
 
 class Sil:
@@ -64,17 +93,60 @@ class Sil:
         params.write_text(f"PPA_RHO_K {RHO_K}\n")
         self.truth, self.log = workdir / "truth.log", workdir / "autopilot.log"
         can, sensor = free_udp_port(), free_udp_port()
-        common = ["--can-interface", "udp_multicast", "--can-port", str(can), "--sensor-port", str(sensor),
-                  "--sensors", "perfect", "--duration", str(DURATION_S), "--lockstep", "--rate", str(RATE_HZ)]  # fmt: skip
+        common = [
+            "--can-interface",
+            "udp_multicast",
+            "--can-port",
+            str(can),
+            "--sensor-port",
+            str(sensor),
+            "--sensors",
+            "perfect",
+            "--duration",
+            str(DURATION_S),
+            "--lockstep",
+            "--rate",
+            str(RATE_HZ),
+        ]
         self.procs = [
-            subprocess.Popen([sys.executable, "-m", "autopilot.cli", *common, "--no-default-links",
-                              "--mavlink", f"udpout:127.0.0.1:{gcs_port}", "--mavlink", f"udpin:127.0.0.1:{cli_port}",
-                              "--param-file", str(params), "--log", str(self.log)],
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True),
-            subprocess.Popen([sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(scenario),
-                              "--truth-port", "0", "--record", str(self.truth)],
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True),
-        ]  # fmt: skip
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "autopilot.cli",
+                    *common,
+                    "--no-default-links",
+                    "--mavlink",
+                    f"udpout:127.0.0.1:{gcs_port}",
+                    "--mavlink",
+                    f"udpin:127.0.0.1:{cli_port}",
+                    "--param-file",
+                    str(params),
+                    "--log",
+                    str(self.log),
+                ],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            ),
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "sil_plant.cli",
+                    *common,
+                    "--scenario",
+                    str(scenario),
+                    "--truth-port",
+                    "0",
+                    "--record",
+                    str(self.truth),
+                ],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            ),
+        ]
 
     def finish(self) -> tuple[np.ndarray, np.ndarray]:
         """(the plant's truth, the autopilot's tick log) once both have ended."""
@@ -123,11 +195,19 @@ def window(gs: GroundStation, act: Callable[[], object]) -> tuple[float, float]:
 def ready(gs: GroundStation) -> None:
     """Wait until the plant is running (the vehicle's clock advances: lockstep) and the vehicle
     reports its sensors and all eight thrusters healthy (SYS_STATUS), as its pre-arm checks need."""
-    gs.conn.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 0, START_TIMEOUT_S,
-                 "the vehicle's clock to start (the plant's first frames)")  # fmt: skip
-    gs.conn.wait(lambda m: m.get_type() == "SYS_STATUS"
-                 and m.onboard_control_sensors_health == m.onboard_control_sensors_present, START_TIMEOUT_S,
-                 "SYS_STATUS with the sensors and every thruster healthy")  # fmt: skip
+    gs.conn.wait(
+        lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 0,
+        START_TIMEOUT_S,
+        "the vehicle's clock to start (the plant's first frames)",
+    )
+    gs.conn.wait(
+        lambda m: (
+            m.get_type() == "SYS_STATUS"
+            and m.onboard_control_sensors_health == m.onboard_control_sensors_present
+        ),
+        START_TIMEOUT_S,
+        "SYS_STATUS with the sensors and every thruster healthy",
+    )
 
 
 def gcs(url: str, *argv: str) -> tuple[int, str]:
@@ -157,12 +237,31 @@ def flight(tmp_path_factory) -> Flight:
         gs.commands.arm()
         gs.params.set("SYS_FAILURE_EN", 1)
         results: list[tuple[int, str]] = []
-        w1 = window(gs, lambda: results.append(gcs(url, "fault", "inject", "--thruster", "1", "--type", "incipient",
-                                                    "--loss", str(LOSS_1), "--tau", str(TAU_1))))  # fmt: skip
+        w1 = window(
+            gs,
+            lambda: results.append(
+                gcs(
+                    url,
+                    "fault",
+                    "inject",
+                    "--thruster",
+                    "1",
+                    "--type",
+                    "incipient",
+                    "--loss",
+                    str(LOSS_1),
+                    "--tau",
+                    str(TAU_1),
+                )
+            ),
+        )
         w3 = window(gs, lambda: gs.faults.inject(3, FaultType.ABRUPT, loss=LOSS_3))
         last_tick = DURATION_S - 1.0 / RATE_HZ
-        gs.conn.wait(lambda m: is_funnel(m) and m.time_usec * 1e-6 >= last_tick - 0.1, 2 * START_TIMEOUT_S,
-                     "the FUNNEL of the run's last 0.1 s")  # fmt: skip
+        gs.conn.wait(
+            lambda m: is_funnel(m) and m.time_usec * 1e-6 >= last_tick - 0.1,
+            2 * START_TIMEOUT_S,
+            "the FUNNEL of the run's last 0.1 s",
+        )
         conn.close()  # the tlog is complete
         truth, log = run.finish()
     finally:
@@ -204,7 +303,9 @@ def test_fault_inject_on_the_running_sil_follows_eqs_32_and_33(flight: Flight) -
     i3 = onset_index(eff[:, 2])
     assert w3[0] - dt <= t[i3] <= w3[1], (w3, t[i3])
     assert np.all(eff[: i3 + 1, 2] == 1.0)
-    assert np.all(eff[i3 + 1 :, 2] == 1.0 - float(np.float32(LOSS_3)))  # eq. (32): a step, FI_SEVERITY as sent
+    assert np.all(
+        eff[i3 + 1 :, 2] == 1.0 - float(np.float32(LOSS_3))
+    )  # eq. (32): a step, FI_SEVERITY as sent
 
 
 # --- missions -------------------------------------------------------------------------------------
@@ -248,8 +349,19 @@ def truth_at_samples(flight: Flight, run: TlogRun) -> Truth:
     eta, eta_d = truth["eta"][tick], log["eta_d"][row]
     # the pose reaches the autopilot as float32 (ODOMETRY on the sensor link), e leaves it as float32 (FUNNEL)
     e_tolerance = 2 * F32 * (np.abs(eta).max() + np.abs(log["e"][row]).max())
-    record = RunRecord("truth", rec.t, eta, eta_d, log["upper"][row], log["lower"][row], truth["tau"][tick],
-                       truth["thrust"][tick], truth["commands"][tick], rec.rho_inf, rec.t_converged)  # fmt: skip
+    record = RunRecord(
+        "truth",
+        rec.t,
+        eta,
+        eta_d,
+        log["upper"][row],
+        log["lower"][row],
+        truth["tau"][tick],
+        truth["thrust"][tick],
+        truth["commands"][tick],
+        rec.rho_inf,
+        rec.t_converged,
+    )
     return Truth(tick, record, float(e_tolerance))
 
 
@@ -292,8 +404,13 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     # sample, never moved, the streamed funnel's growths counted as re-arms: the yardstick's numbers
     # on the truth at the same instants, a count differing only by samples within the rounding of a bound
     assert r["error"].startswith("estimated error")
-    declared = DeclaredFunnel(0.05, float(np.float32(RHO_K)), float(np.float32(P.PPA_RHO_INF.default)),
-                              float(np.float32(P.PPA_DELTA.default)), float(rec.t[0]))  # fmt: skip
+    declared = DeclaredFunnel(
+        0.05,
+        float(np.float32(RHO_K)),
+        float(np.float32(P.PPA_RHO_INF.default)),
+        float(np.float32(P.PPA_DELTA.default)),
+        float(rec.t[0]),
+    )
     assert r["declared_funnel"] == declared.as_json()
     rearms = rearm_times(run)
     assert r["rearms"] == rearms.size and r["rearm_times_s"] == pytest.approx(rearms.tolist())
@@ -303,8 +420,9 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     surely, maybe = (e >= hi + tol) | (e <= lo - tol), (e >= hi - tol) | (e <= lo + tol)
     assert surely.sum() <= r["outside_samples"] <= maybe.sum()
     assert r["violations"] == r["outside_samples"] + r["rearms"]
-    assert r["max_true_error_after_convergence"] == pytest.approx(list(expected.max_true_error_after_convergence),
-                                                                  abs=tol)  # fmt: skip
+    assert r["max_true_error_after_convergence"] == pytest.approx(
+        list(expected.max_true_error_after_convergence), abs=tol
+    )
     for i, got in enumerate(r["time_to_band"]):
         latest = settles(rec.t, np.abs(e[:, i]) < declared.rho_inf[i] - tol)
         earliest = settles(rec.t, np.abs(e[:, i]) < declared.rho_inf[i] + tol)
@@ -318,7 +436,9 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     # pose telemetry, interpolated: within pose_tol below of the reference the autopilot logged)
     out = io.StringIO()
     path = flight.tlog.parent / "truth.log"
-    assert cli.main(["report", str(flight.tlog), "--truth", str(path), "--json"], out, err) == ExitCode.OK, err.getvalue()
+    assert cli.main(["report", str(flight.tlog), "--truth", str(path), "--json"], out, err) == ExitCode.OK, (
+        err.getvalue()
+    )
     rt = json.loads(out.getvalue())["report"]
     assert rt["error"].startswith("true error") and rt["declared_funnel"] == declared.as_json()
     assert rt["rearms"] == r["rearms"]
@@ -328,7 +448,9 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     surely, maybe = (e >= hi + ref_tol) | (e <= lo - ref_tol), (e >= hi - ref_tol) | (e <= lo + ref_tol)
     assert surely.sum() <= rt["outside_samples"] <= maybe.sum()
     bad = io.StringIO()
-    assert cli.main(["report", str(flight.tlog), "--truth", str(flight.tlog)], bad, err) != ExitCode.OK  # not a record
+    assert (
+        cli.main(["report", str(flight.tlog), "--truth", str(flight.tlog)], bad, err) != ExitCode.OK
+    )  # not a record
 
     # the fault on T-3 (sent by the recording station) where the plant's truth has it: the vehicle's
     # mark (the FUNNEL sent with the ACK) is the tick it handled the ESC's confirmation in, within a
@@ -357,7 +479,9 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
 
 def test_plot_of_the_sil_tlog_draws_the_papers_figures(flight: Flight, tmp_path: Path) -> None:
     out, err = io.StringIO(), io.StringIO()
-    assert cli.main(["--json", "plot", str(flight.tlog), "--out", str(tmp_path)], out, err) == ExitCode.OK, err.getvalue()
+    assert cli.main(["--json", "plot", str(flight.tlog), "--out", str(tmp_path)], out, err) == ExitCode.OK, (
+        err.getvalue()
+    )
     figures = [Path(p) for p in json.loads(out.getvalue())["figures"]]
     assert sorted(p.name for p in figures) == ["commands.png", "errors.png", "trajectory.png"]
     for path in figures:

@@ -28,16 +28,16 @@ from gcs_support import (
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot.control.funnel import FunnelSpec
 from autopilot.mavlink.esc_messages import register
 from ground_tools import cli
 from ground_tools.connection import Connection, ExitCode, TlogWriter, json_safe
 from ground_tools.faults import FaultType
-from autopilot.control.funnel import FunnelSpec
 from ground_tools.report import format_report, plot_run, rearm_times, report
-from ground_tools.yardstick import DeclaredFunnel, judge
 from ground_tools.run_record import RunRecord
 from ground_tools.tlog import FunnelSource, RhoInfSource, TlogRun, count_frames, read_tlog
 from ground_tools.watch import is_funnel
+from ground_tools.yardstick import DeclaredFunnel, judge
 from thruster_bus.bus import free_udp_port
 
 RHO0, RHO_INF, K = 0.1, 0.0035, 1.0
@@ -63,9 +63,14 @@ def error(t: float) -> np.ndarray:
 def series(t: float) -> dict:
     engaged = t >= ENGAGE_S
     r = rho(t) if engaged else 0.0
-    return {"armed": True, "eta": spiral_pose(t), "error": error(t) if engaged else np.zeros(6),
-            "funnel_upper": np.full(6, r), "funnel_lower": -DELTA * r,
-            "thruster_command": 0.5 * np.sin(0.2 * t + np.arange(8.0))}  # fmt: skip
+    return {
+        "armed": True,
+        "eta": spiral_pose(t),
+        "error": error(t) if engaged else np.zeros(6),
+        "funnel_upper": np.full(6, r),
+        "funnel_lower": -DELTA * r,
+        "thruster_command": 0.5 * np.sin(0.2 * t + np.arange(8.0)),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -95,8 +100,19 @@ def expected_record(t: np.ndarray) -> RunRecord:
     upper, lower = f32([series(s)["funnel_upper"] for s in t]), f32([series(s)["funnel_lower"] for s in t])
     n = len(t)
     t_conv = float(t[np.argmax([rho(s) <= 1.1 * RHO_INF for s in t])])
-    return RunRecord("expected", t, e, np.zeros((n, 6)), upper, lower, np.full((n, 6), np.nan),
-                     np.full((n, 8), np.nan), np.full((n, 8), np.nan), np.full(6, float(np.float32(RHO_INF))), t_conv)  # fmt: skip
+    return RunRecord(
+        "expected",
+        t,
+        e,
+        np.zeros((n, 6)),
+        upper,
+        lower,
+        np.full((n, 6), np.nan),
+        np.full((n, 8), np.nan),
+        np.full((n, 8), np.nan),
+        np.full(6, float(np.float32(RHO_INF))),
+        t_conv,
+    )
 
 
 def test_the_tlog_is_what_pymavlink_and_mavlogdump_read(recording) -> None:
@@ -122,15 +138,20 @@ def test_the_record_read_back_is_the_streamed_series(recording) -> None:
     # float32 of the series at its instants (RunRecord.error wraps the angles: 1e-17 of rounding)
     assert np.allclose(rec.error, f32([error(s) for s in rec.t]), rtol=0, atol=1e-15)
     assert np.array_equal(rec.upper, f32([series(s)["funnel_upper"] for s in rec.t]))
-    inner = (rec.t >= rec.t[0] + 0.1) & (rec.t <= rec.t[-1] - 0.1)  # pose at 10 Hz interpolates inside its span
+    inner = (rec.t >= rec.t[0] + 0.1) & (
+        rec.t <= rec.t[-1] - 0.1
+    )  # pose at 10 Hz interpolates inside its span
     pose = np.array([spiral_pose(s)[:3] for s in rec.t[inner]])
     assert run.has_pose and np.abs(rec.eta[inner, :3] - pose).max() < 1e-4  # chord of the circle over 0.1 s
     commands = np.array([series(s)["thruster_command"] for s in rec.t])
     assert np.abs(rec.commands - commands).max() < 1.0 / 400 + 0.1 * 0.2 * 0.5 * 2  # µs steps, 5 Hz hold
-    (onset, thruster), = rec.fault_onsets
+    ((onset, thruster),) = rec.fault_onsets
     # the vehicle's mark: the FUNNEL it sends with the ACK, at the tick the completion is handled in
     injected = vehicle.injected_at[0][0]
-    assert thruster == 1 and injected - 1e-6 <= onset <= injected + SIM_DT + 1e-6, (onset, injected)  # µs stamps
+    assert thruster == 1 and injected - 1e-6 <= onset <= injected + SIM_DT + 1e-6, (
+        onset,
+        injected,
+    )  # µs stamps
     assert run.rho_inf_source == "parameter PPA_RHO_INF" and run.converged
 
 
@@ -147,9 +168,14 @@ def test_report_judges_the_error_against_the_funnel_the_parameters_declare(recor
     expected = judge(rec.t, e, declared)
     r = report(run)
     assert r["error"].startswith("estimated error")
-    assert r["declared_funnel"] == declared.as_json() and ENGAGE_S <= r["declared_funnel"]["engaged_at_s"] <= ENGAGE_S + 0.1
+    assert (
+        r["declared_funnel"] == declared.as_json()
+        and ENGAGE_S <= r["declared_funnel"]["engaged_at_s"] <= ENGAGE_S + 0.1
+    )
     assert r["rearms"] == 0 and r["rearm_times_s"] == []
-    assert r["violations"] == r["outside_samples"] == expected.outside > 0  # δ 0.1 and ρ0 0.05: the series leaves it
+    assert (
+        r["violations"] == r["outside_samples"] == expected.outside > 0
+    )  # δ 0.1 and ρ0 0.05: the series leaves it
     assert r["first_violation_s"] == pytest.approx(expected.first_violation_s)
     assert r["max_true_error_after_convergence"] == json_safe(list(expected.max_true_error_after_convergence))
     assert r["peak_force"] == [None] * 6  # not telemetry
@@ -167,8 +193,19 @@ def test_a_growth_of_the_streamed_funnel_is_a_rearm_and_a_violation() -> None:
     half = np.where(t >= 4.0, 0.05, 0.04 - 0.001 * t)[:, None] * np.ones(6)
     half[t >= 4.0, 1:] = (0.04 - 0.001 * t[t >= 4.0])[:, None]  # only surge re-armed, at 4 s
     e = np.zeros((t.size, 6))
-    rec = RunRecord("x", t, e, np.zeros((t.size, 6)), half, -half, np.full((t.size, 6), np.nan),
-                    np.full((t.size, 8), np.nan), np.full((t.size, 8), np.nan), np.full(6, 0.0035), 0.0)  # fmt: skip
+    rec = RunRecord(
+        "x",
+        t,
+        e,
+        np.zeros((t.size, 6)),
+        half,
+        -half,
+        np.full((t.size, 6), np.nan),
+        np.full((t.size, 8), np.nan),
+        np.full((t.size, 8), np.nan),
+        np.full(6, 0.0035),
+        0.0,
+    )
     run = TlogRun(rec, False, RhoInfSource.DEFAULT, False, 1, {})
     assert rearm_times(run).tolist() == pytest.approx([4.0])
     r = report(run)
@@ -197,7 +234,9 @@ def test_plot_of_a_log_without_a_funnel_says_so(tmp_path: Path) -> None:
     empty = tmp_path / "empty.tlog"
     empty.write_bytes(b"")
     err = io.StringIO()
-    assert cli.main(["report", str(empty)], io.StringIO(), err) == 6 and "no vehicle HEARTBEAT" in err.getvalue()
+    assert (
+        cli.main(["report", str(empty)], io.StringIO(), err) == 6 and "no vehicle HEARTBEAT" in err.getvalue()
+    )
 
 
 def test_plot_run_figures_exist(recording, tmp_path: Path) -> None:
@@ -245,15 +284,23 @@ def atc_series(bound: float):
     """A controller without a funnel: error 0 until it first runs, bounds always `bound`."""
 
     def series(t: float) -> dict:
-        return {"armed": True, "eta": spiral_pose(t), "error": atc_error(t) if t >= ATC_ENGAGE_S else np.zeros(6),
-                "funnel_upper": np.full(6, bound), "funnel_lower": np.full(6, bound)}  # fmt: skip
+        return {
+            "armed": True,
+            "eta": spiral_pose(t),
+            "error": atc_error(t) if t >= ATC_ENGAGE_S else np.zeros(6),
+            "funnel_upper": np.full(6, bound),
+            "funnel_lower": np.full(6, bound),
+        }
 
     return series
 
 
-@pytest.mark.parametrize(("bound", "params"), [(0.0, {"PPA_RHO_INF": 0.01, "PPA_RHO_K": 0.5, "PPA_DELTA": 0.2}),
-                                               (math.nan, {})])  # fmt: skip
-def test_a_run_without_a_streamed_funnel_is_judged_in_ppatcs_funnel(tmp_path: Path, bound: float, params: dict) -> None:
+@pytest.mark.parametrize(
+    ("bound", "params"), [(0.0, {"PPA_RHO_INF": 0.01, "PPA_RHO_K": 0.5, "PPA_DELTA": 0.2}), (math.nan, {})]
+)
+def test_a_run_without_a_streamed_funnel_is_judged_in_ppatcs_funnel(
+    tmp_path: Path, bound: float, params: dict
+) -> None:
     path = tmp_path / "atc.tlog"
     vehicle = SeriesVehicle(atc_series(bound))
     gs, vt = station_for(lambda url: VehicleThread(vehicle, [url], sim_dt=SIM_DT), tlog=path)
@@ -287,13 +334,24 @@ def test_a_run_without_a_streamed_funnel_is_judged_in_ppatcs_funnel(tmp_path: Pa
     outside = (rec.error >= b * rho) | (rec.error <= a * rho)
     # the report judges it on the same declared funnel as PPATC: the logged ρ∞ k δ, ρ0 = ρ0_min, at t0
     expected = judge(rec.t, rec.error, DeclaredFunnel(0.05, k, rho_inf, delta, t0))
-    assert r["violations"] == expected.violations >= int(outside.sum()) > 0 and r["rearms"] == 0  # ρ0 declared, not |e0|/z
+    assert (
+        r["violations"] == expected.violations >= int(outside.sum()) > 0 and r["rearms"] == 0
+    )  # ρ0 declared, not |e0|/z
     assert r["funnel_source"] == str(FunnelSource.DRAWN)
 
 
 def test_a_log_with_neither_funnel_nor_error_says_so(tmp_path: Path) -> None:
     path = tmp_path / "idle.tlog"
-    gs, vt = station_for(lambda url: VehicleThread(SeriesVehicle(lambda t: {"error": np.zeros(6), "funnel_upper": np.zeros(6), "funnel_lower": np.zeros(6)}), [url], sim_dt=SIM_DT), tlog=path)
+    gs, vt = station_for(
+        lambda url: VehicleThread(
+            SeriesVehicle(
+                lambda t: {"error": np.zeros(6), "funnel_upper": np.zeros(6), "funnel_lower": np.zeros(6)}
+            ),
+            [url],
+            sim_dt=SIM_DT,
+        ),
+        tlog=path,
+    )
     try:
         gs.conn.wait(lambda m: is_funnel(m) and m.time_usec * 1e-6 >= 1.0, 10.0, "FUNNEL at 1 s")
     finally:
@@ -336,12 +394,29 @@ def test_a_recording_killed_with_sigkill_keeps_all_but_the_last_flush_interval(t
     watcher, clock = Connection.open("udpin:127.0.0.1:0"), Connection.open("udpin:127.0.0.1:0")
     port = lambda c: c.conn.port.getsockname()[1]
     recorder_port = free_udp_port()
-    recorded = VehicleThread(ConfirmingVehicle(), [f"udpout:127.0.0.1:{recorder_port}",
-                                                   f"udpout:127.0.0.1:{port(watcher)}"]).start()  # fmt: skip
+    recorded = VehicleThread(
+        ConfirmingVehicle(), [f"udpout:127.0.0.1:{recorder_port}", f"udpout:127.0.0.1:{port(watcher)}"]
+    ).start()
     ticking = VehicleThread(ConfirmingVehicle(), [f"udpout:127.0.0.1:{port(clock)}"]).start()
-    recorder = subprocess.Popen([sys.executable, "-m", "ground_tools.cli", "--connect", f"udpin:127.0.0.1:{recorder_port}",
-                                 "--timeout", "30", "--tlog-flush", str(FLUSH_S), "-q", "record", "--tlog", str(path)],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    recorder = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ground_tools.cli",
+            "--connect",
+            f"udpin:127.0.0.1:{recorder_port}",
+            "--timeout",
+            "30",
+            "--tlog-flush",
+            str(FLUSH_S),
+            "-q",
+            "record",
+            "--tlog",
+            str(path),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     sent: list[float] = []  # FUNNEL vehicle times, as the recorder was sent them too
     stopped: list[None] = []
     try:
@@ -349,13 +424,20 @@ def test_a_recording_killed_with_sigkill_keeps_all_but_the_last_flush_interval(t
         watcher.hooks.append(lambda m: sent.append(m.time_usec * 1e-6) if is_funnel(m) else None)
         watcher.wait(lambda m: recorded.server.failsafe.seen, 30.0, "the recorder's first GCS heartbeat")
         started = recorded.server.failsafe.last_heartbeat  # vehicle time
-        watcher.wait(lambda m: is_funnel(m) and m.time_usec * 1e-6 >= started + RECORD_S, 10.0,
-                     f"FUNNEL {RECORD_S} s after the recorder connected")  # fmt: skip
+        watcher.wait(
+            lambda m: is_funnel(m) and m.time_usec * 1e-6 >= started + RECORD_S,
+            10.0,
+            f"FUNNEL {RECORD_S} s after the recorder connected",
+        )
         stopped.append(recorded.stop())  # silence: nothing more is sent to the recorder
         watcher.drain()
         silent_at = time.time()
         clock.wait_heartbeat(10.0)
-        clock.wait(lambda m: time.time() >= silent_at + FLUSH_S + WAKE_SLOP_S, 10.0, "one flush interval and its slop")
+        clock.wait(
+            lambda m: time.time() >= silent_at + FLUSH_S + WAKE_SLOP_S,
+            10.0,
+            "one flush interval and its slop",
+        )
         assert recorder.poll() is None, recorder.communicate()[0]
         recorder.send_signal(signal.SIGKILL)
         recorder.communicate(timeout=10.0)
@@ -376,8 +458,13 @@ def test_a_recording_killed_with_sigkill_keeps_all_but_the_last_flush_interval(t
     assert sum(kinds.values()) == sum(count_frames(data).values())
     expected = [t for t in sent if t >= on_disk[0]]  # what the vehicle sent once the recorder was listening
     assert len(expected) >= 10 and on_disk == expected  # all of it, the last frames too, in order
-    dump = subprocess.run([sys.executable, str(MAVLOGDUMP), "--dialect", "common", "--types", "DEBUG_FLOAT_ARRAY",
-                           str(path)], capture_output=True, text=True, timeout=60, check=True)  # fmt: skip
+    dump = subprocess.run(
+        [sys.executable, str(MAVLOGDUMP), "--dialect", "common", "--types", "DEBUG_FLOAT_ARRAY", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     assert len(dump.stdout.splitlines()) == len(on_disk)
 
 
@@ -403,7 +490,11 @@ def _funnel_tlog(path: Path, layout: int) -> None:
     import struct
 
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-    frames = [mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0, 3)]
+    frames = [
+        mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0, 3
+        )
+    ]
     for k, rearms in enumerate(([0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0], [2, 0, 0, 0, 1, 0])):
         data = [0.001] * 6 + [-0.01] * 6 + [0.01] * 6 + [0.0] * 40
         if layout == 2:

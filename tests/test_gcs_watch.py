@@ -30,9 +30,14 @@ def telemetry(error: np.ndarray) -> list:
     data = [0.0] * 58
     data[0:6], data[6:12], data[12:18] = error.tolist(), [-0.002] * 6, [0.004] * 6
     return [
-        mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_GENERIC,
-                                          mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                          FlightMode.AUTO, mavlink.MAV_STATE_CRITICAL, 3),
+        mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_SUBMARINE,
+            mavlink.MAV_AUTOPILOT_GENERIC,
+            mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            FlightMode.AUTO,
+            mavlink.MAV_STATE_CRITICAL,
+            3,
+        ),
         mavlink.MAVLink_local_position_ned_message(42_500, 1.25, 3.5, 12.75, 0.1, 0.2, 0.5),
         mavlink.MAVLink_attitude_message(42_500, 0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0),
         mavlink.MAVLink_debug_float_array_message(42_500_000, b"FUNNEL", 1, data),
@@ -50,7 +55,9 @@ def test_a_frame_shows_mode_pose_funnel_thrusters_escs_loop_and_texts() -> None:
     error = np.array([0.002, -0.001, 0.0045, 0.0, 0.0, 0.0])
     frame = frame_of(telemetry(error))
     lines = frame.splitlines()
-    assert "AUTO  ARMED  CRITICAL" in lines[0] and "t = 42.5 s" in lines[0] and "loop 400 Hz p99 312" in lines[0]
+    assert (
+        "AUTO  ARMED  CRITICAL" in lines[0] and "t = 42.5 s" in lines[0] and "loop 400 Hz p99 312" in lines[0]
+    )
     assert "N    1.250  E    3.500  D   12.750 m" in lines[1] and "yaw   90.00" in lines[1]
     surge, sway, heave = (next(ln for ln in lines if ln.startswith(n)) for n in ("surge", "sway", "heave"))
     assert "50%" in surge and "OUTSIDE" not in surge  # 0.002 of an upper bound 0.004
@@ -79,8 +86,20 @@ def test_cli_watch_draws_frames_of_the_live_vehicle() -> None:
     vt = VehicleThread(ConfirmingVehicle(), ["udpin:127.0.0.1:0"]).start()
     try:
         out, err = io.StringIO(), io.StringIO()
-        code = cli.main(["--connect", f"udpout:127.0.0.1:{vt.port}", "watch", "--plain", "--refresh", "5",
-                         "--duration", "0.5"], out, err)  # fmt: skip
+        code = cli.main(
+            [
+                "--connect",
+                f"udpout:127.0.0.1:{vt.port}",
+                "watch",
+                "--plain",
+                "--refresh",
+                "5",
+                "--duration",
+                "0.5",
+            ],
+            out,
+            err,
+        )
         assert code == 0, err.getvalue()
         frames = out.getvalue().count("OBFN  system 1")
         assert 2 <= frames <= 4 and "surge" in out.getvalue() and CLEAR_HOME not in out.getvalue()

@@ -27,9 +27,17 @@ def test_paper_spiral_is_the_papers_trajectory(t: float) -> None:
 @pytest.mark.parametrize("heading", list(HeadingPolicy))
 def test_derivatives_match_finite_differences(heading: HeadingPolicy) -> None:
     helix = Helix(
-        centre_north_m=3.0, centre_east_m=-1.5, radius_m=4.0, rate_rad_s=0.23, phase_rad=1.1,
-        start_depth_m=5.0, descent_rate_m_s=-0.3, start_time_s=2.0, heading=heading, heading_rad=0.4,
-    )  # fmt: skip
+        centre_north_m=3.0,
+        centre_east_m=-1.5,
+        radius_m=4.0,
+        rate_rad_s=0.23,
+        phase_rad=1.1,
+        start_depth_m=5.0,
+        descent_rate_m_s=-0.3,
+        start_time_s=2.0,
+        heading=heading,
+        heading_rad=0.4,
+    )
     h = 1e-5
     for t in (2.5, 7.0, 40.0):
         ref = helix.reference(t)
@@ -52,16 +60,23 @@ def test_heading_policies_point_where_they_say() -> None:
 
 
 def test_yaw_is_continuous_over_many_turns() -> None:
-    helix = Helix(centre_north_m=0, centre_east_m=0, radius_m=2, rate_rad_s=0.5, heading=HeadingPolicy.TANGENT)
+    helix = Helix(
+        centre_north_m=0, centre_east_m=0, radius_m=2, rate_rad_s=0.5, heading=HeadingPolicy.TANGENT
+    )
     psi = np.array([helix.reference(t).eta_d[5] for t in np.arange(0.0, 60.0, 0.1)])
     assert np.max(np.abs(np.diff(psi))) < 0.06  # 0.05 rad per 0.1 s, no 2π jumps
 
 
 def test_holds_the_start_before_and_the_end_after() -> None:
     helix = Helix(
-        centre_north_m=0, centre_east_m=0, radius_m=1, rate_rad_s=0.1, descent_rate_m_s=0.5,
-        start_time_s=10.0, duration_s=20.0,
-    )  # fmt: skip
+        centre_north_m=0,
+        centre_east_m=0,
+        radius_m=1,
+        rate_rad_s=0.1,
+        descent_rate_m_s=0.5,
+        start_time_s=10.0,
+        duration_s=20.0,
+    )
     before = helix.reference(3.0)
     np.testing.assert_allclose(before.eta_d, helix.reference(10.0).eta_d)
     assert not np.any(before.eta_d_dot) and not np.any(before.eta_d_ddot)

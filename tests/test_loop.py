@@ -33,7 +33,6 @@ from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 
-
 READS = 5e-6  # what a few clock readings of SimClock add to a start time
 
 
@@ -112,21 +111,23 @@ def test_stop_is_honoured_before_the_next_tick() -> None:
         n += 1
         clock.spend(1e-4)
 
-    FixedRateLoop(100.0, TickTimer(100.0, clock=clock), clock=clock, sleep=clock.sleep).run(tick, lambda: n >= 7)
+    FixedRateLoop(100.0, TickTimer(100.0, clock=clock), clock=clock, sleep=clock.sleep).run(
+        tick, lambda: n >= 7
+    )
     assert n == 7
 
 
 def test_stage_times_and_percentiles_come_from_fixed_ring_buffers() -> None:
     clock = SimClock(read_s=0.0)
     timer = TickTimer(400.0, capacity=100, clock=clock)
-    buffers = (timer._stage, timer._jitter)  # noqa: SLF001 - the test checks they are never replaced
+    buffers = (timer._stage, timer._jitter)
     for k in range(250):
         timer.begin(lateness_s=1e-6 * (k % 10))
         for stage in Stage:
             clock.spend(1e-5 * (stage + 1) * (2.0 if k == 249 else 1.0))
             timer.mark(stage)
         timer.end()
-    assert timer._stage is buffers[0] and timer._jitter is buffers[1]  # noqa: SLF001
+    assert timer._stage is buffers[0] and timer._jitter is buffers[1]
     s = timer.summary()
     assert s.ticks == 250 and s.window == 100
     for stage in Stage:
@@ -208,12 +209,30 @@ def test_input_arriving_between_ticks_is_serviced_when_it_arrives_before_the_nex
         events.append(("tick", round((now - t0) / 0.0025)))
         clock.spend(5e-4)
 
-    loop = FixedRateLoop(400.0, TickTimer(400.0, clock=clock), spin_s=2e-4, clock=clock, sleep=clock.sleep,
-                         between=ScriptedInput(clock, arrivals, events))  # fmt: skip
+    loop = FixedRateLoop(
+        400.0,
+        TickTimer(400.0, clock=clock),
+        spin_s=2e-4,
+        clock=clock,
+        sleep=clock.sleep,
+        between=ScriptedInput(clock, arrivals, events),
+    )
     loop.run(tick, lambda: False, max_ticks=8)
     order = [(e[0], e[1]) for e in events]
-    assert order == [("tick", 0), ("service", 1), ("tick", 1), ("service", 1), ("service", 1), ("tick", 2),
-                     ("tick", 3), ("tick", 4), ("tick", 5), ("service", 1), ("tick", 6), ("tick", 7)]  # fmt: skip
+    assert order == [
+        ("tick", 0),
+        ("service", 1),
+        ("tick", 1),
+        ("service", 1),
+        ("service", 1),
+        ("tick", 2),
+        ("tick", 3),
+        ("tick", 4),
+        ("tick", 5),
+        ("service", 1),
+        ("tick", 6),
+        ("tick", 7),
+    ]
     served_at = [e[2] for e in events if e[0] == "service"]
     assert np.allclose(served_at[:3], arrivals[:3], atol=READS)  # as it arrived, not at the next tick
     s = loop.timer.summary()
@@ -224,8 +243,9 @@ def test_input_arriving_between_ticks_is_serviced_when_it_arrives_before_the_nex
 def test_a_flood_makes_a_tick_late_by_at_most_one_service() -> None:
     clock = SimClock()
     flood = Flood(clock, cost_s=3e-4)  # longer than the 200 µs spin: the last service eats into the tick
-    loop = FixedRateLoop(400.0, TickTimer(400.0, clock=clock), spin_s=2e-4, clock=clock, sleep=clock.sleep,
-                         between=flood)  # fmt: skip
+    loop = FixedRateLoop(
+        400.0, TickTimer(400.0, clock=clock), spin_s=2e-4, clock=clock, sleep=clock.sleep, between=flood
+    )
     loop.run(lambda now: clock.spend(5e-4), lambda: False, max_ticks=100)
     s = loop.timer.summary()
     assert s.overruns == 0 and s.missed == 0
@@ -237,8 +257,15 @@ def test_a_flood_makes_a_tick_late_by_at_most_one_service() -> None:
 def test_a_flood_is_capped_at_max_wakeups_per_period_then_the_loop_sleeps() -> None:
     clock = SimClock()
     flood = Flood(clock, cost_s=1e-4)
-    loop = FixedRateLoop(400.0, TickTimer(400.0, clock=clock), spin_s=2e-4, clock=clock, sleep=clock.sleep,
-                         between=flood, max_wakeups=3)  # fmt: skip
+    loop = FixedRateLoop(
+        400.0,
+        TickTimer(400.0, clock=clock),
+        spin_s=2e-4,
+        clock=clock,
+        sleep=clock.sleep,
+        between=flood,
+        max_wakeups=3,
+    )
     loop.run(lambda now: clock.spend(5e-4), lambda: False, max_ticks=50)
     assert flood.services == loop.services == 3 * 49 and loop.capped == 49  # every gap: 3, then sleep
     assert len(clock.sleeps) == 49
@@ -247,8 +274,17 @@ def test_a_flood_is_capped_at_max_wakeups_per_period_then_the_loop_sleeps() -> N
 
 
 def test_lockstep_services_input_between_frames_and_ticks_a_frame_first() -> None:
-    waits = iter([Ready.INPUT, Ready.INPUT, Ready.FRAME | Ready.INPUT, Ready.NOTHING, Ready.FRAME, Ready.INPUT,
-                  Ready.FRAME])  # fmt: skip
+    waits = iter(
+        [
+            Ready.INPUT,
+            Ready.INPUT,
+            Ready.FRAME | Ready.INPUT,
+            Ready.NOTHING,
+            Ready.FRAME,
+            Ready.INPUT,
+            Ready.FRAME,
+        ]
+    )
     frames = iter([0.01, 0.02, 0.03])
     events: list = []
     last_wait = [Ready.NOTHING]
@@ -272,8 +308,14 @@ def test_lockstep_services_input_between_frames_and_ticks_a_frame_first() -> Non
 
     timer = TickTimer(400.0)
     run_lockstep(wait_frame, tick, lambda: timer.ticks >= 3, timer, between=Scripted())
-    assert events == [("service", 0.0), ("service", 0.0), ("tick", 0.01), ("tick", 0.02), ("service", 0.02),
-                      ("tick", 0.03)]  # fmt: skip
+    assert events == [
+        ("service", 0.0),
+        ("service", 0.0),
+        ("tick", 0.01),
+        ("tick", 0.02),
+        ("service", 0.02),
+        ("tick", 0.03),
+    ]
 
 
 def _param_read(gcs: Gcs, name: bytes) -> None:
@@ -281,8 +323,10 @@ def _param_read(gcs: Gcs, name: bytes) -> None:
 
 
 def test_socket_wait_tells_a_frame_from_input_and_follows_new_tcp_clients() -> None:
-    server = MavlinkServer(StandInVehicle(), MavlinkConfig(links=(LinkSpec.parse("udpin:127.0.0.1:0"),
-                                                                  LinkSpec.parse("tcpin:127.0.0.1:0"))))  # fmt: skip
+    server = MavlinkServer(
+        StandInVehicle(),
+        MavlinkConfig(links=(LinkSpec.parse("udpin:127.0.0.1:0"), LinkSpec.parse("tcpin:127.0.0.1:0"))),
+    )
     frame = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     frame.bind(("127.0.0.1", 0))
     gcs = Gcs(f"udpout:127.0.0.1:{server.link_address(0)[1]}")
@@ -302,7 +346,9 @@ def test_socket_wait_tells_a_frame_from_input_and_follows_new_tcp_clients() -> N
         assert wait.wait(5.0) == Ready.INPUT  # the listener
         assert wait.service(0.0) == 0 and server.fds_generation != generation  # accepted: a new socket
         hb = mavlink.MAVLink(None, srcSystem=250, srcComponent=190)
-        client.sendall(hb.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(hb))
+        client.sendall(
+            hb.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(hb)
+        )
         assert wait.wait(5.0) == Ready.INPUT and wait.service(0.0) == 1  # heard on the new connection
         assert wait.wait(0.0) == Ready.NOTHING
     finally:
@@ -350,8 +396,9 @@ def test_the_real_loop_answers_mavlink_between_ticks() -> None:
 
 
 def test_a_junk_flood_between_ticks_is_read_in_bounded_batches() -> None:
-    server = MavlinkServer(StandInVehicle(), MavlinkConfig(links=(LinkSpec.parse("udpin:127.0.0.1:0"),),
-                                                           max_datagrams=16))  # fmt: skip
+    server = MavlinkServer(
+        StandInVehicle(), MavlinkConfig(links=(LinkSpec.parse("udpin:127.0.0.1:0"),), max_datagrams=16)
+    )
     junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     junk.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
     rng = np.random.default_rng(9)
@@ -361,7 +408,9 @@ def test_a_junk_flood_between_ticks_is_read_in_bounded_batches() -> None:
         for _ in range(100):  # queued before the loop starts (well inside the receive buffer)
             junk.sendto(b"\xfd" + rng.bytes(int(rng.integers(8, 200))), target)
         loop = FixedRateLoop(20.0, between=RecordingWait(server, events))
-        loop.run(lambda now: events.append(("tick", 0, 0)), lambda: server.links[0].received >= 100, max_ticks=40)
+        loop.run(
+            lambda now: events.append(("tick", 0, 0)), lambda: server.links[0].received >= 100, max_ticks=40
+        )
         reads = [e[2] for e in events if e[0] == "service"]
         assert sum(reads) == 100 and max(reads) == 16  # never more than max_datagrams per wake-up
         assert all(e[1] == 0 for e in events if e[0] == "service")  # junk: nothing handled ...
@@ -384,7 +433,9 @@ def test_record_log_round_trips_every_row(tmp_path: Path) -> None:
     rows, meta = read_record_log(path)
     assert meta == {"rate_hz": 400.0} and len(rows) == 1000 and log.dropped == 0
     assert np.array_equal(rows["t"], np.arange(1000) * 0.0025)
-    assert np.array_equal(rows["eta"][:, 3], np.arange(1000.0)) and np.array_equal(rows["mode"], np.arange(1000) % 3)
+    assert np.array_equal(rows["eta"][:, 3], np.arange(1000.0)) and np.array_equal(
+        rows["mode"], np.arange(1000) % 3
+    )
 
 
 def test_record_log_drops_whole_blocks_rather_than_wait_for_the_disk(tmp_path: Path) -> None:

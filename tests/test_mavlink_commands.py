@@ -42,7 +42,9 @@ def test_arm_refused_names_each_prearm_failure_then_arms():
         g.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)  # forced
         assert ack_for(b, g, mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == mavlink.MAV_RESULT_ACCEPTED
         hb = b.expect(g, mavlink.MAVLINK_MSG_ID_HEARTBEAT, sim_dt=0.2)
-        assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and hb.system_status == mavlink.MAV_STATE_ACTIVE
+        assert (
+            hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and hb.system_status == mavlink.MAV_STATE_ACTIVE
+        )
     finally:
         b.close()
 
@@ -90,7 +92,9 @@ def test_mission_start_without_mission_fails(bench):
 def test_set_mission_current_by_command(bench):
     g = bench.gcs[0]
     g.command_long(mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, 0)
-    assert ack_for(bench, g, mavlink.MAV_CMD_DO_SET_MISSION_CURRENT).result == mavlink.MAV_RESULT_DENIED  # no mission
+    assert (
+        ack_for(bench, g, mavlink.MAV_CMD_DO_SET_MISSION_CURRENT).result == mavlink.MAV_RESULT_DENIED
+    )  # no mission
     items = [MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_LOCAL_NED, z=5.0)] * 3
     assert bench.upload(g, items).type == mavlink.MAV_MISSION_ACCEPTED
     g.command_long(mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, 2)
@@ -115,7 +119,9 @@ def test_motor_test_only_disarmed(bench):
 
 def test_inject_failure_denied_unless_enabled(bench):
     g = bench.gcs[0]
-    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_WRONG, 1)
+    g.command_long(
+        mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_WRONG, 1
+    )
     assert ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE).result == mavlink.MAV_RESULT_DENIED
     assert "SYS_FAILURE_EN" in bench.expect(g, STATUSTEXT).text
     assert bench.vehicle.injections == []
@@ -141,11 +147,16 @@ def test_inject_failure_accepted_only_once_the_esc_confirmed(bench):
     server, g = bench.server, bench.gcs[0]
     server.params.set("SYS_FAILURE_EN", 1)
     server.params.set("FI_SEVERITY", 0.3)
-    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_SLOW, 1)
+    g.command_long(
+        mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_SLOW, 1
+    )
     assert ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE).result == mavlink.MAV_RESULT_IN_PROGRESS
     request, _ = bench.vehicle.injections[0]
     assert request.thrusters == (1,) and request.kind is FailureType.SLOW
-    assert request.severity == pytest.approx(0.3) and request.time_constant_s == server.params.get(P.FI_TAU) == 5.0
+    assert (
+        request.severity == pytest.approx(0.3)
+        and request.time_constant_s == server.params.get(P.FI_TAU) == 5.0
+    )
     for _ in range(5):  # no final ACK while the ESC has not answered
         bench.step(0.1)
         while (m := g.recv()) is not None:
@@ -153,7 +164,9 @@ def test_inject_failure_accepted_only_once_the_esc_confirmed(bench):
     bench.vehicle.confirm_injections(ok=True)
     assert ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE).result == mavlink.MAV_RESULT_ACCEPTED
     # instance 0 = all eight, default severity from parameters; unconfirmed → FAILED after the timeout
-    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_OFF, 0)
+    g.command_long(
+        mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_OFF, 0
+    )
     assert ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE).result == mavlink.MAV_RESULT_IN_PROGRESS
     assert bench.vehicle.injections[0][0].thrusters == tuple(range(1, 9))
     t0 = bench.now
@@ -164,8 +177,11 @@ def test_inject_failure_accepted_only_once_the_esc_confirmed(bench):
 def _funnel_before_final_ack(bench, g) -> list:
     """The FUNNEL samples that arrive before INJECT_FAILURE's final ACK, and that ACK."""
     seen: list = []
-    ack = bench.wait(g, lambda m: m.get_msgId() == ACK and m.command == mavlink.MAV_CMD_INJECT_FAILURE,
-                     on_message=lambda m: seen.append(m) if m.get_msgId() == FLOAT_ARRAY else None)
+    ack = bench.wait(
+        g,
+        lambda m: m.get_msgId() == ACK and m.command == mavlink.MAV_CMD_INJECT_FAILURE,
+        on_message=lambda m: seen.append(m) if m.get_msgId() == FLOAT_ARRAY else None,
+    )
     return seen, ack
 
 
@@ -175,7 +191,9 @@ def test_an_accepted_fault_is_marked_by_a_funnel_sample_at_the_vehicles_time_jus
     server, g = bench.server, bench.gcs[0]
     server.params.set("SYS_FAILURE_EN", 1)
     bench.step(0.05)  # a FUNNEL sample went out at 100.0 s; the next is due at 100.1 s
-    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_WRONG, 3)
+    g.command_long(
+        mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_WRONG, 3
+    )
     assert ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE).result == mavlink.MAV_RESULT_IN_PROGRESS
     bench.step(0.02)
     confirmed_at = bench.now  # 100.07 s: between two scheduled samples
@@ -185,14 +203,18 @@ def test_an_accepted_fault_is_marked_by_a_funnel_sample_at_the_vehicles_time_jus
     assert seen and seen[-1].time_usec == round(confirmed_at * 1e6)
     # the clock holds at 100.07 s from here on, where no scheduled sample is due: a FAILED injection
     # is not marked, and neither is one on a link that turned FUNNEL off
-    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_OFF, 2)
+    g.command_long(
+        mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_OFF, 2
+    )
     ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE)
     bench.vehicle.confirm_injections(ok=False)
     seen, ack = _funnel_before_final_ack(bench, g)
     assert ack.result == mavlink.MAV_RESULT_FAILED and seen == []
     g.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, FLOAT_ARRAY, -1)
     ack_for(bench, g, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)
-    g.command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_WRONG, 4)
+    g.command_long(
+        mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavlink.FAILURE_TYPE_WRONG, 4
+    )
     ack_for(bench, g, mavlink.MAV_CMD_INJECT_FAILURE)
     bench.vehicle.confirm_injections(ok=True)
     seen, ack = _funnel_before_final_ack(bench, g)

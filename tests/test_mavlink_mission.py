@@ -26,8 +26,18 @@ def spiral() -> list[MissionItem]:
     return [
         MissionItem(mavlink.MAV_CMD_DO_CHANGE_SPEED, MISSION_FRAME, 1.0, f32(0.2), -1.0, 0.0),
         MissionItem(mavlink.MAV_CMD_DO_CHANGE_SPEED, MISSION_FRAME, 3.0, f32(0.5144), -1.0, 0.0),
-        MissionItem(mavlink.MAV_CMD_NAV_LOITER_TURNS, LOCAL, f32(100 * 0.1 / (2 * math.pi) * 19.44), 0.0, 2.0, 0.0, 0, 20000, 100.0),
-    ]  # fmt: skip
+        MissionItem(
+            mavlink.MAV_CMD_NAV_LOITER_TURNS,
+            LOCAL,
+            f32(100 * 0.1 / (2 * math.pi) * 19.44),
+            0.0,
+            2.0,
+            0.0,
+            0,
+            20000,
+            100.0,
+        ),
+    ]
 
 
 def waypoints(n: int, seed: int) -> list[MissionItem]:
@@ -35,10 +45,19 @@ def waypoints(n: int, seed: int) -> list[MissionItem]:
     out = []
     for k in range(n):
         yaw = math.nan if k % 7 == 0 else f32(rng.uniform(-180, 180))  # NaN = keep heading
-        out.append(MissionItem(
-            mavlink.MAV_CMD_NAV_WAYPOINT, LOCAL, f32(rng.uniform(0, 10)), f32(rng.uniform(0, 2)), 0.0, yaw,
-            int(rng.integers(-1_000_000, 1_000_000)), int(rng.integers(-1_000_000, 1_000_000)), f32(rng.uniform(0, 200)),
-        ))  # fmt: skip
+        out.append(
+            MissionItem(
+                mavlink.MAV_CMD_NAV_WAYPOINT,
+                LOCAL,
+                f32(rng.uniform(0, 10)),
+                f32(rng.uniform(0, 2)),
+                0.0,
+                yaw,
+                int(rng.integers(-1_000_000, 1_000_000)),
+                int(rng.integers(-1_000_000, 1_000_000)),
+                f32(rng.uniform(0, 200)),
+            )
+        )
     return out
 
 
@@ -106,7 +125,10 @@ def test_request_is_resent_after_250_ms_up_to_5_times_then_error(bench):
             MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_GLOBAL_INT, 0, 0, 0, 0, 1, 1, 10.0),
             mavlink.MAV_MISSION_UNSUPPORTED_FRAME,
         ),
-        (MissionItem(mavlink.MAV_CMD_NAV_TAKEOFF, LOCAL, 0, 0, 0, 0, 0, 0, 10.0), mavlink.MAV_MISSION_UNSUPPORTED),
+        (
+            MissionItem(mavlink.MAV_CMD_NAV_TAKEOFF, LOCAL, 0, 0, 0, 0, 0, 0, 10.0),
+            mavlink.MAV_MISSION_UNSUPPORTED,
+        ),
         (
             MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, LOCAL, math.nan, 0, 0, 0, 0, 0, 10.0),
             mavlink.MAV_MISSION_INVALID_PARAM1,
@@ -144,14 +166,20 @@ def test_float_mission_item_is_stored_as_int_and_nan_position_refused(bench):
     g = bench.gcs[0]
     g.mav.mission_count_send(1, 1, 2, 0)
     assert bench.expect(g, REQUEST_INT).seq == 0
-    g.mav.mission_item_send(1, 1, 0, LOCAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 12.5, -3.25, 40.0, 0)
+    g.mav.mission_item_send(
+        1, 1, 0, LOCAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 12.5, -3.25, 40.0, 0
+    )
     assert bench.expect(g, REQUEST_INT).seq == 1
-    g.mav.mission_item_send(1, 1, 1, LOCAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, math.nan, 0, 40.0, 0)
+    g.mav.mission_item_send(
+        1, 1, 1, LOCAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, math.nan, 0, 40.0, 0
+    )
     assert bench.expect(g, ACK).type == mavlink.MAV_MISSION_INVALID_PARAM5_X
     assert bench.server.mission == ()
     g.mav.mission_count_send(1, 1, 1, 0)
     assert bench.expect(g, REQUEST_INT).seq == 0
-    g.mav.mission_item_send(1, 1, 0, LOCAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 12.5, -3.25, 40.0, 0)
+    g.mav.mission_item_send(
+        1, 1, 0, LOCAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 12.5, -3.25, 40.0, 0
+    )
     assert bench.expect(g, ACK).type == mavlink.MAV_MISSION_ACCEPTED
     (item,) = bench.server.mission
     assert (item.x, item.y, item.north_east_down_m()) == (125_000, -32_500, (12.5, -3.25, 40.0))
@@ -193,7 +221,21 @@ def test_clear_partial_write_partial_read_and_set_current(bench):
         assert r.seq == seq
         it = new[seq - 2]
         g.mav.mission_item_int_send(
-            1, 1, seq, it.frame, it.command, 0, 1, it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, 0
+            1,
+            1,
+            seq,
+            it.frame,
+            it.command,
+            0,
+            1,
+            it.param1,
+            it.param2,
+            it.param3,
+            it.param4,
+            it.x,
+            it.y,
+            it.z,
+            0,
         )
     assert bench.expect(g, ACK).type == mavlink.MAV_MISSION_ACCEPTED
     expected = items[:2] + new + items[4:]

@@ -146,7 +146,9 @@ def test_gcs_failsafe_only_after_a_heartbeat_fires_on_loss_and_clears():
         (event,) = vehicle.failsafe_events
         assert event.active and event.kind is Failsafe.GCS and event.action is GcsFailsafeAction.SURFACE
         assert b.now - heard > 2.0
-        assert any(m.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT and "GCS heartbeat lost" in m.text for m in got)
+        assert any(
+            m.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT and "GCS heartbeat lost" in m.text for m in got
+        )
         hb = b.expect(g, mavlink.MAVLINK_MSG_ID_HEARTBEAT, sim_dt=0.1)
         assert hb.system_status == mavlink.MAV_STATE_CRITICAL
         g.heartbeat()

@@ -59,20 +59,35 @@ def test_default_streams_carry_the_snapshot(bench):
         and 4 <= rates[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] <= 6
     )
     lp = got[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED][-1]
-    assert [lp.x, lp.y, lp.z, lp.vx, lp.vy, lp.vz] == pytest.approx([*snap.eta[:3], *snap.eta_dot[:3]], rel=1e-6)
+    assert [lp.x, lp.y, lp.z, lp.vx, lp.vy, lp.vz] == pytest.approx(
+        [*snap.eta[:3], *snap.eta_dot[:3]], rel=1e-6
+    )
     att = got[mavlink.MAVLINK_MSG_ID_ATTITUDE][-1]
     # body rates ω must give back the Euler rates through the model's T_Θ (Fossen 2011, eq. 2.29)
     omega = [att.rollspeed, att.pitchspeed, att.yawspeed]
-    assert euler_rate_matrix(snap.eta[3], snap.eta[4]) @ omega == pytest.approx(snap.eta_dot[3:], rel=1e-5, abs=1e-7)
+    assert euler_rate_matrix(snap.eta[3], snap.eta[4]) @ omega == pytest.approx(
+        snap.eta_dot[3:], rel=1e-5, abs=1e-7
+    )
     assert [att.roll, att.pitch, att.yaw] == pytest.approx(snap.eta[3:], rel=1e-6)
     gp = got[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT][-1]
     # 1 m north is about 1/111 km of latitude at 45°: within 1 % of a sphere's figure
     assert (gp.lat / 1e7 - 45.0) == pytest.approx(snap.eta[0] / 111_132.0, rel=0.01)
-    assert (gp.lon / 1e7 + 125.0) == pytest.approx(snap.eta[1] / (111_320.0 * math.cos(math.radians(45))), rel=0.01)
-    assert gp.relative_alt == -3000 and gp.alt == -3000 and gp.vz == 51 and gp.hdg == round(math.degrees(0.5) * 100)
+    assert (gp.lon / 1e7 + 125.0) == pytest.approx(
+        snap.eta[1] / (111_320.0 * math.cos(math.radians(45))), rel=0.01
+    )
+    assert (
+        gp.relative_alt == -3000
+        and gp.alt == -3000
+        and gp.vz == 51
+        and gp.hdg == round(math.degrees(0.5) * 100)
+    )
     servo = got[mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW][-1]
     pwm = [getattr(servo, f"servo{i}_raw") for i in range(1, 9)]
-    assert pwm == [round(1500 + 400 * c) for c in np.linspace(-1, 1, 8)] and min(pwm) == 1100 and max(pwm) == 1900
+    assert (
+        pwm == [round(1500 + 400 * c) for c in np.linspace(-1, 1, 8)]
+        and min(pwm) == 1100
+        and max(pwm) == 1900
+    )
     funnel = got[mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY][-1]
     assert funnel.name == "FUNNEL" and funnel.data[:18] == pytest.approx(
         [*snap.error, *snap.funnel_lower, *snap.funnel_upper], rel=1e-6
@@ -85,7 +100,9 @@ def test_default_streams_carry_the_snapshot(bench):
     loop = {m.name: m.value for m in got[mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT]}
     assert loop["LOOP_HZ"] == 400.0 and loop["LOOP_P99"] == pytest.approx(300.0)
     sys = got[mavlink.MAVLINK_MSG_ID_SYS_STATUS][-1]
-    assert sys.load == 120 and sys.voltage_battery == 0xFFFF and sys.battery_remaining == -1  # 300 µs of 2.5 ms
+    assert (
+        sys.load == 120 and sys.voltage_battery == 0xFFFF and sys.battery_remaining == -1
+    )  # 300 µs of 2.5 ms
 
 
 def test_long_statustext_is_chunked(bench):
@@ -93,7 +110,9 @@ def test_long_statustext_is_chunked(bench):
     text = "Thruster 3 WRONG failed: " + "x" * 95  # 120 characters
     bench.server.announce(mavlink.MAV_SEVERITY_WARNING, text)
     chunks = [bench.expect(g, mavlink.MAVLINK_MSG_ID_STATUSTEXT) for _ in range(3)]
-    assert [c.chunk_seq for c in chunks] == [0, 1, 2] and len({c.id for c in chunks}) == 1 and chunks[0].id != 0
+    assert (
+        [c.chunk_seq for c in chunks] == [0, 1, 2] and len({c.id for c in chunks}) == 1 and chunks[0].id != 0
+    )
     assert "".join(c.text for c in chunks) == text and chunks[0].severity == mavlink.MAV_SEVERITY_WARNING
 
 
@@ -120,8 +139,11 @@ def test_set_message_interval_request_message_and_capabilities(bench):
     g.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, -1)
     assert bench.expect(g, ACK).result == mavlink.MAV_RESULT_ACCEPTED
     assert mavlink.MAVLINK_MSG_ID_ATTITUDE not in {m.get_msgId() for m in bench.collect(g, 1.0)}
-    for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100_000), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 1000),
-                             (mavlink.MAVLINK_MSG_ID_HIL_SENSOR, 100_000)):  # fmt: skip
+    for msg_id, interval in (
+        (mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100_000),
+        (mavlink.MAVLINK_MSG_ID_ATTITUDE, 1000),
+        (mavlink.MAVLINK_MSG_ID_HIL_SENSOR, 100_000),
+    ):
         g.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
         assert bench.expect(g, ACK).result == mavlink.MAV_RESULT_DENIED
     g.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_ATTITUDE)  # even while off
@@ -130,8 +152,12 @@ def test_set_message_interval_request_message_and_capabilities(bench):
     g.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     caps = bench.expect(g, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION).capabilities
     assert caps == CAPABILITIES
-    for bit in (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2, mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
-                mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT, mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST):  # fmt: skip
+    for bit in (
+        mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+        mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
+        mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+        mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+    ):
         assert caps & bit
     assert not caps & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     g.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HIL_SENSOR)
@@ -165,7 +191,8 @@ def test_scan_finds_a_valid_frame_behind_any_junk(junk, tail):
     frame = sender.param_request_read_encode(1, 1, b"PPA_K2", -1).pack(sender)
     result = scan(Codec(1, 1, mavlink.MAVLinkSigning(), False), junk + frame + tail, True, lambda kind: None)
     assert any(
-        m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ and m.param_id == "PPA_K2" for m in result.messages
+        m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ and m.param_id == "PPA_K2"
+        for m in result.messages
     )
 
 
@@ -202,7 +229,14 @@ def test_tcp_server_link():
 
 
 @pytest.mark.parametrize(
-    "url", ["udp:127.0.0.1:1", "udpin:localhost:14550", "udpout:127.0.0.1:0", "tcpin:127.0.0.1:99999", "udpout:1.2.3.4"]
+    "url",
+    [
+        "udp:127.0.0.1:1",
+        "udpin:localhost:14550",
+        "udpout:127.0.0.1:0",
+        "tcpin:127.0.0.1:99999",
+        "udpout:1.2.3.4",
+    ],
 )
 def test_bad_link_urls_are_refused(url):
     with pytest.raises(ValueError, match="MAVLink URL"):

@@ -45,8 +45,15 @@ class Console:
     """A program's merged stdout read line by line on a thread; `expect` waits for a pattern."""
 
     def __init__(self, args: list[str], cwd: Path) -> None:
-        self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, bufsize=1, cwd=cwd)  # fmt: skip
+        self.proc = subprocess.Popen(
+            args,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            cwd=cwd,
+        )
         self.lines: queue.Queue[str | None] = queue.Queue()
         self.transcript: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -74,7 +81,9 @@ class Console:
             except queue.Empty:
                 break
             if line is None:
-                raise AssertionError(f"MAVProxy exited waiting for {pattern!r}:\n" + "\n".join(self.transcript))
+                raise AssertionError(
+                    f"MAVProxy exited waiting for {pattern!r}:\n" + "\n".join(self.transcript)
+                )
             self.transcript.append(line)
             if (m := regex.search(line)) is not None:
                 return m
@@ -99,9 +108,20 @@ def test_mavproxy_loads_a_mission_file_and_sets_parameters_on_the_real_autopilot
     defaults = ParamStore()
     assert defaults.get(P.SYS_FAILURE_EN) == 0 and defaults.get(P.FS_GCS_TIMEOUT) == 5.0
     with real_autopilot(tmp_path) as vehicle:
-        mavproxy = Console([sys.executable, str(MAVPROXY), "--master", f"udpin:127.0.0.1:{vehicle.client_port}",
-                            "--mav20", "--default-modules", "wp,param", "--state-basedir", str(tmp_path / "mavproxy")],
-                           tmp_path)  # fmt: skip
+        mavproxy = Console(
+            [
+                sys.executable,
+                str(MAVPROXY),
+                "--master",
+                f"udpin:127.0.0.1:{vehicle.client_port}",
+                "--mav20",
+                "--default-modules",
+                "wp,param",
+                "--state-basedir",
+                str(tmp_path / "mavproxy"),
+            ],
+            tmp_path,
+        )
         try:
             mavproxy.expect(r"Detected vehicle 1:1", START_TIMEOUT_S)
             n_params = int(mavproxy.expect(r"Received (\d+) parameters").group(1))  # its fetch on connecting

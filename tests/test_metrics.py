@@ -16,8 +16,16 @@ def _run(error_fn, n=1001, dt=0.01, t_conv=5.0):
         rho = 0.1 * np.exp(-t) + 0.0035
         e = error_fn(t)
         eta_d = np.zeros(6)
-        rec.add(t, eta_d + e, eta_d, np.full(6, rho), np.full(6, -0.1 * rho), np.full(6, 10.0 * np.sin(t)),
-                np.zeros(8), np.zeros(8))
+        rec.add(
+            t,
+            eta_d + e,
+            eta_d,
+            np.full(6, rho),
+            np.full(6, -0.1 * rho),
+            np.full(6, 10.0 * np.sin(t)),
+            np.zeros(8),
+            np.zeros(8),
+        )
     return rec.finish()
 
 
@@ -64,14 +72,17 @@ def test_an_error_that_starts_at_zero_takes_its_side_from_where_it_goes():
     """A mission's first tick can hold the old reference (e = 0, or a float's −1e-7), then the
     reference steps to the mission's start 2 cm away: that 2 cm is the initial error, not an
     overshoot; a later excursion past zero is."""
+
     def err(t):
         e = np.zeros(6)
         if t > 0.0:
-            e[2] = 0.02 * np.exp(-t) - (0.004 * np.exp(-(t - 3.0) ** 2) if t > 1.0 else 0.0)
+            e[2] = 0.02 * np.exp(-t) - (0.004 * np.exp(-((t - 3.0) ** 2)) if t > 1.0 else 0.0)
         else:
             e[2] = -1.6e-7
         return e
 
     m = tracking_metrics(_run(err))
-    assert m.overshoot[2] == pytest.approx(0.004 - 0.02 * np.exp(-3.0), abs=2e-4)  # the dip past zero near 3 s
+    assert m.overshoot[2] == pytest.approx(
+        0.004 - 0.02 * np.exp(-3.0), abs=2e-4
+    )  # the dip past zero near 3 s
     assert m.overshoot[0] == 0.0  # never off zero at all

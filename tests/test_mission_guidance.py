@@ -34,9 +34,20 @@ from sil_plant.sensors import SensorMode, SensorSuiteConfig
 LOCAL = mavlink.MAV_FRAME_LOCAL_NED
 
 
-def waypoint(north: float, east: float, down: float, yaw_deg: float = math.nan, hold: float = 0.0) -> MissionItem:
-    return MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, LOCAL, hold, 0.0, 0.0, yaw_deg, round(north * 1e4),
-                       round(east * 1e4), down)
+def waypoint(
+    north: float, east: float, down: float, yaw_deg: float = math.nan, hold: float = 0.0
+) -> MissionItem:
+    return MissionItem(
+        mavlink.MAV_CMD_NAV_WAYPOINT,
+        LOCAL,
+        hold,
+        0.0,
+        0.0,
+        yaw_deg,
+        round(north * 1e4),
+        round(east * 1e4),
+        down,
+    )
 
 
 def speed(kind: int, value: float) -> MissionItem:
@@ -44,20 +55,38 @@ def speed(kind: int, value: float) -> MissionItem:
 
 
 def loiter(north: float, east: float, radius: float, turns: float, end_depth: float) -> MissionItem:
-    return MissionItem(mavlink.MAV_CMD_NAV_LOITER_TURNS, LOCAL, turns, 0.0, radius, 0.0, round(north * 1e4),
-                       round(east * 1e4), end_depth)
+    return MissionItem(
+        mavlink.MAV_CMD_NAV_LOITER_TURNS,
+        LOCAL,
+        turns,
+        0.0,
+        radius,
+        0.0,
+        round(north * 1e4),
+        round(east * 1e4),
+        end_depth,
+    )
 
 
-MIXED = (waypoint(3.0, 4.0, 2.0, yaw_deg=90.0), speed(1, 0.4), waypoint(3.0, -1.0, 5.0, hold=2.0),
-         speed(3, 0.3), loiter(0.0, 0.0, 2.0, 0.5, 9.0), waypoint(-2.0, -2.0, 6.0))  # fmt: skip
+MIXED = (
+    waypoint(3.0, 4.0, 2.0, yaw_deg=90.0),
+    speed(1, 0.4),
+    waypoint(3.0, -1.0, 5.0, hold=2.0),
+    speed(3, 0.3),
+    loiter(0.0, 0.0, 2.0, 0.5, 9.0),
+    waypoint(-2.0, -2.0, 6.0),
+)
 START = State6.at_rest(np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.3]))
 
 
 def _sample(legs, t: np.ndarray):
     g = MissionGuidance(legs)
     refs = [g.update(float(ti))[0] for ti in t]
-    return (np.array([r.eta_d for r in refs]), np.array([r.eta_d_dot for r in refs]),
-            np.array([r.eta_d_ddot for r in refs]))  # fmt: skip
+    return (
+        np.array([r.eta_d for r in refs]),
+        np.array([r.eta_d_dot for r in refs]),
+        np.array([r.eta_d_ddot for r in refs]),
+    )
 
 
 def test_the_paper_spiral_as_mission_items_is_the_paper_spiral() -> None:
@@ -84,7 +113,9 @@ def test_the_paper_spiral_as_mission_items_is_the_paper_spiral() -> None:
 
 @pytest.mark.parametrize("items", [MIXED, paper_spiral_items(0.25)], ids=["mixed", "paper"])
 def test_every_joint_is_c2_and_the_derivatives_are_the_derivatives(items) -> None:
-    legs = build_plan(items, 10.0, START if items is MIXED else State6.at_rest(np.array([0.0, 3.0, 0.0, 0, 0, 0])))
+    legs = build_plan(
+        items, 10.0, START if items is MIXED else State6.at_rest(np.array([0.0, 3.0, 0.0, 0, 0, 0]))
+    )
     assert isinstance(legs[-1].leg, HoldLeg)
     for a, b in zip(legs[:-1], legs[1:]):
         assert a.t_end == pytest.approx(b.t_start)
@@ -99,7 +130,9 @@ def test_every_joint_is_c2_and_the_derivatives_are_the_derivatives(items) -> Non
     t = np.arange(10.0, legs[-1].t_start + 5.0, h)
     eta, eta_dot, eta_ddot = _sample(legs, t)
     assert np.allclose(np.gradient(eta, h, axis=0)[1:-1], eta_dot[1:-1], atol=2e-4)
-    assert np.allclose(np.gradient(eta_dot, h, axis=0)[1:-1], eta_ddot[1:-1], atol=1e-2)  # O(h·jerk) at joints
+    assert np.allclose(
+        np.gradient(eta_dot, h, axis=0)[1:-1], eta_ddot[1:-1], atol=1e-2
+    )  # O(h·jerk) at joints
     assert np.all(np.abs(np.diff(eta_ddot, axis=0)) < 5e-3)  # no step in η̈ anywhere (C2)
 
 
@@ -109,7 +142,9 @@ def test_transits_keep_to_the_speed_and_the_end_holds_at_rest() -> None:
     eta, eta_dot, _ = _sample(legs, t)
     first = legs[0]
     moving = (t >= first.t_start) & (t < first.t_end)
-    assert np.hypot(eta_dot[moving, 0], eta_dot[moving, 1]).max() <= GuidanceConfig().horizontal_speed_m_s + 1e-9
+    assert (
+        np.hypot(eta_dot[moving, 0], eta_dot[moving, 1]).max() <= GuidanceConfig().horizontal_speed_m_s + 1e-9
+    )
     assert eta[np.searchsorted(t, first.t_end)][:3] == pytest.approx((3.0, 4.0, 2.0), abs=1e-6)
     assert eta[np.searchsorted(t, first.t_end)][5] == pytest.approx(math.pi / 2, abs=1e-6)  # yaw 90°
     dwell = next(p for p in legs if p.seq == 2 and isinstance(p.leg, HoldLeg))
@@ -136,15 +171,20 @@ def test_a_helix_ends_at_its_depth_or_after_its_turns() -> None:
     assert own_time(helix) == pytest.approx(8.0 / 0.3)  # the depth first (from 1 m)
     assert legs[-1].leg.reference(math.inf).eta_d[2] == pytest.approx(9.0)  # at rest there
     assert helix.leg.helix.rate_rad_s == pytest.approx(-0.2)
-    legs = build_plan((loiter(0.0, 0.0, 2.0, 1.0, 5.0),), 0.0, START)  # no vertical speed: spread over the turn
+    legs = build_plan(
+        (loiter(0.0, 0.0, 2.0, 1.0, 5.0),), 0.0, START
+    )  # no vertical speed: spread over the turn
     assert legs[-1].leg.reference(math.inf).eta_d[2] == pytest.approx(5.0)
 
 
 def test_a_helix_entered_from_rest_speeds_up_along_itself() -> None:
     """From rest at the entry point the ramp keeps the reference on the circle, at the helix's
     depth law, and its speed rises smoothly to the helix's own."""
-    legs = build_plan((speed(1, 0.4), speed(3, 0.3), loiter(0.0, 0.0, 2.0, 1.0, 9.0)), 0.0,
-                      State6.at_rest(np.array([2.0, 0.0, 1.0, 0.0, 0.0, 0.0])))  # on the circle, at rest
+    legs = build_plan(
+        (speed(1, 0.4), speed(3, 0.3), loiter(0.0, 0.0, 2.0, 1.0, 9.0)),
+        0.0,
+        State6.at_rest(np.array([2.0, 0.0, 1.0, 0.0, 0.0, 0.0])),
+    )  # on the circle, at rest
     leg = legs[0].leg
     assert isinstance(leg, HelixLeg) and leg.ramp_s > 0
     t = np.linspace(0.0, leg.ramp_s + 5.0, 2001)
@@ -189,7 +229,9 @@ def test_quintic_meets_its_boundary_states_exactly() -> None:
 
 
 def test_surface_plan_stops_rises_and_levels() -> None:
-    start = State6(np.array([1.0, 2.0, 20.0, 0.1, -0.1, 0.5]), np.array([0.3, 0.0, 0.5, 0, 0, 0]), np.zeros(6))
+    start = State6(
+        np.array([1.0, 2.0, 20.0, 0.1, -0.1, 0.5]), np.array([0.3, 0.0, 0.5, 0, 0, 0]), np.zeros(6)
+    )
     g = surface_plan(100.0, start, ascent_m_s=0.25)
     end = g.legs[-1]
     ref = g.update(end.t_start + 1.0)[0]
@@ -214,8 +256,12 @@ def test_the_app_keeps_the_funnel_across_legs_that_join() -> None:
     """Flying two waypoints: the legs join continuously (C2), so a new leg re-engages only the DOFs
     whose error lies outside the funnel (issue 16) — none here: ρ(t) shrinks along the whole flight
     (eq. 5) and never grows, at a leg's start or anywhere."""
-    plant = PlantConfig(seed=4, eta0=(0.0, 0.0, 1.0, 0.0, 0.0, 0.0), current=PlantConfig().current,
-                        sensors=SensorSuiteConfig(mode=SensorMode.PERFECT, pose_rate_hz=400.0))
+    plant = PlantConfig(
+        seed=4,
+        eta0=(0.0, 0.0, 1.0, 0.0, 0.0, 0.0),
+        current=PlantConfig().current,
+        sensors=SensorSuiteConfig(mode=SensorMode.PERFECT, pose_rate_hz=400.0),
+    )
     app = AutopilotConfig(estimator=EstimatorKind.PERFECT, fault_allocation=FaultAllocation.PAPER)
     lb = Loopback(plant, app)
     try:
@@ -253,7 +299,9 @@ def test_a_dive_comes_to_rest_at_its_end_depth_never_past_it(turns: float) -> No
     assert z.max() <= end[2] + 1e-9
     rest = refs[-1][0]
     assert rest.eta_d[2] == pytest.approx(end[2], abs=1e-9) and not np.any(rest.eta_d_dot)
-    assert np.linalg.norm(rest.eta_d[:2] - end[:2]) == pytest.approx(abs(items[-1].param3), abs=1e-9)  # on the circle
+    assert np.linalg.norm(rest.eta_d[:2] - end[:2]) == pytest.approx(
+        abs(items[-1].param3), abs=1e-9
+    )  # on the circle
     braking = legs[-2]
     acc = np.array([np.linalg.norm(r.eta_d_ddot[:3]) for (r, _), tk in zip(refs, t) if tk >= braking.t_start])
     assert acc.max() <= 0.75 * GuidanceConfig().stop_accel_m_s2 + 0.2**2 / 2.0 + 1e-6  # + the circle's own

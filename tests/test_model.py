@@ -141,8 +141,12 @@ def test_constant_surge_force_reaches_the_table_1_drag_balance(command, cg_below
     Munk moment (Z_ẇ − X_u̇)u²θ outweighs BG·W θ (145 vs 49 N·m/rad at 1.4 m/s): the bare hull
     porpoises. So the fast cases put the CG at the CB, and the real CG is tested at 0.5 m/s."""
     plant = Plant(
-        PlantConfig(vehicle=_balanced(cg_below_cb=cg_below_cb), model_error=0.0, current=NO_CURRENT,
-                    internal_rate_hz=200.0)  # fmt: skip
+        PlantConfig(
+            vehicle=_balanced(cg_below_cb=cg_below_cb),
+            model_error=0.0,
+            current=NO_CURRENT,
+            internal_rate_hz=200.0,
+        )
     )
     plant.set_commands(np.r_[np.full(4, command), np.zeros(4)])
     plant.advance_to(30.0)
@@ -155,8 +159,15 @@ def test_constant_surge_force_reaches_the_table_1_drag_balance(command, cg_below
 
 
 def _attitude_after(params: VehicleParams, seconds: float) -> np.ndarray:
-    plant = Plant(PlantConfig(vehicle=params, model_error=0.0, current=NO_CURRENT, internal_rate_hz=200.0,
-                              eta0=(0, 0, 0, 0.3, -0.25, 0)))  # fmt: skip
+    plant = Plant(
+        PlantConfig(
+            vehicle=params,
+            model_error=0.0,
+            current=NO_CURRENT,
+            internal_rate_hz=200.0,
+            eta0=(0, 0, 0, 0.3, -0.25, 0),
+        )
+    )
     plant.advance_to(seconds)
     return plant.truth().eta[3:5]
 

@@ -113,12 +113,23 @@ def test_perfect_sensors_in_the_plant_report_the_truth():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"internal_rate_hz": -100.0}, {"internal_rate_hz": 0.0}, {"internal_rate_hz": float("inf")},
-     {"eta0": (0, 0, float("nan"), 0, 0, 0)}, {"nu0": (0, 0, 0)}, {"seed": -1}, {"seed": 1.5},
-     {"model_error": 1.5}, {"model_error": float("nan")}, {"thruster_time_constant_s": -0.01},
-     {"faults": [(8, ThrusterFault(FaultKind.OFF, 1.0))]}, {"faults": [(-1, ThrusterFault(FaultKind.OFF, 1.0))]},
-     {"faults": [(True, ThrusterFault(FaultKind.OFF, 1.0))]}, {"faults": [(0, "off")]}],
-)  # fmt: skip
+    [
+        {"internal_rate_hz": -100.0},
+        {"internal_rate_hz": 0.0},
+        {"internal_rate_hz": float("inf")},
+        {"eta0": (0, 0, float("nan"), 0, 0, 0)},
+        {"nu0": (0, 0, 0)},
+        {"seed": -1},
+        {"seed": 1.5},
+        {"model_error": 1.5},
+        {"model_error": float("nan")},
+        {"thruster_time_constant_s": -0.01},
+        {"faults": [(8, ThrusterFault(FaultKind.OFF, 1.0))]},
+        {"faults": [(-1, ThrusterFault(FaultKind.OFF, 1.0))]},
+        {"faults": [(True, ThrusterFault(FaultKind.OFF, 1.0))]},
+        {"faults": [(0, "off")]},
+    ],
+)
 def test_bad_config_is_refused(kwargs):
     with pytest.raises(ValueError):
         PlantConfig(**kwargs)

@@ -71,7 +71,7 @@ def closed_loop(
     vehicle by jump[1] (a 6-vector) at t = jump[0]."""
     helix = reference if reference is not None else paper_spiral()
     dt = 1.0 / rate_hz
-    n = int(round(duration_s * rate_hz))
+    n = round(duration_s * rate_hz)
     ref = helix.reference(0.0)
     eta = ref.eta_d + np.asarray(e0)
     x = np.concatenate([eta, np.linalg.solve(kinematics(eta), ref.eta_d_dot)])
@@ -80,7 +80,7 @@ def closed_loop(
     mu = np.full(n, np.nan)
     controller.reset(VehicleState(0.0, x[:6].copy(), kinematics(x[:6]) @ x[6:]), ref)
     f = truth.state_derivative
-    events, failed, k_jump = 0, False, -1 if jump is None else int(round(jump[0] * rate_hz))
+    events, failed, k_jump = 0, False, -1 if jump is None else round(jump[0] * rate_hz)
     lost = 1e3  # m or rad of error: the vehicle is lost, stop before the floats overflow
     for k in range(n):
         if k == k_jump:
@@ -174,7 +174,9 @@ def test_robust_term_hand_value_and_relay_limit() -> None:
 # The control law (20) on the exact model
 
 
-def engaged(form: RobustForm, e0: np.ndarray, gains: PPATCGains | None = None) -> tuple[PPATC, VehicleState, Reference]:
+def engaged(
+    form: RobustForm, e0: np.ndarray, gains: PPATCGains | None = None
+) -> tuple[PPATC, VehicleState, Reference]:
     ref = paper_spiral().reference(3.0)
     state = VehicleState(3.0, ref.eta_d + e0, ref.eta_d_dot + np.array([0.01, -0.02, 0.0, 0.01, 0.0, -0.01]))
     ctrl = PPATC(NOMINAL, gains, form, PAPER_LOOP)
@@ -182,7 +184,9 @@ def engaged(form: RobustForm, e0: np.ndarray, gains: PPATCGains | None = None) -
     return ctrl, state, ref
 
 
-def s_dot_under(ctrl: PPATC, state: VehicleState, ref: Reference, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def s_dot_under(
+    ctrl: PPATC, state: VehicleState, ref: Reference, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Apply one update's τ to the exact model and return (ṡ = L + R η̈, s, r) at that instant."""
     out = ctrl.update(state, ref, dt)
     A, M_eta = NOMINAL.earth_frame_terms(state.eta, state.eta_dot)
@@ -325,7 +329,12 @@ def perturbed_runs() -> dict[ControllerKind, Run]:
     current = np.array([0.3, 0.0, 0.0])  # m/s north, as the paper's current (along +x)
     return {
         kind: closed_loop(
-            make_controller(kind, NOMINAL, loop=PAPER_LOOP), 400.0, 40.0, truth=truth, current_ned=current, e0=(0.01,) * 6
+            make_controller(kind, NOMINAL, loop=PAPER_LOOP),
+            400.0,
+            40.0,
+            truth=truth,
+            current_ned=current,
+            e0=(0.01,) * 6,
         )
         for kind in (ControllerKind.PPATC, ControllerKind.PPATC_PAPER, ControllerKind.ATC)
     }

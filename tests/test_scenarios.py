@@ -100,8 +100,10 @@ def test_a_good_file_loads_with_its_world_checked_and_fault_injection_enabled() 
 
 
 def test_a_declared_funnel_takes_one_number_or_six_per_key_over_the_papers() -> None:
-    sc = parse(GOOD + "[funnel]\nrho_inf = [0.05, 0.0035, 0.0035, 0.0035, 0.0035, 0.0035]\nrho0 = 0.1\n"
-                      "delta = [1.0, 0.1, 0.1, 0.1, 0.1, 0.1]\nengaged_at_s = 2.0\n")
+    sc = parse(
+        GOOD + "[funnel]\nrho_inf = [0.05, 0.0035, 0.0035, 0.0035, 0.0035, 0.0035]\nrho0 = 0.1\n"
+        "delta = [1.0, 0.1, 0.1, 0.1, 0.1, 0.1]\nengaged_at_s = 2.0\n"
+    )
     assert sc.funnel.rho_inf[:2] == (0.05, 0.0035) and sc.funnel.rho0 == (0.1,) * 6
     assert sc.funnel.delta[0] == 1.0 and sc.funnel.k == (0.15,) * 6 and sc.funnel.engaged_at_s == 2.0
 
@@ -119,52 +121,107 @@ def test_the_self_referential_funnel_metrics_are_gone() -> None:
     [
         (lambda s: s + "\nsurprise = 1\n", "unknown key 'surprise'"),
         (lambda s: s.replace("[run]\nduration_s = 10.0", "[run]"), "[run] needs duration_s"),
-        (lambda s: s.replace("duration_s = 10.0", "duration_s = -1.0"), "run.duration_s must be finite and within"),
+        (
+            lambda s: s.replace("duration_s = 10.0", "duration_s = -1.0"),
+            "run.duration_s must be finite and within",
+        ),
         (lambda s: s.replace("duration_s = 10.0", "duration_s = 10.0\nrate = 3"), "[run] unknown key 'rate'"),
-        (lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "vibes"'), "expect[0].metric must be one of"),
+        (
+            lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "vibes"'),
+            "expect[0].metric must be one of",
+        ),
         (lambda s: s.replace('action = "inject"', 'action = "explode"'), "gcs[0].action must be one of"),
         (lambda s: s.replace("at_s = 2.0", "at_s = 11.0"), "gcs[0].at_s must be finite and within [0, 10]"),
         (lambda s: s.replace('type = "abrupt"', 'type = "gentle"'), "gcs[0].type: fault type 'gentle'"),
         (lambda s: s.replace("thruster = 1", "thruster = 9"), "gcs[0].thruster must be 0..8"),
-        (lambda s: s.replace('type = "abrupt"', 'type = "abrupt"\nmode = "AUTO"'), "'mode' does not apply to inject"),
+        (
+            lambda s: s.replace('type = "abrupt"', 'type = "abrupt"\nmode = "AUTO"'),
+            "'mode' does not apply to inject",
+        ),
         (lambda s: s + "[params]\nNO_SUCH_PARAM = 1\n", "unknown parameter 'NO_SUCH_PARAM'"),
         (lambda s: s + "[params]\nFS_GCS_TIMEOUT = 1000\n", "FS_GCS_TIMEOUT: 1000 outside [0.1, 120]"),
         (lambda s: s.split("[[expect]]")[0], "at least one [[expect]]"),
         (lambda s: s.replace("max = 0", ""), "needs a bound"),
         (lambda s: s.replace("max = 0", "min = 2\nmax = 1"), "min 2 is above max 1"),
         (lambda s: s.replace("max = 0", 'max = 0\ndof = ["sideways"]'), "dof must be a list of"),
-        (lambda s: s.replace('metric = "true_funnel_violations"\nmax = 0', 'metric = "mode"\nmode = "AUTO"\nmax = 1'),
-         "the mode metric takes no bound"),
-        (lambda s: s.replace('metric = "true_funnel_violations"\nmax = 0', 'metric = "mode"\nmode = "FLYING"'),
-         "mode must be one of"),
-        (lambda s: s.replace('metric = "true_funnel_violations"\nmax = 0', 'metric = "statustext"'),
-         "text must be a non-empty string"),
+        (
+            lambda s: s.replace(
+                'metric = "true_funnel_violations"\nmax = 0', 'metric = "mode"\nmode = "AUTO"\nmax = 1'
+            ),
+            "the mode metric takes no bound",
+        ),
+        (
+            lambda s: s.replace(
+                'metric = "true_funnel_violations"\nmax = 0', 'metric = "mode"\nmode = "FLYING"'
+            ),
+            "mode must be one of",
+        ),
+        (
+            lambda s: s.replace('metric = "true_funnel_violations"\nmax = 0', 'metric = "statustext"'),
+            "text must be a non-empty string",
+        ),
         (lambda s: s.replace('world = "paper_abrupt.toml"', 'world = "nowhere.toml"'), "cannot read"),
-        (lambda s: s.replace('world_without = ["faults"]', 'world_without = ["current.gusts"]'),
-         "the world has no 'current.gusts'"),
-        (lambda s: s.replace('world = "paper_abrupt.toml"\n', "").replace('world_without = ["faults"]\n', ""),
-         "needs 'world'"),
-        (lambda s: s.replace("[run]", "[mission]\nkind = \"circle\"\n[run]"), "mission.kind must be one of"),
+        (
+            lambda s: s.replace('world_without = ["faults"]', 'world_without = ["current.gusts"]'),
+            "the world has no 'current.gusts'",
+        ),
+        (
+            lambda s: s.replace('world = "paper_abrupt.toml"\n', "").replace(
+                'world_without = ["faults"]\n', ""
+            ),
+            "needs 'world'",
+        ),
+        (lambda s: s.replace("[run]", '[mission]\nkind = "circle"\n[run]'), "mission.kind must be one of"),
         (lambda s: s.replace("duration_s = 10.0", "duration_s = 10.0\n[[x]]"), "unknown key 'x'"),
         (lambda s: s + "[[expect]\n", "not valid TOML"),
-        (lambda s: s.replace('action = "inject"\nthruster = 1\ntype = "abrupt"', 'action = "esc_offline"\nthruster = 0'),
-         "gcs[0].thruster must be 1..8"),
-        (lambda s: s.replace('action = "inject"', 'action = "esc_offline"'), "'type' does not apply to esc_offline"),
-        (lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "thruster_dropped"'),
-         "expect[0].thruster must be 1..8"),
-        (lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "text_delay"'),
-         "text must be a non-empty string"),
-        (lambda s: s.replace("max = 0", "max = 0\nthruster = 2"), "thruster applies to the thruster_dropped and thruster_flagged metrics only"),
-        (lambda s: s.replace("max = 0", "max = 0\nfrom_s = 3.0"), "from_s does not apply to true_funnel_violations"),
-        (lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "rearms"').replace("max = 0", "max = 0\nfrom_s = 1.0"),
-         "from_s does not apply to rearms"),
+        (
+            lambda s: s.replace(
+                'action = "inject"\nthruster = 1\ntype = "abrupt"', 'action = "esc_offline"\nthruster = 0'
+            ),
+            "gcs[0].thruster must be 1..8",
+        ),
+        (
+            lambda s: s.replace('action = "inject"', 'action = "esc_offline"'),
+            "'type' does not apply to esc_offline",
+        ),
+        (
+            lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "thruster_dropped"'),
+            "expect[0].thruster must be 1..8",
+        ),
+        (
+            lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "text_delay"'),
+            "text must be a non-empty string",
+        ),
+        (
+            lambda s: s.replace("max = 0", "max = 0\nthruster = 2"),
+            "thruster applies to the thruster_dropped and thruster_flagged metrics only",
+        ),
+        (
+            lambda s: s.replace("max = 0", "max = 0\nfrom_s = 3.0"),
+            "from_s does not apply to true_funnel_violations",
+        ),
+        (
+            lambda s: s.replace('metric = "true_funnel_violations"', 'metric = "rearms"').replace(
+                "max = 0", "max = 0\nfrom_s = 1.0"
+            ),
+            "from_s does not apply to rearms",
+        ),
         (lambda s: s + "[funnel]\nrho_infinity = 0.1\n", "[funnel] unknown key 'rho_infinity'"),
         (lambda s: s + "[funnel]\nrho_inf = [0.1, 0.1]\n", "funnel.rho_inf must be one number or six"),
-        (lambda s: s + "[funnel]\nrho_inf = 0.1\n", "[funnel] declared funnel: rho0 must be at least rho_inf"),
+        (
+            lambda s: s + "[funnel]\nrho_inf = 0.1\n",
+            "[funnel] declared funnel: rho0 must be at least rho_inf",
+        ),
         (lambda s: s + "[funnel]\ndelta = 0.0\n", "[funnel] declared funnel: delta must lie in (0, 1]"),
-        (lambda s: s + "[funnel]\nk = \"fast\"\n", "funnel.k must be a number"),
-        (lambda s: s + "[funnel]\nengaged_at_s = 11.0\n", "funnel.engaged_at_s must be finite and within [0, 10]"),
-        (lambda s: s + "[world_merge.sensors]\nmode = \"default\"\n", "default sensors must declare its funnel"),
+        (lambda s: s + '[funnel]\nk = "fast"\n', "funnel.k must be a number"),
+        (
+            lambda s: s + "[funnel]\nengaged_at_s = 11.0\n",
+            "funnel.engaged_at_s must be finite and within [0, 10]",
+        ),
+        (
+            lambda s: s + '[world_merge.sensors]\nmode = "default"\n',
+            "default sensors must declare its funnel",
+        ),
     ],
 )
 def test_bad_files_get_a_clear_error_naming_the_key(edit, message: str) -> None:
@@ -176,7 +233,7 @@ def test_bad_files_get_a_clear_error_naming_the_key(edit, message: str) -> None:
 
 def test_an_inline_world_is_checked_by_the_plants_own_loader() -> None:
     text = GOOD.replace('world = "paper_abrupt.toml"\nworld_without = ["faults"]\n', "")
-    text += '\n[world]\nseed = 2\n[world.current]\nmu_per_s = -1.0\n'
+    text += "\n[world]\nseed = 2\n[world.current]\nmu_per_s = -1.0\n"
     with pytest.raises(ScenarioFileError, match=r"bad.toml \[world\].*mu_per_s must be positive"):
         parse(text)
 
@@ -194,8 +251,11 @@ def test_an_esc_offline_action_and_its_metrics_load() -> None:
 
 
 def test_world_without_and_world_merge_edit_the_world_file() -> None:
-    text = GOOD.replace("[run]", "[world_merge]\nseed = 5\ninitial.nu = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n"
-                                 "[[world_merge.sensors.outage]]\nsensor = \"usbl\"\nstart_s = 1.0\nend_s = 2.0\n[run]")
+    text = GOOD.replace(
+        "[run]",
+        "[world_merge]\nseed = 5\ninitial.nu = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n"
+        '[[world_merge.sensors.outage]]\nsensor = "usbl"\nstart_s = 1.0\nend_s = 2.0\n[run]',
+    )
     sc = parse(text)
     assert sc.world.plant.seed == 5 and sc.world.plant.nu0 == (0.0,) * 6
     assert sc.world.plant.eta0[1] == 3.98  # the file's, kept
@@ -244,14 +304,33 @@ def _known_run():
     e[:, 0] = np.where(t >= 6.0, 0.005, 0.001)
     half = np.where(t >= 7.0, 0.02, 0.004)[:, None] * np.ones(6)
     eta_d = np.zeros((t.size, 6))
-    rec = RunRecord("known", t, e.copy(), eta_d, half, -half, np.full((t.size, 6), np.nan),
-                    np.full((t.size, 8), np.nan), np.zeros((t.size, 8)), np.full(6, 0.004), 0.0)
+    rec = RunRecord(
+        "known",
+        t,
+        e.copy(),
+        eta_d,
+        half,
+        -half,
+        np.full((t.size, 6), np.nan),
+        np.full((t.size, 8), np.nan),
+        np.zeros((t.size, 8)),
+        np.full(6, 0.004),
+        0.0,
+    )
     tlog = TlogRun(rec, True, "narrowest funnel", True, 1, {})
     truth = np.zeros(t.size, dtype=[("t", "f8"), ("eta", "f8", (6,))])
     truth["t"] = t
     truth["eta"][:, 0] = np.where(t >= 5.0, 0.01 * (t - 5.0), 0.0)
-    log = np.zeros(t.size, dtype=[("t", "f8"), ("eta", "f8", (6,)), ("eta_d", "f8", (6,)), ("weights", "f8", (8,)),
-                                  ("commands", "f8", (8,))])  # fmt: skip
+    log = np.zeros(
+        t.size,
+        dtype=[
+            ("t", "f8"),
+            ("eta", "f8", (6,)),
+            ("eta_d", "f8", (6,)),
+            ("weights", "f8", (8,)),
+            ("commands", "f8", (8,)),
+        ],
+    )
     log["t"] = t
     log["eta"] = truth["eta"]
     log["eta"][(t >= 4.0) & (t < 4.15), 2] += 1e-3  # the estimate one frame behind in heave, briefly
@@ -344,7 +423,9 @@ def test_an_esc_killed_over_getset_goes_silent_stops_its_thruster_and_is_flagged
             for flag in (ThrusterHealth.NO_TELEMETRY, ThrusterHealth.OFFLINE):
                 if ap.state(dead).health & flag and flag not in flagged:
                     flagged[flag] = clock["t"] - died
-        late = tool.start_param_writes(dead, [(OFFLINE_PARAM, 1)], timeout_s=0.5)  # a dead node answers nothing
+        late = tool.start_param_writes(
+            dead, [(OFFLINE_PARAM, 1)], timeout_s=0.5
+        )  # a dead node answers nothing
         while not late.done:
             step()
     finally:
@@ -387,9 +468,20 @@ def test_a_scenario_in_real_time_is_judged_on_one_clock(tmp_path: Path) -> None:
 
 
 # -- the yardstick in a scenario: true error against the declared funnel, re-arms counted ----------------
-LOG_COLUMNS = [("t", "f8"), ("armed", "u1"), ("mode", "u1"), ("leg", "i2"), ("eta", "f8", (6,)),
-               ("eta_d", "f8", (6,)), ("lower", "f8", (6,)), ("upper", "f8", (6,)), ("funnel_events", "i4"),
-               ("weights", "f8", (8,)), ("commands", "f8", (8,)), ("clock_offset", "f8")]  # fmt: skip
+LOG_COLUMNS = [
+    ("t", "f8"),
+    ("armed", "u1"),
+    ("mode", "u1"),
+    ("leg", "i2"),
+    ("eta", "f8", (6,)),
+    ("eta_d", "f8", (6,)),
+    ("lower", "f8", (6,)),
+    ("upper", "f8", (6,)),
+    ("funnel_events", "i4"),
+    ("weights", "f8", (8,)),
+    ("commands", "f8", (8,)),
+    ("clock_offset", "f8"),
+]
 PAPER_FUNNEL = DeclaredFunnel(0.05, 0.15, 0.0035, 0.1, 0.0)
 
 
@@ -414,8 +506,14 @@ def _expect(metric: Metric, dofs: tuple[int, ...] = tuple(range(6))) -> Expectat
     return Expectation(metric, "x", maximum=0.0, dofs=dofs)
 
 
-def _measure(metric: Metric, truth, log, funnel: DeclaredFunnel = PAPER_FUNNEL, hi: float = 39.0,
-             dofs: tuple[int, ...] = tuple(range(6))) -> float:  # fmt: skip
+def _measure(
+    metric: Metric,
+    truth,
+    log,
+    funnel: DeclaredFunnel = PAPER_FUNNEL,
+    hi: float = 39.0,
+    dofs: tuple[int, ...] = tuple(range(6)),
+) -> float:
     return measure(_expect(metric, dofs), "no tlog", truth, log, LinkWatch(None), 0.0, hi, 0.0, funnel)[0]  # type: ignore[arg-type]
 
 
@@ -426,8 +524,9 @@ def test_true_funnel_violations_hold_inside_the_declared_funnel_and_fail_it_tigh
     tight = DeclaredFunnel(0.05, 0.15, 0.0035 * 0.4, 0.1, 0.0)  # ρ∞ below the 0.45 ρ∞ flown
     assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log, tight) > 0
     # outside in one DOF (1.1 ρ from 20 s): counted there only, and only when that DOF is judged
-    truth["eta"][truth["t"] >= 20.0, 4] = log["eta_d"][truth["t"] >= 20.0, 4] + 1.1 * PAPER_FUNNEL.rho(
-        truth["t"][truth["t"] >= 20.0])[:, 4]
+    truth["eta"][truth["t"] >= 20.0, 4] = (
+        log["eta_d"][truth["t"] >= 20.0, 4] + 1.1 * PAPER_FUNNEL.rho(truth["t"][truth["t"] >= 20.0])[:, 4]
+    )
     n = int(np.count_nonzero((truth["t"] >= 20.0) & (truth["t"] <= 39.0)))
     assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log) == n
     assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, log, dofs=(0, 1, 2, 3, 5)) == 0.0

@@ -14,7 +14,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.estimation import DepthSample, DvlSample, HeadingSample, ImuSample, PerfectState, SensorKind, UsblFix
+from autopilot.estimation import (
+    DepthSample,
+    DvlSample,
+    HeadingSample,
+    ImuSample,
+    PerfectState,
+    SensorKind,
+    UsblFix,
+)
 from autopilot.sensor_link import (
     ClockMode,
     SensorLinkConfig,
@@ -32,8 +40,12 @@ RATE_HZ = 400.0
 F32 = 1e-6  # relative precision of a float32 field
 
 
-def _link(config: PlantConfig, outages: tuple[SensorOutage, ...] = (), link: SensorLinkConfig | None = None,
-          truth: tuple[str, int] | None = None):
+def _link(
+    config: PlantConfig,
+    outages: tuple[SensorOutage, ...] = (),
+    link: SensorLinkConfig | None = None,
+    truth: tuple[str, int] | None = None,
+):
     plant = Plant(config)
     rx = SensorLinkReceiver(link or SensorLinkConfig(port=0), ClockMode.LOCKSTEP)
     tx = SensorLinkSender(rx.address, truth, outages=outages, sensors=config.sensors)
@@ -52,8 +64,14 @@ def _records(plant: Plant, rx: SensorLinkReceiver, tx: SensorLinkSender, seconds
             rx.set_attitude(float(plant.state[3]), float(plant.state[4]))
         tx.send_frame(plant.t, frame)
         assert rx.wait_frame(1.0) == pytest.approx(plant.t, abs=1e-9)
-        sources = {ImuSample: frame.imu, HeadingSample: frame.heading, DepthSample: frame.depth, DvlSample: frame.dvl,
-                   UsblFix: frame.usbl, PerfectState: frame.pose}
+        sources = {
+            ImuSample: frame.imu,
+            HeadingSample: frame.heading,
+            DepthSample: frame.depth,
+            DvlSample: frame.dvl,
+            UsblFix: frame.usbl,
+            PerfectState: frame.pose,
+        }
         for r in rx.take():
             src = sources[type(r)]
             assert last.get(type(r)) is not src  # each plant record arrives once
@@ -70,7 +88,13 @@ def test_every_default_sensor_arrives_with_its_values_frame_and_time() -> None:
         rx.close()
         tx.close()
     kinds = {type(r) for r, _, _ in got}
-    assert kinds == {ImuSample, HeadingSample, DepthSample, DvlSample, UsblFix}  # no exact state: not perfect mode
+    assert kinds == {
+        ImuSample,
+        HeadingSample,
+        DepthSample,
+        DvlSample,
+        UsblFix,
+    }  # no exact state: not perfect mode
     counts = {k: sum(isinstance(r, k) for r, _, _ in got) for k in kinds}
     assert counts[ImuSample] == 601 and counts[HeadingSample] == 60 and counts[UsblFix] == 3  # 200, 20, 1 Hz
     for r, src, t_arrival in got:
@@ -99,6 +123,7 @@ def test_heading_is_levelled_with_the_attitude_it_is_given() -> None:
     heading to float32 precision; with 0.1 rad of pitch error it is off."""
     phi, theta, psi = 0.2, -0.3, 2.5
     from autopilot.vehicle.model import rotation
+
     field_ned = 0.5 * np.array([math.cos(1.0), 0.0, math.sin(1.0)])
     mag = rotation(phi, theta, psi).T @ field_ned
     assert heading_from_mag(mag, phi, theta) == pytest.approx(psi, abs=1e-12)
@@ -106,8 +131,11 @@ def test_heading_is_levelled_with_the_attitude_it_is_given() -> None:
 
 
 def test_perfect_mode_carries_the_exact_state() -> None:
-    config = PlantConfig(seed=2, eta0=(0.5, 1.5, 3.0, 0.1, -0.05, 1.0), sensors=SensorSuiteConfig(
-        mode=SensorMode.PERFECT, pose_rate_hz=RATE_HZ))
+    config = PlantConfig(
+        seed=2,
+        eta0=(0.5, 1.5, 3.0, 0.1, -0.05, 1.0),
+        sensors=SensorSuiteConfig(mode=SensorMode.PERFECT, pose_rate_hz=RATE_HZ),
+    )
     plant, rx, tx = _link(config)
     try:
         got = [(r, src) for r, src, _ in _records(plant, rx, tx, 1.0) if isinstance(r, PerfectState)]
@@ -214,7 +242,9 @@ def test_ground_truth_goes_to_its_own_port_and_never_to_the_sensor_link() -> Non
 def test_bad_datagrams_are_counted_and_cost_only_themselves() -> None:
     rx = SensorLinkReceiver(SensorLinkConfig(port=0))
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
-    imu = mavlink.MAVLink_hil_sensor_message(1_000_000, 0.0, 0.0, -9.8, 0.01, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0x3F, 0)
+    imu = mavlink.MAVLink_hil_sensor_message(
+        1_000_000, 0.0, 0.0, -9.8, 0.01, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0x3F, 0
+    )
     sync = mavlink.MAVLink_timesync_message(0, 1_000_000_000)
     good = imu.pack(mav) + sync.pack(mav)
     corrupt = bytearray(imu.pack(mav))
@@ -246,9 +276,13 @@ def _real_time_frames(frames: tuple[tuple[float, float], ...]) -> tuple[SensorLi
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         for t_plant, now in frames:
-            imu = mavlink.MAVLink_hil_sensor_message(round(t_plant * 1e6), 0.0, 0.0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
-                                                     0x3F, 0)
-            sock.sendto(imu.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t_plant * 1e9)).pack(mav), rx.address)
+            imu = mavlink.MAVLink_hil_sensor_message(
+                round(t_plant * 1e6), 0.0, 0.0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x3F, 0
+            )
+            sock.sendto(
+                imu.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t_plant * 1e9)).pack(mav),
+                rx.address,
+            )
             assert select.select([rx.fileno()], [], [], 1.0)[0]
             arrival[0] = now
             assert rx.poll() == 1
@@ -259,12 +293,16 @@ def _real_time_frames(frames: tuple[tuple[float, float], ...]) -> tuple[SensorLi
 
 
 def test_real_time_stamps_are_mapped_by_the_smallest_offset_seen() -> None:
-    rx, records = _real_time_frames(((1.0, 101.003), (1.0025, 101.0040), (1.005, 101.0095)))  # delays 3, 1.5, 4.5 ms
+    rx, records = _real_time_frames(
+        ((1.0, 101.003), (1.0025, 101.0040), (1.005, 101.0095))
+    )  # delays 3, 1.5, 4.5 ms
     assert rx.clock_offset_s == pytest.approx(100.0015, abs=1e-9)  # the 1.5 ms delay: the least seen
     # every stamp on the local clock, with the offset as its own frame left it (the first frame's
     # too, though its TIMESYNC comes after its records)
     offsets = (100.003, 100.0015, 100.0015)
-    assert [r.t for r in records] == pytest.approx([t + o for t, o in zip((1.0, 1.0025, 1.005), offsets)], abs=1e-9)
+    assert [r.t for r in records] == pytest.approx(
+        [t + o for t, o in zip((1.0, 1.0025, 1.005), offsets)], abs=1e-9
+    )
 
 
 def test_real_time_arrival_is_the_clock_read_once_the_datagram_is_in_hand() -> None:
@@ -293,14 +331,21 @@ def test_real_time_arrival_is_the_clock_read_once_the_datagram_is_in_hand() -> N
 
 
 def test_a_restarted_plants_first_frame_is_read_on_its_new_clock() -> None:
-    rx, records = _real_time_frames(((30.0, 130.002), (0.0, 200.002)))  # the plant restarted: its clock began again
+    rx, records = _real_time_frames(
+        ((30.0, 130.002), (0.0, 200.002))
+    )  # the plant restarted: its clock began again
     assert rx.stats.clock_resets == 1 and rx.clock_offset_s == pytest.approx(200.002, abs=1e-9)
     assert [r.t for r in records] == pytest.approx([130.002, 200.002], abs=1e-9)  # not 0 + the old offset
 
 
 def test_bad_configuration_is_refused() -> None:
-    for kwargs in ({"port": 70000}, {"surface_pressure_pa": 0.0}, {"water_density_kg_m3": float("nan")},
-                   {"surface_calibration_s": -1.0}, {"usbl_default_sigma_m": 0.0}):  # fmt: skip
+    for kwargs in (
+        {"port": 70000},
+        {"surface_pressure_pa": 0.0},
+        {"water_density_kg_m3": float("nan")},
+        {"surface_calibration_s": -1.0},
+        {"usbl_default_sigma_m": 0.0},
+    ):
         with pytest.raises(ValueError):
             SensorLinkConfig(**kwargs)
 
@@ -321,14 +366,18 @@ def test_a_reading_that_is_not_a_number_neither_arrives_nor_keeps_its_sensor_fre
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
     nan = math.nan
     every = 0x1FFF  # accelerometer, gyro, magnetometer and pressure fields updated
-    good = mavlink.MAVLink_hil_sensor_message(1_000_000, 0.0, 0.0, -9.8, 0, 0, 0, 0.2, 0.0, 0.4, 1013.25, 0, 0, 20.0,
-                                              every, 0)
-    bad = mavlink.MAVLink_hil_sensor_message(2_000_000, nan, 0.0, -9.8, 0, 0, 0, nan, 0.0, 0.4, nan, 0, 0, 20.0,
-                                             every, 0)
+    good = mavlink.MAVLink_hil_sensor_message(
+        1_000_000, 0.0, 0.0, -9.8, 0, 0, 0, 0.2, 0.0, 0.4, 1013.25, 0, 0, 20.0, every, 0
+    )
+    bad = mavlink.MAVLink_hil_sensor_message(
+        2_000_000, nan, 0.0, -9.8, 0, 0, 0, nan, 0.0, 0.4, nan, 0, 0, 20.0, every, 0
+    )
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         for m, t in ((good, 1.0), (bad, 2.0)):
-            sock.sendto(m.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t * 1e9)).pack(mav), rx.address)
+            sock.sendto(
+                m.pack(mav) + mavlink.MAVLink_timesync_message(0, round(t * 1e9)).pack(mav), rx.address
+            )
             assert rx.wait_frame(1.0) == pytest.approx(t)
             kinds = {type(r) for r in rx.take()}
             assert kinds == ({ImuSample, HeadingSample, DepthSample} if t == 1.0 else set()), kinds

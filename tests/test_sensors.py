@@ -25,9 +25,17 @@ QUIET_IMU = ImuConfig(gyro_bias_sigma=0.0, gyro_bias_walk=0.0, accel_bias_sigma=
 
 def _truth(t=0.0, eta=(0,) * 6, nu=(0,) * 6, nu_dot=(0,) * 6) -> TruthState:
     eta, nu = np.asarray(eta, dtype=float), np.asarray(nu, dtype=float)
-    return TruthState(t=t, eta=eta, nu=nu, eta_dot=kinematics(eta) @ nu, nu_dot=np.asarray(nu_dot, float),
-                      current_ned=np.zeros(3), thrust_N=np.zeros(8), effectiveness=np.ones(8),
-                      tau=np.zeros(6))  # fmt: skip
+    return TruthState(
+        t=t,
+        eta=eta,
+        nu=nu,
+        eta_dot=kinematics(eta) @ nu,
+        nu_dot=np.asarray(nu_dot, float),
+        current_ned=np.zeros(3),
+        thrust_N=np.zeros(8),
+        effectiveness=np.ones(8),
+        tau=np.zeros(6),
+    )
 
 
 def _suite(config=SensorSuiteConfig(), seed=0) -> SensorSuite:
@@ -51,7 +59,9 @@ def _deliveries(suite: SensorSuite, name: str, t_end: float, h: float = 0.001, *
 def test_imu_reads_gravity_as_specific_force_with_the_documented_noise():
     imu = _suite(SensorSuiteConfig(imu=QUIET_IMU)).imu
     truth = _truth()
-    samples = np.array([np.r_[r.gyro_rad_s, r.accel_m_s2] for r in (imu.measure(truth) for _ in range(20000))])
+    samples = np.array(
+        [np.r_[r.gyro_rad_s, r.accel_m_s2] for r in (imu.measure(truth) for _ in range(20000))]
+    )
     assert np.allclose(samples.mean(axis=0), [0, 0, 0, 0, 0, -GRAVITY_M_S2], atol=5e-5)
     sd = samples.std(axis=0)
     rate = QUIET_IMU.rate_hz
@@ -75,7 +85,9 @@ def test_imu_biases_are_seeded_and_offset_the_readings():
     assert np.array_equal(a.gyro_bias, b.gyro_bias) and not np.array_equal(a.gyro_bias, c.gyro_bias)
     bias0 = a.gyro_bias.copy()
     gyro = np.array([a.measure(_truth()).gyro_rad_s for _ in range(4000)])
-    assert np.allclose(gyro.mean(axis=0), bias0, atol=5 * ImuConfig().gyro_noise_density * math.sqrt(200) / 60)
+    assert np.allclose(
+        gyro.mean(axis=0), bias0, atol=5 * ImuConfig().gyro_noise_density * math.sqrt(200) / 60
+    )
     assert np.abs(bias0).max() > 1e-6
 
 
@@ -97,7 +109,9 @@ def test_depth_reading_pressure_and_noise():
     recs = [depth.measure(_truth(eta=(0, 0, 42.0, 0, 0, 0))) for _ in range(5000)]
     d = np.array([r.depth_m for r in recs])
     for r in recs[:10]:
-        assert r.pressure_Pa == pytest.approx(ATMOSPHERE_PA + SEA_WATER_DENSITY_KG_M3 * GRAVITY_M_S2 * r.depth_m)
+        assert r.pressure_Pa == pytest.approx(
+            ATMOSPHERE_PA + SEA_WATER_DENSITY_KG_M3 * GRAVITY_M_S2 * r.depth_m
+        )
     assert d.std() == pytest.approx(0.006, rel=0.05)
     assert d.mean() - 42.0 == pytest.approx(depth.offset, abs=5 * 0.006 / math.sqrt(5000))
 
@@ -106,7 +120,9 @@ def test_dvl_measures_body_velocity_over_ground_and_loses_bottom_lock_out_of_ran
     cfg = SensorSuiteConfig(dvl=DvlConfig(seabed_depth_m=100.0))
     dvl = _suite(cfg, seed=3).dvl
     nu = (0.8, -0.1, 0.3, 0, 0, 0)
-    v = np.array([dvl.measure(_truth(eta=(0, 0, 50.0, 0, 0, 0), nu=nu)).velocity_body_m_s for _ in range(4000)])
+    v = np.array(
+        [dvl.measure(_truth(eta=(0, 0, 50.0, 0, 0, 0), nu=nu)).velocity_body_m_s for _ in range(4000)]
+    )
     assert np.allclose(v.mean(axis=0), dvl.scale * np.array(nu[:3]), atol=5 * 0.005 / math.sqrt(4000))
     assert v.std(axis=0) == pytest.approx([0.005] * 3, rel=0.05)
     near = dvl.measure(_truth(eta=(0, 0, 99.95, 0, 0, 0), nu=nu))
@@ -124,8 +140,9 @@ def test_usbl_noise_grows_with_slant_range(position, sd):
     assert np.allclose(fixes.std(axis=0), sd, rtol=0.05)
 
 
-@pytest.mark.parametrize("name, rate, latency", [("usbl", 1.0, 0.5), ("dvl", 8.0, 0.1), ("depth", 20.0, 0.05),
-                                                 ("imu", 200.0, 0.0)])  # fmt: skip
+@pytest.mark.parametrize(
+    "name, rate, latency", [("usbl", 1.0, 0.5), ("dvl", 8.0, 0.1), ("depth", 20.0, 0.05), ("imu", 200.0, 0.0)]
+)
 def test_records_arrive_at_their_rate_after_their_latency(name, rate, latency):
     got = _deliveries(_suite(), name, 3.0)
     expected = [k / rate for k in range(int((3.0 - latency) * rate + 1e-9) + 1)]
@@ -174,14 +191,16 @@ def test_same_seed_same_readings():
 
 @pytest.mark.parametrize(
     "config",
-    [lambda: SensorSuiteConfig(imu=ImuConfig(rate_hz=0.0)),
-     lambda: SensorSuiteConfig(imu=ImuConfig(gyro_noise_density=-1.0)),
-     lambda: SensorSuiteConfig(dvl=DvlConfig(latency_s=float("nan"))),
-     lambda: SensorSuiteConfig(dvl=DvlConfig(min_altitude_m=80.0)),
-     lambda: SensorSuiteConfig(mode="perfect"),
-     lambda: SensorSuiteConfig(pose_rate_hz=-5.0),
-     lambda: SensorSuiteConfig(usbl=UsblConfig(transceiver_ned_m=(0.0, float("nan"), 0.0)))],
-)  # fmt: skip
+    [
+        lambda: SensorSuiteConfig(imu=ImuConfig(rate_hz=0.0)),
+        lambda: SensorSuiteConfig(imu=ImuConfig(gyro_noise_density=-1.0)),
+        lambda: SensorSuiteConfig(dvl=DvlConfig(latency_s=float("nan"))),
+        lambda: SensorSuiteConfig(dvl=DvlConfig(min_altitude_m=80.0)),
+        lambda: SensorSuiteConfig(mode="perfect"),
+        lambda: SensorSuiteConfig(pose_rate_hz=-5.0),
+        lambda: SensorSuiteConfig(usbl=UsblConfig(transceiver_ned_m=(0.0, float("nan"), 0.0))),
+    ],
+)
 def test_bad_sensor_config_is_refused(config):
     with pytest.raises(ValueError):
         config()

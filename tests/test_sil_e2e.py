@@ -36,11 +36,11 @@ from autopilot.loop import read_record_log
 from autopilot.mavlink.mission import to_wpl
 from autopilot.mavlink.vehicle_api import Failsafe
 from autopilot.modes import FlightMode
+from autopilot.sensor_link import SensorLinkConfig
 from autopilot.vehicle.model import VehicleModel
 from sil_plant import campaign
-from sil_plant.plant import Plant, PlantConfig
-from autopilot.sensor_link import SensorLinkConfig
 from sil_plant.loopback import Loopback
+from sil_plant.plant import Plant, PlantConfig
 from sil_plant.scenario import load_scenario
 from sil_plant.sensor_link import LinkSensor, SensorOutage
 from thruster_bus.bus import free_udp_port
@@ -52,7 +52,9 @@ RATE_HZ = 400.0
 PAPER_DURATION_S = 32.0  # the abrupt fault of eq. (32) at 30 s, and 2 s of its aftermath
 REPEAT_DURATION_S = 4.0
 EARLY_S = 15.0
-DEFAULT_RATE_HZ = 200.0  # the default suite's funnel (ρ∞ = 3σ of the navigation, cm) needs far less than 3.5 mm's 400 Hz
+DEFAULT_RATE_HZ = (
+    200.0  # the default suite's funnel (ρ∞ = 3σ of the navigation, cm) needs far less than 3.5 mm's 400 Hz
+)
 DEFAULT_DURATION_S = 50.0
 OUTAGE_S = (12.0, 42.0)  # the scenario's USBL outage
 WALL_TIMEOUT_S = 240.0
@@ -75,25 +77,77 @@ class Sil:
         self.procs: list[subprocess.Popen] = []
         self.n = 0
 
-    def run(self, scenario: Path, duration: float, sensors: str, rate: float, items: tuple,
-            autopilot_args: tuple[str, ...] = ()) -> SilRun:
+    def run(
+        self,
+        scenario: Path,
+        duration: float,
+        sensors: str,
+        rate: float,
+        items: tuple,
+        autopilot_args: tuple[str, ...] = (),
+    ) -> SilRun:
         self.n += 1
         d = self.workdir / f"run{self.n}"
         d.mkdir()
         mission = d / "mission.waypoints"
         mission.write_text(to_wpl(items), encoding="ascii")
         can_port, sensor_port = free_udp_port(), free_udp_port()
-        common = ["--can-interface", "udp_multicast", "--can-port", str(can_port), "--sensor-port", str(sensor_port),
-                  "--sensors", sensors, "--duration", str(duration), "--lockstep"]
+        common = [
+            "--can-interface",
+            "udp_multicast",
+            "--can-port",
+            str(can_port),
+            "--sensor-port",
+            str(sensor_port),
+            "--sensors",
+            sensors,
+            "--duration",
+            str(duration),
+            "--lockstep",
+        ]
         autopilot = subprocess.Popen(
-            [sys.executable, "-m", "autopilot.cli", *common, "--rate", str(rate), "--mission", str(mission),
-             "--arm", "auto", "--no-mavlink", "--log", str(d / "autopilot.log"), *autopilot_args],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "autopilot.cli",
+                *common,
+                "--rate",
+                str(rate),
+                "--mission",
+                str(mission),
+                "--arm",
+                "auto",
+                "--no-mavlink",
+                "--log",
+                str(d / "autopilot.log"),
+                *autopilot_args,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.procs.append(autopilot)
         plant = subprocess.Popen(
-            [sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(scenario), "--rate", str(rate),
-             "--truth-port", "0", "--record", str(d / "truth.log"), "--stats-json", str(d / "stats.json")],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "sil_plant.cli",
+                *common,
+                "--scenario",
+                str(scenario),
+                "--rate",
+                str(rate),
+                "--truth-port",
+                "0",
+                "--record",
+                str(d / "truth.log"),
+                "--stats-json",
+                str(d / "stats.json"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.procs.append(plant)
         plant_out, _ = plant.communicate(timeout=WALL_TIMEOUT_S)
         autopilot_out, _ = autopilot.communicate(timeout=30.0)
@@ -119,14 +173,21 @@ def sil_module(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def paper_run(sil_module: Sil) -> SilRun:
-    return sil_module.run(PAPER, PAPER_DURATION_S, "perfect", RATE_HZ, paper_spiral_items(1.0),
-                          ("--fault-allocation", "paper"))
+    return sil_module.run(
+        PAPER, PAPER_DURATION_S, "perfect", RATE_HZ, paper_spiral_items(1.0), ("--fault-allocation", "paper")
+    )
 
 
 @pytest.fixture(scope="module")
 def default_run(sil_module: Sil) -> SilRun:
-    return sil_module.run(DEFAULT_SUITE, DEFAULT_DURATION_S, "default", DEFAULT_RATE_HZ, paper_spiral_items(1.0)[1:],
-                          ("--surface-calibration", "1.0"))
+    return sil_module.run(
+        DEFAULT_SUITE,
+        DEFAULT_DURATION_S,
+        "default",
+        DEFAULT_RATE_HZ,
+        paper_spiral_items(1.0)[1:],
+        ("--surface-calibration", "1.0"),
+    )
 
 
 # -- the in-process reference -------------------------------------------------------------------------
@@ -139,13 +200,22 @@ def in_process(duration: float, delay_ticks: int) -> np.ndarray:
     helix = paper_spiral()
     eta0, nu0 = campaign.initial_state(helix.reference(0.0))
     fault = campaign.case_fault(spec.case)
-    plant = Plant(PlantConfig(seed=spec.seed, eta0=eta0, nu0=nu0, thruster_time_constant_s=None,
-                              faults=((campaign.FAULTED_THRUSTER, fault),), vehicle=campaign.vehicle_for(spec)))
-    controller = make_controller(spec.controller, VehicleModel(plant.nominal_params), campaign.gains_for(spec),
-                                 VEHICLE_LOOP)
+    plant = Plant(
+        PlantConfig(
+            seed=spec.seed,
+            eta0=eta0,
+            nu0=nu0,
+            thruster_time_constant_s=None,
+            faults=((campaign.FAULTED_THRUSTER, fault),),
+            vehicle=campaign.vehicle_for(spec),
+        )
+    )
+    controller = make_controller(
+        spec.controller, VehicleModel(plant.nominal_params), campaign.gains_for(spec), VEHICLE_LOOP
+    )
     allocator = ThrustAllocator.for_vehicle(plant.nominal_params)
     dt = 1.0 / RATE_HZ
-    n = int(round(duration * RATE_HZ)) + 1
+    n = round(duration * RATE_HZ) + 1
     eta = np.empty((n, 6))
     queue: deque[np.ndarray] = deque([np.zeros(8)] * delay_ticks)
     for i in range(n):
@@ -172,7 +242,9 @@ def test_the_paper_scenario_file_is_the_campaigns_initial_state() -> None:
     assert sc.plant.faults == ((campaign.FAULTED_THRUSTER, campaign.case_fault(campaign.PaperCase.ABRUPT)),)
 
 
-def test_perfect_sensors_give_the_in_process_ppatc_run_to_within_one_tick_of_latency(paper_run: SilRun) -> None:
+def test_perfect_sensors_give_the_in_process_ppatc_run_to_within_one_tick_of_latency(
+    paper_run: SilRun,
+) -> None:
     """One tick of latency moves the result two ways: it shifts the trajectory in time (by what the
     pose moves in one tick) and it delays the actuation through the closed loop (an in-process run
     with the commands held back one tick). Over the whole run, fault included, the SIL's pose
@@ -195,8 +267,9 @@ def test_perfect_sensors_give_the_in_process_ppatc_run_to_within_one_tick_of_lat
     # The same tracking quality: the error's RMS per DOF (after 10 s) within 10 % of the in-process run's.
     eta_d = np.array([paper_spiral().reference(k / RATE_HZ).eta_d for k in range(n)])
     settled = slice(int(10 * RATE_HZ), n)
-    assert np.allclose(_rms_error(sil[settled], eta_d[settled]), _rms_error(reference[settled], eta_d[settled]),
-                       rtol=0.1)
+    assert np.allclose(
+        _rms_error(sil[settled], eta_d[settled]), _rms_error(reference[settled], eta_d[settled]), rtol=0.1
+    )
     # The fault did happen in the plant, and the autopilot was flying the paper's spiral throughout.
     late = paper_run.truth["t"] >= 30.0
     assert np.all(paper_run.truth["effectiveness"][late, 0] == 0.5)
@@ -211,8 +284,9 @@ def _rms_error(eta: np.ndarray, eta_d: np.ndarray) -> np.ndarray:
 
 
 def test_same_seed_same_result_run_after_run(sil_module: Sil, paper_run: SilRun) -> None:
-    again = sil_module.run(PAPER, REPEAT_DURATION_S, "perfect", RATE_HZ, paper_spiral_items(1.0),
-                           ("--fault-allocation", "paper"))
+    again = sil_module.run(
+        PAPER, REPEAT_DURATION_S, "perfect", RATE_HZ, paper_spiral_items(1.0), ("--fault-allocation", "paper")
+    )
     n = len(again.truth)
     assert n == int(REPEAT_DURATION_S * RATE_HZ) + 1
     assert np.array_equal(again.truth["eta"], paper_run.truth["eta"][:n])
@@ -274,30 +348,40 @@ def test_default_sensors_the_velocity_estimate_is_not_overconfident(default_run:
     nees = _nees(default_run, "eta_dot")
     above = float(np.mean(nees > chi2.ppf(0.975, 3)))
     allowed = binom.ppf(0.99, len(nees), 0.025) / len(nees)
-    assert above <= allowed, f"{above:.0%} of the velocity NEES samples above the 97.5 % point (allowed {allowed:.0%})"
+    assert above <= allowed, (
+        f"{above:.0%} of the velocity NEES samples above the 97.5 % point (allowed {allowed:.0%})"
+    )
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16, not met: with the honest heave σ (2.3 mm after the depth calibration "
-                   "fix) the 3σ heave funnel is 7 mm and PPATC's heave error on the 0.51 m/s descent drifts to 10-12 mm "
-                   "(bench/default_sensors_abrupt.toml: 866 heave samples outside the flown funnel, 1 re-arm; the other "
-                   "five DOFs hold)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 16, not met: with the honest heave σ (2.3 mm after the depth calibration "
+    "fix) the 3σ heave funnel is 7 mm and PPATC's heave error on the 0.51 m/s descent drifts to 10-12 mm "
+    "(bench/default_sensors_abrupt.toml: 866 heave samples outside the flown funnel, 1 re-arm; the other "
+    "five DOFs hold)",
+)
 def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel(default_run: SilRun) -> None:
     """The funnel is sized from the filter's own σ (autopilot.app: ρ∞ = max(PPA_RHO_INF, 3σ) per
     DOF, δ = 1, declared once the navigation settled) and the true error stays inside it."""
     log, truth = default_run.log, default_run.truth
-    t, _, true_e = _estimation(default_run)
+    _t, _, true_e = _estimation(default_run)
     armed = log["armed"].astype(bool)[: len(truth)]
     lower, upper = log["lower"][: len(truth)][armed], log["upper"][: len(truth)][armed]
     assert np.all(true_e > lower) and np.all(true_e < upper)
     rho_inf = log["rho_inf"][-1]
     sigma = log["sigma"][armed]
-    assert np.all(rho_inf <= 3.0 * sigma.max(axis=0)) and np.all(rho_inf >= 3.0 * sigma.min(axis=0))  # 3σ of its own
+    assert np.all(rho_inf <= 3.0 * sigma.max(axis=0)) and np.all(
+        rho_inf >= 3.0 * sigma.min(axis=0)
+    )  # 3σ of its own
     assert np.all(upper[-1] < 1.5 * rho_inf)  # converged towards it, symmetric (δ = 1)
     assert np.allclose(-lower[-1], upper[-1])
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16, not met: on the 0.51 m/s descent PPATC's heave error drifts to "
-                   "10-12 mm against the 3σ funnel's 7 mm and reaches its edge (a re-arm)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 16, not met: on the 0.51 m/s descent PPATC's heave error drifts to "
+    "10-12 mm against the 3σ funnel's 7 mm and reaches its edge (a re-arm)",
+)
 def test_default_sensors_the_navigation_sized_funnel_never_rearms(default_run: SilRun) -> None:
     assert int(default_run.log["funnel_events"][-1]) == 0
 
@@ -313,9 +397,11 @@ def test_default_sensors_a_30_s_usbl_outage_degrades_gracefully(default_run: Sil
     start, end = OUTAGE_S
     assert load_scenario(DEFAULT_SUITE).outages == (SensorOutage(LinkSensor.USBL, start, end),)
     during = (t >= start) & (t < end)
-    at = lambda s: int(np.searchsorted(t, s))  # noqa: E731
+    at = lambda s: int(np.searchsorted(t, s))
     assert sigma[at(end)] > 1.5 * sigma[at(start)]  # it noticed, and said so in its covariance
-    assert sigma[at(start)] < sigma[at(0.5 * (start + end))] < sigma[at(end)]  # growing all through the window
+    assert (
+        sigma[at(start)] < sigma[at(0.5 * (start + end))] < sigma[at(end)]
+    )  # growing all through the window
     assert np.all(err[during] < 3.0 * sigma[during])
     assert sigma[-1] < 0.95 * sigma[at(end + 0.6)]  # fused again (the first fix after arrives 0.5 s late)
     first = np.flatnonzero(log["armed"])[0]
@@ -325,8 +411,12 @@ def test_default_sensors_a_30_s_usbl_outage_degrades_gracefully(default_run: Sil
 
 
 # -- pre-arm checks (one process: the app on the plant through the real sensor link) ---------------
-def _loopback(sensors: str, outages: tuple[SensorOutage, ...] = (), esc_indices: tuple[int, ...] | None = None,
-              channel: str = "prearm") -> Loopback:
+def _loopback(
+    sensors: str,
+    outages: tuple[SensorOutage, ...] = (),
+    esc_indices: tuple[int, ...] | None = None,
+    channel: str = "prearm",
+) -> Loopback:
     sc = load_scenario(PAPER if sensors == "perfect" else DEFAULT_SUITE)
     plant = replace(sc.plant, faults=())
     estimator = EstimatorKind.PERFECT if sensors == "perfect" else EstimatorKind.NAV_FILTER
@@ -372,17 +462,23 @@ def test_waiting_to_arm_it_says_why_at_the_prearm_report_period(monkeypatch) -> 
         _run(lb, 0.45)
         assert not [e for e in lb.app.events if e.startswith("PreArm")]  # not at once: it may yet arm
         _run(lb, 0.8)  # to 1.25 s: the reports due at 0.5 s and 1.0 s
-        assert [e for e in lb.app.events if e.startswith("PreArm")] == ["PreArm: ESC 8 (node 27): offline"] * 2
+        assert [e for e in lb.app.events if e.startswith("PreArm")] == [
+            "PreArm: ESC 8 (node 27): offline"
+        ] * 2
         assert not lb.app.armed
     finally:
         lb.close()
 
 
-@pytest.mark.parametrize(("outage", "expected"), [
-    (SensorOutage(LinkSensor.DVL, 0.0, 1e3), "Sensor dvl: never received"),
-    (SensorOutage(LinkSensor.COMPASS, 4.0, 1e3), "Sensor heading: stale"),
-    (SensorOutage(LinkSensor.IMU, 4.5, 1e3), "Sensor imu: stale"),
-], ids=["dvl-never", "heading-stale", "imu-stale"])  # fmt: skip
+@pytest.mark.parametrize(
+    ("outage", "expected"),
+    [
+        (SensorOutage(LinkSensor.DVL, 0.0, 1e3), "Sensor dvl: never received"),
+        (SensorOutage(LinkSensor.COMPASS, 4.0, 1e3), "Sensor heading: stale"),
+        (SensorOutage(LinkSensor.IMU, 4.5, 1e3), "Sensor imu: stale"),
+    ],
+    ids=["dvl-never", "heading-stale", "imu-stale"],
+)
 def test_prearm_refuses_to_arm_with_a_stale_sensor(outage: SensorOutage, expected: str) -> None:
     lb = _loopback("default", (outage,))
     try:
@@ -437,9 +533,29 @@ def test_sil_up_starts_both_waits_for_the_heartbeat_and_stops_both_on_sigterm(tm
     gcs.bind(("127.0.0.1", 0))
     url = f"udpout:127.0.0.1:{gcs.getsockname()[1]}"
     up = subprocess.Popen(
-        [sys.executable, "-m", "sil_plant.sil_cli", "up", "--lockstep", "--speedup", "0", "--sensors", "perfect",
-         "--scenario", str(PAPER), "--no-default-links", "--mavlink", url, "--log-dir", str(tmp_path)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "sil_plant.sil_cli",
+            "up",
+            "--lockstep",
+            "--speedup",
+            "0",
+            "--sensors",
+            "perfect",
+            "--scenario",
+            str(PAPER),
+            "--no-default-links",
+            "--mavlink",
+            url,
+            "--log-dir",
+            str(tmp_path),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     lines: list[str] = []
     try:
         with selectors.DefaultSelector() as sel:
@@ -464,10 +580,18 @@ def test_sil_up_starts_both_waits_for_the_heartbeat_and_stops_both_on_sigterm(tm
     text = "".join(lines) + out
     assert up.returncode == 0, text
     assert any(m.get_type() == "HEARTBEAT" and m.type == mavlink.MAV_TYPE_SUBMARINE for m in msgs)
-    for said in (f"MAVLink: {url}", "thruster bus udp_multicast 239.74.163.2:", "sensor link udp 127.0.0.1:",
-                 "obfn-plant: stopped at", "obfn-autopilot: stopped at"):  # the links; both went down cleanly
+    for said in (
+        f"MAVLink: {url}",
+        "thruster bus udp_multicast 239.74.163.2:",
+        "sensor link udp 127.0.0.1:",
+        "obfn-plant: stopped at",
+        "obfn-autopilot: stopped at",
+    ):  # the links; both went down cleanly
         assert said in text, text
-    assert read_record_log(tmp_path / "truth.log")[0].size > 0 and read_record_log(tmp_path / "autopilot.log")[0].size > 0
+    assert (
+        read_record_log(tmp_path / "truth.log")[0].size > 0
+        and read_record_log(tmp_path / "autopilot.log")[0].size > 0
+    )
 
 
 def test_a_broken_estimator_never_stops_the_loop() -> None:

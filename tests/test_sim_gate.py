@@ -110,7 +110,8 @@ def test_behind_the_gate_emulated_command_timing_is_the_same_run_every_time(tmp_
     0-2 frames late, 5 % lost): the ground station's actions land on their frames, the truth is
     bit-identical run after run, and the plant's stats (plant_stats.json) count the draws."""
     text = SHORT_RUN.read_text(encoding="utf-8") + (
-        "\n[world_merge.plant]\ncommand_delay_ticks = [0, 2]\ndropped_command_rate = 0.05\ntiming_seed = 3\n")
+        "\n[world_merge.plant]\ncommand_delay_ticks = [0, 2]\ndropped_command_rate = 0.05\ntiming_seed = 3\n"
+    )
     sc = parse_suite_scenario(text, str(SHORT_RUN), SHORT_RUN.parent)
     assert sc.world.command_timing is not None
     runs = [run_scenario(sc, tmp_path / f"run{i}") for i in (1, 2)]

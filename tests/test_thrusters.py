@@ -34,7 +34,9 @@ def test_asymmetric_saturation_and_clipping():
     bank.set_commands(np.array([1.0, -1.0, 2.0, -3.0, 0.5, -0.5, 0.0, 1e-3]))
     t = bank.thrust_N
     assert t[0] == t[2] == SPEC.max_forward_N == pytest.approx(6.7 * 9.80665, abs=0.01)  # T200 @ 20 V forward
-    assert t[1] == t[3] == -SPEC.max_reverse_N == pytest.approx(-5.05 * 9.80665, abs=0.01)  # T200 @ 20 V reverse
+    assert (
+        t[1] == t[3] == -SPEC.max_reverse_N == pytest.approx(-5.05 * 9.80665, abs=0.01)
+    )  # T200 @ 20 V reverse
     assert t[4] == 0.5 * SPEC.max_forward_N and t[5] == -0.5 * SPEC.max_reverse_N and t[6] == 0.0
 
 
@@ -70,11 +72,13 @@ def test_step_mean_is_the_exact_average_of_the_lag():
     "fault, k",
     [
         (ThrusterFault(FaultKind.ABRUPT, onset_s=30.0), lambda t: 0.5 if t >= 30.0 else 0.0),  # eq. (32)
-        (ThrusterFault(FaultKind.INCIPIENT, onset_s=15.0),  # eq. (33)
-         lambda t: 0.5 * (1 - math.exp(-(t - 15.0) / 5.0)) if t >= 15.0 else 0.0),
+        (
+            ThrusterFault(FaultKind.INCIPIENT, onset_s=15.0),  # eq. (33)
+            lambda t: 0.5 * (1 - math.exp(-(t - 15.0) / 5.0)) if t >= 15.0 else 0.0,
+        ),
         (ThrusterFault(FaultKind.OFF, onset_s=12.34), lambda t: 1.0 if t >= 12.34 else 0.0),
     ],
-)  # fmt: skip
+)
 def test_faulty_thruster_follows_the_fault_law_exactly_and_the_others_are_untouched(fault, k):
     bank = ThrusterBank(SPEC, time_constant_s=0.0)
     bank.set_commands(U)
@@ -151,9 +155,16 @@ def test_telemetry_reflects_delivered_thrust():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"kind": 3}, {"onset_s": float("nan")}, {"loss": 1.5}, {"loss": -0.1}, {"tau_s": 0.0},
-     {"period_s": -1.0}, {"duty": 2.0}],
-)  # fmt: skip
+    [
+        {"kind": 3},
+        {"onset_s": float("nan")},
+        {"loss": 1.5},
+        {"loss": -0.1},
+        {"tau_s": 0.0},
+        {"period_s": -1.0},
+        {"duty": 2.0},
+    ],
+)
 def test_bad_fault_is_refused(kwargs):
     args = {"kind": FaultKind.ABRUPT, "onset_s": 1.0} | kwargs
     with pytest.raises(ValueError):

@@ -94,7 +94,9 @@ def drive(timing: CommandTiming, n: int, seed: int = 0) -> tuple[DelayedCommands
     return ring, src
 
 
-@pytest.mark.parametrize(("lo", "hi", "p"), [(0, 0, 0.0), (0, 2, 0.01), (1, 3, 0.2), (2, 2, 0.0), (0, 5, 0.5)])
+@pytest.mark.parametrize(
+    ("lo", "hi", "p"), [(0, 0, 0.0), (0, 2, 0.01), (1, 3, 0.2), (2, 2, 0.0), (0, 5, 0.5)]
+)
 def test_each_command_is_heard_at_its_drawn_frame_in_order_and_the_counts_are_the_seeds(lo, hi, p) -> None:
     n = 4000
     ring, src = drive(CommandTiming((lo, hi), p, seed=11), n)
@@ -104,7 +106,9 @@ def test_each_command_is_heard_at_its_drawn_frame_in_order_and_the_counts_are_th
     assert ring.stats()["delay_drawn"] == {str(v): int(np.sum((d == v) & ~lost)) for v in range(lo, hi + 1)}
     assert ring.applied + ring.superseded + ring.pending == n - ring.dropped
     assert sum(ring.stats()["applied_delay"].values()) == ring.applied
-    assert all(lo <= int(a) <= hi for a, c in ring.stats()["applied_delay"].items() if c)  # FIFO keeps the bound
+    assert all(
+        lo <= int(a) <= hi for a, c in ring.stats()["applied_delay"].items() if c
+    )  # FIFO keeps the bound
     age = np.arange(n) - src  # frames since the command in effect answered its frame
     want_age = {str(a): int(np.sum(age[src >= 0] == a)) for a in np.unique(age[src >= 0])}
     assert ring.stats()["command_age"] == want_age
@@ -120,7 +124,9 @@ def test_the_scenario_seed_is_the_default_and_an_own_seed_gives_other_draws() ->
     b, _ = drive(CommandTiming((0, 2), 0.1, seed=1), 2000, seed=99)
     c, _ = drive(CommandTiming((0, 2), 0.1, seed=2), 2000, seed=1)
     assert a.stats() == b.stats() and a.seed == b.seed == 1
-    assert a.stats()["dropped"] != c.stats()["dropped"] or a.stats()["delay_drawn"] != c.stats()["delay_drawn"]
+    assert (
+        a.stats()["dropped"] != c.stats()["dropped"] or a.stats()["delay_drawn"] != c.stats()["delay_drawn"]
+    )
     # the timing stream is none of the plant's three (model error, current, sensors)
     plant_streams = np.random.SeedSequence(1).spawn(3)
     first = t.rng(1).random(4)
@@ -224,7 +230,11 @@ def test_the_esc_hears_a_delayed_command_when_it_is_applied_and_its_timeout_coun
             assert frames < 1000
         heard_last = last_arrival + 2 * DT
         stopped = lp.bank.t - DT  # the frame whose ESC tick zeroed it
-        assert heard_last + ESC_COMMAND_TIMEOUT_S - 1e-9 <= stopped <= heard_last + ESC_COMMAND_TIMEOUT_S + DT + 1e-9
+        assert (
+            heard_last + ESC_COMMAND_TIMEOUT_S - 1e-9
+            <= stopped
+            <= heard_last + ESC_COMMAND_TIMEOUT_S + DT + 1e-9
+        )
     finally:
         lp.close()
 
@@ -272,7 +282,9 @@ def test_the_plant_refuses_emulated_timing_in_real_time_and_bad_flags(tmp_path: 
     timed.write_text(world("command_delay_ticks = [0, 2]"), encoding="utf-8")
     assert plant_cli.main(["--scenario", str(timed), "--realtime"]) == 2
     assert "emulated command timing" in capsys.readouterr().out
-    assert plant_cli.main(["--scenario", str(PAPER_WORLD), "--realtime", "--dropped-command-rate", "0.01"]) == 2
+    assert (
+        plant_cli.main(["--scenario", str(PAPER_WORLD), "--realtime", "--dropped-command-rate", "0.01"]) == 2
+    )
     assert "is for lockstep runs" in capsys.readouterr().out
     assert plant_cli.main(["--scenario", str(PAPER_WORLD), "--command-delay-ticks", "3", "1"]) == 2
     assert "--command-delay-ticks must be [min, max]" in capsys.readouterr().out
@@ -299,16 +311,59 @@ def sil_run(d: Path, world_text: str) -> tuple[np.ndarray, dict]:
     (d / "world.toml").write_text(world_text, encoding="utf-8")
     (d / "mission.waypoints").write_text(to_wpl(paper_spiral_items(1.0)), encoding="ascii")
     can_port, sensor_port = free_udp_port(), free_udp_port()
-    common = ["--can-interface", "udp_multicast", "--can-port", str(can_port), "--sensor-port", str(sensor_port),
-              "--sensors", "perfect", "--duration", str(SIL_S), "--lockstep", "--rate", str(RATE_HZ)]
-    ap = subprocess.Popen([sys.executable, "-m", "autopilot.cli", *common, "--mission", str(d / "mission.waypoints"),
-                           "--arm", "auto", "--no-mavlink", "--log", str(d / "autopilot.log")],
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    common = [
+        "--can-interface",
+        "udp_multicast",
+        "--can-port",
+        str(can_port),
+        "--sensor-port",
+        str(sensor_port),
+        "--sensors",
+        "perfect",
+        "--duration",
+        str(SIL_S),
+        "--lockstep",
+        "--rate",
+        str(RATE_HZ),
+    ]
+    ap = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "autopilot.cli",
+            *common,
+            "--mission",
+            str(d / "mission.waypoints"),
+            "--arm",
+            "auto",
+            "--no-mavlink",
+            "--log",
+            str(d / "autopilot.log"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
-        plant = subprocess.run([sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(d / "world.toml"),
-                                "--truth-port", "0", "--record", str(d / "truth.log"),
-                                "--stats-json", str(d / "stats.json")],
-                               capture_output=True, text=True, timeout=180)  # fmt: skip
+        plant = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "sil_plant.cli",
+                *common,
+                "--scenario",
+                str(d / "world.toml"),
+                "--truth-port",
+                "0",
+                "--record",
+                str(d / "truth.log"),
+                "--stats-json",
+                str(d / "stats.json"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
         ap_out, _ = ap.communicate(timeout=30)
     finally:
         if ap.poll() is None:
@@ -320,17 +375,23 @@ def sil_run(d: Path, world_text: str) -> tuple[np.ndarray, dict]:
 
 
 @pytest.mark.slow
-def test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_todays_run(tmp_path: Path) -> None:
+def test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_todays_run(
+    tmp_path: Path,
+) -> None:
     timed = "command_delay_ticks = [0, 2]\ndropped_command_rate = 0.01\ntiming_seed = {}"
     today, s_today = sil_run(tmp_path / "today", BASE)
-    zero, s_zero = sil_run(tmp_path / "zero", world("command_delay_ticks = [0, 0]\ndropped_command_rate = 0.0"))
+    zero, s_zero = sil_run(
+        tmp_path / "zero", world("command_delay_ticks = [0, 0]\ndropped_command_rate = 0.0")
+    )
     a1, s_a1 = sil_run(tmp_path / "a1", world(timed.format(5)))
     a2, _ = sil_run(tmp_path / "a2", world(timed.format(5)))
     b, _ = sil_run(tmp_path / "b", world(timed.format(6)))
     n = int(SIL_S * RATE_HZ) + 1
     assert all(len(r) == n for r in (today, zero, a1, a2, b))
     assert s_today["command_timing"] is None
-    assert s_zero["command_timing"]["applied_delay"] == {"0": n - 1} and s_zero["command_timing"]["dropped"] == 0
+    assert (
+        s_zero["command_timing"]["applied_delay"] == {"0": n - 1} and s_zero["command_timing"]["dropped"] == 0
+    )
     assert np.array_equal(today, zero)  # the emulation at zero is today's run, every field of every frame
     assert np.array_equal(a1, a2)  # one timing seed: the same run bit for bit
     assert not np.array_equal(a1["commands"], b["commands"])  # another seed: other timing, another run

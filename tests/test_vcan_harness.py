@@ -25,13 +25,20 @@ NONCE = "5f2a9c0e"
 
 
 def report(**fields: object) -> str:
-    base: dict[str, object] = {"nonce": NONCE, "exit_code": 0, "stage": "job", "job_start_s": 3.25,
-                               "job_end_s": 61.5, "kernel": "6.1.0-58-amd64"}
+    base: dict[str, object] = {
+        "nonce": NONCE,
+        "exit_code": 0,
+        "stage": "job",
+        "job_start_s": 3.25,
+        "job_end_s": 61.5,
+        "kernel": "6.1.0-58-amd64",
+    }
     base.update(fields)
     return "".join(f"{k}={v}\n" for k, v in base.items() if v is not None)
 
 
 # --- the report and the verdict ---------------------------------------------------------------
+
 
 def test_a_good_report_parses():
     r = parse_report(report(exit_code=3), NONCE)
@@ -39,17 +46,20 @@ def test_a_good_report_parses():
     assert r.job_s == pytest.approx(58.25)
 
 
-@pytest.mark.parametrize("text", [
-    report(nonce="0000"),  # another run's report
-    report(exit_code=None),
-    report(kernel=None),
-    report(exit_code="one"),
-    report(exit_code=256),
-    report(job_start_s=70.0),  # ends before it starts
-    report() + "exit_code=0\n",  # a field twice
-    "garbage\n" + report(),
-    "",
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "text",
+    [
+        report(nonce="0000"),  # another run's report
+        report(exit_code=None),
+        report(kernel=None),
+        report(exit_code="one"),
+        report(exit_code=256),
+        report(job_start_s=70.0),  # ends before it starts
+        report() + "exit_code=0\n",  # a field twice
+        "garbage\n" + report(),
+        "",
+    ],
+)
 def test_a_bad_report_is_refused(text):
     with pytest.raises(ReportError):
         parse_report(text, NONCE)
@@ -63,7 +73,10 @@ def test_verdicts():
     assert (setup.verdict, setup.exit_code) == (Verdict.GUEST_SETUP_FAILED, 1)
     # qemu exits 0 whatever the guest did: no report is a failure, whatever qemu said.
     for status in (0, 1):
-        assert (judge(None, NONCE, status).verdict, judge(None, NONCE, status).exit_code) == (Verdict.NO_REPORT, 1)
+        assert (judge(None, NONCE, status).verdict, judge(None, NONCE, status).exit_code) == (
+            Verdict.NO_REPORT,
+            1,
+        )
     assert judge(None, NONCE, 124).verdict is Verdict.TIMED_OUT and judge(None, NONCE, 124).exit_code == 1
     assert judge(report(nonce="stale"), NONCE, 0).verdict is Verdict.BAD_REPORT
     assert all(not v.ok for v in Verdict if v is not Verdict.PASSED)
@@ -102,14 +115,31 @@ def fake_vm(tmp_path, monkeypatch):
     qemu.write_text(FAKE_QEMU)
     qemu.chmod(0o755)
     kernel = image.Kernel("6.1.0-fake", tmp_path, ())
-    monkeypatch.setattr(run, "ensure_image", lambda cache: image.Image(kernel, tmp_path / "initramfs.cpio.gz"))
+    monkeypatch.setattr(
+        run, "ensure_image", lambda cache: image.Image(kernel, tmp_path / "initramfs.cpio.gz")
+    )
     monkeypatch.setattr(run, "precompile", lambda: None)
     monkeypatch.setattr(run, "GUEST_MOUNT", str(tmp_path / "share-in-guest"))
 
     def main(guest: str, cmd: str, timeout: float = 60.0) -> int:
         monkeypatch.setenv("FAKE_GUEST", guest)
-        return run.main(["--mode", "vm", "--qemu", str(qemu), "--cmd", cmd, "--before", "",
-                         "--cache", str(tmp_path / "cache"), "--timeout", str(timeout)])
+        return run.main(
+            [
+                "--mode",
+                "vm",
+                "--qemu",
+                str(qemu),
+                "--cmd",
+                cmd,
+                "--before",
+                "",
+                "--cache",
+                str(tmp_path / "cache"),
+                "--timeout",
+                str(timeout),
+            ]
+        )
+
     return main
 
 
@@ -131,7 +161,9 @@ def test_a_guest_that_hangs_is_killed_by_timeout_and_fails(fake_vm, capsys):
 def test_the_job_script_runs_the_command_verbatim_with_the_vcan_environment(tmp_path):
     cmd = """printf '%s|%s|%s\\n' "a b" "$CAN_INTERFACE" "$OBFN_VCAN" > out.txt; exit 3"""
     script = tmp_path / "job.sh"
-    script.write_text(run.job_script(cmd, tmp_path, run.guest_env({"OPENBLAS_CORETYPE": "Haswell", "SECRET": "x"})))
+    script.write_text(
+        run.job_script(cmd, tmp_path, run.guest_env({"OPENBLAS_CORETYPE": "Haswell", "SECRET": "x"}))
+    )
     assert subprocess.run(["sh", str(script)], env={}, check=False).returncode == 3
     assert (tmp_path / "out.txt").read_text() == "a b|socketcan|1\n"
     text = script.read_text()
@@ -146,19 +178,33 @@ def test_qemu_runs_under_timeout_with_tcg_one_cpu_and_no_network(tmp_path):
     assert opts["-machine"] == "q35,accel=tcg" and opts["-smp"] == "1" and opts["-nic"] == "none"
     shares = [a for flag, a in pairwise(argv) if flag == "-virtfs"]
     assert any("mount_tag=hostroot" in s and "readonly=on" in s and "path=/," in s for s in shares)
-    assert any("mount_tag=results" in s and f"path={tmp_path / 'share'}," in s and "readonly" not in s
-               for s in shares)
+    assert any(
+        "mount_tag=results" in s and f"path={tmp_path / 'share'}," in s and "readonly" not in s
+        for s in shares
+    )
     with pytest.raises(ValueError):
         run.VmConfig(timeout_s=0)
 
 
 # --- the image --------------------------------------------------------------------------------
 
+
 def test_module_closure_orders_dependencies_first_and_skips_built_ins():
-    deps = {"vcan": (), "can_raw": ("can",), "can": (), "9p": ("9pnet", "netfs", "fscache"), "9pnet": (),
-            "netfs": (), "fscache": ("netfs",), "9pnet_virtio": ("9pnet", "virtio_ring", "virtio"),
-            "virtio_ring": (), "virtio": ()}
-    order = image.module_closure(deps, ("9pnet_virtio", "9p", "can-raw", "vcan"), builtin=frozenset({"virtio"}))
+    deps = {
+        "vcan": (),
+        "can_raw": ("can",),
+        "can": (),
+        "9p": ("9pnet", "netfs", "fscache"),
+        "9pnet": (),
+        "netfs": (),
+        "fscache": ("netfs",),
+        "9pnet_virtio": ("9pnet", "virtio_ring", "virtio"),
+        "virtio_ring": (),
+        "virtio": (),
+    }
+    order = image.module_closure(
+        deps, ("9pnet_virtio", "9p", "can-raw", "vcan"), builtin=frozenset({"virtio"})
+    )
     assert set(order) == set(deps) - {"virtio"}
     assert all(order.index(d) < order.index(m) for m in order for d in deps[m] if d != "virtio")
     with pytest.raises(image.ImageError, match="no module 'overlay'"):
@@ -177,14 +223,14 @@ def read_newc(data: bytes) -> list[tuple[str, int, bytes, tuple[int, int]]]:
     """An independent reader of the newc format (header: magic + 13 eight-digit hex fields)."""
     out, pos = [], 0
     while True:
-        assert data[pos:pos + 6] == b"070701"
-        f = [int(data[pos + 6 + 8 * i:pos + 14 + 8 * i], 16) for i in range(13)]
+        assert data[pos : pos + 6] == b"070701"
+        f = [int(data[pos + 6 + 8 * i : pos + 14 + 8 * i], 16) for i in range(13)]
         mode, size, rdev, namesize = f[1], f[6], (f[9], f[10]), f[11]
-        name = data[pos + 110:pos + 110 + namesize - 1].decode()
+        name = data[pos + 110 : pos + 110 + namesize - 1].decode()
         pos = (pos + 110 + namesize + 3) & ~3
         if name == "TRAILER!!!":
             return out
-        out.append((name, mode, data[pos:pos + size], rdev))
+        out.append((name, mode, data[pos : pos + size], rdev))
         pos = (pos + size + 3) & ~3
 
 
@@ -212,9 +258,16 @@ def test_the_initramfs_archive_holds_init_busybox_links_modules_and_a_console(tm
 
 # --- the guest tests stay out of `make test` ----------------------------------------------------
 
+
 def _collect(env: dict[str, str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
-                           "tests/vcan"], cwd=ROOT, env=env, capture_output=True, text=True, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider", "tests/vcan"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
 
 
 def test_the_guest_tests_are_not_collected_without_opting_in():

@@ -17,7 +17,14 @@ import pytest
 
 from autopilot.loop import read_record_log
 from sil_plant.scenario_file import Metric, load_suite_scenario
-from sil_plant.scenario_runner import LinkWatch, format_result, judge_flight, measure, on_vehicle_clock, run_scenario
+from sil_plant.scenario_runner import (
+    LinkWatch,
+    format_result,
+    judge_flight,
+    measure,
+    on_vehicle_clock,
+    run_scenario,
+)
 
 SHORT = Path(__file__).resolve().parent / "data" / "yardstick_short.toml"
 

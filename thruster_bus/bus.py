@@ -49,8 +49,11 @@ class BusKind(Enum):
 
     @property
     def default_channel(self) -> str:
-        return {BusKind.SOCKETCAN: VCAN_CHANNEL, BusKind.UDP_MULTICAST: MULTICAST_GROUP,
-                BusKind.VIRTUAL: VIRTUAL_CHANNEL}[self]
+        return {
+            BusKind.SOCKETCAN: VCAN_CHANNEL,
+            BusKind.UDP_MULTICAST: MULTICAST_GROUP,
+            BusKind.VIRTUAL: VIRTUAL_CHANNEL,
+        }[self]
 
     @property
     def hears_own_frames(self) -> bool:
@@ -72,7 +75,9 @@ class BusConfig:
             try:
                 group = ipaddress.ip_address(self.channel)
             except ValueError as exc:
-                raise ValueError(f"udp_multicast channel must be a multicast address, got {self.channel!r}") from exc
+                raise ValueError(
+                    f"udp_multicast channel must be a multicast address, got {self.channel!r}"
+                ) from exc
             if not group.is_multicast:
                 raise ValueError(f"udp_multicast channel must be a multicast address, got {self.channel!r}")
             if not 1 <= self.port <= 65535:
@@ -102,7 +107,9 @@ class BusConfig:
             kind = BusKind(merged["interface"])
         except ValueError as exc:
             supported = ", ".join(k.value for k in BusKind)
-            raise ValueError(f"thruster bus interface {merged['interface']!r} not supported ({supported})") from exc
+            raise ValueError(
+                f"thruster bus interface {merged['interface']!r} not supported ({supported})"
+            ) from exc
         if kind is BusKind.UDP_MULTICAST:
             if merged.get("hop_limit", 0) != 0:
                 raise ValueError("udp_multicast hop_limit must be 0: thruster frames never leave this host")
@@ -175,8 +182,9 @@ def port_for_run(run_id: str) -> int:
 def open_bus(config: BusConfig) -> can.BusABC:
     """Open the bus described by `config` (classic CAN, own frames not echoed where optional)."""
     if config.kind is BusKind.UDP_MULTICAST:
-        bus = can.Bus(interface="udp_multicast", channel=config.channel, port=config.port,
-                      hop_limit=0, fd=False)
+        bus = can.Bus(
+            interface="udp_multicast", channel=config.channel, port=config.port, hop_limit=0, fd=False
+        )
         _loopback_only(bus.fileno(), config.channel, config.port)
     elif config.kind is BusKind.SOCKETCAN:
         bus = can.Bus(interface="socketcan", channel=config.channel, fd=False, receive_own_messages=False)
@@ -209,7 +217,9 @@ def _loopback_only(fd: int, group: str, port: int) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, timestamps)  # python-can expects what it asked for
+        sock.setsockopt(
+            socket.SOL_SOCKET, _SO_TIMESTAMPNS, timestamps
+        )  # python-can expects what it asked for
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
@@ -227,8 +237,10 @@ def _set_receive_buffer(fd: int, size: int) -> None:
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The thruster-bus flags every program shares (`BusConfig.resolve` reads them)."""
-    group = parser.add_argument_group("thruster bus (default: python-can config, else socketcan vcan0 "
-                                      "if present, else udp_multicast 239.74.163.2)")
+    group = parser.add_argument_group(
+        "thruster bus (default: python-can config, else socketcan vcan0 "
+        "if present, else udp_multicast 239.74.163.2)"
+    )
     group.add_argument("--can-interface", choices=[k.value for k in BusKind], default=None)
     group.add_argument("--can-channel", default=None, help="vcan0, a multicast group, or a virtual channel")
     group.add_argument("--can-port", type=int, default=None, help="udp_multicast port (one per SIL run)")

@@ -41,7 +41,7 @@ class _Field:
 
 
 def _len_bits(max_size: int) -> int:
-    return int(math.ceil(math.log(max_size + 1, 2)))
+    return math.ceil(math.log(max_size + 1, 2))
 
 
 class CompiledCodec:

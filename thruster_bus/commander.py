@@ -24,11 +24,26 @@ import numpy as np
 
 from thruster_bus.health import DetectorConfig, HealthMonitor, ThrusterCurve, ThrusterHealth
 from thruster_bus.messages import (
-    COMMAND_SCALE, ESC_STATUS, NODE_STATUS, PARAM_GETSET, RAW_COMMAND, EscStatus, GetSetRequest, GetSetResponse,
-    NodeStatus, ParamScalar, encode_raw_command)
+    COMMAND_SCALE,
+    ESC_STATUS,
+    NODE_STATUS,
+    PARAM_GETSET,
+    RAW_COMMAND,
+    EscStatus,
+    GetSetRequest,
+    GetSetResponse,
+    NodeStatus,
+    ParamScalar,
+    encode_raw_command,
+)
 from thruster_bus.nodes import (
-    AUTOPILOT_NODE_ID, ESC_NODE_IDS, NODE_STATUS_PERIOD_S, PRIORITY_COMMAND, PRIORITY_NODE_STATUS,
-    PRIORITY_SERVICE)
+    AUTOPILOT_NODE_ID,
+    ESC_NODE_IDS,
+    NODE_STATUS_PERIOD_S,
+    PRIORITY_COMMAND,
+    PRIORITY_NODE_STATUS,
+    PRIORITY_SERVICE,
+)
 from thruster_bus.transport import RxTransfer, Transport
 
 PARAM_RETRY_S = 0.1  # a GetSet request with no response by then is sent again
@@ -46,8 +61,14 @@ class InjectionState(Enum):
 class FaultInjection:
     """One fault sent to one ESC as a sequence of GetSet writes, FAULT_TYPE last."""
 
-    def __init__(self, esc_index: int, node_id: int, writes: Sequence[tuple[str, ParamScalar]], deadline: float,
-                 on_done: Callable[[FaultInjection], None] | None) -> None:
+    def __init__(
+        self,
+        esc_index: int,
+        node_id: int,
+        writes: Sequence[tuple[str, ParamScalar]],
+        deadline: float,
+        on_done: Callable[[FaultInjection], None] | None,
+    ) -> None:
         self.esc_index, self.node_id = esc_index, node_id
         self.writes = tuple(writes)
         self.deadline = deadline
@@ -96,12 +117,21 @@ class EscState:
 class ThrusterCommander:
     """RawCommand sender, ESC tracker and health monitor for the autopilot node."""
 
-    def __init__(self, bus: can.BusABC, *, node_id: int = AUTOPILOT_NODE_ID,
-                 esc_node_ids: Sequence[int] = ESC_NODE_IDS, clock: Callable[[], float] = time.monotonic,
-                 curve: ThrusterCurve = ThrusterCurve(), detector: DetectorConfig = DetectorConfig()) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        node_id: int = AUTOPILOT_NODE_ID,
+        esc_node_ids: Sequence[int] = ESC_NODE_IDS,
+        clock: Callable[[], float] = time.monotonic,
+        curve: ThrusterCurve = ThrusterCurve(),
+        detector: DetectorConfig = DetectorConfig(),
+    ) -> None:
         self.n = len(esc_node_ids)
         if not 1 <= self.n <= 20 or len(set(esc_node_ids)) != self.n or node_id in esc_node_ids:
-            raise ValueError(f"need 1..20 distinct ESC node ids other than {node_id}, got {tuple(esc_node_ids)}")
+            raise ValueError(
+                f"need 1..20 distinct ESC node ids other than {node_id}, got {tuple(esc_node_ids)}"
+            )
         self.node_id = node_id
         self.esc_node_ids = tuple(esc_node_ids)
         self._index_of_node = {nid: k for k, nid in enumerate(self.esc_node_ids)}
@@ -137,8 +167,9 @@ class ThrusterCommander:
         np.rint(self._scaled, out=self._scaled)
         self.monitor.on_command(self._u, now)
         self.commands_sent += 1
-        return self.transport.broadcast(RAW_COMMAND, encode_raw_command(self._scaled.tolist()), self.node_id,
-                                        PRIORITY_COMMAND)
+        return self.transport.broadcast(
+            RAW_COMMAND, encode_raw_command(self._scaled.tolist()), self.node_id, PRIORITY_COMMAND
+        )
 
     def poll(self, timeout: float = 0.0, defer_telemetry: bool = False) -> None:
         """Take in what the ESCs sent, advance fault injections, update health (non-blocking).
@@ -175,8 +206,15 @@ class ThrusterCommander:
     def state(self, esc_index: int) -> EscState:
         k = self._check_index(esc_index)
         m = self.monitor
-        return EscState(k, self.esc_node_ids[k], m.flags(k), float(m.weights[k]), m.ratio(k), self._status[k],
-                        self._node_status[k])
+        return EscState(
+            k,
+            self.esc_node_ids[k],
+            m.flags(k),
+            float(m.weights[k]),
+            m.ratio(k),
+            self._status[k],
+            self._node_status[k],
+        )
 
     # --- receive handlers -----------------------------------------------------------------
     def _on_telemetry(self, rx: RxTransfer) -> None:
@@ -226,26 +264,45 @@ class ThrusterCommander:
             self._send_write(job, rx.timestamp)
 
     # --- fault injection -------------------------------------------------------------------
-    def start_fault_injection(self, esc_index: int, kind: int, loss: float = 0.5, tau_s: float = 5.0,
-                              period_s: float = 2.0, duty: float = 0.5, timeout_s: float = 1.0,
-                              on_done: Callable[[FaultInjection], None] | None = None) -> FaultInjection:
+    def start_fault_injection(
+        self,
+        esc_index: int,
+        kind: int,
+        loss: float = 0.5,
+        tau_s: float = 5.0,
+        period_s: float = 2.0,
+        duty: float = 0.5,
+        timeout_s: float = 1.0,
+        on_done: Callable[[FaultInjection], None] | None = None,
+    ) -> FaultInjection:
         """Begin setting fault `kind` (MAVLink FAILURE_TYPE; 0 clears) on ESC `esc_index` (0-based)."""
         k = self._check_index(esc_index)
         if isinstance(kind, bool) or not isinstance(kind, int) or kind < 0:
             raise ValueError(f"fault kind must be a non-negative integer (FAILURE_TYPE), got {kind!r}")
         if not (0.0 <= loss <= 1.0 and 0.0 <= duty <= 1.0):
             raise ValueError(f"loss and duty must be in [0, 1], got {loss!r}, {duty!r}")
-        if not (tau_s > 0 and period_s > 0 and timeout_s > 0) or not math.isfinite(tau_s + period_s + timeout_s):
+        if not (tau_s > 0 and period_s > 0 and timeout_s > 0) or not math.isfinite(
+            tau_s + period_s + timeout_s
+        ):
             raise ValueError("tau_s, period_s and timeout_s must be positive and finite")
         writes: list[tuple[str, ParamScalar]] = []
         if kind != 0:
-            writes += [("FAULT_LOSS", float(loss)), ("FAULT_TAU", float(tau_s)), ("FAULT_PERIOD", float(period_s)),
-                       ("FAULT_DUTY", float(duty))]
+            writes += [
+                ("FAULT_LOSS", float(loss)),
+                ("FAULT_TAU", float(tau_s)),
+                ("FAULT_PERIOD", float(period_s)),
+                ("FAULT_DUTY", float(duty)),
+            ]
         writes.append(("FAULT_TYPE", int(kind)))
         return self.start_param_writes(k, writes, timeout_s, on_done)
 
-    def start_param_writes(self, esc_index: int, writes: Sequence[tuple[str, ParamScalar]], timeout_s: float = 1.0,
-                           on_done: Callable[[FaultInjection], None] | None = None) -> FaultInjection:
+    def start_param_writes(
+        self,
+        esc_index: int,
+        writes: Sequence[tuple[str, ParamScalar]],
+        timeout_s: float = 1.0,
+        on_done: Callable[[FaultInjection], None] | None = None,
+    ) -> FaultInjection:
         """Begin writing ESC parameters in order with GetSet, each confirmed by its read-back (a
         test harness's faults, e.g. FAULT_OFFLINE); it replaces a pending injection on that ESC."""
         k = self._check_index(esc_index)
@@ -260,8 +317,16 @@ class ThrusterCommander:
         self._send_write(job, now)
         return job
 
-    def inject_fault(self, esc_index: int, kind: int, loss: float = 0.5, tau_s: float = 5.0,
-                     timeout_s: float = 1.0, period_s: float = 2.0, duty: float = 0.5) -> bool:
+    def inject_fault(
+        self,
+        esc_index: int,
+        kind: int,
+        loss: float = 0.5,
+        tau_s: float = 5.0,
+        timeout_s: float = 1.0,
+        period_s: float = 2.0,
+        duty: float = 0.5,
+    ) -> bool:
         """Blocking: True once the ESC has confirmed every parameter (for tools and tests).
 
         It waits on the bus, so it needs a clock that moves on its own (the default) and ESC nodes
@@ -274,8 +339,11 @@ class ThrusterCommander:
 
     def _send_write(self, job: FaultInjection, now: float) -> None:
         name, value = job.writes[job.step]
-        job.transfer_ids.add(self.transport.request(PARAM_GETSET, GetSetRequest(name, value).encode(), self.node_id,
-                                                    job.node_id, PRIORITY_SERVICE))
+        job.transfer_ids.add(
+            self.transport.request(
+                PARAM_GETSET, GetSetRequest(name, value).encode(), self.node_id, job.node_id, PRIORITY_SERVICE
+            )
+        )
         job.sent_at = now
 
     def _advance_injections(self, now: float) -> None:
@@ -286,7 +354,11 @@ class ThrusterCommander:
                 self._send_write(job, now)  # lost request or response: ask again (writes are idempotent)
 
     def _check_index(self, esc_index: int) -> int:
-        if isinstance(esc_index, bool) or not isinstance(esc_index, (int, np.integer)) or not 0 <= esc_index < self.n:
+        if (
+            isinstance(esc_index, bool)
+            or not isinstance(esc_index, (int, np.integer))
+            or not 0 <= esc_index < self.n
+        ):
             raise ValueError(f"ESC index must be an integer in 0..{self.n - 1}, got {esc_index!r}")
         return int(esc_index)
 

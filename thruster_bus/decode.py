@@ -20,7 +20,13 @@ from typing import TextIO
 
 import can
 from dronecan.transport import (
-    ArrayValue, CompoundValue, PrimitiveValue, get_active_union_field, get_fields, is_union)
+    ArrayValue,
+    CompoundValue,
+    PrimitiveValue,
+    get_active_union_field,
+    get_fields,
+    is_union,
+)
 
 from thruster_bus.bus import add_bus_arguments, config_from_args, open_bus
 from thruster_bus.codec import PayloadError
@@ -34,7 +40,7 @@ def describe(value: object) -> str:
         v = value.value
         return f"{v:.6g}" if isinstance(v, float) else str(v)
     if isinstance(value, ArrayValue):
-        if value._type.is_string_like:  # noqa: SLF001
+        if value._type.is_string_like:
             try:
                 return repr(value.decode())
             except UnicodeDecodeError:
@@ -45,7 +51,11 @@ def describe(value: object) -> str:
         if is_union(value):
             name = get_active_union_field(value) or next(iter(fields))
             return f"{{{name}={describe(fields[name])}}}"
-        return "{" + ", ".join(f"{k}={describe(v)}" for k, v in fields.items() if not k.startswith("_void_")) + "}"
+        return (
+            "{"
+            + ", ".join(f"{k}={describe(v)}" for k, v in fields.items() if not k.startswith("_void_"))
+            + "}"
+        )
     return str(value)
 
 
@@ -64,7 +74,9 @@ def format_transfer(rx: RxTransfer) -> str:
     return f"{rx.timestamp:.6f} {rx.source:3d} -> {dest:>3}  {rx.spec.full_name}{kind}  {body}"
 
 
-def decode_frames(frames: Iterable[can.Message], out: TextIO, reassembler: Reassembler | None = None) -> Reassembler:
+def decode_frames(
+    frames: Iterable[can.Message], out: TextIO, reassembler: Reassembler | None = None
+) -> Reassembler:
     """Reassemble and print every transfer in `frames` (timestamps from the frames)."""
     reassembler = reassembler or Reassembler()
     last_expire = None
@@ -98,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("log", nargs="?", help="a log python-can reads (.log, .asc, .blf, .csv, ...)")
     parser.add_argument("--live", action="store_true", help="decode the bus instead of a file")
     parser.add_argument("--count", type=int, default=None, help="live: stop after this many frames")
-    parser.add_argument("--timeout", type=float, default=None, help="live: stop after this long with no frame")
+    parser.add_argument(
+        "--timeout", type=float, default=None, help="live: stop after this long with no frame"
+    )
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     if (args.log is None) == (not args.live):

@@ -31,11 +31,31 @@ import can
 
 from thruster_bus.codec import PayloadError
 from thruster_bus.messages import (
-    COMMAND_SCALE, ESC_STATUS, KELVIN_OFFSET, NODE_STATUS, PARAM_GETSET, RAW_COMMAND, EscStatus,
-    GetSetRequest, GetSetResponse, NodeHealth, NodeMode, NodeStatus, ParamScalar, decode_raw_command)
+    COMMAND_SCALE,
+    ESC_STATUS,
+    KELVIN_OFFSET,
+    NODE_STATUS,
+    PARAM_GETSET,
+    RAW_COMMAND,
+    EscStatus,
+    GetSetRequest,
+    GetSetResponse,
+    NodeHealth,
+    NodeMode,
+    NodeStatus,
+    ParamScalar,
+    decode_raw_command,
+)
 from thruster_bus.nodes import (
-    ESC_COMMAND_TIMEOUT_S, ESC_NODE_ID_BASE, ESC_STATUS_RATE_HZ, N_ESCS, NODE_STATUS_PERIOD_S,
-    PRIORITY_NODE_STATUS, PRIORITY_SERVICE, PRIORITY_STATUS)
+    ESC_COMMAND_TIMEOUT_S,
+    ESC_NODE_ID_BASE,
+    ESC_STATUS_RATE_HZ,
+    N_ESCS,
+    NODE_STATUS_PERIOD_S,
+    PRIORITY_NODE_STATUS,
+    PRIORITY_SERVICE,
+    PRIORITY_STATUS,
+)
 from thruster_bus.transport import RxTransfer, Transport
 
 
@@ -61,7 +81,9 @@ class EscBackend(Protocol):
     def telemetry(self, index: int) -> EscTelemetry:
         """Readings of thruster `index` now."""
 
-    def set_fault(self, index: int, kind: int, loss: float, tau_s: float, period_s: float, duty: float) -> None:
+    def set_fault(
+        self, index: int, kind: int, loss: float, tau_s: float, period_s: float, duty: float
+    ) -> None:
         """Fault `kind` (MAVLink FAILURE_TYPE number; 0 clears) from now on; ValueError if refused."""
 
 
@@ -92,8 +114,16 @@ _PARAM_INDEX = {p.name: i for i, p in enumerate(ESC_PARAMS)}
 class EscNode:
     """One ESC node. Driven by `SimulatedEscs` (which owns the transport)."""
 
-    def __init__(self, esc_index: int, node_id: int, backend: EscBackend, transport: Transport, now: float,
-                 status_rate_hz: float, command_timeout_s: float) -> None:
+    def __init__(
+        self,
+        esc_index: int,
+        node_id: int,
+        backend: EscBackend,
+        transport: Transport,
+        now: float,
+        status_rate_hz: float,
+        command_timeout_s: float,
+    ) -> None:
         self.esc_index, self.node_id = esc_index, node_id
         self.backend, self.transport = backend, transport
         self.command_timeout_s = command_timeout_s
@@ -135,14 +165,23 @@ class EscNode:
         rpm = round(t.rpm) if math.isfinite(t.rpm) else 0  # float fields carry NaN as NaN (float16)
         power = min(max(round(t.power_pct), 0), 100) if math.isfinite(t.power_pct) else 0
         status = EscStatus(
-            esc_index=self.esc_index, rpm=rpm, current_A=t.current_A, voltage_V=t.voltage_V,
-            temperature_K=t.temperature_C + KELVIN_OFFSET, power_rating_pct=power, error_count=self.timeouts)
+            esc_index=self.esc_index,
+            rpm=rpm,
+            current_A=t.current_A,
+            voltage_V=t.voltage_V,
+            temperature_K=t.temperature_C + KELVIN_OFFSET,
+            power_rating_pct=power,
+            error_count=self.timeouts,
+        )
         self.transport.broadcast(ESC_STATUS, status.encode(), self.node_id, PRIORITY_STATUS)
 
     def _publish_node_status(self, now: float) -> None:
         stopped = self.last_command_time == -math.inf
-        status = NodeStatus(uptime_sec=int(now - self.started),
-                            health=NodeHealth.WARNING if stopped else NodeHealth.OK, mode=NodeMode.OPERATIONAL)
+        status = NodeStatus(
+            uptime_sec=int(now - self.started),
+            health=NodeHealth.WARNING if stopped else NodeHealth.OK,
+            mode=NodeMode.OPERATIONAL,
+        )
         self.transport.broadcast(NODE_STATUS, status.encode(), self.node_id, PRIORITY_NODE_STATUS)
 
     # --- parameters (uavcan.protocol.param.GetSet) -----------------------------------------
@@ -158,8 +197,9 @@ class EscNode:
                 self._write(i, req.value)
             p = ESC_PARAMS[i]
             resp = GetSetResponse(p.name, self.values[i], p.default, p.min, p.max)
-        self.transport.respond(PARAM_GETSET, resp.encode(), self.node_id, rx.source, rx.transfer_id,
-                               PRIORITY_SERVICE)
+        self.transport.respond(
+            PARAM_GETSET, resp.encode(), self.node_id, rx.source, rx.transfer_id, PRIORITY_SERVICE
+        )
         if self.param("FAULT_OFFLINE"):
             self._die()
 
@@ -185,8 +225,14 @@ class EscNode:
             self.values[i] = new
             return
         try:
-            self.backend.set_fault(self.esc_index, int(new), self.param("FAULT_LOSS"), self.param("FAULT_TAU"),
-                                   self.param("FAULT_PERIOD"), self.param("FAULT_DUTY"))
+            self.backend.set_fault(
+                self.esc_index,
+                int(new),
+                self.param("FAULT_LOSS"),
+                self.param("FAULT_TAU"),
+                self.param("FAULT_PERIOD"),
+                self.param("FAULT_DUTY"),
+            )
         except ValueError:
             return  # the backend refused this kind: the response shows the old value
         self.values[i] = new
@@ -195,10 +241,18 @@ class EscNode:
 class SimulatedEscs:
     """The ESC nodes a plant runs on one bus. Call `poll()` from the plant's loop."""
 
-    def __init__(self, bus: can.BusABC, backend: EscBackend, esc_indices: Iterable[int] = range(N_ESCS), *,
-                 node_id_base: int = ESC_NODE_ID_BASE, clock: Callable[[], float] = time.monotonic,
-                 status_rate_hz: float = ESC_STATUS_RATE_HZ,
-                 command_timeout_s: float = ESC_COMMAND_TIMEOUT_S, command_length: int | None = None) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        backend: EscBackend,
+        esc_indices: Iterable[int] = range(N_ESCS),
+        *,
+        node_id_base: int = ESC_NODE_ID_BASE,
+        clock: Callable[[], float] = time.monotonic,
+        status_rate_hz: float = ESC_STATUS_RATE_HZ,
+        command_timeout_s: float = ESC_COMMAND_TIMEOUT_S,
+        command_length: int | None = None,
+    ) -> None:
         indices = tuple(esc_indices)
         if not indices or len(set(indices)) != len(indices) or not all(0 <= k < 32 for k in indices):
             raise ValueError(f"esc_indices must be distinct integers in 0..31, got {indices}")
@@ -212,8 +266,10 @@ class SimulatedEscs:
         self.clock = clock
         self.transport = Transport(bus, [node_id_base + k for k in indices], clock)
         now = clock()
-        self.nodes = tuple(EscNode(k, node_id_base + k, backend, self.transport, now, status_rate_hz,
-                                   command_timeout_s) for k in indices)
+        self.nodes = tuple(
+            EscNode(k, node_id_base + k, backend, self.transport, now, status_rate_hz, command_timeout_s)
+            for k in indices
+        )
         self._by_node_id = {n.node_id: n for n in self.nodes}
         self.transport.on_message(RAW_COMMAND, self._on_command)
         self.transport.on_request(PARAM_GETSET, self._on_getset)

@@ -113,8 +113,16 @@ class ThrusterCurve:
     reverse_ratio: float = 5.05 / 6.7  # ρ: full reverse thrust over full forward thrust
 
     def __post_init__(self) -> None:
-        if min(self.rpm_full, self.rpm_exponent, self.current_full_A, self.current_exponent,
-               self.reverse_ratio) <= 0:
+        if (
+            min(
+                self.rpm_full,
+                self.rpm_exponent,
+                self.current_full_A,
+                self.current_exponent,
+                self.reverse_ratio,
+            )
+            <= 0
+        ):
             raise ValueError("thruster curve figures must be positive")
         if self.current_idle_A < 0 or self.time_constant_s < 0:
             raise ValueError("idle current and time constant must be non-negative")
@@ -135,7 +143,9 @@ class ThrusterCurve:
 
     def share_from_current(self, current_A: float) -> float:
         """s_cur = ((I − I_idle) / I_full)^(1/current_exponent)."""
-        return (max(current_A - self.current_idle_A, 0.0) / self.current_full_A) ** (1.0 / self.current_exponent)
+        return (max(current_A - self.current_idle_A, 0.0) / self.current_full_A) ** (
+            1.0 / self.current_exponent
+        )
 
 
 @dataclass(frozen=True)
@@ -160,8 +170,18 @@ class DetectorConfig:
     def __post_init__(self) -> None:
         if not 0 < self.command_threshold <= 1 or not 0 < self.min_delivered_ratio < 1:
             raise ValueError("command_threshold must be in (0, 1] and min_delivered_ratio in (0, 1)")
-        if min(self.trip_time_s, self.clear_time_s, self.status_timeout_s, self.offline_timeout_s,
-               self.command_timeout_s, self.effectiveness_time_s, self.evidence_gap_s) <= 0:
+        if (
+            min(
+                self.trip_time_s,
+                self.clear_time_s,
+                self.status_timeout_s,
+                self.offline_timeout_s,
+                self.command_timeout_s,
+                self.effectiveness_time_s,
+                self.evidence_gap_s,
+            )
+            <= 0
+        ):
             raise ValueError("detector times must be positive")
         if self.min_evidence < 1:
             raise ValueError("min_evidence must be at least 1")
@@ -199,8 +219,13 @@ class HealthMonitor:
     """Per-thruster health flags and allocator weights (effectiveness); fed by commands, Status and
     NodeStatus. `on_command` runs every tick and allocates nothing."""
 
-    def __init__(self, n: int, start_time: float, curve: ThrusterCurve = ThrusterCurve(),
-                 config: DetectorConfig = DetectorConfig()) -> None:
+    def __init__(
+        self,
+        n: int,
+        start_time: float,
+        curve: ThrusterCurve = ThrusterCurve(),
+        config: DetectorConfig = DetectorConfig(),
+    ) -> None:
         self.n, self.curve, self.config = n, curve, config
         rho = curve.reverse_ratio
         self._to_thrust = np.maximum if rho <= 1.0 else np.minimum  # y* = u or ρu, whichever applies
@@ -297,7 +322,9 @@ class HealthMonitor:
                     tc = self._lags[model]
                     if tc > 0:
                         y0 = float(self._seg_y[model, j, i])
-                        area[model] += (y0 - h) * tc * (math.exp(-(a - t_j) / tc) - math.exp(-(end - t_j) / tc))
+                        area[model] += (
+                            (y0 - h) * tc * (math.exp(-(a - t_j) / tc) - math.exp(-(end - t_j) / tc))
+                        )
             end = a
             if t_j <= start:
                 break
@@ -338,7 +365,10 @@ class HealthMonitor:
                 self._good_run.end(i)
         # no evidence: both runs hold (one whose last Status is older than evidence_gap_s is over,
         # which its next extend() sees)
-        if self._under[i] and abs(self._estimate[i] - self._published[i]) >= _STEP_HYSTERESIS * cfg.effectiveness_step:
+        if (
+            self._under[i]
+            and abs(self._estimate[i] - self._published[i]) >= _STEP_HYSTERESIS * cfg.effectiveness_step
+        ):
             self._published[i] = self._step(self._estimate[i])
 
     def _judge(self, status: EscStatus, i: int, now: float, since_last: float) -> Evidence:

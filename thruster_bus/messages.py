@@ -18,7 +18,13 @@ from enum import IntEnum
 
 import dronecan
 from dronecan.dsdl import CompoundType
-from dronecan.transport import CompoundValue, bits_from_bytes, bytes_from_bits, get_active_union_field, get_fields
+from dronecan.transport import (
+    CompoundValue,
+    bits_from_bytes,
+    bytes_from_bits,
+    get_active_union_field,
+    get_fields,
+)
 
 from thruster_bus.codec import CompiledCodec, PayloadError
 
@@ -42,8 +48,9 @@ class DataTypeSpec:
         spec = _SPECS.get(full_name)
         if spec is None:
             t = dronecan.TYPENAMES[full_name]
-            spec = _SPECS[full_name] = cls(full_name, t.default_dtid, t.kind == CompoundType.KIND_SERVICE,
-                                           t.base_crc, t)
+            spec = _SPECS[full_name] = cls(
+                full_name, t.default_dtid, t.kind == CompoundType.KIND_SERVICE, t.base_crc, t
+            )
         return spec
 
 
@@ -80,8 +87,17 @@ class EscStatus:
     error_count: int = 0
 
     def encode(self) -> bytes:
-        return _ESC_STATUS_CODEC.encode((self.error_count, self.voltage_V, self.current_A, self.temperature_K,
-                                         self.rpm, self.power_rating_pct, self.esc_index))
+        return _ESC_STATUS_CODEC.encode(
+            (
+                self.error_count,
+                self.voltage_V,
+                self.current_A,
+                self.temperature_K,
+                self.rpm,
+                self.power_rating_pct,
+                self.esc_index,
+            )
+        )
 
     @classmethod
     def decode(cls, payload: bytes | bytearray) -> EscStatus:
@@ -113,8 +129,15 @@ class NodeStatus:
     vendor_specific_status_code: int = 0
 
     def encode(self) -> bytes:
-        return _NODE_STATUS_CODEC.encode((self.uptime_sec, int(self.health), int(self.mode), self.sub_mode,
-                                          self.vendor_specific_status_code))
+        return _NODE_STATUS_CODEC.encode(
+            (
+                self.uptime_sec,
+                int(self.health),
+                int(self.mode),
+                self.sub_mode,
+                self.vendor_specific_status_code,
+            )
+        )
 
     @classmethod
     def decode(cls, payload: bytes | bytearray) -> NodeStatus:
@@ -131,7 +154,7 @@ _DECODE_ERRORS = (ValueError, IndexError, KeyError, TypeError, AttributeError)
 
 def dronecan_payload(value: CompoundValue) -> bytes:
     """Serialise any dronecan value (classic CAN: tail-array optimisation on)."""
-    return bytes(bytes_from_bits(value._pack(tao=True)))  # noqa: SLF001 - dronecan's serialiser entry
+    return bytes(bytes_from_bits(value._pack(tao=True)))
 
 
 def dronecan_parse(spec: DataTypeSpec, payload: bytes | bytearray, request: bool = False) -> CompoundValue:
@@ -139,7 +162,7 @@ def dronecan_parse(spec: DataTypeSpec, payload: bytes | bytearray, request: bool
     mode = ("request" if request else "response") if spec.is_service else None
     value = spec.dtype(_mode=mode) if mode else spec.dtype()
     try:
-        value._unpack(bits_from_bytes(bytes(payload)), True)  # noqa: SLF001
+        value._unpack(bits_from_bytes(bytes(payload)), True)
     except _DECODE_ERRORS as exc:
         raise PayloadError(f"{spec.full_name}: {exc}") from exc
     return value
@@ -205,9 +228,15 @@ class GetSetResponse:
 
     def encode(self) -> bytes:
         ns = dronecan.uavcan.protocol.param.GetSet
-        return dronecan_payload(ns.Response(
-            name=self.name, value=_to_value(self.value), default_value=_to_value(self.default_value),
-            min_value=_to_value(self.min_value, numeric=True), max_value=_to_value(self.max_value, numeric=True)))
+        return dronecan_payload(
+            ns.Response(
+                name=self.name,
+                value=_to_value(self.value),
+                default_value=_to_value(self.default_value),
+                min_value=_to_value(self.min_value, numeric=True),
+                max_value=_to_value(self.max_value, numeric=True),
+            )
+        )
 
     @classmethod
     def decode(cls, payload: bytes | bytearray) -> GetSetResponse:
@@ -216,5 +245,10 @@ class GetSetResponse:
             name = bytes(v.name).decode()
         except UnicodeDecodeError as exc:
             raise PayloadError(f"GetSet response: parameter name is not UTF-8: {exc}") from exc
-        return cls(name, _from_value(v.value), _from_value(v.default_value), _from_value(v.min_value),
-                   _from_value(v.max_value))
+        return cls(
+            name,
+            _from_value(v.value),
+            _from_value(v.default_value),
+            _from_value(v.min_value),
+            _from_value(v.max_value),
+        )

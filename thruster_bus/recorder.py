@@ -82,8 +82,9 @@ class BusRecorder:
     def __enter__(self) -> BusRecorder:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.stop()
 
 
@@ -91,7 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     """`python -m thruster_bus.recorder OUT.log [--max-bytes N] [bus flags]`: record until stopped."""
     parser = argparse.ArgumentParser(prog="can-record", description="Record the thruster bus (candump .log).")
     parser.add_argument("out", help="log file; the suffix picks the format (.log, .asc, .blf, .csv)")
-    parser.add_argument("--max-bytes", type=int, default=DEFAULT_MAX_BYTES, help="rotate at this size (0: never)")
+    parser.add_argument(
+        "--max-bytes", type=int, default=DEFAULT_MAX_BYTES, help="rotate at this size (0: never)"
+    )
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     stop = threading.Event()

@@ -92,7 +92,7 @@ class RxTransfer:
 
 
 class _Session:
-    __slots__ = ("tid", "toggle", "buf", "active", "last")
+    __slots__ = ("active", "buf", "last", "tid", "toggle")
 
     def __init__(self) -> None:
         self.tid = 0
@@ -123,8 +123,14 @@ class Reassembler:
 
     def feed(self, msg: can.Message, now: float) -> RxTransfer | None:
         data = msg.data
-        if (not msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
-                or not data or len(data) > 8):
+        if (
+            not msg.is_extended_id
+            or msg.is_remote_frame
+            or msg.is_error_frame
+            or msg.is_fd
+            or not data
+            or len(data) > 8
+        ):
             self.errors.add(RxError.GARBAGE_FRAME)
             return None
         p = self._id
@@ -214,7 +220,9 @@ class Transport:
     run inside `poll`; one that raises `PayloadError` has its transfer counted MALFORMED_PAYLOAD.
     """
 
-    def __init__(self, bus: can.BusABC, local_node_ids: Iterable[int], clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self, bus: can.BusABC, local_node_ids: Iterable[int], clock: Callable[[], float] = time.monotonic
+    ):
         self.bus = bus
         self.clock = clock
         self._messages: dict[int, Handler] = {}
@@ -303,13 +311,16 @@ class Transport:
     def broadcast(self, spec: DataTypeSpec, payload: bytes, source: int, priority: int) -> bool:
         return self._send(spec, payload, source, None, False, self._take_tid(source, spec.dtid, 0), priority)
 
-    def request(self, spec: DataTypeSpec, payload: bytes, source: int, dest: int, priority: int) -> int | None:
+    def request(
+        self, spec: DataTypeSpec, payload: bytes, source: int, dest: int, priority: int
+    ) -> int | None:
         """Send a service request; returns its transfer id (to match the response) or None."""
         tid = self._take_tid(source, 0x10000 | spec.dtid, dest)
         return tid if self._send(spec, payload, source, dest, True, tid, priority) else None
 
-    def respond(self, spec: DataTypeSpec, payload: bytes, source: int, dest: int, transfer_id: int,
-                priority: int) -> bool:
+    def respond(
+        self, spec: DataTypeSpec, payload: bytes, source: int, dest: int, transfer_id: int, priority: int
+    ) -> bool:
         return self._send(spec, payload, source, dest, False, transfer_id, priority)
 
     def _take_tid(self, source: int, key: int, dest: int) -> int:
@@ -318,17 +329,33 @@ class Transport:
         self._next_tid[k] = (tid + 1) & 0x1F
         return tid
 
-    def _send(self, spec: DataTypeSpec, payload: bytes, source: int, dest: int | None, request: bool,
-              tid: int, priority: int) -> bool:
+    def _send(
+        self,
+        spec: DataTypeSpec,
+        payload: bytes,
+        source: int,
+        dest: int | None,
+        request: bool,
+        tid: int,
+        priority: int,
+    ) -> bool:
         if not 1 <= source <= 127 or (dest is not None and not 1 <= dest <= 127):
             raise ValueError(f"node ids must be in 1..127 (source {source}, dest {dest})")
-        t = Transfer(transfer_id=tid, source_node_id=source, dest_node_id=dest, transfer_priority=priority,
-                     request_not_response=request, service_not_message=spec.is_service)
+        t = Transfer(
+            transfer_id=tid,
+            source_node_id=source,
+            dest_node_id=dest,
+            transfer_priority=priority,
+            request_not_response=request,
+            service_not_message=spec.is_service,
+        )
         t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
         try:
             for f in t.to_frames():
-                self.bus.send(can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True,
-                                          check=False), timeout=0)
+                self.bus.send(
+                    can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False),
+                    timeout=0,
+                )
         except can.CanError:
             self.tx_failures += 1  # the rest of the transfer is not sent; receivers count it truncated
             return False

@@ -83,8 +83,9 @@ def modinfo_depends(blob: bytes) -> tuple[str, ...]:
     return tuple(module_name(n.decode()) for n in found.group(1).split(b","))
 
 
-def module_closure(depends: Mapping[str, Sequence[str]], roots: Iterable[str],
-                   builtin: frozenset[str] = frozenset()) -> tuple[str, ...]:
+def module_closure(
+    depends: Mapping[str, Sequence[str]], roots: Iterable[str], builtin: frozenset[str] = frozenset()
+) -> tuple[str, ...]:
     """The modules `roots` need, each after its dependencies (a depth-first post-order).
 
     Built-in names need no module; a name that is neither a module nor built in is an ImageError.
@@ -111,8 +112,11 @@ def module_closure(depends: Mapping[str, Sequence[str]], roots: Iterable[str],
 
 # --- host tools -------------------------------------------------------------------------------
 
+
 def _package_installed(name: str) -> bool:
-    probe = subprocess.run(["dpkg-query", "-W", "-f=${Status}", name], capture_output=True, text=True, check=False)
+    probe = subprocess.run(
+        ["dpkg-query", "-W", "-f=${Status}", name], capture_output=True, text=True, check=False
+    )
     return probe.returncode == 0 and probe.stdout.strip().endswith(" installed")
 
 
@@ -142,8 +146,10 @@ class _Apt:
     def install(self, packages: Sequence[str]) -> None:
         self._check(f"installing {' '.join(packages)}")
         if os.geteuid() != 0:
-            raise ImageError(f"missing host packages {' '.join(packages)}: run as root, or "
-                             f"`apt-get install --no-install-recommends {' '.join(packages)}`")
+            raise ImageError(
+                f"missing host packages {' '.join(packages)}: run as root, or "
+                f"`apt-get install --no-install-recommends {' '.join(packages)}`"
+            )
         self.update()
         print(f"vcan: installing {' '.join(packages)} (--no-install-recommends)", flush=True)
         _run(["apt-get", "install", "-y", "-qq", "--no-install-recommends", *packages], self.env)
@@ -176,10 +182,12 @@ def _run(argv: Sequence[str], env: Mapping[str, str] | None = None, cwd: Path | 
 
 # --- kernel -----------------------------------------------------------------------------------
 
+
 def _deb_members(deb: Path) -> Iterable[tuple[tarfile.TarInfo, tarfile.TarFile]]:
     """Stream the data tarball of a .deb (one decompression pass, nothing written to disk)."""
-    proc = subprocess.Popen(["dpkg-deb", "--fsys-tarfile", str(deb)], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        ["dpkg-deb", "--fsys-tarfile", str(deb)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
+    )
     assert proc.stdout is not None
     read_to_end = False
     try:
@@ -296,8 +304,21 @@ def newc_archive(entries: Sequence[CpioEntry]) -> bytes:
 
     def put(ino: int, e: CpioEntry) -> None:
         name = e.name.encode() + b"\0"
-        fields = (ino, e.mode, 0, 0, 2 if e.mode & _S_IFDIR == _S_IFDIR else 1, 0, len(e.data), 0, 0,
-                  e.rdev[0], e.rdev[1], len(name), 0)
+        fields = (
+            ino,
+            e.mode,
+            0,
+            0,
+            2 if e.mode & _S_IFDIR == _S_IFDIR else 1,
+            0,
+            len(e.data),
+            0,
+            0,
+            e.rdev[0],
+            e.rdev[1],
+            len(name),
+            0,
+        )
         out.extend(b"070701" + b"".join(b"%08X" % f for f in fields) + name)
         out.extend(b"\0" * (-len(out) % 4))
         out.extend(e.data)
@@ -317,19 +338,26 @@ def busybox_applets(busybox: Path = BUSYBOX) -> tuple[str, ...]:
 
 
 def initramfs_entries(kernel: Kernel, init: bytes, busybox: bytes, applets: Sequence[str]) -> list[CpioEntry]:
-    entries = [CpioEntry(d, _S_IFDIR | 0o755) for d in
-               ("bin", "dev", "proc", "sys", "mnt", "lib", "lib/modules")]
+    entries = [
+        CpioEntry(d, _S_IFDIR | 0o755) for d in ("bin", "dev", "proc", "sys", "mnt", "lib", "lib/modules")
+    ]
     entries.append(CpioEntry("dev/console", _S_IFCHR | 0o600, rdev=(5, 1)))
     entries.append(CpioEntry("bin/busybox", _S_IFREG | 0o755, busybox))
     entries.extend(CpioEntry(f"bin/{a}", _S_IFLNK | 0o777, b"busybox") for a in applets)
     entries.append(CpioEntry("init", _S_IFREG | 0o755, init))
     for name in kernel.modules:
-        entries.append(CpioEntry(f"lib/modules/{name}.ko", _S_IFREG | 0o644, kernel.module_file(name).read_bytes()))
-    entries.append(CpioEntry("lib/modules/load-order", _S_IFREG | 0o644, "\n".join(kernel.modules).encode() + b"\n"))
+        entries.append(
+            CpioEntry(f"lib/modules/{name}.ko", _S_IFREG | 0o644, kernel.module_file(name).read_bytes())
+        )
+    entries.append(
+        CpioEntry("lib/modules/load-order", _S_IFREG | 0o644, "\n".join(kernel.modules).encode() + b"\n")
+    )
     return entries
 
 
-def build_initramfs(kernel: Kernel, cache: Path, init_script: Path = INIT_SCRIPT, busybox: Path = BUSYBOX) -> Path:
+def build_initramfs(
+    kernel: Kernel, cache: Path, init_script: Path = INIT_SCRIPT, busybox: Path = BUSYBOX
+) -> Path:
     """The cached initramfs for these inputs (made, atomically, only when absent)."""
     init, box = init_script.read_bytes(), busybox.read_bytes()
     applets = busybox_applets(busybox)
@@ -371,9 +399,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ImageError as exc:
         print(f"vcan: {exc}")
         return 1
-    print(f"vcan: kernel {image.kernel.version} ({image.kernel.vmlinuz}), modules "
-          f"{' '.join(image.kernel.modules)}\nvcan: initramfs {image.initramfs} "
-          f"({image.initramfs.stat().st_size / 1e6:.1f} MB)")
+    print(
+        f"vcan: kernel {image.kernel.version} ({image.kernel.vmlinuz}), modules "
+        f"{' '.join(image.kernel.modules)}\nvcan: initramfs {image.initramfs} "
+        f"({image.initramfs.stat().st_size / 1e6:.1f} MB)"
+    )
     return 0
 
 

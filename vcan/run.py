@@ -38,8 +38,13 @@ DEFAULT_CMD = ".venv/bin/python -m pytest -q -rA -p no:cacheprovider -p no:hypot
 DEFAULT_BEFORE = ".venv/bin/python tests/vcan/sil_spiral.py --reference"
 VCAN = "vcan0"
 GUEST_ENV = {"OBFN_VCAN": "1", "CAN_INTERFACE": "socketcan", "CAN_CHANNEL": VCAN}
-GUEST_BASE_ENV = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root",
-                  "LANG": "C.UTF-8", "TERM": "dumb", "OPENBLAS_NUM_THREADS": "1"}
+GUEST_BASE_ENV = {
+    "PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+    "HOME": "/root",
+    "LANG": "C.UTF-8",
+    "TERM": "dumb",
+    "OPENBLAS_NUM_THREADS": "1",
+}
 PASS_ENV = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "CI", "PYTHONHASHSEED")  # host values the guest keeps
 GUEST_MOUNT = "/run/obfn-vcan"  # where vcan/init mounts the results share inside the guest
 KEEP_RUNS = 3
@@ -74,6 +79,7 @@ class VmConfig:
 
 
 # --- host path --------------------------------------------------------------------------------
+
 
 def kernel_has_can() -> bool:
     """A CAN_RAW socket opens (the kernel loads `can` on demand if it is a module)."""
@@ -115,8 +121,10 @@ class _RaisedRmemMax:
                 RMEM_MAX.write_text(str(RMEM_MAX_BYTES))
                 self.old = current
         except OSError:
-            print(f"vcan: cannot raise {RMEM_MAX} (not root): bursts may overflow the bus's receive buffer",
-                  flush=True)
+            print(
+                f"vcan: cannot raise {RMEM_MAX} (not root): bursts may overflow the bus's receive buffer",
+                flush=True,
+            )
         return self
 
     def __exit__(self, *_: object) -> None:
@@ -127,14 +135,21 @@ class _RaisedRmemMax:
 def run_host(cmd: str, before: str | None, share: Path, made: bool, timeout_s: float) -> int:
     """Run `before` and then `cmd` (under `timeout`) over the host's vcan0 (removed after if `made`
     for this run)."""
-    print(f"vcan: host kernel has CAN; running on {'a new' if made else 'the existing'} {VCAN}: {cmd}", flush=True)
+    print(
+        f"vcan: host kernel has CAN; running on {'a new' if made else 'the existing'} {VCAN}: {cmd}",
+        flush=True,
+    )
     env = {**os.environ, "OBFN_VCAN_SHARE": str(share)}
     try:
         with _RaisedRmemMax():
             if before and (status := run_before(before, share)) != 0:
                 return status
-            return subprocess.run(["timeout", "--kill-after=10", f"{timeout_s:g}", "sh", "-c", cmd], cwd=ROOT,
-                                  env={**env, **GUEST_ENV}, check=False).returncode
+            return subprocess.run(
+                ["timeout", "--kill-after=10", f"{timeout_s:g}", "sh", "-c", cmd],
+                cwd=ROOT,
+                env={**env, **GUEST_ENV},
+                check=False,
+            ).returncode
     finally:
         if made:
             _ip("delete", VCAN)
@@ -143,8 +158,13 @@ def run_host(cmd: str, before: str | None, share: Path, made: bool, timeout_s: f
 def run_before(before: str, share: Path) -> int:
     """The host step, with OBFN_VCAN_SHARE=share; its status (0: go on)."""
     print(f"vcan: host step: {before}", flush=True)
-    status = subprocess.run(["sh", "-c", before], cwd=ROOT, env={**os.environ, "OBFN_VCAN_SHARE": str(share)},
-                            stdin=subprocess.DEVNULL, check=False).returncode
+    status = subprocess.run(
+        ["sh", "-c", before],
+        cwd=ROOT,
+        env={**os.environ, "OBFN_VCAN_SHARE": str(share)},
+        stdin=subprocess.DEVNULL,
+        check=False,
+    ).returncode
     if status != 0:
         print(f"vcan: FAILED: the host step exited {status}", flush=True)
     return status
@@ -152,11 +172,14 @@ def run_before(before: str, share: Path) -> int:
 
 # --- VM path ----------------------------------------------------------------------------------
 
+
 def job_script(cmd: str, cwd: Path, env: Mapping[str, str]) -> str:
     """The script vcan/init runs chrooted in the guest (from the results share)."""
     exports = "\n".join(f"export {k}={shlex.quote(v)}" for k, v in sorted(env.items()))
-    return (f"#!/bin/sh\n# written by vcan/run.py for one VM run\n{exports}\n"
-            f"cd {shlex.quote(str(cwd))} || exit 125\nexec /bin/sh -c {shlex.quote(cmd)}\n")
+    return (
+        f"#!/bin/sh\n# written by vcan/run.py for one VM run\n{exports}\n"
+        f"cd {shlex.quote(str(cwd))} || exit 125\nexec /bin/sh -c {shlex.quote(cmd)}\n"
+    )
 
 
 def guest_env(host_env: Mapping[str, str]) -> dict[str, str]:
@@ -168,14 +191,39 @@ def qemu_argv(image: Image, run_dir: Path, cfg: VmConfig) -> list[str]:
     """qemu under `timeout`: TCG (KVM hangs here), one CPU, no network, the host's / read-only and
     the run directory writable over virtio-9p, console on stdio."""
     return [
-        "timeout", f"--kill-after={cfg.kill_after_s:g}", f"{cfg.timeout_s:g}",
-        cfg.qemu, "-machine", "q35,accel=tcg", "-cpu", cfg.cpu, "-smp", "1", "-m", str(cfg.memory_mb),
-        "-nodefaults", "-no-user-config", "-display", "none", "-monitor", "none", "-serial", "stdio",
-        "-no-reboot", "-nic", "none",
-        "-kernel", str(image.kernel.vmlinuz), "-initrd", str(image.initramfs),
-        "-append", "console=ttyS0 quiet panic=-1",
-        "-virtfs", "local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap,id=hostroot",
-        "-virtfs", f"local,path={str(run_dir).replace(',', ',,')},mount_tag=results,security_model=none,id=results",
+        "timeout",
+        f"--kill-after={cfg.kill_after_s:g}",
+        f"{cfg.timeout_s:g}",
+        cfg.qemu,
+        "-machine",
+        "q35,accel=tcg",
+        "-cpu",
+        cfg.cpu,
+        "-smp",
+        "1",
+        "-m",
+        str(cfg.memory_mb),
+        "-nodefaults",
+        "-no-user-config",
+        "-display",
+        "none",
+        "-monitor",
+        "none",
+        "-serial",
+        "stdio",
+        "-no-reboot",
+        "-nic",
+        "none",
+        "-kernel",
+        str(image.kernel.vmlinuz),
+        "-initrd",
+        str(image.initramfs),
+        "-append",
+        "console=ttyS0 quiet panic=-1",
+        "-virtfs",
+        "local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap,id=hostroot",
+        "-virtfs",
+        f"local,path={str(run_dir).replace(',', ',,')},mount_tag=results,security_model=none,id=results",
     ]
 
 
@@ -183,7 +231,7 @@ def new_run_dir(cache: Path) -> Path:
     """A fresh directory for one run (the VM's results share), the last KEEP_RUNS kept."""
     runs = cache / "runs"
     runs.mkdir(parents=True, exist_ok=True)
-    for old in sorted(runs.iterdir(), key=lambda d: d.stat().st_mtime)[:-(KEEP_RUNS - 1) or None]:
+    for old in sorted(runs.iterdir(), key=lambda d: d.stat().st_mtime)[: -(KEEP_RUNS - 1) or None]:
         shutil.rmtree(old, ignore_errors=True)
     return Path(tempfile.mkdtemp(prefix=time.strftime("%Y%m%dT%H%M%S-"), dir=runs))
 
@@ -228,8 +276,11 @@ def run_vm(cmd: str, run_dir: Path, image: Image, cfg: VmConfig, cwd: Path = ROO
     nonce = secrets.token_hex(16)
     (run_dir / "nonce").write_text(nonce + "\n")
     (run_dir / "job.sh").write_text(job_script(cmd, cwd, guest_env(os.environ)))
-    print(f"vcan: booting kernel {image.kernel.version} under qemu TCG (-smp 1, no network, time-out "
-          f"{cfg.timeout_s:g} s); guest runs: {cmd}", flush=True)
+    print(
+        f"vcan: booting kernel {image.kernel.version} under qemu TCG (-smp 1, no network, time-out "
+        f"{cfg.timeout_s:g} s); guest runs: {cmd}",
+        flush=True,
+    )
     return boot(qemu_argv(image, run_dir, cfg), run_dir, nonce)
 
 
@@ -239,8 +290,13 @@ def precompile() -> None:
     and compiling under emulation costs seconds per process."""
     dirs = [d for d in PROJECT_SOURCES if (ROOT / d).is_dir()]
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
-    subprocess.run([sys.executable, "-m", "compileall", "-q", "-j", "0", *dirs], cwd=ROOT, stdout=subprocess.DEVNULL,
-                   env=env, check=False)
+    subprocess.run(
+        [sys.executable, "-m", "compileall", "-q", "-j", "0", *dirs],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        env=env,
+        check=False,
+    )
 
 
 def choose_mode(mode: Mode) -> tuple[Mode, bool]:
@@ -252,9 +308,11 @@ def choose_mode(mode: Mode) -> tuple[Mode, bool]:
     if (mode is Mode.HOST or kernel_has_can()) and make_vcan():
         return Mode.HOST, True
     if mode is Mode.HOST:
-        raise VcanUnavailable(f"cannot create {VCAN} (needs root and CONFIG_CAN_VCAN); by hand:\n"
-                              f"  sudo ip link add dev {VCAN} type vcan && sudo ip link set up {VCAN}\n"
-                              "or boot the VM: --mode vm")
+        raise VcanUnavailable(
+            f"cannot create {VCAN} (needs root and CONFIG_CAN_VCAN); by hand:\n"
+            f"  sudo ip link add dev {VCAN} type vcan && sudo ip link set up {VCAN}\n"
+            "or boot the VM: --mode vm"
+        )
     return Mode.VM, False
 
 
@@ -262,8 +320,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m vcan.run", description=__doc__.split("\n\n")[0])
     parser.add_argument("--mode", choices=[m.value for m in Mode], default=Mode.AUTO.value)
     parser.add_argument("--cmd", default=None, help=f"command to run (default: {DEFAULT_CMD})")
-    parser.add_argument("--before", default=None,
-                        help=f"host step first (default with the default command: {DEFAULT_BEFORE}; '' for none)")
+    parser.add_argument(
+        "--before",
+        default=None,
+        help=f"host step first (default with the default command: {DEFAULT_BEFORE}; '' for none)",
+    )
     parser.add_argument("--timeout", type=float, default=VmConfig.timeout_s, help="VM wall-clock limit, s")
     parser.add_argument("--memory", type=int, default=VmConfig.memory_mb, help="guest memory, MB")
     parser.add_argument("--cache", type=Path, default=ROOT / ".cache" / "vcan")
@@ -298,10 +359,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return status
     precompile()
     outcome = run_vm(cmd, run_dir, image, cfg)
-    guest = (f"; guest: job started {outcome.report.job_start_s:.1f} s after boot, ran {outcome.report.job_s:.1f} s"
-             if outcome.report is not None and outcome.report.stage == "job" else "")
-    print(f"vcan: {outcome.verdict.value.upper()}: {outcome.message} ({time.monotonic() - t0:.1f} s wall{guest})",
-          flush=True)
+    guest = (
+        f"; guest: job started {outcome.report.job_start_s:.1f} s after boot, ran {outcome.report.job_s:.1f} s"
+        if outcome.report is not None and outcome.report.stage == "job"
+        else ""
+    )
+    print(
+        f"vcan: {outcome.verdict.value.upper()}: {outcome.message} ({time.monotonic() - t0:.1f} s wall{guest})",
+        flush=True,
+    )
     return outcome.exit_code
 
 

@@ -10,9 +10,9 @@ from autopilot.control.pid import PID, PIDGains
 from autopilot.control.ppatc import PPATC, PPATCGains, RobustForm
 from autopilot.control.rbf import AdaptiveGains, RbfSpec
 from autopilot.control.types import (
-    ControlOutput,
     Controller,
     ControllerKind,
+    ControlOutput,
     Reference,
     VehicleState,
     tracking_error,
@@ -53,7 +53,6 @@ def make_controller(
 __all__ = [
     "ATC",
     "PAPER_LOOP",
-    "LoopSpec",
     "PID",
     "PPATC",
     "AdaptiveGains",
@@ -63,6 +62,7 @@ __all__ = [
     "Funnel",
     "FunnelSpec",
     "Gains",
+    "LoopSpec",
     "PIDGains",
     "PPATCGains",
     "RbfSpec",

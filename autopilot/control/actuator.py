@@ -69,9 +69,13 @@ class LagCompensator:
 
     def __init__(self, time_constant_s: float, gain_max: float | None = None) -> None:
         if not (math.isfinite(time_constant_s) and time_constant_s >= 0.0):
-            raise ValueError(f"thruster time constant must be non-negative and finite, got {time_constant_s!r}")
+            raise ValueError(
+                f"thruster time constant must be non-negative and finite, got {time_constant_s!r}"
+            )
         if gain_max is not None and not (math.isfinite(gain_max) and gain_max >= 1.0):
-            raise ValueError(f"the compensator's gain bound must be at least 1 (no compensation), got {gain_max!r}")
+            raise ValueError(
+                f"the compensator's gain bound must be at least 1 (no compensation), got {gain_max!r}"
+            )
         self.time_constant_s = float(time_constant_s)
         self.gain_max = gain_max
         self._beta = 0.0
@@ -125,8 +129,11 @@ class LagCompensator:
     def actuated(self, achieved: np.ndarray) -> None:
         """The force the allocator achieved for the last demand: (L1) steps on it; a DOF whose
         demand it fell short of is marked saturated until the next call."""
-        np.greater(np.abs(self._demand - achieved), SATURATION_TOLERANCE * (1.0 + np.abs(self._demand)),
-                   out=self.saturated)  # fmt: skip
+        np.greater(
+            np.abs(self._demand - achieved),
+            SATURATION_TOLERANCE * (1.0 + np.abs(self._demand)),
+            out=self.saturated,
+        )
         if self.active:
             a = self._alpha
             self.tau_delivered *= a

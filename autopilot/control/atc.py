@@ -34,9 +34,13 @@ from autopilot.vehicle.model import VehicleModel
 class ATC:
     """Eqs. (35)-(37) with the paper's gains (AdaptiveGains, as PPATC uses)."""
 
-    def __init__(self, model: VehicleModel, gains: AdaptiveGains | None = None, loop: LoopSpec | None = None) -> None:
+    def __init__(
+        self, model: VehicleModel, gains: AdaptiveGains | None = None, loop: LoopSpec | None = None
+    ) -> None:
         self.model = model
-        self.loop = ControlLoop(loop if loop is not None else LoopSpec(), model.params.thruster.time_constant_s)
+        self.loop = ControlLoop(
+            loop if loop is not None else LoopSpec(), model.params.thruster.time_constant_s
+        )
         self.gains = gains if gains is not None else AdaptiveGains()
         self._lam = np.array(self.gains.lam)
         self._k2 = np.array(self.gains.k2)

@@ -65,9 +65,14 @@ class PIDGains:
         object.__setattr__(self, "ki_vel", ki)
 
     @classmethod
-    def bandwidth_matched(cls, funnel: FunnelSpec, adaptive: AdaptiveGains,
-                          loop_rate_hz: float | None = None, zoh_gain_limit: float = 1.0,
-                          i_max: float = MATCHED_I_MAX) -> PIDGains:  # fmt: skip
+    def bandwidth_matched(
+        cls,
+        funnel: FunnelSpec,
+        adaptive: AdaptiveGains,
+        loop_rate_hz: float | None = None,
+        zoh_gain_limit: float = 1.0,
+        i_max: float = MATCHED_I_MAX,
+    ) -> PIDGains:
         """The PID with PPATC's closed-loop poles near its settling point (issue 16, item 6).
 
         PPATC linearised where it settles. Converged (ρ = ρ∞, ρ̇ = ρ̈ = 0) near ε = 0, i.e.
@@ -106,7 +111,7 @@ class PIDGains:
         if loop_rate_hz is not None:
             k2r = np.minimum(k2r, zoh_gain_limit * loop_rate_hz)
         c = adaptive.rbf.centres()
-        h0 = np.exp(-np.einsum("ij,ij->i", c, c) / (2.0 * adaptive.rbf.width ** 2))
+        h0 = np.exp(-np.einsum("ij,ij->i", c, c) / (2.0 * adaptive.rbf.width**2))
         big_h = float(h0 @ h0)
         kp_vel = lam + k2r
         b_coef = k2r * lam + tau_w * big_h * r
@@ -122,16 +127,24 @@ class PIDGains:
             else:
                 kp_pos[i] = k2r[i] * lam[i] / kp_vel[i]
                 ki[i] = tau_w[i] * big_h * r[i]
-        return cls(kp_pos=tuple(float(v) for v in kp_pos), kp_vel=tuple(float(v) for v in kp_vel),
-                   ki_vel=tuple(float(v) for v in ki), i_max=float(i_max))  # fmt: skip
+        return cls(
+            kp_pos=tuple(float(v) for v in kp_pos),
+            kp_vel=tuple(float(v) for v in kp_vel),
+            ki_vel=tuple(float(v) for v in ki),
+            i_max=float(i_max),
+        )
 
 
 class PID:
     """The cascade of the module docstring; output via the nominal M_η of eq. (14)."""
 
-    def __init__(self, model: VehicleModel, gains: PIDGains | None = None, loop: LoopSpec | None = None) -> None:
+    def __init__(
+        self, model: VehicleModel, gains: PIDGains | None = None, loop: LoopSpec | None = None
+    ) -> None:
         self.model = model
-        self.loop = ControlLoop(loop if loop is not None else LoopSpec(), model.params.thruster.time_constant_s)
+        self.loop = ControlLoop(
+            loop if loop is not None else LoopSpec(), model.params.thruster.time_constant_s
+        )
         self.gains = gains if gains is not None else PIDGains()
         self._kp_pos = np.array(self.gains.kp_pos)
         self._kp_vel = np.array(self.gains.kp_vel)

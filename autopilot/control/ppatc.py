@@ -111,7 +111,9 @@ class PPATCGains:
 
     def __post_init__(self) -> None:
         if not 0.0 < self.zoh_gain_limit < 2.0:
-            raise ValueError(f"zoh_gain_limit must lie in (0, 2) (ZOH stability), got {self.zoh_gain_limit!r}")
+            raise ValueError(
+                f"zoh_gain_limit must lie in (0, 2) (ZOH stability), got {self.zoh_gain_limit!r}"
+            )
         if not (self.mu_max > 0 and math.isfinite(self.mu_max)):
             raise ValueError(f"mu_max must be positive and finite, got {self.mu_max!r}")
 
@@ -197,7 +199,9 @@ class PPATC:
         A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
         tau = self.loop.demand(M_eta @ (a - A), dt)  # rule (iv)
         if not math.isfinite(float(tau.sum())):
-            raise ValueError("PPATC produced a non-finite force from finite input (error beyond float range?)")
+            raise ValueError(
+                "PPATC produced a non-finite force from finite input (error beyond float range?)"
+            )
         w_norm = self.rbf.norm
         s_adapt, s_adapt_norm = s, s_norm
         if self._anti_windup and self.loop.saturated.any():  # rule (vii): conditional integration

@@ -74,7 +74,7 @@ class AdaptiveGains:
         if not (self.mu0 >= 0 and math.isfinite(self.mu0)):
             raise ValueError(f"mu0 must be non-negative, got {self.mu0!r}")
 
-    def scaled(self, factor: float) -> "AdaptiveGains":
+    def scaled(self, factor: float) -> AdaptiveGains:
         """The same gains with the control gains λ and K2 multiplied by factor (the paper's
         low-gain case halves them); the adaptive rates and leaks are kept."""
         if not (factor > 0 and math.isfinite(factor)):

@@ -141,9 +141,12 @@ def inputs_finite(x: np.ndarray, ref: Reference, t: float, dt: float) -> bool:
 def check_step(state: VehicleState, ref: Reference, dt: float | None = None) -> None:
     """ValueError naming the first non-finite input (or a bad dt); nothing if all is well."""
     for name, value in (
-        ("state.eta", state.eta), ("state.eta_dot", state.eta_dot), ("ref.eta_d", ref.eta_d),
-        ("ref.eta_d_dot", ref.eta_d_dot), ("ref.eta_d_ddot", ref.eta_d_ddot),
-    ):  # fmt: skip
+        ("state.eta", state.eta),
+        ("state.eta_dot", state.eta_dot),
+        ("ref.eta_d", ref.eta_d),
+        ("ref.eta_d_dot", ref.eta_d_dot),
+        ("ref.eta_d_ddot", ref.eta_d_ddot),
+    ):
         if not np.all(np.isfinite(value)):
             raise ValueError(f"{name} contains NaN or infinity ({value!r}); refusing to compute a command")
     if not math.isfinite(state.t):

@@ -18,11 +18,11 @@ from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR, EstimatorParams
 from autopilot.estimation.process_model import N_STATE, wrap_angle
 
 __all__ = [
+    "DEFAULT_SUITE_ESTIMATOR",
     "N_STATE",
     "DepthSample",
     "DvlSample",
     "Estimator",
-    "DEFAULT_SUITE_ESTIMATOR",
     "EstimatorParams",
     "HeadingSample",
     "ImuSample",

@@ -77,7 +77,7 @@ class SensorStats:
         "nis_bound_per_dof",
         "ok",
         "out_of_window",
-    )  # fmt: skip
+    )
 
     def __init__(
         self, kind: SensorKind, dim: int, window: int, alarm_probability: float, max_consecutive_gated: int

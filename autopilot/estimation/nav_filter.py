@@ -81,7 +81,11 @@ class _Channel:
         self.gate = float(chi2.ppf(params.gate_probability, self.dim))
         self.wrap = wrap
         self.stats = SensorStats(
-            kind, self.dim, params.nis_window(kind), params.nis_alarm_probability, params.max_consecutive_gated
+            kind,
+            self.dim,
+            params.nis_window(kind),
+            params.nis_alarm_probability,
+            params.max_consecutive_gated,
         )
 
 
@@ -108,7 +112,9 @@ class NavFilter:
         estimate()              η, η̇ and their covariance for guidance and control
     Start it with initialize() (see coarse_alignment). Not thread-safe; one loop owns it."""
 
-    def __init__(self, params: EstimatorParams | None = None, vehicle: VehicleParams = DEFAULT_VEHICLE) -> None:
+    def __init__(
+        self, params: EstimatorParams | None = None, vehicle: VehicleParams = DEFAULT_VEHICLE
+    ) -> None:
         self.params = p = params if params is not None else EstimatorParams()
         self._heading_bias_var = p.heading_bias_rad**2
         self.model = VehicleModel(vehicle)
@@ -128,7 +134,9 @@ class NavFilter:
         yaw, depth = slice(YAW, YAW + 1), slice(2, 3)
         heading_R = np.array([[p.heading_noise_rad**2]])
         self._heading = _Channel(SensorKind.HEADING, _selection(yaw), heading_R, p, block=yaw, wrap=True)
-        self._depth = _Channel(SensorKind.DEPTH, _selection(depth), np.array([[p.depth_noise_m**2]]), p, block=depth)
+        self._depth = _Channel(
+            SensorKind.DEPTH, _selection(depth), np.array([[p.depth_noise_m**2]]), p, block=depth
+        )
         self._dvl = _Channel(SensorKind.DVL, _selection(LIN), np.eye(3) * p.dvl_noise_m_s**2, p, block=LIN)
         self._usbl = _Channel(SensorKind.USBL, _selection(POS), np.eye(3), p, block=POS)
         self._channels = (self._imu, self._heading, self._depth, self._dvl, self._usbl)
@@ -152,7 +160,9 @@ class NavFilter:
         cur = np.zeros(2) if current_ned is None else np.asarray(current_ned, dtype=float)[:2]
         if eta.shape != (6,) or nu.shape != (6,) or cur.shape != (2,):
             raise ValueError("initialize needs eta (6,), nu (6,) and current_ned with 2 or 3 entries")
-        if not (math.isfinite(t) and np.isfinite(eta).all() and np.isfinite(nu).all() and np.isfinite(cur).all()):
+        if not (
+            math.isfinite(t) and np.isfinite(eta).all() and np.isfinite(nu).all() and np.isfinite(cur).all()
+        ):
             raise ValueError("initialize needs a finite time and state")
         ekf = self._ekf
         x = np.concatenate([eta, nu, np.zeros(3), cur, np.zeros(3)])
@@ -220,7 +230,11 @@ class NavFilter:
         self._require_initialized()
         ch = self._imu
         p = self.params
-        if not (math.isfinite(s.t) and _within(s.gyro, p.gyro_range_rad_s) and _within(s.accel, p.accel_range_m_s2)):
+        if not (
+            math.isfinite(s.t)
+            and _within(s.gyro, p.gyro_range_rad_s)
+            and _within(s.accel, p.accel_range_m_s2)
+        ):
             ch.stats.invalid += 1
             return Outcome.INVALID
         lag = self._t - s.t
@@ -410,7 +424,9 @@ class NavFilter:
         G[6:, :6] = ekf.Fc[:6, :6]
         G[6:, 6:] = J
         cov = G @ ekf.P[:12, :12] @ G.T
-        cov[YAW, YAW] += self._heading_bias_var  # the compass residual it cannot observe (params.heading_bias_rad)
+        cov[YAW, YAW] += (
+            self._heading_bias_var
+        )  # the compass residual it cannot observe (params.heading_bias_rad)
         eta = x[:6].copy()
         eta_dot = J @ x[6:12]
         for a in (eta, eta_dot, cov):
@@ -436,7 +452,9 @@ class NavFilter:
         """A snapshot for telemetry and pre-arm checks (allocates; not for every tick)."""
         p = self.params
         if not self._initialized:
-            return NavHealth(math.nan, False, False, False, math.inf, math.inf, math.inf, (), ("not initialized",))
+            return NavHealth(
+                math.nan, False, False, False, math.inf, math.inf, math.inf, (), ("not initialized",)
+            )
         P = self._ekf.P
         variances = (P[0, 0], P[1, 1], P[2, 2], P[YAW, YAW])
         pos_sigma = float(math.sqrt(max(max(variances[:3]), 0.0)))

@@ -28,11 +28,21 @@ from autopilot.estimation.measurements import SensorKind
 # Fields that may be zero (every other field must be strictly positive).
 _MAY_BE_ZERO = frozenset(
     {
-        "accel_model_error_m_s2", "usbl_sigma_range_fraction", "usbl_latency_s",
-        "position_noise_m", "attitude_noise_rad", "linear_accel_noise", "heave_accel_noise", "angular_accel_noise",
-        "gyro_bias_walk", "current_walk", "accel_bias_walk", "future_tolerance_s", "heading_bias_rad",
+        "accel_model_error_m_s2",
+        "usbl_sigma_range_fraction",
+        "usbl_latency_s",
+        "position_noise_m",
+        "attitude_noise_rad",
+        "linear_accel_noise",
+        "heave_accel_noise",
+        "angular_accel_noise",
+        "gyro_bias_walk",
+        "current_walk",
+        "accel_bias_walk",
+        "future_tolerance_s",
+        "heading_bias_rad",
     }
-)  # fmt: skip
+)
 
 
 @dataclass(frozen=True)
@@ -179,5 +189,11 @@ class EstimatorParams:
 #   z σ 3.1 mm against a 2.2 mm RMS error (issue 16, default_sensors_abrupt); with 0.02, 6.5 mm/s
 #   against 4.3 and 2.3 mm against 2.2 (max 3.2σ, 0.06 % of samples outside 3σ).
 # * current_walk 0.02 (m/s)/√s; dvl_noise_m_s 0.005 (the DVL1000 class's ping noise).
-DEFAULT_SUITE_ESTIMATOR = EstimatorParams(direct_max_lag_s=0.12, linear_accel_noise=0.1, heave_accel_noise=0.02,
-                                          angular_accel_noise=0.05, current_walk=0.02, dvl_noise_m_s=0.005)
+DEFAULT_SUITE_ESTIMATOR = EstimatorParams(
+    direct_max_lag_s=0.12,
+    linear_accel_noise=0.1,
+    heave_accel_noise=0.02,
+    angular_accel_noise=0.05,
+    current_walk=0.02,
+    dvl_noise_m_s=0.005,
+)

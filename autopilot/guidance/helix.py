@@ -56,9 +56,16 @@ class Helix:
         if not isinstance(self.heading, HeadingPolicy):
             raise ValueError(f"heading must be a HeadingPolicy, got {self.heading!r}")
         numbers = (
-            self.centre_north_m, self.centre_east_m, self.radius_m, self.rate_rad_s, self.phase_rad,
-            self.start_depth_m, self.descent_rate_m_s, self.start_time_s, self.heading_rad,
-        )  # fmt: skip
+            self.centre_north_m,
+            self.centre_east_m,
+            self.radius_m,
+            self.rate_rad_s,
+            self.phase_rad,
+            self.start_depth_m,
+            self.descent_rate_m_s,
+            self.start_time_s,
+            self.heading_rad,
+        )
         if not all(math.isfinite(v) for v in numbers):
             raise ValueError(f"helix parameters must be finite, got {numbers}")
         if self.radius_m < 0:
@@ -89,9 +96,15 @@ class Helix:
         else:
             psi = bearing + math.pi
         eta_d = np.array(
-            [self.centre_north_m + R * c, self.centre_east_m + R * s, self.start_depth_m + self.descent_rate_m_s * tau,
-             0.0, 0.0, psi]
-        )  # fmt: skip
+            [
+                self.centre_north_m + R * c,
+                self.centre_east_m + R * s,
+                self.start_depth_m + self.descent_rate_m_s * tau,
+                0.0,
+                0.0,
+                psi,
+            ]
+        )
         if not moving:
             return Reference(eta_d, np.zeros(6), np.zeros(6))
         psi_dot = 0.0 if self.heading is HeadingPolicy.FIXED else w

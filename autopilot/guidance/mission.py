@@ -211,8 +211,13 @@ def _stop(t0: float, start: State6, cfg: GuidanceConfig, accel_m_s2: float) -> Q
     return Quintic(t0, T, start, end)
 
 
-def build_plan(items: tuple[MissionItem, ...], t_start: float, start: State6,
-               config: GuidanceConfig = GuidanceConfig(), first_seq: int = 0) -> tuple[PlannedLeg, ...]:
+def build_plan(
+    items: tuple[MissionItem, ...],
+    t_start: float,
+    start: State6,
+    config: GuidanceConfig = GuidanceConfig(),
+    first_seq: int = 0,
+) -> tuple[PlannedLeg, ...]:
     """The legs flying `items` from `start` at `t_start`; ValueError for an item it cannot fly.
     `first_seq` is the mission sequence number of items[0] (a mission started part way)."""
     if not math.isfinite(t_start):
@@ -227,7 +232,9 @@ def build_plan(items: tuple[MissionItem, ...], t_start: float, start: State6,
             _change_speed(item, speeds, config)
             continue
         if item.frame != mavlink.MAV_FRAME_LOCAL_NED:
-            raise ValueError(f"item {seq}: only MAV_FRAME_LOCAL_NED positions are flown, got frame {item.frame}")
+            raise ValueError(
+                f"item {seq}: only MAV_FRAME_LOCAL_NED positions are flown, got frame {item.frame}"
+            )
         north, east, down = item.north_east_down_m()
         if cmd == mavlink.MAV_CMD_NAV_WAYPOINT:
             yaw = float(state.eta[5])
@@ -250,7 +257,10 @@ def build_plan(items: tuple[MissionItem, ...], t_start: float, start: State6,
             helix, duration = _helix(item, seq, state, speeds, config)
             entry = State6.of(_with_start(helix, 0.0).reference(0.0))
             near = np.linalg.norm(entry.eta[:3] - state.eta[:3]) <= config.helix_entry_tolerance_m
-            on_speed = np.linalg.norm(entry.eta_dot[:3] - state.eta_dot[:3]) <= config.helix_entry_speed_tolerance_m_s
+            on_speed = (
+                np.linalg.norm(entry.eta_dot[:3] - state.eta_dot[:3])
+                <= config.helix_entry_speed_tolerance_m_s
+            )
             ramp = 0.0
             if moving or not (near and on_speed):  # (already on it, at its speed: straight on, the paper)
                 if not near or np.any(state.eta_dot) or np.any(state.eta_ddot):
@@ -310,7 +320,9 @@ def _change_speed(item: MissionItem, speeds: _Speeds, cfg: GuidanceConfig) -> No
         raise ValueError(f"DO_CHANGE_SPEED: speed must be positive, got {value}")
 
 
-def _helix(item: MissionItem, seq: int, state: State6, speeds: _Speeds, cfg: GuidanceConfig) -> tuple[Helix, float]:
+def _helix(
+    item: MissionItem, seq: int, state: State6, speeds: _Speeds, cfg: GuidanceConfig
+) -> tuple[Helix, float]:
     """The item's helix (without an end) and how long it is flown."""
     north, east, z_end = item.north_east_down_m()
     radius = abs(item.param3)
@@ -330,13 +342,26 @@ def _helix(item: MissionItem, seq: int, state: State6, speeds: _Speeds, cfg: Gui
         w = math.copysign(speeds.vertical, dz) if dz != 0.0 else 0.0
         depth_time = abs(dz) / speeds.vertical
         duration = min(turns_time, depth_time) if item.param1 > 0 else depth_time
-    helix = Helix(north, east, radius, omega, phase, z0, w, 0.0, None, HeadingPolicy.FIXED, float(state.eta[5]))
+    helix = Helix(
+        north, east, radius, omega, phase, z0, w, 0.0, None, HeadingPolicy.FIXED, float(state.eta[5])
+    )
     return helix, duration
 
 
 def _with_start(h: Helix, t0: float) -> Helix:
-    return Helix(h.centre_north_m, h.centre_east_m, h.radius_m, h.rate_rad_s, h.phase_rad, h.start_depth_m,
-                 h.descent_rate_m_s, t0, h.duration_s, h.heading, h.heading_rad)
+    return Helix(
+        h.centre_north_m,
+        h.centre_east_m,
+        h.radius_m,
+        h.rate_rad_s,
+        h.phase_rad,
+        h.start_depth_m,
+        h.descent_rate_m_s,
+        t0,
+        h.duration_s,
+        h.heading,
+        h.heading_rad,
+    )
 
 
 @dataclass
@@ -388,8 +413,9 @@ def hold_reference(eta: np.ndarray) -> Reference:
     return Reference(target, z, z.copy())
 
 
-def surface_plan(t0: float, start: State6, ascent_m_s: float,
-                 config: GuidanceConfig = GuidanceConfig()) -> MissionGuidance:
+def surface_plan(
+    t0: float, start: State6, ascent_m_s: float, config: GuidanceConfig = GuidanceConfig()
+) -> MissionGuidance:
     """The SURFACE failsafe: stop (at failsafe_stop_accel), rise vertically to z = 0 at
     `ascent_m_s`, level, hold."""
     stop = _stop(t0, start, config, config.failsafe_stop_accel_m_s2)

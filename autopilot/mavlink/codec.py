@@ -51,7 +51,9 @@ def signing_timestamp(unix_s: float) -> int:
 class Codec(mavlink.MAVLink):
     """One link's encoder and decoder; all links share one `MAVLinkSigning` (key, timestamps)."""
 
-    def __init__(self, system_id: int, component_id: int, signing: mavlink.MAVLinkSigning, trusted: bool) -> None:
+    def __init__(
+        self, system_id: int, component_id: int, signing: mavlink.MAVLinkSigning, trusted: bool
+    ) -> None:
         super().__init__(None, system_id, component_id)
         self.signing = signing
         self.trusted = trusted

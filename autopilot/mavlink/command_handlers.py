@@ -36,7 +36,9 @@ ARM_FORCE_MAGIC = 21196  # MAVLink: param2 = 21196 forces arming/disarming
 INJECT_TIMEOUT_S = 2.0
 SAVE_TIMEOUT_S = 5.0
 MOTOR_TEST_MAX_S = 30.0
-INTERVAL_MAX_US = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is an int32: a longer interval could not be reported
+INTERVAL_MAX_US = (
+    2**31 - 1
+)  # MESSAGE_INTERVAL.interval_us is an int32: a longer interval could not be reported
 R = mavlink  # MAV_RESULT_* names
 AUTOPILOT_VERSION_ID = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 
@@ -131,7 +133,9 @@ class VehicleCommands:
                 R.MAV_RESULT_DENIED, "DO_MOTOR_TEST: throttle as percent -100..100 or PWM 1100..1900 µs"
             )
         if not (0.0 < timeout <= MOTOR_TEST_MAX_S):
-            return Outcome.done(R.MAV_RESULT_DENIED, f"DO_MOTOR_TEST: timeout must be in (0, {MOTOR_TEST_MAX_S:g}] s")
+            return Outcome.done(
+                R.MAV_RESULT_DENIED, f"DO_MOTOR_TEST: timeout must be in (0, {MOTOR_TEST_MAX_S:g}] s"
+            )
         n = int(count) if _is_int(count) and count >= 1 else 1
         test = MotorTest(int(instance), command, float(timeout), min(n, N_THRUSTERS - int(instance) + 1))
         reasons = list(self.s.vehicle.motor_test(test))
@@ -186,7 +190,8 @@ class VehicleCommands:
         action, mission = a.params[0], a.params[1]
         if mission not in (0.0, 1.0, -1.0):
             return Outcome.done(
-                R.MAV_RESULT_DENIED, "PREFLIGHT_STORAGE: the mission is always stored; param2 must be 0, 1 or -1"
+                R.MAV_RESULT_DENIED,
+                "PREFLIGHT_STORAGE: the mission is always stored; param2 must be 0, 1 or -1",
             )
         if self.s.config.param_file is None:
             return Outcome.done(R.MAV_RESULT_FAILED, "PREFLIGHT_STORAGE: no parameter file configured")
@@ -199,7 +204,9 @@ class VehicleCommands:
             )
             return Outcome(R.MAV_RESULT_IN_PROGRESS, timeout_s=SAVE_TIMEOUT_S, token=token)
         if action not in (0.0, 2.0):
-            return Outcome.done(R.MAV_RESULT_DENIED, "PREFLIGHT_STORAGE: param1 0 (load), 1 (save) or 2 (defaults)")
+            return Outcome.done(
+                R.MAV_RESULT_DENIED, "PREFLIGHT_STORAGE: param1 0 (load), 1 (save) or 2 (defaults)"
+            )
         if self.s.vehicle.snapshot().armed:
             return Outcome.done(
                 R.MAV_RESULT_TEMPORARILY_REJECTED, "PREFLIGHT_STORAGE: disarm before replacing parameters"
@@ -220,24 +227,41 @@ class VehicleCommands:
         if self.s.params.get(P.SYS_FAILURE_EN) != 1:
             return Outcome.done(R.MAV_RESULT_DENIED, "INJECT_FAILURE: set SYS_FAILURE_EN = 1 to allow it")
         if unit != mavlink.FAILURE_UNIT_SYSTEM_MOTOR:
-            return Outcome.done(R.MAV_RESULT_UNSUPPORTED, "INJECT_FAILURE: only FAILURE_UNIT_SYSTEM_MOTOR (thrusters)")
+            return Outcome.done(
+                R.MAV_RESULT_UNSUPPORTED, "INJECT_FAILURE: only FAILURE_UNIT_SYSTEM_MOTOR (thrusters)"
+            )
         try:
             failure = FailureType(int(kind)) if _is_int(kind) else None
         except ValueError:
             failure = None
         if failure is None:
-            return Outcome.done(R.MAV_RESULT_UNSUPPORTED, f"INJECT_FAILURE: type {kind:g} not supported on a thruster")
+            return Outcome.done(
+                R.MAV_RESULT_UNSUPPORTED, f"INJECT_FAILURE: type {kind:g} not supported on a thruster"
+            )
         if not _is_int(instance) or not 0 <= instance <= N_THRUSTERS:
-            return Outcome.done(R.MAV_RESULT_DENIED, f"INJECT_FAILURE: instance must be 1..{N_THRUSTERS}, or 0 for all")
+            return Outcome.done(
+                R.MAV_RESULT_DENIED, f"INJECT_FAILURE: instance must be 1..{N_THRUSTERS}, or 0 for all"
+            )
         thrusters = tuple(range(1, N_THRUSTERS + 1)) if instance == 0 else (int(instance),)
-        request = FaultInjection(thrusters, failure, self.s.params.get(P.FI_SEVERITY), self.s.params.get(P.FI_TAU))
+        request = FaultInjection(
+            thrusters, failure, self.s.params.get(P.FI_SEVERITY), self.s.params.get(P.FI_TAU)
+        )
         token = self.s.commands.new_token()
         label = f"Thruster {'all' if instance == 0 else int(instance)} {failure.name}"
-        reasons = list(self.s.vehicle.inject_failure(
-            request, lambda ok, why: self.s.commands.complete(token, ok, f"{label} confirmed" if ok else f"{label} failed: {why}")
-        ))  # fmt: skip
+        reasons = list(
+            self.s.vehicle.inject_failure(
+                request,
+                lambda ok, why: self.s.commands.complete(
+                    token, ok, f"{label} confirmed" if ok else f"{label} failed: {why}"
+                ),
+            )
+        )
         if reasons:
             return self._refused(R.MAV_RESULT_TEMPORARILY_REJECTED, "INJECT_FAILURE", reasons)
         # the FUNNEL sample just before ACCEPTED stamps the onset on the vehicle's clock (ground_tools.tlog)
-        return Outcome(R.MAV_RESULT_IN_PROGRESS, timeout_s=INJECT_TIMEOUT_S, token=token,
-                       mark=mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY)
+        return Outcome(
+            R.MAV_RESULT_IN_PROGRESS,
+            timeout_s=INJECT_TIMEOUT_S,
+            token=token,
+            mark=mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY,
+        )

@@ -82,8 +82,12 @@ Handler = Callable[[CommandArgs, Partner, float], Outcome]
 
 
 class CommandService:
-    def __init__(self, send_ack: Callable[[Partner, int, int], None], announce: Callable[[int, str], None],
-                 send_stream: Callable[[int], None] = lambda msg_id: None) -> None:
+    def __init__(
+        self,
+        send_ack: Callable[[Partner, int, int], None],
+        announce: Callable[[int, str], None],
+        send_stream: Callable[[int], None] = lambda msg_id: None,
+    ) -> None:
         self._send_ack = send_ack
         self._send_stream = send_stream
         self._announce = announce
@@ -125,8 +129,9 @@ class CommandService:
                 if args.command in mavlink.enums["MAV_CMD"]
                 else str(args.command)
             )
-            self._pending[outcome.token] = _Pending(partner, args.command, key, now + outcome.timeout_s, name,
-                                                    outcome.mark)
+            self._pending[outcome.token] = _Pending(
+                partner, args.command, key, now + outcome.timeout_s, name, outcome.mark
+            )
             result = IN_PROGRESS
         else:
             result = outcome.result
@@ -141,7 +146,9 @@ class CommandService:
         if record is not None and record.result == IN_PROGRESS:
             record.result = result
         if reason:
-            self._announce(mavlink.MAV_SEVERITY_INFO if result == ACCEPTED else mavlink.MAV_SEVERITY_WARNING, reason)
+            self._announce(
+                mavlink.MAV_SEVERITY_INFO if result == ACCEPTED else mavlink.MAV_SEVERITY_WARNING, reason
+            )
         if result == ACCEPTED and p.mark is not None:
             self._send_stream(p.mark)
         self._send_ack(p.partner, p.command, result)

@@ -27,9 +27,39 @@ class MAVLink_esc_info_message(mavlink.MAVLink_message):
 
     id = MAVLINK_MSG_ID_ESC_INFO
     msgname = "ESC_INFO"
-    fieldnames = ["index", "time_usec", "counter", "count", "connection_type", "info", "failure_flags", "error_count", "temperature"]  # fmt: skip
-    ordered_fieldnames = ["time_usec", "error_count", "counter", "failure_flags", "temperature", "index", "count", "connection_type", "info"]  # fmt: skip
-    fieldtypes = ["uint8_t", "uint64_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint16_t", "uint32_t", "int16_t"]
+    fieldnames = [
+        "index",
+        "time_usec",
+        "counter",
+        "count",
+        "connection_type",
+        "info",
+        "failure_flags",
+        "error_count",
+        "temperature",
+    ]
+    ordered_fieldnames = [
+        "time_usec",
+        "error_count",
+        "counter",
+        "failure_flags",
+        "temperature",
+        "index",
+        "count",
+        "connection_type",
+        "info",
+    ]
+    fieldtypes = [
+        "uint8_t",
+        "uint64_t",
+        "uint16_t",
+        "uint8_t",
+        "uint8_t",
+        "uint8_t",
+        "uint16_t",
+        "uint32_t",
+        "int16_t",
+    ]
     fielddisplays_by_name: dict[str, str] = {"info": "bitmask", "failure_flags": "bitmask"}
     fieldenums_by_name: dict[str, str] = {}
     fieldunits_by_name: dict[str, str] = {"time_usec": "us", "temperature": "cdegC"}
@@ -42,8 +72,18 @@ class MAVLink_esc_info_message(mavlink.MAVLink_message):
     instance_field = "index"
     instance_offset = 42
 
-    def __init__(self, index: int, time_usec: int, counter: int, count: int, connection_type: int, info: int,
-                 failure_flags: Sequence[int], error_count: Sequence[int], temperature: Sequence[int]) -> None:  # fmt: skip
+    def __init__(
+        self,
+        index: int,
+        time_usec: int,
+        counter: int,
+        count: int,
+        connection_type: int,
+        info: int,
+        failure_flags: Sequence[int],
+        error_count: Sequence[int],
+        temperature: Sequence[int],
+    ) -> None:
         mavlink.MAVLink_message.__init__(self, self.id, self.msgname)
         self._fieldnames = self.fieldnames
         self._instance_field = self.instance_field
@@ -53,8 +93,17 @@ class MAVLink_esc_info_message(mavlink.MAVLink_message):
         self.failure_flags, self.error_count, self.temperature = failure_flags, error_count, temperature
 
     def pack(self, mav: mavlink.MAVLink, force_mavlink1: bool = False) -> bytes:
-        payload = self.unpacker.pack(self.time_usec, *self.error_count, self.counter, *self.failure_flags,
-                                     *self.temperature, self.index, self.count, self.connection_type, self.info)  # fmt: skip
+        payload = self.unpacker.pack(
+            self.time_usec,
+            *self.error_count,
+            self.counter,
+            *self.failure_flags,
+            *self.temperature,
+            self.index,
+            self.count,
+            self.connection_type,
+            self.info,
+        )
         return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
 
 
@@ -79,13 +128,24 @@ class MAVLink_esc_status_message(mavlink.MAVLink_message):
     instance_offset = 56
 
     def __init__(
-        self, index: int, time_usec: int, rpm: Sequence[int], voltage: Sequence[float], current: Sequence[float]
+        self,
+        index: int,
+        time_usec: int,
+        rpm: Sequence[int],
+        voltage: Sequence[float],
+        current: Sequence[float],
     ) -> None:
         mavlink.MAVLink_message.__init__(self, self.id, self.msgname)
         self._fieldnames = self.fieldnames
         self._instance_field = self.instance_field
         self._instance_offset = self.instance_offset
-        self.index, self.time_usec, self.rpm, self.voltage, self.current = index, time_usec, rpm, voltage, current
+        self.index, self.time_usec, self.rpm, self.voltage, self.current = (
+            index,
+            time_usec,
+            rpm,
+            voltage,
+            current,
+        )
 
     def pack(self, mav: mavlink.MAVLink, force_mavlink1: bool = False) -> bytes:
         payload = self.unpacker.pack(self.time_usec, *self.rpm, *self.voltage, *self.current, self.index)

@@ -26,7 +26,9 @@ class GcsFailsafe:
 
     def check(self, now: float, action: GcsFailsafeAction, timeout_s: float) -> FailsafeEvent | None:
         """The transition at `now`, if any."""
-        lost = self.seen and action is not GcsFailsafeAction.DISABLED and now - self.last_heartbeat > timeout_s
+        lost = (
+            self.seen and action is not GcsFailsafeAction.DISABLED and now - self.last_heartbeat > timeout_s
+        )
         if lost and not self.active:
             self.active = True
             return FailsafeEvent(

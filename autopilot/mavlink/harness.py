@@ -17,8 +17,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from autopilot.mavlink.esc_messages import register as register_esc_messages
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.links import LinkSpec
+from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.vehicle_api import (
     EscTelemetry,
@@ -33,8 +33,8 @@ from autopilot.mavlink.vehicle_api import (
 from autopilot.modes import FlightMode
 
 os.environ.setdefault("MAVLINK20", "1")  # mavutil picks its dialect module from this
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
 register_esc_messages()
 
@@ -53,21 +53,32 @@ class StandInVehicle:
     failsafe_events: list[FailsafeEvent] = field(default_factory=list)
     missions: list[tuple[MissionItem, ...]] = field(default_factory=list)
     mission_seq: int = 0
-    base: VehicleSnapshot = field(default_factory=lambda: VehicleSnapshot(
-        eta=np.array([1.0, 2.0, 3.0, 0.01, -0.02, 0.5]), eta_dot=np.array([0.1, -0.2, 0.5144, 0.0, 0.0, 0.1]),
-        error=np.full(6, 0.001), funnel_lower=np.full(6, -0.00035), funnel_upper=np.full(6, 0.0035),
-        thruster_command=np.linspace(-1.0, 1.0, 8),
-        esc=tuple(EscTelemetry(1000.0 * k, 16.0, 1.5, 30.0, 0, True, True) for k in range(8)),
-        loop=LoopStats(400.0, 150e-6, 300e-6, 900e-6, 80e-6, 0),
-    ))  # fmt: skip
+    base: VehicleSnapshot = field(
+        default_factory=lambda: VehicleSnapshot(
+            eta=np.array([1.0, 2.0, 3.0, 0.01, -0.02, 0.5]),
+            eta_dot=np.array([0.1, -0.2, 0.5144, 0.0, 0.0, 0.1]),
+            error=np.full(6, 0.001),
+            funnel_lower=np.full(6, -0.00035),
+            funnel_upper=np.full(6, 0.0035),
+            thruster_command=np.linspace(-1.0, 1.0, 8),
+            esc=tuple(EscTelemetry(1000.0 * k, 16.0, 1.5, 30.0, 0, True, True) for k in range(8)),
+            loop=LoopStats(400.0, 150e-6, 300e-6, 900e-6, 80e-6, 0),
+        )
+    )
 
     def _count(self, name: str) -> None:
         self.calls[name] = self.calls.get(name, 0) + 1
 
     def snapshot(self) -> VehicleSnapshot:
         state = MissionState.ACTIVE if self.mode is FlightMode.AUTO else MissionState.NOT_STARTED
-        return replace(self.base, time_s=self.time_s, armed=self.armed, mode=self.mode,
-                       mission_seq=self.mission_seq, mission_state=state)  # fmt: skip
+        return replace(
+            self.base,
+            time_s=self.time_s,
+            armed=self.armed,
+            mode=self.mode,
+            mission_seq=self.mission_seq,
+            mission_state=state,
+        )
 
     def arm(self, force: bool) -> Sequence[str]:
         self._count("arm")
@@ -120,9 +131,17 @@ class StandInVehicle:
 class Gcs:
     """A pymavlink ground station (mavutil UDP connection), optionally losing its own sends."""
 
-    def __init__(self, url: str, system: int = 255, component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
-                 drop: float = 0.0, seed: int = 0) -> None:  # fmt: skip
-        self.conn = mavutil.mavlink_connection(url, source_system=system, source_component=component, dialect="common")
+    def __init__(
+        self,
+        url: str,
+        system: int = 255,
+        component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
+        drop: float = 0.0,
+        seed: int = 0,
+    ) -> None:
+        self.conn = mavutil.mavlink_connection(
+            url, source_system=system, source_component=component, dialect="common"
+        )
         self.mav: mavlink.MAVLink = self.conn.mav
         self.system, self.component = system, component
         self.sent = self.dropped = 0
@@ -147,7 +166,9 @@ class Gcs:
         return None if m is None or m.get_type() == "BAD_DATA" else m
 
     def heartbeat(self) -> None:
-        self.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
+        self.mav.heartbeat_send(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+        )
 
     def command_long(self, command: int, *params: float, confirmation: int = 0, target: int = 1) -> None:
         p = (list(params) + [0.0] * 7)[:7]
@@ -160,17 +181,27 @@ class Gcs:
 class Bench:
     """A server, its ground stations, and a clock that the test advances explicitly."""
 
-    def __init__(self, server: MavlinkServer, vehicle: StandInVehicle, gcs: Sequence[Gcs], t0: float = 100.0) -> None:
+    def __init__(
+        self, server: MavlinkServer, vehicle: StandInVehicle, gcs: Sequence[Gcs], t0: float = 100.0
+    ) -> None:
         self.server, self.vehicle, self.gcs = server, vehicle, list(gcs)
         self.now = t0
 
     @classmethod
-    def loopback(cls, n_gcs: int = 1, vehicle: StandInVehicle | None = None, drop: float = 0.0, seed: int = 0,
-                 **config: object) -> Bench:  # fmt: skip
+    def loopback(
+        cls,
+        n_gcs: int = 1,
+        vehicle: StandInVehicle | None = None,
+        drop: float = 0.0,
+        seed: int = 0,
+        **config: object,
+    ) -> Bench:
         """A server with one udpout link to each of `n_gcs` pymavlink ground stations (udpin on
         ephemeral loopback ports); GCS k has system id 255 - k."""
         gcs = [Gcs("udpin:127.0.0.1:0", system=255 - k, drop=drop, seed=seed + k) for k in range(n_gcs)]
-        links = tuple(LinkSpec.parse(f"udpout:127.0.0.1:{g.port}") for g in gcs) + tuple(config.pop("links", ()))  # type: ignore[arg-type]
+        links = tuple(LinkSpec.parse(f"udpout:127.0.0.1:{g.port}") for g in gcs) + tuple(
+            config.pop("links", ())
+        )  # type: ignore[arg-type]
         vehicle = vehicle or StandInVehicle()
         server = MavlinkServer(vehicle, MavlinkConfig(links=links, **config))  # type: ignore[arg-type]
         bench = cls(server, vehicle, gcs)
@@ -183,9 +214,15 @@ class Bench:
         self.vehicle.time_s = self.now
         self.server.poll(self.now)
 
-    def wait(self, gcs: Gcs, match: Callable[[mavlink.MAVLink_message], bool], sim_dt: float = 0.0,
-             wall_timeout: float = 5.0, on_message: Callable[[mavlink.MAVLink_message], None] | None = None,
-             on_idle: Callable[[], None] | None = None) -> mavlink.MAVLink_message:  # fmt: skip
+    def wait(
+        self,
+        gcs: Gcs,
+        match: Callable[[mavlink.MAVLink_message], bool],
+        sim_dt: float = 0.0,
+        wall_timeout: float = 5.0,
+        on_message: Callable[[mavlink.MAVLink_message], None] | None = None,
+        on_idle: Callable[[], None] | None = None,
+    ) -> mavlink.MAVLink_message:
         """Poll the server and read `gcs` until a message matches; the simulated clock advances by
         `sim_dt` whenever nothing arrived. TimeoutError after `wall_timeout` wall seconds."""
         deadline = time.monotonic() + wall_timeout
@@ -217,22 +254,35 @@ class Bench:
         PARAM_REQUEST_READ round trip, so every datagram sent before it has arrived (one socket to
         one socket on loopback keeps order); the marker itself is not returned."""
         out: list[mavlink.MAVLink_message] = []
-        for _ in range(int(round(duration_s / dt))):
+        for _ in range(round(duration_s / dt)):
             self.step(dt)
             while (m := gcs.recv()) is not None:
                 out.append(m)
         gcs.mav.param_request_read_send(1, 1, b"", 0)
-        marker = lambda m: m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_VALUE and m.param_index == 0  # noqa: E731
+        marker = lambda m: m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_VALUE and m.param_index == 0
         self.wait(gcs, marker, on_message=out.append)
         return out
 
-    def expect(self, gcs: Gcs, msg_id: int, where: Callable[[mavlink.MAVLink_message], bool] = lambda m: True,
-               sim_dt: float = 0.0, wall_timeout: float = 5.0) -> mavlink.MAVLink_message:  # fmt: skip
+    def expect(
+        self,
+        gcs: Gcs,
+        msg_id: int,
+        where: Callable[[mavlink.MAVLink_message], bool] = lambda m: True,
+        sim_dt: float = 0.0,
+        wall_timeout: float = 5.0,
+    ) -> mavlink.MAVLink_message:
         """The next message of type `msg_id` (a MAVLINK_MSG_ID_*) that satisfies `where`."""
         return self.wait(gcs, lambda m: m.get_msgId() == msg_id and where(m), sim_dt, wall_timeout)
 
-    def upload(self, gcs: Gcs, items: Sequence[MissionItem], mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION,
-               count_retry_s: float = 1.0, sim_dt: float = 0.05, wall_timeout: float = 30.0) -> mavlink.MAVLink_message:  # fmt: skip
+    def upload(
+        self,
+        gcs: Gcs,
+        items: Sequence[MissionItem],
+        mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION,
+        count_retry_s: float = 1.0,
+        sim_dt: float = 0.05,
+        wall_timeout: float = 30.0,
+    ) -> mavlink.MAVLink_message:
         """The GCS side of a mission upload, answering each request; returns the vehicle's MISSION_ACK.
         It re-sends MISSION_COUNT if no request came within `count_retry_s` (simulated)."""
         state = {"count_at": self.now, "requested": False}
@@ -242,16 +292,37 @@ class Bench:
             if m.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT and m.target_system == gcs.system:
                 state["requested"] = True
                 it = items[m.seq]
-                gcs.mav.mission_item_int_send(1, 1, m.seq, it.frame, it.command, 0, int(it.autocontinue), it.param1,
-                                              it.param2, it.param3, it.param4, it.x, it.y, it.z, mission_type)  # fmt: skip
+                gcs.mav.mission_item_int_send(
+                    1,
+                    1,
+                    m.seq,
+                    it.frame,
+                    it.command,
+                    0,
+                    int(it.autocontinue),
+                    it.param1,
+                    it.param2,
+                    it.param3,
+                    it.param4,
+                    it.x,
+                    it.y,
+                    it.z,
+                    mission_type,
+                )
 
         def on_idle() -> None:
             if not state["requested"] and self.now - state["count_at"] >= count_retry_s:
                 state["count_at"] = self.now
                 gcs.mav.mission_count_send(1, 1, len(items), mission_type)
 
-        return self.wait(gcs, lambda m: m.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_ACK and m.target_system == gcs.system,
-                         sim_dt, wall_timeout, on_message, on_idle)  # fmt: skip
+        return self.wait(
+            gcs,
+            lambda m: m.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_ACK and m.target_system == gcs.system,
+            sim_dt,
+            wall_timeout,
+            on_message,
+            on_idle,
+        )
 
     def download(self, gcs: Gcs) -> list[MissionItem]:
         """The GCS side of a mission download with MISSION_REQUEST_INT."""
@@ -262,7 +333,16 @@ class Bench:
             gcs.mav.mission_request_int_send(1, 1, seq, mavlink.MAV_MISSION_TYPE_MISSION)
             m = self.expect(gcs, mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT, lambda m, s=seq: m.seq == s)
             items[seq] = MissionItem(
-                m.command, m.frame, m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z, bool(m.autocontinue)
+                m.command,
+                m.frame,
+                m.param1,
+                m.param2,
+                m.param3,
+                m.param4,
+                m.x,
+                m.y,
+                m.z,
+                bool(m.autocontinue),
             )
         gcs.mav.mission_ack_send(1, 1, mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_MISSION)
         return items

@@ -87,7 +87,10 @@ class LinkSpec:
         return f"{self.kind.value}:{self.host}:{self.port}"
 
 
-DEFAULT_LINKS = (LinkSpec(LinkKind.UDP_OUT, "127.0.0.1", 14550), LinkSpec(LinkKind.UDP_OUT, "127.0.0.1", 14540))
+DEFAULT_LINKS = (
+    LinkSpec(LinkKind.UDP_OUT, "127.0.0.1", 14550),
+    LinkSpec(LinkKind.UDP_OUT, "127.0.0.1", 14540),
+)
 
 
 class Link:

@@ -73,11 +73,18 @@ class MissionItem:
     def same_as(self, other: MissionItem) -> bool:
         """Equality that treats NaN as equal to NaN (a yaw of NaN round-trips as NaN)."""
         return (self.command, self.frame, self.x, self.y, self.autocontinue) == (
-            other.command, other.frame, other.x, other.y, other.autocontinue
-        ) and all(a == b or (math.isnan(a) and math.isnan(b)) for a, b in zip(
-            (self.param1, self.param2, self.param3, self.param4, self.z),
-            (other.param1, other.param2, other.param3, other.param4, other.z),
-        ))  # fmt: skip
+            other.command,
+            other.frame,
+            other.x,
+            other.y,
+            other.autocontinue,
+        ) and all(
+            a == b or (math.isnan(a) and math.isnan(b))
+            for a, b in zip(
+                (self.param1, self.param2, self.param3, self.param4, self.z),
+                (other.param1, other.param2, other.param3, other.param4, other.z),
+            )
+        )
 
     def north_east_down_m(self) -> tuple[float, float, float]:
         """Position of a MAV_FRAME_LOCAL_NED item in metres."""
@@ -119,7 +126,9 @@ COMMAND_RULES: dict[int, CommandRule] = {
         _POSITION, (Range(0.0, 3600.0), Range(0.0, 1000.0), Range(-1000.0, 1000.0), YAW_DEG, XY, XY, DEPTH)
     ),
     # -, -, radius m, yaw deg
-    mavlink.MAV_CMD_NAV_LOITER_UNLIM: CommandRule(_POSITION, (UNUSED, UNUSED, RADIUS, YAW_DEG, XY, XY, DEPTH)),
+    mavlink.MAV_CMD_NAV_LOITER_UNLIM: CommandRule(
+        _POSITION, (UNUSED, UNUSED, RADIUS, YAW_DEG, XY, XY, DEPTH)
+    ),
     # turns, heading required 0/1, radius m, xtrack; centre x, y; z = depth at the end (a helix)
     mavlink.MAV_CMD_NAV_LOITER_TURNS: CommandRule(
         _POSITION, (Range(0.0, 10000.0), Range(0.0, 1.0), RADIUS, UNUSED, XY, XY, DEPTH)
@@ -131,7 +140,15 @@ COMMAND_RULES: dict[int, CommandRule] = {
     # speed type (0 air, 1 ground, 2 climb, 3 descent), speed m/s (-1 no change, -2 default), throttle %
     mavlink.MAV_CMD_DO_CHANGE_SPEED: CommandRule(
         _NO_POSITION,
-        (Range(0.0, 3.0), Range(-2.0, MAX_SPEED_M_S), Range(-2.0, 100.0, nan_ok=True), UNUSED, UNUSED, UNUSED, UNUSED),
+        (
+            Range(0.0, 3.0),
+            Range(-2.0, MAX_SPEED_M_S),
+            Range(-2.0, 100.0, nan_ok=True),
+            UNUSED,
+            UNUSED,
+            UNUSED,
+            UNUSED,
+        ),
     ),
 }
 
@@ -153,9 +170,17 @@ def validate(item: MissionItem) -> int:
 
 def from_item_int(msg: mavlink.MAVLink_mission_item_int_message) -> MissionItem:
     return MissionItem(
-        msg.command, msg.frame, msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z,
+        msg.command,
+        msg.frame,
+        msg.param1,
+        msg.param2,
+        msg.param3,
+        msg.param4,
+        msg.x,
+        msg.y,
+        msg.z,
         bool(msg.autocontinue),
-    )  # fmt: skip
+    )
 
 
 def _xy_from_float(frame: int, value: float) -> int:
@@ -172,9 +197,17 @@ def _xy_from_float(frame: int, value: float) -> int:
 def from_item_float(msg: mavlink.MAVLink_mission_item_message) -> MissionItem:
     """The deprecated float MISSION_ITEM, converted to the integer form that is stored."""
     return MissionItem(
-        msg.command, msg.frame, msg.param1, msg.param2, msg.param3, msg.param4,
-        _xy_from_float(msg.frame, msg.x), _xy_from_float(msg.frame, msg.y), msg.z, bool(msg.autocontinue),
-    )  # fmt: skip
+        msg.command,
+        msg.frame,
+        msg.param1,
+        msg.param2,
+        msg.param3,
+        msg.param4,
+        _xy_from_float(msg.frame, msg.x),
+        _xy_from_float(msg.frame, msg.y),
+        msg.z,
+        bool(msg.autocontinue),
+    )
 
 
 def _xy_scale(frame: int) -> float:
@@ -189,8 +222,20 @@ def to_wpl(items: tuple[MissionItem, ...]) -> str:
     lines = [WPL_HEADER]
     for seq, it in enumerate(items):
         s = _xy_scale(it.frame)
-        fields = (seq, 0, it.frame, it.command, it.param1, it.param2, it.param3, it.param4,
-                  it.x / s, it.y / s, it.z, int(it.autocontinue))  # fmt: skip
+        fields = (
+            seq,
+            0,
+            it.frame,
+            it.command,
+            it.param1,
+            it.param2,
+            it.param3,
+            it.param4,
+            it.x / s,
+            it.y / s,
+            it.z,
+            int(it.autocontinue),
+        )
         lines.append("\t".join(repr(f) if isinstance(f, float) else str(f) for f in fields))
     return "\n".join(lines) + "\n"
 
@@ -198,13 +243,18 @@ def to_wpl(items: tuple[MissionItem, ...]) -> str:
 def from_wpl(text: str, source: str = "<mission>") -> tuple[MissionItem, ...]:
     """Parse and validate a whole WPL 110 file; ValueError naming the line if any part is bad.
     Blank lines and '#' comment lines (MAVProxy writes one) are skipped."""
-    numbered = [(n, ln) for n, ln in enumerate(text.splitlines(), start=1)
-                if ln.strip() and not ln.lstrip().startswith("#")]
+    numbered = [
+        (n, ln)
+        for n, ln in enumerate(text.splitlines(), start=1)
+        if ln.strip() and not ln.lstrip().startswith("#")
+    ]
     lines = [ln for _, ln in numbered]
     if not lines or lines[0].strip() != WPL_HEADER:
         raise ValueError(f"{source}: not a mission file (first line must be {WPL_HEADER!r})")
     if len(lines) - 1 > MAX_MISSION_ITEMS:
-        raise ValueError(f"{source}: {len(lines) - 1} items, more than the {MAX_MISSION_ITEMS} this vehicle stores")
+        raise ValueError(
+            f"{source}: {len(lines) - 1} items, more than the {MAX_MISSION_ITEMS} this vehicle stores"
+        )
     items = [MissionItem(0, 0)] * (len(lines) - 1)
     for k, (n, line) in enumerate(numbered[1:]):
         cols = line.split()
@@ -221,9 +271,13 @@ def from_wpl(text: str, source: str = "<mission>") -> tuple[MissionItem, ...]:
         if not (math.isfinite(p[4] * s) and math.isfinite(p[5] * s)):  # 1e308 m × 1e4 overflows round()
             raise ValueError(f"{source} line {n}: x and y must be finite")
         f32 = [float(np.float32(v)) for v in (p[0], p[1], p[2], p[3], p[6])]  # what the wire carries
-        item = MissionItem(command, frame, *f32[:4], round(p[4] * s), round(p[5] * s), f32[4], bool(autocontinue))
+        item = MissionItem(
+            command, frame, *f32[:4], round(p[4] * s), round(p[5] * s), f32[4], bool(autocontinue)
+        )
         result = validate(item)
         if result != mavlink.MAV_MISSION_ACCEPTED:
-            raise ValueError(f"{source} line {n}: item refused ({mavlink.enums['MAV_MISSION_RESULT'][result].name})")
+            raise ValueError(
+                f"{source} line {n}: item refused ({mavlink.enums['MAV_MISSION_RESULT'][result].name})"
+            )
         items[seq] = item
     return tuple(items)

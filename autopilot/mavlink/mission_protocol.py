@@ -65,8 +65,13 @@ Send = Callable[[Endpoint, mavlink.MAVLink_message], None]
 
 
 class MissionService:
-    def __init__(self, items: tuple[MissionItem, ...], send: Send, commit: Callable[[tuple[MissionItem, ...]], None],
-                 announce: Callable[[int, str], None]) -> None:  # fmt: skip
+    def __init__(
+        self,
+        items: tuple[MissionItem, ...],
+        send: Send,
+        commit: Callable[[tuple[MissionItem, ...]], None],
+        announce: Callable[[int, str], None],
+    ) -> None:
         self.items = items
         self._send = send
         self._commit = commit
@@ -84,7 +89,10 @@ class MissionService:
 
     def _request(self, up: _Upload, now: float) -> None:
         p = up.partner
-        self._send(p.endpoint, mavlink.MAVLink_mission_request_int_message(p.system, p.component, up.next_seq, MISSION))
+        self._send(
+            p.endpoint,
+            mavlink.MAVLink_mission_request_int_message(p.system, p.component, up.next_seq, MISSION),
+        )
         up.sent_at = now
 
     def _type_supported(self, partner: Partner, mission_type: int) -> bool:
@@ -104,9 +112,22 @@ class MissionService:
     def item_message(self, partner: Partner, seq: int) -> mavlink.MAVLink_mission_item_int_message:
         it = self.items[seq]
         return mavlink.MAVLink_mission_item_int_message(
-            partner.system, partner.component, seq, it.frame, it.command, 0, int(it.autocontinue),
-            it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, MISSION,
-        )  # fmt: skip
+            partner.system,
+            partner.component,
+            seq,
+            it.frame,
+            it.command,
+            0,
+            int(it.autocontinue),
+            it.param1,
+            it.param2,
+            it.param3,
+            it.param4,
+            it.x,
+            it.y,
+            it.z,
+            MISSION,
+        )
 
     # --- upload ----------------------------------------------------------------------------------
     def count(self, partner: Partner, msg: mavlink.MAVLink_mission_count_message, now: float) -> None:
@@ -143,13 +164,20 @@ class MissionService:
         up = self.upload
         if up is None or up.partner != partner:
             done = self._done
-            if done and done.partner == partner and msg.seq == done.last_seq and now - done.at < REACK_WINDOW_S:
+            if (
+                done
+                and done.partner == partner
+                and msg.seq == done.last_seq
+                and now - done.at < REACK_WINDOW_S
+            ):
                 self._ack(partner, done.result)  # our final ACK was lost; say it again
             return
         if msg.seq != up.next_seq:
             return  # a duplicate or an early item: the current request stands (and is retried)
         item = (
-            from_item_int(msg) if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT else from_item_float(msg)
+            from_item_int(msg)
+            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT
+            else from_item_float(msg)
         )
         result = validate(item)
         if result != ACCEPTED:
@@ -157,7 +185,9 @@ class MissionService:
             self._done = _Done(partner, msg.seq, result, now)
             self._ack(partner, result)
             name = mavlink.enums["MAV_MISSION_RESULT"][result].name
-            self._announce(mavlink.MAV_SEVERITY_WARNING, f"Mission item {msg.seq} refused: {name}; mission unchanged")
+            self._announce(
+                mavlink.MAV_SEVERITY_WARNING, f"Mission item {msg.seq} refused: {name}; mission unchanged"
+            )
             return
         up.items[msg.seq - up.start] = item
         if msg.seq < up.end:
@@ -187,7 +217,9 @@ class MissionService:
         if self._type_supported(partner, msg.mission_type):
             self._send(
                 partner.endpoint,
-                mavlink.MAVLink_mission_count_message(partner.system, partner.component, len(self.items), MISSION),
+                mavlink.MAVLink_mission_count_message(
+                    partner.system, partner.component, len(self.items), MISSION
+                ),
             )
 
     def request_item(self, partner: Partner, msg: mavlink.MAVLink_message) -> None:
@@ -201,13 +233,33 @@ class MissionService:
             self._send(partner.endpoint, self.item_message(partner, msg.seq))
             return
         it = self.items[msg.seq]
-        scale = LOCAL_XY_SCALE if it.frame in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_MISSION) else 1e7
-        self._send(partner.endpoint, mavlink.MAVLink_mission_item_message(
-            partner.system, partner.component, msg.seq, it.frame, it.command, 0, int(it.autocontinue),
-            it.param1, it.param2, it.param3, it.param4, it.x / scale, it.y / scale, it.z, MISSION,
-        ))  # fmt: skip
+        scale = (
+            LOCAL_XY_SCALE if it.frame in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_MISSION) else 1e7
+        )
+        self._send(
+            partner.endpoint,
+            mavlink.MAVLink_mission_item_message(
+                partner.system,
+                partner.component,
+                msg.seq,
+                it.frame,
+                it.command,
+                0,
+                int(it.autocontinue),
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                it.x / scale,
+                it.y / scale,
+                it.z,
+                MISSION,
+            ),
+        )
 
-    def request_partial(self, partner: Partner, msg: mavlink.MAVLink_mission_request_partial_list_message) -> None:
+    def request_partial(
+        self, partner: Partner, msg: mavlink.MAVLink_mission_request_partial_list_message
+    ) -> None:
         if not self._type_supported(partner, msg.mission_type):
             return
         start, end = msg.start_index, msg.end_index

@@ -27,9 +27,15 @@ Send = Callable[[Endpoint, mavlink.MAVLink_message], None]
 
 
 class ParamService:
-    def __init__(self, store: ParamStore, send: Send, broadcast: Callable[[mavlink.MAVLink_message], None],
-                 announce: Callable[[int, str], None], changed: Callable[[SetResult], None],
-                 validate: Callable[[str, float], str] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        store: ParamStore,
+        send: Send,
+        broadcast: Callable[[mavlink.MAVLink_message], None],
+        announce: Callable[[int, str], None],
+        changed: Callable[[SetResult], None],
+        validate: Callable[[str, float], str] | None = None,
+    ) -> None:
         self.store = store
         self._validate = validate
         self._send = send
@@ -68,8 +74,11 @@ class ParamService:
             result = SetResult(
                 False, self.store.raw(index), f"{name}: send as REAL32 (type 9), got type {msg.param_type}"
             )
-        elif self.store.check(self.store.registry[index], float(msg.param_value)) == "" and self._validate is not None \
-                and (reason := self._validate(name, float(msg.param_value))):
+        elif (
+            self.store.check(self.store.registry[index], float(msg.param_value)) == ""
+            and self._validate is not None
+            and (reason := self._validate(name, float(msg.param_value)))
+        ):
             result = SetResult(False, self.store.raw(index), reason)
         else:
             result = self.store.set(name, msg.param_value)
@@ -80,7 +89,8 @@ class ParamService:
         d = self.store.registry[index]
         if d.reboot_required:
             self._announce(
-                mavlink.MAV_SEVERITY_NOTICE, f"{d.name} = {format_value(d, result.value)} takes effect after restart"
+                mavlink.MAV_SEVERITY_NOTICE,
+                f"{d.name} = {format_value(d, result.value)} takes effect after restart",
             )
         self._changed(result)
 

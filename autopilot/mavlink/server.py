@@ -47,8 +47,12 @@ from autopilot.params_store import ParamFileError, ParamStore
 
 log = logging.getLogger(__name__)
 
-CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)  # fmt: skip
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+)
 STATUSTEXT_LEN = 50
 STATUSTEXT_PER_POLL = 4
 REFUSAL_LOG_INTERVAL_S = 5.0
@@ -92,7 +96,10 @@ def _version_number() -> int:
 
 class MavlinkServer:
     def __init__(
-        self, vehicle: VehicleInterface, config: MavlinkConfig = MavlinkConfig(), params: ParamStore | None = None
+        self,
+        vehicle: VehicleInterface,
+        config: MavlinkConfig = MavlinkConfig(),
+        params: ParamStore | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.config = config
@@ -122,7 +129,9 @@ class MavlinkServer:
         self.links: list[Link] = []
         self.codecs: list[Codec] = []
         self.schedules: list[Schedule] = []
-        self.encoder = Encoder(config.origin, lambda: len(self.missions.items), lambda: int(self.stats.refused.sum()))
+        self.encoder = Encoder(
+            config.origin, lambda: len(self.missions.items), lambda: int(self.stats.refused.sum())
+        )
         defaults = {mid: hz for mid, (hz, _) in self.encoder.streams.items()}
         try:
             for i, spec in enumerate(config.links):
@@ -141,7 +150,11 @@ class MavlinkServer:
         self._next_expiry = 0.0
         self.failsafe = GcsFailsafe()
         self.params_service = ParamService(
-            self.params, self.send, self.broadcast, self.announce, lambda _r: self.save_params(),
+            self.params,
+            self.send,
+            self.broadcast,
+            self.announce,
+            lambda _r: self.save_params(),
             getattr(vehicle, "check_param", None),
         )
         self.missions = MissionService(self._load_mission(), self.send, self._commit_mission, self.announce)
@@ -153,7 +166,9 @@ class MavlinkServer:
             M.MAVLINK_MSG_ID_COMMAND_LONG: self.commands.handle,
             M.MAVLINK_MSG_ID_COMMAND_INT: self.commands.handle,
             M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: lambda m, p, t: self.params_service.request_list(p.endpoint),
-            M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: lambda m, p, t: self.params_service.request_read(p.endpoint, m),
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: lambda m, p, t: self.params_service.request_read(
+                p.endpoint, m
+            ),
             M.MAVLINK_MSG_ID_PARAM_SET: lambda m, p, t: self.params_service.set(m),
             M.MAVLINK_MSG_ID_MISSION_COUNT: lambda m, p, t: self.missions.count(p, m, t),
             M.MAVLINK_MSG_ID_MISSION_ITEM_INT: lambda m, p, t: self.missions.item(p, m, t),
@@ -161,7 +176,9 @@ class MavlinkServer:
             M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: lambda m, p, t: self.missions.request_list(p, m),
             M.MAVLINK_MSG_ID_MISSION_REQUEST_INT: lambda m, p, t: self.missions.request_item(p, m),
             M.MAVLINK_MSG_ID_MISSION_REQUEST: lambda m, p, t: self.missions.request_item(p, m),
-            M.MAVLINK_MSG_ID_MISSION_REQUEST_PARTIAL_LIST: lambda m, p, t: self.missions.request_partial(p, m),
+            M.MAVLINK_MSG_ID_MISSION_REQUEST_PARTIAL_LIST: lambda m, p, t: self.missions.request_partial(
+                p, m
+            ),
             M.MAVLINK_MSG_ID_MISSION_WRITE_PARTIAL_LIST: lambda m, p, t: self.missions.write_partial(p, m, t),
             M.MAVLINK_MSG_ID_MISSION_ACK: lambda m, p, t: self.missions.ack(p, m),
             M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: lambda m, p, t: self.missions.clear_all(p, m, t),
@@ -306,7 +323,9 @@ class MavlinkServer:
                 f"SETUP_SIGNING refused on untrusted link {self.links[who.endpoint.link].spec.url}",
             )
             return
-        self.announce(mavlink.MAV_SEVERITY_NOTICE, self.signing.set_key(bytes(msg.secret_key), msg.initial_timestamp))
+        self.announce(
+            mavlink.MAV_SEVERITY_NOTICE, self.signing.set_key(bytes(msg.secret_key), msg.initial_timestamp)
+        )
 
     def _on_mission_set_current(
         self, msg: mavlink.MAVLink_mission_set_current_message, who: Partner, now: float
@@ -323,7 +342,9 @@ class MavlinkServer:
             )
         reasons = list(self.vehicle.set_mission_current(int(seq)))
         if reasons:
-            return Outcome.done(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "Set current refused: " + "; ".join(reasons))
+            return Outcome.done(
+                mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "Set current refused: " + "; ".join(reasons)
+            )
         self._once.append((EVERY_LINK, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT))  # link -1: every link
         return Outcome.done(mavlink.MAV_RESULT_ACCEPTED)
 
@@ -335,7 +356,9 @@ class MavlinkServer:
         if event is None:
             return
         self.encoder.gcs_failsafe = Failsafe.GCS if event.active else Failsafe.NONE
-        self.announce(mavlink.MAV_SEVERITY_CRITICAL if event.active else mavlink.MAV_SEVERITY_NOTICE, event.reason)
+        self.announce(
+            mavlink.MAV_SEVERITY_CRITICAL if event.active else mavlink.MAV_SEVERITY_NOTICE, event.reason
+        )
         self.vehicle.on_failsafe(event)
 
     # --- send ------------------------------------------------------------------------------------
@@ -352,7 +375,10 @@ class MavlinkServer:
         self._later.append((endpoint, msg))
 
     def _send_ack(self, who: Partner, command: int, result: int) -> None:
-        self.send(who.endpoint, mavlink.MAVLink_command_ack_message(command, result, 0, 0, who.system, who.component))
+        self.send(
+            who.endpoint,
+            mavlink.MAVLink_command_ack_message(command, result, 0, 0, who.system, who.component),
+        )
 
     def _send_stream_now(self, msg_id: int) -> None:
         """`msg_id`'s stream at once, from a fresh snapshot, on every link that streams it."""

@@ -50,8 +50,12 @@ BASE_PERIOD_S = 0.1  # every default stream period is a multiple of this
 SLOTS = 4  # ticks per base period that carry telemetry
 PWM_NEUTRAL_US, PWM_SPAN_US = 1500, 400
 LOOP_NAMES = (b"LOOP_HZ", b"LOOP_P50", b"LOOP_P99", b"LOOP_MAX", b"LOOP_JIT99", b"LOOP_OVRN")
-SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-           | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE)  # fmt: skip
+SENSORS = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+)
 PROPULSION = mavlink.MAV_SYS_STATUS_SENSOR_PROPULSION
 
 
@@ -64,7 +68,9 @@ class GeoOrigin:
     alt_m: float = 0.0  # of the sea surface above MSL
 
     def __post_init__(self) -> None:
-        if not (-90.0 < self.lat_deg < 90.0 and -180.0 <= self.lon_deg <= 180.0 and math.isfinite(self.alt_m)):
+        if not (
+            -90.0 < self.lat_deg < 90.0 and -180.0 <= self.lon_deg <= 180.0 and math.isfinite(self.alt_m)
+        ):
             raise ValueError(f"origin {self.lat_deg}, {self.lon_deg}, {self.alt_m} is not a place on Earth")
 
     def lat_lon_deg(self, north_m: float, east_m: float) -> tuple[float, float]:
@@ -120,7 +126,9 @@ def heartbeat(snap: VehicleSnapshot, extra: Failsafe) -> Msg:
 class Encoder:
     """Builds each stream's messages from a snapshot."""
 
-    def __init__(self, origin: GeoOrigin, mission_count: Callable[[], int], comm_errors: Callable[[], int]) -> None:
+    def __init__(
+        self, origin: GeoOrigin, mission_count: Callable[[], int], comm_errors: Callable[[], int]
+    ) -> None:
         self.origin = origin
         self.mission_count = mission_count
         self.comm_errors = comm_errors
@@ -145,13 +153,28 @@ class Encoder:
 
     def sys_status(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         present = SENSORS | PROPULSION
-        health = (SENSORS if snap.sensors_healthy else 0) | (PROPULSION if all(e.healthy for e in snap.esc) else 0)
+        health = (SENSORS if snap.sensors_healthy else 0) | (
+            PROPULSION if all(e.healthy for e in snap.esc) else 0
+        )
         period = 1.0 / snap.loop.rate_hz if snap.loop.rate_hz > 0 else math.nan
         load = clamp_int(1000.0 * snap.loop.compute_p99_s / period, 0, 1000, 0)
-        return (mavlink.MAVLink_sys_status_message(
-            present, present, health, load, 0xFFFF, -1, -1, 0, min(self.comm_errors(), 0xFFFF),
-            min(snap.loop.overruns, 0xFFFF), 0, 0, 0,
-        ),)  # fmt: skip
+        return (
+            mavlink.MAVLink_sys_status_message(
+                present,
+                present,
+                health,
+                load,
+                0xFFFF,
+                -1,
+                -1,
+                0,
+                min(self.comm_errors(), 0xFFFF),
+                min(snap.loop.overruns, 0xFFFF),
+                0,
+                0,
+                0,
+            ),
+        )
 
     def attitude(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         p, q, r = body_rates(snap.eta, snap.eta_dot)
@@ -160,19 +183,30 @@ class Encoder:
 
     def local_position(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         e, v = snap.eta, snap.eta_dot
-        return (mavlink.MAVLink_local_position_ned_message(time_boot_ms(snap), e[0], e[1], e[2], v[0], v[1], v[2]),)
+        return (
+            mavlink.MAVLink_local_position_ned_message(
+                time_boot_ms(snap), e[0], e[1], e[2], v[0], v[1], v[2]
+            ),
+        )
 
     def global_position(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         e, v = snap.eta, snap.eta_dot
         lat, lon = self.origin.lat_lon_deg(float(e[0]), float(e[1]))
         i32, i16 = (-(2**31), 2**31 - 1), (-(2**15), 2**15 - 1)
         hdg = math.degrees(float(e[5])) % 360.0 if math.isfinite(e[5]) else math.nan
-        return (mavlink.MAVLink_global_position_int_message(
-            time_boot_ms(snap), clamp_int(lat * 1e7, *i32, 0), clamp_int(lon * 1e7, *i32, 0),
-            clamp_int((self.origin.alt_m - e[2]) * 1000.0, *i32, 0), clamp_int(-e[2] * 1000.0, *i32, 0),
-            clamp_int(v[0] * 100.0, *i16, 0), clamp_int(v[1] * 100.0, *i16, 0), clamp_int(v[2] * 100.0, *i16, 0),
-            clamp_int(hdg * 100.0, 0, 35999, 0xFFFF),
-        ),)  # fmt: skip
+        return (
+            mavlink.MAVLink_global_position_int_message(
+                time_boot_ms(snap),
+                clamp_int(lat * 1e7, *i32, 0),
+                clamp_int(lon * 1e7, *i32, 0),
+                clamp_int((self.origin.alt_m - e[2]) * 1000.0, *i32, 0),
+                clamp_int(-e[2] * 1000.0, *i32, 0),
+                clamp_int(v[0] * 100.0, *i16, 0),
+                clamp_int(v[1] * 100.0, *i16, 0),
+                clamp_int(v[2] * 100.0, *i16, 0),
+                clamp_int(hdg * 100.0, 0, 35999, 0xFFFF),
+            ),
+        )
 
     def servo_output(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         u = snap.thruster_command
@@ -183,10 +217,15 @@ class Encoder:
         out = []
         for first in range(0, N_THRUSTERS, 4):
             esc = snap.esc[first : first + 4]
-            out.append(MAVLink_esc_status_message(
-                first, time_usec(snap), [clamp_int(e.rpm, -(2**31), 2**31 - 1, 0) for e in esc],
-                [e.voltage_V for e in esc], [e.current_A for e in esc],
-            ))  # fmt: skip
+            out.append(
+                MAVLink_esc_status_message(
+                    first,
+                    time_usec(snap),
+                    [clamp_int(e.rpm, -(2**31), 2**31 - 1, 0) for e in esc],
+                    [e.voltage_V for e in esc],
+                    [e.current_A for e in esc],
+                )
+            )
         return tuple(out)
 
     def esc_info(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
@@ -195,12 +234,19 @@ class Encoder:
         for first in range(0, N_THRUSTERS, 4):
             esc = snap.esc[first : first + 4]
             online = sum(1 << k for k, e in enumerate(esc) if e.online)
-            out.append(MAVLink_esc_info_message(
-                first, time_usec(snap), self._esc_counter, N_THRUSTERS, ESC_CONNECTION_TYPE_CAN, online,
-                [ESC_FAILURE_NONE if e.healthy else ESC_FAILURE_GENERIC for e in esc],
-                [clamp_int(e.error_count, 0, 2**32 - 1, 0) for e in esc],
-                [clamp_int(e.temperature_C * 100.0, -(2**15), INT16_MAX - 1, INT16_MAX) for e in esc],
-            ))  # fmt: skip
+            out.append(
+                MAVLink_esc_info_message(
+                    first,
+                    time_usec(snap),
+                    self._esc_counter,
+                    N_THRUSTERS,
+                    ESC_CONNECTION_TYPE_CAN,
+                    online,
+                    [ESC_FAILURE_NONE if e.healthy else ESC_FAILURE_GENERIC for e in esc],
+                    [clamp_int(e.error_count, 0, 2**32 - 1, 0) for e in esc],
+                    [clamp_int(e.temperature_C * 100.0, -(2**15), INT16_MAX - 1, INT16_MAX) for e in esc],
+                )
+            )
         return tuple(out)
 
     def mission_current(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
@@ -208,7 +254,9 @@ class Encoder:
         mode = 1 if snap.mode is FlightMode.AUTO else 2
         state = snap.mission_state if total else mavlink.MISSION_STATE_NO_MISSION
         return (
-            mavlink.MAVLink_mission_current_message(clamp_int(snap.mission_seq, 0, 0xFFFF, 0), total, int(state), mode),
+            mavlink.MAVLink_mission_current_message(
+                clamp_int(snap.mission_seq, 0, 0xFFFF, 0), total, int(state), mode
+            ),
         )
 
     def funnel(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
@@ -224,8 +272,14 @@ class Encoder:
 
     def loop_stats(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         s, t = snap.loop, time_boot_ms(snap)
-        values = (s.rate_hz, s.compute_p50_s * 1e6, s.compute_p99_s * 1e6, s.compute_max_s * 1e6,
-                  s.jitter_p99_s * 1e6, float(s.overruns))  # fmt: skip
+        values = (
+            s.rate_hz,
+            s.compute_p50_s * 1e6,
+            s.compute_p99_s * 1e6,
+            s.compute_max_s * 1e6,
+            s.jitter_p99_s * 1e6,
+            float(s.overruns),
+        )
         return tuple(mavlink.MAVLink_named_value_float_message(t, n, v) for n, v in zip(LOOP_NAMES, values))
 
 
@@ -264,7 +318,7 @@ class Schedule:
 
     def interval_us(self, msg_id: int) -> int:
         i = self._slot[msg_id]
-        return -1 if self.interval[i] == 0 else int(round(self.interval[i] * 1e6))
+        return -1 if self.interval[i] == 0 else round(self.interval[i] * 1e6)
 
     def due_now(self, now: float) -> list[int]:
         """Message ids due at `now`; advances their due times."""

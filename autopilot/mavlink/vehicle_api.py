@@ -144,9 +144,16 @@ class VehicleSnapshot:
     sensors_healthy: bool = True
 
     def __post_init__(self) -> None:
-        for name, n in (("eta", N_DOF), ("eta_dot", N_DOF), ("error", N_DOF), ("funnel_lower", N_DOF),
-                        ("funnel_upper", N_DOF), ("funnel_rearms", N_DOF), ("funnel_rho_inf", N_DOF),
-                        ("thruster_command", N_THRUSTERS)):  # fmt: skip
+        for name, n in (
+            ("eta", N_DOF),
+            ("eta_dot", N_DOF),
+            ("error", N_DOF),
+            ("funnel_lower", N_DOF),
+            ("funnel_upper", N_DOF),
+            ("funnel_rearms", N_DOF),
+            ("funnel_rho_inf", N_DOF),
+            ("thruster_command", N_THRUSTERS),
+        ):
             if np.shape(getattr(self, name)) != (n,):
                 raise ValueError(f"VehicleSnapshot.{name} must have shape ({n},)")
         if len(self.esc) != N_THRUSTERS:

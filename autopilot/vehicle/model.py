@@ -43,10 +43,16 @@ def _rotation_entries(
 ) -> tuple[float, float, float, float, float, float, float, float, float]:
     """Row-major entries of R_b^n(Θ) from the angles' cosines and sines (Fossen 2011, eq. 2.18)."""
     return (
-        cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth,
-        spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi,
-        -sth, cth * sphi, cth * cphi,
-    )  # fmt: skip
+        cpsi * cth,
+        -spsi * cphi + cpsi * sth * sphi,
+        spsi * sphi + cpsi * cphi * sth,
+        spsi * cth,
+        cpsi * cphi + sphi * sth * spsi,
+        -cpsi * sphi + sth * spsi * cphi,
+        -sth,
+        cth * sphi,
+        cth * cphi,
+    )
 
 
 def rotation(phi: float, theta: float, psi: float) -> np.ndarray:

@@ -108,10 +108,18 @@ class ThrusterSpec:
     time_constant_s: float = 0.05  # assumed spin-up lag; 0 = instantaneous (the paper)
 
     def __post_init__(self) -> None:
-        if not (self.max_forward_N > 0 and self.max_reverse_N > 0 and self.time_constant_s >= 0
-                and self.supply_voltage_V > 0 and self.max_rpm > 0 and self.max_current_A > 0
-                and self.idle_current_A >= 0):
-            raise ValueError("thrust limits, voltage, rpm and current must be positive; time constant and idle current non-negative")
+        if not (
+            self.max_forward_N > 0
+            and self.max_reverse_N > 0
+            and self.time_constant_s >= 0
+            and self.supply_voltage_V > 0
+            and self.max_rpm > 0
+            and self.max_current_A > 0
+            and self.idle_current_A >= 0
+        ):
+            raise ValueError(
+                "thrust limits, voltage, rpm and current must be positive; time constant and idle current non-negative"
+            )
 
     def thrust_N(self, command: np.ndarray) -> np.ndarray:
         """Static map from command in [-1, 1] to thrust, asymmetric saturation."""
@@ -130,7 +138,7 @@ class VehicleParams:
     def n_thrusters(self) -> int:
         return len(self.frame)
 
-    def scaled(self, factors: np.ndarray) -> "VehicleParams":
+    def scaled(self, factors: np.ndarray) -> VehicleParams:
         """A copy with each uncertain scalar multiplied by its factor, in `SCALE_LAYOUT` order:
         mass, 3 inertias, 6 added masses, 6 linear and 6 quadratic damping terms (22 in all).
 

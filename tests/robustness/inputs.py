@@ -57,23 +57,83 @@ VEHICLE_ID = (1, 1)
 GCS_ID = (255, mavlink.MAV_COMP_ID_MISSIONPLANNER)
 
 F32_MAX = 3.4028234663852886e38
-FLOATS = (math.nan, math.inf, -math.inf, 0.0, -0.0, 1.0, -1.0, 0.5, 2.0, F32_MAX, -F32_MAX, 1e-45, 1.17e-38,
-          16777217.0, 1e12, -1e12, 2.0**31, -(2.0**31))  # fmt: skip
+FLOATS = (
+    math.nan,
+    math.inf,
+    -math.inf,
+    0.0,
+    -0.0,
+    1.0,
+    -1.0,
+    0.5,
+    2.0,
+    F32_MAX,
+    -F32_MAX,
+    1e-45,
+    1.17e-38,
+    16777217.0,
+    1e12,
+    -1e12,
+    2.0**31,
+    -(2.0**31),
+)
 # what the handlers compare against: modes, the force-arm magic, units, PWM limits, stream ids, ...
-MAGIC = (3.0, 9.0, 16.0, 1.0, 0.0, 21196.0, 101.0, 5.0, 7.0, 8.0, 9.5, 1100.0, 1500.0, 1900.0, 30.0, 32.0,
-         33.0, 148.0, 290.0, 291.0, 245.0, 100.0, -100.0, -1.0, -2.0, 1e4, 1e6, 1e10, 255.0, 256.0)  # fmt: skip
+MAGIC = (
+    3.0,
+    9.0,
+    16.0,
+    1.0,
+    0.0,
+    21196.0,
+    101.0,
+    5.0,
+    7.0,
+    8.0,
+    9.5,
+    1100.0,
+    1500.0,
+    1900.0,
+    30.0,
+    32.0,
+    33.0,
+    148.0,
+    290.0,
+    291.0,
+    245.0,
+    100.0,
+    -100.0,
+    -1.0,
+    -2.0,
+    1e4,
+    1e6,
+    1e10,
+    255.0,
+    256.0,
+)
 SUPPORTED_COMMANDS = (
-    mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_MISSION_START,
-    mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, mavlink.MAV_CMD_DO_MOTOR_TEST, mavlink.MAV_CMD_REQUEST_MESSAGE,
-    mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-    mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAV_CMD_PREFLIGHT_STORAGE, mavlink.MAV_CMD_INJECT_FAILURE,
-)  # fmt: skip
+    mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+    mavlink.MAV_CMD_DO_SET_MODE,
+    mavlink.MAV_CMD_MISSION_START,
+    mavlink.MAV_CMD_DO_SET_MISSION_CURRENT,
+    mavlink.MAV_CMD_DO_MOTOR_TEST,
+    mavlink.MAV_CMD_REQUEST_MESSAGE,
+    mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+    mavlink.MAV_CMD_GET_MESSAGE_INTERVAL,
+    mavlink.MAV_CMD_PREFLIGHT_STORAGE,
+    mavlink.MAV_CMD_INJECT_FAILURE,
+)
 PARAM_NAMES = tuple(d.name for d in P.REGISTRY)
 INT_RANGES = {
-    "int8_t": (-(2**7), 2**7 - 1), "uint8_t": (0, 2**8 - 1), "int16_t": (-(2**15), 2**15 - 1),
-    "uint16_t": (0, 2**16 - 1), "int32_t": (-(2**31), 2**31 - 1), "uint32_t": (0, 2**32 - 1),
-    "int64_t": (-(2**63), 2**63 - 1), "uint64_t": (0, 2**64 - 1),
-}  # fmt: skip
+    "int8_t": (-(2**7), 2**7 - 1),
+    "uint8_t": (0, 2**8 - 1),
+    "int16_t": (-(2**15), 2**15 - 1),
+    "uint16_t": (0, 2**16 - 1),
+    "int32_t": (-(2**31), 2**31 - 1),
+    "uint32_t": (0, 2**32 - 1),
+    "int64_t": (-(2**63), 2**63 - 1),
+    "uint64_t": (0, 2**64 - 1),
+}
 ALL_IDS = tuple(sorted(mavlink.mavlink_map))
 V2_HEADER = mavlink.HEADER_LEN_V2
 
@@ -103,7 +163,9 @@ def _int(rng: random.Random, ftype: str, name: str) -> int:
     if name == "param_type":
         return rng.choice((mavlink.MAV_PARAM_TYPE_REAL32,) * 4 + (rng.randint(lo, hi),))
     if name in ("seq", "count", "start_index", "end_index", "param_index"):
-        return max(lo, min(hi, rng.choice((0, 0, 1, 2, 3, -1, 1999, 2000, 2001, hi, lo, rng.randint(lo, hi)))))
+        return max(
+            lo, min(hi, rng.choice((0, 0, 1, 2, 3, -1, 1999, 2000, 2001, hi, lo, rng.randint(lo, hi))))
+        )
     if name == "type":  # HEARTBEAT: mostly a ground station
         return rng.choice((mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_GCS, rng.randint(lo, hi)))
     if name in ("x", "y"):
@@ -133,7 +195,9 @@ def random_message(rng: random.Random, msg_id: int) -> mavlink.MAVLink_message:
         elif ftype in ("float", "double"):
             values.append([_float(rng) for _ in range(length)] if length else _float(rng))
         else:
-            values.append([_int(rng, ftype, name) for _ in range(length)] if length else _int(rng, ftype, name))
+            values.append(
+                [_int(rng, ftype, name) for _ in range(length)] if length else _int(rng, ftype, name)
+            )
     return cls(*values)
 
 
@@ -151,22 +215,35 @@ def near_valid_command(rng: random.Random, stream_ids: Sequence[int]) -> mavlink
         mavlink.MAV_CMD_DO_SET_MODE: ((1.0, 0.0, 129.0, 81.0), (3.0, 9.0, 16.0, 4.0, 0.0)),
         mavlink.MAV_CMD_MISSION_START: ((0.0, 1.0, 2.0, -1.0), (0.0, 1.0, 5.0, -1.0)),
         mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: ((0.0, 1.0, 2.0, 3.0, -1.0),),
-        mavlink.MAV_CMD_DO_MOTOR_TEST: ((1.0, 4.0, 8.0, 0.0, 9.0), (0.0, 1.0, 2.0), (50.0, -100.0, 100.0, 1100.0,
-                                        1900.0, 1500.0, 101.0), (1.0, 30.0, 0.0, 31.0, 0.001), (1.0, 2.0, 8.0, 0.0)),
+        mavlink.MAV_CMD_DO_MOTOR_TEST: (
+            (1.0, 4.0, 8.0, 0.0, 9.0),
+            (0.0, 1.0, 2.0),
+            (50.0, -100.0, 100.0, 1100.0, 1900.0, 1500.0, 101.0),
+            (1.0, 30.0, 0.0, 31.0, 0.001),
+            (1.0, 2.0, 8.0, 0.0),
+        ),
         mavlink.MAV_CMD_REQUEST_MESSAGE: (streams,),
         mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: ((1.0, 0.0),),
         mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: (streams, intervals),
         mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: (streams,),
         mavlink.MAV_CMD_PREFLIGHT_STORAGE: ((0.0, 1.0, 2.0, 3.0), (0.0, 1.0, -1.0, 2.0)),
-        mavlink.MAV_CMD_INJECT_FAILURE: ((101.0, 100.0), tuple(float(k) for k in range(8)), (0.0, 1.0, 8.0, 9.0)),
-    }  # fmt: skip
+        mavlink.MAV_CMD_INJECT_FAILURE: (
+            (101.0, 100.0),
+            tuple(float(k) for k in range(8)),
+            (0.0, 1.0, 8.0, 9.0),
+        ),
+    }
     command = rng.choice(list(table))
     p = [_near(rng, values) for values in table[command]]
     p += [0.0 if rng.random() < 0.8 else _float(rng) for _ in range(7 - len(p))]
     if rng.random() < 0.7:
-        return mavlink.MAVLink_command_long_message(1, rng.choice((0, 1, 1)), command, rng.choice((0, 0, 1)), *p)
+        return mavlink.MAVLink_command_long_message(
+            1, rng.choice((0, 1, 1)), command, rng.choice((0, 0, 1)), *p
+        )
     x, y = (int(v) if math.isfinite(v) and abs(v) < 2**31 else 0 for v in p[4:6])
-    return mavlink.MAVLink_command_int_message(1, 1, mavlink.MAV_FRAME_LOCAL_NED, command, 0, 0, *p[:4], x, y, p[6])
+    return mavlink.MAVLink_command_int_message(
+        1, 1, mavlink.MAV_FRAME_LOCAL_NED, command, 0, 0, *p[:4], x, y, p[6]
+    )
 
 
 def near_valid_param_set(rng: random.Random) -> mavlink.MAVLink_param_set_message:
@@ -174,7 +251,9 @@ def near_valid_param_set(rng: random.Random) -> mavlink.MAVLink_param_set_messag
     d = rng.choice(P.REGISTRY)
     roll = rng.random()
     if roll < 0.6:
-        value = rng.uniform(d.minimum, d.maximum) if d.type is float else float(rng.randint(d.minimum, d.maximum))
+        value = (
+            rng.uniform(d.minimum, d.maximum) if d.type is float else float(rng.randint(d.minimum, d.maximum))
+        )
     elif roll < 0.8:
         value = rng.choice((d.minimum, d.maximum, d.minimum - 1.0, d.maximum * 2.0 + 1.0, d.default + 0.5))
     else:
@@ -204,8 +283,20 @@ def raw_frame(rng: random.Random, msg_id: int, system: int, component: int) -> b
     full = mavlink.mavlink_map[msg_id].unpacker.size
     n = min(rng.choice((0, 1, full, full, rng.randint(0, 255))), 255)
     payload = rng.randbytes(n)
-    header = bytes((mavlink.PROTOCOL_MARKER_V2, len(payload), 0, 0, rng.randrange(256), system, component,
-                    msg_id & 0xFF, (msg_id >> 8) & 0xFF, msg_id >> 16))  # fmt: skip
+    header = bytes(
+        (
+            mavlink.PROTOCOL_MARKER_V2,
+            len(payload),
+            0,
+            0,
+            rng.randrange(256),
+            system,
+            component,
+            msg_id & 0xFF,
+            (msg_id >> 8) & 0xFF,
+            msg_id >> 16,
+        )
+    )
     frame = bytearray(header + payload + b"\0\0")
     fix_crc(frame)
     return bytes(frame)
@@ -230,7 +321,9 @@ def mutate(rng: random.Random, frame: bytes, others: Sequence[bytes] = ()) -> by
         elif op == 5 and len(b) > 1:
             b[1] = rng.randrange(256)  # length byte
         elif op == 6 and len(b) > 2:
-            b[2] = rng.choice((0, 1, 2, 0x80, rng.randrange(256)))  # incompat flags (signed bit, unknown bits)
+            b[2] = rng.choice(
+                (0, 1, 2, 0x80, rng.randrange(256))
+            )  # incompat flags (signed bit, unknown bits)
         elif op == 7 and b:
             j = rng.randrange(len(b))
             b[i:i] = b[j : j + rng.randint(1, 16)]  # repeated bytes
@@ -322,11 +415,25 @@ class MavlinkInputs:
         for seq in range(n):
             command = rng.choice(rules) if rng.random() < 0.9 else rng.randrange(65536)
             frame = mavlink.MAV_FRAME_LOCAL_NED if rng.random() < 0.9 else rng.randrange(256)
-            p = [rng.choice((0.0, 1.0, 0.5, 2.0, 3.0, math.nan)) if rng.random() < 0.9 else _float(rng)
-                 for _ in range(4)]
+            p = [
+                rng.choice((0.0, 1.0, 0.5, 2.0, 3.0, math.nan)) if rng.random() < 0.9 else _float(rng)
+                for _ in range(4)
+            ]
             z = rng.uniform(0.0, 50.0) if rng.random() < 0.9 else _float(rng)
             item = mavlink.MAVLink_mission_item_int_message(
-                1, 1, seq, frame, command, 0, 1, *p, rng.randint(-10**6, 10**6), rng.randint(-10**6, 10**6), z, 0)
+                1,
+                1,
+                seq,
+                frame,
+                command,
+                0,
+                1,
+                *p,
+                rng.randint(-(10**6), 10**6),
+                rng.randint(-(10**6), 10**6),
+                z,
+                0,
+            )
             out.append(self._encode(rng, item))
         return out
 
@@ -341,8 +448,12 @@ class MavlinkInputs:
 
 
 # --- sensor link -----------------------------------------------------------------------------------
-SENSOR_IDS = (mavlink.MAVLINK_MSG_ID_HIL_SENSOR, mavlink.MAVLINK_MSG_ID_ODOMETRY,
-              mavlink.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE, mavlink.MAVLINK_MSG_ID_TIMESYNC)  # fmt: skip
+SENSOR_IDS = (
+    mavlink.MAVLINK_MSG_ID_HIL_SENSOR,
+    mavlink.MAVLINK_MSG_ID_ODOMETRY,
+    mavlink.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE,
+    mavlink.MAVLINK_MSG_ID_TIMESYNC,
+)
 
 
 def sensor_datagram(rng: random.Random, inputs: MavlinkInputs) -> bytes:
@@ -366,24 +477,44 @@ def sensor_datagram(rng: random.Random, inputs: MavlinkInputs) -> bytes:
 UNKNOWN_DTID = 1999  # no DSDL message type has this id
 
 
-def transfer_frames(spec: DataTypeSpec, payload: bytes, tid: int, source: int, dest: int | None = None,
-                    request: bool = False, priority: int = 16) -> list[can.Message]:  # fmt: skip
+def transfer_frames(
+    spec: DataTypeSpec,
+    payload: bytes,
+    tid: int,
+    source: int,
+    dest: int | None = None,
+    request: bool = False,
+    priority: int = 16,
+) -> list[can.Message]:
     """A DroneCAN transfer as python-can messages (dronecan's framing)."""
-    t = Transfer(transfer_id=tid, source_node_id=source, dest_node_id=dest, transfer_priority=priority,
-                 request_not_response=request, service_not_message=spec.is_service)  # fmt: skip
+    t = Transfer(
+        transfer_id=tid,
+        source_node_id=source,
+        dest_node_id=dest,
+        transfer_priority=priority,
+        request_not_response=request,
+        service_not_message=spec.is_service,
+    )
     t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
-    return [can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False)
-            for f in t.to_frames()]  # fmt: skip
+    return [
+        can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False)
+        for f in t.to_frames()
+    ]
 
 
 def random_can_frame(rng: random.Random) -> can.Message:
     roll = rng.random()
     fd = roll < 0.1
     n = rng.choice((0, 1, 2, 7, 8, rng.randint(0, 8))) if not fd else rng.choice((12, 16, 24, 64))
-    return can.Message(arbitration_id=rng.randrange(2**29) if rng.random() < 0.9 else rng.randrange(2**11),
-                       is_extended_id=rng.random() < 0.9, is_remote_frame=rng.random() < 0.05,
-                       is_error_frame=rng.random() < 0.05, is_fd=fd,
-                       data=rng.randbytes(n), check=False)  # fmt: skip
+    return can.Message(
+        arbitration_id=rng.randrange(2**29) if rng.random() < 0.9 else rng.randrange(2**11),
+        is_extended_id=rng.random() < 0.9,
+        is_remote_frame=rng.random() < 0.05,
+        is_error_frame=rng.random() < 0.05,
+        is_fd=fd,
+        data=rng.randbytes(n),
+        check=False,
+    )
 
 
 @dataclass
@@ -410,8 +541,15 @@ class CanInputs:
         esc = rng.randrange(len(ESC_NODE_IDS))
         node = ESC_NODE_IDS[esc] if rng.random() < 0.9 else rng.randrange(1, 128)
         if roll < 0.5:
-            status = EscStatus(rng.randrange(32) if rng.random() < 0.2 else esc, rng.randint(-(2**17), 2**17 - 1),
-                               _float(rng), _float(rng), _float(rng), rng.randrange(128), rng.randrange(2**32))
+            status = EscStatus(
+                rng.randrange(32) if rng.random() < 0.2 else esc,
+                rng.randint(-(2**17), 2**17 - 1),
+                _float(rng),
+                _float(rng),
+                _float(rng),
+                rng.randrange(128),
+                rng.randrange(2**32),
+            )
             try:
                 payload = status.encode()
             except (ValueError, OverflowError):
@@ -422,13 +560,17 @@ class CanInputs:
             payload = rng.randbytes(n)
             return transfer_frames(NODE_STATUS, payload, self._next_tid(), node)
         if roll < 0.8:
-            name = rng.choice(("FAULT_TYPE", "FAULT_LOSS", "FAULT_TAU", "FAULT_PERIOD", "FAULT_DUTY", "", "NOPE"))
+            name = rng.choice(
+                ("FAULT_TYPE", "FAULT_LOSS", "FAULT_TAU", "FAULT_PERIOD", "FAULT_DUTY", "", "NOPE")
+            )
             value = rng.choice((None, rng.randint(-10, 10), _float(rng), True))
             try:
                 payload = GetSetRequest(name, value).encode()
             except (ValueError, OverflowError, TypeError):
                 return []
-            return transfer_frames(PARAM_GETSET, payload, self._next_tid(), AUTOPILOT_NODE_ID, dest=node, request=True)
+            return transfer_frames(
+                PARAM_GETSET, payload, self._next_tid(), AUTOPILOT_NODE_ID, dest=node, request=True
+            )
         if roll < 0.9:
             try:
                 name, value = rng.choice(("FAULT_TYPE", "FAULT_LOSS", "")), rng.choice((None, 1, 0.5))
@@ -437,8 +579,7 @@ class CanInputs:
                 return []
             return transfer_frames(PARAM_GETSET, payload, rng.randrange(32), node, dest=AUTOPILOT_NODE_ID)
         spec = DataTypeSpec("unknown", UNKNOWN_DTID, False, 0x1234, RAW_COMMAND.dtype)
-        return transfer_frames(spec, rng.randbytes(rng.randint(0, 20)),
-                               self._next_tid(), node)  # fmt: skip
+        return transfer_frames(spec, rng.randbytes(rng.randint(0, 20)), self._next_tid(), node)
 
     @staticmethod
     def damage(rng: random.Random, frames: list[can.Message], structural_only: bool) -> list[can.Message]:
@@ -471,7 +612,9 @@ class CanInputs:
             data = bytearray(f[i].data)
             if len(data) > 1:
                 data[rng.randrange(len(data) - 1)] = rng.randrange(256)
-            f[i] = can.Message(arbitration_id=f[i].arbitration_id, data=bytes(data), is_extended_id=True, check=False)
+            f[i] = can.Message(
+                arbitration_id=f[i].arbitration_id, data=bytes(data), is_extended_id=True, check=False
+            )
         return f
 
     def frames(self, rng: random.Random, structural_only: bool = False) -> list[can.Message]:
@@ -488,13 +631,39 @@ def _edited(msg: can.Message, index: int, xor: int) -> can.Message:
     data = bytearray(msg.data)
     if data:
         data[max(index, 0)] ^= xor
-    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=msg.is_extended_id,
-                       check=False)  # fmt: skip
+    return can.Message(
+        arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=msg.is_extended_id, check=False
+    )
 
 
 # --- files ---------------------------------------------------------------------------------------------
-_NUMBERS = ("nan", "NaN", "inf", "-inf", "1e999", "-1e999", "1e308", "0x10", "1_000", "", "--1", "1,5", "1.5.2",
-            "3", "0", "-0", "1", "2", "0.5", "400", "1e-9", "١", "abc", "True", "None")  # fmt: skip
+_NUMBERS = (
+    "nan",
+    "NaN",
+    "inf",
+    "-inf",
+    "1e999",
+    "-1e999",
+    "1e308",
+    "0x10",
+    "1_000",
+    "",
+    "--1",
+    "1,5",
+    "1.5.2",
+    "3",
+    "0",
+    "-0",
+    "1",
+    "2",
+    "0.5",
+    "400",
+    "1e-9",
+    "١",
+    "abc",
+    "True",
+    "None",
+)
 
 
 def _number_text(rng: random.Random) -> str:
@@ -511,11 +680,16 @@ def param_text(rng: random.Random) -> str:
     lines = []
     for _ in range(rng.randint(0, 40)):
         roll = rng.random()
-        name = rng.choice(PARAM_NAMES) if rng.random() < 0.85 else rng.choice(("NOPE", "A" * 40, "x y", "#", ""))
+        name = (
+            rng.choice(PARAM_NAMES) if rng.random() < 0.85 else rng.choice(("NOPE", "A" * 40, "x y", "#", ""))
+        )
         if roll < 0.6:
             d = P.REGISTRY[PARAM_NAMES.index(name)] if name in PARAM_NAMES else None
-            value = rng.uniform(d.minimum, d.maximum) if d is not None and d.type is float else (
-                rng.randint(int(d.minimum), int(d.maximum)) if d is not None else 1)
+            value = (
+                rng.uniform(d.minimum, d.maximum)
+                if d is not None and d.type is float
+                else (rng.randint(int(d.minimum), int(d.maximum)) if d is not None else 1)
+            )
             lines.append(f"{name} {value!r}{rng.choice(('', '  # comment', ','))}")
         elif roll < 0.85:
             lines.append(name + rng.choice((" ", "\t", ",")) + _number_text(rng))
@@ -533,8 +707,20 @@ def mission_text(rng: random.Random) -> str:
     rules = list(COMMAND_RULES)
     for seq in range(n):
         good = rng.random() < 0.85 or n > MAX_MISSION_ITEMS
-        cols = [str(seq), "0", "1", str(rng.choice(rules)), "0", "1", "0", "nan",
-                repr(rng.uniform(-100, 100)), repr(rng.uniform(-100, 100)), repr(rng.uniform(0, 100)), "1"]
+        cols = [
+            str(seq),
+            "0",
+            "1",
+            str(rng.choice(rules)),
+            "0",
+            "1",
+            "0",
+            "nan",
+            repr(rng.uniform(-100, 100)),
+            repr(rng.uniform(-100, 100)),
+            repr(rng.uniform(0, 100)),
+            "1",
+        ]
         if not good:
             k = rng.randrange(12)
             cols[k] = _number_text(rng)

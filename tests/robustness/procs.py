@@ -26,7 +26,9 @@ def kill(process) -> None:
     process.join(10.0)
 
 
-def esc_process(port: int, times, ready, commanded, zeroed, stop, rt_priority: int = 0, realtime=None) -> None:
+def esc_process(
+    port: int, times, ready, commanded, zeroed, stop, rt_priority: int = 0, realtime=None
+) -> None:
     """The plant's eight simulated ESC nodes over a ThrusterBank on the udp_multicast bus, on the
     wall clock, polled every millisecond. times[k] is when ESC k last received a command (the
     node's own stamp, which its 200 ms time-out counts from), times[N + k] when the time-out set
@@ -62,8 +64,9 @@ def esc_process(port: int, times, ready, commanded, zeroed, stop, rt_priority: i
     if rt_priority and realtime is not None:
         realtime.value = set_realtime_priority(rt_priority) is None
     bank = ThrusterBank(ThrusterSpec(), N)
-    escs = SimulatedEscs(open_bus(BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, port)), Watched(bank),
-                         clock=time.monotonic)  # fmt: skip
+    escs = SimulatedEscs(
+        open_bus(BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, port)), Watched(bank), clock=time.monotonic
+    )
     ready.set()
     while not stop.is_set():
         polls[0], polls[1] = polls[1], time.monotonic()
@@ -199,13 +202,27 @@ def mission_versions() -> tuple[tuple, tuple]:
     from autopilot.mavlink.mission import MissionItem
 
     def items(n: int, depth: float) -> tuple:
-        return tuple(MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_LOCAL_NED, 1.0, 0.5, 0.0, 0.0,
-                                 10_000 * k, -5_000 * k, depth) for k in range(n))  # fmt: skip
+        return tuple(
+            MissionItem(
+                mavlink.MAV_CMD_NAV_WAYPOINT,
+                mavlink.MAV_FRAME_LOCAL_NED,
+                1.0,
+                0.5,
+                0.0,
+                0.0,
+                10_000 * k,
+                -5_000 * k,
+                depth,
+            )
+            for k in range(n)
+        )
 
     return items(3, 5.0), items(40, 12.0)
 
 
-def load_process(port: int, seconds: float, n_gcs: int, junk_per_s: int, ready, heartbeats, asked, answered) -> None:
+def load_process(
+    port: int, seconds: float, n_gcs: int, junk_per_s: int, ready, heartbeats, asked, answered
+) -> None:
     """`n_gcs` pymavlink ground stations talking to the vehicle's udpin port (a heartbeat a second,
     ten parameter reads a second each) and a junk sender at `junk_per_s` datagrams a second, for
     `seconds`; per station, heartbeats heard and reads asked and answered."""

@@ -29,10 +29,10 @@ from thruster_bus.messages import NODE_STATUS, NodeStatus
 from thruster_bus.transport import Transport
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
-from .procs import (  # noqa: E402
+from .procs import (
     SPAWN,
     N,
     atomic_writer_process,
@@ -65,8 +65,11 @@ def sender_kill(rt_priority: int = 10, timeout_s: float = 60.0) -> SenderKill:
     port = free_udp_port()
     times, realtime = SPAWN.Array("d", 3 * N), SPAWN.Value("b", 0)
     ready, commanded, zeroed, stop, sending = (SPAWN.Event() for _ in range(5))
-    escs = SPAWN.Process(target=esc_process, args=(port, times, ready, commanded, zeroed, stop, rt_priority,
-                                                   realtime), daemon=True)  # fmt: skip
+    escs = SPAWN.Process(
+        target=esc_process,
+        args=(port, times, ready, commanded, zeroed, stop, rt_priority, realtime),
+        daemon=True,
+    )
     escs.start()
     sender = SPAWN.Process(target=sender_process, args=(port, sending), daemon=True)
     try:
@@ -79,8 +82,12 @@ def sender_kill(rt_priority: int = 10, timeout_s: float = 60.0) -> SenderKill:
         kill(sender)
         if not zeroed.wait(5.0):
             raise RuntimeError("some ESC kept its command after the sender died")
-        return SenderKill(kill_at - np.array(times[:N]), np.array(times[N : 2 * N]) - kill_at, bool(realtime.value),
-                          np.array(times[2 * N :]) - kill_at)
+        return SenderKill(
+            kill_at - np.array(times[:N]),
+            np.array(times[N : 2 * N]) - kill_at,
+            bool(realtime.value),
+            np.array(times[2 * N :]) - kill_at,
+        )
     finally:
         stop.set()
         if sender.is_alive():
@@ -128,8 +135,9 @@ def can_log_kill(directory: Path, frames: int = 1000, timeout_s: float = 60.0) -
     path = directory / "can.log"
     port = free_udp_port()
     logged, ready, reached = SPAWN.Value("q", 0), SPAWN.Event(), SPAWN.Event()
-    child = SPAWN.Process(target=can_log_process, args=(str(path), port, logged, ready, reached, frames),
-                          daemon=True)  # fmt: skip
+    child = SPAWN.Process(
+        target=can_log_process, args=(str(path), port, logged, ready, reached, frames), daemon=True
+    )
     child.start()
     tx = Transport(open_bus(BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, port)), [10])
     try:
@@ -157,15 +165,17 @@ def tlog_kill(directory: Path, frames: int = 3000, timeout_s: float = 60.0) -> K
     path = directory / "dive.tlog"
     port, logged, written = SPAWN.Value("i", 0), SPAWN.Value("q", 0), SPAWN.Value("q", 0)
     ready, reached = SPAWN.Event(), SPAWN.Event()
-    child = SPAWN.Process(target=tlog_process, args=(str(path), port, logged, written, ready, reached, frames),
-                          daemon=True)  # fmt: skip
+    child = SPAWN.Process(
+        target=tlog_process, args=(str(path), port, logged, written, ready, reached, frames), daemon=True
+    )
     child.start()
     server = None
     try:
         if not ready.wait(timeout_s):
             raise RuntimeError("the ground station did not start")
-        server = MavlinkServer(StandInVehicle(),
-                               MavlinkConfig(links=(LinkSpec.parse(f"udpout:127.0.0.1:{port.value}"),)))  # fmt: skip
+        server = MavlinkServer(
+            StandInVehicle(), MavlinkConfig(links=(LinkSpec.parse(f"udpout:127.0.0.1:{port.value}"),))
+        )
         now = 0.0
         while not reached.is_set():
             if now > 600.0:
@@ -177,8 +187,13 @@ def tlog_kill(directory: Path, frames: int = 3000, timeout_s: float = 60.0) -> K
         kill(child)
         if server is not None:
             server.close()
-    dump = subprocess.run([sys.executable, str(MAVLOGDUMP), "--dialect", "common", "--no-bad-data", str(path)],
-                          capture_output=True, text=True, timeout=120, check=True)  # fmt: skip
+    dump = subprocess.run(
+        [sys.executable, str(MAVLOGDUMP), "--dialect", "common", "--no-bad-data", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     lines = dump.stdout.splitlines()
     stamps = [ln.split(": ", 1)[0] for ln in lines]
     return Kept(logged.value, len(lines), stamps == sorted(stamps), written.value, path.stat().st_size)
@@ -188,8 +203,9 @@ def rewrite_kill(directory: Path, kill_after: int, timeout_s: float = 60.0) -> b
     """A process rewriting a parameter file and a mission file atomically, killed after
     `kill_after` writes; True if both load, each as one of the two versions written."""
     writes, started, between = SPAWN.Value("q", 0), SPAWN.Event(), SPAWN.Event()
-    child = SPAWN.Process(target=atomic_writer_process, args=(str(directory), writes, started, between, False),
-                          daemon=True)  # fmt: skip
+    child = SPAWN.Process(
+        target=atomic_writer_process, args=(str(directory), writes, started, between, False), daemon=True
+    )
     child.start()
     try:
         if not started.wait(timeout_s):
@@ -206,15 +222,18 @@ def rewrite_kill(directory: Path, kill_after: int, timeout_s: float = 60.0) -> b
         mission = from_wpl((directory / "mission.waypoints").read_text(), "mission.waypoints")
     except (ParamFileError, ValueError, OSError):
         return False
-    same = any(len(mission) == len(m) and all(a.same_as(b) for a, b in zip(mission, m)) for m in mission_versions())
+    same = any(
+        len(mission) == len(m) and all(a.same_as(b) for a, b in zip(mission, m)) for m in mission_versions()
+    )
     return store.to_text() in param_versions() and same
 
 
 def stalled_rename_kill(directory: Path, timeout_s: float = 60.0) -> None:
     """A writer killed between the fsync of its temporary file and the rename."""
     writes, started, between = SPAWN.Value("q", 0), SPAWN.Event(), SPAWN.Event()
-    child = SPAWN.Process(target=atomic_writer_process, args=(str(directory), writes, started, between, True),
-                          daemon=True)  # fmt: skip
+    child = SPAWN.Process(
+        target=atomic_writer_process, args=(str(directory), writes, started, between, True), daemon=True
+    )
     child.start()
     try:
         if not between.wait(timeout_s):
@@ -247,27 +266,65 @@ class Sil:
         """Plant and autopilot in real time (default sensors, 200 Hz) on fresh ports, the autopilot
         to arm in HOLD as soon as it can, streaming MAVLink to this ground station."""
         gcs = mavutil.mavlink_connection("udpin:127.0.0.1:0", dialect="common")
-        common = ["--can-interface", "udp_multicast", "--can-port", str(free_udp_port()), "--sensor-port",
-                  str(free_udp_port()), "--realtime", "--sensors", "default", "--rate", "200"]  # fmt: skip
+        common = [
+            "--can-interface",
+            "udp_multicast",
+            "--can-port",
+            str(free_udp_port()),
+            "--sensor-port",
+            str(free_udp_port()),
+            "--realtime",
+            "--sensors",
+            "default",
+            "--rate",
+            "200",
+        ]
         s = cls(workdir, gcs, common)
         out = (workdir / "autopilot.out").open("w")
         s.autopilot = subprocess.Popen(
-            [sys.executable, "-m", "autopilot.cli", *common, "--arm", "hold", "--surface-calibration", "1.0",
-             "--no-default-links", "--mavlink", f"udpout:127.0.0.1:{gcs.port.getsockname()[1]}"],
-            cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "autopilot.cli",
+                *common,
+                "--arm",
+                "hold",
+                "--surface-calibration",
+                "1.0",
+                "--no-default-links",
+                "--mavlink",
+                f"udpout:127.0.0.1:{gcs.port.getsockname()[1]}",
+            ],
+            cwd=ROOT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
         s.start_plant()
         return s
 
     def arm(self, timeout_s: float = 90.0) -> bool:
         """Wait for a HEARTBEAT with the armed bit."""
-        return self.listen(timeout_s, lambda m: m.get_type() == "HEARTBEAT" and m.type == mavlink.MAV_TYPE_SUBMARINE
-                           and m.base_mode & ARMED) is not None  # fmt: skip
+        return (
+            self.listen(
+                timeout_s,
+                lambda m: (
+                    m.get_type() == "HEARTBEAT"
+                    and m.type == mavlink.MAV_TYPE_SUBMARINE
+                    and m.base_mode & ARMED
+                ),
+            )
+            is not None
+        )
 
     def start_plant(self) -> None:
         self.plants += 1
         out = (self.workdir / f"plant{self.plants}.out").open("w")
-        self.plant = subprocess.Popen([sys.executable, "-m", "sil_plant.cli", *self.common, "--truth-port", "0"],
-                                      cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)  # fmt: skip
+        self.plant = subprocess.Popen(
+            [sys.executable, "-m", "sil_plant.cli", *self.common, "--truth-port", "0"],
+            cwd=ROOT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
 
     def listen(self, seconds: float, until=lambda m: False) -> mavlink.MAVLink_message | None:
         """Record what the vehicle says for `seconds` or until a message matches."""
@@ -292,8 +349,6 @@ class Sil:
         self.gcs.close()
 
 
-
-
 def plant_kill(workdir: Path) -> tuple[float, bool]:
     """The SIL armed in HOLD; SIGKILL the plant: ms until the failsafe STATUSTEXT; then a plant
     restarted: whether the failsafe clears within 20 s."""
@@ -309,7 +364,9 @@ def plant_kill(workdir: Path) -> tuple[float, bool]:
         s.listen(2.0)
         after = [t - killed for t, text in s.texts(killed) if text.startswith("Failsafe: ")]
         s.start_plant()
-        cleared = s.listen(10.0, lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("Failsafe cleared"))
+        cleared = s.listen(
+            10.0, lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("Failsafe cleared")
+        )
         return (after[0] * 1e3 if after else math.nan), cleared is not None
     finally:
         s.close()

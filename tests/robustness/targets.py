@@ -145,17 +145,28 @@ def _command_name(command: int) -> str:
 class MavlinkTarget:
     """A MavlinkServer checked after every message (see the module docstring)."""
 
-    def __init__(self, signed: bool = False, genuine_share: float = 0.25, param_file: Path | None = None,
-                 mission_file: Path | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        signed: bool = False,
+        genuine_share: float = 0.25,
+        param_file: Path | None = None,
+        mission_file: Path | None = None,
+    ) -> None:
         self.vehicle = StandInVehicle()
         self.gcs = udp_socket()  # the ground station the vehicle streams to: heartbeats counted here
         self.gcs.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # fuzzed stream rates reach 100 Hz
         self._heartbeats = 0
-        self.sink = udp_socket()  # answers to the fuzzer's datagrams (never read; the kernel drops the overflow)
+        self.sink = (
+            udp_socket()
+        )  # answers to the fuzzer's datagrams (never read; the kernel drops the overflow)
         self.sink_address = self.sink.getsockname()
-        links = (LinkSpec.parse(f"udpout:127.0.0.1:{self.gcs.getsockname()[1]}"), LinkSpec.parse("udpin:127.0.0.1:0"))
-        self.server = MavlinkServer(self.vehicle, MavlinkConfig(links=links, param_file=param_file,
-                                                                mission_file=mission_file))  # fmt: skip
+        links = (
+            LinkSpec.parse(f"udpout:127.0.0.1:{self.gcs.getsockname()[1]}"),
+            LinkSpec.parse("udpin:127.0.0.1:0"),
+        )
+        self.server = MavlinkServer(
+            self.vehicle, MavlinkConfig(links=links, param_file=param_file, mission_file=mission_file)
+        )
         self.signed = signed
         if signed:
             self.server.signing.set_key(KEY)
@@ -183,7 +194,9 @@ class MavlinkTarget:
     def feed(self, data: bytes, link: int = 1) -> None:
         """One datagram, as link `link` would hand it to the server (no socket involved)."""
         self.inputs_fed += 1
-        self.server._receive(self.server.links[link], self.server.codecs[link], self.sink_address, data, self.now)
+        self.server._receive(
+            self.server.links[link], self.server.codecs[link], self.sink_address, data, self.now
+        )
 
     def step(self, dt: float = LOOP_DT_S) -> None:
         """One loop tick: advance the clock and poll; confirm pending fault injections (alternately
@@ -201,7 +214,9 @@ class MavlinkTarget:
             n, self._heartbeats = self._heartbeats, 0
             self.heartbeat_windows.append(n)
             if n != 1:
-                raise Violation(f"{n} HEARTBEATs in the simulated second before t = {self.now:.3f} s (expected 1)")
+                raise Violation(
+                    f"{n} HEARTBEATs in the simulated second before t = {self.now:.3f} s (expected 1)"
+                )
 
     def run(self, rng, inputs: int) -> None:
         """`inputs` fuzz inputs, a poll after each, on both links."""
@@ -218,9 +233,18 @@ class MavlinkTarget:
     # --- the oracle ------------------------------------------------------------------------------
     def state(self) -> VehicleState:
         v = self.vehicle
-        return VehicleState(self.store.version, self.server.mission, v.armed,
-                            v.mode, v.mission_seq, tuple(sorted(v.calls.items())), len(v.motor_tests),
-                            len(v.missions), len(v.failsafe_events), self.server.signing.state.secret_key)  # fmt: skip
+        return VehicleState(
+            self.store.version,
+            self.server.mission,
+            v.armed,
+            v.mode,
+            v.mission_seq,
+            tuple(sorted(v.calls.items())),
+            len(v.motor_tests),
+            len(v.missions),
+            len(v.failsafe_events),
+            self.server.signing.state.secret_key,
+        )
 
     def params(self) -> tuple[float, ...]:
         return tuple(self.store.raw(i) for i in range(len(self.store)))
@@ -261,8 +285,9 @@ class MavlinkTarget:
         s = self.server
         mid = msg.get_msgId()
         diff = b.differences(a)
-        elsewhere = (getattr(msg, "target_system", 0) not in (0, s.system_id)
-                     or getattr(msg, "target_component", 0) not in (0, s.component_id))  # fmt: skip
+        elsewhere = getattr(msg, "target_system", 0) not in (0, s.system_id) or getattr(
+            msg, "target_component", 0
+        ) not in (0, s.component_id)
         if elsewhere or (msg.get_srcSystem(), msg.get_srcComponent()) == (s.system_id, s.component_id):
             raise Violation(f"a message for someone else (or from our own id) changed {diff}")
         if a.key != b.key:
@@ -283,20 +308,29 @@ class MavlinkTarget:
             raise Violation(f"armed/mode changed without a vehicle call: {diff}")
         if a.mission_seq != b.mission_seq:
             allowed = mid == M.MAVLINK_MSG_ID_MISSION_SET_CURRENT or (
-                mid in COMMANDS and msg.command in (M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_MISSION_START))
+                mid in COMMANDS and msg.command in (M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_MISSION_START)
+            )
             if not allowed or not 0 <= a.mission_seq < len(a.mission):
                 raise Violation(f"mission item {a.mission_seq} made current (mission of {len(a.mission)})")
 
-    def _judge_params(self, msg: mavlink.MAVLink_message, b: VehicleState, old: tuple[float, ...],
-                      new: tuple[float, ...]) -> None:  # fmt: skip
+    def _judge_params(
+        self, msg: mavlink.MAVLink_message, b: VehicleState, old: tuple[float, ...], new: tuple[float, ...]
+    ) -> None:
         changed = [i for i, (x, y) in enumerate(zip(old, new)) if x != y]
         if msg.get_msgId() == M.MAVLINK_MSG_ID_PARAM_SET:
             i = self.store.index_of(msg.param_id)
             d = self.store.registry[i] if i >= 0 else None
-            if (d is not None and changed == [i] and msg.param_type == M.MAV_PARAM_TYPE_REAL32
-                    and self.store.check(d, msg.param_value) == "" and math.isfinite(new[i])):  # fmt: skip
+            if (
+                d is not None
+                and changed == [i]
+                and msg.param_type == M.MAV_PARAM_TYPE_REAL32
+                and self.store.check(d, msg.param_value) == ""
+                and math.isfinite(new[i])
+            ):
                 return
-            raise Violation(f"PARAM_SET {msg.param_id!r}={msg.param_value!r} type {msg.param_type} changed {changed}")
+            raise Violation(
+                f"PARAM_SET {msg.param_id!r}={msg.param_value!r} type {msg.param_type} changed {changed}"
+            )
         if msg.get_msgId() in COMMANDS and msg.command == M.MAV_CMD_PREFLIGHT_STORAGE and not b.armed:
             p = CommandArgs.from_message(msg).params
             if p[0] == 2.0 and new == self.defaults:
@@ -318,12 +352,15 @@ class MavlinkTarget:
             if not (msg.seq < len(items) and items[msg.seq].same_as(item)):
                 raise Violation(f"the last item received is not the one stored at {msg.seq}")
             return
-        cleared = (mid == M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL and msg.mission_type in (0, M.MAV_MISSION_TYPE_ALL)) or (
-            mid == M.MAVLINK_MSG_ID_MISSION_COUNT and msg.count == 0 and msg.mission_type == 0)
+        cleared = (
+            mid == M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL and msg.mission_type in (0, M.MAV_MISSION_TYPE_ALL)
+        ) or (mid == M.MAVLINK_MSG_ID_MISSION_COUNT and msg.count == 0 and msg.mission_type == 0)
         if not (cleared and items == ()):
             raise Violation(f"{msg.get_type()} replaced the mission")
 
-    def _judge_command(self, msg: mavlink.MAVLink_message, b: VehicleState, a: VehicleState, called: set[str]) -> None:
+    def _judge_command(
+        self, msg: mavlink.MAVLink_message, b: VehicleState, a: VehicleState, called: set[str]
+    ) -> None:
         if msg.get_msgId() not in COMMANDS:
             raise Violation(f"{msg.get_type()} made vehicle calls {called}")
         args = CommandArgs.from_message(msg)
@@ -332,9 +369,14 @@ class MavlinkTarget:
         rules = {
             "arm": cmd == M.MAV_CMD_COMPONENT_ARM_DISARM and p[0] == 1.0,
             "disarm": cmd == M.MAV_CMD_COMPONENT_ARM_DISARM and p[0] == 0.0,
-            "set_mode": cmd == M.MAV_CMD_DO_SET_MODE and math.isfinite(p[0]) and int(p[0]) & 1 == 1
-            and p[1] in tuple(float(m) for m in FlightMode) and a.mode == FlightMode(int(p[1])),
-            "start_mission": cmd == M.MAV_CMD_MISSION_START and len(a.mission) > 0 and 0 <= p[0] < len(a.mission),
+            "set_mode": cmd == M.MAV_CMD_DO_SET_MODE
+            and math.isfinite(p[0])
+            and int(p[0]) & 1 == 1
+            and p[1] in tuple(float(m) for m in FlightMode)
+            and a.mode == FlightMode(int(p[1])),
+            "start_mission": cmd == M.MAV_CMD_MISSION_START
+            and len(a.mission) > 0
+            and 0 <= p[0] < len(a.mission),
             "inject_failure": cmd == M.MAV_CMD_INJECT_FAILURE and self._injection_ok(b),
         }
         for call in called:
@@ -342,9 +384,16 @@ class MavlinkTarget:
                 raise Violation(f"{name} {p} made the call {call!r}")
         if a.motor_tests != b.motor_tests:
             t = v.motor_tests[-1]
-            ok = (cmd == M.MAV_CMD_DO_MOTOR_TEST and not b.armed and a.motor_tests == b.motor_tests + 1
-                  and 1 <= t.thruster <= N_THRUSTERS and 1 <= t.count <= N_THRUSTERS - t.thruster + 1
-                  and math.isfinite(t.command) and -1.0 <= t.command <= 1.0 and 0.0 < t.duration_s <= 30.0)  # fmt: skip
+            ok = (
+                cmd == M.MAV_CMD_DO_MOTOR_TEST
+                and not b.armed
+                and a.motor_tests == b.motor_tests + 1
+                and 1 <= t.thruster <= N_THRUSTERS
+                and 1 <= t.count <= N_THRUSTERS - t.thruster + 1
+                and math.isfinite(t.command)
+                and -1.0 <= t.command <= 1.0
+                and 0.0 < t.duration_s <= 30.0
+            )
             if not ok:
                 raise Violation(f"{name} {p} made the motor test {t}")
         if a.armed != b.armed and not called & {"arm", "disarm"}:
@@ -355,9 +404,14 @@ class MavlinkTarget:
         if self._params[idx] != 1.0 or not self.vehicle.injections:
             return False
         request, _ = self.vehicle.injections[-1]
-        return (0 < len(request.thrusters) <= N_THRUSTERS and all(1 <= k <= N_THRUSTERS for k in request.thrusters)
-                and isinstance(request.kind, FailureType) and 0.0 <= request.severity <= 1.0
-                and math.isfinite(request.time_constant_s) and request.time_constant_s > 0.0)  # fmt: skip
+        return (
+            0 < len(request.thrusters) <= N_THRUSTERS
+            and all(1 <= k <= N_THRUSTERS for k in request.thrusters)
+            and isinstance(request.kind, FailureType)
+            and 0.0 <= request.severity <= 1.0
+            and math.isfinite(request.time_constant_s)
+            and request.time_constant_s > 0.0
+        )
 
 
 # --- sensor link ----------------------------------------------------------------------------------
@@ -400,7 +454,11 @@ class SensorLinkTarget:
             outcome = f.feed(_at(r, self.now))
             self.outcomes[outcome.name] = self.outcomes.get(outcome.name, 0) + 1
         est = f.estimate()
-        if not (np.isfinite(est.eta).all() and np.isfinite(est.eta_dot).all() and np.isfinite(est.covariance).all()):
+        if not (
+            np.isfinite(est.eta).all()
+            and np.isfinite(est.eta_dot).all()
+            and np.isfinite(est.covariance).all()
+        ):
             if est.healthy:
                 raise Violation(f"a non-finite estimate reported healthy after {records}: {est}")
             self.diverged += 1  # the filter's defined reaction: unhealthy (the autopilot surfaces)
@@ -443,9 +501,16 @@ class CheckedBackend:
     def telemetry(self, index: int):
         return self.inner.telemetry(index)
 
-    def set_fault(self, index: int, kind: int, loss: float, tau_s: float, period_s: float, duty: float) -> None:
-        for name, value in (("FAULT_LOSS", loss), ("FAULT_TAU", tau_s), ("FAULT_PERIOD", period_s),
-                            ("FAULT_DUTY", duty), ("FAULT_TYPE", kind)):  # fmt: skip
+    def set_fault(
+        self, index: int, kind: int, loss: float, tau_s: float, period_s: float, duty: float
+    ) -> None:
+        for name, value in (
+            ("FAULT_LOSS", loss),
+            ("FAULT_TAU", tau_s),
+            ("FAULT_PERIOD", period_s),
+            ("FAULT_DUTY", duty),
+            ("FAULT_TYPE", kind),
+        ):
             lo, hi = ESC_RANGES[name]
             if not (math.isfinite(value) and lo <= value <= hi):
                 raise Violation(f"ESC backend got fault {name} = {value!r}")
@@ -456,15 +521,24 @@ class CheckedBackend:
 class CanTarget:
     """ESC nodes and the commander on one virtual bus, fuzzed from a third node (see module doc)."""
 
-    def __init__(self, channel: str, seed: int = 0, esc_bus: can.BusABC | None = None,
-                 autopilot_bus: can.BusABC | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        channel: str,
+        seed: int = 0,
+        esc_bus: can.BusABC | None = None,
+        autopilot_bus: can.BusABC | None = None,
+    ) -> None:
         """`esc_bus`, `autopilot_bus`: the nodes' connections (default: the virtual `channel`)."""
         self.t = 0.0
         clock = self.clock
         self.tx = can.Bus(interface="virtual", channel=channel)
         self.backend = CheckedBackend()
-        self.escs = SimulatedEscs(esc_bus or can.Bus(interface="virtual", channel=channel), self.backend, clock=clock)
-        self.commander = ThrusterCommander(autopilot_bus or can.Bus(interface="virtual", channel=channel), clock=clock)
+        self.escs = SimulatedEscs(
+            esc_bus or can.Bus(interface="virtual", channel=channel), self.backend, clock=clock
+        )
+        self.commander = ThrusterCommander(
+            autopilot_bus or can.Bus(interface="virtual", channel=channel), clock=clock
+        )
         self.inputs = CanInputs()
         self._rng = np.random.default_rng(seed)
         self.frames_fed = 0
@@ -519,8 +593,9 @@ class CanTarget:
             raise Violation(f"health weights {w}")
         for k in range(N_THRUSTERS):
             st = self.commander.state(k)
-            if not isinstance(st.health, ThrusterHealth) or not (math.isnan(st.delivered_ratio)
-                                                                  or math.isfinite(st.delivered_ratio)):  # fmt: skip
+            if not isinstance(st.health, ThrusterHealth) or not (
+                math.isnan(st.delivered_ratio) or math.isfinite(st.delivered_ratio)
+            ):
                 raise Violation(f"ESC {k} state {st}")
 
     def close(self) -> None:
@@ -534,9 +609,16 @@ class LossyBus(can.BusABC):
     `drop` (every one while clock() < `silent_until`), repeated with `repeat`, or held back behind
     the next one with `reorder`. Receiving passes straight through."""
 
-    def __init__(self, inner: can.BusABC, rng: np.random.Generator, drop: float = 0.0, repeat: float = 0.0,
-                 reorder: float = 0.0, only: Callable[[can.Message], bool] = lambda m: True,
-                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+    def __init__(
+        self,
+        inner: can.BusABC,
+        rng: np.random.Generator,
+        drop: float = 0.0,
+        repeat: float = 0.0,
+        reorder: float = 0.0,
+        only: Callable[[can.Message], bool] = lambda m: True,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.inner, self.rng, self.only, self.clock = inner, rng, only, clock
         self.drop, self.repeat, self.reorder = drop, repeat, reorder
         self.held: can.Message | None = None
@@ -581,7 +663,9 @@ class LossyRig(CanTarget):
     def __init__(self, channel: str, to_escs: dict, to_autopilot: dict) -> None:
         rng = np.random.default_rng(17)
         self.down = LossyBus(can.Bus(interface="virtual", channel=channel), rng, clock=self.clock, **to_escs)
-        self.up = LossyBus(can.Bus(interface="virtual", channel=channel), rng, clock=self.clock, **to_autopilot)
+        self.up = LossyBus(
+            can.Bus(interface="virtual", channel=channel), rng, clock=self.clock, **to_autopilot
+        )
         super().__init__(channel, esc_bus=self.up, autopilot_bus=self.down)
 
     def run(self, seconds: float) -> None:

@@ -19,8 +19,13 @@ from thruster_bus.transport import RxError
 
 from .targets import CanTarget
 
-CI = settings(derandomize=True, deadline=None, database=None, max_examples=80,
-              suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+CI = settings(
+    derandomize=True,
+    deadline=None,
+    database=None,
+    max_examples=80,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 SEEDS = st.integers(0, 2**64 - 1).map(random.Random)  # one seeded run of inputs per example
 INPUTS_PER_EXAMPLE = 60
 CHANNELS = itertools.count()  # a virtual bus of its own per example
@@ -70,7 +75,9 @@ def test_lost_repeated_and_reordered_frames_never_mix_two_commands(request):
         target.close()
 
 
-@pytest.mark.parametrize("bad", [np.full(8, math.nan), np.r_[np.zeros(7), math.inf], np.zeros(7), np.zeros((2, 8))])
+@pytest.mark.parametrize(
+    "bad", [np.full(8, math.nan), np.r_[np.zeros(7), math.inf], np.zeros(7), np.zeros((2, 8))]
+)
 def test_the_commander_refuses_a_command_it_cannot_send(bad, request):
     bus = can.Bus(interface="virtual", channel=request.node.name)
     listener = can.Bus(interface="virtual", channel=request.node.name)

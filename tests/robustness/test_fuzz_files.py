@@ -19,8 +19,13 @@ from autopilot.params_store import ParamFileError, ParamStore
 from .inputs import mission_text, param_text
 from .targets import check_mission_text, check_param_text
 
-CI = settings(derandomize=True, deadline=None, database=None, max_examples=300,
-              suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+CI = settings(
+    derandomize=True,
+    deadline=None,
+    database=None,
+    max_examples=300,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 SEEDS = st.integers(0, 2**64 - 1).map(random.Random)
 
 
@@ -58,11 +63,18 @@ def _wpl(*rows: str) -> str:
 GOOD_ROW = "0\t0\t1\t16\t0\t1\t0\tnan\t1.5\t-2.0\t3.0\t1"
 HOSTILE_MISSIONS = [
     ("no header", "0\t0\t1\t16\t0\t1\t0\tnan\t1\t2\t3\t1\n", "not a mission file"),
-    ("too many items", _wpl(*[GOOD_ROW.replace("0\t", f"{k}\t", 1) for k in range(MAX_MISSION_ITEMS + 1)]),
-     f"more than the {MAX_MISSION_ITEMS}"),
+    (
+        "too many items",
+        _wpl(*[GOOD_ROW.replace("0\t", f"{k}\t", 1) for k in range(MAX_MISSION_ITEMS + 1)]),
+        f"more than the {MAX_MISSION_ITEMS}",
+    ),
     ("NaN position", _wpl("0\t0\t1\t16\t0\t1\t0\tnan\tnan\t2\t3\t1"), "x and y must be finite"),
     ("infinite depth", _wpl("0\t0\t1\t16\t0\t1\t0\tnan\t1\t2\tinf\t1"), "INVALID_PARAM7"),
-    ("a position too far to hold", _wpl("0\t0\t1\t16\t0\t1\t0\tnan\t1e308\t2\t3\t1"), "line 2: x and y must be finite"),
+    (
+        "a position too far to hold",
+        _wpl("0\t0\t1\t16\t0\t1\t0\tnan\t1e308\t2\t3\t1"),
+        "line 2: x and y must be finite",
+    ),
     ("a word for a number", _wpl("0\t0\t1\t16\t0\t1\t0\tnan\tnorth\t2\t3\t1"), "not a number"),
     ("a float for the command", _wpl("0\t0\t1\t16.5\t0\t1\t0\tnan\t1\t2\t3\t1"), "not a number"),
     ("eleven columns", _wpl("0\t0\t1\t16\t0\t1\t0\tnan\t1\t2\t3"), "expected 12 columns"),
@@ -109,9 +121,16 @@ def test_a_binary_parameter_file_is_refused(tmp_path):
         ParamStore().load_file(path)
 
 
-@pytest.mark.parametrize(("content", "why"), [(b"", "0 bytes"), (b"zz" * 32, "not hexadecimal"),
-                                              (b"00" * 31, "31 bytes"), (b"\xff" * 64, "not hexadecimal"),
-                                              (b"ab" * 10_000, "10000 bytes")])  # fmt: skip
+@pytest.mark.parametrize(
+    ("content", "why"),
+    [
+        (b"", "0 bytes"),
+        (b"zz" * 32, "not hexadecimal"),
+        (b"00" * 31, "31 bytes"),
+        (b"\xff" * 64, "not hexadecimal"),
+        (b"ab" * 10_000, "10000 bytes"),
+    ],
+)
 def test_hostile_key_files_stop_the_vehicle_from_starting(content, why, tmp_path):
     path = tmp_path / "signing.key"
     path.write_bytes(content)
@@ -126,8 +145,12 @@ def test_at_start_hostile_files_leave_defaults_and_no_mission_and_say_so(tmp_pat
     params.write_text("PPA_K2 2.5\nSYS_FAILURE_EN nan\n")
     mission.write_bytes(WPL_HEADER.encode() + b"\n0\t0\t1\t16\t0\t1\t0\tnan\t1e308\t2\t3\t1\n")
     gcs = Gcs("udpin:127.0.0.1:0")
-    server = MavlinkServer(StandInVehicle(), MavlinkConfig(links=(LinkSpec.parse(f"udpout:127.0.0.1:{gcs.port}"),),
-                                                          param_file=params, mission_file=mission))  # fmt: skip
+    server = MavlinkServer(
+        StandInVehicle(),
+        MavlinkConfig(
+            links=(LinkSpec.parse(f"udpout:127.0.0.1:{gcs.port}"),), param_file=params, mission_file=mission
+        ),
+    )
     try:
         store = ParamStore()
         assert [server.params.raw(i) for i in range(len(store))] == [store.raw(i) for i in range(len(store))]
@@ -137,7 +160,9 @@ def test_at_start_hostile_files_leave_defaults_and_no_mission_and_say_so(tmp_pat
         while (m := gcs.recv()) is not None:
             if m.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
                 texts.append(m.text)
-        assert any("Parameter file refused" in t for t in texts) and any("Mission file refused" in t for t in texts)
+        assert any("Parameter file refused" in t for t in texts) and any(
+            "Mission file refused" in t for t in texts
+        )
     finally:
         server.close()
         gcs.close()

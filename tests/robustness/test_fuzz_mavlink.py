@@ -15,8 +15,13 @@ from autopilot.mavlink.harness import Bench, mavlink
 from .inputs import random_message
 from .targets import MavlinkTarget, Violation, count_heartbeats, drain
 
-CI = settings(derandomize=True, deadline=None, database=None, max_examples=150,
-              suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+CI = settings(
+    derandomize=True,
+    deadline=None,
+    database=None,
+    max_examples=150,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 # Each example is a run of inputs drawn from one seeded RNG (a long sequence is more than
 # hypothesis's entropy buffer holds); hypothesis picks and reports the seeds.
 SEEDS = st.integers(0, 2**64 - 1).map(random.Random)
@@ -57,8 +62,7 @@ def test_without_the_key_nothing_is_accepted_at_all(rng):
 
 
 @settings(CI, max_examples=40)
-@given(SEEDS, st.sampled_from(sorted(mavlink.mavlink_map)),
-       st.integers(2, 255), st.integers(2, 255))  # fmt: skip
+@given(SEEDS, st.sampled_from(sorted(mavlink.mavlink_map)), st.integers(2, 255), st.integers(2, 255))
 def test_messages_for_another_vehicle_change_nothing(rng, msg_id, system, component):
     target = MavlinkTarget()
     try:
@@ -128,7 +132,10 @@ def test_poll_reads_a_bounded_number_of_datagrams_per_link():
             counts.append(link.received - before)
         assert counts[: -(-n // budget)] == [budget] * (n // budget) + [n % budget]
         assert sum(counts) == n
-        assert target.server.stats.refusals(Refusal.MALFORMED) + target.server.stats.refusals(Refusal.TRUNCATED) > 0
+        assert (
+            target.server.stats.refusals(Refusal.MALFORMED) + target.server.stats.refusals(Refusal.TRUNCATED)
+            > 0
+        )
     finally:
         sender.close()
         target.close()
@@ -139,8 +146,9 @@ def test_the_oracle_catches_a_change_no_message_may_make():
     is caught."""
     target = MavlinkTarget()
     try:
-        target.server._handlers[mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST] = (
-            lambda m, p, t: target.server.params.set("SYS_FAILURE_EN", 1))
+        target.server._handlers[mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST] = lambda m, p, t: (
+            target.server.params.set("SYS_FAILURE_EN", 1)
+        )
         enc = mavlink.MAVLink(None, 255, 190)
         try:
             target.feed(enc.param_request_list_encode(1, 1).pack(enc))
@@ -160,8 +168,11 @@ def test_an_interval_message_interval_cannot_carry_is_denied():
     try:
         g = b.gcs[0]
         attitude = mavlink.MAVLINK_MSG_ID_ATTITUDE
-        for interval, result in ((1e12, mavlink.MAV_RESULT_DENIED), (3e9, mavlink.MAV_RESULT_DENIED),
-                                 (2e9, mavlink.MAV_RESULT_ACCEPTED)):  # fmt: skip
+        for interval, result in (
+            (1e12, mavlink.MAV_RESULT_DENIED),
+            (3e9, mavlink.MAV_RESULT_DENIED),
+            (2e9, mavlink.MAV_RESULT_ACCEPTED),
+        ):
             g.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, interval)
             assert b.expect(g, mavlink.MAVLINK_MSG_ID_COMMAND_ACK).result == result
         g.command_long(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, attitude)

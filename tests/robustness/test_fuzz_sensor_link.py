@@ -27,8 +27,13 @@ from .targets import SensorLinkTarget, Violation
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 
-CI = settings(derandomize=True, deadline=None, database=None, max_examples=60,
-              suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+CI = settings(
+    derandomize=True,
+    deadline=None,
+    database=None,
+    max_examples=60,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 SEEDS = st.integers(0, 2**64 - 1).map(random.Random)
 
 
@@ -90,11 +95,15 @@ def test_datagrams_through_the_real_socket(junk, rng):
 def _flying(sensors: str) -> Loopback:
     """The app and the plant in lockstep (sil_plant.loopback: the real sensor link over UDP), armed
     in AUTO on the paper's spiral, as tests/test_sil_e2e.py sets them up."""
-    sc = load_scenario(SCENARIOS / ("paper_abrupt.toml" if sensors == "perfect" else "default_usbl_outage.toml"))
+    sc = load_scenario(
+        SCENARIOS / ("paper_abrupt.toml" if sensors == "perfect" else "default_usbl_outage.toml")
+    )
     perfect = sensors == "perfect"
-    app = AutopilotConfig(rate_hz=400.0 if perfect else 200.0,
-                          estimator=EstimatorKind.PERFECT if perfect else EstimatorKind.NAV_FILTER,
-                          gains=PPATCGains() if perfect else PPATCGains(funnel=estimator_funnel()))  # fmt: skip
+    app = AutopilotConfig(
+        rate_hz=400.0 if perfect else 200.0,
+        estimator=EstimatorKind.PERFECT if perfect else EstimatorKind.NAV_FILTER,
+        gains=PPATCGains() if perfect else PPATCGains(funnel=estimator_funnel()),
+    )
     lb = Loopback(replace(sc.plant, faults=()), app, (), SensorLinkConfig(surface_calibration_s=1.0))
     lb.app.mission_changed(paper_spiral_items(1.0)[0 if perfect else 1 :])
     lb.app.autostart = FlightMode.AUTO

@@ -137,8 +137,9 @@ def test_in_lockstep_the_flight_under_load_is_the_quiet_flight_bit_for_bit(tmp_p
     quiet = run_scenario(sc, tmp_path / "quiet", extra_links=links)
     heard, asked, answered = (SPAWN.Array("q", N_GCS) for _ in range(3))
     ready = SPAWN.Event()
-    load = SPAWN.Process(target=load_process, args=(port, 600.0, N_GCS, JUNK_PER_S, ready, heard, asked, answered),
-                         daemon=True)  # fmt: skip
+    load = SPAWN.Process(
+        target=load_process, args=(port, 600.0, N_GCS, JUNK_PER_S, ready, heard, asked, answered), daemon=True
+    )
     load.start()
     try:
         assert ready.wait(60.0), "the load process did not start"

@@ -76,6 +76,7 @@ def test_a_failed_rename_keeps_the_old_file_and_says_so(tmp_path, monkeypatch):
     old_params, old_mission = params.read_text(), mission.read_text()
     server = MavlinkServer(StandInVehicle(), MavlinkConfig(links=(), param_file=params, mission_file=mission))
     try:
+
         def refuse(src, dst):
             raise OSError(28, "No space left on device")
 

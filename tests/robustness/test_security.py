@@ -34,16 +34,37 @@ from .inputs import KEY, WRONG_KEY
 ROOT = Path(__file__).resolve().parents[2]
 ARM, SET_MODE = mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE
 INJECT = mavlink.MAV_CMD_INJECT_FAILURE
-ITEMS = (MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_LOCAL_NED, 0.0, 0.5, 0.0, 0.0, 10_000, 0, 5.0),
-         MissionItem(mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_LOCAL_NED, 0.0, 0.5, 0.0, 0.0, 0, 10_000, 6.0))
+ITEMS = (
+    MissionItem(
+        mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_LOCAL_NED, 0.0, 0.5, 0.0, 0.0, 10_000, 0, 5.0
+    ),
+    MissionItem(
+        mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_LOCAL_NED, 0.0, 0.5, 0.0, 0.0, 0, 10_000, 6.0
+    ),
+)
 
 
 def _mission_frames(g: Gcs) -> None:
     """A whole upload sent blind (an attacker does not wait for the vehicle's requests)."""
     g.mav.mission_count_send(1, 1, len(ITEMS), 0)
     for seq, it in enumerate(ITEMS):
-        g.mav.mission_item_int_send(1, 1, seq, it.frame, it.command, 0, 1, it.param1, it.param2, it.param3,
-                                    it.param4, it.x, it.y, it.z, 0)  # fmt: skip
+        g.mav.mission_item_int_send(
+            1,
+            1,
+            seq,
+            it.frame,
+            it.command,
+            0,
+            1,
+            it.param1,
+            it.param2,
+            it.param3,
+            it.param4,
+            it.x,
+            it.y,
+            it.z,
+            0,
+        )
 
 
 @dataclass(frozen=True)
@@ -59,22 +80,47 @@ class Request:
 
 
 REQUESTS = [
-    Request("arm", lambda g: g.command_long(ARM, 1), 1, lambda b: b.vehicle.armed,
-            lambda b, g: g.command_long(ARM, 1), lambda b, g: g.command_long(ARM, 0)),
-    Request("mode", lambda g: g.command_long(SET_MODE, 1, FlightMode.AUTO), 1, lambda b: b.vehicle.mode,
-            lambda b, g: g.command_long(SET_MODE, 1, FlightMode.AUTO),
-            lambda b, g: g.command_long(SET_MODE, 1, FlightMode.HOLD)),
-    Request("parameter set",
-            lambda g: g.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 3.0, mavlink.MAV_PARAM_TYPE_REAL32), 1,
-            lambda b: b.server.params.get(P.FS_GCS_ENABLE),
-            lambda b, g: g.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 3.0, mavlink.MAV_PARAM_TYPE_REAL32),
-            lambda b, g: g.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 0.0, mavlink.MAV_PARAM_TYPE_REAL32)),
-    Request("mission write", _mission_frames, 1 + len(ITEMS), lambda b: b.server.mission,
-            lambda b, g: b.upload(g, ITEMS), lambda b, g: g.mav.mission_clear_all_send(1, 1, 0)),
-    Request("fault injection", lambda g: g.command_long(INJECT, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, 1, 3), 1,
-            lambda b: b.vehicle.calls.get("inject_failure", 0),
-            lambda b, g: g.command_long(INJECT, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, 1, 3), None),
-]  # fmt: skip
+    Request(
+        "arm",
+        lambda g: g.command_long(ARM, 1),
+        1,
+        lambda b: b.vehicle.armed,
+        lambda b, g: g.command_long(ARM, 1),
+        lambda b, g: g.command_long(ARM, 0),
+    ),
+    Request(
+        "mode",
+        lambda g: g.command_long(SET_MODE, 1, FlightMode.AUTO),
+        1,
+        lambda b: b.vehicle.mode,
+        lambda b, g: g.command_long(SET_MODE, 1, FlightMode.AUTO),
+        lambda b, g: g.command_long(SET_MODE, 1, FlightMode.HOLD),
+    ),
+    Request(
+        "parameter set",
+        lambda g: g.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 3.0, mavlink.MAV_PARAM_TYPE_REAL32),
+        1,
+        lambda b: b.server.params.get(P.FS_GCS_ENABLE),
+        lambda b, g: g.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 3.0, mavlink.MAV_PARAM_TYPE_REAL32),
+        lambda b, g: g.mav.param_set_send(1, 1, b"FS_GCS_ENABLE", 0.0, mavlink.MAV_PARAM_TYPE_REAL32),
+    ),
+    Request(
+        "mission write",
+        _mission_frames,
+        1 + len(ITEMS),
+        lambda b: b.server.mission,
+        lambda b, g: b.upload(g, ITEMS),
+        lambda b, g: g.mav.mission_clear_all_send(1, 1, 0),
+    ),
+    Request(
+        "fault injection",
+        lambda g: g.command_long(INJECT, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, 1, 3),
+        1,
+        lambda b: b.vehicle.calls.get("inject_failure", 0),
+        lambda b, g: g.command_long(INJECT, mavlink.FAILURE_UNIT_SYSTEM_MOTOR, 1, 3),
+        None,
+    ),
+]
 
 
 @pytest.fixture
@@ -172,8 +218,16 @@ SIOCGIFADDR = 0x8915
 def test_every_socket_the_vehicle_side_opens_in_process_is_on_loopback(tmp_path):
     before = _socket_inodes()
     port = free_udp_port()
-    server = MavlinkServer(StandInVehicle(), MavlinkConfig(links=(*MavlinkConfig().links,
-                           LinkSpec.parse("udpin:127.0.0.1:0"), LinkSpec.parse("tcpin:127.0.0.1:0"))))  # fmt: skip
+    server = MavlinkServer(
+        StandInVehicle(),
+        MavlinkConfig(
+            links=(
+                *MavlinkConfig().links,
+                LinkSpec.parse("udpin:127.0.0.1:0"),
+                LinkSpec.parse("tcpin:127.0.0.1:0"),
+            )
+        ),
+    )
     sensors = SensorLinkReceiver(SensorLinkConfig(port=0))
     commander = ThrusterCommander(open_bus(BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, port)))
     try:
@@ -213,7 +267,9 @@ def test_the_thruster_bus_takes_no_datagram_from_outside_the_group():
         assert got is not None and ours.recv(0.2) is None  # the group frame only, none of the unicasts
         peer.send(can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=True))
         assert ours.recv(2.0).arbitration_id == 0x100
-        assert [stock.recv(2.0).arbitration_id for _ in range(len(addresses) + 2)][-1] == 0x100  # stock hears us
+        assert [stock.recv(2.0).arbitration_id for _ in range(len(addresses) + 2)][
+            -1
+        ] == 0x100  # stock hears us
         stock.send(can.Message(arbitration_id=0x200, data=b"\x02", is_extended_id=True))
         assert ours.recv(2.0).arbitration_id == 0x200  # and is heard
     finally:
@@ -236,7 +292,9 @@ def host_addresses() -> set[str]:
 
 
 def _start(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    return subprocess.Popen(
+        [sys.executable, *args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
 
 
 def test_the_autopilot_process_listens_on_loopback_only():
@@ -245,10 +303,28 @@ def test_the_autopilot_process_listens_on_loopback_only():
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
     gcs.settimeout(60.0)
-    common = ["--can-interface", "udp_multicast", "--can-port", str(free_udp_port()), "--sensor-port",
-              str(free_udp_port()), "--realtime", "--duration", "60"]
-    proc = _start(["-m", "autopilot.cli", *common, "--mavlink", f"udpout:127.0.0.1:{gcs.getsockname()[1]}",
-                   "--mavlink", "udpin:127.0.0.1:0"])  # fmt: skip
+    common = [
+        "--can-interface",
+        "udp_multicast",
+        "--can-port",
+        str(free_udp_port()),
+        "--sensor-port",
+        str(free_udp_port()),
+        "--realtime",
+        "--duration",
+        "60",
+    ]
+    proc = _start(
+        [
+            "-m",
+            "autopilot.cli",
+            *common,
+            "--mavlink",
+            f"udpout:127.0.0.1:{gcs.getsockname()[1]}",
+            "--mavlink",
+            "udpin:127.0.0.1:0",
+        ]
+    )
     try:
         gcs.recv(4096)  # its first heartbeat: every socket is open by now
         opened = inet_sockets(_socket_inodes(proc.pid), proc.pid)
@@ -263,9 +339,23 @@ def test_the_plant_process_listens_on_loopback_only():
     sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sensor.bind(("127.0.0.1", 0))
     sensor.settimeout(60.0)
-    proc = _start(["-m", "sil_plant.cli", "--can-interface", "udp_multicast", "--can-port", str(free_udp_port()),
-                   "--sensor-port", str(sensor.getsockname()[1]), "--realtime", "--truth-port", "0",
-                   "--duration", "60"])  # fmt: skip
+    proc = _start(
+        [
+            "-m",
+            "sil_plant.cli",
+            "--can-interface",
+            "udp_multicast",
+            "--can-port",
+            str(free_udp_port()),
+            "--sensor-port",
+            str(sensor.getsockname()[1]),
+            "--realtime",
+            "--truth-port",
+            "0",
+            "--duration",
+            "60",
+        ]
+    )
     try:
         sensor.recv(65535)  # its first sensor frame: its sockets are open and bound
         opened = inet_sockets(_socket_inodes(proc.pid), proc.pid)

@@ -41,10 +41,15 @@ def test_killing_the_plant_mid_run_the_autopilot_surfaces_and_says_so(sil):
     upto = [text for t, text in failsafe if t <= killed + DETECT_S]
     assert upto and upto[-1].startswith("Failsafe: ") and "stale" in upto[-1], failsafe
     assert not any(text.startswith("Failsafe cleared") for t, text in failsafe if t > killed + DETECT_S)
-    beats = [m for t, m in sil.heard if t > killed + DETECT_S and m.get_type() == "HEARTBEAT"
-             and m.type == mavlink.MAV_TYPE_SUBMARINE]  # fmt: skip
+    beats = [
+        m
+        for t, m in sil.heard
+        if t > killed + DETECT_S and m.get_type() == "HEARTBEAT" and m.type == mavlink.MAV_TYPE_SUBMARINE
+    ]
     assert len(beats) >= 2
-    assert all(m.system_status == mavlink.MAV_STATE_CRITICAL and m.custom_mode == FlightMode.SURFACE for m in beats)
+    assert all(
+        m.system_status == mavlink.MAV_STATE_CRITICAL and m.custom_mode == FlightMode.SURFACE for m in beats
+    )
     offline = {text for t, text in sil.texts(killed) if text.endswith("offline")}
     assert offline == {f"ESC {k} offline" for k in range(1, 9)}  # a node silent 3 s is offline
 
@@ -56,5 +61,7 @@ def test_a_restarted_plant_is_picked_up_again(sil):
         sil.listen(1.0)
     restarted = time.monotonic()
     sil.start_plant()
-    cleared = sil.listen(10.0, lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("Failsafe cleared"))
+    cleared = sil.listen(
+        10.0, lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("Failsafe cleared")
+    )
     assert cleared is not None, sil.texts(restarted)

@@ -49,26 +49,68 @@ def write_mission(path: Path) -> Path:
     return path
 
 
-def run_spiral(workdir: Path, bus_args: tuple[str, ...] = (), mission: Path | None = None,
-               duration_s: float = DURATION_S) -> SpiralRun:
+def run_spiral(
+    workdir: Path, bus_args: tuple[str, ...] = (), mission: Path | None = None, duration_s: float = DURATION_S
+) -> SpiralRun:
     """Both processes to the end of `duration_s` simulated seconds, flying `mission` (default: the
     paper's spiral, written to workdir); AssertionError if either fails."""
     workdir.mkdir(parents=True, exist_ok=True)
     mission = mission or write_mission(workdir / "mission.waypoints")
-    common = ["--sensor-port", str(free_udp_port()), "--sensors", "perfect", "--duration", str(duration_s),
-              "--lockstep", "--rate", str(RATE_HZ), *bus_args]
+    common = [
+        "--sensor-port",
+        str(free_udp_port()),
+        "--sensors",
+        "perfect",
+        "--duration",
+        str(duration_s),
+        "--lockstep",
+        "--rate",
+        str(RATE_HZ),
+        *bus_args,
+    ]
     t0 = time.monotonic()
     procs: list[subprocess.Popen] = []
     try:
         autopilot = subprocess.Popen(
-            [sys.executable, "-m", "autopilot.cli", *common, "--mission", str(mission), "--arm", "auto",
-             "--no-mavlink", "--fault-allocation", "paper", "--log", str(workdir / "autopilot.log")],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "autopilot.cli",
+                *common,
+                "--mission",
+                str(mission),
+                "--arm",
+                "auto",
+                "--no-mavlink",
+                "--fault-allocation",
+                "paper",
+                "--log",
+                str(workdir / "autopilot.log"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=ROOT,
+        )
         procs.append(autopilot)
         plant = subprocess.Popen(
-            [sys.executable, "-m", "sil_plant.cli", *common, "--scenario", str(SCENARIO), "--truth-port", "0",
-             "--record", str(workdir / "truth.log")],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "sil_plant.cli",
+                *common,
+                "--scenario",
+                str(SCENARIO),
+                "--truth-port",
+                "0",
+                "--record",
+                str(workdir / "truth.log"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=ROOT,
+        )
         procs.append(plant)
         plant_out, _ = plant.communicate(timeout=WALL_TIMEOUT_S)
         autopilot_out, _ = autopilot.communicate(timeout=60.0)
@@ -93,12 +135,16 @@ def reference_dir() -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="the short lockstep spiral over udp_multicast (the reference)")
+    parser = argparse.ArgumentParser(
+        description="the short lockstep spiral over udp_multicast (the reference)"
+    )
     parser.add_argument("--reference", action="store_true", required=True)
     parser.parse_args(argv)
     out = reference_dir()
     run = run_spiral(out, ("--can-interface", "udp_multicast", "--can-port", str(free_udp_port())))
-    print(f"sil_spiral: reference over udp_multicast, {len(run.truth)} frames in {run.wall_s:.1f} s wall -> {out}")
+    print(
+        f"sil_spiral: reference over udp_multicast, {len(run.truth)} frames in {run.wall_s:.1f} s wall -> {out}"
+    )
     return 0
 
 

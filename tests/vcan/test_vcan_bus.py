@@ -82,7 +82,11 @@ def test_a_burst_arrives_whole_and_in_order_and_never_back_at_its_sender(vcan_co
     n = 1000
     try:
         for k in range(n):
-            tx.send(can.Message(arbitration_id=0x100000 + k, data=struct.pack("<HB", k, 0xC0), is_extended_id=True))
+            tx.send(
+                can.Message(
+                    arbitration_id=0x100000 + k, data=struct.pack("<HB", k, 0xC0), is_extended_id=True
+                )
+            )
         got = np.full(n + 1, -1)
         count = 0
         while count <= n and (msg := rx.recv(timeout=1.0)) is not None:

@@ -10,13 +10,21 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 VCAN0 = Path("/sys/class/net/vcan0")
 # What the command sees: vcan0 up, python-can's variables naming it, the opt-in, the buffer limit.
-CHECK = ('test -d /sys/class/net/vcan0 && test "$CAN_INTERFACE" = socketcan && test "$CAN_CHANNEL" = vcan0 '
-         '&& test "$OBFN_VCAN" = 1 && test "$(cat /proc/sys/net/core/rmem_max)" -ge 16777216 && exit 3')
+CHECK = (
+    'test -d /sys/class/net/vcan0 && test "$CAN_INTERFACE" = socketcan && test "$CAN_CHANNEL" = vcan0 '
+    '&& test "$OBFN_VCAN" = 1 && test "$(cat /proc/sys/net/core/rmem_max)" -ge 16777216 && exit 3'
+)
 
 
 def runner(tmp_path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vcan.run", "--cmd", CHECK, "--cache", str(tmp_path)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "vcan.run", "--cmd", CHECK, "--cache", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
 
 
 def test_on_a_kernel_with_can_the_runner_makes_vcan0_runs_the_command_and_removes_it(tmp_path):

@@ -38,5 +38,7 @@ def test_a_short_spiral_over_vcan0_is_the_udp_multicast_run_outside(tmp_path, vc
     assert np.all(pose <= POSE_TOLERANCE), f"socketcan vs udp_multicast, max |Δη| per DOF: {pose}"
     commands = np.abs(log["commands"] - ref_log["commands"][:n]).max()
     assert commands <= 1.0 / COMMAND_SCALE + 1e-12, commands
-    print(f"vcan SIL: {n} lockstep ticks in {run.wall_s:.1f} s wall; max |Δη| vs udp_multicast {pose.max():.3g}, "
-          f"max |Δu| {commands:.3g}\n{run.plant_out.strip()}\n{run.autopilot_out.strip()}")
+    print(
+        f"vcan SIL: {n} lockstep ticks in {run.wall_s:.1f} s wall; max |Δη| vs udp_multicast {pose.max():.3g}, "
+        f"max |Δu| {commands:.3g}\n{run.plant_out.strip()}\n{run.autopilot_out.strip()}"
+    )
