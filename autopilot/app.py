@@ -200,8 +200,10 @@ class AutopilotConfig:
 VEHICLE_LOOP = LoopSpec(command_delay_ticks=1)
 # With an estimated state the lag is compensated with a bounded gain (LagCompensator's (L2')): the
 # full inversion multiplies the estimate's noise in τ* by 20 at 400 Hz (the heave demand then rang
-# at thousands of newtons on the default sensors); 4 shortens the T200's 50 ms to 11.5 ms.
-ESTIMATED_STATE_LOOP = LoopSpec(command_delay_ticks=1, compensation_gain_max=4.0)
+# at thousands of newtons on the default sensors); 4 shortens the T200's 50 ms to 11.5 ms. λ at least
+# 1 s⁻¹ (PPATC's rule (viii)): the velocity estimate's slow error b then leaves a few mm (b/λ), not
+# the 30-100 mm the paper's 0.125 s⁻¹ would let the funnel's barrier alone hold back.
+ESTIMATED_STATE_LOOP = LoopSpec(command_delay_ticks=1, compensation_gain_max=4.0, lambda_min=1.0)
 
 # The funnel for the real sensors (design.md: ρ∞ ≈ 10 σ with a symmetric funnel, δ = 1, held where
 # 3.5 mm broke under 1 mm of noise). σ per DOF is the estimate's accuracy on the default suite, as

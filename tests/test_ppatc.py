@@ -21,6 +21,7 @@ from autopilot.control import (
     Controller,
     ControllerKind,
     FunnelSpec,
+    LoopSpec,
     PPATCGains,
     Reference,
     RobustForm,
@@ -66,9 +67,12 @@ def closed_loop(
     e0: tuple[float, ...] = (0.02, -0.015, 0.01, 0.02, -0.01, 0.015),
     reference: Helix | None = None,
     jump: tuple[float, np.ndarray] | None = None,
+    velocity_bias: np.ndarray | None = None,
 ) -> Run:
     """Engage at t = 0 with pose error e0 and the reference velocity; optionally displace the
-    vehicle by jump[1] (a 6-vector) at t = jump[0]."""
+    vehicle by jump[1] (a 6-vector) at t = jump[0]; the controller sees η̇ + velocity_bias (an
+    estimate's slow velocity error) if given."""
+    b = np.zeros(6) if velocity_bias is None else np.asarray(velocity_bias, dtype=float)
     helix = reference if reference is not None else paper_spiral()
     dt = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
@@ -87,7 +91,8 @@ def closed_loop(
             x[:6] += jump[1]
         ref = helix.reference(t_log[k])
         try:
-            out = controller.update(VehicleState(t_log[k], x[:6].copy(), kinematics(x[:6]) @ x[6:]), ref, dt)
+            seen = VehicleState(t_log[k], x[:6].copy(), kinematics(x[:6]) @ x[6:] + b)
+            out = controller.update(seen, ref, dt)
         except ValueError:
             failed = True
             break
@@ -366,3 +371,37 @@ def test_paper_form_mu_hat_runs_away_under_zoh(perturbed_runs: dict[ControllerKi
     assert paper[-1] > 10.0 * PPATCGains().mu_max
     assert paper[-1] / paper[i[30.0]] > 10.0  # geometric growth, not a drift
     assert paper[-1] > 100.0 * np.nanmax(safe)
+
+
+def test_rule_viii_lambda_floor_keeps_a_velocity_estimate_bias_from_riding_the_funnel() -> None:
+    """Rule (viii): the controller sees η̇ with a slow error b (here a constant 4 mm/s in heave,
+    the default sensors' RMS); near ε = 0 the error settles at e ≈ −b/λ. At the paper's λ = 0.125
+    s⁻¹ that is 32 mm, so only the barrier holds it back, at the edge of a 10 mm funnel; with the
+    estimated-state floor λ ≥ 1 s⁻¹ it settles at −b/λ = −4 mm, as derived."""
+    b = np.array([0.0, 0.0, 0.004, 0.0, 0.0, 0.0])
+    funnel = FunnelSpec(rho_inf=0.01, delta=1.0)
+    gains = PPATCGains(funnel=funnel)
+    runs = {
+        lam_min: closed_loop(
+            PPATC(NOMINAL, gains, loop=LoopSpec(actuator_lag_s=0.0, lambda_min=lam_min)),
+            400.0,
+            40.0,
+            velocity_bias=b,
+            e0=(0.005,) * 6,
+        )
+        for lam_min in (0.0, 1.0)
+    }
+    floor = runs[1.0]
+    assert not floor.failed and floor.funnel_events == 0 and floor.inside()
+    assert np.mean(floor.e[floor.t >= 30.0, 2]) == pytest.approx(-0.004, abs=0.001)
+    paper = runs[0.0]  # the paper's λ: at the barrier, or past it (re-armed)
+    assert paper.funnel_events > 0 or np.max(np.abs(paper.e[paper.t >= 30.0, 2])) > 0.7 * 0.01
+
+
+def test_rule_viii_is_the_zoh_safe_forms_alone() -> None:
+    loop = LoopSpec(lambda_min=1.0)
+    assert np.all(PPATC(NOMINAL, loop=loop)._lam == 1.0)
+    assert np.all(PPATC(NOMINAL, form=RobustForm.PAPER, loop=loop)._lam == AdaptiveGains().lam[0])
+    assert np.all(PPATC(NOMINAL, loop=LoopSpec())._lam == AdaptiveGains().lam[0])
+    with pytest.raises(ValueError, match="lambda_min"):
+        LoopSpec(lambda_min=-1.0)

@@ -355,10 +355,9 @@ def test_default_sensors_the_velocity_estimate_is_not_overconfident(default_run:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 16, not met: with the honest heave σ (2.3 mm after the depth calibration "
-    "fix) the 3σ heave funnel is 7 mm and PPATC's heave error on the 0.51 m/s descent drifts to 10-12 mm "
-    "(bench/default_sensors_abrupt.toml: 866 heave samples outside the flown funnel, 1 re-arm; the other "
-    "five DOFs hold)",
+    reason="issue 16, not met: heave holds since rule (viii) (0 samples outside), but the navigation "
+    "filter's x, y error runs at 2-2.5 σ for tens of seconds (overconfident), so the true error leaves "
+    "the 3σ funnel in x and y (490 and 117 samples outside; control error under 13 mm)",
 )
 def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel(default_run: SilRun) -> None:
     """The funnel is sized from the filter's own σ (autopilot.app: ρ∞ = max(PPA_RHO_INF, 3σ) per
@@ -367,7 +366,8 @@ def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel
     _t, _, true_e = _estimation(default_run)
     armed = log["armed"].astype(bool)[: len(truth)]
     lower, upper = log["lower"][: len(truth)][armed], log["upper"][: len(truth)][armed]
-    assert np.all(true_e > lower) and np.all(true_e < upper)
+    outside = ((true_e <= lower) | (true_e >= upper)).sum(axis=0)
+    assert not outside.any(), f"samples outside the flown funnel per DOF (x y z φ θ ψ): {outside.tolist()}"
     rho_inf = log["rho_inf"][-1]
     sigma = log["sigma"][armed]
     assert np.all(rho_inf <= 3.0 * sigma.max(axis=0)) and np.all(
@@ -377,11 +377,6 @@ def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel
     assert np.allclose(-lower[-1], upper[-1])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 16, not met: on the 0.51 m/s descent PPATC's heave error drifts to "
-    "10-12 mm against the 3σ funnel's 7 mm and reaches its edge (a re-arm)",
-)
 def test_default_sensors_the_navigation_sized_funnel_never_rearms(default_run: SilRun) -> None:
     assert int(default_run.log["funnel_events"][-1]) == 0
 

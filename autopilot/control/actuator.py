@@ -155,12 +155,15 @@ class LoopSpec:
     own change over a few samples is negligible).
     compensation_gain_max: the lag compensator's high-frequency gain bound (`LagCompensator`): None
     inverts the lag fully, right for an exact state; an estimated state's noise wants a bound.
+    lambda_min: the least λ of eq. (13) PPATC flies (1/s; rule (viii) of `ppatc.py`): 0 keeps the
+    gains' λ, right for an exact state; an estimated velocity's slow error b leaves e ≈ b/λ.
     """
 
     actuator_lag_s: float | None = None
     state_delay_ticks: int = 0
     command_delay_ticks: int = 0
     compensation_gain_max: float | None = None  # (L2') of LagCompensator; None: the full (L2)
+    lambda_min: float = 0.0  # rule (viii) of ppatc.py, 1/s
 
     def __post_init__(self) -> None:
         lag = self.actuator_lag_s
@@ -169,6 +172,8 @@ class LoopSpec:
         g = self.compensation_gain_max
         if g is not None and not (math.isfinite(g) and g >= 1.0):
             raise ValueError(f"compensation_gain_max must be None or at least 1, got {g!r}")
+        if not (math.isfinite(self.lambda_min) and self.lambda_min >= 0.0):
+            raise ValueError(f"lambda_min must be finite and non-negative, got {self.lambda_min!r}")
         for name in ("state_delay_ticks", "command_delay_ticks"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= MAX_DELAY_TICKS:

@@ -58,7 +58,15 @@ the design (`actuator.py`, `LoopSpec`):
   (vii) no wind-up under saturation: μ̂ keeps its projection (iii), and for a DOF whose last force
         the allocator could not achieve, s_i is taken out of laws (21) and (22) for that sample
         (conditional integration; the leaks β, γ still act), so the adaptive states do not
-        integrate an error the thrusters could not have removed.
+        integrate an error the thrusters could not have removed;
+  (viii) with an estimated state, λ of eq. (13) at least `LoopSpec.lambda_min`. The fast loop
+        holds s ≈ 0, so near ε = 0 the error follows ė ≈ −λ e − b where b is the velocity
+        estimate's own error: a b that is slow against 1/λ leaves e ≈ b/λ. The default sensors'
+        heave velocity errs by 4 mm/s RMS, up to 12 mm/s over seconds (the two-process SIL): at
+        the paper's λ = 0.125 s⁻¹ that is 30-100 mm, held only by the funnel's barrier at 75-85 %
+        of its width, and the estimate's own error then carried the true error outside. λ = 1 s⁻¹
+        leaves b/λ at a few mm (heave control error 8.5 → 1.6 mm at its largest, measured). The
+        ε-loop's fast pole (r K2_eff of (v)) stays 100 times faster than λ.
 Stability: with (iv) the force lands one sample late where the thrusters are not saturated, so
 near a sample each DOF's ε-loop is the delayed integrator of (L3) with its gain at half its bound:
 s decays without oscillation growing, and the proof's bound (27)-(30) holds with σ_eff as before.
@@ -137,6 +145,8 @@ class PPATC:
         self._kappa_dt = math.nan
         g = self.gains.adaptive
         self._lam = np.array(g.lam)
+        if form is RobustForm.ZOH_SAFE:
+            np.maximum(self._lam, self.loop.spec.lambda_min, out=self._lam)  # rule (viii)
         self._k2 = np.array(g.k2)
         self._sigma = g.sigma
         self._safe = form is RobustForm.ZOH_SAFE
