@@ -59,9 +59,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot import params_store as P
 from autopilot.allocation import ThrustAllocator
 from autopilot.control import (
     PPATC,
@@ -99,7 +97,6 @@ from autopilot.guidance.mission import (
     surface_plan,
 )
 from autopilot.loop import RecordLog, Stage, TickTimer
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.vehicle_api import (
     EscTelemetry,
     Failsafe,
@@ -113,10 +110,14 @@ from autopilot.mavlink.vehicle_api import (
     MotorTest,
     VehicleSnapshot,
 )
-from autopilot.modes import FlightMode
 from autopilot.params_store import ParamDef, ParamStore
 from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE, DOF_NAMES, VehicleParams
+from obfn_protocol import params as P
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.thrusters import N_THRUSTERS
 from thruster_bus.commander import EscState
 from thruster_bus.commander import FaultInjection as BusInjection
 from thruster_bus.health import ThrusterHealth
@@ -124,7 +125,6 @@ from thruster_bus.messages import KELVIN_OFFSET
 
 log = logging.getLogger(__name__)
 
-N_THRUSTERS = 8
 ESTIMATED_SENSORS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH, SensorKind.DVL, SensorKind.USBL)
 # Without these the attitude or depth is lost at once: stale in flight → SURFACE. A stale DVL or
 # USBL leaves dead reckoning, announced; the estimator's own health (its position σ) decides after.

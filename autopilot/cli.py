@@ -29,7 +29,6 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot import params_store as P
 from autopilot.app import (
     Autopilot,
     AutopilotConfig,
@@ -53,11 +52,9 @@ from autopilot.loop import (
     run_lockstep,
 )
 from autopilot.mavlink.links import DEFAULT_LINKS, LinkSpec
-from autopilot.mavlink.mission import from_wpl
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.vehicle_api import FunnelFailsafeAction
-from autopilot.modes import FlightMode
-from autopilot.params_store import ParamFileError, ParamStore
+from autopilot.params_store import ParamFileError, ParamStore, estimator_params
 from autopilot.process import (
     add_process_arguments,
     configure_logging,
@@ -70,6 +67,9 @@ from autopilot.sensor_link import (
     SensorLinkConfig,
     SensorLinkReceiver,
 )
+from obfn_protocol import params as P
+from obfn_protocol.mission import from_wpl
+from obfn_protocol.modes import FlightMode
 from thruster_bus.bus import (
     BusConfig,
     BusKind,
@@ -91,7 +91,7 @@ IDLE_NODE_STATUS_S = (
     0.5  # lockstep, waiting for frames: NodeStatus on the wall clock (the plant waits for it)
 )
 CONTROLLERS = {k.value: k for k in ControllerKind}
-CTL_TYPE_KINDS = (ControllerKind.PPATC, ControllerKind.PPATC_PAPER, ControllerKind.ATC, ControllerKind.PID)
+CTL_TYPE_KINDS = tuple(ControllerKind(v) for v in P.CONTROLLER_KINDS)  # CTL_TYPE value = index
 
 
 class SimClock:
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
             controller=kind,
             gains=gains_from_params(params, kind, funnel),
             estimator=estimator,
-            estimator_params=P.estimator_params(params),
+            estimator_params=estimator_params(params),
             fault_allocation=FaultAllocation(args.fault_allocation),
             fs_funnel=FunnelFailsafeAction(params.get(P.FS_FUNNEL)),
             funnel_nsigma=params.get(P.PPA_RHO_NSIG),

@@ -52,6 +52,8 @@ from typing import Protocol
 
 import numpy as np
 
+from obfn_protocol.record_log import HEADER_END
+
 DEFAULT_SPIN_S = 2e-4  # busy-wait this long before each deadline
 DEFAULT_MAX_WAKEUPS = 64  # input services per period at most (then sleep): ~25 k/s at 400 Hz
 DEFAULT_TIMING_CAPACITY = 24_000  # ticks kept for the percentiles (60 s at 400 Hz)
@@ -378,7 +380,6 @@ def run_lockstep(
 
 
 # -- the record log ---------------------------------------------------------------------------------
-_HEADER_END = b"\n"
 
 
 class RecordLog:
@@ -407,7 +408,7 @@ class RecordLog:
         header = {"dtype": self.dtype.descr, "meta": meta or {}}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
-        self._file.write(json.dumps(header).encode() + _HEADER_END)
+        self._file.write(json.dumps(header).encode() + HEADER_END)
         self._file.flush()
         self._free: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
         for _ in range(spare_blocks):
@@ -478,21 +479,3 @@ class RecordLog:
     @property
     def error(self) -> BaseException | None:
         return self._error
-
-
-def read_record_log(path: Path) -> tuple[np.ndarray, dict]:
-    """(rows, meta) of a RecordLog file; a row cut short by a kill is left out."""
-    data = Path(path).read_bytes()
-    end = data.find(_HEADER_END)
-    if end < 0:
-        raise ValueError(f"{path}: not a record log (no header line)")
-    try:
-        header = json.loads(data[:end])
-        dtype = np.dtype(
-            [(f[0], f[1]) if len(f) == 2 else (f[0], f[1], tuple(f[2])) for f in header["dtype"]]
-        )
-    except (ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: bad record log header: {exc}") from exc
-    body = data[end + 1 :]
-    n = len(body) // dtype.itemsize
-    return np.frombuffer(body[: n * dtype.itemsize], dtype=dtype).copy(), header.get("meta", {})

@@ -59,7 +59,6 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.estimation.measurements import (
     DepthSample,
@@ -73,6 +72,7 @@ from autopilot.estimation.measurements import (
 )
 from autopilot.vehicle.model import kinematics, rotation
 from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
+from obfn_protocol.dialect import obfn as mavlink
 
 DEFAULT_SENSOR_PORT = 4560  # PX4's simulator port number (UDP here)
 DEFAULT_TRUTH_PORT = 4561  # where the plant sends ground truth; the autopilot never opens it

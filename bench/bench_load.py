@@ -55,13 +55,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import read_record_log
-from autopilot.mavlink.mission import to_wpl
 from bench.harness import Figure, sil_flags
 from ground_tools.run_record import RunRecord
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import to_wpl
 from sil_plant.scenario_file import to_toml
 from thruster_bus.bus import free_udp_port
 

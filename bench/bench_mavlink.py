@@ -37,7 +37,7 @@ STREAM_WINDOWS = 3
 
 def _items(n: int):
     from autopilot.mavlink.harness import mavlink
-    from autopilot.mavlink.mission import MissionItem
+    from obfn_protocol.mission import MissionItem
 
     return [
         MissionItem(
@@ -199,7 +199,7 @@ def _autopilot_cpu(armed: bool) -> float:
     from pathlib import Path
 
     from autopilot.guidance.mission import paper_spiral_items
-    from autopilot.mavlink.mission import to_wpl
+    from obfn_protocol.mission import to_wpl
 
     with tempfile.TemporaryDirectory() as d:
         mission = Path(d) / "spiral.waypoints"
@@ -255,7 +255,7 @@ def run() -> list[Figure]:
 def _server_figures() -> list[Figure]:
     from autopilot.mavlink import LinkSpec, MavlinkConfig, MavlinkServer
     from autopilot.mavlink.harness import StandInVehicle, mavlink
-    from autopilot.modes import FlightMode
+    from obfn_protocol.modes import FlightMode
 
     ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe()

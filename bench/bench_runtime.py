@@ -42,11 +42,11 @@ from autopilot.app import AutopilotConfig, EstimatorKind, FaultAllocation, estim
 from autopilot.control import ControllerKind, PPATCGains
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import CORE_STAGES, Stage
-from autopilot.mavlink.mission import to_wpl
-from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig
 from bench.bench_robustness import _empty_loop
 from bench.harness import Figure, sil_flags
+from obfn_protocol.mission import to_wpl
+from obfn_protocol.modes import FlightMode
 from sil_plant.campaign import PaperCase, RunSpec
 from sil_plant.campaign import run as campaign_run
 from sil_plant.loopback import Loopback

@@ -25,7 +25,6 @@ from typing import TextIO
 
 from tqdm import tqdm
 
-from autopilot.modes import FlightMode
 from ground_tools.connection import (
     DEFAULT_TLOG_FLUSH_S,
     DEFAULT_URL,
@@ -45,6 +44,7 @@ from ground_tools.missions import (
     write_mission,
 )
 from ground_tools.station import GroundStation, load_or_create_key
+from obfn_protocol.modes import FlightMode
 
 PROG = "obfn-gcs"
 
@@ -103,10 +103,10 @@ def cmd_record(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
     """Record until --duration (wall s) or Ctrl-C; first asks for the funnel's parameters so the
     log has them (`report` and `plot` read them back)."""
     if args.rate is not None:
-        from pymavlink.dialects.v20 import common as mavlink
+        from obfn_protocol.dialect import obfn as mavlink
 
         for msg_id in (
-            mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY,
+            mavlink.MAVLINK_MSG_ID_FUNNEL,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
             mavlink.MAVLINK_MSG_ID_ATTITUDE,
             mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
@@ -187,7 +187,7 @@ def cmd_fault(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
 
 
 def cmd_param(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
-    from ground_tools.params_client import format_value
+    from obfn_protocol.params import format_text as format_value
 
     action = args.action
     if action == "list":
@@ -270,7 +270,7 @@ def offline_report(args: argparse.Namespace, o: Output) -> None:
 
     truth = None
     if args.truth is not None:
-        from autopilot.loop import read_record_log
+        from obfn_protocol.record_log import read_record_log
 
         try:
             truth = read_record_log(args.truth)[0]
@@ -544,6 +544,14 @@ def build_parser() -> argparse.ArgumentParser:
         add_help=False,
     )
     s.add_argument("rest", nargs=argparse.REMAINDER)
+    s = _sub(
+        sub,
+        "mavlogdump",
+        "pymavlink's mavlogdump.py on a tlog, with the OBFN dialect (ESC_INFO, ESC_STATUS, FUNNEL)",
+        f"{PROG} mavlogdump run.tlog --types FUNNEL,ESC_STATUS",
+        add_help=False,
+    )
+    s.add_argument("rest", nargs=argparse.REMAINDER)
     return p
 
 
@@ -585,6 +593,10 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
         from thruster_bus.decode import main as can_decode
 
         return can_decode(argv[argv.index("can-decode") + 1 :])
+    if "mavlogdump" in argv:  # pymavlink's mavlogdump.py with the OBFN dialect, arguments passed through
+        from ground_tools.mavlogdump import main as mavlogdump
+
+        return mavlogdump(argv[argv.index("mavlogdump") + 1 :])
     wants_json = "--json" in argv[: argv.index("--")] if "--" in argv else "--json" in argv
     usage = io.StringIO() if wants_json else err
     try:

@@ -12,10 +12,9 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as mavlink
-
-from autopilot.modes import FlightMode
 from ground_tools.connection import Connection, Msg, Refused, WaitTimeout, enum_name
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.modes import FlightMode
 
 ACK_TIMEOUT_S = 1.0  # per try
 TRIES = 3

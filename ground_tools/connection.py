@@ -8,8 +8,8 @@ messages with deadlines (never sleeping); STATUSTEXT kept for refusals; a tlog o
 
 URLs are pymavlink's (`mavutil.mavlink_connection`): udpin:HOST:PORT listens (the vehicle sends
 to it; the default, since the autopilot sends to 127.0.0.1:14550), udpout:HOST:PORT sends first,
-tcp:HOST:PORT connects. MAVLink 2, common dialect; the ESC_INFO / ESC_STATUS definitions the
-vehicle adds (`autopilot.mavlink.esc_messages`) are registered so they decode.
+tcp:HOST:PORT connects. MAVLink 2 with the OBFN dialect (common + ESC_INFO, ESC_STATUS, FUNNEL),
+attached to the mavutil connection by `obfn_protocol.mavconn` (the module says why that way).
 
 The tlog is pymavlink's format (what `mavlogdump.py` and MAVProxy read): each frame as received
 or sent, after an 8-byte big-endian timestamp in µs since the Unix epoch, as `mavutil.recv_msg`
@@ -23,7 +23,6 @@ Errors carry the exit code the command line returns (`ExitCode`); nothing here e
 from __future__ import annotations
 
 import math
-import os
 import select
 import struct
 import threading
@@ -37,14 +36,9 @@ from typing import BinaryIO
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")  # mavutil picks the MAVLink 2 dialect module from this
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink
-
-from autopilot.mavlink.esc_messages import register as _register_esc_messages
-from autopilot.modes import FlightMode
-
-_register_esc_messages()
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mavconn import mavutil_module, open_connection
+from obfn_protocol.modes import FlightMode
 
 DEFAULT_URL = "udpin:127.0.0.1:14550"
 GCS_SYSTEM = 255
@@ -231,7 +225,7 @@ class Connection:
 
     def __init__(
         self,
-        conn: mavutil.mavfile,
+        conn: object,  # a pymavlink mavutil.mavfile
         url: str,
         tlog: Path | None = None,
         heartbeats: bool = False,
@@ -269,11 +263,10 @@ class Connection:
                 f"the tlog flush interval must be a positive number of seconds, got {tlog_flush_s!r}"
             )
         try:
-            conn = mavutil.mavlink_connection(
+            conn = open_connection(
                 url,
                 source_system=source_system,
                 source_component=source_component,
-                dialect="common",
                 autoreconnect=True,
             )
         except (OSError, ValueError) as exc:
@@ -466,7 +459,7 @@ class Connection:
     @property
     def must_speak_first(self) -> bool:
         """A link that sends first (udpout, tcp): the vehicle answers whoever spoke to it."""
-        return not getattr(self.conn, "udp_server", True) or isinstance(self.conn, mavutil.mavtcp)
+        return not getattr(self.conn, "udp_server", True) or isinstance(self.conn, mavutil_module().mavtcp)
 
     def heard_summary(self) -> str:
         if not self.heard:

@@ -15,13 +15,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import Enum
 
-from pymavlink.dialects.v20 import common as mavlink
-
-from autopilot import params_store as P
 from ground_tools.commands import CommandClient, CommandResult
 from ground_tools.params_client import ParamClient
+from obfn_protocol import params as P
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.thrusters import N_THRUSTERS
 
-N_THRUSTERS = 8
 SEVERITY_PARAM = P.FI_SEVERITY.name
 TAU_PARAM = P.FI_TAU.name
 ENABLE_PARAM = P.SYS_FAILURE_EN.name

@@ -1,6 +1,6 @@
 """Missions, ground side: the spiral builder, the mission protocol client, and mission files.
 
-Items are `autopilot.mavlink.mission.MissionItem`, the wire record (MISSION_ITEM_INT fields: the
+Items are `obfn_protocol.mission.MissionItem`, the wire record (MISSION_ITEM_INT fields: the
 four params float32, x and y int32, z float32), so what is uploaded, downloaded and read from a
 file compare field for field.
 
@@ -16,7 +16,8 @@ x = 2 sin 0.1t, y = 2 cos 0.1t + 2, z = 0.5144t is centre (0, 2), R = 2, ω = 0.
 counter-clockwise, entry at bearing 90° (the point (0, 4)), descent 0.5144 m/s: `paper_spiral()`.
 Exact up to float32, which is what MISSION_ITEM_INT carries (0.2 m/s is 0.2 + 3e-9).
 
-**Files.** QGC WPL 110 (`.waypoints`, MAVProxy's `wp save` and QGroundControl's text export):
+**Files** (`obfn_protocol.mission`'s codecs, the vehicle's own). QGC WPL 110 (`.waypoints`,
+MAVProxy's `wp save` and QGroundControl's text export):
 "QGC WPL 110" then one tab-separated line per item: seq, current, frame, command, param1..4,
 x, y, z, autocontinue; '#' lines are comments (MAVProxy writes them). QGroundControl `.plan`:
 JSON, {"fileType": "Plan", "mission": {"items": [SimpleItem, ...], ...}, ...}, each SimpleItem
@@ -28,7 +29,6 @@ spec); in MAV_FRAME_MISSION they are plain parameters, carried unscaled.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -36,9 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.mavlink.mission import LOCAL_XY_SCALE, MissionItem
 from ground_tools.connection import (
     Connection,
     FileFormatError,
@@ -47,22 +45,11 @@ from ground_tools.connection import (
     WaitTimeout,
     enum_name,
 )
+from obfn_protocol import mission as mission_codec
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionFileError, MissionItem, f32, scaled_xy, xy_scale
 
-WPL_HEADER = "QGC WPL 110"
-GLOBAL_XY_SCALE = 1e7
 MISSION = mavlink.MAV_MISSION_TYPE_MISSION
-LOCAL_FRAMES = frozenset(
-    {
-        mavlink.MAV_FRAME_LOCAL_NED,
-        mavlink.MAV_FRAME_LOCAL_ENU,
-        mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
-        mavlink.MAV_FRAME_BODY_NED,
-        mavlink.MAV_FRAME_BODY_OFFSET_NED,
-        mavlink.MAV_FRAME_BODY_FRD,
-        mavlink.MAV_FRAME_LOCAL_FRD,
-        mavlink.MAV_FRAME_LOCAL_FLU,
-    }
-)
 SPEED_GROUND, SPEED_DESCENT = 1, 3  # DO_CHANGE_SPEED param1
 COUNT_TIMEOUT_S = 1.5  # no MISSION_REQUEST after MISSION_COUNT: send it again
 ITEM_TIMEOUT_S = 2.0  # the vehicle re-requests every 250 ms, 5 times; past that it gave up
@@ -70,17 +57,6 @@ REQUEST_TIMEOUT_S = 0.5  # download: per request
 TRIES = 4
 
 Progress = Callable[[int, int], None]  # (done, total)
-
-
-def f32(value: float) -> float:
-    return float(np.float32(value))
-
-
-def xy_scale(frame: int) -> float:
-    """MISSION_ITEM_INT x/y per file or float unit: metres × 1e4 (local), degrees × 1e7 (global)."""
-    if frame in LOCAL_FRAMES:
-        return LOCAL_XY_SCALE
-    return 1.0 if frame == mavlink.MAV_FRAME_MISSION else GLOBAL_XY_SCALE
 
 
 # --- the spiral -----------------------------------------------------------------------------------
@@ -204,12 +180,12 @@ def spiral_items(spec: SpiralSpec) -> tuple[MissionItem, ...]:
 
 
 def _scaled(value: float, frame: int) -> int:
-    scaled = value * xy_scale(frame)
-    if not (math.isfinite(scaled) and -(2**31) <= round(scaled) < 2**31):
+    try:
+        return scaled_xy(value, frame)
+    except ValueError:
         raise ValueError(
             f"coordinate {value} does not fit MISSION_ITEM_INT in frame {enum_name('MAV_FRAME', frame)}"
-        )
-    return round(scaled)
+        ) from None
 
 
 # --- showing items --------------------------------------------------------------------------------
@@ -249,144 +225,49 @@ def _json_number(v: float) -> float | None:
     return None if math.isnan(v) else float(np.format_float_positional(np.float32(v), unique=True, trim="-"))
 
 
-# --- files ----------------------------------------------------------------------------------------
-def _text32(v: float) -> str:
-    """Shortest text that reads back to the same float32 ('nan' for NaN)."""
-    return "nan" if math.isnan(v) else np.format_float_positional(np.float32(v), unique=True, trim="-")
+# --- files (obfn_protocol.mission's codecs; errors as FileFormatError, the CLI's BAD_FILE) ----------
+def _file_error(exc: MissionFileError) -> FileFormatError:
+    return FileFormatError(str(exc))
 
 
 def to_waypoints(items: Sequence[MissionItem]) -> str:
     """QGC WPL 110 text."""
-    lines = [WPL_HEADER]
-    for seq, it in enumerate(items):
-        s = xy_scale(it.frame)
-        cols = [
-            str(seq),
-            "0",
-            str(it.frame),
-            str(it.command),
-            *(_text32(p) for p in (it.param1, it.param2, it.param3, it.param4)),
-            repr(it.x / s),
-            repr(it.y / s),
-            _text32(it.z),
-            str(int(it.autocontinue)),
-        ]
-        lines.append("\t".join(cols))
-    return "\n".join(lines) + "\n"
-
-
-def _item_from_floats(
-    source: str, frame: int, command: int, p: Sequence[float], autocontinue: bool
-) -> MissionItem:
-    try:
-        x, y = _scaled(p[4], frame), _scaled(p[5], frame)
-    except ValueError as exc:
-        raise FileFormatError(f"{source}: {exc}") from None
-    return MissionItem(command, frame, *(f32(v) for v in p[:4]), x, y, f32(p[6]), autocontinue)
+    return mission_codec.to_wpl(items)
 
 
 def from_waypoints(text: str, source: str = "<waypoints>") -> tuple[MissionItem, ...]:
-    """Items of a QGC WPL 110 file; FileFormatError naming the line."""
-    lines = text.splitlines()
-    if not lines or lines[0].strip() != WPL_HEADER:
-        raise FileFormatError(f"{source}: not a QGC WPL 110 file (the first line must be {WPL_HEADER!r})")
-    items: list[MissionItem] = []
-    for n, line in enumerate(lines[1:], start=2):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        cols = line.split()
-        if len(cols) != 12:
-            raise FileFormatError(f"{source} line {n}: expected 12 tab-separated columns, got {len(cols)}")
-        try:
-            seq, frame, command, autocontinue = int(cols[0]), int(cols[2]), int(cols[3]), int(cols[11])
-            p = [float(c) for c in cols[4:11]]
-        except ValueError:
-            raise FileFormatError(f"{source} line {n}: a column is not a number") from None
-        if seq != len(items):
-            raise FileFormatError(f"{source} line {n}: item number {seq}, expected {len(items)}")
-        items.append(_item_from_floats(f"{source} line {n}", frame, command, p, bool(autocontinue)))
-    return tuple(items)
+    """Items of a QGC WPL 110 file; FileFormatError naming the line (syntax only, see `read_mission`)."""
+    try:
+        return tuple(item for _, item in mission_codec.parse_wpl(text, source))
+    except MissionFileError as exc:
+        raise _file_error(exc) from None
 
 
 def to_plan(items: Sequence[MissionItem], home: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> str:
     """QGroundControl .plan JSON (plan version 1, mission version 2), SimpleItems only."""
-    out = []
-    for seq, it in enumerate(items):
-        s = xy_scale(it.frame)
-        params = [_json_number(p) for p in (it.param1, it.param2, it.param3, it.param4)]
-        params += [it.x / s, it.y / s, _json_number(it.z)]
-        out.append(
-            {
-                "autoContinue": it.autocontinue,
-                "command": it.command,
-                "doJumpId": seq + 1,
-                "frame": it.frame,
-                "params": params,
-                "type": "SimpleItem",
-            }
-        )
-    plan = {
-        "fileType": "Plan",
-        "geoFence": {"circles": [], "polygons": [], "version": 2},
-        "groundStation": "obfn-gcs",
-        "mission": {
-            "cruiseSpeed": 0.5,
-            "firmwareType": mavlink.MAV_AUTOPILOT_GENERIC,
-            "globalPlanAltitudeMode": 1,
-            "hoverSpeed": 0.5,
-            "items": out,
-            "plannedHomePosition": list(home),
-            "vehicleType": mavlink.MAV_TYPE_SUBMARINE,
-            "version": 2,
-        },
-        "rallyPoints": {"points": [], "version": 2},
-        "version": 1,
-    }
-    return json.dumps(plan, indent=4) + "\n"
+    return mission_codec.to_plan(items, home)
 
 
 def from_plan(text: str, source: str = "<plan>") -> tuple[MissionItem, ...]:
     """Items of a QGroundControl .plan; FileFormatError for anything but SimpleItems."""
     try:
-        plan = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"{source}: not JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(plan, dict) or plan.get("fileType") != "Plan":
-        raise FileFormatError(f'{source}: not a QGroundControl plan (fileType must be "Plan")')
-    mission = plan.get("mission")
-    if not isinstance(mission, dict) or not isinstance(mission.get("items"), list):
-        raise FileFormatError(f"{source}: no mission.items list")
-    items: list[MissionItem] = []
-    for k, entry in enumerate(mission["items"]):
-        where = f"{source} mission item {k + 1}"
-        if not isinstance(entry, dict):
-            raise FileFormatError(f"{where}: not an object")
-        if entry.get("type") != "SimpleItem":
-            raise FileFormatError(
-                f"{where}: type {entry.get('type')!r}; only SimpleItem is supported "
-                "(a survey or other complex item must be converted to plain items first)"
-            )
-        params = entry.get("params")
-        if not isinstance(params, list) or len(params) != 7:
-            raise FileFormatError(f"{where}: params must be a list of 7 numbers")
-        try:
-            p = [math.nan if v is None else float(v) for v in params]
-            frame, command = int(entry["frame"]), int(entry["command"])
-        except (KeyError, TypeError, ValueError):
-            raise FileFormatError(f"{where}: frame, command and params must be numbers") from None
-        items.append(_item_from_floats(where, frame, command, p, bool(entry.get("autoContinue", True))))
-    return tuple(items)
+        return tuple(item for _, item in mission_codec.parse_plan(text, source))
+    except MissionFileError as exc:
+        raise _file_error(exc) from None
 
 
 def read_mission(path: Path) -> tuple[MissionItem, ...]:
-    """A .waypoints (QGC WPL 110) or .plan file, told apart by content."""
+    """A .waypoints (QGC WPL 110) or .plan file, told apart by content, checked as the vehicle
+    checks an upload (its item table and limit): FileFormatError naming the line and the field,
+    before any vehicle is asked."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise FileFormatError(f"{path}: cannot read: {exc}") from None
-    if text.lstrip().startswith("{"):
-        return from_plan(text, str(path))
-    return from_waypoints(text, str(path))
+    try:
+        return mission_codec.read_mission_text(text, str(path))
+    except MissionFileError as exc:
+        raise _file_error(exc) from None
 
 
 def write_mission(path: Path, items: Sequence[MissionItem]) -> None:

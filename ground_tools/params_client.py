@@ -5,9 +5,11 @@
 - `set`: PARAM_SET as MAV_PARAM_TYPE_REAL32 (this vehicle's encoding for every parameter, see
   autopilot/mavlink/README.md); the PARAM_VALUE that answers tells whether it took: a refused set
   echoes the old value and the vehicle says why in a STATUSTEXT, both of which `Refused` carries.
-- Files: MAVProxy's format (`param save` / `param load`): "NAME VALUE" per line, sorted by name,
-  '#' starts a comment, commas count as spaces. Values are written as the shortest text that reads
-  back to the same float32, so a saved file reloads exactly. `load` sets only what differs, as
+- Files: MAVProxy's format (`param save` / `param load`) through `obfn_protocol.params`' codec, the
+  one the vehicle uses: "NAME VALUE" per line, sorted by name, '#' starts a comment, commas count as
+  spaces, decimal values only. Values are written as the shortest text that reads back to the same
+  float32, so a saved file reloads exactly. A known name's value is checked against the parameter
+  table before anything is sent. `load` sets only what differs, as
   MAVProxy does, and skips names the vehicle does not have (reported).
 """
 
@@ -19,15 +21,22 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
-
 from ground_tools.connection import (
     Connection,
     FileFormatError,
     Msg,
     Refused,
     WaitTimeout,
+)
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.params import (
+    BY_NAME,
+    ParamFileError,
+    as_float32,
+    check,
+    format_text,
+    parse_file_text,
+    to_file_text,
 )
 
 REQUEST_TIMEOUT_S = 1.0
@@ -39,15 +48,6 @@ WIRE_TYPE = mavlink.MAV_PARAM_TYPE_REAL32
 Progress = Callable[[int, int], None]  # (done, total)
 
 
-def as_float32(value: float) -> float:
-    return float(np.float32(value))
-
-
-def format_value(value: float) -> str:
-    """Shortest decimal text of the float32 `value` (integers without a point)."""
-    return np.format_float_positional(np.float32(value), trim="-", unique=True)
-
-
 def _name(m: Msg) -> str:
     pid = m.param_id
     return (pid if isinstance(pid, str) else bytes(pid).decode("ascii", "replace")).rstrip("\x00")
@@ -55,28 +55,23 @@ def _name(m: Msg) -> str:
 
 def to_text(values: dict[str, float]) -> str:
     """MAVProxy's parameter file: sorted "NAME VALUE" lines."""
-    return "".join(f"{name:<16.16s} {format_value(values[name])}\n" for name in sorted(values))
+    return to_file_text({name: values[name] for name in sorted(values)})
 
 
 def parse_text(text: str, source: str = "<params>") -> dict[str, float]:
-    """{name: value} from a MAVProxy parameter file; FileFormatError naming the bad line."""
+    """{name: value} from a MAVProxy parameter file (`obfn_protocol.params`' codec, the vehicle's
+    own), each known name's value checked against the parameter table; FileFormatError naming the
+    bad line. Names the table does not have are kept: the vehicle skips them and says so."""
     out: dict[str, float] = {}
-    for number, line in enumerate(text.splitlines(), start=1):
-        body = line.split("#", 1)[0].replace(",", " ").split()
-        if not body:
-            continue
-        if len(body) != 2:
-            raise FileFormatError(f"{source} line {number}: expected 'NAME VALUE', got {line.strip()!r}")
-        name, raw = body
-        try:
-            value = float(int(raw[2:], 16)) if raw.lower().startswith("0x") else float(raw)
-        except ValueError:
-            raise FileFormatError(f"{source} line {number}: {raw!r} is not a number") from None
-        if not math.isfinite(value):
-            raise FileFormatError(f"{source} line {number}: {name} = {raw} is not a finite number")
-        if len(name) > 16:
-            raise FileFormatError(f"{source} line {number}: {name!r} is longer than MAVLink's 16 characters")
-        out[name] = value
+    try:
+        for entry in parse_file_text(text, source):
+            definition = BY_NAME.get(entry.name)
+            reason = check(definition, entry.value) if definition is not None else ""
+            if reason:
+                raise ParamFileError(f"{source} line {entry.line}: {reason}")
+            out[entry.name] = entry.value
+    except ParamFileError as exc:
+        raise FileFormatError(str(exc)) from None
     return out
 
 
@@ -194,8 +189,8 @@ class ParamClient:
             held = float(m.param_value)
             if held != wanted:
                 raise Refused(
-                    f"set {name} = {format_value(wanted)}",
-                    f"value kept at {format_value(held)}",
+                    f"set {name} = {format_text(wanted)}",
+                    f"value kept at {format_text(held)}",
                     self.conn.settle_texts(mark),
                 )
             return held

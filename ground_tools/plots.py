@@ -11,8 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from autopilot.vehicle.params import DOF_NAMES, DOF_UNITS
 from ground_tools.run_record import RunRecord
+from obfn_protocol.dof import DOF_NAMES, DOF_UNITS
 
 ERROR_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 

@@ -12,7 +12,7 @@ Which error is judged:
 - without --truth, the error the vehicle estimated and reported (FUNNEL data[0:6]): labelled
   "estimated error";
 - with --truth PATH (the plant's truth record, `obfn-plant --record`, read by
-  `autopilot.loop.read_record_log`), the true error: the plant's pose at each FUNNEL sample's
+  `obfn_protocol.record_log.read_record_log`), the true error: the plant's pose at each FUNNEL sample's
   instant against the reference the vehicle flew there (η_d = η − e of the tlog: its pose telemetry,
   interpolated to the sample, minus the reported error). The truth is on the plant's clock; in
   lockstep that is the vehicle's (sil_plant.scenario_runner.on_vehicle_clock), in real time the
@@ -33,14 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot import params_store as P
-from autopilot.control.funnel import FunnelSpec
-from autopilot.vehicle.params import DOF_NAMES
 from ground_tools.connection import json_safe
 from ground_tools.metrics import tracking_metrics
 from ground_tools.plots import ERROR_UNITS, plot_commands, plot_errors, plot_trajectory
 from ground_tools.tlog import MIN_DELTA, RhoInfSource, TlogRun
 from ground_tools.yardstick import DeclaredFunnel, judge, wrap_angles
+from obfn_protocol import params as P
+from obfn_protocol.dof import DOF_NAMES
+from obfn_protocol.funnel import FunnelSpec
 
 GROWTH_TOLERANCE = 1e-3  # relative growth of a streamed half-width that is a re-arm (float32 on the wire)
 ESTIMATED = "estimated error (the vehicle's FUNNEL stream)"

@@ -16,10 +16,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pymavlink.dialects.v20 import common as mavlink
-
-from autopilot.mavlink.codec import signing_timestamp
-from autopilot.mavlink.signing import KEY_FILE_MODE, KEY_LEN, read_key_file
 from ground_tools.commands import CommandClient
 from ground_tools.connection import (
     DEFAULT_TLOG_FLUSH_S,
@@ -35,6 +31,8 @@ from ground_tools.missions import MissionClient
 from ground_tools.params_client import ParamClient
 from ground_tools.tlog import LOGGED_PARAMS
 from ground_tools.watch import WatchState
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.signing import KEY_FILE_MODE, KEY_LEN, read_key_file, signing_timestamp
 
 SIGNED_HEARTBEAT_TIMEOUT_S = 3.0
 

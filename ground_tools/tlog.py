@@ -1,16 +1,17 @@
 """A tlog → `RunRecord`: what `plot` and `report` read, through pymavlink's own tlog reader.
 
 What the vehicle streams (autopilot/mavlink/README.md) and where it goes:
-- DEBUG_FLOAT_ARRAY "FUNNEL": one sample per message; t = time_usec (vehicle time), data[0:6]
-  the error e = η − η_d, [6:12] the funnel's lower bound, [12:18] its upper bound. Samples before
-  the funnel is engaged (bounds not lower < upper, e.g. disarmed) are left out. From a vehicle
-  that sends them (data[31] = 2): [19:25] the re-arms per DOF since arming (cumulative; edge
-  events and new-leg re-arms) and [25:31] the ρ∞ it flies per DOF: `TlogRun.rearms` and
-  `TlogRun.rho_inf_flown` at the record's samples (None for an older log).
+- FUNNEL (the OBFN dialect's message 50500): one sample per message; t = time_usec (vehicle
+  time), `error` e = η − η_d, `lower` and `upper` the funnel's bounds. Samples before the funnel
+  is engaged (bounds not lower < upper, e.g. disarmed) are left out. `rearms`, the re-arms per DOF
+  since arming (cumulative; edge events and new-leg re-arms), and `rho_inf`, the ρ∞ it flies per
+  DOF: `TlogRun.rearms` and `TlogRun.rho_inf_flown` at the record's samples. The log is read with
+  the OBFN dialect (`obfn_protocol.mavconn`).
 - A controller without a funnel (ATC, PID) streams its error with bounds of zero (or NaN): when
   no sample has an engaged funnel, the run starts at the first sample with a nonzero error (the
   loop's error is exactly 0 until the controller first runs) and the funnel is the one PPATC
-  would have engaged there (`Funnel.reset`: ρ0 and branch from that error; ρ∞, k, δ from the
+  would have engaged there (`obfn_protocol.funnel.engaged_bounds`, as PPATC engages: ρ0 and
+  branch from that error; ρ∞, k, δ from the
   log's PARAM_VALUEs PPA_RHO_INF, PPA_RHO_K, PPA_DELTA, else the `FunnelSpec` defaults), as the
   campaign judges every controller by the same funnel. `TlogRun.funnel_source` says which.
 - LOCAL_POSITION_NED and ATTITUDE → η, interpolated linearly to the FUNNEL times (angles
@@ -47,23 +48,22 @@ from pathlib import Path
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink
-
-from autopilot import params_store as P
-from autopilot.control.funnel import Funnel, FunnelSpec, performance
 from ground_tools.connection import FileFormatError
 from ground_tools.run_record import RunRecord
-from ground_tools.watch import funnel_arrays, funnel_rearms, is_funnel, pwm_to_command
+from ground_tools.watch import funnel_arrays, funnel_rearms, is_funnel
+from obfn_protocol import params as P
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.funnel import FunnelSpec, engaged_bounds
+from obfn_protocol.mavconn import open_connection
+from obfn_protocol.thrusters import N_THRUSTERS, pwm_to_command
 
-N_DOF, N_THRUSTERS = 6, 8
+N_DOF = 6
 CONVERGED_WITHIN = 0.1  # ρ within 10 % of ρ∞
 F32_TOLERANCE = 1e-6
 RHO_INF_PARAM = P.PPA_RHO_INF.name
 LOGGED_PARAMS = (P.PPA_RHO_INF.name, P.PPA_RHO_K.name, P.PPA_DELTA.name)  # `record` asks for these
 MIN_DELTA = 1e-3  # δ = 0 has no funnel (Remark 3): the vehicle flies max(PPA_DELTA, 1e-3) too (autopilot.cli)
 _STAMP = 8
-_NAN6 = np.full(N_DOF, np.nan)
 
 
 class RhoInfSource(StrEnum):
@@ -170,11 +170,8 @@ def _drawn_funnel(
         )
     except ValueError as exc:
         raise FileFormatError(f"the log's funnel parameters {params} give no funnel: {exc}") from None
-    funnel = Funnel(spec)
-    funnel.reset(float(t[0]), e[0])
-    a, b = funnel.bounds
-    rho = performance((t - t[0])[:, None], funnel.rho0, np.asarray(spec.rho_inf), np.asarray(spec.k))[0]
-    return a * rho, b * rho, spec
+    lower, upper = engaged_bounds(spec, t - t[0], e[0])
+    return lower, upper, spec
 
 
 def read_tlog(path: Path, label: str | None = None) -> TlogRun:
@@ -185,7 +182,7 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
         raise FileFormatError(f"{path}: cannot read: {exc.strerror or exc}") from None
     counts = count_frames(data)
     M = mavlink
-    funnel = _Series(counts[M.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY], 5 * N_DOF)  # e, lower, upper, re-arms, ρ∞
+    funnel = _Series(counts[M.MAVLINK_MSG_ID_FUNNEL], 5 * N_DOF)  # e, lower, upper, re-arms, ρ∞
     position = _Series(counts[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED], 3)
     attitude = _Series(counts[M.MAVLINK_MSG_ID_ATTITUDE], 3)
     servo = _Series(counts[M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW], N_THRUSTERS)
@@ -194,7 +191,7 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
     params: dict[str, float] = {}
     vehicle: int | None = None
     last_t = math.nan
-    log = mavutil.mavlink_connection(str(path), dialect="common", notimestamps=False)
+    log = open_connection(str(path), notimestamps=False)
     try:
         while (m := log.recv_msg()) is not None:
             kind = m.get_type()
@@ -213,9 +210,7 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
                 if t != last_t:  # a fault's mark may repeat the tick's scheduled sample
                     e, lo, hi = funnel_arrays(m)
                     extra = funnel_rearms(m)
-                    funnel.add(
-                        t, np.concatenate((e, lo, hi, *(extra if extra is not None else (_NAN6, _NAN6))))
-                    )
+                    funnel.add(t, np.concatenate((e, lo, hi, *extra)))
                 last_t = t
             elif kind == "LOCAL_POSITION_NED":
                 position.add(m.time_boot_ms * 1e-3, (m.x, m.y, m.z))
@@ -223,7 +218,8 @@ def read_tlog(path: Path, label: str | None = None) -> TlogRun:
                 attitude.add(m.time_boot_ms * 1e-3, (m.roll, m.pitch, m.yaw))
             elif kind == "SERVO_OUTPUT_RAW":
                 servo.add(
-                    m.time_usec * 1e-6, [pwm_to_command(getattr(m, f"servo{k}_raw")) for k in range(1, 9)]
+                    m.time_usec * 1e-6,
+                    [pwm_to_command(getattr(m, f"servo{k}_raw")) for k in range(1, N_THRUSTERS + 1)],
                 )
             elif kind == "PARAM_VALUE" and (name := m.param_id.rstrip("\x00")) in LOGGED_PARAMS:
                 params[name] = float(m.param_value)
@@ -271,7 +267,7 @@ def _assemble(
         running = np.flatnonzero(np.any(e_all != 0.0, axis=1) & np.all(np.isfinite(e_all), axis=1))
         if running.size == 0:
             raise FileFormatError(
-                f"{path}: no DEBUG_FLOAT_ARRAY FUNNEL sample with an engaged funnel or a tracking "
+                f"{path}: no FUNNEL sample with an engaged funnel or a tracking "
                 f"error ({funnel.n} FUNNEL messages in the log)"
             )
         t, e = t_all[running[0] :], e_all[running[0] :]

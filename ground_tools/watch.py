@@ -26,48 +26,34 @@ from collections.abc import Callable
 from typing import TextIO
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.modes import FlightMode
-from autopilot.vehicle.params import DOF_NAMES
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.dof import DOF_NAMES
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.thrusters import ESCS_PER_MESSAGE, N_THRUSTERS, pwm_to_command
 
-N_THRUSTERS = 8
-FUNNEL_NAME = "FUNNEL"
-PWM_NEUTRAL_US, PWM_SPAN_US = 1500.0, 400.0
 CLEAR_HOME = "\x1b[2J\x1b[H"
 BAR = 10
 
 Msg = mavlink.MAVLink_message
 
 
-def pwm_to_command(pwm: float) -> float:
-    """SERVO_OUTPUT_RAW µs → normalised thruster command (the vehicle sends 1500 + 400 u)."""
-    return math.nan if pwm == 0 else (pwm - PWM_NEUTRAL_US) / PWM_SPAN_US
-
-
 def funnel_arrays(m: Msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(error, lower, upper) of a DEBUG_FLOAT_ARRAY "FUNNEL" (data[0:6], [6:12], [12:18])."""
-    d = np.asarray(m.data[:18], dtype=float)
-    return d[0:6], d[6:12], d[12:18]
+    """(error, lower, upper) of a FUNNEL, per DOF."""
+    return (
+        np.asarray(m.error, dtype=float),
+        np.asarray(m.lower, dtype=float),
+        np.asarray(m.upper, dtype=float),
+    )
 
 
-FUNNEL_LAYOUT_REARMS = 2  # data[31] of a FUNNEL that carries re-arms and ρ∞ (autopilot/mavlink/telemetry.py)
-
-
-def funnel_rearms(m: Msg) -> tuple[np.ndarray, np.ndarray] | None:
-    """(re-arms since arming per DOF, ρ∞ flown per DOF) of a FUNNEL (data[19:25], [25:31]), or
-    None for one from a vehicle that did not send them (data[31] is not 2)."""
-    d = m.data
-    if len(d) < 32 or d[31] != FUNNEL_LAYOUT_REARMS:
-        return None
-    return np.asarray(d[19:25], dtype=float), np.asarray(d[25:31], dtype=float)
+def funnel_rearms(m: Msg) -> tuple[np.ndarray, np.ndarray]:
+    """(re-arms since arming per DOF, ρ∞ flown per DOF) of a FUNNEL."""
+    return np.asarray(m.rearms, dtype=float), np.asarray(m.rho_inf, dtype=float)
 
 
 def is_funnel(m: Msg) -> bool:
-    if m.get_type() != "DEBUG_FLOAT_ARRAY":
-        return False
-    name = m.name if isinstance(m.name, str) else bytes(m.name).decode("ascii", "replace")
-    return name.rstrip("\x00") == FUNNEL_NAME
+    return m.get_msgId() == mavlink.MAVLINK_MSG_ID_FUNNEL
 
 
 class WatchState:
@@ -136,22 +122,19 @@ class WatchState:
 
     def _funnel(self) -> list[str]:
         if self.funnel is None:
-            return ["funnel    no DEBUG_FLOAT_ARRAY FUNNEL yet"]
+            return ["funnel    no FUNNEL yet"]
         e, lo, hi = funnel_arrays(self.funnel)
         if not np.all(lo < hi):
             return ["funnel    not engaged (disarmed or not flying)"]
         extra = funnel_rearms(self.funnel)
-        rows = [
-            f"{'DOF':<7} {'error':>11} {'lower':>11} {'upper':>11}   use"
-            + ("        re-arms" if extra else "")
-        ]
+        rows = [f"{'DOF':<7} {'error':>11} {'lower':>11} {'upper':>11}   use" + "        re-arms"]
         for i, name in enumerate(DOF_NAMES):
             bound = hi[i] if e[i] >= 0 else lo[i]
             use = e[i] / bound if bound != 0 and math.isfinite(bound) else math.nan
             filled = 0 if not math.isfinite(use) else round(min(max(use, 0.0), 1.0) * BAR)
             flag = "  OUTSIDE" if not lo[i] < e[i] < hi[i] else ""
             bar = "█" * filled + "░" * (BAR - filled)
-            count = f"   {extra[0][i]:5.0f}" if extra is not None else ""
+            count = f"   {extra[0][i]:5.0f}"
             rows.append(
                 f"{name:<7} {e[i]:+11.5f} {lo[i]:+11.5f} {hi[i]:+11.5f}   {bar} {100 * use:4.0f}%{count}{flag}"
             )
@@ -167,11 +150,14 @@ class WatchState:
             out.append("thrusters no SERVO_OUTPUT_RAW yet")
         cells = []
         for k in range(N_THRUSTERS):
-            info, status = self.esc_info.get(k - k % 4), self.esc_status.get(k - k % 4)
+            info, status = (
+                self.esc_info.get(k - k % ESCS_PER_MESSAGE),
+                self.esc_status.get(k - k % ESCS_PER_MESSAGE),
+            )
             if info is None:
                 cells.append(f"T{k + 1} ?")
                 continue
-            j = k % 4
+            j = k % ESCS_PER_MESSAGE
             online = bool(info.info & (1 << j))
             health = "ok" if online and info.failure_flags[j] == 0 else ("FAIL" if online else "OFFLINE")
             rpm = f" {status.rpm[j]:.0f}rpm {status.current[j]:.1f}A" if status is not None else ""
@@ -224,7 +210,9 @@ class WatchState:
             out["funnel"] = {"error": e.tolist(), "lower": lo.tolist(), "upper": hi.tolist()}
         servo = self.latest.get("SERVO_OUTPUT_RAW")
         if servo is not None:
-            out["thruster_command"] = [pwm_to_command(getattr(servo, f"servo{k}_raw")) for k in range(1, 9)]
+            out["thruster_command"] = [
+                pwm_to_command(getattr(servo, f"servo{k}_raw")) for k in range(1, N_THRUSTERS + 1)
+            ]
         if self.loop:
             out["loop"] = dict(self.loop)
         out["statustext"] = [t for _, t in self.texts]

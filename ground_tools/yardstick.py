@@ -7,6 +7,7 @@ run's spec, never from anything the run does) and judged after it:
     ρ_i(t) = (ρ0_i − ρ∞_i) e^(−k_i (t − t_e)) + ρ∞_i                                   (5)
     −δ_i ρ_i < e_i < ρ_i  if e_i(t_e) ≥ 0,   −ρ_i < e_i < δ_i ρ_i  otherwise             (6)
 
+(the formulas are `obfn_protocol.funnel`'s, the ones the vehicle flies)
 with e = η − η_d the TRUE error (the plant's pose against the reference the vehicle flew), angles
 wrapped. The branch of eq. (6) is the sign of the true error at the first sample at or after t_e.
 
@@ -23,7 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-N_DOF = 6
+from obfn_protocol.dof import N_DOF
+from obfn_protocol.funnel import branch_bounds, performance
+
 CONVERGED_FRACTION = 0.1  # converged when ρ(t) − ρ∞ < 10 % of ρ∞ in every DOF
 
 
@@ -66,14 +69,13 @@ class DeclaredFunnel:
         """ρ(t) of eq. (5), (N, 6); before t_e it is ρ0."""
         dt = np.maximum(np.asarray(t, dtype=float) - self.engaged_at_s, 0.0)[:, None]
         r0, ri, k = (np.asarray(v) for v in (self.rho0, self.rho_inf, self.k))
-        return (r0 - ri) * np.exp(-k * dt) + ri
+        return performance(dt, r0, ri, k)[0]
 
     def bounds(self, t: np.ndarray, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) of eq. (6) at t, (N, 6) each, on the branch of the error e0 at t_e."""
         rho = self.rho(t)
-        positive = np.asarray(e0) >= 0.0
-        delta = np.asarray(self.delta)
-        return np.where(positive, -delta, -1.0) * rho, np.where(positive, 1.0, delta) * rho
+        a, b = branch_bounds(np.asarray(self.delta), np.asarray(e0))
+        return a * rho, b * rho
 
     @property
     def t_converged(self) -> float:

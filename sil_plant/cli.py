@@ -32,7 +32,7 @@ In perfect-sensor mode the exact pose is sampled at least at the frame rate (the
 pose_rate_hz is raised to it), so every tick gets the state of its own instant.
 
 `--record PATH` writes the truth of every frame (`TRUTH_DTYPE`, read with
-`autopilot.loop.read_record_log`). SIGINT and SIGTERM stop the run cleanly.
+`obfn_protocol.record_log.read_record_log`). SIGINT and SIGTERM stop the run cleanly.
 """
 
 from __future__ import annotations

@@ -55,9 +55,6 @@ from tqdm import tqdm
 
 from autopilot.app import FaultAllocation
 from autopilot.control import ControllerKind
-from autopilot.loop import read_record_log
-from autopilot.modes import FlightMode
-from autopilot.params_store import CONTROLLER_KINDS, CTL_TYPE
 from ground_tools.connection import json_safe
 from ground_tools.faults import FaultType
 from ground_tools.metrics import TrackingMetrics, tracking_metrics
@@ -66,6 +63,9 @@ from ground_tools.report import format_report, plot_run, report
 from ground_tools.run_record import RunRecord
 from ground_tools.tlog import read_tlog
 from ground_tools.yardstick import DeclaredFunnel, Verdict
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.params import CONTROLLER_KINDS, CTL_TYPE
+from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario import parse_scenario
 from sil_plant.scenario_file import (
     DEFAULT_FUNNEL,
@@ -141,7 +141,7 @@ def demo_scenario(
         doc,
         world,
         RunSettings(spiral_s + 1.0, rate_hz, SensorChoice.PERFECT, allocation),
-        {CTL_TYPE.name: float(CONTROLLER_KINDS.index(kind)), "SYS_FAILURE_EN": 1.0},
+        {CTL_TYPE.name: float(CONTROLLER_KINDS.index(kind.value)), "SYS_FAILURE_EN": 1.0},
         MissionSpec(MissionKind.PAPER_SPIRAL, spiral_s),
         (inject,),
         demo_expectations(kind),

@@ -57,17 +57,17 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.loop import read_record_log
-from autopilot.mavlink.mission import MissionItem
-from autopilot.modes import FlightMode
 from ground_tools.connection import Connection, FileFormatError, GcsError, Msg, Refused, json_safe
 from ground_tools.missions import paper_spiral, spiral_items
 from ground_tools.params_client import to_text
 from ground_tools.station import GroundStation
 from ground_tools.tlog import TlogRun, read_tlog
 from ground_tools.yardstick import N_DOF, DeclaredFunnel, Verdict, judge, wrap_angles
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario_file import (
     DEFAULT_FUNNEL,
     Action,

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.mavlink.telemetry import GeoOrigin
 from autopilot.sensor_link import (
@@ -44,6 +43,7 @@ from autopilot.sensor_link import (
     euler_to_quaternion,
 )
 from autopilot.vehicle.model import euler_rate_matrix, rotation
+from obfn_protocol.dialect import obfn as mavlink
 from sil_plant.plant import TruthState
 from sil_plant.sensors import (
     DepthRecord,

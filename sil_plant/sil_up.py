@@ -27,8 +27,8 @@ from pathlib import Path
 
 import can
 import can.util
-from pymavlink.dialects.v20 import common as mavlink
 
+from obfn_protocol.dialect import obfn as mavlink
 from thruster_bus.bus import MULTICAST_GROUP, BusKind, free_udp_port
 
 HEARTBEAT_TIMEOUT_S = 30.0

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from autopilot.mavlink.harness import Gcs, mavlink
-from autopilot.mavlink.mission import MissionItem, from_item_int
+from autopilot.mavlink.mission import from_item_int
+from obfn_protocol.mission import MissionItem
 from thruster_bus.bus import free_udp_port
 
 START_TIMEOUT_S = 60.0  # the programs import a lot; the host is shared

@@ -9,9 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot import params_store as P
 from autopilot.app import (
     REARM_TEXT_PERIOD_S,
     Autopilot,
@@ -24,12 +22,14 @@ from autopilot.control import FunnelSpec, PPATCGains
 from autopilot.estimation import NavEstimate
 from autopilot.estimation.health import NavHealth
 from autopilot.guidance.mission import hold_reference
-from autopilot.mavlink.telemetry import FUNNEL_LAYOUT, Encoder, GeoOrigin
+from autopilot.mavlink.telemetry import Encoder, GeoOrigin
 from autopilot.mavlink.vehicle_api import Failsafe, FunnelFailsafeAction
-from autopilot.modes import FlightMode
 from autopilot.params_store import ParamStore
 from ground_tools.missions import paper_spiral, spiral_items
 from ground_tools.watch import funnel_rearms
+from obfn_protocol import params as P
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.modes import FlightMode
 from thruster_bus.commander import EscState
 from thruster_bus.health import ThrusterHealth
 
@@ -187,12 +187,13 @@ def test_the_funnel_stream_and_the_log_carry_the_cumulative_count(tmp_path) -> N
     snap = app.snapshot()
     enc = Encoder(GeoOrigin(), lambda: 0, lambda: 0)
     (msg,) = enc.funnel(snap)
-    assert msg.data[18] == 1 and msg.data[31] == FUNNEL_LAYOUT
+    assert msg.get_type() == "FUNNEL" and sum(msg.rearms) == 1
     rearms, rho = funnel_rearms(msg)
     assert rearms.tolist() == [1, 0, 0, 0, 0, 0]
     assert rho == pytest.approx([0.0035] * 6)
-    old = type(msg)(msg.time_usec, b"FUNNEL", msg.array_id, [*msg.data[:18]] + [0.0] * 40)
-    assert funnel_rearms(old) is None  # a FUNNEL from before the layout: no count, not a count of 0
+    codec = mavlink.MAVLink(None, 1, 1)  # what a ground station decodes: the same counts
+    heard = codec.decode(bytearray(msg.pack(codec)))
+    assert heard.get_type() == "FUNNEL" and funnel_rearms(heard)[0].tolist() == [1, 0, 0, 0, 0, 0]
 
 
 @pytest.mark.parametrize(

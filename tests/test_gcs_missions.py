@@ -12,7 +12,6 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink's mavutil picks its 
 import numpy as np
 import pytest
 from pymavlink import mavwp
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.guidance.mission import (
     GuidanceConfig,
@@ -22,7 +21,6 @@ from autopilot.guidance.mission import (
     build_plan,
     paper_spiral_items,
 )
-from autopilot.mavlink.mission import MissionItem, validate
 from ground_tools.connection import FileFormatError
 from ground_tools.missions import (
     SpiralSpec,
@@ -36,6 +34,8 @@ from ground_tools.missions import (
     to_waypoints,
     write_mission,
 )
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem, validate
 
 DATA = Path(__file__).parent / "data"
 LOCAL, MISSION = mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_MISSION

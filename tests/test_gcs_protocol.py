@@ -14,16 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from gcs_support import ConfirmingVehicle, VehicleThread, station_for
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.mavlink.links import LinkSpec
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.vehicle_api import FailureType
-from autopilot.modes import FlightMode
 from ground_tools import cli
 from ground_tools.connection import Connection, ExitCode, NoVehicle, Refused
 from ground_tools.missions import paper_spiral, read_mission, same_items, spiral_items
 from ground_tools.params_client import parse_text
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
 
 LOCAL = mavlink.MAV_FRAME_LOCAL_NED
 

@@ -27,9 +27,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from autopilot import params_store as P
 from autopilot.loop import read_record_log
-from autopilot.modes import FlightMode
 from ground_tools import cli
 from ground_tools.connection import Connection, ExitCode
 from ground_tools.faults import FaultType
@@ -40,6 +38,8 @@ from ground_tools.station import GroundStation
 from ground_tools.tlog import TlogRun, read_tlog
 from ground_tools.watch import is_funnel
 from ground_tools.yardstick import DeclaredFunnel, judge
+from obfn_protocol import params as P
+from obfn_protocol.modes import FlightMode
 from thruster_bus.bus import free_udp_port
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper_abrupt.toml"

@@ -25,11 +25,7 @@ from gcs_support import (
     spiral_pose,
     station_for,
 )
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.control.funnel import FunnelSpec
-from autopilot.mavlink.esc_messages import register
 from ground_tools import cli
 from ground_tools.connection import Connection, ExitCode, TlogWriter, json_safe
 from ground_tools.faults import FaultType
@@ -38,6 +34,9 @@ from ground_tools.run_record import RunRecord
 from ground_tools.tlog import FunnelSource, RhoInfSource, TlogRun, count_frames, read_tlog
 from ground_tools.watch import is_funnel
 from ground_tools.yardstick import DeclaredFunnel, judge
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.funnel import FunnelSpec
+from obfn_protocol.mavconn import open_connection
 from thruster_bus.bus import free_udp_port
 
 RHO0, RHO_INF, K = 0.1, 0.0035, 1.0
@@ -94,7 +93,7 @@ def recording(tmp_path_factory):
 
 
 def expected_record(t: np.ndarray) -> RunRecord:
-    """The known series at the sampled instants, through float32 as DEBUG_FLOAT_ARRAY carries it."""
+    """The known series at the sampled instants, through float32 as FUNNEL carries it."""
     t = t[t >= ENGAGE_S]
     e = f32([error(s) for s in t])
     upper, lower = f32([series(s)["funnel_upper"] for s in t]), f32([series(s)["funnel_lower"] for s in t])
@@ -117,8 +116,7 @@ def expected_record(t: np.ndarray) -> RunRecord:
 
 def test_the_tlog_is_what_pymavlink_and_mavlogdump_read(recording) -> None:
     path, _, _ = recording
-    register()
-    log = mavutil.mavlink_connection(str(path), dialect="common")
+    log = open_connection(str(path))
     kinds: dict[str, int] = {}
     while (m := log.recv_msg()) is not None:
         kinds[m.get_type()] = kinds.get(m.get_type(), 0) + 1
@@ -126,6 +124,17 @@ def test_the_tlog_is_what_pymavlink_and_mavlogdump_read(recording) -> None:
     assert "BAD_DATA" not in kinds
     assert sum(kinds.values()) == sum(count_frames(path.read_bytes()).values())
     assert kinds["COMMAND_LONG"] >= 1 and kinds["PARAM_SET"] >= 1  # what we sent is in it too
+    assert kinds["FUNNEL"] > 0 and "DEBUG_FLOAT_ARRAY" not in kinds
+    # pymavlink's mavlogdump.py, given the OBFN dialect by `obfn-gcs mavlogdump`, names every FUNNEL
+    dump = subprocess.run(
+        [sys.executable, "-m", "ground_tools.cli", "mavlogdump", "--types", "FUNNEL", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    lines = dump.stdout.splitlines()
+    assert len(lines) == kinds["FUNNEL"] and all("FUNNEL {" in ln and "rearms" in ln for ln in lines)
 
 
 def test_the_record_read_back_is_the_streamed_series(recording) -> None:
@@ -247,7 +256,7 @@ def test_plot_run_figures_exist(recording, tmp_path: Path) -> None:
 
 # --- the end of a log: the pose is carried on, not held ------------------------------------------
 def _pose_times(path: Path) -> np.ndarray:
-    log = mavutil.mavlink_connection(str(path), dialect="common")
+    log = open_connection(str(path))
     times = []
     while (m := log.recv_match(type="LOCAL_POSITION_NED")) is not None:
         times.append(m.time_boot_ms * 1e-3)
@@ -359,19 +368,18 @@ def test_a_log_with_neither_funnel_nor_error_says_so(tmp_path: Path) -> None:
         vt.stop()
     err = io.StringIO()
     assert cli.main(["report", str(path)], io.StringIO(), err) == ExitCode.BAD_FILE
-    assert "no DEBUG_FLOAT_ARRAY FUNNEL sample with an engaged funnel or a tracking error" in err.getvalue()
+    assert "no FUNNEL sample with an engaged funnel or a tracking error" in err.getvalue()
 
 
 # --- nothing lost: kill -9 while recording -------------------------------------------------------
 FLUSH_S = 0.2  # `obfn-gcs --tlog-flush`
 WAKE_SLOP_S = 0.5  # the flusher thread's and the recorder's scheduling on a shared machine
 RECORD_S = 1.0
-MAVLOGDUMP = Path(sys.executable).with_name("mavlogdump.py")
 
 
 def _read_back(path: Path) -> tuple[Counter, list[float], int]:
     """(frames per type, FUNNEL vehicle times, bytes in whole frames) as pymavlink reads the file."""
-    log = mavutil.mavlink_connection(str(path), dialect="common", notimestamps=False)
+    log = open_connection(str(path), notimestamps=False)
     kinds: Counter = Counter()
     funnel_times, size = [], 0
     while (m := log.recv_msg()) is not None:
@@ -459,7 +467,7 @@ def test_a_recording_killed_with_sigkill_keeps_all_but_the_last_flush_interval(t
     expected = [t for t in sent if t >= on_disk[0]]  # what the vehicle sent once the recorder was listening
     assert len(expected) >= 10 and on_disk == expected  # all of it, the last frames too, in order
     dump = subprocess.run(
-        [sys.executable, str(MAVLOGDUMP), "--dialect", "common", "--types", "DEBUG_FLOAT_ARRAY", str(path)],
+        [sys.executable, "-m", "ground_tools.cli", "mavlogdump", "--types", "FUNNEL", str(path)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -485,8 +493,8 @@ def test_a_tlog_writer_does_not_flush_per_frame_and_close_writes_the_rest(tmp_pa
             TlogWriter(tmp_path / "u.tlog", flush_interval_s=bad)
 
 
-def _funnel_tlog(path: Path, layout: int) -> None:
-    """A vehicle HEARTBEAT and three FUNNEL samples, re-arms in data[18:25] from `layout` 2 on."""
+def _funnel_tlog(path: Path) -> None:
+    """A vehicle HEARTBEAT and three FUNNEL samples with growing re-arm counts."""
     import struct
 
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -496,20 +504,18 @@ def _funnel_tlog(path: Path, layout: int) -> None:
         )
     ]
     for k, rearms in enumerate(([0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0], [2, 0, 0, 0, 1, 0])):
-        data = [0.001] * 6 + [-0.01] * 6 + [0.01] * 6 + [0.0] * 40
-        if layout == 2:
-            data[18], data[19:25], data[25:31], data[31] = float(sum(rearms)), rearms, [0.07] * 6, 2.0
-        frames.append(mavlink.MAVLink_debug_float_array_message(100_000 * (k + 1), b"FUNNEL", 1, data))
+        frames.append(
+            mavlink.MAVLink_funnel_message(
+                100_000 * (k + 1), [0.001] * 6, [-0.01] * 6, [0.01] * 6, [0.07] * 6, rearms
+            )
+        )
     with open(path, "wb") as f:
         for k, m in enumerate(frames):
             f.write(struct.pack(">Q", 1_700_000_000_000_000 + k) + m.pack(mav))
 
 
-def test_the_funnel_streams_rearms_and_an_older_log_reads_without_them(tmp_path: Path) -> None:
-    _funnel_tlog(tmp_path / "new.tlog", 2)
+def test_the_funnel_streams_rearms(tmp_path: Path) -> None:
+    _funnel_tlog(tmp_path / "new.tlog")
     run = read_tlog(tmp_path / "new.tlog")
     assert run.rearms.tolist() == [[0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0], [2, 0, 0, 0, 1, 0]]
-    assert run.rearms_total == 3 and np.allclose(run.rho_inf_flown, 0.07)
-    _funnel_tlog(tmp_path / "old.tlog", 1)
-    old = read_tlog(tmp_path / "old.tlog")
-    assert old.rearms is None and old.rearms_total is None and old.record.t.size == 3
+    assert run.rearms_total == 3 and np.allclose(run.rho_inf_flown, 0.07) and run.record.t.size == 3

@@ -6,16 +6,11 @@ import io
 
 import numpy as np
 from gcs_support import ConfirmingVehicle, VehicleThread
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.mavlink.esc_messages import (
-    ESC_FAILURE_GENERIC,
-    MAVLink_esc_info_message,
-    MAVLink_esc_status_message,
-)
-from autopilot.modes import FlightMode
 from ground_tools import cli
 from ground_tools.watch import CLEAR_HOME, WatchState, run_watch
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.modes import FlightMode
 
 
 def frame_of(messages) -> str:
@@ -27,8 +22,6 @@ def frame_of(messages) -> str:
 
 
 def telemetry(error: np.ndarray) -> list:
-    data = [0.0] * 58
-    data[0:6], data[6:12], data[12:18] = error.tolist(), [-0.002] * 6, [0.004] * 6
     return [
         mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_SUBMARINE,
@@ -40,10 +33,22 @@ def telemetry(error: np.ndarray) -> list:
         ),
         mavlink.MAVLink_local_position_ned_message(42_500, 1.25, 3.5, 12.75, 0.1, 0.2, 0.5),
         mavlink.MAVLink_attitude_message(42_500, 0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0),
-        mavlink.MAVLink_debug_float_array_message(42_500_000, b"FUNNEL", 1, data),
+        mavlink.MAVLink_funnel_message(
+            42_500_000, error.tolist(), [-0.002] * 6, [0.004] * 6, [0.0035] * 6, [0] * 6
+        ),
         mavlink.MAVLink_servo_output_raw_message(0, 0, 1100, 1300, 1500, 1600, 1700, 1800, 1900, 1500),
-        MAVLink_esc_info_message(4, 0, 1, 8, 2, 0b0111, [0, ESC_FAILURE_GENERIC, 0, 0], [0] * 4, [3000] * 4),
-        MAVLink_esc_status_message(4, 0, [1200, 0, 0, 0], [16.0] * 4, [1.5] * 4),
+        mavlink.MAVLink_esc_info_message(
+            4,
+            0,
+            1,
+            8,
+            mavlink.ESC_CONNECTION_TYPE_CAN,
+            0b0111,
+            [0, mavlink.ESC_FAILURE_GENERIC, 0, 0],
+            [0] * 4,
+            [3000] * 4,
+        ),
+        mavlink.MAVLink_esc_status_message(4, 0, [1200, 0, 0, 0], [16.0] * 4, [1.5] * 4),
         mavlink.MAVLink_named_value_float_message(0, b"LOOP_HZ", 400.0),
         mavlink.MAVLink_named_value_float_message(0, b"LOOP_P99", 312.0),
         mavlink.MAVLink_mission_current_message(3, 4, mavlink.MISSION_STATE_ACTIVE, 1),
@@ -70,8 +75,7 @@ def test_a_frame_shows_mode_pose_funnel_thrusters_escs_loop_and_texts() -> None:
 
 def test_a_disarmed_vehicle_has_no_funnel_to_show() -> None:
     msgs = telemetry(np.zeros(6))
-    data = [0.0] * 58
-    msgs[3] = mavlink.MAVLink_debug_float_array_message(0, b"FUNNEL", 1, data)
+    msgs[3] = mavlink.MAVLink_funnel_message(0, [0.0] * 6, [0.0] * 6, [0.0] * 6, [0.0] * 6, [0] * 6)
     assert "not engaged" in frame_of(msgs)
     assert "waiting for the vehicle's HEARTBEAT" in WatchState().render()
 

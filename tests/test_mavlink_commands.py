@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import pytest
 
-from autopilot import params_store as P
 from autopilot.mavlink.command_handlers import INJECT_TIMEOUT_S
 from autopilot.mavlink.harness import Bench, StandInVehicle, mavlink
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.vehicle_api import FailureType
-from autopilot.modes import FlightMode
+from obfn_protocol import params as P
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
 
 ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 STATUSTEXT = mavlink.MAVLINK_MSG_ID_STATUSTEXT
-FLOAT_ARRAY = mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
+FLOAT_ARRAY = mavlink.MAVLINK_MSG_ID_FUNNEL
 
 
 @pytest.fixture

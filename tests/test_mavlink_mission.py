@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from autopilot.mavlink.harness import Bench, mavlink
-from autopilot.mavlink.mission import MissionItem, from_wpl, to_wpl
 from autopilot.mavlink.mission_protocol import MAX_RETRIES, RETRY_S
+from obfn_protocol.mission import MissionItem, from_wpl, to_wpl
 
 LOCAL, MISSION_FRAME = mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_MISSION
 ACK = mavlink.MAVLINK_MSG_ID_MISSION_ACK
@@ -313,8 +313,8 @@ def test_the_vehicle_reads_a_mission_file_mavproxy_wrote():
     """MAVProxy's `wp save` writes a '#' comment line; the vehicle's loader must take the file."""
     from pathlib import Path
 
-    from autopilot.mavlink.mission import from_wpl
     from ground_tools.missions import read_mission
+    from obfn_protocol.mission import from_wpl
 
     path = Path(__file__).parent / "data" / "mavproxy_dive.waypoints"
     vehicle_items = from_wpl(path.read_text(), str(path))

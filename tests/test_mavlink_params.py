@@ -9,9 +9,9 @@ from dataclasses import astuple
 import numpy as np
 import pytest
 
-from autopilot import params_store as P
 from autopilot.mavlink.harness import Bench, mavlink
-from autopilot.params_store import REGISTRY, ParamFileError, ParamStore
+from autopilot.params_store import REGISTRY, ParamFileError, ParamStore, estimator_params
+from obfn_protocol import params as P
 
 PARAM_VALUE = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
@@ -172,9 +172,9 @@ def test_estimator_parameters_default_to_the_suite_tuning_and_a_file_reaches_the
 
     store = ParamStore()
     as_real32 = [float(np.float32(v)) for v in astuple(DEFAULT_SUITE_ESTIMATOR)]  # what the wire can hold
-    assert astuple(P.estimator_params(store)) == pytest.approx(as_real32, rel=1e-7)
+    assert astuple(estimator_params(store)) == pytest.approx(as_real32, rel=1e-7)
     assert store.load_text("EKF_DVL_NOISE 0.02\nEKF_USBL_NOISE 0.3\nEKF_GATE_P 0.999\n") == []
-    got = P.estimator_params(store)
+    got = estimator_params(store)
     assert (got.dvl_noise_m_s, got.usbl_sigma_base_m) == pytest.approx((0.02, 0.3))
     assert got.gate_probability == pytest.approx(0.999)
     assert got.direct_max_lag_s == DEFAULT_SUITE_ESTIMATOR.direct_max_lag_s  # the rest of the tuning kept

@@ -8,11 +8,12 @@ import time
 
 import pytest
 
-from autopilot import params_store as P
-from autopilot.mavlink.codec import Refusal, signing_timestamp
+from autopilot.mavlink.codec import Refusal
 from autopilot.mavlink.harness import Bench, Gcs, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.vehicle_api import Failsafe, GcsFailsafeAction
+from obfn_protocol import params as P
+from obfn_protocol.signing import signing_timestamp
 
 KEY = bytes(range(1, 33))
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM

@@ -10,14 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from autopilot.mavlink import esc_messages
 from autopilot.mavlink.codec import Codec, scan
 from autopilot.mavlink.harness import Bench, Gcs, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import CAPABILITIES
 from autopilot.mavlink.telemetry import GeoOrigin
-from autopilot.modes import FlightMode
 from autopilot.vehicle.model import euler_rate_matrix
+from obfn_protocol.modes import FlightMode
 
 ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 
@@ -88,15 +87,19 @@ def test_default_streams_carry_the_snapshot(bench):
         and min(pwm) == 1100
         and max(pwm) == 1900
     )
-    funnel = got[mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY][-1]
-    assert funnel.name == "FUNNEL" and funnel.data[:18] == pytest.approx(
+    funnel = got[mavlink.MAVLINK_MSG_ID_FUNNEL][-1]
+    assert funnel.get_type() == "FUNNEL" and [*funnel.error, *funnel.lower, *funnel.upper] == pytest.approx(
         [*snap.error, *snap.funnel_lower, *snap.funnel_upper], rel=1e-6
     )
-    status = got[esc_messages.MAVLINK_MSG_ID_ESC_STATUS]
+    assert funnel.rho_inf == pytest.approx(snap.funnel_rho_inf.tolist(), rel=1e-6)
+    assert funnel.rearms == [int(n) for n in snap.funnel_rearms]
+    assert mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY not in got  # the funnel rides on its own message
+    status = got[mavlink.MAVLINK_MSG_ID_ESC_STATUS]
     assert {m.index for m in status} == {0, 4}
     assert [m for m in status if m.index == 4][-1].rpm == [4000, 5000, 6000, 7000]
-    info = got[esc_messages.MAVLINK_MSG_ID_ESC_INFO][-1]
+    info = got[mavlink.MAVLINK_MSG_ID_ESC_INFO][-1]
     assert (info.count, info.info, info.temperature[0]) == (8, 0b1111, 3000)
+    assert info.connection_type == mavlink.ESC_CONNECTION_TYPE_CAN == 4  # MAVLink's ESC_CONNECTION_TYPE
     loop = {m.name: m.value for m in got[mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT]}
     assert loop["LOOP_HZ"] == 400.0 and loop["LOOP_P99"] == pytest.approx(300.0)
     sys = got[mavlink.MAVLINK_MSG_ID_SYS_STATUS][-1]
@@ -116,17 +119,33 @@ def test_long_statustext_is_chunked(bench):
     assert "".join(c.text for c in chunks) == text and chunks[0].severity == mavlink.MAV_SEVERITY_WARNING
 
 
-def test_esc_message_crc_extras_match_their_field_lists():
+def crc_extra(msgname: str, wire_fields) -> int:
+    """MAVLink's CRC extra from the name and the wire-ordered (type, name, array length) fields."""
+    crc = mavlink.x25crc((msgname + " ").encode())
+    for ftype, fname, array_length in wire_fields:
+        crc.accumulate((ftype + " ").encode())
+        crc.accumulate((fname + " ").encode())
+        if array_length:
+            crc.accumulate(bytes([array_length]))
+    return (crc.crc & 0xFF) ^ (crc.crc >> 8)
+
+
+def test_esc_messages_are_mavlinks_own_esc_info_and_esc_status():
+    """The dialect's ESC_INFO (290) and ESC_STATUS (291) are MAVLink's: the ids, the wire sizes and
+    the CRC extras (251, 10) of the MAVLink message set, recomputed from the generated field lists."""
+
     def wire(cls):
         types = dict(zip(cls.fieldnames, cls.fieldtypes))
         lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
         return [(types[n], n, lengths[n]) for n in cls.ordered_fieldnames]
 
-    for cls in (esc_messages.MAVLink_esc_info_message, esc_messages.MAVLink_esc_status_message):
-        assert esc_messages.crc_extra(cls.msgname, wire(cls)) == cls.crc_extra
-        assert cls.unpacker.size == (46 if cls is esc_messages.MAVLink_esc_info_message else 57)
+    info, status = mavlink.MAVLink_esc_info_message, mavlink.MAVLink_esc_status_message
+    assert (info.id, status.id) == (290, 291) and (info.crc_extra, status.crc_extra) == (251, 10)
+    for cls in (info, status):
+        assert crc_extra(cls.msgname, wire(cls)) == cls.crc_extra
+        assert cls.unpacker.size == (46 if cls is info else 57)
     attitude = mavlink.MAVLink_attitude_message  # the same function reproduces pymavlink's own
-    assert esc_messages.crc_extra("ATTITUDE", wire(attitude)) == attitude.crc_extra
+    assert crc_extra("ATTITUDE", wire(attitude)) == attitude.crc_extra
 
 
 def test_set_message_interval_request_message_and_capabilities(bench):

@@ -33,10 +33,10 @@ from interop_support import (
     wait_param_value,
 )
 
-from autopilot import params_store as P
 from autopilot.guidance.mission import paper_spiral_items
-from autopilot.mavlink.mission import from_wpl, to_wpl
 from autopilot.params_store import ParamStore
+from obfn_protocol import params as P
+from obfn_protocol.mission import from_wpl, to_wpl
 
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 

@@ -19,8 +19,8 @@ from interop_support import START_TIMEOUT_S, read_param, real_autopilot
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.param import Param, ParamError, ParamResult
 
-from autopilot import params_store as P
 from autopilot.params_store import ParamStore
+from obfn_protocol import params as P
 
 
 def test_mavsdk_reads_and_sets_an_integer_and_a_real_parameter(tmp_path: Path) -> None:

@@ -8,7 +8,6 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.app import AutopilotConfig, EstimatorKind, FaultAllocation
 from autopilot.guidance.helix import paper_spiral
@@ -25,8 +24,9 @@ from autopilot.guidance.mission import (
     paper_spiral_items,
     surface_plan,
 )
-from autopilot.mavlink.mission import MissionItem
-from autopilot.modes import FlightMode
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
 from sil_plant.loopback import Loopback
 from sil_plant.plant import PlantConfig
 from sil_plant.sensors import SensorMode, SensorSuiteConfig

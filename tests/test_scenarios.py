@@ -17,15 +17,15 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.loop import read_record_log
-from autopilot.mavlink.mission import validate
-from autopilot.modes import FlightMode
 from autopilot.vehicle.params import DEFAULT_VEHICLE
 from ground_tools.run_record import RunRecord
 from ground_tools.tlog import TlogRun
 from ground_tools.yardstick import DeclaredFunnel
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import validate
+from obfn_protocol.modes import FlightMode
 from sil_plant.escs import plant_escs
 from sil_plant.scenario_file import (
     ActionKind,

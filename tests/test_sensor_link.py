@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.estimation import (
     DepthSample,
@@ -32,6 +31,7 @@ from autopilot.sensor_link import (
     quaternion_to_euler,
 )
 from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
+from obfn_protocol.dialect import obfn as mavlink
 from sil_plant.plant import Plant, PlantConfig
 from sil_plant.sensor_link import LinkSensor, SensorLinkSender, SensorOutage
 from sil_plant.sensors import DvlConfig, SensorMode, SensorSuiteConfig

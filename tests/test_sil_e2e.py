@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
 from scipy.stats import binom, chi2
 
 import autopilot.app as app_module
@@ -32,12 +31,13 @@ from autopilot.control import ControllerKind, PPATCGains, VehicleState, make_con
 from autopilot.control.types import tracking_error
 from autopilot.guidance.helix import paper_spiral
 from autopilot.guidance.mission import paper_spiral_items
-from autopilot.loop import read_record_log
-from autopilot.mavlink.mission import to_wpl
 from autopilot.mavlink.vehicle_api import Failsafe
-from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig
 from autopilot.vehicle.model import VehicleModel
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import to_wpl
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.record_log import read_record_log
 from sil_plant import campaign
 from sil_plant.loopback import Loopback
 from sil_plant.plant import Plant, PlantConfig

@@ -4,9 +4,9 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.vehicle.params import DEFAULT_VEHICLE
+from obfn_protocol.dialect import obfn as mavlink
 from sil_plant.thrusters import MAX_RPM, FaultKind, ThrusterBank, ThrusterFault
 
 SPEC = DEFAULT_VEHICLE.thruster

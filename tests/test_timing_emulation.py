@@ -24,8 +24,8 @@ import pytest
 
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import read_record_log
-from autopilot.mavlink.mission import to_wpl
 from autopilot.vehicle.params import ThrusterSpec
+from obfn_protocol.mission import to_wpl
 from sil_plant import cli as plant_cli
 from sil_plant.command_timing import TIMING_STREAM, CommandTiming, DelayedCommands
 from sil_plant.escs import plant_escs

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from autopilot.loop import read_record_log
+from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario_file import Metric, load_suite_scenario
 from sil_plant.scenario_runner import (
     LinkWatch,

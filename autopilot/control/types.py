@@ -15,20 +15,10 @@ from typing import Protocol
 
 import numpy as np
 
-N_DOF = 6
+from obfn_protocol.dof import N_DOF
+from obfn_protocol.funnel import per_dof as per_dof  # one validator, shared with the protocol
+
 _TWO_PI = 2.0 * math.pi
-
-
-def per_dof(name: str, value: float | tuple[float, ...], *, positive: bool = True) -> tuple[float, ...]:
-    """A scalar or six numbers as a tuple of six finite floats (strictly positive if asked)."""
-    values = np.asarray(value, dtype=float)
-    if values.ndim == 0:
-        values = np.full(N_DOF, float(values))
-    if values.shape != (N_DOF,) or not np.all(np.isfinite(values)):
-        raise ValueError(f"{name} must be one finite number or six, got {value!r}")
-    if positive and np.any(values <= 0.0):
-        raise ValueError(f"{name} must be positive, got {value!r}")
-    return tuple(float(v) for v in values)
 
 
 def _vec6(name: str, value: np.ndarray) -> np.ndarray:

@@ -34,11 +34,11 @@ import math
 from dataclasses import dataclass, fields
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.control.types import Reference
 from autopilot.guidance.helix import HeadingPolicy, Helix
-from autopilot.mavlink.mission import MissionItem
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem
 
 QUINTIC_PEAK = 1.875  # peak/mean speed of a rest-to-rest quintic: 30/16
 _SPEED_HORIZONTAL = (0, 1)

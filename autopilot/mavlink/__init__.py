@@ -6,7 +6,6 @@ The loop creates a `MavlinkServer` with an object implementing `VehicleInterface
 """
 
 from autopilot.mavlink.links import DEFAULT_LINKS, LinkKind, LinkSpec
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer, MavlinkStats
 from autopilot.mavlink.telemetry import GeoOrigin
 from autopilot.mavlink.vehicle_api import (
@@ -22,6 +21,7 @@ from autopilot.mavlink.vehicle_api import (
     VehicleInterface,
     VehicleSnapshot,
 )
+from obfn_protocol.mission import MissionItem
 
 __all__ = [
     "DEFAULT_LINKS",

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 
-from pymavlink.dialects.v20 import common as mavlink
+from obfn_protocol.dialect import obfn as mavlink
 
 V2_MARKER = mavlink.PROTOCOL_MARKER_V2
 V1_MARKER = mavlink.PROTOCOL_MARKER_V1
@@ -28,7 +28,6 @@ V1_HEADER = mavlink.HEADER_LEN_V1  # 6
 SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN  # 13
 MAX_DECODE_ATTEMPTS = 32  # per datagram or per stream chunk (a GCS datagram holds a few frames)
 NEW_STREAM_MAX_AGE = 6_000_000  # 60 s in 10 µs units: the spec's window for a new stream
-SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01 00:00:00 UTC
 
 
 class Refusal(IntEnum):
@@ -41,11 +40,6 @@ class Refusal(IntEnum):
     REPLAY = 4  # timestamp not newer than the stream's last, or a new stream over 60 s old
     OVER_BUDGET = 5  # beyond MAX_DECODE_ATTEMPTS in one datagram
     UNKNOWN_ID = 6  # not in the common dialect: its CRC cannot be checked, so it is not trusted
-
-
-def signing_timestamp(unix_s: float) -> int:
-    """MAVLink signing timestamp: 10 µs units since 2015-01-01."""
-    return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * 100_000))
 
 
 class Codec(mavlink.MAVLink):

@@ -19,15 +19,15 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-from pymavlink.dialects.v20 import common as mavlink
-
-from autopilot import params_store as P
 from autopilot.mavlink.commands import CommandArgs, Outcome
 from autopilot.mavlink.links import Partner
 from autopilot.mavlink.telemetry import MIN_INTERVAL_S
 from autopilot.mavlink.vehicle_api import N_THRUSTERS, FailureType, FaultInjection, MotorTest
-from autopilot.modes import FlightMode
 from autopilot.params_store import ParamFileError
+from obfn_protocol import params as P
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.thrusters import pwm_in_range, pwm_to_command
 
 if TYPE_CHECKING:
     from autopilot.mavlink.server import MavlinkServer
@@ -126,8 +126,8 @@ class VehicleCommands:
             return Outcome.done(R.MAV_RESULT_DENIED, f"DO_MOTOR_TEST: thruster must be 1..{N_THRUSTERS}")
         if kind == mavlink.MOTOR_TEST_THROTTLE_PERCENT and -100.0 <= value <= 100.0:
             command = value / 100.0
-        elif kind == mavlink.MOTOR_TEST_THROTTLE_PWM and 1100.0 <= value <= 1900.0:
-            command = (value - 1500.0) / 400.0
+        elif kind == mavlink.MOTOR_TEST_THROTTLE_PWM and pwm_in_range(value):
+            command = pwm_to_command(value)
         else:
             return Outcome.done(
                 R.MAV_RESULT_DENIED, "DO_MOTOR_TEST: throttle as percent -100..100 or PWM 1100..1900 µs"

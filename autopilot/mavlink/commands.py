@@ -20,9 +20,8 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as mavlink
-
 from autopilot.mavlink.links import Partner
+from obfn_protocol.dialect import obfn as mavlink
 
 RETRY_WINDOW_S = 3.0
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED

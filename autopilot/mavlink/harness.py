@@ -8,7 +8,6 @@ messages with a wall-clock deadline, never sleeping.
 
 from __future__ import annotations
 
-import os
 import random
 import time
 from collections.abc import Callable, Sequence
@@ -16,9 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from autopilot.mavlink.esc_messages import register as register_esc_messages
 from autopilot.mavlink.links import LinkSpec
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.vehicle_api import (
     EscTelemetry,
@@ -30,13 +27,10 @@ from autopilot.mavlink.vehicle_api import (
     MotorTest,
     VehicleSnapshot,
 )
-from autopilot.modes import FlightMode
-
-os.environ.setdefault("MAVLINK20", "1")  # mavutil picks its dialect module from this
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink
-
-register_esc_messages()
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mavconn import open_connection
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
 
 
 @dataclass
@@ -139,9 +133,7 @@ class Gcs:
         drop: float = 0.0,
         seed: int = 0,
     ) -> None:
-        self.conn = mavutil.mavlink_connection(
-            url, source_system=system, source_component=component, dialect="common"
-        )
+        self.conn = open_connection(url, source_system=system, source_component=component)
         self.mav: mavlink.MAVLink = self.conn.mav
         self.system, self.component = system, component
         self.sent = self.dropped = 0

@@ -21,17 +21,10 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as mavlink
-
 from autopilot.mavlink.links import Endpoint, Partner
-from autopilot.mavlink.mission import (
-    LOCAL_XY_SCALE,
-    MAX_MISSION_ITEMS,
-    MissionItem,
-    from_item_float,
-    from_item_int,
-    validate,
-)
+from autopilot.mavlink.mission import from_item_float, from_item_int
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import LOCAL_XY_SCALE, MAX_MISSION_ITEMS, MissionItem, validate
 
 RETRY_S = 0.25
 MAX_RETRIES = 5

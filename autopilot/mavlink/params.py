@@ -15,10 +15,9 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 
-from pymavlink.dialects.v20 import common as mavlink
-
 from autopilot.mavlink.links import Endpoint
 from autopilot.params_store import ParamStore, SetResult, format_value
+from obfn_protocol.dialect import obfn as mavlink
 
 PARAMS_PER_POLL = 8
 WIRE_TYPE = mavlink.MAV_PARAM_TYPE_REAL32

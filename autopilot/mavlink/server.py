@@ -27,16 +27,12 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot import params_store as P
-from autopilot.mavlink import mission as mission_file
 from autopilot.mavlink.codec import Codec, Refusal, scan
 from autopilot.mavlink.command_handlers import VehicleCommands
 from autopilot.mavlink.commands import CommandService, Outcome
 from autopilot.mavlink.failsafe import GcsFailsafe
 from autopilot.mavlink.links import DEFAULT_LINKS, Endpoint, Link, LinkSpec, Partner, UdpLink, open_link
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.mission_protocol import MissionService
 from autopilot.mavlink.params import ParamService
 from autopilot.mavlink.signing import SigningManager
@@ -44,6 +40,10 @@ from autopilot.mavlink.storage import BackgroundWriter, WriteDone
 from autopilot.mavlink.telemetry import Encoder, GeoOrigin, Schedule
 from autopilot.mavlink.vehicle_api import Failsafe, GcsFailsafeAction, VehicleInterface, VehicleSnapshot
 from autopilot.params_store import ParamFileError, ParamStore
+from obfn_protocol import mission as mission_file
+from obfn_protocol import params as P
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem
 
 log = logging.getLogger(__name__)
 

@@ -17,27 +17,11 @@ import logging
 import time
 from pathlib import Path
 
-from pymavlink.dialects.v20 import common as mavlink
-
-from autopilot.mavlink.codec import signing_timestamp
 from autopilot.mavlink.storage import BackgroundWriter
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.signing import KEY_FILE_MODE, KEY_LEN, read_key_file, signing_timestamp
 
 log = logging.getLogger(__name__)
-
-KEY_LEN = 32
-KEY_FILE_MODE = 0o600
-
-
-def read_key_file(path: Path) -> bytes:
-    """The key in a key file; ValueError if the file is not 64 hex digits."""
-    text = Path(path).read_text(encoding="ascii", errors="replace").strip()
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise ValueError(f"signing key file {path}: not hexadecimal") from None
-    if len(key) != KEY_LEN:
-        raise ValueError(f"signing key file {path}: {len(key)} bytes, need {KEY_LEN}")
-    return key
 
 
 def _allow_unsigned(codec: mavlink.MAVLink, msg_id: int) -> bool:

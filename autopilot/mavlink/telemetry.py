@@ -7,11 +7,11 @@
 | ATTITUDE | 10 Hz | φ, θ, ψ and body rates p, q, r = T_Θ⁻¹ Θ̇ (Fossen 2011, §2.2.1) |
 | LOCAL_POSITION_NED | 10 Hz | η[0:3], η̇[0:3] |
 | GLOBAL_POSITION_INT | 5 Hz | η about the configured origin (flat Earth, WGS-84 radii), depth as -alt |
-| SERVO_OUTPUT_RAW | 5 Hz | thruster i as 1500 + 400·u_i µs (1100..1900), 0 if not finite |
+| SERVO_OUTPUT_RAW | 5 Hz | thruster i as 1500 + 400·u_i µs (1100..1900), 0 if not finite (`obfn_protocol.thrusters`) |
 | ESC_STATUS | 5 Hz | rpm, voltage, current; two messages (index 0 and 4) |
-| ESC_INFO | 1 Hz | online bits, failure flags, error counts, temperature; two messages |
+| ESC_INFO | 1 Hz | online bits, failure flags, error counts, temperature, ESC_CONNECTION_TYPE_CAN; two messages |
 | MISSION_CURRENT | 1 Hz | seq, total, mission_state, mission_mode (1 in AUTO, else 2) |
-| DEBUG_FLOAT_ARRAY "FUNNEL" | 10 Hz | data[0:6] error e, [6:12] lower bound, [12:18] upper bound (surge, sway, heave, roll, pitch, yaw; m and rad), [18] re-arms since arming (all DOF), [19:25] per DOF, [25:31] ρ∞ flown per DOF, [31] layout (2; 0 in a log from before) |
+| FUNNEL (50500, the OBFN dialect) | 10 Hz | error e, lower and upper bound, rho_inf flown (surge, sway, heave, roll, pitch, yaw; m and rad), rearms since arming per DOF |
 | NAMED_VALUE_FLOAT | 1 Hz | LOOP_HZ, LOOP_P50, LOOP_P99, LOOP_MAX, LOOP_JIT99 (µs), LOOP_OVRN (count) |
 
 SET_MESSAGE_INTERVAL changes a rate on the link it came from; REQUEST_MESSAGE sends one now.
@@ -24,31 +24,20 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.mavlink.esc_messages import (
-    ESC_CONNECTION_TYPE_CAN,
-    ESC_FAILURE_GENERIC,
-    ESC_FAILURE_NONE,
-    INT16_MAX,
-    MAVLINK_MSG_ID_ESC_INFO,
-    MAVLINK_MSG_ID_ESC_STATUS,
-    MAVLink_esc_info_message,
-    MAVLink_esc_status_message,
-)
-from autopilot.mavlink.vehicle_api import N_THRUSTERS, Failsafe, VehicleSnapshot
-from autopilot.modes import FlightMode
+from autopilot.mavlink.vehicle_api import Failsafe, VehicleSnapshot
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.thrusters import ESCS_PER_MESSAGE, N_THRUSTERS, command_to_pwm
 
 Msg = mavlink.MAVLink_message
 
 WGS84_A_M = 6378137.0
 WGS84_E2 = 6.69437999014e-3
-FUNNEL_ARRAY_ID = 1
-FUNNEL_LAYOUT = 2  # data[31]: 2 = with re-arms and ρ∞ (a log from before has 0 there)
+INT16_MAX = 32767  # ESC_INFO.temperature: not supplied
 MIN_INTERVAL_S = 0.01  # 100 Hz: the fastest any stream may be asked for
 BASE_PERIOD_S = 0.1  # every default stream period is a multiple of this
 SLOTS = 4  # ticks per base period that carry telemetry
-PWM_NEUTRAL_US, PWM_SPAN_US = 1500, 400
 LOOP_NAMES = (b"LOOP_HZ", b"LOOP_P50", b"LOOP_P99", b"LOOP_MAX", b"LOOP_JIT99", b"LOOP_OVRN")
 SENSORS = (
     mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
@@ -140,10 +129,10 @@ class Encoder:
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (10.0, self.local_position),
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: (5.0, self.global_position),
             mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: (5.0, self.servo_output),
-            MAVLINK_MSG_ID_ESC_STATUS: (5.0, self.esc_status),
-            MAVLINK_MSG_ID_ESC_INFO: (1.0, self.esc_info),
+            mavlink.MAVLINK_MSG_ID_ESC_STATUS: (5.0, self.esc_status),
+            mavlink.MAVLINK_MSG_ID_ESC_INFO: (1.0, self.esc_info),
             mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: (1.0, self.mission_current),
-            mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY: (10.0, self.funnel),
+            mavlink.MAVLINK_MSG_ID_FUNNEL: (10.0, self.funnel),
             mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: (1.0, self.loop_stats),
         }
         self._esc_counter = 0
@@ -210,15 +199,15 @@ class Encoder:
 
     def servo_output(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         u = snap.thruster_command
-        pwm = [clamp_int(PWM_NEUTRAL_US + PWM_SPAN_US * max(-1.0, min(1.0, c)), 1100, 1900, 0) for c in u]
+        pwm = [command_to_pwm(float(c)) for c in u]
         return (mavlink.MAVLink_servo_output_raw_message(time_usec(snap) & 0xFFFFFFFF, 0, *pwm[:8]),)
 
     def esc_status(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         out = []
-        for first in range(0, N_THRUSTERS, 4):
-            esc = snap.esc[first : first + 4]
+        for first in range(0, N_THRUSTERS, ESCS_PER_MESSAGE):
+            esc = snap.esc[first : first + ESCS_PER_MESSAGE]
             out.append(
-                MAVLink_esc_status_message(
+                mavlink.MAVLink_esc_status_message(
                     first,
                     time_usec(snap),
                     [clamp_int(e.rpm, -(2**31), 2**31 - 1, 0) for e in esc],
@@ -231,18 +220,18 @@ class Encoder:
     def esc_info(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         self._esc_counter = (self._esc_counter + 1) & 0xFFFF
         out = []
-        for first in range(0, N_THRUSTERS, 4):
-            esc = snap.esc[first : first + 4]
+        for first in range(0, N_THRUSTERS, ESCS_PER_MESSAGE):
+            esc = snap.esc[first : first + ESCS_PER_MESSAGE]
             online = sum(1 << k for k, e in enumerate(esc) if e.online)
             out.append(
-                MAVLink_esc_info_message(
+                mavlink.MAVLink_esc_info_message(
                     first,
                     time_usec(snap),
                     self._esc_counter,
                     N_THRUSTERS,
-                    ESC_CONNECTION_TYPE_CAN,
+                    mavlink.ESC_CONNECTION_TYPE_CAN,
                     online,
-                    [ESC_FAILURE_NONE if e.healthy else ESC_FAILURE_GENERIC for e in esc],
+                    [mavlink.ESC_FAILURE_NONE if e.healthy else mavlink.ESC_FAILURE_GENERIC for e in esc],
                     [clamp_int(e.error_count, 0, 2**32 - 1, 0) for e in esc],
                     [clamp_int(e.temperature_C * 100.0, -(2**15), INT16_MAX - 1, INT16_MAX) for e in esc],
                 )
@@ -260,15 +249,16 @@ class Encoder:
         )
 
     def funnel(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
-        data = [0.0] * 58
-        data[0:6] = snap.error.tolist()
-        data[6:12] = snap.funnel_lower.tolist()
-        data[12:18] = snap.funnel_upper.tolist()
-        data[18] = float(snap.funnel_rearms.sum())
-        data[19:25] = snap.funnel_rearms.tolist()
-        data[25:31] = snap.funnel_rho_inf.tolist()
-        data[31] = float(FUNNEL_LAYOUT)
-        return (mavlink.MAVLink_debug_float_array_message(time_usec(snap), b"FUNNEL", FUNNEL_ARRAY_ID, data),)
+        return (
+            mavlink.MAVLink_funnel_message(
+                time_usec(snap),
+                snap.error.tolist(),
+                snap.funnel_lower.tolist(),
+                snap.funnel_upper.tolist(),
+                snap.funnel_rho_inf.tolist(),
+                [clamp_int(float(n), 0, 2**32 - 1, 0) for n in snap.funnel_rearms],
+            ),
+        )
 
     def loop_stats(self, snap: VehicleSnapshot) -> tuple[Msg, ...]:
         s, t = snap.loop, time_boot_ms(snap)

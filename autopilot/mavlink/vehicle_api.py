@@ -14,11 +14,11 @@ from enum import IntEnum, IntFlag
 from typing import Protocol
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.mavlink.mission import MissionItem
-from autopilot.modes import FlightMode
 from autopilot.vehicle.frame import VECTORED_6DOF_HEAVY
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
 
 N_THRUSTERS = len(VECTORED_6DOF_HEAVY)
 N_DOF = 6

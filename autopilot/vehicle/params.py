@@ -35,13 +35,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from autopilot.vehicle.frame import VECTORED_6DOF_HEAVY, ThrusterMount
+from obfn_protocol.dof import DOF_NAMES as DOF_NAMES
+from obfn_protocol.dof import DOF_UNITS as DOF_UNITS
 
 GRAVITY_M_S2 = 9.81
 SEA_WATER_DENSITY_KG_M3 = 1025.0
 KGF_N = 9.80665
-
-DOF_NAMES = ("surge", "sway", "heave", "roll", "pitch", "yaw")
-DOF_UNITS = ("N", "N", "N", "N·m", "N·m", "N·m")
 
 
 def _vec(values, n: int) -> np.ndarray:

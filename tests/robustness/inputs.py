@@ -32,11 +32,11 @@ from dataclasses import dataclass, field
 
 import can
 from dronecan.transport import Transfer
-from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot import params_store as P
-from autopilot.mavlink.codec import signing_timestamp
-from autopilot.mavlink.mission import COMMAND_RULES, MAX_MISSION_ITEMS, WPL_HEADER
+from obfn_protocol import params as P
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import COMMAND_RULES, MAX_MISSION_ITEMS, WPL_HEADER
+from obfn_protocol.signing import signing_timestamp
 from thruster_bus.messages import (
     COMMAND_SCALE,
     ESC_STATUS,

@@ -159,7 +159,7 @@ def atomic_writer_process(directory: str, writes, started, between, pause_before
     alternating two versions of each, as fast as it can (`writes` counts completed writes). With
     `pause_before_rename`, the first write stops between its fsync and its rename (`between` set)."""
     from autopilot.mavlink import storage
-    from autopilot.mavlink.mission import to_wpl
+    from obfn_protocol.mission import to_wpl
 
     params, missions = param_versions(), mission_versions()
     d = Path(directory)
@@ -197,9 +197,8 @@ def param_versions() -> tuple[str, str]:
 
 def mission_versions() -> tuple[tuple, tuple]:
     """Two valid missions of different lengths."""
-    from pymavlink.dialects.v20 import common as mavlink
-
-    from autopilot.mavlink.mission import MissionItem
+    from obfn_protocol.dialect import obfn as mavlink
+    from obfn_protocol.mission import MissionItem
 
     def items(n: int, depth: float) -> tuple:
         return tuple(

@@ -18,19 +18,20 @@ from pathlib import Path
 import can
 import numpy as np
 
-from autopilot.loop import read_record_log
 from autopilot.mavlink.harness import StandInVehicle
 from autopilot.mavlink.links import LinkSpec
-from autopilot.mavlink.mission import from_wpl
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.params_store import ParamFileError, ParamStore
+from obfn_protocol.mission import from_wpl
+from obfn_protocol.record_log import read_record_log
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.messages import NODE_STATUS, NodeStatus
 from thruster_bus.transport import Transport
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink
+
+from obfn_protocol.dialect import obfn as mavlink
 
 from .procs import (
     SPAWN,

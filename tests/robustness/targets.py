@@ -44,7 +44,6 @@ from pathlib import Path
 
 import can
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.estimation import ImuSample, Measurement, NavFilter, PerfectState
 from autopilot.estimation.measurements import DepthSample, DvlSample, HeadingSample, UsblFix
@@ -52,21 +51,15 @@ from autopilot.mavlink.codec import SIGNATURE_LEN, V2_HEADER
 from autopilot.mavlink.commands import CommandArgs
 from autopilot.mavlink.harness import StandInVehicle
 from autopilot.mavlink.links import LinkSpec
-from autopilot.mavlink.mission import (
-    MAX_MISSION_ITEMS,
-    MissionItem,
-    from_item_float,
-    from_item_int,
-    from_wpl,
-    to_wpl,
-    validate,
-)
+from autopilot.mavlink.mission import from_item_float, from_item_int
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.vehicle_api import N_THRUSTERS, FailureType
-from autopilot.modes import FlightMode
 from autopilot.params_store import ParamFileError, ParamStore
 from autopilot.sensor_link import SensorLinkConfig, SensorLinkReceiver
 from autopilot.vehicle.params import ThrusterSpec
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MAX_MISSION_ITEMS, MissionItem, from_wpl, to_wpl, validate
+from obfn_protocol.modes import FlightMode
 from sil_plant.escs import BankEscBackend
 from sil_plant.thrusters import ThrusterBank
 from thruster_bus.commander import ThrusterCommander

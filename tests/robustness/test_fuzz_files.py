@@ -11,10 +11,10 @@ from hypothesis import strategies as st
 
 from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import LinkSpec
-from autopilot.mavlink.mission import MAX_MISSION_ITEMS, WPL_HEADER
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
-from autopilot.mavlink.signing import read_key_file
 from autopilot.params_store import ParamFileError, ParamStore
+from obfn_protocol.mission import MAX_MISSION_ITEMS, WPL_HEADER
+from obfn_protocol.signing import read_key_file
 
 from .inputs import mission_text, param_text
 from .targets import check_mission_text, check_param_text
@@ -78,14 +78,14 @@ HOSTILE_MISSIONS = [
     ("a word for a number", _wpl("0\t0\t1\t16\t0\t1\t0\tnan\tnorth\t2\t3\t1"), "not a number"),
     ("a float for the command", _wpl("0\t0\t1\t16.5\t0\t1\t0\tnan\t1\t2\t3\t1"), "not a number"),
     ("eleven columns", _wpl("0\t0\t1\t16\t0\t1\t0\tnan\t1\t2\t3"), "expected 12 columns"),
-    ("sequence gap", _wpl(GOOD_ROW, GOOD_ROW.replace("0\t", "2\t", 1)), "sequence 2, expected 1"),
+    ("sequence gap", _wpl(GOOD_ROW, GOOD_ROW.replace("0\t", "2\t", 1)), "item number 2, expected 1"),
     ("unsupported command", _wpl("0\t0\t1\t183\t0\t1\t0\tnan\t1\t2\t3\t1"), "MAV_MISSION_UNSUPPORTED"),
 ]
 
 
 @pytest.mark.parametrize(("what", "text", "why"), HOSTILE_MISSIONS, ids=[h[0] for h in HOSTILE_MISSIONS])
 def test_hostile_mission_files_are_refused_with_a_clear_error(what, text, why, tmp_path):
-    from autopilot.mavlink.mission import from_wpl
+    from obfn_protocol.mission import from_wpl
 
     with pytest.raises(ValueError, match=why) as refused:
         from_wpl(text, "dive.waypoints")

@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 from autopilot.app import AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import PPATCGains
 from autopilot.guidance.mission import paper_spiral_items
-from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig
+from obfn_protocol.modes import FlightMode
 from sil_plant.loopback import Loopback
 from sil_plant.scenario import load_scenario
 

@@ -15,9 +15,9 @@ import pytest
 
 from autopilot.mavlink import storage
 from autopilot.mavlink.harness import StandInVehicle
-from autopilot.mavlink.mission import to_wpl
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.params_store import ParamStore
+from obfn_protocol.mission import to_wpl
 
 from .procs import mission_versions, param_versions
 from .runs import (

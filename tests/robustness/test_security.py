@@ -18,14 +18,14 @@ import can
 import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 
-from autopilot import params_store as P
 from autopilot.mavlink.codec import Refusal
 from autopilot.mavlink.harness import Bench, Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import LinkSpec
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
-from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig, SensorLinkReceiver
+from obfn_protocol import params as P
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.commander import ThrusterCommander
 

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from autopilot.modes import FlightMode
+from obfn_protocol.modes import FlightMode
 
 from .runs import DETECT_S, Sil, mavlink
 

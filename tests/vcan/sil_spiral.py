@@ -43,7 +43,7 @@ def write_mission(path: Path) -> Path:
     mission modules pull in the autopilot's MAVLink side (scipy.stats among it), ~25 s of imports
     under emulation that the guest's test process is spared by reusing the reference's file."""
     from autopilot.guidance.mission import paper_spiral_items
-    from autopilot.mavlink.mission import to_wpl
+    from obfn_protocol.mission import to_wpl
 
     path.write_text(to_wpl(paper_spiral_items(1.0)), encoding="ascii")
     return path

@@ -14,7 +14,7 @@ import numpy as np
 from sil_spiral import DURATION_S, RATE_HZ, reference_dir, run_spiral
 
 from autopilot.loop import read_record_log
-from autopilot.modes import FlightMode
+from obfn_protocol.modes import FlightMode
 from thruster_bus.messages import COMMAND_SCALE
 
 POSE_TOLERANCE = 1e-6  # m (x, y, z) and rad (φ, θ, ψ)

@@ -1,0 +1,31 @@
+"""The record log format, read on both sides: the vehicle's and the plant's logs (one JSON header
+line with the rows' numpy dtype and a "meta" object, then fixed-size binary rows), written by
+`autopilot.loop.RecordLog`, read by the ground station's `report --truth` and the simulator.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+HEADER_END = b"\n"
+
+
+def read_record_log(path: Path) -> tuple[np.ndarray, dict]:
+    """(rows, meta) of a RecordLog file; a row cut short by a kill is left out."""
+    data = Path(path).read_bytes()
+    end = data.find(HEADER_END)
+    if end < 0:
+        raise ValueError(f"{path}: not a record log (no header line)")
+    try:
+        header = json.loads(data[:end])
+        dtype = np.dtype(
+            [(f[0], f[1]) if len(f) == 2 else (f[0], f[1], tuple(f[2])) for f in header["dtype"]]
+        )
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: bad record log header: {exc}") from exc
+    body = data[end + 1 :]
+    n = len(body) // dtype.itemsize
+    return np.frombuffer(body[: n * dtype.itemsize], dtype=dtype).copy(), header.get("meta", {})
