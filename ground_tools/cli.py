@@ -3,7 +3,11 @@
 Every command that talks to the vehicle first waits for its heartbeat on --connect (default
 udpin:127.0.0.1:14550, where the autopilot sends) and says what it heard if none came. --tlog
 records everything sent and received while the command runs; --json prints one JSON object for
-scripts (errors too); progress bars go to stderr (off with --quiet or --json).
+scripts (errors too); progress bars go to stderr (off with --quiet or --json), redrawn in place on
+a terminal and a line now and then in a log (`obfn_protocol.progress`). A mission or parameter
+file given to `mission upload` / `param load` is read and checked against the vehicle's tables
+before the heartbeat is waited for: a bad one fails at once (exit code 6, bad_file) naming the
+line and the field.
 
 One-shot commands do not send GCS heartbeats (their exit would look like a lost ground station
 to the vehicle's GCS failsafe); `watch` and `record` do, as a ground station that stays does.
@@ -22,8 +26,6 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from pathlib import Path
 from typing import TextIO
-
-from tqdm import tqdm
 
 from ground_tools.connection import (
     DEFAULT_TLOG_FLUSH_S,
@@ -45,6 +47,7 @@ from ground_tools.missions import (
 )
 from ground_tools.station import GroundStation, load_or_create_key
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.progress import progress_bar
 
 PROG = "obfn-gcs"
 
@@ -71,7 +74,7 @@ class Output:
         if self.quiet:
             yield lambda done, total: None
             return
-        bar = tqdm(desc=what, unit=unit, file=self.err, leave=False, dynamic_ncols=True)
+        bar = progress_bar(desc=what, unit=unit, file=self.err, leave=False, dynamic_ncols=True)
 
         def update(done: int, total: int) -> None:
             if bar.total != total:
@@ -130,7 +133,7 @@ def cmd_record(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
 def cmd_mission(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
     action = args.action
     if action == "upload":
-        items = read_mission(args.file)
+        items = args.checked_file
         with o.progress(f"upload {args.file.name}") as progress:
             gs.missions.upload(items, progress)
         o.put(uploaded=len(items))
@@ -211,7 +214,7 @@ def cmd_param(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
         o.say(f"saved {len(values)} parameters to {args.file}")
     elif action == "load":
         with o.progress(f"load {args.file.name}", unit="param") as progress:
-            rep = gs.params.load(args.file, progress)
+            rep = gs.params.load(args.file, progress, args.checked_file)
         o.put(**rep.as_json())
         for name, (old, new) in rep.changed.items():
             o.say(f"{name:<16} {format_value(old)} -> {format_value(new)}")
@@ -555,6 +558,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_files(args: argparse.Namespace) -> None:
+    """Read and check the file a command will send (syntax, then the ranges the vehicle applies:
+    its mission item table, its parameter table) before any vehicle is waited for; a bad file is a
+    FileFormatError naming the line and the field, and nothing is sent."""
+    args.checked_file = None
+    if args.command == "mission" and args.action == "upload":
+        args.checked_file = read_mission(args.file)
+    elif args.command == "param" and args.action == "load":
+        from ground_tools.params_client import read_file
+
+        args.checked_file = read_file(args.file)
+
+
 def _connect(args: argparse.Namespace) -> GroundStation:
     tlog = getattr(args, "record_tlog", None) or args.tlog
     if args.command == "record" and tlog is None:
@@ -628,6 +644,7 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
         elif args.command == "mission" and args.action == "spiral" and args.out is not None:
             offline_spiral(args, o)
         else:
+            _check_files(args)
             gs = _connect(args)
             try:
                 o.put(vehicle=gs.vehicle.describe())

@@ -210,9 +210,12 @@ class ParamClient:
             raise FileFormatError(f"{path}: {exc.strerror or exc}") from None
         return values
 
-    def load(self, path: Path, progress: Progress | None = None) -> LoadReport:
-        """Set every parameter of the file whose value differs from the vehicle's."""
-        wanted = read_file(path)
+    def load(
+        self, path: Path, progress: Progress | None = None, wanted: dict[str, float] | None = None
+    ) -> LoadReport:
+        """Set every parameter of the file whose value differs from the vehicle's (`wanted`: the
+        file as `read_file` already read it)."""
+        wanted = read_file(path) if wanted is None else wanted
         current = self.fetch_all()
         unknown = tuple(n for n in wanted if n not in current)
         todo = {n: v for n, v in wanted.items() if n in current and as_float32(v) != current[n]}

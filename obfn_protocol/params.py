@@ -93,13 +93,19 @@ PPA_TAU_MU = _real("PPA_TAU_MU", 0.5, 0.0, 100.0, "", "τ_μ adaptation gain of 
 PPA_BETA = _real("PPA_BETA", 0.01, 0.0, 10.0, "", "β leakage of the RBF weights (eq. 21)", reboot_required=True)
 PPA_GAMMA = _real("PPA_GAMMA", 0.01, 0.0, 10.0, "", "γ leakage of μ̂ (eq. 22)", reboot_required=True)
 PPA_RBF_B = _real("PPA_RBF_B", 0.09, 1e-4, 100.0, "", "Width b of the seven Gaussian RBF nodes (eq. 17)", reboot_required=True)
-PPA_RHO_INF = _real("PPA_RHO_INF", _FUNNEL.rho_inf[0], 1e-5, 10.0, "m|rad", "Steady funnel half-width ρ∞ (eq. 5), all DOF", reboot_required=True)
-PPA_RHO_K = _real("PPA_RHO_K", _FUNNEL.k[0], 0.0, 10.0, "1/s", "Funnel convergence rate k of ρ(t) (eq. 5), all DOF", reboot_required=True)
-PPA_DELTA = _real("PPA_DELTA", _FUNNEL.delta[0], 1e-3, 1.0, "", "Overshoot fraction δ of the funnel (eq. 6); 1 = symmetric", reboot_required=True)
-PPA_RHO_NSIG = _real("PPA_RHO_NSIG", 3.0, 0.0, 100.0, "", "n_σ: the funnel's ρ∞ (and each side) at least n_σ x the navigation filter's steady σ, per DOF (0: off)")
+PPA_RHO_INF = _real("PPA_RHO_INF", _FUNNEL.rho_inf[0], 1e-5, 10.0, "m|rad", "Steady funnel half-width ρ∞ (eq. 5), all DOF",
+                    reboot_required=True)
+PPA_RHO_K = _real("PPA_RHO_K", _FUNNEL.k[0], 0.0, 10.0, "1/s", "Funnel convergence rate k of ρ(t) (eq. 5), all DOF",
+                  reboot_required=True)
+PPA_DELTA = _real("PPA_DELTA", _FUNNEL.delta[0], 1e-3, 1.0, "", "Overshoot fraction δ of the funnel (eq. 6); 1 = symmetric",
+                  reboot_required=True)
+PPA_RHO_NSIG = _real("PPA_RHO_NSIG", 3.0, 0.0, 100.0, "",
+                     "n_σ: the funnel's ρ∞ (and each side) at least n_σ x the navigation filter's steady σ, per DOF (0: off)")
 PPA_RHO_NAV = _int("PPA_RHO_NAV", 1, 0, 1, "", "A PPA_RHO_INF tighter than PPA_RHO_NSIG·σ of the navigation is",
-                   values=((0, "refused (arming, mode change, PARAM_SET)"), (1, "widened to PPA_RHO_NSIG·σ in that DOF")))
-PPA_MU_MAX = _real("PPA_MU_MAX", 1.0, 1e-3, 1000.0, "m/s/s", "Projection bound of μ̂ (discrete-time-safe form)", reboot_required=True)
+                   values=((0, "refused (arming, mode change, PARAM_SET)"),
+                           (1, "widened to PPA_RHO_NSIG·σ in that DOF")))
+PPA_MU_MAX = _real("PPA_MU_MAX", 1.0, 1e-3, 1000.0, "m/s/s", "Projection bound of μ̂ (discrete-time-safe form)",
+                   reboot_required=True)
 PPA_ZOH_GAIN = _real("PPA_ZOH_GAIN", 1.0, 0.01, 1.99, "", "Per-sample loop-gain limit κ (ZOH stability)", reboot_required=True)
 # --- estimator (issue 5): 1-sigma measurement noise the filter assumes ---------------------------
 EKF_ACC_NOISE = _real("EKF_ACC_NOISE", 0.02, 1e-6, 10.0, "m/s/s", "Accelerometer noise (1σ)",

@@ -393,9 +393,9 @@ def _pool_map(fn, specs: list[RunSpec], workers: int, progress: bool) -> list:
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futures = [pool.submit(fn, s) for s in specs]
         if progress:
-            from tqdm import tqdm
+            from obfn_protocol.progress import progress_bar
 
-            for _ in tqdm(futures, desc="runs", unit="run"):
+            for _ in progress_bar(iterable=futures, desc="runs", unit="run"):
                 _.result()
         return [f.result() for f in futures]
 

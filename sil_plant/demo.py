@@ -44,14 +44,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from autopilot.app import FaultAllocation
 from autopilot.control import ControllerKind
@@ -65,6 +63,7 @@ from ground_tools.tlog import read_tlog
 from ground_tools.yardstick import DeclaredFunnel, Verdict
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import CONTROLLER_KINDS, CTL_TYPE
+from obfn_protocol.progress import progress_bar
 from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario import parse_scenario
 from sil_plant.scenario_file import (
@@ -95,8 +94,6 @@ FAULT_LOSS = 0.5
 ALL_DOFS = tuple(range(6))
 EXACT_STATE_M = 1e-5  # perfect sensors: float32 on the sensor link is ~1e-6 m / rad
 DECLARED = DEFAULT_FUNNEL  # the paper's targets, engaged at the mission start: both controllers' yardstick
-PROGRESS_S = 0.1  # the bar's redraw period on a terminal (tqdm's default)
-PROGRESS_LOG_S = 15.0  # and into a log (not a terminal): a line now and then, not thousands
 
 
 def demo_expectations(kind: ControllerKind) -> tuple[Expectation, ...]:
@@ -232,12 +229,11 @@ def run_demo(
     results: list[tuple[ControllerKind, ScenarioResult]] = []
     for kind in CONTROLLERS:
         sc = demo_scenario(kind, spiral_s, rate_hz, allocation)
-        with tqdm(
+        with progress_bar(
             total=sc.run.duration_s,
             desc=f"{kind.value:<6}",
             unit="sim s",
             disable=not show_progress,
-            mininterval=PROGRESS_S if sys.stderr.isatty() else PROGRESS_LOG_S,
             bar_format="{desc} {bar} {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]",
         ) as bar:
 
