@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arm", choices=("auto", "hold"), default=None, help="arm in this mode once ready")
     p.add_argument("--duration", type=float, default=math.inf, help="stop after this much loop time, s")
     p.add_argument(
-        "--log", type=Path, default=None, help="tick log (read with autopilot.loop.read_record_log)"
+        "--log", type=Path, default=None, help="tick log (read with obfn_protocol.record_log.read_record_log)"
     )
     p.add_argument(
         "--timing-json", type=Path, default=None, help="write the loop's timing figures here at exit"

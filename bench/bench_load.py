@@ -22,7 +22,7 @@ Measured: loop jitter (tick start minus deadline), overruns and tick compute tim
 autopilot's `--timing-json` (every tick of its run, including the second or two before the plant's
 first frame); the tracking error from ground truth, the plant's record of every frame (`--record`)
 against the reference the autopilot flew (its tick log, `--log`), both read with
-`autopilot.loop.read_record_log`, e = η − η_d as `ground_tools.run_record.RunRecord` defines it,
+`obfn_protocol.record_log.read_record_log`, e = η − η_d as `ground_tools.run_record.RunRecord` defines it,
 over the spiral after its first SETTLE_S seconds. The two processes run on their own clocks; the
 bench maps one onto the other from what it hears: the plant's truth port (HIL_STATE_QUATERNION,
 plant time) and the autopilot's telemetry with microsecond stamps (DEBUG_FLOAT_ARRAY FUNNEL,
@@ -57,11 +57,11 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.guidance.mission import paper_spiral_items
-from autopilot.loop import read_record_log
 from bench.harness import Figure, sil_flags
 from ground_tools.run_record import RunRecord
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import to_wpl
+from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario_file import to_toml
 from thruster_bus.bus import free_udp_port
 

@@ -27,7 +27,6 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from autopilot.loop import read_record_log
 from ground_tools import cli
 from ground_tools.connection import Connection, ExitCode
 from ground_tools.faults import FaultType
@@ -40,6 +39,7 @@ from ground_tools.watch import is_funnel
 from ground_tools.yardstick import DeclaredFunnel, judge
 from obfn_protocol import params as P
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.record_log import read_record_log
 from thruster_bus.bus import free_udp_port
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper_abrupt.toml"

@@ -26,12 +26,12 @@ from autopilot.loop import (
     SocketWait,
     Stage,
     TickTimer,
-    read_record_log,
     run_lockstep,
 )
 from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
+from obfn_protocol.record_log import read_record_log
 
 READS = 5e-6  # what a few clock readings of SimClock add to a start time
 

@@ -18,7 +18,6 @@ import can
 import numpy as np
 import pytest
 
-from autopilot.loop import read_record_log
 from autopilot.vehicle.params import DEFAULT_VEHICLE
 from ground_tools.run_record import RunRecord
 from ground_tools.tlog import TlogRun
@@ -26,6 +25,7 @@ from ground_tools.yardstick import DeclaredFunnel
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import validate
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.record_log import read_record_log
 from sil_plant.escs import plant_escs
 from sil_plant.scenario_file import (
     ActionKind,

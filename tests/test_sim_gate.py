@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.loop import read_record_log
+from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario_file import load_suite_scenario, parse_suite_scenario
 from sil_plant.scenario_runner import format_result, run_scenario
 from sil_plant.sim_gate import RELEASED, GateError, PlantGate, RunnerGate

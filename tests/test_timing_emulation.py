@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 
 from autopilot.guidance.mission import paper_spiral_items
-from autopilot.loop import read_record_log
 from autopilot.vehicle.params import ThrusterSpec
 from obfn_protocol.mission import to_wpl
+from obfn_protocol.record_log import read_record_log
 from sil_plant import cli as plant_cli
 from sil_plant.command_timing import TIMING_STREAM, CommandTiming, DelayedCommands
 from sil_plant.escs import plant_escs

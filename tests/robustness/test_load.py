@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.loop import read_record_log
 from autopilot.mavlink.codec import Refusal
 from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import MAX_PEERS, LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
+from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario_file import load_suite_scenario
 from sil_plant.scenario_runner import format_result, run_scenario
 from thruster_bus.bus import free_udp_port

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.loop import read_record_log
+from obfn_protocol.record_log import read_record_log
 from thruster_bus.bus import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[2]

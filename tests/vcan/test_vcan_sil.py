@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from sil_spiral import DURATION_S, RATE_HZ, reference_dir, run_spiral
 
-from autopilot.loop import read_record_log
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.record_log import read_record_log
 from thruster_bus.messages import COMMAND_SCALE
 
 POSE_TOLERANCE = 1e-6  # m (x, y, z) and rad (φ, θ, ψ)
