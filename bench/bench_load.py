@@ -25,7 +25,7 @@ against the reference the autopilot flew (its tick log, `--log`), both read with
 `obfn_protocol.record_log.read_record_log`, e = η − η_d as `ground_tools.run_record.RunRecord` defines it,
 over the spiral after its first SETTLE_S seconds. The two processes run on their own clocks; the
 bench maps one onto the other from what it hears: the plant's truth port (HIL_STATE_QUATERNION,
-plant time) and the autopilot's telemetry with microsecond stamps (DEBUG_FLOAT_ARRAY FUNNEL,
+plant time) and the autopilot's telemetry with microsecond stamps (FUNNEL,
 SERVO_OUTPUT_RAW, ESC_*), each clock's zero the lower envelope of arrival (CLOCK_MONOTONIC, one
 per host) minus stamp. With perfect sensors each tick's η is one plant frame's (float32 on the
 wire), so the age of the state a tick used is measured too.

@@ -163,7 +163,7 @@ class LinkWatch:
         kind = m.get_type()
         if kind in ("LOCAL_POSITION_NED", "ATTITUDE"):
             self.t = max(self.t, m.time_boot_ms * 1e-3)
-        elif kind == "DEBUG_FLOAT_ARRAY":
+        elif kind == "FUNNEL":
             self.t = max(self.t, m.time_usec * 1e-6)
         elif kind == "HEARTBEAT" and m.type != mavlink.MAV_TYPE_GCS:
             state = (bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), int(m.custom_mode))

@@ -263,5 +263,5 @@ class VehicleCommands:
             R.MAV_RESULT_IN_PROGRESS,
             timeout_s=INJECT_TIMEOUT_S,
             token=token,
-            mark=mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY,
+            mark=mavlink.MAVLINK_MSG_ID_FUNNEL,
         )
