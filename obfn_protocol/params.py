@@ -208,7 +208,7 @@ def parse_file_text(text: str, source: str = "<params>") -> list[FileEntry]:
         except ValueError:
             raise ParamFileError(f"{source} line {number}: {raw!r} is not a number") from None
         if not math.isfinite(value):
-            raise ParamFileError(f"{source} line {number}: {name} = {raw} is not a finite number")
+            raise ParamFileError(f"{source} line {number}: {name}: {value} is not a finite number")
         if len(name) > PARAM_NAME_MAX:
             raise ParamFileError(
                 f"{source} line {number}: {name!r} is longer than MAVLink's {PARAM_NAME_MAX} characters"
