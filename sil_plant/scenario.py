@@ -44,6 +44,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
+from obfn_protocol.thrusters import N_THRUSTERS
 from sil_plant.command_timing import CommandTiming
 from sil_plant.current import CurrentConfig
 from sil_plant.plant import PlantConfig
@@ -322,8 +323,8 @@ def _faults(raw: object, source: str) -> tuple[tuple[int, ThrusterFault], ...]:
             if k not in f:
                 raise ScenarioError(f"{source}: {where} needs {k!r}")
         n = f["thruster"]
-        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 8:
-            raise ScenarioError(f"{source}: {where}.thruster must be an integer 1..8, got {n!r}")
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= N_THRUSTERS:
+            raise ScenarioError(f"{source}: {where}.thruster must be an integer 1..{N_THRUSTERS}, got {n!r}")
         kind = _FAULT_KINDS.get(f["kind"]) if isinstance(f["kind"], str) else None
         if kind is None:
             raise ScenarioError(

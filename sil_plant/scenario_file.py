@@ -60,6 +60,7 @@ from ground_tools.faults import FaultType
 from ground_tools.yardstick import DeclaredFunnel
 from obfn_protocol.dof import DOF_NAMES
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.thrusters import N_THRUSTERS
 from sil_plant.scenario import Scenario, ScenarioError, parse_scenario
 from sil_plant.sil_launch import SensorChoice
 
@@ -486,8 +487,8 @@ def _action(t: dict, source: str, where: str, duration_s: float) -> Action:
     if kind in (ActionKind.INJECT, ActionKind.CLEAR):
         n = t.get("thruster", 0 if kind is ActionKind.CLEAR else None)
         _check(
-            isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8,
-            f"{w}.thruster must be 0..8, got {n!r}",
+            isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= N_THRUSTERS,
+            f"{w}.thruster must be 0..{N_THRUSTERS}, got {n!r}",
         )
         kw["thruster"] = n
     elif kind is ActionKind.ESC_OFFLINE:
@@ -521,7 +522,10 @@ def _action(t: dict, source: str, where: str, duration_s: float) -> Action:
 
 
 def _thruster(n: object, what: str) -> int:
-    _check(isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 8, f"{what} must be 1..8, got {n!r}")
+    _check(
+        isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= N_THRUSTERS,
+        f"{what} must be 1..{N_THRUSTERS}, got {n!r}",
+    )
     return n  # type: ignore[return-value]
 
 
