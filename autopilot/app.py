@@ -110,13 +110,14 @@ from autopilot.mavlink.vehicle_api import (
     MotorTest,
     VehicleSnapshot,
 )
-from autopilot.params_store import ParamDef, ParamStore
+from autopilot.params_store import ParamStore
 from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE, DOF_NAMES, VehicleParams
 from obfn_protocol import params as P
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.params import ParamDef
 from obfn_protocol.thrusters import N_THRUSTERS
 from thruster_bus.commander import EscState
 from thruster_bus.commander import FaultInjection as BusInjection

@@ -54,7 +54,7 @@ from autopilot.loop import (
 from autopilot.mavlink.links import DEFAULT_LINKS, LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.vehicle_api import FunnelFailsafeAction
-from autopilot.params_store import ParamFileError, ParamStore, estimator_params
+from autopilot.params_store import ParamStore, estimator_params
 from autopilot.process import (
     add_process_arguments,
     configure_logging,
@@ -70,6 +70,7 @@ from autopilot.sensor_link import (
 from obfn_protocol import params as P
 from obfn_protocol.mission import from_wpl
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.params import ParamFileError
 from thruster_bus.bus import (
     BusConfig,
     BusKind,

@@ -22,7 +22,6 @@ import numpy as np
 
 from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR, EstimatorParams
 from obfn_protocol.params import (
-    CONTROLLER_KINDS,
     EKF_ACC_NOISE,
     EKF_DPTH_NOISE,
     EKF_DVL_NOISE,
@@ -37,20 +36,8 @@ from obfn_protocol.params import (
     as_float32,
     check,
     check_file_text,
-    format_value,
     to_file_text,
 )
-
-__all__ = [
-    "CONTROLLER_KINDS",
-    "REGISTRY",
-    "ParamDef",
-    "ParamFileError",
-    "ParamStore",
-    "SetResult",
-    "estimator_params",
-    "format_value",
-]
 
 
 def estimator_params(store: ParamStore, base: EstimatorParams = DEFAULT_SUITE_ESTIMATOR) -> EstimatorParams:

@@ -55,11 +55,12 @@ from typing import Any
 
 from autopilot.app import FaultAllocation
 from autopilot.control.funnel import FunnelSpec
-from autopilot.params_store import REGISTRY, ParamStore
+from autopilot.params_store import ParamStore
 from ground_tools.faults import FaultType
 from ground_tools.yardstick import DeclaredFunnel
 from obfn_protocol.dof import DOF_NAMES
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.params import REGISTRY
 from obfn_protocol.thrusters import N_THRUSTERS
 from sil_plant.scenario import Scenario, ScenarioError, parse_scenario
 from sil_plant.sil_launch import SensorChoice

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from autopilot.mavlink.harness import Bench, mavlink
-from autopilot.params_store import REGISTRY, ParamFileError, ParamStore, estimator_params
+from autopilot.params_store import ParamStore, estimator_params
 from obfn_protocol import params as P
+from obfn_protocol.params import REGISTRY, ParamFileError
 
 PARAM_VALUE = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32

@@ -217,9 +217,10 @@ def test_the_pwm_mapping() -> None:
     "text", ["PPA_K2 0x10\n", "PPA_K2 nan\n", "PPA_K2 inf\n", "PPA_K2 1 2\n", "PPA_K2 two\n"]
 )
 def test_a_parameter_file_the_vehicle_refuses_the_ground_refuses_too(text: str) -> None:
-    from autopilot.params_store import ParamFileError, ParamStore
+    from autopilot.params_store import ParamStore
     from ground_tools.connection import FileFormatError
     from ground_tools.params_client import parse_text
+    from obfn_protocol.params import ParamFileError
 
     with pytest.raises(ParamFileError, match="line 1"):
         ParamStore().load_text(text, "p.parm")

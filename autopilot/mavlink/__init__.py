@@ -21,7 +21,6 @@ from autopilot.mavlink.vehicle_api import (
     VehicleInterface,
     VehicleSnapshot,
 )
-from obfn_protocol.mission import MissionItem
 
 __all__ = [
     "DEFAULT_LINKS",
@@ -38,7 +37,6 @@ __all__ = [
     "MavlinkConfig",
     "MavlinkServer",
     "MavlinkStats",
-    "MissionItem",
     "MissionState",
     "MotorTest",
     "VehicleInterface",

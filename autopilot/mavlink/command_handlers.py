@@ -23,10 +23,10 @@ from autopilot.mavlink.commands import CommandArgs, Outcome
 from autopilot.mavlink.links import Partner
 from autopilot.mavlink.telemetry import MIN_INTERVAL_S
 from autopilot.mavlink.vehicle_api import N_THRUSTERS, FailureType, FaultInjection, MotorTest
-from autopilot.params_store import ParamFileError
 from obfn_protocol import params as P
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.params import ParamFileError
 from obfn_protocol.thrusters import pwm_in_range, pwm_to_command
 
 if TYPE_CHECKING:

@@ -16,8 +16,9 @@ from collections import deque
 from collections.abc import Callable
 
 from autopilot.mavlink.links import Endpoint
-from autopilot.params_store import ParamStore, SetResult, format_value
+from autopilot.params_store import ParamStore, SetResult
 from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.params import format_value
 
 PARAMS_PER_POLL = 8
 WIRE_TYPE = mavlink.MAV_PARAM_TYPE_REAL32

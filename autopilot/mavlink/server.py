@@ -39,11 +39,12 @@ from autopilot.mavlink.signing import SigningManager
 from autopilot.mavlink.storage import BackgroundWriter, WriteDone
 from autopilot.mavlink.telemetry import Encoder, GeoOrigin, Schedule
 from autopilot.mavlink.vehicle_api import Failsafe, GcsFailsafeAction, VehicleInterface, VehicleSnapshot
-from autopilot.params_store import ParamFileError, ParamStore
+from autopilot.params_store import ParamStore
 from obfn_protocol import mission as mission_file
 from obfn_protocol import params as P
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionItem
+from obfn_protocol.params import ParamFileError
 
 log = logging.getLogger(__name__)
 

@@ -21,8 +21,9 @@ import numpy as np
 from autopilot.mavlink.harness import StandInVehicle
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
-from autopilot.params_store import ParamFileError, ParamStore
+from autopilot.params_store import ParamStore
 from obfn_protocol.mission import from_wpl
+from obfn_protocol.params import ParamFileError
 from obfn_protocol.record_log import read_record_log
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.messages import NODE_STATUS, NodeStatus

@@ -54,12 +54,13 @@ from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.mission import from_item_float, from_item_int
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.vehicle_api import N_THRUSTERS, FailureType
-from autopilot.params_store import ParamFileError, ParamStore
+from autopilot.params_store import ParamStore
 from autopilot.sensor_link import SensorLinkConfig, SensorLinkReceiver
 from autopilot.vehicle.params import ThrusterSpec
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MAX_MISSION_ITEMS, MissionItem, from_wpl, to_wpl, validate
 from obfn_protocol.modes import FlightMode
+from obfn_protocol.params import ParamFileError
 from sil_plant.escs import BankEscBackend
 from sil_plant.thrusters import ThrusterBank
 from thruster_bus.commander import ThrusterCommander

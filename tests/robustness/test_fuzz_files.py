@@ -12,8 +12,9 @@ from hypothesis import strategies as st
 from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
-from autopilot.params_store import ParamFileError, ParamStore
+from autopilot.params_store import ParamStore
 from obfn_protocol.mission import MAX_MISSION_ITEMS, WPL_HEADER
+from obfn_protocol.params import ParamFileError
 from obfn_protocol.signing import read_key_file
 
 from .inputs import mission_text, param_text
