@@ -44,20 +44,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from autopilot.app import FaultAllocation
 from autopilot.control import ControllerKind
-from autopilot.loop import read_record_log
-from autopilot.modes import FlightMode
-from autopilot.params_store import CONTROLLER_KINDS, CTL_TYPE
 from ground_tools.connection import json_safe
 from ground_tools.faults import FaultType
 from ground_tools.metrics import TrackingMetrics, tracking_metrics
@@ -66,6 +61,10 @@ from ground_tools.report import format_report, plot_run, report
 from ground_tools.run_record import RunRecord
 from ground_tools.tlog import read_tlog
 from ground_tools.yardstick import DeclaredFunnel, Verdict
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.params import CONTROLLER_KINDS, CTL_TYPE
+from obfn_protocol.progress import progress_bar
+from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario import parse_scenario
 from sil_plant.scenario_file import (
     DEFAULT_FUNNEL,
@@ -95,8 +94,6 @@ FAULT_LOSS = 0.5
 ALL_DOFS = tuple(range(6))
 EXACT_STATE_M = 1e-5  # perfect sensors: float32 on the sensor link is ~1e-6 m / rad
 DECLARED = DEFAULT_FUNNEL  # the paper's targets, engaged at the mission start: both controllers' yardstick
-PROGRESS_S = 0.1  # the bar's redraw period on a terminal (tqdm's default)
-PROGRESS_LOG_S = 15.0  # and into a log (not a terminal): a line now and then, not thousands
 
 
 def demo_expectations(kind: ControllerKind) -> tuple[Expectation, ...]:
@@ -141,7 +138,7 @@ def demo_scenario(
         doc,
         world,
         RunSettings(spiral_s + 1.0, rate_hz, SensorChoice.PERFECT, allocation),
-        {CTL_TYPE.name: float(CONTROLLER_KINDS.index(kind)), "SYS_FAILURE_EN": 1.0},
+        {CTL_TYPE.name: float(CONTROLLER_KINDS.index(kind.value)), "SYS_FAILURE_EN": 1.0},
         MissionSpec(MissionKind.PAPER_SPIRAL, spiral_s),
         (inject,),
         demo_expectations(kind),
@@ -232,12 +229,11 @@ def run_demo(
     results: list[tuple[ControllerKind, ScenarioResult]] = []
     for kind in CONTROLLERS:
         sc = demo_scenario(kind, spiral_s, rate_hz, allocation)
-        with tqdm(
+        with progress_bar(
             total=sc.run.duration_s,
             desc=f"{kind.value:<6}",
             unit="sim s",
             disable=not show_progress,
-            mininterval=PROGRESS_S if sys.stderr.isatty() else PROGRESS_LOG_S,
             bar_format="{desc} {bar} {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]",
         ) as bar:
 

@@ -6,7 +6,6 @@ The loop creates a `MavlinkServer` with an object implementing `VehicleInterface
 """
 
 from autopilot.mavlink.links import DEFAULT_LINKS, LinkKind, LinkSpec
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer, MavlinkStats
 from autopilot.mavlink.telemetry import GeoOrigin
 from autopilot.mavlink.vehicle_api import (
@@ -38,7 +37,6 @@ __all__ = [
     "MavlinkConfig",
     "MavlinkServer",
     "MavlinkStats",
-    "MissionItem",
     "MissionState",
     "MotorTest",
     "VehicleInterface",
