@@ -1,5 +1,9 @@
-"""The Autopilot: one tick is sensors → estimator → guidance → controller → allocator → thruster bus,
-then the MAVLink side and the log. Modes, pre-arm checks and failsafes live here too.
+"""The Autopilot: the vehicle program's composition. One tick polls the sensor link and the thruster
+bus, runs the control pipeline (`autopilot.pipeline`: estimator → guidance → controller → allocator),
+lets the mode manager (`autopilot.mode_manager`: arming, modes, mission progress, pre-arm checks,
+failsafes as a transition table) act on what it reported, sends the thruster command, and polls the
+MAVLink side; thin adapters here turn the typed events (`autopilot.events`) into STATUSTEXT and log
+lines, and the pipeline's state into the telemetry snapshot and the log row.
 
 States: disarmed (the armed bit of HEARTBEAT, zero thrust commanded every tick), and when armed
 one of `FlightMode`: HOLD (station keeping at the pose held when entered, roll and pitch
@@ -59,41 +63,30 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot import params_store as P
 from autopilot.allocation import ThrustAllocator
 from autopilot.control import (
     PPATC,
     ControllerKind,
-    Funnel,
     FunnelSpec,
     Gains,
     LoopSpec,
     PPATCGains,
-    Reference,
-    VehicleState,
     make_controller,
-    tracking_error,
 )
 from autopilot.estimation import (
     DEFAULT_SUITE_ESTIMATOR,
-    DepthSample,
+    EstimatorKind,
     EstimatorParams,
-    HeadingSample,
-    ImuSample,
     Measurement,
-    NavEstimate,
-    NavFilter,
-    PerfectStateEstimator,
     SensorKind,
-    UsblFix,
-    coarse_alignment,
+    make_estimator,
 )
+from autopilot.events import Event, EventCode, Severity
 from autopilot.guidance.mission import (
     GuidanceConfig,
     MissionGuidance,
-    State6,
     build_plan,
     hold_reference,
     surface_plan,
@@ -106,17 +99,31 @@ from autopilot.mavlink.vehicle_api import (
     FailsafeEvent,
     FaultInjection,
     FunnelFailsafeAction,
-    GcsFailsafeAction,
     InjectDone,
     LoopStats,
     MissionState,
     MotorTest,
     VehicleSnapshot,
 )
+from autopilot.mode_manager import PREARM_REPORT_S, ModeManager
 from autopilot.modes import FlightMode
 from autopilot.params_store import ParamDef, ParamStore
+from autopilot.pipeline import (
+    DOF_AXES,
+    DOF_UNITS,
+    ESTIMATED_STATE_LOOP,
+    HEALTH_PERIOD_S,
+    SETTLED_FALL,
+    SIGMA_WINDOW_S,
+    VEHICLE_LOOP,
+    Pipeline,
+    TickResult,
+    dof_list,
+    flight_funnel,
+    funnel_refusal,
+)
 from autopilot.vehicle.model import VehicleModel
-from autopilot.vehicle.params import DEFAULT_VEHICLE, DOF_NAMES, VehicleParams
+from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
 from thruster_bus.commander import EscState
 from thruster_bus.commander import FaultInjection as BusInjection
 from thruster_bus.health import ThrusterHealth
@@ -124,27 +131,32 @@ from thruster_bus.messages import KELVIN_OFFSET
 
 log = logging.getLogger(__name__)
 
+__all__ = [  # what other modules import from here (the pipeline's names re-exported)
+    "DOF_AXES",
+    "DOF_UNITS",
+    "ESTIMATED_STATE_LOOP",
+    "HEALTH_PERIOD_S",
+    "PREARM_REPORT_S",
+    "SETTLED_FALL",
+    "SIGMA_WINDOW_S",
+    "VEHICLE_LOOP",
+    "Autopilot",
+    "AutopilotConfig",
+    "EstimatorKind",
+    "FaultAllocation",
+    "estimator_funnel",
+    "flight_funnel",
+    "funnel_refusal",
+]
+
 N_THRUSTERS = 8
 ESTIMATED_SENSORS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH, SensorKind.DVL, SensorKind.USBL)
 # Without these the attitude or depth is lost at once: stale in flight → SURFACE. A stale DVL or
 # USBL leaves dead reckoning, announced; the estimator's own health (its position σ) decides after.
 ESSENTIAL_SENSORS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH)
 EVENTS_KEPT = 256
-HEALTH_PERIOD_S = 0.1  # failsafe checks that allocate run at 10 Hz
-PREARM_REPORT_S = 30.0  # --arm waiting: why, every this long (ArduPilot's PreArm display period)
 STATS_PERIOD_S = 1.0  # loop percentiles for telemetry
 REARM_TEXT_PERIOD_S = 1.0  # at most one "Funnel: ... re-armed" STATUSTEXT this often
-SIGMA_WINDOW_S = 2.0  # the filter's steady σ: the largest σ per DOF over this long (sampled at 10 Hz;
-SETTLED_FALL = (
-    0.1  # two USBL periods): settled once no DOF's fell by more than this fraction from the window before
-)
-DOF_AXES = ("x", "y", "z", "roll", "pitch", "yaw")  # how a refusal names the navigation's DOF
-DOF_UNITS = ("m", "m", "m", "rad", "rad", "rad")
-
-
-class EstimatorKind(Enum):
-    NAV_FILTER = "default"  # the filterpy EKF over the real sensors
-    PERFECT = "perfect"  # the plant's exact state (perfect-sensor mode)
 
 
 class FaultAllocation(Enum):
@@ -172,6 +184,9 @@ class AutopilotConfig:
     fs_funnel: FunnelFailsafeAction = FunnelFailsafeAction.WARN
     funnel_nsigma: float = 3.0
     funnel_widen: bool = True  # False: a requested ρ∞ tighter than n_σ σ is refused
+    # what the controller is told of the loop (None: VEHICLE_LOOP with perfect state, else
+    # ESTIMATED_STATE_LOOP)
+    loop: LoopSpec | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -193,16 +208,6 @@ class AutopilotConfig:
             raise ValueError(f"funnel_nsigma must be non-negative, got {self.funnel_nsigma!r}")
 
 
-# What the controller is told of the loop (autopilot/control/actuator.py): the thrusters' lag is the
-# vehicle's (ThrusterSpec.time_constant_s, inverted by the controller), and a command may land up to
-# one tick after it is computed (real time: the CAN frame and the ESC; in lockstep it lands at once,
-# so this is margin, and the lockstep's emulated timing of 0-2 ticks is held with it).
-VEHICLE_LOOP = LoopSpec(command_delay_ticks=1)
-# With an estimated state the lag is compensated with a bounded gain (LagCompensator's (L2')): the
-# full inversion multiplies the estimate's noise in τ* by 20 at 400 Hz (the heave demand then rang
-# at thousands of newtons on the default sensors); 4 shortens the T200's 50 ms to 11.5 ms.
-ESTIMATED_STATE_LOOP = LoopSpec(command_delay_ticks=1, compensation_gain_max=4.0)
-
 # The funnel for the real sensors (design.md: ρ∞ ≈ 10 σ with a symmetric funnel, δ = 1, held where
 # 3.5 mm broke under 1 mm of noise). σ per DOF is the estimate's accuracy on the default suite, as
 # the two-process SIL measured it (RMS error over 50 s of the spiral, USBL outage included): x, y
@@ -218,45 +223,6 @@ def estimator_funnel(sigma: tuple[float, ...] = ESTIMATOR_SIGMA) -> FunnelSpec:
     in before the funnel was sized from the filter's covariance; kept for the in-process tests)."""
     rho_inf = tuple(FUNNEL_SIGMAS * s for s in sigma)
     return FunnelSpec(rho_inf=rho_inf, delta=1.0, rho0_min=tuple(3.0 * r for r in rho_inf))
-
-
-def flight_funnel(requested: FunnelSpec, sigma: np.ndarray, nsigma: float, widen: bool = True) -> FunnelSpec:
-    """The funnel flown for a requested one and the navigation's σ per DOF: with `widen`, per DOF
-    ρ∞ = max(requested, n_σ σ) and δ raised so that the narrow side δρ∞ is at least n_σ σ too
-    (δ ≤ 1); ρ0_min kept above 3ρ∞ where ρ∞ grew. Without `widen` (or σ = 0) the request as given."""
-    floor = nsigma * np.nan_to_num(np.asarray(sigma, dtype=float), nan=0.0)
-    rho = np.asarray(requested.rho_inf, dtype=float)
-    if not widen or not (floor > rho * np.asarray(requested.delta)).any():
-        return requested
-    rho_inf = np.maximum(rho, floor)
-    delta = np.maximum(np.asarray(requested.delta), np.minimum(1.0, floor / rho_inf))
-    rho0_min = np.asarray(requested.rho0_min, dtype=float)
-    rho0_min = np.where(rho_inf > rho, np.maximum(rho0_min, 3.0 * rho_inf), rho0_min)
-    return FunnelSpec(
-        rho_inf=tuple(rho_inf.tolist()),
-        k=requested.k,
-        delta=tuple(delta.tolist()),
-        z_engage=requested.z_engage,
-        rho0_min=tuple(rho0_min.tolist()),
-        edge_margin=requested.edge_margin,
-    )
-
-
-def funnel_refusal(rho_inf: float | Sequence[float], sigma: np.ndarray, nsigma: float) -> str:
-    """Why a requested ρ∞ cannot be flown on this navigation ("" when it can): the first DOF where
-    it is tighter than n_σ σ, named with the figure, and the others."""
-    req = np.broadcast_to(np.asarray(rho_inf, dtype=float), (6,))
-    floor = nsigma * np.nan_to_num(np.asarray(sigma, dtype=float), nan=0.0)
-    bad = np.flatnonzero(req < floor)
-    if bad.size == 0:
-        return ""
-    i = int(bad[0])
-    n = f"{nsigma:g} sigma"
-    more = f" (and in {', '.join(DOF_AXES[j] for j in bad[1:])})" if bad.size > 1 else ""
-    return (
-        f"PPA_RHO_INF {req[i]:.4g} {DOF_UNITS[i]} tighter than {n} = {floor[i]:.3g} {DOF_UNITS[i]} "
-        f"of the navigation in {DOF_AXES[i]}{more}"
-    )
 
 
 class SensorSource(Protocol):
@@ -334,16 +300,6 @@ LOG_DTYPE = np.dtype(
 )
 
 
-@dataclass
-class _Latest:
-    """The newest sample of each kind, for coarse alignment before the filter starts."""
-
-    imu: ImuSample | None = None
-    heading: HeadingSample | None = None
-    depth: DepthSample | None = None
-    usbl: UsblFix | None = None
-
-
 class Autopilot:
     """The vehicle program's loop body. `tick(now)` once per period (or per lockstep frame)."""
 
@@ -362,63 +318,39 @@ class Autopilot:
         self.dt = 1.0 / c.rate_hz
         self.timer = timer if timer is not None else TickTimer(c.rate_hz)
         self.model = VehicleModel(c.vehicle)
-        loop = VEHICLE_LOOP if c.estimator is EstimatorKind.PERFECT else ESTIMATED_STATE_LOOP
-        self.controller = make_controller(c.controller, self.model, c.gains, loop)
-        self.allocator = ThrustAllocator.for_vehicle(c.vehicle)
-        self.estimator: NavFilter | PerfectStateEstimator
-        if c.estimator is EstimatorKind.PERFECT:
-            self.estimator = PerfectStateEstimator()
-        else:
-            self.estimator = NavFilter(c.estimator_params, c.vehicle)
+        perfect = c.estimator is EstimatorKind.PERFECT
+        loop = c.loop if c.loop is not None else VEHICLE_LOOP if perfect else ESTIMATED_STATE_LOOP
+        controller = make_controller(c.controller, self.model, c.gains, loop)
+        requested = (
+            c.gains.funnel
+            if isinstance(c.gains, PPATCGains)
+            else controller.funnel.spec
+            if isinstance(controller, PPATC)
+            else FunnelSpec()
+        )
+        self.params: ParamStore | None = None  # live FS_FUNNEL, PPA_RHO_NSIG, PPA_RHO_NAV (else the config's)
+        self.pipeline = Pipeline(
+            make_estimator(c.estimator, c.estimator_params, c.vehicle),
+            controller,
+            ThrustAllocator.for_vehicle(c.vehicle),
+            self.dt,
+            requested,
+            restart_estimator=lambda: make_estimator(c.estimator, c.estimator_params, c.vehicle),
+            perfect_state=perfect,
+            nsigma=self._nsigma,
+            widen=self._widen,
+            n_thrusters=N_THRUSTERS,
+        )
+        self.modes = ModeManager(self)
         self._log = (
             RecordLog(log_path, LOG_DTYPE, meta={"rate_hz": c.rate_hz}) if log_path is not None else None
         )
-
         self.now = 0.0
-        self.armed = False
-        self.mode = FlightMode.HOLD
-        self.failsafe = Failsafe.NONE
-        self.mission: tuple[MissionItem, ...] = ()
-        self.mission_seq = 0
-        self.mission_state = MissionState.NO_MISSION
-        self._guidance: MissionGuidance | None = None
-        self._hold: Reference | None = None
-        self._engage = False  # reset the controller at the next armed tick
-        self._flying = False  # the controller has run since arming: the reference is in flight
-        self._rearm = False  # re-arm the funnel at the next armed tick
-        self._latest = _Latest()
-        self._estimate: NavEstimate | None = None
-        self._ref = hold_reference(np.zeros(6))
         self._zero_u = np.zeros(N_THRUSTERS)
-        self._u = np.zeros(N_THRUSTERS)
-        self._tau = np.zeros(6)
-        self._achieved = np.zeros(6)
-        self._e = np.zeros(6)
-        self._lower = np.zeros(6)
-        self._upper = np.zeros(6)
-        self._mu_hat = 0.0
-        self.params: ParamStore | None = None  # live FS_FUNNEL, PPA_RHO_NSIG, PPA_RHO_NAV (else the config's)
-        self._requested_funnel = (
-            c.gains.funnel
-            if isinstance(c.gains, PPATCGains)
-            else self.controller.funnel.spec
-            if isinstance(self.controller, PPATC)
-            else FunnelSpec()
-        )
-        self._rearms = np.zeros(6, dtype=np.int64)  # DOF re-arms since arming, per DOF
-        self._rearms_total = 0
-        self._ctl_events = np.zeros(6, dtype=np.int64)  # the controller's Funnel.events as last seen
-        self._ctl_events_total = 0
         self._rearm_text_next = -math.inf
         self._rearm_held = 0  # re-arms not announced yet (rate limit)
         self._rearm_held_mask = np.zeros(6, dtype=bool)
         self._rearm_held_t = math.nan
-        self._rho_inf = np.zeros(6)  # of the funnel flown
-        self._sigma_window = max(1, round(SIGMA_WINDOW_S / HEALTH_PERIOD_S))
-        self._sigma_ring = np.full((2 * self._sigma_window, 6), np.nan)  # this window and the one before
-        self._sigma_n = 0
-        self._funnel_provisional = False  # engaged before the navigation settled: declared once it has
-        self._declare = False  # size and engage the funnel at the next armed tick
         self._motor_test: tuple[MotorTest, float] | None = None
         self._next_health = 0.0
         self._next_stats = 0.0
@@ -429,29 +361,101 @@ class Autopilot:
         self._offline_announced = [False] * N_THRUSTERS
         self._aiding_lost = {SensorKind.DVL: False, SensorKind.USBL: False}
         self.events: deque[str] = deque(maxlen=EVENTS_KEPT)  # the latest announcements
-        self.autostart: FlightMode | None = None  # arm in this mode once the pre-arm checks pass
-        self._prearm_report_at = math.nan  # autostart: when to say next what stops it
-        self.estimator_failures = 0
+        self.typed_events: deque[Event] = deque(maxlen=EVENTS_KEPT)  # the same, as typed events
+
+    # ------------------------------------------------------------------------ state (the mode manager's)
+    @property
+    def armed(self) -> bool:
+        return self.modes.armed
+
+    @property
+    def mode(self) -> FlightMode:
+        return self.modes.mode
+
+    @mode.setter
+    def mode(self, mode: FlightMode) -> None:
+        self.modes.mode = mode
+
+    @property
+    def failsafe(self) -> Failsafe:
+        return self.modes.failsafe
+
+    @failsafe.setter
+    def failsafe(self, value: Failsafe) -> None:
+        self.modes.failsafe = value
+
+    @property
+    def mission(self) -> tuple[MissionItem, ...]:
+        return self.modes.mission
+
+    @property
+    def mission_seq(self) -> int:
+        return self.modes.mission_seq
+
+    @property
+    def mission_state(self) -> MissionState:
+        return self.modes.mission_state
+
+    @property
+    def autostart(self) -> FlightMode | None:
+        """Arm in this mode once the pre-arm checks pass (None: do not)."""
+        return self.modes.autostart
+
+    @autostart.setter
+    def autostart(self, mode: FlightMode | None) -> None:
+        self.modes.autostart = mode
+
+    @property
+    def estimator(self):
+        return self.pipeline.estimator
+
+    @estimator.setter
+    def estimator(self, estimator) -> None:
+        self.pipeline.estimator = estimator
+
+    @property
+    def controller(self):
+        return self.pipeline.controller
+
+    @property
+    def allocator(self) -> ThrustAllocator:
+        return self.pipeline.allocator
+
+    @property
+    def estimator_failures(self) -> int:
+        return self.pipeline.estimator_failures
+
+    @property
+    def guidance(self) -> MissionGuidance | None:
+        """The plan being flown (AUTO, SURFACE), or None (HOLD, disarmed)."""
+        return self.pipeline.plan  # type: ignore[return-value]
 
     # ------------------------------------------------------------------------------ the tick
     def tick(self, now: float) -> None:
         T = self.timer
-        self.now = now
+        self.now = self.modes.now = now
         self.sensors.poll()
         records = self.sensors.take()
         self.bus.poll()  # ESC Status and NodeStatus in (our NodeStatus out); in lockstep the plant waits
         T.mark(Stage.SENSORS)  # for our command now, so what the bus holds is exactly what it sent by t_k
-        est = self._estimate_state(now, records)
-        if self.autostart is not None and not self.armed:
-            self._autostart()
+        pl = self.pipeline
+        est = pl.estimate(records, now)
+        if est is not None:
+            self.sensors.set_attitude(float(est.eta[3]), float(est.eta[4]))
+        self.report(pl.take_events())
+        if self.modes.autostart is not None and not self.modes.armed:
+            self.modes.autostart_tick()
+            self._report_modes()
         T.mark(Stage.ESTIMATOR)
-        ref = self._reference(now, est)
-        T.mark(Stage.GUIDANCE)
-        self._control(now, est, ref)
-        T.mark(Stage.CONTROLLER)
-        self._allocate()
-        T.mark(Stage.ALLOCATION)
-        self.bus.send(self._u)
+        armed = self.modes.armed
+        # the bus's weights are each thruster's effectiveness (thruster_bus.health), in steps
+        health = (
+            self.bus.weights if armed and self.config.fault_allocation is FaultAllocation.REALLOCATE else None
+        )
+        idle = None if armed else self._motor_test_command()
+        result = pl.command(now, est, armed, health, idle, T.mark)
+        self._act_on(result)
+        self.bus.send(pl.u)
         T.mark(Stage.BUS)
         if now >= self._next_health:
             self._next_health = now + HEALTH_PERIOD_S
@@ -463,285 +467,56 @@ class Autopilot:
             self._log_row(now)
         T.mark(Stage.LOG)
 
-    def _autostart(self) -> None:
-        """Arm in the requested mode as soon as nothing stops it (`obfn-autopilot --arm`)."""
-        mode = self.autostart
-        assert mode is not None
-        self.mode = mode
-        failures = self.prearm_failures()
-        if not failures:
-            self.autostart = None
-            self.arm()
-            return
-        if math.isnan(self._prearm_report_at):
-            self._prearm_report_at = self.now + PREARM_REPORT_S
-        elif self.now >= self._prearm_report_at:  # still waiting: one "PreArm: ..." per failed check
-            self._prearm_report_at = self.now + PREARM_REPORT_S
-            for reason in failures:
-                self._announce(f"PreArm: {reason}", mavlink.MAV_SEVERITY_CRITICAL)
+    def _act_on(self, r: TickResult) -> None:
+        """The mode manager on the tick's result: mission progress, the funnel's events and loss."""
+        reached = self.modes.progress(r.progress)
+        if reached is not None and self.telemetry is not None:
+            self.telemetry.item_reached(reached)
+        self._report_modes()
+        self.report(r.events)
+        if r.funnel_lost is not None and r.funnel_lost.any():
+            self.modes.funnel_lost(self._fs_funnel(), dof_list(r.funnel_lost))
+            if self.modes.events:
+                self._report_modes()
 
-    def _estimate_state(self, now: float, records: list[Measurement]) -> NavEstimate | None:
-        est = self.estimator
-        try:
-            if isinstance(est, NavFilter):
-                if not est.initialized:
-                    self._align(now, records)
-                    if not est.initialized:
-                        return None
-                est.predict(now, self._achieved)
-            for r in records:
-                est.feed(r)
-            e = est.estimate()
-        except RuntimeError:  # perfect mode before the first exact state
-            return None
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-            self._estimator_failed(exc)  # never a crash of the loop: a fresh filter, and a failsafe
-            return None
-        if not (np.isfinite(e.eta).all() and np.isfinite(e.eta_dot).all()):
-            self._estimator_failed(FloatingPointError("non-finite estimate"))
-            return None
-        self._estimate = e
-        self.sensors.set_attitude(float(e.eta[3]), float(e.eta[4]))
-        return e
-
-    def _estimator_failed(self, exc: BaseException) -> None:
-        """The filter broke (a singular innovation covariance, a non-finite state): start a fresh
-        one, which aligns again from the next samples, and let the failsafe act on the gap."""
-        self.estimator_failures += 1
-        self._announce(
-            f"Failsafe: estimator failed ({type(exc).__name__}: {exc}): restarting it",
-            mavlink.MAV_SEVERITY_CRITICAL,
-        )
-        self._estimate = None
-        self._latest = _Latest()
-        if isinstance(self.estimator, NavFilter):
-            self.estimator = NavFilter(self.config.estimator_params, self.config.vehicle)
-        else:
-            self.estimator = PerfectStateEstimator()
-        if self.armed:
-            self._raise(Failsafe.ESTIMATOR, True, "Estimator failed")
-
-    def _align(self, now: float, records: list[Measurement]) -> None:
-        """Coarse alignment from the newest IMU, heading, depth and USBL samples (at rest)."""
-        L = self._latest
-        for r in records:
-            if isinstance(r, ImuSample):
-                L.imu = r
-            elif isinstance(r, HeadingSample):
-                L.heading = r
-            elif isinstance(r, DepthSample):
-                L.depth = r
-            elif isinstance(r, UsblFix):
-                L.usbl = r
-        if L.imu is None or L.heading is None or L.depth is None or L.usbl is None:
-            return
-        try:
-            eta0 = coarse_alignment(L.imu, L.heading, L.depth, L.usbl)
-        except ValueError as exc:
-            self._announce(f"Alignment failed: {exc}")
-            self._latest = _Latest()
-            return
-        assert isinstance(self.estimator, NavFilter)
-        self.estimator.initialize(now, eta0)
-        self._announce("Estimator aligned")
-
-    def _reference(self, now: float, est: NavEstimate | None) -> Reference:
-        if not self.armed or est is None:
-            return self._ref
-        if self.mode is FlightMode.HOLD:
-            if self._hold is None:
-                self._hold = hold_reference(est.eta)
-            self._ref = self._hold
-        elif self._guidance is not None:
-            ref, progress = self._guidance.update(now)
-            if progress.new_leg:
-                self._rearm = True
-            if self.mode is FlightMode.AUTO:
-                if progress.reached is not None and self.telemetry is not None:
-                    self.telemetry.item_reached(progress.reached)
-                if progress.seq >= 0:
-                    self.mission_seq = progress.seq
-                if progress.complete and self.mission_state is MissionState.ACTIVE:
-                    self.mission_state = MissionState.COMPLETE
-                    self._announce("Mission complete: holding at the end")
-            self._ref = ref
-        return self._ref
-
-    def _control(self, now: float, est: NavEstimate | None, ref: Reference) -> None:
-        if not self.armed or est is None:
-            self._tau[:] = 0.0
-            return
-        state = VehicleState(now, est.eta, est.eta_dot)
-        ctl = self.controller
-        if self._engage:
-            self._engage_controller(state, ref)
-            self._engage = self._rearm = False
-        elif self._declare:
-            self._declare = self._rearm = False
-            if isinstance(ctl, PPATC):
-                self._declare_funnel(now, state, ref, ctl)
-        elif self._rearm:
-            if isinstance(ctl, PPATC):
-                self._new_leg(now, state, ref, ctl.funnel)
-            self._rearm = False
-        try:
-            out = ctl.update(state, ref, self.dt)
-        except ValueError as exc:  # non-finite input: command nothing this tick, say why
-            self._tau[:] = 0.0
-            self._announce(f"Controller refused its input: {exc}")
-            return
-        self._flying = True
-        self._tau[:] = out.tau
-        self._e[:] = out.e
-        if out.lower is not None and out.upper is not None:
-            self._lower[:] = out.lower
-            self._upper[:] = out.upper
-        self._mu_hat = out.mu_hat
-        if out.funnel_events != self._ctl_events_total and isinstance(ctl, PPATC):  # an int compare a tick
-            self._edge_events(now, est, ctl.funnel)
-
-    # ------------------------------------------------------------------------ the funnel
-    def _param(self, definition: ParamDef, default):
-        return self.params.get(definition) if self.params is not None else default
-
-    def _nsigma(self) -> float:
-        return float(self._param(P.PPA_RHO_NSIG, self.config.funnel_nsigma))
-
-    def _widen(self) -> bool:
-        return bool(self._param(P.PPA_RHO_NAV, int(self.config.funnel_widen)))
-
-    def steady_sigma(self) -> np.ndarray | None:
-        """The navigation's steady σ per DOF (the largest over the last SIGMA_WINDOW_S; zeros with
-        perfect state), or None before the filter has given one."""
-        if self.config.estimator is EstimatorKind.PERFECT:
-            return np.zeros(6)
-        if self._sigma_n == 0:
-            return None
-        return np.nanmax(self._window(0), axis=0)
-
-    def _window(self, back: int) -> np.ndarray:
-        """The σ samples of the window `back` windows ago (0: the newest), fewer at the start."""
-        w, n = self._sigma_window, self._sigma_n
-        stop, start = n - back * w, max(0, n - (back + 1) * w)
-        return self._sigma_ring[[k % len(self._sigma_ring) for k in range(start, max(start, stop))]]
-
-    def navigation_settled(self) -> bool:
-        """The filter's σ has stopped falling: no DOF's steady σ fell by more than SETTLED_FALL
-        from the window before (always with perfect state)."""
-        if self.config.estimator is EstimatorKind.PERFECT:
-            return True
-        if self._sigma_n < 2 * self._sigma_window:
-            return False
-        return bool(
-            np.all(
-                np.nanmax(self._window(0), axis=0)
-                >= (1.0 - SETTLED_FALL) * np.nanmax(self._window(1), axis=0)
-            )
-        )
-
-    def _sample_sigma(self) -> None:
-        est = self._estimate
-        if est is None or self.config.estimator is EstimatorKind.PERFECT:
-            return
-        ring = self._sigma_ring
-        ring[self._sigma_n % len(ring)] = np.sqrt(np.maximum(np.diag(est.covariance)[:6], 0.0))
-        self._sigma_n += 1
-
-    def funnel_failures(
-        self, rho_inf: float | None = None, nsigma: float | None = None, widen: bool | None = None
-    ) -> list[str]:
-        """Why the requested funnel cannot be flown on this navigation (PPA_RHO_NAV = 0 only):
-        [] when it can, when the controller has no funnel, or before the filter gives a σ."""
-        widen = self._widen() if widen is None else widen
-        sigma = self.steady_sigma()
-        if widen or sigma is None or not isinstance(self.controller, PPATC):
-            return []
-        req = self._requested_funnel.rho_inf if rho_inf is None else rho_inf
-        reason = funnel_refusal(req, sigma, self._nsigma() if nsigma is None else nsigma)
-        return [reason] if reason else []
-
-    def check_param(self, name: str, value: float) -> str:
-        """A PARAM_SET the navigation cannot support, refused with the figure ("" to accept)."""
-        if name == P.PPA_RHO_INF.name:
-            failures = self.funnel_failures(rho_inf=value)
-        elif name == P.PPA_RHO_NSIG.name:
-            failures = self.funnel_failures(nsigma=value)
-        elif name == P.PPA_RHO_NAV.name:
-            failures = self.funnel_failures(widen=bool(value))
-        else:
-            return ""
-        return f"{name} = {value:g}: {failures[0]}" if failures else ""
-
-    def _sized_funnel(self, ctl: PPATC, settled: bool) -> FunnelSpec:
-        """The requested funnel, widened to n_σ σ of the navigation; a new `Funnel` when it differs."""
-        sigma = self.steady_sigma()
-        if (
-            not settled and sigma is not None and self._sigma_n
-        ):  # still falling: its newest σ, not the window's
-            sigma = self._sigma_ring[(self._sigma_n - 1) % len(self._sigma_ring)]  # largest (pre-convergence)
-        spec = self._requested_funnel
-        if sigma is not None and self._widen():
-            spec = flight_funnel(spec, sigma, self._nsigma())
-        if spec != ctl.funnel.spec:
-            ctl.funnel = Funnel(spec)
-            wide = np.flatnonzero(np.asarray(spec.rho_inf) > np.asarray(self._requested_funnel.rho_inf))
-            if wide.size:
-                self._announce(
-                    f"Funnel: {'' if settled else 'provisional until the navigation settles: '}"
-                    "rho_inf widened to "
-                    + ", ".join(f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g} {DOF_UNITS[i]}" for i in wide)
-                    + f" ({self._nsigma():g} sigma of the navigation)"
+    # ------------------------------------------------------------------------ events → STATUSTEXT, log
+    def report(self, events: Sequence[Event]) -> None:
+        """The pipeline's typed events announced (the re-arms rate-limited); an estimator failure
+        in flight raises the ESTIMATOR failsafe."""
+        for ev in events:
+            code = ev.code
+            if code is EventCode.FUNNEL_EDGE_REARM or code is EventCode.FUNNEL_LEG_REARM:
+                new, total = ev.data
+                why = (
+                    "left the funnel"
+                    if code is EventCode.FUNNEL_EDGE_REARM
+                    else "outside the funnel at a new leg"
                 )
-        self._rho_inf[:] = spec.rho_inf
-        return spec
+                self._rearm_text(ev.t, new, total, why)
+                continue
+            self._announce_event(ev)
+            if code is EventCode.ESTIMATOR_FAILED and self.modes.armed:
+                self.modes.raise_failsafe(Failsafe.ESTIMATOR, True, "Estimator failed")
+                self._report_modes()
 
-    def _engage_controller(self, state: VehicleState, ref: Reference) -> None:
-        ctl = self.controller
-        if isinstance(ctl, PPATC):
-            settled = self.navigation_settled()
-            self._sized_funnel(ctl, settled)
-            self._funnel_provisional = not settled and self._widen()
-            self._declare = False
-        ctl.reset(state, ref)
-        self._ctl_events[:] = 0
-        self._ctl_events_total = 0
+    def _report_modes(self) -> None:
+        for ev in self.modes.take_events():
+            self._announce_event(ev)
 
-    def _declare_funnel(self, now: float, state: VehicleState, ref: Reference, ctl: PPATC) -> None:
-        """The navigation has settled: the funnel sized from its steady σ, engaged from the error
-        now (the adaptive states kept); announced with the time, the funnel's engagement."""
-        spec = self._sized_funnel(ctl, True)
-        ctl.funnel.reset(now, tracking_error(state.eta, ref.eta_d))
-        self._ctl_events[:] = 0
-        self._ctl_events_total = 0
-        self._announce(
-            f"Funnel: engaged at t={now:.2f} s on the settled navigation: rho_inf "
-            + ", ".join(f"{DOF_AXES[i]} {spec.rho_inf[i]:.3g}" for i in range(6))
-            + f", delta {min(spec.delta):.2g}..{max(spec.delta):.2g}"
-        )
+    def _announce_event(self, ev: Event) -> None:
+        self.typed_events.append(ev)
+        self._announce(ev.text, ev.severity)
 
-    def _new_leg(self, now: float, state: VehicleState, ref: Reference, f: Funnel) -> None:
-        """Re-engage only the DOFs whose error under the new reference lies outside the funnel
-        (`Funnel.outside`, the edge test of `Funnel.evaluate`); counted."""
-        e = tracking_error(state.eta, ref.eta_d)
-        outside = f.outside(now, e)
-        if not outside.any():
-            return
-        f.rearm(now, e, outside)
-        self._ctl_events[:] = f.events
-        self._ctl_events_total = f.events_total
-        self._count_rearms(now, outside.astype(np.int64), "outside the funnel at a new leg")
+    def _announce(self, text: str, severity: int = Severity.INFO) -> None:
+        self.events.append(text)
+        log.info("%s", text)
+        if self.telemetry is not None:
+            self.telemetry.announce(int(severity), text)
 
-    def _edge_events(self, now: float, est: NavEstimate, f: Funnel) -> None:
-        new = f.events - self._ctl_events
-        self._ctl_events[:] = f.events
-        self._ctl_events_total = f.events_total
-        self._count_rearms(now, new, "left the funnel")
-        self._funnel_lost(now, est, new > 0)
-
-    def _count_rearms(self, now: float, new: np.ndarray, why: str) -> None:
+    def _rearm_text(self, now: float, new: np.ndarray, total: int, why: str) -> None:
+        """A re-arm announced at WARNING, at most one per REARM_TEXT_PERIOD_S (the others held back
+        and counted in the next message, or in a summary once the period is over)."""
         n = int(new.sum())
-        self._rearms += new
-        self._rearms_total += n
         if now < self._rearm_text_next:  # rate limit: held for the next message
             self._rearm_held += n
             self._rearm_held_mask |= new > 0
@@ -749,16 +524,13 @@ class Autopilot:
             return
         more = ""
         if self._rearm_held:
-            more = (
-                f"; {self._rearm_held} more since the last message ({self._dof_list(self._rearm_held_mask)})"
-            )
+            more = f"; {self._rearm_held} more since the last message ({dof_list(self._rearm_held_mask)})"
         self._rearm_text_next = now + REARM_TEXT_PERIOD_S
         self._rearm_held = 0
         self._rearm_held_mask[:] = False
         self._announce(
-            f"Funnel: {self._dof_list(new > 0)} {why} at t={now:.2f} s, re-armed "
-            f"({self._rearms_total} since engagement{more})",
-            mavlink.MAV_SEVERITY_WARNING,
+            f"Funnel: {dof_list(new > 0)} {why} at t={now:.2f} s, re-armed ({total} since engagement{more})",
+            Severity.WARNING,
         )
 
     def _flush_rearms(self, now: float) -> None:
@@ -766,61 +538,48 @@ class Autopilot:
         if self._rearm_held and now >= self._rearm_text_next:
             self._rearm_text_next = now + REARM_TEXT_PERIOD_S
             text = (
-                f"Funnel: {self._rearm_held} more re-arms ({self._dof_list(self._rearm_held_mask)}), the last at "
-                f"t={self._rearm_held_t:.2f} s ({self._rearms_total} since engagement)"
+                f"Funnel: {self._rearm_held} more re-arms ({dof_list(self._rearm_held_mask)}), the last at "
+                f"t={self._rearm_held_t:.2f} s ({self.pipeline.rearms_total} since engagement)"
             )
             self._rearm_held = 0
             self._rearm_held_mask[:] = False
-            self._announce(text, mavlink.MAV_SEVERITY_WARNING)
+            self._announce(text, Severity.WARNING)
 
-    @staticmethod
-    def _dof_list(mask: np.ndarray) -> str:
-        return ", ".join(DOF_NAMES[i] for i in np.flatnonzero(mask))
+    # ------------------------------------------------------------------------ the mode manager's port
+    def plan_auto(self, first: int) -> list[str]:
+        start = self.pipeline.current_state(self.armed)
+        try:
+            legs = build_plan(self.mission[first:], self.now, start, self.config.guidance, first_seq=first)
+        except ValueError as exc:
+            return [f"AUTO: mission cannot be flown: {exc}"]
+        self.pipeline.fly(MissionGuidance(legs))
+        return []
 
-    def _fs_funnel(self) -> FunnelFailsafeAction:
-        return FunnelFailsafeAction(self._param(P.FS_FUNNEL, int(self.config.fs_funnel)))
+    def plan_surface(self) -> None:
+        start = self.pipeline.current_state(self.armed)
+        self.pipeline.fly(surface_plan(self.now, start, self.config.ascent_m_s, self.config.guidance))
 
-    def _funnel_lost(self, now: float, est: NavEstimate, mask: np.ndarray) -> None:
-        """FS_FUNNEL: hold at the pose the vehicle is at, or surface; once, until cleared."""
-        action = self._fs_funnel()
-        if action is FunnelFailsafeAction.WARN or self.failsafe & Failsafe.FUNNEL:
+    def plan_hold(self, here: bool) -> None:
+        pl = self.pipeline
+        if here:  # where the vehicle is, not the reference it lost
+            assert pl.estimate_ is not None
+            pl.hold_at(hold_reference(pl.estimate_.eta))
             return
-        self.failsafe |= Failsafe.FUNNEL
-        dofs = self._dof_list(mask)
-        if action is FunnelFailsafeAction.HOLD:
-            self._announce(
-                f"Failsafe: funnel lost ({dofs}) at t={now:.2f} s: holding position",
-                mavlink.MAV_SEVERITY_CRITICAL,
-            )
-            if self.mode is not FlightMode.SURFACE:  # already surfacing: that is safer still
-                self._enter(FlightMode.HOLD)
-                self._hold = hold_reference(est.eta)  # where it is, not the reference it lost
-        else:
-            self._announce(
-                f"Failsafe: funnel lost ({dofs}) at t={now:.2f} s: surfacing", mavlink.MAV_SEVERITY_CRITICAL
-            )
-            if self.mode is not FlightMode.SURFACE:
-                self._enter(FlightMode.SURFACE)
+        start = pl.current_state(self.armed)
+        pl.hold_at(hold_reference(start.eta) if pl.estimate_ is not None else None)
 
-    def _clear_funnel_failsafe(self) -> None:
-        """The operator's mode change or mission start acknowledges a funnel failsafe."""
-        if self.failsafe & Failsafe.FUNNEL:
-            self.failsafe &= ~Failsafe.FUNNEL
-            self._announce("Failsafe cleared: funnel", mavlink.MAV_SEVERITY_CRITICAL)
+    def engage(self) -> None:
+        self.pipeline.request_engage()
 
-    def _allocate(self) -> None:
-        if not self.armed:
-            self._achieved[:] = 0.0
-            self._u[:] = self._motor_test_command()
-            return
-        # the bus's weights are each thruster's effectiveness (thruster_bus.health), in steps
-        health = self.bus.weights if self.config.fault_allocation is FaultAllocation.REALLOCATE else None
-        if health is not None and not health.any():
-            health = None  # every thruster dropped (e.g. before any ESC spoke): do not divide by zero
-        res = self.allocator.allocate(self._tau, health)
-        self.controller.actuated(res.achieved_tau)  # the lag model and the anti-windup (control/actuator.py)
-        self._u[:] = res.commands
-        self._achieved[:] = res.achieved_tau
+    def started(self) -> None:
+        self._motor_test = None
+        self.pipeline.arm()
+        self._rearm_held = 0
+        self._rearm_held_mask[:] = False
+        self._rearm_text_next = -math.inf
+
+    def stopped(self) -> None:
+        self.pipeline.disarm()
 
     def _motor_test_command(self) -> np.ndarray:
         if self._motor_test is None:
@@ -832,11 +591,6 @@ class Autopilot:
         u = np.zeros(N_THRUSTERS)
         u[test.thruster - 1 : test.thruster - 1 + test.count] = test.command
         return u
-
-    @property
-    def guidance(self) -> MissionGuidance | None:
-        """The plan being flown (AUTO, SURFACE), or None (HOLD, disarmed)."""
-        return self._guidance
 
     # ------------------------------------------------------------------------ checks and failsafes
     def prearm_failures(self) -> list[str]:
@@ -885,17 +639,17 @@ class Autopilot:
         return out
 
     def _check_failsafes(self, now: float) -> None:
-        self._sample_sigma()
+        pl = self.pipeline
+        pl.sample_sigma()
         self._flush_rearms(now)
-        if self._funnel_provisional and self.armed and self.navigation_settled():
-            self._funnel_provisional = False
-            self._declare = True
+        pl.check_declaration(self.armed)
         for k in range(N_THRUSTERS):
             offline = bool(self.bus.state(k).health & ThrusterHealth.OFFLINE)
             if offline and not self._offline_announced[k]:
                 self._announce(f"ESC {k + 1} offline")
             self._offline_announced[k] = offline
-        if isinstance(self.estimator, NavFilter) and self.estimator.initialized:
+        est = pl.estimator
+        if est.aligns and est.initialized:
             for kind in (SensorKind.DVL, SensorKind.USBL):
                 stale = bool(self._stale_sensors(now, (kind,)))
                 if stale != self._aiding_lost[kind]:
@@ -904,139 +658,81 @@ class Autopilot:
         if not self.armed:
             return
         stale = self._stale_sensors(now, ESSENTIAL_SENSORS, self.config.sensor_timeout_s)
-        self._raise(Failsafe.SENSORS, bool(stale), "; ".join(stale))
-        est = self._estimate
-        bad = est is None or not est.healthy
-        self._raise(Failsafe.ESTIMATOR, bad, "Estimator unhealthy")
+        self.modes.raise_failsafe(Failsafe.SENSORS, bool(stale), "; ".join(stale))
+        e = pl.estimate_
+        self.modes.raise_failsafe(Failsafe.ESTIMATOR, e is None or not e.healthy, "Estimator unhealthy")
+        self._report_modes()
 
-    def _raise(self, kind: Failsafe, active: bool, reason: str) -> None:
-        if active and not self.failsafe & kind:
-            self.failsafe |= kind
-            self._announce(f"Failsafe: {reason}: surfacing", mavlink.MAV_SEVERITY_CRITICAL)
-            if self.mode is not FlightMode.SURFACE:
-                self._enter(FlightMode.SURFACE)
-        elif not active and self.failsafe & kind:
-            self.failsafe &= ~kind
-            self._announce(f"Failsafe cleared: {kind.name.lower()}", mavlink.MAV_SEVERITY_CRITICAL)
+    # ------------------------------------------------------------------------ the funnel's settings
+    def _param(self, definition: ParamDef, default):
+        return self.params.get(definition) if self.params is not None else default
 
-    def _announce(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
-        self.events.append(text)
-        log.info("%s", text)
-        if self.telemetry is not None:
-            self.telemetry.announce(severity, text)
+    def _nsigma(self) -> float:
+        return float(self._param(P.PPA_RHO_NSIG, self.config.funnel_nsigma))
 
-    # ------------------------------------------------------------------------ modes
-    def _current_state(self) -> State6:
-        """Where a new plan starts: the reference in flight (continuous), else the estimated pose
-        and velocity, levelled (a vehicle already on its glide starts on it)."""
-        if self.armed and self._flying:
-            return State6.of(self._ref)
-        if self._estimate is None:
-            return State6.at_rest(np.zeros(6))
-        return State6.moving(self._estimate.eta, self._estimate.eta_dot)
+    def _widen(self) -> bool:
+        return bool(self._param(P.PPA_RHO_NAV, int(self.config.funnel_widen)))
 
-    def _enter(self, mode: FlightMode, first: int = 0) -> list[str]:
-        start = self._current_state()
-        if mode is FlightMode.AUTO:
-            if not self.mission:
-                return ["AUTO: no mission loaded"]
-            try:
-                legs = build_plan(
-                    self.mission[first:], self.now, start, self.config.guidance, first_seq=first
-                )
-            except ValueError as exc:
-                return [f"AUTO: mission cannot be flown: {exc}"]
-            self._guidance = MissionGuidance(legs)
-            self.mission_state = MissionState.ACTIVE
-            self.mission_seq = first
-        elif mode is FlightMode.SURFACE:
-            self._guidance = surface_plan(self.now, start, self.config.ascent_m_s, self.config.guidance)
-            if self.mission_state is MissionState.ACTIVE:
-                self.mission_state = MissionState.PAUSED
+    def _fs_funnel(self) -> FunnelFailsafeAction:
+        return FunnelFailsafeAction(self._param(P.FS_FUNNEL, int(self.config.fs_funnel)))
+
+    def steady_sigma(self) -> np.ndarray | None:
+        return self.pipeline.steady_sigma()
+
+    def navigation_settled(self) -> bool:
+        return self.pipeline.navigation_settled()
+
+    def funnel_failures(
+        self, rho_inf: float | None = None, nsigma: float | None = None, widen: bool | None = None
+    ) -> list[str]:
+        """Why the requested funnel cannot be flown on this navigation (`Pipeline.funnel_failures`)."""
+        return self.pipeline.funnel_failures(rho_inf, nsigma, widen)
+
+    def check_param(self, name: str, value: float) -> str:
+        """A PARAM_SET the navigation cannot support, refused with the figure ("" to accept)."""
+        if name == P.PPA_RHO_INF.name:
+            failures = self.funnel_failures(rho_inf=value)
+        elif name == P.PPA_RHO_NSIG.name:
+            failures = self.funnel_failures(nsigma=value)
+        elif name == P.PPA_RHO_NAV.name:
+            failures = self.funnel_failures(widen=bool(value))
         else:
-            self._guidance = None
-            self._hold = hold_reference(start.eta) if self._estimate is not None else None
-            if self.mission_state is MissionState.ACTIVE:
-                self.mission_state = MissionState.PAUSED
-        self.mode = mode
-        self._engage = True
-        return []
+            return ""
+        return f"{name} = {value:g}: {failures[0]}" if failures else ""
 
     # ------------------------------------------------------------------------ VehicleInterface
     def arm(self, force: bool = False) -> Sequence[str]:
-        if self.armed:
-            return []
-        failures = [] if force else self.prearm_failures()
-        if failures:
-            return failures
-        self.armed = True
-        self._motor_test = None
-        self._rearms[:] = 0
-        self._rearms_total = 0
-        self._rearm_held = 0
-        self._rearm_held_mask[:] = False
-        self._rearm_text_next = -math.inf
-        reasons = self._enter(self.mode)
-        if reasons:  # e.g. AUTO without a flyable mission: arm in HOLD instead
-            self._enter(FlightMode.HOLD)
-            self._announce("Armed in HOLD: " + "; ".join(reasons))
-        else:
-            self._announce(f"Armed in {self.mode.name}")
-        return []
+        out = self.modes.arm(force)
+        self._report_modes()
+        return out
 
     def disarm(self, force: bool = False) -> Sequence[str]:
-        if self.armed:
-            self.armed = False
-            self._flying = False
-            self.failsafe = Failsafe.NONE
-            self._tau[:] = 0.0
-            self._announce("Disarmed")
-        return []
+        out = self.modes.disarm(force)
+        self._report_modes()
+        return out
 
     def set_mode(self, mode: FlightMode) -> Sequence[str]:
-        if not isinstance(mode, FlightMode):
-            return [f"unknown mode {mode!r}"]
-        if not self.armed:
-            if mode is FlightMode.AUTO and not self.mission:
-                return ["AUTO: no mission loaded"]
-            self.mode = mode
-            return []
-        refused = self.funnel_failures() if mode is FlightMode.AUTO else []  # never refuse HOLD, SURFACE
-        if refused:
-            return refused
-        self._clear_funnel_failsafe()
-        if mode is self.mode:
-            return []
-        return self._enter(mode, self.mission_seq if mode is FlightMode.AUTO else 0)
+        out = self.modes.set_mode(mode)
+        self._report_modes()
+        return out
 
     def start_mission(self, first: int = 0, last: int = -1) -> Sequence[str]:
-        if not self.mission:
-            return ["MISSION_START: no mission loaded"]
-        if not 0 <= first < len(self.mission):
-            return [f"MISSION_START: first item {first} outside 0..{len(self.mission) - 1}"]
-        if not self.armed:
-            return ["MISSION_START: arm first"]
-        refused = self.funnel_failures()
-        if refused:
-            return refused
-        self._clear_funnel_failsafe()
-        return self._enter(FlightMode.AUTO, first)
+        out = self.modes.start_mission(first, last)
+        self._report_modes()
+        return out
 
     def set_mission_current(self, seq: int) -> Sequence[str]:
-        if not 0 <= seq < len(self.mission):
-            return [f"item {seq} outside the mission"]
-        self.mission_seq = seq
-        if self.armed and self.mode is FlightMode.AUTO:
-            return self._enter(FlightMode.AUTO, seq)
-        return []
+        out = self.modes.set_mission_current(seq)
+        self._report_modes()
+        return out
 
     def mission_changed(self, items: tuple) -> None:
-        self.mission = tuple(items)
-        self.mission_seq = 0
-        self.mission_state = MissionState.NOT_STARTED if items else MissionState.NO_MISSION
-        if self.armed and self.mode is FlightMode.AUTO:
-            self._announce("Mission replaced in flight: holding")
-            self._enter(FlightMode.HOLD)
+        self.modes.mission_changed(items)
+        self._report_modes()
+
+    def on_failsafe(self, event: FailsafeEvent) -> None:
+        self.modes.on_failsafe(event)
+        self._report_modes()
 
     def motor_test(self, test: MotorTest) -> Sequence[str]:
         if self.armed:
@@ -1073,18 +769,7 @@ class Autopilot:
             )
         return []
 
-    def on_failsafe(self, event: FailsafeEvent) -> None:
-        if not event.active:
-            self.failsafe &= ~event.kind
-            return
-        self.failsafe |= event.kind
-        if not self.armed:
-            return
-        if event.action is GcsFailsafeAction.HOLD and self.mode is FlightMode.AUTO:
-            self._enter(FlightMode.HOLD)
-        elif event.action is GcsFailsafeAction.SURFACE and self.mode is not FlightMode.SURFACE:
-            self._enter(FlightMode.SURFACE)
-
+    # ------------------------------------------------------------------------ telemetry and log adapters
     def snapshot(self) -> VehicleSnapshot:
         if self.now >= self._next_stats:
             self._next_stats = self.now + STATS_PERIOD_S
@@ -1097,7 +782,8 @@ class Autopilot:
                 jitter.p99_s,
                 self.timer.overruns,
             )
-        est = self._estimate
+        pl = self.pipeline
+        est = pl.estimate_
         esc = tuple(self._esc_telemetry(k) for k in range(N_THRUSTERS))
         return VehicleSnapshot(
             time_s=self.now,
@@ -1106,12 +792,12 @@ class Autopilot:
             failsafe=self.failsafe,
             eta=est.eta if est is not None else np.zeros(6),
             eta_dot=est.eta_dot if est is not None else np.zeros(6),
-            error=self._e.copy(),
-            funnel_lower=self._lower.copy(),
-            funnel_upper=self._upper.copy(),
-            funnel_rearms=self._rearms.astype(float),
-            funnel_rho_inf=self._rho_inf.copy(),
-            thruster_command=self._u.copy(),
+            error=pl.e.copy(),
+            funnel_lower=pl.lower.copy(),
+            funnel_upper=pl.upper.copy(),
+            funnel_rearms=pl.rearms.astype(float),
+            funnel_rho_inf=pl.rho_inf.copy(),
+            thruster_command=pl.u.copy(),
             esc=esc,
             loop=self._loop_stats,
             mission_seq=self.mission_seq,
@@ -1135,35 +821,36 @@ class Autopilot:
             s.health == ThrusterHealth.OK,
         )
 
-    # ------------------------------------------------------------------------ log
     def _log_row(self, now: float) -> None:
         assert self._log is not None
+        pl = self.pipeline
         r = self._log.row()
-        est = self._estimate
+        est = pl.estimate_
+        guidance = self.guidance
         r["t"] = now
         r["armed"] = self.armed
         r["mode"] = int(self.mode)
         r["failsafe"] = int(self.failsafe)
-        r["leg"] = self._guidance.current.seq if self._guidance is not None else -1
+        r["leg"] = guidance.current.seq if guidance is not None else -1
         if est is not None:
             r["eta"] = est.eta
             r["eta_dot"] = est.eta_dot
             r["sigma"] = np.sqrt(np.maximum(np.diag(est.covariance)[:6], 0.0))
             r["cov_pos"] = est.covariance[:3, :3]
             r["cov_vel"] = est.covariance[6:9, 6:9]
-        r["eta_d"] = self._ref.eta_d
-        r["eta_d_dot"] = self._ref.eta_d_dot
-        r["e"] = self._e
-        r["lower"] = self._lower
-        r["upper"] = self._upper
-        r["tau"] = self._tau
-        r["achieved_tau"] = self._achieved
-        r["commands"] = self._u
+        r["eta_d"] = pl.ref.eta_d
+        r["eta_d_dot"] = pl.ref.eta_d_dot
+        r["e"] = pl.e
+        r["lower"] = pl.lower
+        r["upper"] = pl.upper
+        r["tau"] = pl.tau
+        r["achieved_tau"] = pl.achieved
+        r["commands"] = pl.u
         r["weights"] = self.bus.weights
-        r["mu_hat"] = self._mu_hat
-        r["funnel_events"] = self._rearms_total
-        r["rearms"] = self._rearms
-        r["rho_inf"] = self._rho_inf
+        r["mu_hat"] = pl.mu_hat
+        r["funnel_events"] = pl.rearms_total
+        r["rearms"] = pl.rearms
+        r["rho_inf"] = pl.rho_inf
         r["stage_s"] = self.timer.current  # this tick's stage times so far
         r["clock_offset"] = self.sensors.clock_offset_s
 

@@ -13,8 +13,10 @@ ablation rows PPATC-no-robust (`PPATCGains.use_robust_term = False`) and PPATC-n
 (`use_rbf = False`). Every PPATC variant starts from the controller's DEFAULT gains
 (`PPATCGains()`), so a redesign of the defaults reaches the campaign without an edit here. Every
 controller is told the loop it flies (`loop_spec`: the lag and the state delay as flown, through
-`autopilot.control.actuator.LoopSpec`) and is handed the force the allocator achieved after each
-allocation (`Controller.actuated`), as autopilot/app.py does.
+`autopilot.control.actuator.LoopSpec`). Estimator → controller → allocator is the vehicle's own
+`autopilot.pipeline.Pipeline` (`make_pipeline`: the perfect-state estimator, the spec's controller,
+engaged at the first tick), the code autopilot/app.py runs: tests/test_pipeline.py holds the two
+to bit-identical commands.
 
 The loop (issue 16, item 2). `LOOPS["ideal"]` is the paper's idealisation: thrust instantaneous
 (τ = B0 u, thruster time constant 0) and the exact state of this very instant. `LOOPS["realistic"]`
@@ -56,13 +58,14 @@ from autopilot.control import (
     PIDGains,
     PPATCGains,
     Reference,
-    VehicleState,
     make_controller,
 )
 from autopilot.control.actuator import MAX_DELAY_TICKS
 from autopilot.control.funnel import branch_bounds, performance
 from autopilot.control.types import tracking_error
+from autopilot.estimation import PerfectState, PerfectStateEstimator
 from autopilot.guidance.helix import paper_spiral
+from autopilot.pipeline import FixedPath, Pipeline, ReferenceSource
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
 from ground_tools.run_record import RunRecord, RunRecorder
@@ -251,6 +254,26 @@ def loop_spec(spec: RunSpec) -> LoopSpec:
     return LoopSpec(actuator_lag_s=float(spec.lag_s), state_delay_ticks=int(spec.delay_ticks))
 
 
+def make_pipeline(spec: RunSpec, vehicle: VehicleParams, plan: ReferenceSource) -> Pipeline:
+    """The vehicle's pipeline (autopilot/pipeline.py) as the campaign flies it: the exact state
+    (`PerfectStateEstimator`), the spec's controller, gains and loop, the allocator without ESC
+    health (faults are the controller's, as in the paper), engaged at the first tick on `plan`."""
+    gains = gains_for(spec)
+    controller = make_controller(spec.controller, VehicleModel(vehicle), gains, loop_spec(spec))
+    requested = gains.funnel if isinstance(gains, PPATCGains) else FunnelSpec()
+    pipeline = Pipeline(
+        PerfectStateEstimator(),
+        controller,
+        ThrustAllocator.for_vehicle(vehicle),
+        1.0 / spec.loop_rate_hz,
+        requested,
+        perfect_state=True,
+    )
+    pipeline.fly(plan)
+    pipeline.request_engage()
+    return pipeline
+
+
 def initial_state(ref: Reference) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """η0 = η_d(0) + offset and ν0 = J(η0)⁻¹ η̇_d(0)."""
     eta0 = ref.eta_d + np.asarray(INITIAL_OFFSET)
@@ -327,10 +350,7 @@ def fly(spec: RunSpec) -> Flight:
             vehicle=vehicle,
         )
     )
-    gains = gains_for(spec)
-    nominal = VehicleModel(vehicle)
-    controller = make_controller(spec.controller, nominal, gains, loop_spec(spec))
-    allocator = ThrustAllocator.for_vehicle(vehicle)
+    pipeline = make_pipeline(spec, vehicle, FixedPath(helix.reference))
     declared = declared_funnel(spec)  # written down before the first tick
     e0 = tracking_error(np.asarray(eta0), ref0.eta_d)
     lower_f, upper_f = branch_bounds(np.asarray(declared.delta), e0)  # eq. (6): a ρ < e < b ρ
@@ -356,20 +376,15 @@ def fly(spec: RunSpec) -> Flight:
         ring_eta[i % (d + 1)] = truth.eta
         ring_eta_dot[i % (d + 1)] = truth.eta_dot
         seen = (i - d) % (d + 1)  # tick i − d's slot
-        state = VehicleState(t, ring_eta[seen].copy(), ring_eta_dot[seen].copy())
-        if i == 0:
-            controller.reset(state, ref0)
-        ref = helix.reference(t)
-        out = controller.update(state, ref, dt)
+        out = pipeline.step((PerfectState(t, ring_eta[seen], ring_eta_dot[seen]),), t)
         if out.funnel_events > events_seen:
             rearms.extend([t] * (out.funnel_events - events_seen))
             events_seen = out.funnel_events
-        alloc = allocator.allocate(out.tau)
-        plant.set_commands(alloc.commands)
-        controller.actuated(alloc.achieved_tau)  # the lag model and the anti-windup (control/actuator.py)
+        plant.set_commands(out.u)
+        ref = out.reference
         rho = performance(t, rho0, rho_inf, k)[0]
         lo, hi = lower_f * rho, upper_f * rho
-        rec.add(t, truth.eta, ref.eta_d, hi, lo, truth.tau, truth.thrust_N, alloc.commands, out.mu_hat)
+        rec.add(t, truth.eta, ref.eta_d, hi, lo, truth.tau, truth.thrust_N, out.u, out.mu_hat)
         if spec.stop_on_violation:
             e = tracking_error(truth.eta, ref.eta_d)
             if rearms or not (np.all(e > lo) and np.all(e < hi)):

@@ -23,6 +23,7 @@ from autopilot.app import (
 from autopilot.control import FunnelSpec, PPATCGains
 from autopilot.estimation import NavEstimate
 from autopilot.estimation.health import NavHealth
+from autopilot.events import EventCode
 from autopilot.guidance.mission import hold_reference
 from autopilot.mavlink.telemetry import FUNNEL_LAYOUT, Encoder, GeoOrigin
 from autopilot.mavlink.vehicle_api import Failsafe, FunnelFailsafeAction
@@ -77,6 +78,9 @@ class Bus:
 class Estimator:
     """Reports `eta` at rest (zero velocity) with the covariance `cov`."""
 
+    aligns = False  # fed and read only (the Estimator interface), never aligned nor propagated
+    initialized = True
+
     def __init__(self, sigma: float = 0.0) -> None:
         self.eta = np.zeros(6)
         self.t = 0.0
@@ -122,7 +126,6 @@ def vehicle(
     app = Autopilot(config, Sensors(), Bus())
     est = Estimator(sigma)
     app.estimator = est  # type: ignore[assignment]
-    app.config = config  # the stand-in is neither NavFilter nor perfect: the loop only feeds and reads it
     app.telemetry = tel = Announcements()
     return app, est, tel
 
@@ -168,9 +171,9 @@ def test_a_rearm_is_announced_at_warning_counted_per_dof_and_rate_limited() -> N
 def test_held_rearms_are_counted_in_the_next_message() -> None:
     app, est, tel = vehicle()
     armed_in_hold(app, est)
-    app._count_rearms(2.0, np.array([1, 0, 0, 0, 0, 0]), "left the funnel")
-    app._count_rearms(2.5, np.array([0, 1, 1, 0, 0, 0]), "left the funnel")
-    app._count_rearms(3.1, np.array([0, 0, 0, 0, 0, 1]), "left the funnel")
+    for t, new in ((2.0, [1, 0, 0, 0, 0, 0]), (2.5, [0, 1, 1, 0, 0, 0]), (3.1, [0, 0, 0, 0, 0, 1])):
+        app.pipeline.count_rearms(t, np.array(new), EventCode.FUNNEL_EDGE_REARM)
+        app.report(app.pipeline.take_events())
     texts = [t for _, t in tel.containing("Funnel:")]
     assert texts == [
         "Funnel: surge left the funnel at t=2.00 s, re-armed (1 since engagement)",
@@ -216,7 +219,7 @@ def test_fs_funnel_holds_or_surfaces_once_at_critical(fs, mode, word) -> None:
     assert crit == [f"Failsafe: funnel lost (sway) at t=1.00 s: {word}"]
     assert app.mode is mode and app.failsafe & Failsafe.FUNNEL
     if mode is FlightMode.HOLD:  # at the pose it was at when it happened, levelled
-        assert app._ref.eta_d.tolist() == pytest.approx(hold_reference(est.eta).eta_d.tolist())
+        assert app.pipeline.ref.eta_d.tolist() == pytest.approx(hold_reference(est.eta).eta_d.tolist())
     est.eta[2] = 1.0  # another loss: announced, no second failsafe
     run(app, est, 1.5, 2.0)
     assert len([t for s, t in tel.texts if s == mavlink.MAV_SEVERITY_CRITICAL]) == 1
@@ -245,7 +248,10 @@ def test_a_new_leg_rearms_only_the_dofs_outside_the_funnel_and_is_no_failsafe() 
     f = app.controller.funnel
     rho0 = f.rho0
     ref = hold_reference(np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0]))  # the new leg's reference: sway jumps
-    app._new_leg(1.0, type("S", (), {"eta": est.eta})(), ref, f)
+    app.pipeline.new_leg(1.0, type("S", (), {"eta": est.eta})(), ref, f)
+    (ev,) = app.pipeline.take_events()
+    assert ev.code is EventCode.FUNNEL_LEG_REARM
+    app.report([ev])
     assert f.events.tolist() == [0, 1, 0, 0, 0, 0]
     assert f.rho0[1] == pytest.approx(0.3 / f.spec.z_engage) and np.delete(f.rho0, 1) == pytest.approx(
         np.delete(rho0, 1)
@@ -255,7 +261,10 @@ def test_a_new_leg_rearms_only_the_dofs_outside_the_funnel_and_is_no_failsafe() 
         "Funnel: sway outside the funnel at a new leg at t=1.00 s"
     )
     assert not app.failsafe and app.mode is FlightMode.HOLD
-    app._new_leg(1.01, type("S", (), {"eta": est.eta})(), hold_reference(est.eta), f)  # continuous: nothing
+    app.pipeline.new_leg(
+        1.01, type("S", (), {"eta": est.eta})(), hold_reference(est.eta), f
+    )  # continuous: nothing
+    assert app.pipeline.take_events() == ()
     assert f.events.tolist() == [0, 1, 0, 0, 0, 0]
 
 
@@ -270,7 +279,8 @@ def test_the_paper_spiral_joins_its_legs_without_a_rearm() -> None:
         t = 0.05 + k / RATE
         est.t = app.sensors.now = t
         app.tick(t)
-        est.eta[:] = app._ref.eta_d + app._ref.eta_d_dot / RATE  # where the next tick's reference is
+        ref = app.pipeline.ref
+        est.eta[:] = ref.eta_d + ref.eta_d_dot / RATE  # where the next tick's reference is
         legs.add(app.guidance.current.seq)
     assert len(legs) >= 2  # waypoint, then LOITER_TURNS
     assert not tel.containing("Funnel:"), tel.texts
@@ -323,7 +333,7 @@ def test_a_funnel_tighter_than_the_navigation_is_refused_with_the_figure() -> No
     )
     est2.cov = np.eye(12) * 0.02**2  # the filter settles at a smaller σ: the funnel is declared on it
     run(wide, est2, 0.3, 6.0)
-    assert wide.navigation_settled() and not wide._funnel_provisional
+    assert wide.navigation_settled() and not wide.pipeline.funnel_provisional
     assert wide.controller.funnel.spec.rho_inf == pytest.approx([0.06] * 6)
     assert tel2_texts(wide)[-1].startswith("Funnel: engaged at t=")
     assert wide.snapshot().funnel_rearms.sum() == 0

@@ -2,6 +2,7 @@
 and the perfect-sensor pass-through, behind one interface (`Estimator`)."""
 
 from autopilot.estimation.estimate import Estimator, NavEstimate, Outcome, PerfectStateEstimator
+from autopilot.estimation.factory import EstimatorKind, make_estimator
 from autopilot.estimation.health import NavHealth, SensorHealth
 from autopilot.estimation.measurements import (
     DepthSample,
@@ -23,6 +24,7 @@ __all__ = [
     "DepthSample",
     "DvlSample",
     "Estimator",
+    "EstimatorKind",
     "EstimatorParams",
     "HeadingSample",
     "ImuSample",
@@ -37,5 +39,6 @@ __all__ = [
     "SensorKind",
     "UsblFix",
     "coarse_alignment",
+    "make_estimator",
     "wrap_angle",
 ]

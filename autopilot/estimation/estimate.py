@@ -50,6 +50,16 @@ class NavEstimate:
 
 
 class Estimator(Protocol):
+    """`aligns`: True for an estimator started by `initialize` (coarse alignment from the first
+    samples) and propagated by `predict`; False for one that passes a measured state through."""
+
+    aligns: bool
+
+    @property
+    def initialized(self) -> bool: ...
+
+    def initialize(self, t: float, eta: np.ndarray) -> None: ...
+
     def predict(self, t: float, tau: np.ndarray) -> None: ...
 
     def feed(self, measurement: Measurement) -> Outcome: ...
@@ -67,10 +77,19 @@ class PerfectStateEstimator:
 
     Sensor samples are ignored; a non-finite PerfectState is rejected and counted."""
 
+    aligns = False  # nothing to align or propagate: the exact state is measured
+
     def __init__(self) -> None:
         self._state: PerfectState | None = None
         self._t = -math.inf
         self.invalid = 0
+
+    @property
+    def initialized(self) -> bool:
+        return self._state is not None
+
+    def initialize(self, t: float, eta: np.ndarray) -> None:
+        raise TypeError("the perfect-state pass-through is not aligned: it is handed the state")
 
     def predict(self, t: float, tau: np.ndarray) -> None:
         """Nothing to propagate: the next PerfectState carries the exact state."""

@@ -112,6 +112,8 @@ class NavFilter:
         estimate()              η, η̇ and their covariance for guidance and control
     Start it with initialize() (see coarse_alignment). Not thread-safe; one loop owns it."""
 
+    aligns = True  # started by coarse alignment from the first samples (`initialize`)
+
     def __init__(
         self, params: EstimatorParams | None = None, vehicle: VehicleParams = DEFAULT_VEHICLE
     ) -> None:
