@@ -80,7 +80,9 @@ from autopilot.estimation import (
     EstimatorKind,
     EstimatorParams,
     Measurement,
+    SensorFrontEnd,
     SensorKind,
+    SensorProcessing,
     make_estimator,
 )
 from autopilot.events import Event, EventCode, Severity
@@ -184,6 +186,8 @@ class AutopilotConfig:
     fs_funnel: FunnelFailsafeAction = FunnelFailsafeAction.WARN
     funnel_nsigma: float = 3.0
     funnel_widen: bool = True  # False: a requested ρ∞ tighter than n_σ σ is refused
+    # heading and depth from the raw compass and pressure readings (the surface calibration)
+    sensor_processing: SensorProcessing = field(default_factory=SensorProcessing)
     # what the controller is told of the loop (None: VEHICLE_LOOP with perfect state, else
     # ESTIMATED_STATE_LOOP)
     loop: LoopSpec | None = None
@@ -230,7 +234,6 @@ class SensorSource(Protocol):
 
     def poll(self, now: float = math.nan) -> int: ...
     def take(self) -> list[Measurement]: ...
-    def set_attitude(self, phi: float, theta: float) -> None: ...
     def last_arrival(self, kind: SensorKind) -> float: ...
     @property
     def last_perfect_arrival(self) -> float: ...
@@ -329,13 +332,16 @@ class Autopilot:
             else FunnelSpec()
         )
         self.params: ParamStore | None = None  # live FS_FUNNEL, PPA_RHO_NSIG, PPA_RHO_NAV (else the config's)
+        self.front_end = SensorFrontEnd(c.sensor_processing)  # kept across a restart of the filter
         self.pipeline = Pipeline(
-            make_estimator(c.estimator, c.estimator_params, c.vehicle),
+            make_estimator(c.estimator, c.estimator_params, c.vehicle, self.front_end),
             controller,
             ThrustAllocator.for_vehicle(c.vehicle),
             self.dt,
             requested,
-            restart_estimator=lambda: make_estimator(c.estimator, c.estimator_params, c.vehicle),
+            restart_estimator=lambda: make_estimator(
+                c.estimator, c.estimator_params, c.vehicle, self.front_end
+            ),
             perfect_state=perfect,
             nsigma=self._nsigma,
             widen=self._widen,
@@ -440,8 +446,6 @@ class Autopilot:
         T.mark(Stage.SENSORS)  # for our command now, so what the bus holds is exactly what it sent by t_k
         pl = self.pipeline
         est = pl.estimate(records, now)
-        if est is not None:
-            self.sensors.set_attitude(float(est.eta[3]), float(est.eta[4]))
         self.report(pl.take_events())
         if self.modes.autostart is not None and not self.modes.armed:
             self.modes.autostart_tick()

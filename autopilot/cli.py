@@ -44,6 +44,7 @@ from autopilot.control import (
     PPATCGains,
     RbfSpec,
 )
+from autopilot.estimation import SensorProcessing
 from autopilot.loop import (
     FixedRateLoop,
     LoopTiming,
@@ -220,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
             fs_funnel=FunnelFailsafeAction(params.get(P.FS_FUNNEL)),
             funnel_nsigma=params.get(P.PPA_RHO_NSIG),
             funnel_widen=bool(params.get(P.PPA_RHO_NAV)),
+            sensor_processing=SensorProcessing(surface_calibration_s=args.surface_calibration),
         )
         mission = (
             from_wpl(args.mission.read_text(encoding="ascii"), str(args.mission)) if args.mission else None
@@ -227,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         links = () if args.no_mavlink else (() if args.no_default_links else DEFAULT_LINKS)
         links += tuple(LinkSpec.parse(u) for u in args.mavlink)
         bus_config = config_from_args(args)
-        link_config = SensorLinkConfig(port=args.sensor_port, surface_calibration_s=args.surface_calibration)
+        link_config = SensorLinkConfig(port=args.sensor_port)
         if not args.duration > 0:
             raise ValueError(f"--duration must be positive, got {args.duration}")
     except (ValueError, ParamFileError, OSError) as exc:

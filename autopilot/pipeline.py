@@ -276,6 +276,7 @@ class Pipeline:
 
     def estimate(self, records: Sequence[Measurement], now: float) -> NavEstimate | None:
         est = self.estimator
+        records = est.preprocess(records)  # raw compass and pressure readings: heading and depth
         try:
             if est.aligns:
                 if not est.initialized:
@@ -295,6 +296,7 @@ class Pipeline:
             self._estimator_failed(now, FloatingPointError("non-finite estimate"))
             return None
         self.estimate_ = e
+        est.set_attitude(float(e.eta[3]), float(e.eta[4]))  # the compass levelled with it next tick
         return e
 
     def _estimator_failed(self, now: float, exc: BaseException) -> None:

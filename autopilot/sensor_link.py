@@ -8,7 +8,7 @@ datagram per plant tick; every time stamp is the plant's simulated clock, µs or
 |---|---|---|---|---|
 | HIL_SENSOR, fields_updated = accel + gyro bits (0x3F) | xacc..zgyro | IMU | body FRD; m/s² (specific force, ≈ (0, 0, −9.81) level at rest), rad/s | time_usec = sample time |
 | HIL_SENSOR, fields_updated = mag bits (0x1C0) | xmag..zmag | compass | body FRD, gauss | time_usec = sample time |
-| HIL_SENSOR, fields_updated = abs_pressure bit (0x200) | abs_pressure | depth | hPa absolute; depth = (p − p_surface)/(ρ g) | time_usec = sample time |
+| HIL_SENSOR, fields_updated = abs_pressure bit (0x200) | abs_pressure | pressure (depth: the estimator's) | hPa absolute | time_usec = sample time |
 | ODOMETRY, estimator_type UNKNOWN, child_frame_id BODY_FRD | vx, vy, vz; quality | DVL bottom-track velocity over ground | body FRD, m/s; position and quaternion NaN (not measured); quality −1 = no bottom lock | time_usec = ping time |
 | VISION_POSITION_ESTIMATE | x, y, z; covariance[0] | USBL fix of the body origin | local NED, m; roll/pitch/yaw NaN (not measured); covariance[0, 6, 11] = σ² per axis | usec = ping time; arrival = the frame's time |
 | ODOMETRY, estimator_type MOCAP (perfect-sensor mode only) | x, y, z, q, vx..yawspeed | the exact η and ν | local NED position, ZYX attitude as a quaternion (w, x, y, z), body FRD velocities | time_usec = truth time |
@@ -23,19 +23,10 @@ VISION_POSITION_ESTIMATE allows with NaN angles. Ground truth never comes on thi
 sends it to a separate port); perfect-sensor mode is the exception by design, the paper's
 Assumption 1 (exact η, η̇ measured).
 
-Heading is not on the wire as a number: like PX4, the autopilot computes it from the magnetometer
-vector, levelled with its own roll and pitch (`set_attitude`, the estimator's; until then the
-accelerometer's tilt), ψ = atan2(−h_y, h_x) with h = R_y(θ) R_x(φ) m (declination configurable).
-
-Depth: (p − p_surface)/(ρ g) with p_surface the standard atmosphere, or, with
-`surface_calibration_s` > 0, the mean of the first readings (the vehicle boots at the surface, as
-ArduSub assumes when it calibrates its pressure sensor at boot), each taken back to the surface by
-the vertical displacement the vehicle's own accelerometer measured since the first reading, from
-rest there: a disarmed OBFN is positively buoyant and rises ~13 mm in the first second, and the
-plain mean of those readings read every later depth ~4.5 mm too deep (issue 16: the navigation's
-whole heave bias on the default sensors). The vertical acceleration is g − |f| (f the specific
-force; exact for a vertical acceleration, tilt-free, off by a_h²/2g for a horizontal one). Without
-IMU samples in the window the readings are taken as they are (the plain mean).
+The link only parses and timestamps: the magnetometer vector and the absolute pressure arrive as
+raw records (`MagSample`, `PressureSample`); heading (tilt-compensated with the estimator's roll
+and pitch) and depth (pressure → depth, the surface calibration at boot) are the estimator's front
+end's (`autopilot.estimation.front_end`).
 
 Clocks: in lockstep the plant's time is the autopilot's time. In real time the link keeps the
 offset local − plant as the smallest seen at frame arrival (the lower envelope of a delay that is
@@ -53,7 +44,6 @@ from __future__ import annotations
 import math
 import select
 import socket
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
@@ -62,21 +52,19 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.estimation.measurements import (
-    DepthSample,
     DvlSample,
-    HeadingSample,
     ImuSample,
+    MagSample,
     Measurement,
     PerfectState,
+    PressureSample,
     SensorKind,
     UsblFix,
 )
-from autopilot.vehicle.model import kinematics, rotation
-from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
+from autopilot.vehicle.model import kinematics
 
 DEFAULT_SENSOR_PORT = 4560  # PX4's simulator port number (UDP here)
 DEFAULT_TRUTH_PORT = 4561  # where the plant sends ground truth; the autopilot never opens it
-STANDARD_ATMOSPHERE_PA = 101_325.0  # default surface pressure (ArduSub calibrates it at boot)
 SENSOR_COMPONENT_ID = mavlink.MAV_COMP_ID_IMU  # the plant's sensors speak as this component
 RECEIVE_BUFFER_BYTES = 1 << 20
 MAX_DATAGRAM = 65_535
@@ -131,17 +119,6 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
-def heading_from_mag(mag_body: np.ndarray, phi: float, theta: float, declination_rad: float = 0.0) -> float:
-    """Tilt-compensated heading: level m with R_y(θ) R_x(φ) (= rotation(φ, θ, 0)), ψ = atan2(−h_y, h_x)."""
-    h = rotation(phi, theta, 0.0) @ mag_body
-    return math.atan2(-float(h[1]), float(h[0])) + declination_rad
-
-
-def tilt_from_accel(accel: np.ndarray) -> tuple[float, float]:
-    """Roll and pitch from the specific force of a vehicle at rest, f = g(sθ, −cθ sφ, −cθ cφ)."""
-    return math.atan2(-accel[1], -accel[2]), math.atan2(accel[0], math.hypot(accel[1], accel[2]))
-
-
 class ClockMode(Enum):
     LOCKSTEP = "lockstep"  # the plant's time is the loop's time
     REALTIME = "realtime"  # own clocks; stamps mapped with the measured offset
@@ -151,23 +128,14 @@ class ClockMode(Enum):
 class SensorLinkConfig:
     host: str = "127.0.0.1"
     port: int = DEFAULT_SENSOR_PORT  # 0: any free port (read `address`)
-    surface_pressure_pa: float = STANDARD_ATMOSPHERE_PA
-    water_density_kg_m3: float = SEA_WATER_DENSITY_KG_M3
-    declination_rad: float = 0.0
     usbl_default_sigma_m: float = 0.1  # for a fix that arrives without its covariance
-    surface_calibration_s: float = 0.0  # > 0: the first pressure readings over this long are the surface
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
             raise ValueError(f"sensor link port must be in 0..65535, got {self.port}")
-        for name in ("surface_pressure_pa", "water_density_kg_m3", "usbl_default_sigma_m"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be positive and finite, got {v!r}")
-        if not (math.isfinite(self.surface_calibration_s) and self.surface_calibration_s >= 0):
-            raise ValueError(f"surface_calibration_s must be >= 0, got {self.surface_calibration_s!r}")
-        if not math.isfinite(self.declination_rad):
-            raise ValueError("declination_rad must be finite")
+        v = self.usbl_default_sigma_m
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"usbl_default_sigma_m must be positive and finite, got {v!r}")
 
 
 @dataclass
@@ -220,19 +188,6 @@ class SensorLinkReceiver:
         self._last = dict.fromkeys(_KINDS, -math.inf)  # local arrival time of each kind's newest record
         self._last_perfect = -math.inf
         self.frame_time = math.nan  # plant time of the newest frame
-        self._tilt: tuple[float, float] | None = None
-        self._accel_tilt = (0.0, 0.0)
-        self._pa_per_m = config.water_density_kg_m3 * GRAVITY_M_S2
-        self.surface_pressure_pa = config.surface_pressure_pa
-        self._cal_t: list[float] = []  # plant time and absolute pressure of each calibration reading
-        self._cal_pa: list[float] = []
-        # plant time and vertical acceleration g − |f| of each IMU sample during the calibration (its
-        # rise is taken out); bounded, should no pressure reading ever come (1 kHz over the window + 1 s)
-        keep = math.ceil((config.surface_calibration_s + 1.0) * 1000.0)
-        self._cal_imu_t: deque[float] = deque(maxlen=keep)
-        self._cal_imu_az: deque[float] = deque(maxlen=keep)
-        self._cal_until = math.nan  # plant time the calibration ends (set by the first reading)
-        self.calibrated = config.surface_calibration_s == 0.0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -241,11 +196,6 @@ class SensorLinkReceiver:
 
     def fileno(self) -> int:
         return self._sock.fileno()
-
-    def set_attitude(self, phi: float, theta: float) -> None:
-        """Roll and pitch to level the magnetometer with (the estimator's, each tick)."""
-        if math.isfinite(phi) and math.isfinite(theta):
-            self._tilt = (phi, theta)
 
     # -- receiving ---------------------------------------------------------------------------------
     def poll(self) -> int:
@@ -346,62 +296,17 @@ class SensorLinkReceiver:
         # a reading that is not a number is not a reading: it neither reaches the estimator nor
         # keeps its sensor fresh (a compass sending NaN goes stale and the failsafe sees it)
         if bits & IMU_FIELDS == IMU_FIELDS and _finite(m.xgyro, m.ygyro, m.zgyro, m.xacc, m.yacc, m.zacc):
-            s = ImuSample(t, (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc))
-            self._records.append(s)
-            self._accel_tilt = tilt_from_accel(s.accel)
-            if not self.calibrated:
-                self._cal_imu_t.append(m.time_usec * 1e-6)
-                self._cal_imu_az.append(GRAVITY_M_S2 - math.hypot(m.xacc, m.yacc, m.zacc))
+            self._records.append(ImuSample(t, (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc)))
             self._last[SensorKind.IMU] = math.inf
             self.stats.imu += 1
         if bits & MAG_FIELDS == MAG_FIELDS and _finite(m.xmag, m.ymag, m.zmag):
-            phi, theta = self._tilt if self._tilt is not None else self._accel_tilt
-            yaw = heading_from_mag(
-                np.array((m.xmag, m.ymag, m.zmag)), phi, theta, self.config.declination_rad
-            )
-            self._records.append(HeadingSample(t, yaw))
+            self._records.append(MagSample(t, (m.xmag, m.ymag, m.zmag)))
             self._last[SensorKind.HEADING] = math.inf
             self.stats.heading += 1
         if bits & PRESSURE_FIELDS and math.isfinite(m.abs_pressure):
-            pa = m.abs_pressure * PA_PER_HPA
-            if not self.calibrated:
-                self._calibrate(m.time_usec * 1e-6, pa)
-                return
-            depth = (pa - self.surface_pressure_pa) / self._pa_per_m
-            self._records.append(DepthSample(t, depth))
+            self._records.append(PressureSample(t, m.abs_pressure * PA_PER_HPA))
             self._last[SensorKind.DEPTH] = math.inf
             self.stats.depth += 1
-
-    def _calibrate(self, t: float, pa: float) -> None:
-        """Average the first readings as the surface pressure (ArduSub's calibration at boot: the
-        vehicle starts at the surface), each less ρ g times the depth the vehicle moved to since the
-        first reading (the module doc); their depth samples are withheld meanwhile."""
-        if math.isnan(self._cal_until):
-            self._cal_until = t + self.config.surface_calibration_s
-        if math.isfinite(pa):
-            self._cal_t.append(t)
-            self._cal_pa.append(pa)
-        if t >= self._cal_until and self._cal_pa:
-            moved = self._displacement_since_rest(np.array(self._cal_t))
-            self.surface_pressure_pa = float(np.mean(np.array(self._cal_pa) - self._pa_per_m * moved))
-            self.calibrated = True
-            self._cal_imu_t.clear()
-            self._cal_imu_az.clear()
-
-    def _displacement_since_rest(self, times: np.ndarray) -> np.ndarray:
-        """Depth gained [m] at `times` since times[0], where the vehicle was at rest: the IMU's
-        vertical acceleration integrated twice (trapezoids); held at the last IMU sample after it,
-        zero without IMU samples."""
-        ti, az = np.array(self._cal_imu_t), np.array(self._cal_imu_az)
-        keep = ti > times[0]
-        if not keep.any():
-            return np.zeros(times.size)
-        ti = np.concatenate(([times[0]], ti[keep]))
-        az = np.concatenate(([np.interp(times[0], self._cal_imu_t, self._cal_imu_az)], az[keep]))
-        dt = np.diff(ti)
-        v = np.concatenate(([0.0], np.cumsum(0.5 * (az[1:] + az[:-1]) * dt)))
-        d = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)))
-        return np.interp(times, ti, d)
 
     def _odometry(self, m: mavlink.MAVLink_odometry_message) -> None:
         t = self._local(m.time_usec * 1e-6)

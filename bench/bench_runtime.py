@@ -40,11 +40,11 @@ import numpy as np
 
 from autopilot.app import AutopilotConfig, EstimatorKind, FaultAllocation, estimator_funnel
 from autopilot.control import ControllerKind, PPATCGains
+from autopilot.estimation import SensorProcessing
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import CORE_STAGES, Stage
 from autopilot.mavlink.mission import to_wpl
 from autopilot.modes import FlightMode
-from autopilot.sensor_link import SensorLinkConfig
 from bench.bench_robustness import _empty_loop
 from bench.harness import Figure, sil_flags
 from sil_plant.campaign import PaperCase, RunSpec
@@ -62,6 +62,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper_abrupt.toml"
 DEFAULT_SUITE = ROOT / "scenarios" / "default_usbl_outage.toml"
 RATE_HZ = 400.0
+CALIBRATED = SensorProcessing(surface_calibration_s=1.0)  # the pressure sensor calibrated at the surface
 TICK_COST_S = 20.0
 RT_S = float(os.environ.get("OBFN_BENCH_RT_S", "60"))
 LOCKSTEP_S = float(os.environ.get("OBFN_BENCH_LOCKSTEP_S", "20"))
@@ -79,12 +80,20 @@ def _tick_costs(perfect: bool):
     """Timer summary of the app flying the spiral in process for TICK_COST_S simulated seconds."""
     sc = load_scenario(PAPER if perfect else DEFAULT_SUITE)
     if perfect:
-        app = AutopilotConfig(estimator=EstimatorKind.PERFECT, fault_allocation=FaultAllocation.PAPER)
+        app = AutopilotConfig(
+            estimator=EstimatorKind.PERFECT,
+            fault_allocation=FaultAllocation.PAPER,
+            sensor_processing=CALIBRATED,
+        )
         items = paper_spiral_items(1.0)
     else:
-        app = AutopilotConfig(estimator=EstimatorKind.NAV_FILTER, gains=PPATCGains(funnel=estimator_funnel()))
+        app = AutopilotConfig(
+            estimator=EstimatorKind.NAV_FILTER,
+            gains=PPATCGains(funnel=estimator_funnel()),
+            sensor_processing=CALIBRATED,
+        )
         items = paper_spiral_items(1.0)[1:]
-    lb = Loopback(sc.plant, app, sc.outages, SensorLinkConfig(surface_calibration_s=1.0))
+    lb = Loopback(sc.plant, app, sc.outages)
     try:
         lb.app.mission_changed(items)
         lb.app.autostart = FlightMode.AUTO

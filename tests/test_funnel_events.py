@@ -47,9 +47,6 @@ class Sensors:
     def take(self) -> list:
         return []
 
-    def set_attitude(self, phi: float, theta: float) -> None:
-        pass
-
     def last_arrival(self, kind) -> float:
         return self.now
 
@@ -85,6 +82,12 @@ class Estimator:
         self.eta = np.zeros(6)
         self.t = 0.0
         self.cov = np.eye(12) * sigma**2
+
+    def preprocess(self, records: list) -> list:
+        return records
+
+    def set_attitude(self, phi: float, theta: float) -> None:
+        pass
 
     def feed(self, r) -> None:
         pass

@@ -104,9 +104,6 @@ class Sensors:
         out, self.next = self.next, []
         return out
 
-    def set_attitude(self, phi: float, theta: float) -> None:
-        pass
-
     def last_arrival(self, kind) -> float:
         return self.now
 

@@ -1,5 +1,7 @@
 """The MAVLink sensor link, both ends (sil_plant/sensor_link.py → autopilot/sensor_link.py), over
-real UDP on 127.0.0.1: what the plant's sensors measured is what the autopilot's records say."""
+real UDP on 127.0.0.1: what the plant's sensors measured is what the autopilot's records say. The
+link delivers the compass and the pressure sensor raw; heading and depth are checked through the
+estimator's front end (autopilot/estimation/front_end.py), as the loop makes them."""
 
 from __future__ import annotations
 
@@ -19,16 +21,20 @@ from autopilot.estimation import (
     DvlSample,
     HeadingSample,
     ImuSample,
+    MagSample,
     PerfectState,
+    PressureSample,
+    SensorFrontEnd,
     SensorKind,
+    SensorProcessing,
     UsblFix,
 )
+from autopilot.estimation.front_end import heading_from_mag
 from autopilot.sensor_link import (
     ClockMode,
     SensorLinkConfig,
     SensorLinkReceiver,
     euler_to_quaternion,
-    heading_from_mag,
     quaternion_to_euler,
 )
 from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
@@ -40,20 +46,50 @@ RATE_HZ = 400.0
 F32 = 1e-6  # relative precision of a float32 field
 
 
+class Processed:
+    """The receiver with the estimator's front end behind it: `take()` gives heading and depth
+    where the link gives the raw compass and pressure readings."""
+
+    def __init__(self, rx: SensorLinkReceiver, processing: SensorProcessing) -> None:
+        self.rx = rx
+        self.front_end = SensorFrontEnd(processing)
+
+    def take(self) -> list:
+        return self.front_end.process(self.rx.take())
+
+    def set_attitude(self, phi: float, theta: float) -> None:
+        self.front_end.set_attitude(phi, theta)
+
+    @property
+    def calibrated(self) -> bool:
+        return self.front_end.calibrated
+
+    @property
+    def surface_pressure_pa(self) -> float:
+        return self.front_end.surface_pressure_pa
+
+    def __getattr__(self, name: str):
+        return getattr(self.rx, name)
+
+
 def _link(
     config: PlantConfig,
     outages: tuple[SensorOutage, ...] = (),
     link: SensorLinkConfig | None = None,
     truth: tuple[str, int] | None = None,
+    processing: SensorProcessing | None = None,
 ):
     plant = Plant(config)
-    rx = SensorLinkReceiver(link or SensorLinkConfig(port=0), ClockMode.LOCKSTEP)
+    rx = Processed(
+        SensorLinkReceiver(link or SensorLinkConfig(port=0), ClockMode.LOCKSTEP),
+        processing or SensorProcessing(),
+    )
     tx = SensorLinkSender(rx.address, truth, outages=outages, sensors=config.sensors)
     plant.set_commands(np.array([0.3, -0.2, 0.25, -0.1, 0.4, 0.35, 0.2, 0.3]))  # moving, turning, diving
     return plant, rx, tx
 
 
-def _records(plant: Plant, rx: SensorLinkReceiver, tx: SensorLinkSender, seconds: float, tilt: bool = True):
+def _records(plant: Plant, rx: Processed, tx: SensorLinkSender, seconds: float, tilt: bool = True):
     """(record, the plant's matching record, the plant's time at arrival) for every record."""
     out = []
     last: dict[type, object] = {}
@@ -179,7 +215,7 @@ def test_surface_calibration_takes_the_first_second_of_pressure_as_the_surface()
     by the depth the vehicle moved since the first one (it rises from rest here, disarmed)."""
     sensors = SensorSuiteConfig(depth=replace(SensorSuiteConfig().depth, offset_sigma_m=0.2))
     config = PlantConfig(seed=11, eta0=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), sensors=sensors)
-    plant, rx, tx = _link(config, link=SensorLinkConfig(port=0, surface_calibration_s=1.0))
+    plant, rx, tx = _link(config, processing=SensorProcessing(surface_calibration_s=1.0))
     plant.set_commands(np.zeros(8))
     readings, depths, last = [], [], None
     true_z = {0: float(plant.state[2])}
@@ -341,13 +377,18 @@ def test_a_restarted_plants_first_frame_is_read_on_its_new_clock() -> None:
 def test_bad_configuration_is_refused() -> None:
     for kwargs in (
         {"port": 70000},
-        {"surface_pressure_pa": 0.0},
-        {"water_density_kg_m3": float("nan")},
-        {"surface_calibration_s": -1.0},
         {"usbl_default_sigma_m": 0.0},
     ):
         with pytest.raises(ValueError):
             SensorLinkConfig(**kwargs)
+    for kwargs in (  # the estimator's front end (heading and depth)
+        {"surface_pressure_pa": 0.0},
+        {"water_density_kg_m3": float("nan")},
+        {"surface_calibration_s": -1.0},
+        {"declination_rad": float("inf")},
+    ):
+        with pytest.raises(ValueError):
+            SensorProcessing(**kwargs)
 
 
 @settings(max_examples=200, deadline=None)
@@ -380,7 +421,7 @@ def test_a_reading_that_is_not_a_number_neither_arrives_nor_keeps_its_sensor_fre
             )
             assert rx.wait_frame(1.0) == pytest.approx(t)
             kinds = {type(r) for r in rx.take()}
-            assert kinds == ({ImuSample, HeadingSample, DepthSample} if t == 1.0 else set()), kinds
+            assert kinds == ({ImuSample, MagSample, PressureSample} if t == 1.0 else set()), kinds
     finally:
         sock.close()
         rx.close()
@@ -392,12 +433,12 @@ def test_surface_calibration_of_a_vehicle_rising_at_boot_reads_true_depth_afterw
     """Disarmed at the surface the OBFN is positively buoyant: from rest it rises about 13 mm in
     the calibration's first second (this plant has no free surface to stop it). A calibration
     that averaged those readings as 'the surface' put every later depth ~4.5 mm too deep, the
-    navigation's whole heave bias on the default sensors (issue 16). The link takes the rise out
+    navigation's whole heave bias on the default sensors (issue 16). The front end takes the rise out
     with its own accelerometer, from rest at the first reading: with a noiseless pressure sensor
     the depths it gives out afterwards are the truth to within 0.5 mm."""
     sensors = SensorSuiteConfig(depth=replace(SensorSuiteConfig().depth, offset_sigma_m=0.2, noise_m=0.0))
     config = PlantConfig(seed=11, eta0=(0.0, 3.0, 0.0, 0.0, 0.0, 0.0), sensors=sensors)
-    plant, rx, tx = _link(config, link=SensorLinkConfig(port=0, surface_calibration_s=1.0))
+    plant, rx, tx = _link(config, processing=SensorProcessing(surface_calibration_s=1.0))
     plant.set_commands(np.zeros(8))
     true_z: dict[int, float] = {}
     depths: list[DepthSample] = []

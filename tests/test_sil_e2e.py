@@ -30,13 +30,13 @@ from autopilot.allocation import ThrustAllocator
 from autopilot.app import HEALTH_PERIOD_S, VEHICLE_LOOP, AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import ControllerKind, PPATCGains, VehicleState, make_controller
 from autopilot.control.types import tracking_error
+from autopilot.estimation import SensorProcessing
 from autopilot.guidance.helix import paper_spiral
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import read_record_log
 from autopilot.mavlink.mission import to_wpl
 from autopilot.mavlink.vehicle_api import Failsafe
 from autopilot.modes import FlightMode
-from autopilot.sensor_link import SensorLinkConfig
 from autopilot.vehicle.model import VehicleModel
 from sil_plant import campaign
 from sil_plant.loopback import Loopback
@@ -422,8 +422,13 @@ def _loopback(
     estimator = EstimatorKind.PERFECT if sensors == "perfect" else EstimatorKind.NAV_FILTER
     rate = RATE_HZ if sensors == "perfect" else DEFAULT_RATE_HZ
     funnel = PPATCGains() if sensors == "perfect" else PPATCGains(funnel=estimator_funnel())
-    app = AutopilotConfig(rate_hz=rate, estimator=estimator, gains=funnel)
-    return Loopback(plant, app, outages, SensorLinkConfig(surface_calibration_s=1.0), esc_indices, channel)
+    app = AutopilotConfig(
+        rate_hz=rate,
+        estimator=estimator,
+        gains=funnel,
+        sensor_processing=SensorProcessing(surface_calibration_s=1.0),
+    )
+    return Loopback(plant, app, outages, None, esc_indices, channel)
 
 
 def _run(lb: Loopback, seconds: float) -> None:

@@ -3,14 +3,17 @@ and the perfect-sensor pass-through, behind one interface (`Estimator`)."""
 
 from autopilot.estimation.estimate import Estimator, NavEstimate, Outcome, PerfectStateEstimator
 from autopilot.estimation.factory import EstimatorKind, make_estimator
+from autopilot.estimation.front_end import SensorFrontEnd, SensorProcessing
 from autopilot.estimation.health import NavHealth, SensorHealth
 from autopilot.estimation.measurements import (
     DepthSample,
     DvlSample,
     HeadingSample,
     ImuSample,
+    MagSample,
     Measurement,
     PerfectState,
+    PressureSample,
     SensorKind,
     UsblFix,
 )
@@ -28,6 +31,7 @@ __all__ = [
     "EstimatorParams",
     "HeadingSample",
     "ImuSample",
+    "MagSample",
     "Measurement",
     "NavEstimate",
     "NavFilter",
@@ -35,8 +39,11 @@ __all__ = [
     "Outcome",
     "PerfectState",
     "PerfectStateEstimator",
+    "PressureSample",
+    "SensorFrontEnd",
     "SensorHealth",
     "SensorKind",
+    "SensorProcessing",
     "UsblFix",
     "coarse_alignment",
     "make_estimator",

@@ -8,6 +8,7 @@ the interval just ended, `feed(record)` for each record the sensor link produced
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from typing import Protocol
@@ -60,6 +61,15 @@ class Estimator(Protocol):
 
     def initialize(self, t: float, eta: np.ndarray) -> None: ...
 
+    def preprocess(self, records: Sequence[Measurement]) -> Sequence[Measurement]:
+        """The records as this estimator fuses them (raw compass and pressure readings made heading
+        and depth); called once a tick before `predict` and `feed`."""
+        ...
+
+    def set_attitude(self, phi: float, theta: float) -> None:
+        """The roll and pitch of the estimate the loop accepted last (levels the compass)."""
+        ...
+
     def predict(self, t: float, tau: np.ndarray) -> None: ...
 
     def feed(self, measurement: Measurement) -> Outcome: ...
@@ -90,6 +100,12 @@ class PerfectStateEstimator:
 
     def initialize(self, t: float, eta: np.ndarray) -> None:
         raise TypeError("the perfect-state pass-through is not aligned: it is handed the state")
+
+    def preprocess(self, records: Sequence[Measurement]) -> Sequence[Measurement]:
+        return records  # every record but PerfectState is ignored
+
+    def set_attitude(self, phi: float, theta: float) -> None:
+        pass
 
     def predict(self, t: float, tau: np.ndarray) -> None:
         """Nothing to propagate: the next PerfectState carries the exact state."""

@@ -1,7 +1,9 @@
 """What the autopilot receives over its sensor link, as frozen records.
 
-A later sensor-link module maps MAVLink (HIL_SENSOR for gyro, accelerometer, magnetometer and
-pressure; standard messages for DVL velocity and the USBL fix) onto these records. Every record
+The sensor link (autopilot/sensor_link.py) maps MAVLink (HIL_SENSOR for gyro, accelerometer,
+magnetometer and pressure; standard messages for DVL velocity and the USBL fix) onto these records;
+the magnetometer and pressure readings arrive raw (`MagSample`, `PressureSample`) and the
+estimator's front end (`front_end.py`) makes them heading and depth. Every record
 carries the time at which it was *measured*, in seconds of the vehicle clock, so the estimator
 can place it in time; a USBL fix also carries the time it arrived.
 
@@ -50,6 +52,27 @@ class ImuSample:
     def __post_init__(self) -> None:
         _frozen_vector(self, "gyro", 3)
         _frozen_vector(self, "accel", 3)
+
+
+@dataclass(frozen=True)
+class MagSample:
+    """One magnetometer reading: the field in body axes (FRD) [gauss], as the link received it.
+    The estimator's front end (`front_end.SensorFrontEnd`) makes it a HeadingSample."""
+
+    t: float
+    field: np.ndarray
+
+    def __post_init__(self) -> None:
+        _frozen_vector(self, "field", 3)
+
+
+@dataclass(frozen=True)
+class PressureSample:
+    """One absolute pressure reading [Pa], as the link received it. The estimator's front end
+    makes it a DepthSample."""
+
+    t: float
+    pressure_pa: float
 
 
 @dataclass(frozen=True)
@@ -110,4 +133,6 @@ class PerfectState:
         _frozen_vector(self, "eta_dot", 6)
 
 
-Measurement = ImuSample | HeadingSample | DepthSample | DvlSample | UsblFix | PerfectState
+Measurement = (
+    ImuSample | MagSample | PressureSample | HeadingSample | DepthSample | DvlSample | UsblFix | PerfectState
+)

@@ -16,13 +16,14 @@ measurement time (`delay_line`). Every innovation passes a chi-square gate first
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.stats import chi2
 
 from autopilot.estimation.delay_line import DelayLine
 from autopilot.estimation.estimate import NavEstimate, Outcome
+from autopilot.estimation.front_end import SensorFrontEnd
 from autopilot.estimation.health import NavHealth, SensorStats
 from autopilot.estimation.measurements import (
     DepthSample,
@@ -115,9 +116,13 @@ class NavFilter:
     aligns = True  # started by coarse alignment from the first samples (`initialize`)
 
     def __init__(
-        self, params: EstimatorParams | None = None, vehicle: VehicleParams = DEFAULT_VEHICLE
+        self,
+        params: EstimatorParams | None = None,
+        vehicle: VehicleParams = DEFAULT_VEHICLE,
+        front_end: SensorFrontEnd | None = None,
     ) -> None:
         self.params = p = params if params is not None else EstimatorParams()
+        self.front_end = front_end if front_end is not None else SensorFrontEnd()
         self._heading_bias_var = p.heading_bias_rad**2
         self.model = VehicleModel(vehicle)
         self._ekf = ModelAidedEKF(self.model, p)
@@ -185,6 +190,14 @@ class NavFilter:
     @property
     def initialized(self) -> bool:
         return self._initialized
+
+    def preprocess(self, records: Sequence[Measurement]) -> Sequence[Measurement]:
+        """The raw compass and pressure readings made heading and depth (`front_end`)."""
+        return self.front_end.process(records)
+
+    def set_attitude(self, phi: float, theta: float) -> None:
+        """Roll and pitch of the estimate the loop accepted, to level the compass with."""
+        self.front_end.set_attitude(phi, theta)
 
     @property
     def t(self) -> float:

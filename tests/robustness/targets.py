@@ -47,7 +47,14 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.estimation import ImuSample, Measurement, NavFilter, PerfectState
-from autopilot.estimation.measurements import DepthSample, DvlSample, HeadingSample, UsblFix
+from autopilot.estimation.measurements import (
+    DepthSample,
+    DvlSample,
+    HeadingSample,
+    MagSample,
+    PressureSample,
+    UsblFix,
+)
 from autopilot.mavlink.codec import SIGNATURE_LEN, V2_HEADER
 from autopilot.mavlink.commands import CommandArgs
 from autopilot.mavlink.harness import StandInVehicle
@@ -415,7 +422,7 @@ class MavlinkTarget:
 
 
 # --- sensor link ----------------------------------------------------------------------------------
-MEASUREMENTS = (ImuSample, HeadingSample, DepthSample, DvlSample, UsblFix, PerfectState)
+MEASUREMENTS = (ImuSample, MagSample, PressureSample, DvlSample, UsblFix, PerfectState)  # the link's (raw)
 
 
 class SensorLinkTarget:
@@ -450,7 +457,7 @@ class SensorLinkTarget:
         f = self.filter
         assert f is not None
         f.predict(self.now, np.zeros(6))
-        for r in records:
+        for r in f.preprocess(records):  # the raw compass and pressure readings: heading and depth
             outcome = f.feed(_at(r, self.now))
             self.outcomes[outcome.name] = self.outcomes.get(outcome.name, 0) + 1
         est = f.estimate()

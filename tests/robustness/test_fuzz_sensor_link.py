@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 
 from autopilot.app import AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import PPATCGains
+from autopilot.estimation import SensorProcessing
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.modes import FlightMode
-from autopilot.sensor_link import SensorLinkConfig
 from sil_plant.loopback import Loopback
 from sil_plant.scenario import load_scenario
 
@@ -103,8 +103,9 @@ def _flying(sensors: str) -> Loopback:
         rate_hz=400.0 if perfect else 200.0,
         estimator=EstimatorKind.PERFECT if perfect else EstimatorKind.NAV_FILTER,
         gains=PPATCGains() if perfect else PPATCGains(funnel=estimator_funnel()),
+        sensor_processing=SensorProcessing(surface_calibration_s=1.0),
     )
-    lb = Loopback(replace(sc.plant, faults=()), app, (), SensorLinkConfig(surface_calibration_s=1.0))
+    lb = Loopback(replace(sc.plant, faults=()), app, ())
     lb.app.mission_changed(paper_spiral_items(1.0)[0 if perfect else 1 :])
     lb.app.autostart = FlightMode.AUTO
     for _ in range(int(10 * app.rate_hz)):
