@@ -25,7 +25,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from scipy.stats import binom, chi2
 
-import autopilot.app as app_module
+import autopilot.mode_manager as mode_manager
 from autopilot.allocation import ThrustAllocator
 from autopilot.app import HEALTH_PERIOD_S, VEHICLE_LOOP, AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import ControllerKind, PPATCGains, VehicleState, make_controller
@@ -459,7 +459,7 @@ def test_prearm_refuses_to_arm_with_an_esc_offline() -> None:
 
 
 def test_waiting_to_arm_it_says_why_at_the_prearm_report_period(monkeypatch) -> None:
-    monkeypatch.setattr(app_module, "PREARM_REPORT_S", 0.5)  # 30 s in flight; the same clock
+    monkeypatch.setattr(mode_manager, "PREARM_REPORT_S", 0.5)  # 30 s in flight; the same clock
     lb = _loopback("perfect", esc_indices=tuple(range(7)), channel="prearm-report")  # ESC 8 never speaks
     try:
         lb.app.mission_changed(paper_spiral_items(1.0))
