@@ -64,7 +64,6 @@ from typing import Protocol
 
 import numpy as np
 
-from autopilot import params_store as P
 from autopilot.allocation import ThrustAllocator
 from autopilot.control import (
     PPATC,
@@ -94,7 +93,6 @@ from autopilot.guidance.mission import (
     surface_plan,
 )
 from autopilot.loop import RecordLog, Stage, TickTimer
-from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.vehicle_api import (
     EscTelemetry,
     Failsafe,
@@ -108,8 +106,7 @@ from autopilot.mavlink.vehicle_api import (
     VehicleSnapshot,
 )
 from autopilot.mode_manager import PREARM_REPORT_S, ModeManager
-from autopilot.modes import FlightMode
-from autopilot.params_store import ParamDef, ParamStore
+from autopilot.params_store import ParamStore
 from autopilot.pipeline import (
     DOF_AXES,
     DOF_UNITS,
@@ -126,6 +123,11 @@ from autopilot.pipeline import (
 )
 from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
+from obfn_protocol import params as P
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.params import ParamDef
+from obfn_protocol.thrusters import N_THRUSTERS
 from thruster_bus.commander import EscState
 from thruster_bus.commander import FaultInjection as BusInjection
 from thruster_bus.health import ThrusterHealth
@@ -151,7 +153,6 @@ __all__ = [  # what other modules import from here (the pipeline's names re-expo
     "funnel_refusal",
 ]
 
-N_THRUSTERS = 8
 ESTIMATED_SENSORS = (SensorKind.IMU, SensorKind.HEADING, SensorKind.DEPTH, SensorKind.DVL, SensorKind.USBL)
 # Without these the attitude or depth is lost at once: stale in flight → SURFACE. A stale DVL or
 # USBL leaves dead reckoning, announced; the estimator's own health (its position σ) decides after.

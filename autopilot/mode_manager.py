@@ -32,7 +32,7 @@ from autopilot.mavlink.vehicle_api import (
     GcsFailsafeAction,
     MissionState,
 )
-from autopilot.modes import FlightMode
+from obfn_protocol.modes import FlightMode
 
 PREARM_REPORT_S = 30.0  # --arm waiting: why, every this long (ArduPilot's PreArm display period)
 

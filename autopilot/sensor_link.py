@@ -49,7 +49,6 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.estimation.measurements import (
     DvlSample,
@@ -62,6 +61,7 @@ from autopilot.estimation.measurements import (
     UsblFix,
 )
 from autopilot.vehicle.model import kinematics
+from obfn_protocol.dialect import obfn as mavlink
 
 DEFAULT_SENSOR_PORT = 4560  # PX4's simulator port number (UDP here)
 DEFAULT_TRUTH_PORT = 4561  # where the plant sends ground truth; the autopilot never opens it

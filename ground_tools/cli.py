@@ -3,7 +3,11 @@
 Every command that talks to the vehicle first waits for its heartbeat on --connect (default
 udpin:127.0.0.1:14550, where the autopilot sends) and says what it heard if none came. --tlog
 records everything sent and received while the command runs; --json prints one JSON object for
-scripts (errors too); progress bars go to stderr (off with --quiet or --json).
+scripts (errors too); progress bars go to stderr (off with --quiet or --json), redrawn in place on
+a terminal and a line now and then in a log (`obfn_protocol.progress`). A mission or parameter
+file given to `mission upload` / `param load` is read and checked against the vehicle's tables
+before the heartbeat is waited for: a bad one fails at once (exit code 6, bad_file) naming the
+line and the field.
 
 One-shot commands do not send GCS heartbeats (their exit would look like a lost ground station
 to the vehicle's GCS failsafe); `watch` and `record` do, as a ground station that stays does.
@@ -23,9 +27,6 @@ from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from pathlib import Path
 from typing import TextIO
 
-from tqdm import tqdm
-
-from autopilot.modes import FlightMode
 from ground_tools.connection import (
     DEFAULT_TLOG_FLUSH_S,
     DEFAULT_URL,
@@ -45,6 +46,8 @@ from ground_tools.missions import (
     write_mission,
 )
 from ground_tools.station import GroundStation, load_or_create_key
+from obfn_protocol.modes import FlightMode
+from obfn_protocol.progress import progress_bar
 
 PROG = "obfn-gcs"
 
@@ -71,7 +74,7 @@ class Output:
         if self.quiet:
             yield lambda done, total: None
             return
-        bar = tqdm(desc=what, unit=unit, file=self.err, leave=False, dynamic_ncols=True)
+        bar = progress_bar(desc=what, unit=unit, file=self.err, leave=False, dynamic_ncols=True)
 
         def update(done: int, total: int) -> None:
             if bar.total != total:
@@ -103,10 +106,10 @@ def cmd_record(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
     """Record until --duration (wall s) or Ctrl-C; first asks for the funnel's parameters so the
     log has them (`report` and `plot` read them back)."""
     if args.rate is not None:
-        from pymavlink.dialects.v20 import common as mavlink
+        from obfn_protocol.dialect import obfn as mavlink
 
         for msg_id in (
-            mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY,
+            mavlink.MAVLINK_MSG_ID_FUNNEL,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
             mavlink.MAVLINK_MSG_ID_ATTITUDE,
             mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
@@ -130,7 +133,7 @@ def cmd_record(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
 def cmd_mission(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
     action = args.action
     if action == "upload":
-        items = read_mission(args.file)
+        items = args.checked_file
         with o.progress(f"upload {args.file.name}") as progress:
             gs.missions.upload(items, progress)
         o.put(uploaded=len(items))
@@ -187,7 +190,7 @@ def cmd_fault(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
 
 
 def cmd_param(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
-    from ground_tools.params_client import format_value
+    from obfn_protocol.params import format_text as format_value
 
     action = args.action
     if action == "list":
@@ -211,7 +214,7 @@ def cmd_param(gs: GroundStation, args: argparse.Namespace, o: Output) -> None:
         o.say(f"saved {len(values)} parameters to {args.file}")
     elif action == "load":
         with o.progress(f"load {args.file.name}", unit="param") as progress:
-            rep = gs.params.load(args.file, progress)
+            rep = gs.params.load(args.file, progress, args.checked_file)
         o.put(**rep.as_json())
         for name, (old, new) in rep.changed.items():
             o.say(f"{name:<16} {format_value(old)} -> {format_value(new)}")
@@ -270,7 +273,7 @@ def offline_report(args: argparse.Namespace, o: Output) -> None:
 
     truth = None
     if args.truth is not None:
-        from autopilot.loop import read_record_log
+        from obfn_protocol.record_log import read_record_log
 
         try:
             truth = read_record_log(args.truth)[0]
@@ -544,7 +547,28 @@ def build_parser() -> argparse.ArgumentParser:
         add_help=False,
     )
     s.add_argument("rest", nargs=argparse.REMAINDER)
+    s = _sub(
+        sub,
+        "mavlogdump",
+        "pymavlink's mavlogdump.py on a tlog, with the OBFN dialect (ESC_INFO, ESC_STATUS, FUNNEL)",
+        f"{PROG} mavlogdump run.tlog --types FUNNEL,ESC_STATUS",
+        add_help=False,
+    )
+    s.add_argument("rest", nargs=argparse.REMAINDER)
     return p
+
+
+def _check_files(args: argparse.Namespace) -> None:
+    """Read and check the file a command will send (syntax, then the ranges the vehicle applies:
+    its mission item table, its parameter table) before any vehicle is waited for; a bad file is a
+    FileFormatError naming the line and the field, and nothing is sent."""
+    args.checked_file = None
+    if args.command == "mission" and args.action == "upload":
+        args.checked_file = read_mission(args.file)
+    elif args.command == "param" and args.action == "load":
+        from ground_tools.params_client import read_file
+
+        args.checked_file = read_file(args.file)
 
 
 def _connect(args: argparse.Namespace) -> GroundStation:
@@ -585,6 +609,10 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
         from thruster_bus.decode import main as can_decode
 
         return can_decode(argv[argv.index("can-decode") + 1 :])
+    if "mavlogdump" in argv:  # pymavlink's mavlogdump.py with the OBFN dialect, arguments passed through
+        from ground_tools.mavlogdump import main as mavlogdump
+
+        return mavlogdump(argv[argv.index("mavlogdump") + 1 :])
     wants_json = "--json" in argv[: argv.index("--")] if "--" in argv else "--json" in argv
     usage = io.StringIO() if wants_json else err
     try:
@@ -616,6 +644,7 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
         elif args.command == "mission" and args.action == "spiral" and args.out is not None:
             offline_spiral(args, o)
         else:
+            _check_files(args)
             gs = _connect(args)
             try:
                 o.put(vehicle=gs.vehicle.describe())

@@ -21,7 +21,7 @@ from autopilot.mode_manager import (
     ModeManager,
     Trigger,
 )
-from autopilot.modes import FlightMode
+from obfn_protocol.modes import FlightMode
 
 HOLD, AUTO, SURFACE = FlightMode.HOLD, FlightMode.AUTO, FlightMode.SURFACE
 MISSION = ("item 0", "item 1", "item 2")

@@ -13,14 +13,14 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.app import Autopilot, AutopilotConfig, EstimatorKind, FaultAllocation
 from autopilot.control import ControllerKind
 from autopilot.estimation import PerfectState
 from autopilot.guidance.mission import GuidanceConfig, MissionGuidance, State6, build_plan
-from autopilot.mavlink.mission import MissionItem
-from autopilot.modes import FlightMode
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
 from sil_plant.campaign import LOOPS, PaperCase, RunSpec, gains_for, loop_spec, make_pipeline, vehicle_for
 from sil_plant.plant import Plant, PlantConfig
 from sil_plant.sensors import SensorMode, SensorSuiteConfig

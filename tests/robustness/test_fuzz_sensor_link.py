@@ -18,7 +18,7 @@ from autopilot.app import AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import PPATCGains
 from autopilot.estimation import SensorProcessing
 from autopilot.guidance.mission import paper_spiral_items
-from autopilot.modes import FlightMode
+from obfn_protocol.modes import FlightMode
 from sil_plant.loopback import Loopback
 from sil_plant.scenario import load_scenario
 
