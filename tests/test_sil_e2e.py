@@ -24,15 +24,15 @@ import numpy as np
 import pytest
 from scipy.stats import binom, chi2
 
-import autopilot.app as app_module
+import autopilot.mode_manager as mode_manager
 from autopilot.allocation import ThrustAllocator
 from autopilot.app import HEALTH_PERIOD_S, VEHICLE_LOOP, AutopilotConfig, EstimatorKind, estimator_funnel
 from autopilot.control import ControllerKind, PPATCGains, VehicleState, make_controller
 from autopilot.control.types import tracking_error
+from autopilot.estimation import SensorProcessing
 from autopilot.guidance.helix import paper_spiral
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.mavlink.vehicle_api import Failsafe
-from autopilot.sensor_link import SensorLinkConfig
 from autopilot.vehicle.model import VehicleModel
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import to_wpl
@@ -417,8 +417,13 @@ def _loopback(
     estimator = EstimatorKind.PERFECT if sensors == "perfect" else EstimatorKind.NAV_FILTER
     rate = RATE_HZ if sensors == "perfect" else DEFAULT_RATE_HZ
     funnel = PPATCGains() if sensors == "perfect" else PPATCGains(funnel=estimator_funnel())
-    app = AutopilotConfig(rate_hz=rate, estimator=estimator, gains=funnel)
-    return Loopback(plant, app, outages, SensorLinkConfig(surface_calibration_s=1.0), esc_indices, channel)
+    app = AutopilotConfig(
+        rate_hz=rate,
+        estimator=estimator,
+        gains=funnel,
+        sensor_processing=SensorProcessing(surface_calibration_s=1.0),
+    )
+    return Loopback(plant, app, outages, None, esc_indices, channel)
 
 
 def _run(lb: Loopback, seconds: float) -> None:
@@ -449,7 +454,7 @@ def test_prearm_refuses_to_arm_with_an_esc_offline() -> None:
 
 
 def test_waiting_to_arm_it_says_why_at_the_prearm_report_period(monkeypatch) -> None:
-    monkeypatch.setattr(app_module, "PREARM_REPORT_S", 0.5)  # 30 s in flight; the same clock
+    monkeypatch.setattr(mode_manager, "PREARM_REPORT_S", 0.5)  # 30 s in flight; the same clock
     lb = _loopback("perfect", esc_indices=tuple(range(7)), channel="prearm-report")  # ESC 8 never speaks
     try:
         lb.app.mission_changed(paper_spiral_items(1.0))

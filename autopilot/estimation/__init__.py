@@ -2,14 +2,18 @@
 and the perfect-sensor pass-through, behind one interface (`Estimator`)."""
 
 from autopilot.estimation.estimate import Estimator, NavEstimate, Outcome, PerfectStateEstimator
+from autopilot.estimation.factory import EstimatorKind, make_estimator
+from autopilot.estimation.front_end import SensorFrontEnd, SensorProcessing
 from autopilot.estimation.health import NavHealth, SensorHealth
 from autopilot.estimation.measurements import (
     DepthSample,
     DvlSample,
     HeadingSample,
     ImuSample,
+    MagSample,
     Measurement,
     PerfectState,
+    PressureSample,
     SensorKind,
     UsblFix,
 )
@@ -23,9 +27,11 @@ __all__ = [
     "DepthSample",
     "DvlSample",
     "Estimator",
+    "EstimatorKind",
     "EstimatorParams",
     "HeadingSample",
     "ImuSample",
+    "MagSample",
     "Measurement",
     "NavEstimate",
     "NavFilter",
@@ -33,9 +39,13 @@ __all__ = [
     "Outcome",
     "PerfectState",
     "PerfectStateEstimator",
+    "PressureSample",
+    "SensorFrontEnd",
     "SensorHealth",
     "SensorKind",
+    "SensorProcessing",
     "UsblFix",
     "coarse_alignment",
+    "make_estimator",
     "wrap_angle",
 ]
