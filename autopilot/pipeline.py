@@ -280,12 +280,11 @@ class Pipeline:
         est = self.estimator
         records = est.preprocess(records)  # raw compass and pressure readings: heading and depth
         try:
-            if est.aligns:
+            if est.aligns and not est.initialized:
+                self._align(now, records)
                 if not est.initialized:
-                    self._align(now, records)
-                    if not est.initialized:
-                        return None
-                est.predict(now, self.achieved)
+                    return None
+            est.predict(now, self.achieved)
             for r in records:
                 est.feed(r)
             e = est.estimate()

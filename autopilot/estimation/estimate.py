@@ -82,6 +82,10 @@ class Estimator(Protocol):
 _ZERO_COV = _read_only(np.zeros((12, 12)))
 
 
+MAX_AGE_S = 0.02  # the perfect state is moved on to the tick's instant by up to this much (8 ticks at 400 Hz)
+MIN_AGE_S = 1e-6  # below: the wire's nanosecond stamps against the tick's float time, not an age
+
+
 class PerfectStateEstimator:
     """Perfect-sensor mode (the paper's Assumption 1): the plant's exact η, η̇ passed through.
 
@@ -108,7 +112,7 @@ class PerfectStateEstimator:
         pass
 
     def predict(self, t: float, tau: np.ndarray) -> None:
-        """Nothing to propagate: the next PerfectState carries the exact state."""
+        """The tick's instant: estimate() moves the last exact state on to it (τ is not needed)."""
         if not math.isfinite(t) or t < self._t:
             raise ValueError(f"predict time must be finite and non-decreasing, got {t!r} after {self._t!r}")
         self._t = float(t)
@@ -126,9 +130,19 @@ class PerfectStateEstimator:
         return Outcome.ACCEPTED
 
     def estimate(self) -> NavEstimate:
+        """The exact state at the time of the last predict(t): a state measured at t_s < t (in real
+        time it arrives up to a tick or two late) is moved on to t to first order, η + (t − t_s) η̇,
+        so the controller compares it with the reference of its own instant (at the spiral's
+        0.51 m/s dive each 2.5 ms of age is 1.3 mm of heave error). At most MAX_AGE_S: an older
+        state is passed as it is (the stale-sensor failsafe is for that). In lockstep t = t_s."""
         if self._state is None:
             raise RuntimeError("no PerfectState received yet: perfect-sensor mode needs the plant's state")
         s = self._state
+        age = self._t - s.t
+        if MIN_AGE_S < age <= MAX_AGE_S:
+            eta = s.eta + age * s.eta_dot
+            eta.setflags(write=False)
+            return NavEstimate(t=self._t, eta=eta, eta_dot=s.eta_dot, covariance=_ZERO_COV, healthy=True)
         return NavEstimate(t=s.t, eta=s.eta, eta_dot=s.eta_dot, covariance=_ZERO_COV, healthy=True)
 
     def health(self) -> NavHealth:
