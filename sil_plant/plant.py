@@ -28,6 +28,10 @@ from sil_plant.thrusters import ThrusterBank, ThrusterFault
 _STEP_EPS = 1e-9  # a remainder below this fraction of a step is round-off, not a step
 
 
+_NO_CURRENT = np.zeros(3)
+_NO_CURRENT.setflags(write=False)
+
+
 @dataclass(frozen=True)
 class TruthState:
     """The exact state at time t (arrays are read-only copies)."""
@@ -163,17 +167,8 @@ class Plant:
         """One RK4 step of eq. (1) with τ and the current held over the step."""
         thrust = self.thrusters.step(h, self._t)
         tau = np.dot(self._B0, thrust, out=self._tau)
-        c, f, x = self._current_ned, self._f, self._x
-        k1 = f(x, tau, c)
-        k2 = f(x + (0.5 * h) * k1, tau, c)
-        k3 = f(x + (0.5 * h) * k2, tau, c)
-        k4 = f(x + h * k3, tau, c)
-        k2 += k3
-        k2 *= 2.0
-        k1 += k4
-        k1 += k2
-        k1 *= h / 6.0
-        x += k1
+        c = _NO_CURRENT if self._current_ned is None else self._current_ned
+        self.model.rk4_step(self._x, tau, c, h)  # compiled (autopilot/vehicle/kernels.py)
         self.current.step(h)
         self.steps += 1
 

@@ -18,10 +18,19 @@ import math
 
 import numpy as np
 
+from autopilot.vehicle import kernels
 from autopilot.vehicle.frame import allocation_matrix
+from autopilot.vehicle.kernels import (  # the float functions of eq. (1), written once
+    _coriolis_terms,
+    _euler_rate_entries,
+    _restoring_terms,
+    _rotation_entries,
+    _safe_cos,
+)
 from autopilot.vehicle.params import VehicleParams
 
-COS_THETA_MIN = 1e-3
+_NO_CURRENT = np.zeros(3)
+_NO_CURRENT.setflags(write=False)
 _ZERO6 = np.zeros(6)
 _ZERO6.flags.writeable = False
 
@@ -31,45 +40,12 @@ def skew(a: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
-def _safe_cos(theta: float) -> float:
-    c = math.cos(theta)
-    if abs(c) < COS_THETA_MIN:
-        return COS_THETA_MIN if c >= 0.0 else -COS_THETA_MIN
-    return c
-
-
-def _rotation_entries(
-    cphi: float, sphi: float, cth: float, sth: float, cpsi: float, spsi: float
-) -> tuple[float, float, float, float, float, float, float, float, float]:
-    """Row-major entries of R_b^n(Θ) from the angles' cosines and sines (Fossen 2011, eq. 2.18)."""
-    return (
-        cpsi * cth,
-        -spsi * cphi + cpsi * sth * sphi,
-        spsi * sphi + cpsi * cphi * sth,
-        spsi * cth,
-        cpsi * cphi + sphi * sth * spsi,
-        -cpsi * sphi + sth * spsi * cphi,
-        -sth,
-        cth * sphi,
-        cth * cphi,
-    )
-
-
 def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
     """R_b^n(Θ), body to NED (Fossen 2011, eq. 2.18)."""
     e = _rotation_entries(
         math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
     )
     return np.array(e).reshape(3, 3)
-
-
-def _euler_rate_entries(cphi: float, sphi: float, theta: float) -> tuple[float, float, float, float, float]:
-    """The five non-trivial entries of T_Θ (Fossen 2011, eq. 2.29), guarded at θ = ±90°:
-    (sφ tθ, cφ tθ, sφ/cθ, cφ/cθ) plus 1/cθ, with T = [[1, sφtθ, cφtθ], [0, cφ, −sφ], [0, sφ/cθ, cφ/cθ]]."""
-    cth = _safe_cos(theta)
-    tth = math.sin(theta) / cth
-    sec = 1.0 / cth
-    return sphi * tth, cphi * tth, sphi * sec, cphi * sec, sec
 
 
 def euler_rate_matrix(phi: float, theta: float) -> np.ndarray:
@@ -140,22 +116,6 @@ def coriolis_matrix(M: np.ndarray, nu: np.ndarray) -> np.ndarray:
     return C
 
 
-def _coriolis_terms(
-    pa: tuple[float, ...], nu: tuple[float, ...]
-) -> tuple[float, float, float, float, float, float]:
-    """C(ν) ν of eq. 3.46 from [a; b] = M ν (pa, 6 floats) and ν: [ν₂ × a; ν₁ × a + ν₂ × b]."""
-    a0, a1, a2, b0, b1, b2 = pa
-    u, v, w, p, q, r = nu
-    return (
-        q * a2 - r * a1,
-        r * a0 - p * a2,
-        p * a1 - q * a0,
-        v * a2 - w * a1 + q * b2 - r * b1,
-        w * a0 - u * a2 + r * b0 - p * b2,
-        u * a1 - v * a0 + p * b1 - q * b0,
-    )
-
-
 def coriolis_force(M: np.ndarray, nu: np.ndarray) -> np.ndarray:
     """C(ν) ν of eq. 3.46 without forming C: with [a; b] = M ν, C ν = [ν₂ × a; ν₁ × a + ν₂ × b]."""
     return np.array(_coriolis_terms((M @ nu).tolist(), np.asarray(nu, dtype=float).tolist()))
@@ -167,21 +127,6 @@ def _restoring_coefficients(params: VehicleParams) -> tuple[float, float, float,
     W, B = rb.weight_N, rb.buoyancy_N
     (xg, yg, zg), (xb, yb, zb) = rb.r_g_m, rb.r_b_m
     return W - B, xg * W - xb * B, yg * W - yb * B, zg * W - zb * B
-
-
-def _restoring_terms(
-    coeffs: tuple[float, float, float, float], cphi: float, sphi: float, cth: float, sth: float
-) -> tuple[float, float, float, float, float, float]:
-    """g(η) for a submerged body (Fossen 2011, eq. 4.6) from the constants and the attitude."""
-    wb, xw, yw, zw = coeffs
-    return (
-        wb * sth,
-        -wb * cth * sphi,
-        -wb * cth * cphi,
-        -yw * cth * cphi + zw * cth * sphi,
-        zw * sth + xw * cth * cphi,
-        -xw * cth * sphi - yw * sth,
-    )
 
 
 def restoring(params: VehicleParams, eta: np.ndarray) -> np.ndarray:
@@ -197,9 +142,10 @@ def restoring(params: VehicleParams, eta: np.ndarray) -> np.ndarray:
 class VehicleModel:
     """Eq. (1) evaluated for one parameter set (truth in the plant, nominal in the autopilot).
 
-    The hot path (`state_derivative`, `body_acceleration`) works on Python floats for the 3-vector
-    algebra and uses numpy only for the two 6x6 products (momenta and M⁻¹): at this size each
-    numpy call costs more than the arithmetic it does.
+    `state_derivative` and `rk4_step` (the plant's and the filter's hot path) run the compiled
+    `kernels` (numba: the same float functions as below, compiled once and cached);
+    `body_acceleration` works on Python floats for the 3-vector algebra and uses numpy only for the
+    two 6x6 products (momenta and M⁻¹).
     """
 
     def __init__(self, params: VehicleParams) -> None:
@@ -218,6 +164,10 @@ class VehicleModel:
         self._momentum = np.zeros((12, 12))
         self._momentum[:6, :6] = self.M_RB
         self._momentum[6:, 6:] = self.M_A
+        self._kernel_params = kernels.pack_params(
+            self._momentum, self.M_inv, self._d_lin, self._d_quad, self._g_coeffs
+        )
+        self._rk4_work = np.empty((5, 12))
 
     def damping_force(self, nu_r: np.ndarray) -> np.ndarray:
         """D(ν_r) ν_r with D = D_L + D_NL|ν_r| (diagonal, Table 1; Fossen 2011, §6.4)."""
@@ -260,38 +210,20 @@ class VehicleModel:
     ) -> np.ndarray:
         """ẋ for x = [η; ν] with an earth-fixed current velocity (m/s, NED) or none.
 
-        η̇ = J(η)ν (eq. 2.40), ν_c = [Rᵀ v_c; 0], ν̇ from eq. (1)."""
-        _, _, _, phi, theta, psi, u, v, w, p, q, r = x.tolist()
-        cphi, sphi = math.cos(phi), math.sin(phi)
-        cth, sth = math.cos(theta), math.sin(theta)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation_entries(
-            cphi, sphi, cth, sth, math.cos(psi), math.sin(psi)
+        η̇ = J(η)ν (eq. 2.40), ν_c = [Rᵀ v_c; 0], ν̇ from eq. (1) (`kernels.state_derivative`)."""
+        out = np.empty(12)
+        kernels.state_derivative(
+            np.asarray(x, dtype=float),
+            np.asarray(tau, dtype=float),
+            _NO_CURRENT if current_ned is None else np.asarray(current_ned, dtype=float),
+            self._kernel_params,
+            out,
         )
-        t01, t02, t21, t22, _ = _euler_rate_entries(cphi, sphi, theta)
-        nu = (u, v, w, p, q, r)
-        if current_ned is None:
-            nu_r = nu
-        else:
-            cx, cy, cz = current_ned.tolist()
-            nu_r = (
-                u - (r00 * cx + r10 * cy + r20 * cz),
-                v - (r01 * cx + r11 * cy + r21 * cz),
-                w - (r02 * cx + r12 * cy + r22 * cz),
-                p,
-                q,
-                r,
-            )
-        xdot = np.empty(12)
-        xdot[:6] = (
-            r00 * u + r01 * v + r02 * w,
-            r10 * u + r11 * v + r12 * w,
-            r20 * u + r21 * v + r22 * w,
-            p + t01 * q + t02 * r,
-            cphi * q - sphi * r,
-            t21 * q + t22 * r,
-        )
-        xdot[6:] = self._acceleration(cphi, sphi, cth, sth, nu, nu_r, tau)
-        return xdot
+        return out
+
+    def rk4_step(self, x: np.ndarray, tau: np.ndarray, current_ned: np.ndarray, h: float) -> None:
+        """x ← one RK4 step of ẋ = f(x, τ) over h [s], τ and the current held (`kernels.rk4_step`)."""
+        kernels.rk4_step(x, tau, current_ned, h, self._kernel_params, self._rk4_work)
 
     def earth_frame_terms(self, eta: np.ndarray, eta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A of eq. (14) and M_η = M J⁻¹, for the nominal model with no current.
