@@ -28,8 +28,7 @@ from sil_plant.thrusters import ThrusterBank, ThrusterFault
 _STEP_EPS = 1e-9  # a remainder below this fraction of a step is round-off, not a step
 
 
-_NO_CURRENT = np.zeros(3)
-_NO_CURRENT.setflags(write=False)
+_NO_CURRENT = np.zeros(3)  # writable: the compiled kernels take writable arrays only
 
 
 @dataclass(frozen=True)

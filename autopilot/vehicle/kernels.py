@@ -1,13 +1,13 @@
-"""Eq. (1)'s float functions, and their compiled kernels for the hot path (issue 19).
+"""Eq. (1) compiled for the hot path (issue 19): ẋ = f(x, τ) and the plant's RK4 step.
 
-The functions below are the one source of the vehicle's kinematics and kinetics terms (Fossen
-2011's equation numbers beside each); `model.py` calls them as Python, and `state_derivative` and
-`rk4_step` here are numba-compiled from the very same functions (`numba.njit` compiles a copy of
-each, the Python function stays as it is). Same operations in the same order, no fastmath: the
-compiled derivative equals `VehicleModel`'s Python arithmetic bit for bit (tests/test_kernels.py).
-
-Compiled once per machine and cached beside this file (numba's `cache=True`); a fresh clone's
-first run compiles them in a few seconds.
+Built from `terms.py`, the one source of the vehicle's kinematics and kinetics terms: `numba.njit`
+compiles a copy of each of those functions (the Python function stays as it is, `model.py` calls
+it). Same operations in the same order, no fastmath: the compiled derivative equals
+`VehicleModel`'s Python arithmetic bit for bit (tests/test_kernels.py, also against the same code
+run as Python with NUMBA_DISABLE_JIT). Imported only where they are called (`VehicleModel.
+state_derivative`, `rk4_step`: the plant and the navigation filter), so a process that never
+integrates eq. (1) does not load numba. Compiled once per machine and cached beside this file
+(numba's `cache=True`; `warm()` after installing).
 """
 
 from __future__ import annotations
@@ -17,100 +17,41 @@ import math
 import numba
 import numpy as np
 
-COS_THETA_MIN = 1e-3
+from autopilot.vehicle import terms
 
 _jit = numba.njit(cache=True)
 
-
-@_jit  # compiled itself: the Python `_euler_rate_entries` and its compiled twin both call it
-def _safe_cos(theta: float) -> float:
-    c = math.cos(theta)
-    if abs(c) < COS_THETA_MIN:
-        return COS_THETA_MIN if c >= 0.0 else -COS_THETA_MIN
-    return c
+_safe_cos_c = _jit(terms._safe_cos)
+_rotation_entries_c = _jit(terms._rotation_entries)
+_coriolis_terms_c = _jit(terms._coriolis_terms)
+_restoring_terms_c = _jit(terms._restoring_terms)
+_euler_rate_entries_c = _jit(terms._euler_rate_entries)
 
 
-def _rotation_entries(
-    cphi: float, sphi: float, cth: float, sth: float, cpsi: float, spsi: float
-) -> tuple[float, float, float, float, float, float, float, float, float]:
-    """Row-major entries of R_b^n(Θ) from the angles' cosines and sines (Fossen 2011, eq. 2.18)."""
-    return (
-        cpsi * cth,
-        -spsi * cphi + cpsi * sth * sphi,
-        spsi * sphi + cpsi * cphi * sth,
-        spsi * cth,
-        cpsi * cphi + sphi * sth * spsi,
-        -cpsi * sphi + sth * spsi * cphi,
-        -sth,
-        cth * sphi,
-        cth * cphi,
-    )
+def as_kernel_array(a: np.ndarray) -> np.ndarray:
+    """a as the kernels are compiled for (float64, C-contiguous, writable): the array itself when
+    it already is one, else a copy. A read-only array would be a new type, compiled anew."""
+    a = np.asarray(a, dtype=float)
+    if a.flags.writeable and a.flags.c_contiguous:
+        return a
+    return np.array(a, dtype=float, order="C")
 
 
-def _euler_rate_entries(cphi: float, sphi: float, theta: float) -> tuple[float, float, float, float, float]:
-    """The five non-trivial entries of T_Θ (Fossen 2011, eq. 2.29), guarded at θ = ±90°:
-    (sφ tθ, cφ tθ, sφ/cθ, cφ/cθ) plus 1/cθ, with T = [[1, sφtθ, cφtθ], [0, cφ, −sφ], [0, sφ/cθ, cφ/cθ]]."""
-    cth = _safe_cos(theta)
-    tth = math.sin(theta) / cth
-    sec = 1.0 / cth
-    return sphi * tth, cphi * tth, sphi * sec, cphi * sec, sec
-
-
-def _coriolis_terms(
-    pa: tuple[float, ...], nu: tuple[float, ...]
-) -> tuple[float, float, float, float, float, float]:
-    """C(ν) ν of eq. 3.46 from [a; b] = M ν (pa, 6 floats) and ν: [ν₂ × a; ν₁ × a + ν₂ × b]."""
-    a0, a1, a2, b0, b1, b2 = pa
-    u, v, w, p, q, r = nu
-    return (
-        q * a2 - r * a1,
-        r * a0 - p * a2,
-        p * a1 - q * a0,
-        v * a2 - w * a1 + q * b2 - r * b1,
-        w * a0 - u * a2 + r * b0 - p * b2,
-        u * a1 - v * a0 + p * b1 - q * b0,
-    )
-
-
-def _restoring_terms(
-    coeffs: tuple[float, float, float, float], cphi: float, sphi: float, cth: float, sth: float
-) -> tuple[float, float, float, float, float, float]:
-    """g(η) for a submerged body (Fossen 2011, eq. 4.6) from the constants and the attitude."""
-    wb, xw, yw, zw = coeffs
-    return (
-        wb * sth,
-        -wb * cth * sphi,
-        -wb * cth * cphi,
-        -yw * cth * cphi + zw * cth * sphi,
-        zw * sth + xw * cth * cphi,
-        -xw * cth * sphi - yw * sth,
-    )
-
-
-_rotation_entries_c = _jit(_rotation_entries)
-_coriolis_terms_c = _jit(_coriolis_terms)
-_restoring_terms_c = _jit(_restoring_terms)
-_euler_rate_entries_c = _jit(_euler_rate_entries)
-
-
-def pack_params(
-    momentum: np.ndarray,
-    M_inv: np.ndarray,
-    d_lin: np.ndarray,
-    d_quad: np.ndarray,
-    g_coeffs: tuple[float, float, float, float],
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """What the kernels read, as contiguous arrays: the momentum map [M_RB 0; 0 M_A] (12 x 12),
-    M⁻¹, the diagonals of D_L and D_NL, and the four constants of g (eq. 4.6)."""
-    return tuple(
-        np.ascontiguousarray(a, dtype=float) for a in (momentum, M_inv, d_lin, d_quad, np.asarray(g_coeffs))
-    )
+def warm() -> None:
+    """Compile (or load from the cache) every kernel for the argument types the project uses,
+    so a process's first tick does not pay for it (the Makefile calls this after installing)."""
+    x, tau, cur, work = np.zeros(12), np.zeros(6), np.zeros(3), np.zeros((5, 12))
+    params = (np.eye(12), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(4))  # VehicleModel's layout
+    state_derivative(x, tau, cur, params, np.empty(12))
+    rk4_step(x, tau, cur, 0.001, params, work)
 
 
 @_jit
 def state_derivative(x, tau, cur, params, out) -> None:
     """out ← ẋ for x = [η; ν]: η̇ = J(η)ν (eq. 2.40), ν_r = ν − [Rᵀ v_c; 0], and eq. (1)
-    ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (eqs. 3.46, 4.6, §6.4)."""
+    ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (eqs. 3.46, 4.6, §6.4). params: the
+    momentum map [M_RB 0; 0 M_A] (12 x 12), M⁻¹, the diagonals of D_L and D_NL and the four
+    constants of g, as `VehicleModel` holds them."""
     phi, theta, psi = x[3], x[4], x[5]
     u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
     cphi, sphi = math.cos(phi), math.sin(phi)
@@ -118,7 +59,7 @@ def state_derivative(x, tau, cur, params, out) -> None:
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation_entries_c(
         cphi, sphi, cth, sth, math.cos(psi), math.sin(psi)
     )
-    t01, t02, t21, t22, _ = _euler_rate_entries_c(cphi, sphi, theta)
+    t01, t02, t21, t22, _ = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
     cx, cy, cz = cur[0], cur[1], cur[2]
     ur = u - (r00 * cx + r10 * cy + r20 * cz)
     vr = v - (r01 * cx + r11 * cy + r21 * cz)

@@ -18,19 +18,17 @@ import math
 
 import numpy as np
 
-from autopilot.vehicle import kernels
 from autopilot.vehicle.frame import allocation_matrix
-from autopilot.vehicle.kernels import (  # the float functions of eq. (1), written once
+from autopilot.vehicle.params import VehicleParams
+from autopilot.vehicle.terms import (  # the float functions of eq. (1), written once
     _coriolis_terms,
     _euler_rate_entries,
     _restoring_terms,
     _rotation_entries,
     _safe_cos,
 )
-from autopilot.vehicle.params import VehicleParams
 
-_NO_CURRENT = np.zeros(3)
-_NO_CURRENT.setflags(write=False)
+_NO_CURRENT = np.zeros(3)  # writable: the kernels are compiled for writable arrays only
 _ZERO6 = np.zeros(6)
 _ZERO6.flags.writeable = False
 
@@ -51,7 +49,7 @@ def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
 def euler_rate_matrix(phi: float, theta: float) -> np.ndarray:
     """T_Θ(Θ), body rates to Euler-angle rates (Fossen 2011, eq. 2.29), guarded at θ = ±90°."""
     cphi, sphi = math.cos(phi), math.sin(phi)
-    t01, t02, t21, t22, _ = _euler_rate_entries(cphi, sphi, theta)
+    t01, t02, t21, t22, _ = _euler_rate_entries(cphi, sphi, math.sin(theta), _safe_cos(theta))
     return np.array([[1.0, t01, t02], [0.0, cphi, -sphi], [0.0, t21, t22]])
 
 
@@ -164,8 +162,9 @@ class VehicleModel:
         self._momentum = np.zeros((12, 12))
         self._momentum[:6, :6] = self.M_RB
         self._momentum[6:, 6:] = self.M_A
-        self._kernel_params = kernels.pack_params(
-            self._momentum, self.M_inv, self._d_lin, self._d_quad, self._g_coeffs
+        self._kernel_params = tuple(  # what the compiled kernels read (kernels.py)
+            np.ascontiguousarray(a, dtype=float)
+            for a in (self._momentum, self.M_inv, self._d_lin, self._d_quad, np.asarray(self._g_coeffs))
         )
         self._rk4_work = np.empty((5, 12))
 
@@ -211,11 +210,13 @@ class VehicleModel:
         """ẋ for x = [η; ν] with an earth-fixed current velocity (m/s, NED) or none.
 
         η̇ = J(η)ν (eq. 2.40), ν_c = [Rᵀ v_c; 0], ν̇ from eq. (1) (`kernels.state_derivative`)."""
+        from autopilot.vehicle import kernels  # numba, loaded by the first process that integrates
+
         out = np.empty(12)
         kernels.state_derivative(
-            np.asarray(x, dtype=float),
-            np.asarray(tau, dtype=float),
-            _NO_CURRENT if current_ned is None else np.asarray(current_ned, dtype=float),
+            kernels.as_kernel_array(x),
+            kernels.as_kernel_array(tau),
+            _NO_CURRENT if current_ned is None else kernels.as_kernel_array(current_ned),
             self._kernel_params,
             out,
         )
@@ -223,6 +224,8 @@ class VehicleModel:
 
     def rk4_step(self, x: np.ndarray, tau: np.ndarray, current_ned: np.ndarray, h: float) -> None:
         """x ← one RK4 step of ẋ = f(x, τ) over h [s], τ and the current held (`kernels.rk4_step`)."""
+        from autopilot.vehicle import kernels
+
         kernels.rk4_step(x, tau, current_ned, h, self._kernel_params, self._rk4_work)
 
     def earth_frame_terms(self, eta: np.ndarray, eta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -244,7 +247,7 @@ class VehicleModel:
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation_entries(
             cphi, sphi, cth, sth, math.cos(psi), math.sin(psi)
         )
-        t01, t02, t21, t22, sec = _euler_rate_entries(cphi, sphi, theta)
+        t01, t02, t21, t22, sec = _euler_rate_entries(cphi, sphi, sth, _safe_cos(theta))
         tth, c_safe = sth * sec, 1.0 / sec
         xd, yd, zd, phid, thd, psid = np.asarray(eta_dot, dtype=float).tolist()
         # ν = J⁻¹ η̇
