@@ -12,7 +12,7 @@ nothing else on the host hears it), and every flight one ground station, the ben
 heartbeat). The autopilot starts first, the plant once the autopilot answers that station, so
 every flight begins alike (armed on the first frames, the vehicle where the paper puts it). A
 loaded flight adds, from the plant's first frame to past its last, a child process
-(`tests.robustness.procs.load_process`, as bench_robustness uses) with ten pymavlink ground
+(`testkit.robustness.procs.load_process`, as bench_robustness uses) with ten pymavlink ground
 stations at that port (a heartbeat and ten parameter reads a second each) and 1000 junk datagrams
 a second. Quiet and loaded flights alternate (quiet, loaded, quiet, loaded) so that what else the
 host does falls on both, and before each pair bench_robustness's empty loop measures the host's
@@ -216,7 +216,7 @@ def _fly(tmp: Path, loaded: bool) -> Flight:
     flight begins alike: the autopilot arms on the first frames, the vehicle where the paper puts
     it. The autopilot is stopped (SIGTERM: zero thrust, timing written) when the plant, and in a loaded
     flight the stations, have finished."""
-    from tests.robustness.procs import SPAWN, load_process
+    from testkit.robustness.procs import SPAWN, load_process
 
     items = paper_spiral_items(1.0)
     mission = tmp / "mission.waypoints"

@@ -36,8 +36,8 @@ STREAM_WINDOWS = 3
 
 
 def _items(n: int):
-    from autopilot.mavlink.harness import mavlink
     from autopilot.mavlink.mission import MissionItem
+    from testkit.mavlink_harness import mavlink
 
     return [
         MissionItem(
@@ -57,7 +57,7 @@ def _items(n: int):
 
 def _ground_station(conn) -> None:
     """Child process: two GCS sockets; uploads on request; counts telemetry."""
-    from autopilot.mavlink.harness import Gcs
+    from testkit.mavlink_harness import Gcs
 
     g = [Gcs("udpin:127.0.0.1:0"), Gcs("udpin:127.0.0.1:0", system=254)]
     conn.send([x.port for x in g])
@@ -254,8 +254,8 @@ def run() -> list[Figure]:
 
 def _server_figures() -> list[Figure]:
     from autopilot.mavlink import LinkSpec, MavlinkConfig, MavlinkServer
-    from autopilot.mavlink.harness import StandInVehicle, mavlink
     from autopilot.modes import FlightMode
+    from testkit.mavlink_harness import StandInVehicle, mavlink
 
     ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe()

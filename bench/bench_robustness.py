@@ -1,7 +1,7 @@
 """Robustness and security (issue 9): inputs fuzzed (and how fast), crashes, faults survived,
 records lost, and the MAVLink loop's jitter and cost under load against a quiet run.
 
-The fuzz inputs and invariants are tests/robustness's (`inputs`, `targets`): the CI tests draw a
+The fuzz inputs and invariants are testkit.robustness's (`inputs`, `targets`): the CI tests draw a
 few thousand through hypothesis, this draws as many as asked from seeded RNGs. Every input is
 checked against every invariant; a broken invariant or an exception is counted, its first
 examples kept, and the target rebuilt. Counts come from the environment:
@@ -82,7 +82,7 @@ def _fuzz(
 ) -> Fuzzed:
     """`n` inputs from one seeded RNG into targets made by `make` (a fresh one every CHUNK inputs,
     and after every failure); `finish` collects a target's counters before it is closed."""
-    from tests.robustness.targets import Violation
+    from testkit.robustness.targets import Violation
 
     result, rng = Fuzzed(), random.Random(seed)
     t0 = time.perf_counter()
@@ -112,7 +112,7 @@ def _fuzz(
 
 
 def _fuzz_mavlink(n: int, signed: bool) -> Fuzzed:
-    from tests.robustness.targets import MavlinkTarget
+    from testkit.robustness.targets import MavlinkTarget
 
     def one(t: MavlinkTarget, rng: random.Random, k: int) -> None:
         for data in t.inputs.datagrams(rng):
@@ -129,7 +129,7 @@ def _fuzz_mavlink(n: int, signed: bool) -> Fuzzed:
 
 
 def _fuzz_can(n: int) -> Fuzzed:
-    from tests.robustness.targets import CanTarget
+    from testkit.robustness.targets import CanTarget
 
     def one(t: CanTarget, rng: random.Random, k: int) -> None:
         t.feed(t.inputs.frames(rng))
@@ -145,8 +145,8 @@ def _fuzz_can(n: int) -> Fuzzed:
 
 
 def _fuzz_sensor(n: int, estimate: bool) -> Fuzzed:
-    from tests.robustness.inputs import sensor_datagram
-    from tests.robustness.targets import SensorLinkTarget
+    from testkit.robustness.inputs import sensor_datagram
+    from testkit.robustness.targets import SensorLinkTarget
 
     def one(t: SensorLinkTarget, rng: random.Random, k: int) -> None:
         t.feed(sensor_datagram(rng, t.inputs))
@@ -166,8 +166,8 @@ class _NoTarget:
 
 
 def _fuzz_files(n: int) -> Fuzzed:
-    from tests.robustness.inputs import mission_text, param_text
-    from tests.robustness.targets import check_mission_text, check_param_text
+    from testkit.robustness.inputs import mission_text, param_text
+    from testkit.robustness.targets import check_mission_text, check_param_text
 
     def one(t: _NoTarget, rng: random.Random, k: int) -> None:
         if k & 1:
@@ -182,8 +182,8 @@ def _fuzz_files(n: int) -> Fuzzed:
 
 # --- faults ---------------------------------------------------------------------------------------
 def _faults() -> tuple[list[Figure], int, int]:
-    from tests.robustness.runs import sender_kill
-    from tests.robustness.targets import LossyRig
+    from testkit.robustness.runs import sender_kill
+    from testkit.robustness.targets import LossyRig
     from thruster_bus.health import ThrusterHealth
     from thruster_bus.nodes import ESC_NODE_IDS
 
@@ -336,8 +336,8 @@ def _faults() -> tuple[list[Figure], int, int]:
 
 
 def _gcs_failsafe() -> int:
-    from autopilot.mavlink.harness import Bench
     from autopilot.mavlink.vehicle_api import GcsFailsafeAction
+    from testkit.mavlink_harness import Bench
 
     good = 0
     for action in GcsFailsafeAction:
@@ -361,7 +361,7 @@ def _gcs_failsafe() -> int:
 
 
 def _plant_kill() -> tuple[float, bool]:
-    from tests.robustness.runs import plant_kill
+    from testkit.robustness.runs import plant_kill
 
     with tempfile.TemporaryDirectory() as d:
         return plant_kill(Path(d))
@@ -369,7 +369,7 @@ def _plant_kill() -> tuple[float, bool]:
 
 # --- records kept ---------------------------------------------------------------------------------
 def _records() -> list[Figure]:
-    from tests.robustness.runs import (
+    from testkit.robustness.runs import (
         BLOCK_ROWS,
         TLOG_BUFFER,
         can_log_kill,
@@ -471,11 +471,11 @@ def _empty_loop(seconds: float, rt_priority: int = LOOP_RT_PRIORITY) -> LoopRun:
 
 def _loop(seconds: float, loaded: bool) -> LoopRun:
     from autopilot.loop import FixedRateLoop, SocketWait, Stage, TickTimer, set_realtime_priority
-    from autopilot.mavlink.harness import StandInVehicle
     from autopilot.mavlink.links import LinkSpec
     from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
-    from tests.robustness.procs import SPAWN, load_process
-    from tests.robustness.targets import udp_socket
+    from testkit.mavlink_harness import StandInVehicle
+    from testkit.robustness.procs import SPAWN, load_process
+    from testkit.robustness.targets import udp_socket
 
     gcs = udp_socket()  # the quiet run's one ground station (udpout), drained by the kernel's limits
     vehicle = StandInVehicle()

@@ -1,6 +1,6 @@
 """The autopilot runtime (issue 5): tick cost per stage, real-time jitter and overruns, lockstep speed.
 
-* Tick cost: the app in one process on the plant (`sil_plant.loopback`: the real sensor link over
+* Tick cost: the app in one process on the plant (`testkit.loopback`: the real sensor link over
   UDP, thrusters straight to the plant), at the default 400 Hz, on the paper's spiral, perfect
   sensors (PPATC on the exact state) and the default suite (the navigation filter).
 * Real time: obfn-plant and obfn-autopilot as two processes, both --realtime at 400 Hz, the
@@ -49,11 +49,11 @@ from bench.bench_robustness import _empty_loop
 from bench.harness import Figure, sil_flags
 from sil_plant.campaign import PaperCase, RunSpec
 from sil_plant.campaign import run as campaign_run
-from sil_plant.loopback import Loopback
 from sil_plant.plant import Plant
 from sil_plant.scenario import load_scenario, with_sensor_mode
 from sil_plant.sensor_link import SensorLinkSender
 from sil_plant.sensors import SensorMode
+from testkit.loopback import Loopback
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 
 TITLE = "Autopilot runtime: tick cost, real-time jitter, lockstep speed (issue 5)"

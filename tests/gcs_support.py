@@ -1,5 +1,5 @@
 """Support for the ground-tool tests: the vehicle side (a real `MavlinkServer` with the stand-in
-vehicle of `autopilot.mavlink.harness`) polled by a thread on loopback, as a loop would poll it.
+vehicle of `testkit.mavlink_harness`) polled by a thread on loopback, as a loop would poll it.
 
 The thread ticks every 2.5 ms of wall time, waking early when a datagram arrives (select on the
 server's sockets: it waits on the event, not for a fixed time). Vehicle time is the wall clock, or
@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.mavlink.harness import StandInVehicle
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.vehicle_api import FaultInjection, InjectDone, VehicleSnapshot
 from ground_tools.connection import Connection
 from ground_tools.station import GroundStation
+from testkit.mavlink_harness import StandInVehicle
 
 TICK_S = 0.0025
 

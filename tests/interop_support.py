@@ -16,8 +16,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from autopilot.mavlink.harness import Gcs, mavlink
 from autopilot.mavlink.mission import MissionItem, from_item_int
+from testkit.mavlink_harness import Gcs, mavlink
 from thruster_bus.bus import free_udp_port
 
 START_TIMEOUT_S = 60.0  # the programs import a lot; the host is shared

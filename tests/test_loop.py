@@ -29,9 +29,9 @@ from autopilot.loop import (
     read_record_log,
     run_lockstep,
 )
-from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
+from testkit.mavlink_harness import Gcs, StandInVehicle, mavlink
 
 READS = 5e-6  # what a few clock readings of SimClock add to a start time
 

@@ -6,10 +6,10 @@ import pytest
 
 from autopilot import params_store as P
 from autopilot.mavlink.command_handlers import INJECT_TIMEOUT_S
-from autopilot.mavlink.harness import Bench, StandInVehicle, mavlink
 from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.vehicle_api import FailureType
 from autopilot.modes import FlightMode
+from testkit.mavlink_harness import Bench, StandInVehicle, mavlink
 
 ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 STATUSTEXT = mavlink.MAVLINK_MSG_ID_STATUSTEXT

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.mavlink.harness import Bench, mavlink
 from autopilot.mavlink.mission import MissionItem, from_wpl, to_wpl
 from autopilot.mavlink.mission_protocol import MAX_RETRIES, RETRY_S
+from testkit.mavlink_harness import Bench, mavlink
 
 LOCAL, MISSION_FRAME = mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_MISSION
 ACK = mavlink.MAVLINK_MSG_ID_MISSION_ACK

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from autopilot import params_store as P
-from autopilot.mavlink.harness import Bench, mavlink
 from autopilot.params_store import REGISTRY, ParamFileError, ParamStore
+from testkit.mavlink_harness import Bench, mavlink
 
 PARAM_VALUE = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32

@@ -10,9 +10,9 @@ import pytest
 
 from autopilot import params_store as P
 from autopilot.mavlink.codec import Refusal, signing_timestamp
-from autopilot.mavlink.harness import Bench, Gcs, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.vehicle_api import Failsafe, GcsFailsafeAction
+from testkit.mavlink_harness import Bench, Gcs, mavlink
 
 KEY = bytes(range(1, 33))
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM

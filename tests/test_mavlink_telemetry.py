@@ -12,12 +12,12 @@ from hypothesis import strategies as st
 
 from autopilot.mavlink import esc_messages
 from autopilot.mavlink.codec import Codec, scan
-from autopilot.mavlink.harness import Bench, Gcs, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import CAPABILITIES
 from autopilot.mavlink.telemetry import GeoOrigin
 from autopilot.modes import FlightMode
 from autopilot.vehicle.model import euler_rate_matrix
+from testkit.mavlink_harness import Bench, Gcs, mavlink
 
 ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 

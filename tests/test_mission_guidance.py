@@ -27,9 +27,9 @@ from autopilot.guidance.mission import (
 )
 from autopilot.mavlink.mission import MissionItem
 from autopilot.modes import FlightMode
-from sil_plant.loopback import Loopback
 from sil_plant.plant import PlantConfig
 from sil_plant.sensors import SensorMode, SensorSuiteConfig
+from testkit.loopback import Loopback
 
 LOCAL = mavlink.MAV_FRAME_LOCAL_NED
 

@@ -39,10 +39,10 @@ from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig
 from autopilot.vehicle.model import VehicleModel
 from sil_plant import campaign
-from sil_plant.loopback import Loopback
 from sil_plant.plant import Plant, PlantConfig
 from sil_plant.scenario import load_scenario
 from sil_plant.sensor_link import LinkSensor, SensorOutage
+from testkit.loopback import Loopback
 from thruster_bus.bus import free_udp_port
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"

@@ -7,15 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from autopilot.mavlink.harness import Bench, mavlink
 from autopilot.mavlink.vehicle_api import Failsafe, GcsFailsafeAction
+from testkit.mavlink_harness import Bench, mavlink
+from testkit.robustness.procs import N
+from testkit.robustness.runs import sender_kill
+from testkit.robustness.targets import LossyRig as Rig
 from thruster_bus.health import ThrusterHealth
 from thruster_bus.nodes import ESC_COMMAND_TIMEOUT_S, ESC_NODE_IDS, OFFLINE_TIMEOUT_S
 from thruster_bus.transport import RxError
-
-from .procs import N
-from .runs import sender_kill
-from .targets import LossyRig as Rig
 
 # This shared virtual machine stops running a process now and then (its vCPU not scheduled: 10 to
 # 200 ms, see BENCHMARKS.md), which even SCHED_FIFO inside the guest cannot prevent. The ESC's own

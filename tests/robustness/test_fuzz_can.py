@@ -13,11 +13,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from testkit.robustness.targets import CanTarget
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.messages import COMMAND_SCALE, RAW_COMMAND, decode_raw_command
 from thruster_bus.transport import RxError
-
-from .targets import CanTarget
 
 CI = settings(
     derandomize=True,

@@ -9,15 +9,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.mission import MAX_MISSION_ITEMS, WPL_HEADER
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.signing import read_key_file
 from autopilot.params_store import ParamFileError, ParamStore
-
-from .inputs import mission_text, param_text
-from .targets import check_mission_text, check_param_text
+from testkit.mavlink_harness import Gcs, StandInVehicle, mavlink
+from testkit.robustness.inputs import mission_text, param_text
+from testkit.robustness.targets import check_mission_text, check_param_text
 
 CI = settings(
     derandomize=True,

@@ -10,10 +10,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from autopilot.mavlink.codec import Refusal
-from autopilot.mavlink.harness import Bench, mavlink
-
-from .inputs import random_message
-from .targets import MavlinkTarget, Violation, count_heartbeats, drain
+from testkit.mavlink_harness import Bench, mavlink
+from testkit.robustness.inputs import random_message
+from testkit.robustness.targets import MavlinkTarget, Violation, count_heartbeats, drain
 
 CI = settings(
     derandomize=True,

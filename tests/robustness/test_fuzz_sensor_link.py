@@ -19,11 +19,10 @@ from autopilot.control import PPATCGains
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig
-from sil_plant.loopback import Loopback
 from sil_plant.scenario import load_scenario
-
-from .inputs import SENSOR_IDS, MavlinkInputs, sensor_datagram
-from .targets import SensorLinkTarget, Violation
+from testkit.loopback import Loopback
+from testkit.robustness.inputs import SENSOR_IDS, MavlinkInputs, sensor_datagram
+from testkit.robustness.targets import SensorLinkTarget, Violation
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 
@@ -93,7 +92,7 @@ def test_datagrams_through_the_real_socket(junk, rng):
 
 
 def _flying(sensors: str) -> Loopback:
-    """The app and the plant in lockstep (sil_plant.loopback: the real sensor link over UDP), armed
+    """The app and the plant in lockstep (testkit.loopback: the real sensor link over UDP), armed
     in AUTO on the paper's spiral, as tests/test_sil_e2e.py sets them up."""
     sc = load_scenario(
         SCENARIOS / ("paper_abrupt.toml" if sensors == "perfect" else "default_usbl_outage.toml")

@@ -14,15 +14,14 @@ import pytest
 
 from autopilot.loop import read_record_log
 from autopilot.mavlink.codec import Refusal
-from autopilot.mavlink.harness import Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import MAX_PEERS, LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from sil_plant.scenario_file import load_suite_scenario
 from sil_plant.scenario_runner import format_result, run_scenario
+from testkit.mavlink_harness import Gcs, StandInVehicle, mavlink
+from testkit.robustness.procs import SPAWN, load_process
+from testkit.robustness.targets import count_heartbeats, drain
 from thruster_bus.bus import free_udp_port
-
-from .procs import SPAWN, load_process
-from .targets import count_heartbeats, drain
 
 LOOP_HZ = 400
 JUNK_PER_S = 1000

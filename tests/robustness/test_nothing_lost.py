@@ -14,13 +14,12 @@ from __future__ import annotations
 import pytest
 
 from autopilot.mavlink import storage
-from autopilot.mavlink.harness import StandInVehicle
 from autopilot.mavlink.mission import to_wpl
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.params_store import ParamStore
-
-from .procs import mission_versions, param_versions
-from .runs import (
+from testkit.mavlink_harness import StandInVehicle
+from testkit.robustness.procs import mission_versions, param_versions
+from testkit.robustness.runs import (
     BLOCK_ROWS,
     TLOG_BUFFER,
     can_log_kill,

@@ -20,16 +20,15 @@ from can.interfaces.udp_multicast.utils import pack_message
 
 from autopilot import params_store as P
 from autopilot.mavlink.codec import Refusal
-from autopilot.mavlink.harness import Bench, Gcs, StandInVehicle, mavlink
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.mission import MissionItem
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.modes import FlightMode
 from autopilot.sensor_link import SensorLinkConfig, SensorLinkReceiver
+from testkit.mavlink_harness import Bench, Gcs, StandInVehicle, mavlink
+from testkit.robustness.inputs import KEY, WRONG_KEY
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.commander import ThrusterCommander
-
-from .inputs import KEY, WRONG_KEY
 
 ROOT = Path(__file__).resolve().parents[2]
 ARM, SET_MODE = mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE

@@ -13,8 +13,7 @@ import time
 import pytest
 
 from autopilot.modes import FlightMode
-
-from .runs import DETECT_S, Sil, mavlink
+from testkit.robustness.runs import DETECT_S, Sil, mavlink
 
 
 @pytest.fixture(scope="module")

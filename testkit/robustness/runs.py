@@ -19,11 +19,11 @@ import can
 import numpy as np
 
 from autopilot.loop import read_record_log
-from autopilot.mavlink.harness import StandInVehicle
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.mission import from_wpl
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.params_store import ParamFileError, ParamStore
+from testkit.mavlink_harness import StandInVehicle
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.messages import NODE_STATUS, NodeStatus
 from thruster_bus.transport import Transport

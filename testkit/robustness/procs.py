@@ -229,7 +229,7 @@ def load_process(
     import random
     import socket
 
-    from autopilot.mavlink.harness import Gcs, mavlink
+    from testkit.mavlink_harness import Gcs, mavlink
 
     gcs = [Gcs(f"udpout:127.0.0.1:{port}", system=200 + k) for k in range(n_gcs)]
     junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

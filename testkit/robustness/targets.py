@@ -50,7 +50,6 @@ from autopilot.estimation import ImuSample, Measurement, NavFilter, PerfectState
 from autopilot.estimation.measurements import DepthSample, DvlSample, HeadingSample, UsblFix
 from autopilot.mavlink.codec import SIGNATURE_LEN, V2_HEADER
 from autopilot.mavlink.commands import CommandArgs
-from autopilot.mavlink.harness import StandInVehicle
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.mission import (
     MAX_MISSION_ITEMS,
@@ -69,6 +68,7 @@ from autopilot.sensor_link import SensorLinkConfig, SensorLinkReceiver
 from autopilot.vehicle.params import ThrusterSpec
 from sil_plant.escs import BankEscBackend
 from sil_plant.thrusters import ThrusterBank
+from testkit.mavlink_harness import StandInVehicle
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.esc_node import ESC_PARAMS, SimulatedEscs
 from thruster_bus.health import ThrusterHealth
