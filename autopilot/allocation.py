@@ -158,9 +158,10 @@ def _unique_directions(normals: np.ndarray) -> np.ndarray:
 class ThrustAllocator:
     """τ -> thruster commands for one frame (B0, 6 x n with at most 3 redundant columns) and one
     thruster class (limits). Weights (n, positive, default 1) are a standing preference; health
-    (per call) is each thruster's effectiveness, a column scaling of B0 (eq. 2). Layouts are cached per health vector (the 16 most recent) and
-    envelopes per set of working thrusters, so an ESC feed should send health in steps, not a
-    value that drifts every tick. One allocator per loop: allocate() reuses a scratch buffer.
+    (per call) is each thruster's effectiveness, a column scaling of B0 (eq. 2). Layouts are cached
+    per health vector (the 16 most recent) and envelopes per set of working thrusters, so an ESC
+    feed should send health in steps, not a value that drifts every tick. One allocator per loop:
+    allocate() reuses a scratch buffer.
     """
 
     def __init__(

@@ -406,7 +406,7 @@ class RecordLog:
         self.written_rows = 0
         header = {"dtype": self.dtype.descr, "meta": meta or {}}
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
+        self._file = open(self.path, "wb")  # noqa: SIM115 (open until close(); the writer thread owns it)
         self._file.write(json.dumps(header).encode() + _HEADER_END)
         self._file.flush()
         self._free: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()

@@ -155,7 +155,7 @@ class SilProcesses:
         self.procs: list[subprocess.Popen] = []
         try:
             for cmd, out in ((autopilot, self.paths.autopilot_console), (plant, self.paths.plant_console)):
-                f = open(out, "w", encoding="utf-8")
+                f = open(out, "w", encoding="utf-8")  # noqa: SIM115 (closed by stop())
                 self._consoles.append(f)
                 inherit = (plant_end.fileno(),) if cmd is plant and plant_end is not None else ()
                 self.procs.append(

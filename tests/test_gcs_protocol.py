@@ -168,7 +168,7 @@ def test_arm_refusal_shows_the_result_name_and_the_pre_arm_reason(vehicle_url) -
 
 def test_mode_start_and_disarm_through_the_library(station) -> None:
     gs, vt = station
-    with pytest.raises(Refused, match="MAV_RESULT_FAILED.*no mission stored"):
+    with pytest.raises(Refused, match=r"MAV_RESULT_FAILED.*no mission stored"):
         gs.commands.start_mission()
     gs.missions.upload(spiral_items(paper_spiral(20.0)))
     gs.commands.arm()

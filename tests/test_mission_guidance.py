@@ -5,6 +5,7 @@ each new leg by the app."""
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -117,7 +118,7 @@ def test_every_joint_is_c2_and_the_derivatives_are_the_derivatives(items) -> Non
         items, 10.0, START if items is MIXED else State6.at_rest(np.array([0.0, 3.0, 0.0, 0, 0, 0]))
     )
     assert isinstance(legs[-1].leg, HoldLeg)
-    for a, b in zip(legs[:-1], legs[1:]):
+    for a, b in pairwise(legs):
         assert a.t_end == pytest.approx(b.t_start)
         t = b.t_start
         if b.t_end == b.t_start:
@@ -209,7 +210,7 @@ def test_progress_reports_each_item_once_and_the_end() -> None:
             reached.append(p.reached)
     assert reached == [0, 2, 4, 5] and p.complete  # the NAV items, in order; DO_CHANGE_SPEED have no leg
     flown = [q for q in legs if q.t_end > q.t_start]  # a leg of no duration is passed in the same call
-    assert new_legs == 1 + sum(a.seq != b.seq for a, b in zip(flown, flown[1:]))  # a new item: a new leg
+    assert new_legs == 1 + sum(a.seq != b.seq for a, b in pairwise(flown))  # a new item: a new leg
 
 
 def test_quintic_meets_its_boundary_states_exactly() -> None:
@@ -287,8 +288,8 @@ def test_the_app_keeps_the_funnel_across_legs_that_join() -> None:
 @pytest.mark.parametrize("turns", [0.5, 1.0, 10.0])
 def test_a_dive_comes_to_rest_at_its_end_depth_never_past_it(turns: float) -> None:
     """The OBFN dives to a seabed target: the reference stops at the last item's end point (its
-    depth exactly, on the loiter circle about the item's centre) and never goes deeper; it decelerates within stop_accel; the item is reached
-    only once at rest there."""
+    depth exactly, on the loiter circle about the item's centre) and never goes deeper; it
+    decelerates within stop_accel; the item is reached only once at rest there."""
     items = paper_spiral_items(turns)
     end = np.array(items[-1].north_east_down_m())
     legs = build_plan(items, 0.0, State6.at_rest(np.array([0.0, 4.0, 0.0, 0.0, 0.0, 0.0])))

@@ -232,7 +232,7 @@ def test_update_before_reset_and_bad_input_are_refused() -> None:
     before = (ctrl.mu_hat, ctrl.rbf.weights.copy(), ctrl.funnel.rho0, ctrl.funnel.events_total)
     bad = VehicleState(0.0025, ref.eta_d.copy(), ref.eta_d_dot.copy())
     bad.eta[4] = np.inf  # arrays are mutable after validation: the controller re-checks
-    with pytest.raises(ValueError, match="state.eta"):
+    with pytest.raises(ValueError, match=r"state.eta"):
         ctrl.update(bad, ref, 0.0025)
     with pytest.raises(ValueError, match="dt"):
         ctrl.update(state, ref, 0.0)

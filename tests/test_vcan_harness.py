@@ -18,8 +18,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # vcan/ is the repository's tooling, not an installed package
 
-from vcan import image, run
-from vcan.report import GUEST_SETUP_FAILED, ReportError, Verdict, judge, parse_report
+from vcan import image, run  # noqa: E402
+from vcan.report import GUEST_SETUP_FAILED, ReportError, Verdict, judge, parse_report  # noqa: E402
 
 NONCE = "5f2a9c0e"
 

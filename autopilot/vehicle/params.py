@@ -23,8 +23,9 @@ Sources
   BlueROV2 Heavy whose vectored 6-DOF frame this layout scales up: 6.7 kgf forward (65.7 N) and
   5.05 kgf reverse (49.5 N) from the T200's published performance table. At 16 V (5.25 / 4.1 kgf)
   the pitch axis saturates on the paper's spiral: the current's Munk moment (Z_ẇ − X_u̇)·u_r·w_r
-  reaches ~40 N·m in gusts, and the campaign's saturation sweep (README) shows where it breaks. The 50 ms first-order spin-up constant is an
-  assumption (a propeller of that size reaches speed in tens of milliseconds); the paper's own
+  reaches ~40 N·m in gusts, and the campaign's saturation sweep (README) shows where it breaks.
+  The 50 ms first-order spin-up constant is an assumption (a propeller of that size reaches speed
+  in tens of milliseconds); the paper's own
   campaign treats thrust as instantaneous (time constant 0).
 """
 

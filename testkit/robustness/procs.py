@@ -33,8 +33,9 @@ def esc_process(
     wall clock, polled every millisecond. times[k] is when ESC k last received a command (the
     node's own stamp, which its 200 ms time-out counts from), times[N + k] when the time-out set
     its output to zero, times[2N + k] when the poll before that one began (the ESC's last chance
-    to stop earlier: it must lie before the time-out, or the stop came a poll late). With `rt_priority`, it runs under SCHED_FIFO if allowed (`obfn-plant
-    --rt-priority` does the same); `realtime` says whether it does."""
+    to stop earlier: it must lie before the time-out, or the stop came a poll late). With
+    `rt_priority`, it runs under SCHED_FIFO if allowed (`obfn-plant --rt-priority` does the same);
+    `realtime` says whether it does."""
     from autopilot.loop import set_realtime_priority
     from autopilot.vehicle.params import ThrusterSpec
     from sil_plant.escs import BankEscBackend

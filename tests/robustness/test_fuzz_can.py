@@ -82,7 +82,7 @@ def test_the_commander_refuses_a_command_it_cannot_send(bad, request):
     listener = can.Bus(interface="virtual", channel=request.node.name)
     commander = ThrusterCommander(bus, clock=lambda: 0.0)
     try:
-        with pytest.raises(ValueError, match="thruster commands|expected 8"):
+        with pytest.raises(ValueError, match=r"thruster commands|expected 8"):
             commander.send(bad)
         assert listener.recv(0.0) is None  # nothing reached the bus
     finally:
