@@ -12,6 +12,7 @@ import pytest
 
 from thruster_bus.bus import (
     FREE_PORT_LOW,
+    FREE_PORTS_ENV,
     MULTICAST_GROUP,
     RUN_PORT_RANGE,
     BusConfig,
@@ -100,6 +101,15 @@ def test_run_ports():
     assert all(RUN_PORT_RANGE[0] <= p <= RUN_PORT_RANGE[1] for p in (a, b))
     with pytest.raises(ValueError):
         port_for_run("")
+
+
+def test_free_ports_come_from_the_slice_the_environment_names(monkeypatch):
+    """OBFN_FREE_PORTS (each parallel test worker's own slice) bounds free_udp_port's draws."""
+    monkeypatch.setenv(FREE_PORTS_ENV, "21000-21010")
+    assert {free_udp_port() for _ in range(40)} <= set(range(21000, 21010))
+    monkeypatch.setenv(FREE_PORTS_ENV, "21000")
+    with pytest.raises(ValueError, match=FREE_PORTS_ENV):
+        free_udp_port()
 
 
 def test_multicast_bus_gets_a_large_receive_buffer_and_other_ports_are_not_heard():

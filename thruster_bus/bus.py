@@ -39,6 +39,7 @@ DEFAULT_UDP_PORT = 43113  # python-can's udp_multicast default, so stock tools h
 RUN_PORT_RANGE = (43200, 48999)  # where port_for_run() puts a SIL run
 FREE_PORT_LOW = 20000  # free_udp_port() looks in [FREE_PORT_LOW, the ephemeral range's start)
 FREE_PORT_TRIES = 64
+FREE_PORTS_ENV = "OBFN_FREE_PORTS"  # "LOW-HIGH": free_udp_port() draws from [LOW, HIGH) only
 DEFAULT_RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024  # ~1 s of a saturated bus; capped by net.core.rmem_max
 
 
@@ -152,14 +153,29 @@ def _ephemeral_ports() -> tuple[int, int]:
         return 32768, 60999
 
 
+def _free_port_range() -> tuple[int, int]:
+    """[low, high) for free_udp_port: FREE_PORT_LOW up to the kernel's ephemeral range, or the
+    slice that OBFN_FREE_PORTS="LOW-HIGH" names (the test suite gives each parallel worker its own,
+    inherited by the processes it starts, so that two runs never draw the same port)."""
+    low, high = FREE_PORT_LOW, min(_ephemeral_ports()[0], 65536)
+    named = os.environ.get(FREE_PORTS_ENV, "")
+    if named:
+        try:
+            a, b = (int(x) for x in named.split("-"))
+        except ValueError:
+            raise ValueError(f"{FREE_PORTS_ENV}={named!r}: expected LOW-HIGH") from None
+        low, high = max(a, 1024), min(b, high)
+    return low, high
+
+
 def free_udp_port() -> int:
     """A UDP port nobody on this host has bound now, for one SIL run: below the kernel's ephemeral
     range, so that no socket bound to port 0 meanwhile (a ground station, the other process's
     links) can be handed it before the run binds it. The kernel's own pick if none is found."""
-    low = min(_ephemeral_ports()[0], 65536)
+    low, high = _free_port_range()
     rng = random.SystemRandom()
-    for _ in range(FREE_PORT_TRIES if low > FREE_PORT_LOW else 0):
-        port = rng.randrange(FREE_PORT_LOW, low)
+    for _ in range(FREE_PORT_TRIES if high > low else 0):
+        port = rng.randrange(low, high)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
             try:
                 probe.bind(("127.0.0.1", port))
