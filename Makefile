@@ -1,13 +1,30 @@
 # The README's commands. Each target builds .venv and installs the project first.
-PYTHON ?= python3.11
+#
+# PYTHON: the first of $(PYTHON_CANDIDATES) on PATH that runs and is Python >= 3.11 (a pyenv shim
+# for a version that is not installed runs and fails, so each candidate is asked for its version);
+# `make PYTHON=/path/to/python3.x` picks one by hand (it is checked the same way).
+PYTHON_CANDIDATES := python3.13 python3.12 python3.11 python3
+PY_OK  = $(1) -c 'import sys; sys.exit(sys.version_info < (3, 11))' >/dev/null 2>&1
+PYTHON ?= $(firstword $(foreach p,$(PYTHON_CANDIDATES),$(shell $(call PY_OK,$(p)) && echo $(p))))
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo paper test bench clean
+# Test tiers (tests/conftest.py marks the tests; pyproject.toml declares the markers):
+#   test-fast  unit tests on simulated clocks: no SIL subprocess, no real-time wait, no long flight.
+#   test       the whole suite: the parallel part on two xdist workers (--dist loadgroup: the
+#              tests sharing a module-scoped fixture on one worker, the rest one by one), then the
+#              tests that need a quiet CPU (marker `realtime`) one at a time with nothing beside.
+PYTEST       := $(PY) -m pytest
+XDIST        ?= -n 2 --dist loadgroup
+DURATIONS    ?= --durations=25
+
+.PHONY: demo paper test test-fast lint bench clean
 
 $(STAMP): pyproject.toml
-	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
+	@test -n "$(PYTHON)" || { echo "make: no Python >= 3.11 found (tried $(PYTHON_CANDIDATES)); install one or run make PYTHON=/path/to/python3.11+" >&2; exit 1; }
+	@$(call PY_OK,$(PYTHON)) || { echo "make: PYTHON=$(PYTHON) is not a working Python >= 3.11" >&2; exit 1; }
+	@echo "make: using $(PYTHON) ($$($(PYTHON) -c 'import sys; print(sys.version.split()[0])'))"
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
@@ -20,7 +37,21 @@ paper: $(STAMP)
 	$(VENV)/bin/obfn-sil paper --case all --out out/paper
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PYTEST) -q $(XDIST) $(DURATIONS) -m "not realtime"
+	$(PYTEST) -q $(DURATIONS) -m realtime
+
+test-fast: $(STAMP)
+	$(PYTEST) -q $(XDIST) $(DURATIONS) -m "not slow and not sil and not realtime"
+
+# Lint: ruff (lint and format), the import contracts ([tool.importlinter]) and mypy on the
+# vehicle's core ([tool.mypy]). Every step runs; the target fails if any failed.
+lint: $(STAMP)
+	@rc=0; \
+	$(VENV)/bin/ruff check . || rc=1; \
+	$(VENV)/bin/ruff format --check . || rc=1; \
+	$(VENV)/bin/lint-imports || rc=1; \
+	$(VENV)/bin/mypy || rc=1; \
+	exit $$rc
 
 bench: $(STAMP)
 	$(PY) -m bench.run

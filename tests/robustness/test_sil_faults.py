@@ -16,10 +16,11 @@ from autopilot.modes import FlightMode
 from testkit.robustness.runs import DETECT_S, Sil, mavlink
 
 
-@pytest.fixture(scope="module")
-def sil(tmp_path_factory):
-    """Plant and autopilot in real time, default sensors at 200 Hz, armed in HOLD."""
-    s = Sil.start(tmp_path_factory.mktemp("sil-faults"))
+@pytest.fixture
+def sil(tmp_path):
+    """Plant and autopilot in real time, default sensors at 200 Hz, armed in HOLD: a SIL of the
+    test's own (one test's kill or restart is no other test's starting point)."""
+    s = Sil.start(tmp_path)
     try:
         assert s.arm(), f"never armed: {s.texts()}"
         s.listen(1.0)  # a second of flight in HOLD
@@ -54,10 +55,10 @@ def test_killing_the_plant_mid_run_the_autopilot_surfaces_and_says_so(sil):
 
 
 def test_a_restarted_plant_is_picked_up_again(sil):
-    if sil.plant is not None and sil.plant.poll() is None:  # run alone: kill it first
-        sil.plant.kill()
-        sil.plant.wait(10)
-        sil.listen(1.0)
+    assert sil.plant is not None
+    sil.plant.kill()
+    sil.plant.wait(10)
+    sil.listen(1.0)
     restarted = time.monotonic()
     sil.start_plant()
     cleared = sil.listen(
