@@ -682,7 +682,7 @@ def _fuzz_figures(
             "",
             "0",
             not r.violations,
-            "see targets.py for the invariants",
+            "see testkit/robustness/targets.py for the invariants",
         ),
     ]
 
