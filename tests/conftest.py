@@ -194,14 +194,15 @@ def _module_fixtures(item: pytest.Item) -> tuple[str, ...]:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     root = config.rootpath / "tests"
-    seen: set[str] = set()
+    modules: dict[str, object] = {}
     for item in items:
         try:
             module = item.path.relative_to(root).as_posix()
         except ValueError:
             continue
         name = item.originalname if isinstance(item, pytest.Function) else item.name
-        seen.update((module, f"{module}::{name}"))
+        if isinstance(item, pytest.Function):
+            modules[module] = item.module
         marks = MODULE_MARKS.get(module, ()) + TEST_MARKS.get(f"{module}::{name}", ())
         if EXPENSIVE_FIXTURES.intersection(getattr(item, "fixturenames", ())):
             marks += ("slow",)
@@ -215,7 +216,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         shared = _module_fixtures(item)
         if shared and "xdist_group" not in have:
             item.add_marker(pytest.mark.xdist_group(f"{module}:{'+'.join(shared)}"))
-    stale = [k for k in TEST_MARKS if k.split("::")[0] in seen and k not in seen]
+    stale = [
+        k
+        for k in TEST_MARKS
+        if k.split("::")[0] in modules and not hasattr(modules[k.split("::")[0]], k.split("::")[1])
+    ]
     stale += [k for k in MODULE_MARKS if not (root / k).exists()]
     if stale:  # a test renamed or moved: its tier would be lost without a word
         raise pytest.UsageError(f"tests/conftest.py marks tests that do not exist: {stale}")
