@@ -252,7 +252,9 @@ def _sample_ticks(run: Run) -> np.ndarray:
 def _correlation_time_s(series: np.ndarray) -> float:
     """1/e time of a series' autocorrelation [s] (an error that is exponentially correlated)."""
     e = series - series.mean()
-    c = np.correlate(e, e, "full")[e.size - 1 :]
+    n = e.size  # the linear autocorrelation at lags 0..n-1 (np.correlate's), through a zero-padded FFT
+    spectrum = np.fft.rfft(e, 1 << (2 * n - 1).bit_length())
+    c = np.fft.irfft(spectrum * np.conj(spectrum))[:n]
     below = np.nonzero(c < c[0] / math.e)[0]
     return (below[0] if below.size else e.size) * DT
 
