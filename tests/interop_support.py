@@ -16,9 +16,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from autopilot.mavlink.harness import Gcs, mavlink
 from autopilot.mavlink.mission import from_item_int
 from obfn_protocol.mission import MissionItem
+from testkit.mavlink_harness import Gcs, mavlink
 from thruster_bus.bus import free_udp_port
 
 START_TIMEOUT_S = 60.0  # the programs import a lot; the host is shared

@@ -64,7 +64,12 @@ def test_a_whole_trajectory_compiled_equals_the_same_code_run_as_python() -> Non
     for jit in ("0", "1"):
         env = dict(os.environ, NUMBA_DISABLE_JIT=jit)
         out = subprocess.run(
-            [sys.executable, "-c", _TRAJECTORY], env=env, capture_output=True, text=True, timeout=600, check=True
+            [sys.executable, "-c", _TRAJECTORY],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+            check=True,
         )
         runs[jit] = json.loads(out.stdout)
     assert runs["0"] == runs["1"]

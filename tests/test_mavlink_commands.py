@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 
 from autopilot.mavlink.command_handlers import INJECT_TIMEOUT_S
-from autopilot.mavlink.harness import Bench, StandInVehicle, mavlink
 from autopilot.mavlink.vehicle_api import FailureType
 from obfn_protocol import params as P
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.modes import FlightMode
+from testkit.mavlink_harness import Bench, StandInVehicle, mavlink
 
 ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 STATUSTEXT = mavlink.MAVLINK_MSG_ID_STATUSTEXT

@@ -39,10 +39,10 @@ from obfn_protocol.mission import to_wpl
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.record_log import read_record_log
 from sil_plant import campaign
-from sil_plant.loopback import Loopback
 from sil_plant.plant import Plant, PlantConfig
 from sil_plant.scenario import load_scenario
 from sil_plant.sensor_link import LinkSensor, SensorOutage
+from testkit.loopback import Loopback
 from thruster_bus.bus import free_udp_port
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"

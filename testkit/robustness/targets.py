@@ -56,7 +56,6 @@ from autopilot.estimation.measurements import (
 )
 from autopilot.mavlink.codec import SIGNATURE_LEN, V2_HEADER
 from autopilot.mavlink.commands import CommandArgs
-from autopilot.mavlink.harness import StandInVehicle
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.mission import from_item_float, from_item_int
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
@@ -70,6 +69,7 @@ from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import ParamFileError
 from sil_plant.escs import BankEscBackend
 from sil_plant.thrusters import ThrusterBank
+from testkit.mavlink_harness import StandInVehicle
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.esc_node import ESC_PARAMS, SimulatedEscs
 from thruster_bus.health import ThrusterHealth
