@@ -28,6 +28,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -c 'from autopilot.vehicle import kernels; kernels.warm()'  # eq. (1) compiled once, cached
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -61,6 +61,7 @@ from dataclasses import dataclass
 from enum import Enum
 from functools import lru_cache
 from itertools import combinations
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linprog
@@ -209,7 +210,7 @@ class ThrustAllocator:
         self._healthy = self._build(np.ones(n))
 
     @classmethod
-    def for_vehicle(cls, params: VehicleParams = DEFAULT_VEHICLE, **kwargs: object) -> ThrustAllocator:
+    def for_vehicle(cls, params: VehicleParams = DEFAULT_VEHICLE, **kwargs: Any) -> ThrustAllocator:
         return cls(allocation_matrix(params.frame), params.thruster, **kwargs)
 
     # ---------------------------------------------------------------- cached layout
@@ -329,9 +330,9 @@ class ThrustAllocator:
         ones = self._ones
         if L.rank == 0:  # every thruster removed: nothing to allocate
             zero = np.zeros(self.n)
-            scales = (0.0,) * len(ones)
+            none_kept = (0.0,) * len(ones)
             return AllocationResult(
-                zero, zero.copy(), np.zeros(6), bool(tau.any()), 0.0, AllocationStage.SCALED, scales, False
+                zero, zero.copy(), np.zeros(6), bool(tau.any()), 0.0, AllocationStage.SCALED, none_kept, False
             )
         f = L.P @ tau
         if f.max() <= self._hi and f.min() >= self._lo:

@@ -402,7 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
         msub,
         "spiral",
         "a descending spiral as standard items (uploads unless --out)",
-        f"{PROG} mission spiral --centre 0 2 --radius 2 --rate 0.1 --turn ccw --descent 0.5144 --end-depth 102.88 --entry-bearing 90",
+        f"{PROG} mission spiral --centre 0 2 --radius 2 --rate 0.1 --turn ccw --descent 0.5144 "
+        "--end-depth 102.88 --entry-bearing 90",
     )
     s.add_argument(
         "--paper",
@@ -541,14 +542,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(offline=offline_report)
     s = _sub(
         sub,
-        "can-decode",
-        "print a CAN log as DroneCAN transfers (thruster_bus.decode)",
-        f"{PROG} can-decode run/can.log",
-        add_help=False,
-    )
-    s.add_argument("rest", nargs=argparse.REMAINDER)
-    s = _sub(
-        sub,
         "mavlogdump",
         "pymavlink's mavlogdump.py on a tlog, with the OBFN dialect (ESC_INFO, ESC_STATUS, FUNNEL)",
         f"{PROG} mavlogdump run.tlog --types FUNNEL,ESC_STATUS",
@@ -605,10 +598,6 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
     argv = list(sys.argv[1:] if argv is None else argv)
     out, err = out or sys.stdout, err or sys.stderr
     parser = build_parser()
-    if "can-decode" in argv:  # its own arguments, passed through whole
-        from thruster_bus.decode import main as can_decode
-
-        return can_decode(argv[argv.index("can-decode") + 1 :])
     if "mavlogdump" in argv:  # pymavlink's mavlogdump.py with the OBFN dialect, arguments passed through
         from ground_tools.mavlogdump import main as mavlogdump
 

@@ -187,7 +187,7 @@ class TlogWriter:
             )
         self.path = Path(path)
         self.flush_interval_s = float(flush_interval_s)
-        self._file: BinaryIO = open(self.path, "wb")
+        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (open until close(); the flusher owns it)
         self.frames = 0
         self.flush_error: OSError | None = None  # a failed background flush, raised by write and close
         self._stop = threading.Event()

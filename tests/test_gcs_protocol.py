@@ -325,7 +325,7 @@ def test_every_command_shows_an_example_that_parses_and_the_exit_codes() -> None
         ("plot",),
     } <= set(commands)
     for path, p in commands.items():
-        if path in (("can-decode",), ("mavlogdump",)):  # passed through to their own parsers
+        if path == ("mavlogdump",):  # passed through to its own parser
             continue
         text = p.format_help()
         example = text.split("example:\n", 1)[1].splitlines()[0].strip()

@@ -106,7 +106,7 @@ def _live(bus: can.BusABC, count: int | None, timeout: float | None) -> Iterator
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="can-decode", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="obfn-can-decode", description=__doc__.split("\n")[0])
     parser.add_argument("log", nargs="?", help="a log python-can reads (.log, .asc, .blf, .csv, ...)")
     parser.add_argument("--live", action="store_true", help="decode the bus instead of a file")
     parser.add_argument("--count", type=int, default=None, help="live: stop after this many frames")
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             bus = open_bus(config_from_args(args))
         except (ValueError, can.CanError, OSError) as exc:
-            print(f"can-decode: cannot open the bus: {exc}", file=sys.stderr)
+            print(f"obfn-can-decode: cannot open the bus: {exc}", file=sys.stderr)
             return 2
         try:
             decode_frames(_live(bus, args.count, args.timeout), out, reassembler)
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             reader = can.LogReader(args.log)
         except (OSError, ValueError) as exc:
-            print(f"can-decode: cannot read {args.log}: {exc}", file=sys.stderr)
+            print(f"obfn-can-decode: cannot read {args.log}: {exc}", file=sys.stderr)
             return 2
         with reader:
             try:
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             except BrokenPipeError:  # `| head`
                 return 0
             except (ValueError, IndexError) as exc:  # a line cut short, e.g. by a killed recorder
-                print(f"can-decode: stopped at an unreadable line of {args.log}: {exc}", file=sys.stderr)
+                print(f"obfn-can-decode: stopped at an unreadable line of {args.log}: {exc}", file=sys.stderr)
                 status = 1
     errors = {k: v for k, v in reassembler.errors.as_dict().items() if v}
     if errors:

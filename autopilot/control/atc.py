@@ -26,6 +26,7 @@ from autopilot.control.types import (
     VehicleState,
     check_step,
     inputs_finite,
+    per_dof,
     tracking_error,
 )
 from autopilot.vehicle.model import VehicleModel
@@ -44,7 +45,7 @@ class ATC:
         self.gains = gains if gains is not None else AdaptiveGains()
         self._lam = np.array(self.gains.lam)
         self._k2 = np.array(self.gains.k2)
-        self.rbf = RbfNetwork(self.gains.rbf, self.gains.tau_w, self.gains.beta)
+        self.rbf = RbfNetwork(self.gains.rbf, per_dof("tau_w", self.gains.tau_w), self.gains.beta)
         self.mu_hat = self.gains.mu0
         self.engaged = False
         self._x = np.empty(12)

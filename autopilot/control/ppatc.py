@@ -94,6 +94,7 @@ from autopilot.control.types import (
     VehicleState,
     check_step,
     inputs_finite,
+    per_dof,
     tracking_error,
 )
 from autopilot.vehicle.model import VehicleModel
@@ -155,7 +156,7 @@ class PPATC:
         self._use_rbf = self.gains.use_rbf
         self._anti_windup = self._safe and self.gains.anti_windup
         self.funnel = Funnel(self.gains.funnel)
-        self.rbf = RbfNetwork(g.rbf, g.tau_w, g.beta)
+        self.rbf = RbfNetwork(g.rbf, per_dof("tau_w", g.tau_w), g.beta)
         self.mu_hat = g.mu0
         self._x = np.empty(12)  # RBF input [e; ė]
         self._zero6 = np.zeros(6)

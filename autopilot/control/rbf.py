@@ -81,8 +81,8 @@ class AdaptiveGains:
             raise ValueError(f"gain factor must be positive, got {factor!r}")
         return replace(
             self,
-            lam=tuple(factor * v for v in self.lam),
-            k2=tuple(factor * v for v in self.k2),
+            lam=tuple(factor * v for v in per_dof("lam", self.lam)),
+            k2=tuple(factor * v for v in per_dof("k2", self.k2)),
         )
 
 

@@ -148,7 +148,7 @@ class PerfectStateEstimator:
     def health(self) -> NavHealth:
         have = self._state is not None
         return NavHealth(
-            t=self._state.t if have else math.nan,
+            t=self._state.t if self._state is not None else math.nan,
             initialized=have,
             healthy=have,
             converged=have,

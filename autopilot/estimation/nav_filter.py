@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
@@ -147,7 +148,7 @@ class NavFilter:
         self._dvl = _Channel(SensorKind.DVL, _selection(LIN), np.eye(3) * p.dvl_noise_m_s**2, p, block=LIN)
         self._usbl = _Channel(SensorKind.USBL, _selection(POS), np.eye(3), p, block=POS)
         self._channels = (self._imu, self._heading, self._depth, self._dvl, self._usbl)
-        self._handlers: dict[type, Callable[[Measurement], Outcome]] = {
+        self._handlers: dict[type, Callable[[Any], Outcome]] = {  # keyed by the record's own type
             ImuSample: self.update_imu,
             HeadingSample: self.update_heading,
             DepthSample: self.update_depth,
@@ -458,7 +459,7 @@ class NavFilter:
             return False
         if min(P[0, 0], P[1, 1], P[2, 2], P[YAW, YAW]) < 0.0:
             return False  # a negative variance is a broken filter, not a confident one
-        for ch in self._channels:
+        for ch in self._channels:  # noqa: SIM110 (a loop: no generator object on the tick's path)
             if not ch.stats.ok:
                 return False
         return True

@@ -114,7 +114,7 @@ class ModelAidedEKF(ExtendedKalmanFilter):
         self.derivative(self.x, tau, self.xdot)
         self.refresh_jacobian(tau, len(_FD_COLUMNS))
 
-    def predict_x(self, u: np.ndarray = 0) -> None:
+    def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[assignment]  # filterpy's signature
         """x_k+1 = x_k + dt f(x_k, τ) (Euler), and F = I + dt ∂f/∂x, Q = diag(q²) dt for predict()."""
         self.derivative(self.x, u, self.xdot)
         self.refresh_jacobian(u, self._ncols)

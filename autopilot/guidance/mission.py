@@ -278,6 +278,7 @@ def build_plan(
     if moving and isinstance(legs[-1].leg, HelixLeg):  # still moving at the last item's end point
         legs[-1], stop_leg = _brake_into_end(legs[-1], config)
         legs.append(stop_leg)
+        assert isinstance(stop_leg.leg, Quintic)  # _brake_into_end's stop is a quintic to rest
         t, state = stop_leg.t_end, stop_leg.leg.end
     legs.append(PlannedLeg(HoldLeg(t, state.eta), -1, t, math.inf))
     return tuple(legs)

@@ -32,6 +32,7 @@ Sources
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import cast
 
 import numpy as np
 
@@ -154,7 +155,9 @@ class VehicleParams:
             rigid_body=replace(
                 rb,
                 mass_kg=float(rb.mass_kg * f[0]),
-                inertia_kg_m2=tuple(float(v) for v in np.multiply(rb.inertia_kg_m2, f[1:4])),
+                inertia_kg_m2=cast(
+                    tuple[float, float, float], tuple(float(v) for v in np.multiply(rb.inertia_kg_m2, f[1:4]))
+                ),
             ),
             hydrodynamics=Hydrodynamics(
                 added_mass=tuple(float(v) for v in np.multiply(hd.added_mass, f[4:10])),
