@@ -75,8 +75,11 @@ class Bus:
 class Estimator:
     """Reports `eta` at rest (zero velocity) with the covariance `cov`."""
 
-    aligns = False  # fed and read only (the Estimator interface), never aligned nor propagated
+    aligns = False  # fed and read only (the Estimator interface), never aligned
     initialized = True
+
+    def predict(self, t: float, tau: np.ndarray) -> None:
+        pass  # holds `eta` whatever the time
 
     def __init__(self, sigma: float = 0.0) -> None:
         self.eta = np.zeros(6)
