@@ -47,6 +47,7 @@ import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from enum import Enum
+from pathlib import Path
 
 import numpy as np
 
@@ -63,15 +64,24 @@ from autopilot.control import (
 from autopilot.control.actuator import MAX_DELAY_TICKS
 from autopilot.control.funnel import branch_bounds, performance
 from autopilot.control.types import tracking_error
-from autopilot.estimation import PerfectState, PerfectStateEstimator
+from autopilot.estimation import (
+    DEFAULT_SUITE_ESTIMATOR,
+    EstimatorKind,
+    PerfectState,
+    PerfectStateEstimator,
+    SensorFrontEnd,
+    SensorProcessing,
+    make_estimator,
+)
 from autopilot.guidance.helix import paper_spiral
-from autopilot.pipeline import FixedPath, Pipeline, ReferenceSource
+from autopilot.pipeline import ESTIMATED_STATE_LOOP, HEALTH_PERIOD_S, FixedPath, Pipeline, ReferenceSource
 from autopilot.vehicle.model import VehicleModel, kinematics
-from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
+from autopilot.vehicle.params import DEFAULT_VEHICLE, GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3, VehicleParams
 from ground_tools.run_record import RunRecord, RunRecorder
 from ground_tools.yardstick import DeclaredFunnel, Verdict, judge
+from sil_plant.measurement_records import RecordConverter
 from sil_plant.plant import Plant, PlantConfig
-from sil_plant.sensors import SensorMode, SensorSuiteConfig
+from sil_plant.sensors import ATMOSPHERE_PA, SensorMode, SensorSuiteConfig
 from sil_plant.thrusters import FaultKind, ThrusterFault
 
 DEFAULT_LOOP_RATE_HZ = 400.0  # see autopilot/control/ppatc.py: 2.6x the paper gain's ZOH limit
@@ -93,7 +103,10 @@ LOOPS = {
     "ideal": Loop("ideal", 0.0, 0),  # the paper's: τ = B0 u, exact state without delay
     "realistic": Loop("realistic", PLANT_DEFAULT_LAG_S, 1),  # the plant's lag, one tick of delay
 }
-SENSOR_MODES = ("perfect",)  # "default" (noisy sensors + NavFilter) is not wired in process yet
+SENSOR_MODES = ("perfect", "default")  # default: the plant's sensor suite through the NavFilter
+# The default suite's world: its sensors (SensorSuiteConfig of the scenario's [sensors] table), its
+# outage left out, as bench/default_sensors_abrupt.toml flies it
+DEFAULT_SENSOR_WORLD = Path(__file__).resolve().parent.parent / "scenarios" / "default_usbl_outage.toml"
 ABLATIONS = {"robust": "PPATC-no-robust", "rbf": "PPATC-no-rbf"}
 
 
@@ -112,7 +125,8 @@ class RunSpec:
     ablate: None, "robust" (PPATC without its robust term) or "rbf" (without its RBF network).
     rho_inf: None (FunnelSpec's default) or ρ∞ for all six DOFs (m and rad), or six values: the
       funnel PPATC flies and the declared one every controller is judged on.
-    sensors: "perfect" (the only mode in process today).
+    sensors: "perfect" (the exact state) or "default" (the plant's default sensor suite through the
+      vehicle's navigation filter; `make_pipeline`, `fly`).
     pid_tuning: "stock" (PIDGains()) or "matched" (PIDGains.bandwidth_matched).
     stop_on_violation: end the run at the first sample outside the declared funnel or the first
       re-arm (the feasibility sweep needs only held / not held).
@@ -157,9 +171,10 @@ class RunSpec:
             if values.shape not in ((1,), (6,)) or not np.all(np.isfinite(values)) or values.min() <= 0:
                 raise ValueError(f"rho_inf must be None or one positive number or six, got {self.rho_inf!r}")
         if self.sensors not in SENSOR_MODES:
+            raise ValueError(f"sensors must be one of {SENSOR_MODES}, got {self.sensors!r}")
+        if self.sensors == "default" and self.delay_ticks != 0:
             raise ValueError(
-                f"sensors must be one of {SENSOR_MODES} in process (the noisy sensors and "
-                f"the navigation filter are not wired into the campaign), got {self.sensors!r}"
+                "delay_ticks must be 0 with the default sensors: the estimate's age is the sensors' own"
             )
         if self.pid_tuning not in ("stock", "matched"):
             raise ValueError(f"pid_tuning must be 'stock' or 'matched', got {self.pid_tuning!r}")
@@ -217,8 +232,10 @@ def vehicle_for(spec: RunSpec) -> VehicleParams:
 
 def funnel_for(spec: RunSpec) -> FunnelSpec:
     """FunnelSpec's defaults with the spec's ρ∞, if it sets one (ρ0_min raised to 2 ρ∞ where it
-    would not exceed it, as eq. 5 needs)."""
+    would not exceed it, as eq. 5 needs); δ = 1 with the default sensors."""
     base = PPATCGains().funnel
+    if spec.sensors == "default":  # the navigation's error has either sign: δ = 1
+        base = replace(base, delta=(1.0,) * 6)
     if spec.rho_inf is None:
         return base
     rho_inf = np.broadcast_to(np.asarray(spec.rho_inf, dtype=float), (6,))
@@ -233,7 +250,7 @@ def gains_for(spec: RunSpec) -> PPATCGains | PIDGains:
     gains = PPATCGains()
     if spec.case is PaperCase.LOW_GAIN:
         gains = replace(gains, adaptive=gains.adaptive.scaled(0.5))
-    if spec.rho_inf is not None:
+    if spec.rho_inf is not None or spec.sensors == "default":
         gains = replace(gains, funnel=funnel_for(spec))
     if spec.controller is ControllerKind.PID:
         if spec.pid_tuning == "matched":
@@ -254,24 +271,66 @@ def loop_spec(spec: RunSpec) -> LoopSpec:
     return LoopSpec(actuator_lag_s=float(spec.lag_s), state_delay_ticks=int(spec.delay_ticks))
 
 
-def make_pipeline(spec: RunSpec, vehicle: VehicleParams, plan: ReferenceSource) -> Pipeline:
-    """The vehicle's pipeline (autopilot/pipeline.py) as the campaign flies it: the exact state
-    (`PerfectStateEstimator`), the spec's controller, gains and loop, the allocator without ESC
-    health (faults are the controller's, as in the paper), engaged at the first tick on `plan`."""
+def make_pipeline(
+    spec: RunSpec, vehicle: VehicleParams, plan: ReferenceSource, front_end: SensorFrontEnd | None = None
+) -> Pipeline:
+    """The vehicle's pipeline (autopilot/pipeline.py) as the campaign flies it: the spec's
+    controller, gains and loop, the allocator without ESC health (faults are the controller's, as in
+    the paper), engaged at the first tick with an estimate on `plan`. Perfect sensors: the exact
+    state (`PerfectStateEstimator`). Default sensors: the vehicle's navigation filter
+    (`make_estimator(NAV_FILTER)` with `front_end`, DEFAULT_SUITE_ESTIMATOR, restarted on a failure
+    as the app does), the controller told the vehicle's ESTIMATED_STATE_LOOP (its command delay,
+    bounded lag compensation and λ floor) with the spec's thruster lag, and the funnel sized from
+    the filter's σ by the pipeline (provisional until the navigation settles, then declared)."""
     gains = gains_for(spec)
-    controller = make_controller(spec.controller, VehicleModel(vehicle), gains, loop_spec(spec))
     requested = gains.funnel if isinstance(gains, PPATCGains) else FunnelSpec()
-    pipeline = Pipeline(
-        PerfectStateEstimator(),
-        controller,
-        ThrustAllocator.for_vehicle(vehicle),
-        1.0 / spec.loop_rate_hz,
-        requested,
-        perfect_state=True,
-    )
+    if spec.sensors == "perfect":
+        controller = make_controller(spec.controller, VehicleModel(vehicle), gains, loop_spec(spec))
+        pipeline = Pipeline(
+            PerfectStateEstimator(),
+            controller,
+            ThrustAllocator.for_vehicle(vehicle),
+            1.0 / spec.loop_rate_hz,
+            requested,
+            perfect_state=True,
+        )
+    else:
+        fe = front_end if front_end is not None else SensorFrontEnd()
+        loop = replace(ESTIMATED_STATE_LOOP, actuator_lag_s=float(spec.lag_s))
+        controller = make_controller(spec.controller, VehicleModel(vehicle), gains, loop)
+
+        def estimator():
+            return make_estimator(EstimatorKind.NAV_FILTER, DEFAULT_SUITE_ESTIMATOR, vehicle, fe)
+
+        pipeline = Pipeline(
+            estimator(),
+            controller,
+            ThrustAllocator.for_vehicle(vehicle),
+            1.0 / spec.loop_rate_hz,
+            requested,
+            restart_estimator=estimator,
+        )
     pipeline.fly(plan)
     pipeline.request_engage()
     return pipeline
+
+
+def sensor_config(spec: RunSpec) -> SensorSuiteConfig:
+    """The plant's sensor suite: perfect, or the default world's (DEFAULT_SENSOR_WORLD)."""
+    if spec.sensors == "perfect":
+        return SensorSuiteConfig(mode=SensorMode.PERFECT)
+    from sil_plant.scenario import load_scenario  # the scenario module imports the plant's world
+
+    return load_scenario(DEFAULT_SENSOR_WORLD).plant.sensors
+
+
+def calibrated_front_end(plant: Plant) -> SensorFrontEnd:
+    """The estimator's front end with the surface pressure the vehicle's boot calibration measures
+    (the standard atmosphere plus the pressure sensor's per-run offset; the SIL's vehicle boots at
+    the surface and takes it over 1 s, `--surface-calibration`): the campaign's vehicle starts on its
+    glide at depth, where no calibration can be flown."""
+    offset_pa = plant.sensors.depth.offset * SEA_WATER_DENSITY_KG_M3 * GRAVITY_M_S2
+    return SensorFrontEnd(SensorProcessing(surface_pressure_pa=ATMOSPHERE_PA + offset_pa))
 
 
 def initial_state(ref: Reference) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -288,10 +347,25 @@ def observer_funnel(spec: FunnelSpec, e0: np.ndarray) -> tuple[np.ndarray, np.nd
     return rho0, a, b
 
 
+NAV_ENGAGE_S = 15.0  # default sensors: the declared funnel engages here (bench/default_sensors_abrupt.toml)
+
+
 def declared_funnel(spec: RunSpec) -> DeclaredFunnel:
     """The funnel the run is judged on, from the spec alone, before the run: FunnelSpec's k, δ and
-    ρ∞ (or the spec's), ρ0 = max(|e0|/z_engage, ρ0_min) from the fixed initial offset, t_e = 0."""
+    ρ∞ (or the spec's), ρ0 = max(|e0|/z_engage, ρ0_min) from the fixed initial offset, t_e = 0.
+    Default sensors: ρ∞ the spec's (ask for what the navigation can hold: the pipeline flies at
+    least 3σ of the filter), δ = 1 (the navigation's error has either sign), engaged at NAV_ENGAGE_S
+    with ρ0 = 3ρ∞ (the pipeline's ρ0_min for a funnel sized from σ), as the bench declares it."""
     funnel = funnel_for(spec)
+    if spec.sensors == "default":
+        rho_inf = np.asarray(funnel.rho_inf)
+        return DeclaredFunnel(
+            rho0=tuple(3.0 * rho_inf),
+            k=funnel.k,
+            rho_inf=funnel.rho_inf,
+            delta=funnel.delta,
+            engaged_at_s=NAV_ENGAGE_S,
+        )
     ref0 = paper_spiral().reference(0.0)
     eta0, _ = initial_state(ref0)
     e0 = tracking_error(np.asarray(eta0), ref0.eta_d)
@@ -308,6 +382,24 @@ def convergence_time(spec: FunnelSpec, rho0: np.ndarray) -> float:
 
 
 @dataclass(frozen=True)
+class NavTrace:
+    """Default sensors: the navigation filter's estimate against the truth at the loop rate (NaN
+    before the filter aligned): error η̂ − η (angles wrapped), η̇'s, and the filter's σ of both."""
+
+    t: np.ndarray  # (n,)
+    error: np.ndarray  # (n, 6)
+    sigma: np.ndarray  # (n, 12) of η and η̇
+    cov_xy: np.ndarray  # (n, 2, 2) the filter's covariance of (x, y)
+    rate_error: np.ndarray  # (n, 6) η̇ estimate − truth
+
+    def nees_xy(self) -> np.ndarray:
+        """The 2-dof NEES of the horizontal position, (n,)."""
+        e = self.error[:, :2]
+        inv = np.linalg.inv(np.where(np.isfinite(self.cov_xy), self.cov_xy, np.eye(2)))
+        return np.where(np.isfinite(e).all(axis=1), np.einsum("ni,nij,nj->n", e, inv, e), np.nan)
+
+
+@dataclass(frozen=True)
 class Flight:
     """One run: its record, its verdict on the declared funnel and PPATC's re-arm times (s)."""
 
@@ -316,6 +408,7 @@ class Flight:
     verdict: Verdict
     rearm_times: tuple[float, ...]
     stopped_early: bool = False
+    nav: NavTrace | None = None  # default sensors only
 
     def as_json(self) -> dict:
         """The yardstick's interface fields and what was flown."""
@@ -333,24 +426,31 @@ class Flight:
 
 
 def fly(spec: RunSpec) -> Flight:
-    """One closed-loop run of the paper's spiral, judged on its declared funnel."""
+    """One closed-loop run of the paper's spiral, judged on its declared funnel. Perfect sensors:
+    the exact state (delayed by the spec's ticks). Default sensors: the plant's suite, its records
+    made measurements (`RecordConverter`) for the vehicle's pipeline and navigation filter, whose
+    σ is sampled and whose funnel is declared at the app's health rate (HEALTH_PERIOD_S)."""
     helix = paper_spiral()
     ref0 = helix.reference(0.0)
     eta0, nu0 = initial_state(ref0)
     vehicle = vehicle_for(spec)
     fault = case_fault(spec.case)
+    sensors = sensor_config(spec)
     plant = Plant(
         PlantConfig(
             seed=spec.seed,
             eta0=eta0,
             nu0=nu0,
-            sensors=SensorSuiteConfig(mode=SensorMode.PERFECT),
+            sensors=sensors,
             thruster_time_constant_s=float(spec.lag_s),
             faults=((FAULTED_THRUSTER, fault),),
             vehicle=vehicle,
         )
     )
-    pipeline = make_pipeline(spec, vehicle, FixedPath(helix.reference))
+    default = spec.sensors == "default"
+    front_end = calibrated_front_end(plant) if default else None
+    pipeline = make_pipeline(spec, vehicle, FixedPath(helix.reference), front_end)
+    converter = RecordConverter(sensors) if default else None
     declared = declared_funnel(spec)  # written down before the first tick
     e0 = tracking_error(np.asarray(eta0), ref0.eta_d)
     lower_f, upper_f = branch_bounds(np.asarray(declared.delta), e0)  # eq. (6): a ρ < e < b ρ
@@ -363,38 +463,62 @@ def fly(spec: RunSpec) -> Flight:
     d = int(spec.delay_ticks)
     ring_eta = np.empty((d + 1, 6))  # the states in flight: slot i % (d + 1) holds tick i's
     ring_eta_dot = np.empty((d + 1, 6))
+    nav_err = np.full((n, 6), np.nan) if default else None
+    nav_sig = np.full((n, 12), np.nan) if default else None
+    nav_cov = np.full((n, 2, 2), np.nan) if default else None
+    nav_rate = np.full((n, 6), np.nan) if default else None
+    next_health = 0.0
     rearms: list[float] = []
     events_seen = 0
     stopped = False
     for i in range(n):
         t = i * dt
         truth = plant.truth()
-        if i == 0:  # ticks −d..−1: the node on its glide before engagement, η0 − k T η̇0
-            for back in range(1, d + 1):
-                ring_eta[-back % (d + 1)] = truth.eta - (back * dt) * truth.eta_dot
-                ring_eta_dot[-back % (d + 1)] = truth.eta_dot
-        ring_eta[i % (d + 1)] = truth.eta
-        ring_eta_dot[i % (d + 1)] = truth.eta_dot
-        seen = (i - d) % (d + 1)  # tick i − d's slot
-        out = pipeline.step((PerfectState(t, ring_eta[seen], ring_eta_dot[seen]),), t)
+        if default:
+            out = pipeline.step(converter.convert(t, plant.sensor_frame()), t)
+            est = out.estimate
+            if est is not None:
+                err = est.eta - truth.eta
+                err[3:] = (err[3:] + math.pi) % (2.0 * math.pi) - math.pi
+                nav_err[i] = err
+                nav_sig[i] = np.sqrt(np.maximum(np.diag(est.covariance), 0.0))
+                nav_cov[i] = est.covariance[:2, :2]
+                nav_rate[i] = est.eta_dot - truth.eta_dot
+            if t >= next_health - 1e-9:
+                next_health = t + HEALTH_PERIOD_S
+                pipeline.sample_sigma()
+                pipeline.check_declaration(True)
+        else:
+            if i == 0:  # ticks −d..−1: the node on its glide before engagement, η0 − k T η̇0
+                for back in range(1, d + 1):
+                    ring_eta[-back % (d + 1)] = truth.eta - (back * dt) * truth.eta_dot
+                    ring_eta_dot[-back % (d + 1)] = truth.eta_dot
+            ring_eta[i % (d + 1)] = truth.eta
+            ring_eta_dot[i % (d + 1)] = truth.eta_dot
+            seen = (i - d) % (d + 1)  # tick i − d's slot
+            out = pipeline.step((PerfectState(t, ring_eta[seen], ring_eta_dot[seen]),), t)
         if out.funnel_events > events_seen:
             rearms.extend([t] * (out.funnel_events - events_seen))
             events_seen = out.funnel_events
         plant.set_commands(out.u)
         ref = out.reference
-        rho = performance(t, rho0, rho_inf, k)[0]
+        rho = performance(max(t - declared.engaged_at_s, 0.0), rho0, rho_inf, k)[0]
         lo, hi = lower_f * rho, upper_f * rho
         rec.add(t, truth.eta, ref.eta_d, hi, lo, truth.tau, truth.thrust_N, out.u, out.mu_hat)
-        if spec.stop_on_violation:
+        if spec.stop_on_violation and t >= declared.engaged_at_s:
             e = tracking_error(truth.eta, ref.eta_d)
-            if rearms or not (np.all(e > lo) and np.all(e < hi)):
+            if [r for r in rearms if r >= declared.engaged_at_s] or not (np.all(e > lo) and np.all(e < hi)):
                 stopped = i + 1 < n
                 break
         if i + 1 < n:
             plant.advance_to((i + 1) * dt)
     record = rec.finish(fault_onsets=((fault.onset_s, FAULTED_THRUSTER),))
     verdict = judge(record.t, record.error, declared, np.asarray(rearms))
-    return Flight(spec, record, verdict, tuple(rearms), stopped)
+    nav = None
+    if default:
+        m = record.t.size
+        nav = NavTrace(record.t, nav_err[:m], nav_sig[:m], nav_cov[:m], nav_rate[:m])
+    return Flight(spec, record, verdict, tuple(rearms), stopped, nav)
 
 
 def run(spec: RunSpec) -> RunRecord:

@@ -19,9 +19,13 @@ one factor is varied at a time around the realistic baseline (50 ms lag, 1 tick 
 perfect sensors, 400 Hz), and the ideal loop (no lag, no delay) is flown as well. A delay is in
 ticks of the loop it belongs to (1 tick is 2.5 ms at 400 Hz, 10 ms at 100 Hz).
 
-Sensors: only "perfect" is flown. The default (noisy) sensors need the navigation filter in the
-loop (sil_plant/sensors.py frames as autopilot.estimation Measurement records into NavFilter),
-which the in-process campaign does not wire yet; the point is listed as not run.
+Sensors: "perfect" is the exact state; "default" is the plant's default sensor suite through the
+vehicle's navigation filter and pipeline (sil_plant/campaign.py: `RecordConverter` → NavFilter →
+Pipeline with ESTIMATED_STATE_LOOP, the funnel sized from the filter's σ), flown with the
+baseline's 50 ms lag at 400 Hz and no added state delay (the estimate's age is the sensors' own).
+Its declared funnel engages at campaign.NAV_ENGAGE_S (15 s, once the filter has settled) with
+δ = 1 and ρ0 = 3ρ∞ (`campaign.declared_funnel`), and its ladder goes on past 50 (NAV_LADDER_MM):
+the filter's 3σ in x and y is about 85 mm.
 
 example:
   obfn-sil feasibility --out out/feasibility --duration 45 --workers 1
@@ -42,10 +46,9 @@ LADDER_MM = (1.0, 1.5, 2.0, 2.5, 3.5, 5.0, 7.0, 10.0, 15.0, 25.0, 50.0)
 LAGS_MS = (0.0, 25.0, 50.0, 100.0)
 DELAYS_TICKS = (0, 1, 2, 4)
 RATES_HZ = (100.0, 200.0, 400.0)
+NAV_LADDER_MM = (75.0, 100.0, 150.0, 250.0)  # default sensors: rungs past LADDER_MM
 SENSORS = ("perfect", "default")
-NOT_IN_PROCESS = {
-    "default": "the noisy sensors and the navigation filter are not wired into the in-process loop"
-}
+NOT_IN_PROCESS: dict[str, str] = {}  # sensor modes the in-process loop cannot fly (none now)
 
 
 @dataclass(frozen=True)
@@ -78,7 +81,12 @@ def points(lags_ms=LAGS_MS, delays=DELAYS_TICKS, sensors=SENSORS, rates=RATES_HZ
     out = [Point("ideal", 0.0, 0, "perfect", 400.0), BASELINE]
     out += [replace(BASELINE, factor="lag", lag_s=ms / 1e3) for ms in lags_ms]
     out += [replace(BASELINE, factor="delay", delay_ticks=d) for d in delays]
-    out += [replace(BASELINE, factor="sensors", sensors=s) for s in sensors]
+    out += [
+        replace(
+            BASELINE, factor="sensors", sensors=s, delay_ticks=0 if s == "default" else BASELINE.delay_ticks
+        )
+        for s in sensors
+    ]
     out += [replace(BASELINE, factor="rate", rate_hz=f) for f in rates]
     return out
 
@@ -126,6 +134,8 @@ def sweep(
 ) -> dict:
     """Every point's ladder; returns the feasibility document (see `main`)."""
     ladder = sorted(float(v) for v in ladder_mm)
+    if any(p.sensors == "default" for p in pts):
+        ladder = sorted(set(ladder) | {v for v in NAV_LADDER_MM if v > max(ladder)})
     unique: list[Point] = []  # loops to fly (the baseline recurs in every factor)
     for p in pts:
         if p.sensors in NOT_IN_PROCESS:
