@@ -24,8 +24,8 @@ vehicle's navigation filter and pipeline (sil_plant/campaign.py: `RecordConverte
 Pipeline with ESTIMATED_STATE_LOOP, the funnel sized from the filter's σ), flown with the
 baseline's 50 ms lag at 400 Hz and no added state delay (the estimate's age is the sensors' own).
 Its declared funnel engages at campaign.NAV_ENGAGE_S (15 s, once the filter has settled) with
-δ = 1 and ρ0 = 3ρ∞ (`campaign.declared_funnel`), and its ladder goes on past 50 (NAV_LADDER_MM):
-the filter's 3σ in x and y is about 85 mm.
+δ = 1 and ρ0 = 3ρ∞ (`campaign.declared_funnel`): a run that ends before then judges no sample and
+holds nothing. The ladder goes on past 50 mm for it (the filter's 3σ in x and y is about 0.1 m).
 
 example:
   obfn-sil feasibility --out out/feasibility --duration 45 --workers 1
@@ -42,11 +42,12 @@ from pathlib import Path
 from autopilot.control import ControllerKind
 from sil_plant.campaign import PLANT_DEFAULT_LAG_S, Flight, PaperCase, RunSpec, fly_many
 
-LADDER_MM = (1.0, 1.5, 2.0, 2.5, 3.5, 5.0, 7.0, 10.0, 15.0, 25.0, 50.0)
+# past 50: the default sensors' rungs (the filter's 3σ in x and y is about 90-120 mm); a loop that
+# holds a tighter rung never flies them
+LADDER_MM = (1.0, 1.5, 2.0, 2.5, 3.5, 5.0, 7.0, 10.0, 15.0, 25.0, 50.0, 75.0, 100.0, 150.0, 250.0)
 LAGS_MS = (0.0, 25.0, 50.0, 100.0)
 DELAYS_TICKS = (0, 1, 2, 4)
 RATES_HZ = (100.0, 200.0, 400.0)
-NAV_LADDER_MM = (75.0, 100.0, 150.0, 250.0)  # default sensors: rungs past LADDER_MM
 SENSORS = ("perfect", "default")
 NOT_IN_PROCESS: dict[str, str] = {}  # sensor modes the in-process loop cannot fly (none now)
 
@@ -118,6 +119,7 @@ def _rung_json(rung_mm: float, f: Flight) -> dict:
         "violations": v.violations,
         "rearms": v.rearms,
         "first_violation_s": v.first_violation_s,
+        "samples_judged": v.samples,
         "flown_to_s": float(f.record.t[-1]),
         "max_true_error_after_convergence": list(v.max_true_error_after_convergence),
     }
@@ -134,8 +136,6 @@ def sweep(
 ) -> dict:
     """Every point's ladder; returns the feasibility document (see `main`)."""
     ladder = sorted(float(v) for v in ladder_mm)
-    if any(p.sensors == "default" for p in pts):
-        ladder = sorted(set(ladder) | {v for v in NAV_LADDER_MM if v > max(ladder)})
     unique: list[Point] = []  # loops to fly (the baseline recurs in every factor)
     for p in pts:
         if p.sensors in NOT_IN_PROCESS:

@@ -27,7 +27,8 @@ A, P = PaperCase.ABRUPT, ControllerKind.PPATC
         (dict(ablate="mu"), "ablate"),
         (dict(rho_inf=0.0), "rho_inf"),
         (dict(rho_inf=(0.01, 0.02)), "rho_inf"),
-        (dict(sensors="default"), "sensors"),
+        (dict(sensors="noisy"), "sensors"),
+        (dict(sensors="default", delay_ticks=1), "delay_ticks"),
         (dict(pid_tuning="matched"), "PID tuning"),
     ],
 )

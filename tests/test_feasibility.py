@@ -70,7 +70,9 @@ def test_a_tiny_sweep_writes_its_json_and_figure_and_never_holds_a_violated_rung
             "not_run",
         } <= set(row)
         for rung in row["rungs"]:
-            assert rung["held"] == (rung["violations"] == 0 and rung["rearms"] == 0)
+            assert rung["held"] == (
+                rung["violations"] == 0 and rung["rearms"] == 0 and rung["samples_judged"] > 0
+            )
         held = [r["rho_inf_mm"] for r in row["rungs"] if r["held"]]
         assert row["tightest_held_mm"] == (min(held) if held else None)
     lost = rows[("delay", 20, "perfect")]
@@ -79,12 +81,17 @@ def test_a_tiny_sweep_writes_its_json_and_figure_and_never_holds_a_violated_rung
     assert rows[("delay", 0, "perfect")]["tightest_held_mm"] == 2.0
     slow = next(r for r in doc["points"] if r["factor"] == "lag" and r["thruster_lag_s"] == 1.0)
     assert [r["held"] for r in slow["rungs"]] == [False, True] and slow["tightest_held_mm"] == 50.0
-    assert rows[("sensors", 1, "default")]["not_run"] and rows[("sensors", 1, "default")]["rungs"] == []
+    # the default sensors fly in process now (the navigation filter in the loop), without added
+    # state delay; their funnel engages at 15 s, so a 2 s run judges nothing and holds no rung
+    nav = rows[("sensors", 0, "default")]
+    assert nav["not_run"] is None and [r["held"] for r in nav["rungs"]] == [False, False]
+    assert all(r["samples_judged"] == 0 and r["flown_to_s"] == 2.0 for r in nav["rungs"])
 
 
 class _Verdict:
     def __init__(self, violations: int, rearms: int) -> None:
         self.violations, self.rearms = violations, rearms
+        self.samples = 1
         self.held = violations == 0 and rearms == 0
         self.first_violation_s = None if self.held else 1.0
         self.max_true_error_after_convergence = (0.0,) * 6

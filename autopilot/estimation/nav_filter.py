@@ -126,6 +126,11 @@ class NavFilter:
         self._heading_bias_var = p.heading_bias_rad**2
         self.model = VehicleModel(vehicle)
         self._ekf = ModelAidedEKF(self.model, p)
+        # the thrusters' first-order spin-up lag T (ThrusterSpec.time_constant_s): the body force
+        # the model is driven by is the commanded τ through that lag, as the plant delivers it
+        self._thrust_lag_s = float(vehicle.thruster.time_constant_s)
+        self._tau_lagged = np.zeros(6)
+        self._tau_step = np.zeros(6)
         self._t = math.nan
         self._initialized = False
         self._A_open = np.eye(N_STATE)
@@ -180,6 +185,7 @@ class NavFilter:
         sig += [p.init_gyro_bias_rad_s] * 3 + [p.init_current_m_s] * 2 + [p.init_accel_bias_m_s2] * 3
         ekf.P = np.diag(np.square(sig))
         ekf.full_jacobian(np.zeros(6))
+        self._tau_lagged[:] = 0.0  # started at rest, thrusters idle
         self._A_open[:] = np.eye(N_STATE)
         self._history.clear()
         for ch in self._channels:
@@ -221,14 +227,33 @@ class NavFilter:
         ekf = self._ekf
         self._history.push(self._t, ekf.x, ekf.P, self._A_open)
         n = max(1, math.ceil(dt / self.params.max_step_s - 1e-9))
-        ekf.dt = dt / n
-        ekf.predict(u=tau)
+        ekf.dt = h = dt / n
+        ekf.predict(u=self._lagged(tau, h))
         self._A_open[:] = ekf.F
         for _ in range(n - 1):
-            ekf.predict(u=tau)
+            ekf.predict(u=self._lagged(tau, h))
             self._A_open = ekf.F @ self._A_open
         ekf.P = 0.5 * (ekf.P + ekf.P.T)  # the updates' P − K S Kᵀ drifts from symmetry by rounding
         self._t = float(t)
+
+    def _lagged(self, tau: np.ndarray, h: float) -> np.ndarray:
+        """The body force over the next h seconds with τ commanded and held: the mean of the
+        first-order lag's response over the step, τ + (τ_f − τ)(T/h)(1 − e^(−h/T)), τ_f then moved
+        on exactly. Without it the model's acceleration led the plant's by T: every change of
+        command (the controller answers the estimate's own noise at 400 Hz) became a velocity
+        error the filter's noise model did not hold (issue 16)."""
+        T = self._thrust_lag_s
+        if T <= 0.0:
+            return tau
+        a = math.exp(-h / T)
+        f = self._tau_lagged
+        np.subtract(f, tau, out=self._tau_step)
+        self._tau_step *= (T / h) * (1.0 - a)
+        self._tau_step += tau
+        f -= tau
+        f *= a
+        f += tau
+        return self._tau_step
 
     # ------------------------------------------------------------------------ measurements
     def feed(self, measurement: Measurement) -> Outcome:
@@ -334,9 +359,9 @@ class NavFilter:
         ekf = self._ekf
         if lag <= p.direct_max_lag_s:
             ch.hx[:] = ekf.x[ch.block]
-            if lag != 0.0:
+            if lag > 0.0:
                 ch.hx -= ekf.xdot[ch.block] * lag
-            return self._direct(ch, ch.hx, t_meas)
+            return self._direct(ch, ch.hx, t_meas, max(lag, 0.0))
         slot = self._history.find(t_meas, p.max_step_s)
         if slot < 0:
             ch.stats.out_of_window += 1
@@ -367,9 +392,21 @@ class NavFilter:
         self._A_open[b, :] = 0.0  # the new error is the measurement noise, independent of the past
         ch.stats.record_reset(t_meas)
 
-    def _direct(self, ch: _Channel, hx: np.ndarray, t_meas: float) -> Outcome:
+    def _direct(self, ch: _Channel, hx: np.ndarray, t_meas: float, lag: float = 0.0) -> Outcome:
         """Gated EKF update at the present state (K = P Hᵀ S⁻¹, P ← P − K S Kᵀ), with (I − KH)
-        folded into the tick's error transition for later delayed fusion."""
+        folded into the tick's error transition for later delayed fusion.
+
+        A selection sample `lag` seconds old is compared with the state moved back by the model,
+        x − ẋ·lag, which cannot move back the process noise that entered the state since the sample
+        was taken: by the filter's own model it is white with covariance diag(q²)·lag on the
+        channel's states, so that is added to the measurement's noise (R + diag(q²)_block · lag).
+        For the DVL's 0.1 s on surge and sway (q = linear_accel_noise 0.1 (m/s²)/√Hz) that is
+        (32 mm/s)² against the unit's (5 mm/s)²: fused as if 5 mm/s accurate about the present, the
+        velocity was 6x overconfident, its error (the current's gusts over the last 0.1 s) went into
+        the position unseen, and x/y read 1.3-1.7x their σ (issue 16). The inflation leaves out the
+        noise's correlation with the present error and the −lag·∂ẋ/∂x term of the alignment (both
+        second order in the lag against a 0.1 s gust correlation time); the IMU (no latency) and the
+        heading and depth (q·√lag ≪ their noise) are unaffected in effect."""
         ekf = self._ekf
         P = ekf.P
         if ch.block is None:
@@ -378,6 +415,8 @@ class NavFilter:
         else:
             PHt = P[:, ch.block]
             S = P[ch.block, ch.block] + ch.R
+            if lag > 0.0:
+                S = S + np.diag(ekf.qc2[ch.block] * lag)
         y = ch.z - hx
         if ch.wrap:
             y[0] = wrap_angle(y[0])

@@ -189,6 +189,13 @@ class EstimatorParams:
 #   z σ 3.1 mm against a 2.2 mm RMS error (issue 16, default_sensors_abrupt); with 0.02, 6.5 mm/s
 #   against 4.3 and 2.3 mm against 2.2 (max 3.2σ, 0.06 % of samples outside 3σ).
 # * current_walk 0.02 (m/s)/√s; dvl_noise_m_s 0.005 (the DVL1000 class's ping noise).
+# * accel_bias_walk 0.02 (m/s²)/√s: d must follow what the model misses as it changes, and the
+#   largest change is a thruster fault: the abrupt 50 % loss of T-1 moves the surge and sway force by
+#   7.8 N (commanded less delivered, measured on the spiral), 0.05 m/s² on 150 kg; followed within
+#   5 s at 1σ, that is 0.05/√5 ≈ 0.02 (m/s²)/√s. With 0.005 (a 100 s walk to that step) d lagged the
+#   model's surge error by 0.06-0.09 m/s²; the DVL, fused against the model's motion over its
+#   latency and the 125 ms between samples, then left a surge velocity bias of -10 mm/s (a(L + T/2))
+#   that went into x unseen (issue 16, seed 2: x 61 mm mean against σ 41); 0.02 halved it.
 DEFAULT_SUITE_ESTIMATOR = EstimatorParams(
     direct_max_lag_s=0.12,
     linear_accel_noise=0.1,
@@ -196,4 +203,5 @@ DEFAULT_SUITE_ESTIMATOR = EstimatorParams(
     angular_accel_noise=0.05,
     current_walk=0.02,
     dvl_noise_m_s=0.005,
+    accel_bias_walk=0.02,
 )

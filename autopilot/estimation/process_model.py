@@ -88,6 +88,7 @@ class ModelAidedEKF(ExtendedKalmanFilter):
             ]
         )
         self._qc2 = qc**2
+        self.qc2 = self._qc2  # the process noise's spectral density per state (read-only use)
         self.Fc[LIN, DACC] = np.eye(3)
         self.F = np.eye(N_STATE)
         self.Q = np.zeros((N_STATE, N_STATE))
