@@ -30,9 +30,11 @@ ROOT = Path(__file__).resolve().parents[1]
 SUITE = ROOT / "scenarios" / "suite"
 FLIGHT_S = 60.0  # the paper's spiral flown to 60 s (the campaign's duration)
 REALTIME_S = 30.0
-# The navigation filter's own steady σ on the spiral (median of its covariance over a 45 s
-# default-sensor flight; autopilot log column `sigma`; after the depth calibration fix), m and rad.
-NAV_SIGMA = (0.0278, 0.0267, 0.0023, 0.0044, 0.0046, 0.0090)
+# The navigation filter's own steady σ on the spiral (median of its covariance from 15 s over the
+# 60 s default-sensor flight, `obfn-sil run bench/default_sensors_abrupt.toml`; autopilot log column
+# `sigma`), m and rad; measured again after the filter was made consistent in x and y (issue 16: the
+# DVL's latency in its noise, the thrusters' lag in its model; it was 0.0278, 0.0267 in x, y).
+NAV_SIGMA = (0.0398, 0.0396, 0.0027, 0.0047, 0.0049, 0.0090)
 DEFAULT_SENSORS = Path(__file__).resolve().parent / "default_sensors_abrupt.toml"  # declares ρ∞ = 3 NAV_SIGMA
 FLOOR_S = 10.0
 
