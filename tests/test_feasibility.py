@@ -19,8 +19,16 @@ def test_the_points_vary_one_factor_at_a_time_around_the_baseline() -> None:
     assert {p.rate_hz for p in pts if p.factor == "rate"} == {100.0, 200.0, 400.0}
     for p in pts:
         if p.factor not in ("ideal", "baseline"):
-            changed = [p.lag_s != 0.05, p.delay_ticks != 1, p.sensors != "perfect", p.rate_hz != 400.0]
+            # the default sensors carry no added state delay: the estimate's age is the sensors' own
+            own_delay = 0 if p.sensors == "default" else 1
+            changed = [
+                p.lag_s != 0.05,
+                p.delay_ticks != own_delay,
+                p.sensors != "perfect",
+                p.rate_hz != 400.0,
+            ]
             assert sum(changed) <= 1
+    assert [p.delay_ticks for p in pts if p.sensors == "default"] == [0]
 
 
 def test_a_tiny_sweep_writes_its_json_and_figure_and_never_holds_a_violated_rung(tmp_path) -> None:
