@@ -355,9 +355,11 @@ def test_default_sensors_the_velocity_estimate_is_not_overconfident(default_run:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 16, not met: heave holds since rule (viii) (0 samples outside), but the navigation "
-    "filter's x, y error runs at 2-2.5 σ for tens of seconds (overconfident), so the true error leaves "
-    "the 3σ funnel in x and y (490 and 117 samples outside; control error under 13 mm)",
+    reason="issue 16, not met on this flight with its 30 s USBL outage: the funnel is sized at 12 s from "
+    "the σ then (x ρ∞ 96.5 mm = 3 x 32 mm) and the outage grows σ to 78 mm; after it the filter's x "
+    "error (83-115 mm, within 2.2 σ: the filter is consistent since the DVL lag and the thruster lag "
+    "are in it) puts the true error outside the funnel at 48.5-49.2 s (149 x samples; 0 in y and heave; "
+    "it was 490 x and 117 y with the overconfident filter)",
 )
 def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel(default_run: SilRun) -> None:
     """The funnel is sized from the filter's own σ (autopilot.app: ρ∞ = max(PPA_RHO_INF, 3σ) per
