@@ -653,3 +653,44 @@ def test_depth_measured_50_ms_before_it_arrives_gives_no_heave_bias_on_a_constan
     assert abs(mean) < min(5e-4, sigma / 4)
     lagged, _ = _descent_depth_error(stamp_at_arrival=True)
     assert lagged < -0.5 * DESCENT_W * DEPTH_LATENCY_S
+
+
+def test_a_dvl_sample_fused_late_carries_the_process_noise_of_its_lag() -> None:
+    """A DVL sample 0.1 s old is fused now against the model's motion over the lag, with the noise
+    the filter's own process model puts into the velocity since it was taken: R + diag(q²)·lag (the
+    suite's surge and sway q = 0.1 (m/s²)/√Hz: (32 mm/s)² against the ping's (5 mm/s)²)."""
+    from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR as p
+    from autopilot.estimation.process_model import LIN
+
+    lag = 0.1
+    nav = NavFilter(p)
+    nav.initialize(0.0, np.zeros(6))
+    for k in range(1, 101):
+        nav.predict(k * 0.01, np.zeros(6))
+    P = nav.covariance[LIN, LIN]
+    assert nav.feed(DvlSample(1.0 - lag, np.zeros(3))) is Outcome.ACCEPTED
+    q2 = np.array([p.linear_accel_noise, p.linear_accel_noise, p.heave_accel_noise]) ** 2
+    R = np.diag(p.dvl_noise_m_s**2 + q2 * lag)
+    expected = P - P @ np.linalg.solve(P + R, P)
+    assert np.allclose(nav.covariance[LIN, LIN], expected, rtol=1e-9, atol=1e-15)
+    fresh = NavFilter(p)
+    fresh.initialize(0.0, np.zeros(6))
+    for k in range(1, 101):
+        fresh.predict(k * 0.01, np.zeros(6))
+    fresh.feed(DvlSample(1.0, np.zeros(3)))  # on time: the ping's noise alone
+    assert nav.covariance[6, 6] > 10.0 * fresh.covariance[6, 6]
+
+
+def test_the_model_is_driven_by_the_command_through_the_thrusters_lag() -> None:
+    """From rest, a surge force held for one time constant T: the filter's predicted surge speed
+    is the lagged force's, ∫(1 − e^(−s/T)) ds = T/e, i.e. 1/e of an instantaneous thrust's (the
+    drag at a few mm/s is negligible)."""
+    speeds = []
+    for lag in (DEFAULT_VEHICLE.thruster.time_constant_s, 0.0):
+        vehicle = replace(DEFAULT_VEHICLE, thruster=replace(DEFAULT_VEHICLE.thruster, time_constant_s=lag))
+        nav = NavFilter(PARAMS, vehicle)
+        nav.initialize(0.0, np.zeros(6))
+        for k in range(1, 21):
+            nav.predict(k * 0.0025, np.array([100.0, 0, 0, 0, 0, 0]))
+        speeds.append(nav.state[6])
+    assert speeds[1] > 0 and speeds[0] / speeds[1] == pytest.approx(math.exp(-1.0), rel=0.01)
