@@ -7,9 +7,12 @@ Measurements (each at its own rate, time-stamped):
     IMU      z = [ω + b_g;  ν̇₁ + ω×v − Rᵀ g e₃]: gyro, and the accelerometer read as gravity in
              the body frame (roll, pitch) after removing the model's acceleration ν̇₁ = eq. (1) + d
              (the eq. (1) part taken as known, its remaining error in R). IMU at the body origin.
+The model is driven by the commanded τ through the thrusters' first-order lag (`_lagged`, the
+vehicle's ThrusterSpec.time_constant_s), as the plant delivers it.
     heading  z = ψ (residual wrapped to ±π);  depth z = z;  DVL z = [u, v, w];  USBL z = [x, y, z].
 A measurement up to `direct_max_lag_s` old is fused now with its prediction aligned to first
-order (h(x) − H ẋ·lag); older ones (the USBL) are fused exactly against the stored state at their
+order (h(x) − H ẋ·lag) and its noise raised by the process noise of the lag (R + diag(q²)·lag,
+`_direct`); older ones (the USBL) are fused exactly against the stored state at their
 measurement time (`delay_line`). Every innovation passes a chi-square gate first.
 """
 
