@@ -9,7 +9,8 @@ Sensor defaults are realistic classes, not a particular unit's datasheet:
 
 Process noise is continuous white noise, given as the standard deviation of its spectral density
 (unit per √s): the filter adds Q = diag(q²)·dt each step. Slow model error (the plant's parameters
-are 20 % off, thruster lag) is not process noise here but the filter's acceleration-bias state d;
+are 20 % off, a thruster fault; the thrusters' lag is modelled in the drive) is not process noise
+here but the filter's acceleration-bias state d;
 `linear_accel_noise` (surge, sway), `heave_accel_noise` and `angular_accel_noise` are the fast,
 unpredictable part (turbulence, the unsteady current). The defaults (0.02 (m/s²)/√Hz, 0.01
 (rad/s²)/√Hz) suit a steady current; the Gauss–Markov current of eq. (31) (μ = 3, unit white noise)

@@ -10,7 +10,8 @@ State (20):  x = [η (6); ν (6); b_g (3); v_c (2); d (3)]
                             ground velocity against the model's water velocity makes it observable)
     d                       body-frame linear acceleration the nominal model misses [m/s²], a
                             random walk: model error (the plant's parameters are 20 % off),
-                            thruster lag. It is slow, so white process noise alone would be too
+                            a thruster fault (the thrusters' lag is in the drive,
+                            NavFilter._lagged). It is slow, so white process noise alone would be too
                             loose at DVL rate and too tight over seconds; as a state the DVL sees it.
 Process model (model-aided navigation, Hegrenæs & Hallingstad 2011):
     η̇ = J(η)ν (Fossen 2011, eq. 2.40),  ν̇ = eq. (1) with ν_r = ν − [Rᵀ(v_N, v_E, 0); 0], + [d; 0],
