@@ -1,5 +1,6 @@
 """The paper's simulation campaign, in process (issues 3 and 16): plant, controller, allocator,
-perfect sensors, no network, at the autopilot's loop rate.
+perfect sensors (or the default suite through the navigation filter, `RunSpec.sensors`), no
+network, at the autopilot's loop rate.
 
 Cases ("Numerical simulations and comparisons"): the paper's spiral with the Gauss–Markov current
 of eq. (31), 20 % model error, and a fault on thruster T-1:
