@@ -1,0 +1,922 @@
+"""The batched kernel (issue 18, item 1): B vehicles stepped at once, perfect sensors.
+
+One tick for every vehicle b = 0..B−1, exactly what `sil_plant.campaign.fly` does for one:
+
+  the truth of tick i (η, η̇ = J(η)ν) → the state ring of the loop's delay (the controller sees
+  tick i − d, ticks before 0 extrapolated back along the glide) → PPATC (ZOH-safe form, rules
+  (i)-(vii) of autopilot/control/ppatc.py: funnel eqs. 5-15 with edge re-arms, RBF eqs. 16-21,
+  μ̂ of eq. 22 projected, the lag compensator (L1)-(L2), κ of (L3), the state's age predicted,
+  conditional integration) → the allocator (autopilot/allocation.py: the healthy layout's weighted
+  pseudo-inverse; where a thruster limit is hit, the priority-group scaling on the attainable
+  set's facets and the least-norm null-space candidate, all vectorised over the saturated
+  vehicles) → the plant over [t_i, t_i+1] (RK4 of eq. 1 at 1 kHz with the remainder step, the
+  thrusters' exact first-order lag and step mean, faults eqs. 32/33, OFF, intermittent, the
+  Gauss–Markov current of eq. 31 stepped exactly after each RK4 step).
+
+Per vehicle: its own seed (SeedSequence(seed).spawn(3), as `Plant`: model error, current, sensors),
+its own truth parameters, current realisation, fault and reference (a `Helix`). Nothing couples
+vehicles: every operation is elementwise along the vehicle axis or a per-vehicle contraction, and
+each current draws from that vehicle's own generator (tests/test_fleet_kernel.py perturbs one
+vehicle and checks the others bit for bit).
+
+Equations written once? The scalar code is the autopilot's (its `Pipeline`); this is a second,
+batched path kept for speed, and tests/test_fleet_kernel.py holds B = 1 to `campaign.fly` within
+1e-9 over a whole 60 s flight (η and thruster commands). Constants that do not depend on the
+vehicle (κ, α and β of the compensator, the RBF's decay, the allocator's layout) are taken from
+the scalar objects themselves, so they cannot drift.
+
+Layout: arrays handed in and out have the vehicle axis first ((B, 6), (B, 8)); inside, states are
+component-major ((12, B)), so that each component is one contiguous vector of B floats.
+
+Only PPATC (its ZOH-safe form, with the ablations and the low-gain case of `campaign.gains_for`)
+and perfect sensors are batched; the noisy sensors and the navigation filter are not (see
+`FleetConfig.sensors`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from autopilot.allocation import _ONE as ALLOC_ONE
+from autopilot.allocation import ThrustAllocator
+from autopilot.control import ControllerKind, PPATCGains
+from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
+from autopilot.control.rbf import RbfNetwork
+from autopilot.guidance.helix import Helix, HeadingPolicy, paper_spiral
+from autopilot.vehicle.model import COS_THETA_MIN, VehicleModel, kinematics
+from autopilot.vehicle.params import VehicleParams
+from sil_plant.campaign import (
+    INITIAL_OFFSET,
+    PaperCase,
+    RunSpec,
+    gains_for,
+    loop_spec,
+    vehicle_for,
+)
+from sil_plant.current import _BLOCK, CurrentConfig
+from sil_plant.model_error import PAPER_MODEL_ERROR, perturbed_params
+from sil_plant.thrusters import FaultKind
+
+_STEP_EPS = 1e-9  # as sil_plant/plant.py
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+FAULT_KINDS = {
+    "none": FaultKind.NONE,
+    "abrupt": FaultKind.ABRUPT,
+    "incipient": FaultKind.INCIPIENT,
+    "off": FaultKind.OFF,
+    "intermittent": FaultKind.INTERMITTENT,
+}
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle of a batch. Seeds: `seed` seeds everything as `Plant` does (SeedSequence(seed)
+    .spawn(3): model error, current, sensors); `model_seed` / `current_seed`, when given, replace
+    the model-error or the current stream by SeedSequence(that seed).spawn(3)'s own (so a campaign
+    can cross them). Fault: kind on thruster `fault_thruster` (0-based) from `fault_onset_s`
+    (`FaultKind.STUCK` is not batched)."""
+
+    seed: int = 1
+    fault_kind: FaultKind = FaultKind.ABRUPT
+    fault_thruster: int = 0
+    fault_onset_s: float = 30.0
+    fault_loss: float = 0.5
+    fault_tau_s: float = 5.0
+    fault_period_s: float = 2.0
+    fault_duty: float = 0.5
+    helix: Helix = field(default_factory=paper_spiral)
+    model_error: float = PAPER_MODEL_ERROR
+    model_seed: int | None = None
+    current_seed: int | None = None
+
+    def __post_init__(self) -> None:
+        kind = FaultKind(self.fault_kind)
+        object.__setattr__(self, "fault_kind", kind)
+        if kind is FaultKind.STUCK:
+            raise ValueError("a STUCK thruster is not batched (use campaign.fly)")
+        if not 0 <= int(self.fault_thruster) < 8:
+            raise ValueError(f"fault_thruster must be 0..7, got {self.fault_thruster!r}")
+        if self.helix.heading is not HeadingPolicy.FIXED:
+            raise ValueError("the batched reference is a helix with a fixed heading")
+        if not 0.0 <= self.fault_loss <= 1.0:
+            raise ValueError(f"fault_loss must lie in [0, 1], got {self.fault_loss!r}")
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """The loop every vehicle of a batch flies (one `RunSpec`'s worth: case gains, label, loop)."""
+
+    duration_s: float = 60.0
+    loop_rate_hz: float = 400.0
+    lag_s: float = 0.05
+    delay_ticks: int = 1
+    label: str = "PPATC"  # PPATC, PPATC-no-robust, PPATC-no-rbf
+    case: PaperCase = PaperCase.ABRUPT  # LOW_GAIN halves λ and K2; the fault is each vehicle's
+    rho_inf: float | tuple[float, ...] | None = None
+    thrust_scale: float = 1.0
+    sensors: str = "perfect"
+    internal_rate_hz: float = 1000.0
+    record: bool = False  # keep η, η_d, u per tick (small B only: (ticks, B, 6) floats)
+
+    def run_spec(self) -> RunSpec:
+        spec = RunSpec.for_label(
+            self.label,
+            self.case,
+            loop_rate_hz=self.loop_rate_hz,
+            duration_s=self.duration_s,
+            lag_s=float(self.lag_s),
+            delay_ticks=int(self.delay_ticks),
+            rho_inf=self.rho_inf,
+            thrust_scale=self.thrust_scale,
+        )
+        if spec.controller is not ControllerKind.PPATC:
+            raise ValueError(f"the batched kernel flies PPATC and its ablations, not {self.label}")
+        if self.sensors != "perfect":
+            raise ValueError(
+                f"sensors={self.sensors!r}: the batched kernel has perfect sensors only "
+                "(the noisy sensors and the navigation filter are not batched yet)"
+            )
+        return spec
+
+
+@dataclass
+class FleetResult:
+    """Streamed metrics per vehicle (arrays of B) and, with `record`, the histories."""
+
+    t_end: float
+    ticks: int
+    outside: np.ndarray  # (B,) (sample, DOF) pairs outside the declared funnel
+    rearms: np.ndarray  # (B,) funnel edge re-arms (each a violation)
+    first_violation_s: np.ndarray  # (B,) NaN if none
+    max_error_after_convergence: np.ndarray  # (B, 6) max |e_i| for t ≥ t_converged, m and rad
+    final_error: np.ndarray  # (B, 6) true error at the last tick
+    energy_J: np.ndarray  # (B,) electrical energy of the eight thrusters (ESC model, commanded thrust)
+    saturated_ticks: np.ndarray  # (B,) ticks where the allocator could not meet the demand
+    mu_hat: np.ndarray  # (B,) μ̂ at the end
+    t_converged: np.ndarray  # (B,)
+    eta: np.ndarray | None = None  # (ticks, B, 6)
+    eta_d: np.ndarray | None = None
+    u: np.ndarray | None = None  # (ticks, B, 8)
+
+    @property
+    def violations(self) -> np.ndarray:
+        return self.outside + self.rearms
+
+    @property
+    def held(self) -> np.ndarray:
+        return self.violations == 0
+
+
+def _seeds(v: VehicleSpec) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
+    ss_model, ss_current, _ = np.random.SeedSequence(v.seed).spawn(3)
+    if v.model_seed is not None:
+        ss_model = np.random.SeedSequence(v.model_seed).spawn(3)[0]
+    if v.current_seed is not None:
+        ss_current = np.random.SeedSequence(v.current_seed).spawn(3)[1]
+    return ss_model, ss_current
+
+
+def _matvec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """M v per vehicle: M (n, m) shared or (n, m, B) per vehicle; v (m, B)."""
+    if M.ndim == 2:
+        return M @ v
+    return np.einsum("ijb,jb->ib", M, v)
+
+
+def _coriolis(pa: np.ndarray, nu: tuple) -> tuple:
+    """C(ν)ν of Fossen eq. 3.46 from [a; b] = M ν (autopilot.vehicle.model._coriolis_terms)."""
+    a0, a1, a2, b0, b1, b2 = pa
+    u, v, w, p, q, r = nu
+    return (
+        q * a2 - r * a1,
+        r * a0 - p * a2,
+        p * a1 - q * a0,
+        v * a2 - w * a1 + q * b2 - r * b1,
+        w * a0 - u * a2 + r * b0 - p * b2,
+        u * a1 - v * a0 + p * b1 - q * b0,
+    )
+
+
+class _Dynamics:
+    """Eq. (1) for a parameter set per vehicle (truth) or one shared (nominal): the batched
+    `VehicleModel._acceleration` (same operations, same order)."""
+
+    def __init__(self, models: list[VehicleModel], shared: bool) -> None:
+        def stack(get) -> np.ndarray:
+            if shared:
+                return np.asarray(get(models[0]), dtype=float)
+            return np.stack([np.asarray(get(m), dtype=float) for m in models], axis=-1)
+
+        self.M_RB = stack(lambda m: m.M_RB)  # (6, 6[, B])
+        self.M_A = stack(lambda m: m.M_A)
+        self.M = stack(lambda m: m.M)
+        self.M_inv = stack(lambda m: m.M_inv)
+        self.d_lin = stack(lambda m: m._d_lin)  # (6[, B])
+        self.d_quad = stack(lambda m: m._d_quad)
+        g = stack(lambda m: m._g_coeffs)
+        self.g = tuple(g[i] for i in range(4))
+        self.dl = tuple(self.d_lin[i] for i in range(6))
+        self.dq = tuple(self.d_quad[i] for i in range(6))
+        # M_A is diagonal (Table 1): its product is exact per entry
+        self.m_a = tuple(self.M_A[i, i] for i in range(6))
+
+    def acceleration(self, cphi, sphi, cth, sth, nu: tuple, nu_r: tuple, tau) -> np.ndarray:
+        """ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (paper eq. 1); tau (6, B) or None."""
+        pm_rb = _matvec(self.M_RB, np.stack(nu))
+        pm_a = tuple(ma * vr for ma, vr in zip(self.m_a, nu_r))
+        crb = _coriolis(tuple(pm_rb), nu)
+        ca = _coriolis(pm_a, nu_r)
+        wb, xw, yw, zw = self.g
+        g = (
+            wb * sth,
+            -wb * cth * sphi,
+            -wb * cth * cphi,
+            -yw * cth * cphi + zw * cth * sphi,
+            zw * sth + xw * cth * cphi,
+            -xw * cth * sphi - yw * sth,
+        )
+        lost = np.stack(
+            [
+                c1 + c2 + (dl + dq * np.abs(vr)) * vr + gi
+                for c1, c2, dl, dq, vr, gi in zip(crb, ca, self.dl, self.dq, nu_r, g)
+            ]
+        )
+        return _matvec(self.M_inv, (-lost) if tau is None else (tau - lost))
+
+
+def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
+    """R_b^n(Θ) row-major (Fossen eq. 2.18), as autopilot.vehicle.model._rotation_entries."""
+    return (
+        cpsi * cth,
+        -spsi * cphi + cpsi * sth * sphi,
+        spsi * sphi + cpsi * cphi * sth,
+        spsi * cth,
+        cpsi * cphi + sphi * sth * spsi,
+        -cpsi * sphi + sth * spsi * cphi,
+        -sth,
+        cth * sphi,
+        cth * cphi,
+    )
+
+
+def _euler_rate(cphi, sphi, theta) -> tuple:
+    """T_Θ's entries guarded at θ = ±90° (Fossen eq. 2.29), as model._euler_rate_entries."""
+    c = np.cos(theta)
+    cth = np.where(np.abs(c) < COS_THETA_MIN, np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN), c)
+    tth = np.sin(theta) / cth
+    sec = 1.0 / cth
+    return sphi * tth, cphi * tth, sphi * sec, cphi * sec, sec
+
+
+def _kinematics(x: np.ndarray) -> tuple:
+    """Angles' trig, R, T entries and η̇ = J(η)ν (Fossen eq. 2.40) for x (12, B)."""
+    phi, theta, psi = x[3], x[4], x[5]
+    u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
+    cphi, sphi = np.cos(phi), np.sin(phi)
+    cth, sth = np.cos(theta), np.sin(theta)
+    R = _rotation(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
+    t01, t02, t21, t22, _ = _euler_rate(cphi, sphi, theta)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    eta_dot = (
+        r00 * u + r01 * v + r02 * w,
+        r10 * u + r11 * v + r12 * w,
+        r20 * u + r21 * v + r22 * w,
+        p + t01 * q + t02 * r,
+        cphi * q - sphi * r,
+        t21 * q + t22 * r,
+    )
+    return (cphi, sphi, cth, sth), R, eta_dot
+
+
+def _wrap(e: np.ndarray) -> None:
+    """Angle errors (rows 3..5) wrapped to [−π, π) in place, only where outside (types.tracking_error)."""
+    for i in (3, 4, 5):
+        v = e[i]
+        bad = ~((v >= -_PI) & (v < _PI))
+        if bad.any():
+            v[bad] = (v[bad] + _PI) % _TWO_PI - _PI
+
+
+class FleetKernel:
+    """B vehicles, one tick at a time (`step`) or a whole flight (`run`)."""
+
+    def __init__(self, vehicles: list[VehicleSpec], config: FleetConfig | None = None) -> None:
+        if not vehicles:
+            raise ValueError("a fleet needs at least one vehicle")
+        self.config = cfg = config if config is not None else FleetConfig()
+        self.spec = spec = cfg.run_spec()
+        self.vehicles = list(vehicles)
+        B = self.B = len(vehicles)
+        nominal: VehicleParams = vehicle_for(spec)
+        self.gains: PPATCGains = gains_for(spec)  # type: ignore[assignment]
+        self.dt = 1.0 / spec.loop_rate_hz
+        self.n_ticks = round(spec.duration_s * spec.loop_rate_hz) + 1
+        self.h = 1.0 / cfg.internal_rate_hz
+        self.d = int(spec.delay_ticks)
+
+        # ---- truth: per-vehicle parameters and currents
+        truth_models = []
+        self._rngs = []
+        for v in vehicles:
+            ss_model, ss_current = _seeds(v)
+            params = perturbed_params(nominal, v.model_error, np.random.default_rng(ss_model))
+            truth_models.append(VehicleModel(params))
+            self._rngs.append(np.random.default_rng(ss_current))
+        self.truth = _Dynamics(truth_models, shared=False)
+        self.B0 = truth_models[0].B0  # geometry is not perturbed
+        thr = nominal.thruster
+        self.max_fwd, self.max_rev = float(thr.max_forward_N), float(thr.max_reverse_N)
+        self.spec_thr = thr
+        self.tc = float(spec.lag_s)
+        cur = CurrentConfig()
+        self.current_cfg = cur
+        d = np.asarray(cur.direction_ned, dtype=float)
+        self.cur_dir = d / np.linalg.norm(d)
+        self._normals = np.empty((B, _BLOCK))
+        self._next = _BLOCK
+        sd = math.sqrt(cur.stationary_variance)
+        self.speed = np.array([self._clamp_scalar(cur.stationary_mean_m_s + sd * z) for z in self._draw()])
+        self._cur_h = -1.0
+
+        # ---- faults: one per vehicle
+        self.f_kind = np.array([int(v.fault_kind) for v in vehicles])
+        self.f_idx = np.array([int(v.fault_thruster) for v in vehicles])
+        self.f_onset = np.array([float(v.fault_onset_s) for v in vehicles])
+        self.f_loss = np.array([float(v.fault_loss) for v in vehicles])
+        self.f_tau = np.array([float(v.fault_tau_s) for v in vehicles])
+        self.f_period = np.array([float(v.fault_period_s) for v in vehicles])
+        self.f_duty = np.array([float(v.fault_duty) for v in vehicles])
+        self._cols = np.arange(B)
+
+        # ---- references: helix parameters per vehicle
+        hx = [v.helix for v in vehicles]
+        self.hx_cn = np.array([h.centre_north_m for h in hx])
+        self.hx_ce = np.array([h.centre_east_m for h in hx])
+        self.hx_R = np.array([h.radius_m for h in hx])
+        self.hx_w = np.array([h.rate_rad_s for h in hx])
+        self.hx_phase = np.array([h.phase_rad for h in hx])
+        self.hx_z0 = np.array([h.start_depth_m for h in hx])
+        self.hx_desc = np.array([h.descent_rate_m_s for h in hx])
+        self.hx_t0 = np.array([h.start_time_s for h in hx])
+        self.hx_dur = np.array([math.inf if h.duration_s is None else h.duration_s for h in hx])
+        self.hx_psi = np.array([h.heading_rad for h in hx])
+
+        # ---- initial state: η0 = η_d(0) + offset, ν0 = J(η0)⁻¹ η̇_d(0) (campaign.initial_state)
+        x0 = np.empty((12, B))
+        e0 = np.empty((6, B))
+        for b, h in enumerate(hx):
+            ref0 = h.reference(0.0)
+            eta0 = ref0.eta_d + np.asarray(INITIAL_OFFSET)
+            x0[:6, b] = eta0
+            x0[6:, b] = np.linalg.solve(kinematics(eta0), ref0.eta_d_dot)
+            e0[:, b] = eta0 - ref0.eta_d
+        _wrap(e0)
+        self.x = x0
+        self.t = 0.0
+        self.tick = 0
+
+        # ---- thrusters
+        self.command = np.zeros((8, B))
+        self.target = np.zeros((8, B))
+        self.response = np.zeros((8, B))
+        self._thr_h = -1.0
+        self._alpha_thr = 0.0
+        self._mean_gain = 0.0
+
+        # ---- controller constants from the scalar objects
+        g = self.gains
+        ad = g.adaptive
+        fun = g.funnel
+        loop = ControlLoop(loop_spec(spec), nominal.thruster.time_constant_s)
+        self.comp = loop.compensator
+        self.comp._factors(self.dt) if self.comp.active else None
+        self.comp_alpha, self.comp_beta = self.comp._alpha, self.comp._beta
+        self.state_delay = loop.spec.state_delay_ticks
+        self.kappa = loop_gain_limit(loop.delay_ticks(self.dt), 0.5 * g.zoh_gain_limit)
+        lam = np.array(ad.lam)
+        np.maximum(lam, loop.spec.lambda_min, out=lam)  # rule (viii)
+        self.lam = lam[:, None]
+        self.k2 = np.array(ad.k2)[:, None]
+        self.sigma = ad.sigma
+        self.limit_k2 = g.limit_k2
+        self.use_robust = g.use_robust_term
+        self.use_rbf = g.use_rbf
+        self.anti_windup = g.anti_windup
+        self.tau_mu, self.gamma, self.mu_max = ad.tau_mu, ad.gamma, g.mu_max
+        rbf = RbfNetwork(ad.rbf, ad.tau_w, ad.beta)
+        rbf.adapt(np.zeros(ad.rbf.n_nodes), np.zeros(6), self.dt)  # fills its decay and gain for dt
+        self.rbf_c_scaled = rbf._c_scaled  # (7, 12)
+        self.rbf_c_sq = rbf._c_sq_scaled[:, None]
+        self.rbf_inv2b2 = rbf._inv_two_b2
+        self.rbf_decay = rbf._decay[None, :, None]  # (1, 6, 1)
+        self.rbf_gain = rbf._gain[None, :, None]
+        self.W = np.zeros((ad.rbf.n_nodes, 6, B))
+        self.mu_hat = np.full(B, ad.mu0)
+        self.mu0 = ad.mu0
+        self.tau_del = np.zeros((6, B))
+        self.demand = np.zeros((6, B))
+        self.saturated = np.zeros((6, B), dtype=bool)
+        self.nominal = _Dynamics([VehicleModel(nominal)], shared=True)
+        # the controller's funnel (per vehicle and DOF), the declared one (the yardstick's)
+        self.f_rho_inf = np.array(fun.rho_inf)[:, None]
+        self.f_k = np.array(fun.k)[:, None]
+        self.f_delta = np.array(fun.delta)[:, None]
+        self.f_rho0_min = np.array(fun.rho0_min)[:, None]
+        self.z_engage = fun.z_engage
+        self.edge_margin = fun.edge_margin
+        self.t0 = np.zeros((6, B))
+        self.rho0 = np.zeros((6, B))
+        self.fa = np.zeros((6, B))
+        self.fb = np.zeros((6, B))
+        self.half_width = np.zeros((6, B))
+        self.edge = np.zeros((6, B))
+        self.events = np.zeros((6, B), dtype=np.int64)
+        self.first_rearm = np.full(B, np.nan)
+        rho0_decl = np.maximum(np.abs(e0) / fun.z_engage, self.f_rho0_min)
+        self.decl_rho0 = rho0_decl
+        self.decl_lo = np.where(e0 >= 0.0, -self.f_delta, -1.0)
+        self.decl_hi = np.where(e0 >= 0.0, 1.0, self.f_delta)
+        gap = np.maximum(rho0_decl - self.f_rho_inf, 1e-300) / (0.1 * self.f_rho_inf)
+        wait = np.where(gap > 1.0, np.log(gap) / self.f_k, 0.0)
+        self.t_conv = np.maximum(wait.max(axis=0), 0.0)
+
+        # ---- allocator: the healthy layout of the scalar allocator
+        alloc = ThrustAllocator.for_vehicle(nominal)
+        self.alloc = alloc
+        L = alloc._healthy
+        self.L = L
+        self.ring_eta = np.empty((self.d + 1, 6, B))
+        self.ring_eta_dot = np.empty((self.d + 1, 6, B))
+
+        # ---- streamed metrics
+        self.outside = np.zeros(B, dtype=np.int64)
+        self.first_out = np.full(B, np.nan)
+        self.max_err = np.zeros((6, B))
+        self.energy = np.zeros(B)
+        self.sat_ticks = np.zeros(B, dtype=np.int64)
+        self.last_e = np.zeros((6, B))
+        self._rec_eta = self._rec_eta_d = self._rec_u = None
+        if cfg.record:
+            self._rec_eta = np.empty((self.n_ticks, B, 6))
+            self._rec_eta_d = np.empty((self.n_ticks, B, 6))
+            self._rec_u = np.empty((self.n_ticks, B, 8))
+        V = thr.supply_voltage_V
+        self._esc = (V * thr.idle_current_A, V * thr.max_current_A)
+
+    # ------------------------------------------------------------------ the current
+    def _draw(self) -> np.ndarray:
+        if self._next == _BLOCK:
+            for b, rng in enumerate(self._rngs):
+                rng.standard_normal(out=self._normals[b])
+            self._next = 0
+        z = self._normals[:, self._next]
+        self._next += 1
+        return z
+
+    def _clamp_scalar(self, v: float) -> float:
+        bnd = self.current_cfg.bound_m_s
+        return -bnd if v < -bnd else (bnd if v > bnd else v)
+
+    def _current_step(self, dt: float) -> None:
+        c = self.current_cfg
+        if not c.enabled:
+            return
+        if dt != self._cur_h:
+            self._cur_h = dt
+            self._cur_a = math.exp(-c.mu_per_s * dt)
+            self._cur_drift = (1.0 - self._cur_a) * c.stationary_mean_m_s
+            self._cur_sigma = math.sqrt(c.noise_variance * (1.0 - self._cur_a * self._cur_a) / (2.0 * c.mu_per_s))
+        v = self._cur_a * self.speed + self._cur_drift + self._cur_sigma * self._draw()
+        np.clip(v, -c.bound_m_s, c.bound_m_s, out=self.speed)
+
+    # ------------------------------------------------------------------ faults
+    def _loss_at(self, t: float) -> np.ndarray:
+        """k(t) per vehicle for its faulted thruster (ThrusterFault.loss_at, batched)."""
+        kind = self.f_kind
+        on = t >= self.f_onset
+        k = np.zeros(self.B)
+        if not on.any():
+            return k
+        k = np.where(on & (kind == FaultKind.ABRUPT), self.f_loss, k)
+        inc = on & (kind == FaultKind.INCIPIENT)
+        if inc.any():
+            k[inc] = self.f_loss[inc] * (1.0 - np.exp(-(t - self.f_onset[inc]) / self.f_tau[inc]))
+        k = np.where(on & (kind == FaultKind.OFF), 1.0, k)
+        itm = on & (kind == FaultKind.INTERMITTENT)
+        if itm.any():
+            phase = np.fmod(t - self.f_onset[itm], self.f_period[itm])
+            k[itm] = np.where(phase < self.f_duty[itm] * self.f_period[itm], 1.0, 0.0)
+        return k
+
+    # ------------------------------------------------------------------ the plant
+    def _thrusters_step(self, dt: float, t: float) -> np.ndarray:
+        """ThrusterBank.step for every vehicle: the delivered thrust averaged over the step (8, B)."""
+        if dt != self._thr_h:
+            self._thr_h = dt
+            tc = self.tc
+            self._alpha_thr = math.exp(-dt / tc) if tc > 0 else 0.0
+            self._mean_gain = tc / dt * (1.0 - self._alpha_thr) if tc > 0 else 0.0
+        if self.tc > 0:
+            decay = self.response - self.target
+            mean = decay * self._mean_gain
+            mean += self.target
+            decay *= self._alpha_thr
+            np.add(self.target, decay, out=self.response)
+        else:
+            self.response[:] = self.target
+            mean = self.target.copy()
+        k = self._loss_at(t + 0.5 * dt)
+        hit = k != 0.0
+        if hit.any():
+            cols = self._cols[hit]
+            rows = self.f_idx[hit]
+            mean[rows, cols] *= 1.0 - k[hit]
+        else:
+            # the scalar bank multiplies by 1 − 0 = 1 too once a fault is scheduled: exact
+            pass
+        return mean
+
+    def _derivative(self, x: np.ndarray, tau: np.ndarray, cur: tuple) -> np.ndarray:
+        """ẋ = [J(η)ν; ν̇] with the current (VehicleModel.state_derivative, batched)."""
+        (cphi, sphi, cth, sth), R, eta_dot = _kinematics(x)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+        u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
+        nu = (u, v, w, p, q, r)
+        cx, cy, cz = cur
+        nu_r = (
+            u - (r00 * cx + r10 * cy + r20 * cz),
+            v - (r01 * cx + r11 * cy + r21 * cz),
+            w - (r02 * cx + r12 * cy + r22 * cz),
+            p,
+            q,
+            r,
+        )
+        out = np.empty_like(x)
+        out[:6] = np.stack(eta_dot)
+        out[6:] = self.truth.acceleration(cphi, sphi, cth, sth, nu, nu_r, tau)
+        return out
+
+    def _rk4(self, h: float) -> None:
+        thrust = self._thrusters_step(h, self.t_plant)
+        tau = self.B0 @ thrust
+        cur = tuple(d * self.speed for d in self.cur_dir) if self.current_cfg.enabled else (0.0, 0.0, 0.0)
+        f, x = self._derivative, self.x
+        k1 = f(x, tau, cur)
+        k2 = f(x + (0.5 * h) * k1, tau, cur)
+        k3 = f(x + (0.5 * h) * k2, tau, cur)
+        k4 = f(x + h * k3, tau, cur)
+        k2 += k3
+        k2 *= 2.0
+        k1 += k4
+        k1 += k2
+        k1 *= h / 6.0
+        x += k1
+        self._current_step(h)
+
+    def _advance_to(self, t: float) -> None:
+        """Plant.advance_to: whole internal steps, then one shorter step to reach t exactly."""
+        h, t0 = self.h, self.t_plant
+        n = int((t - t0) / h + _STEP_EPS)
+        for k in range(1, n + 1):
+            self._rk4(h)
+            self.t_plant = t0 + k * h
+        rest = t - self.t_plant
+        if rest > _STEP_EPS * h:
+            self._rk4(rest)
+        self.t_plant = t
+        if not np.isfinite(self.x).all():
+            bad = np.flatnonzero(~np.isfinite(self.x).all(axis=0))
+            raise FloatingPointError(f"plant state of vehicle(s) {bad[:10].tolist()} non-finite by t = {t} s")
+
+    # ------------------------------------------------------------------ the reference
+    def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Helix.reference(t) for every vehicle (fixed heading): η_d, η̇_d, η̈_d, each (6, B)."""
+        B = self.B
+        tau = t - self.hx_t0
+        moving = (tau >= 0.0) & (tau <= self.hx_dur)
+        tau = np.where(tau < 0.0, 0.0, np.where(tau > self.hx_dur, self.hx_dur, tau))
+        w = self.hx_w
+        bearing = self.hx_phase + w * tau
+        c, s = np.cos(bearing), np.sin(bearing)
+        R = self.hx_R
+        eta_d = np.zeros((6, B))
+        eta_d[0] = self.hx_cn + R * c
+        eta_d[1] = self.hx_ce + R * s
+        eta_d[2] = self.hx_z0 + self.hx_desc * tau
+        eta_d[5] = self.hx_psi
+        dot = np.zeros((6, B))
+        ddot = np.zeros((6, B))
+        dot[0] = -R * w * s
+        dot[1] = R * w * c
+        dot[2] = self.hx_desc
+        ddot[0] = -R * w * w * c
+        ddot[1] = -R * w * w * s
+        if not moving.all():
+            dot[:, ~moving] = 0.0
+            ddot[:, ~moving] = 0.0
+        return eta_d, dot, ddot
+
+    # ------------------------------------------------------------------ the controller
+    def _engage(self, t: float, e: np.ndarray, mask: np.ndarray) -> None:
+        """Funnel.engage for the (DOF, vehicle) entries in mask."""
+        ea = e[mask]
+        delta = np.broadcast_to(self.f_delta, mask.shape)[mask]
+        rho0 = np.maximum(np.abs(ea) / self.z_engage, np.broadcast_to(self.f_rho0_min, mask.shape)[mask])
+        pos = ea >= 0.0
+        a = np.where(pos, -delta, -1.0)
+        b = np.where(pos, 1.0, delta)
+        width = b - a
+        self.t0[mask] = t
+        self.rho0[mask] = rho0
+        self.fa[mask] = a
+        self.fb[mask] = b
+        self.half_width[mask] = 0.5 * width
+        m = self.edge_margin
+        self.edge[mask] = m * (1.0 - m) * width * width
+
+    def _performance(self, t: float):
+        d = (self.rho0 - self.f_rho_inf) * np.exp(-self.f_k * (t - self.t0))
+        return d + self.f_rho_inf, -self.f_k * d, (self.f_k * self.f_k) * d
+
+    def _earth_frame_terms(self, eta: np.ndarray, eta_dot: np.ndarray):
+        """VehicleModel.earth_frame_terms (nominal, no current) batched: A (6, B), M_η (6, 6, B)."""
+        phi, theta, psi = eta[3], eta[4], eta[5]
+        cphi, sphi = np.cos(phi), np.sin(phi)
+        cth, sth = np.cos(theta), np.sin(theta)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
+        t01, t02, t21, t22, sec = _euler_rate(cphi, sphi, theta)
+        tth, c_safe = sth * sec, 1.0 / sec
+        xd, yd, zd, phid, thd, psid = eta_dot
+        u = r00 * xd + r10 * yd + r20 * zd
+        v = r01 * xd + r11 * yd + r21 * zd
+        w = r02 * xd + r12 * yd + r22 * zd
+        p = phid - sth * psid
+        q = cphi * thd + c_safe * sphi * psid
+        r = -sphi * thd + c_safe * cphi * psid
+        nu = (u, v, w, p, q, r)
+        a0, a1, a2, a3, a4, a5 = self.nominal.acceleration(cphi, sphi, cth, sth, nu, nu, None)
+        ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
+        ca, cb = cphi * q - sphi * r, sphi * q + cphi * r
+        phi_dot = p + tth * cb
+        A = np.stack(
+            [
+                r00 * a0 + r01 * a1 + r02 * a2 + r00 * ox + r01 * oy + r02 * oz,
+                r10 * a0 + r11 * a1 + r12 * a2 + r10 * ox + r11 * oy + r12 * oz,
+                r20 * a0 + r21 * a1 + r22 * a2 + r20 * ox + r21 * oy + r22 * oz,
+                a3 + t01 * a4 + t02 * a5 + phi_dot * tth * ca + ca * sec * sec * cb,
+                cphi * a4 - sphi * a5 - phi_dot * cb,
+                t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb,
+            ]
+        )
+        zero, one = np.zeros_like(phi), np.ones_like(phi)
+        J_inv = np.array(
+            [
+                [r00, r10, r20, zero, zero, zero],
+                [r01, r11, r21, zero, zero, zero],
+                [r02, r12, r22, zero, zero, zero],
+                [zero, zero, zero, one, zero, -sth],
+                [zero, zero, zero, zero, cphi, c_safe * sphi],
+                [zero, zero, zero, zero, -sphi, c_safe * cphi],
+            ]
+        )
+        return A, J_inv
+
+    def _control(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """PPATC.update (ZOH-safe) for every vehicle: τ_c (6, B) handed to the allocator."""
+        dt = self.dt
+        e = eta - eta_d
+        _wrap(e)
+        e_dot = eta_dot - eta_d_dot
+        if self.state_delay:
+            e += (self.state_delay * dt) * eta_dot  # rule (vi)
+        rho, rho_d, rho_dd = self._performance(t)
+        z = e / rho
+        p = z - self.fa
+        q = self.fb - z
+        pq = p * q
+        outside = pq <= self.edge
+        if outside.any():  # Funnel.rearm: counted, re-engaged at this instant
+            self.events += outside
+            hit = outside.any(axis=0)
+            self.first_rearm = np.where(hit & np.isnan(self.first_rearm), t, self.first_rearm)
+            self._engage(t, e, outside)
+            rho, rho_d, rho_dd = self._performance(t)
+            z = e / rho
+            p = z - self.fa
+            q = self.fb - z
+            pq = p * q
+        ratio = rho_d / rho
+        v = e_dot - e * ratio
+        pq_rho = pq * rho
+        r = self.half_width / pq_rho
+        eps_dot = r * v
+        eps = 0.5 * np.log(p / q)
+        lam = self.lam
+        r_inv_L = (lam + (p - q) * v / pq_rho - ratio) * v - e_dot * ratio - e * (rho_dd / rho - ratio * ratio) - eta_d_ddot
+        s = lam * eps + eps_dot
+        s_norm = np.sqrt((s * s).sum(axis=0))
+        x = np.concatenate([e, e_dot])  # (12, B)
+        arg = self.rbf_c_scaled @ x - (self.rbf_c_sq + self.rbf_inv2b2 * (x * x).sum(axis=0))
+        h = np.exp(np.minimum(arg, 0.0))  # (7, B)
+        mu = self.mu_hat if self.use_robust else np.zeros(self.B)
+        cap = self.kappa / (dt * r)  # rule (v)
+        k2 = np.minimum(self.k2, cap) if self.limit_k2 else np.broadcast_to(self.k2, cap.shape)
+        slope = (cap - k2).min(axis=0)  # rule (ii)
+        on = (slope > 0.0) & (mu > 0.0)
+        if on.any():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                sig = np.maximum(self.sigma, mu * mu / slope)
+                gain = mu * mu / (mu * s_norm + sig)
+            robust = np.where(on, gain, 0.0) * s
+        else:
+            robust = np.zeros_like(s)
+        if self.use_rbf:
+            d_hat = np.einsum("jb,jib->ib", h, self.W)
+        else:
+            d_hat = np.zeros_like(s)
+        a = -r_inv_L - d_hat - robust - k2 * s  # eq. (20)
+        A, J_inv = self._earth_frame_terms(eta, eta_dot)
+        M_eta = np.einsum("ij,jkb->ikb", self.nominal.M, J_inv)
+        tau_w = np.einsum("ijb,jb->ib", M_eta, a - A)
+        if self.comp.active:  # rule (iv), (L2)/(L2')
+            al, be = self.comp_alpha, self.comp_beta
+            tau = ((be - al) * self.tau_del + (1.0 - be) * tau_w) / (1.0 - al)
+        else:
+            tau = tau_w
+        if not np.isfinite(tau).all():
+            bad = np.flatnonzero(~np.isfinite(tau).all(axis=0))
+            raise FloatingPointError(f"PPATC produced a non-finite force for vehicle(s) {bad[:10].tolist()}")
+        self.demand[:] = tau
+        s_adapt, s_adapt_norm = s, s_norm
+        if self.anti_windup and self.saturated.any():  # rule (vii)
+            s_adapt = np.where(self.saturated, 0.0, s)
+            s_adapt_norm = np.sqrt((s_adapt * s_adapt).sum(axis=0))
+        if self.use_rbf:  # eq. (21), exact over dt
+            self.W *= self.rbf_decay
+            self.W += h[:, None, :] * (self.rbf_gain * s_adapt[None])
+        if self.use_robust:  # eq. (22), exact, projected (iii)
+            decay = math.exp(-self.tau_mu * self.gamma * dt)
+            mu_next = decay * mu + (1.0 - decay) / self.gamma * s_adapt_norm
+            self.mu_hat = np.minimum(mu_next, self.mu_max)
+        return tau
+
+    def _reset_controller(self, t: float, eta: np.ndarray, eta_d: np.ndarray) -> None:
+        """PPATC.reset at the first tick: funnel from the error (no prediction), Ŵ = 0, μ̂ = μ0."""
+        e = eta - eta_d
+        _wrap(e)
+        self.events[:] = 0
+        self._engage(t, e, np.ones_like(e, dtype=bool))
+        self.W[:] = 0.0
+        self.mu_hat[:] = self.mu0
+        self.tau_del[:] = 0.0
+        self.demand[:] = 0.0
+        self.saturated[:] = False
+
+    # ------------------------------------------------------------------ the allocator
+    def _allocate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ThrustAllocator.allocate (healthy layout) for every vehicle: thrust f (8, B), commands
+        (8, B), achieved τ (6, B), and which vehicles were saturated (scaled)."""
+        L, al = self.L, self.alloc
+        f = L.P @ tau
+        hi, lo = al._hi, al._lo
+        over = (f.max(axis=0) > hi) | (f.min(axis=0) < lo)
+        scaled = np.zeros(self.B, dtype=bool)
+        if over.any():
+            idx = np.flatnonzero(over)
+            ts = tau[:, idx]  # (6, m)
+            G = len(al.priority)
+            HG = (L.H_groups @ ts).reshape(-1, G, idx.size)  # (F, G, m)
+            slack = np.repeat(L.d[:, None], idx.size, axis=1)
+            thr = 1e-10 * np.abs(ts).max(axis=0)
+            scales = np.ones((G, idx.size))
+            for g in range(G):
+                den = HG[:, g]
+                ratio = np.full_like(den, np.inf)
+                np.divide(slack, den, out=ratio, where=den > thr)
+                sg = ratio.min(axis=0)
+                sg = np.where(sg >= ALLOC_ONE, 1.0, np.maximum(0.0, sg))
+                scales[g] = sg
+                slack -= sg * den
+            sc = scales.min(axis=0) < 1.0
+            tau_star = np.where(sc, ts * (al._groups @ scales), ts)
+            Y = (L.cand_A @ tau_star + L.cand_c[:, None]).reshape(-1, L.n_cand, idx.size)
+            n = al.n
+            F = Y[:n]  # (n, C, m)
+            excess = np.abs(F - al._mid).max(axis=0)  # (C, m)
+            feasible = excess <= al._half_tol
+            anyf = feasible.any(axis=0)
+            if L.null_dim:
+                norm2 = np.square(Y[n:]).sum(axis=0)
+                norm2[~feasible] = np.inf
+                best = np.where(anyf, norm2.argmin(axis=0), excess.argmin(axis=0))
+            else:
+                best = excess.argmin(axis=0)
+            f[:, idx] = F[:, best, np.arange(idx.size)].clip(lo, hi)
+            scaled[idx] = sc
+        commands = al._pick(f * al._inv_fwd, f * al._inv_rev)
+        achieved = L.B @ f
+        return f, commands, achieved, scaled
+
+    # ------------------------------------------------------------------ one tick and a flight
+    def step(self) -> None:
+        """Tick i: truth → delayed state → PPATC → allocation → plant to t_(i+1) (campaign.fly)."""
+        i, dt, d = self.tick, self.dt, self.d
+        t = i * dt
+        x = self.x
+        _, _, eta_dot_t = _kinematics(x)
+        eta = x[:6].copy()
+        eta_dot = np.stack(eta_dot_t)
+        if i == 0:
+            self.t_plant = 0.0
+            for back in range(1, d + 1):
+                self.ring_eta[-back % (d + 1)] = eta - (back * dt) * eta_dot
+                self.ring_eta_dot[-back % (d + 1)] = eta_dot
+        self.ring_eta[i % (d + 1)] = eta
+        self.ring_eta_dot[i % (d + 1)] = eta_dot
+        seen = (i - d) % (d + 1)
+        s_eta, s_eta_dot = self.ring_eta[seen], self.ring_eta_dot[seen]
+        eta_d, eta_d_dot, eta_d_ddot = self._reference(t)
+        if i == 0:
+            self._reset_controller(t, s_eta, eta_d)
+        tau = self._control(t, s_eta, s_eta_dot, eta_d, eta_d_dot, eta_d_ddot)
+        f, u, achieved, scaled = self._allocate(tau)
+        # controller.actuated(achieved): the saturation flags and (L1)
+        np.greater(np.abs(self.demand - achieved), SATURATION_TOLERANCE * (1.0 + np.abs(self.demand)), out=self.saturated)
+        if self.comp.active:
+            a = self.comp_alpha
+            self.tau_del *= a
+            self.tau_del += (1.0 - a) * achieved
+        else:
+            self.tau_del[:] = achieved
+        # thrusters: set_commands(u)
+        np.clip(u, -1.0, 1.0, out=self.command)
+        c = self.command
+        self.target = np.where(c >= 0.0, c * self.max_fwd, c * self.max_rev)
+        if self.tc == 0.0:
+            self.response[:] = self.target
+        self._metrics(t, eta, eta_d, f, scaled, u)
+        if i + 1 < self.n_ticks:
+            self._advance_to((i + 1) * dt)
+        self.tick += 1
+
+    def _metrics(self, t, eta, eta_d, f, scaled, u) -> None:
+        e = eta - eta_d
+        _wrap(e)
+        rho = (self.decl_rho0 - self.f_rho_inf) * np.exp(-self.f_k * t) + self.f_rho_inf
+        bad = ~((e > self.decl_lo * rho) & (e < self.decl_hi * rho))
+        nbad = bad.sum(axis=0)
+        self.outside += nbad
+        self.first_out = np.where((nbad > 0) & np.isnan(self.first_out), t, self.first_out)
+        after = t >= self.t_conv
+        if after.any():
+            np.maximum(self.max_err, np.where(after, np.abs(e), 0.0), out=self.max_err)
+        share = np.minimum(np.abs(f) / np.where(f >= 0.0, self.max_fwd, self.max_rev), 1.0)
+        idle, full = self._esc
+        self.energy += (8 * idle + full * (share**1.5).sum(axis=0)) * self.dt
+        self.sat_ticks += scaled
+        self.last_e = e
+        if self._rec_eta is not None:
+            i = self.tick
+            self._rec_eta[i] = eta.T
+            self._rec_eta_d[i] = eta_d.T
+            self._rec_u[i] = u.T
+
+    def run(self, progress=None) -> FleetResult:
+        """Fly every tick of the configured duration; `progress(ticks_done)` called now and then."""
+        every = max(1, self.n_ticks // 100)
+        while self.tick < self.n_ticks:
+            self.step()
+            if progress is not None and self.tick % every == 0:
+                progress(self.tick)
+        return self.result()
+
+    def result(self) -> FleetResult:
+        conv = self.t_conv
+        never = (self.tick - 1) * self.dt < conv
+        max_err = self.max_err.T.copy()
+        max_err[never] = np.nan
+        return FleetResult(
+            t_end=(self.tick - 1) * self.dt,
+            ticks=self.tick,
+            outside=self.outside.copy(),
+            rearms=self.events.sum(axis=0),
+            first_violation_s=np.fmin(self.first_out, self.first_rearm),
+            max_error_after_convergence=max_err,
+            final_error=self.last_e.T.copy(),
+            energy_J=self.energy.copy(),
+            saturated_ticks=self.sat_ticks.copy(),
+            mu_hat=self.mu_hat.copy(),
+            t_converged=conv.copy(),
+            eta=self._rec_eta,
+            eta_d=self._rec_eta_d,
+            u=self._rec_u,
+        )
+
+
+def fly_fleet(vehicles: list[VehicleSpec], config: FleetConfig | None = None, progress=None) -> FleetResult:
+    """All vehicles in one batch over the configured flight."""
+    return FleetKernel(vehicles, config).run(progress)
