@@ -45,7 +45,7 @@ from autopilot.allocation import ThrustAllocator
 from autopilot.control import ControllerKind, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
 from autopilot.control.rbf import RbfNetwork
-from autopilot.guidance.helix import Helix, HeadingPolicy, paper_spiral
+from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
 from autopilot.vehicle.model import COS_THETA_MIN, VehicleModel, kinematics
 from autopilot.vehicle.params import VehicleParams
 from sil_plant.campaign import (
@@ -224,9 +224,12 @@ class _Dynamics:
         # M_A is diagonal (Table 1): its product is exact per entry
         self.m_a = tuple(self.M_A[i, i] for i in range(6))
 
-    def acceleration(self, cphi, sphi, cth, sth, nu: tuple, nu_r: tuple, tau) -> np.ndarray:
-        """ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (paper eq. 1); tau (6, B) or None."""
-        pm_rb = _matvec(self.M_RB, np.stack(nu))
+    def acceleration(
+        self, cphi, sphi, cth, sth, nu: tuple, nu_r: tuple, tau, nu_arr=None, out=None
+    ) -> np.ndarray:
+        """ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (paper eq. 1); tau (6, B) or None.
+        nu_arr: ν as one (6, B) array if the caller has it; out: where to write ν̇."""
+        pm_rb = _matvec(self.M_RB, np.stack(nu) if nu_arr is None else nu_arr)
         pm_a = tuple(ma * vr for ma, vr in zip(self.m_a, nu_r))
         crb = _coriolis(tuple(pm_rb), nu)
         ca = _coriolis(pm_a, nu_r)
@@ -239,13 +242,18 @@ class _Dynamics:
             zw * sth + xw * cth * cphi,
             -xw * cth * sphi - yw * sth,
         )
-        lost = np.stack(
-            [
-                c1 + c2 + (dl + dq * np.abs(vr)) * vr + gi
-                for c1, c2, dl, dq, vr, gi in zip(crb, ca, self.dl, self.dq, nu_r, g)
-            ]
-        )
-        return _matvec(self.M_inv, (-lost) if tau is None else (tau - lost))
+        lost = np.empty((6,) + np.shape(nu_r[0]))
+        for i, (c1, c2, dl, dq, vr, gi) in enumerate(zip(crb, ca, self.dl, self.dq, nu_r, g)):
+            lost[i] = c1 + c2 + (dl + dq * np.abs(vr)) * vr + gi
+        if tau is None:
+            np.negative(lost, out=lost)
+        else:
+            np.subtract(tau, lost, out=lost)
+        if out is None:
+            return _matvec(self.M_inv, lost)
+        if self.M_inv.ndim == 2:
+            return np.matmul(self.M_inv, lost, out=out)
+        return np.einsum("ijb,jb->ib", self.M_inv, lost, out=out)
 
 
 def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
@@ -263,11 +271,14 @@ def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
     )
 
 
-def _euler_rate(cphi, sphi, theta) -> tuple:
-    """T_Θ's entries guarded at θ = ±90° (Fossen eq. 2.29), as model._euler_rate_entries."""
-    c = np.cos(theta)
-    cth = np.where(np.abs(c) < COS_THETA_MIN, np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN), c)
-    tth = np.sin(theta) / cth
+def _euler_rate(cphi, sphi, c, sth) -> tuple:
+    """T_Θ's entries guarded at θ = ±90° (Fossen eq. 2.29), as model._euler_rate_entries, from
+    cos θ and sin θ (the same values it recomputes)."""
+    small = np.abs(c) < COS_THETA_MIN
+    cth = np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN) if small.all() else c
+    if small.any() and not small.all():
+        cth = np.where(small, np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN), c)
+    tth = sth / cth
     sec = 1.0 / cth
     return sphi * tth, cphi * tth, sphi * sec, cphi * sec, sec
 
@@ -279,7 +290,7 @@ def _kinematics(x: np.ndarray) -> tuple:
     cphi, sphi = np.cos(phi), np.sin(phi)
     cth, sth = np.cos(theta), np.sin(theta)
     R = _rotation(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
-    t01, t02, t21, t22, _ = _euler_rate(cphi, sphi, theta)
+    t01, t02, t21, t22, _ = _euler_rate(cphi, sphi, cth, sth)
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
     eta_dot = (
         r00 * u + r01 * v + r02 * w,
@@ -489,7 +500,9 @@ class FleetKernel:
             self._cur_h = dt
             self._cur_a = math.exp(-c.mu_per_s * dt)
             self._cur_drift = (1.0 - self._cur_a) * c.stationary_mean_m_s
-            self._cur_sigma = math.sqrt(c.noise_variance * (1.0 - self._cur_a * self._cur_a) / (2.0 * c.mu_per_s))
+            self._cur_sigma = math.sqrt(
+                c.noise_variance * (1.0 - self._cur_a * self._cur_a) / (2.0 * c.mu_per_s)
+            )
         v = self._cur_a * self.speed + self._cur_drift + self._cur_sigma * self._draw()
         np.clip(v, -c.bound_m_s, c.bound_m_s, out=self.speed)
 
@@ -556,8 +569,9 @@ class FleetKernel:
             r,
         )
         out = np.empty_like(x)
-        out[:6] = np.stack(eta_dot)
-        out[6:] = self.truth.acceleration(cphi, sphi, cth, sth, nu, nu_r, tau)
+        for i in range(6):
+            out[i] = eta_dot[i]
+        self.truth.acceleration(cphi, sphi, cth, sth, nu, nu_r, tau, nu_arr=x[6:], out=out[6:])
         return out
 
     def _rk4(self, h: float) -> None:
@@ -647,8 +661,10 @@ class FleetKernel:
         phi, theta, psi = eta[3], eta[4], eta[5]
         cphi, sphi = np.cos(phi), np.sin(phi)
         cth, sth = np.cos(theta), np.sin(theta)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
-        t01, t02, t21, t22, sec = _euler_rate(cphi, sphi, theta)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(
+            cphi, sphi, cth, sth, np.cos(psi), np.sin(psi)
+        )
+        t01, t02, t21, t22, sec = _euler_rate(cphi, sphi, cth, sth)
         tth, c_safe = sth * sec, 1.0 / sec
         xd, yd, zd, phid, thd, psid = eta_dot
         u = r00 * xd + r10 * yd + r20 * zd
@@ -716,7 +732,12 @@ class FleetKernel:
         eps_dot = r * v
         eps = 0.5 * np.log(p / q)
         lam = self.lam
-        r_inv_L = (lam + (p - q) * v / pq_rho - ratio) * v - e_dot * ratio - e * (rho_dd / rho - ratio * ratio) - eta_d_ddot
+        r_inv_L = (
+            (lam + (p - q) * v / pq_rho - ratio) * v
+            - e_dot * ratio
+            - e * (rho_dd / rho - ratio * ratio)
+            - eta_d_ddot
+        )
         s = lam * eps + eps_dot
         s_norm = np.sqrt((s * s).sum(axis=0))
         x = np.concatenate([e, e_dot])  # (12, B)
@@ -845,7 +866,11 @@ class FleetKernel:
         tau = self._control(t, s_eta, s_eta_dot, eta_d, eta_d_dot, eta_d_ddot)
         f, u, achieved, scaled = self._allocate(tau)
         # controller.actuated(achieved): the saturation flags and (L1)
-        np.greater(np.abs(self.demand - achieved), SATURATION_TOLERANCE * (1.0 + np.abs(self.demand)), out=self.saturated)
+        np.greater(
+            np.abs(self.demand - achieved),
+            SATURATION_TOLERANCE * (1.0 + np.abs(self.demand)),
+            out=self.saturated,
+        )
         if self.comp.active:
             a = self.comp_alpha
             self.tau_del *= a

@@ -1,0 +1,95 @@
+"""The batched kernel (issue 18): B = 1 equals `campaign.fly` within 1e-9, vehicles are isolated."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sil_plant import campaign
+from sil_plant.campaign import LOOPS, PaperCase, RunSpec
+from sil_plant.fleet.kernel import FleetConfig, FleetKernel, VehicleSpec
+from sil_plant.thrusters import FaultKind
+
+REALISTIC = LOOPS["realistic"]
+TOL = 1e-9
+
+
+def _pair(duration_s: float):
+    spec = RunSpec.for_label(
+        "PPATC",
+        PaperCase.ABRUPT,
+        duration_s=duration_s,
+        lag_s=REALISTIC.lag_s,
+        delay_ticks=REALISTIC.delay_ticks,
+    )
+    flight = campaign.fly(spec)
+    cfg = FleetConfig(
+        duration_s=duration_s, lag_s=REALISTIC.lag_s, delay_ticks=REALISTIC.delay_ticks, record=True
+    )
+    fleet = FleetKernel([VehicleSpec(seed=spec.seed)], cfg).run()
+    return flight, fleet
+
+
+def _differences(flight, fleet) -> tuple[float, float]:
+    d_eta = float(np.abs(fleet.eta[:, 0] - flight.record.eta).max())
+    d_u = float(np.abs(fleet.u[:, 0] - flight.record.commands).max())
+    return d_eta, d_u
+
+
+def test_b1_equals_campaign_fly_short():
+    flight, fleet = _pair(2.0)
+    d_eta, d_u = _differences(flight, fleet)
+    assert d_eta <= TOL and d_u <= TOL, (d_eta, d_u)
+
+
+@pytest.mark.slow
+def test_b1_equals_campaign_fly_whole_abrupt_flight():
+    """The paper's abrupt case (T-1 loses 50 % at 30 s), realistic loop, 60 s at 400 Hz."""
+    flight, fleet = _pair(60.0)
+    d_eta, d_u = _differences(flight, fleet)
+    assert d_eta <= TOL and d_u <= TOL, (d_eta, d_u)
+    v = flight.verdict
+    assert int(fleet.violations[0]) == v.violations
+    assert int(fleet.rearms[0]) == v.rearms
+    np.testing.assert_allclose(
+        fleet.max_error_after_convergence[0], v.max_true_error_after_convergence, atol=TOL
+    )
+
+
+def _batch(perturb: int | None) -> FleetKernel:
+    vehicles = [
+        VehicleSpec(
+            seed=10 + b, fault_thruster=b % 8, fault_onset_s=0.2 + 0.05 * b, fault_kind=FaultKind.ABRUPT
+        )
+        for b in range(8)
+    ]
+    if perturb is not None:
+        vehicles[perturb] = replace(
+            vehicles[perturb], seed=999, fault_kind=FaultKind.OFF, fault_thruster=5, fault_onset_s=0.1
+        )
+    k = FleetKernel(vehicles, FleetConfig(duration_s=0.75, record=True))
+    k.run()
+    return k
+
+
+def test_isolation_one_vehicle_perturbed_others_bit_for_bit():
+    base, other = _batch(None), _batch(3)
+    keep = [b for b in range(8) if b != 3]
+    assert not np.array_equal(base.result().eta[:, 3], other.result().eta[:, 3])
+    for name in ("eta", "u"):
+        a, b = getattr(base.result(), name), getattr(other.result(), name)
+        assert np.array_equal(a[:, keep], b[:, keep]), name
+    for name in ("outside", "rearms", "energy_J", "mu_hat"):
+        assert np.array_equal(getattr(base.result(), name)[keep], getattr(other.result(), name)[keep]), name
+
+
+def test_batched_vehicle_equals_itself_alone():
+    """Vehicle 5 of a batch of 8 flies as a batch of one, to rounding: the batch size changes how
+    BLAS blocks the small products (summation order), so not bit for bit across sizes; within a
+    size, the isolation test above is bit for bit."""
+    batch = _batch(None)
+    alone = FleetKernel([batch.vehicles[5]], FleetConfig(duration_s=0.75, record=True))
+    alone.run()
+    np.testing.assert_allclose(batch.result().eta[:, 5], alone.result().eta[:, 0], rtol=0, atol=1e-12)
