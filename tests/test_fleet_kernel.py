@@ -86,10 +86,10 @@ def test_isolation_one_vehicle_perturbed_others_bit_for_bit():
 
 
 def test_batched_vehicle_equals_itself_alone():
-    """Vehicle 5 of a batch of 8 flies as a batch of one, to rounding: the batch size changes how
-    BLAS blocks the small products (summation order), so not bit for bit across sizes; within a
-    size, the isolation test above is bit for bit."""
+    """Vehicle 5 of a batch of 8 flies bit for bit as a batch of one (no BLAS in the kernel: its
+    blocking, and so its rounding, would depend on B), so results do not depend on chunking."""
     batch = _batch(None)
     alone = FleetKernel([batch.vehicles[5]], FleetConfig(duration_s=0.75, record=True))
     alone.run()
-    np.testing.assert_allclose(batch.result().eta[:, 5], alone.result().eta[:, 0], rtol=0, atol=1e-12)
+    assert np.array_equal(batch.result().eta[:, 5], alone.result().eta[:, 0])
+    assert np.array_equal(batch.result().u[:, 5], alone.result().u[:, 0])

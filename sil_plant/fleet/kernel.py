@@ -180,11 +180,28 @@ def _seeds(v: VehicleSpec) -> tuple[np.random.SeedSequence, np.random.SeedSequen
     return ss_model, ss_current
 
 
-def _matvec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """M v per vehicle: M (n, m) shared or (n, m, B) per vehicle; v (m, B)."""
+def _matvec(M: np.ndarray, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """M v per vehicle: M (n, m) shared or (n, m, B) per vehicle; v (m, B). Accumulated over j in
+    order, elementwise along the vehicle axis (no BLAS: its blocking depends on B, and with it the
+    rounding), so a vehicle's result does not depend on the batch it is in."""
     if M.ndim == 2:
-        return M @ v
-    return np.einsum("ijb,jb->ib", M, v)
+        acc = np.multiply(M[:, 0:1], v[0], out=out)
+        for j in range(1, M.shape[1]):
+            acc += M[:, j : j + 1] * v[j]
+    else:
+        acc = np.multiply(M[:, 0], v[0], out=out)
+        for j in range(1, M.shape[1]):
+            acc += M[:, j] * v[j]
+    return acc
+
+
+def _rowsum(a: np.ndarray) -> np.ndarray:
+    """Σ over the first axis, row after row (numpy's own reduction sums a contiguous axis pairwise,
+    so for B = 1 it would round differently from B > 1)."""
+    acc = a[0].copy()
+    for i in range(1, a.shape[0]):
+        acc += a[i]
+    return acc
 
 
 def _coriolis(pa: np.ndarray, nu: tuple) -> tuple:
@@ -249,11 +266,7 @@ class _Dynamics:
             np.negative(lost, out=lost)
         else:
             np.subtract(tau, lost, out=lost)
-        if out is None:
-            return _matvec(self.M_inv, lost)
-        if self.M_inv.ndim == 2:
-            return np.matmul(self.M_inv, lost, out=out)
-        return np.einsum("ijb,jb->ib", self.M_inv, lost, out=out)
+        return _matvec(self.M_inv, lost, out=out)
 
 
 def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
@@ -576,7 +589,7 @@ class FleetKernel:
 
     def _rk4(self, h: float) -> None:
         thrust = self._thrusters_step(h, self.t_plant)
-        tau = self.B0 @ thrust
+        tau = _matvec(self.B0, thrust)
         cur = tuple(d * self.speed for d in self.cur_dir) if self.current_cfg.enabled else (0.0, 0.0, 0.0)
         f, x = self._derivative, self.x
         k1 = f(x, tau, cur)
@@ -739,9 +752,9 @@ class FleetKernel:
             - eta_d_ddot
         )
         s = lam * eps + eps_dot
-        s_norm = np.sqrt((s * s).sum(axis=0))
+        s_norm = np.sqrt(_rowsum(s * s))
         x = np.concatenate([e, e_dot])  # (12, B)
-        arg = self.rbf_c_scaled @ x - (self.rbf_c_sq + self.rbf_inv2b2 * (x * x).sum(axis=0))
+        arg = _matvec(self.rbf_c_scaled, x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
         h = np.exp(np.minimum(arg, 0.0))  # (7, B)
         mu = self.mu_hat if self.use_robust else np.zeros(self.B)
         cap = self.kappa / (dt * r)  # rule (v)
@@ -756,13 +769,19 @@ class FleetKernel:
         else:
             robust = np.zeros_like(s)
         if self.use_rbf:
-            d_hat = np.einsum("jb,jib->ib", h, self.W)
+            W = self.W
+            d_hat = h[0] * W[0]  # D̂ = Ŵᵀ h (eq. 19), accumulated over the nodes in order
+            for j in range(1, W.shape[0]):
+                d_hat += h[j] * W[j]
         else:
             d_hat = np.zeros_like(s)
         a = -r_inv_L - d_hat - robust - k2 * s  # eq. (20)
         A, J_inv = self._earth_frame_terms(eta, eta_dot)
-        M_eta = np.einsum("ij,jkb->ikb", self.nominal.M, J_inv)
-        tau_w = np.einsum("ijb,jb->ib", M_eta, a - A)
+        M = self.nominal.M
+        M_eta = M[:, 0, None, None] * J_inv[0][None]  # M_η = M J⁻¹, accumulated in order
+        for j in range(1, 6):
+            M_eta += M[:, j, None, None] * J_inv[j][None]
+        tau_w = _matvec(M_eta, a - A)
         if self.comp.active:  # rule (iv), (L2)/(L2')
             al, be = self.comp_alpha, self.comp_beta
             tau = ((be - al) * self.tau_del + (1.0 - be) * tau_w) / (1.0 - al)
@@ -775,7 +794,7 @@ class FleetKernel:
         s_adapt, s_adapt_norm = s, s_norm
         if self.anti_windup and self.saturated.any():  # rule (vii)
             s_adapt = np.where(self.saturated, 0.0, s)
-            s_adapt_norm = np.sqrt((s_adapt * s_adapt).sum(axis=0))
+            s_adapt_norm = np.sqrt(_rowsum(s_adapt * s_adapt))
         if self.use_rbf:  # eq. (21), exact over dt
             self.W *= self.rbf_decay
             self.W += h[:, None, :] * (self.rbf_gain * s_adapt[None])
@@ -802,7 +821,7 @@ class FleetKernel:
         """ThrustAllocator.allocate (healthy layout) for every vehicle: thrust f (8, B), commands
         (8, B), achieved τ (6, B), and which vehicles were saturated (scaled)."""
         L, al = self.L, self.alloc
-        f = L.P @ tau
+        f = _matvec(L.P, tau)
         hi, lo = al._hi, al._lo
         over = (f.max(axis=0) > hi) | (f.min(axis=0) < lo)
         scaled = np.zeros(self.B, dtype=bool)
@@ -810,7 +829,7 @@ class FleetKernel:
             idx = np.flatnonzero(over)
             ts = tau[:, idx]  # (6, m)
             G = len(al.priority)
-            HG = (L.H_groups @ ts).reshape(-1, G, idx.size)  # (F, G, m)
+            HG = _matvec(L.H_groups, ts).reshape(-1, G, idx.size)  # (F, G, m)
             slack = np.repeat(L.d[:, None], idx.size, axis=1)
             thr = 1e-10 * np.abs(ts).max(axis=0)
             scales = np.ones((G, idx.size))
@@ -823,15 +842,15 @@ class FleetKernel:
                 scales[g] = sg
                 slack -= sg * den
             sc = scales.min(axis=0) < 1.0
-            tau_star = np.where(sc, ts * (al._groups @ scales), ts)
-            Y = (L.cand_A @ tau_star + L.cand_c[:, None]).reshape(-1, L.n_cand, idx.size)
+            tau_star = np.where(sc, ts * _matvec(al._groups, scales), ts)
+            Y = (_matvec(L.cand_A, tau_star) + L.cand_c[:, None]).reshape(-1, L.n_cand, idx.size)
             n = al.n
             F = Y[:n]  # (n, C, m)
             excess = np.abs(F - al._mid).max(axis=0)  # (C, m)
             feasible = excess <= al._half_tol
             anyf = feasible.any(axis=0)
             if L.null_dim:
-                norm2 = np.square(Y[n:]).sum(axis=0)
+                norm2 = _rowsum(np.square(Y[n:]))
                 norm2[~feasible] = np.inf
                 best = np.where(anyf, norm2.argmin(axis=0), excess.argmin(axis=0))
             else:
@@ -839,7 +858,7 @@ class FleetKernel:
             f[:, idx] = F[:, best, np.arange(idx.size)].clip(lo, hi)
             scaled[idx] = sc
         commands = al._pick(f * al._inv_fwd, f * al._inv_rev)
-        achieved = L.B @ f
+        achieved = _matvec(L.B, f)
         return f, commands, achieved, scaled
 
     # ------------------------------------------------------------------ one tick and a flight
@@ -901,7 +920,7 @@ class FleetKernel:
             np.maximum(self.max_err, np.where(after, np.abs(e), 0.0), out=self.max_err)
         share = np.minimum(np.abs(f) / np.where(f >= 0.0, self.max_fwd, self.max_rev), 1.0)
         idle, full = self._esc
-        self.energy += (8 * idle + full * (share**1.5).sum(axis=0)) * self.dt
+        self.energy += (8 * idle + full * _rowsum(share**1.5)) * self.dt
         self.sat_ticks += scaled
         self.last_e = e
         if self._rec_eta is not None:
