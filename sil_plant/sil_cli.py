@@ -5,6 +5,8 @@
     obfn-sil run scenarios/suite/hold_current.toml one scenario, pass/fail per expectation (issue 8)
     obfn-sil demo --out out/demo                   PPATC against ATC over the full SIL (issue 8)
     obfn-sil feasibility --out out/feasibility     the tightest funnel held against lag, delay, rate (issue 16)
+    obfn-sil montecarlo spec.toml --out out/mc     a campaign of batched runs on Dask (issue 18)
+    obfn-sil fleet --grid 10x10 --spacing 5 --out out/fleet   a survey deployment (issue 18)
 
 Each subcommand module adds its own arguments and returns an exit code; nothing here exits the
 interpreter but `main`.
@@ -66,6 +68,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     feasibility.add_arguments(feas)
     feas.set_defaults(func=feasibility.main)
+    from sil_plant.fleet import deploy, montecarlo  # the fleet's (issue 18)
+
+    mc = sub.add_parser(
+        "montecarlo",
+        help="a Monte Carlo campaign of batched runs on Dask (resumable)",
+        description=montecarlo.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    montecarlo.add_arguments(mc)
+    mc.set_defaults(func=montecarlo.main)
+    fleet_p = sub.add_parser(
+        "fleet",
+        help="a survey deployment: a grid of nodes flown in one batch",
+        description=deploy.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    deploy.add_arguments(fleet_p)
+    fleet_p.set_defaults(func=deploy.main)
     return parser
 
 
