@@ -1,0 +1,127 @@
+"""`obfn-sil montecarlo` and `obfn-sil fleet` (issue 18): results independent of workers and
+chunking, resume, a killed worker loses nothing, a 3x3 deployment."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+
+import pytest
+
+from sil_plant.fleet import montecarlo as mc
+from sil_plant.sil_cli import main as sil_main
+
+SPEC = {
+    "campaign": {"duration_s": 0.3, "chunk_size": 2, "seed": 7},
+    "grid": {"controller": ["PPATC"], "fault": ["abrupt", "off"], "thruster": [1, 4, 6], "onset_s": [0.1]},
+}
+
+
+def _rows(path):
+    rows = mc.read_rows(path)
+    for r in rows:  # NaN != NaN: compare as text
+        for k, v in r.items():
+            if isinstance(v, float) and math.isnan(v):
+                r[k] = "nan"
+    return rows
+
+
+def test_spec_seeds_come_from_the_index():
+    _, runs = mc.parse_spec(SPEC)
+    assert [r.index for r in runs] == list(range(6))
+    again = mc.parse_spec({**SPEC, "campaign": {**SPEC["campaign"], "chunk_size": 5}})[1]
+    assert [(r.current_seed, r.model_seed) for r in runs] == [(r.current_seed, r.model_seed) for r in again]
+    draws = mc.parse_spec(
+        {
+            "campaign": {"seed": 3},
+            "draws": {"n": 5, "thruster": [1, 2, 3], "onset_s": {"min": 1.0, "max": 2.0}},
+        }
+    )[1]
+    assert all(1.0 <= r.onset_s <= 2.0 and r.thruster in (1, 2, 3) for r in draws)
+
+
+def test_chunking_does_not_change_results(tmp_path):
+    camp, runs = mc.parse_spec(SPEC)
+    mc.run_campaign(camp, runs, tmp_path / "a", workers=0, progress=False)
+    camp5, runs5 = mc.parse_spec({**SPEC, "campaign": {**SPEC["campaign"], "chunk_size": 5}})
+    mc.run_campaign(camp5, runs5, tmp_path / "b", workers=0, progress=False)
+    assert _rows(tmp_path / "a" / "runs.parquet") == _rows(tmp_path / "b" / "runs.parquet")
+
+
+def test_resume_skips_finished_chunks(tmp_path):
+    camp, runs = mc.parse_spec(SPEC)
+    out = tmp_path / "r"
+    first = mc.run_campaign(camp, runs, out, workers=0, progress=False)
+    assert first["chunks_run"] == 3
+    (out / "chunks" / "0001.parquet").unlink()
+    mtime = (out / "chunks" / "0000.parquet").stat().st_mtime_ns
+    second = mc.run_campaign(camp, runs, out, workers=0, progress=False)
+    assert (second["chunks_run"], second["chunks_skipped"]) == (1, 2)
+    assert (out / "chunks" / "0000.parquet").stat().st_mtime_ns == mtime
+    summary = json.loads((out / "summary.json").read_text())
+    lo, hi = summary["p_hold_by_controller"][0]["wilson95"]
+    assert 0.0 <= lo <= summary["p_hold_by_controller"][0]["p_hold"] <= hi <= 1.0
+
+
+@pytest.mark.slow
+def test_one_and_two_workers_and_a_killed_worker_equal_serial(tmp_path):
+    from dask.distributed import Client, LocalCluster
+
+    camp, runs = mc.parse_spec(SPEC)
+    mc.run_campaign(camp, runs, tmp_path / "serial", workers=0, progress=False)
+    serial = _rows(tmp_path / "serial" / "runs.parquet")
+    mc.run_campaign(camp, runs, tmp_path / "one", workers=1, progress=False)
+    assert _rows(tmp_path / "one" / "runs.parquet") == serial
+
+    killed = []
+
+    def kill_one(done, client):
+        if done == 1 and not killed:  # a worker that is still busy with a chunk
+            pids = client.run(os.getpid)
+            busy = client.processing()
+            addr = next((a for a, keys in busy.items() if keys), next(iter(pids)))
+            os.kill(pids[addr], signal.SIGKILL)
+            killed.append(pids[addr])
+
+    with (
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        ) as cl,
+        Client(cl) as client,
+    ):
+        mc.run_campaign(camp, runs, tmp_path / "two", client=client, progress=False, on_chunk=kill_one)
+    assert killed
+    assert _rows(tmp_path / "two" / "runs.parquet") == serial
+
+
+def test_fleet_3x3(tmp_path):
+    out = tmp_path / "fleet"
+    rc = sil_main(
+        [
+            "fleet",
+            "--grid",
+            "3x3",
+            "--spacing",
+            "4",
+            "--duration",
+            "0.5",
+            "--depth",
+            "0.3",
+            "--fault-rate",
+            "0.5",
+        ]
+        + ["--out", str(out)]
+    )
+    assert rc == 0
+    with open(out / "nodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 9
+    need = {"node", "target_x", "target_y", "target_z", "landed_error_m", "violations", "rearms", "fault"}
+    assert need | {"fault_detected", "energy_J"} <= set(rows[0])
+    assert {float(r["target_x"]) for r in rows} == {-4.0, 0.0, 4.0}
+    for name in ("landing_error_map.png", "error_cdf.png", "funnel_lost.png", "summary.json"):
+        assert (out / name).stat().st_size > 0
+    assert sil_main(["fleet", "--grid", "2x2", "--sensors", "default", "--out", str(out)]) == 2
