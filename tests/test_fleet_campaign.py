@@ -84,7 +84,7 @@ def test_one_and_two_workers_and_a_killed_worker_equal_serial(tmp_path):
             busy = client.processing()
             addr = next((a for a, keys in busy.items() if keys), next(iter(pids)))
             os.kill(pids[addr], signal.SIGKILL)
-            killed.append(pids[addr])
+            killed.append((pids[addr], len(busy.get(addr, ()))))
 
     with (
         LocalCluster(
@@ -93,7 +93,7 @@ def test_one_and_two_workers_and_a_killed_worker_equal_serial(tmp_path):
         Client(cl) as client,
     ):
         mc.run_campaign(camp, runs, tmp_path / "two", client=client, progress=False, on_chunk=kill_one)
-    assert killed
+    assert killed and killed[0][1] >= 1, killed  # the killed worker had a chunk in hand
     assert _rows(tmp_path / "two" / "runs.parquet") == serial
 
 

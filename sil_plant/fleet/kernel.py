@@ -195,6 +195,31 @@ def _matvec(M: np.ndarray, v: np.ndarray, out: np.ndarray | None = None) -> np.n
     return acc
 
 
+class _Sparse:
+    """y = M v for a fixed M, shared (n, m) or per vehicle (n, m, B), row by row over the entries
+    that are non-zero (for some vehicle), in column order: the same sums as the dense product
+    accumulated over j in order (a zero term adds nothing), at the cost of the non-zeros only."""
+
+    def __init__(self, M: np.ndarray) -> None:
+        self.M = M
+        nz = M != 0.0 if M.ndim == 2 else (M != 0.0).any(axis=2)
+        self.rows = [(i, [int(j) for j in np.flatnonzero(nz[i])]) for i in range(M.shape[0])]
+        self.n = M.shape[0]
+
+    def __call__(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        M = self.M
+        y = np.empty((self.n,) + v.shape[1:]) if out is None else out
+        for i, cols in self.rows:
+            if not cols:
+                y[i] = 0.0
+                continue
+            row = y[i]
+            np.multiply(M[i, cols[0]], v[cols[0]], out=row)
+            for j in cols[1:]:
+                row += M[i, j] * v[j]
+        return y
+
+
 def _rowsum(a: np.ndarray) -> np.ndarray:
     """Σ over the first axis, row after row (numpy's own reduction sums a contiguous axis pairwise,
     so for B = 1 it would round differently from B > 1)."""
@@ -240,13 +265,16 @@ class _Dynamics:
         self.dq = tuple(self.d_quad[i] for i in range(6))
         # M_A is diagonal (Table 1): its product is exact per entry
         self.m_a = tuple(self.M_A[i, i] for i in range(6))
+        self.mv_rb = _Sparse(self.M_RB)
+        self.mv_inv = _Sparse(self.M_inv)
+        self.mv_m = _Sparse(self.M)
 
     def acceleration(
         self, cphi, sphi, cth, sth, nu: tuple, nu_r: tuple, tau, nu_arr=None, out=None
     ) -> np.ndarray:
         """ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (paper eq. 1); tau (6, B) or None.
         nu_arr: ν as one (6, B) array if the caller has it; out: where to write ν̇."""
-        pm_rb = _matvec(self.M_RB, np.stack(nu) if nu_arr is None else nu_arr)
+        pm_rb = self.mv_rb(np.stack(nu) if nu_arr is None else nu_arr)
         pm_a = tuple(ma * vr for ma, vr in zip(self.m_a, nu_r))
         crb = _coriolis(tuple(pm_rb), nu)
         ca = _coriolis(pm_a, nu_r)
@@ -266,7 +294,7 @@ class _Dynamics:
             np.negative(lost, out=lost)
         else:
             np.subtract(tau, lost, out=lost)
-        return _matvec(self.M_inv, lost, out=out)
+        return self.mv_inv(lost, out=out)
 
 
 def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
@@ -352,6 +380,7 @@ class FleetKernel:
             self._rngs.append(np.random.default_rng(ss_current))
         self.truth = _Dynamics(truth_models, shared=False)
         self.B0 = truth_models[0].B0  # geometry is not perturbed
+        self.mv_B0 = _Sparse(self.B0)
         thr = nominal.thruster
         self.max_fwd, self.max_rev = float(thr.max_forward_N), float(thr.max_reverse_N)
         self.spec_thr = thr
@@ -434,6 +463,9 @@ class FleetKernel:
         rbf = RbfNetwork(ad.rbf, ad.tau_w, ad.beta)
         rbf.adapt(np.zeros(ad.rbf.n_nodes), np.zeros(6), self.dt)  # fills its decay and gain for dt
         self.rbf_c_scaled = rbf._c_scaled  # (7, 12)
+        c = self.rbf_c_scaled
+        # the centres are (j − 3)Δ·1 (rbf.RbfSpec.centres): each row one value, so c_j·x = c_j0 Σx
+        self._centres_uniform = bool(np.all(c == c[:, :1]))
         self.rbf_c_sq = rbf._c_sq_scaled[:, None]
         self.rbf_inv2b2 = rbf._inv_two_b2
         self.rbf_decay = rbf._decay[None, :, None]  # (1, 6, 1)
@@ -473,6 +505,8 @@ class FleetKernel:
         self.alloc = alloc
         L = alloc._healthy
         self.L = L
+        self.mv_P = _Sparse(L.P)
+        self.mv_B = _Sparse(L.B)
         self.ring_eta = np.empty((self.d + 1, 6, B))
         self.ring_eta_dot = np.empty((self.d + 1, 6, B))
 
@@ -589,7 +623,7 @@ class FleetKernel:
 
     def _rk4(self, h: float) -> None:
         thrust = self._thrusters_step(h, self.t_plant)
-        tau = _matvec(self.B0, thrust)
+        tau = self.mv_B0(thrust)
         cur = tuple(d * self.speed for d in self.cur_dir) if self.current_cfg.enabled else (0.0, 0.0, 0.0)
         f, x = self._derivative, self.x
         k1 = f(x, tau, cur)
@@ -665,6 +699,12 @@ class FleetKernel:
         m = self.edge_margin
         self.edge[mask] = m * (1.0 - m) * width * width
 
+    def _centres_dot(self, x: np.ndarray) -> np.ndarray:
+        """(2 c_j/(2b²))·x for every node j, (7, B)."""
+        if self._centres_uniform:
+            return self.rbf_c_scaled[:, :1] * _rowsum(x)
+        return _matvec(self.rbf_c_scaled, x)
+
     def _performance(self, t: float):
         d = (self.rho0 - self.f_rho_inf) * np.exp(-self.f_k * (t - self.t0))
         return d + self.f_rho_inf, -self.f_k * d, (self.f_k * self.f_k) * d
@@ -701,17 +741,18 @@ class FleetKernel:
                 t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb,
             ]
         )
-        zero, one = np.zeros_like(phi), np.ones_like(phi)
-        J_inv = np.array(
-            [
-                [r00, r10, r20, zero, zero, zero],
-                [r01, r11, r21, zero, zero, zero],
-                [r02, r12, r22, zero, zero, zero],
-                [zero, zero, zero, one, zero, -sth],
-                [zero, zero, zero, zero, cphi, c_safe * sphi],
-                [zero, zero, zero, zero, -sphi, c_safe * cphi],
-            ]
-        )
+
+        def J_inv(y: np.ndarray) -> np.ndarray:
+            """J⁻¹ y with J⁻¹ = diag(Rᵀ, T⁻¹), T⁻¹ = [[1, 0, −sθ], [0, cφ, cθ sφ], [0, −sφ, cθ cφ]]."""
+            z = np.empty_like(y)
+            z[0] = r00 * y[0] + r10 * y[1] + r20 * y[2]
+            z[1] = r01 * y[0] + r11 * y[1] + r21 * y[2]
+            z[2] = r02 * y[0] + r12 * y[1] + r22 * y[2]
+            z[3] = y[3] + (-sth) * y[5]
+            z[4] = cphi * y[4] + (c_safe * sphi) * y[5]
+            z[5] = (-sphi) * y[4] + (c_safe * cphi) * y[5]
+            return z
+
         return A, J_inv
 
     def _control(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
@@ -754,7 +795,7 @@ class FleetKernel:
         s = lam * eps + eps_dot
         s_norm = np.sqrt(_rowsum(s * s))
         x = np.concatenate([e, e_dot])  # (12, B)
-        arg = _matvec(self.rbf_c_scaled, x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
+        arg = self._centres_dot(x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
         h = np.exp(np.minimum(arg, 0.0))  # (7, B)
         mu = self.mu_hat if self.use_robust else np.zeros(self.B)
         cap = self.kappa / (dt * r)  # rule (v)
@@ -777,11 +818,7 @@ class FleetKernel:
             d_hat = np.zeros_like(s)
         a = -r_inv_L - d_hat - robust - k2 * s  # eq. (20)
         A, J_inv = self._earth_frame_terms(eta, eta_dot)
-        M = self.nominal.M
-        M_eta = M[:, 0, None, None] * J_inv[0][None]  # M_η = M J⁻¹, accumulated in order
-        for j in range(1, 6):
-            M_eta += M[:, j, None, None] * J_inv[j][None]
-        tau_w = _matvec(M_eta, a - A)
+        tau_w = self.nominal.mv_m(J_inv(a - A))  # τ = M_η (a − A), M_η = M J⁻¹
         if self.comp.active:  # rule (iv), (L2)/(L2')
             al, be = self.comp_alpha, self.comp_beta
             tau = ((be - al) * self.tau_del + (1.0 - be) * tau_w) / (1.0 - al)
@@ -821,7 +858,7 @@ class FleetKernel:
         """ThrustAllocator.allocate (healthy layout) for every vehicle: thrust f (8, B), commands
         (8, B), achieved τ (6, B), and which vehicles were saturated (scaled)."""
         L, al = self.L, self.alloc
-        f = _matvec(L.P, tau)
+        f = self.mv_P(tau)
         hi, lo = al._hi, al._lo
         over = (f.max(axis=0) > hi) | (f.min(axis=0) < lo)
         scaled = np.zeros(self.B, dtype=bool)
@@ -858,7 +895,7 @@ class FleetKernel:
             f[:, idx] = F[:, best, np.arange(idx.size)].clip(lo, hi)
             scaled[idx] = sc
         commands = al._pick(f * al._inv_fwd, f * al._inv_rev)
-        achieved = _matvec(L.B, f)
+        achieved = self.mv_B(f)
         return f, commands, achieved, scaled
 
     # ------------------------------------------------------------------ one tick and a flight
