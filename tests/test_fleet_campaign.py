@@ -125,3 +125,15 @@ def test_fleet_3x3(tmp_path):
     for name in ("landing_error_map.png", "error_cdf.png", "funnel_lost.png", "summary.json"):
         assert (out / name).stat().st_size > 0
     assert sil_main(["fleet", "--grid", "2x2", "--sensors", "default", "--out", str(out)]) == 2
+
+
+def test_unbatched_controller_flies_campaign_fly(tmp_path):
+    from sil_plant import campaign
+
+    before = campaign.case_fault, campaign.FAULTED_THRUSTER
+    spec = {"campaign": {"duration_s": 0.3, "seed": 1}, "grid": {"controller": ["ATC"], "thruster": [2]}}
+    camp, runs = mc.parse_spec(spec)
+    mc.run_campaign(camp, runs, tmp_path, workers=0, progress=False)
+    (row,) = mc.read_rows(tmp_path / "runs.parquet")
+    assert row["engine"] == "scalar" and row["controller"] == "ATC" and row["thruster"] == 2
+    assert (campaign.case_fault, campaign.FAULTED_THRUSTER) == before

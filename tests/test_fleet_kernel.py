@@ -49,6 +49,7 @@ def test_b1_equals_campaign_fly_whole_abrupt_flight():
     """The paper's abrupt case (T-1 loses 50 % at 30 s), realistic loop, 60 s at 400 Hz."""
     flight, fleet = _pair(60.0)
     d_eta, d_u = _differences(flight, fleet)
+    print(f"B = 1 vs campaign.fly over 60 s: max |d eta| = {d_eta:.3g}, max |d u| = {d_u:.3g}")
     assert d_eta <= TOL and d_u <= TOL, (d_eta, d_u)
     v = flight.verdict
     assert int(fleet.violations[0]) == v.violations
