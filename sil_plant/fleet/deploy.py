@@ -119,7 +119,7 @@ def _figures(
             edgecolors="red",
             label="funnel lost",
         )
-        ax.legend(loc="upper right")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), frameon=False)
     fig.colorbar(sc, ax=ax, label="landed error (mm)")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
