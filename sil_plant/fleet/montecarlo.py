@@ -60,7 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.vehicle.params import DOF_NAMES
+from autopilot.pipeline import DOF_AXES  # x, y, z, roll, pitch, yaw: η's components
 from sil_plant.campaign import LOOPS, PaperCase
 from sil_plant.fleet.kernel import FAULT_KINDS, FleetConfig, FleetKernel, VehicleSpec
 
@@ -229,7 +229,7 @@ def _row(
         first_violation_s=float(first) if first is not None and math.isfinite(first) else math.nan,
         held=bool(violations == 0),
     )
-    for name, v in zip(DOF_NAMES, max_err):
+    for name, v in zip(DOF_AXES, max_err):
         row[f"max_err_{name}"] = float(v)
     row["final_position_error_m"] = float(np.linalg.norm(np.asarray(final_err)[:3]))
     row["energy_J"] = float(energy)
