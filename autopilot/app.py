@@ -92,7 +92,7 @@ from autopilot.guidance.mission import (
     hold_reference,
     surface_plan,
 )
-from autopilot.loop import RecordLog, Stage, TickTimer
+from autopilot.loop import Stage, TickTimer, open_log
 from autopilot.mavlink.vehicle_api import (
     EscTelemetry,
     Failsafe,
@@ -124,6 +124,7 @@ from autopilot.pipeline import (
 from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
 from obfn_protocol import params as P
+from obfn_protocol.dataflash import AUTOPILOT_MESSAGES, DataFlashLog
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import ParamDef
@@ -304,6 +305,14 @@ LOG_DTYPE = np.dtype(
 )
 
 
+ESC_LOG_HZ = 10.0  # ESC messages in the DataFlash log
+EVENT_IDS = {code: k for k, code in enumerate(EventCode)}  # EV Id: the code's place in EventCode
+MODE_EVENTS = frozenset(
+    (EventCode.ARMED, EventCode.ARMED_IN_HOLD, EventCode.DISARMED, EventCode.MODE_CHANGED,
+     EventCode.MISSION_COMPLETE, EventCode.MISSION_REPLACED)
+)  # fmt: skip
+
+
 class Autopilot:
     """The vehicle program's loop body. `tick(now)` once per period (or per lockstep frame)."""
 
@@ -350,8 +359,14 @@ class Autopilot:
         )
         self.modes = ModeManager(self)
         self._log = (
-            RecordLog(log_path, LOG_DTYPE, meta={"rate_hz": c.rate_hz}) if log_path is not None else None
+            open_log(log_path, LOG_DTYPE, AUTOPILOT_MESSAGES, meta={"rate_hz": c.rate_hz})
+            if log_path is not None
+            else None
         )
+        # the DataFlash log's event messages (a RecordLog has none)
+        self._df = self._log if isinstance(self._log, DataFlashLog) else None
+        self._esc_log_every = max(1, round(c.rate_hz / ESC_LOG_HZ))
+        self._esc_log_k = 0
         self.now = 0.0
         self._zero_u = np.zeros(N_THRUSTERS)
         self._rearm_text_next = -math.inf
@@ -510,10 +525,27 @@ class Autopilot:
 
     def _announce_event(self, ev: Event) -> None:
         self.typed_events.append(ev)
+        if self._df is not None:
+            self._log_event(ev)
         self._announce(ev.text, ev.severity)
+
+    def _log_event(self, ev: Event) -> None:
+        """EV (the code's index), and MODE, ERR or FEV where the event is one (DataFlash log)."""
+        df, t, code = self._df, ev.t if math.isfinite(ev.t) else self.now, ev.code
+        df.event("EV", t, EVENT_IDS[code])
+        if code in MODE_EVENTS:
+            df.event("MODE", t, int(self.mode), int(self.mode), 0)  # Rsn 0: not logged
+        elif code in (EventCode.FAILSAFE_RAISED, EventCode.FAILSAFE_CLEARED, EventCode.FUNNEL_LOST):
+            df.event("ERR", t, int(self.failsafe) & 0xFF, 0 if code is EventCode.FAILSAFE_CLEARED else 1)
+        elif code.value.startswith("funnel_"):
+            total = int(self.pipeline.rearms_total)
+            mask = int(sum(1 << k for k in range(6) if self.pipeline.rearms[k]))
+            df.event("FEV", t, EVENT_IDS[code], total, mask)
 
     def _announce(self, text: str, severity: int = Severity.INFO) -> None:
         self.events.append(text)
+        if self._df is not None:
+            self._df.event("MSG", self.now, text)
         log.info("%s", text)
         if self.telemetry is not None:
             self.telemetry.announce(int(severity), text)
@@ -858,6 +890,17 @@ class Autopilot:
         r["rho_inf"] = pl.rho_inf
         r["stage_s"] = self.timer.current  # this tick's stage times so far
         r["clock_offset"] = self.sensors.clock_offset_s
+        if self._df is not None:
+            self._esc_log_k += 1
+            if self._esc_log_k >= self._esc_log_every:  # ESC telemetry at ESC_LOG_HZ
+                self._esc_log_k = 0
+                for k in range(N_THRUSTERS):
+                    st = self.bus.state(k).status
+                    if st is not None:
+                        self._df.event(
+                            "ESC", now, k, float(st.rpm), st.voltage_V, st.current_A,
+                            st.temperature_K - KELVIN_OFFSET, st.error_count,
+                        )  # fmt: skip
 
     def close(self) -> None:
         if self._log is not None:

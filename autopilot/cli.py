@@ -1,7 +1,7 @@
 """`obfn-autopilot`: the vehicle program.
 
     obfn-autopilot --lockstep --sensors perfect --sensor-port 4560 --can-interface udp_multicast \\
-                   --can-port 43210 --mission spiral.waypoints --arm auto --log out/autopilot.log
+                   --can-port 43210 --mission spiral.waypoints --arm auto --log out/autopilot.bin
 
 Links: the sensor link (udp 127.0.0.1:--sensor-port, from obfn-plant), the thruster bus (python-can,
 `thruster_bus.bus`), and MAVLink to ground stations (default udpout 127.0.0.1:14550 and :14540,

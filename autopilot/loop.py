@@ -382,6 +382,17 @@ def run_lockstep(
 # -- the record log ---------------------------------------------------------------------------------
 
 
+def open_log(path: Path, dtype: np.dtype, messages, **kwargs):
+    """The log a path asks for: a DataFlash log (`obfn_protocol.dataflash.DataFlashLog`, the
+    messages given) for `.bin`, else the legacy RecordLog; both read by
+    `obfn_protocol.record_log.read_record_log`."""
+    if Path(path).suffix == ".bin":
+        from obfn_protocol.dataflash import DataFlashLog
+
+        return DataFlashLog(path, dtype, messages, **kwargs)
+    return RecordLog(path, dtype, **kwargs)
+
+
 class RecordLog:
     """Append-only log of fixed-dtype rows; blocks are written by a background thread.
 

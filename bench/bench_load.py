@@ -240,7 +240,7 @@ def _fly(tmp: Path, loaded: bool) -> Flight:
             "--timing-json",
             str(tmp / "timing.json"),
             "--log",
-            str(tmp / "autopilot.log"),
+            str(tmp / "autopilot.bin"),
         ],
         tmp / "autopilot.out",
     )
@@ -263,7 +263,7 @@ def _fly(tmp: Path, loaded: bool) -> Flight:
                 "--truth-port",
                 str(watch.truth_port),
                 "--record",
-                str(tmp / "truth.log"),
+                str(tmp / "truth.bin"),
             ],
             tmp / "plant.out",
         )
@@ -300,8 +300,8 @@ def _fly(tmp: Path, loaded: bool) -> Flight:
             child.join(10.0)
         watch.close()
     timing = json.loads((tmp / "timing.json").read_text())
-    truth, _ = read_record_log(tmp / "truth.log")
-    log, _ = read_record_log(tmp / "autopilot.log")
+    truth, _ = read_record_log(tmp / "truth.bin")
+    log, _ = read_record_log(tmp / "autopilot.bin")
     tracking, failsafe = _tracking(truth, log, offset, len(items) - 1)
     hb_rate = min(heard) / load_s if loaded else math.nan
     answer_rate = sum(answered) / max(sum(asked), 1) if loaded else math.nan

@@ -529,7 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub,
         "report",
         "the run judged against the funnel its parameters declare (re-arms counted)",
-        f"{PROG} report dive.tlog --json\n  {PROG} report run/gcs.tlog --truth run/truth.log",
+        f"{PROG} report dive.tlog --json\n  {PROG} report run/gcs.tlog --truth run/truth.bin",
     )
     s.add_argument("tlog", type=Path)
     s.add_argument(

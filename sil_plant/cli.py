@@ -1,7 +1,7 @@
 """`obfn-plant`: the simulated OBFN as its own process.
 
     obfn-plant --scenario scenarios/paper_abrupt.toml --lockstep --rate 400 --duration 60 \\
-               --sensor-port 4560 --can-interface udp_multicast --can-port 43210 --record out/truth.log
+               --sensor-port 4560 --can-interface udp_multicast --can-port 43210 --record out/truth.bin
 
 Physics, current, model error and the fault schedule come from the scenario (`sil_plant.scenario`);
 its eight ESCs are DroneCAN nodes 20..27 on the thruster bus (`sil_plant.escs`); its sensors go to
@@ -31,8 +31,10 @@ refuses them: it has timing of its own.
 In perfect-sensor mode the exact pose is sampled at least at the frame rate (the scenario's
 pose_rate_hz is raised to it), so every tick gets the state of its own instant.
 
-`--record PATH` writes the truth of every frame (`TRUTH_DTYPE`, read with
-`obfn_protocol.record_log.read_record_log`). SIGINT and SIGTERM stop the run cleanly.
+`--record PATH` writes the truth of every frame (`TRUTH_DTYPE`): a DataFlash log for `.bin` (messages
+SIM, SIM2, STAU, STHR, SEFF, SCMD of `obfn_protocol.dataflash.TRUTH_MESSAGES`, as ArduPilot's SITL
+logs SIM/SIM2), else the legacy record log; both read with `obfn_protocol.record_log.read_record_log`.
+SIGINT and SIGTERM stop the run cleanly.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.cli import describe_bus
-from autopilot.loop import DEFAULT_TIMING_CAPACITY, FixedRateLoop, Percentiles, RecordLog
+from autopilot.loop import DEFAULT_TIMING_CAPACITY, FixedRateLoop, Percentiles, open_log
 from autopilot.process import (
     add_process_arguments,
     configure_logging,
@@ -57,6 +59,7 @@ from autopilot.process import (
     start_process,
 )
 from autopilot.sensor_link import DEFAULT_SENSOR_PORT, DEFAULT_TRUTH_PORT
+from obfn_protocol.dataflash import TRUTH_MESSAGES
 from sil_plant.command_timing import CommandTiming, DelayedCommands
 from sil_plant.escs import BankEscBackend
 from sil_plant.plant import Plant
@@ -157,7 +160,7 @@ class PlantProcess:
                 "dropped_rate": scenario.command_timing.dropped_rate,
                 "timing_seed": self.delayed.seed,
             }
-        self._log = RecordLog(record, TRUTH_DTYPE, meta=meta) if record is not None else None
+        self._log = open_log(record, TRUTH_DTYPE, TRUTH_MESSAGES, meta=meta) if record is not None else None
 
     def _on_node_status(self, rx: RxTransfer) -> None:
         if rx.source == AUTOPILOT_NODE_ID:

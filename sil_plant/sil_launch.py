@@ -85,8 +85,8 @@ class SilProcesses:
         d = spec.workdir
         d.mkdir(parents=True, exist_ok=True)
         self.paths = SilPaths(
-            d / "truth.log",
-            d / "autopilot.log",
+            d / "truth.bin",
+            d / "autopilot.bin",
             d / "can.log" if spec.record_can else None,
             d / "plant.out",
             d / "autopilot.out",

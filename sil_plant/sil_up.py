@@ -177,8 +177,8 @@ def main(args: argparse.Namespace) -> int:
         plant += ["--speedup", str(args.speedup)]
     if args.log_dir is not None:
         args.log_dir.mkdir(parents=True, exist_ok=True)
-        autopilot += ["--log", str(args.log_dir / "autopilot.log")]
-        plant += ["--record", str(args.log_dir / "truth.log")]
+        autopilot += ["--log", str(args.log_dir / "autopilot.bin")]
+        plant += ["--record", str(args.log_dir / "truth.bin")]
 
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -91,7 +91,7 @@ class Sil:
         scenario.write_text(PAPER.read_text().split("[[faults]]")[0])
         params = workdir / "vehicle.parm"
         params.write_text(f"PPA_RHO_K {RHO_K}\n")
-        self.truth, self.log = workdir / "truth.log", workdir / "autopilot.log"
+        self.truth, self.log = workdir / "truth.bin", workdir / "autopilot.bin"
         can, sensor = free_udp_port(), free_udp_port()
         common = [
             "--can-interface",
@@ -435,7 +435,7 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     # with --truth, the plant's pose against the reference the tlog shows flown (η − e of its 10 Hz
     # pose telemetry, interpolated: within pose_tol below of the reference the autopilot logged)
     out = io.StringIO()
-    path = flight.tlog.parent / "truth.log"
+    path = flight.tlog.parent / "truth.bin"
     assert cli.main(["report", str(flight.tlog), "--truth", str(path), "--json"], out, err) == ExitCode.OK, (
         err.getvalue()
     )

@@ -119,7 +119,7 @@ class Sil:
                 "auto",
                 "--no-mavlink",
                 "--log",
-                str(d / "autopilot.log"),
+                str(d / "autopilot.bin"),
                 *autopilot_args,
             ],
             stdout=subprocess.PIPE,
@@ -140,7 +140,7 @@ class Sil:
                 "--truth-port",
                 "0",
                 "--record",
-                str(d / "truth.log"),
+                str(d / "truth.bin"),
                 "--stats-json",
                 str(d / "stats.json"),
             ],
@@ -153,8 +153,8 @@ class Sil:
         autopilot_out, _ = autopilot.communicate(timeout=30.0)
         assert plant.returncode == 0, plant_out
         assert autopilot.returncode == 0, autopilot_out
-        truth, _ = read_record_log(d / "truth.log")
-        log, _ = read_record_log(d / "autopilot.log")
+        truth, _ = read_record_log(d / "truth.bin")
+        log, _ = read_record_log(d / "autopilot.bin")
         return SilRun(truth, log, plant_out, autopilot_out, json.loads((d / "stats.json").read_text()))
 
     def close(self) -> None:
@@ -589,8 +589,8 @@ def test_sil_up_starts_both_waits_for_the_heartbeat_and_stops_both_on_sigterm(tm
     ):  # the links; both went down cleanly
         assert said in text, text
     assert (
-        read_record_log(tmp_path / "truth.log")[0].size > 0
-        and read_record_log(tmp_path / "autopilot.log")[0].size > 0
+        read_record_log(tmp_path / "truth.bin")[0].size > 0
+        and read_record_log(tmp_path / "autopilot.bin")[0].size > 0
     )
 
 

@@ -338,7 +338,7 @@ def sil_run(d: Path, world_text: str) -> tuple[np.ndarray, dict]:
             "auto",
             "--no-mavlink",
             "--log",
-            str(d / "autopilot.log"),
+            str(d / "autopilot.bin"),
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -356,7 +356,7 @@ def sil_run(d: Path, world_text: str) -> tuple[np.ndarray, dict]:
                 "--truth-port",
                 "0",
                 "--record",
-                str(d / "truth.log"),
+                str(d / "truth.bin"),
                 "--stats-json",
                 str(d / "stats.json"),
             ],
@@ -371,7 +371,7 @@ def sil_run(d: Path, world_text: str) -> tuple[np.ndarray, dict]:
             ap.communicate()
     assert plant.returncode == 0, plant.stdout + plant.stderr
     assert ap.returncode == 0, ap_out
-    return read_record_log(d / "truth.log")[0], json.loads((d / "stats.json").read_text())
+    return read_record_log(d / "truth.bin")[0], json.loads((d / "stats.json").read_text())
 
 
 @pytest.mark.slow
@@ -402,6 +402,6 @@ def test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_to
     d, lost = replicate(5, st["received"], 0, 2, 0.01)
     assert st["received"] == n - 1 and st["dropped"] == int(lost.sum())
     assert st["delay_drawn"] == {str(v): int(np.sum((d == v) & ~lost)) for v in range(3)}
-    meta = read_record_log(tmp_path / "a1" / "truth.log")[1]
+    meta = read_record_log(tmp_path / "a1" / "truth.bin")[1]
     assert meta["command_timing"] == {"delay_ticks": [0, 2], "dropped_rate": 0.01, "timing_seed": 5}
-    assert "command_timing" not in read_record_log(tmp_path / "today" / "truth.log")[1]
+    assert "command_timing" not in read_record_log(tmp_path / "today" / "truth.bin")[1]

@@ -98,12 +98,14 @@ def sender_process(port: int, ready) -> None:
 
 
 def record_log_process(path: str, rows, reached, marker: int) -> None:
-    """The autopilot's tick log (`RecordLog` with the app's LOG_DTYPE and block size), one row per
-    tick at 400 Hz, row k with t = k; `rows` counts rows handed to the log."""
+    """The autopilot's tick log (`open_log` as the app opens it: a DataFlash log for `.bin`, with the
+    app's LOG_DTYPE and block size), one row per tick at 400 Hz, row k with t = k; `rows` counts rows
+    handed to the log."""
     from autopilot.app import LOG_DTYPE
-    from autopilot.loop import FixedRateLoop, RecordLog
+    from autopilot.loop import FixedRateLoop, open_log
+    from obfn_protocol.dataflash import AUTOPILOT_MESSAGES
 
-    log = RecordLog(Path(path), LOG_DTYPE, meta={"rate_hz": LOOP_HZ})
+    log = open_log(Path(path), LOG_DTYPE, AUTOPILOT_MESSAGES, meta={"rate_hz": LOOP_HZ})
 
     def tick(now: float) -> None:
         k = rows.value

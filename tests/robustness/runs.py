@@ -116,7 +116,7 @@ class Kept:
 
 def record_log_kill(directory: Path, timeout_s: float = 60.0) -> Kept:
     """The autopilot's tick log at 400 Hz, killed mid-block (two and a half blocks in)."""
-    path = directory / "autopilot.log"
+    path = directory / "autopilot.bin"
     rows, reached = SPAWN.Value("q", 0), SPAWN.Event()
     marker = 2 * BLOCK_ROWS + BLOCK_ROWS // 2
     child = SPAWN.Process(target=record_log_process, args=(str(path), rows, reached, marker), daemon=True)

@@ -85,7 +85,7 @@ def run_spiral(
                 "--fault-allocation",
                 "paper",
                 "--log",
-                str(workdir / "autopilot.log"),
+                str(workdir / "autopilot.bin"),
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -104,7 +104,7 @@ def run_spiral(
                 "--truth-port",
                 "0",
                 "--record",
-                str(workdir / "truth.log"),
+                str(workdir / "truth.bin"),
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -122,8 +122,8 @@ def run_spiral(
     wall = time.monotonic() - t0
     assert plant.returncode == 0, plant_out
     assert autopilot.returncode == 0, autopilot_out
-    truth, _ = read_record_log(workdir / "truth.log")
-    log, _ = read_record_log(workdir / "autopilot.log")
+    truth, _ = read_record_log(workdir / "truth.bin")
+    log, _ = read_record_log(workdir / "autopilot.bin")
     return SpiralRun(truth, log, plant_out, autopilot_out, wall)
 
 

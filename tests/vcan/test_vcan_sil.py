@@ -22,8 +22,8 @@ POSE_TOLERANCE = 1e-6  # m (x, y, z) and rad (φ, θ, ψ)
 
 def test_a_short_spiral_over_vcan0_is_the_udp_multicast_run_outside(tmp_path, vcan_config):
     ref = reference_dir()
-    ref_truth, _ = read_record_log(ref / "truth.log")
-    ref_log, _ = read_record_log(ref / "autopilot.log")
+    ref_truth, _ = read_record_log(ref / "truth.bin")
+    ref_log, _ = read_record_log(ref / "autopilot.bin")
     # No bus flags: both programs resolve socketcan vcan0 from python-can's environment.
     run = run_spiral(tmp_path, mission=ref / "mission.waypoints")
     assert f"CAN {vcan_config.kind.value} {vcan_config.channel}" in run.plant_out, run.plant_out
