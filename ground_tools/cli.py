@@ -289,10 +289,27 @@ def offline_report(args: argparse.Namespace, o: Output) -> None:
 def offline_plot(args: argparse.Namespace, o: Output) -> None:
     from ground_tools.report import plot_run
     from ground_tools.tlog import read_tlog
+    from obfn_protocol.dataflash import is_dataflash
 
-    paths = plot_run(read_tlog(args.tlog), args.out)
+    if args.tlog.is_file() and is_dataflash(args.tlog):  # the onboard log (autopilot.bin)
+        from ground_tools.onboard_log import run_from_onboard_log
+
+        run = run_from_onboard_log(args.tlog, args.truth)
+    elif args.truth is not None:
+        raise ValueError("plot --truth goes with an onboard log (autopilot.bin), not a tlog")
+    else:
+        run = read_tlog(args.tlog)
+    paths = plot_run(run, args.out)
     o.put(figures=[str(p) for p in paths])
     o.say("\n".join(str(p) for p in paths))
+
+
+def offline_log_merge(args: argparse.Namespace, o: Output) -> None:
+    from ground_tools.onboard_log import merge
+
+    n = merge(args.log, args.truth, args.out)
+    o.put(merged=str(args.out), messages=n)
+    o.say(f"{args.out}: {n} messages (autopilot, plant truth and TRUE)")
 
 
 # --- the parser -----------------------------------------------------------------------------------
@@ -521,10 +538,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.set_defaults(run=cmd_signing)
 
-    s = _sub(sub, "plot", "the paper's figures from a tlog", f"{PROG} plot dive.tlog --out figures/")
-    s.add_argument("tlog", type=Path)
+    s = _sub(
+        sub,
+        "plot",
+        "the paper's figures from a tlog or the onboard DataFlash log (autopilot.bin)",
+        f"{PROG} plot dive.tlog --out figures/\n  {PROG} plot run/autopilot.bin --truth run/truth.bin --out figures/",
+    )
+    s.add_argument("tlog", type=Path, help="a tlog, or the autopilot's onboard log (.bin)")
     s.add_argument("--out", type=Path, required=True)
+    s.add_argument(
+        "--truth", type=Path, default=None, help="with an onboard log: the plant's truth.bin (the true pose)"
+    )
     s.set_defaults(offline=offline_plot)
+    s = _sub(
+        sub,
+        "log-merge",
+        "the autopilot's and the plant's DataFlash logs as one .bin, with the true error per DOF (TRUE)",
+        f"{PROG} log-merge run/autopilot.bin run/truth.bin --out run/flight.bin",
+    )
+    s.add_argument("log", type=Path, help="the autopilot's onboard log (autopilot.bin)")
+    s.add_argument("truth", type=Path, help="the plant's truth log (truth.bin)")
+    s.add_argument("--out", type=Path, required=True)
+    s.set_defaults(offline=offline_log_merge)
     s = _sub(
         sub,
         "report",

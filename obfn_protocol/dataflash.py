@@ -210,7 +210,13 @@ TRUTH_MESSAGES: tuple[Message, ...] = (
     GPS,
 )  # fmt: skip
 
-SCHEMAS = {"autopilot": AUTOPILOT_MESSAGES, "truth": TRUTH_MESSAGES}
+# the true error per DOF (instance = DOF), where the SIL knows it: the plant's pose against the
+# reference the autopilot flew, with the funnel it flew; written by a merge (ground_tools.onboard_log)
+TRUE = _msg(
+    "TRUE", 166, Column("I", "B", "#"), Column("E", "d"), Column("Lo", "d"), Column("Up", "d"), per_tick=False
+)
+
+SCHEMAS = {"autopilot": AUTOPILOT_MESSAGES, "truth": TRUTH_MESSAGES, "merged": (TRUE,)}
 EVENT_IDS = {}  # EventCode value → EV Id, filled by users (kept stable: order of the enum)
 
 
@@ -506,12 +512,21 @@ def _np_dtype(fmt) -> np.dtype:
     return np.dtype({"names": names, "formats": formats})  # packed, like the struct
 
 
-def read_messages(path: Path, reader=None) -> dict[str, np.ndarray]:
+def read_messages(path: Path, offsets: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Every message type of a DataFlash log as a numpy structured array (raw stored values; the
-    FMT's scaled characters c C e E L are left unscaled), indexed by DFReader_binary."""
+    FMT's scaled characters c C e E L are left unscaled), indexed by DFReader_binary; `offsets`, if
+    given, gets each type's message offsets in the file."""
     from pymavlink.DFReader import DFReader_binary
 
-    df = reader if reader is not None else DFReader_binary(str(path))
+    df = DFReader_binary(str(path))
+    try:
+        return _gather(df, path, offsets)
+    finally:
+        df.data_map.close()
+        df.filehandle.close()
+
+
+def _gather(df, path: Path, offsets: dict[str, np.ndarray] | None) -> dict[str, np.ndarray]:
     raw = np.frombuffer(df.data_map, dtype=np.uint8)
     out: dict[str, np.ndarray] = {}
     for mtype, fmt in df.formats.items():
@@ -528,9 +543,75 @@ def read_messages(path: Path, reader=None) -> dict[str, np.ndarray]:
             else np.zeros((0, dt.itemsize), np.uint8)
         )
         out[fmt.name] = np.ascontiguousarray(body).view(dt).reshape(-1)
-    if reader is None:
-        df.filehandle.close()
+        if offsets is not None:
+            offsets[fmt.name] = offs
+    del raw
     return out
+
+
+def pack_messages(message: Message, columns: dict[str, np.ndarray]) -> np.ndarray:
+    """(n, length) bytes: n messages of one type from its columns (arrays of n values)."""
+    n = len(next(iter(columns.values())))
+    dt = np.dtype(
+        {
+            "names": ["head"] + [c.label for c in message.columns],
+            "formats": [("u1", 3)] + [np.dtype("<" + STRUCT[c.fmt]) for c in message.columns],
+        }
+    )
+    out = np.zeros(n, dt)
+    out["head"] = (0xA3, 0x95, message.type)
+    for c in message.columns:
+        if c.label in columns:
+            out[c.label] = columns[c.label]
+    return out.view(np.uint8).reshape(n, dt.itemsize)
+
+
+def merge_logs(paths: list[Path], out: Path, extra: list[tuple[Message, dict[str, np.ndarray]]] = ()) -> int:
+    """One DataFlash log of several (the autopilot's and the plant's: one viewer shows estimate
+    and truth together) plus `extra` messages, every message in TimeUS order (ties: file order);
+    returns the number of messages written. The FMTs are the schemas' (a type defined twice
+    differently is refused)."""
+    known = {m.name: m for ms in SCHEMAS.values() for m in ms}
+    defs: dict[str, Message] = {}
+    chunks, keys = [], []
+    for src, path in enumerate(paths):
+        offsets: dict[str, np.ndarray] = {}
+        msgs = read_messages(path, offsets)
+        data = np.fromfile(path, dtype=np.uint8)
+        for name, arr in msgs.items():
+            if name in ("FMT", "FMTU", "UNIT", "MULT") or not arr.size:
+                continue
+            if name not in known:
+                raise ValueError(f"{path}: {name} is not one of this project's messages")
+            m = known[name]
+            defs[name] = m
+            offs = offsets[name][: arr.size]
+            chunks.append(data[offs[:, None] + np.arange(m.length)])
+            keys.append((arr["TimeUS"].astype(np.uint64), np.full(arr.size, src), offs))
+    for m, cols in extra:
+        defs[m.name] = m
+        packed = pack_messages(m, cols)
+        chunks.append(packed)
+        n = packed.shape[0]
+        keys.append((np.asarray(cols["TimeUS"], np.uint64), np.full(n, len(paths)), np.arange(n)))
+    t = np.concatenate([k[0] for k in keys]) if keys else np.zeros(0, np.uint64)
+    f = np.concatenate([k[1] for k in keys]) if keys else np.zeros(0)
+    o = np.concatenate([k[2] for k in keys]) if keys else np.zeros(0)
+    order = np.lexsort((o, f, t))
+    lengths = (
+        np.concatenate([np.full(c.shape[0], c.shape[1]) for c in chunks]) if chunks else np.zeros(0, int)
+    )
+    starts = np.zeros(order.size, np.int64)
+    starts[order] = np.concatenate(([0], np.cumsum(lengths[order])[:-1])) if order.size else []
+    body = np.zeros(int(lengths.sum()), np.uint8)
+    k0 = 0
+    for c in chunks:
+        st = starts[k0 : k0 + c.shape[0]]
+        body[st[:, None] + np.arange(c.shape[1])] = c
+        k0 += c.shape[0]
+    order_defs = sorted(defs.values(), key=lambda m: m.type)
+    Path(out).write_bytes(header_bytes(tuple(order_defs)) + body.tobytes())
+    return int(order.size)
 
 
 def read_meta(msgs: dict[str, np.ndarray]) -> dict:
@@ -547,6 +628,8 @@ def read_record(path: Path, dtype: np.dtype | None = None) -> tuple[np.ndarray, 
     unless given."""
     msgs = read_messages(path)
     meta = read_meta(msgs)
+    if "CTRL" in msgs and "SIM" in msgs:
+        raise ValueError(f"{path}: a merged log holds two records: read its messages (read_messages)")
     messages = SCHEMAS["autopilot" if "CTRL" in msgs else "truth"]
     tick = [m for m in messages if m.per_tick]
     per = {}
