@@ -3,6 +3,7 @@ reader (DFReader) and its own tool (mavlogdump.py), not with this project's code
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import subprocess
@@ -40,6 +41,7 @@ def _fill(r: np.void, k: int, rate_hz: float, rng: np.random.Generator) -> None:
         else:
             r[name] = rng.integers(0, 100, size=shape) if shape else int(rng.integers(0, 100))
     r["t"] = k / rate_hz
+    r["clock_offset"] = 0.0  # lockstep: one clock
     r["commands"] = rng.uniform(-1.2, 1.2, 8)  # some beyond the PWM range: clipped
     r["commands"][7] = math.nan  # no finite command: PWM 0, as SERVO_OUTPUT_RAW
 
@@ -193,3 +195,47 @@ def test_the_writer_drops_whole_blocks_rather_than_wait_for_the_disk(tmp_path: P
     rows, _ = read_record(tmp_path / "fast.bin")
     assert len(rows) + log.dropped == 5000 and log.dropped % 8 == 0
     assert np.all(np.diff(rows["t"]) > 0)
+
+
+def _truth(path: Path, log_rows: np.ndarray) -> np.ndarray:
+    rng = np.random.default_rng(4)
+    log = DataFlashLog(path, TRUTH_DTYPE, TRUTH_MESSAGES, meta={"rate_hz": 400.0})
+    rows = np.zeros(log_rows.size, TRUTH_DTYPE)
+    for k in range(rows.size):
+        r = log.row()
+        r["t"] = log_rows["t"][k]
+        r["eta"] = log_rows["eta_d"][k] + rng.normal(scale=1e-3, size=6)
+        rows[k] = r
+    log.close()
+    return rows
+
+
+def test_the_merged_log_shows_estimate_truth_and_true_error_in_one_file(tmp_path: Path) -> None:
+    from ground_tools import cli
+
+    rows = _flight(tmp_path / "autopilot.bin", 800)
+    truth = _truth(tmp_path / "truth.bin", rows)
+    out, err = io.StringIO(), io.StringIO()
+    merged = tmp_path / "flight.bin"
+    args = ["log-merge", str(tmp_path / "autopilot.bin"), str(tmp_path / "truth.bin"), "--out", str(merged)]
+    assert cli.main(args, out, err) == 0, err.getvalue()
+    df = DFReader_binary(str(merged))
+    assert {"EST", "SIM", "TRUE", "FNL", "MODE"} <= set(df.name_to_id)
+    true = [df.recv_match(type="TRUE") for _ in range(6 * 11)][-6:]  # tick 10
+    e = truth["eta"][10] - rows["eta_d"][10]
+    e[3:] = (e[3:] + math.pi) % (2 * math.pi) - math.pi
+    assert [m.I for m in true] == list(range(6)) and [m.E for m in true] == pytest.approx(list(e), abs=1e-12)
+    msgs = read_messages(merged)
+    assert msgs["SIM"].size == msgs["CTRL"].size == 800 and msgs["TRUE"].size == 6 * 800
+    assert np.all(np.diff(np.concatenate([msgs[n]["TimeUS"] for n in ("CTRL",)])) > 0)
+    figs = tmp_path / "figs"
+    args = [
+        "plot",
+        str(tmp_path / "autopilot.bin"),
+        "--truth",
+        str(tmp_path / "truth.bin"),
+        "--out",
+        str(figs),
+    ]
+    assert cli.main(args, out, err) == 0, err.getvalue()
+    assert (figs / "errors.png").is_file() and (figs / "commands.png").is_file()
