@@ -304,6 +304,62 @@ def offline_plot(args: argparse.Namespace, o: Output) -> None:
     o.say("\n".join(str(p) for p in paths))
 
 
+def offline_fleet(args: argparse.Namespace, o: Output) -> None:
+    """`fleet`: its own link, every vehicle heard on it (not one vehicle, as the other commands)."""
+    from ground_tools.fleet import Fleet, fleet_missions, read_targets
+
+    systems = [int(x) for x in args.systems.split(",")] if args.systems else None
+    targets = read_targets(args.targets) if args.action == "upload" else None  # a bad file fails first
+    key = load_or_create_key(args.key_file, create=False) if args.key_file is not None else None
+    fleet = Fleet.connect(
+        args.connect,
+        args.timeout,
+        args.count,
+        source_system=args.source_system,
+        tlog=args.tlog,
+        tlog_flush_s=args.tlog_flush,
+    )
+    try:
+        if key is not None:
+            fleet.conn.sign_with(key)
+        chosen = fleet.pick(systems)
+        if args.action == "status":
+            rows = [r for r in fleet.status(args.window) if r["system"] in chosen]
+            o.put(vehicles=rows)
+            o.say("\n".join(
+                r["describe"] + (f", NED {' '.join(f'{v:.2f}' for v in r['position_ned_m'])} m" if r["position_ned_m"] else "")
+                for r in rows
+            ))  # fmt: skip
+            return
+        results = {}
+        if args.action == "upload":
+            assert targets is not None
+            for system, items in fleet_missions(targets, chosen).items():
+                fleet.station(system).missions.upload(items)
+                results[system] = {"uploaded": len(items)}
+                o.say(f"system {system}: uploaded {len(items)} items")
+        elif args.action == "start":
+            for system in chosen:
+                gs = fleet.station(system)
+                if args.arm:
+                    gs.commands.arm()
+                r = gs.commands.start_mission()
+                results[system] = r.as_json()
+                o.say(f"system {system}: mission start: {r.result_name}")
+        elif args.action == "inject":
+            for system in chosen:
+                r = fleet.station(system).faults.inject(
+                    args.thruster, FaultType.parse(args.type), args.loss, args.tau
+                )
+                results[system] = r.as_json()
+                o.say(
+                    f"system {system}: fault {args.type} on thruster {args.thruster or 'all'}: {r.command.result_name}"
+                )
+        o.put(vehicles={str(k): v for k, v in results.items()})
+    finally:
+        fleet.close()
+
+
 def offline_log_merge(args: argparse.Namespace, o: Output) -> None:
     from ground_tools.onboard_log import merge
 
@@ -498,6 +554,46 @@ def build_parser() -> argparse.ArgumentParser:
     s = _sub(fsub, "clear", "clear thruster faults", f"{PROG} fault clear --thruster 1")
     s.add_argument("--thruster", type=int, default=0, help="1..8, 0 = all (default)")
     f.set_defaults(run=cmd_fault)
+
+    fl = _sub(
+        sub,
+        "fleet",
+        "many vehicles on one link at once: status, upload a fleet plan, start, inject",
+        f"{PROG} fleet status\n  {PROG} fleet upload targets.csv\n  {PROG} fleet start --arm\n"
+        f"  {PROG} fleet inject --systems 2 --thruster 1 --type abrupt",
+    )
+    fl.add_argument("--count", type=int, default=None, help="wait until this many vehicles are heard")
+    fl.add_argument(
+        "--systems", default=None, help="comma-separated system ids (default: every vehicle heard)"
+    )
+    flsub = fl.add_subparsers(dest="action", required=True, metavar="ACTION")
+    s = _sub(flsub, "status", "each vehicle heard: mode, armed, position", f"{PROG} fleet status --json")
+    s.add_argument("--window", type=_positive, default=1.2, help="seconds to listen")
+    s = _sub(
+        flsub,
+        "upload",
+        "each vehicle its own spiral to its own target (CSV target_x,target_y,target_z, a row per node)",
+        f"{PROG} fleet upload targets.csv",
+    )
+    s.add_argument("targets", type=Path)
+    s = _sub(
+        flsub,
+        "start",
+        "MISSION_START on each vehicle (arming it first with --arm)",
+        f"{PROG} fleet start --arm",
+    )
+    s.add_argument("--arm", action="store_true", help="arm each vehicle first")
+    s = _sub(
+        flsub,
+        "inject",
+        "MAV_CMD_INJECT_FAILURE on each chosen vehicle",
+        f"{PROG} fleet inject --systems 3 --thruster 1 --type abrupt",
+    )
+    s.add_argument("--thruster", type=int, required=True, help="1..8, 0 = all")
+    s.add_argument("--type", required=True, choices=[t.name.lower() for t in FaultType], type=str.lower)
+    s.add_argument("--loss", type=_finite, default=None, help="thrust fraction lost, sets FI_SEVERITY first")
+    s.add_argument("--tau", type=_finite, default=None, help="incipient time constant s, sets FI_TAU first")
+    fl.set_defaults(offline=offline_fleet)
 
     pr = _sub(
         sub,

@@ -6,9 +6,18 @@ flags or python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL / CAN_CONFI
 for the autopilot's first HEARTBEAT, prints the links a ground station connects to, and then
 waits: Ctrl-C or SIGTERM stops both processes cleanly (SIGTERM to each, a kill after 5 s).
 
+`--count N` starts N vehicles, as ArduPilot's SITL does with `--count N --auto-sysid`: a plant
+and an autopilot each, each on a thruster bus of its own (its own udp_multicast port; hop_limit 0),
+system ids 1..N (MAV_SYSID from a boot parameter file), and each vehicle's MAVLink on ports offset
+by 10 per instance (instance i = sysid − 1: udpout 127.0.0.1:14550 + 10 i), while every vehicle
+also sends to the default ground-station port 127.0.0.1:14550 and the API port :14540, so
+QGroundControl, MAVProxy (`vehicle N`) and MAVSDK see the whole fleet with no configuration.
+Logs go to LOG_DIR/vehicleN/ with --log-dir.
+
 example:
   obfn-sil up --lockstep --speedup 1 --sensors perfect --mission spiral.waypoints --arm auto
   obfn-sil up --realtime --scenario scenarios/default_usbl_outage.toml
+  obfn-sil up --count 4 --lockstep --speedup 1
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -28,6 +38,7 @@ from pathlib import Path
 import can
 import can.util
 
+from ground_tools.params_client import to_text
 from obfn_protocol.dialect import obfn as mavlink
 from thruster_bus.bus import MULTICAST_GROUP, BusKind, free_udp_port
 
@@ -37,6 +48,14 @@ GCS_LINKS = (
     "127.0.0.1:14550 (ground station, udpout from the vehicle)",
     "127.0.0.1:14540 (API, MAVSDK's default)",
 )
+GCS_PORT = 14550
+INSTANCE_PORT_OFFSET = 10  # ArduPilot's SITL: every port of instance i is the base + 10 i
+MAX_COUNT = 250  # system ids 1..250 (MAV_SYSID's range)
+
+
+def instance_port(system: int, base: int = GCS_PORT) -> int:
+    """The vehicle's own ground-station port (udpout from it): base + 10 (sysid − 1)."""
+    return base + INSTANCE_PORT_OFFSET * (system - 1)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,6 +87,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--log-dir", type=Path, default=None, help="autopilot tick log and plant truth record here"
     )
     parser.add_argument("--heartbeat-timeout", type=float, default=HEARTBEAT_TIMEOUT_S)
+    parser.add_argument(
+        "--count", type=int, default=1, help="vehicles (system ids 1..N, ports offset by 10 per instance)"
+    )
+    parser.add_argument(
+        "--base-port",
+        type=int,
+        default=GCS_PORT,
+        help=f"--count: vehicle N's own link is udpout to this + 10 (N − 1) (default {GCS_PORT})",
+    )
     group = parser.add_argument_group("thruster bus (default: a private udp_multicast port)")
     group.add_argument("--can-interface", choices=[k.value for k in BusKind], default=None)
     group.add_argument("--can-channel", default=None)
@@ -82,9 +110,27 @@ def _python_can_configured() -> bool:
     )
 
 
-def _bus_args(args: argparse.Namespace) -> tuple[list[str], str]:
-    """The CAN flags both children get, and how to describe the bus."""
+def _bus_args(args: argparse.Namespace, instance: int = 0) -> tuple[list[str], str]:
+    """The CAN flags both children of one vehicle get, and how to describe the bus. Vehicles of a
+    fleet never share a bus: a named udp_multicast port is offset by 10 per instance, and any other
+    named bus is refused for more than one vehicle."""
     named = args.can_interface or args.can_channel or args.can_port or _python_can_configured()
+    if named and args.count > 1:
+        if (
+            args.can_interface not in (None, "udp_multicast")
+            or args.can_channel is not None
+            or (args.can_port is None)
+        ):
+            raise ValueError(
+                "with --count > 1 name no bus, or a udp_multicast --can-port (offset per vehicle)"
+            )
+        port = args.can_port + INSTANCE_PORT_OFFSET * instance
+        return [
+            "--can-interface",
+            "udp_multicast",
+            "--can-port",
+            str(port),
+        ], f"udp_multicast {MULTICAST_GROUP}:{port}"
     if named:
         flags = []
         for flag, value in (
@@ -105,9 +151,15 @@ def _bus_args(args: argparse.Namespace) -> tuple[list[str], str]:
 
 
 def _wait_heartbeat(
-    sock: socket.socket, timeout: float, children: list[subprocess.Popen], stop: threading.Event
+    sock: socket.socket,
+    timeout: float,
+    children: list[subprocess.Popen],
+    stop: threading.Event,
+    systems: frozenset[int] | None = None,
 ) -> bool:
+    """A vehicle HEARTBEAT on the watch socket (from every one of `systems`, if given)."""
     deadline = time.monotonic() + timeout
+    waiting = set(systems or ())
     while not stop.is_set() and time.monotonic() < deadline:
         if any(c.poll() is not None for c in children):
             return False
@@ -121,7 +173,11 @@ def _wait_heartbeat(
             msgs = parser.parse_buffer(data) or []
         except mavlink.MAVError:
             continue
-        if any(isinstance(m, mavlink.MAVLink_heartbeat_message) for m in msgs):
+        beats = [m for m in msgs if isinstance(m, mavlink.MAVLink_heartbeat_message)]
+        if beats and systems is None:
+            return True
+        waiting -= {m.get_srcSystem() for m in beats}
+        if systems is not None and not waiting:
             return True
     return False
 
@@ -145,11 +201,36 @@ def main(args: argparse.Namespace) -> int:
     ):
         print("obfn-sil up: --rate must be positive and --speedup non-negative")
         return 2
-    can_flags, can_text = _bus_args(args)
-    sensor_port, truth_port = free_udp_port(), free_udp_port()
+    if not 1 <= args.count <= MAX_COUNT:
+        print(f"obfn-sil up: --count must be 1..{MAX_COUNT}")
+        return 2
+    try:
+        buses = [_bus_args(args, i) for i in range(args.count)]
+    except ValueError as exc:
+        print(f"obfn-sil up: {exc}")
+        return 2
     watch = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     watch.bind(("127.0.0.1", 0))
     watch_url = f"udpout:127.0.0.1:{watch.getsockname()[1]}"
+    if args.count == 1:
+        vehicles = [_vehicle(args, buses[0], watch_url, None)]
+    else:
+        param_dir = args.log_dir if args.log_dir is not None else Path(tempfile.mkdtemp(prefix="obfn-fleet-"))
+        vehicles = [_vehicle(args, buses[k - 1], watch_url, k, param_dir) for k in range(1, args.count + 1)]
+    return _run(args, vehicles, watch)
+
+
+def _vehicle(
+    args: argparse.Namespace,
+    bus: tuple[list[str], str],
+    watch_url: str,
+    system: int | None,
+    param_dir: Path | None = None,
+) -> tuple[list[str], list[str], str]:
+    """(autopilot argv, plant argv, description) of one vehicle; system None: the single vehicle
+    of a plain `up` (its parameters and log paths as before)."""
+    can_flags, can_text = bus
+    sensor_port, truth_port = free_udp_port(), free_udp_port()
     timing = ["--realtime"] if args.realtime else ["--lockstep"]
     common = [
         *timing,
@@ -175,19 +256,40 @@ def main(args: argparse.Namespace) -> int:
         plant += ["--scenario", str(args.scenario)]
     if not args.realtime:
         plant += ["--speedup", str(args.speedup)]
-    if args.log_dir is not None:
-        args.log_dir.mkdir(parents=True, exist_ok=True)
-        autopilot += ["--log", str(args.log_dir / "autopilot.bin")]
-        plant += ["--record", str(args.log_dir / "truth.bin")]
+    log_dir = args.log_dir
+    text = f"thruster bus {can_text}; sensor link udp 127.0.0.1:{sensor_port}; ground truth udp 127.0.0.1:{truth_port}"
+    if system is not None:
+        assert param_dir is not None
+        vdir = param_dir / f"vehicle{system}"
+        vdir.mkdir(parents=True, exist_ok=True)
+        parm = vdir / "boot.parm"
+        parm.write_text(to_text({"MAV_SYSID": float(system)}), encoding="ascii")
+        autopilot += ["--param-file", str(parm), "--mission-file", str(vdir / "mission.waypoints")]
+        own = instance_port(system, args.base_port)
+        if own != GCS_PORT or args.no_default_links:
+            autopilot += ["--mavlink", f"udpout:127.0.0.1:{own}"]
+        log_dir = vdir if args.log_dir is not None else None
+        text = f"vehicle {system}: MAVLink udpout 127.0.0.1:{own}; " + text
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        autopilot += ["--log", str(log_dir / "autopilot.bin")]
+        plant += ["--record", str(log_dir / "truth.bin")]
+    return autopilot, plant, text
 
+
+def _run(
+    args: argparse.Namespace, vehicles: list[tuple[list[str], list[str], str]], watch: socket.socket
+) -> int:
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     children: list[subprocess.Popen] = []
     try:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        children.append(subprocess.Popen(autopilot, env=env))
-        children.append(subprocess.Popen(plant, env=env))
-        if not _wait_heartbeat(watch, args.heartbeat_timeout, children, stop):
+        for autopilot, plant, _ in vehicles:
+            children.append(subprocess.Popen(autopilot, env=env))
+            children.append(subprocess.Popen(plant, env=env))
+        systems = frozenset(range(1, args.count + 1)) if args.count > 1 else None
+        if not _wait_heartbeat(watch, args.heartbeat_timeout, children, stop, systems):
             if stop.is_set():
                 return 0
             print(
@@ -196,19 +298,21 @@ def main(args: argparse.Namespace) -> int:
             )
             return 1
         links = ([] if args.no_default_links else list(GCS_LINKS)) + list(args.mavlink)
-        print("obfn-sil up: autopilot is up. MAVLink: " + "; ".join(links), flush=True)
-        print(
-            f"obfn-sil up: thruster bus {can_text}; sensor link udp 127.0.0.1:{sensor_port}; "
-            f"ground truth udp 127.0.0.1:{truth_port}; "
-            + (
-                "real time"
-                if args.realtime
-                else f"lockstep x{args.speedup:g}"
-                if args.speedup
-                else "lockstep"
-            ),
-            flush=True,
+        up = (
+            "autopilot is up"
+            if args.count == 1
+            else f"{args.count} vehicles are up (system ids 1..{args.count})"
         )
+        print(f"obfn-sil up: {up}. MAVLink: " + "; ".join(links), flush=True)
+        timing = (
+            "real time" if args.realtime else f"lockstep x{args.speedup:g}" if args.speedup else "lockstep"
+        )
+        if args.count == 1:
+            print(f"obfn-sil up: {vehicles[0][2]}; {timing}", flush=True)
+        else:
+            for _, _, text in vehicles:
+                print(f"obfn-sil up: {text}", flush=True)
+            print(f"obfn-sil up: {timing}", flush=True)
         while not stop.is_set():
             if any(c.poll() is not None for c in children):
                 break

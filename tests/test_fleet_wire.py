@@ -1,0 +1,158 @@
+"""Many vehicles on the wire (issue 20): `obfn-sil up --count 2` in lockstep, seen on one shared
+port by `obfn-gcs fleet` and by MAVProxy's `vehicle N`, each vehicle with its own system id, bus
+and ports (private ones here: --no-default-links, a shared link to this test's port, --base-port).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from test_mavproxy_interop import MAVPROXY, Console
+
+from obfn_protocol.dialect import obfn as mavlink
+from obfn_protocol.mavconn import open_connection
+from thruster_bus.bus import free_udp_port
+
+START_TIMEOUT_S = 120.0  # four processes importing a lot on a shared two-core host
+STEP_TIMEOUT_S = 30.0
+TARGETS = "target_x,target_y,target_z\n0.0,2.0,20.0\n10.0,-5.0,30.0\n"
+
+
+def _gcs(port: int, *args: str) -> dict:
+    done = subprocess.run(
+        [sys.executable, "-m", "ground_tools.cli", "--connect", f"udpin:127.0.0.1:{port}", "--json", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)),
+    )
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert done.returncode == 0 and out["ok"], (done.stdout, done.stderr)
+    return out
+
+
+def _mission(port: int, system: int) -> list:
+    """MISSION_REQUEST_LIST → MISSION_REQUEST_INT per item → MISSION_ACK, to `system` on `port`."""
+    conn = open_connection(f"udpin:127.0.0.1:{port}", source_system=253)
+    try:
+        assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=STEP_TIMEOUT_S) is not None
+        conn.mav.mission_request_list_send(system, 1, mavlink.MAV_MISSION_TYPE_MISSION)
+        count = conn.recv_match(type="MISSION_COUNT", blocking=True, timeout=STEP_TIMEOUT_S)
+        assert count is not None and count.get_srcSystem() == system
+        items = []
+        for seq in range(count.count):
+            conn.mav.mission_request_int_send(system, 1, seq, mavlink.MAV_MISSION_TYPE_MISSION)
+            m = conn.recv_match(
+                type="MISSION_ITEM_INT",
+                condition=f"MISSION_ITEM_INT.seq=={seq}",
+                blocking=True,
+                timeout=STEP_TIMEOUT_S,
+            )
+            assert m is not None and m.get_srcSystem() == system
+            items.append(m)
+        conn.mav.mission_ack_send(system, 1, mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_MISSION)
+        return items
+    finally:
+        conn.close()
+
+
+def test_two_vehicles_up_in_lockstep_are_one_fleet_on_one_port(tmp_path: Path) -> None:
+    shared, base = free_udp_port(), free_udp_port()
+    (tmp_path / "targets.csv").write_text(TARGETS)
+    up = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sil_plant.sil_cli",
+            "up",
+            "--count",
+            "2",
+            "--lockstep",
+            "--speedup",
+            "1",
+            "--sensors",
+            "perfect",
+            "--no-default-links",
+            "--mavlink",
+            f"udpout:127.0.0.1:{shared}",
+            "--base-port",
+            str(base),
+            "--log-dir",
+            str(tmp_path / "logs"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)),
+    )
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not any("2 vehicles are up" in ln for ln in lines):
+            line = up.stdout.readline()
+            assert line and time.monotonic() < deadline, "obfn-sil up --count 2 did not come up:\n" + "".join(
+                lines
+            )
+            lines.append(line)
+        while not any("lockstep" in ln and ln.startswith("obfn-sil up: lockstep") for ln in lines):
+            lines.append(up.stdout.readline())
+        text = "".join(lines)
+        for k, port in ((1, base), (2, base + 10)):  # the instance offset: 10 per vehicle
+            assert re.search(rf"vehicle {k}: MAVLink udpout 127.0.0.1:{port};", text), text
+        buses = re.findall(r"thruster bus udp_multicast [\d.]+:(\d+)", text)
+        assert len(set(buses)) == 2, text  # a bus of its own each
+
+        status = _gcs(shared, "fleet", "--count", "2", "status")
+        assert [v["system"] for v in status["vehicles"]] == [1, 2]
+        assert all(v["mode"] == "HOLD" and not v["armed"] for v in status["vehicles"])
+
+        uploaded = _gcs(shared, "fleet", "--count", "2", "upload", str(tmp_path / "targets.csv"))
+        assert uploaded["vehicles"] == {"1": {"uploaded": 4}, "2": {"uploaded": 4}}
+        for system, port, (x, y, z) in ((1, base, (0.0, 2.0, 20.0)), (2, base + 10, (10.0, -5.0, 30.0))):
+            items = _mission(port, system)  # read back on the vehicle's own port
+            loiter = items[-1]
+            assert loiter.command == mavlink.MAV_CMD_NAV_LOITER_TURNS
+            assert (loiter.x / 1e4, loiter.y / 1e4, loiter.z) == (x, y, z)  # its own spiral to its own target
+        assert _gcs(shared, "--system", "2", "status")["vehicle"].startswith("system 2 ")
+
+        mavproxy = Console(
+            [
+                sys.executable,
+                str(MAVPROXY),
+                "--master",
+                f"udpin:127.0.0.1:{shared}",
+                "--mav20",
+                "--default-modules",
+                "wp,param,link",
+                "--state-basedir",
+                str(tmp_path / "mavproxy"),
+            ],
+            tmp_path,
+        )
+        try:
+            seen = {mavproxy.expect(r"Detected vehicle (\d+):1", START_TIMEOUT_S).group(1)}
+            seen.add(mavproxy.expect(r"Detected vehicle (\d+):1", STEP_TIMEOUT_S).group(1))
+            assert seen == {"1", "2"}
+            for system in (2, 1):
+                mavproxy.send(f"vehicle {system}")
+                mavproxy.expect(rf"Set vehicle {system} ")
+                mavproxy.send("param fetch MAV_SYSID")  # asked of the vehicle chosen: it answers
+                assert float(mavproxy.expect(r"MAV_SYSID = (\S+)$").group(1)) == system
+        finally:
+            mavproxy.close()
+    finally:
+        up.terminate()
+        try:
+            up.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            up.communicate()
+    assert up.returncode == 0, "".join(lines)
+    for k in (1, 2):
+        assert (tmp_path / "logs" / f"vehicle{k}" / "autopilot.bin").stat().st_size > 0
