@@ -1,6 +1,9 @@
 """Many vehicles on the wire (issue 20): `obfn-sil up --count 2` in lockstep, seen on one shared
 port by `obfn-gcs fleet` and by MAVProxy's `vehicle N`, each vehicle with its own system id, bus
 and ports (private ones here: --no-default-links, a shared link to this test's port, --base-port).
+
+Two lockstep vehicles on a loaded two-core host fly slower than real time, and HEARTBEAT is 1 Hz of
+vehicle time: every wait is generous (60 s).
 """
 
 from __future__ import annotations
@@ -26,7 +29,17 @@ TARGETS = "target_x,target_y,target_z\n0.0,2.0,20.0\n10.0,-5.0,30.0\n"
 
 def _gcs(port: int, *args: str) -> dict:
     done = subprocess.run(
-        [sys.executable, "-m", "ground_tools.cli", "--connect", f"udpin:127.0.0.1:{port}", "--json", *args],
+        [
+            sys.executable,
+            "-m",
+            "ground_tools.cli",
+            "--connect",
+            f"udpin:127.0.0.1:{port}",
+            "--timeout",
+            "60",
+            "--json",
+            *args,
+        ],
         capture_output=True,
         text=True,
         timeout=120,
