@@ -401,10 +401,10 @@ class DataFlashLog:
             np.zeros((max_events, 2), np.int64),
         )
 
-    def _hand_off(self) -> None:
+    def _hand_off(self, wait_s: float = 0.0) -> None:
         b = self._block
         try:
-            spare = self._free.get_nowait()
+            spare = self._free.get(timeout=wait_s) if wait_s > 0 else self._free.get_nowait()
         except queue.Empty:
             self.dropped += b.n
         else:
@@ -485,7 +485,8 @@ class DataFlashLog:
         if self._closed:
             return
         self._closed = True
-        self.flush()
+        if self._block.n or self._block.n_events:
+            self._hand_off(wait_s=5.0)  # not the loop: wait for the writer rather than drop the last rows
         self._full.put(None)
         self._thread.join(timeout=5.0)
         self._file.close()
