@@ -560,7 +560,7 @@ def build_parser() -> argparse.ArgumentParser:
         "fleet",
         "many vehicles on one link at once: status, upload a fleet plan, start, inject",
         f"{PROG} fleet status\n  {PROG} fleet upload targets.csv\n  {PROG} fleet start --arm\n"
-        f"  {PROG} fleet inject --systems 2 --thruster 1 --type abrupt",
+        f"  {PROG} fleet --systems 2 inject --thruster 1 --type abrupt",
     )
     fl.add_argument("--count", type=int, default=None, help="wait until this many vehicles are heard")
     fl.add_argument(
@@ -587,7 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
         flsub,
         "inject",
         "MAV_CMD_INJECT_FAILURE on each chosen vehicle",
-        f"{PROG} fleet inject --systems 3 --thruster 1 --type abrupt",
+        f"{PROG} fleet --systems 3 inject --thruster 1 --type abrupt",
     )
     s.add_argument("--thruster", type=int, required=True, help="1..8, 0 = all")
     s.add_argument("--type", required=True, choices=[t.name.lower() for t in FaultType], type=str.lower)
