@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from test_mavproxy_interop import MAVPROXY, Console
 
 from obfn_protocol.dialect import obfn as mavlink
@@ -169,3 +170,27 @@ def test_two_vehicles_up_in_lockstep_are_one_fleet_on_one_port(tmp_path: Path) -
     assert up.returncode == 0, "".join(lines)
     for k in (1, 2):
         assert (tmp_path / "logs" / f"vehicle{k}" / "autopilot.bin").stat().st_size > 0
+
+
+def test_a_fleet_plan_gives_each_node_its_own_spiral_to_its_own_target(tmp_path: Path) -> None:
+    from ground_tools.connection import FileFormatError
+    from ground_tools.fleet import fleet_missions, read_targets
+    from ground_tools.missions import paper_spiral, spiral_items
+
+    plan = tmp_path / "targets.csv"
+    plan.write_text("node,target_x,target_y,target_z\n0,0.0,2.0,102.88\n1,10.0,-5.0,30.0\n")
+    missions = fleet_missions(read_targets(plan), [1, 2])
+    assert missions[1] == spiral_items(paper_spiral())  # the paper's own spiral, to its own end depth
+    loiter = missions[2][-1]
+    assert (loiter.x / 1e4, loiter.y / 1e4, loiter.z) == (10.0, -5.0, 30.0)
+    for text, message in (
+        ("x,y,z\n1,2,3\n", "no column target_x"),
+        ("target_x,target_y,target_z\n1,two,3\n", ":2: target_x"),
+        ("target_x,target_y,target_z\n1,2,-3\n", "depth below the surface"),
+    ):
+        plan.write_text(text)
+        with pytest.raises(FileFormatError, match=message):
+            read_targets(plan)
+    plan.write_text("target_x,target_y,target_z\n1,2,3\n")
+    with pytest.raises(ValueError, match="1 targets for 2 vehicles"):
+        fleet_missions(read_targets(plan), [1, 2])
