@@ -46,8 +46,9 @@ from autopilot.control import ControllerKind, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
 from autopilot.control.rbf import RbfNetwork
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
-from autopilot.vehicle.model import COS_THETA_MIN, VehicleModel, kinematics
+from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import VehicleParams
+from autopilot.vehicle.terms import COS_THETA_MIN
 from sil_plant.campaign import (
     INITIAL_OFFSET,
     PaperCase,
