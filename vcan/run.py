@@ -37,7 +37,10 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CMD = ".venv/bin/python -m pytest -q -rA -p no:cacheprovider -p no:hypothesispytest tests/vcan"
 DEFAULT_BEFORE = ".venv/bin/python tests/vcan/sil_spiral.py --reference"
 VCAN = "vcan0"
-GUEST_ENV = {"OBFN_VCAN": "1", "CAN_INTERFACE": "socketcan", "CAN_CHANNEL": VCAN}
+# NUMBA_DISABLE_JIT: the guest runs eq. (1)'s kernels as the Python they are compiled from
+# (autopilot/vehicle/kernels.py; bit for bit the same, tests/test_kernels.py): the host's compiled
+# cache is for the host's CPU, and compiling under TCG emulation would take minutes per process.
+GUEST_ENV = {"OBFN_VCAN": "1", "CAN_INTERFACE": "socketcan", "CAN_CHANNEL": VCAN, "NUMBA_DISABLE_JIT": "1"}
 GUEST_BASE_ENV = {
     "PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
     "HOME": "/root",
@@ -48,7 +51,17 @@ GUEST_BASE_ENV = {
 PASS_ENV = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "CI", "PYTHONHASHSEED")  # host values the guest keeps
 GUEST_MOUNT = "/run/obfn-vcan"  # where vcan/init mounts the results share inside the guest
 KEEP_RUNS = 3
-PROJECT_SOURCES = ("autopilot", "sil_plant", "thruster_bus", "ground_tools", "tests", "vcan", "bench")
+PROJECT_SOURCES = (
+    "autopilot",
+    "obfn_protocol",
+    "sil_plant",
+    "thruster_bus",
+    "ground_tools",
+    "testkit",
+    "tests",
+    "vcan",
+    "bench",
+)
 RMEM_MAX = Path("/proc/sys/net/core/rmem_max")
 RMEM_MAX_BYTES = 16 * 1024 * 1024  # what vcan/init sets: lets open_bus's SO_RCVBUF take effect
 
