@@ -21,7 +21,10 @@ from about 0.065 m at arming to 0.023 m 10 s later): a funnel engaged before the
 falling (`navigation_settled`) is provisional, and once it has, the funnel is sized from the
 settled σ and engaged from the error then, announced with its time ("Funnel: engaged at t=...
 on the settled navigation: rho_inf ..."): that is the funnel's declaration; the adaptive states
-are kept. PPA_RHO_NAV = 0: refused (PPA_RHO_NAV = 0: arming, a mode change and a PARAM_SET are
+are kept. From then on the funnel follows the navigation (PPA_RHO_FOLLOW = 1, the default): each
+DOF's ρ∞ moved to n_σ × the newest σ when that is more than 10 % off, never below the declaration,
+ρ continuous (`Pipeline._follow_navigation`, announced "Funnel: rho_inf follows the navigation:
+..."; not a re-arm). PPA_RHO_NAV = 0: refused (PPA_RHO_NAV = 0: arming, a mode change and a PARAM_SET are
 refused with the figure, "PPA_RHO_INF 0.0035 m tighter than 3 sigma = 0.072 m of the navigation
 in x"). At a new mission leg only the DOFs whose error under the new reference lies outside the
 current funnel are re-engaged (`Funnel.engage`, counted as events); the others keep their funnel,
@@ -355,6 +358,7 @@ class Autopilot:
             perfect_state=perfect,
             nsigma=self._nsigma,
             widen=self._widen,
+            follow=self._follow,
             n_thrusters=N_THRUSTERS,
         )
         self.modes = ModeManager(self)
@@ -709,6 +713,9 @@ class Autopilot:
 
     def _widen(self) -> bool:
         return bool(self._param(P.PPA_RHO_NAV, int(self.config.funnel_widen)))
+
+    def _follow(self) -> bool:
+        return bool(self._param(P.PPA_RHO_FOLLOW, 1))
 
     def _fs_funnel(self) -> FunnelFailsafeAction:
         return FunnelFailsafeAction(self._param(P.FS_FUNNEL, int(self.config.fs_funnel)))

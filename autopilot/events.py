@@ -30,6 +30,7 @@ class EventCode(Enum):
     CONTROLLER_REFUSED = "controller_refused"  # a non-finite input: nothing commanded this tick
     FUNNEL_WIDENED = "funnel_widened"  # ρ∞ raised to n_σ σ of the navigation
     FUNNEL_DECLARED = "funnel_declared"  # engaged on the settled navigation
+    FUNNEL_FOLLOWS = "funnel_follows"  # the declared funnel's ρ∞ follows the navigation's n_σ σ
     FUNNEL_EDGE_REARM = "funnel_edge_rearm"  # DOFs left the funnel, re-armed (data: the new counts)
     FUNNEL_LEG_REARM = "funnel_leg_rearm"  # DOFs outside the funnel at a new leg, re-armed
     FUNNEL_REARMS_HELD = "funnel_rearms_held"  # the summary of re-arms held back by the rate limit

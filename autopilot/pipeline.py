@@ -11,7 +11,10 @@ does without it.
 
 What it owns besides the four stages: the controller's engagement (reset when the mode manager
 asks, `request_engage`), PPATC's funnel sizing from the navigation's σ (`flight_funnel`), the
-funnel's declaration once the navigation has settled, the re-arm at a new leg of only the DOFs
+funnel's declaration once the navigation has settled, the navigation-following funnel after it
+(its ρ∞ moved to n_σ × the newest σ, never below the declaration, when they differ by more than
+FOLLOW_STEP: ρ continuous, `Funnel.retarget`, announced, not a re-arm; a 30 s USBL outage grows
+the σ 2.5-fold and a funnel sized once would be left behind), the re-arm at a new leg of only the DOFs
 outside the funnel, the count of the funnel's edge events, and `controller.actuated(achieved τ)`
 after each allocation. The operations and their order are the autopilot's before this module
 existed: lockstep runs are bit-for-bit tested against their seeds.
@@ -53,6 +56,7 @@ from autopilot.loop import Stage
 from autopilot.vehicle.params import DOF_NAMES
 
 HEALTH_PERIOD_S = 0.1  # failsafe checks that allocate run at 10 Hz (the σ is sampled then)
+FOLLOW_STEP = 0.1  # the navigation-following funnel moves ρ∞ when n_σ σ is 10 % off the ρ∞ flown
 SIGMA_WINDOW_S = 2.0  # the filter's steady σ: the largest σ per DOF over this long (sampled at 10 Hz;
 SETTLED_FALL = (
     0.1  # two USBL periods): settled once no DOF's fell by more than this fraction from the window before
@@ -180,6 +184,7 @@ class Pipeline:
         perfect_state: bool = False,
         nsigma: Callable[[], float] = lambda: 3.0,
         widen: Callable[[], bool] = lambda: True,
+        follow: Callable[[], bool] = lambda: True,
         n_thrusters: int = 8,
     ) -> None:
         self.estimator = estimator
@@ -191,6 +196,7 @@ class Pipeline:
         self.perfect_state = perfect_state  # σ = 0: the navigation is always settled
         self._nsigma = nsigma
         self._widen = widen
+        self._follow = follow
         self.estimator_failures = 0
         self._latest = _Latest()
         self.estimate_: NavEstimate | None = None  # the newest good estimate
@@ -211,6 +217,7 @@ class Pipeline:
         self.flying = False  # the controller has run since arming: the reference is in flight
         self._rearm = False  # re-arm the funnel at the next armed tick
         self._declare = False  # size and engage the funnel at the next armed tick
+        self._retarget: np.ndarray | None = None  # ρ∞ the declared funnel follows to at the next armed tick
         self.funnel_provisional = False  # engaged before the navigation settled: declared once it has
         self.rearms = np.zeros(6, dtype=np.int64)  # DOF re-arms since arming, per DOF
         self.rearms_total = 0
@@ -408,6 +415,10 @@ class Pipeline:
             if isinstance(ctl, PPATC):
                 self.new_leg(now, state, ref, ctl.funnel)
             self._rearm = False
+        elif self._retarget is not None:
+            if isinstance(ctl, PPATC):
+                self._follow_navigation(now, ctl.funnel, self._retarget)
+            self._retarget = None
         try:
             out = ctl.update(state, ref, self.dt)
         except ValueError as exc:  # non-finite input: command nothing this tick, say why
@@ -477,10 +488,49 @@ class Pipeline:
             self._sigma_n += 1
 
     def check_declaration(self, armed: bool) -> None:
-        """Once the navigation has settled under a provisional funnel: declare it at the next armed tick."""
+        """Once the navigation has settled under a provisional funnel: declare it at the next armed
+        tick. Once declared, the navigation-following funnel (PPA_RHO_FOLLOW): a ρ∞ target when
+        the newest σ has moved n_σ σ more than FOLLOW_STEP from the ρ∞ flown."""
         if self.funnel_provisional and armed and self.navigation_settled():
             self.funnel_provisional = False
             self._declare = True
+        elif armed and self.flying and not self.funnel_provisional:
+            self._retarget = self._follow_target()
+
+    def _follow_target(self) -> np.ndarray | None:
+        """ρ∞ per DOF = max(the declared ρ∞, n_σ × the newest σ) when it differs from the ρ∞ flown
+        by more than FOLLOW_STEP in some DOF, else None (also: perfect state, no PPATC, PPA_RHO_NAV
+        or PPA_RHO_FOLLOW 0, no σ yet)."""
+        ctl = self.controller
+        if (
+            self.perfect_state
+            or not isinstance(ctl, PPATC)
+            or not ctl.funnel.engaged
+            or self._sigma_n == 0
+            or not (self._widen() and self._follow())
+        ):
+            return None
+        newest = self._sigma_ring[(self._sigma_n - 1) % len(self._sigma_ring)]
+        target = np.maximum(np.asarray(ctl.funnel.spec.rho_inf), self._nsigma() * np.nan_to_num(newest))
+        flown = ctl.funnel.rho_inf
+        if np.all(np.abs(target - flown) <= FOLLOW_STEP * flown):
+            return None
+        return target
+
+    def _follow_navigation(self, now: float, f: Funnel, target: np.ndarray) -> None:
+        """The declared funnel's ρ∞ moved to the navigation's n_σ σ (`Funnel.retarget`: ρ
+        continuous, never below the declaration, not a re-arm); announced."""
+        moved = np.flatnonzero(np.abs(target - f.rho_inf) > FOLLOW_STEP * f.rho_inf)
+        f.retarget(now, target)
+        self.rho_inf[:] = target
+        self._emit(
+            EventCode.FUNNEL_FOLLOWS,
+            "Funnel: rho_inf follows the navigation: "
+            + ", ".join(f"{DOF_AXES[i]} {target[i]:.3g} {DOF_UNITS[i]}" for i in moved)
+            + f" ({self._nsigma():g} sigma)",
+            t=now,
+            data=(tuple(target.tolist()),),
+        )
 
     def funnel_failures(
         self, rho_inf: float | None = None, nsigma: float | None = None, widen: bool | None = None

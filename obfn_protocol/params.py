@@ -104,6 +104,9 @@ PPA_RHO_NSIG = _real("PPA_RHO_NSIG", 3.0, 0.0, 100.0, "",
 PPA_RHO_NAV = _int("PPA_RHO_NAV", 1, 0, 1, "", "A PPA_RHO_INF tighter than PPA_RHO_NSIG·σ of the navigation is",
                    values=((0, "refused (arming, mode change, PARAM_SET)"),
                            (1, "widened to PPA_RHO_NSIG·σ in that DOF")))
+PPA_RHO_FOLLOW = _int("PPA_RHO_FOLLOW", 1, 0, 1, "", "Once declared, the funnel's ρ∞ per DOF",
+                      values=((0, "stays as declared"),
+                              (1, "follows PPA_RHO_NSIG·σ of the navigation, never below the declaration")))
 PPA_MU_MAX = _real("PPA_MU_MAX", 1.0, 1e-3, 1000.0, "m/s/s", "Projection bound of μ̂ (discrete-time-safe form)",
                    reboot_required=True)
 PPA_ZOH_GAIN = _real("PPA_ZOH_GAIN", 1.0, 0.01, 1.99, "", "Per-sample loop-gain limit κ (ZOH stability)", reboot_required=True)
@@ -145,7 +148,7 @@ REGISTRY: tuple[ParamDef, ...] = (
     PPA_RHO_INF, PPA_RHO_K, PPA_DELTA, PPA_MU_MAX, PPA_ZOH_GAIN,
     EKF_ACC_NOISE, EKF_GYR_NOISE, EKF_HDG_NOISE, EKF_DPTH_NOISE, EKF_DVL_NOISE, EKF_USBL_NOISE, EKF_GATE_P,
     LOOP_RATE_HZ, FS_GCS_ENABLE, FS_GCS_TIMEOUT, SYS_FAILURE_EN, FI_SEVERITY, FI_TAU, MAV_SYSID, MAV_COMPID,
-    PPA_RHO_NSIG, PPA_RHO_NAV, FS_FUNNEL,
+    PPA_RHO_NSIG, PPA_RHO_NAV, PPA_RHO_FOLLOW, FS_FUNNEL,
 )
 # fmt: on
 

@@ -353,17 +353,13 @@ def test_default_sensors_the_velocity_estimate_is_not_overconfident(default_run:
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 16, not met on this flight with its 30 s USBL outage: the funnel is sized at 12 s from "
-    "the σ then (x ρ∞ 96.5 mm = 3 x 32 mm) and the outage grows σ to 78 mm; after it the filter's x "
-    "error (83-115 mm, within 2.2 σ: the filter is consistent since the DVL lag and the thruster lag "
-    "are in it) puts the true error outside the funnel at 48.5-49.2 s (149 x samples; 0 in y and heave; "
-    "it was 490 x and 117 y with the overconfident filter)",
-)
 def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel(default_run: SilRun) -> None:
     """The funnel is sized from the filter's own σ (autopilot.app: ρ∞ = max(PPA_RHO_INF, 3σ) per
-    DOF, δ = 1, declared once the navigation settled) and the true error stays inside it."""
+    DOF, δ = 1, declared once the navigation settled, then following its newest 3σ through the
+    30 s USBL outage, PPA_RHO_FOLLOW) and the true error stays inside it: the navigation is as good
+    as it says (a funnel sized once at 12 s left x outside it at 48.5-49.2 s, 149 samples). The
+    vehicle's own bound, so this checks the filter's honesty; prescribed performance is judged on
+    funnels declared before the run (the suite's usbl_outage, bench/default_sensors_abrupt.toml)."""
     log, truth = default_run.log, default_run.truth
     _t, _, true_e = _estimation(default_run)
     armed = log["armed"].astype(bool)[: len(truth)]

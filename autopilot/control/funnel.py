@@ -25,6 +25,13 @@ sample with z outside [a + m(b − a), b − m(b − a)] (m = edge_margin: the f
 instant by the same rule, so z is back at |z| ≤ z_engage in the very sample that left. ε, r and L
 therefore stay finite whatever the error does; the price is that the re-armed DOF's funnel starts
 wide again and shrinks at the rate k.
+
+Moving the floor (`retarget`, the navigation-following funnel of autopilot/pipeline.py). ρ∞ is
+changed at t with ρ continuous: each DOF is re-based on its ρ(t), so from t on ρ follows eq. (5)
+from ρ(t) to the new ρ∞ at the same rate k, growing when the new floor is above ρ(t) (ρ̇ > 0: z
+moves towards the centre, the safe side) and shrinking no faster than k when it is below. ρ̇
+jumps, ρ does not: ε and s stay continuous and ε̇ takes one bounded step. It is not an edge event
+(nothing is counted) and keeps each DOF's branch. `reset` returns to the spec's ρ∞.
 """
 
 from __future__ import annotations
@@ -97,8 +104,14 @@ class Funnel:
         """(a, b) per DOF of the current engagement (copies)."""
         return self._a.copy(), self._b.copy()
 
+    @property
+    def rho_inf(self) -> np.ndarray:
+        """ρ∞ per DOF flown now (the spec's, or the one `retarget` moved it to; a copy)."""
+        return self._rho_inf.copy()
+
     def reset(self, t: float, e: np.ndarray) -> None:
-        """Engage all six DOFs at t from the error e and clear the event counts."""
+        """Engage all six DOFs at t from the error e on the spec's ρ∞ and clear the event counts."""
+        self._rho_inf[:] = self.spec.rho_inf
         self.events[:] = 0
         self.events_total = 0
         self.engage(t, e, np.ones(6, dtype=bool))
@@ -117,6 +130,13 @@ class Funnel:
         self._half_width[mask] = 0.5 * width
         m = spec.edge_margin
         self._edge[mask] = m * (1.0 - m) * width * width
+
+    def retarget(self, t: float, rho_inf: np.ndarray) -> None:
+        """ρ∞ moved to rho_inf from t on, ρ continuous (eq. 5 re-based on ρ(t)); not an event."""
+        rho = performance(t - self._t0, self._rho0, self._rho_inf, self._k)[0]
+        self._t0[:] = t
+        self._rho0[:] = rho
+        self._rho_inf[:] = rho_inf
 
     def outside(self, t: float, e: np.ndarray) -> np.ndarray:
         """Per DOF: e at time t lies at or beyond the funnel's edge (the test `evaluate` re-arms on)."""
