@@ -9,7 +9,8 @@ before each run (ground_tools/yardstick.py), re-arms counted as violations.
 * Default sensors (IMU, compass, depth, DVL, USBL through the navigation filter), the whole spiral
   with the abrupt fault, judged on a funnel declared from the filter's own steady σ
   (`NAV_SIGMA`, measured once on this spiral): ρ∞ = 3σ per DOF, engaged when the navigation has
-  settled, 15 s after the start (bench/default_sensors_abrupt.toml declares it). Target 0.
+  settled, 15 s after the start (bench/default_sensors_abrupt.toml declares it), for the world's
+  seed and two more (DEFAULT_SEEDS). Target 0.
 * In process, the realistic loop (lag + one sample of state delay): PPATC against the
   bandwidth-matched PID and ATC on the same declared funnel, abrupt and incipient.
 * Real time (two processes, each on its own clock): violations and re-arms per minute of flight,
@@ -36,6 +37,7 @@ REALTIME_S = 30.0
 # DVL's latency in its noise, the thrusters' lag in its model; it was 0.0278, 0.0267 in x, y).
 NAV_SIGMA = (0.0398, 0.0396, 0.0027, 0.0047, 0.0049, 0.0090)
 DEFAULT_SENSORS = Path(__file__).resolve().parent / "default_sensors_abrupt.toml"  # declares ρ∞ = 3 NAV_SIGMA
+DEFAULT_SEEDS = (3, 7, 11)  # the world's own seed (3) and two more draws of noise, current and model error
 FLOOR_S = 10.0
 
 
@@ -51,6 +53,19 @@ def _flight(path: Path, out: Path, *, duration: float = FLIGHT_S, realtime: bool
     if r.verdict is None:
         raise RuntimeError(f"{path.name}: nothing flown to judge")
     return r
+
+
+def _default_sensor_flight(seed: int, out: Path):
+    """bench/default_sensors_abrupt.toml flown with the world's seed set to `seed` (a [world_merge]
+    table appended: the same declared funnel, another draw), from a file beside it (its world path
+    is relative)."""
+    text = DEFAULT_SENSORS.read_text(encoding="utf-8") + f"\n[world_merge]\nseed = {seed}\n"
+    with tempfile.NamedTemporaryFile(
+        "w", suffix=".toml", prefix=f"seed{seed}_", dir=DEFAULT_SENSORS.parent, encoding="utf-8"
+    ) as f:
+        f.write(text)
+        f.flush()
+        return _flight(Path(f.name), out / f"seed{seed}")
 
 
 def _verdict_figures(label: str, r, target: str = "= 0") -> list[Figure]:
@@ -116,12 +131,15 @@ def run() -> list[Figure]:
         ):
             lock[name] = _flight(SUITE / f"{name}.toml", out)
             figures += _verdict_figures(label, lock[name])
-        nav = _flight(DEFAULT_SENSORS, out)
-        declared = nav.verdict.declared.rho_inf
-        wide = all(r <= 3.0 * s + 1e-12 for r, s in zip(declared, NAV_SIGMA))
-        figures += _verdict_figures(
-            f"lockstep, default sensors, abrupt, ρ∞ = 3σ of the filter{'' if wide else ' (WIDER)'}", nav
-        )
+        for seed in DEFAULT_SEEDS:
+            nav = _default_sensor_flight(seed, out)
+            declared = nav.verdict.declared.rho_inf
+            wide = all(r <= 3.0 * s + 1e-12 for r, s in zip(declared, NAV_SIGMA))
+            figures += _verdict_figures(
+                f"lockstep, default sensors, abrupt, seed {seed}, ρ∞ = 3σ of the filter"
+                + ("" if wide else " (WIDER)"),
+                nav,
+            )
         figures += _campaign_figures()
         floor = _empty_loop(FLOOR_S)  # as bench_load measures it
         rt = _flight(SUITE / "paper_abrupt.toml", out / "rt", duration=REALTIME_S, realtime=True)
