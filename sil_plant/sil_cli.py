@@ -16,8 +16,29 @@ from __future__ import annotations
 
 import argparse
 import sys
+from types import ModuleType
 
 from sil_plant import demo, feasibility, paper_cli, scenario_runner, sil_up
+
+
+def subcommands() -> tuple[tuple[str, ModuleType, str], ...]:
+    """(name, module, help) of each subcommand; each module has `add_arguments(parser)` and
+    `main(args) -> int`, and its docstring is the subcommand's description."""
+    from sil_plant.fleet import deploy, montecarlo  # the fleet's (issue 18): Dask, imported here
+
+    return (
+        ("paper", paper_cli, "reproduce the paper's simulation campaign in process"),
+        ("up", sil_up, "start plant and autopilot as processes, on links of their own"),
+        ("run", scenario_runner, "run one scenario file and judge its expectations"),
+        ("demo", demo, "the paper's spiral with the abrupt fault, PPATC then ATC, over MAVLink"),
+        (
+            "feasibility",
+            feasibility,
+            "tightest ρ∞ held against thruster lag, state delay, sensors, loop rate",
+        ),
+        ("montecarlo", montecarlo, "a Monte Carlo campaign of batched runs on Dask (resumable)"),
+        ("fleet", deploy, "a survey deployment: a grid of nodes flown in one batch"),
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,64 +49,15 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="example:\n  obfn-sil paper --case abrupt --out out/paper",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    paper = sub.add_parser(
-        "paper",
-        help="reproduce the paper's simulation campaign in process",
-        description=paper_cli.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    paper_cli.add_arguments(paper)
-    paper.set_defaults(func=paper_cli.main)
-    up = sub.add_parser(
-        "up",
-        help="start plant and autopilot as processes, on links of their own",
-        description=sil_up.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    sil_up.add_arguments(up)
-    up.set_defaults(func=sil_up.main)
-    run = sub.add_parser(
-        "run",
-        help="run one scenario file and judge its expectations",
-        description=scenario_runner.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    scenario_runner.add_arguments(run)
-    run.set_defaults(func=scenario_runner.main)
-    demo_p = sub.add_parser(
-        "demo",
-        help="the paper's spiral with the abrupt fault, PPATC then ATC, over MAVLink",
-        description=demo.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    demo.add_arguments(demo_p)
-    demo_p.set_defaults(func=demo.main)
-    feas = sub.add_parser(
-        "feasibility",
-        help="tightest ρ∞ held against thruster lag, state delay, sensors, loop rate",
-        description=feasibility.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    feasibility.add_arguments(feas)
-    feas.set_defaults(func=feasibility.main)
-    from sil_plant.fleet import deploy, montecarlo  # the fleet's (issue 18)
-
-    mc = sub.add_parser(
-        "montecarlo",
-        help="a Monte Carlo campaign of batched runs on Dask (resumable)",
-        description=montecarlo.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    montecarlo.add_arguments(mc)
-    mc.set_defaults(func=montecarlo.main)
-    fleet_p = sub.add_parser(
-        "fleet",
-        help="a survey deployment: a grid of nodes flown in one batch",
-        description=deploy.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    deploy.add_arguments(fleet_p)
-    fleet_p.set_defaults(func=deploy.main)
+    for name, module, help_text in subcommands():
+        p = sub.add_parser(
+            name,
+            help=help_text,
+            description=module.__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        module.add_arguments(p)
+        p.set_defaults(func=module.main)
     return parser
 
 
