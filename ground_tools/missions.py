@@ -48,6 +48,7 @@ from ground_tools.connection import (
 from obfn_protocol import mission as mission_codec
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionFileError, MissionItem, f32, scaled_xy, xy_scale
+from obfn_protocol.mission_messages import item_float_message, item_from_int, item_int_message
 
 MISSION = mavlink.MAV_MISSION_TYPE_MISSION
 SPEED_GROUND, SPEED_DESCENT = 1, 3  # DO_CHANGE_SPEED param1
@@ -338,43 +339,10 @@ class MissionClient:
                 return
 
     def _item_message(self, it: MissionItem, seq: int, as_float: bool) -> Msg:
+        """MISSION_ITEM_INT, or the float MISSION_ITEM for a vehicle that asks with the deprecated
+        MISSION_REQUEST."""
         system, component = self.conn.target
-        if as_float:  # a vehicle that asks with the deprecated MISSION_REQUEST gets MISSION_ITEM
-            s = xy_scale(it.frame)
-            return mavlink.MAVLink_mission_item_message(
-                system,
-                component,
-                seq,
-                it.frame,
-                it.command,
-                0,
-                int(it.autocontinue),
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                it.x / s,
-                it.y / s,
-                it.z,
-                MISSION,
-            )
-        return mavlink.MAVLink_mission_item_int_message(
-            system,
-            component,
-            seq,
-            it.frame,
-            it.command,
-            0,
-            int(it.autocontinue),
-            it.param1,
-            it.param2,
-            it.param3,
-            it.param4,
-            it.x,
-            it.y,
-            it.z,
-            MISSION,
-        )
+        return (item_float_message if as_float else item_int_message)(it, system, component, seq)
 
     def _request(self, message: Msg, match: Callable[[Msg], bool], what: str, mark: float) -> Msg:
         for _ in range(TRIES):
@@ -408,20 +376,7 @@ class MissionClient:
                 f"MISSION_ITEM_INT {seq} of {count}",
                 mark,
             )
-            items.append(
-                MissionItem(
-                    m.command,
-                    m.frame,
-                    m.param1,
-                    m.param2,
-                    m.param3,
-                    m.param4,
-                    m.x,
-                    m.y,
-                    m.z,
-                    bool(m.autocontinue),
-                )
-            )
+            items.append(item_from_int(m))
             if progress is not None:
                 progress(seq + 1, count)
         self.conn.send(

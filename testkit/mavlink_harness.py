@@ -30,6 +30,7 @@ from autopilot.mavlink.vehicle_api import (
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mavconn import open_connection
 from obfn_protocol.mission import MissionItem
+from obfn_protocol.mission_messages import item_from_int, item_int_message
 from obfn_protocol.modes import FlightMode
 
 
@@ -283,24 +284,7 @@ class Bench:
         def on_message(m: mavlink.MAVLink_message) -> None:
             if m.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT and m.target_system == gcs.system:
                 state["requested"] = True
-                it = items[m.seq]
-                gcs.mav.mission_item_int_send(
-                    1,
-                    1,
-                    m.seq,
-                    it.frame,
-                    it.command,
-                    0,
-                    int(it.autocontinue),
-                    it.param1,
-                    it.param2,
-                    it.param3,
-                    it.param4,
-                    it.x,
-                    it.y,
-                    it.z,
-                    mission_type,
-                )
+                gcs.mav.send(item_int_message(items[m.seq], 1, 1, m.seq, mission_type))
 
         def on_idle() -> None:
             if not state["requested"] and self.now - state["count_at"] >= count_retry_s:
@@ -324,18 +308,7 @@ class Bench:
         for seq in range(count):
             gcs.mav.mission_request_int_send(1, 1, seq, mavlink.MAV_MISSION_TYPE_MISSION)
             m = self.expect(gcs, mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT, lambda m, s=seq: m.seq == s)
-            items[seq] = MissionItem(
-                m.command,
-                m.frame,
-                m.param1,
-                m.param2,
-                m.param3,
-                m.param4,
-                m.x,
-                m.y,
-                m.z,
-                bool(m.autocontinue),
-            )
+            items[seq] = item_from_int(m)
         gcs.mav.mission_ack_send(1, 1, mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_MISSION)
         return items
 

@@ -16,8 +16,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from autopilot.mavlink.mission import from_item_int
 from obfn_protocol.mission import MissionItem
+from obfn_protocol.mission_messages import item_from_int
 from testkit.mavlink_harness import Gcs, mavlink
 from thruster_bus.bus import free_udp_port
 
@@ -120,6 +120,6 @@ def download_mission(station: Gcs) -> list[MissionItem]:
             timeout=STEP_TIMEOUT_S,
         )
         assert m is not None, f"no MISSION_ITEM_INT {seq}"
-        items.append(from_item_int(m))
+        items.append(item_from_int(m))
     station.mav.mission_ack_send(*VEHICLE, mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_MISSION)
     return items

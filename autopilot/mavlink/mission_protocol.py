@@ -22,9 +22,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from autopilot.mavlink.links import Endpoint, Partner
-from autopilot.mavlink.mission import from_item_float, from_item_int
 from obfn_protocol.dialect import obfn as mavlink
-from obfn_protocol.mission import LOCAL_XY_SCALE, MAX_MISSION_ITEMS, MissionItem, validate
+from obfn_protocol.mission import MAX_MISSION_ITEMS, MissionItem, validate
+from obfn_protocol.mission_messages import item_float_message, item_from_message, item_int_message
 
 RETRY_S = 0.25
 MAX_RETRIES = 5
@@ -103,24 +103,7 @@ class MissionService:
         return True
 
     def item_message(self, partner: Partner, seq: int) -> mavlink.MAVLink_mission_item_int_message:
-        it = self.items[seq]
-        return mavlink.MAVLink_mission_item_int_message(
-            partner.system,
-            partner.component,
-            seq,
-            it.frame,
-            it.command,
-            0,
-            int(it.autocontinue),
-            it.param1,
-            it.param2,
-            it.param3,
-            it.param4,
-            it.x,
-            it.y,
-            it.z,
-            MISSION,
-        )
+        return item_int_message(self.items[seq], partner.system, partner.component, seq)
 
     # --- upload ----------------------------------------------------------------------------------
     def count(self, partner: Partner, msg: mavlink.MAVLink_mission_count_message, now: float) -> None:
@@ -167,11 +150,7 @@ class MissionService:
             return
         if msg.seq != up.next_seq:
             return  # a duplicate or an early item: the current request stands (and is retried)
-        item = (
-            from_item_int(msg)
-            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT
-            else from_item_float(msg)
-        )
+        item = item_from_message(msg)
         result = validate(item)
         if result != ACCEPTED:
             self.upload = None
@@ -225,29 +204,9 @@ class MissionService:
         if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT:
             self._send(partner.endpoint, self.item_message(partner, msg.seq))
             return
-        it = self.items[msg.seq]
-        scale = (
-            LOCAL_XY_SCALE if it.frame in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_MISSION) else 1e7
-        )
         self._send(
             partner.endpoint,
-            mavlink.MAVLink_mission_item_message(
-                partner.system,
-                partner.component,
-                msg.seq,
-                it.frame,
-                it.command,
-                0,
-                int(it.autocontinue),
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                it.x / scale,
-                it.y / scale,
-                it.z,
-                MISSION,
-            ),
+            item_float_message(self.items[msg.seq], partner.system, partner.component, msg.seq),
         )
 
     def request_partial(

@@ -57,7 +57,6 @@ from autopilot.estimation.measurements import (
 from autopilot.mavlink.codec import SIGNATURE_LEN, V2_HEADER
 from autopilot.mavlink.commands import CommandArgs
 from autopilot.mavlink.links import LinkSpec
-from autopilot.mavlink.mission import from_item_float, from_item_int
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.mavlink.vehicle_api import N_THRUSTERS, FailureType
 from autopilot.params_store import ParamStore
@@ -65,6 +64,7 @@ from autopilot.sensor_link import SensorLinkConfig, SensorLinkReceiver
 from autopilot.vehicle.params import ThrusterSpec
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MAX_MISSION_ITEMS, MissionItem, from_wpl, to_wpl, validate
+from obfn_protocol.mission_messages import item_from_message
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import ParamFileError
 from sil_plant.escs import BankEscBackend
@@ -349,7 +349,7 @@ class MavlinkTarget:
             raise Violation("the vehicle was not told of the new mission")
         mid = msg.get_msgId()
         if mid in MISSION_WRITES:
-            item = from_item_int(msg) if mid == M.MAVLINK_MSG_ID_MISSION_ITEM_INT else from_item_float(msg)
+            item = item_from_message(msg)
             if not (msg.seq < len(items) and items[msg.seq].same_as(item)):
                 raise Violation(f"the last item received is not the one stored at {msg.seq}")
             return
