@@ -21,7 +21,7 @@ from autopilot.app import (
 from autopilot.control import FunnelSpec, PPATCGains
 from autopilot.estimation import NavEstimate
 from autopilot.estimation.health import NavHealth
-from autopilot.events import EventCode
+from autopilot.events import Event, EventCode, Severity
 from autopilot.guidance.mission import hold_reference
 from autopilot.mavlink.telemetry import Encoder, GeoOrigin
 from autopilot.mavlink.vehicle_api import Failsafe, FunnelFailsafeAction
@@ -117,6 +117,15 @@ class Announcements:
 
     def containing(self, word: str) -> list[tuple[int, str]]:
         return [t for t in self.texts if word in t[1]]
+
+
+FAILSAFE_CODES = frozenset({EventCode.FUNNEL_LOST, EventCode.FAILSAFE_RAISED, EventCode.FAILSAFE_CLEARED})
+FUNNEL_SIZE_CODES = frozenset({EventCode.FUNNEL_WIDENED, EventCode.FUNNEL_DECLARED})
+
+
+def codes(app: Autopilot, which: frozenset[EventCode]) -> list[Event]:
+    """The typed events of kinds `which` the app reported (autopilot.events), oldest first."""
+    return [e for e in app.typed_events if e.code in which]
 
 
 def vehicle(
@@ -219,21 +228,33 @@ def test_fs_funnel_holds_or_surfaces_once_at_critical(fs, mode, word) -> None:
     run(app, est, 0.0, 0.05)
     assert app.arm(force=True) == [] and app.mode is FlightMode.AUTO
     run(app, est, 0.05, 1.0)
-    assert not tel.containing("Failsafe")
+    assert not codes(app, FAILSAFE_CODES)
     est.eta[1] = 0.5  # sway knocked far out
     run(app, est, 1.0, 1.5)
-    crit = [t for s, t in tel.texts if s == mavlink.MAV_SEVERITY_CRITICAL]
-    assert crit == [f"Failsafe: funnel lost (sway) at t=1.00 s: {word}"]
+    (lost,) = codes(app, FAILSAFE_CODES)
+    assert (lost.code, lost.severity, lost.data, lost.t) == (
+        EventCode.FUNNEL_LOST,
+        Severity.CRITICAL,
+        (fs,),
+        1.0,
+    )
+    assert tel.containing("Failsafe")[-1] == (mavlink.MAV_SEVERITY_CRITICAL, lost.text)  # what is announced
+    assert lost.text.endswith(word)
     assert app.mode is mode and app.failsafe & Failsafe.FUNNEL
     if mode is FlightMode.HOLD:  # at the pose it was at when it happened, levelled
         assert app.pipeline.ref.eta_d.tolist() == pytest.approx(hold_reference(est.eta).eta_d.tolist())
     est.eta[2] = 1.0  # another loss: announced, no second failsafe
     run(app, est, 1.5, 2.0)
-    assert len([t for s, t in tel.texts if s == mavlink.MAV_SEVERITY_CRITICAL]) == 1
+    assert codes(app, FAILSAFE_CODES) == [lost]
     assert (
         app.set_mode(FlightMode.HOLD) == [] and not app.failsafe & Failsafe.FUNNEL
     )  # the operator clears it
-    assert tel.texts[-1] == (mavlink.MAV_SEVERITY_CRITICAL, "Failsafe cleared: funnel")
+    cleared = codes(app, FAILSAFE_CODES)[-1]
+    assert (cleared.code, cleared.severity, cleared.data) == (
+        EventCode.FAILSAFE_CLEARED,
+        Severity.CRITICAL,
+        (Failsafe.FUNNEL,),
+    )
 
 
 def test_fs_funnel_is_a_validated_parameter_read_live() -> None:
@@ -335,19 +356,16 @@ def test_a_funnel_tighter_than_the_navigation_is_refused_with_the_figure() -> No
     run(wide, est2, 0.2, 0.3)
     assert wide.controller.funnel.spec.rho_inf == pytest.approx([0.072] * 6)
     assert wide.snapshot().funnel_rho_inf == pytest.approx([0.072] * 6)
-    assert tel2_texts(wide)[-1].startswith(
-        "Funnel: provisional until the navigation settles: rho_inf widened"
-    )
+    (widened,) = codes(wide, FUNNEL_SIZE_CODES)
+    assert widened.code is EventCode.FUNNEL_WIDENED and widened.data[0] is False  # provisional
+    assert widened.data[1] == pytest.approx([0.072] * 6)
     est2.cov = np.eye(12) * 0.02**2  # the filter settles at a smaller σ: the funnel is declared on it
     run(wide, est2, 0.3, 6.0)
     assert wide.navigation_settled() and not wide.pipeline.funnel_provisional
     assert wide.controller.funnel.spec.rho_inf == pytest.approx([0.06] * 6)
-    assert tel2_texts(wide)[-1].startswith("Funnel: engaged at t=")
+    declared = codes(wide, FUNNEL_SIZE_CODES)[-1]
+    assert declared.code is EventCode.FUNNEL_DECLARED and declared.data[0] == pytest.approx([0.06] * 6)
     assert wide.snapshot().funnel_rearms.sum() == 0
-
-
-def tel2_texts(app: Autopilot) -> list[str]:
-    return [t for _, t in app.telemetry.texts if t.startswith("Funnel:")]
 
 
 def test_a_param_set_the_navigation_cannot_fly_is_refused_over_mavlink() -> None:

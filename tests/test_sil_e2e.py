@@ -30,6 +30,7 @@ from autopilot.app import HEALTH_PERIOD_S, VEHICLE_LOOP, AutopilotConfig, Estima
 from autopilot.control import ControllerKind, PPATCGains, VehicleState, make_controller
 from autopilot.control.types import tracking_error
 from autopilot.estimation import SensorProcessing
+from autopilot.events import Event, EventCode, Severity
 from autopilot.guidance.helix import paper_spiral
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.mavlink.vehicle_api import Failsafe
@@ -455,6 +456,11 @@ def test_prearm_refuses_to_arm_with_an_esc_offline() -> None:
         full.close()
 
 
+def _events(lb: Loopback, code: EventCode) -> list[Event]:
+    """The app's typed events (autopilot.events) of one code, oldest first."""
+    return [e for e in lb.app.typed_events if e.code is code]
+
+
 def test_waiting_to_arm_it_says_why_at_the_prearm_report_period(monkeypatch) -> None:
     monkeypatch.setattr(mode_manager, "PREARM_REPORT_S", 0.5)  # 30 s in flight; the same clock
     lb = _loopback("perfect", esc_indices=tuple(range(7)), channel="prearm-report")  # ESC 8 never speaks
@@ -462,11 +468,11 @@ def test_waiting_to_arm_it_says_why_at_the_prearm_report_period(monkeypatch) -> 
         lb.app.mission_changed(paper_spiral_items(1.0))
         lb.app.autostart = FlightMode.AUTO
         _run(lb, 0.45)
-        assert not [e for e in lb.app.events if e.startswith("PreArm")]  # not at once: it may yet arm
+        assert not _events(lb, EventCode.PREARM_FAILED)  # not at once: it may yet arm
         _run(lb, 0.8)  # to 1.25 s: the reports due at 0.5 s and 1.0 s
-        assert [e for e in lb.app.events if e.startswith("PreArm")] == [
-            "PreArm: ESC 8 (node 27): offline"
-        ] * 2
+        reports = _events(lb, EventCode.PREARM_FAILED)
+        assert [e.data for e in reports] == [("ESC 8 (node 27): offline",)] * 2  # the failed check, twice
+        assert [e.severity for e in reports] == [Severity.CRITICAL] * 2
         assert not lb.app.armed
     finally:
         lb.close()
@@ -514,7 +520,9 @@ def test_in_flight_a_short_sensor_gap_is_dead_reckoned_and_a_long_one_surfaces()
         timeout = lb.app.config.sensor_timeout_s
         assert 8.0 + timeout <= raised <= 8.0 + timeout + HEALTH_PERIOD_S + 2 * lb.dt, (raised, lb.app.events)
         assert lb.app.mode is FlightMode.SURFACE
-        assert any(e.startswith("Failsafe: Sensor imu: stale") for e in lb.app.events), lb.app.events
+        assert [e.data for e in _events(lb, EventCode.FAILSAFE_RAISED)] == [(Failsafe.SENSORS,)], (
+            lb.app.events
+        )
     finally:
         lb.close()
 
