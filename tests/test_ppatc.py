@@ -377,7 +377,11 @@ def test_rule_viii_lambda_floor_keeps_a_velocity_estimate_bias_from_riding_the_f
     """Rule (viii): the controller sees η̇ with a slow error b (here a constant 4 mm/s in heave,
     the default sensors' RMS); near ε = 0 the error settles at e ≈ −b/λ. At the paper's λ = 0.125
     s⁻¹ that is 32 mm, so only the barrier holds it back, at the edge of a 10 mm funnel; with the
-    estimated-state floor λ ≥ 1 s⁻¹ it settles at −b/λ = −4 mm, as derived."""
+    estimated-state floor λ ≥ 1 s⁻¹ it settles at −b/λ = −4 mm, as derived.
+
+    20 s, judged over its last 5 s: the error's time constant is 1/λ, 1 s with the floor (15 of them
+    before the window; its mean there -4.1 mm, -4.6 mm over 30-40 s of a 40 s run) and 8 s at the
+    paper's λ, which reaches the barrier and is re-armed within the first 12 s (measured)."""
     b = np.array([0.0, 0.0, 0.004, 0.0, 0.0, 0.0])
     funnel = FunnelSpec(rho_inf=0.01, delta=1.0)
     gains = PPATCGains(funnel=funnel)
@@ -385,7 +389,7 @@ def test_rule_viii_lambda_floor_keeps_a_velocity_estimate_bias_from_riding_the_f
         lam_min: closed_loop(
             PPATC(NOMINAL, gains, loop=LoopSpec(actuator_lag_s=0.0, lambda_min=lam_min)),
             400.0,
-            40.0,
+            20.0,
             velocity_bias=b,
             e0=(0.005,) * 6,
         )
@@ -393,9 +397,9 @@ def test_rule_viii_lambda_floor_keeps_a_velocity_estimate_bias_from_riding_the_f
     }
     floor = runs[1.0]
     assert not floor.failed and floor.funnel_events == 0 and floor.inside()
-    assert np.mean(floor.e[floor.t >= 30.0, 2]) == pytest.approx(-0.004, abs=0.001)
+    assert np.mean(floor.e[floor.t >= 15.0, 2]) == pytest.approx(-0.004, abs=0.001)
     paper = runs[0.0]  # the paper's λ: at the barrier, or past it (re-armed)
-    assert paper.funnel_events > 0 or np.max(np.abs(paper.e[paper.t >= 30.0, 2])) > 0.7 * 0.01
+    assert paper.funnel_events > 0 or np.max(np.abs(paper.e[paper.t >= 15.0, 2])) > 0.7 * 0.01
 
 
 def test_rule_viii_is_the_zoh_safe_forms_alone() -> None:
