@@ -19,6 +19,12 @@ PYTEST       := $(PY) -m pytest
 XDIST        ?= -n 2 --dist loadgroup
 DURATIONS    ?= --durations=25
 
+# The test targets write byte code even where the environment says not to (PYTHONDONTWRITEBYTECODE=1,
+# as on this project's CI hosts; an empty value is "unset" to Python): without it every xdist worker
+# re-runs pytest's assertion rewrite of every test module (about 7 s of CPU a worker) and every SIL
+# process compiles the project's modules again (the MAVLink dialect alone 0.56 s), at every start.
+test test-fast: export PYTHONDONTWRITEBYTECODE :=
+
 .PHONY: demo paper test test-fast lint bench clean
 
 $(STAMP): pyproject.toml

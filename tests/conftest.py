@@ -141,6 +141,8 @@ TEST_MARKS: dict[str, tuple[str, ...]] = {
         "slow",
     ),
     "test_funnel_events.py::test_the_paper_spiral_joins_its_legs_without_a_rearm": ("slow",),
+    # obfn-sil up: two autopilot processes and a plant process, in lockstep (12.6 s of CPU)
+    "test_fleet_wire.py::test_two_vehicles_up_in_lockstep_are_one_fleet_on_one_port": ("sil", "slow"),
     "test_gcs_protocol.py::test_signing_setup_on_a_trusted_link": ("slow",),
     "test_mission_guidance.py::test_a_dive_comes_to_rest_at_its_end_depth_never_past_it": ("slow",),
     "test_mission_guidance.py::test_every_joint_is_c2_and_the_derivatives_are_the_derivatives": ("slow",),
