@@ -163,11 +163,13 @@ def test_the_truth_record_reads_back_under_its_sim_names(tmp_path: Path) -> None
 
 def test_a_kill_of_the_writer_loses_at_most_the_open_block(tmp_path: Path) -> None:
     path = tmp_path / "killed.bin"
+    # the writer process gets the autopilot's row layout as data: importing autopilot.app costs it
+    # 2.7 s of CPU, the log writer 0.3 s
     script = textwrap.dedent(f"""
         import os, signal
-        from autopilot.app import LOG_DTYPE
+        import numpy as np
         from obfn_protocol.dataflash import DataFlashLog
-        log = DataFlashLog({str(path)!r}, LOG_DTYPE, block_rows=100)
+        log = DataFlashLog({str(path)!r}, np.dtype({LOG_DTYPE.descr!r}), block_rows=100)
         for k in range(250):
             r = log.row(); r["t"] = k; r["e"] = k
             if k == 150:
