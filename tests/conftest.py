@@ -175,6 +175,24 @@ TEST_MARKS: dict[str, tuple[str, ...]] = {
     ),
 }
 
+# The longest tests that run on their own (no shared fixture), longest first: `make test` hands them
+# out before the rest, so the two xdist workers finish together instead of one idling while the other
+# flies a long test handed out last. (Groups of tests sharing a module fixture go first anyway:
+# xdist's loadgroup schedules the groups with the most tests first.) From the --durations of a CI run
+# on two cores (seconds); a test left out or renamed only loses its place, never its run.
+LONGEST_FIRST: tuple[str, ...] = (
+    "test_fleet_kernel.py::test_b1_equals_campaign_fly_whole_abrupt_flight",  # 191
+    "test_scenarios.py::test_suite_scenario_passes_over_the_full_sil_in_lockstep",  # 19-58 per case
+    "test_timing_emulation.py::test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_todays_run",  # 50
+    "test_fleet_wire.py::test_two_vehicles_up_in_lockstep_are_one_fleet_on_one_port",  # 34
+    "test_sim_gate.py::test_behind_the_gate_emulated_command_timing_is_the_same_run_every_time",  # 29
+    "test_sim_gate.py::test_a_lockstep_scenario_run_is_the_same_frame_for_frame_every_time",  # 27
+    "robustness/test_load.py::test_in_lockstep_the_flight_under_load_is_the_quiet_flight_bit_for_bit",  # 24
+    "test_yardstick_sil.py::test_the_true_funnel_check_holds_at_the_declared_funnel_and_fails_it_tightened",  # 23
+    "test_fleet_campaign.py::test_one_and_two_workers_and_a_killed_worker_equal_serial",  # 20
+    "test_bus_health.py::test_a_healthy_thruster_under_100_hz_chatter_raises_no_alarm",  # 18
+)
+
 # Module-scoped fixtures that fly a long simulation: every test using one is `slow`.
 EXPENSIVE_FIXTURES = frozenset(
     {"campaign", "monte_carlo", "perturbed_runs", "paper_run", "default_run", "flight", "recording"}
@@ -197,6 +215,8 @@ def _module_fixtures(item: pytest.Item) -> tuple[str, ...]:
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     root = config.rootpath / "tests"
     modules: dict[str, object] = {}
+    first = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    place: dict[int, int] = {}
     for item in items:
         try:
             module = item.path.relative_to(root).as_posix()
@@ -205,6 +225,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         name = item.originalname if isinstance(item, pytest.Function) else item.name
         if isinstance(item, pytest.Function):
             modules[module] = item.module
+        place[id(item)] = first.get(f"{module}::{name}", len(first))
         marks = MODULE_MARKS.get(module, ()) + TEST_MARKS.get(f"{module}::{name}", ())
         if EXPENSIVE_FIXTURES.intersection(getattr(item, "fixturenames", ())):
             marks += ("slow",)
@@ -218,6 +239,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         shared = _module_fixtures(item)
         if shared and "xdist_group" not in have:
             item.add_marker(pytest.mark.xdist_group(f"{module}:{'+'.join(shared)}"))
+    items.sort(key=lambda item: place.get(id(item), len(first)))  # stable: otherwise as collected
     stale = [
         k
         for k in TEST_MARKS
