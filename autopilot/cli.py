@@ -73,10 +73,9 @@ from obfn_protocol.mission import from_wpl
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import ParamFileError
 from thruster_bus.bus import (
-    BusConfig,
-    BusKind,
     add_bus_arguments,
     config_from_args,
+    describe_bus,
     open_bus,
 )
 from thruster_bus.commander import ThrusterCommander
@@ -133,12 +132,6 @@ def funnel_from_params(store: ParamStore) -> FunnelSpec:
         delta=max(store.get(P.PPA_DELTA), 1e-3),
         rho0_min=max(FunnelSpec().rho0_min[0], 3.0 * rho_inf),
     )
-
-
-def describe_bus(config: BusConfig) -> str:
-    """'udp_multicast 239.74.163.2:43210', 'socketcan vcan0', ..."""
-    port = f":{config.port}" if config.kind is BusKind.UDP_MULTICAST else ""
-    return f"{config.kind.value} {config.channel}{port}"
 
 
 def write_timing(path: Path, s: LoopTiming) -> None:

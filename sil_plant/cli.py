@@ -50,7 +50,6 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.cli import describe_bus
 from autopilot.loop import DEFAULT_TIMING_CAPACITY, FixedRateLoop, Percentiles, open_log
 from autopilot.process import (
     add_process_arguments,
@@ -74,7 +73,7 @@ from sil_plant.scenario import (
 from sil_plant.sensor_link import SensorLinkSender
 from sil_plant.sensors import SensorMode
 from sil_plant.sim_gate import PlantGate
-from thruster_bus.bus import add_bus_arguments, config_from_args, open_bus
+from thruster_bus.bus import add_bus_arguments, config_from_args, describe_bus, open_bus
 from thruster_bus.esc_node import SimulatedEscs
 from thruster_bus.messages import NODE_STATUS
 from thruster_bus.nodes import AUTOPILOT_NODE_ID

@@ -251,6 +251,12 @@ def _set_receive_buffer(fd: int, size: int) -> None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
 
 
+def describe_bus(config: BusConfig) -> str:
+    """'udp_multicast 239.74.163.2:43210', 'socketcan vcan0', ..."""
+    port = f":{config.port}" if config.kind is BusKind.UDP_MULTICAST else ""
+    return f"{config.kind.value} {config.channel}{port}"
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The thruster-bus flags every program shares (`BusConfig.resolve` reads them)."""
     group = parser.add_argument_group(
