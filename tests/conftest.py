@@ -169,7 +169,7 @@ TEST_MARKS: dict[str, tuple[str, ...]] = {
         "sil",
         "slow",
     ),
-    "test_timing_emulation.py::test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_todays_run": (
+    "test_timing_emulation.py::test_over_the_sil_another_timing_seed_is_another_run_and_zero_timing_is_todays_run": (
         "sil",
         "slow",
     ),
@@ -183,7 +183,7 @@ TEST_MARKS: dict[str, tuple[str, ...]] = {
 LONGEST_FIRST: tuple[str, ...] = (
     "test_fleet_kernel.py::test_b1_equals_campaign_fly_whole_abrupt_flight",  # 191
     "test_scenarios.py::test_suite_scenario_passes_over_the_full_sil_in_lockstep",  # 19-58 per case
-    "test_timing_emulation.py::test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_todays_run",  # 50
+    "test_timing_emulation.py::test_over_the_sil_another_timing_seed_is_another_run_and_zero_timing_is_todays_run",  # 50
     "test_fleet_wire.py::test_two_vehicles_up_in_lockstep_are_one_fleet_on_one_port",  # 34
     "test_sim_gate.py::test_behind_the_gate_emulated_command_timing_is_the_same_run_every_time",  # 29
     "test_sim_gate.py::test_a_lockstep_scenario_run_is_the_same_frame_for_frame_every_time",  # 27

@@ -7,8 +7,10 @@ the ESC nodes.
 - at the plant/ESC level (real ESC nodes and thruster bank on a virtual bus): the thrust follows the
   command of frame k only from frame k + d; the ESC's 200 ms time-out counts from when it heard;
 - the world file's keys and the plant's flags: refused when wrong, and in real time;
-- over the full SIL (two processes, lockstep): one timing seed is the same run bit for bit, another
-  differs, and delay [0, 0] with no drops is today's run bit for bit.
+- over the full SIL (two processes, lockstep): another timing seed gives another run, and delay
+  [0, 0] with no drops is today's run bit for bit. That one seed is the same run bit for bit over the
+  full SIL is tests/test_sim_gate.py's (two runs of one seed, with ground-station actions), not flown
+  a second time here.
 """
 
 from __future__ import annotations
@@ -375,7 +377,7 @@ def sil_run(d: Path, world_text: str) -> tuple[np.ndarray, dict]:
 
 
 @pytest.mark.slow
-def test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_todays_run(
+def test_over_the_sil_another_timing_seed_is_another_run_and_zero_timing_is_todays_run(
     tmp_path: Path,
 ) -> None:
     timed = "command_delay_ticks = [0, 2]\ndropped_command_rate = 0.01\ntiming_seed = {}"
@@ -384,16 +386,14 @@ def test_over_the_sil_a_timing_seed_is_one_run_bit_for_bit_and_zero_timing_is_to
         tmp_path / "zero", world("command_delay_ticks = [0, 0]\ndropped_command_rate = 0.0")
     )
     a1, s_a1 = sil_run(tmp_path / "a1", world(timed.format(5)))
-    a2, _ = sil_run(tmp_path / "a2", world(timed.format(5)))
     b, _ = sil_run(tmp_path / "b", world(timed.format(6)))
     n = int(SIL_S * RATE_HZ) + 1
-    assert all(len(r) == n for r in (today, zero, a1, a2, b))
+    assert all(len(r) == n for r in (today, zero, a1, b))
     assert s_today["command_timing"] is None
     assert (
         s_zero["command_timing"]["applied_delay"] == {"0": n - 1} and s_zero["command_timing"]["dropped"] == 0
     )
     assert np.array_equal(today, zero)  # the emulation at zero is today's run, every field of every frame
-    assert np.array_equal(a1, a2)  # one timing seed: the same run bit for bit
     assert not np.array_equal(a1["commands"], b["commands"])  # another seed: other timing, another run
     assert not np.array_equal(a1["commands"], today["commands"])
     assert np.array_equal(a1["current"], today["current"])  # the current's draws are untouched by the timing
