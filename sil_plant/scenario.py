@@ -124,6 +124,14 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return scenario_from_dict(doc, source)
+
+
+def scenario_from_dict(doc: dict, source: str = "<scenario>") -> Scenario:
+    """The plant's configuration from a scenario document (as tomllib gives it, or built in code:
+    `sil_plant.scenario_file` passes its world table here); `doc` is not changed."""
+    if not isinstance(doc, dict):
+        raise ScenarioError(f"{source}: a scenario must be a table, got {type(doc).__name__}")
     _known(doc, _TOP_KEYS, source, "")
     name = doc.get("name", Path(source).stem)
     if not isinstance(name, str):

@@ -27,7 +27,7 @@ expectations, in one TOML file, strictly checked.
     engaged_at_s = 0.0                   #   omitted: FunnelSpec's defaults (the paper's targets),
                                          #   rho0 = rho0_min, engaged at t0 (required with default sensors)
     [[expect]]
-    metric = "true_funnel_violations"    # Metric
+    metric = "true_funnel_violations"    # a name in sil_plant.scenario_metrics.METRICS
     max = 0
     [[expect]]
     metric = "max_error"
@@ -45,6 +45,7 @@ wrong type or out of range is a `ScenarioFileError` (a ValueError) naming the fi
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import tomllib
@@ -62,7 +63,8 @@ from obfn_protocol.dof import DOF_NAMES
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import REGISTRY
 from obfn_protocol.thrusters import N_THRUSTERS
-from sil_plant.scenario import Scenario, ScenarioError, parse_scenario
+from sil_plant.scenario import Scenario, ScenarioError, scenario_from_dict
+from sil_plant.scenario_metrics import METRICS, Metric
 from sil_plant.sil_launch import SensorChoice
 
 POSITION_DOFS = DOF_NAMES[:3]
@@ -91,44 +93,6 @@ class ActionKind(Enum):
     GCS_BACK = "gcs_back"  # and starts them again
     ESC_OFFLINE = "esc_offline"  # the thruster's simulated ESC node dies (GetSet FAULT_OFFLINE = 1 on
     #   the CAN bus from a test tool's node, not through the autopilot: a cut cable is not commanded)
-
-
-class Metric(Enum):
-    """What an expectation measures, and where from."""
-
-    MAX_ERROR = "max_error"  # tlog: max |e_i| the vehicle reported (FUNNEL), over DOFs and window
-    TRUE_FUNNEL_VIOLATIONS = "true_funnel_violations"  # truth: (sample, DOF) pairs of the true error
-    #   (true pose against the reference flown, frame by frame) outside the DECLARED funnel ([funnel]),
-    #   plus every re-arm after its engagement (`ground_tools.yardstick.judge`); from the engagement
-    #   to the window's end; dof: the DOFs judged (default all six; re-arms count whatever dof says)
-    REARMS = "rearms"  # log: the vehicle's funnel re-arms after the declared engagement (the autopilot
-    #   log's per-DOF rearms column, or in an older log its funnel_events and whole-funnel resets at a
-    #   new mission leg: sil_plant.scenario_runner.rearm_times); dof selects where the log says which
-    TRUE_ERROR = "true_error"  # truth: max |η_i − η_d,i|, true pose against the reference flown
-    TRUE_DRIFT = "true_drift"  # truth: max distance of the true position from where it was at from_s
-    TRUE_DEPTH_END = "true_depth_end"  # truth: z (m, down) at the window's end
-    MODE = "mode"  # link: the mode the HEARTBEAT reports at the window's end (1: it is `mode`)
-    STATUSTEXT = "statustext"  # link: STATUSTEXTs containing `text` within the window (count)
-    TEXT_DELAY = (
-        "text_delay"  # link: s from from_s to the first STATUSTEXT containing `text` (a detection time)
-    )
-    THRUSTER_DROPPED = "thruster_dropped"  # log: s from from_s until `thruster` is out of the allocation
-    #   (its health weight 0 and its command exactly 0)
-    THRUSTER_FLAGGED = "thruster_flagged"  # log: s from from_s until `thruster`'s health weight first
-    #   drops below 1 (the ESC health flagged it, UNDERPERFORMING or worse: a detection time)
-    ESTIMATE_ERROR = "estimate_error"  # truth: max |η̂_i − η_i| of the autopilot's estimate, frame by frame
-
-    @property
-    def source(self) -> str:
-        return {
-            Metric.MAX_ERROR: "tlog",
-            Metric.REARMS: "log",
-            Metric.MODE: "link",
-            Metric.STATUSTEXT: "link",
-            Metric.TEXT_DELAY: "link",
-            Metric.THRUSTER_DROPPED: "log",
-            Metric.THRUSTER_FLAGGED: "log",
-        }.get(self, "truth")
 
 
 class Outcome(Enum):
@@ -240,14 +204,6 @@ _ACTION_KEYS = (
     "mode",
 )
 _EXPECT_KEYS = ("metric", "name", "min", "max", "from_s", "to_s", "dof", "mode", "text", "thruster")
-_DOF_METRICS = (
-    Metric.MAX_ERROR,
-    Metric.TRUE_FUNNEL_VIOLATIONS,
-    Metric.REARMS,
-    Metric.TRUE_ERROR,
-    Metric.ESTIMATE_ERROR,
-)
-_FUNNEL_METRICS = (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS)  # judged from the declared engagement
 _FUNNEL_KEYS = ("rho0", "k", "rho_inf", "delta", "engaged_at_s")
 
 
@@ -261,16 +217,24 @@ def load_suite_scenario(path: Path | str) -> SuiteScenario:
 
 
 def parse_suite_scenario(text: str, source: str = "<scenario>", base: Path = Path(".")) -> SuiteScenario:
+    """A scenario file's TOML text (world files named in it relative to `base`)."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioFileError(f"{source}: not valid TOML: {exc}") from None
+    return suite_scenario_from_dict(doc, source, base)
+
+
+def suite_scenario_from_dict(doc: dict, source: str = "<scenario>", base: Path = Path(".")) -> SuiteScenario:
+    """The scenario a TOML document (as tomllib gives it, or built in code) describes; `doc` is
+    not changed. Every key checked: ScenarioFileError naming `source` and the key."""
+    doc = copy.deepcopy(doc)
     _known(doc, _TOP, source, "")
     name = doc.get("name", Path(source).stem)
     _check(isinstance(name, str), f"{source}: 'name' must be a string")
     world_doc = _world(doc, source, base)
     try:
-        world = parse_scenario(to_toml(world_doc), f"{source} [world]")
+        world = scenario_from_dict(copy.deepcopy(world_doc), f"{source} [world]")
     except ScenarioError as exc:
         raise ScenarioFileError(str(exc)) from None
     run = _run(_table(doc, "run", source, required=True), source, world)
@@ -535,21 +499,18 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
     w = f"{source}: {where}"
     _check("metric" in t, f"{w} needs metric")
     metric = _enum(Metric, t["metric"], f"{w}.metric")
-    counted = metric in (Metric.MODE, Metric.STATUSTEXT)  # default bound: at least once / is the mode
-    _check("min" in t or "max" in t or counted, f"{w} needs a bound: min, max or both")
-    _check(
-        metric is not Metric.MODE or ("min" not in t and "max" not in t),
-        f"{w}: the mode metric takes no bound",
-    )
+    spec = METRICS[metric]
+    _check("min" in t or "max" in t or spec.counted, f"{w} needs a bound: min, max or both")
+    _check(not spec.mode or ("min" not in t and "max" not in t), f"{w}: the mode metric takes no bound")
     kw: dict[str, Any] = {
         "metric": metric,
-        "minimum": _number(t["min"], f"{w}.min") if "min" in t else (1.0 if counted else -math.inf),
+        "minimum": _number(t["min"], f"{w}.min") if "min" in t else (1.0 if spec.counted else -math.inf),
         "maximum": _number(t["max"], f"{w}.max") if "max" in t else math.inf,
         "from_s": _number(t.get("from_s", 0.0), f"{w}.from_s", 0.0),
     }
     if "to_s" in t:
         kw["to_s"] = _number(t["to_s"], f"{w}.to_s", kw["from_s"])
-    if metric in _FUNNEL_METRICS:
+    if spec.funnel:
         _check(
             "from_s" not in t,
             f"{w}: from_s does not apply to {metric.value}: it is judged from the declared "
@@ -563,9 +524,9 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
             isinstance(dof, list) and dof and all(d in DOF_NAMES for d in dof),
             f"{w}.dof must be a list of {list(DOF_NAMES)}, got {dof!r}",
         )
-        _check(metric in _DOF_METRICS, f"{w}: dof does not apply to {metric.value}")
+        _check(spec.dofs, f"{w}: dof does not apply to {metric.value}")
         kw["dofs"] = tuple(DOF_NAMES.index(d) for d in dof)
-    if metric is Metric.MODE:
+    if spec.mode:
         _check(
             isinstance(t.get("mode"), str) and t["mode"].upper() in FlightMode.__members__,
             f"{w}.mode must be one of {list(FlightMode.__members__)}, got {t.get('mode')!r}",
@@ -573,12 +534,12 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
         kw["mode"] = FlightMode[t["mode"].upper()]
     else:
         _check("mode" not in t, f"{w}: mode applies to the mode metric only")
-    if metric in (Metric.STATUSTEXT, Metric.TEXT_DELAY):
+    if spec.text:
         _check(isinstance(t.get("text"), str) and t["text"], f"{w}.text must be a non-empty string")
         kw["text"] = t["text"]
     else:
         _check("text" not in t, f"{w}: text applies to the statustext and text_delay metrics only")
-    if metric in (Metric.THRUSTER_DROPPED, Metric.THRUSTER_FLAGGED):
+    if spec.thruster:
         kw["thruster"] = _thruster(t.get("thruster"), f"{w}.thruster")
     else:
         _check(

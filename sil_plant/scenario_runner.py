@@ -14,7 +14,7 @@ is answered, between arming tries (ARM_RETRY_S of simulated time apart) and at t
 action lands on its frame and a run is the same, bit for bit, for a seed, whatever the host's
 speed (tests/test_sim_gate.py). In real time the timeline follows the vehicle time heard.
 
-Where each expectation is measured (`Metric.source`):
+Where each expectation is measured (`sil_plant.scenario_metrics.METRICS`, its source):
 - tlog: the FUNNEL stream (the error the vehicle reported, 10 Hz) through `ground_tools.tlog`;
   its bounds are the vehicle's own, moved at every re-arm, and judge nothing;
 - truth: the plant's ground-truth record of every frame (`obfn-plant --record`), never seen by
@@ -63,13 +63,11 @@ from ground_tools.missions import paper_spiral, spiral_items
 from ground_tools.params_client import to_text
 from ground_tools.station import GroundStation
 from ground_tools.tlog import TlogRun, read_tlog
-from ground_tools.yardstick import N_DOF, DeclaredFunnel, Verdict, judge, wrap_angles
+from ground_tools.yardstick import DeclaredFunnel, Verdict
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionItem
-from obfn_protocol.modes import FlightMode
 from obfn_protocol.record_log import read_record_log
 from sil_plant.scenario_file import (
-    DEFAULT_FUNNEL,
     Action,
     ActionKind,
     Expectation,
@@ -80,6 +78,15 @@ from sil_plant.scenario_file import (
     ScenarioFileError,
     SuiteScenario,
     load_suite_scenario,
+)
+from sil_plant.scenario_metrics import (  # noqa: F401 (rearm_times, true_error_series, frame_keys: re-exported)
+    Flight,
+    describe_verdict,
+    frame_keys,
+    judge_flight,
+    measure_flight,
+    rearm_times,
+    true_error_series,
 )
 from sil_plant.sil_launch import LaunchSpec, SilPaths, SilProcesses, TimingMode
 from sil_plant.sim_gate import RunnerGate
@@ -448,7 +455,7 @@ class _Runner:
     ) -> None:
         for x in self.sc.expectations:
             lo, hi = t0 + x.from_s, t0 + min(x.to_s, self.sc.run.duration_s)
-            if x.metric in (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS):  # from the declared engagement
+            if x.metric.spec.funnel:  # from the declared engagement
                 lo = t0 + self.sc.funnel.engaged_at_s
             value, shown = measure(x, tlog, truth, log, watch, lo, hi, t0, self.sc.funnel)
             ok = bool(np.isfinite(value) and x.minimum <= value <= x.maximum)
@@ -481,13 +488,6 @@ def bound_text(x: Expectation) -> str:
     return ", ".join(parts)
 
 
-def _wrap_angles(e: np.ndarray, dofs: tuple[int, ...]) -> np.ndarray:
-    for j, d in enumerate(dofs):
-        if d >= 3:
-            e[:, j] = np.angle(np.exp(1j * e[:, j]))
-    return e
-
-
 def on_vehicle_clock(truth: np.ndarray, log: np.ndarray) -> np.ndarray:
     """The plant's truth with its times moved onto the autopilot's clock, as every window and the
     reference are: in real time by the sensor link's measured offset (local − plant, its lower
@@ -498,95 +498,6 @@ def on_vehicle_clock(truth: np.ndarray, log: np.ndarray) -> np.ndarray:
     out = truth.copy()
     out["t"] += offsets[-1]
     return out
-
-
-def frame_keys(t: np.ndarray) -> np.ndarray:
-    """Frame times as integer µs, to join the plant's and the autopilot's records frame by frame."""
-    return np.round(np.asarray(t) * 1e6).astype(np.int64)
-
-
-def rearm_times(log: np.ndarray, dofs: tuple[int, ...] = tuple(range(N_DOF))) -> np.ndarray:
-    """Vehicle times of the funnel's re-arms in the autopilot's log, one per DOF re-armed.
-
-    A log with the per-DOF `rearms` column (DOF re-arms since arming: edge events and new-leg
-    re-arms, counted by the vehicle) gives each increment of the DOFs in `dofs`. An older log has
-    only `funnel_events`, PPATC's cumulative edge-event count since the controller's last reset
-    (all DOFs together, so `dofs` cannot select): each increment, and a reset of the whole funnel at
-    a new mission leg (the `leg` column changes in a row where the half-width grows and no event was
-    counted: one per DOF whose funnel grew). A controller engagement (arming, a mode change: the row
-    after the one that logged the new state) resets the funnel too, but is no re-arm: it is where the
-    ground station (or a failsafe) asked for a new start. Only armed rows are read; a controller
-    without a funnel (ATC, PID) logs no re-arm.
-    """
-    if not log.size:
-        return np.zeros(0)
-    rows = log[log["armed"] == 1]
-    if rows.size < 2:
-        return np.zeros(0)
-    t = rows["t"]
-    gap = np.concatenate(([True], np.diff(t) > 1.5 * np.median(np.diff(t))))  # a disarmed stretch between
-    if "rearms" in (log.dtype.names or ()):
-        count = rows["rearms"][:, list(dofs)].astype(np.int64)
-        d = np.diff(count, axis=0)
-        inc = np.where((d >= 0) & ~gap[1:, None], d, count[1:])  # re-armed: counted from 0 again
-        return np.repeat(t[1:], inc.sum(axis=1))
-    ev, leg = rows["funnel_events"].astype(np.int64), rows["leg"]
-    width = rows["upper"] - rows["lower"]
-    state = rows["mode"].astype(np.int64)
-    changed = np.concatenate(([True], state[1:] != state[:-1])) | gap
-    engaged = changed | np.concatenate(([True], changed[:-1]))  # the new state's row and the next
-    d = np.diff(ev)
-    inc = np.where(d >= 0, d, ev[1:])  # a reset zeroes the count: what it counts since is new
-    grew = (np.diff(width, axis=0) > 1e-9 * np.abs(width[:-1])).sum(axis=1)
-    new_leg = (leg[1:] != leg[:-1]) & (inc == 0)
-    n = np.where(engaged[1:], 0, inc + np.where(new_leg, grew, 0))
-    return np.repeat(t[1:], np.maximum(n, 0))
-
-
-def true_error_series(
-    truth: np.ndarray, log: np.ndarray, lo: float, hi: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """(t, e): the true error η − η_d (N, 6), angles wrapped, at the truth's instants in [lo, hi]
-    where the autopilot was armed, against the reference it flew (its log; the same frames in
-    lockstep, interpolated in real time: the truth is on the vehicle's clock, on_vehicle_clock)."""
-    armed = log[log["armed"] == 1] if log.size else log
-    w = (truth["t"] >= lo) & (truth["t"] <= hi)
-    if armed.size:
-        w &= (truth["t"] >= armed["t"][0]) & (truth["t"] <= armed["t"][-1])
-    else:
-        w[:] = False
-    t = truth["t"][w]
-    if not t.size:
-        return t, np.zeros((0, N_DOF))
-    eta_d = np.column_stack([np.interp(t, armed["t"], armed["eta_d"][:, d]) for d in range(N_DOF)])
-    return t, wrap_angles(truth["eta"][w] - eta_d)
-
-
-def judge_flight(
-    truth: np.ndarray,
-    log: np.ndarray,
-    t0: float,
-    funnel: DeclaredFunnel,
-    hi_s: float,
-    dofs: tuple[int, ...] = tuple(range(N_DOF)),
-) -> Verdict:
-    """The yardstick on mission time (s after t0): the true error from the declared engagement to
-    hi_s against `funnel` (engaged_at_s after t0), the re-arms counted; DOFs not in `dofs` are
-    not judged (their error taken as 0, inside any funnel), nor their re-arms where the log says
-    which DOF re-armed (`rearm_times`)."""
-    t, e = true_error_series(truth, log, t0 + funnel.engaged_at_s, t0 + hi_s)
-    if len(dofs) < N_DOF:
-        e = e.copy()
-        e[:, [d for d in range(N_DOF) if d not in dofs]] = 0.0
-    rearms = rearm_times(log, dofs) - t0
-    return judge(t - t0, e, funnel, rearms[rearms <= hi_s + 1e-9])
-
-
-def describe_verdict(v: Verdict) -> str:
-    first = f", first at {v.first_violation_s:.3f} s" if v.first_violation_s is not None else ""
-    peak = max(v.max_true_error_after_convergence)
-    after = f"; max |e| after conv. {peak:.3g}" if math.isfinite(peak) else ""
-    return f"{v.violations} ({v.outside} outside of {v.samples}x6, {v.rearms} re-arms{first}{after})"
 
 
 def measure(
@@ -600,82 +511,11 @@ def measure(
     t0: float = 0.0,
     funnel: DeclaredFunnel | None = None,
 ) -> tuple[float, str]:
-    """The expectation's value over vehicle times [lo, hi] (NaN with the reason when it has none).
-    TRUE_FUNNEL_VIOLATIONS and REARMS are judged from the declared funnel's engagement (`funnel`,
-    engaged_at_s after the mission start t0; default: the paper's, at t0) to hi."""
-    if x.metric in (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS):
-        declared = funnel if funnel is not None else DEFAULT_FUNNEL
-        if x.metric is Metric.REARMS:
-            r = rearm_times(log, x.dofs)
-            r = r[(r >= t0 + declared.engaged_at_s) & (r <= hi)]
-            first = f", first at {r[0] - t0:.3f} s" if r.size else ""
-            return float(r.size), f"{r.size}{first}"
-        v = judge_flight(truth, log, t0, declared, hi - t0, x.dofs)
-        if not v.samples:
-            return math.nan, "no truth samples while armed in the window"
-        return float(v.violations), describe_verdict(v)
-    if x.metric is Metric.MAX_ERROR:
-        if isinstance(tlog, str):
-            return math.nan, "no funnel in the tlog"
-        rec = tlog.record
-        w = (rec.t >= lo) & (rec.t <= hi)
-        if not w.any():
-            return math.nan, "no FUNNEL samples in the window"
-        v = float(np.abs(rec.error[w][:, x.dofs]).max())
-        return v, f"{v:.4g}"
-    if x.metric in (Metric.THRUSTER_DROPPED, Metric.THRUSTER_FLAGGED):
-        w = (log["t"] >= lo) & (log["t"] <= hi) if log.size else np.zeros(0, bool)
-        k = x.thruster - 1  # dropped: health weight 0 and the allocator's command exactly 0 (its column out)
-        weight = log["weights"][w][:, k]
-        if x.metric is Metric.THRUSTER_DROPPED:
-            hit = np.flatnonzero((weight == 0.0) & (log["commands"][w][:, k] == 0.0))
-        else:
-            hit = np.flatnonzero(weight < 1.0)
-        if not hit.size:
-            what = "never dropped" if x.metric is Metric.THRUSTER_DROPPED else "never flagged"
-            return math.nan, what if w.any() else "the autopilot's log does not cover the window"
-        v = float(log["t"][w][hit[0]] - lo)
-        return v, f"{v:.3f} s"
-    if x.metric is Metric.ESTIMATE_ERROR:
-        w = (truth["t"] >= lo) & (truth["t"] <= hi)
-        tr = truth[w]
-        common, it, il = np.intersect1d(frame_keys(tr["t"]), frame_keys(log["t"]), return_indices=True)
-        if not common.size:
-            return math.nan, "no frame in both the truth and the autopilot's log"
-        e = _wrap_angles(log["eta"][il][:, x.dofs] - tr["eta"][it][:, x.dofs], x.dofs)
-        v = float(np.abs(e).max())
-        return v, f"{v:.3g}"
-    if x.metric in (Metric.TRUE_ERROR, Metric.TRUE_DRIFT, Metric.TRUE_DEPTH_END):
-        w = (truth["t"] >= lo) & (truth["t"] <= hi)
-        if not w.any():
-            return math.nan, "no truth samples in the window"
-        t, eta = truth["t"][w], truth["eta"][w]
-        if x.metric is Metric.TRUE_DRIFT:
-            v = float(np.linalg.norm(eta[:, :3] - eta[0, :3], axis=1).max())
-        elif x.metric is Metric.TRUE_DEPTH_END:
-            v = float(eta[-1, 2])
-        else:
-            # η_d at the truth's instants: the same frames in lockstep (exact), interpolated in real
-            # time (the truth on the vehicle's clock, on_vehicle_clock)
-            inside = (t >= log["t"][0]) & (t <= log["t"][-1]) if log.size else np.zeros(t.shape, bool)
-            if not inside.any():
-                return math.nan, "the autopilot's log does not cover the window"
-            eta_d = np.column_stack([np.interp(t[inside], log["t"], log["eta_d"][:, d]) for d in x.dofs])
-            v = float(np.abs(_wrap_angles(eta[inside][:, x.dofs] - eta_d, x.dofs)).max())
-        return v, f"{v:.4g}"
-    if x.metric is Metric.MODE:
-        state = watch.mode_at(hi)
-        if state is None:
-            return math.nan, "no HEARTBEAT"
-        armed, mode = state
-        name = FlightMode(mode).name if mode in FlightMode._value2member_map_ else str(mode)
-        return float(armed and mode == x.mode), f"{name}{'' if armed else ' (disarmed)'}"
-    hits = [t for t, text in watch.texts if lo <= t <= hi and x.text in text]
-    if x.metric is Metric.TEXT_DELAY:
-        if not hits:
-            return math.nan, f"no {x.text!r}"
-        return hits[0] - lo, f"{hits[0] - lo:.2f} s"
-    return float(len(hits)), f"{len(hits)} × {x.text!r}"
+    """The expectation's value over vehicle times [lo, hi] (NaN with the reason when it has none),
+    by its metric in `sil_plant.scenario_metrics.METRICS`. TRUE_FUNNEL_VIOLATIONS and REARMS are
+    judged from the declared funnel's engagement (`funnel`, engaged_at_s after the mission start
+    t0; default: the paper's, at t0) to hi."""
+    return measure_flight(x, Flight(tlog, truth, log, watch, t0, funnel), lo, hi)
 
 
 def results_json(r: ScenarioResult) -> dict:
