@@ -35,6 +35,22 @@ expectations, in one TOML file, strictly checked.
     from_s = 5.0
     max = 0.0035
 
+Several vehicles (issue 20) are `[[vehicle]]` tables, flown together in lockstep (each a plant and
+an autopilot of its own, `MAV_SYSID` = sysid, every clock gate held at the same frames):
+
+    [[vehicle]]
+    sysid = 3                            # 1..250, one per vehicle
+    target = [-10.0, 5.0, 25.0]          # north, east, depth (m): the paper's spiral to it (the fleet
+                                         #   plan's, ground_tools.fleet.spiral_to); or a [mission]
+    world_merge = { seed = 3, initial = { eta = [-9.98, 6.98, 0.02, 0.01, -0.01, 0.01] } }
+    [vehicle.params]                     # over the shared [params]
+    [[vehicle.gcs]]                      # this vehicle's own timeline (the shared [[gcs]] goes to all)
+    [[vehicle.expect]]                   # judged on this vehicle (the shared [[expect]] on each)
+    [isolation]
+    faulted = 3                          # flown again without the faults that reach vehicle 3 (its
+                                         #   own, and the shared timeline's): every other vehicle's
+                                         #   truth record must be the same bit for bit
+
 Times are the vehicle's (simulated) seconds after t0, the MISSION_START's acknowledgement (or
 the arming's, without a mission). The true error is judged against the declared funnel from its
 engagement (t0 + engaged_at_s) to the window's end (`true_funnel_violations`: its to_s; from_s does
@@ -49,7 +65,7 @@ import copy
 import json
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -104,6 +120,8 @@ class Outcome(Enum):
 class MissionSpec:
     kind: MissionKind
     duration_s: float = 60.0  # the spiral's descent time
+    target: tuple[float, float, float] | None = None  # (north, east, depth) m: the paper's spiral about
+    #   the target's vertical down to its depth (ground_tools.fleet.spiral_to), as `obfn-gcs fleet upload`
 
 
 @dataclass(frozen=True)
@@ -170,9 +188,42 @@ class SuiteScenario:
     expectations: tuple[Expectation, ...]
     source: str = "<scenario>"
     funnel: DeclaredFunnel = DEFAULT_FUNNEL  # declared before the run; engaged_at_s after t0
+    vehicles: tuple[VehicleSpec, ...] = ()  # [[vehicle]]: several flown together (none: one vehicle)
+    isolation: Isolation | None = None
 
     def world_toml(self) -> str:
         return to_toml(self.world_doc)
+
+    def fleet(self) -> tuple[VehicleSpec, ...]:
+        """The vehicles flown: the [[vehicle]] tables, or the one the top level describes (sysid None:
+        the autopilot's default, as a single-vehicle run always was)."""
+        if self.vehicles:
+            return self.vehicles
+        return (VehicleSpec(None, self.world_doc, self.world, self.params, self.mission, (), ()),)
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle of a multi-vehicle scenario: its system id, world and mission; the shared
+    timeline ([[gcs]]) goes to every vehicle, `actions` to this one only; the shared [[expect]] are
+    judged on every vehicle, `expectations` on this one."""
+
+    sysid: int | None
+    world_doc: dict
+    world: Scenario
+    params: dict[str, float]  # MAV_SYSID included
+    mission: MissionSpec | None
+    actions: tuple[Action, ...]
+    expectations: tuple[Expectation, ...]
+
+
+@dataclass(frozen=True)
+class Isolation:
+    """[isolation]: the scenario is flown again without the fault actions that reach vehicle
+    `faulted` (its own inject/clear/esc_offline, and any in the shared timeline, which reach it
+    too), and every other vehicle's truth record must be the same bit for bit."""
+
+    faulted: int  # system id
 
 
 # -- loading ----------------------------------------------------------------------------------------
@@ -188,7 +239,11 @@ _TOP = (
     "gcs",
     "funnel",
     "expect",
+    "vehicle",
+    "isolation",
 )
+_VEHICLE_KEYS = ("sysid", "world_merge", "target", "mission", "params", "gcs", "expect")
+_FAULT_ACTIONS = ("inject", "clear", "esc_offline")  # what [isolation]'s reference run leaves out
 _ACTION_KEYS = (
     "at_s",
     "action",
@@ -246,10 +301,20 @@ def suite_scenario_from_dict(doc: dict, source: str = "<scenario>", base: Path =
     expectations = tuple(
         _expectation(e, source, f"expect[{i}]") for i, e in enumerate(_array(doc, "expect", source))
     )
-    _check(bool(expectations), f"{source}: a scenario needs at least one [[expect]]")
     funnel = _funnel(doc, source, run)
-    if any(a.kind in (ActionKind.INJECT, ActionKind.CLEAR) and a.expect is Outcome.ACCEPTED for a in actions):
+    if _injects(actions):
         params.setdefault("SYS_FAILURE_EN", 1.0)
+    vehicles = tuple(
+        _vehicle(v, source, f"vehicle[{i}]", base, world_doc, run, params, mission, actions)
+        for i, v in enumerate(_array(doc, "vehicle", source))
+    )
+    systems = [v.sysid for v in vehicles]
+    _check(len(set(systems)) == len(systems), f"{source}: [[vehicle]] sysid repeated: {systems}")
+    isolation = _isolation(doc, source, vehicles)
+    _check(
+        bool(expectations) or any(v.expectations for v in vehicles) or isolation is not None,
+        f"{source}: a scenario needs at least one [[expect]]",
+    )
     return SuiteScenario(
         name,
         world_doc,
@@ -261,7 +326,109 @@ def suite_scenario_from_dict(doc: dict, source: str = "<scenario>", base: Path =
         expectations,
         source,
         funnel,
+        vehicles,
+        isolation,
     )
+
+
+def _injects(actions: tuple[Action, ...]) -> bool:
+    return any(
+        a.kind in (ActionKind.INJECT, ActionKind.CLEAR) and a.expect is Outcome.ACCEPTED for a in actions
+    )
+
+
+def _vehicle(
+    t: object,
+    source: str,
+    where: str,
+    base: Path,
+    world_doc: dict,
+    run: RunSettings,
+    params: dict[str, float],
+    mission: MissionSpec | None,
+    shared: tuple[Action, ...],
+) -> VehicleSpec:
+    """[[vehicle]]: sysid (1..250), world_merge (into the shared world), target = [north, east,
+    depth] (the spiral to it) or [mission], params, its own [[vehicle.gcs]] and [[vehicle.expect]]."""
+    _check(isinstance(t, dict), f"{source}: [[vehicle]] must be tables")
+    assert isinstance(t, dict)
+    _known(t, _VEHICLE_KEYS, source, where)
+    w = f"{source}: {where}"
+    n = t.get("sysid")
+    _check(
+        isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 250,
+        f"{w}.sysid must be 1..250, got {n!r}",
+    )
+    assert isinstance(n, int)
+    merge = t.get("world_merge", {})
+    _check(isinstance(merge, dict), f"{w}: [world_merge] must be a table")
+    doc = copy.deepcopy(world_doc)
+    _merge(doc, merge)
+    try:
+        world = scenario_from_dict(copy.deepcopy(doc), f"{source} [{where}.world]")
+    except ScenarioError as exc:
+        raise ScenarioFileError(str(exc)) from None
+    _check(
+        world.perfect == (run.sensors is SensorChoice.PERFECT) or "sensors" not in merge,
+        f"{w}: the vehicles share [run] sensors: world_merge may not change the sensor mode",
+    )
+    own = dict(params)
+    own.update(_params(_table(t, "params", source), source))
+    _check(
+        "MAV_SYSID" not in _table(t, "params", source), f"{w}: the system id is sysid, not params.MAV_SYSID"
+    )
+    own["MAV_SYSID"] = float(n)
+    _check(not ("target" in t and "mission" in t), f"{w}: give target or [mission], not both")
+    if "mission" in t:
+        mission = _mission(t["mission"], source, f"{where}.mission")
+    if "target" in t:
+        tg = t["target"]
+        _check(
+            isinstance(tg, list) and len(tg) == 3, f"{w}.target must be [north, east, depth] (m), got {tg!r}"
+        )
+        target = tuple(_number(v, f"{w}.target") for v in tg)
+        _check(target[2] > 0, f"{w}.target: the depth is below the surface (> 0), got {target[2]!r}")
+        base_mission = mission or MissionSpec(MissionKind.PAPER_SPIRAL)
+        mission = MissionSpec(base_mission.kind, base_mission.duration_s, target)  # type: ignore[arg-type]
+    actions = tuple(
+        _action(a, source, f"{where}.gcs[{i}]", run.duration_s)
+        for i, a in enumerate(_array(t, "gcs", source))
+    )
+    if _injects(actions + shared):
+        own.setdefault("SYS_FAILURE_EN", 1.0)
+    expectations = tuple(
+        _expectation(e, source, f"{where}.expect[{i}]") for i, e in enumerate(_array(t, "expect", source))
+    )
+    return VehicleSpec(n, doc, world, own, mission, actions, expectations)
+
+
+def _isolation(doc: dict, source: str, vehicles: tuple[VehicleSpec, ...]) -> Isolation | None:
+    if "isolation" not in doc:
+        return None
+    t = _table(doc, "isolation", source)
+    _known(t, ("faulted",), source, "isolation")
+    systems = [v.sysid for v in vehicles]
+    _check(len(systems) >= 2, f"{source}: [isolation] needs two or more [[vehicle]]")
+    _check(
+        t.get("faulted") in systems,
+        f"{source}: isolation.faulted must be one of the sysids {systems}, got {t.get('faulted')!r}",
+    )
+    return Isolation(t["faulted"])
+
+
+def without_faults(sc: SuiteScenario, system: int) -> SuiteScenario:
+    """The scenario without the fault actions that reach vehicle `system`: its own and the shared
+    timeline's (which reach every vehicle); parameters unchanged, no expectations (the reference
+    flight of [isolation])."""
+
+    def kept(actions: tuple[Action, ...]) -> tuple[Action, ...]:
+        return tuple(a for a in actions if a.kind.value not in _FAULT_ACTIONS)
+
+    vehicles = tuple(
+        replace(v, actions=kept(v.actions) if v.sysid == system else v.actions, expectations=())
+        for v in sc.vehicles
+    )
+    return replace(sc, actions=kept(sc.actions), vehicles=vehicles, expectations=(), isolation=None)
 
 
 def _funnel(doc: dict, source: str, run: RunSettings) -> DeclaredFunnel:

@@ -14,6 +14,13 @@ is answered, between arming tries (ARM_RETRY_S of simulated time apart) and at t
 action lands on its frame and a run is the same, bit for bit, for a seed, whatever the host's
 speed (tests/test_sim_gate.py). In real time the timeline follows the vehicle time heard.
 
+A scenario with several [[vehicle]] runs a SilProcesses pair per vehicle (MAV_SYSID from its boot
+parameters, its own CAN bus, sensor link and ground-station link, OUT/vehicleN/), lockstep only:
+every gate is asked for the same frame and the run waits for all of them, so an action for one
+vehicle holds the others at that frame too, which changes nothing in their runs (a hold is a slow
+host). With [isolation] the run is repeated without the faulted vehicle's faults (OUT/reference)
+and the other vehicles' truth records compared bit for bit (`truth_difference`).
+
 Where each expectation is measured (`sil_plant.scenario_metrics.METRICS`, its source):
 - tlog: the FUNNEL stream (the error the vehicle reported, 10 Hz) through `ground_tools.tlog`;
   its bounds are the vehicle's own, moved at every re-arm, and judge nothing;
@@ -53,17 +60,20 @@ import json
 import math
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from ground_tools.connection import Connection, FileFormatError, GcsError, Msg, Refused, json_safe
+from ground_tools.fleet import Target, spiral_to
 from ground_tools.missions import paper_spiral, spiral_items
 from ground_tools.params_client import to_text
 from ground_tools.station import GroundStation
 from ground_tools.tlog import TlogRun, read_tlog
 from ground_tools.yardstick import DeclaredFunnel, Verdict
+from obfn_protocol.dataflash import SCHEMAS, read_messages
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.record_log import read_record_log
@@ -77,7 +87,10 @@ from sil_plant.scenario_file import (
     Outcome,
     ScenarioFileError,
     SuiteScenario,
+    VehicleSpec,
     load_suite_scenario,
+    to_toml,
+    without_faults,
 )
 from sil_plant.scenario_metrics import (  # noqa: F401 (rearm_times, true_error_series, frame_keys: re-exported)
     Flight,
@@ -124,6 +137,14 @@ class Check:
 
 
 @dataclass(frozen=True)
+class VehicleResult:
+    sysid: int | None
+    tlog: Path
+    paths: SilPaths
+    verdict: Verdict | None = None
+
+
+@dataclass(frozen=True)
 class ScenarioResult:
     name: str
     checks: tuple[Check, ...]
@@ -133,6 +154,7 @@ class ScenarioResult:
     tlog: Path
     paths: SilPaths
     verdict: Verdict | None = None  # the whole flight on the yardstick, mission time (None: nothing flown)
+    vehicles: tuple[VehicleResult, ...] = ()  # a multi-vehicle scenario: each vehicle's (the first's above)
 
     @property
     def passed(self) -> bool:
@@ -145,7 +167,10 @@ class ScenarioResult:
 
 
 def mission_items(spec: MissionSpec) -> tuple[MissionItem, ...]:
-    items = spiral_items(paper_spiral(spec.duration_s))
+    spiral = paper_spiral(spec.duration_s)
+    if spec.target is not None:
+        spiral = spiral_to(Target(*spec.target), spiral)
+    items = spiral_items(spiral)
     if spec.kind is MissionKind.BAD_ITEM:
         i = next(k for k, it in enumerate(items) if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED)
         items = (*items[:i], replace(items[i], param1=BAD_SPEED_TYPE), *items[i + 1 :])
@@ -190,6 +215,22 @@ class LinkWatch:
         return state
 
 
+@dataclass
+class _Craft:
+    """One vehicle of the run: its processes, its own ground-station link and records."""
+
+    spec: VehicleSpec
+    out: Path
+    conn: Connection
+    watch: LinkWatch
+    sil: SilProcesses | None = None
+    gs: GroundStation | None = None
+
+    @property
+    def label(self) -> str:
+        return "" if self.spec.sysid is None else f"vehicle {self.spec.sysid}: "
+
+
 class _Runner:
     def __init__(
         self,
@@ -205,27 +246,83 @@ class _Runner:
         self.checks: list[Check] = []
         self._tool: ThrusterCommander | None = None  # on the CAN bus while an esc_offline write is pending
         self._esc_jobs: list[tuple[str, Action, FaultInjection]] = []  # (label, action, GetSet job)
-        self._gate: RunnerGate | None = None  # lockstep: the plant's clock gate
-        self._watch: LinkWatch | None = None
+        self._crafts: list[_Craft] = []
+        if len(sc.fleet()) > 1 and timing is not TimingMode.LOCKSTEP:
+            raise ScenarioFileError(f"{sc.source}: several [[vehicle]] fly in lockstep only (not --realtime)")
+
+    @property
+    def _gates(self) -> list[RunnerGate]:
+        return [c.sil.gate for c in self._crafts if c.sil is not None and c.sil.gate is not None]
 
     def run(self) -> ScenarioResult:
         sc, out = self.sc, self.out
         out.mkdir(parents=True, exist_ok=True)
-        world = out / "world.toml"
-        world.write_text(sc.world_toml() + "\n", encoding="utf-8")
-        params = None
-        if sc.params:
-            params = out / "boot.parm"
-            params.write_text(to_text(sc.params), encoding="ascii")
-        tlog = out / "gcs.tlog"
+        fleet = sc.fleet()
         wall0 = time.monotonic()
-        conn = Connection.open("udpin:127.0.0.1:0", tlog=tlog)
-        watch = LinkWatch(conn)
-        conn.hooks.append(watch)
-        spec = LaunchSpec(
+        with ExitStack() as stack:
+            for v in fleet:
+                d = out if v.sysid is None else out / f"vehicle{v.sysid}"
+                d.mkdir(parents=True, exist_ok=True)
+                conn = Connection.open("udpin:127.0.0.1:0", tlog=d / "gcs.tlog")
+                stack.callback(conn.close)
+                watch = LinkWatch(conn)
+                conn.hooks.append(watch)
+                self._crafts.append(_Craft(v, d, conn, watch))
+            for c in self._crafts:
+                c.sil = stack.enter_context(SilProcesses(self._launch_spec(c)))
+            try:
+                t0 = self._fly()
+            except GcsError as exc:  # a timeout or refusal outside the timeline: the run is broken
+                raise RunFailed(
+                    f"ground station at vehicle t = {self._now():.2f} s: {exc}\n{self._console()}"
+                ) from None
+            t_end = self._now()
+            codes = [code for c in self._crafts for code in c.sil.stop()]  # type: ignore[union-attr]
+            if any(code not in (0, None) for code in codes):
+                raise RunFailed(f"a process failed (exit codes {codes}):\n{self._console()}")
+        wall = time.monotonic() - wall0
+        vehicles = []
+        for c in self._crafts:
+            assert c.sil is not None
+            log = read_record_log(c.sil.paths.autopilot_log)[0]
+            truth = on_vehicle_clock(read_record_log(c.sil.paths.truth)[0], log)
+            expectations = (*sc.expectations, *c.spec.expectations)
+            if expectations:
+                tlog = _read_tlog(c.out / "gcs.tlog", sc.name)
+                self._evaluate(expectations, Flight(tlog, truth, log, c.watch, t0, sc.funnel), c.label)
+            verdict = judge_flight(truth, log, t0, sc.funnel, t_end - t0)
+            vehicles.append(
+                VehicleResult(
+                    c.spec.sysid, c.out / "gcs.tlog", c.sil.paths, verdict if verdict.samples else None
+                )
+            )
+        first = vehicles[0]
+        result = ScenarioResult(
+            sc.name,
+            tuple(self.checks),
+            t0,
+            t_end,
+            wall,
+            first.tlog,
+            first.paths,
+            first.verdict,
+            tuple(vehicles) if sc.vehicles else (),
+        )
+        write_results(result, out / "results.json")
+        return result
+
+    def _launch_spec(self, c: _Craft) -> LaunchSpec:
+        sc = self.sc
+        world = c.out / "world.toml"
+        world.write_text(to_toml(c.spec.world_doc) + "\n", encoding="utf-8")
+        params = None
+        if c.spec.params:
+            params = c.out / "boot.parm"
+            params.write_text(to_text(c.spec.params), encoding="ascii")
+        return LaunchSpec(
             world,
-            out,
-            conn.conn.port.getsockname()[1],
+            c.out,
+            c.conn.conn.port.getsockname()[1],
             sc.run.rate_hz,
             sc.run.sensors,
             self.timing,
@@ -236,132 +333,127 @@ class _Runner:
             self.record_can,
             self.extra_links,
         )
-        try:
-            with SilProcesses(spec) as sil:
-                try:
-                    t0 = self._fly(conn, watch, sil)
-                except GcsError as exc:  # a timeout or refusal outside the timeline: the run is broken
-                    raise RunFailed(
-                        f"ground station at vehicle t = {watch.t:.2f} s: {exc}\n{sil.console()}"
-                    ) from None
-                t_end = self._now(watch)
-                codes = sil.stop()
-                if any(c not in (0, None) for c in codes):
-                    raise RunFailed(f"a process failed (exit codes {codes}):\n{sil.console()}")
-        finally:
-            conn.close()
-        wall = time.monotonic() - wall0
-        log = read_record_log(sil.paths.autopilot_log)[0]
-        truth = on_vehicle_clock(read_record_log(sil.paths.truth)[0], log)
-        if sc.expectations:
-            self._evaluate(_read_tlog(tlog, sc.name), truth, log, watch, t0)
-        verdict = judge_flight(truth, log, t0, sc.funnel, t_end - t0)
-        result = ScenarioResult(
-            sc.name,
-            tuple(self.checks),
-            t0,
-            t_end,
-            wall,
-            tlog,
-            sil.paths,
-            verdict if verdict.samples else None,
-        )
-        write_results(result, out / "results.json")
-        return result
 
-    def _fly(self, conn: Connection, watch: LinkWatch, sil: SilProcesses) -> float:
+    def _console(self) -> str:
+        return "\n".join(c.label + c.sil.console() for c in self._crafts if c.sil is not None)
+
+    def _fly(self) -> float:
         """Set-up, then the timeline; the mission's start time (vehicle clock). In lockstep every
-        step happens with the run held at its frame (`sil_plant.sim_gate`): the same frames for a
-        seed on any host. In real time the timeline follows the vehicle time heard on the link."""
+        step happens with the run held at its frame (`sil_plant.sim_gate`), every vehicle held at
+        the same frame: the same frames for a seed on any host, and an action for one vehicle is no
+        event for another. In real time the timeline follows the vehicle time heard on the link."""
         sc = self.sc
-        self._gate, self._watch = sil.gate, watch
-        conn.wait_heartbeat(START_TIMEOUT_S)
-        self._run_to(conn, sil, 0.0)
-        gs = GroundStation(conn)
-        gs.params.get("PPA_RHO_INF")  # in the tlog: the report reads ρ∞ from it
-        if sc.mission is not None:
-            gs.missions.upload(mission_items(sc.mission))
-        self._arm(gs, sil)
-        if sc.mission is not None:
-            gs.commands.start_mission()
-        t0 = self._now(watch)
+        for c in self._crafts:  # every vehicle's two interpreters start at once: N times the wait
+            c.conn.wait_heartbeat(START_TIMEOUT_S * len(self._crafts))
+        self._run_to(0.0)
+        for c in self._crafts:
+            c.gs = GroundStation(c.conn)
+            c.gs.params.get("PPA_RHO_INF")  # in the tlog: the report reads ρ∞ from it
+            if c.spec.mission is not None:
+                c.gs.missions.upload(mission_items(c.spec.mission))
+        self._arm()
+        for c in self._crafts:
+            if c.spec.mission is not None:
+                c.gs.commands.start_mission()  # type: ignore[union-attr]
+        t0 = self._now()
         end = t0 + sc.run.duration_s
+        timeline = sorted(
+            ((a, c) for c in self._crafts for a in (*sc.actions, *c.spec.actions)), key=lambda ac: ac[0].at_s
+        )
         try:
-            for a in sc.actions:
+            for a, c in timeline:
                 if a.at_s >= sc.run.duration_s:  # due at or after the end: never sent
                     self.checks.append(
-                        Check(f"gcs: {a.describe()}", "gcs", math.nan, "not reached", a.expect.value, False)
+                        Check(
+                            f"{c.label}gcs: {a.describe()}",
+                            "gcs",
+                            math.nan,
+                            "not reached",
+                            a.expect.value,
+                            False,
+                        )
                     )
                     continue
-                self._run_to(conn, sil, t0 + a.at_s, t0)
+                self._run_to(t0 + a.at_s, t0)
                 if a.kind is ActionKind.ESC_OFFLINE:
-                    self._esc_offline(sil, a, self._now(watch) - t0)
-                    if self._gate is not None:  # held until the ESC answered (the tool then leaves)
-                        self._serve(conn, sil, lambda: self._tool is None, t0)
+                    self._esc_offline(c, a, self._now() - t0)
+                    if self._gates:  # held until the ESC answered (the tool then leaves)
+                        self._serve(lambda: self._tool is None, t0)
                 else:
-                    self._act(gs, watch, a, t0)
-            self._run_to(conn, sil, end, t0)
+                    self._act(c, a, t0)
+            self._run_to(end, t0)
         finally:
             self._close_tool()
         return t0
 
-    def _now(self, watch: LinkWatch) -> float:
+    def _now(self) -> float:
         """The vehicle's time: the frame the run holds at, or (real time) the latest heard."""
-        return self._gate.t if self._gate is not None else watch.t
+        gates = self._gates
+        if gates:
+            return min(g.t for g in gates)
+        return min(c.watch.t for c in self._crafts)
 
-    def _run_to(self, conn: Connection, sil: SilProcesses, t: float, t0: float = 0.0) -> None:
-        """Let the run reach vehicle time t (held there in lockstep), serving the link meanwhile;
-        a RunFailed if a process ends or the plant stops short. Held, the vehicle's clock is known
-        exactly: what it says now (a STATUSTEXT) is stamped with the held frame's time."""
-        gate, watch = self._gate, self._watch
-        assert watch is not None
-        if gate is None:
-            self._serve(conn, sil, lambda: watch.t >= t, t0)
+    def _run_to(self, t: float, t0: float = 0.0) -> None:
+        """Let the run reach vehicle time t (every vehicle held there in lockstep), serving the
+        links meanwhile; a RunFailed if a process ends or a plant stops short. Held, the vehicle's
+        clock is known exactly: what it says now (a STATUSTEXT) is stamped with the held frame's time."""
+        gates = self._gates
+        if not gates:
+            watch = self._crafts[0].watch
+            self._serve(lambda: watch.t >= t, t0)
             return
-        k = gate.frame_at(t)
-        if k != gate.requested:
-            gate.request(k)
-        deadline = time.monotonic() + GATE_TIMEOUT_S + GATE_WALL_PER_S * max(t - gate.t, 0.0)
+        for gate in gates:
+            k = gate.frame_at(t)
+            if k != gate.requested:
+                gate.request(k)
+        held = min(g.t for g in gates)
+        deadline = time.monotonic() + GATE_TIMEOUT_S + GATE_WALL_PER_S * len(gates) * max(t - held, 0.0)
 
         def stuck() -> str | None:
-            if gate.closed or time.monotonic() > deadline:
-                return f"the plant did not reach t = {t:.3f} s (held at {gate.t:.3f} s)"
+            if any(g.closed for g in gates) or time.monotonic() > deadline:
+                at = ", ".join(f"{g.t:.3f}" for g in gates)
+                return f"the plant did not reach t = {t:.3f} s (held at {at} s)"
             return None
 
-        self._serve(conn, sil, gate.poll, t0, stuck)
-        watch.t = max(watch.t, gate.t)
+        def reached() -> bool:
+            return all([g.poll() for g in gates])  # every gate read, each poll
+
+        self._serve(reached, t0, stuck)
+        for c in self._crafts:
+            assert c.sil is not None and c.sil.gate is not None
+            c.watch.t = max(c.watch.t, c.sil.gate.t)
 
     def _serve(
         self,
-        conn: Connection,
-        sil: SilProcesses,
         done: Callable[[], bool],
         t0: float = 0.0,
         stuck: Callable[[], str | None] = lambda: None,
     ) -> None:
-        """Serve the link (and the CAN tool) until done(); a RunFailed if a process ends or stuck()
+        """Serve the links (and the CAN tool) until done(); a RunFailed if a process ends or stuck()
         says why the wait is over."""
-        watch = self._watch
-        assert watch is not None
+        poll_s = POLL_S / len(self._crafts)
         while not done():
-            if not sil.alive():
-                raise RunFailed(f"a process ended at vehicle t = {watch.t:.2f} s:\n{sil.console()}")
+            if not all(c.sil.alive() for c in self._crafts):  # type: ignore[union-attr]
+                raise RunFailed(f"a process ended at vehicle t = {self._now():.2f} s:\n{self._console()}")
             why = stuck()
             if why is not None:
-                raise RunFailed(f"{why}:\n{sil.console()}")
+                raise RunFailed(f"{why}:\n{self._console()}")
             if self._tool is not None:
                 self._poll_tool()
-            conn.poll(POLL_S)
+            for c in self._crafts:
+                c.conn.poll(poll_s)
             if self.progress is not None:
+                watch = self._crafts[0].watch
                 self.progress(min(max(watch.t - t0, 0.0), self.sc.run.duration_s), self.sc.run.duration_s)
 
     # -- the test tool on the CAN bus ---------------------------------------------------------------
-    def _esc_offline(self, sil: SilProcesses, a: Action, at: float) -> None:
+    def _esc_offline(self, c: _Craft, a: Action, at: float) -> None:
         """GetSet FAULT_OFFLINE = 1 to the ESC node of thruster a.thruster, from the tool's node."""
-        if self._tool is None:
-            self._tool = ThrusterCommander(open_bus(sil.bus), node_id=TOOL_NODE_ID)
+        assert c.sil is not None
+        if self._tool is None:  # lockstep: the previous write was answered (and the tool left) first
+            self._tool = ThrusterCommander(open_bus(c.sil.bus), node_id=TOOL_NODE_ID)
         job = self._tool.start_param_writes(a.thruster - 1, [(OFFLINE_PARAM, 1)], ESC_TOOL_TIMEOUT_S)
-        self._esc_jobs.append((f"gcs: {a.describe()} (sent at {at:.2f} s)", a, job))
+        self._esc_jobs.append((f"{c.label}gcs: {a.describe()} (sent at {at:.2f} s)", a, job))
 
     def _poll_tool(self) -> None:
         assert self._tool is not None
@@ -384,34 +476,42 @@ class _Runner:
             self._tool.close()
             self._tool = None
 
-    def _arm(self, gs: GroundStation, sil: SilProcesses) -> None:
-        """Arm, retrying while the pre-arm checks refuse: every ARM_RETRY_S of wall time, or in
-        lockstep of vehicle time (the run moves on by that much between tries, and only then)."""
-        gate = self._gate
-        first = gate.t if gate is not None else time.monotonic()
+    def _arm(self) -> None:
+        """Arm every vehicle, retrying while the pre-arm checks refuse: every ARM_RETRY_S of wall
+        time, or in lockstep of vehicle time (the run moves on by that much between tries, and only
+        then; every vehicle not yet armed is tried at each held frame)."""
+        gates = self._gates
+        first = min(g.t for g in gates) if gates else time.monotonic()
 
         def waited() -> float:
-            return gate.t - first if gate is not None else time.monotonic() - first
+            return min(g.t for g in gates) - first if gates else time.monotonic() - first
 
+        pending = list(self._crafts)
         last = ""
         while waited() < ARM_TIMEOUT_S:
-            if not sil.alive():
-                raise RunFailed(f"a process ended before arming:\n{sil.console()}")
-            try:
-                gs.commands.arm()
+            if not all(c.sil.alive() for c in self._crafts):  # type: ignore[union-attr]
+                raise RunFailed(f"a process ended before arming:\n{self._console()}")
+            for c in list(pending):
+                try:
+                    c.gs.commands.arm()  # type: ignore[union-attr]
+                    pending.remove(c)
+                except Refused as exc:
+                    last = f"{c.label}{exc}"
+            if not pending:
                 return
-            except Refused as exc:
-                last = str(exc)
-            if gate is not None:
-                self._run_to(gs.conn, sil, gate.t + ARM_RETRY_S)
+            if gates:
+                self._run_to(min(g.t for g in gates) + ARM_RETRY_S)
                 continue
+            conn = self._crafts[0].conn
             retry = time.monotonic() + ARM_RETRY_S
             while time.monotonic() < retry:
-                gs.conn.poll(retry - time.monotonic())
+                conn.poll(retry - time.monotonic())
         raise RunFailed(f"the vehicle did not arm within {ARM_TIMEOUT_S:g} s: {last}")
 
-    def _act(self, gs: GroundStation, watch: LinkWatch, a: Action, t0: float) -> None:
-        at = self._now(watch) - t0
+    def _act(self, c: _Craft, a: Action, t0: float) -> None:
+        gs, watch = c.gs, c.watch
+        assert gs is not None
+        at = self._now() - t0
         result, shown = Outcome.ACCEPTED, "accepted"
         try:
             if a.kind is ActionKind.INJECT:
@@ -430,7 +530,7 @@ class _Runner:
                 assert a.mode is not None
                 gs.commands.set_mode(a.mode)
             else:
-                if self._gate is not None:  # the last heartbeat before the silence (or the first after
+                if self._gates:  # the last heartbeat before the silence (or the first after
                     gs.conn.send_heartbeat()  # it) lands on the held frame: the failsafe's timer starts
                     gs.params.get(BARRIER_PARAM)  # there; the answer says it was read (MAVLink in order)
                 watch.silent = a.kind is ActionKind.GCS_SILENT
@@ -440,7 +540,7 @@ class _Runner:
             result, shown = None, f"failed: {exc}"
         self.checks.append(
             Check(
-                f"gcs: {a.describe()} (sent at {at:.2f} s)",
+                f"{c.label}gcs: {a.describe()} (sent at {at:.2f} s)",
                 "gcs",
                 float(result is a.expect),
                 shown,
@@ -450,18 +550,16 @@ class _Runner:
         )
 
     # -- expectations ---------------------------------------------------------------------------------
-    def _evaluate(
-        self, tlog: TlogRun | str, truth: np.ndarray, log: np.ndarray, watch: LinkWatch, t0: float
-    ) -> None:
-        for x in self.sc.expectations:
-            lo, hi = t0 + x.from_s, t0 + min(x.to_s, self.sc.run.duration_s)
+    def _evaluate(self, expectations: tuple[Expectation, ...], f: Flight, label: str = "") -> None:
+        for x in expectations:
+            lo, hi = f.t0 + x.from_s, f.t0 + min(x.to_s, self.sc.run.duration_s)
             if x.metric.spec.funnel:  # from the declared engagement
-                lo = t0 + self.sc.funnel.engaged_at_s
-            value, shown = measure(x, tlog, truth, log, watch, lo, hi, t0, self.sc.funnel)
+                lo = f.t0 + self.sc.funnel.engaged_at_s
+            value, shown = measure_flight(x, f, lo, hi)
             ok = bool(np.isfinite(value) and x.minimum <= value <= x.maximum)
             self.checks.append(
                 Check(
-                    f"{x.label} [{lo - t0:g} s, {min(x.to_s, self.sc.run.duration_s):g} s]",
+                    f"{label}{x.label} [{lo - f.t0:g} s, {min(x.to_s, self.sc.run.duration_s):g} s]",
                     x.metric.source,
                     value,
                     shown,
@@ -543,6 +641,17 @@ def results_json(r: ScenarioResult) -> dict:
     }
     if r.verdict is not None:
         doc.update(r.verdict.as_json())
+    if r.vehicles:
+        doc["vehicles"] = [
+            {
+                "sysid": v.sysid,
+                "tlog": str(v.tlog),
+                "truth": str(v.paths.truth),
+                "autopilot_log": str(v.paths.autopilot_log),
+                **(v.verdict.as_json() if v.verdict is not None else {}),
+            }
+            for v in r.vehicles
+        ]
     return json_safe(doc)
 
 
@@ -559,8 +668,82 @@ def run_scenario(
     extra_links: tuple[str, ...] = (),
 ) -> ScenarioResult:
     """Run one scenario; RunFailed if the SIL could not be run to its end. `extra_links`: more
-    MAVLink links the autopilot opens besides the runner's (other ground stations, a load)."""
-    return _Runner(sc, Path(out), timing, record_can, progress, extra_links).run()
+    MAVLink links the autopilot opens besides the runner's (other ground stations, a load).
+    With [isolation] the scenario is flown a second time without the faulted vehicle's faults
+    (`without_faults`, in OUT/reference) and each other vehicle's truth record compared with its
+    first flight's, bit for bit (`isolation_checks`)."""
+    result = _Runner(sc, Path(out), timing, record_can, progress, extra_links).run()
+    if sc.isolation is None:
+        return result
+    reference = _Runner(
+        without_faults(sc, sc.isolation.faulted), Path(out) / "reference", timing, False, None
+    ).run()
+    result = replace(
+        result, checks=(*result.checks, *isolation_checks(result, reference, sc.isolation.faulted))
+    )
+    write_results(result, Path(out) / "results.json")
+    return result
+
+
+@dataclass(frozen=True)
+class TruthDifference:
+    frames: int  # truth frames in the longer record
+    differing: int  # frames whose truth messages are not the same bytes (or present in one only)
+    first_s: float  # the plant's time of the first of them (NaN: none)
+
+
+def truth_difference(a: Path, b: Path) -> TruthDifference:
+    """Two plant truth records (DataFlash truth.bin, read with pymavlink's DFReader) compared frame
+    by frame, bit for bit: every per-frame message (SIM, SIM2, STAU, STHR, SEFF, SCMD) as stored."""
+    ma, mb = read_messages(a), read_messages(b)
+    names = [m.name for m in SCHEMAS["truth"] if m.per_tick]
+    n = max(max(len(ma.get(k, ())), len(mb.get(k, ()))) for k in names)
+    bad = np.zeros(n, bool)
+    for k in names:
+        x, y = ma.get(k, np.zeros(0)), mb.get(k, np.zeros(0))
+        m = min(len(x), len(y))
+        if m:
+            rx = np.ascontiguousarray(x[:m]).view(np.uint8).reshape(m, -1)
+            ry = np.ascontiguousarray(y[:m]).view(np.uint8).reshape(m, -1)
+            bad[:m] |= (rx != ry).any(axis=1) if rx.shape == ry.shape else True
+        bad[m:] = True
+    first = int(np.argmax(bad)) if bad.any() else -1
+    sim = ma.get("SIM", np.zeros(0))
+    first_s = float(sim["TimeUS"][first]) * 1e-6 if 0 <= first < len(sim) else math.nan
+    return TruthDifference(n, int(bad.sum()), first_s)
+
+
+def isolation_checks(flown: ScenarioResult, reference: ScenarioResult, faulted: int) -> list[Check]:
+    """Each other vehicle's truth the same bit for bit with and without the fault; the faulted
+    vehicle's own truth changed by it (else the comparison proves nothing)."""
+    ref = {v.sysid: v for v in reference.vehicles}
+    checks = []
+    for v in flown.vehicles:
+        d = truth_difference(v.paths.truth, ref[v.sysid].paths.truth)
+        differ = f"{d.differing} of {d.frames} frames differ, first at {d.first_s:.4f} s"
+        if v.sysid == faulted:
+            checks.append(
+                Check(
+                    f"isolation: vehicle {v.sysid}'s truth changed by its fault",
+                    "truth",
+                    float(d.differing),
+                    differ if d.differing else f"identical ({d.frames} frames)",
+                    ">= 1 frame",
+                    d.differing > 0,
+                )
+            )
+        else:
+            checks.append(
+                Check(
+                    f"isolation: vehicle {v.sysid}'s truth bit for bit without vehicle {faulted}'s fault",
+                    "truth",
+                    float(d.differing),
+                    differ if d.differing else f"identical ({d.frames} frames)",
+                    "= 0 frames",
+                    d.differing == 0 and d.frames > 0,
+                )
+            )
+    return checks
 
 
 def format_result(r: ScenarioResult) -> str:
@@ -583,10 +766,13 @@ def format_result(r: ScenarioResult) -> str:
             f"yardstick, the whole flight from {f.engaged_at_s:g} s (declared ρ∞ "
             f"{'/'.join(f'{v:g}' for v in f.rho_inf)}): violations {describe_verdict(r.verdict)}"
         )
+    for v in r.vehicles[1:]:
+        if v.verdict is not None:
+            lines.append(f"vehicle {v.sysid}: yardstick violations {describe_verdict(v.verdict)}")
     lines.append(
         f"tlog: {r.tlog}; truth: {r.paths.truth}; autopilot log: {r.paths.autopilot_log}"
         + (f"; CAN log: {r.paths.can_log}" if r.paths.can_log else "")
-        + f"; results: {r.tlog.parent / 'results.json'}"
+        + f"; results: {(r.tlog.parent.parent if r.vehicles else r.tlog.parent) / 'results.json'}"
     )
     return "\n".join(lines)
 
@@ -618,6 +804,9 @@ def main(args: argparse.Namespace) -> int:
     )
     try:
         result = run_scenario(sc, out, timing, args.can_log)
+    except ScenarioFileError as exc:
+        print(f"obfn-sil run: {exc}")
+        return 2
     except RunFailed as exc:
         print(f"obfn-sil run: FAIL: {exc}")
         return 1
