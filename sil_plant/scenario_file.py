@@ -27,13 +27,29 @@ expectations, in one TOML file, strictly checked.
     engaged_at_s = 0.0                   #   omitted: FunnelSpec's defaults (the paper's targets),
                                          #   rho0 = rho0_min, engaged at t0 (required with default sensors)
     [[expect]]
-    metric = "true_funnel_violations"    # Metric
+    metric = "true_funnel_violations"    # a name in sil_plant.scenario_metrics.METRICS
     max = 0
     [[expect]]
     metric = "max_error"
     dof = ["surge", "sway", "heave"]
     from_s = 5.0
     max = 0.0035
+
+Several vehicles (issue 20) are `[[vehicle]]` tables, flown together in lockstep (each a plant and
+an autopilot of its own, `MAV_SYSID` = sysid, every clock gate held at the same frames):
+
+    [[vehicle]]
+    sysid = 3                            # 1..250, one per vehicle
+    target = [-10.0, 5.0, 25.0]          # north, east, depth (m): the paper's spiral to it (the fleet
+                                         #   plan's, ground_tools.fleet.spiral_to); or a [mission]
+    world_merge = { seed = 3, initial = { eta = [-9.98, 6.98, 0.02, 0.01, -0.01, 0.01] } }
+    [vehicle.params]                     # over the shared [params]
+    [[vehicle.gcs]]                      # this vehicle's own timeline (the shared [[gcs]] goes to all)
+    [[vehicle.expect]]                   # judged on this vehicle (the shared [[expect]] on each)
+    [isolation]
+    faulted = 3                          # flown again without the faults that reach vehicle 3 (its
+                                         #   own, and the shared timeline's): every other vehicle's
+                                         #   truth record must be the same bit for bit
 
 Times are the vehicle's (simulated) seconds after t0, the MISSION_START's acknowledgement (or
 the arming's, without a mission). The true error is judged against the declared funnel from its
@@ -45,10 +61,11 @@ wrong type or out of range is a `ScenarioFileError` (a ValueError) naming the fi
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -62,7 +79,8 @@ from obfn_protocol.dof import DOF_NAMES
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import REGISTRY
 from obfn_protocol.thrusters import N_THRUSTERS
-from sil_plant.scenario import Scenario, ScenarioError, parse_scenario
+from sil_plant.scenario import Scenario, ScenarioError, scenario_from_dict
+from sil_plant.scenario_metrics import METRICS, Metric
 from sil_plant.sil_launch import SensorChoice
 
 POSITION_DOFS = DOF_NAMES[:3]
@@ -93,44 +111,6 @@ class ActionKind(Enum):
     #   the CAN bus from a test tool's node, not through the autopilot: a cut cable is not commanded)
 
 
-class Metric(Enum):
-    """What an expectation measures, and where from."""
-
-    MAX_ERROR = "max_error"  # tlog: max |e_i| the vehicle reported (FUNNEL), over DOFs and window
-    TRUE_FUNNEL_VIOLATIONS = "true_funnel_violations"  # truth: (sample, DOF) pairs of the true error
-    #   (true pose against the reference flown, frame by frame) outside the DECLARED funnel ([funnel]),
-    #   plus every re-arm after its engagement (`ground_tools.yardstick.judge`); from the engagement
-    #   to the window's end; dof: the DOFs judged (default all six; re-arms count whatever dof says)
-    REARMS = "rearms"  # log: the vehicle's funnel re-arms after the declared engagement (the autopilot
-    #   log's per-DOF rearms column, or in an older log its funnel_events and whole-funnel resets at a
-    #   new mission leg: sil_plant.scenario_runner.rearm_times); dof selects where the log says which
-    TRUE_ERROR = "true_error"  # truth: max |η_i − η_d,i|, true pose against the reference flown
-    TRUE_DRIFT = "true_drift"  # truth: max distance of the true position from where it was at from_s
-    TRUE_DEPTH_END = "true_depth_end"  # truth: z (m, down) at the window's end
-    MODE = "mode"  # link: the mode the HEARTBEAT reports at the window's end (1: it is `mode`)
-    STATUSTEXT = "statustext"  # link: STATUSTEXTs containing `text` within the window (count)
-    TEXT_DELAY = (
-        "text_delay"  # link: s from from_s to the first STATUSTEXT containing `text` (a detection time)
-    )
-    THRUSTER_DROPPED = "thruster_dropped"  # log: s from from_s until `thruster` is out of the allocation
-    #   (its health weight 0 and its command exactly 0)
-    THRUSTER_FLAGGED = "thruster_flagged"  # log: s from from_s until `thruster`'s health weight first
-    #   drops below 1 (the ESC health flagged it, UNDERPERFORMING or worse: a detection time)
-    ESTIMATE_ERROR = "estimate_error"  # truth: max |η̂_i − η_i| of the autopilot's estimate, frame by frame
-
-    @property
-    def source(self) -> str:
-        return {
-            Metric.MAX_ERROR: "tlog",
-            Metric.REARMS: "log",
-            Metric.MODE: "link",
-            Metric.STATUSTEXT: "link",
-            Metric.TEXT_DELAY: "link",
-            Metric.THRUSTER_DROPPED: "log",
-            Metric.THRUSTER_FLAGGED: "log",
-        }.get(self, "truth")
-
-
 class Outcome(Enum):
     ACCEPTED = "accepted"
     REFUSED = "refused"
@@ -140,6 +120,8 @@ class Outcome(Enum):
 class MissionSpec:
     kind: MissionKind
     duration_s: float = 60.0  # the spiral's descent time
+    target: tuple[float, float, float] | None = None  # (north, east, depth) m: the paper's spiral about
+    #   the target's vertical down to its depth (ground_tools.fleet.spiral_to), as `obfn-gcs fleet upload`
 
 
 @dataclass(frozen=True)
@@ -206,9 +188,42 @@ class SuiteScenario:
     expectations: tuple[Expectation, ...]
     source: str = "<scenario>"
     funnel: DeclaredFunnel = DEFAULT_FUNNEL  # declared before the run; engaged_at_s after t0
+    vehicles: tuple[VehicleSpec, ...] = ()  # [[vehicle]]: several flown together (none: one vehicle)
+    isolation: Isolation | None = None
 
     def world_toml(self) -> str:
         return to_toml(self.world_doc)
+
+    def fleet(self) -> tuple[VehicleSpec, ...]:
+        """The vehicles flown: the [[vehicle]] tables, or the one the top level describes (sysid None:
+        the autopilot's default, as a single-vehicle run always was)."""
+        if self.vehicles:
+            return self.vehicles
+        return (VehicleSpec(None, self.world_doc, self.world, self.params, self.mission, (), ()),)
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle of a multi-vehicle scenario: its system id, world and mission; the shared
+    timeline ([[gcs]]) goes to every vehicle, `actions` to this one only; the shared [[expect]] are
+    judged on every vehicle, `expectations` on this one."""
+
+    sysid: int | None
+    world_doc: dict
+    world: Scenario
+    params: dict[str, float]  # MAV_SYSID included
+    mission: MissionSpec | None
+    actions: tuple[Action, ...]
+    expectations: tuple[Expectation, ...]
+
+
+@dataclass(frozen=True)
+class Isolation:
+    """[isolation]: the scenario is flown again without the fault actions that reach vehicle
+    `faulted` (its own inject/clear/esc_offline, and any in the shared timeline, which reach it
+    too), and every other vehicle's truth record must be the same bit for bit."""
+
+    faulted: int  # system id
 
 
 # -- loading ----------------------------------------------------------------------------------------
@@ -224,7 +239,11 @@ _TOP = (
     "gcs",
     "funnel",
     "expect",
+    "vehicle",
+    "isolation",
 )
+_VEHICLE_KEYS = ("sysid", "world_merge", "target", "mission", "params", "gcs", "expect")
+_FAULT_ACTIONS = ("inject", "clear", "esc_offline")  # what [isolation]'s reference run leaves out
 _ACTION_KEYS = (
     "at_s",
     "action",
@@ -240,14 +259,6 @@ _ACTION_KEYS = (
     "mode",
 )
 _EXPECT_KEYS = ("metric", "name", "min", "max", "from_s", "to_s", "dof", "mode", "text", "thruster")
-_DOF_METRICS = (
-    Metric.MAX_ERROR,
-    Metric.TRUE_FUNNEL_VIOLATIONS,
-    Metric.REARMS,
-    Metric.TRUE_ERROR,
-    Metric.ESTIMATE_ERROR,
-)
-_FUNNEL_METRICS = (Metric.TRUE_FUNNEL_VIOLATIONS, Metric.REARMS)  # judged from the declared engagement
 _FUNNEL_KEYS = ("rho0", "k", "rho_inf", "delta", "engaged_at_s")
 
 
@@ -261,16 +272,24 @@ def load_suite_scenario(path: Path | str) -> SuiteScenario:
 
 
 def parse_suite_scenario(text: str, source: str = "<scenario>", base: Path = Path(".")) -> SuiteScenario:
+    """A scenario file's TOML text (world files named in it relative to `base`)."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioFileError(f"{source}: not valid TOML: {exc}") from None
+    return suite_scenario_from_dict(doc, source, base)
+
+
+def suite_scenario_from_dict(doc: dict, source: str = "<scenario>", base: Path = Path(".")) -> SuiteScenario:
+    """The scenario a TOML document (as tomllib gives it, or built in code) describes; `doc` is
+    not changed. Every key checked: ScenarioFileError naming `source` and the key."""
+    doc = copy.deepcopy(doc)
     _known(doc, _TOP, source, "")
     name = doc.get("name", Path(source).stem)
     _check(isinstance(name, str), f"{source}: 'name' must be a string")
     world_doc = _world(doc, source, base)
     try:
-        world = parse_scenario(to_toml(world_doc), f"{source} [world]")
+        world = scenario_from_dict(copy.deepcopy(world_doc), f"{source} [world]")
     except ScenarioError as exc:
         raise ScenarioFileError(str(exc)) from None
     run = _run(_table(doc, "run", source, required=True), source, world)
@@ -282,10 +301,20 @@ def parse_suite_scenario(text: str, source: str = "<scenario>", base: Path = Pat
     expectations = tuple(
         _expectation(e, source, f"expect[{i}]") for i, e in enumerate(_array(doc, "expect", source))
     )
-    _check(bool(expectations), f"{source}: a scenario needs at least one [[expect]]")
     funnel = _funnel(doc, source, run)
-    if any(a.kind in (ActionKind.INJECT, ActionKind.CLEAR) and a.expect is Outcome.ACCEPTED for a in actions):
+    if _injects(actions):
         params.setdefault("SYS_FAILURE_EN", 1.0)
+    vehicles = tuple(
+        _vehicle(v, source, f"vehicle[{i}]", base, world_doc, run, params, mission, actions)
+        for i, v in enumerate(_array(doc, "vehicle", source))
+    )
+    systems = [v.sysid for v in vehicles]
+    _check(len(set(systems)) == len(systems), f"{source}: [[vehicle]] sysid repeated: {systems}")
+    isolation = _isolation(doc, source, vehicles)
+    _check(
+        bool(expectations) or any(v.expectations for v in vehicles) or isolation is not None,
+        f"{source}: a scenario needs at least one [[expect]]",
+    )
     return SuiteScenario(
         name,
         world_doc,
@@ -297,7 +326,109 @@ def parse_suite_scenario(text: str, source: str = "<scenario>", base: Path = Pat
         expectations,
         source,
         funnel,
+        vehicles,
+        isolation,
     )
+
+
+def _injects(actions: tuple[Action, ...]) -> bool:
+    return any(
+        a.kind in (ActionKind.INJECT, ActionKind.CLEAR) and a.expect is Outcome.ACCEPTED for a in actions
+    )
+
+
+def _vehicle(
+    t: object,
+    source: str,
+    where: str,
+    base: Path,
+    world_doc: dict,
+    run: RunSettings,
+    params: dict[str, float],
+    mission: MissionSpec | None,
+    shared: tuple[Action, ...],
+) -> VehicleSpec:
+    """[[vehicle]]: sysid (1..250), world_merge (into the shared world), target = [north, east,
+    depth] (the spiral to it) or [mission], params, its own [[vehicle.gcs]] and [[vehicle.expect]]."""
+    _check(isinstance(t, dict), f"{source}: [[vehicle]] must be tables")
+    assert isinstance(t, dict)
+    _known(t, _VEHICLE_KEYS, source, where)
+    w = f"{source}: {where}"
+    n = t.get("sysid")
+    _check(
+        isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 250,
+        f"{w}.sysid must be 1..250, got {n!r}",
+    )
+    assert isinstance(n, int)
+    merge = t.get("world_merge", {})
+    _check(isinstance(merge, dict), f"{w}: [world_merge] must be a table")
+    doc = copy.deepcopy(world_doc)
+    _merge(doc, merge)
+    try:
+        world = scenario_from_dict(copy.deepcopy(doc), f"{source} [{where}.world]")
+    except ScenarioError as exc:
+        raise ScenarioFileError(str(exc)) from None
+    _check(
+        world.perfect == (run.sensors is SensorChoice.PERFECT) or "sensors" not in merge,
+        f"{w}: the vehicles share [run] sensors: world_merge may not change the sensor mode",
+    )
+    own = dict(params)
+    own.update(_params(_table(t, "params", source), source))
+    _check(
+        "MAV_SYSID" not in _table(t, "params", source), f"{w}: the system id is sysid, not params.MAV_SYSID"
+    )
+    own["MAV_SYSID"] = float(n)
+    _check(not ("target" in t and "mission" in t), f"{w}: give target or [mission], not both")
+    if "mission" in t:
+        mission = _mission(t["mission"], source, f"{where}.mission")
+    if "target" in t:
+        tg = t["target"]
+        _check(
+            isinstance(tg, list) and len(tg) == 3, f"{w}.target must be [north, east, depth] (m), got {tg!r}"
+        )
+        target = tuple(_number(v, f"{w}.target") for v in tg)
+        _check(target[2] > 0, f"{w}.target: the depth is below the surface (> 0), got {target[2]!r}")
+        base_mission = mission or MissionSpec(MissionKind.PAPER_SPIRAL)
+        mission = MissionSpec(base_mission.kind, base_mission.duration_s, target)  # type: ignore[arg-type]
+    actions = tuple(
+        _action(a, source, f"{where}.gcs[{i}]", run.duration_s)
+        for i, a in enumerate(_array(t, "gcs", source))
+    )
+    if _injects(actions + shared):
+        own.setdefault("SYS_FAILURE_EN", 1.0)
+    expectations = tuple(
+        _expectation(e, source, f"{where}.expect[{i}]") for i, e in enumerate(_array(t, "expect", source))
+    )
+    return VehicleSpec(n, doc, world, own, mission, actions, expectations)
+
+
+def _isolation(doc: dict, source: str, vehicles: tuple[VehicleSpec, ...]) -> Isolation | None:
+    if "isolation" not in doc:
+        return None
+    t = _table(doc, "isolation", source)
+    _known(t, ("faulted",), source, "isolation")
+    systems = [v.sysid for v in vehicles]
+    _check(len(systems) >= 2, f"{source}: [isolation] needs two or more [[vehicle]]")
+    _check(
+        t.get("faulted") in systems,
+        f"{source}: isolation.faulted must be one of the sysids {systems}, got {t.get('faulted')!r}",
+    )
+    return Isolation(t["faulted"])
+
+
+def without_faults(sc: SuiteScenario, system: int) -> SuiteScenario:
+    """The scenario without the fault actions that reach vehicle `system`: its own and the shared
+    timeline's (which reach every vehicle); parameters unchanged, no expectations (the reference
+    flight of [isolation])."""
+
+    def kept(actions: tuple[Action, ...]) -> tuple[Action, ...]:
+        return tuple(a for a in actions if a.kind.value not in _FAULT_ACTIONS)
+
+    vehicles = tuple(
+        replace(v, actions=kept(v.actions) if v.sysid == system else v.actions, expectations=())
+        for v in sc.vehicles
+    )
+    return replace(sc, actions=kept(sc.actions), vehicles=vehicles, expectations=(), isolation=None)
 
 
 def _funnel(doc: dict, source: str, run: RunSettings) -> DeclaredFunnel:
@@ -535,21 +666,18 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
     w = f"{source}: {where}"
     _check("metric" in t, f"{w} needs metric")
     metric = _enum(Metric, t["metric"], f"{w}.metric")
-    counted = metric in (Metric.MODE, Metric.STATUSTEXT)  # default bound: at least once / is the mode
-    _check("min" in t or "max" in t or counted, f"{w} needs a bound: min, max or both")
-    _check(
-        metric is not Metric.MODE or ("min" not in t and "max" not in t),
-        f"{w}: the mode metric takes no bound",
-    )
+    spec = METRICS[metric]
+    _check("min" in t or "max" in t or spec.counted, f"{w} needs a bound: min, max or both")
+    _check(not spec.mode or ("min" not in t and "max" not in t), f"{w}: the mode metric takes no bound")
     kw: dict[str, Any] = {
         "metric": metric,
-        "minimum": _number(t["min"], f"{w}.min") if "min" in t else (1.0 if counted else -math.inf),
+        "minimum": _number(t["min"], f"{w}.min") if "min" in t else (1.0 if spec.counted else -math.inf),
         "maximum": _number(t["max"], f"{w}.max") if "max" in t else math.inf,
         "from_s": _number(t.get("from_s", 0.0), f"{w}.from_s", 0.0),
     }
     if "to_s" in t:
         kw["to_s"] = _number(t["to_s"], f"{w}.to_s", kw["from_s"])
-    if metric in _FUNNEL_METRICS:
+    if spec.funnel:
         _check(
             "from_s" not in t,
             f"{w}: from_s does not apply to {metric.value}: it is judged from the declared "
@@ -563,9 +691,9 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
             isinstance(dof, list) and dof and all(d in DOF_NAMES for d in dof),
             f"{w}.dof must be a list of {list(DOF_NAMES)}, got {dof!r}",
         )
-        _check(metric in _DOF_METRICS, f"{w}: dof does not apply to {metric.value}")
+        _check(spec.dofs, f"{w}: dof does not apply to {metric.value}")
         kw["dofs"] = tuple(DOF_NAMES.index(d) for d in dof)
-    if metric is Metric.MODE:
+    if spec.mode:
         _check(
             isinstance(t.get("mode"), str) and t["mode"].upper() in FlightMode.__members__,
             f"{w}.mode must be one of {list(FlightMode.__members__)}, got {t.get('mode')!r}",
@@ -573,12 +701,12 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
         kw["mode"] = FlightMode[t["mode"].upper()]
     else:
         _check("mode" not in t, f"{w}: mode applies to the mode metric only")
-    if metric in (Metric.STATUSTEXT, Metric.TEXT_DELAY):
+    if spec.text:
         _check(isinstance(t.get("text"), str) and t["text"], f"{w}.text must be a non-empty string")
         kw["text"] = t["text"]
     else:
         _check("text" not in t, f"{w}: text applies to the statustext and text_delay metrics only")
-    if metric in (Metric.THRUSTER_DROPPED, Metric.THRUSTER_FLAGGED):
+    if spec.thruster:
         kw["thruster"] = _thruster(t.get("thruster"), f"{w}.thruster")
     else:
         _check(
