@@ -28,9 +28,6 @@ from sil_plant.thrusters import ThrusterBank, ThrusterFault
 _STEP_EPS = 1e-9  # a remainder below this fraction of a step is round-off, not a step
 
 
-_NO_CURRENT = np.zeros(3)  # writable: the compiled kernels take writable arrays only
-
-
 @dataclass(frozen=True)
 class TruthState:
     """The exact state at time t (arrays are read-only copies)."""
@@ -166,8 +163,7 @@ class Plant:
         """One RK4 step of eq. (1) with τ and the current held over the step."""
         thrust = self.thrusters.step(h, self._t)
         tau = np.dot(self._B0, thrust, out=self._tau)
-        c = _NO_CURRENT if self._current_ned is None else self._current_ned
-        self.model.rk4_step(self._x, tau, c, h)  # compiled (autopilot/vehicle/kernels.py)
+        self.model.rk4_step(self._x, tau, self._current_ned, h)  # compiled (autopilot/vehicle/kernels.py)
         self.current.step(h)
         self.steps += 1
 

@@ -222,11 +222,13 @@ class VehicleModel:
         )
         return out
 
-    def rk4_step(self, x: np.ndarray, tau: np.ndarray, current_ned: np.ndarray, h: float) -> None:
-        """x ← one RK4 step of ẋ = f(x, τ) over h [s], τ and the current held (`kernels.rk4_step`)."""
+    def rk4_step(self, x: np.ndarray, tau: np.ndarray, current_ned: np.ndarray | None, h: float) -> None:
+        """x ← one RK4 step of ẋ = f(x, τ) over h [s], τ and the current (None: none) held
+        (`kernels.rk4_step`)."""
         from autopilot.vehicle import kernels
 
-        kernels.rk4_step(x, tau, current_ned, h, self._kernel_params, self._rk4_work)
+        c = _NO_CURRENT if current_ned is None else current_ned
+        kernels.rk4_step(x, tau, c, h, self._kernel_params, self._rk4_work)
 
     def earth_frame_terms(self, eta: np.ndarray, eta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A of eq. (14) and M_η = M J⁻¹, for the nominal model with no current.
