@@ -31,7 +31,8 @@ frame's time) and the wait resumes; a frame is ticked at once, its input left to
 machine shared with other work the scheduler's time slices (~4 ms) otherwise show up as jitter.
 
 `RecordLog`: fixed-dtype rows into a preallocated block; a full block is swapped for a spare and
-handed to a writer thread that appends it to the file, so the loop never waits for the disk and a
+handed to a writer thread (`obfn_protocol.block_writer.BlockWriter`, shared with the DataFlash
+log) that appends it to the file, so the loop never waits for the disk and a
 killed process loses at most one block (`block_rows` rows). `read_record_log` reads a file back.
 """
 
@@ -42,7 +43,6 @@ import math
 import os
 import queue
 import select
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -52,6 +52,7 @@ from typing import Protocol
 
 import numpy as np
 
+from obfn_protocol.block_writer import BlockWriter
 from obfn_protocol.record_log import HEADER_END
 
 DEFAULT_SPIN_S = 2e-4  # busy-wait this long before each deadline
@@ -415,7 +416,6 @@ class RecordLog:
         self.dtype = np.dtype(dtype)
         self.block_rows = block_rows
         self.dropped = 0
-        self.written_rows = 0
         header = {"dtype": self.dtype.descr, "meta": meta or {}}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 (open until close(); the writer thread owns it)
@@ -424,14 +424,25 @@ class RecordLog:
         self._free: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
         for _ in range(spare_blocks):
             self._free.put(np.zeros(block_rows, dtype=self.dtype))
-        self._full: queue.SimpleQueue[tuple[np.ndarray, int] | None] = queue.SimpleQueue()
         self._block = np.zeros(block_rows, dtype=self.dtype)
         self._n = 0
         self._closed = False
-        self._written = threading.Condition()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._write_loop, name=f"log:{self.path.name}", daemon=True)
-        self._thread.start()
+        self._writer: BlockWriter[tuple[np.ndarray, int]] = BlockWriter(
+            self._file,
+            f"log:{self.path.name}",
+            encode=lambda item: item[0][: item[1]].tobytes(),
+            rows=lambda item: item[1],
+            recycle=self._recycle,
+        )
+
+    def _recycle(self, item: tuple[np.ndarray, int]) -> None:
+        block = item[0]
+        if block.shape[0] == self.block_rows:  # not a flush()'s copy
+            self._free.put(block)
+
+    @property
+    def written_rows(self) -> int:
+        return self._writer.written_rows
 
     def row(self) -> np.void:
         """The next row (fill its fields in place). Rows of a block that could not be queued are
@@ -443,7 +454,7 @@ class RecordLog:
                 self.dropped += self.block_rows
                 self._n = 0
             else:
-                self._full.put((self._block, self.block_rows))
+                self._writer.put((self._block, self.block_rows))
                 self._block = spare
                 self._n = 0
         r = self._block[self._n]
@@ -453,40 +464,20 @@ class RecordLog:
     def flush(self) -> None:
         """Hand the partly filled block to the writer (a copy; not for every tick)."""
         if self._n:
-            self._full.put((self._block[: self._n].copy(), self._n))
+            self._writer.put((self._block[: self._n].copy(), self._n))
             self._n = 0
-
-    def _write_loop(self) -> None:
-        while True:
-            item = self._full.get()
-            if item is None:
-                return
-            block, n = item
-            try:
-                self._file.write(block[:n].tobytes())
-                self._file.flush()
-            except OSError as exc:  # a full disk must not stop the vehicle
-                self._error = exc
-            with self._written:
-                self.written_rows += n
-                self._written.notify_all()
-            if block.shape[0] == self.block_rows:
-                self._free.put(block)
 
     def wait_written(self, rows: int, timeout: float) -> bool:
         """Block until at least `rows` rows are in the file (not for the loop: tools and tests)."""
-        with self._written:
-            return self._written.wait_for(lambda: self.written_rows >= rows, timeout)
+        return self._writer.wait_written(rows, timeout)
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
         self.flush()
-        self._full.put(None)
-        self._thread.join(timeout=5.0)
-        self._file.close()
+        self._writer.close()
 
     @property
     def error(self) -> BaseException | None:
-        return self._error
+        return self._writer.error

@@ -28,13 +28,13 @@ import json
 import math
 import queue
 import struct
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from obfn_protocol.block_writer import BlockWriter
 from obfn_protocol.thrusters import PWM_MAX_US, PWM_MIN_US, PWM_NEUTRAL_US, PWM_NONE, PWM_SPAN_US
 
 HEAD = b"\xa3\x95"
@@ -359,7 +359,6 @@ class DataFlashLog:
         self.dtype = np.dtype(dtype)
         self.block_rows = block_rows
         self.dropped = 0
-        self.written_rows = 0
         self.messages = messages
         meta = dict(meta or {})
         self._enc = _Encoder(messages, float(meta.get("rate_hz", 0.0)))
@@ -385,13 +384,24 @@ class DataFlashLog:
         self._free: queue.SimpleQueue[_Block] = queue.SimpleQueue()
         for _ in range(spare_blocks):
             self._free.put(self._new_block())
-        self._full: queue.SimpleQueue[tuple[_Block, int] | None] = queue.SimpleQueue()
         self._block = self._new_block()
         self._closed = False
-        self._written = threading.Condition()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._write_loop, name=f"log:{self.path.name}", daemon=True)
-        self._thread.start()
+        self._writer: BlockWriter[tuple[_Block, int]] = BlockWriter(
+            self._file,
+            f"log:{self.path.name}",
+            encode=lambda item: self._encode(*item),
+            rows=lambda item: item[0].n,
+            recycle=self._recycle,
+        )
+
+    def _recycle(self, item: tuple[_Block, int]) -> None:
+        b = item[0]
+        b.n = b.n_events = b.ev_used = 0
+        self._free.put(b)
+
+    @property
+    def written_rows(self) -> int:
+        return self._writer.written_rows
 
     def _new_block(self) -> _Block:
         max_events = self._event_bytes // 16 + 1
@@ -408,7 +418,7 @@ class DataFlashLog:
         except queue.Empty:
             self.dropped += b.n
         else:
-            self._full.put((b, self.dropped))
+            self._writer.put((b, self.dropped))
             self._block = spare
             return
         b.n = b.n_events = b.ev_used = 0
@@ -458,28 +468,9 @@ class DataFlashLog:
         parts.append(self._enc.pm_bytes(rows, dropped))
         return b"".join(parts)
 
-    def _write_loop(self) -> None:
-        while True:
-            item = self._full.get()
-            if item is None:
-                return
-            b, dropped = item
-            n = b.n
-            try:
-                self._file.write(self._encode(b, dropped))
-                self._file.flush()
-            except Exception as exc:  # a full disk (or a bad value) must not stop the vehicle
-                self._error = exc
-            with self._written:
-                self.written_rows += n
-                self._written.notify_all()
-            b.n = b.n_events = b.ev_used = 0
-            self._free.put(b)
-
     def wait_written(self, rows: int, timeout: float) -> bool:
         """Block until at least `rows` rows are in the file (not for the loop: tools and tests)."""
-        with self._written:
-            return self._written.wait_for(lambda: self.written_rows >= rows, timeout)
+        return self._writer.wait_written(rows, timeout)
 
     def close(self) -> None:
         if self._closed:
@@ -487,13 +478,11 @@ class DataFlashLog:
         self._closed = True
         if self._block.n or self._block.n_events:
             self._hand_off(wait_s=5.0)  # not the loop: wait for the writer rather than drop the last rows
-        self._full.put(None)
-        self._thread.join(timeout=5.0)
-        self._file.close()
+        self._writer.close()
 
     @property
     def error(self) -> BaseException | None:
-        return self._error
+        return self._writer.error
 
 
 # ---- reading: DFReader's index and formats → numpy
