@@ -4,8 +4,10 @@ pydronecan serialises through strings of '0'/'1' characters: about 100 µs to en
 RawCommand here (before framing), twice the issue's 50 µs budget for an autopilot tick. `CompiledCodec` walks the
 same parsed DSDL type (`dronecan.TYPENAMES[...]`) once, and then packs the bit stream with integer
 arithmetic. Nothing about a message's layout is written here: field order, bit lengths, signedness,
-cast modes (through `dronecan.transport.cast`), float16 conversion (`f16_from_f32`/`f32_from_f16`)
-and the tail-array optimisation all come from dronecan. tests/test_bus_codec.py checks it against
+cast modes (through `dronecan.transport.cast`) and the tail-array optimisation come from dronecan;
+the float16 conversion is dronecan's (`f16_from_f32`/`f32_from_f16`) written again over
+`struct.Struct` (its union class costs most of an ESC Status encode), held equal to it bit for bit
+by tests/test_bus_float16.py. tests/test_bus_codec.py checks it against
 dronecan's own serialiser bit for bit.
 
 The DroneCAN v0 bit order: each primitive of n bits goes into the stream lowest byte first (the
@@ -23,7 +25,37 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from dronecan.dsdl import ArrayType, CompoundType, PrimitiveType, VoidType
-from dronecan.transport import cast, f16_from_f32, f32_from_f16
+from dronecan.transport import cast
+
+_F32 = struct.Struct("=f")
+_U32 = struct.Struct("=I")
+_F16_MAGIC = _F32.unpack(_U32.pack(15 << 23))[0]  # 2**-112
+_F32_MAGIC = _F32.unpack(_U32.pack((254 - 15) << 23))[0]  # 2**112
+_F16_WAS_INF_NAN = _F32.unpack(_U32.pack((127 + 16) << 23))[0]
+
+
+def f16_from_f32(value: float) -> int:
+    """The float16 bits of a float (rounded to float32 first): dronecan's `f16_from_f32` (libuavcan's
+    conversion, its rounding included) step for step, with two `struct.Struct`s for its union."""
+    u = _U32.unpack(_F32.pack(value))[0]
+    sign = u & 0x80000000
+    u ^= sign
+    if u >= 0x7F800000:  # Inf or NaN
+        out = 0x7FFF if u > 0x7F800000 else 0x7C00
+    else:
+        f = _F32.unpack(_U32.pack(u & ~0xFFF))[0] * _F16_MAGIC
+        u = _U32.unpack(_F32.pack(f))[0] + 0x1000  # minus the round mask 0xFFFFF000, mod 2**32
+        out = (min(u, 31 << 23) >> 13) & 0xFFFF  # clamped to infinity if it overflowed
+    return out | (sign >> 16) & 0xFFFF
+
+
+def f32_from_f16(bits: int) -> float:
+    """The float of float16 bits: dronecan's `f32_from_f16` step for step (see f16_from_f32)."""
+    f = _F32.unpack(_U32.pack((bits & 0x7FFF) << 13))[0] * _F32_MAGIC
+    u = _U32.unpack(_F32.pack(f))[0]
+    if _F32.unpack(_U32.pack(u))[0] >= _F16_WAS_INF_NAN:  # Inf and NaN survive
+        u |= 255 << 23
+    return _F32.unpack(_U32.pack(u | (bits & 0x8000) << 16))[0]
 
 
 class PayloadError(ValueError):
