@@ -23,6 +23,7 @@ import os
 import random
 import socket
 import struct
+import time
 import zlib
 from dataclasses import dataclass
 from enum import Enum
@@ -31,6 +32,8 @@ from typing import Any
 
 import can
 import can.util
+from can.interfaces.udp_multicast import UdpMulticastBus
+from can.interfaces.udp_multicast.utils import unpack_message
 
 MULTICAST_GROUP = "239.74.163.2"
 VCAN_CHANNEL = "vcan0"
@@ -195,12 +198,43 @@ def port_for_run(run_id: str) -> int:
     return low + zlib.crc32(run_id.encode()) % (high - low + 1)
 
 
+class LeanUdpMulticastBus(UdpMulticastBus):
+    """python-can's udp_multicast bus (its socket, wire format and checks) with a shorter receive:
+    a datagram already waiting is read at once (non-blocking `recvmsg`, no select() and none of
+    `BusABC.recv`'s filter and logging layers); only when none is waiting does it wait, through
+    python-can's own `recv`. A datagram is unpacked as python-can does (`unpack_message`: msgpack,
+    `can.Message(check=True)`, the kernel's SO_TIMESTAMPNS as its timestamp), and one that does not
+    unpack raises `can.CanOperationError` as there. With filters set, python-can's path entire."""
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        mc = self._multicast
+        if self._filters or not mc.timestamp_nanosecond:
+            return super().recv(timeout)
+        try:
+            data, ancillary, _flags, _addr = mc._socket.recvmsg(
+                mc.max_buffer, mc.received_ancillary_buffer_size, socket.MSG_DONTWAIT
+            )
+        except (BlockingIOError, InterruptedError):
+            return None if timeout is not None and timeout <= 0 else super().recv(timeout)
+        except OSError as exc:
+            raise can.CanOperationError(f"failed to read from the IP/UDP socket: {exc}") from exc
+        timestamp = time.time()
+        if len(ancillary) == 1 and ancillary[0][1] == _SO_TIMESTAMPNS:
+            seconds, nanoseconds = struct.unpack(mc.received_timestamp_struct, ancillary[0][2])
+            timestamp = seconds + nanoseconds * 1.0e-9
+        try:
+            msg = unpack_message(data, replace={"timestamp": timestamp}, check=True)
+        except Exception as exc:
+            raise can.CanOperationError("could not unpack received message") from exc
+        if msg.is_fd:  # the bus is classic CAN: python-can skips it too
+            return None if timeout is not None and timeout <= 0 else self.recv(timeout)
+        return msg
+
+
 def open_bus(config: BusConfig) -> can.BusABC:
     """Open the bus described by `config` (classic CAN, own frames not echoed where optional)."""
     if config.kind is BusKind.UDP_MULTICAST:
-        bus = can.Bus(
-            interface="udp_multicast", channel=config.channel, port=config.port, hop_limit=0, fd=False
-        )
+        bus = LeanUdpMulticastBus(channel=config.channel, port=config.port, hop_limit=0, fd=False)
         _loopback_only(bus.fileno(), config.channel, config.port)
     elif config.kind is BusKind.SOCKETCAN:
         bus = can.Bus(interface="socketcan", channel=config.channel, fd=False, receive_own_messages=False)
