@@ -4,7 +4,11 @@ and an append-only record log written off the hot path.
 Scheduling. Tick k is due at t_k = t_0 + k T (no drift: deadlines are computed, never accumulated).
 The loop sleeps until `spin_s` before the deadline, then polls the clock until it is reached
 (`time.sleep` alone wakes 50-100 µs late on Linux; a short spin removes that at the price of that
-many µs of CPU per tick). A tick that ends after the next deadline is an overrun: it is counted and
+many µs of CPU per tick). Most of that lateness is the kernel's timer slack (50 µs by default for a
+normal thread, which the kernel may add to any sleep or select() timeout to batch wake-ups):
+`run` sets the loop thread's slack to 1 ns (`prctl(PR_SET_TIMERSLACK)`, Linux), so the wake-up is
+late by the scheduler's latency alone and a 50 µs spin covers it (200 µs before: 8 % of a core at
+400 Hz spent spinning). A tick that ends after the next deadline is an overrun: it is counted and
 the loop resumes at the next grid point still in the future (the missed ticks are counted too), so
 the schedule keeps its phase and never runs a burst of late ticks.
 
@@ -55,7 +59,8 @@ import numpy as np
 from obfn_protocol.block_writer import BlockWriter
 from obfn_protocol.record_log import HEADER_END
 
-DEFAULT_SPIN_S = 2e-4  # busy-wait this long before each deadline
+DEFAULT_SPIN_S = 5e-5  # busy-wait this long before each deadline (the sleep's timer slack made 1 ns)
+_PR_SET_TIMERSLACK = 29  # prctl(2)
 DEFAULT_MAX_WAKEUPS = 64  # input services per period at most (then sleep): ~25 k/s at 400 Hz
 DEFAULT_TIMING_CAPACITY = 24_000  # ticks kept for the percentiles (60 s at 400 Hz)
 
@@ -306,6 +311,7 @@ class FixedRateLoop:
     def run(self, tick: Tick, stop: StopFlag, max_ticks: int | None = None) -> None:
         """Run until stop() is true (checked before every tick) or max_ticks ticks have run."""
         clock, sleep, spin, period, timer = self.clock, self.sleep, self.spin_s, self.period_s, self.timer
+        fine_timer_slack()
         t0 = clock()
         k = 0
         ran = 0
@@ -331,6 +337,18 @@ class FixedRateLoop:
                 skip = int(late / period) + 1  # deadlines that passed while this tick ran
                 timer.missed += skip
                 k += skip
+
+
+def fine_timer_slack() -> bool:
+    """Make this thread's timer slack 1 ns (Linux: prctl PR_SET_TIMERSLACK), so a sleep or select()
+    timeout ends when asked rather than up to 50 µs later; False where that is not possible."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 def set_realtime_priority(priority: int) -> str | None:
