@@ -79,6 +79,13 @@ class ThrusterHealth(IntFlag):
 
 
 _DROPPED = ThrusterHealth.OFFLINE | ThrusterHealth.ERROR | ThrusterHealth.NO_TELEMETRY
+# update() runs every tick: its flags are added up as ints (IntFlag's operators cost microseconds
+# each) and made members through this table, one per combination
+_FLAG_OF = tuple(ThrusterHealth(v) for v in range(16))
+_OFFLINE, _ERROR, _NO_TELEMETRY, _UNDER, _DROPPED_BITS = (
+    int(ThrusterHealth.OFFLINE), int(ThrusterHealth.ERROR), int(ThrusterHealth.NO_TELEMETRY),
+    int(ThrusterHealth.UNDERPERFORMING), int(_DROPPED),
+)  # fmt: skip
 
 
 class Evidence(Enum):
@@ -412,20 +419,22 @@ class HealthMonitor:
     def update(self, now: float) -> None:
         """Recompute flags and weights (time-outs) at `now`."""
         cfg = self.config
+        heard, status = self._last_heard.tolist(), self._last_status.tolist()
+        error, under = self._node_error.tolist(), self._under.tolist()
         for i in range(self.n):
-            f = ThrusterHealth.OK
-            if now - self._last_heard[i] > cfg.offline_timeout_s:
-                f |= ThrusterHealth.OFFLINE
-            if now - self._last_status[i] > cfg.status_timeout_s:
-                f |= ThrusterHealth.NO_TELEMETRY
-            if self._node_error[i]:
-                f |= ThrusterHealth.ERROR
-            if self._under[i]:
-                f |= ThrusterHealth.UNDERPERFORMING
-            self._flags[i] = f
-            if f & _DROPPED:
+            f = 0
+            if now - heard[i] > cfg.offline_timeout_s:
+                f |= _OFFLINE
+            if now - status[i] > cfg.status_timeout_s:
+                f |= _NO_TELEMETRY
+            if error[i]:
+                f |= _ERROR
+            if under[i]:
+                f |= _UNDER
+            self._flags[i] = _FLAG_OF[f]
+            if f & _DROPPED_BITS:
                 self._weights[i] = 0.0
-            elif f & ThrusterHealth.UNDERPERFORMING:
+            elif f & _UNDER:
                 self._weights[i] = self._published[i]
             else:
                 self._weights[i] = 1.0
