@@ -58,6 +58,7 @@ from sil_plant.campaign import (
     vehicle_for,
 )
 from sil_plant.current import _BLOCK, CurrentConfig
+from sil_plant.fleet import compiled
 from sil_plant.model_error import PAPER_MODEL_ERROR, perturbed_params
 from sil_plant.thrusters import FaultKind
 
@@ -379,9 +380,12 @@ class FleetKernel:
             params = perturbed_params(nominal, v.model_error, np.random.default_rng(ss_model))
             truth_models.append(VehicleModel(params))
             self._rngs.append(np.random.default_rng(ss_current))
-        self.truth = _Dynamics(truth_models, shared=False)
-        self.B0 = truth_models[0].B0  # geometry is not perturbed
-        self.mv_B0 = _Sparse(self.B0)
+        # what compiled.advance reads: each vehicle's own `VehicleModel._kernel_params`, stacked
+        self.truth_params = tuple(
+            np.ascontiguousarray(np.stack([m._kernel_params[j] for m in truth_models]))
+            for j in range(5)
+        )
+        self.B0 = np.ascontiguousarray(truth_models[0].B0, dtype=float)  # geometry is not perturbed
         thr = nominal.thruster
         self.max_fwd, self.max_rev = float(thr.max_forward_N), float(thr.max_reverse_N)
         self.spec_thr = thr
@@ -389,22 +393,26 @@ class FleetKernel:
         cur = CurrentConfig()
         self.current_cfg = cur
         d = np.asarray(cur.direction_ned, dtype=float)
-        self.cur_dir = d / np.linalg.norm(d)
-        self._normals = np.empty((B, _BLOCK))
-        self._next = _BLOCK
+        cur_dir = d / np.linalg.norm(d)
+        self._cur = np.array([*cur_dir, float(cur.enabled), cur.mu_per_s, cur.stationary_mean_m_s])
+        self._cur2 = np.array([cur.noise_variance, cur.bound_m_s])
+        self._normals = np.empty((B, 0))
+        self._next = 0
+        self._ensure_normals(1)
         sd = math.sqrt(cur.stationary_variance)
-        self.speed = np.array([self._clamp_scalar(cur.stationary_mean_m_s + sd * z) for z in self._draw()])
-        self._cur_h = -1.0
+        z0 = self._normals[:, self._next]
+        self._next += 1
+        self.speed = np.array([self._clamp_scalar(cur.stationary_mean_m_s + sd * z) for z in z0])
 
         # ---- faults: one per vehicle
-        self.f_kind = np.array([int(v.fault_kind) for v in vehicles])
-        self.f_idx = np.array([int(v.fault_thruster) for v in vehicles])
-        self.f_onset = np.array([float(v.fault_onset_s) for v in vehicles])
-        self.f_loss = np.array([float(v.fault_loss) for v in vehicles])
-        self.f_tau = np.array([float(v.fault_tau_s) for v in vehicles])
-        self.f_period = np.array([float(v.fault_period_s) for v in vehicles])
-        self.f_duty = np.array([float(v.fault_duty) for v in vehicles])
-        self._cols = np.arange(B)
+        self.f_idx = np.array([int(v.fault_thruster) for v in vehicles], dtype=np.int64)
+        self.faults = np.array(  # (B, 6) as compiled.advance reads them
+            [
+                [int(v.fault_kind), v.fault_onset_s, v.fault_loss, v.fault_tau_s, v.fault_period_s, v.fault_duty]
+                for v in vehicles
+            ],
+            dtype=float,
+        )
 
         # ---- references: helix parameters per vehicle
         hx = [v.helix for v in vehicles]
@@ -429,17 +437,14 @@ class FleetKernel:
             x0[6:, b] = np.linalg.solve(kinematics(eta0), ref0.eta_d_dot)
             e0[:, b] = eta0 - ref0.eta_d
         _wrap(e0)
-        self.x = x0
+        self.xb = np.ascontiguousarray(x0.T)  # (B, 12): each vehicle's state contiguous
         self.t = 0.0
         self.tick = 0
 
         # ---- thrusters
         self.command = np.zeros((8, B))
         self.target = np.zeros((8, B))
-        self.response = np.zeros((8, B))
-        self._thr_h = -1.0
-        self._alpha_thr = 0.0
-        self._mean_gain = 0.0
+        self.response_b = np.zeros((B, 8))
 
         # ---- controller constants from the scalar objects
         g = self.gains
@@ -527,131 +532,49 @@ class FleetKernel:
         self._esc = (V * thr.idle_current_A, V * thr.max_current_A)
 
     # ------------------------------------------------------------------ the current
-    def _draw(self) -> np.ndarray:
-        if self._next == _BLOCK:
-            for b, rng in enumerate(self._rngs):
-                rng.standard_normal(out=self._normals[b])
-            self._next = 0
-        z = self._normals[:, self._next]
-        self._next += 1
-        return z
+    def _ensure_normals(self, k: int) -> None:
+        """At least k unread normals per vehicle: when short, the unread ones are kept and a block
+        of `_BLOCK` more drawn from each vehicle's generator (its stream in order, as
+        `CurrentModel._normal` reads it)."""
+        have = self._normals.shape[1] - self._next
+        if have >= k:
+            return
+        fresh = np.empty((self.B, have + _BLOCK * (1 + k // _BLOCK)))
+        fresh[:, :have] = self._normals[:, self._next :]
+        for b, rng in enumerate(self._rngs):
+            rng.standard_normal(out=fresh[b, have:])
+        self._normals, self._next = fresh, 0
 
     def _clamp_scalar(self, v: float) -> float:
         bnd = self.current_cfg.bound_m_s
         return -bnd if v < -bnd else (bnd if v > bnd else v)
 
-    def _current_step(self, dt: float) -> None:
-        c = self.current_cfg
-        if not c.enabled:
-            return
-        if dt != self._cur_h:
-            self._cur_h = dt
-            self._cur_a = math.exp(-c.mu_per_s * dt)
-            self._cur_drift = (1.0 - self._cur_a) * c.stationary_mean_m_s
-            self._cur_sigma = math.sqrt(
-                c.noise_variance * (1.0 - self._cur_a * self._cur_a) / (2.0 * c.mu_per_s)
-            )
-        v = self._cur_a * self.speed + self._cur_drift + self._cur_sigma * self._draw()
-        np.clip(v, -c.bound_m_s, c.bound_m_s, out=self.speed)
-
-    # ------------------------------------------------------------------ faults
-    def _loss_at(self, t: float) -> np.ndarray:
-        """k(t) per vehicle for its faulted thruster (ThrusterFault.loss_at, batched)."""
-        kind = self.f_kind
-        on = t >= self.f_onset
-        k = np.zeros(self.B)
-        if not on.any():
-            return k
-        k = np.where(on & (kind == FaultKind.ABRUPT), self.f_loss, k)
-        inc = on & (kind == FaultKind.INCIPIENT)
-        if inc.any():
-            k[inc] = self.f_loss[inc] * (1.0 - np.exp(-(t - self.f_onset[inc]) / self.f_tau[inc]))
-        k = np.where(on & (kind == FaultKind.OFF), 1.0, k)
-        itm = on & (kind == FaultKind.INTERMITTENT)
-        if itm.any():
-            phase = np.fmod(t - self.f_onset[itm], self.f_period[itm])
-            k[itm] = np.where(phase < self.f_duty[itm] * self.f_period[itm], 1.0, 0.0)
-        return k
-
-    # ------------------------------------------------------------------ the plant
-    def _thrusters_step(self, dt: float, t: float) -> np.ndarray:
-        """ThrusterBank.step for every vehicle: the delivered thrust averaged over the step (8, B)."""
-        if dt != self._thr_h:
-            self._thr_h = dt
-            tc = self.tc
-            self._alpha_thr = math.exp(-dt / tc) if tc > 0 else 0.0
-            self._mean_gain = tc / dt * (1.0 - self._alpha_thr) if tc > 0 else 0.0
-        if self.tc > 0:
-            decay = self.response - self.target
-            mean = decay * self._mean_gain
-            mean += self.target
-            decay *= self._alpha_thr
-            np.add(self.target, decay, out=self.response)
-        else:
-            self.response[:] = self.target
-            mean = self.target.copy()
-        k = self._loss_at(t + 0.5 * dt)
-        hit = k != 0.0
-        if hit.any():
-            cols = self._cols[hit]
-            rows = self.f_idx[hit]
-            mean[rows, cols] *= 1.0 - k[hit]
-        else:
-            # the scalar bank multiplies by 1 − 0 = 1 too once a fault is scheduled: exact
-            pass
-        return mean
-
-    def _derivative(self, x: np.ndarray, tau: np.ndarray, cur: tuple) -> np.ndarray:
-        """ẋ = [J(η)ν; ν̇] with the current (VehicleModel.state_derivative, batched)."""
-        (cphi, sphi, cth, sth), R, eta_dot = _kinematics(x)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
-        u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
-        nu = (u, v, w, p, q, r)
-        cx, cy, cz = cur
-        nu_r = (
-            u - (r00 * cx + r10 * cy + r20 * cz),
-            v - (r01 * cx + r11 * cy + r21 * cz),
-            w - (r02 * cx + r12 * cy + r22 * cz),
-            p,
-            q,
-            r,
-        )
-        out = np.empty_like(x)
-        for i in range(6):
-            out[i] = eta_dot[i]
-        self.truth.acceleration(cphi, sphi, cth, sth, nu, nu_r, tau, nu_arr=x[6:], out=out[6:])
-        return out
-
-    def _rk4(self, h: float) -> None:
-        thrust = self._thrusters_step(h, self.t_plant)
-        tau = self.mv_B0(thrust)
-        cur = tuple(d * self.speed for d in self.cur_dir) if self.current_cfg.enabled else (0.0, 0.0, 0.0)
-        f, x = self._derivative, self.x
-        k1 = f(x, tau, cur)
-        k2 = f(x + (0.5 * h) * k1, tau, cur)
-        k3 = f(x + (0.5 * h) * k2, tau, cur)
-        k4 = f(x + h * k3, tau, cur)
-        k2 += k3
-        k2 *= 2.0
-        k1 += k4
-        k1 += k2
-        k1 *= h / 6.0
-        x += k1
-        self._current_step(h)
-
     def _advance_to(self, t: float) -> None:
-        """Plant.advance_to: whole internal steps, then one shorter step to reach t exactly."""
-        h, t0 = self.h, self.t_plant
-        n = int((t - t0) / h + _STEP_EPS)
-        for k in range(1, n + 1):
-            self._rk4(h)
-            self.t_plant = t0 + k * h
-        rest = t - self.t_plant
-        if rest > _STEP_EPS * h:
-            self._rk4(rest)
+        """Plant.advance_to for every vehicle (compiled.advance: the thrusters, the faults, eq. (1)
+        by `kernels.rk4_step`, the current), after making sure the current's normals suffice."""
+        self._ensure_normals(int((t - self.t_plant) / self.h + _STEP_EPS) + 1)
+        self._next = compiled.advance(
+            self.xb,
+            self.response_b,
+            np.ascontiguousarray(self.target.T),
+            self.faults,
+            self.f_idx,
+            self.speed,
+            self._normals,
+            self._next,
+            self._cur,
+            self._cur2,
+            self.B0,
+            *self.truth_params,
+            self.t_plant,
+            t,
+            self.h,
+            self.tc,
+            _STEP_EPS,
+        )
         self.t_plant = t
-        if not np.isfinite(self.x).all():
-            bad = np.flatnonzero(~np.isfinite(self.x).all(axis=0))
+        if not np.isfinite(self.xb).all():
+            bad = np.flatnonzero(~np.isfinite(self.xb).all(axis=1))
             raise FloatingPointError(f"plant state of vehicle(s) {bad[:10].tolist()} non-finite by t = {t} s")
 
     # ------------------------------------------------------------------ the reference
@@ -904,7 +827,7 @@ class FleetKernel:
         """Tick i: truth → delayed state → PPATC → allocation → plant to t_(i+1) (campaign.fly)."""
         i, dt, d = self.tick, self.dt, self.d
         t = i * dt
-        x = self.x
+        x = self.xb.T
         _, _, eta_dot_t = _kinematics(x)
         eta = x[:6].copy()
         eta_dot = np.stack(eta_dot_t)
@@ -939,7 +862,7 @@ class FleetKernel:
         c = self.command
         self.target = np.where(c >= 0.0, c * self.max_fwd, c * self.max_rev)
         if self.tc == 0.0:
-            self.response[:] = self.target
+            self.response_b[:] = self.target.T
         self._metrics(t, eta, eta_d, f, scaled, u)
         if i + 1 < self.n_ticks:
             self._advance_to((i + 1) * dt)

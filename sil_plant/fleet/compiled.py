@@ -1,0 +1,166 @@
+"""The batched kernel's compiled loops over the vehicle axis (issue 18): numba, `cache=True`.
+
+`advance` is `Plant.advance_to` for B vehicles at once: per vehicle, per internal step, the
+thrusters' exact first-order lag and step mean (`ThrusterBank.step`), its fault's k(t) at the
+step's midpoint (`ThrusterFault.loss_at`, eqs. 32/33, OFF, intermittent), τ = B0 T, one RK4 step
+of eq. (1) — `autopilot.vehicle.kernels.rk4_step` itself, with that vehicle's own truth
+parameters (the one source of the equation, the same compiled code the single-vehicle plant
+runs) — and the Gauss–Markov current of eq. (31) stepped exactly after it.
+
+The current's standard normals are drawn in Python from each vehicle's own generator (numba has
+no numpy `Generator`) and handed in as a (B, n) buffer; the loop reads column `nxt` onwards, one
+column per internal step, as `CurrentModel` reads its stream one draw per step.
+
+Each vehicle is stepped on its own (no operation mixes two vehicles), so a vehicle's result does
+not depend on the batch it is in. `warm()` compiles (or loads from numba's cache) for the types
+the kernel uses; call it after installing, as `autopilot.vehicle.kernels.warm()` is.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from autopilot.vehicle.kernels import rk4_step
+from sil_plant.thrusters import FaultKind
+
+_jit = numba.njit(cache=True)
+
+_ABRUPT = int(FaultKind.ABRUPT)
+_INCIPIENT = int(FaultKind.INCIPIENT)
+_OFF = int(FaultKind.OFF)
+_INTERMITTENT = int(FaultKind.INTERMITTENT)
+_NONE = int(FaultKind.NONE)
+
+
+@_jit
+def loss_at(kind, onset, loss, tau_s, period, duty, t) -> float:
+    """k(t) ∈ [0, 1] of one thruster fault (`ThrusterFault.loss_at`: eq. 32 abrupt, eq. 33
+    incipient, intermittent on/off at its duty, OFF)."""
+    if kind == _NONE or t < onset:
+        return 0.0
+    if kind == _ABRUPT:
+        return loss
+    if kind == _INCIPIENT:
+        return loss * (1.0 - math.exp(-(t - onset) / tau_s))
+    if kind == _INTERMITTENT:
+        phase = np.fmod(t - onset, period)  # C fmod, exact as math.fmod
+        return 1.0 if phase < duty * period else 0.0
+    return 1.0
+
+
+@_jit
+def advance(
+    x,  # (B, 12) truth [η; ν], updated in place
+    response,  # (B, 8) thrusters' response, updated in place
+    target,  # (B, 8) thrusters' target thrust
+    faults,  # (B, 6) kind, onset, loss, tau, period, duty
+    f_idx,  # (B,) faulted thruster
+    speed,  # (B,) current speed, updated in place
+    normals,  # (B, n) standard normals of each vehicle's current stream
+    nxt,  # first unread column of normals
+    cur,  # (6,) direction (3), enabled, μ, stationary mean; (4,) below: noise variance, bound
+    cur2,  # (2,) noise variance, bound
+    B0,  # (6, 8) thruster geometry
+    mom,  # (B, 12, 12) truth momentum maps
+    minv,  # (B, 6, 6) truth M⁻¹
+    dl,  # (B, 6)
+    dq,  # (B, 6)
+    gc,  # (B, 4)
+    t0,  # plant time now
+    t,  # advance to
+    h,  # internal step
+    tc,  # thrusters' time constant
+    eps,  # the plant's step tolerance
+) -> int:
+    """Plant.advance_to(t) for every vehicle: whole internal steps of h, then one shorter step to
+    reach t exactly. Returns the new `nxt` (columns of `normals` consumed: one per step)."""
+    n = int((t - t0) / h + eps)
+    steps = np.empty(n + 1)
+    starts = np.empty(n + 1)
+    t_plant = t0
+    for k in range(1, n + 1):
+        steps[k - 1] = h
+        starts[k - 1] = t_plant
+        t_plant = t0 + k * h
+    m = n
+    rest = t - t_plant
+    if rest > eps * h:
+        steps[n] = rest
+        starts[n] = t_plant
+        m = n + 1
+    B = x.shape[0]
+    enabled = cur[3] != 0.0
+    mu, mean_v, noise_var, bound = cur[4], cur[5], cur2[0], cur2[1]
+    work = np.empty((5, 12))
+    tau = np.empty(6)
+    c = np.zeros(3)
+    mean = np.empty(8)
+    for b in range(B):
+        xb = x[b]
+        params = (mom[b], minv[b], dl[b], dq[b], gc[b])
+        for s in range(m):
+            dt = steps[s]
+            ts = starts[s]
+            # ThrusterBank.step: exact lag, the step's mean response, the fault at the midpoint
+            if tc > 0.0:
+                alpha = math.exp(-dt / tc)
+                gain = tc / dt * (1.0 - alpha)
+                for i in range(8):
+                    decay = response[b, i] - target[b, i]
+                    mean[i] = decay * gain + target[b, i]
+                    response[b, i] = target[b, i] + decay * alpha
+            else:
+                for i in range(8):
+                    response[b, i] = target[b, i]
+                    mean[i] = target[b, i]
+            fb = faults[b]
+            if int(fb[0]) != _NONE:
+                k_loss = loss_at(int(fb[0]), fb[1], fb[2], fb[3], fb[4], fb[5], ts + 0.5 * dt)
+                mean[f_idx[b]] *= 1.0 - k_loss
+            for r in range(6):
+                acc = 0.0
+                for j in range(8):
+                    acc += B0[r, j] * mean[j]
+                tau[r] = acc
+            if enabled:
+                for r in range(3):
+                    c[r] = cur[r] * speed[b]
+            rk4_step(xb, tau, c, dt, params, work)
+            if enabled:  # CurrentModel.step: eq. (31) exact over dt
+                a = math.exp(-mu * dt)
+                drift = (1.0 - a) * mean_v
+                sigma = math.sqrt(noise_var * (1.0 - a * a) / (2.0 * mu))
+                v = a * speed[b] + drift + sigma * normals[b, nxt + s]
+                speed[b] = -bound if v < -bound else (bound if v > bound else v)
+    return nxt + (m if enabled else 0)
+
+
+def warm() -> None:
+    """Compile (or load from the cache) `advance` for the kernel's argument types."""
+    B = 1
+    advance(
+        np.zeros((B, 12)),
+        np.zeros((B, 8)),
+        np.zeros((B, 8)),
+        np.zeros((B, 6)),
+        np.zeros(B, dtype=np.int64),
+        np.zeros(B),
+        np.zeros((B, 4)),
+        0,
+        np.array([1.0, 0.0, 0.0, 1.0, 0.1, 0.0]),
+        np.array([0.01, 1.0]),
+        np.zeros((6, 8)),
+        np.tile(np.eye(12), (B, 1, 1)),
+        np.tile(np.eye(6), (B, 1, 1)),
+        np.zeros((B, 6)),
+        np.zeros((B, 6)),
+        np.zeros((B, 4)),
+        0.0,
+        0.0025,
+        0.001,
+        0.05,
+        1e-9,
+    )
