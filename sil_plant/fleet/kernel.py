@@ -198,27 +198,19 @@ def _matvec(M: np.ndarray, v: np.ndarray, out: np.ndarray | None = None) -> np.n
 
 
 class _Sparse:
-    """y = M v for a fixed M, shared (n, m) or per vehicle (n, m, B), row by row over the entries
-    that are non-zero (for some vehicle), in column order: the same sums as the dense product
-    accumulated over j in order (a zero term adds nothing), at the cost of the non-zeros only."""
+    """y = M v for a fixed M (n, m) shared by the vehicles, v (m, B): `compiled.sparse_matvec`
+    (each row over its non-zero entries in column order, vehicle by vehicle)."""
 
     def __init__(self, M: np.ndarray) -> None:
-        self.M = M
-        nz = M != 0.0 if M.ndim == 2 else (M != 0.0).any(axis=2)
-        self.rows = [(i, [int(j) for j in np.flatnonzero(nz[i])]) for i in range(M.shape[0])]
+        self.M = np.ascontiguousarray(M, dtype=float)
         self.n = M.shape[0]
 
     def __call__(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        M = self.M
-        y = np.empty((self.n,) + v.shape[1:]) if out is None else out
-        for i, cols in self.rows:
-            if not cols:
-                y[i] = 0.0
-                continue
-            row = y[i]
-            np.multiply(M[i, cols[0]], v[cols[0]], out=row)
-            for j in cols[1:]:
-                row += M[i, j] * v[j]
+        v = np.ascontiguousarray(v, dtype=float)
+        y = np.empty((self.n,) + v.shape[1:]) if out is None or not out.flags.c_contiguous else out
+        compiled.sparse_matvec(self.M, v, y)
+        if out is not None and y is not out:
+            out[...] = y
         return y
 
 
@@ -229,74 +221,6 @@ def _rowsum(a: np.ndarray) -> np.ndarray:
     for i in range(1, a.shape[0]):
         acc += a[i]
     return acc
-
-
-def _coriolis(pa: np.ndarray, nu: tuple) -> tuple:
-    """C(ν)ν of Fossen eq. 3.46 from [a; b] = M ν (autopilot.vehicle.model._coriolis_terms)."""
-    a0, a1, a2, b0, b1, b2 = pa
-    u, v, w, p, q, r = nu
-    return (
-        q * a2 - r * a1,
-        r * a0 - p * a2,
-        p * a1 - q * a0,
-        v * a2 - w * a1 + q * b2 - r * b1,
-        w * a0 - u * a2 + r * b0 - p * b2,
-        u * a1 - v * a0 + p * b1 - q * b0,
-    )
-
-
-class _Dynamics:
-    """Eq. (1) for a parameter set per vehicle (truth) or one shared (nominal): the batched
-    `VehicleModel._acceleration` (same operations, same order)."""
-
-    def __init__(self, models: list[VehicleModel], shared: bool) -> None:
-        def stack(get) -> np.ndarray:
-            if shared:
-                return np.asarray(get(models[0]), dtype=float)
-            return np.stack([np.asarray(get(m), dtype=float) for m in models], axis=-1)
-
-        self.M_RB = stack(lambda m: m.M_RB)  # (6, 6[, B])
-        self.M_A = stack(lambda m: m.M_A)
-        self.M = stack(lambda m: m.M)
-        self.M_inv = stack(lambda m: m.M_inv)
-        self.d_lin = stack(lambda m: m._d_lin)  # (6[, B])
-        self.d_quad = stack(lambda m: m._d_quad)
-        g = stack(lambda m: m._g_coeffs)
-        self.g = tuple(g[i] for i in range(4))
-        self.dl = tuple(self.d_lin[i] for i in range(6))
-        self.dq = tuple(self.d_quad[i] for i in range(6))
-        # M_A is diagonal (Table 1): its product is exact per entry
-        self.m_a = tuple(self.M_A[i, i] for i in range(6))
-        self.mv_rb = _Sparse(self.M_RB)
-        self.mv_inv = _Sparse(self.M_inv)
-        self.mv_m = _Sparse(self.M)
-
-    def acceleration(
-        self, cphi, sphi, cth, sth, nu: tuple, nu_r: tuple, tau, nu_arr=None, out=None
-    ) -> np.ndarray:
-        """ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (paper eq. 1); tau (6, B) or None.
-        nu_arr: ν as one (6, B) array if the caller has it; out: where to write ν̇."""
-        pm_rb = self.mv_rb(np.stack(nu) if nu_arr is None else nu_arr)
-        pm_a = tuple(ma * vr for ma, vr in zip(self.m_a, nu_r))
-        crb = _coriolis(tuple(pm_rb), nu)
-        ca = _coriolis(pm_a, nu_r)
-        wb, xw, yw, zw = self.g
-        g = (
-            wb * sth,
-            -wb * cth * sphi,
-            -wb * cth * cphi,
-            -yw * cth * cphi + zw * cth * sphi,
-            zw * sth + xw * cth * cphi,
-            -xw * cth * sphi - yw * sth,
-        )
-        lost = np.empty((6,) + np.shape(nu_r[0]))
-        for i, (c1, c2, dl, dq, vr, gi) in enumerate(zip(crb, ca, self.dl, self.dq, nu_r, g)):
-            lost[i] = c1 + c2 + (dl + dq * np.abs(vr)) * vr + gi
-        if tau is None:
-            np.negative(lost, out=lost)
-        else:
-            np.subtract(tau, lost, out=lost)
-        return self.mv_inv(lost, out=out)
 
 
 def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
@@ -482,7 +406,9 @@ class FleetKernel:
         self.tau_del = np.zeros((6, B))
         self.demand = np.zeros((6, B))
         self.saturated = np.zeros((6, B), dtype=bool)
-        self.nominal = _Dynamics([VehicleModel(nominal)], shared=True)
+        nominal_model = VehicleModel(nominal)
+        self.nominal_params = nominal_model._kernel_params
+        self.M_nom = np.ascontiguousarray(nominal_model.M, dtype=float)
         # the controller's funnel (per vehicle and DOF), the declared one (the yardstick's)
         self.f_rho_inf = np.array(fun.rho_inf)[:, None]
         self.f_k = np.array(fun.k)[:, None]
@@ -633,52 +559,6 @@ class FleetKernel:
         d = (self.rho0 - self.f_rho_inf) * np.exp(-self.f_k * (t - self.t0))
         return d + self.f_rho_inf, -self.f_k * d, (self.f_k * self.f_k) * d
 
-    def _earth_frame_terms(self, eta: np.ndarray, eta_dot: np.ndarray):
-        """VehicleModel.earth_frame_terms (nominal, no current) batched: A (6, B), M_η (6, 6, B)."""
-        phi, theta, psi = eta[3], eta[4], eta[5]
-        cphi, sphi = np.cos(phi), np.sin(phi)
-        cth, sth = np.cos(theta), np.sin(theta)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(
-            cphi, sphi, cth, sth, np.cos(psi), np.sin(psi)
-        )
-        t01, t02, t21, t22, sec = _euler_rate(cphi, sphi, cth, sth)
-        tth, c_safe = sth * sec, 1.0 / sec
-        xd, yd, zd, phid, thd, psid = eta_dot
-        u = r00 * xd + r10 * yd + r20 * zd
-        v = r01 * xd + r11 * yd + r21 * zd
-        w = r02 * xd + r12 * yd + r22 * zd
-        p = phid - sth * psid
-        q = cphi * thd + c_safe * sphi * psid
-        r = -sphi * thd + c_safe * cphi * psid
-        nu = (u, v, w, p, q, r)
-        a0, a1, a2, a3, a4, a5 = self.nominal.acceleration(cphi, sphi, cth, sth, nu, nu, None)
-        ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
-        ca, cb = cphi * q - sphi * r, sphi * q + cphi * r
-        phi_dot = p + tth * cb
-        A = np.stack(
-            [
-                r00 * a0 + r01 * a1 + r02 * a2 + r00 * ox + r01 * oy + r02 * oz,
-                r10 * a0 + r11 * a1 + r12 * a2 + r10 * ox + r11 * oy + r12 * oz,
-                r20 * a0 + r21 * a1 + r22 * a2 + r20 * ox + r21 * oy + r22 * oz,
-                a3 + t01 * a4 + t02 * a5 + phi_dot * tth * ca + ca * sec * sec * cb,
-                cphi * a4 - sphi * a5 - phi_dot * cb,
-                t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb,
-            ]
-        )
-
-        def J_inv(y: np.ndarray) -> np.ndarray:
-            """J⁻¹ y with J⁻¹ = diag(Rᵀ, T⁻¹), T⁻¹ = [[1, 0, −sθ], [0, cφ, cθ sφ], [0, −sφ, cθ cφ]]."""
-            z = np.empty_like(y)
-            z[0] = r00 * y[0] + r10 * y[1] + r20 * y[2]
-            z[1] = r01 * y[0] + r11 * y[1] + r21 * y[2]
-            z[2] = r02 * y[0] + r12 * y[1] + r22 * y[2]
-            z[3] = y[3] + (-sth) * y[5]
-            z[4] = cphi * y[4] + (c_safe * sphi) * y[5]
-            z[5] = (-sphi) * y[4] + (c_safe * cphi) * y[5]
-            return z
-
-        return A, J_inv
-
     def _control(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
         """PPATC.update (ZOH-safe) for every vehicle: τ_c (6, B) handed to the allocator."""
         dt = self.dt
@@ -741,8 +621,10 @@ class FleetKernel:
         else:
             d_hat = np.zeros_like(s)
         a = -r_inv_L - d_hat - robust - k2 * s  # eq. (20)
-        A, J_inv = self._earth_frame_terms(eta, eta_dot)
-        tau_w = self.nominal.mv_m(J_inv(a - A))  # τ = M_η (a − A), M_η = M J⁻¹
+        tau_w = np.empty_like(a)  # τ = M_η (a − A), M_η = M J⁻¹ (eq. 14)
+        compiled.earth_frame_force(
+            np.ascontiguousarray(eta), np.ascontiguousarray(eta_dot), a, self.nominal_params, self.M_nom, tau_w
+        )
         if self.comp.active:  # rule (iv), (L2)/(L2')
             al, be = self.comp_alpha, self.comp_beta
             tau = ((be - al) * self.tau_del + (1.0 - be) * tau_w) / (1.0 - al)
