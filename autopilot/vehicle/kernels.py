@@ -20,6 +20,7 @@ import numpy as np
 from autopilot.vehicle import terms
 
 _jit = numba.njit(cache=True)
+SCRATCH = 30  # floats of `state_derivative`'s optional scratch
 
 _safe_cos_c = _jit(terms._safe_cos)
 _rotation_entries_c = _jit(terms._rotation_entries)
@@ -44,14 +45,17 @@ def warm() -> None:
     params = (np.eye(12), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(4))  # VehicleModel's layout
     state_derivative(x, tau, cur, params, np.empty(12))
     rk4_step(x, tau, cur, 0.001, params, work)
+    rk4_step(x, tau, cur, 0.001, params, work, np.empty(SCRATCH))
 
 
 @_jit
-def state_derivative(x, tau, cur, params, out) -> None:
+def state_derivative(x, tau, cur, params, out, scratch=None) -> None:
     """out ← ẋ for x = [η; ν]: η̇ = J(η)ν (eq. 2.40), ν_r = ν − [Rᵀ v_c; 0], and eq. (1)
     ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (eqs. 3.46, 4.6, §6.4). params: the
     momentum map [M_RB 0; 0 M_A] (12 x 12), M⁻¹, the diagonals of D_L and D_NL and the four
-    constants of g, as `VehicleModel` holds them."""
+    constants of g, as `VehicleModel` holds them. scratch: None (the products by BLAS, as the
+    single-vehicle plant has them), or a (SCRATCH,) array for the batched kernel's loop over
+    vehicles: then nothing is allocated and the two products are sums over j in order."""
     phi, theta, psi = x[3], x[4], x[5]
     u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
     cphi, sphi = math.cos(phi), math.sin(phi)
@@ -64,15 +68,22 @@ def state_derivative(x, tau, cur, params, out) -> None:
     ur = u - (r00 * cx + r10 * cy + r20 * cz)
     vr = v - (r01 * cx + r11 * cy + r21 * cz)
     wr = w - (r02 * cx + r12 * cy + r22 * cz)
-    nus = np.empty(12)
+    if scratch is None:
+        nus = np.empty(12)
+    else:
+        nus = scratch[0:12]
     nus[0], nus[1], nus[2], nus[3], nus[4], nus[5] = u, v, w, p, q, r
     nus[6], nus[7], nus[8], nus[9], nus[10], nus[11] = ur, vr, wr, p, q, r
     momentum, M_inv, d_lin, d_quad, gc = params
-    pm = momentum @ nus  # [M_RB ν; M_A ν_r]
+    if scratch is None:
+        pm = momentum @ nus  # [M_RB ν; M_A ν_r]
+    else:
+        pm = scratch[12:24]
+        _matvec_into(momentum, nus, pm)
     crb = _coriolis_terms_c((pm[0], pm[1], pm[2], pm[3], pm[4], pm[5]), (u, v, w, p, q, r))
     ca = _coriolis_terms_c((pm[6], pm[7], pm[8], pm[9], pm[10], pm[11]), (ur, vr, wr, p, q, r))
     g = _restoring_terms_c((gc[0], gc[1], gc[2], gc[3]), cphi, sphi, cth, sth)
-    rest = np.empty(6)
+    rest = np.empty(6) if scratch is None else scratch[24:30]
     for i in range(6):
         nr = nus[6 + i]
         lost = crb[i] + ca[i] + (d_lin[i] + d_quad[i] * abs(nr)) * nr + g[i]
@@ -83,21 +94,52 @@ def state_derivative(x, tau, cur, params, out) -> None:
     out[3] = p + t01 * q + t02 * r
     out[4] = cphi * q - sphi * r
     out[5] = t21 * q + t22 * r
-    out[6:] = M_inv @ rest
+    if scratch is None:
+        out[6:] = M_inv @ rest
+    else:
+        _matvec_into(M_inv, rest, out[6:])
 
 
 @_jit
-def rk4_step(x, tau, cur, h, params, work) -> None:
+def _matvec_into(M, v, out) -> None:
+    """out ← M v, each row summed over j in order (no BLAS call, nothing allocated)."""
+    n, m = M.shape
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += M[i, j] * v[j]
+        out[i] = acc
+
+
+@_jit
+def _axpy_into(x, a, k, out) -> None:
+    """out ← x + a k elementwise (what `x + a * k` computes, without its two temporaries)."""
+    for i in range(x.shape[0]):
+        out[i] = x[i] + a * k[i]
+
+
+@_jit
+def rk4_step(x, tau, cur, h, params, work, scratch=None) -> None:
     """x ← x + h/6 (k1 + 2 k2 + 2 k3 + k4), τ and the current held over the step (classical RK4;
-    the plant's integrator). work: a (5, 12) scratch array."""
+    the plant's integrator). work: a (5, 12) scratch array; scratch: as `state_derivative`'s
+    (given, the step allocates nothing)."""
     k1, k2, k3, k4, xs = work[0], work[1], work[2], work[3], work[4]
-    state_derivative(x, tau, cur, params, k1)
-    xs[:] = x + (0.5 * h) * k1
-    state_derivative(xs, tau, cur, params, k2)
-    xs[:] = x + (0.5 * h) * k2
-    state_derivative(xs, tau, cur, params, k3)
-    xs[:] = x + h * k3
-    state_derivative(xs, tau, cur, params, k4)
+    if scratch is None:
+        state_derivative(x, tau, cur, params, k1)
+        xs[:] = x + (0.5 * h) * k1
+        state_derivative(xs, tau, cur, params, k2)
+        xs[:] = x + (0.5 * h) * k2
+        state_derivative(xs, tau, cur, params, k3)
+        xs[:] = x + h * k3
+        state_derivative(xs, tau, cur, params, k4)
+    else:
+        state_derivative(x, tau, cur, params, k1, scratch)
+        _axpy_into(x, 0.5 * h, k1, xs)
+        state_derivative(xs, tau, cur, params, k2, scratch)
+        _axpy_into(x, 0.5 * h, k2, xs)
+        state_derivative(xs, tau, cur, params, k3, scratch)
+        _axpy_into(x, h, k3, xs)
+        state_derivative(xs, tau, cur, params, k4, scratch)
     k2 += k3
     k2 *= 2.0
     k1 += k4

@@ -24,6 +24,7 @@ import numba
 import numpy as np
 
 from autopilot.vehicle.kernels import (
+    SCRATCH,
     _euler_rate_entries_c,
     _rotation_entries_c,
     _safe_cos_c,
@@ -101,6 +102,7 @@ def advance(
     enabled = cur[3] != 0.0
     mu, mean_v, noise_var, bound = cur[4], cur[5], cur2[0], cur2[1]
     work = np.empty((5, 12))
+    scratch = np.empty(SCRATCH)
     tau = np.empty(6)
     c = np.zeros(3)
     mean = np.empty(8)
@@ -134,7 +136,7 @@ def advance(
             if enabled:
                 for r in range(3):
                     c[r] = cur[r] * speed[b]
-            rk4_step(xb, tau, c, dt, params, work)
+            rk4_step(xb, tau, c, dt, params, work, scratch)
             if enabled:  # CurrentModel.step: eq. (31) exact over dt
                 a = math.exp(-mu * dt)
                 drift = (1.0 - a) * mean_v
@@ -175,6 +177,7 @@ def earth_frame_force(eta, eta_dot, a, params, M, out) -> None:
     B = eta.shape[1]
     x = np.empty(12)
     xdot = np.empty(12)
+    scratch = np.empty(SCRATCH)
     zero6 = np.zeros(6)
     zero3 = np.zeros(3)
     y = np.empty(6)
@@ -199,7 +202,7 @@ def earth_frame_force(eta, eta_dot, a, params, M, out) -> None:
         for i in range(6):
             x[i] = eta[i, b]
         x[6], x[7], x[8], x[9], x[10], x[11] = u, v, w, p, q, r
-        state_derivative(x, zero6, zero3, params, xdot)
+        state_derivative(x, zero6, zero3, params, xdot, scratch)
         a0, a1, a2, a3, a4, a5 = xdot[6], xdot[7], xdot[8], xdot[9], xdot[10], xdot[11]
         ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
         ca, cb = cphi * q - sphi * r, sphi * q + cphi * r
@@ -235,7 +238,9 @@ def warm() -> None:
     B = 1
     sparse_matvec(np.eye(6), np.zeros((6, B)), np.empty((6, B)))
     params = (np.eye(12), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(4))  # VehicleModel's layout
-    earth_frame_force(np.zeros((6, B)), np.zeros((6, B)), np.zeros((6, B)), params, np.eye(6), np.empty((6, B)))
+    earth_frame_force(
+        np.zeros((6, B)), np.zeros((6, B)), np.zeros((6, B)), params, np.eye(6), np.empty((6, B))
+    )
     advance(
         np.zeros((B, 12)),
         np.zeros((B, 8)),

@@ -306,8 +306,7 @@ class FleetKernel:
             self._rngs.append(np.random.default_rng(ss_current))
         # what compiled.advance reads: each vehicle's own `VehicleModel._kernel_params`, stacked
         self.truth_params = tuple(
-            np.ascontiguousarray(np.stack([m._kernel_params[j] for m in truth_models]))
-            for j in range(5)
+            np.ascontiguousarray(np.stack([m._kernel_params[j] for m in truth_models])) for j in range(5)
         )
         self.B0 = np.ascontiguousarray(truth_models[0].B0, dtype=float)  # geometry is not perturbed
         thr = nominal.thruster
@@ -332,7 +331,14 @@ class FleetKernel:
         self.f_idx = np.array([int(v.fault_thruster) for v in vehicles], dtype=np.int64)
         self.faults = np.array(  # (B, 6) as compiled.advance reads them
             [
-                [int(v.fault_kind), v.fault_onset_s, v.fault_loss, v.fault_tau_s, v.fault_period_s, v.fault_duty]
+                [
+                    int(v.fault_kind),
+                    v.fault_onset_s,
+                    v.fault_loss,
+                    v.fault_tau_s,
+                    v.fault_period_s,
+                    v.fault_duty,
+                ]
                 for v in vehicles
             ],
             dtype=float,
@@ -623,7 +629,12 @@ class FleetKernel:
         a = -r_inv_L - d_hat - robust - k2 * s  # eq. (20)
         tau_w = np.empty_like(a)  # τ = M_η (a − A), M_η = M J⁻¹ (eq. 14)
         compiled.earth_frame_force(
-            np.ascontiguousarray(eta), np.ascontiguousarray(eta_dot), a, self.nominal_params, self.M_nom, tau_w
+            np.ascontiguousarray(eta),
+            np.ascontiguousarray(eta_dot),
+            a,
+            self.nominal_params,
+            self.M_nom,
+            tau_w,
         )
         if self.comp.active:  # rule (iv), (L2)/(L2')
             al, be = self.comp_alpha, self.comp_beta
