@@ -122,6 +122,8 @@ def test_fleet_3x3(tmp_path):
     need = {"node", "target_x", "target_y", "target_z", "landed_error_m", "violations", "rearms", "fault"}
     assert need | {"fault_detected", "energy_J"} <= set(rows[0])
     assert {float(r["target_x"]) for r in rows} == {-4.0, 0.0, 4.0}
+    assert {r["fault_detected"] for r in rows} <= {"0", "1"}  # the vehicle's detector ran on each node
+    assert all(r["fault_detected"] == "0" for r in rows if r["fault"] == "none")
     for name in ("landing_error_map.png", "error_cdf.png", "funnel_lost.png", "summary.json"):
         assert (out / name).stat().st_size > 0
     assert sil_main(["fleet", "--grid", "2x2", "--sensors", "default", "--out", str(out)]) == 2

@@ -94,3 +94,24 @@ def test_batched_vehicle_equals_itself_alone():
     alone.run()
     assert np.array_equal(batch.result().eta[:, 5], alone.result().eta[:, 0])
     assert np.array_equal(batch.result().u[:, 5], alone.result().u[:, 0])
+
+
+def test_fault_detection_the_vehicles_monitor_flags_a_fault_within_its_bound_and_a_healthy_node_never():
+    """`detect`: the vehicle's HealthMonitor over the batch's thrusters. T-7 losing 50 % (eq. 32) and
+    T-5 turned OFF at 3 s are flagged within the lockstep bound of tests/test_bus_health.py (trip
+    time + two Status periods + a tick) — these thrusters are commanded steadily enough on the
+    spiral to be judged; a healthy node's eight thrusters are never flagged."""
+    from tests.test_bus_health import CFG, DETECTION_BOUND_S
+
+    onset = 3.0
+    vehicles = [
+        VehicleSpec(seed=4, fault_thruster=6, fault_onset_s=onset),
+        VehicleSpec(seed=3, fault_kind=FaultKind.OFF, fault_thruster=4, fault_onset_s=onset),
+        VehicleSpec(seed=2, fault_kind=FaultKind.NONE),
+    ]
+    cfg = FleetConfig(duration_s=6.0, lag_s=REALISTIC.lag_s, delay_ticks=REALISTIC.delay_ticks, detect=True)
+    r = FleetKernel(vehicles, cfg).run()
+    assert r.fault_detected.tolist() == [True, True, False]
+    assert (CFG.trip_time_s <= r.detection_delay_s[:2]).all(), r.detection_delay_s
+    assert (r.detection_delay_s[:2] <= DETECTION_BOUND_S).all(), r.detection_delay_s
+    assert not r.false_alarm.any()

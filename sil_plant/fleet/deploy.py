@@ -13,12 +13,16 @@ draws and each node's own plant seed). All nodes fly together through the batche
 realistic loop (50 ms thruster lag, one tick of state delay), perfect sensors.
 
 Writes DIR/nodes.csv (node, target_x, target_y, target_z, landed_error_m, violations, rearms,
-fault, fault_thruster, fault_onset_s, fault_detected, energy_J, held), DIR/summary.json and the
-figures: landing_error_map.png (each target coloured by its landed error, circled where the node
-lost its funnel), error_cdf.png, funnel_lost.png (violations per node over the grid).
+fault, fault_thruster, fault_onset_s, fault_detected, detection_s, false_alarm, energy_J, held),
+DIR/summary.json and the figures: landing_error_map.png (each target coloured by its landed error,
+circled where the node lost its funnel), error_cdf.png, funnel_lost.png (violations per node over
+the grid).
 
-fault_detected is empty: the batched kernel has no fault detector (the vehicle's ESC health
-detector is not batched), so nothing is claimed about detection.
+fault_detected: the vehicle's own ESC health monitor (`detect.FaultWatch`: thruster_bus.health's
+HealthMonitor fed the commands and the ESC Status the node's autopilot would get) flagged the
+faulted thruster after its onset (1) or not (0; always 0 for a healthy node); detection_s: onset
+to flag; false_alarm: another thruster flagged. `--no-detect` leaves the three empty (the monitor
+judges each Status in Python: 8 per node per 50 ms).
 """
 
 from __future__ import annotations
@@ -158,9 +162,9 @@ def _figures(
     return names
 
 
-def fly_deployment(vehicles: list[VehicleSpec], duration_s: float):
+def fly_deployment(vehicles: list[VehicleSpec], duration_s: float, detect: bool = True):
     loop = LOOPS["realistic"]
-    cfg = FleetConfig(duration_s=duration_s, lag_s=loop.lag_s, delay_ticks=loop.delay_ticks)
+    cfg = FleetConfig(duration_s=duration_s, lag_s=loop.lag_s, delay_ticks=loop.delay_ticks, detect=detect)
     return FleetKernel(vehicles, cfg).run()
 
 
@@ -179,6 +183,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensors", default="perfect", choices=("perfect", "default"))
     p.add_argument("--scheduler", default=None, help="fly the batch as one task on this Dask scheduler")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--no-detect", dest="detect", action="store_false", help="skip the ESC fault detector (faster)"
+    )
     p.add_argument("--out", required=True)
 
 
@@ -214,9 +221,9 @@ def main(args: argparse.Namespace) -> int:
         from dask.distributed import Client
 
         with Client(args.scheduler) as client:
-            res = client.submit(fly_deployment, vehicles, args.duration, pure=False).result()
+            res = client.submit(fly_deployment, vehicles, args.duration, args.detect, pure=False).result()
     else:
-        res = fly_deployment(vehicles, args.duration)
+        res = fly_deployment(vehicles, args.duration, args.detect)
     wall = time.perf_counter() - t0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -228,18 +235,29 @@ def main(args: argparse.Namespace) -> int:
         w.writerow(
             [
                 "node", "target_x", "target_y", "target_z", "landed_error_m", "violations", "rearms",
-                "fault", "fault_thruster", "fault_onset_s", "fault_detected", "energy_J", "held",
+                "fault", "fault_thruster", "fault_onset_s", "fault_detected", "detection_s", "false_alarm",
+                "energy_J", "held",
             ]
         )  # fmt: skip
+        detected = res.fault_detected
         for n, (v, tgt) in enumerate(zip(vehicles, targets)):
             faulty = v.fault_kind is not FaultKind.NONE
+            if detected is None:
+                det = ["", "", ""]
+            else:
+                delay = res.detection_delay_s[n]
+                det = [
+                    int(detected[n]),
+                    f"{delay:.4f}" if math.isfinite(delay) else "",
+                    int(res.false_alarm[n]),
+                ]
             w.writerow(
                 [
                     n, f"{tgt[0]:.3f}", f"{tgt[1]:.3f}", f"{tgt[2]:.3f}", f"{landed[n]:.6g}",
                     int(violations[n]), int(res.rearms[n]),
                     v.fault_kind.name.lower() if faulty else "none",
                     v.fault_thruster + 1 if faulty else "", f"{v.fault_onset_s:.3f}" if faulty else "",
-                    "", f"{res.energy_J[n]:.1f}", int(not lost[n]),
+                    *det, f"{res.energy_J[n]:.1f}", int(not lost[n]),
                 ]
             )  # fmt: skip
     figures = _figures(out, targets, landed, lost, violations)
@@ -259,7 +277,8 @@ def main(args: argparse.Namespace) -> int:
             "max": float(landed.max()),
         },
         "energy_J_mean": float(res.energy_J.mean()),
-        "fault_detected": "not available: the batched kernel has no fault detector",
+        "fault_detected": None if detected is None else int((detected & faulty).sum()),
+        "false_alarms": None if detected is None else int(res.false_alarm.sum()),
         "figures": figures,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

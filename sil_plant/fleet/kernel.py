@@ -59,8 +59,9 @@ from sil_plant.campaign import (
 )
 from sil_plant.current import _BLOCK, CurrentConfig
 from sil_plant.fleet import compiled
+from sil_plant.fleet.detect import FaultWatch
 from sil_plant.model_error import PAPER_MODEL_ERROR, perturbed_params
-from sil_plant.thrusters import FaultKind
+from sil_plant.thrusters import FaultKind, ThrusterFault
 
 _STEP_EPS = 1e-9  # as sil_plant/plant.py
 _PI = math.pi
@@ -123,6 +124,7 @@ class FleetConfig:
     sensors: str = "perfect"
     internal_rate_hz: float = 1000.0
     record: bool = False  # keep η, η_d, u per tick (small B only: (ticks, B, 6) floats)
+    detect: bool = False  # run the vehicle's ESC health monitor over the batch (detect.FaultWatch)
 
     def run_spec(self) -> RunSpec:
         spec = RunSpec.for_label(
@@ -160,6 +162,9 @@ class FleetResult:
     saturated_ticks: np.ndarray  # (B,) ticks where the allocator could not meet the demand
     mu_hat: np.ndarray  # (B,) μ̂ at the end
     t_converged: np.ndarray  # (B,)
+    fault_detected: np.ndarray | None = None  # (B,) bool: its faulted thruster flagged after onset
+    detection_delay_s: np.ndarray | None = None  # (B,) onset to flag, NaN if not detected
+    false_alarm: np.ndarray | None = None  # (B,) another thruster flagged (or before onset)
     eta: np.ndarray | None = None  # (ticks, B, 6)
     eta_d: np.ndarray | None = None
     u: np.ndarray | None = None  # (ticks, B, 8)
@@ -462,6 +467,17 @@ class FleetKernel:
             self._rec_u = np.empty((self.n_ticks, B, 8))
         V = thr.supply_voltage_V
         self._esc = (V * thr.idle_current_A, V * thr.max_current_A)
+        self.watch: FaultWatch | None = None
+        if cfg.detect:
+            faults = [
+                None
+                if v.fault_kind is FaultKind.NONE
+                else ThrusterFault(
+                    v.fault_kind, v.fault_onset_s, v.fault_loss, v.fault_tau_s, v.fault_period_s, v.fault_duty
+                )
+                for v in vehicles
+            ]
+            self.watch = FaultWatch(thr, self.tc, faults, [v.fault_thruster for v in vehicles])
 
     # ------------------------------------------------------------------ the current
     def _ensure_normals(self, k: int) -> None:
@@ -756,6 +772,8 @@ class FleetKernel:
         self.target = np.where(c >= 0.0, c * self.max_fwd, c * self.max_rev)
         if self.tc == 0.0:
             self.response_b[:] = self.target.T
+        if self.watch is not None:
+            self.watch.tick(t, self.response_b, self.command, _STEP_EPS * dt)
         self._metrics(t, eta, eta_d, f, scaled, u)
         if i + 1 < self.n_ticks:
             self._advance_to((i + 1) * dt)
@@ -809,10 +827,17 @@ class FleetKernel:
             saturated_ticks=self.sat_ticks.copy(),
             mu_hat=self.mu_hat.copy(),
             t_converged=conv.copy(),
+            **self._detection(),
             eta=self._rec_eta,
             eta_d=self._rec_eta_d,
             u=self._rec_u,
         )
+
+    def _detection(self) -> dict:
+        if self.watch is None:
+            return {}
+        detected, delay, false_alarm = self.watch.result()
+        return {"fault_detected": detected, "detection_delay_s": delay, "false_alarm": false_alarm}
 
 
 def fly_fleet(vehicles: list[VehicleSpec], config: FleetConfig | None = None, progress=None) -> FleetResult:
