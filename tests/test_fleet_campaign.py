@@ -139,3 +139,48 @@ def test_unbatched_controller_flies_campaign_fly(tmp_path):
     (row,) = mc.read_rows(tmp_path / "runs.parquet")
     assert row["engine"] == "scalar" and row["controller"] == "ATC" and row["thruster"] == 2
     assert (campaign.case_fault, campaign.FAULTED_THRUSTER) == before
+
+
+def _toml(spec: dict) -> str:
+    def val(v):
+        return "[" + ", ".join(val(x) for x in v) + "]" if isinstance(v, list) else json.dumps(v)
+
+    return "".join(
+        f"[{table}]\n" + "".join(f"{k} = {val(v)}\n" for k, v in body.items()) + "\n"
+        for table, body in spec.items()
+    )
+
+
+@pytest.mark.slow
+def test_montecarlo_cli_on_an_existing_scheduler_equals_serial(tmp_path):
+    """`obfn-sil montecarlo SPEC --scheduler ADDRESS`: a cluster started here (two worker processes),
+    the CLI pointed at its scheduler only; the runs file equals the serial run's, and the scheduler
+    did run the campaign's chunks (its task prefixes name them)."""
+    from dask.distributed import Client, LocalCluster
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(_toml(SPEC))
+    serial, remote = tmp_path / "serial", tmp_path / "remote"
+    assert sil_main(["montecarlo", str(spec), "--workers", "0", "--no-progress", "--out", str(serial)]) == 0
+    with (
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        ) as cl,
+        Client(cl) as client,
+    ):
+        rc = sil_main(
+            [
+                "montecarlo",
+                str(spec),
+                "--scheduler",
+                cl.scheduler_address,
+                "--no-progress",
+                "--out",
+                str(remote),
+            ]
+        )
+        prefixes = client.run_on_scheduler(lambda dask_scheduler: sorted(dask_scheduler.task_prefixes))
+    assert rc == 0
+    assert any(p.startswith("obfn-mc") for p in prefixes), prefixes
+    assert _rows(remote / "runs.parquet") == _rows(serial / "runs.parquet")
+    assert (remote / "runs.parquet").read_bytes() == (serial / "runs.parquet").read_bytes()
