@@ -129,15 +129,28 @@ def test_fleet_3x3(tmp_path):
     assert sil_main(["fleet", "--grid", "2x2", "--sensors", "default", "--out", str(out)]) == 2
 
 
+def test_batched_controllers_compare_in_one_campaign(tmp_path):
+    """PPATC, ATC and PID through the kernel in one spec: a row each, all from the kernel."""
+    spec = {"campaign": {"duration_s": 0.3, "seed": 1}, "grid": {"controller": ["PPATC", "ATC", "PID"]}}
+    camp, runs = mc.parse_spec(spec)
+    mc.run_campaign(camp, runs, tmp_path, workers=0, progress=False)
+    rows = mc.read_rows(tmp_path / "runs.parquet")
+    assert sorted(r["controller"] for r in rows) == ["ATC", "PID", "PPATC"]
+    assert {r["engine"] for r in rows} == {"kernel"}
+
+
 def test_unbatched_controller_flies_campaign_fly(tmp_path):
     from sil_plant import campaign
 
     before = campaign.case_fault, campaign.FAULTED_THRUSTER
-    spec = {"campaign": {"duration_s": 0.3, "seed": 1}, "grid": {"controller": ["ATC"], "thruster": [2]}}
+    spec = {
+        "campaign": {"duration_s": 0.3, "seed": 1},
+        "grid": {"controller": ["PPATC-paper"], "thruster": [2]},
+    }
     camp, runs = mc.parse_spec(spec)
     mc.run_campaign(camp, runs, tmp_path, workers=0, progress=False)
     (row,) = mc.read_rows(tmp_path / "runs.parquet")
-    assert row["engine"] == "scalar" and row["controller"] == "ATC" and row["thruster"] == 2
+    assert row["engine"] == "scalar" and row["controller"] == "PPATC-paper" and row["thruster"] == 2
     assert (campaign.case_fault, campaign.FAULTED_THRUSTER) == before
 
 

@@ -16,9 +16,9 @@ REALISTIC = LOOPS["realistic"]
 TOL = 1e-9
 
 
-def _pair(duration_s: float):
+def _pair(duration_s: float, label: str = "PPATC"):
     spec = RunSpec.for_label(
-        "PPATC",
+        label,
         PaperCase.ABRUPT,
         duration_s=duration_s,
         lag_s=REALISTIC.lag_s,
@@ -26,7 +26,11 @@ def _pair(duration_s: float):
     )
     flight = campaign.fly(spec)
     cfg = FleetConfig(
-        duration_s=duration_s, lag_s=REALISTIC.lag_s, delay_ticks=REALISTIC.delay_ticks, record=True
+        duration_s=duration_s,
+        lag_s=REALISTIC.lag_s,
+        delay_ticks=REALISTIC.delay_ticks,
+        record=True,
+        label=label,
     )
     fleet = FleetKernel([VehicleSpec(seed=spec.seed)], cfg).run()
     return flight, fleet
@@ -38,10 +42,13 @@ def _differences(flight, fleet) -> tuple[float, float]:
     return d_eta, d_u
 
 
-def test_b1_equals_campaign_fly_short():
-    flight, fleet = _pair(2.0)
+@pytest.mark.parametrize("label", ["PPATC", "ATC", "PID"])
+def test_b1_equals_campaign_fly_short(label):
+    """Each controller of the campaign's set through the kernel, B = 1, 2 s of the realistic loop."""
+    flight, fleet = _pair(2.0, label)
     d_eta, d_u = _differences(flight, fleet)
-    assert d_eta <= TOL and d_u <= TOL, (d_eta, d_u)
+    assert d_eta <= TOL and d_u <= TOL, (label, d_eta, d_u)
+    assert np.abs(flight.record.commands).max() > 0.05  # the controller did fly the vehicle
 
 
 @pytest.mark.slow

@@ -169,11 +169,12 @@ def sparse_matvec(M, v, out) -> None:
 
 
 @_jit
-def earth_frame_force(eta, eta_dot, a, params, M, out) -> None:
+def earth_frame_force(eta, eta_dot, a, params, M, with_A, out) -> None:
     """out[:, b] ← τ = M J⁻¹ (a − A) for every vehicle b (`VehicleModel.earth_frame_terms`, the
     nominal model, no current): ν = J⁻¹ η̇, ν̇ = M⁻¹(−C(ν)ν − D(ν)ν − g(η)) from eq. (1) by
     `kernels.state_derivative` (τ = 0, no current), A = J ν̇ + J̇ν (eq. 14), J⁻¹ = diag(Rᵀ, T⁻¹).
-    eta, eta_dot, a: (6, B); params: the nominal model's `_kernel_params`; M (6, 6)."""
+    eta, eta_dot, a: (6, B); params: the nominal model's `_kernel_params`; M (6, 6); with_A False:
+    τ = M J⁻¹ a (the PID's M_η a)."""
     B = eta.shape[1]
     x = np.empty(12)
     xdot = np.empty(12)
@@ -199,20 +200,24 @@ def earth_frame_force(eta, eta_dot, a, params, M, out) -> None:
         p = phid - sth * psid
         q = cphi * thd + c_safe * sphi * psid
         r = -sphi * thd + c_safe * cphi * psid
-        for i in range(6):
-            x[i] = eta[i, b]
-        x[6], x[7], x[8], x[9], x[10], x[11] = u, v, w, p, q, r
-        state_derivative(x, zero6, zero3, params, xdot, scratch)
-        a0, a1, a2, a3, a4, a5 = xdot[6], xdot[7], xdot[8], xdot[9], xdot[10], xdot[11]
-        ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
-        ca, cb = cphi * q - sphi * r, sphi * q + cphi * r
-        phi_dot = p + tth * cb
-        y[0] = a[0, b] - (r00 * a0 + r01 * a1 + r02 * a2 + r00 * ox + r01 * oy + r02 * oz)
-        y[1] = a[1, b] - (r10 * a0 + r11 * a1 + r12 * a2 + r10 * ox + r11 * oy + r12 * oz)
-        y[2] = a[2, b] - (r20 * a0 + r21 * a1 + r22 * a2 + r20 * ox + r21 * oy + r22 * oz)
-        y[3] = a[3, b] - (a3 + t01 * a4 + t02 * a5 + phi_dot * tth * ca + ca * sec * sec * cb)
-        y[4] = a[4, b] - (cphi * a4 - sphi * a5 - phi_dot * cb)
-        y[5] = a[5, b] - (t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb)
+        if with_A:
+            for i in range(6):
+                x[i] = eta[i, b]
+            x[6], x[7], x[8], x[9], x[10], x[11] = u, v, w, p, q, r
+            state_derivative(x, zero6, zero3, params, xdot, scratch)
+            a0, a1, a2, a3, a4, a5 = xdot[6], xdot[7], xdot[8], xdot[9], xdot[10], xdot[11]
+            ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
+            ca, cb = cphi * q - sphi * r, sphi * q + cphi * r
+            phi_dot = p + tth * cb
+            y[0] = a[0, b] - (r00 * a0 + r01 * a1 + r02 * a2 + r00 * ox + r01 * oy + r02 * oz)
+            y[1] = a[1, b] - (r10 * a0 + r11 * a1 + r12 * a2 + r10 * ox + r11 * oy + r12 * oz)
+            y[2] = a[2, b] - (r20 * a0 + r21 * a1 + r22 * a2 + r20 * ox + r21 * oy + r22 * oz)
+            y[3] = a[3, b] - (a3 + t01 * a4 + t02 * a5 + phi_dot * tth * ca + ca * sec * sec * cb)
+            y[4] = a[4, b] - (cphi * a4 - sphi * a5 - phi_dot * cb)
+            y[5] = a[5, b] - (t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb)
+        else:
+            for i in range(6):
+                y[i] = a[i, b]
         z[0] = r00 * y[0] + r10 * y[1] + r20 * y[2]
         z[1] = r01 * y[0] + r11 * y[1] + r21 * y[2]
         z[2] = r02 * y[0] + r12 * y[1] + r22 * y[2]
@@ -238,9 +243,10 @@ def warm() -> None:
     B = 1
     sparse_matvec(np.eye(6), np.zeros((6, B)), np.empty((6, B)))
     params = (np.eye(12), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(4))  # VehicleModel's layout
-    earth_frame_force(
-        np.zeros((6, B)), np.zeros((6, B)), np.zeros((6, B)), params, np.eye(6), np.empty((6, B))
-    )
+    for with_A in (True, False):
+        earth_frame_force(
+            np.zeros((6, B)), np.zeros((6, B)), np.zeros((6, B)), params, np.eye(6), with_A, np.empty((6, B))
+        )
     advance(
         np.zeros((B, 12)),
         np.zeros((B, 8)),

@@ -28,9 +28,15 @@ the scalar objects themselves, so they cannot drift.
 Layout: arrays handed in and out have the vehicle axis first ((B, 6), (B, 8)); inside, states are
 component-major ((12, B)), so that each component is one contiguous vector of B floats.
 
-Only PPATC (its ZOH-safe form, with the ablations and the low-gain case of `campaign.gains_for`)
-and perfect sensors are batched; the noisy sensors and the navigation filter are not (see
-`FleetConfig.sensors`).
+Controllers: PPATC (its ZOH-safe form, with the ablations and the low-gain case of
+`campaign.gains_for`), ATC (eqs. 35-37) and the PID (autopilot/control/pid.py), each held to
+`campaign.fly` at B = 1 (tests/test_fleet_kernel.py); not PPATC-paper. Perfect sensors only; the
+noisy sensors and the navigation filter are not batched (see `FleetConfig.sensors`).
+
+Compiled parts (sil_plant/fleet/compiled.py, numba, cached): the plant (eq. 1 by
+`autopilot.vehicle.kernels.rk4_step`), M_η(a − A) with ν̇ from `kernels.state_derivative`, and the
+allocator's fixed products; each loops over the vehicles one at a time. ESC fault detection, on
+request, is the vehicle's own monitor (sil_plant/fleet/detect.py).
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ import numpy as np
 
 from autopilot.allocation import _ONE as ALLOC_ONE
 from autopilot.allocation import ThrustAllocator
-from autopilot.control import ControllerKind, PPATCGains
+from autopilot.control import ControllerKind, PIDGains, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
 from autopilot.control.rbf import RbfNetwork
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
@@ -53,6 +59,7 @@ from sil_plant.campaign import (
     INITIAL_OFFSET,
     PaperCase,
     RunSpec,
+    funnel_for,
     gains_for,
     loop_spec,
     vehicle_for,
@@ -117,7 +124,7 @@ class FleetConfig:
     loop_rate_hz: float = 400.0
     lag_s: float = 0.05
     delay_ticks: int = 1
-    label: str = "PPATC"  # PPATC, PPATC-no-robust, PPATC-no-rbf
+    label: str = "PPATC"  # PPATC, PPATC-no-robust, PPATC-no-rbf, ATC, PID, PID-matched
     case: PaperCase = PaperCase.ABRUPT  # LOW_GAIN halves λ and K2; the fault is each vehicle's
     rho_inf: float | tuple[float, ...] | None = None
     thrust_scale: float = 1.0
@@ -137,8 +144,8 @@ class FleetConfig:
             rho_inf=self.rho_inf,
             thrust_scale=self.thrust_scale,
         )
-        if spec.controller is not ControllerKind.PPATC:
-            raise ValueError(f"the batched kernel flies PPATC and its ablations, not {self.label}")
+        if spec.controller is ControllerKind.PPATC_PAPER:
+            raise ValueError(f"the batched kernel flies PPATC (and ablations), ATC and PID, not {self.label}")
         if self.sensors != "perfect":
             raise ValueError(
                 f"sensors={self.sensors!r}: the batched kernel has perfect sensors only "
@@ -295,7 +302,8 @@ class FleetKernel:
         self.vehicles = list(vehicles)
         B = self.B = len(vehicles)
         nominal: VehicleParams = vehicle_for(spec)
-        self.gains: PPATCGains = gains_for(spec)  # type: ignore[assignment]
+        self.kind = spec.controller
+        self.gains: PPATCGains | PIDGains = gains_for(spec)
         self.dt = 1.0 / spec.loop_rate_hz
         self.n_ticks = round(spec.duration_s * spec.loop_rate_hz) + 1
         self.h = 1.0 / cfg.internal_rate_hz
@@ -382,9 +390,18 @@ class FleetKernel:
         self.response_b = np.zeros((B, 8))
 
         # ---- controller constants from the scalar objects
-        g = self.gains
+        # PPATC's gains (ATC flies their adaptive part; for PID they size the unused PPATC state)
+        g = self.gains if isinstance(self.gains, PPATCGains) else PPATCGains(funnel=funnel_for(spec))
         ad = g.adaptive
         fun = g.funnel
+        self.atc_lam = np.array(ad.lam)[:, None]  # ATC: eq. (35)'s λ as given (no rule (viii) floor)
+        pid = self.gains if isinstance(self.gains, PIDGains) else PIDGains()
+        self.pid_kp_pos = np.array(pid.kp_pos)[:, None]
+        self.pid_kp_vel = np.array(pid.kp_vel)[:, None]
+        self.pid_ki_vel = np.array(pid.ki_vel)[:, None]
+        self.pid_i_max = np.array(pid.i_max)[:, None]
+        self.pid_ff = 1.0 if pid.accel_feedforward else 0.0
+        self.integrator = np.zeros((6, B))
         loop = ControlLoop(loop_spec(spec), nominal.thruster.time_constant_s)
         self.comp = loop.compensator
         self.comp._factors(self.dt) if self.comp.active else None
@@ -581,14 +598,97 @@ class FleetKernel:
         d = (self.rho0 - self.f_rho_inf) * np.exp(-self.f_k * (t - self.t0))
         return d + self.f_rho_inf, -self.f_k * d, (self.f_k * self.f_k) * d
 
-    def _control(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
-        """PPATC.update (ZOH-safe) for every vehicle: τ_c (6, B) handed to the allocator."""
-        dt = self.dt
+    def _errors(self, eta, eta_dot, eta_d, eta_d_dot) -> tuple[np.ndarray, np.ndarray]:
+        """e (wrapped, predicted over the state's age: rule (vi), `ControlLoop.predict_error`), ė."""
         e = eta - eta_d
         _wrap(e)
         e_dot = eta_dot - eta_d_dot
         if self.state_delay:
-            e += (self.state_delay * dt) * eta_dot  # rule (vi)
+            e += (self.state_delay * self.dt) * eta_dot
+        return e, e_dot
+
+    def _basis(self, e: np.ndarray, e_dot: np.ndarray) -> np.ndarray:
+        """h(x) of the RBF network for x = [e; ė] (eq. 18), (7, B)."""
+        x = np.concatenate([e, e_dot])  # (12, B)
+        arg = self._centres_dot(x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
+        return np.exp(np.minimum(arg, 0.0))
+
+    def _d_hat(self, h: np.ndarray) -> np.ndarray:
+        """D̂ = Ŵᵀ h (eq. 19), accumulated over the nodes in order."""
+        W = self.W
+        d_hat = h[0] * W[0]
+        for j in range(1, W.shape[0]):
+            d_hat += h[j] * W[j]
+        return d_hat
+
+    def _force(self, eta, eta_dot, a: np.ndarray, with_A: bool = True) -> np.ndarray:
+        """τ_c for the η̈ = a asked: M_η (a − A) (eq. 14; PID: M_η a), through the lag
+        compensator's (L2)/(L2') (rule (iv), `ControlLoop.demand`); kept as the demand."""
+        tau_w = np.empty_like(a)
+        compiled.earth_frame_force(
+            np.ascontiguousarray(eta),
+            np.ascontiguousarray(eta_dot),
+            a,
+            self.nominal_params,
+            self.M_nom,
+            with_A,
+            tau_w,
+        )
+        if self.comp.active:
+            al, be = self.comp_alpha, self.comp_beta
+            tau = ((be - al) * self.tau_del + (1.0 - be) * tau_w) / (1.0 - al)
+        else:
+            tau = tau_w
+        if not np.isfinite(tau).all():
+            bad = np.flatnonzero(~np.isfinite(tau).all(axis=0))
+            raise FloatingPointError(
+                f"{self.kind.value} produced a non-finite force for vehicle(s) {bad[:10].tolist()}"
+            )
+        self.demand[:] = tau
+        return tau
+
+    def _control_atc(self, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """ATC.update for every vehicle (eqs. 35-37)."""
+        dt = self.dt
+        e, e_dot = self._errors(eta, eta_dot, eta_d, eta_d_dot)
+        lam = self.atc_lam
+        s_e = lam * e + e_dot
+        s_norm = np.sqrt(_rowsum(s_e * s_e))
+        h = self._basis(e, e_dot)
+        mu = self.mu_hat
+        robust = (mu * mu / (mu * s_norm + self.sigma)) * s_e  # rbf.robust_term
+        a = eta_d_ddot - lam * e_dot - self._d_hat(h) - robust - self.k2 * s_e  # eq. (35)
+        tau = self._force(eta, eta_dot, a)
+        self.W *= self.rbf_decay  # eq. (36), exact over dt
+        self.W += h[:, None, :] * (self.rbf_gain * s_e[None])
+        decay = math.exp(-self.tau_mu * self.gamma * dt)  # eq. (37), rbf.adapt_bound
+        self.mu_hat = decay * mu + (1.0 - decay) / self.gamma * s_norm
+        return tau
+
+    def _control_pid(self, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """PID.update for every vehicle (autopilot/control/pid.py's cascade)."""
+        e, e_dot = self._errors(eta, eta_dot, eta_d, eta_d_dot)
+        vel_err = -(self.pid_kp_pos * e) - e_dot
+        integ = np.clip(
+            self.integrator + self.pid_ki_vel * vel_err * self.dt, -self.pid_i_max, self.pid_i_max
+        )
+        a = self.pid_ff * eta_d_ddot + self.pid_kp_vel * vel_err + integ
+        tau = self._force(eta, eta_dot, a, with_A=False)
+        self.integrator = integ
+        return tau
+
+    def _control(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """The configured controller's update for every vehicle: τ_c (6, B) for the allocator."""
+        if self.kind is ControllerKind.ATC:
+            return self._control_atc(eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot)
+        if self.kind is ControllerKind.PID:
+            return self._control_pid(eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot)
+        return self._control_ppatc(t, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot)
+
+    def _control_ppatc(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """PPATC.update (ZOH-safe) for every vehicle: τ_c (6, B) handed to the allocator."""
+        dt = self.dt
+        e, e_dot = self._errors(eta, eta_dot, eta_d, eta_d_dot)
         rho, rho_d, rho_dd = self._performance(t)
         z = e / rho
         p = z - self.fa
@@ -620,9 +720,7 @@ class FleetKernel:
         )
         s = lam * eps + eps_dot
         s_norm = np.sqrt(_rowsum(s * s))
-        x = np.concatenate([e, e_dot])  # (12, B)
-        arg = self._centres_dot(x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
-        h = np.exp(np.minimum(arg, 0.0))  # (7, B)
+        h = self._basis(e, e_dot)
         mu = self.mu_hat if self.use_robust else np.zeros(self.B)
         cap = self.kappa / (dt * r)  # rule (v)
         k2 = np.minimum(self.k2, cap) if self.limit_k2 else np.broadcast_to(self.k2, cap.shape)
@@ -635,32 +733,9 @@ class FleetKernel:
             robust = np.where(on, gain, 0.0) * s
         else:
             robust = np.zeros_like(s)
-        if self.use_rbf:
-            W = self.W
-            d_hat = h[0] * W[0]  # D̂ = Ŵᵀ h (eq. 19), accumulated over the nodes in order
-            for j in range(1, W.shape[0]):
-                d_hat += h[j] * W[j]
-        else:
-            d_hat = np.zeros_like(s)
+        d_hat = self._d_hat(h) if self.use_rbf else np.zeros_like(s)
         a = -r_inv_L - d_hat - robust - k2 * s  # eq. (20)
-        tau_w = np.empty_like(a)  # τ = M_η (a − A), M_η = M J⁻¹ (eq. 14)
-        compiled.earth_frame_force(
-            np.ascontiguousarray(eta),
-            np.ascontiguousarray(eta_dot),
-            a,
-            self.nominal_params,
-            self.M_nom,
-            tau_w,
-        )
-        if self.comp.active:  # rule (iv), (L2)/(L2')
-            al, be = self.comp_alpha, self.comp_beta
-            tau = ((be - al) * self.tau_del + (1.0 - be) * tau_w) / (1.0 - al)
-        else:
-            tau = tau_w
-        if not np.isfinite(tau).all():
-            bad = np.flatnonzero(~np.isfinite(tau).all(axis=0))
-            raise FloatingPointError(f"PPATC produced a non-finite force for vehicle(s) {bad[:10].tolist()}")
-        self.demand[:] = tau
+        tau = self._force(eta, eta_dot, a)  # τ = M_η (a − A), M_η = M J⁻¹
         s_adapt, s_adapt_norm = s, s_norm
         if self.anti_windup and self.saturated.any():  # rule (vii)
             s_adapt = np.where(self.saturated, 0.0, s)
@@ -682,6 +757,7 @@ class FleetKernel:
         self._engage(t, e, np.ones_like(e, dtype=bool))
         self.W[:] = 0.0
         self.mu_hat[:] = self.mu0
+        self.integrator[:] = 0.0
         self.tau_del[:] = 0.0
         self.demand[:] = 0.0
         self.saturated[:] = False

@@ -8,8 +8,8 @@ vehicle the same result bit for bit whatever batch it flies in, so the results d
 how runs are chunked nor on how many workers run them.
 
 Tasks are chunks of `chunk_size` consecutive runs (one kernel batch per controller in the chunk;
-PPATC and its ablations are batched, ATC, PID and PPATC-paper fly `campaign.fly` one run at a
-time). The engine is Dask distributed: an embedded `LocalCluster` (processes, one thread each,
+PPATC and its ablations, ATC and the stock PID are batched; PID-matched and PPATC-paper fly
+`campaign.fly` one run at a time). The engine is Dask distributed: an embedded `LocalCluster` (processes, one thread each,
 `--workers` of them) or the scheduler at `--scheduler ADDRESS`; a worker lost mid-run has its
 chunk redone by the scheduler. The client writes each finished chunk to DIR/chunks/NNNN.parquet
 (so workers need no shared file system) and skips chunks already there on a re-run (resume); at
@@ -64,7 +64,7 @@ from autopilot.pipeline import DOF_AXES  # x, y, z, roll, pitch, yaw: η's compo
 from sil_plant.campaign import LOOPS, PaperCase
 from sil_plant.fleet.kernel import FAULT_KINDS, FleetConfig, FleetKernel, VehicleSpec
 
-KERNEL_LABELS = ("PPATC", "PPATC-no-robust", "PPATC-no-rbf")
+KERNEL_LABELS = ("PPATC", "PPATC-no-robust", "PPATC-no-rbf", "ATC", "PID")
 GRID_KEYS = ("controller", "fault", "thruster", "onset_s", "severity", "current_seed", "model_seed")
 DEFAULTS = {"controller": "PPATC", "fault": "abrupt", "thruster": 1, "onset_s": 30.0, "severity": 0.5}
 Z95 = 1.959963984540054
