@@ -1,5 +1,6 @@
 """The batched kernel against the single-vehicle loop (issue 18): vehicle-ticks per second on one
-core and peak memory, B = 1 to 4096, perfect sensors, realistic loop (50 ms lag, 1 tick of delay).
+core, time per vehicle-tick and peak memory, B = 1, 16, 256, 1024, 4096 (the linear-scaling table),
+perfect sensors, realistic loop (50 ms lag, 1 tick of delay); and the 1000-node deployment.
 
 Each measurement runs in a fresh interpreter of its own (one process at a time, so one core):
 the single-vehicle loop is `campaign.fly` (the vehicle's `Pipeline` and the scalar `Plant`),
@@ -7,6 +8,11 @@ flown before and after the kernel runs and averaged, so both see the same machin
 kernel flies B vehicles (seeds 0..B−1, the paper's abrupt fault on T-1 at 30 s, so not within
 these short flights) for `SIM_S` of simulated time at 400 Hz. Peak RSS is the child's
 ru_maxrss (interpreter, numpy and scipy included: B = 1 gives the baseline).
+
+The 1000-node figure is `obfn-sil fleet --grid 25x40`'s batch (deploy.plan: 60 s spirals to the
+grid, 10 % faulted) stepped for `NODE_TICKS` ticks after a first one (numba's cache loaded) and
+extrapolated to the 24 001 ticks of 60 s at 400 Hz, one process: without the ESC fault detector
+and, over `DETECT_TICKS`, with it (`detect.FaultWatch`, what `fault_detected` costs).
 """
 
 from __future__ import annotations
@@ -20,7 +26,10 @@ from bench.harness import Figure
 
 TITLE = "Fleet: batched kernel vs the single-vehicle loop (issue 18)"
 SIM_S = 2.0
-SIZES = (1, 64, 256, 1024, 4096)
+SIZES = (1, 16, 256, 1024, 4096)
+NODE_TICKS = 800
+DETECT_TICKS = 200
+FULL_TICKS = 24001  # 60 s at 400 Hz
 TARGET = 100.0
 
 _SINGLE = """
@@ -40,6 +49,25 @@ from sil_plant.fleet.kernel import FleetConfig, FleetKernel, VehicleSpec
 k = FleetKernel([VehicleSpec(seed=s) for s in range({B})], FleetConfig(duration_s={sim}))
 t0 = time.perf_counter(); k.run(); wall = time.perf_counter() - t0
 print(json.dumps({{"rate": {B} * k.n_ticks / wall, "wall": wall,
+                  "rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
+"""
+
+
+_NODES = """
+import json, resource, time
+from sil_plant.campaign import LOOPS
+from sil_plant.fleet import deploy
+from sil_plant.fleet.kernel import FleetConfig, FleetKernel
+loop = LOOPS["realistic"]
+vehicles = deploy.plan(deploy.grid_targets(25, 40, 5.0, (0.0, 0.0, 0.0), 30.0), 0.0, 60.0, 0.1, 0)
+cfg = FleetConfig(duration_s=60.0, lag_s=loop.lag_s, delay_ticks=loop.delay_ticks, detect={detect})
+k = FleetKernel(vehicles, cfg)
+k.step()
+t0 = time.perf_counter(); c0 = time.process_time()
+for _ in range({ticks}):
+    k.step()
+wall = time.perf_counter() - t0; cpu = time.process_time() - c0
+print(json.dumps({{"wall_tick": wall / {ticks}, "cpu_tick": cpu / {ticks},
                   "rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
 """
 
@@ -93,6 +121,14 @@ def run() -> list[Figure]:
                 meaning="vehicle-ticks/s over the single-vehicle loop's ticks/s, one core",
             )
         )
+        figures.append(
+            Figure(
+                f"kernel B = {B} time per vehicle-tick",
+                1e6 / r["rate"],
+                "µs",
+                meaning="wall time of the flight over B x ticks: flat in B is linear scaling in time",
+            )
+        )
         per = (r["rss_kib"] - base_rss) / max(B - 1, 1)
         figures.append(
             Figure(
@@ -102,6 +138,32 @@ def run() -> list[Figure]:
                 meaning=f"whole process; {per:.3g} KiB per vehicle above B = 1"
                 if B > 1
                 else "whole process: the baseline",
+            )
+        )
+    nodes = _child(_NODES.format(detect=False, ticks=NODE_TICKS))
+    detect = _child(_NODES.format(detect=True, ticks=DETECT_TICKS))
+    load_end = _load()
+    for name, r, ticks in (("", nodes, NODE_TICKS), (" with fault detection", detect, DETECT_TICKS)):
+        projected = r["wall_tick"] * FULL_TICKS
+        figures.append(
+            Figure(
+                f"1000 nodes, 60 s at 400 Hz{name}: projected wall",
+                projected,
+                "s",
+                target="<= 90 s" if not name else "",
+                met=(projected <= 90.0) if not name else None,
+                meaning=f"{ticks} ticks of the deployment's batch measured, x {FULL_TICKS} / {ticks}; one "
+                f"process; cpu {r['cpu_tick'] * FULL_TICKS:.0f} s; loadavg {load_after} → {load_end}",
+            )
+        )
+        figures.append(
+            Figure(
+                f"1000 nodes{name}: peak RSS",
+                r["rss_kib"] / 1024.0,
+                "MiB",
+                target="<= 2048 MiB" if not name else "",
+                met=(r["rss_kib"] <= 2 * 1024 * 1024) if not name else None,
+                meaning="whole process after those ticks (metrics streamed: no histories kept)",
             )
         )
     return figures
