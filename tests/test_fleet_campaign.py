@@ -197,3 +197,20 @@ def test_montecarlo_cli_on_an_existing_scheduler_equals_serial(tmp_path):
     assert any(p.startswith("obfn-mc") for p in prefixes), prefixes
     assert _rows(remote / "runs.parquet") == _rows(serial / "runs.parquet")
     assert (remote / "runs.parquet").read_bytes() == (serial / "runs.parquet").read_bytes()
+
+
+@pytest.mark.slow
+def test_fleet_split_over_two_workers_equals_one_batch_bit_for_bit():
+    """`obfn-sil fleet --workers 2`: the nodes in two batches on a local Dask cluster (two worker
+    processes), merged: every per-node metric equals the one-process batch's bit for bit."""
+    import numpy as np
+
+    from sil_plant.fleet import deploy
+
+    targets = deploy.grid_targets(2, 3, 4.0, (0.0, 0.0, 0.0), 1.0)
+    vehicles = deploy.plan(targets, 0.0, 0.75, 0.5, 3)
+    one = deploy.fly_deployment(vehicles, 0.75, True)
+    two = deploy.fly_batches(vehicles, 0.75, True, workers=2, min_per_worker=1)
+    for name in ("outside", "rearms", "final_error", "energy_J", "mu_hat", "fault_detected", "false_alarm"):
+        assert np.array_equal(getattr(one, name), getattr(two, name)), name
+    assert np.array_equal(one.max_error_after_convergence, two.max_error_after_convergence, equal_nan=True)

@@ -1,5 +1,8 @@
 """`obfn-sil fleet --grid RxC --spacing M [--targets FILE.csv] --duration S [--fault-rate P]
-[--sensors perfect] --out DIR`: a survey deployment flown as one batch (issue 18).
+[--sensors perfect] [--workers N] [--scheduler ADDRESS] --out DIR`: a survey deployment flown
+through the batched kernel (issue 18), split into `--workers` batches of at least
+MIN_NODES_PER_WORKER nodes flown in parallel on Dask (a local cluster, or `--scheduler`'s); the
+result does not depend on the split.
 
 Targets: an R x C grid of seabed points `--spacing` metres apart, centred under the drop point
 (`--drop X,Y,Z`, NED), at `--depth` metres; or the rows (x, y, z) of a CSV with those headers.
@@ -29,8 +32,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import itertools
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -39,7 +45,7 @@ import numpy as np
 
 from autopilot.guidance.helix import Helix
 from sil_plant.campaign import LOOPS
-from sil_plant.fleet.kernel import FleetConfig, FleetKernel, VehicleSpec
+from sil_plant.fleet.kernel import FleetConfig, FleetKernel, FleetResult, VehicleSpec
 from sil_plant.thrusters import FaultKind
 
 RADIUS_M = 2.0
@@ -168,6 +174,51 @@ def fly_deployment(vehicles: list[VehicleSpec], duration_s: float, detect: bool 
     return FleetKernel(vehicles, cfg).run()
 
 
+MIN_NODES_PER_WORKER = 100  # smaller batches fly in process: a worker's start-up would cost more
+_HISTORIES = ("eta", "eta_d", "u")
+
+
+def merge_results(parts: list[FleetResult]) -> FleetResult:
+    """The batches' results as one, in order (every per-vehicle array joined on its vehicle axis;
+    histories are not kept across batches)."""
+    kw = {}
+    for f in dataclasses.fields(FleetResult):
+        vals = [getattr(p, f.name) for p in parts]
+        if f.name in ("t_end", "ticks"):
+            kw[f.name] = vals[0]
+        elif f.name in _HISTORIES or vals[0] is None:
+            kw[f.name] = None
+        else:
+            kw[f.name] = np.concatenate(vals, axis=0)
+    return FleetResult(**kw)
+
+
+def fly_batches(
+    vehicles: list[VehicleSpec],
+    duration_s: float,
+    detect: bool,
+    workers: int,
+    scheduler: str | None = None,
+    min_per_worker: int = MIN_NODES_PER_WORKER,
+) -> FleetResult:
+    """The deployment split into consecutive batches, one Dask task each (an embedded LocalCluster
+    of `workers` processes, or the cluster at `scheduler`), merged in order. Vehicles do not
+    interact and each flies bit for bit as it would alone (tests/test_fleet_kernel.py), so the
+    result is the one-batch result whatever the split. One batch without a scheduler: in process."""
+    n = max(1, min(workers, len(vehicles) // max(min_per_worker, 1)))
+    if n == 1 and scheduler is None:
+        return fly_deployment(vehicles, duration_s, detect)
+    from sil_plant.fleet.montecarlo import _client
+
+    bounds = [len(vehicles) * k // n for k in range(n + 1)]
+    with _client(n, scheduler) as client:
+        futures = [
+            client.submit(fly_deployment, vehicles[a:b], duration_s, detect, pure=False)
+            for a, b in itertools.pairwise(bounds)
+        ]
+        return merge_results(client.gather(futures))
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grid", default="10x10", help="rows x columns of targets, e.g. 10x10")
     p.add_argument("--spacing", type=float, default=5.0, help="grid spacing (m)")
@@ -181,7 +232,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--fault-rate", type=float, default=0.1, help="probability that a node has a thruster fault"
     )
     p.add_argument("--sensors", default="perfect", choices=("perfect", "default"))
-    p.add_argument("--scheduler", default=None, help="fly the batch as one task on this Dask scheduler")
+    p.add_argument(
+        "--scheduler", default=None, help="fly the batches on this Dask scheduler (tcp://host:8786)"
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help=f"batches flown in parallel by a local Dask cluster (at least {MIN_NODES_PER_WORKER} nodes each)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--no-detect", dest="detect", action="store_false", help="skip the ESC fault detector (faster)"
@@ -217,13 +276,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     vehicles = plan(targets, drop[2], args.duration, args.fault_rate, args.seed)
     t0 = time.perf_counter()
-    if args.scheduler:
-        from dask.distributed import Client
-
-        with Client(args.scheduler) as client:
-            res = client.submit(fly_deployment, vehicles, args.duration, args.detect, pure=False).result()
-    else:
-        res = fly_deployment(vehicles, args.duration, args.detect)
+    res = fly_batches(vehicles, args.duration, args.detect, args.workers, args.scheduler)
     wall = time.perf_counter() - t0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
