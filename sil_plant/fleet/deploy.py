@@ -292,18 +292,13 @@ def main(args: argparse.Namespace) -> int:
                 "energy_J", "held",
             ]
         )  # fmt: skip
-        detected = res.fault_detected
+        detected, delays, alarms = res.fault_detected, res.detection_delay_s, res.false_alarm
         for n, (v, tgt) in enumerate(zip(vehicles, targets)):
             faulty = v.fault_kind is not FaultKind.NONE
-            if detected is None:
-                det = ["", "", ""]
-            else:
-                delay = res.detection_delay_s[n]
-                det = [
-                    int(detected[n]),
-                    f"{delay:.4f}" if math.isfinite(delay) else "",
-                    int(res.false_alarm[n]),
-                ]
+            det: list[str | int] = ["", "", ""]
+            if detected is not None and delays is not None and alarms is not None:
+                delay = float(delays[n])
+                det = [int(detected[n]), f"{delay:.4f}" if math.isfinite(delay) else "", int(alarms[n])]
             w.writerow(
                 [
                     n, f"{tgt[0]:.3f}", f"{tgt[1]:.3f}", f"{tgt[2]:.3f}", f"{landed[n]:.6g}",
@@ -314,24 +309,24 @@ def main(args: argparse.Namespace) -> int:
                 ]
             )  # fmt: skip
     figures = _figures(out, targets, landed, lost, violations)
-    faulty = np.array([v.fault_kind is not FaultKind.NONE for v in vehicles])
+    faulty_nodes = np.array([v.fault_kind is not FaultKind.NONE for v in vehicles])
     summary = {
         "nodes": len(vehicles),
         "duration_s": args.duration,
         "loop": "realistic",
         "sensors": "perfect",
         "wall_s": wall,
-        "faulty_nodes": int(faulty.sum()),
+        "faulty_nodes": int(faulty_nodes.sum()),
         "held": int((~lost).sum()),
-        "held_faulty": int((~lost & faulty).sum()),
+        "held_faulty": int((~lost & faulty_nodes).sum()),
         "landed_error_m": {
             "median": float(np.median(landed)),
             "p95": float(np.percentile(landed, 95)),
             "max": float(landed.max()),
         },
         "energy_J_mean": float(res.energy_J.mean()),
-        "fault_detected": None if detected is None else int((detected & faulty).sum()),
-        "false_alarms": None if detected is None else int(res.false_alarm.sum()),
+        "fault_detected": None if detected is None else int((detected & faulty_nodes).sum()),
+        "false_alarms": None if alarms is None else int(alarms.sum()),
         "figures": figures,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

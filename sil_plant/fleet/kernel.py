@@ -383,6 +383,7 @@ class FleetKernel:
         self.xb = np.ascontiguousarray(x0.T)  # (B, 12): each vehicle's state contiguous
         self.t = 0.0
         self.tick = 0
+        self.t_plant = 0.0
 
         # ---- thrusters
         self.command = np.zeros((8, B))
@@ -518,7 +519,7 @@ class FleetKernel:
         """Plant.advance_to for every vehicle (compiled.advance: the thrusters, the faults, eq. (1)
         by `kernels.rk4_step`, the current), after making sure the current's normals suffice."""
         self._ensure_normals(int((t - self.t_plant) / self.h + _STEP_EPS) + 1)
-        self._next = compiled.advance(
+        self._next = compiled.advance(  # type: ignore[call-arg]
             self.xb,
             self.response_b,
             np.ascontiguousarray(self.target.T),
@@ -763,7 +764,7 @@ class FleetKernel:
         self.saturated[:] = False
 
     # ------------------------------------------------------------------ the allocator
-    def _allocate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _allocate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """ThrustAllocator.allocate (healthy layout) for every vehicle: thrust f (8, B), commands
         (8, B), achieved τ (6, B), and which vehicles were saturated (scaled)."""
         L, al = self.L, self.alloc
