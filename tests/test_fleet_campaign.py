@@ -122,18 +122,95 @@ def test_fleet_3x3(tmp_path):
     need = {"node", "target_x", "target_y", "target_z", "landed_error_m", "violations", "rearms", "fault"}
     assert need | {"fault_detected", "energy_J"} <= set(rows[0])
     assert {float(r["target_x"]) for r in rows} == {-4.0, 0.0, 4.0}
+    assert {r["fault_detected"] for r in rows} <= {"0", "1"}  # the vehicle's detector ran on each node
+    assert all(r["fault_detected"] == "0" for r in rows if r["fault"] == "none")
     for name in ("landing_error_map.png", "error_cdf.png", "funnel_lost.png", "summary.json"):
         assert (out / name).stat().st_size > 0
     assert sil_main(["fleet", "--grid", "2x2", "--sensors", "default", "--out", str(out)]) == 2
+
+
+def test_batched_controllers_compare_in_one_campaign(tmp_path):
+    """PPATC, ATC and PID through the kernel in one spec: a row each, all from the kernel."""
+    spec = {"campaign": {"duration_s": 0.3, "seed": 1}, "grid": {"controller": ["PPATC", "ATC", "PID"]}}
+    camp, runs = mc.parse_spec(spec)
+    mc.run_campaign(camp, runs, tmp_path, workers=0, progress=False)
+    rows = mc.read_rows(tmp_path / "runs.parquet")
+    assert sorted(r["controller"] for r in rows) == ["ATC", "PID", "PPATC"]
+    assert {r["engine"] for r in rows} == {"kernel"}
 
 
 def test_unbatched_controller_flies_campaign_fly(tmp_path):
     from sil_plant import campaign
 
     before = campaign.case_fault, campaign.FAULTED_THRUSTER
-    spec = {"campaign": {"duration_s": 0.3, "seed": 1}, "grid": {"controller": ["ATC"], "thruster": [2]}}
+    spec = {
+        "campaign": {"duration_s": 0.3, "seed": 1},
+        "grid": {"controller": ["PPATC-paper"], "thruster": [2]},
+    }
     camp, runs = mc.parse_spec(spec)
     mc.run_campaign(camp, runs, tmp_path, workers=0, progress=False)
     (row,) = mc.read_rows(tmp_path / "runs.parquet")
-    assert row["engine"] == "scalar" and row["controller"] == "ATC" and row["thruster"] == 2
+    assert row["engine"] == "scalar" and row["controller"] == "PPATC-paper" and row["thruster"] == 2
     assert (campaign.case_fault, campaign.FAULTED_THRUSTER) == before
+
+
+def _toml(spec: dict) -> str:
+    def val(v):
+        return "[" + ", ".join(val(x) for x in v) + "]" if isinstance(v, list) else json.dumps(v)
+
+    return "".join(
+        f"[{table}]\n" + "".join(f"{k} = {val(v)}\n" for k, v in body.items()) + "\n"
+        for table, body in spec.items()
+    )
+
+
+@pytest.mark.slow
+def test_montecarlo_cli_on_an_existing_scheduler_equals_serial(tmp_path):
+    """`obfn-sil montecarlo SPEC --scheduler ADDRESS`: a cluster started here (two worker processes),
+    the CLI pointed at its scheduler only; the runs file equals the serial run's, and the scheduler
+    did run the campaign's chunks (its task prefixes name them)."""
+    from dask.distributed import Client, LocalCluster
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(_toml(SPEC))
+    serial, remote = tmp_path / "serial", tmp_path / "remote"
+    assert sil_main(["montecarlo", str(spec), "--workers", "0", "--no-progress", "--out", str(serial)]) == 0
+    with (
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        ) as cl,
+        Client(cl) as client,
+    ):
+        rc = sil_main(
+            [
+                "montecarlo",
+                str(spec),
+                "--scheduler",
+                cl.scheduler_address,
+                "--no-progress",
+                "--out",
+                str(remote),
+            ]
+        )
+        prefixes = client.run_on_scheduler(lambda dask_scheduler: sorted(dask_scheduler.task_prefixes))
+    assert rc == 0
+    assert any(p.startswith("obfn-mc") for p in prefixes), prefixes
+    assert _rows(remote / "runs.parquet") == _rows(serial / "runs.parquet")
+    assert (remote / "runs.parquet").read_bytes() == (serial / "runs.parquet").read_bytes()
+
+
+@pytest.mark.slow
+def test_fleet_split_over_two_workers_equals_one_batch_bit_for_bit():
+    """`obfn-sil fleet --workers 2`: the nodes in two batches on a local Dask cluster (two worker
+    processes), merged: every per-node metric equals the one-process batch's bit for bit."""
+    import numpy as np
+
+    from sil_plant.fleet import deploy
+
+    targets = deploy.grid_targets(2, 3, 4.0, (0.0, 0.0, 0.0), 1.0)
+    vehicles = deploy.plan(targets, 0.0, 0.75, 0.5, 3)
+    one = deploy.fly_deployment(vehicles, 0.75, True)
+    two = deploy.fly_batches(vehicles, 0.75, True, workers=2, min_per_worker=1)
+    for name in ("outside", "rearms", "final_error", "energy_J", "mu_hat", "fault_detected", "false_alarm"):
+        assert np.array_equal(getattr(one, name), getattr(two, name)), name
+    assert np.array_equal(one.max_error_after_convergence, two.max_error_after_convergence, equal_nan=True)

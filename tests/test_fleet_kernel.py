@@ -16,9 +16,9 @@ REALISTIC = LOOPS["realistic"]
 TOL = 1e-9
 
 
-def _pair(duration_s: float):
+def _pair(duration_s: float, label: str = "PPATC"):
     spec = RunSpec.for_label(
-        "PPATC",
+        label,
         PaperCase.ABRUPT,
         duration_s=duration_s,
         lag_s=REALISTIC.lag_s,
@@ -26,7 +26,11 @@ def _pair(duration_s: float):
     )
     flight = campaign.fly(spec)
     cfg = FleetConfig(
-        duration_s=duration_s, lag_s=REALISTIC.lag_s, delay_ticks=REALISTIC.delay_ticks, record=True
+        duration_s=duration_s,
+        lag_s=REALISTIC.lag_s,
+        delay_ticks=REALISTIC.delay_ticks,
+        record=True,
+        label=label,
     )
     fleet = FleetKernel([VehicleSpec(seed=spec.seed)], cfg).run()
     return flight, fleet
@@ -38,10 +42,13 @@ def _differences(flight, fleet) -> tuple[float, float]:
     return d_eta, d_u
 
 
-def test_b1_equals_campaign_fly_short():
-    flight, fleet = _pair(2.0)
+@pytest.mark.parametrize("label", ["PPATC", "ATC", "PID"])
+def test_b1_equals_campaign_fly_short(label):
+    """Each controller of the campaign's set through the kernel, B = 1, 2 s of the realistic loop."""
+    flight, fleet = _pair(2.0, label)
     d_eta, d_u = _differences(flight, fleet)
-    assert d_eta <= TOL and d_u <= TOL, (d_eta, d_u)
+    assert d_eta <= TOL and d_u <= TOL, (label, d_eta, d_u)
+    assert np.abs(flight.record.commands).max() > 0.05  # the controller did fly the vehicle
 
 
 @pytest.mark.slow
@@ -94,3 +101,24 @@ def test_batched_vehicle_equals_itself_alone():
     alone.run()
     assert np.array_equal(batch.result().eta[:, 5], alone.result().eta[:, 0])
     assert np.array_equal(batch.result().u[:, 5], alone.result().u[:, 0])
+
+
+def test_fault_detection_the_vehicles_monitor_flags_a_fault_within_its_bound_and_a_healthy_node_never():
+    """`detect`: the vehicle's HealthMonitor over the batch's thrusters. T-7 losing 50 % (eq. 32) and
+    T-5 turned OFF at 3 s are flagged within the lockstep bound of tests/test_bus_health.py (trip
+    time + two Status periods + a tick) — these thrusters are commanded steadily enough on the
+    spiral to be judged; a healthy node's eight thrusters are never flagged."""
+    from tests.test_bus_health import CFG, DETECTION_BOUND_S
+
+    onset = 3.0
+    vehicles = [
+        VehicleSpec(seed=4, fault_thruster=6, fault_onset_s=onset),
+        VehicleSpec(seed=3, fault_kind=FaultKind.OFF, fault_thruster=4, fault_onset_s=onset),
+        VehicleSpec(seed=2, fault_kind=FaultKind.NONE),
+    ]
+    cfg = FleetConfig(duration_s=6.0, lag_s=REALISTIC.lag_s, delay_ticks=REALISTIC.delay_ticks, detect=True)
+    r = FleetKernel(vehicles, cfg).run()
+    assert r.fault_detected.tolist() == [True, True, False]
+    assert (CFG.trip_time_s <= r.detection_delay_s[:2]).all(), r.detection_delay_s
+    assert (r.detection_delay_s[:2] <= DETECTION_BOUND_S).all(), r.detection_delay_s
+    assert not r.false_alarm.any()

@@ -1,5 +1,8 @@
 """`obfn-sil fleet --grid RxC --spacing M [--targets FILE.csv] --duration S [--fault-rate P]
-[--sensors perfect] --out DIR`: a survey deployment flown as one batch (issue 18).
+[--sensors perfect] [--workers N] [--scheduler ADDRESS] --out DIR`: a survey deployment flown
+through the batched kernel (issue 18), split into `--workers` batches of at least
+MIN_NODES_PER_WORKER nodes flown in parallel on Dask (a local cluster, or `--scheduler`'s); the
+result does not depend on the split.
 
 Targets: an R x C grid of seabed points `--spacing` metres apart, centred under the drop point
 (`--drop X,Y,Z`, NED), at `--depth` metres; or the rows (x, y, z) of a CSV with those headers.
@@ -13,20 +16,27 @@ draws and each node's own plant seed). All nodes fly together through the batche
 realistic loop (50 ms thruster lag, one tick of state delay), perfect sensors.
 
 Writes DIR/nodes.csv (node, target_x, target_y, target_z, landed_error_m, violations, rearms,
-fault, fault_thruster, fault_onset_s, fault_detected, energy_J, held), DIR/summary.json and the
-figures: landing_error_map.png (each target coloured by its landed error, circled where the node
-lost its funnel), error_cdf.png, funnel_lost.png (violations per node over the grid).
+fault, fault_thruster, fault_onset_s, fault_detected, detection_s, false_alarm, energy_J, held),
+DIR/summary.json and the figures: landing_error_map.png (each target coloured by its landed error,
+circled where the node lost its funnel), error_cdf.png, funnel_lost.png (violations per node over
+the grid).
 
-fault_detected is empty: the batched kernel has no fault detector (the vehicle's ESC health
-detector is not batched), so nothing is claimed about detection.
+fault_detected: the vehicle's own ESC health monitor (`detect.FaultWatch`: thruster_bus.health's
+HealthMonitor fed the commands and the ESC Status the node's autopilot would get) flagged the
+faulted thruster after its onset (1) or not (0; always 0 for a healthy node); detection_s: onset
+to flag; false_alarm: another thruster flagged. `--no-detect` leaves the three empty (the monitor
+judges each Status in Python: 8 per node per 50 ms).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import itertools
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -35,7 +45,7 @@ import numpy as np
 
 from autopilot.guidance.helix import Helix
 from sil_plant.campaign import LOOPS
-from sil_plant.fleet.kernel import FleetConfig, FleetKernel, VehicleSpec
+from sil_plant.fleet.kernel import FleetConfig, FleetKernel, FleetResult, VehicleSpec
 from sil_plant.thrusters import FaultKind
 
 RADIUS_M = 2.0
@@ -158,10 +168,55 @@ def _figures(
     return names
 
 
-def fly_deployment(vehicles: list[VehicleSpec], duration_s: float):
+def fly_deployment(vehicles: list[VehicleSpec], duration_s: float, detect: bool = True):
     loop = LOOPS["realistic"]
-    cfg = FleetConfig(duration_s=duration_s, lag_s=loop.lag_s, delay_ticks=loop.delay_ticks)
+    cfg = FleetConfig(duration_s=duration_s, lag_s=loop.lag_s, delay_ticks=loop.delay_ticks, detect=detect)
     return FleetKernel(vehicles, cfg).run()
+
+
+MIN_NODES_PER_WORKER = 100  # smaller batches fly in process: a worker's start-up would cost more
+_HISTORIES = ("eta", "eta_d", "u")
+
+
+def merge_results(parts: list[FleetResult]) -> FleetResult:
+    """The batches' results as one, in order (every per-vehicle array joined on its vehicle axis;
+    histories are not kept across batches)."""
+    kw = {}
+    for f in dataclasses.fields(FleetResult):
+        vals = [getattr(p, f.name) for p in parts]
+        if f.name in ("t_end", "ticks"):
+            kw[f.name] = vals[0]
+        elif f.name in _HISTORIES or vals[0] is None:
+            kw[f.name] = None
+        else:
+            kw[f.name] = np.concatenate(vals, axis=0)
+    return FleetResult(**kw)
+
+
+def fly_batches(
+    vehicles: list[VehicleSpec],
+    duration_s: float,
+    detect: bool,
+    workers: int,
+    scheduler: str | None = None,
+    min_per_worker: int = MIN_NODES_PER_WORKER,
+) -> FleetResult:
+    """The deployment split into consecutive batches, one Dask task each (an embedded LocalCluster
+    of `workers` processes, or the cluster at `scheduler`), merged in order. Vehicles do not
+    interact and each flies bit for bit as it would alone (tests/test_fleet_kernel.py), so the
+    result is the one-batch result whatever the split. One batch without a scheduler: in process."""
+    n = max(1, min(workers, len(vehicles) // max(min_per_worker, 1)))
+    if n == 1 and scheduler is None:
+        return fly_deployment(vehicles, duration_s, detect)
+    from sil_plant.fleet.montecarlo import _client
+
+    bounds = [len(vehicles) * k // n for k in range(n + 1)]
+    with _client(n, scheduler) as client:
+        futures = [
+            client.submit(fly_deployment, vehicles[a:b], duration_s, detect, pure=False)
+            for a, b in itertools.pairwise(bounds)
+        ]
+        return merge_results(client.gather(futures))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -177,8 +232,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--fault-rate", type=float, default=0.1, help="probability that a node has a thruster fault"
     )
     p.add_argument("--sensors", default="perfect", choices=("perfect", "default"))
-    p.add_argument("--scheduler", default=None, help="fly the batch as one task on this Dask scheduler")
+    p.add_argument(
+        "--scheduler", default=None, help="fly the batches on this Dask scheduler (tcp://host:8786)"
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help=f"batches flown in parallel by a local Dask cluster (at least {MIN_NODES_PER_WORKER} nodes each)",
+    )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--no-detect", dest="detect", action="store_false", help="skip the ESC fault detector (faster)"
+    )
     p.add_argument("--out", required=True)
 
 
@@ -210,13 +276,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     vehicles = plan(targets, drop[2], args.duration, args.fault_rate, args.seed)
     t0 = time.perf_counter()
-    if args.scheduler:
-        from dask.distributed import Client
-
-        with Client(args.scheduler) as client:
-            res = client.submit(fly_deployment, vehicles, args.duration, pure=False).result()
-    else:
-        res = fly_deployment(vehicles, args.duration)
+    res = fly_batches(vehicles, args.duration, args.detect, args.workers, args.scheduler)
     wall = time.perf_counter() - t0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -228,38 +288,45 @@ def main(args: argparse.Namespace) -> int:
         w.writerow(
             [
                 "node", "target_x", "target_y", "target_z", "landed_error_m", "violations", "rearms",
-                "fault", "fault_thruster", "fault_onset_s", "fault_detected", "energy_J", "held",
+                "fault", "fault_thruster", "fault_onset_s", "fault_detected", "detection_s", "false_alarm",
+                "energy_J", "held",
             ]
         )  # fmt: skip
+        detected, delays, alarms = res.fault_detected, res.detection_delay_s, res.false_alarm
         for n, (v, tgt) in enumerate(zip(vehicles, targets)):
             faulty = v.fault_kind is not FaultKind.NONE
+            det: list[str | int] = ["", "", ""]
+            if detected is not None and delays is not None and alarms is not None:
+                delay = float(delays[n])
+                det = [int(detected[n]), f"{delay:.4f}" if math.isfinite(delay) else "", int(alarms[n])]
             w.writerow(
                 [
                     n, f"{tgt[0]:.3f}", f"{tgt[1]:.3f}", f"{tgt[2]:.3f}", f"{landed[n]:.6g}",
                     int(violations[n]), int(res.rearms[n]),
                     v.fault_kind.name.lower() if faulty else "none",
                     v.fault_thruster + 1 if faulty else "", f"{v.fault_onset_s:.3f}" if faulty else "",
-                    "", f"{res.energy_J[n]:.1f}", int(not lost[n]),
+                    *det, f"{res.energy_J[n]:.1f}", int(not lost[n]),
                 ]
             )  # fmt: skip
     figures = _figures(out, targets, landed, lost, violations)
-    faulty = np.array([v.fault_kind is not FaultKind.NONE for v in vehicles])
+    faulty_nodes = np.array([v.fault_kind is not FaultKind.NONE for v in vehicles])
     summary = {
         "nodes": len(vehicles),
         "duration_s": args.duration,
         "loop": "realistic",
         "sensors": "perfect",
         "wall_s": wall,
-        "faulty_nodes": int(faulty.sum()),
+        "faulty_nodes": int(faulty_nodes.sum()),
         "held": int((~lost).sum()),
-        "held_faulty": int((~lost & faulty).sum()),
+        "held_faulty": int((~lost & faulty_nodes).sum()),
         "landed_error_m": {
             "median": float(np.median(landed)),
             "p95": float(np.percentile(landed, 95)),
             "max": float(landed.max()),
         },
         "energy_J_mean": float(res.energy_J.mean()),
-        "fault_detected": "not available: the batched kernel has no fault detector",
+        "fault_detected": None if detected is None else int((detected & faulty_nodes).sum()),
+        "false_alarms": None if alarms is None else int(alarms.sum()),
         "figures": figures,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

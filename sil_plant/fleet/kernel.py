@@ -28,9 +28,15 @@ the scalar objects themselves, so they cannot drift.
 Layout: arrays handed in and out have the vehicle axis first ((B, 6), (B, 8)); inside, states are
 component-major ((12, B)), so that each component is one contiguous vector of B floats.
 
-Only PPATC (its ZOH-safe form, with the ablations and the low-gain case of `campaign.gains_for`)
-and perfect sensors are batched; the noisy sensors and the navigation filter are not (see
-`FleetConfig.sensors`).
+Controllers: PPATC (its ZOH-safe form, with the ablations and the low-gain case of
+`campaign.gains_for`), ATC (eqs. 35-37) and the PID (autopilot/control/pid.py), each held to
+`campaign.fly` at B = 1 (tests/test_fleet_kernel.py); not PPATC-paper. Perfect sensors only; the
+noisy sensors and the navigation filter are not batched (see `FleetConfig.sensors`).
+
+Compiled parts (sil_plant/fleet/compiled.py, numba, cached): the plant (eq. 1 by
+`autopilot.vehicle.kernels.rk4_step`), M_η(a − A) with ν̇ from `kernels.state_derivative`, and the
+allocator's fixed products; each loops over the vehicles one at a time. ESC fault detection, on
+request, is the vehicle's own monitor (sil_plant/fleet/detect.py).
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ import numpy as np
 
 from autopilot.allocation import _ONE as ALLOC_ONE
 from autopilot.allocation import ThrustAllocator
-from autopilot.control import ControllerKind, PPATCGains
+from autopilot.control import ControllerKind, PIDGains, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
 from autopilot.control.rbf import RbfNetwork
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
@@ -53,13 +59,16 @@ from sil_plant.campaign import (
     INITIAL_OFFSET,
     PaperCase,
     RunSpec,
+    funnel_for,
     gains_for,
     loop_spec,
     vehicle_for,
 )
 from sil_plant.current import _BLOCK, CurrentConfig
+from sil_plant.fleet import compiled
+from sil_plant.fleet.detect import FaultWatch
 from sil_plant.model_error import PAPER_MODEL_ERROR, perturbed_params
-from sil_plant.thrusters import FaultKind
+from sil_plant.thrusters import FaultKind, ThrusterFault
 
 _STEP_EPS = 1e-9  # as sil_plant/plant.py
 _PI = math.pi
@@ -115,13 +124,14 @@ class FleetConfig:
     loop_rate_hz: float = 400.0
     lag_s: float = 0.05
     delay_ticks: int = 1
-    label: str = "PPATC"  # PPATC, PPATC-no-robust, PPATC-no-rbf
+    label: str = "PPATC"  # PPATC, PPATC-no-robust, PPATC-no-rbf, ATC, PID, PID-matched
     case: PaperCase = PaperCase.ABRUPT  # LOW_GAIN halves λ and K2; the fault is each vehicle's
     rho_inf: float | tuple[float, ...] | None = None
     thrust_scale: float = 1.0
     sensors: str = "perfect"
     internal_rate_hz: float = 1000.0
     record: bool = False  # keep η, η_d, u per tick (small B only: (ticks, B, 6) floats)
+    detect: bool = False  # run the vehicle's ESC health monitor over the batch (detect.FaultWatch)
 
     def run_spec(self) -> RunSpec:
         spec = RunSpec.for_label(
@@ -134,8 +144,8 @@ class FleetConfig:
             rho_inf=self.rho_inf,
             thrust_scale=self.thrust_scale,
         )
-        if spec.controller is not ControllerKind.PPATC:
-            raise ValueError(f"the batched kernel flies PPATC and its ablations, not {self.label}")
+        if spec.controller is ControllerKind.PPATC_PAPER:
+            raise ValueError(f"the batched kernel flies PPATC (and ablations), ATC and PID, not {self.label}")
         if self.sensors != "perfect":
             raise ValueError(
                 f"sensors={self.sensors!r}: the batched kernel has perfect sensors only "
@@ -159,6 +169,9 @@ class FleetResult:
     saturated_ticks: np.ndarray  # (B,) ticks where the allocator could not meet the demand
     mu_hat: np.ndarray  # (B,) μ̂ at the end
     t_converged: np.ndarray  # (B,)
+    fault_detected: np.ndarray | None = None  # (B,) bool: its faulted thruster flagged after onset
+    detection_delay_s: np.ndarray | None = None  # (B,) onset to flag, NaN if not detected
+    false_alarm: np.ndarray | None = None  # (B,) another thruster flagged (or before onset)
     eta: np.ndarray | None = None  # (ticks, B, 6)
     eta_d: np.ndarray | None = None
     u: np.ndarray | None = None  # (ticks, B, 8)
@@ -197,27 +210,19 @@ def _matvec(M: np.ndarray, v: np.ndarray, out: np.ndarray | None = None) -> np.n
 
 
 class _Sparse:
-    """y = M v for a fixed M, shared (n, m) or per vehicle (n, m, B), row by row over the entries
-    that are non-zero (for some vehicle), in column order: the same sums as the dense product
-    accumulated over j in order (a zero term adds nothing), at the cost of the non-zeros only."""
+    """y = M v for a fixed M (n, m) shared by the vehicles, v (m, B): `compiled.sparse_matvec`
+    (each row over its non-zero entries in column order, vehicle by vehicle)."""
 
     def __init__(self, M: np.ndarray) -> None:
-        self.M = M
-        nz = M != 0.0 if M.ndim == 2 else (M != 0.0).any(axis=2)
-        self.rows = [(i, [int(j) for j in np.flatnonzero(nz[i])]) for i in range(M.shape[0])]
+        self.M = np.ascontiguousarray(M, dtype=float)
         self.n = M.shape[0]
 
     def __call__(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        M = self.M
-        y = np.empty((self.n,) + v.shape[1:]) if out is None else out
-        for i, cols in self.rows:
-            if not cols:
-                y[i] = 0.0
-                continue
-            row = y[i]
-            np.multiply(M[i, cols[0]], v[cols[0]], out=row)
-            for j in cols[1:]:
-                row += M[i, j] * v[j]
+        v = np.ascontiguousarray(v, dtype=float)
+        y = np.empty((self.n,) + v.shape[1:]) if out is None or not out.flags.c_contiguous else out
+        compiled.sparse_matvec(self.M, v, y)
+        if out is not None and y is not out:
+            out[...] = y
         return y
 
 
@@ -228,74 +233,6 @@ def _rowsum(a: np.ndarray) -> np.ndarray:
     for i in range(1, a.shape[0]):
         acc += a[i]
     return acc
-
-
-def _coriolis(pa: np.ndarray, nu: tuple) -> tuple:
-    """C(ν)ν of Fossen eq. 3.46 from [a; b] = M ν (autopilot.vehicle.model._coriolis_terms)."""
-    a0, a1, a2, b0, b1, b2 = pa
-    u, v, w, p, q, r = nu
-    return (
-        q * a2 - r * a1,
-        r * a0 - p * a2,
-        p * a1 - q * a0,
-        v * a2 - w * a1 + q * b2 - r * b1,
-        w * a0 - u * a2 + r * b0 - p * b2,
-        u * a1 - v * a0 + p * b1 - q * b0,
-    )
-
-
-class _Dynamics:
-    """Eq. (1) for a parameter set per vehicle (truth) or one shared (nominal): the batched
-    `VehicleModel._acceleration` (same operations, same order)."""
-
-    def __init__(self, models: list[VehicleModel], shared: bool) -> None:
-        def stack(get) -> np.ndarray:
-            if shared:
-                return np.asarray(get(models[0]), dtype=float)
-            return np.stack([np.asarray(get(m), dtype=float) for m in models], axis=-1)
-
-        self.M_RB = stack(lambda m: m.M_RB)  # (6, 6[, B])
-        self.M_A = stack(lambda m: m.M_A)
-        self.M = stack(lambda m: m.M)
-        self.M_inv = stack(lambda m: m.M_inv)
-        self.d_lin = stack(lambda m: m._d_lin)  # (6[, B])
-        self.d_quad = stack(lambda m: m._d_quad)
-        g = stack(lambda m: m._g_coeffs)
-        self.g = tuple(g[i] for i in range(4))
-        self.dl = tuple(self.d_lin[i] for i in range(6))
-        self.dq = tuple(self.d_quad[i] for i in range(6))
-        # M_A is diagonal (Table 1): its product is exact per entry
-        self.m_a = tuple(self.M_A[i, i] for i in range(6))
-        self.mv_rb = _Sparse(self.M_RB)
-        self.mv_inv = _Sparse(self.M_inv)
-        self.mv_m = _Sparse(self.M)
-
-    def acceleration(
-        self, cphi, sphi, cth, sth, nu: tuple, nu_r: tuple, tau, nu_arr=None, out=None
-    ) -> np.ndarray:
-        """ν̇ = M⁻¹(τ − C_RB(ν)ν − C_A(ν_r)ν_r − D(ν_r)ν_r − g(η)) (paper eq. 1); tau (6, B) or None.
-        nu_arr: ν as one (6, B) array if the caller has it; out: where to write ν̇."""
-        pm_rb = self.mv_rb(np.stack(nu) if nu_arr is None else nu_arr)
-        pm_a = tuple(ma * vr for ma, vr in zip(self.m_a, nu_r))
-        crb = _coriolis(tuple(pm_rb), nu)
-        ca = _coriolis(pm_a, nu_r)
-        wb, xw, yw, zw = self.g
-        g = (
-            wb * sth,
-            -wb * cth * sphi,
-            -wb * cth * cphi,
-            -yw * cth * cphi + zw * cth * sphi,
-            zw * sth + xw * cth * cphi,
-            -xw * cth * sphi - yw * sth,
-        )
-        lost = np.empty((6,) + np.shape(nu_r[0]))
-        for i, (c1, c2, dl, dq, vr, gi) in enumerate(zip(crb, ca, self.dl, self.dq, nu_r, g)):
-            lost[i] = c1 + c2 + (dl + dq * np.abs(vr)) * vr + gi
-        if tau is None:
-            np.negative(lost, out=lost)
-        else:
-            np.subtract(tau, lost, out=lost)
-        return self.mv_inv(lost, out=out)
 
 
 def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
@@ -365,7 +302,8 @@ class FleetKernel:
         self.vehicles = list(vehicles)
         B = self.B = len(vehicles)
         nominal: VehicleParams = vehicle_for(spec)
-        self.gains: PPATCGains = gains_for(spec)  # type: ignore[assignment]
+        self.kind = spec.controller
+        self.gains: PPATCGains | PIDGains = gains_for(spec)
         self.dt = 1.0 / spec.loop_rate_hz
         self.n_ticks = round(spec.duration_s * spec.loop_rate_hz) + 1
         self.h = 1.0 / cfg.internal_rate_hz
@@ -379,9 +317,11 @@ class FleetKernel:
             params = perturbed_params(nominal, v.model_error, np.random.default_rng(ss_model))
             truth_models.append(VehicleModel(params))
             self._rngs.append(np.random.default_rng(ss_current))
-        self.truth = _Dynamics(truth_models, shared=False)
-        self.B0 = truth_models[0].B0  # geometry is not perturbed
-        self.mv_B0 = _Sparse(self.B0)
+        # what compiled.advance reads: each vehicle's own `VehicleModel._kernel_params`, stacked
+        self.truth_params = tuple(
+            np.ascontiguousarray(np.stack([m._kernel_params[j] for m in truth_models])) for j in range(5)
+        )
+        self.B0 = np.ascontiguousarray(truth_models[0].B0, dtype=float)  # geometry is not perturbed
         thr = nominal.thruster
         self.max_fwd, self.max_rev = float(thr.max_forward_N), float(thr.max_reverse_N)
         self.spec_thr = thr
@@ -389,22 +329,33 @@ class FleetKernel:
         cur = CurrentConfig()
         self.current_cfg = cur
         d = np.asarray(cur.direction_ned, dtype=float)
-        self.cur_dir = d / np.linalg.norm(d)
-        self._normals = np.empty((B, _BLOCK))
-        self._next = _BLOCK
+        cur_dir = d / np.linalg.norm(d)
+        self._cur = np.array([*cur_dir, float(cur.enabled), cur.mu_per_s, cur.stationary_mean_m_s])
+        self._cur2 = np.array([cur.noise_variance, cur.bound_m_s])
+        self._normals = np.empty((B, 0))
+        self._next = 0
+        self._ensure_normals(1)
         sd = math.sqrt(cur.stationary_variance)
-        self.speed = np.array([self._clamp_scalar(cur.stationary_mean_m_s + sd * z) for z in self._draw()])
-        self._cur_h = -1.0
+        z0 = self._normals[:, self._next]
+        self._next += 1
+        self.speed = np.array([self._clamp_scalar(cur.stationary_mean_m_s + sd * z) for z in z0])
 
         # ---- faults: one per vehicle
-        self.f_kind = np.array([int(v.fault_kind) for v in vehicles])
-        self.f_idx = np.array([int(v.fault_thruster) for v in vehicles])
-        self.f_onset = np.array([float(v.fault_onset_s) for v in vehicles])
-        self.f_loss = np.array([float(v.fault_loss) for v in vehicles])
-        self.f_tau = np.array([float(v.fault_tau_s) for v in vehicles])
-        self.f_period = np.array([float(v.fault_period_s) for v in vehicles])
-        self.f_duty = np.array([float(v.fault_duty) for v in vehicles])
-        self._cols = np.arange(B)
+        self.f_idx = np.array([int(v.fault_thruster) for v in vehicles], dtype=np.int64)
+        self.faults = np.array(  # (B, 6) as compiled.advance reads them
+            [
+                [
+                    int(v.fault_kind),
+                    v.fault_onset_s,
+                    v.fault_loss,
+                    v.fault_tau_s,
+                    v.fault_period_s,
+                    v.fault_duty,
+                ]
+                for v in vehicles
+            ],
+            dtype=float,
+        )
 
         # ---- references: helix parameters per vehicle
         hx = [v.helix for v in vehicles]
@@ -429,22 +380,29 @@ class FleetKernel:
             x0[6:, b] = np.linalg.solve(kinematics(eta0), ref0.eta_d_dot)
             e0[:, b] = eta0 - ref0.eta_d
         _wrap(e0)
-        self.x = x0
+        self.xb = np.ascontiguousarray(x0.T)  # (B, 12): each vehicle's state contiguous
         self.t = 0.0
         self.tick = 0
+        self.t_plant = 0.0
 
         # ---- thrusters
         self.command = np.zeros((8, B))
         self.target = np.zeros((8, B))
-        self.response = np.zeros((8, B))
-        self._thr_h = -1.0
-        self._alpha_thr = 0.0
-        self._mean_gain = 0.0
+        self.response_b = np.zeros((B, 8))
 
         # ---- controller constants from the scalar objects
-        g = self.gains
+        # PPATC's gains (ATC flies their adaptive part; for PID they size the unused PPATC state)
+        g = self.gains if isinstance(self.gains, PPATCGains) else PPATCGains(funnel=funnel_for(spec))
         ad = g.adaptive
         fun = g.funnel
+        self.atc_lam = np.array(ad.lam)[:, None]  # ATC: eq. (35)'s λ as given (no rule (viii) floor)
+        pid = self.gains if isinstance(self.gains, PIDGains) else PIDGains()
+        self.pid_kp_pos = np.array(pid.kp_pos)[:, None]
+        self.pid_kp_vel = np.array(pid.kp_vel)[:, None]
+        self.pid_ki_vel = np.array(pid.ki_vel)[:, None]
+        self.pid_i_max = np.array(pid.i_max)[:, None]
+        self.pid_ff = 1.0 if pid.accel_feedforward else 0.0
+        self.integrator = np.zeros((6, B))
         loop = ControlLoop(loop_spec(spec), nominal.thruster.time_constant_s)
         self.comp = loop.compensator
         self.comp._factors(self.dt) if self.comp.active else None
@@ -477,7 +435,9 @@ class FleetKernel:
         self.tau_del = np.zeros((6, B))
         self.demand = np.zeros((6, B))
         self.saturated = np.zeros((6, B), dtype=bool)
-        self.nominal = _Dynamics([VehicleModel(nominal)], shared=True)
+        nominal_model = VehicleModel(nominal)
+        self.nominal_params = nominal_model._kernel_params
+        self.M_nom = np.ascontiguousarray(nominal_model.M, dtype=float)
         # the controller's funnel (per vehicle and DOF), the declared one (the yardstick's)
         self.f_rho_inf = np.array(fun.rho_inf)[:, None]
         self.f_k = np.array(fun.k)[:, None]
@@ -525,133 +485,62 @@ class FleetKernel:
             self._rec_u = np.empty((self.n_ticks, B, 8))
         V = thr.supply_voltage_V
         self._esc = (V * thr.idle_current_A, V * thr.max_current_A)
+        self.watch: FaultWatch | None = None
+        if cfg.detect:
+            faults = [
+                None
+                if v.fault_kind is FaultKind.NONE
+                else ThrusterFault(
+                    v.fault_kind, v.fault_onset_s, v.fault_loss, v.fault_tau_s, v.fault_period_s, v.fault_duty
+                )
+                for v in vehicles
+            ]
+            self.watch = FaultWatch(thr, self.tc, faults, [v.fault_thruster for v in vehicles])
 
     # ------------------------------------------------------------------ the current
-    def _draw(self) -> np.ndarray:
-        if self._next == _BLOCK:
-            for b, rng in enumerate(self._rngs):
-                rng.standard_normal(out=self._normals[b])
-            self._next = 0
-        z = self._normals[:, self._next]
-        self._next += 1
-        return z
+    def _ensure_normals(self, k: int) -> None:
+        """At least k unread normals per vehicle: when short, the unread ones are kept and a block
+        of `_BLOCK` more drawn from each vehicle's generator (its stream in order, as
+        `CurrentModel._normal` reads it)."""
+        have = self._normals.shape[1] - self._next
+        if have >= k:
+            return
+        fresh = np.empty((self.B, have + _BLOCK * (1 + k // _BLOCK)))
+        fresh[:, :have] = self._normals[:, self._next :]
+        for b, rng in enumerate(self._rngs):
+            rng.standard_normal(out=fresh[b, have:])
+        self._normals, self._next = fresh, 0
 
     def _clamp_scalar(self, v: float) -> float:
         bnd = self.current_cfg.bound_m_s
         return -bnd if v < -bnd else (bnd if v > bnd else v)
 
-    def _current_step(self, dt: float) -> None:
-        c = self.current_cfg
-        if not c.enabled:
-            return
-        if dt != self._cur_h:
-            self._cur_h = dt
-            self._cur_a = math.exp(-c.mu_per_s * dt)
-            self._cur_drift = (1.0 - self._cur_a) * c.stationary_mean_m_s
-            self._cur_sigma = math.sqrt(
-                c.noise_variance * (1.0 - self._cur_a * self._cur_a) / (2.0 * c.mu_per_s)
-            )
-        v = self._cur_a * self.speed + self._cur_drift + self._cur_sigma * self._draw()
-        np.clip(v, -c.bound_m_s, c.bound_m_s, out=self.speed)
-
-    # ------------------------------------------------------------------ faults
-    def _loss_at(self, t: float) -> np.ndarray:
-        """k(t) per vehicle for its faulted thruster (ThrusterFault.loss_at, batched)."""
-        kind = self.f_kind
-        on = t >= self.f_onset
-        k = np.zeros(self.B)
-        if not on.any():
-            return k
-        k = np.where(on & (kind == FaultKind.ABRUPT), self.f_loss, k)
-        inc = on & (kind == FaultKind.INCIPIENT)
-        if inc.any():
-            k[inc] = self.f_loss[inc] * (1.0 - np.exp(-(t - self.f_onset[inc]) / self.f_tau[inc]))
-        k = np.where(on & (kind == FaultKind.OFF), 1.0, k)
-        itm = on & (kind == FaultKind.INTERMITTENT)
-        if itm.any():
-            phase = np.fmod(t - self.f_onset[itm], self.f_period[itm])
-            k[itm] = np.where(phase < self.f_duty[itm] * self.f_period[itm], 1.0, 0.0)
-        return k
-
-    # ------------------------------------------------------------------ the plant
-    def _thrusters_step(self, dt: float, t: float) -> np.ndarray:
-        """ThrusterBank.step for every vehicle: the delivered thrust averaged over the step (8, B)."""
-        if dt != self._thr_h:
-            self._thr_h = dt
-            tc = self.tc
-            self._alpha_thr = math.exp(-dt / tc) if tc > 0 else 0.0
-            self._mean_gain = tc / dt * (1.0 - self._alpha_thr) if tc > 0 else 0.0
-        if self.tc > 0:
-            decay = self.response - self.target
-            mean = decay * self._mean_gain
-            mean += self.target
-            decay *= self._alpha_thr
-            np.add(self.target, decay, out=self.response)
-        else:
-            self.response[:] = self.target
-            mean = self.target.copy()
-        k = self._loss_at(t + 0.5 * dt)
-        hit = k != 0.0
-        if hit.any():
-            cols = self._cols[hit]
-            rows = self.f_idx[hit]
-            mean[rows, cols] *= 1.0 - k[hit]
-        else:
-            # the scalar bank multiplies by 1 − 0 = 1 too once a fault is scheduled: exact
-            pass
-        return mean
-
-    def _derivative(self, x: np.ndarray, tau: np.ndarray, cur: tuple) -> np.ndarray:
-        """ẋ = [J(η)ν; ν̇] with the current (VehicleModel.state_derivative, batched)."""
-        (cphi, sphi, cth, sth), R, eta_dot = _kinematics(x)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
-        u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
-        nu = (u, v, w, p, q, r)
-        cx, cy, cz = cur
-        nu_r = (
-            u - (r00 * cx + r10 * cy + r20 * cz),
-            v - (r01 * cx + r11 * cy + r21 * cz),
-            w - (r02 * cx + r12 * cy + r22 * cz),
-            p,
-            q,
-            r,
-        )
-        out = np.empty_like(x)
-        for i in range(6):
-            out[i] = eta_dot[i]
-        self.truth.acceleration(cphi, sphi, cth, sth, nu, nu_r, tau, nu_arr=x[6:], out=out[6:])
-        return out
-
-    def _rk4(self, h: float) -> None:
-        thrust = self._thrusters_step(h, self.t_plant)
-        tau = self.mv_B0(thrust)
-        cur = tuple(d * self.speed for d in self.cur_dir) if self.current_cfg.enabled else (0.0, 0.0, 0.0)
-        f, x = self._derivative, self.x
-        k1 = f(x, tau, cur)
-        k2 = f(x + (0.5 * h) * k1, tau, cur)
-        k3 = f(x + (0.5 * h) * k2, tau, cur)
-        k4 = f(x + h * k3, tau, cur)
-        k2 += k3
-        k2 *= 2.0
-        k1 += k4
-        k1 += k2
-        k1 *= h / 6.0
-        x += k1
-        self._current_step(h)
-
     def _advance_to(self, t: float) -> None:
-        """Plant.advance_to: whole internal steps, then one shorter step to reach t exactly."""
-        h, t0 = self.h, self.t_plant
-        n = int((t - t0) / h + _STEP_EPS)
-        for k in range(1, n + 1):
-            self._rk4(h)
-            self.t_plant = t0 + k * h
-        rest = t - self.t_plant
-        if rest > _STEP_EPS * h:
-            self._rk4(rest)
+        """Plant.advance_to for every vehicle (compiled.advance: the thrusters, the faults, eq. (1)
+        by `kernels.rk4_step`, the current), after making sure the current's normals suffice."""
+        self._ensure_normals(int((t - self.t_plant) / self.h + _STEP_EPS) + 1)
+        self._next = compiled.advance(  # type: ignore[call-arg]
+            self.xb,
+            self.response_b,
+            np.ascontiguousarray(self.target.T),
+            self.faults,
+            self.f_idx,
+            self.speed,
+            self._normals,
+            self._next,
+            self._cur,
+            self._cur2,
+            self.B0,
+            *self.truth_params,
+            self.t_plant,
+            t,
+            self.h,
+            self.tc,
+            _STEP_EPS,
+        )
         self.t_plant = t
-        if not np.isfinite(self.x).all():
-            bad = np.flatnonzero(~np.isfinite(self.x).all(axis=0))
+        if not np.isfinite(self.xb).all():
+            bad = np.flatnonzero(~np.isfinite(self.xb).all(axis=1))
             raise FloatingPointError(f"plant state of vehicle(s) {bad[:10].tolist()} non-finite by t = {t} s")
 
     # ------------------------------------------------------------------ the reference
@@ -710,60 +599,97 @@ class FleetKernel:
         d = (self.rho0 - self.f_rho_inf) * np.exp(-self.f_k * (t - self.t0))
         return d + self.f_rho_inf, -self.f_k * d, (self.f_k * self.f_k) * d
 
-    def _earth_frame_terms(self, eta: np.ndarray, eta_dot: np.ndarray):
-        """VehicleModel.earth_frame_terms (nominal, no current) batched: A (6, B), M_η (6, 6, B)."""
-        phi, theta, psi = eta[3], eta[4], eta[5]
-        cphi, sphi = np.cos(phi), np.sin(phi)
-        cth, sth = np.cos(theta), np.sin(theta)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(
-            cphi, sphi, cth, sth, np.cos(psi), np.sin(psi)
-        )
-        t01, t02, t21, t22, sec = _euler_rate(cphi, sphi, cth, sth)
-        tth, c_safe = sth * sec, 1.0 / sec
-        xd, yd, zd, phid, thd, psid = eta_dot
-        u = r00 * xd + r10 * yd + r20 * zd
-        v = r01 * xd + r11 * yd + r21 * zd
-        w = r02 * xd + r12 * yd + r22 * zd
-        p = phid - sth * psid
-        q = cphi * thd + c_safe * sphi * psid
-        r = -sphi * thd + c_safe * cphi * psid
-        nu = (u, v, w, p, q, r)
-        a0, a1, a2, a3, a4, a5 = self.nominal.acceleration(cphi, sphi, cth, sth, nu, nu, None)
-        ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
-        ca, cb = cphi * q - sphi * r, sphi * q + cphi * r
-        phi_dot = p + tth * cb
-        A = np.stack(
-            [
-                r00 * a0 + r01 * a1 + r02 * a2 + r00 * ox + r01 * oy + r02 * oz,
-                r10 * a0 + r11 * a1 + r12 * a2 + r10 * ox + r11 * oy + r12 * oz,
-                r20 * a0 + r21 * a1 + r22 * a2 + r20 * ox + r21 * oy + r22 * oz,
-                a3 + t01 * a4 + t02 * a5 + phi_dot * tth * ca + ca * sec * sec * cb,
-                cphi * a4 - sphi * a5 - phi_dot * cb,
-                t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb,
-            ]
-        )
-
-        def J_inv(y: np.ndarray) -> np.ndarray:
-            """J⁻¹ y with J⁻¹ = diag(Rᵀ, T⁻¹), T⁻¹ = [[1, 0, −sθ], [0, cφ, cθ sφ], [0, −sφ, cθ cφ]]."""
-            z = np.empty_like(y)
-            z[0] = r00 * y[0] + r10 * y[1] + r20 * y[2]
-            z[1] = r01 * y[0] + r11 * y[1] + r21 * y[2]
-            z[2] = r02 * y[0] + r12 * y[1] + r22 * y[2]
-            z[3] = y[3] + (-sth) * y[5]
-            z[4] = cphi * y[4] + (c_safe * sphi) * y[5]
-            z[5] = (-sphi) * y[4] + (c_safe * cphi) * y[5]
-            return z
-
-        return A, J_inv
-
-    def _control(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
-        """PPATC.update (ZOH-safe) for every vehicle: τ_c (6, B) handed to the allocator."""
-        dt = self.dt
+    def _errors(self, eta, eta_dot, eta_d, eta_d_dot) -> tuple[np.ndarray, np.ndarray]:
+        """e (wrapped, predicted over the state's age: rule (vi), `ControlLoop.predict_error`), ė."""
         e = eta - eta_d
         _wrap(e)
         e_dot = eta_dot - eta_d_dot
         if self.state_delay:
-            e += (self.state_delay * dt) * eta_dot  # rule (vi)
+            e += (self.state_delay * self.dt) * eta_dot
+        return e, e_dot
+
+    def _basis(self, e: np.ndarray, e_dot: np.ndarray) -> np.ndarray:
+        """h(x) of the RBF network for x = [e; ė] (eq. 18), (7, B)."""
+        x = np.concatenate([e, e_dot])  # (12, B)
+        arg = self._centres_dot(x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
+        return np.exp(np.minimum(arg, 0.0))
+
+    def _d_hat(self, h: np.ndarray) -> np.ndarray:
+        """D̂ = Ŵᵀ h (eq. 19), accumulated over the nodes in order."""
+        W = self.W
+        d_hat = h[0] * W[0]
+        for j in range(1, W.shape[0]):
+            d_hat += h[j] * W[j]
+        return d_hat
+
+    def _force(self, eta, eta_dot, a: np.ndarray, with_A: bool = True) -> np.ndarray:
+        """τ_c for the η̈ = a asked: M_η (a − A) (eq. 14; PID: M_η a), through the lag
+        compensator's (L2)/(L2') (rule (iv), `ControlLoop.demand`); kept as the demand."""
+        tau_w = np.empty_like(a)
+        compiled.earth_frame_force(
+            np.ascontiguousarray(eta),
+            np.ascontiguousarray(eta_dot),
+            a,
+            self.nominal_params,
+            self.M_nom,
+            with_A,
+            tau_w,
+        )
+        if self.comp.active:
+            al, be = self.comp_alpha, self.comp_beta
+            tau = ((be - al) * self.tau_del + (1.0 - be) * tau_w) / (1.0 - al)
+        else:
+            tau = tau_w
+        if not np.isfinite(tau).all():
+            bad = np.flatnonzero(~np.isfinite(tau).all(axis=0))
+            raise FloatingPointError(
+                f"{self.kind.value} produced a non-finite force for vehicle(s) {bad[:10].tolist()}"
+            )
+        self.demand[:] = tau
+        return tau
+
+    def _control_atc(self, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """ATC.update for every vehicle (eqs. 35-37)."""
+        dt = self.dt
+        e, e_dot = self._errors(eta, eta_dot, eta_d, eta_d_dot)
+        lam = self.atc_lam
+        s_e = lam * e + e_dot
+        s_norm = np.sqrt(_rowsum(s_e * s_e))
+        h = self._basis(e, e_dot)
+        mu = self.mu_hat
+        robust = (mu * mu / (mu * s_norm + self.sigma)) * s_e  # rbf.robust_term
+        a = eta_d_ddot - lam * e_dot - self._d_hat(h) - robust - self.k2 * s_e  # eq. (35)
+        tau = self._force(eta, eta_dot, a)
+        self.W *= self.rbf_decay  # eq. (36), exact over dt
+        self.W += h[:, None, :] * (self.rbf_gain * s_e[None])
+        decay = math.exp(-self.tau_mu * self.gamma * dt)  # eq. (37), rbf.adapt_bound
+        self.mu_hat = decay * mu + (1.0 - decay) / self.gamma * s_norm
+        return tau
+
+    def _control_pid(self, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """PID.update for every vehicle (autopilot/control/pid.py's cascade)."""
+        e, e_dot = self._errors(eta, eta_dot, eta_d, eta_d_dot)
+        vel_err = -(self.pid_kp_pos * e) - e_dot
+        integ = np.clip(
+            self.integrator + self.pid_ki_vel * vel_err * self.dt, -self.pid_i_max, self.pid_i_max
+        )
+        a = self.pid_ff * eta_d_ddot + self.pid_kp_vel * vel_err + integ
+        tau = self._force(eta, eta_dot, a, with_A=False)
+        self.integrator = integ
+        return tau
+
+    def _control(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """The configured controller's update for every vehicle: τ_c (6, B) for the allocator."""
+        if self.kind is ControllerKind.ATC:
+            return self._control_atc(eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot)
+        if self.kind is ControllerKind.PID:
+            return self._control_pid(eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot)
+        return self._control_ppatc(t, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot)
+
+    def _control_ppatc(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
+        """PPATC.update (ZOH-safe) for every vehicle: τ_c (6, B) handed to the allocator."""
+        dt = self.dt
+        e, e_dot = self._errors(eta, eta_dot, eta_d, eta_d_dot)
         rho, rho_d, rho_dd = self._performance(t)
         z = e / rho
         p = z - self.fa
@@ -795,9 +721,7 @@ class FleetKernel:
         )
         s = lam * eps + eps_dot
         s_norm = np.sqrt(_rowsum(s * s))
-        x = np.concatenate([e, e_dot])  # (12, B)
-        arg = self._centres_dot(x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
-        h = np.exp(np.minimum(arg, 0.0))  # (7, B)
+        h = self._basis(e, e_dot)
         mu = self.mu_hat if self.use_robust else np.zeros(self.B)
         cap = self.kappa / (dt * r)  # rule (v)
         k2 = np.minimum(self.k2, cap) if self.limit_k2 else np.broadcast_to(self.k2, cap.shape)
@@ -810,25 +734,9 @@ class FleetKernel:
             robust = np.where(on, gain, 0.0) * s
         else:
             robust = np.zeros_like(s)
-        if self.use_rbf:
-            W = self.W
-            d_hat = h[0] * W[0]  # D̂ = Ŵᵀ h (eq. 19), accumulated over the nodes in order
-            for j in range(1, W.shape[0]):
-                d_hat += h[j] * W[j]
-        else:
-            d_hat = np.zeros_like(s)
+        d_hat = self._d_hat(h) if self.use_rbf else np.zeros_like(s)
         a = -r_inv_L - d_hat - robust - k2 * s  # eq. (20)
-        A, J_inv = self._earth_frame_terms(eta, eta_dot)
-        tau_w = self.nominal.mv_m(J_inv(a - A))  # τ = M_η (a − A), M_η = M J⁻¹
-        if self.comp.active:  # rule (iv), (L2)/(L2')
-            al, be = self.comp_alpha, self.comp_beta
-            tau = ((be - al) * self.tau_del + (1.0 - be) * tau_w) / (1.0 - al)
-        else:
-            tau = tau_w
-        if not np.isfinite(tau).all():
-            bad = np.flatnonzero(~np.isfinite(tau).all(axis=0))
-            raise FloatingPointError(f"PPATC produced a non-finite force for vehicle(s) {bad[:10].tolist()}")
-        self.demand[:] = tau
+        tau = self._force(eta, eta_dot, a)  # τ = M_η (a − A), M_η = M J⁻¹
         s_adapt, s_adapt_norm = s, s_norm
         if self.anti_windup and self.saturated.any():  # rule (vii)
             s_adapt = np.where(self.saturated, 0.0, s)
@@ -850,12 +758,13 @@ class FleetKernel:
         self._engage(t, e, np.ones_like(e, dtype=bool))
         self.W[:] = 0.0
         self.mu_hat[:] = self.mu0
+        self.integrator[:] = 0.0
         self.tau_del[:] = 0.0
         self.demand[:] = 0.0
         self.saturated[:] = False
 
     # ------------------------------------------------------------------ the allocator
-    def _allocate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _allocate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """ThrustAllocator.allocate (healthy layout) for every vehicle: thrust f (8, B), commands
         (8, B), achieved τ (6, B), and which vehicles were saturated (scaled)."""
         L, al = self.L, self.alloc
@@ -904,7 +813,7 @@ class FleetKernel:
         """Tick i: truth → delayed state → PPATC → allocation → plant to t_(i+1) (campaign.fly)."""
         i, dt, d = self.tick, self.dt, self.d
         t = i * dt
-        x = self.x
+        x = self.xb.T
         _, _, eta_dot_t = _kinematics(x)
         eta = x[:6].copy()
         eta_dot = np.stack(eta_dot_t)
@@ -939,7 +848,9 @@ class FleetKernel:
         c = self.command
         self.target = np.where(c >= 0.0, c * self.max_fwd, c * self.max_rev)
         if self.tc == 0.0:
-            self.response[:] = self.target
+            self.response_b[:] = self.target.T
+        if self.watch is not None:
+            self.watch.tick(t, self.response_b, self.command, _STEP_EPS * dt)
         self._metrics(t, eta, eta_d, f, scaled, u)
         if i + 1 < self.n_ticks:
             self._advance_to((i + 1) * dt)
@@ -993,10 +904,17 @@ class FleetKernel:
             saturated_ticks=self.sat_ticks.copy(),
             mu_hat=self.mu_hat.copy(),
             t_converged=conv.copy(),
+            **self._detection(),
             eta=self._rec_eta,
             eta_d=self._rec_eta_d,
             u=self._rec_u,
         )
+
+    def _detection(self) -> dict:
+        if self.watch is None:
+            return {}
+        detected, delay, false_alarm = self.watch.result()
+        return {"fault_detected": detected, "detection_delay_s": delay, "false_alarm": false_alarm}
 
 
 def fly_fleet(vehicles: list[VehicleSpec], config: FleetConfig | None = None, progress=None) -> FleetResult:
