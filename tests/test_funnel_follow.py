@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from autopilot.control import Funnel, FunnelSpec
+from autopilot.events import EventCode
 from autopilot.params_store import ParamStore
 from obfn_protocol import params as P
 from obfn_protocol.funnel import performance
-from tests.test_funnel_events import run, tel2_texts, vehicle
+from tests.test_funnel_events import codes, run, vehicle
 
 
 def test_retarget_keeps_rho_continuous_moves_its_floor_and_counts_nothing() -> None:
@@ -41,6 +42,9 @@ def _declared(sigma: float = 0.02):
     return app, est
 
 
+FOLLOWS = frozenset({EventCode.FUNNEL_FOLLOWS})
+
+
 def _upper(app) -> np.ndarray:
     return np.asarray(app.snapshot().funnel_upper, dtype=float)
 
@@ -53,7 +57,8 @@ def test_the_funnel_follows_a_growing_sigma_and_comes_back_no_lower_than_declare
     f = app.controller.funnel
     assert f.rho_inf == pytest.approx([0.15] * 6) and f.spec.rho_inf == pytest.approx([0.06] * 6)
     assert app.snapshot().funnel_rho_inf == pytest.approx([0.15] * 6)
-    assert tel2_texts(app)[-1].startswith("Funnel: rho_inf follows the navigation: x 0.15 m")
+    (ev,) = codes(app, FOLLOWS)
+    assert ev.data[0] == pytest.approx((0.15,) * 6)
     assert np.all(np.abs(_upper(app) - u0) < 0.01 * u0)  # ρ continuous: 0.3 s of growth at k
     run(app, est, 6.3, 40.0)
     assert _upper(app) == pytest.approx([0.15] * 6, rel=0.02)  # grown to the new floor
@@ -73,12 +78,11 @@ def test_ppa_rho_follow_0_keeps_the_declared_funnel() -> None:
     est.cov = np.eye(12) * 0.05**2
     run(app, est, 6.0, 10.0)
     assert app.controller.funnel.rho_inf == pytest.approx([0.06] * 6)
-    assert not any("follows" in t for t in tel2_texts(app))
+    assert codes(app, FOLLOWS) == []
 
 
 def test_a_sigma_within_ten_percent_moves_nothing() -> None:
     app, est = _declared()
-    texts = len(tel2_texts(app))
     est.cov = np.eye(12) * 0.021**2  # 3σ = 0.063: 5 % off the ρ∞ flown
     run(app, est, 6.0, 10.0)
-    assert app.controller.funnel.rho_inf == pytest.approx([0.06] * 6) and len(tel2_texts(app)) == texts
+    assert app.controller.funnel.rho_inf == pytest.approx([0.06] * 6) and codes(app, FOLLOWS) == []
