@@ -65,7 +65,7 @@ from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import CONTROLLER_KINDS, CTL_TYPE
 from obfn_protocol.progress import progress_bar
 from obfn_protocol.record_log import read_record_log
-from sil_plant.scenario import parse_scenario
+from sil_plant.scenario import scenario_from_dict
 from sil_plant.scenario_file import (
     DEFAULT_FUNNEL,
     Action,
@@ -76,7 +76,6 @@ from sil_plant.scenario_file import (
     MissionSpec,
     RunSettings,
     SuiteScenario,
-    to_toml,
 )
 from sil_plant.scenario_runner import (
     Check,
@@ -131,7 +130,7 @@ def demo_scenario(
     doc = tomllib.loads(PAPER_WORLD.read_text(encoding="utf-8"))
     doc.pop("faults", None)  # the ground station injects it
     doc["initial"].pop("nu", None)  # at rest until armed
-    world = parse_scenario(to_toml(doc), f"{PAPER_WORLD} (no scheduled fault, at rest)")
+    world = scenario_from_dict(doc, f"{PAPER_WORLD} (no scheduled fault, at rest)")
     inject = Action(FAULT_AT_S, ActionKind.INJECT, thruster=1, fault=FaultType.ABRUPT, loss=FAULT_LOSS)
     return SuiteScenario(
         f"demo-{kind.value.lower()}",
