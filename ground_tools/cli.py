@@ -35,7 +35,7 @@ from ground_tools.connection import (
     Refused,
     json_safe,
 )
-from ground_tools.faults import FaultType
+from ground_tools.faults import FaultType, check_thruster
 from ground_tools.missions import (
     SpiralSpec,
     describe_items,
@@ -48,6 +48,7 @@ from ground_tools.missions import (
 from ground_tools.station import GroundStation, load_or_create_key
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.progress import progress_bar
+from obfn_protocol.thrusters import N_THRUSTERS
 
 PROG = "obfn-gcs"
 
@@ -401,6 +402,18 @@ def _finite(text: str) -> float:
     return v
 
 
+def _thruster(text: str) -> int:
+    """A --thruster argument, refused before any wait for a vehicle: 1..N, 0 for all."""
+    try:
+        v = int(text)
+        check_thruster(v)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            str(exc) if "thruster" in str(exc) else f"{text!r} is not a thruster number"
+        ) from None
+    return v
+
+
 def _positive(text: str) -> float:
     v = _finite(text)
     if not v > 0.0:
@@ -548,12 +561,12 @@ def build_parser() -> argparse.ArgumentParser:
         "MAV_CMD_INJECT_FAILURE on a thruster",
         f"{PROG} fault inject --thruster 1 --type abrupt --loss 0.5",
     )
-    s.add_argument("--thruster", type=int, required=True, help="1..8, 0 = all")
+    s.add_argument("--thruster", type=_thruster, required=True, help=f"1..{N_THRUSTERS}, 0 = all")
     s.add_argument("--type", required=True, choices=[t.name.lower() for t in FaultType], type=str.lower)
     s.add_argument("--loss", type=_finite, default=None, help="thrust fraction lost, sets FI_SEVERITY first")
     s.add_argument("--tau", type=_finite, default=None, help="incipient time constant s, sets FI_TAU first")
     s = _sub(fsub, "clear", "clear thruster faults", f"{PROG} fault clear --thruster 1")
-    s.add_argument("--thruster", type=int, default=0, help="1..8, 0 = all (default)")
+    s.add_argument("--thruster", type=_thruster, default=0, help=f"1..{N_THRUSTERS}, 0 = all (default)")
     f.set_defaults(run=cmd_fault)
 
     fl = _sub(
@@ -590,7 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
         "MAV_CMD_INJECT_FAILURE on each chosen vehicle",
         f"{PROG} fleet --systems 3 inject --thruster 1 --type abrupt",
     )
-    s.add_argument("--thruster", type=int, required=True, help="1..8, 0 = all")
+    s.add_argument("--thruster", type=_thruster, required=True, help=f"1..{N_THRUSTERS}, 0 = all")
     s.add_argument("--type", required=True, choices=[t.name.lower() for t in FaultType], type=str.lower)
     s.add_argument("--loss", type=_finite, default=None, help="thrust fraction lost, sets FI_SEVERITY first")
     s.add_argument("--tau", type=_finite, default=None, help="incipient time constant s, sets FI_TAU first")

@@ -63,7 +63,8 @@ class FaultResult:
         }
 
 
-def _check_thruster(thruster: int) -> None:
+def check_thruster(thruster: int) -> None:
+    """ValueError unless `thruster` is 1..N_THRUSTERS, or 0 for all."""
     if not 0 <= thruster <= N_THRUSTERS:
         raise ValueError(f"thruster must be 1..{N_THRUSTERS}, or 0 for all, got {thruster}")
 
@@ -77,7 +78,7 @@ class FaultClient:
         self, thruster: int, kind: FaultType, loss: float | None = None, tau_s: float | None = None
     ) -> FaultResult:
         """Set FI_SEVERITY / FI_TAU if given, then MAV_CMD_INJECT_FAILURE."""
-        _check_thruster(thruster)
+        check_thruster(thruster)
         if loss is not None and not 0.0 <= loss <= 1.0:
             raise ValueError(f"--loss is the thrust fraction lost, in [0, 1]; got {loss}")
         if tau_s is not None and not tau_s > 0:
@@ -95,7 +96,7 @@ class FaultClient:
 
     def clear(self, thruster: int = 0) -> FaultResult:
         """FAILURE_TYPE_OK: the thruster (0: all) works again."""
-        _check_thruster(thruster)
+        check_thruster(thruster)
         result = self.commands.run(
             mavlink.MAV_CMD_INJECT_FAILURE,
             mavlink.FAILURE_UNIT_SYSTEM_MOTOR,
