@@ -56,12 +56,13 @@ class Section:
     """A function's cumulative time, from every caller or from the callers named (file, function)."""
 
     label: str
-    file: str  # path suffix, e.g. "autopilot/pipeline.py"
+    file: str  # path suffix, e.g. "autopilot/pipeline.py"; "a|b": either
     func: str
     callers: tuple[tuple[str, str], ...] = ()
 
 
 _TICK = ("autopilot/app.py", "tick")
+_RECV = "can/bus.py|thruster_bus/bus.py"  # python-can's BusABC.recv, or LeanUdpMulticastBus.recv over it
 _SEND = ("thruster_bus/commander.py", "send")
 _APOLL = ("thruster_bus/transport.py", "poll")
 AUTOPILOT_SECTIONS = (
@@ -75,7 +76,7 @@ AUTOPILOT_SECTIONS = (
     Section("CAN out: RawCommand encode", "thruster_bus/messages.py", "encode_raw_command", (_SEND,)),
     Section("CAN out: framing and python-can send", "thruster_bus/transport.py", "broadcast", (_SEND,)),
     Section("CAN out: health bookkeeping", "thruster_bus/health.py", "on_command", (_SEND,)),
-    Section("CAN in: python-can receive", "can/bus.py", "recv", (_APOLL,)),
+    Section("CAN in: python-can receive", _RECV, "recv", (_APOLL,)),
     Section("CAN in: reassembly", "thruster_bus/transport.py", "feed", (_APOLL,)),
     Section("CAN in: ESC Status decode, health", "thruster_bus/transport.py", "_dispatch", (_APOLL,)),
     Section("failsafe checks", "autopilot/app.py", "_check_failsafes", (_TICK,)),
@@ -92,7 +93,7 @@ PLANT_SECTIONS = (
     Section("truth", "sil_plant/plant.py", "truth"),
     Section("thruster bank: the RawCommand's eight values", "sil_plant/cli.py", "flush"),
     Section("ESC nodes: RawCommand decode, hear", "thruster_bus/esc_node.py", "_on_command"),
-    Section("CAN in: python-can receive", "can/bus.py", "recv", (_PPOLL,)),
+    Section("CAN in: python-can receive", _RECV, "recv", (_PPOLL,)),
     Section("CAN in: reassembly", "thruster_bus/transport.py", "feed", (_PPOLL,)),
     Section("ESC telemetry: Status, NodeStatus encode and send", "thruster_bus/esc_node.py", "tick"),
     Section("sensor frame: the plant's measurements", "sil_plant/plant.py", "sensor_frame"),
@@ -201,7 +202,7 @@ def _norm(path: str) -> str:
 
 
 def _matches(key: tuple, file: str, func: str) -> bool:
-    return key[2] == func and (_norm(key[0]).endswith(file) or (file == "select" and "select" in key[2]))
+    return key[2] == func and any(_norm(key[0]).endswith(f) for f in file.split("|"))
 
 
 def _section_s(stats: dict, s: Section) -> float:
