@@ -1,12 +1,9 @@
 """DroneCAN v0 transfers over a python-can bus: framing out, reassembly in, bad input counted.
 
-Outgoing transfers are framed by `frame_transfer`, DroneCAN v0's classic-CAN layout as
-`dronecan.transport.Transfer.to_frames` writes it (the CAN ID's fields; a tail byte with start,
-end, toggle and transfer id; the multi-frame CRC seeded with the data type signature), with the
-CRC from `binascii.crc_hqx` instead of dronecan's per-byte Python loop (tests/test_bus_transport.py
-holds the two equal frame for frame). Incoming frames are read with the same layout (`parse_can_id`,
-the inverse of dronecan's `Transfer.message_id`; the tail byte's bits as dronecan's `Frame` reads
-them), and reassembled here rather than by `dronecan.transport.TransferManager`: that class
+Outgoing transfers are framed by `dronecan.transport.Transfer.to_frames` (tail byte with start,
+end, toggle and transfer id; the multi-frame CRC seeded with the data type signature). Incoming
+frames are read with dronecan's own CAN-ID layout (`Transfer.message_id`) and tail-byte accessors
+(`Frame`), and reassembled here rather than by `dronecan.transport.TransferManager`: that class
 takes no clock (tests need one), reports no errors, and in dronecan 1.0.27 its
 `remove_inactive_transfers` deletes from the dict it iterates (a RuntimeError as soon as a transfer
 goes stale). The receive rules follow libcanard: a frame of a transfer in progress must carry its
@@ -31,6 +28,7 @@ from enum import Enum
 import can
 import dronecan
 from dronecan.dsdl import CompoundType
+from dronecan.transport import Frame, Transfer
 
 from thruster_bus.codec import PayloadError
 from thruster_bus.messages import DataTypeSpec
@@ -104,49 +102,6 @@ class _Session:
         self.last = 0.0
 
 
-def parse_can_id(can_id: int) -> tuple[int, bool, int, int, bool, int | None]:
-    """(priority, service, source, data type id, request, dest) of a DroneCAN v0 CAN ID: the
-    inverse of dronecan's `Transfer.message_id` (an anonymous message's id is its two low bits;
-    request is False and dest None for a message)."""
-    priority = (can_id >> 24) & 0x1F
-    source = can_id & 0x7F
-    if can_id & 0x80:
-        return priority, True, source, (can_id >> 16) & 0xFF, bool(can_id & 0x8000), (can_id >> 8) & 0x7F
-    if source == 0:
-        return priority, False, 0, (can_id >> 8) & 0x3, False, None
-    return priority, False, source, (can_id >> 8) & 0xFFFF, False, None
-
-
-def frame_transfer(
-    spec: DataTypeSpec,
-    payload: bytes,
-    source: int,
-    dest: int | None,
-    request: bool,
-    tid: int,
-    priority: int,
-) -> list[tuple[int, bytes]]:
-    """The (CAN ID, data) classic frames of one transfer from a node with an id (1..127), as
-    dronecan's `Transfer.to_frames` makes them: seven payload bytes and a tail byte a frame, the
-    transfer CRC (seeded with the type's signature) first when it takes more than one."""
-    can_id = ((priority & 0x1F) << 24) | source
-    if spec.is_service:
-        can_id |= 0x80 | (spec.dtid << 16) | (int(request) << 15) | ((dest or 0) << 8)
-    else:
-        can_id |= spec.dtid << 8
-    tid &= 0x1F
-    if len(payload) <= 7:
-        return [(can_id, bytes(payload) + bytes((0xC0 | tid,)))]
-    crc = binascii.crc_hqx(payload, spec.base_crc)
-    body = bytes((crc & 0xFF, crc >> 8)) + payload
-    frames = []
-    last = (len(body) - 1) // 7
-    for k in range(last + 1):
-        tail = (0x80 if k == 0 else 0) | (0x40 if k == last else 0) | (0x20 if k & 1 else 0) | tid
-        frames.append((can_id, body[7 * k : 7 * k + 7] + bytes((tail,))))
-    return frames
-
-
 Accept = Callable[[DataTypeSpec, bool, int | None], bool]  # (spec, is_request, dest) -> wanted?
 
 
@@ -163,6 +118,8 @@ class Reassembler:
         self.errors = ErrorCounters()
         self.own_frames = 0  # frames from a local node heard back (udp_multicast), dropped
         self._sessions: dict[int, _Session] = {}
+        self._id = Transfer()  # reused: dronecan's CAN-ID parser (message_id setter)
+        self._frame = Frame(0, b"")  # reused: dronecan's tail-byte accessors
 
     def feed(self, msg: can.Message, now: float) -> RxTransfer | None:
         data = msg.data
@@ -176,24 +133,31 @@ class Reassembler:
         ):
             self.errors.add(RxError.GARBAGE_FRAME)
             return None
-        priority, service, source, dtid, request, dest = parse_can_id(msg.arbitration_id)
+        p = self._id
+        p.message_id = msg.arbitration_id
+        source = p.source_node_id
         if source in self.local_node_ids:
             self.own_frames += 1
             return None
-        tail = data[-1]
-        sot, eot, toggle, tid = bool(tail & 0x80), bool(tail & 0x40), bool(tail & 0x20), tail & 0x1F
+        f = self._frame
+        f.bytes = data
+        sot, eot, toggle, tid = f.start_of_transfer, f.end_of_transfer, f.toggle, f.transfer_key[1]
+        service = p.service_not_message
+        dest = p.dest_node_id if service else None
+        request = service and p.request_not_response
         if (service and (source == 0 or dest == 0)) or (source == 0 and not (sot and eot)):
             self.errors.add(RxError.GARBAGE_FRAME)  # services and multi-frame transfers are never anonymous
             return None
         if source == 0:
             return None  # an anonymous message (dynamic node id allocation): this bus has fixed ids
-        spec = KNOWN_TYPES.get((service, dtid))
+        spec = KNOWN_TYPES.get((service, p.data_type_id))
         if spec is None:
             if sot:
                 self.errors.add(RxError.UNKNOWN_DATA_TYPE)
             return None
         if not self.accept(spec, request, dest):
             return None
+        priority = p.transfer_priority
         if sot and eot:
             if toggle:
                 self.errors.add(RxError.TOGGLE_ERROR)
@@ -377,11 +341,20 @@ class Transport:
     ) -> bool:
         if not 1 <= source <= 127 or (dest is not None and not 1 <= dest <= 127):
             raise ValueError(f"node ids must be in 1..127 (source {source}, dest {dest})")
-        send = self.bus.send
+        t = Transfer(
+            transfer_id=tid,
+            source_node_id=source,
+            dest_node_id=dest,
+            transfer_priority=priority,
+            request_not_response=request,
+            service_not_message=spec.is_service,
+        )
+        t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
         try:
-            for can_id, data in frame_transfer(spec, payload, source, dest, request, tid, priority):
-                send(
-                    can.Message(arbitration_id=can_id, data=data, is_extended_id=True, check=False), timeout=0
+            for f in t.to_frames():
+                self.bus.send(
+                    can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False),
+                    timeout=0,
                 )
         except can.CanError:
             self.tx_failures += 1  # the rest of the transfer is not sent; receivers count it truncated
