@@ -35,6 +35,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	$(PY) -c 'from autopilot.vehicle import kernels; kernels.warm()'  # eq. (1) compiled once, cached
+	$(PY) -c 'from sil_plant.fleet import compiled; compiled.warm()'  # the fleet's batched plant, the same
 	touch $(STAMP)
 
 demo: $(STAMP)
