@@ -25,11 +25,14 @@ import json
 import logging
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from autopilot.app import (
+    ESTIMATED_STATE_LOOP,
+    VEHICLE_LOOP,
     Autopilot,
     AutopilotConfig,
     EstimatorKind,
@@ -205,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
         kind = CONTROLLERS[args.controller] if args.controller else CTL_TYPE_KINDS[params.get(P.CTL_TYPE)]
         estimator = EstimatorKind.PERFECT if args.sensors == "perfect" else EstimatorKind.NAV_FILTER
         funnel = funnel_from_params(params)  # every sensor mode; the loop widens it to the navigation's σ
+        loop = replace(
+            VEHICLE_LOOP if estimator is EstimatorKind.PERFECT else ESTIMATED_STATE_LOOP,
+            command_delay_ticks=params.get(P.PPA_CMD_DELAY),
+        )
         config = AutopilotConfig(
             rate_hz=rate,
             controller=kind,
@@ -215,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             fs_funnel=FunnelFailsafeAction(params.get(P.FS_FUNNEL)),
             funnel_nsigma=params.get(P.PPA_RHO_NSIG),
             funnel_widen=bool(params.get(P.PPA_RHO_NAV)),
+            loop=loop,
             sensor_processing=SensorProcessing(surface_calibration_s=args.surface_calibration),
         )
         mission = (

@@ -54,6 +54,7 @@ from autopilot.events import NO_EVENTS, Event, EventCode, Severity, event
 from autopilot.guidance.mission import MissionProgress, State6, hold_reference
 from autopilot.loop import Stage
 from autopilot.vehicle.params import DOF_NAMES
+from obfn_protocol.params import PPA_CMD_DELAY
 
 HEALTH_PERIOD_S = 0.1  # failsafe checks that allocate run at 10 Hz (the σ is sampled then)
 FOLLOW_STEP = 0.1  # the navigation-following funnel moves ρ∞ when n_σ σ is 10 % off the ρ∞ flown
@@ -66,15 +67,20 @@ DOF_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 
 # What the controller is told of the loop (autopilot/control/actuator.py): the thrusters' lag is the
 # vehicle's (ThrusterSpec.time_constant_s, inverted by the controller), and a command may land up to
-# one tick after it is computed (real time: the CAN frame and the ESC; in lockstep it lands at once,
-# so this is margin, and the lockstep's emulated timing of 0-2 ticks is held with it).
-VEHICLE_LOOP = LoopSpec(command_delay_ticks=1)
+# PPA_CMD_DELAY ticks after it is computed (default 4, 10 ms at 400 Hz). In real time a command
+# lands late when the tick is late (this host's real-time ticks: p99 7 ms late, 20 ms at worst) and
+# by the CAN frame; in lockstep it lands at once unless the timing is emulated. With 1 tick the
+# lockstep held 0-3 ticks of emulated delay with 2 % of the commands lost and lost the 3.5 mm funnel
+# at 0-8 ticks with 5 % lost (40 784 violations); with 4 it holds both (issue 16, README).
+VEHICLE_LOOP = LoopSpec(command_delay_ticks=PPA_CMD_DELAY.default)
 # With an estimated state the lag is compensated with a bounded gain (LagCompensator's (L2')): the
 # full inversion multiplies the estimate's noise in τ* by 20 at 400 Hz (the heave demand then rang
 # at thousands of newtons on the default sensors); 4 shortens the T200's 50 ms to 11.5 ms. λ at least
 # 1 s⁻¹ (PPATC's rule (viii)): the velocity estimate's slow error b then leaves a few mm (b/λ), not
 # the 30-100 mm the paper's 0.125 s⁻¹ would let the funnel's barrier alone hold back.
-ESTIMATED_STATE_LOOP = LoopSpec(command_delay_ticks=1, compensation_gain_max=4.0, lambda_min=1.0)
+ESTIMATED_STATE_LOOP = LoopSpec(
+    command_delay_ticks=PPA_CMD_DELAY.default, compensation_gain_max=4.0, lambda_min=1.0
+)
 
 
 def flight_funnel(requested: FunnelSpec, sigma: np.ndarray, nsigma: float, widen: bool = True) -> FunnelSpec:

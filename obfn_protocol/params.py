@@ -109,6 +109,9 @@ PPA_RHO_FOLLOW = _int("PPA_RHO_FOLLOW", 1, 0, 1, "", "Once declared, the funnel'
                               (1, "follows PPA_RHO_NSIG·σ of the navigation, never below the declaration")))
 PPA_MU_MAX = _real("PPA_MU_MAX", 1.0, 1e-3, 1000.0, "m/s/s", "Projection bound of μ̂ (discrete-time-safe form)",
                    reboot_required=True)
+PPA_CMD_DELAY = _int("PPA_CMD_DELAY", 4, 0, 16, "ticks",
+                     "Command delay PPATC's per-sample gain limit κ allows for (rule v), loop ticks",
+                     reboot_required=True)
 PPA_ZOH_GAIN = _real("PPA_ZOH_GAIN", 1.0, 0.01, 1.99, "", "Per-sample loop-gain limit κ (ZOH stability)", reboot_required=True)
 # --- estimator (issue 5): 1-sigma measurement noise the filter assumes ---------------------------
 EKF_ACC_NOISE = _real("EKF_ACC_NOISE", 0.02, 1e-6, 10.0, "m/s/s", "Accelerometer noise (1σ)",
@@ -145,7 +148,7 @@ MAV_COMPID = _int("MAV_COMPID", 1, 1, 255, "", "MAVLink component id (1 = AUTOPI
 
 REGISTRY: tuple[ParamDef, ...] = (
     CTL_TYPE, PPA_LAMBDA, PPA_K2, PPA_SIGMA, PPA_TAU_W, PPA_TAU_MU, PPA_BETA, PPA_GAMMA, PPA_RBF_B,
-    PPA_RHO_INF, PPA_RHO_K, PPA_DELTA, PPA_MU_MAX, PPA_ZOH_GAIN,
+    PPA_RHO_INF, PPA_RHO_K, PPA_DELTA, PPA_MU_MAX, PPA_ZOH_GAIN, PPA_CMD_DELAY,
     EKF_ACC_NOISE, EKF_GYR_NOISE, EKF_HDG_NOISE, EKF_DPTH_NOISE, EKF_DVL_NOISE, EKF_USBL_NOISE, EKF_GATE_P,
     LOOP_RATE_HZ, FS_GCS_ENABLE, FS_GCS_TIMEOUT, SYS_FAILURE_EN, FI_SEVERITY, FI_TAU, MAV_SYSID, MAV_COMPID,
     PPA_RHO_NSIG, PPA_RHO_NAV, PPA_RHO_FOLLOW, FS_FUNNEL,
