@@ -152,6 +152,7 @@ def test_a_mavutil_connection_decodes_with_the_dialect() -> None:
 def test_the_parameter_tables_defaults_are_the_vehicles_dataclass_defaults() -> None:
     from autopilot.control import AdaptiveGains, ControllerKind, FunnelSpec, PPATCGains
     from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR as est
+    from autopilot.pipeline import ESTIMATED_STATE_LOOP, VEHICLE_LOOP
     from thruster_bus.esc_node import ESC_PARAMS
 
     adapt, funnel, ppatc = AdaptiveGains(), FunnelSpec(), PPATCGains()
@@ -171,6 +172,7 @@ def test_the_parameter_tables_defaults_are_the_vehicles_dataclass_defaults() -> 
         "PPA_DELTA": funnel.delta[0],
         "PPA_MU_MAX": ppatc.mu_max,
         "PPA_ZOH_GAIN": ppatc.zoh_gain_limit,
+        "PPA_CMD_DELAY": VEHICLE_LOOP.command_delay_ticks,
         "EKF_ACC_NOISE": est.accel_noise_m_s2,
         "EKF_GYR_NOISE": est.gyro_noise_rad_s,
         "EKF_HDG_NOISE": est.heading_noise_rad,
@@ -184,6 +186,7 @@ def test_the_parameter_tables_defaults_are_the_vehicles_dataclass_defaults() -> 
     for name, value in vehicle.items():
         assert params.BY_NAME[name].default == value, name
     assert tuple(k.value for k in ControllerKind) == params.CONTROLLER_KINDS
+    assert ESTIMATED_STATE_LOOP.command_delay_ticks == VEHICLE_LOOP.command_delay_ticks
     for name in ("lam", "k2", "tau_w"):  # one value for all six DOF, as the table sets them
         assert len(set(getattr(adapt, name))) == 1, name
     for name in ("rho_inf", "k", "delta"):
