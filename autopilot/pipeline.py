@@ -5,7 +5,7 @@ estimator, takes the reference from the plan being flown, runs the controller an
 demand to the thrusters, and returns a `TickResult` (the estimate, the reference, τ demanded, the
 thruster command u, τ achieved, the funnel and the tick's typed events). No sockets, no clock, no
 logging, no MAVLink: the autopilot (autopilot/app.py), the in-process campaign
-(sil_plant/campaign.py) and the fleet runner call the same code. The autopilot calls the two halves
+(sil_plant/experiments/campaign.py) and the fleet runner call the same code. The autopilot calls the two halves
 (`estimate`, then `command`) with its mode manager's autostart between them, which is what `step`
 does without it.
 
@@ -67,11 +67,12 @@ DOF_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 
 # What the controller is told of the loop (autopilot/control/actuator.py): the thrusters' lag is the
 # vehicle's (ThrusterSpec.time_constant_s, inverted by the controller), and a command may land up to
-# PPA_CMD_DELAY ticks after it is computed (default 4, 10 ms at 400 Hz). In real time a command
+# PPA_CMD_DELAY ticks after it is computed (default 3, 7.5 ms at 400 Hz). In real time a command
 # lands late when the tick is late (this host's real-time ticks: p99 7 ms late, 20 ms at worst) and
-# by the CAN frame; in lockstep it lands at once unless the timing is emulated. With 1 tick the
-# lockstep held 0-3 ticks of emulated delay with 2 % of the commands lost and lost the 3.5 mm funnel
-# at 0-8 ticks with 5 % lost (40 784 violations); with 4 it holds both (issue 16, README).
+# by the CAN frame; in lockstep it lands at once unless the timing is emulated. Measured in lockstep
+# on the 3.5 mm funnel (issue 16, README): emulated timing of 0-8 ticks with 5 % of the commands
+# lost held with 3 and 4, lost with 1 (40 784 violations) and 2 (19 012); two_thrusters' degraded
+# flight keeps sway, heave, roll and pitch in it with 1, 2 and 3, not with 4 (κ too small).
 VEHICLE_LOOP = LoopSpec(command_delay_ticks=PPA_CMD_DELAY.default)
 # With an estimated state the lag is compensated with a bounded gain (LagCompensator's (L2')): the
 # full inversion multiplies the estimate's noise in τ* by 20 at 400 Hz (the heave demand then rang

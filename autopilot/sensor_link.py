@@ -1,7 +1,7 @@
 """The autopilot's end of the MAVLink sensor link: the plant's sensor messages in, measurement
 records (`autopilot.estimation.measurements`) out. Non-blocking; one UDP socket on 127.0.0.1.
 
-The wire (the plant's `sil_plant.sensor_link` writes it; MAVLink 2, `common` dialect, one UDP
+The wire (the plant's `sil_plant.io.sensor_link` writes it; MAVLink 2, `common` dialect, one UDP
 datagram per plant tick; every time stamp is the plant's simulated clock, µs or ns since its start):
 
 | message | fields used | carries | frame, units | time stamp |

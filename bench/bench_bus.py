@@ -327,8 +327,8 @@ def _detection() -> _Detection:
     detection delays of a 50 % abrupt loss (steady and under chatter) and of the incipient loss,
     and false alarms of a healthy bank over 60 s of full-thrust reversals and 60 s of ±1 chatter."""
     from autopilot.vehicle.params import ThrusterSpec
-    from sil_plant.escs import plant_escs
-    from sil_plant.thrusters import ThrusterBank
+    from sil_plant.io.escs import plant_escs
+    from sil_plant.world.thrusters import ThrusterBank
     from thruster_bus.health import ThrusterHealth
 
     dt = 0.0025

@@ -9,7 +9,7 @@ import time
 
 from autopilot.control import ControllerKind
 from bench.harness import Figure
-from sil_plant.campaign import LOOPS, PaperCase, RunSpec, fly_many
+from sil_plant.experiments.campaign import LOOPS, PaperCase, RunSpec, fly_many
 
 TITLE = "Paper campaign wall time (issues 3, 16)"
 WORKERS = 2

@@ -12,9 +12,9 @@ import time
 from pathlib import Path
 
 from bench.harness import Figure
-from sil_plant.demo import run_demo
-from sil_plant.scenario_file import load_suite_scenario
-from sil_plant.scenario_runner import run_scenario
+from sil_plant.experiments.demo import run_demo
+from sil_plant.scenarios.scenario_file import load_suite_scenario
+from sil_plant.scenarios.scenario_runner import run_scenario
 
 TITLE = "Demo and scenario suite over the full SIL (issue 8)"
 SUITE = Path(__file__).resolve().parents[1] / "scenarios" / "suite"

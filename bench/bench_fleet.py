@@ -34,8 +34,8 @@ TARGET = 100.0
 
 _SINGLE = """
 import json, resource, time
-from sil_plant import campaign
-from sil_plant.campaign import LOOPS, PaperCase, RunSpec
+from sil_plant.experiments import campaign
+from sil_plant.experiments.campaign import LOOPS, PaperCase, RunSpec
 loop = LOOPS["realistic"]
 spec = RunSpec.for_label("PPATC", PaperCase.ABRUPT, duration_s={sim}, lag_s=loop.lag_s, delay_ticks=loop.delay_ticks)
 t0 = time.perf_counter(); campaign.fly(spec); wall = time.perf_counter() - t0
@@ -55,7 +55,7 @@ print(json.dumps({{"rate": {B} * k.n_ticks / wall, "wall": wall,
 
 _NODES = """
 import json, resource, time
-from sil_plant.campaign import LOOPS
+from sil_plant.experiments.campaign import LOOPS
 from sil_plant.fleet import deploy
 from sil_plant.fleet.kernel import FleetConfig, FleetKernel
 loop = LOOPS["realistic"]

@@ -45,8 +45,8 @@ FLOOR_S = 10.0
 
 def _flight(path: Path, out: Path, *, duration: float = FLIGHT_S, realtime: bool = False):
     """One scenario file flown to `duration` with its declared funnel and no expectations."""
-    from sil_plant.scenario_file import load_suite_scenario
-    from sil_plant.scenario_runner import run_scenario
+    from sil_plant.scenarios.scenario_file import load_suite_scenario
+    from sil_plant.scenarios.scenario_runner import run_scenario
     from sil_plant.sil_launch import TimingMode
 
     sc = load_suite_scenario(path)
@@ -90,7 +90,7 @@ def _verdict_figures(label: str, r, target: str = "= 0") -> list[Figure]:
 
 
 def _campaign_figures() -> list[Figure]:
-    from sil_plant.campaign import LOOPS, PaperCase, RunSpec, fly_many
+    from sil_plant.experiments.campaign import LOOPS, PaperCase, RunSpec, fly_many
 
     real = LOOPS["realistic"]
     labels = ("PPATC", "PID-matched", "ATC")

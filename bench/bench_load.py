@@ -62,7 +62,7 @@ from ground_tools.run_record import RunRecord
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import to_wpl
 from obfn_protocol.record_log import read_record_log
-from sil_plant.scenario_file import to_toml
+from sil_plant.scenarios.scenario_file import to_toml
 from thruster_bus.bus import free_udp_port
 
 TITLE = "Load while flying the spiral: 10 ground stations and a junk flood against quiet (issue 9)"

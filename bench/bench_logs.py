@@ -28,8 +28,8 @@ FLIGHT_S = 60.0
 
 
 def _fly(out: Path):
-    from sil_plant.scenario_file import load_suite_scenario
-    from sil_plant.scenario_runner import run_scenario
+    from sil_plant.scenarios.scenario_file import load_suite_scenario
+    from sil_plant.scenarios.scenario_runner import run_scenario
     from sil_plant.sil_launch import TimingMode
 
     sc = load_suite_scenario(ROOT / "scenarios" / "suite" / "paper_abrupt.toml")

@@ -8,8 +8,8 @@ import time
 import numpy as np
 
 from bench.harness import Figure
-from sil_plant.plant import Plant, PlantConfig
-from sil_plant.thrusters import FaultKind, ThrusterFault
+from sil_plant.world.plant import Plant, PlantConfig
+from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
 TITLE = "Plant step and real-time factor (issue 2)"
 

@@ -88,16 +88,18 @@ AUTOPILOT_SECTIONS = (
 
 _PPOLL = ("thruster_bus/transport.py", "poll")
 PLANT_SECTIONS = (
-    Section("RK4 steps (eq. 1, thrusters, current)", "sil_plant/plant.py", "_step"),
-    Section("sensor models", "sil_plant/sensors.py", "poll", (("sil_plant/plant.py", "advance_to"),)),
-    Section("truth", "sil_plant/plant.py", "truth"),
+    Section("RK4 steps (eq. 1, thrusters, current)", "sil_plant/world/plant.py", "_step"),
+    Section(
+        "sensor models", "sil_plant/world/sensors.py", "poll", (("sil_plant/world/plant.py", "advance_to"),)
+    ),
+    Section("truth", "sil_plant/world/plant.py", "truth"),
     Section("thruster bank: the RawCommand's eight values", "sil_plant/cli.py", "flush"),
     Section("ESC nodes: RawCommand decode, hear", "thruster_bus/esc_node.py", "_on_command"),
     Section("CAN in: python-can receive", _RECV, "recv", (_PPOLL,)),
     Section("CAN in: reassembly", "thruster_bus/transport.py", "feed", (_PPOLL,)),
     Section("ESC telemetry: Status, NodeStatus encode and send", "thruster_bus/esc_node.py", "tick"),
-    Section("sensor frame: the plant's measurements", "sil_plant/plant.py", "sensor_frame"),
-    Section("sensor frame: MAVLink encode and send", "sil_plant/sensor_link.py", "send_frame"),
+    Section("sensor frame: the plant's measurements", "sil_plant/world/plant.py", "sensor_frame"),
+    Section("sensor frame: MAVLink encode and send", "sil_plant/io/sensor_link.py", "send_frame"),
 )
 
 

@@ -13,7 +13,7 @@
 * Lockstep bounds: design.md's lockstep is serial (the plant integrates to t_k+1 only once
   the command for t_k has come), so one frame costs at least the plant's own work (from its
   `--stats-json`: integrating, ESC telemetry, the sensor frame) plus the autopilot's tick. Below
-  both, the paper campaign's in-process loop (`sil_plant.campaign.run`: the same plant, PPATC and
+  both, the paper campaign's in-process loop (`sil_plant.experiments.campaign.run`: the same plant, PPATC and
   allocator, one process, no I/O, no estimator or ESC nodes) on one core; that tick plus the
   transport floor below is a frame's least possible length.
 * Lockstep transport floor: the same exchange with nothing computed, two processes passing one
@@ -47,12 +47,12 @@ from bench.bench_robustness import _empty_loop
 from bench.harness import Figure, sil_flags
 from obfn_protocol.mission import to_wpl
 from obfn_protocol.modes import FlightMode
-from sil_plant.campaign import PaperCase, RunSpec
-from sil_plant.campaign import run as campaign_run
-from sil_plant.plant import Plant
-from sil_plant.scenario import load_scenario, with_sensor_mode
-from sil_plant.sensor_link import SensorLinkSender
-from sil_plant.sensors import SensorMode
+from sil_plant.experiments.campaign import PaperCase, RunSpec
+from sil_plant.experiments.campaign import run as campaign_run
+from sil_plant.io.sensor_link import SensorLinkSender
+from sil_plant.scenarios.scenario import load_scenario, with_sensor_mode
+from sil_plant.world.plant import Plant
+from sil_plant.world.sensors import SensorMode
 from testkit.loopback import Loopback
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 
@@ -384,7 +384,7 @@ def run() -> list[Figure]:
             "ticks/s",
             "",
             None,
-            f"sil_plant.campaign.run, the paper's spiral with PPATC for {LOCKSTEP_S:g} s at {RATE_HZ:g} Hz: the "
+            f"sil_plant.experiments.campaign.run, the paper's spiral with PPATC for {LOCKSTEP_S:g} s at {RATE_HZ:g} Hz: the "
             f"plant, controller and allocator alone in one process ({1e6 / in_process:.0f} µs a tick), "
             f"no sensor link, CAN, ESC nodes or estimator",
         ),

@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 from bench.harness import Figure
-from sil_plant.scenario_file import load_suite_scenario
-from sil_plant.scenario_runner import run_scenario
+from sil_plant.scenarios.scenario_file import load_suite_scenario
+from sil_plant.scenarios.scenario_runner import run_scenario
 
 TITLE = "Four vehicles in lockstep, one faulted, isolation checked (issue 20)"
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "fleet" / "four_vehicles.toml"

@@ -135,7 +135,7 @@ def plot_commands(run: RunRecord, path: Path, title: str) -> Path:
 
 
 def plot_feasibility(doc: dict, path: Path) -> Path:
-    """The feasibility sweep (sil_plant/feasibility.py): tightest ρ∞ held against each factor, one
+    """The feasibility sweep (sil_plant/experiments/feasibility.py): tightest ρ∞ held against each factor, one
     panel per factor varied around the baseline; the ideal loop as a dashed line; a point where no
     rung held is drawn above the ladder's top, marked ×."""
     rows = doc["points"]

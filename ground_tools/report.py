@@ -15,7 +15,7 @@ Which error is judged:
   `obfn_protocol.record_log.read_record_log`), the true error: the plant's pose at each FUNNEL sample's
   instant against the reference the vehicle flew there (η_d = η − e of the tlog: its pose telemetry,
   interpolated to the sample, minus the reported error). The truth is on the plant's clock; in
-  lockstep that is the vehicle's (sil_plant.scenario_runner.on_vehicle_clock), in real time the
+  lockstep that is the vehicle's (sil_plant.scenarios.scenario_runner.on_vehicle_clock), in real time the
   two differ by the sensor link's offset, which a tlog does not carry: judge a real-time run with
   `obfn-sil run`, which reads it from the autopilot's log.
 

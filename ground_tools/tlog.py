@@ -30,7 +30,7 @@ What the vehicle streams (autopilot/mavlink/README.md) and where it goes:
   half-width within [ρ∞, 1.1 ρ∞]); otherwise the narrowest half-width the funnel reached. For the
   drawn funnel: its own ρ∞ (the parameter, or the default when the log lacks it).
   t_converged: the first sample where every DOF's half-width is within 10 % of ρ∞ (as the campaign
-  defines it, `sil_plant.campaign.convergence_time`).
+  defines it, `sil_plant.experiments.campaign.convergence_time`).
 Delivered thrust and τ are not telemetry: NaN in the record, "n/a" in the report.
 
 The file is scanned once for frame counts (so every array is allocated once), then decoded.

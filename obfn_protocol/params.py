@@ -109,7 +109,7 @@ PPA_RHO_FOLLOW = _int("PPA_RHO_FOLLOW", 1, 0, 1, "", "Once declared, the funnel'
                               (1, "follows PPA_RHO_NSIG·σ of the navigation, never below the declaration")))
 PPA_MU_MAX = _real("PPA_MU_MAX", 1.0, 1e-3, 1000.0, "m/s/s", "Projection bound of μ̂ (discrete-time-safe form)",
                    reboot_required=True)
-PPA_CMD_DELAY = _int("PPA_CMD_DELAY", 4, 0, 16, "ticks",
+PPA_CMD_DELAY = _int("PPA_CMD_DELAY", 3, 0, 16, "ticks",
                      "Command delay PPATC's per-sample gain limit κ allows for (rule v), loop ticks",
                      reboot_required=True)
 PPA_ZOH_GAIN = _real("PPA_ZOH_GAIN", 1.0, 0.01, 1.99, "", "Per-sample loop-gain limit κ (ZOH stability)", reboot_required=True)

@@ -3,10 +3,10 @@
     obfn-plant --scenario scenarios/paper_abrupt.toml --lockstep --rate 400 --duration 60 \\
                --sensor-port 4560 --can-interface udp_multicast --can-port 43210 --record out/truth.bin
 
-Physics, current, model error and the fault schedule come from the scenario (`sil_plant.scenario`);
-its eight ESCs are DroneCAN nodes 20..27 on the thruster bus (`sil_plant.escs`); its sensors go to
+Physics, current, model error and the fault schedule come from the scenario (`sil_plant.scenarios.scenario`);
+its eight ESCs are DroneCAN nodes 20..27 on the thruster bus (`sil_plant.io.escs`); its sensors go to
 the autopilot over the MAVLink sensor link and ground truth to a separate port
-(`sil_plant.sensor_link`).
+(`sil_plant.io.sensor_link`).
 
 Lockstep (`--lockstep`, the default): the plant waits until it hears the autopilot's node on the
 bus (its NodeStatus: its CAN socket is open, so it will hear the ESCs' first NodeStatus at t = 0),
@@ -15,12 +15,12 @@ for the RawCommand that answers it, and integrates to t_k+1 = (k+1)/rate. Frame 
 50 ms until the first command comes (the autopilot may start later; it drops repeated frames); no
 later frame is ever repeated, so a command always answers the frame just sent. `--speedup X` paces
 that at X times real time (0: as fast as the two processes go). `--hold-fd` puts the run behind a
-scenario runner's clock gate (`sil_plant.sim_gate`): it holds at the frames the runner names, so
+scenario runner's clock gate (`sil_plant.io.sim_gate`): it holds at the frames the runner names, so
 the runner's MAVLink actions land on exact frames. Real time (`--realtime`): every
 1/rate s of the monotonic clock the plant takes the commands that arrived, integrates to the
 elapsed time and sends a frame; nothing waits.
 
-Emulated real-time timing (lockstep only; `sil_plant.command_timing`): with the scenario's
+Emulated real-time timing (lockstep only; `sil_plant.io.command_timing`): with the scenario's
 [plant] command_delay_ticks / dropped_command_rate / timing_seed, or `--command-delay-ticks MIN
 MAX`, `--dropped-command-rate P`, `--timing-seed N` (which override them), the command answering
 frame k still arrives before the plant integrates from t_k (the handshake is unchanged), but the
@@ -59,10 +59,11 @@ from autopilot.process import (
 )
 from autopilot.sensor_link import DEFAULT_SENSOR_PORT, DEFAULT_TRUTH_PORT
 from obfn_protocol.dataflash import TRUTH_MESSAGES
-from sil_plant.command_timing import CommandTiming, DelayedCommands
-from sil_plant.escs import BankEscBackend
-from sil_plant.plant import Plant
-from sil_plant.scenario import (
+from sil_plant.io.command_timing import CommandTiming, DelayedCommands
+from sil_plant.io.escs import BankEscBackend
+from sil_plant.io.sensor_link import SensorLinkSender
+from sil_plant.io.sim_gate import PlantGate
+from sil_plant.scenarios.scenario import (
     Scenario,
     ScenarioError,
     default_scenario,
@@ -70,9 +71,8 @@ from sil_plant.scenario import (
     sensor_mode,
     with_sensor_mode,
 )
-from sil_plant.sensor_link import SensorLinkSender
-from sil_plant.sensors import SensorMode
-from sil_plant.sim_gate import PlantGate
+from sil_plant.world.plant import Plant
+from sil_plant.world.sensors import SensorMode
 from thruster_bus.bus import add_bus_arguments, config_from_args, describe_bus, open_bus
 from thruster_bus.esc_node import SimulatedEscs
 from thruster_bus.messages import NODE_STATUS
@@ -283,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--scenario",
         type=Path,
         default=None,
-        help="scenario TOML (see sil_plant/scenario.py); default: the built-in one",
+        help="scenario TOML (see sil_plant/scenarios/scenario.py); default: the built-in one",
     )
     p.add_argument(
         "--sensors", choices=("perfect", "default"), default=None, help="override the scenario's sensor mode"
@@ -311,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="FD",
         help="lockstep: hold at the frames a scenario runner names on this inherited socket "
-        "(sil_plant.sim_gate); the run holds at frame 0 until told more",
+        "(sil_plant.io.sim_gate); the run holds at frame 0 until told more",
     )
     emu = p.add_argument_group("emulated real-time timing (lockstep; overrides the scenario's [plant] keys)")
     emu.add_argument(

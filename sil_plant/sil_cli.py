@@ -18,7 +18,9 @@ import argparse
 import sys
 from types import ModuleType
 
-from sil_plant import demo, feasibility, paper_cli, scenario_runner, sil_up
+from sil_plant import sil_up
+from sil_plant.experiments import demo, feasibility, paper_cli
+from sil_plant.scenarios import scenario_runner
 
 
 def subcommands() -> tuple[tuple[str, ModuleType, str], ...]:

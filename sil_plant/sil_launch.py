@@ -3,7 +3,7 @@ run or the demo (as tests/test_gcs_sil.py does): a private udp_multicast CAN por
 link port, MAVLink to one ground station (udpout to its port, no default links), optionally the
 whole thruster bus recorded in candump format (`thruster_bus.recorder.BusRecorder`).
 
-In lockstep the plant is behind a clock gate (`sil_plant.sim_gate`) whose other end is
+In lockstep the plant is behind a clock gate (`sil_plant.io.sim_gate`) whose other end is
 `SilProcesses.gate`: the run holds at frame 0 until the caller names a later frame.
 
 Each child writes its console to a file in the run's directory (never a pipe that could fill);
@@ -26,7 +26,7 @@ from typing import IO, Self
 
 from autopilot.app import FaultAllocation
 from autopilot.control import ControllerKind
-from sil_plant.sim_gate import RunnerGate
+from sil_plant.io.sim_gate import RunnerGate
 from thruster_bus.bus import BusConfig, BusKind, free_udp_port
 from thruster_bus.recorder import BusRecorder
 
@@ -45,7 +45,7 @@ class TimingMode(Enum):
 
 @dataclass(frozen=True)
 class LaunchSpec:
-    world: Path  # the plant's scenario file (sil_plant.scenario)
+    world: Path  # the plant's scenario file (sil_plant.scenarios.scenario)
     workdir: Path
     mavlink_port: int  # the ground station listens here (udpin); the autopilot sends to it
     rate_hz: float = 400.0

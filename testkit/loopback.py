@@ -16,10 +16,10 @@ import numpy as np
 from autopilot.app import Autopilot, AutopilotConfig
 from autopilot.loop import TickTimer
 from autopilot.sensor_link import ClockMode, SensorLinkConfig, SensorLinkReceiver
-from sil_plant.escs import BankEscBackend
-from sil_plant.plant import Plant, PlantConfig
-from sil_plant.sensor_link import SensorLinkSender, SensorOutage
-from sil_plant.sensors import SensorMode
+from sil_plant.io.escs import BankEscBackend
+from sil_plant.io.sensor_link import SensorLinkSender, SensorOutage
+from sil_plant.world.plant import Plant, PlantConfig
+from sil_plant.world.sensors import SensorMode
 from thruster_bus.bus import BusConfig, BusKind, open_bus
 from thruster_bus.commander import EscState, FaultInjection, ThrusterCommander
 from thruster_bus.esc_node import SimulatedEscs

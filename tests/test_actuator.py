@@ -11,7 +11,7 @@ from autopilot.control import PPATC, LoopSpec, PPATCGains, Reference, VehicleSta
 from autopilot.control.actuator import LagCompensator, loop_gain_limit
 from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE
-from sil_plant.thrusters import ThrusterBank
+from sil_plant.world.thrusters import ThrusterBank
 
 NOMINAL = VehicleModel(DEFAULT_VEHICLE)
 

@@ -13,8 +13,8 @@ import pytest
 
 from autopilot.allocation import ThrustAllocator
 from autopilot.vehicle.params import DEFAULT_VEHICLE, ThrusterSpec
-from sil_plant.escs import plant_escs
-from sil_plant.thrusters import FaultKind, ThrusterBank, ThrusterFault
+from sil_plant.io.escs import plant_escs
+from sil_plant.world.thrusters import FaultKind, ThrusterBank, ThrusterFault
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.health import (
     DetectorConfig,

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from autopilot.vehicle.params import ThrusterSpec
-from sil_plant.escs import plant_escs
-from sil_plant.thrusters import ThrusterBank
+from sil_plant.io.escs import plant_escs
+from sil_plant.world.thrusters import ThrusterBank
 from thruster_bus import decode
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.commander import ThrusterCommander

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from autopilot.vehicle.params import ThrusterSpec
-from sil_plant.escs import plant_escs
-from sil_plant.thrusters import FaultKind, ThrusterBank
+from sil_plant.io.escs import plant_escs
+from sil_plant.world.thrusters import FaultKind, ThrusterBank
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.health import DetectorConfig, ThrusterHealth
 from thruster_bus.nodes import ESC_COMMAND_TIMEOUT_S, ESC_STATUS_RATE_HZ

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from autopilot.vehicle.params import ThrusterSpec
-from sil_plant.escs import plant_escs, run_realtime
-from sil_plant.thrusters import MAX_RPM, ThrusterBank
+from sil_plant.io.escs import plant_escs, run_realtime
+from sil_plant.world.thrusters import MAX_RPM, ThrusterBank
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.health import DetectorConfig, ThrusterHealth

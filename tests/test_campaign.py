@@ -11,8 +11,8 @@ import pytest
 
 from autopilot.control import ControllerKind, FunnelSpec
 from ground_tools.metrics import tracking_metrics
-from sil_plant.campaign import PaperCase, RunSpec, run, run_many
-from sil_plant.paper_cli import zoh_rate_estimate
+from sil_plant.experiments.campaign import PaperCase, RunSpec, run, run_many
+from sil_plant.experiments.paper_cli import zoh_rate_estimate
 
 RHO_INF = 0.0035
 DELTA = FunnelSpec().delta[0]

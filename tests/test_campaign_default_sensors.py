@@ -9,10 +9,10 @@ import pytest
 
 from autopilot.control import ControllerKind
 from autopilot.estimation import DvlSample, ImuSample, MagSample, PressureSample, UsblFix
-from sil_plant.campaign import NAV_ENGAGE_S, PaperCase, RunSpec, declared_funnel, fly
-from sil_plant.measurement_records import RecordConverter
-from sil_plant.plant import Plant, PlantConfig
-from sil_plant.sensors import SensorSuiteConfig
+from sil_plant.experiments.campaign import NAV_ENGAGE_S, PaperCase, RunSpec, declared_funnel, fly
+from sil_plant.world.measurement_records import RecordConverter
+from sil_plant.world.plant import Plant, PlantConfig
+from sil_plant.world.sensors import SensorSuiteConfig
 
 DURATION_S = 20.0
 SETTLED_S = 10.0  # the filter's convergence from its coarse alignment, left out of the statistics

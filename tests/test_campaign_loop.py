@@ -10,8 +10,16 @@ import pytest
 
 from autopilot.control import ControllerKind, PIDGains, PPATCGains
 from ground_tools.yardstick import DeclaredFunnel
-from sil_plant import campaign, paper_cli, sil_cli
-from sil_plant.campaign import LOOPS, PLANT_DEFAULT_LAG_S, PaperCase, RunSpec, declared_funnel, fly
+from sil_plant import sil_cli
+from sil_plant.experiments import campaign, paper_cli
+from sil_plant.experiments.campaign import (
+    LOOPS,
+    PLANT_DEFAULT_LAG_S,
+    PaperCase,
+    RunSpec,
+    declared_funnel,
+    fly,
+)
 
 A, P = PaperCase.ABRUPT, ControllerKind.PPATC
 

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from sil_plant.current import CurrentConfig, OceanCurrent
+from sil_plant.world.current import CurrentConfig, OceanCurrent
 
 PAPER = CurrentConfig()  # μ = 3, ω of mean 1 and variance 1, along +x
 

@@ -6,8 +6,9 @@ import json
 
 import numpy as np
 
-from sil_plant import feasibility, sil_cli
-from sil_plant.feasibility import Point, points, sweep
+from sil_plant import sil_cli
+from sil_plant.experiments import feasibility
+from sil_plant.experiments.feasibility import Point, points, sweep
 
 
 def test_the_points_vary_one_factor_at_a_time_around_the_baseline() -> None:

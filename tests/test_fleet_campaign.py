@@ -140,7 +140,7 @@ def test_batched_controllers_compare_in_one_campaign(tmp_path):
 
 
 def test_unbatched_controller_flies_campaign_fly(tmp_path):
-    from sil_plant import campaign
+    from sil_plant.experiments import campaign
 
     before = campaign.case_fault, campaign.FAULTED_THRUSTER
     spec = {

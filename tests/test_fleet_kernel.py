@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sil_plant import campaign
-from sil_plant.campaign import LOOPS, PaperCase, RunSpec
+from sil_plant.experiments import campaign
+from sil_plant.experiments.campaign import LOOPS, PaperCase, RunSpec
 from sil_plant.fleet.kernel import FleetConfig, FleetKernel, VehicleSpec
-from sil_plant.thrusters import FaultKind
+from sil_plant.world.thrusters import FaultKind
 
 REALISTIC = LOOPS["realistic"]
 TOL = 1e-9

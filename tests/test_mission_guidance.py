@@ -28,8 +28,8 @@ from autopilot.guidance.mission import (
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.modes import FlightMode
-from sil_plant.plant import PlantConfig
-from sil_plant.sensors import SensorMode, SensorSuiteConfig
+from sil_plant.world.plant import PlantConfig
+from sil_plant.world.sensors import SensorMode, SensorSuiteConfig
 from testkit.loopback import Loopback
 
 LOCAL = mavlink.MAV_FRAME_LOCAL_NED

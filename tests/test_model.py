@@ -15,9 +15,9 @@ from autopilot.vehicle.model import (
     rotation,
 )
 from autopilot.vehicle.params import DEFAULT_VEHICLE, Hydrodynamics, VehicleParams
-from sil_plant.current import CurrentConfig
-from sil_plant.model_error import perturbed_params
-from sil_plant.plant import Plant, PlantConfig
+from sil_plant.world.current import CurrentConfig
+from sil_plant.world.model_error import perturbed_params
+from sil_plant.world.plant import Plant, PlantConfig
 
 NO_CURRENT = CurrentConfig(enabled=False)
 HD = DEFAULT_VEHICLE.hydrodynamics

@@ -1,4 +1,4 @@
-"""The pipeline is written once (issue 17): the in-process campaign's path (sil_plant/campaign.py,
+"""The pipeline is written once (issue 17): the in-process campaign's path (sil_plant/experiments/campaign.py,
 `make_pipeline` + `Pipeline.step`) and the autopilot's (autopilot/app.py `Autopilot.tick`, with stand-in
 sensors and bus, no processes) give bit-identical thruster commands for the same state sequence.
 
@@ -21,10 +21,18 @@ from autopilot.guidance.mission import GuidanceConfig, MissionGuidance, State6, 
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.modes import FlightMode
-from sil_plant.campaign import LOOPS, PaperCase, RunSpec, gains_for, loop_spec, make_pipeline, vehicle_for
-from sil_plant.plant import Plant, PlantConfig
-from sil_plant.sensors import SensorMode, SensorSuiteConfig
-from sil_plant.thrusters import FaultKind, ThrusterFault
+from sil_plant.experiments.campaign import (
+    LOOPS,
+    PaperCase,
+    RunSpec,
+    gains_for,
+    loop_spec,
+    make_pipeline,
+    vehicle_for,
+)
+from sil_plant.world.plant import Plant, PlantConfig
+from sil_plant.world.sensors import SensorMode, SensorSuiteConfig
+from sil_plant.world.thrusters import FaultKind, ThrusterFault
 from thruster_bus.commander import EscState
 from thruster_bus.health import ThrusterHealth
 

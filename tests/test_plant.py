@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from autopilot.vehicle.params import DEFAULT_VEHICLE, SCALE_LAYOUT
-from sil_plant.current import CurrentConfig
-from sil_plant.model_error import model_error_factors, perturbed_params
-from sil_plant.plant import Plant, PlantConfig
-from sil_plant.sensors import SensorMode, SensorSuiteConfig
-from sil_plant.thrusters import FaultKind, ThrusterFault
+from sil_plant.world.current import CurrentConfig
+from sil_plant.world.model_error import model_error_factors, perturbed_params
+from sil_plant.world.plant import Plant, PlantConfig
+from sil_plant.world.sensors import SensorMode, SensorSuiteConfig
+from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
 U = np.array([0.4, 0.3, -0.2, 0.1, 0.3, 0.3, 0.25, 0.35])
 

@@ -16,8 +16,13 @@ from pathlib import Path
 
 import pytest
 
-from sil_plant.scenario_file import ActionKind, ScenarioFileError, suite_scenario_from_dict, without_faults
-from sil_plant.scenario_runner import format_result, run_scenario
+from sil_plant.scenarios.scenario_file import (
+    ActionKind,
+    ScenarioFileError,
+    suite_scenario_from_dict,
+    without_faults,
+)
+from sil_plant.scenarios.scenario_runner import format_result, run_scenario
 from sil_plant.sil_launch import TimingMode
 
 ROOT = Path(__file__).resolve().parents[1]

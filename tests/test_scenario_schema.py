@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from sil_plant.scenario_file import ScenarioFileError, load_suite_scenario, suite_scenario_from_dict
-from sil_plant.scenario_metrics import METRICS, Metric, describe_metrics
+from sil_plant.scenarios.scenario_file import ScenarioFileError, load_suite_scenario, suite_scenario_from_dict
+from sil_plant.scenarios.scenario_metrics import METRICS, Metric, describe_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = sorted((ROOT / "scenarios" / "suite").glob("*.toml"))

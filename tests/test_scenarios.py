@@ -26,8 +26,8 @@ from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import validate
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.record_log import read_record_log
-from sil_plant.escs import plant_escs
-from sil_plant.scenario_file import (
+from sil_plant.io.escs import plant_escs
+from sil_plant.scenarios.scenario_file import (
     ActionKind,
     Expectation,
     Metric,
@@ -37,7 +37,7 @@ from sil_plant.scenario_file import (
     parse_suite_scenario,
     to_toml,
 )
-from sil_plant.scenario_runner import (
+from sil_plant.scenarios.scenario_runner import (
     OFFLINE_PARAM,
     LinkWatch,
     format_result,
@@ -49,7 +49,7 @@ from sil_plant.scenario_runner import (
     run_scenario,
 )
 from sil_plant.sil_launch import TimingMode
-from sil_plant.thrusters import ThrusterBank
+from sil_plant.world.thrusters import ThrusterBank
 from thruster_bus.commander import InjectionState, ThrusterCommander
 from thruster_bus.health import ThrusterHealth
 from thruster_bus.messages import ESC_STATUS

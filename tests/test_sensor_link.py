@@ -1,4 +1,4 @@
-"""The MAVLink sensor link, both ends (sil_plant/sensor_link.py → autopilot/sensor_link.py), over
+"""The MAVLink sensor link, both ends (sil_plant/io/sensor_link.py → autopilot/sensor_link.py), over
 real UDP on 127.0.0.1: what the plant's sensors measured is what the autopilot's records say. The
 link delivers the compass and the pressure sensor raw; heading and depth are checked through the
 estimator's front end (autopilot/estimation/front_end.py), as the loop makes them."""
@@ -38,9 +38,9 @@ from autopilot.sensor_link import (
 )
 from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
 from obfn_protocol.dialect import obfn as mavlink
-from sil_plant.plant import Plant, PlantConfig
-from sil_plant.sensor_link import LinkSensor, SensorLinkSender, SensorOutage
-from sil_plant.sensors import DvlConfig, SensorMode, SensorSuiteConfig
+from sil_plant.io.sensor_link import LinkSensor, SensorLinkSender, SensorOutage
+from sil_plant.world.plant import Plant, PlantConfig
+from sil_plant.world.sensors import DvlConfig, SensorMode, SensorSuiteConfig
 
 RATE_HZ = 400.0
 F32 = 1e-6  # relative precision of a float32 field

@@ -8,8 +8,8 @@ import pytest
 
 from autopilot.vehicle.model import kinematics, rotation
 from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
-from sil_plant.plant import _STEP_EPS, PlantConfig, TruthState
-from sil_plant.sensors import (
+from sil_plant.world.plant import _STEP_EPS, PlantConfig, TruthState
+from sil_plant.world.sensors import (
     ATMOSPHERE_PA,
     DvlConfig,
     ImuConfig,

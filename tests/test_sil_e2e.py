@@ -39,10 +39,10 @@ from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import to_wpl
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.record_log import read_record_log
-from sil_plant import campaign
-from sil_plant.plant import Plant, PlantConfig
-from sil_plant.scenario import load_scenario
-from sil_plant.sensor_link import LinkSensor, SensorOutage
+from sil_plant.experiments import campaign
+from sil_plant.io.sensor_link import LinkSensor, SensorOutage
+from sil_plant.scenarios.scenario import load_scenario
+from sil_plant.world.plant import Plant, PlantConfig
 from testkit.loopback import Loopback
 from thruster_bus.bus import free_udp_port
 
@@ -193,7 +193,7 @@ def default_run(sil_module: Sil) -> SilRun:
 
 # -- the in-process reference -------------------------------------------------------------------------
 def in_process(duration: float, delay_ticks: int) -> np.ndarray:
-    """sil_plant.campaign.run's loop as the SIL flies it (the plant's 50 ms thruster lag, the
+    """sil_plant.experiments.campaign.run's loop as the SIL flies it (the plant's 50 ms thruster lag, the
     autopilot's own `VEHICLE_LOOP`, the achieved force handed back), with the thruster commands held
     back `delay_ticks` ticks: 0 is what the SIL should give, 1 is what one tick of latency does.
     Returns η per tick."""

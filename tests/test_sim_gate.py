@@ -1,4 +1,4 @@
-"""The lockstep clock gate (`sil_plant.sim_gate`): its protocol between the two ends, and what it
+"""The lockstep clock gate (`sil_plant.io.sim_gate`): its protocol between the two ends, and what it
 is for: a scenario run over the full SIL (two processes, MAVLink, CAN) is the same, frame for
 frame, every time it runs on one seed, whatever the host's speed did to the ground station's
 round trips.
@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from obfn_protocol.record_log import read_record_log
-from sil_plant.scenario_file import load_suite_scenario, parse_suite_scenario
-from sil_plant.scenario_runner import format_result, run_scenario
-from sil_plant.sim_gate import RELEASED, GateError, PlantGate, RunnerGate
+from sil_plant.io.sim_gate import RELEASED, GateError, PlantGate, RunnerGate
+from sil_plant.scenarios.scenario_file import load_suite_scenario, parse_suite_scenario
+from sil_plant.scenarios.scenario_runner import format_result, run_scenario
 
 
 @pytest.fixture
@@ -106,7 +106,7 @@ def test_a_lockstep_scenario_run_is_the_same_frame_for_frame_every_time(tmp_path
 
 @pytest.mark.slow
 def test_behind_the_gate_emulated_command_timing_is_the_same_run_every_time(tmp_path: Path) -> None:
-    """The same short run with emulated real-time timing (sil_plant.command_timing: commands heard
+    """The same short run with emulated real-time timing (sil_plant.io.command_timing: commands heard
     0-2 frames late, 5 % lost): the ground station's actions land on their frames, the truth is
     bit-identical run after run, and the plant's stats (plant_stats.json) count the draws."""
     text = SHORT_RUN.read_text(encoding="utf-8") + (

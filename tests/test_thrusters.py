@@ -7,7 +7,7 @@ import pytest
 
 from autopilot.vehicle.params import DEFAULT_VEHICLE
 from obfn_protocol.dialect import obfn as mavlink
-from sil_plant.thrusters import MAX_RPM, FaultKind, ThrusterBank, ThrusterFault
+from sil_plant.world.thrusters import MAX_RPM, FaultKind, ThrusterBank, ThrusterFault
 
 SPEC = DEFAULT_VEHICLE.thruster
 U = np.array([0.6, -0.4, 0.3, -0.8, 1.0, -1.0, 0.2, 0.5])

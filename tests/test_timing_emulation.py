@@ -1,4 +1,4 @@
-"""Emulated real-time timing in lockstep (`sil_plant.command_timing`): a seeded per-command delay of
+"""Emulated real-time timing in lockstep (`sil_plant.io.command_timing`): a seeded per-command delay of
 d_min..d_max frames and a rate of dropped commands, applied on the plant's side between the bus and
 the ESC nodes.
 
@@ -29,10 +29,10 @@ from autopilot.vehicle.params import ThrusterSpec
 from obfn_protocol.mission import to_wpl
 from obfn_protocol.record_log import read_record_log
 from sil_plant import cli as plant_cli
-from sil_plant.command_timing import TIMING_STREAM, CommandTiming, DelayedCommands
-from sil_plant.escs import plant_escs
-from sil_plant.scenario import ScenarioError, parse_scenario
-from sil_plant.thrusters import ThrusterBank
+from sil_plant.io.command_timing import TIMING_STREAM, CommandTiming, DelayedCommands
+from sil_plant.io.escs import plant_escs
+from sil_plant.scenarios.scenario import ScenarioError, parse_scenario
+from sil_plant.world.thrusters import ThrusterBank
 from thruster_bus.bus import free_udp_port
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.nodes import ESC_COMMAND_TIMEOUT_S

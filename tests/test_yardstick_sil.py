@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from obfn_protocol.record_log import read_record_log
-from sil_plant.scenario_file import Metric, load_suite_scenario
-from sil_plant.scenario_runner import (
+from sil_plant.scenarios.scenario_file import Metric, load_suite_scenario
+from sil_plant.scenarios.scenario_runner import (
     LinkWatch,
     format_result,
     judge_flight,

@@ -12,6 +12,6 @@ Modules (each one job):
     recorder   whole-bus logging with python-can's rotating logger (candump .log)
     decode     `python -m thruster_bus.decode LOG|--live`: print a log or a bus as DroneCAN
 
-This package knows no vehicle dynamics and never imports sil_plant; sil_plant/escs.py adapts the
+This package knows no vehicle dynamics and never imports sil_plant; sil_plant/io/escs.py adapts the
 plant's ThrusterBank to `esc_node.EscBackend`.
 """

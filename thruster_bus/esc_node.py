@@ -16,7 +16,7 @@ id, transfer ids, uptime and parameters, so on the wire they are eight nodes. A 
 length is not the vehicle's thruster count is refused (counted MALFORMED_PAYLOAD). A RawCommand
 is counted as it arrives (`commands_received`) and the nodes hear it at once, unless
 `SimulatedEscs.intercept` is set: then it gets the command instead, and the nodes hear it when
-that calls `hear(cmd, now)` (the plant's emulated command delay, `sil_plant.command_timing`).
+that calls `hear(cmd, now)` (the plant's emulated command delay, `sil_plant.io.command_timing`).
 """
 
 from __future__ import annotations

@@ -103,7 +103,7 @@ class ThrusterCurve:
     Defaults: Blue Robotics T200 from its published performance data (about 3500 rpm and 24 A at
     full throttle either way at 16 V; 6.7 kgf forward and 5.05 kgf reverse at 20 V, the vehicle's
     ThrusterSpec; thrust linear in command). The autopilot holds its own copy of these datasheet
-    figures on purpose: it must not read the plant's truth (sil_plant/thrusters.py models the
+    figures on purpose: it must not read the plant's truth (sil_plant/world/thrusters.py models the
     same published thruster).
     """
 

@@ -2,7 +2,7 @@
 the loop's delay, and saturation. Shared by PPATC, ATC and PID.
 
 Thruster lag. Each thruster's thrust follows Ṫ = (T* − T)/T_a towards the static map of its command
-(`sil_plant/thrusters.py`; T_a = `ThrusterSpec.time_constant_s`, the T200's spin-up). The map and B0
+(`sil_plant/world/thrusters.py`; T_a = `ThrusterSpec.time_constant_s`, the T200's spin-up). The map and B0
 are linear, so the body force τ_a = B0 T follows the force the allocator achieved, τ_c, through the
 same lag; over a sample T held by the zero-order hold, exactly
 

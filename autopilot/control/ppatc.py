@@ -52,7 +52,7 @@ the design (`actuator.py`, `LoopSpec`):
         κ = (zoh_gain_limit/2) · 2 sin(π/(2(2d + 1))), d = the command delay + the state's age +
         the sample (iv) leaves (d = 0 gives κ = zoh_gain_limit, the rule as it was). With the
         T200's lag and one sample of delay (d = 2) κ = 0.31: r_i K2_eff,i ≤ 124 s⁻¹ at 400 Hz;
-        the vehicle allows for PPA_CMD_DELAY = 4 (d = 5, κ = 0.14, 57 s⁻¹), the late commands of a
+        the vehicle allows for PPA_CMD_DELAY = 3 (d = 4, κ = 0.17, 69 s⁻¹), the late commands of a
         real-time loop (autopilot/pipeline.py VEHICLE_LOOP).
         The ε-loop's pole is then the loop's to give, not the paper's r K2 ≈ 300 s⁻¹;
   (vi)  a state older than its reference by θ is predicted forward, e ← e + θ η̇ (at the spiral's

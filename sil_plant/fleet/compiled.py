@@ -31,7 +31,7 @@ from autopilot.vehicle.kernels import (
     rk4_step,
     state_derivative,
 )
-from sil_plant.thrusters import FaultKind
+from sil_plant.world.thrusters import FaultKind
 
 _jit = numba.njit(cache=True)
 

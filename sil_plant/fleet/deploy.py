@@ -44,9 +44,9 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.guidance.helix import Helix
-from sil_plant.campaign import LOOPS
+from sil_plant.experiments.campaign import LOOPS
 from sil_plant.fleet.kernel import FleetConfig, FleetKernel, FleetResult, VehicleSpec
-from sil_plant.thrusters import FaultKind
+from sil_plant.world.thrusters import FaultKind
 
 RADIUS_M = 2.0
 RATE_RAD_S = -0.1

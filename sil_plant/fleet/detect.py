@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from autopilot.cli import ESC_CURVE
-from sil_plant.thrusters import ThrusterBank, ThrusterFault, ThrusterSpec
+from sil_plant.world.thrusters import ThrusterBank, ThrusterFault, ThrusterSpec
 from thruster_bus.health import DetectorConfig, HealthMonitor
 from thruster_bus.messages import KELVIN_OFFSET, EscStatus
 from thruster_bus.nodes import ESC_STATUS_RATE_HZ

@@ -1,6 +1,6 @@
 """The batched kernel (issue 18, item 1): B vehicles stepped at once, perfect sensors.
 
-One tick for every vehicle b = 0..B−1, exactly what `sil_plant.campaign.fly` does for one:
+One tick for every vehicle b = 0..B−1, exactly what `sil_plant.experiments.campaign.fly` does for one:
 
   the truth of tick i (η, η̇ = J(η)ν) → the state ring of the loop's delay (the controller sees
   tick i − d, ticks before 0 extrapolated back along the glide) → PPATC (ZOH-safe form, rules
@@ -55,7 +55,7 @@ from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import VehicleParams
 from autopilot.vehicle.terms import COS_THETA_MIN
-from sil_plant.campaign import (
+from sil_plant.experiments.campaign import (
     INITIAL_OFFSET,
     PaperCase,
     RunSpec,
@@ -64,13 +64,13 @@ from sil_plant.campaign import (
     loop_spec,
     vehicle_for,
 )
-from sil_plant.current import _BLOCK, CurrentConfig
 from sil_plant.fleet import compiled
 from sil_plant.fleet.detect import FaultWatch
-from sil_plant.model_error import PAPER_MODEL_ERROR, perturbed_params
-from sil_plant.thrusters import FaultKind, ThrusterFault
+from sil_plant.world.current import _BLOCK, CurrentConfig
+from sil_plant.world.model_error import PAPER_MODEL_ERROR, perturbed_params
+from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
-_STEP_EPS = 1e-9  # as sil_plant/plant.py
+_STEP_EPS = 1e-9  # as sil_plant/world/plant.py
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 FAULT_KINDS = {

@@ -61,7 +61,7 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.pipeline import DOF_AXES  # x, y, z, roll, pitch, yaw: η's components
-from sil_plant.campaign import LOOPS, PaperCase
+from sil_plant.experiments.campaign import LOOPS, PaperCase
 from sil_plant.fleet.kernel import FAULT_KINDS, FleetConfig, FleetKernel, VehicleSpec
 
 KERNEL_LABELS = ("PPATC", "PPATC-no-robust", "PPATC-no-rbf", "ATC", "PID")
@@ -138,7 +138,7 @@ def _check(r: Run) -> None:
         raise ValueError(f"thruster must be 1..8, got {r.thruster!r}")
     if not 0.0 <= r.severity <= 1.0:
         raise ValueError(f"severity must lie in [0, 1], got {r.severity!r}")
-    from sil_plant.campaign import CONTROLLER_LABELS
+    from sil_plant.experiments.campaign import CONTROLLER_LABELS
 
     if r.controller not in CONTROLLER_LABELS:
         raise ValueError(f"controller must be one of {CONTROLLER_LABELS}, got {r.controller!r}")
@@ -245,8 +245,8 @@ def _fly_scalar(r: Run, camp: Campaign) -> dict:
     """A controller the kernel does not batch: `campaign.fly` with this run's fault on its thruster
     (campaign's fault hooks swapped under a lock) and the Plant's single seed = current_seed (the
     scalar plant draws its model error from that seed's own stream: model_seed is not applied)."""
-    from sil_plant import campaign
-    from sil_plant.thrusters import ThrusterFault
+    from sil_plant.experiments import campaign
+    from sil_plant.world.thrusters import ThrusterFault
 
     loop = LOOPS[camp.loop]
     spec = campaign.RunSpec.for_label(

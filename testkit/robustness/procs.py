@@ -38,8 +38,8 @@ def esc_process(
     `realtime` says whether it does."""
     from autopilot.loop import set_realtime_priority
     from autopilot.vehicle.params import ThrusterSpec
-    from sil_plant.escs import BankEscBackend
-    from sil_plant.thrusters import ThrusterBank
+    from sil_plant.io.escs import BankEscBackend
+    from sil_plant.world.thrusters import ThrusterBank
     from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, open_bus
     from thruster_bus.esc_node import SimulatedEscs
 

@@ -67,8 +67,8 @@ from obfn_protocol.mission import MAX_MISSION_ITEMS, MissionItem, from_wpl, to_w
 from obfn_protocol.mission_messages import item_from_message
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import ParamFileError
-from sil_plant.escs import BankEscBackend
-from sil_plant.thrusters import ThrusterBank
+from sil_plant.io.escs import BankEscBackend
+from sil_plant.world.thrusters import ThrusterBank
 from testkit.mavlink_harness import StandInVehicle
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.esc_node import ESC_PARAMS, SimulatedEscs

@@ -53,7 +53,9 @@ def test_the_fuzzed_files_are_not_all_refused():
     rng = random.Random(1)
     params = [check_param_text(param_text(rng)) for _ in range(300)]
     missions = [check_mission_text(mission_text(rng)) for _ in range(300)]
-    assert 20 < sum(params) < 280 and 20 < sum(missions) < 280
+    # enough of each kind load for the accept path to be exercised: 19 of 300 parameter files with
+    # the table's 34 parameters (two new integer ones, more values out of their range), so > 10
+    assert 10 < sum(params) < 290 and 20 < sum(missions) < 280
 
 
 def _wpl(*rows: str) -> str:

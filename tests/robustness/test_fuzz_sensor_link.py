@@ -19,7 +19,7 @@ from autopilot.control import PPATCGains
 from autopilot.estimation import SensorProcessing
 from autopilot.guidance.mission import paper_spiral_items
 from obfn_protocol.modes import FlightMode
-from sil_plant.scenario import load_scenario
+from sil_plant.scenarios.scenario import load_scenario
 from testkit.loopback import Loopback
 from testkit.robustness.inputs import SENSOR_IDS, MavlinkInputs, sensor_datagram
 from testkit.robustness.targets import SensorLinkTarget, Violation

@@ -16,8 +16,8 @@ from autopilot.mavlink.codec import Refusal
 from autopilot.mavlink.links import MAX_PEERS, LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from obfn_protocol.record_log import read_record_log
-from sil_plant.scenario_file import load_suite_scenario
-from sil_plant.scenario_runner import format_result, run_scenario
+from sil_plant.scenarios.scenario_file import load_suite_scenario
+from sil_plant.scenarios.scenario_runner import format_result, run_scenario
 from testkit.mavlink_harness import Gcs, StandInVehicle, mavlink
 from testkit.robustness.procs import SPAWN, load_process
 from testkit.robustness.targets import count_heartbeats, drain

@@ -18,7 +18,7 @@ from test_bus_esc import DT, FakeBackend
 from test_bus_roundtrip import U, expected_rpm, rpms
 from test_bus_transport import CMD, frames
 
-from sil_plant.escs import run_realtime
+from sil_plant.io.escs import run_realtime
 from thruster_bus import decode
 from thruster_bus.bus import BusKind, default_kind, open_bus
 from thruster_bus.commander import ThrusterCommander
@@ -38,7 +38,7 @@ from thruster_bus.transport import RxError, RxTransfer, Transport
 SPAWN_TIMEOUT_S = 120.0  # a child interpreter importing numpy/scipy/dronecan under emulation
 # Real time on one emulated CPU: one RawCommand sent and handled by the eight ESC nodes costs about
 # 6.5 ms of guest CPU (0.2 ms on the host), so the 400 Hz of tests/test_bus_roundtrip.py would
-# take more than the whole CPU, and the stand-in plant (sil_plant.escs.run_realtime services the
+# take more than the whole CPU, and the stand-in plant (sil_plant.io.escs.run_realtime services the
 # bus only while it is ahead of the wall clock) would starve. Here commands go at 50 Hz (ten per
 # ESC time-out) and the plant steps every 5 ms; its thruster response is stepped exactly, so the
 # values checked are the same.

@@ -2,7 +2,7 @@
 item 4). Writes DIR/feasibility.json and DIR/feasibility.png, and prints a table.
 
 What is measured. For each loop (thruster lag, state delay, sensors, loop rate) the abrupt case
-(seed 1, PPATC with its DEFAULT gains, in process: sil_plant/campaign.py) is flown with a ladder of
+(seed 1, PPATC with its DEFAULT gains, in process: sil_plant/experiments/campaign.py) is flown with a ladder of
 ρ∞, tightest first; a rung is held when the run has 0 violations of its declared funnel (the
 true error against FunnelSpec's k and δ with that ρ∞, ρ0 from the fixed initial offset, engaged at
 t = 0, never moved) and 0 re-arms (ground_tools/yardstick.py). The first rung held, scanning from
@@ -20,7 +20,7 @@ perfect sensors, 400 Hz), and the ideal loop (no lag, no delay) is flown as well
 ticks of the loop it belongs to (1 tick is 2.5 ms at 400 Hz, 10 ms at 100 Hz).
 
 Sensors: "perfect" is the exact state; "default" is the plant's default sensor suite through the
-vehicle's navigation filter and pipeline (sil_plant/campaign.py: `RecordConverter` → NavFilter →
+vehicle's navigation filter and pipeline (sil_plant/experiments/campaign.py: `RecordConverter` → NavFilter →
 Pipeline with ESTIMATED_STATE_LOOP, the funnel sized from the filter's σ), flown with the
 baseline's 50 ms lag at 400 Hz and no added state delay (the estimate's age is the sensors' own).
 Its declared funnel engages at campaign.NAV_ENGAGE_S (15 s, once the filter has settled) with
@@ -40,7 +40,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from autopilot.control import ControllerKind
-from sil_plant.campaign import PLANT_DEFAULT_LAG_S, Flight, PaperCase, RunSpec, fly_many
+from sil_plant.experiments.campaign import PLANT_DEFAULT_LAG_S, Flight, PaperCase, RunSpec, fly_many
 
 # past 50: the default sensors' rungs (the filter's 3σ in x and y is about 90-120 mm); a loop that
 # holds a tighter rung never flies them

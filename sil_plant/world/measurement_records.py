@@ -1,7 +1,7 @@
 """The plant's sensor records made the autopilot's measurement records, in process.
 
-The two-process SIL carries the plant's records (sil_plant/sensors.py) over MAVLink: the plant's
-sensor link encodes them (sil_plant/sensor_link.py) and the autopilot's decodes them
+The two-process SIL carries the plant's records (sil_plant/world/sensors.py) over MAVLink: the plant's
+sensor link encodes them (sil_plant/io/sensor_link.py) and the autopilot's decodes them
 (autopilot/sensor_link.py) into `autopilot.estimation` measurements. In process there is no link:
 `RecordConverter.convert(t, frame)` gives the same measurement types for the records new in a
 sensor frame, with the same meaning:
@@ -30,7 +30,7 @@ from autopilot.estimation import (
     PressureSample,
     UsblFix,
 )
-from sil_plant.sensors import SensorFrame, SensorSuiteConfig
+from sil_plant.world.sensors import SensorFrame, SensorSuiteConfig
 
 
 class RecordConverter:

@@ -44,8 +44,8 @@ from autopilot.sensor_link import (
 )
 from autopilot.vehicle.model import euler_rate_matrix, rotation
 from obfn_protocol.dialect import obfn as mavlink
-from sil_plant.plant import TruthState
-from sil_plant.sensors import (
+from sil_plant.world.plant import TruthState
+from sil_plant.world.sensors import (
     DepthRecord,
     DvlRecord,
     HeadingRecord,
@@ -55,7 +55,7 @@ from sil_plant.sensors import (
     SensorSuiteConfig,
     UsblRecord,
 )
-from sil_plant.thrusters import WATER_TEMPERATURE_C
+from sil_plant.world.thrusters import WATER_TEMPERATURE_C
 
 SYSTEM_ID = 1  # the vehicle's: the sensors are its own
 NAN21 = [math.nan] * 21

@@ -20,7 +20,7 @@ import can
 import numpy as np
 
 from autopilot.vehicle.params import ThrusterSpec
-from sil_plant.thrusters import FaultKind, ThrusterBank, ThrusterFault, ThrusterTelemetry
+from sil_plant.world.thrusters import FaultKind, ThrusterBank, ThrusterFault, ThrusterTelemetry
 from thruster_bus.bus import BusConfig, open_bus
 from thruster_bus.esc_node import SimulatedEscs
 

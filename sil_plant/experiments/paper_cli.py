@@ -37,7 +37,7 @@ from autopilot.control.funnel import inverse_slope
 from autopilot.vehicle.params import DEFAULT_VEHICLE, DOF_NAMES
 from ground_tools.metrics import TrackingMetrics, tracking_metrics
 from ground_tools.plots import plot_control, plot_errors, plot_sweep, plot_trajectory
-from sil_plant.campaign import (
+from sil_plant.experiments.campaign import (
     ABLATIONS,
     CONTROLLER_LABELS,
     DEFAULT_LOOP_RATE_HZ,

@@ -80,10 +80,10 @@ from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import DEFAULT_VEHICLE, GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3, VehicleParams
 from ground_tools.run_record import RunRecord, RunRecorder
 from ground_tools.yardstick import DeclaredFunnel, Verdict, judge
-from sil_plant.measurement_records import RecordConverter
-from sil_plant.plant import Plant, PlantConfig
-from sil_plant.sensors import ATMOSPHERE_PA, SensorMode, SensorSuiteConfig
-from sil_plant.thrusters import FaultKind, ThrusterFault
+from sil_plant.world.measurement_records import RecordConverter
+from sil_plant.world.plant import Plant, PlantConfig
+from sil_plant.world.sensors import ATMOSPHERE_PA, SensorMode, SensorSuiteConfig
+from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
 DEFAULT_LOOP_RATE_HZ = 400.0  # see autopilot/control/ppatc.py: 2.6x the paper gain's ZOH limit
 INITIAL_OFFSET = (0.02, -0.02, 0.02, 0.01, -0.01, 0.01)  # m, m, m, rad, rad, rad
@@ -107,7 +107,7 @@ LOOPS = {
 SENSOR_MODES = ("perfect", "default")  # default: the plant's sensor suite through the NavFilter
 # The default suite's world: its sensors (SensorSuiteConfig of the scenario's [sensors] table), its
 # outage left out, as bench/default_sensors_abrupt.toml flies it
-DEFAULT_SENSOR_WORLD = Path(__file__).resolve().parent.parent / "scenarios" / "default_usbl_outage.toml"
+DEFAULT_SENSOR_WORLD = Path(__file__).resolve().parents[2] / "scenarios" / "default_usbl_outage.toml"
 ABLATIONS = {"robust": "PPATC-no-robust", "rbf": "PPATC-no-rbf"}
 
 
@@ -320,7 +320,7 @@ def sensor_config(spec: RunSpec) -> SensorSuiteConfig:
     """The plant's sensor suite: perfect, or the default world's (DEFAULT_SENSOR_WORLD)."""
     if spec.sensors == "perfect":
         return SensorSuiteConfig(mode=SensorMode.PERFECT)
-    from sil_plant.scenario import load_scenario  # the scenario module imports the plant's world
+    from sil_plant.scenarios.scenario import load_scenario  # the scenario module imports the plant's world
 
     return load_scenario(DEFAULT_SENSOR_WORLD).plant.sensors
 

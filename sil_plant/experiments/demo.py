@@ -65,8 +65,8 @@ from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import CONTROLLER_KINDS, CTL_TYPE
 from obfn_protocol.progress import progress_bar
 from obfn_protocol.record_log import read_record_log
-from sil_plant.scenario import scenario_from_dict
-from sil_plant.scenario_file import (
+from sil_plant.scenarios.scenario import scenario_from_dict
+from sil_plant.scenarios.scenario_file import (
     DEFAULT_FUNNEL,
     Action,
     ActionKind,
@@ -77,7 +77,7 @@ from sil_plant.scenario_file import (
     RunSettings,
     SuiteScenario,
 )
-from sil_plant.scenario_runner import (
+from sil_plant.scenarios.scenario_runner import (
     Check,
     RunFailed,
     ScenarioResult,
@@ -86,7 +86,7 @@ from sil_plant.scenario_runner import (
 )
 from sil_plant.sil_launch import SensorChoice, TimingMode
 
-PAPER_WORLD = Path(__file__).resolve().parents[1] / "scenarios" / "paper_abrupt.toml"
+PAPER_WORLD = Path(__file__).resolve().parents[2] / "scenarios" / "paper_abrupt.toml"
 CONTROLLERS = (ControllerKind.PPATC, ControllerKind.ATC)
 FAULT_AT_S = 30.0  # the paper's case 1
 FAULT_LOSS = 0.5

@@ -8,7 +8,7 @@ checks refuse), starts the mission, plays the timeline on the vehicle's clock, s
 heartbeats every 0.5 s of vehicle time unless the timeline silences it, and stops both processes
 when the run's duration has passed.
 
-In lockstep all of that happens with the run held (`sil_plant.sim_gate`): the plant stops at
+In lockstep all of that happens with the run held (`sil_plant.io.sim_gate`): the plant stops at
 frame 0 for the set-up (the mission starts on frame 0), at each action's frame until the action
 is answered, between arming tries (ARM_RETRY_S of simulated time apart) and at the end. So every
 action lands on its frame and a run is the same, bit for bit, for a seed, whatever the host's
@@ -21,7 +21,7 @@ vehicle holds the others at that frame too, which changes nothing in their runs 
 host). With [isolation] the run is repeated without the faulted vehicle's faults (OUT/reference)
 and the other vehicles' truth records compared bit for bit (`truth_difference`).
 
-Where each expectation is measured (`sil_plant.scenario_metrics.METRICS`, its source):
+Where each expectation is measured (`sil_plant.scenarios.scenario_metrics.METRICS`, its source):
 - tlog: the FUNNEL stream (the error the vehicle reported, 10 Hz) through `ground_tools.tlog`;
   its bounds are the vehicle's own, moved at every re-arm, and judge nothing;
 - truth: the plant's ground-truth record of every frame (`obfn-plant --record`), never seen by
@@ -77,7 +77,8 @@ from obfn_protocol.dataflash import SCHEMAS, read_messages
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.record_log import read_record_log
-from sil_plant.scenario_file import (
+from sil_plant.io.sim_gate import RunnerGate
+from sil_plant.scenarios.scenario_file import (
     Action,
     ActionKind,
     Expectation,
@@ -92,7 +93,7 @@ from sil_plant.scenario_file import (
     to_toml,
     without_faults,
 )
-from sil_plant.scenario_metrics import (  # noqa: F401 (rearm_times, true_error_series, frame_keys: re-exported)
+from sil_plant.scenarios.scenario_metrics import (  # noqa: F401 (rearm_times, true_error_series, frame_keys: re-exported)
     Flight,
     describe_verdict,
     frame_keys,
@@ -102,7 +103,6 @@ from sil_plant.scenario_metrics import (  # noqa: F401 (rearm_times, true_error_
     true_error_series,
 )
 from sil_plant.sil_launch import LaunchSpec, SilPaths, SilProcesses, TimingMode
-from sil_plant.sim_gate import RunnerGate
 from thruster_bus.bus import open_bus
 from thruster_bus.commander import FaultInjection, ThrusterCommander
 from thruster_bus.nodes import TOOL_NODE_ID
@@ -339,7 +339,7 @@ class _Runner:
 
     def _fly(self) -> float:
         """Set-up, then the timeline; the mission's start time (vehicle clock). In lockstep every
-        step happens with the run held at its frame (`sil_plant.sim_gate`), every vehicle held at
+        step happens with the run held at its frame (`sil_plant.io.sim_gate`), every vehicle held at
         the same frame: the same frames for a seed on any host, and an action for one vehicle is no
         event for another. In real time the timeline follows the vehicle time heard on the link."""
         sc = self.sc
@@ -610,7 +610,7 @@ def measure(
     funnel: DeclaredFunnel | None = None,
 ) -> tuple[float, str]:
     """The expectation's value over vehicle times [lo, hi] (NaN with the reason when it has none),
-    by its metric in `sil_plant.scenario_metrics.METRICS`. TRUE_FUNNEL_VIOLATIONS and REARMS are
+    by its metric in `sil_plant.scenarios.scenario_metrics.METRICS`. TRUE_FUNNEL_VIOLATIONS and REARMS are
     judged from the declared funnel's engagement (`funnel`, engaged_at_s after the mission start
     t0; default: the paper's, at t0) to hi."""
     return measure_flight(x, Flight(tlog, truth, log, watch, t0, funnel), lo, hi)
@@ -780,7 +780,9 @@ def format_result(r: ScenarioResult) -> str:
 # -- obfn-sil run ---------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "scenario", type=Path, help="scenario TOML (see sil_plant/scenario_file.py; scenarios/suite/)"
+        "scenario",
+        type=Path,
+        help="scenario TOML (see sil_plant/scenarios/scenario_file.py; scenarios/suite/)",
     )
     p.add_argument(
         "--realtime", action="store_true", help="each process on its own clock (default: lockstep)"

@@ -2,7 +2,7 @@
 expectations, in one TOML file, strictly checked.
 
     name = "paper-abrupt"
-    world = "../paper_abrupt.toml"       # a plant scenario (sil_plant.scenario), relative to this
+    world = "../paper_abrupt.toml"       # a plant scenario (sil_plant.scenarios.scenario), relative to this
     world_without = ["faults"]           #   file, or an inline [world] table; dotted keys removed,
     [world_merge]                        #   then this merged in (tables key by key)
     initial.nu = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -27,7 +27,7 @@ expectations, in one TOML file, strictly checked.
     engaged_at_s = 0.0                   #   omitted: FunnelSpec's defaults (the paper's targets),
                                          #   rho0 = rho0_min, engaged at t0 (required with default sensors)
     [[expect]]
-    metric = "true_funnel_violations"    # a name in sil_plant.scenario_metrics.METRICS
+    metric = "true_funnel_violations"    # a name in sil_plant.scenarios.scenario_metrics.METRICS
     max = 0
     [[expect]]
     metric = "max_error"
@@ -79,8 +79,8 @@ from obfn_protocol.dof import DOF_NAMES
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import REGISTRY
 from obfn_protocol.thrusters import N_THRUSTERS
-from sil_plant.scenario import Scenario, ScenarioError, scenario_from_dict
-from sil_plant.scenario_metrics import METRICS, Metric
+from sil_plant.scenarios.scenario import Scenario, ScenarioError, scenario_from_dict
+from sil_plant.scenarios.scenario_metrics import METRICS, Metric
 from sil_plant.sil_launch import SensorChoice
 
 POSITION_DOFS = DOF_NAMES[:3]
@@ -180,7 +180,7 @@ class RunSettings:
 class SuiteScenario:
     name: str
     world_doc: dict  # the plant scenario, as TOML data (written out for obfn-plant)
-    world: Scenario  # the same, checked by sil_plant.scenario
+    world: Scenario  # the same, checked by sil_plant.scenarios.scenario
     run: RunSettings
     params: dict[str, float]
     mission: MissionSpec | None

@@ -25,7 +25,7 @@ from autopilot.vehicle.model import rotation
 from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
 
 if TYPE_CHECKING:
-    from sil_plant.plant import TruthState
+    from sil_plant.world.plant import TruthState
 
 ATMOSPHERE_PA = 101_325.0
 _DUE_EPS_S = 1e-9  # a sample due at t is taken at a truth time ≥ t − this (float round-off)

@@ -9,7 +9,7 @@
 
     [plant]                         # PlantConfig: internal_rate_hz, model_error, thruster_time_constant_s
     model_error = 0.2
-    command_delay_ticks = [0, 2]    # lockstep only: emulated real-time timing (sil_plant.command_timing),
+    command_delay_ticks = [0, 2]    # lockstep only: emulated real-time timing (sil_plant.io.command_timing),
     dropped_command_rate = 0.01     #   each command heard 0..2 frames late, 1 % lost; the draws'
     timing_seed = 7                 #   seed (default: the scenario's seed, on a stream of its own)
 
@@ -45,11 +45,11 @@ from pathlib import Path
 from typing import Any
 
 from obfn_protocol.thrusters import N_THRUSTERS
-from sil_plant.command_timing import CommandTiming
-from sil_plant.current import CurrentConfig
-from sil_plant.plant import PlantConfig
-from sil_plant.sensor_link import LinkSensor, SensorOutage
-from sil_plant.sensors import (
+from sil_plant.io.command_timing import CommandTiming
+from sil_plant.io.sensor_link import LinkSensor, SensorOutage
+from sil_plant.world.current import CurrentConfig
+from sil_plant.world.plant import PlantConfig
+from sil_plant.world.sensors import (
     DepthConfig,
     DvlConfig,
     HeadingConfig,
@@ -58,7 +58,7 @@ from sil_plant.sensors import (
     SensorSuiteConfig,
     UsblConfig,
 )
-from sil_plant.thrusters import FaultKind, ThrusterFault
+from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
 SENSOR_MODES = {"default": SensorMode.REALISTIC, "perfect": SensorMode.PERFECT}
 _SENSOR_TABLES = {
@@ -129,7 +129,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
 
 def scenario_from_dict(doc: dict, source: str = "<scenario>") -> Scenario:
     """The plant's configuration from a scenario document (as tomllib gives it, or built in code:
-    `sil_plant.scenario_file` passes its world table here); `doc` is not changed."""
+    `sil_plant.scenarios.scenario_file` passes its world table here); `doc` is not changed."""
     if not isinstance(doc, dict):
         raise ScenarioError(f"{source}: a scenario must be a table, got {type(doc).__name__}")
     _known(doc, _TOP_KEYS, source, "")

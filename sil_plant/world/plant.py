@@ -20,10 +20,10 @@ import numpy as np
 
 from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
-from sil_plant.current import CurrentConfig, OceanCurrent
-from sil_plant.model_error import PAPER_MODEL_ERROR, perturbed_params
-from sil_plant.sensors import SensorFrame, SensorSuite, SensorSuiteConfig
-from sil_plant.thrusters import ThrusterBank, ThrusterFault
+from sil_plant.world.current import CurrentConfig, OceanCurrent
+from sil_plant.world.model_error import PAPER_MODEL_ERROR, perturbed_params
+from sil_plant.world.sensors import SensorFrame, SensorSuite, SensorSuiteConfig
+from sil_plant.world.thrusters import ThrusterBank, ThrusterFault
 
 _STEP_EPS = 1e-9  # a remainder below this fraction of a step is round-off, not a step
 

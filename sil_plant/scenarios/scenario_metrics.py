@@ -1,7 +1,7 @@
 """The metrics a scenario's `[[expect]]` can name: one table, name → (function, unit, source, doc).
 
 `METRICS` is the registry `obfn-sil run` measures through and the scenario loader checks against
-(`sil_plant.scenario_file`): which keys apply to a metric (dof, text, thruster, mode), whether it
+(`sil_plant.scenarios.scenario_file`): which keys apply to a metric (dof, text, thruster, mode), whether it
 is judged from the declared funnel's engagement, and where its data comes from:
 - tlog: the FUNNEL stream (the error the vehicle reported, 10 Hz) through `ground_tools.tlog`;
   its bounds are the vehicle's own, moved at every re-arm, and judge nothing;
@@ -29,7 +29,7 @@ from obfn_protocol.modes import FlightMode
 
 if TYPE_CHECKING:
     from ground_tools.tlog import TlogRun
-    from sil_plant.scenario_file import Expectation
+    from sil_plant.scenarios.scenario_file import Expectation
 
 
 class Metric(Enum):
@@ -193,7 +193,7 @@ def describe_verdict(v: Verdict) -> str:
 
 
 def _declared(f: Flight) -> DeclaredFunnel:
-    from sil_plant.scenario_file import DEFAULT_FUNNEL
+    from sil_plant.scenarios.scenario_file import DEFAULT_FUNNEL
 
     return f.funnel if f.funnel is not None else DEFAULT_FUNNEL
 

@@ -28,7 +28,7 @@ one (its time-out runs on from the last command heard), as a real ESC would.
 
 Draws: a numpy Generator on its own stream, `SeedSequence(timing_seed, spawn_key=(3,))`, i.e.
 the fourth child of the timing seed's SeedSequence (the plant's model error, current and sensors
-are the first three children of the scenario seed's: `sil_plant.plant`). `timing_seed` defaults
+are the first three children of the scenario seed's: `sil_plant.world.plant`). `timing_seed` defaults
 to the scenario's seed, so switching the emulation on leaves every other draw of the run as it
 was. For every command received, in order: ``d = rng.integers(d_min, d_max + 1)`` then
 ``dropped = rng.random() < p`` (both drawn for every command, so the streams line up whatever p).

@@ -1,0 +1,1 @@
+"""Experiments: the paper's campaign, the demo, the paper's CLI, the feasibility sweep."""
