@@ -26,6 +26,7 @@ from enum import Enum
 import numpy as np
 
 from bench.harness import Figure, sil_flags
+from obfn_protocol.mission_messages import item_int_message
 
 TITLE = "MAVLink vehicle side: missions, telemetry, poll cost (issue 6)"
 
@@ -84,23 +85,7 @@ def _ground_station(conn) -> None:
                     conn.send(("upload", time.perf_counter() - t0, m.type))
                     break
                 it = items[m.seq]
-                gcs.mav.mission_item_int_send(
-                    1,
-                    1,
-                    m.seq,
-                    it.frame,
-                    it.command,
-                    0,
-                    1,
-                    it.param1,
-                    it.param2,
-                    it.param3,
-                    it.param4,
-                    it.x,
-                    it.y,
-                    it.z,
-                    0,
-                )
+                gcs.mav.send(item_int_message(it, 1, 1, m.seq))
         if order[0] == "count":
             for x in g:  # what queued up during the uploads is not part of the rate
                 while x.conn.recv_msg() is not None:

@@ -9,6 +9,7 @@ import pytest
 
 from autopilot.mavlink.mission_protocol import MAX_RETRIES, RETRY_S
 from obfn_protocol.mission import MissionItem, from_wpl, to_wpl
+from obfn_protocol.mission_messages import item_int_message
 from testkit.mavlink_harness import Bench, mavlink
 
 LOCAL, MISSION_FRAME = mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_MISSION
@@ -220,23 +221,7 @@ def test_clear_partial_write_partial_read_and_set_current(bench):
         r = bench.expect(g, REQUEST_INT)
         assert r.seq == seq
         it = new[seq - 2]
-        g.mav.mission_item_int_send(
-            1,
-            1,
-            seq,
-            it.frame,
-            it.command,
-            0,
-            1,
-            it.param1,
-            it.param2,
-            it.param3,
-            it.param4,
-            it.x,
-            it.y,
-            it.z,
-            0,
-        )
+        g.mav.send(item_int_message(it, 1, 1, seq))
     assert bench.expect(g, ACK).type == mavlink.MAV_MISSION_ACCEPTED
     expected = items[:2] + new + items[4:]
     assert same(bench.server.mission, expected)

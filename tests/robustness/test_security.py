@@ -24,6 +24,7 @@ from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.sensor_link import SensorLinkConfig, SensorLinkReceiver
 from obfn_protocol import params as P
 from obfn_protocol.mission import MissionItem
+from obfn_protocol.mission_messages import item_int_message
 from obfn_protocol.modes import FlightMode
 from testkit.mavlink_harness import Bench, Gcs, StandInVehicle, mavlink
 from testkit.robustness.inputs import KEY, WRONG_KEY
@@ -47,23 +48,7 @@ def _mission_frames(g: Gcs) -> None:
     """A whole upload sent blind (an attacker does not wait for the vehicle's requests)."""
     g.mav.mission_count_send(1, 1, len(ITEMS), 0)
     for seq, it in enumerate(ITEMS):
-        g.mav.mission_item_int_send(
-            1,
-            1,
-            seq,
-            it.frame,
-            it.command,
-            0,
-            1,
-            it.param1,
-            it.param2,
-            it.param3,
-            it.param4,
-            it.x,
-            it.y,
-            it.z,
-            0,
-        )
+        g.mav.send(item_int_message(it, 1, 1, seq))
 
 
 @dataclass(frozen=True)
