@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from autopilot.guidance.mission import paper_spiral_items
-from bench.harness import Figure, sil_flags
+from bench.harness import Figure, finish_sil_pair, sil_flags
 from obfn_protocol.mission import to_wpl
 from thruster_bus.bus import free_udp_port
 
@@ -168,25 +168,43 @@ def _flight(tmp: Path, realtime: bool, profile: bool) -> dict:
     flag = "1" if profile else "0"
     me = [sys.executable, "-m", "bench.bench_profile", "child"]
     ap = subprocess.Popen(
-        [*me, str(tmp / "ap.json"), flag, "autopilot.cli", *common, "--mission", str(mission), "--arm", "auto",
-         *mav, "--timing-json", str(tmp / "timing.json")],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            *me,
+            str(tmp / "ap.json"),
+            flag,
+            "autopilot.cli",
+            *common,
+            "--mission",
+            str(mission),
+            "--arm",
+            "auto",
+            *mav,
+            "--timing-json",
+            str(tmp / "timing.json"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     plant = subprocess.Popen(
-        [*me, str(tmp / "plant.json"), flag, "sil_plant.cli", *common, "--scenario", str(SCENARIO),
-         "--truth-port", "0", "--stats-json", str(tmp / "stats.json")],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-    try:
-        out_plant, _ = plant.communicate(timeout=PROFILE_S * 200 + 120)
-        out_ap, _ = ap.communicate(timeout=120)
-        if plant.returncode or ap.returncode:
-            raise RuntimeError(f"SIL run failed:\n{out_plant}\n{out_ap}")
-    finally:
-        for p in (ap, plant):
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
+        [
+            *me,
+            str(tmp / "plant.json"),
+            flag,
+            "sil_plant.cli",
+            *common,
+            "--scenario",
+            str(SCENARIO),
+            "--truth-port",
+            "0",
+            "--stats-json",
+            str(tmp / "stats.json"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    finish_sil_pair(plant, ap, PROFILE_S * 200 + 120, 120)
     res = {
         "ap": json.loads((tmp / "ap.json").read_text()),
         "plant": json.loads((tmp / "plant.json").read_text()),

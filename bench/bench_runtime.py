@@ -44,7 +44,7 @@ from autopilot.estimation import SensorProcessing
 from autopilot.guidance.mission import paper_spiral_items
 from autopilot.loop import CORE_STAGES, Stage
 from bench.bench_robustness import _empty_loop
-from bench.harness import Figure, sil_flags
+from bench.harness import Figure, finish_sil_pair, sil_flags
 from obfn_protocol.mission import to_wpl
 from obfn_protocol.modes import FlightMode
 from sil_plant.experiments.campaign import PaperCase, RunSpec
@@ -182,16 +182,7 @@ def _two_processes(
             str(tmp / "stats.json"),
         ]
     )
-    try:
-        out_plant, _ = plant.communicate(timeout=duration * 20 + 120)
-        out_ap, _ = ap.communicate(timeout=60)
-        if plant.returncode or ap.returncode:
-            raise RuntimeError(f"SIL run failed:\n{out_plant}\n{out_ap}")
-    finally:
-        for p in (ap, plant):
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
+    finish_sil_pair(plant, ap, duration * 20 + 120, 60)
     return json.loads((tmp / "timing.json").read_text()), json.loads((tmp / "stats.json").read_text())
 
 

@@ -150,3 +150,21 @@ def render(data: dict) -> str:
 
 def write_report(data: dict) -> None:
     REPORT.write_text(render(data))
+
+
+def finish_sil_pair(
+    plant: subprocess.Popen, ap: subprocess.Popen, plant_timeout_s: float, ap_timeout_s: float
+) -> tuple[str, str]:
+    """Wait for a benchmark's plant, then its autopilot; kill whichever is left on the way out.
+    Their outputs, or RuntimeError with both when either failed."""
+    try:
+        out_plant, _ = plant.communicate(timeout=plant_timeout_s)
+        out_ap, _ = ap.communicate(timeout=ap_timeout_s)
+        if plant.returncode or ap.returncode:
+            raise RuntimeError(f"SIL run failed:\n{out_plant}\n{out_ap}")
+    finally:
+        for p in (ap, plant):
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    return out_plant, out_ap
