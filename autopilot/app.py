@@ -311,9 +311,15 @@ LOG_DTYPE = np.dtype(
 ESC_LOG_HZ = 10.0  # ESC messages in the DataFlash log
 EVENT_IDS = {code: k for k, code in enumerate(EventCode)}  # EV Id: the code's place in EventCode
 MODE_EVENTS = frozenset(
-    (EventCode.ARMED, EventCode.ARMED_IN_HOLD, EventCode.DISARMED, EventCode.MODE_CHANGED,
-     EventCode.MISSION_COMPLETE, EventCode.MISSION_REPLACED)
-)  # fmt: skip
+    (
+        EventCode.ARMED,
+        EventCode.ARMED_IN_HOLD,
+        EventCode.DISARMED,
+        EventCode.MODE_CHANGED,
+        EventCode.MISSION_COMPLETE,
+        EventCode.MISSION_REPLACED,
+    )
+)
 
 
 class Autopilot:
@@ -905,9 +911,15 @@ class Autopilot:
                     st = self.bus.state(k).status
                     if st is not None:
                         self._df.event(
-                            "ESC", now, k, float(st.rpm), st.voltage_V, st.current_A,
-                            st.temperature_K - KELVIN_OFFSET, st.error_count,
-                        )  # fmt: skip
+                            "ESC",
+                            now,
+                            k,
+                            float(st.rpm),
+                            st.voltage_V,
+                            st.current_A,
+                            st.temperature_K - KELVIN_OFFSET,
+                            st.error_count,
+                        )
 
     def close(self) -> None:
         if self._log is not None:

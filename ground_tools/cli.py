@@ -327,10 +327,17 @@ def offline_fleet(args: argparse.Namespace, o: Output) -> None:
         if args.action == "status":
             rows = [r for r in fleet.status(args.window) if r["system"] in chosen]
             o.put(vehicles=rows)
-            o.say("\n".join(
-                r["describe"] + (f", NED {' '.join(f'{v:.2f}' for v in r['position_ned_m'])} m" if r["position_ned_m"] else "")
-                for r in rows
-            ))  # fmt: skip
+            o.say(
+                "\n".join(
+                    r["describe"]
+                    + (
+                        f", NED {' '.join(f'{v:.2f}' for v in r['position_ned_m'])} m"
+                        if r["position_ned_m"]
+                        else ""
+                    )
+                    for r in rows
+                )
+            )
             return
         results = {}
         if args.action == "upload":

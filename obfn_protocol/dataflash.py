@@ -44,16 +44,46 @@ MAX_LABELS = 64  # FMT's Columns is 64 characters
 
 # the struct character of each DataFlash format character (pymavlink DFReader.FORMAT_TO_STRUCT)
 STRUCT = {
-    "a": "64s", "b": "b", "B": "B", "h": "h", "H": "H", "i": "i", "I": "I", "f": "f", "d": "d",
-    "n": "4s", "N": "16s", "Z": "64s", "c": "h", "C": "H", "e": "i", "E": "I", "L": "i", "M": "b",
-    "q": "q", "Q": "Q",
-}  # fmt: skip
+    "a": "64s",
+    "b": "b",
+    "B": "B",
+    "h": "h",
+    "H": "H",
+    "i": "i",
+    "I": "I",
+    "f": "f",
+    "d": "d",
+    "n": "4s",
+    "N": "16s",
+    "Z": "64s",
+    "c": "h",
+    "C": "H",
+    "e": "i",
+    "E": "I",
+    "L": "i",
+    "M": "b",
+    "q": "q",
+    "Q": "Q",
+}
 
 # UNIT ids (ArduPilot's characters where it has one)
 UNITS = {
-    "-": "", "#": "instance", "s": "s", "m": "m", "n": "m/s", "r": "rad", "E": "rad/s",
-    "d": "deg", "Y": "PWM", "N": "N", "j": "N.m", "q": "rpm", "v": "V", "A": "A", "O": "degC",
-}  # fmt: skip
+    "-": "",
+    "#": "instance",
+    "s": "s",
+    "m": "m",
+    "n": "m/s",
+    "r": "rad",
+    "E": "rad/s",
+    "d": "deg",
+    "Y": "PWM",
+    "N": "N",
+    "j": "N.m",
+    "q": "rpm",
+    "v": "V",
+    "A": "A",
+    "O": "degC",
+}
 MULTS = {"-": 0.0, "?": 1.0, "0": 1.0, "F": 1e-6}
 
 
@@ -147,18 +177,31 @@ def _c(label: str, fmt: str, unit: str, field: str) -> Column:
 # Status 0, lat/lon 0) whose week and ms give DFReader the log's time base; without a GPS message
 # DFReader's clock set-up reads the whole file
 GPS = _msg(
-    "GPS", 151, Column("I", "B", "#"), Column("Status", "B"), Column("GMS", "I"), Column("GWk", "H"),
-    Column("Lat", "L"), Column("Lng", "L"), per_tick=False,
-)  # fmt: skip
+    "GPS",
+    151,
+    Column("I", "B", "#"),
+    Column("Status", "B"),
+    Column("GMS", "I"),
+    Column("GWk", "H"),
+    Column("Lat", "L"),
+    Column("Lng", "L"),
+    per_tick=False,
+)
 GPS_EPOCH_UNIX_S = 315964800.0  # 1980-01-06, GPS week 0 (leap seconds ignored)
 
 # the autopilot's tick log (the record of autopilot.app.LOG_DTYPE), one set of messages per tick
 AUTOPILOT_MESSAGES: tuple[Message, ...] = (
     _msg(
-        "CTRL", 130,
-        _c("T", "d", "s", "t"), _c("Arm", "B", "-", "armed"), _c("Mode", "B", "-", "mode"),
-        _c("Fs", "B", "-", "failsafe"), _c("Leg", "h", "-", "leg"), _c("MuHat", "d", "-", "mu_hat"),
-        _c("FEvt", "i", "-", "funnel_events"), _c("ClkOf", "d", "s", "clock_offset"),
+        "CTRL",
+        130,
+        _c("T", "d", "s", "t"),
+        _c("Arm", "B", "-", "armed"),
+        _c("Mode", "B", "-", "mode"),
+        _c("Fs", "B", "-", "failsafe"),
+        _c("Leg", "h", "-", "leg"),
+        _c("MuHat", "d", "-", "mu_hat"),
+        _c("FEvt", "i", "-", "funnel_events"),
+        _c("ClkOf", "d", "s", "clock_offset"),
     ),
     _msg("ATT", 131, [Column(n, "f", "d") for n in ATT_LABELS.split(",")]),  # derived: degrees
     _msg("EST", 132, _vec("eta", POSE, "d", "mmmrrr"), _vec("eta_dot", RATE, "d", "nnnEEE")),
@@ -167,8 +210,10 @@ AUTOPILOT_MESSAGES: tuple[Message, ...] = (
     _msg("COVV", 135, _vec("cov_vel", "XX,XY,XZ,YX,YY,YZ,ZX,ZY,ZZ", "d", "-")),
     _msg("REF", 136, _vec("eta_d", POSE, "d", "mmmrrr"), _vec("eta_d_dot", RATE, "d", "nnnEEE")),
     _msg(
-        "TAU", 137,
-        _vec("tau", "X,Y,Z,K,M,N", "d", "NNNjjj"), _vec("achieved_tau", "AX,AY,AZ,AK,AM,AN", "d", "NNNjjj"),
+        "TAU",
+        137,
+        _vec("tau", "X,Y,Z,K,M,N", "d", "NNNjjj"),
+        _vec("achieved_tau", "AX,AY,AZ,AK,AM,AN", "d", "NNNjjj"),
     ),
     _msg("MOT", 138, _vec("commands", "U1,U2,U3,U4,U5,U6,U7,U8", "d", "-")),
     _msg("MOTW", 139, _vec("weights", "W1,W2,W3,W4,W5,W6,W7,W8", "d", "-")),
@@ -177,8 +222,14 @@ AUTOPILOT_MESSAGES: tuple[Message, ...] = (
     _msg("STG", 142, _vec("stage_s", "S1,S2,S3,S4,S5,S6,S7,S8", "d", "s")),
     # once per block (derived in the writer): loop timing, ArduPilot's PM
     _msg(
-        "PM", 143, Column("NLoop", "H"), Column("NOvr", "H"), Column("P50", "f", "s"),
-        Column("MaxT", "f", "s"), Column("Drop", "I"), per_tick=False,
+        "PM",
+        143,
+        Column("NLoop", "H"),
+        Column("NOvr", "H"),
+        Column("P50", "f", "s"),
+        Column("MaxT", "f", "s"),
+        Column("Drop", "I"),
+        per_tick=False,
     ),
     # events
     _msg("MODE", 144, Column("Mode", "M"), Column("ModeNum", "B"), Column("Rsn", "B"), per_tick=False),
@@ -187,17 +238,27 @@ AUTOPILOT_MESSAGES: tuple[Message, ...] = (
     _msg("MSG", 147, Column("Message", "Z"), per_tick=False),
     _msg("FEV", 148, Column("Code", "B"), Column("Total", "i"), Column("Mask", "B"), per_tick=False),
     _msg(
-        "ESC", 149, Column("Instance", "B", "#"), Column("RPM", "f", "q"), Column("Volt", "f", "v"),
-        Column("Curr", "f", "A"), Column("Temp", "f", "O"), Column("Err", "I"), per_tick=False,
+        "ESC",
+        149,
+        Column("Instance", "B", "#"),
+        Column("RPM", "f", "q"),
+        Column("Volt", "f", "v"),
+        Column("Curr", "f", "A"),
+        Column("Temp", "f", "O"),
+        Column("Err", "I"),
+        per_tick=False,
     ),
     _msg("META", 150, Column("Seq", "B"), Column("Text", "Z"), per_tick=False),
     GPS,
-)  # fmt: skip
+)
 
 # the plant's truth record (sil_plant.cli.TRUTH_DTYPE): ArduPilot's SITL logs its truth as SIM/SIM2
 TRUTH_MESSAGES: tuple[Message, ...] = (
     _msg(
-        "SIM", 160, _c("T", "d", "s", "t"), _vec("eta", POSE, "d", "mmmrrr"),
+        "SIM",
+        160,
+        _c("T", "d", "s", "t"),
+        _vec("eta", POSE, "d", "mmmrrr"),
         _vec("current", "CN,CE,CD", "d", "n"),
     ),
     _msg("SIM2", 161, _vec("nu", "U,V,W,P,Q,R", "d", "nnnEEE"), _vec("eta_dot", RATE, "d", "nnnEEE")),
@@ -208,7 +269,7 @@ TRUTH_MESSAGES: tuple[Message, ...] = (
     _msg("META", 150, Column("Seq", "B"), Column("Text", "Z"), per_tick=False),
     _msg("MSG", 147, Column("Message", "Z"), per_tick=False),
     GPS,
-)  # fmt: skip
+)
 
 # the true error per DOF (instance = DOF), where the SIL knows it: the plant's pose against the
 # reference the autopilot flew, with the funnel it flew; written by a merge (ground_tools.onboard_log)
@@ -330,10 +391,15 @@ class _Encoder:
         work = rows["stage_s"].sum(axis=1)
         period = 1.0 / self.rate_hz if self.rate_hz > 0 else math.inf
         return self.pm.struct.pack(
-            HEAD, self.pm.type, round(rows["t"][-1] * 1e6) if rows["t"][-1] > 0 else 0,
-            min(rows.shape[0], 65535), min(int((work > period).sum()), 65535),
-            float(np.median(work)), float(work.max()), min(dropped, 2**32 - 1),
-        )  # fmt: skip
+            HEAD,
+            self.pm.type,
+            round(rows["t"][-1] * 1e6) if rows["t"][-1] > 0 else 0,
+            min(rows.shape[0], 65535),
+            min(int((work > period).sum()), 65535),
+            float(np.median(work)),
+            float(work.max()),
+            min(dropped, 2**32 - 1),
+        )
 
 
 class DataFlashLog:

@@ -83,9 +83,12 @@ _DROPPED = ThrusterHealth.OFFLINE | ThrusterHealth.ERROR | ThrusterHealth.NO_TEL
 # each) and made members through this table, one per combination
 _FLAG_OF = tuple(ThrusterHealth(v) for v in range(16))
 _OFFLINE, _ERROR, _NO_TELEMETRY, _UNDER, _DROPPED_BITS = (
-    int(ThrusterHealth.OFFLINE), int(ThrusterHealth.ERROR), int(ThrusterHealth.NO_TELEMETRY),
-    int(ThrusterHealth.UNDERPERFORMING), int(_DROPPED),
-)  # fmt: skip
+    int(ThrusterHealth.OFFLINE),
+    int(ThrusterHealth.ERROR),
+    int(ThrusterHealth.NO_TELEMETRY),
+    int(ThrusterHealth.UNDERPERFORMING),
+    int(_DROPPED),
+)
 
 
 class Evidence(Enum):

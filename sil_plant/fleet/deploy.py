@@ -287,11 +287,23 @@ def main(args: argparse.Namespace) -> int:
         w = csv.writer(f)
         w.writerow(
             [
-                "node", "target_x", "target_y", "target_z", "landed_error_m", "violations", "rearms",
-                "fault", "fault_thruster", "fault_onset_s", "fault_detected", "detection_s", "false_alarm",
-                "energy_J", "held",
+                "node",
+                "target_x",
+                "target_y",
+                "target_z",
+                "landed_error_m",
+                "violations",
+                "rearms",
+                "fault",
+                "fault_thruster",
+                "fault_onset_s",
+                "fault_detected",
+                "detection_s",
+                "false_alarm",
+                "energy_J",
+                "held",
             ]
-        )  # fmt: skip
+        )
         detected, delays, alarms = res.fault_detected, res.detection_delay_s, res.false_alarm
         for n, (v, tgt) in enumerate(zip(vehicles, targets)):
             faulty = v.fault_kind is not FaultKind.NONE
@@ -301,13 +313,21 @@ def main(args: argparse.Namespace) -> int:
                 det = [int(detected[n]), f"{delay:.4f}" if math.isfinite(delay) else "", int(alarms[n])]
             w.writerow(
                 [
-                    n, f"{tgt[0]:.3f}", f"{tgt[1]:.3f}", f"{tgt[2]:.3f}", f"{landed[n]:.6g}",
-                    int(violations[n]), int(res.rearms[n]),
+                    n,
+                    f"{tgt[0]:.3f}",
+                    f"{tgt[1]:.3f}",
+                    f"{tgt[2]:.3f}",
+                    f"{landed[n]:.6g}",
+                    int(violations[n]),
+                    int(res.rearms[n]),
                     v.fault_kind.name.lower() if faulty else "none",
-                    v.fault_thruster + 1 if faulty else "", f"{v.fault_onset_s:.3f}" if faulty else "",
-                    *det, f"{res.energy_J[n]:.1f}", int(not lost[n]),
+                    v.fault_thruster + 1 if faulty else "",
+                    f"{v.fault_onset_s:.3f}" if faulty else "",
+                    *det,
+                    f"{res.energy_J[n]:.1f}",
+                    int(not lost[n]),
                 ]
-            )  # fmt: skip
+            )
     figures = _figures(out, targets, landed, lost, violations)
     faulty_nodes = np.array([v.fault_kind is not FaultKind.NONE for v in vehicles])
     summary = {
