@@ -9,6 +9,9 @@ PYTHON ?= $(firstword $(foreach p,$(PYTHON_CANDIDATES),$(shell $(call PY_OK,$(p)
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+WARM   := $(VENV)/.compiled
+KERNELS := autopilot/vehicle/terms.py autopilot/vehicle/kernels.py autopilot/estimation/kernels.py \
+	autopilot/estimation/state_layout.py sil_plant/fleet/compiled.py
 
 # Test tiers (tests/conftest.py marks the tests; pyproject.toml declares the markers):
 #   test-fast  unit tests on simulated clocks: no SIL subprocess, no real-time wait, no long flight.
@@ -34,21 +37,26 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
-	$(PY) -c 'from autopilot.vehicle import kernels; kernels.warm()'  # eq. (1) compiled once, cached
-	$(PY) -c 'from sil_plant.fleet import compiled; compiled.warm()'  # the fleet's batched plant, the same
 	touch $(STAMP)
 
-demo: $(STAMP)
+# numba's kernels compiled once per machine and cached beside their sources (again when one changes)
+$(WARM): $(STAMP) $(KERNELS)
+	$(PY) -c 'from autopilot.vehicle import kernels; kernels.warm()'  # eq. (1)
+	$(PY) -c 'from autopilot.estimation import kernels; kernels.warm()'  # the navigation filter's tick
+	$(PY) -c 'from sil_plant.fleet import compiled; compiled.warm()'  # the fleet's batched plant
+	touch $(WARM)
+
+demo: $(WARM)
 	$(VENV)/bin/obfn-sil demo --out out/demo
 
-paper: $(STAMP)
+paper: $(WARM)
 	$(VENV)/bin/obfn-sil paper --case all --out out/paper
 
-test: $(STAMP)
+test: $(WARM)
 	$(PYTEST) -q $(XDIST) $(DURATIONS) -m "not realtime"
 	$(PYTEST) -q $(DURATIONS) -m realtime
 
-test-fast: $(STAMP)
+test-fast: $(WARM)
 	$(PYTEST) -q $(XDIST) $(DURATIONS) -m "not slow and not sil and not realtime"
 
 # Lint: ruff (lint and format), the import contracts ([tool.importlinter]) and mypy on the
@@ -61,7 +69,7 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy || rc=1; \
 	exit $$rc
 
-bench: $(STAMP)
+bench: $(WARM)
 	$(PY) -m bench.run
 
 clean:
@@ -80,7 +88,7 @@ VCAN_ARGS    ?=
 .PHONY: test-vcan vcan-cache
 
 test-vcan: export VCAN_CMD := $(VCAN_CMD)
-test-vcan: $(STAMP)
+test-vcan: $(WARM)
 	$(PY) -m vcan.run --cache $(VCAN_CACHE) --timeout $(VCAN_TIMEOUT) $(VCAN_ARGS) $(if $(VCAN_CMD),--cmd "$$VCAN_CMD")
 
 vcan-cache: $(STAMP)

@@ -662,7 +662,7 @@ def test_a_dvl_sample_fused_late_carries_the_process_noise_of_its_lag() -> None:
     the filter's own process model puts into the velocity since it was taken: R + diag(q²)·lag (the
     suite's surge and sway q = 0.1 (m/s²)/√Hz: (32 mm/s)² against the ping's (5 mm/s)²)."""
     from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR as p
-    from autopilot.estimation.process_model import LIN
+    from autopilot.estimation.state_layout import LIN
 
     lag = 0.1
     nav = NavFilter(p)

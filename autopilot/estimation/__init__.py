@@ -19,7 +19,7 @@ from autopilot.estimation.measurements import (
 )
 from autopilot.estimation.nav_filter import NavFilter, coarse_alignment
 from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR, EstimatorParams
-from autopilot.estimation.process_model import N_STATE, wrap_angle
+from autopilot.estimation.state_layout import N_STATE, wrap_angle
 
 __all__ = [
     "DEFAULT_SUITE_ESTIMATOR",

@@ -40,22 +40,21 @@ from autopilot.estimation.measurements import (
     UsblFix,
 )
 from autopilot.estimation.params import EstimatorParams
-from autopilot.estimation.process_model import (
+from autopilot.estimation.process_model import ModelAidedEKF
+from autopilot.estimation.state_layout import (
     ANG,
     BIAS,
     CUR,
     DACC,
     LIN,
     N_STATE,
-    PITCH,
     POS,
-    ROLL,
     YAW,
-    ModelAidedEKF,
     wrap_angle,
     wrap_state,
 )
-from autopilot.vehicle.model import VehicleModel, kinematics
+from autopilot.vehicle.kernels import as_kernel_array
+from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE, GRAVITY_M_S2, VehicleParams
 
 
@@ -63,9 +62,29 @@ class _Channel:
     """One measurement channel: its Jacobian, noise, gate and counters (preallocated).
 
     `block` is the contiguous state slice a selection measurement reads (h(x) = x[block]); the
-    update then works on views of P instead of products with H. The IMU has a dense H."""
+    update then reads P's columns instead of forming products with H (b0: its first state, or −1
+    for the IMU's dense H). The rest is the compiled update's scratch (`kernels.innovation`)."""
 
-    __slots__ = ("H", "R", "block", "dim", "gate", "hx", "kind", "stats", "wrap", "z")
+    __slots__ = (
+        "H",
+        "HA",
+        "K",
+        "PHt",
+        "R",
+        "S",
+        "Sinv",
+        "Sinv_y",
+        "b0",
+        "block",
+        "dim",
+        "gate",
+        "hx",
+        "kind",
+        "stats",
+        "wrap",
+        "y",
+        "z",
+    )
 
     def __init__(
         self,
@@ -79,10 +98,13 @@ class _Channel:
         self.kind = kind
         self.dim = H.shape[0]
         self.block = block
+        self.b0 = -1 if block is None else block.start
         self.H = H
         self.R = R
-        self.z = np.zeros(self.dim)
-        self.hx = np.zeros(self.dim)
+        m = self.dim
+        self.z, self.hx, self.y, self.Sinv_y = np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m)
+        self.PHt, self.K, self.HA = np.zeros((N_STATE, m)), np.zeros((N_STATE, m)), np.zeros((m, N_STATE))
+        self.S, self.Sinv = np.zeros((m, m)), np.zeros((m, m))
         self.gate = float(chi2.ppf(params.gate_probability, self.dim))
         self.wrap = wrap
         self.stats = SensorStats(
@@ -98,11 +120,6 @@ def _selection(block: slice) -> np.ndarray:
     H = np.zeros((block.stop - block.start, N_STATE))
     H[:, block] = np.eye(block.stop - block.start)
     return H
-
-
-def _within(v: np.ndarray, limit: float) -> bool:
-    """Every component finite and within ±limit (a sensor's full scale; NaN fails)."""
-    return bool(np.all(np.abs(v) <= limit))
 
 
 def _inverse(S: np.ndarray) -> np.ndarray:
@@ -130,6 +147,9 @@ class NavFilter:
         self._heading_bias_var = p.heading_bias_rad**2
         self.model = VehicleModel(vehicle)
         self._ekf = ModelAidedEKF(self.model, p)
+        self._k = self._ekf._kernels  # the compiled arithmetic (kernels.py)
+        self._eta, self._eta_dot = np.zeros(6), np.zeros(6)  # estimate()'s outputs, before copying
+        self._cov = np.zeros((12, 12))
         # the thrusters' first-order spin-up lag T (ThrusterSpec.time_constant_s): the body force
         # the model is driven by is the commanded τ through that lag, as the plant delivers it
         self._thrust_lag_s = float(vehicle.thruster.time_constant_s)
@@ -223,7 +243,7 @@ class NavFilter:
         dt = t - self._t
         if not math.isfinite(dt) or dt < 0.0:
             raise ValueError(f"predict time must be finite and not before {self._t}, got {t!r}")
-        tau = np.asarray(tau, dtype=float)
+        tau = as_kernel_array(tau)
         if tau.shape != (6,) or not np.isfinite(tau).all():
             raise ValueError(f"tau must be 6 finite numbers, got {tau!r}")
         if dt == 0.0:
@@ -237,7 +257,7 @@ class NavFilter:
         for _ in range(n - 1):
             ekf.predict(u=self._lagged(tau, h))
             self._A_open = ekf.F @ self._A_open
-        ekf.P = 0.5 * (ekf.P + ekf.P.T)  # the updates' P − K S Kᵀ drifts from symmetry by rounding
+        self._k.symmetrize(ekf.P)  # the updates' P − K S Kᵀ drifts from symmetry by rounding
         self._t = float(t)
 
     def _lagged(self, tau: np.ndarray, h: float) -> np.ndarray:
@@ -276,8 +296,8 @@ class NavFilter:
         p = self.params
         if not (
             math.isfinite(s.t)
-            and _within(s.gyro, p.gyro_range_rad_s)
-            and _within(s.accel, p.accel_range_m_s2)
+            and self._k.within(as_kernel_array(s.gyro), p.gyro_range_rad_s)
+            and self._k.within(as_kernel_array(s.accel), p.accel_range_m_s2)
         ):
             ch.stats.invalid += 1
             return Outcome.INVALID
@@ -287,27 +307,10 @@ class NavFilter:
             return Outcome.OUT_OF_WINDOW
         ch.z[:3] = s.gyro
         ch.z[3:] = s.accel
-        self._imu_model(self._ekf.x, ch.hx, ch.H)
+        self._k.imu_model(self._ekf.x, self._ekf.xdot, ch.hx, ch.H, GRAVITY_M_S2)
         if lag != 0.0:
             ch.hx -= (ch.H @ self._ekf.xdot) * lag
         return self._direct(ch, ch.hx, s.t)
-
-    def _imu_model(self, x: np.ndarray, hx: np.ndarray, H: np.ndarray) -> None:
-        """h(x) and ∂h/∂x of the IMU: ω + b_g, and ν̇₁ + ω×v + g(sθ, −cθ sφ, −cθ cφ) (= ν̇₁ + ω×v − Rᵀ g e₃)."""
-        g = GRAVITY_M_S2
-        cphi, sphi = math.cos(x[ROLL]), math.sin(x[ROLL])
-        cth, sth = math.cos(x[PITCH]), math.sin(x[PITCH])
-        u, v, w, p, q, r = x[6:12].tolist()
-        a0, a1, a2 = self._ekf.xdot[6:9].tolist()
-        hx[:3] = x[ANG] + x[BIAS]
-        hx[3] = a0 + q * w - r * v + g * sth
-        hx[4] = a1 + r * u - p * w - g * cth * sphi
-        hx[5] = a2 + p * v - q * u - g * cth * cphi
-        H[3:, 3:12] = (
-            (0.0, g * cth, 0.0, 0.0, -r, q, 0.0, w, -v),
-            (-g * cth * cphi, g * sth * sphi, 0.0, r, 0.0, -p, -w, 0.0, u),
-            (g * cth * sphi, g * sth * cphi, 0.0, -q, p, 0.0, v, -u, 0.0),
-        )  # columns φ, θ, ψ, u, v, w, p, q, r: gravity, S(ω), −S(v)
 
     def update_heading(self, s: HeadingSample) -> Outcome:
         self._require_initialized()
@@ -327,7 +330,11 @@ class NavFilter:
 
     def update_dvl(self, s: DvlSample) -> Outcome:
         self._require_initialized()
-        if not (s.valid and math.isfinite(s.t) and _within(s.velocity, self.params.dvl_range_m_s)):
+        if not (
+            s.valid
+            and math.isfinite(s.t)
+            and self._k.within(as_kernel_array(s.velocity), self.params.dvl_range_m_s)
+        ):
             self._dvl.stats.invalid += 1
             return Outcome.INVALID
         self._dvl.z[:] = s.velocity
@@ -341,7 +348,7 @@ class NavFilter:
             math.isfinite(s.t_measured)
             and math.isfinite(s.t_received)
             and s.t_received >= s.t_measured
-            and _within(s.position, self.params.usbl_range_m)
+            and self._k.within(as_kernel_array(s.position), self.params.usbl_range_m)
             and math.isfinite(s.sigma)
             and s.sigma > 0.0
         )
@@ -412,33 +419,19 @@ class NavFilter:
         second order in the lag against a 0.1 s gust correlation time); the IMU (no latency) and the
         heading and depth (q·√lag ≪ their noise) are unaffected in effect."""
         ekf = self._ekf
-        P = ekf.P
-        if ch.block is None:
-            PHt = P @ ch.H.T
-            S = ch.H @ PHt + ch.R
-        else:
-            PHt = P[:, ch.block]
-            S = P[ch.block, ch.block] + ch.R
-            if lag > 0.0:
-                S = S + np.diag(ekf.qc2[ch.block] * lag)
-        y = ch.z - hx
+        y = ch.y
+        np.subtract(ch.z, hx, out=y)
         if ch.wrap:
             y[0] = wrap_angle(y[0])
-        Sinv = _inverse(S)
-        Sinv_y = Sinv @ y
-        nis = float(y @ Sinv_y)
+        P, k = ekf.P, self._k
+        nis = k.innovation(P, ch.H, ch.R, y, ch.b0, lag, ekf.qc2, ch.PHt, ch.S, ch.Sinv, ch.Sinv_y)
         outcome = self._gate(ch, nis)
         if outcome is Outcome.GATED:
             return outcome
         if outcome is Outcome.BYPASSED and ch.block is not None:
             self._reset(ch, hx, t_meas)
             return outcome
-        K = PHt @ Sinv
-        ekf.x += PHt @ Sinv_y
-        wrap_state(ekf.x)
-        HA = ch.H @ self._A_open if ch.block is None else self._A_open[ch.block]
-        self._A_open -= K @ HA
-        P -= K @ PHt.T  # PHt may view P: the product is formed before P is written
+        k.correct(ekf.x, P, self._A_open, ch.H, ch.b0, ch.PHt, ch.Sinv, ch.Sinv_y, ch.K, ch.HA)
         if outcome is Outcome.BYPASSED:  # the IMU: fused normally, not a NIS sample
             ch.stats.record_reset(t_meas)
         else:
@@ -476,17 +469,11 @@ class NavFilter:
         """η, η̇ = J(η)ν and Cov[η; η̇] = G P Gᵀ with G = [[I, 0], [∂(Jν)/∂η, J]]."""
         self._require_initialized()
         ekf = self._ekf
-        x = ekf.x
-        J = kinematics(x[:6])
-        G = self._G
-        G[6:, :6] = ekf.Fc[:6, :6]
-        G[6:, 6:] = J
-        cov = G @ ekf.P[:12, :12] @ G.T
-        cov[YAW, YAW] += (
-            self._heading_bias_var
-        )  # the compass residual it cannot observe (params.heading_bias_rad)
-        eta = x[:6].copy()
-        eta_dot = J @ x[6:12]
+        # the compass residual it cannot observe (params.heading_bias_rad) is added to yaw's variance
+        self._k.outputs(
+            ekf.x, ekf.P, ekf.Fc, self._heading_bias_var, self._eta, self._eta_dot, self._cov, self._G
+        )
+        eta, eta_dot, cov = self._eta.copy(), self._eta_dot.copy(), self._cov.copy()
         for a in (eta, eta_dot, cov):
             a.setflags(write=False)
         return NavEstimate(t=self._t, eta=eta, eta_dot=eta_dot, covariance=cov, healthy=self._healthy())

@@ -19,60 +19,39 @@ Process model (model-aided navigation, Hegrenæs & Hallingstad 2011):
 Propagation is one Euler step per tick (dt ≤ max_step_s; the vehicle's fastest pole is ~1 s⁻¹);
 F = I + dt·∂f/∂x with the Jacobian by forward differences of the model, one of its 11 non-trivial
 columns refreshed per tick in turn (all within 44 ms at 250 Hz), so the tick cost stays flat.
-filterpy's ExtendedKalmanFilter holds x, P, F, Q and runs the prediction (predict_x replaced);
+filterpy's ExtendedKalmanFilter holds x, P, F, Q and runs the prediction (predict_x replaced by
+the compiled step, `kernels`);
 the update is written here: filterpy's neither gates nor fuses late measurements, and with
 scipy 1.17 its scipy.linalg.inv alone costs ~40 µs a call, a third of the tick budget.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from autopilot.estimation.params import EstimatorParams
+from autopilot.estimation.state_layout import DACC, LIN, N_STATE
 from autopilot.vehicle.model import VehicleModel
-
-N_STATE = 20
-POS, ATT, LIN, ANG, BIAS, CUR, DACC = (
-    slice(0, 3),
-    slice(3, 6),
-    slice(6, 9),
-    slice(9, 12),
-    slice(12, 15),
-    slice(15, 17),
-    slice(17, 20),
-)
-ROLL, PITCH, YAW = 3, 4, 5
-# States that eq. (1) depends on nonlinearly: attitude, velocity, current (position and gyro bias do not
-# enter it; d enters linearly, ∂ν̇₁/∂d = I, set once).
-_FD_COLUMNS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 15, 16)
-
-
-def wrap_angle(a: float) -> float:
-    """a wrapped to [−π, π)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def wrap_state(x: np.ndarray) -> None:
-    x[ROLL] = wrap_angle(x[ROLL])
-    x[YAW] = wrap_angle(x[YAW])
 
 
 class ModelAidedEKF(ExtendedKalmanFilter):
-    """filterpy's EKF with predict_x replaced by the nominal model of eq. (1) driven by τ."""
+    """filterpy's EKF with predict_x replaced by the nominal model of eq. (1) driven by τ
+    (compiled, `kernels.predict_x`); filterpy's predict() then forms F P Fᵀ + Q and the priors."""
 
     def __init__(self, model: VehicleModel, params: EstimatorParams) -> None:
+        from autopilot.estimation import kernels  # numba: loaded by a process that runs this filter
+
+        kernels.load()
         super().__init__(dim_x=N_STATE, dim_z=1)
+        self._kernels = kernels
         self.model = model
+        self._model_params = model._kernel_params  # what the compiled eq. (1) reads
         self.x = np.zeros(N_STATE)
         self.dt = 0.0
         self.xdot = np.zeros(N_STATE)  # f(x, τ) at the last prior state (used to align late samples)
         self.Fc = np.zeros((N_STATE, N_STATE))  # ∂f/∂x, finite differences
-        self._fp = np.zeros(N_STATE)
-        self._xp = np.zeros(N_STATE)
-        self._current = np.zeros(3)
+        self._work = np.zeros((3, N_STATE))  # the kernels' scratch
         self._col = 0
         self._ncols = params.jacobian_columns_per_tick
         self._h = params.jacobian_step
@@ -93,36 +72,35 @@ class ModelAidedEKF(ExtendedKalmanFilter):
         self.Fc[LIN, DACC] = np.eye(3)
         self.F = np.eye(N_STATE)
         self.Q = np.zeros((N_STATE, N_STATE))
-        self._eye = np.eye(N_STATE)
 
     def derivative(self, x: np.ndarray, tau: np.ndarray, out: np.ndarray) -> None:
-        """out[:12] = [J(η)ν; ν̇] (eq. 2.40, eq. 1) with the estimated horizontal current."""
-        self._current[:2] = x[CUR]
-        out[:12] = self.model.state_derivative(x[:12], tau, self._current)
-        out[LIN] += x[DACC]
-
-    def refresh_jacobian(self, tau: np.ndarray, ncols: int) -> None:
-        """Forward differences of f for `ncols` of the dependent columns, in turn."""
-        x, f0, xp, fp, h = self.x, self.xdot, self._xp, self._fp, self._h
-        for _ in range(ncols):
-            c = _FD_COLUMNS[self._col]
-            self._col = (self._col + 1) % len(_FD_COLUMNS)
-            xp[:] = x
-            xp[c] += h
-            self.derivative(xp, tau, fp)
-            self.Fc[:12, c] = (fp[:12] - f0[:12]) / h
+        """out[:12] = [J(η)ν; ν̇] (eq. 2.40, eq. 1) with the estimated horizontal current x[CUR]."""
+        self._kernels.derivative(x, tau, self._work[2, :3], self._model_params, out)
 
     def full_jacobian(self, tau: np.ndarray) -> None:
+        """ẋ and every column of ∂f/∂x at the present state."""
+        k = self._kernels
+        tau = np.ascontiguousarray(tau, dtype=float)
         self.derivative(self.x, tau, self.xdot)
-        self.refresh_jacobian(tau, len(_FD_COLUMNS))
+        ncols = len(k.FD_COLUMNS)
+        self._col = k.refresh_jacobian(
+            self.x, self.xdot, self.Fc, tau, self._model_params, self._col, ncols, self._h, self._work
+        )
 
     def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[assignment]  # filterpy's signature
         """x_k+1 = x_k + dt f(x_k, τ) (Euler), and F = I + dt ∂f/∂x, Q = diag(q²) dt for predict()."""
-        self.derivative(self.x, u, self.xdot)
-        self.refresh_jacobian(u, self._ncols)
-        np.multiply(self.Fc, self.dt, out=self.F)
-        self.F += self._eye
-        self.Q.flat[:: N_STATE + 1] = self._qc2 * self.dt
-        x = self.x + self.xdot * self.dt
-        wrap_state(x)
-        self.x = x
+        self._col = self._kernels.predict_x(
+            self.x,
+            self.xdot,
+            self.Fc,
+            self.F,
+            self.Q,
+            self._qc2,
+            u,
+            self.dt,
+            self._model_params,
+            self._col,
+            self._ncols,
+            self._h,
+            self._work,
+        )
