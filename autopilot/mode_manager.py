@@ -35,6 +35,9 @@ from autopilot.mavlink.vehicle_api import (
 from obfn_protocol.modes import FlightMode
 
 PREARM_REPORT_S = 30.0  # --arm waiting: why, every this long (ArduPilot's PreArm display period)
+# --arm waiting: the pre-arm checks run this often, not every tick (they build the estimator's health
+# snapshot and their messages, ~0.3 ms; ArduPilot runs its arming checks at 1 Hz)
+AUTOSTART_CHECK_PERIOD_S = 0.1
 
 HOLD, AUTO, SURFACE = FlightMode.HOLD, FlightMode.AUTO, FlightMode.SURFACE
 MODES = (HOLD, AUTO, SURFACE)
@@ -143,6 +146,7 @@ class ModeManager:
         self.mission_state = MissionState.NO_MISSION
         self.autostart: FlightMode | None = None  # arm in this mode once the pre-arm checks pass
         self._prearm_report_at = math.nan  # autostart: when to say next what stops it
+        self._next_autostart_check = -math.inf
         self.events: list[Event] = []
 
     def take_events(self) -> list[Event]:
@@ -279,6 +283,9 @@ class ModeManager:
         if mode is None or self.armed:
             return
         self.mode = mode
+        if self.now < self._next_autostart_check:
+            return
+        self._next_autostart_check = self.now + AUTOSTART_CHECK_PERIOD_S
         failures = self.vehicle.prearm_failures()
         if not failures:
             self.autostart = None

@@ -128,3 +128,28 @@ def test_multicast_bus_gets_a_large_receive_buffer_and_other_ports_are_not_heard
     finally:
         for bus in (a, b, c):
             bus.shutdown()
+
+
+def test_multicast_bus_drops_its_own_frames_unread_and_others_hear_them():
+    """Multicast loops every datagram back to its sender: the bus knows its own by the source
+    address of its sending socket and drops them before unpacking; a second bus on the same group
+    and port, and stock python-can's udp_multicast, hear them (python-can's receive_own_messages=False)."""
+    port = free_udp_port()
+    config = BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, port)
+    a, b = open_bus(config), open_bus(config)
+    stock = can.Bus(interface="udp_multicast", channel=MULTICAST_GROUP, port=port, hop_limit=0, fd=False)
+    try:
+        frame = can.Message(arbitration_id=0x123, data=b"\x07\x08", is_extended_id=True)
+        a.send(frame)
+        heard = b.recv(2.0)
+        assert heard is not None and heard.arbitration_id == 0x123 and heard.data == frame.data
+        also = stock.recv(2.0)
+        assert also is not None and also.arbitration_id == 0x123
+        b.send(can.Message(arbitration_id=0x456, data=b"\x01", is_extended_id=True))  # something to wait for
+        got = a.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x456  # a's own 0x123 was passed over
+        assert a.own_datagrams == 1
+        assert b.recv(0.0) is None and b.own_datagrams == 1  # its own 0x456, waiting, dropped
+    finally:
+        for bus in (a, b, stock):
+            bus.shutdown()

@@ -94,7 +94,8 @@ def test_across_two_processes_on_udp_multicast():
             assert time.monotonic() - t0 < 5.0, rpms(ap)
 
         assert ap.transport.errors.total == 0
-        assert ap.transport.reassembler.own_frames > 0  # it heard its own frames, and ignored them
+        # multicast looped its own frames back: the bus knew them by their source and dropped them unread
+        assert ap.transport.bus.own_datagrams > 0
     finally:
         stop.set()
         plant.join(10.0)

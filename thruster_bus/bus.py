@@ -33,7 +33,7 @@ from typing import Any
 import can
 import can.util
 from can.interfaces.udp_multicast import UdpMulticastBus
-from can.interfaces.udp_multicast.utils import unpack_message
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 MULTICAST_GROUP = "239.74.163.2"
 VCAN_CHANNEL = "vcan0"
@@ -199,25 +199,67 @@ def port_for_run(run_id: str) -> int:
 
 
 class LeanUdpMulticastBus(UdpMulticastBus):
-    """python-can's udp_multicast bus (its socket, wire format and checks) with a shorter receive:
-    a datagram already waiting is read at once (non-blocking `recvmsg`, no select() and none of
-    `BusABC.recv`'s filter and logging layers); only when none is waiting does it wait, through
-    python-can's own `recv`. A datagram is unpacked as python-can does (`unpack_message`: msgpack,
-    `can.Message(check=True)`, the kernel's SO_TIMESTAMPNS as its timestamp), and one that does not
-    unpack raises `can.CanOperationError` as there. With filters set, python-can's path entire."""
+    """python-can's udp_multicast bus (its socket, wire format and checks) with a shorter receive
+    and without its own frames:
+
+    * a datagram already waiting is read at once (non-blocking `recvmsg`, no select() and none of
+      `BusABC.recv`'s filter and logging layers); only when none is waiting does it wait, through
+      python-can's own `recv`. A datagram is unpacked as python-can does (`unpack_message`:
+      msgpack, `can.Message(check=True)`, the kernel's SO_TIMESTAMPNS as its timestamp), and one
+      that does not unpack raises `can.CanOperationError` as there. With filters set, python-can's
+      path entire.
+    * frames are sent (`pack_message`, as python-can) from a socket of their own, bound to an
+      ephemeral loopback port, so that the datagrams multicast loops back to this bus are known by
+      their source address and dropped before they are unpacked (counted `own_datagrams`):
+      python-can's `receive_own_messages=False`, which its udp_multicast cannot do. Every other
+      listener, stock python-can tools too, hears them as before.
+    """
+
+    def __init__(self, channel: str, port: int, hop_limit: int = 0, fd: bool = False) -> None:
+        super().__init__(channel=channel, port=port, hop_limit=hop_limit, fd=fd)
+        self.own_datagrams = 0
+        self._destination = (channel, port)
+        loopback = socket.inet_aton("127.0.0.1")
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", hop_limit))
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            tx.bind(("127.0.0.1", 0))
+        except OSError as exc:
+            tx.close()
+            super().shutdown()
+            raise can.CanInitializationError(f"could not open the sending socket: {exc}") from exc
+        self._tx = tx
+        self._tx_address = tx.getsockname()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd:
+            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        try:
+            self._tx.sendto(pack_message(msg), self._destination)
+        except OSError as exc:
+            raise can.CanOperationError(f"failed to send via socket: {exc}") from exc
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         mc = self._multicast
         if self._filters or not mc.timestamp_nanosecond:
-            return super().recv(timeout)
-        try:
-            data, ancillary, _flags, _addr = mc._socket.recvmsg(
-                mc.max_buffer, mc.received_ancillary_buffer_size, socket.MSG_DONTWAIT
-            )
-        except (BlockingIOError, InterruptedError):
-            return None if timeout is not None and timeout <= 0 else super().recv(timeout)
-        except OSError as exc:
-            raise can.CanOperationError(f"failed to read from the IP/UDP socket: {exc}") from exc
+            return super().recv(timeout)  # an own frame from here: the reassembler drops it by node id
+        while True:
+            try:
+                data, ancillary, _flags, addr = mc._socket.recvmsg(
+                    mc.max_buffer, mc.received_ancillary_buffer_size, socket.MSG_DONTWAIT
+                )
+            except (BlockingIOError, InterruptedError):
+                if timeout is not None and timeout <= 0:
+                    return None
+                return super().recv(timeout)  # an own frame from here: the reassembler drops it by node id
+            except OSError as exc:
+                raise can.CanOperationError(f"failed to read from the IP/UDP socket: {exc}") from exc
+            if addr == self._tx_address:
+                self.own_datagrams += 1
+                continue
+            break
         timestamp = time.time()
         if len(ancillary) == 1 and ancillary[0][1] == _SO_TIMESTAMPNS:
             seconds, nanoseconds = struct.unpack(mc.received_timestamp_struct, ancillary[0][2])
@@ -229,6 +271,10 @@ class LeanUdpMulticastBus(UdpMulticastBus):
         if msg.is_fd:  # the bus is classic CAN: python-can skips it too
             return None if timeout is not None and timeout <= 0 else self.recv(timeout)
         return msg
+
+    def shutdown(self) -> None:
+        self._tx.close()
+        super().shutdown()
 
 
 def open_bus(config: BusConfig) -> can.BusABC:
