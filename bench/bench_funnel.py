@@ -13,13 +13,17 @@ before each run (ground_tools/yardstick.py), re-arms counted as violations.
   seed and two more (DEFAULT_SEEDS). Target 0.
 * In process, the realistic loop (lag + one sample of state delay): PPATC against the
   bandwidth-matched PID and ATC on the same declared funnel, abrupt and incipient.
-* Real time (two processes, each on its own clock): violations and re-arms per minute of flight,
-  beside the lockstep's, and this host's floor (an empty 400 Hz loop's overruns just before).
+* Real time (two processes, each on its own clock): the whole abrupt spiral (the fault at 30 s)
+  flown REALTIME_FLIGHTS times (`OBFN_BENCH_RT_FLIGHTS`, default 3): violations and re-arms per
+  minute of flight over all of them, with each flight's count and, for a count of 0, the rate's 95 %
+  upper bound (3/T, Poisson), beside the lockstep's and this host's floor (an empty 400 Hz loop's
+  overruns just before).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -30,7 +34,9 @@ TITLE = "Prescribed performance in the realistic loop (issue 16)"
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = ROOT / "scenarios" / "suite"
 FLIGHT_S = 60.0  # the paper's spiral flown to 60 s (the campaign's duration)
-REALTIME_S = 30.0
+REALTIME_FLIGHTS = int(
+    os.environ.get("OBFN_BENCH_RT_FLIGHTS", "3")
+)  # whole spirals in real time, one after another
 # The navigation filter's own steady σ on the spiral, m and rad: its largest σ per DOF over the
 # spiral's second half (30-60 s: roll and pitch have stopped falling; x and y keep growing with the
 # USBL's slant range, 31 mm at 15 s to 50 mm at 60 s, so a constant funnel takes their largest),
@@ -118,6 +124,35 @@ def _campaign_figures() -> list[Figure]:
     return figures
 
 
+def _realtime_figure(out: Path, lockstep, floor) -> Figure:
+    """REALTIME_FLIGHTS whole abrupt spirals in real time: violations per minute over all of them."""
+    outside = rearms = violations = 0
+    seconds = 0.0
+    each = []
+    for k in range(REALTIME_FLIGHTS):
+        rt = _flight(SUITE / "paper_abrupt.toml", out / f"rt{k}", realtime=True)
+        v = rt.verdict
+        seconds += rt.t_end - rt.t0
+        outside, rearms, violations = outside + v.outside, rearms + v.rearms, violations + v.violations
+        each.append(f"{v.violations}")
+    minutes = seconds / 60.0
+    rate = violations / minutes if minutes > 0 else math.nan
+    bound = f", below {3.0 / minutes:.2f}/min at 95 %" if violations == 0 and minutes > 0 else ""
+    return Figure(
+        "real time, abrupt: violations per minute",
+        rate,
+        "/min",
+        "",
+        None,
+        f"two processes on their own clocks, perfect sensors, 50 ms lag, {REALTIME_FLIGHTS} whole spirals "
+        f"({seconds:.0f} s, the fault at 30 s in each): violations per flight {', '.join(each)}; "
+        f"{outside} samples×DOF outside the declared funnel and {rearms} re-arms in all{bound}; "
+        f"lockstep's, same flight: {lockstep.violations / (FLIGHT_S / 60.0):.1f}/min; this host's floor just "
+        f"before, an empty 400 Hz loop: {floor.overruns} overruns in {FLOOR_S:g} s, jitter p99 "
+        f"{floor.jitter_p99_us:.0f} µs",
+    )
+
+
 def run() -> list[Figure]:
     from bench.bench_robustness import _empty_loop
 
@@ -144,21 +179,5 @@ def run() -> list[Figure]:
             )
         figures += _campaign_figures()
         floor = _empty_loop(FLOOR_S)  # as bench_load measures it
-        rt = _flight(SUITE / "paper_abrupt.toml", out / "rt", duration=REALTIME_S, realtime=True)
-        minutes = (rt.t_end - rt.t0) / 60.0
-        v, lv = rt.verdict, lock["paper_abrupt"].verdict
-        figures.append(
-            Figure(
-                "real time, abrupt: violations per minute",
-                v.violations / minutes if minutes > 0 else math.nan,
-                "/min",
-                "",
-                None,
-                f"two processes on their own clocks, perfect sensors, 50 ms lag, {rt.t_end - rt.t0:.0f} s: "
-                f"{v.outside} samples×DOF outside the declared funnel and {v.rearms} re-arms ({v.rearms / minutes:.1f}"
-                f"/min); lockstep's, same flight: {lv.violations / (FLIGHT_S / 60.0):.1f}/min; this host's floor just "
-                f"before, an empty 400 Hz loop: {floor.overruns} overruns in {FLOOR_S:g} s, jitter p99 "
-                f"{floor.jitter_p99_us:.0f} µs",
-            )
-        )
+        figures.append(_realtime_figure(out, lock["paper_abrupt"].verdict, floor))
     return figures
