@@ -27,6 +27,10 @@ _rotation_entries_c = _jit(terms._rotation_entries)
 _coriolis_terms_c = _jit(terms._coriolis_terms)
 _restoring_terms_c = _jit(terms._restoring_terms)
 _euler_rate_entries_c = _jit(terms._euler_rate_entries)
+_inverse_euler_rate_entries_c = _jit(terms._inverse_euler_rate_entries)
+_body_velocity_from_c = _jit(terms._body_velocity_from)
+_earth_velocity_c = _jit(terms._earth_velocity)
+_earth_acceleration_c = _jit(terms._earth_acceleration)
 
 
 def as_kernel_array(a: np.ndarray) -> np.ndarray:
@@ -60,10 +64,9 @@ def state_derivative(x, tau, cur, params, out, scratch=None) -> None:
     u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
     cphi, sphi = math.cos(phi), math.sin(phi)
     cth, sth = math.cos(theta), math.sin(theta)
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation_entries_c(
-        cphi, sphi, cth, sth, math.cos(psi), math.sin(psi)
-    )
-    t01, t02, t21, t22, _ = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
+    rot = _rotation_entries_c(cphi, sphi, cth, sth, math.cos(psi), math.sin(psi))
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+    t = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
     cx, cy, cz = cur[0], cur[1], cur[2]
     ur = u - (r00 * cx + r10 * cy + r20 * cz)
     vr = v - (r01 * cx + r11 * cy + r21 * cz)
@@ -88,12 +91,7 @@ def state_derivative(x, tau, cur, params, out, scratch=None) -> None:
         nr = nus[6 + i]
         lost = crb[i] + ca[i] + (d_lin[i] + d_quad[i] * abs(nr)) * nr + g[i]
         rest[i] = tau[i] - lost
-    out[0] = r00 * u + r01 * v + r02 * w
-    out[1] = r10 * u + r11 * v + r12 * w
-    out[2] = r20 * u + r21 * v + r22 * w
-    out[3] = p + t01 * q + t02 * r
-    out[4] = cphi * q - sphi * r
-    out[5] = t21 * q + t22 * r
+    out[0], out[1], out[2], out[3], out[4], out[5] = _earth_velocity_c(rot, cphi, sphi, t, (u, v, w, p, q, r))
     if scratch is None:
         out[6:] = M_inv @ rest
     else:

@@ -21,8 +21,11 @@ import numpy as np
 from autopilot.vehicle.frame import allocation_matrix
 from autopilot.vehicle.params import VehicleParams
 from autopilot.vehicle.terms import (  # the float functions of eq. (1), written once
+    _body_velocity_from,
     _coriolis_terms,
+    _earth_acceleration,
     _euler_rate_entries,
+    _inverse_euler_rate_entries,
     _restoring_terms,
     _rotation_entries,
     _safe_cos,
@@ -239,44 +242,26 @@ class VehicleModel:
         asks for the body force τ = M_η (a − A), and the allocator turns τ into thruster commands
         (B0's weighted right pseudo-inverse, `autopilot.allocation`).
 
-        Evaluated with floats: J⁻¹ = diag(Rᵀ, T⁻¹) in closed form, T⁻¹ = [[1, 0, −sθ], [0, cφ, cθsφ],
-        [0, −sφ, cθcφ]] (the exact inverse of eq. 2.29, with the same guarded cθ), and J̇ν written
-        out from `kinematics_rate` (tests check both against the matrix forms).
+        Evaluated with floats by `terms` (the one source, which the batched fleet compiles):
+        ν = J⁻¹η̇ in closed form (`_body_velocity_from`; T⁻¹ from `_inverse_euler_rate_entries`,
+        the exact inverse of eq. 2.29 at the same guarded cθ) and A = J ν̇ + J̇ν
+        (`_earth_acceleration`, J̇ν written out from `kinematics_rate`); tests check both against
+        the matrix forms.
         """
         phi, theta, psi = float(eta[3]), float(eta[4]), float(eta[5])
         cphi, sphi = math.cos(phi), math.sin(phi)
         cth, sth = math.cos(theta), math.sin(theta)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation_entries(
-            cphi, sphi, cth, sth, math.cos(psi), math.sin(psi)
-        )
-        t01, t02, t21, t22, sec = _euler_rate_entries(cphi, sphi, sth, _safe_cos(theta))
-        tth, c_safe = sth * sec, 1.0 / sec
+        rot = _rotation_entries(cphi, sphi, cth, sth, math.cos(psi), math.sin(psi))
+        t = _euler_rate_entries(cphi, sphi, sth, _safe_cos(theta))
         xd, yd, zd, phid, thd, psid = np.asarray(eta_dot, dtype=float).tolist()
-        # ν = J⁻¹ η̇
-        u = r00 * xd + r10 * yd + r20 * zd
-        v = r01 * xd + r11 * yd + r21 * zd
-        w = r02 * xd + r12 * yd + r22 * zd
-        p = phid - sth * psid
-        q = cphi * thd + c_safe * sphi * psid
-        r = -sphi * thd + c_safe * cphi * psid
-        nu = (u, v, w, p, q, r)
+        t_inv = _inverse_euler_rate_entries(cphi, sphi, sth, t[4])
+        nu = _body_velocity_from(rot, cphi, sphi, t_inv, (xd, yd, zd, phid, thd, psid))
         # M⁻¹(−C(ν)ν − D(ν)ν − g(η)): C_RB(ν)ν + C_A(ν)ν = C(ν)ν since C is linear in M
         a0, a1, a2, a3, a4, a5 = self._acceleration(cphi, sphi, cth, sth, nu, nu, _ZERO6).tolist()
-        # J̇ν = [R (ω × ν₁); Ṫ ω], Ṫ = ∂T/∂φ φ̇ + ∂T/∂θ θ̇ as in kinematics_rate
-        ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
-        ca, cb = cphi * q - sphi * r, sphi * q + cphi * r  # θ̇ = ca, φ̇ = p + tθ cb
-        phi_dot = p + tth * cb
-        A = np.array(
-            [
-                r00 * a0 + r01 * a1 + r02 * a2 + r00 * ox + r01 * oy + r02 * oz,
-                r10 * a0 + r11 * a1 + r12 * a2 + r10 * ox + r11 * oy + r12 * oz,
-                r20 * a0 + r21 * a1 + r22 * a2 + r20 * ox + r21 * oy + r22 * oz,
-                a3 + t01 * a4 + t02 * a5 + phi_dot * tth * ca + ca * sec * sec * cb,
-                cphi * a4 - sphi * a5 - phi_dot * cb,
-                t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb,
-            ]
-        )
-        J_inv = np.zeros((6, 6))
+        A = np.array(_earth_acceleration(rot, cphi, sphi, sth, t, nu, (a0, a1, a2, a3, a4, a5)))
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+        m02, m12, m22 = t_inv
+        J_inv = np.zeros((6, 6))  # diag(Rᵀ, T⁻¹), the matrix `_body_velocity_from` applies
         J_inv[:3, :3] = ((r00, r10, r20), (r01, r11, r21), (r02, r12, r22))
-        J_inv[3:, 3:] = ((1.0, 0.0, -sth), (0.0, cphi, c_safe * sphi), (0.0, -sphi, c_safe * cphi))
+        J_inv[3:, 3:] = ((1.0, 0.0, m02), (0.0, cphi, m12), (0.0, -sphi, m22))
         return A, self.M @ J_inv

@@ -1,13 +1,19 @@
 """The float functions of eq. (1)'s terms, written once (Fossen 2011's equation numbers beside
 each): `model.py` calls them as Python, `kernels.py` compiles the same functions with numba.
-Plain floats and tuples only, so both can.
+Plain floats and tuples only, so both can. The kinematics' entries (`Real`) are plain arithmetic,
+so the batched fleet (sil_plant/fleet) also calls them on numpy arrays, one entry per vehicle.
 """
 
 from __future__ import annotations
 
 import math
+from typing import TypeVar
+
+import numpy as np
 
 COS_THETA_MIN = 1e-3
+
+Real = TypeVar("Real", float, np.ndarray)  # a float, or one float per vehicle of a batch
 
 
 def _safe_cos(theta: float) -> float:
@@ -18,8 +24,8 @@ def _safe_cos(theta: float) -> float:
 
 
 def _rotation_entries(
-    cphi: float, sphi: float, cth: float, sth: float, cpsi: float, spsi: float
-) -> tuple[float, float, float, float, float, float, float, float, float]:
+    cphi: Real, sphi: Real, cth: Real, sth: Real, cpsi: Real, spsi: Real
+) -> tuple[Real, Real, Real, Real, Real, Real, Real, Real, Real]:
     """Row-major entries of R_b^n(Θ) from the angles' cosines and sines (Fossen 2011, eq. 2.18)."""
     return (
         cpsi * cth,
@@ -35,14 +41,96 @@ def _rotation_entries(
 
 
 def _euler_rate_entries(
-    cphi: float, sphi: float, sth: float, cth_safe: float
-) -> tuple[float, float, float, float, float]:
+    cphi: Real, sphi: Real, sth: Real, cth_safe: Real
+) -> tuple[Real, Real, Real, Real, Real]:
     """The five non-trivial entries of T_Θ (Fossen 2011, eq. 2.29), guarded at θ = ±90° (cth_safe
     = `_safe_cos(θ)`): (sφ tθ, cφ tθ, sφ/cθ, cφ/cθ) plus 1/cθ, with
     T = [[1, sφtθ, cφtθ], [0, cφ, −sφ], [0, sφ/cθ, cφ/cθ]]."""
     tth = sth / cth_safe
     sec = 1.0 / cth_safe
     return sphi * tth, cphi * tth, sphi * sec, cphi * sec, sec
+
+
+def _inverse_euler_rate_entries(cphi: Real, sphi: Real, sth: Real, sec: Real) -> tuple[Real, Real, Real]:
+    """The three non-trivial entries (−sθ, cθ sφ, cθ cφ) of T⁻¹ = [[1, 0, −sθ], [0, cφ, cθsφ],
+    [0, −sφ, cθcφ]], the exact inverse of eq. 2.29 (Fossen 2011) at the same guarded
+    cθ = 1/sec (sec: `_euler_rate_entries`'s last entry)."""
+    c_safe = 1.0 / sec
+    return -sth, c_safe * sphi, c_safe * cphi
+
+
+def _body_velocity_from(
+    rot: tuple[Real, Real, Real, Real, Real, Real, Real, Real, Real],
+    cphi: Real,
+    sphi: Real,
+    t_inv: tuple[Real, Real, Real],
+    y: tuple[Real, Real, Real, Real, Real, Real],
+) -> tuple[Real, Real, Real, Real, Real, Real]:
+    """J⁻¹(η) y = [Rᵀ y₁; T⁻¹ y₂] (the inverse of Fossen 2011, eq. 2.40; ν = J⁻¹ η̇) from R's
+    entries and T⁻¹'s (t_inv: `_inverse_euler_rate_entries`)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+    m02, m12, m22 = t_inv
+    y0, y1, y2, y3, y4, y5 = y
+    return (
+        r00 * y0 + r10 * y1 + r20 * y2,
+        r01 * y0 + r11 * y1 + r21 * y2,
+        r02 * y0 + r12 * y1 + r22 * y2,
+        y3 + m02 * y5,
+        cphi * y4 + m12 * y5,
+        -sphi * y4 + m22 * y5,
+    )
+
+
+def _earth_velocity(
+    rot: tuple[Real, Real, Real, Real, Real, Real, Real, Real, Real],
+    cphi: Real,
+    sphi: Real,
+    t: tuple[Real, Real, Real, Real, Real],
+    nu: tuple[Real, Real, Real, Real, Real, Real],
+) -> tuple[Real, Real, Real, Real, Real, Real]:
+    """η̇ = J(η) ν = [R ν₁; T ν₂] (Fossen 2011, eq. 2.40) from R's entries and T's (t:
+    `_euler_rate_entries`)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+    t01, t02, t21, t22, _ = t
+    u, v, w, p, q, r = nu
+    return (
+        r00 * u + r01 * v + r02 * w,
+        r10 * u + r11 * v + r12 * w,
+        r20 * u + r21 * v + r22 * w,
+        p + t01 * q + t02 * r,
+        cphi * q - sphi * r,
+        t21 * q + t22 * r,
+    )
+
+
+def _earth_acceleration(
+    rot: tuple[float, float, float, float, float, float, float, float, float],
+    cphi: float,
+    sphi: float,
+    sth: float,
+    t: tuple[float, float, float, float, float],
+    nu: tuple[float, float, float, float, float, float],
+    nu_dot: tuple[float, float, float, float, float, float],
+) -> tuple[float, float, float, float, float, float]:
+    """η̈ = J ν̇ + J̇ ν (the paper's eq. 14 with ν̇ of eq. 1 gives its A): J̇ν = [R (ω × ν₁); Ṫ ω],
+    Ṫ = ∂T/∂φ φ̇ + ∂T/∂θ θ̇ (differentiating eq. 2.29, as `model.kinematics_rate`), with
+    θ̇ = cφ q − sφ r and φ̇ = p + tθ (sφ q + cφ r); t: `_euler_rate_entries` at the guarded cθ."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+    t01, t02, t21, t22, sec = t
+    u, v, w, p, q, r = nu
+    a0, a1, a2, a3, a4, a5 = nu_dot
+    tth = sth * sec
+    ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
+    ca, cb = cphi * q - sphi * r, sphi * q + cphi * r  # θ̇ = ca, φ̇ = p + tθ cb
+    phi_dot = p + tth * cb
+    return (
+        r00 * a0 + r01 * a1 + r02 * a2 + r00 * ox + r01 * oy + r02 * oz,
+        r10 * a0 + r11 * a1 + r12 * a2 + r10 * ox + r11 * oy + r12 * oz,
+        r20 * a0 + r21 * a1 + r22 * a2 + r20 * ox + r21 * oy + r22 * oz,
+        a3 + t01 * a4 + t02 * a5 + phi_dot * tth * ca + ca * sec * sec * cb,
+        cphi * a4 - sphi * a5 - phi_dot * cb,
+        t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb,
+    )
 
 
 def _coriolis_terms(

@@ -25,7 +25,10 @@ import numpy as np
 
 from autopilot.vehicle.kernels import (
     SCRATCH,
+    _body_velocity_from_c,
+    _earth_acceleration_c,
     _euler_rate_entries_c,
+    _inverse_euler_rate_entries_c,
     _rotation_entries_c,
     _safe_cos_c,
     rk4_step,
@@ -171,8 +174,9 @@ def sparse_matvec(M, v, out) -> None:
 @_jit
 def earth_frame_force(eta, eta_dot, a, params, M, with_A, out) -> None:
     """out[:, b] ← τ = M J⁻¹ (a − A) for every vehicle b (`VehicleModel.earth_frame_terms`, the
-    nominal model, no current): ν = J⁻¹ η̇, ν̇ = M⁻¹(−C(ν)ν − D(ν)ν − g(η)) from eq. (1) by
-    `kernels.state_derivative` (τ = 0, no current), A = J ν̇ + J̇ν (eq. 14), J⁻¹ = diag(Rᵀ, T⁻¹).
+    nominal model, no current, from the same `autopilot.vehicle.terms` functions compiled):
+    ν = J⁻¹ η̇, ν̇ = M⁻¹(−C(ν)ν − D(ν)ν − g(η)) from eq. (1) by `kernels.state_derivative` (τ = 0,
+    no current), A = J ν̇ + J̇ν (eq. 14), J⁻¹ = diag(Rᵀ, T⁻¹); M J⁻¹(a − A) as `sparse_matvec`.
     eta, eta_dot, a: (6, B); params: the nominal model's `_kernel_params`; M (6, 6); with_A False:
     τ = M J⁻¹ a (the PID's M_η a)."""
     B = eta.shape[1]
@@ -181,61 +185,37 @@ def earth_frame_force(eta, eta_dot, a, params, M, with_A, out) -> None:
     scratch = np.empty(SCRATCH)
     zero6 = np.zeros(6)
     zero3 = np.zeros(3)
-    y = np.empty(6)
-    z = np.empty(6)
+    z = np.empty((6, B))  # J⁻¹(a − A) per vehicle
     for b in range(B):
         phi, theta, psi = eta[3, b], eta[4, b], eta[5, b]
         cphi, sphi = math.cos(phi), math.sin(phi)
         cth, sth = math.cos(theta), math.sin(theta)
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation_entries_c(
-            cphi, sphi, cth, sth, math.cos(psi), math.sin(psi)
-        )
-        t01, t02, t21, t22, sec = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
-        tth, c_safe = sth * sec, 1.0 / sec
-        xd, yd, zd = eta_dot[0, b], eta_dot[1, b], eta_dot[2, b]
-        phid, thd, psid = eta_dot[3, b], eta_dot[4, b], eta_dot[5, b]
-        u = r00 * xd + r10 * yd + r20 * zd
-        v = r01 * xd + r11 * yd + r21 * zd
-        w = r02 * xd + r12 * yd + r22 * zd
-        p = phid - sth * psid
-        q = cphi * thd + c_safe * sphi * psid
-        r = -sphi * thd + c_safe * cphi * psid
+        rot = _rotation_entries_c(cphi, sphi, cth, sth, math.cos(psi), math.sin(psi))
+        t = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
+        t_inv = _inverse_euler_rate_entries_c(cphi, sphi, sth, t[4])
         if with_A:
+            ed = (eta_dot[0, b], eta_dot[1, b], eta_dot[2, b], eta_dot[3, b], eta_dot[4, b], eta_dot[5, b])
+            nu = _body_velocity_from_c(rot, cphi, sphi, t_inv, ed)
             for i in range(6):
                 x[i] = eta[i, b]
-            x[6], x[7], x[8], x[9], x[10], x[11] = u, v, w, p, q, r
+                x[6 + i] = nu[i]
             state_derivative(x, zero6, zero3, params, xdot, scratch)
-            a0, a1, a2, a3, a4, a5 = xdot[6], xdot[7], xdot[8], xdot[9], xdot[10], xdot[11]
-            ox, oy, oz = q * w - r * v, r * u - p * w, p * v - q * u
-            ca, cb = cphi * q - sphi * r, sphi * q + cphi * r
-            phi_dot = p + tth * cb
-            y[0] = a[0, b] - (r00 * a0 + r01 * a1 + r02 * a2 + r00 * ox + r01 * oy + r02 * oz)
-            y[1] = a[1, b] - (r10 * a0 + r11 * a1 + r12 * a2 + r10 * ox + r11 * oy + r12 * oz)
-            y[2] = a[2, b] - (r20 * a0 + r21 * a1 + r22 * a2 + r20 * ox + r21 * oy + r22 * oz)
-            y[3] = a[3, b] - (a3 + t01 * a4 + t02 * a5 + phi_dot * tth * ca + ca * sec * sec * cb)
-            y[4] = a[4, b] - (cphi * a4 - sphi * a5 - phi_dot * cb)
-            y[5] = a[5, b] - (t21 * a4 + t22 * a5 + phi_dot * sec * ca + ca * sec * tth * cb)
+            nu_dot = (xdot[6], xdot[7], xdot[8], xdot[9], xdot[10], xdot[11])
+            A = _earth_acceleration_c(rot, cphi, sphi, sth, t, nu, nu_dot)
+            y = (
+                a[0, b] - A[0],
+                a[1, b] - A[1],
+                a[2, b] - A[2],
+                a[3, b] - A[3],
+                a[4, b] - A[4],
+                a[5, b] - A[5],
+            )
         else:
-            for i in range(6):
-                y[i] = a[i, b]
-        z[0] = r00 * y[0] + r10 * y[1] + r20 * y[2]
-        z[1] = r01 * y[0] + r11 * y[1] + r21 * y[2]
-        z[2] = r02 * y[0] + r12 * y[1] + r22 * y[2]
-        z[3] = y[3] + (-sth) * y[5]
-        z[4] = cphi * y[4] + (c_safe * sphi) * y[5]
-        z[5] = (-sphi) * y[4] + (c_safe * cphi) * y[5]
+            y = (a[0, b], a[1, b], a[2, b], a[3, b], a[4, b], a[5, b])
+        zb = _body_velocity_from_c(rot, cphi, sphi, t_inv, y)
         for i in range(6):
-            acc = 0.0
-            first = True
-            for j in range(6):
-                mij = M[i, j]
-                if mij != 0.0:
-                    if first:
-                        acc = mij * z[j]
-                        first = False
-                    else:
-                        acc += mij * z[j]
-            out[i, b] = acc
+            z[i, b] = zb[i]
+    sparse_matvec(M, z, out)
 
 
 def warm() -> None:

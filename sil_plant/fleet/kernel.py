@@ -54,7 +54,7 @@ from autopilot.control.rbf import RbfNetwork
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import VehicleParams
-from autopilot.vehicle.terms import COS_THETA_MIN
+from autopilot.vehicle.terms import COS_THETA_MIN, _earth_velocity, _euler_rate_entries, _rotation_entries
 from sil_plant.experiments.campaign import (
     INITIAL_OFFSET,
     PaperCase,
@@ -235,50 +235,23 @@ def _rowsum(a: np.ndarray) -> np.ndarray:
     return acc
 
 
-def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
-    """R_b^n(Θ) row-major (Fossen eq. 2.18), as autopilot.vehicle.model._rotation_entries."""
-    return (
-        cpsi * cth,
-        -spsi * cphi + cpsi * sth * sphi,
-        spsi * sphi + cpsi * cphi * sth,
-        spsi * cth,
-        cpsi * cphi + sphi * sth * spsi,
-        -cpsi * sphi + sth * spsi * cphi,
-        -sth,
-        cth * sphi,
-        cth * cphi,
-    )
-
-
-def _euler_rate(cphi, sphi, c, sth) -> tuple:
-    """T_Θ's entries guarded at θ = ±90° (Fossen eq. 2.29), as model._euler_rate_entries, from
-    cos θ and sin θ (the same values it recomputes)."""
+def _safe_cos(c: np.ndarray) -> np.ndarray:
+    """cos θ kept at least COS_THETA_MIN in magnitude, per vehicle (`terms._safe_cos` on arrays)."""
     small = np.abs(c) < COS_THETA_MIN
-    cth = np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN) if small.all() else c
-    if small.any() and not small.all():
-        cth = np.where(small, np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN), c)
-    tth = sth / cth
-    sec = 1.0 / cth
-    return sphi * tth, cphi * tth, sphi * sec, cphi * sec, sec
+    if not small.any():
+        return c
+    return np.where(small, np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN), c)
 
 
 def _kinematics(x: np.ndarray) -> tuple:
-    """Angles' trig, R, T entries and η̇ = J(η)ν (Fossen eq. 2.40) for x (12, B)."""
+    """Angles' trig, R's entries and η̇ = J(η)ν (Fossen eq. 2.40) for x (12, B), by the vehicle
+    model's own `terms` functions on arrays (one entry per vehicle)."""
     phi, theta, psi = x[3], x[4], x[5]
-    u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
     cphi, sphi = np.cos(phi), np.sin(phi)
     cth, sth = np.cos(theta), np.sin(theta)
-    R = _rotation(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
-    t01, t02, t21, t22, _ = _euler_rate(cphi, sphi, cth, sth)
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
-    eta_dot = (
-        r00 * u + r01 * v + r02 * w,
-        r10 * u + r11 * v + r12 * w,
-        r20 * u + r21 * v + r22 * w,
-        p + t01 * q + t02 * r,
-        cphi * q - sphi * r,
-        t21 * q + t22 * r,
-    )
+    R = _rotation_entries(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
+    t = _euler_rate_entries(cphi, sphi, sth, _safe_cos(cth))
+    eta_dot = _earth_velocity(R, cphi, sphi, t, (x[6], x[7], x[8], x[9], x[10], x[11]))
     return (cphi, sphi, cth, sth), R, eta_dot
 
 
