@@ -289,6 +289,15 @@ class Connection:
     def fd(self) -> int | None:
         return getattr(self.conn, "fd", None)
 
+    @property
+    def local_port(self) -> int:
+        """The UDP port this end's socket is bound to (udpin's own, or udpout's ephemeral one: the
+        port to hand a peer that answers to it)."""
+        sock = getattr(self.conn, "port", None)  # pymavlink's udp mavfile keeps its socket there
+        if sock is None:
+            raise RuntimeError(f"{self.url!r} has no socket, so no local port")
+        return int(sock.getsockname()[1])
+
     # --- sending ---------------------------------------------------------------------------------
     def send(self, msg: Msg) -> None:
         """Encode (signed if a key is set), send, and log the frame."""

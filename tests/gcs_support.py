@@ -112,7 +112,7 @@ def station_for(
 ) -> tuple[GroundStation, VehicleThread]:
     """A GroundStation listening (udpin) on a free loopback port and a vehicle sending to it."""
     conn = Connection.open("udpin:127.0.0.1:0", tlog=tlog)
-    port = conn.conn.port.getsockname()[1]
+    port = conn.local_port
     vt = make_vehicle(f"udpout:127.0.0.1:{port}").start()
     try:
         conn.wait_heartbeat(timeout_s)

@@ -273,7 +273,7 @@ def test_param_list_matches_the_vehicles_registry(station) -> None:
 # --- connection -----------------------------------------------------------------------------------
 def test_no_vehicle_says_what_was_heard_instead() -> None:
     conn = Connection.open("udpin:127.0.0.1:0")
-    port = conn.conn.port.getsockname()[1]
+    port = conn.local_port
     other = Connection.open(f"udpout:127.0.0.1:{port}", source_system=200)  # another ground station
     try:
         for _ in range(3):

@@ -223,7 +223,7 @@ def flight(tmp_path_factory) -> Flight:
     conn = Connection.open("udpin:127.0.0.1:0", tlog=tlog)
     cli_port = free_udp_port()
     url = f"udpout:127.0.0.1:{cli_port}"  # the CLI speaks first: the vehicle answers at once
-    run = Sil(workdir, conn.conn.port.getsockname()[1], cli_port)
+    run = Sil(workdir, conn.local_port, cli_port)
     try:
         conn.wait_heartbeat(START_TIMEOUT_S)
         gs = GroundStation(conn)

@@ -400,12 +400,11 @@ def test_a_recording_killed_with_sigkill_keeps_all_but_the_last_flush_interval(t
     A second vehicle, streaming to this test only, is the clock the test waits on."""
     path = tmp_path / "killed.tlog"
     watcher, clock = Connection.open("udpin:127.0.0.1:0"), Connection.open("udpin:127.0.0.1:0")
-    port = lambda c: c.conn.port.getsockname()[1]
     recorder_port = free_udp_port()
     recorded = VehicleThread(
-        ConfirmingVehicle(), [f"udpout:127.0.0.1:{recorder_port}", f"udpout:127.0.0.1:{port(watcher)}"]
+        ConfirmingVehicle(), [f"udpout:127.0.0.1:{recorder_port}", f"udpout:127.0.0.1:{watcher.local_port}"]
     ).start()
-    ticking = VehicleThread(ConfirmingVehicle(), [f"udpout:127.0.0.1:{port(clock)}"]).start()
+    ticking = VehicleThread(ConfirmingVehicle(), [f"udpout:127.0.0.1:{clock.local_port}"]).start()
     recorder = subprocess.Popen(
         [
             sys.executable,

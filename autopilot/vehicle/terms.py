@@ -1,19 +1,31 @@
 """The float functions of eq. (1)'s terms, written once (Fossen 2011's equation numbers beside
 each): `model.py` calls them as Python, `kernels.py` compiles the same functions with numba.
-Plain floats and tuples only, so both can. The kinematics' entries (`Real`) are plain arithmetic,
-so the batched fleet (sil_plant/fleet) also calls them on numpy arrays, one entry per vehicle.
+Plain floats and tuples only, so both can (sil_plant/fleet calls the same compiled copies).
+The kinematics' entries are plain arithmetic, so the batched fleet's numpy code also calls them on
+arrays, one entry per vehicle (their array overloads).
 """
 
 from __future__ import annotations
 
 import math
-from typing import TypeVar
+from typing import TypeVar, overload
 
 import numpy as np
 
 COS_THETA_MIN = 1e-3
 
 Real = TypeVar("Real", float, np.ndarray)  # a float, or one float per vehicle of a batch
+# The entries of R (row-major), of T (`_euler_rate_entries`) and a 6-vector, as floats or arrays.
+# The functions used on arrays have a float and an array overload: numba's typed `njit` keeps a
+# plain function's signature for its compiled copy, which a TypeVar would leave unsolved there.
+_R = tuple[float, float, float, float, float, float, float, float, float]
+_RA = tuple[
+    np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray
+]
+_T = tuple[float, float, float, float, float]
+_TA = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+_V6 = tuple[float, float, float, float, float, float]
+_V6A = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _safe_cos(theta: float) -> float:
@@ -23,6 +35,12 @@ def _safe_cos(theta: float) -> float:
     return c
 
 
+@overload
+def _rotation_entries(cphi: float, sphi: float, cth: float, sth: float, cpsi: float, spsi: float) -> _R: ...
+@overload
+def _rotation_entries(
+    cphi: np.ndarray, sphi: np.ndarray, cth: np.ndarray, sth: np.ndarray, cpsi: np.ndarray, spsi: np.ndarray
+) -> _RA: ...
 def _rotation_entries(
     cphi: Real, sphi: Real, cth: Real, sth: Real, cpsi: Real, spsi: Real
 ) -> tuple[Real, Real, Real, Real, Real, Real, Real, Real, Real]:
@@ -40,6 +58,10 @@ def _rotation_entries(
     )
 
 
+@overload
+def _euler_rate_entries(cphi: float, sphi: float, sth: float, cth_safe: float) -> _T: ...
+@overload
+def _euler_rate_entries(cphi: np.ndarray, sphi: np.ndarray, sth: np.ndarray, cth_safe: np.ndarray) -> _TA: ...
 def _euler_rate_entries(
     cphi: Real, sphi: Real, sth: Real, cth_safe: Real
 ) -> tuple[Real, Real, Real, Real, Real]:
@@ -51,7 +73,9 @@ def _euler_rate_entries(
     return sphi * tth, cphi * tth, sphi * sec, cphi * sec, sec
 
 
-def _inverse_euler_rate_entries(cphi: Real, sphi: Real, sth: Real, sec: Real) -> tuple[Real, Real, Real]:
+def _inverse_euler_rate_entries(
+    cphi: float, sphi: float, sth: float, sec: float
+) -> tuple[float, float, float]:
     """The three non-trivial entries (−sθ, cθ sφ, cθ cφ) of T⁻¹ = [[1, 0, −sθ], [0, cφ, cθsφ],
     [0, −sφ, cθcφ]], the exact inverse of eq. 2.29 (Fossen 2011) at the same guarded
     cθ = 1/sec (sec: `_euler_rate_entries`'s last entry)."""
@@ -60,12 +84,12 @@ def _inverse_euler_rate_entries(cphi: Real, sphi: Real, sth: Real, sec: Real) ->
 
 
 def _body_velocity_from(
-    rot: tuple[Real, Real, Real, Real, Real, Real, Real, Real, Real],
-    cphi: Real,
-    sphi: Real,
-    t_inv: tuple[Real, Real, Real],
-    y: tuple[Real, Real, Real, Real, Real, Real],
-) -> tuple[Real, Real, Real, Real, Real, Real]:
+    rot: _R,
+    cphi: float,
+    sphi: float,
+    t_inv: tuple[float, float, float],
+    y: _V6,
+) -> _V6:
     """J⁻¹(η) y = [Rᵀ y₁; T⁻¹ y₂] (the inverse of Fossen 2011, eq. 2.40; ν = J⁻¹ η̇) from R's
     entries and T⁻¹'s (t_inv: `_inverse_euler_rate_entries`)."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
@@ -81,6 +105,10 @@ def _body_velocity_from(
     )
 
 
+@overload
+def _earth_velocity(rot: _R, cphi: float, sphi: float, t: _T, nu: _V6) -> _V6: ...
+@overload
+def _earth_velocity(rot: _RA, cphi: np.ndarray, sphi: np.ndarray, t: _TA, nu: _V6A) -> _V6A: ...
 def _earth_velocity(
     rot: tuple[Real, Real, Real, Real, Real, Real, Real, Real, Real],
     cphi: Real,
@@ -103,15 +131,7 @@ def _earth_velocity(
     )
 
 
-def _earth_acceleration(
-    rot: tuple[float, float, float, float, float, float, float, float, float],
-    cphi: float,
-    sphi: float,
-    sth: float,
-    t: tuple[float, float, float, float, float],
-    nu: tuple[float, float, float, float, float, float],
-    nu_dot: tuple[float, float, float, float, float, float],
-) -> tuple[float, float, float, float, float, float]:
+def _earth_acceleration(rot: _R, cphi: float, sphi: float, sth: float, t: _T, nu: _V6, nu_dot: _V6) -> _V6:
     """η̈ = J ν̇ + J̇ ν (the paper's eq. 14 with ν̇ of eq. 1 gives its A): J̇ν = [R (ω × ν₁); Ṫ ω],
     Ṫ = ∂T/∂φ φ̇ + ∂T/∂θ θ̇ (differentiating eq. 2.29, as `model.kinematics_rate`), with
     θ̇ = cφ q − sφ r and φ̇ = p + tθ (sφ q + cφ r); t: `_euler_rate_entries` at the guarded cθ."""

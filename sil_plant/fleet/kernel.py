@@ -51,6 +51,7 @@ from autopilot.allocation import ThrustAllocator
 from autopilot.control import ControllerKind, PIDGains, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
 from autopilot.control.rbf import RbfNetwork
+from autopilot.control.types import per_dof
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import VehicleParams
@@ -392,7 +393,7 @@ class FleetKernel:
         self.use_rbf = g.use_rbf
         self.anti_windup = g.anti_windup
         self.tau_mu, self.gamma, self.mu_max = ad.tau_mu, ad.gamma, g.mu_max
-        rbf = RbfNetwork(ad.rbf, ad.tau_w, ad.beta)
+        rbf = RbfNetwork(ad.rbf, per_dof("tau_w", ad.tau_w), ad.beta)  # as ATC and PPATC build it
         rbf.adapt(np.zeros(ad.rbf.n_nodes), np.zeros(6), self.dt)  # fills its decay and gain for dt
         self.rbf_c_scaled = rbf._c_scaled  # (7, 12)
         c = self.rbf_c_scaled
@@ -451,11 +452,13 @@ class FleetKernel:
         self.energy = np.zeros(B)
         self.sat_ticks = np.zeros(B, dtype=np.int64)
         self.last_e = np.zeros((6, B))
-        self._rec_eta = self._rec_eta_d = self._rec_u = None
+        self._rec: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # η, η_d, u per tick
         if cfg.record:
-            self._rec_eta = np.empty((self.n_ticks, B, 6))
-            self._rec_eta_d = np.empty((self.n_ticks, B, 6))
-            self._rec_u = np.empty((self.n_ticks, B, 8))
+            self._rec = (
+                np.empty((self.n_ticks, B, 6)),
+                np.empty((self.n_ticks, B, 6)),
+                np.empty((self.n_ticks, B, 8)),
+            )
         V = thr.supply_voltage_V
         self._esc = (V * thr.idle_current_A, V * thr.max_current_A)
         self.watch: FaultWatch | None = None
@@ -845,11 +848,12 @@ class FleetKernel:
         self.energy += (8 * idle + full * _rowsum(share**1.5)) * self.dt
         self.sat_ticks += scaled
         self.last_e = e
-        if self._rec_eta is not None:
+        if self._rec is not None:
             i = self.tick
-            self._rec_eta[i] = eta.T
-            self._rec_eta_d[i] = eta_d.T
-            self._rec_u[i] = u.T
+            rec_eta, rec_eta_d, rec_u = self._rec
+            rec_eta[i] = eta.T
+            rec_eta_d[i] = eta_d.T
+            rec_u[i] = u.T
 
     def run(self, progress=None) -> FleetResult:
         """Fly every tick of the configured duration; `progress(ticks_done)` called now and then."""
@@ -878,9 +882,9 @@ class FleetKernel:
             mu_hat=self.mu_hat.copy(),
             t_converged=conv.copy(),
             **self._detection(),
-            eta=self._rec_eta,
-            eta_d=self._rec_eta_d,
-            u=self._rec_u,
+            eta=None if self._rec is None else self._rec[0],
+            eta_d=None if self._rec is None else self._rec[1],
+            u=None if self._rec is None else self._rec[2],
         )
 
     def _detection(self) -> dict:

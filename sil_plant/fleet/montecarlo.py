@@ -286,7 +286,7 @@ def _fly_scalar(r: Run, camp: Campaign) -> dict:
         v.max_true_error_after_convergence,
         rec.error[-1],
         energy,
-        rec.mu_hat[-1],
+        rec.mu_hat[-1] if rec.mu_hat is not None else math.nan,  # None: the controller has no μ̂
         0,
     )
 

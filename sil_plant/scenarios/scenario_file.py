@@ -72,6 +72,7 @@ from typing import Any
 
 from autopilot.app import FaultAllocation
 from autopilot.control.funnel import FunnelSpec
+from autopilot.control.types import per_dof
 from autopilot.params_store import ParamStore
 from ground_tools.faults import FaultType
 from ground_tools.yardstick import DeclaredFunnel
@@ -86,7 +87,13 @@ from sil_plant.sil_launch import SensorChoice
 POSITION_DOFS = DOF_NAMES[:3]
 _SPEC = FunnelSpec()
 # the funnel the paper's targets declare (README, "funnel"): ρ0 = ρ0_min, engaged at t0
-DEFAULT_FUNNEL = DeclaredFunnel(_SPEC.rho0_min, _SPEC.k, _SPEC.rho_inf, _SPEC.delta, 0.0)
+DEFAULT_FUNNEL = DeclaredFunnel(
+    per_dof("rho0_min", _SPEC.rho0_min),
+    per_dof("k", _SPEC.k),
+    per_dof("rho_inf", _SPEC.rho_inf),
+    per_dof("delta", _SPEC.delta),
+    0.0,
+)
 
 
 class ScenarioFileError(ValueError):
@@ -688,7 +695,7 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
     if "dof" in t:
         dof = t["dof"]
         _check(
-            isinstance(dof, list) and dof and all(d in DOF_NAMES for d in dof),
+            isinstance(dof, list) and len(dof) > 0 and all(d in DOF_NAMES for d in dof),
             f"{w}.dof must be a list of {list(DOF_NAMES)}, got {dof!r}",
         )
         _check(spec.dofs, f"{w}: dof does not apply to {metric.value}")

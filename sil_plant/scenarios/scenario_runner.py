@@ -192,17 +192,17 @@ class LinkWatch:
         v = self.conn.vehicle
         if v is not None and m.get_srcSystem() != v.system:
             return
-        kind = m.get_type()
-        if kind in ("LOCAL_POSITION_NED", "ATTITUDE"):
+        if isinstance(m, (mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_attitude_message)):
             self.t = max(self.t, m.time_boot_ms * 1e-3)
-        elif kind == "FUNNEL":
+        elif isinstance(m, mavlink.MAVLink_funnel_message):
             self.t = max(self.t, m.time_usec * 1e-6)
-        elif kind == "HEARTBEAT" and m.type != mavlink.MAV_TYPE_GCS:
+        elif isinstance(m, mavlink.MAVLink_heartbeat_message) and m.type != mavlink.MAV_TYPE_GCS:
             state = (bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), int(m.custom_mode))
             if not self.modes or self.modes[-1][1:] != state:
                 self.modes.append((self.t, *state))
-        elif kind == "STATUSTEXT":
-            self.texts.append((self.t, m.text.rstrip("\x00") if isinstance(m.text, str) else str(m.text)))
+        elif isinstance(m, mavlink.MAVLink_statustext_message):
+            text = m.text  # pymavlink decodes it to str; typed as the wire's bytes
+            self.texts.append((self.t, text.rstrip("\x00") if isinstance(text, str) else str(text)))
         if not self.silent and v is not None and self.t >= self._next_heartbeat:
             self._next_heartbeat = self.t + HEARTBEAT_PERIOD_S
             self.conn.send_heartbeat()
@@ -322,7 +322,7 @@ class _Runner:
         return LaunchSpec(
             world,
             c.out,
-            c.conn.conn.port.getsockname()[1],
+            c.conn.local_port,
             sc.run.rate_hz,
             sc.run.sensors,
             self.timing,
@@ -512,7 +512,8 @@ class _Runner:
         gs, watch = c.gs, c.watch
         assert gs is not None
         at = self._now() - t0
-        result, shown = Outcome.ACCEPTED, "accepted"
+        result: Outcome | None = Outcome.ACCEPTED  # None: the GCS failed to send or hear
+        shown = "accepted"
         try:
             if a.kind is ActionKind.INJECT:
                 assert a.fault is not None
@@ -652,7 +653,9 @@ def results_json(r: ScenarioResult) -> dict:
             }
             for v in r.vehicles
         ]
-    return json_safe(doc)
+    safe = json_safe(doc)
+    assert isinstance(safe, dict)  # json_safe keeps a dict a dict
+    return safe
 
 
 def write_results(r: ScenarioResult, path: Path) -> None:

@@ -145,7 +145,7 @@ def tlog_process(path: str, port, logged, written, ready, reached, marker: int) 
     from ground_tools.connection import Connection
 
     conn = Connection.open("udpin:127.0.0.1:0", tlog=Path(path))
-    port.value = conn.conn.port.getsockname()[1]
+    port.value = conn.local_port
     ready.set()
     tlog = conn.tlog
     assert tlog is not None
