@@ -52,7 +52,8 @@ test-fast: $(STAMP)
 	$(PYTEST) -q $(XDIST) $(DURATIONS) -m "not slow and not sil and not realtime"
 
 # Lint: ruff (lint and format), the import contracts ([tool.importlinter]) and mypy on the
-# vehicle's core ([tool.mypy]). Every step runs; the target fails if any failed.
+# vehicle's core, the scenario file and runner and the fleet ([tool.mypy]). Every step runs; the
+# target fails if any failed.
 lint: $(STAMP)
 	@rc=0; \
 	$(VENV)/bin/ruff check . || rc=1; \
