@@ -40,6 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from autopilot.control.types import Reference, VehicleState, check_step, inputs_finite, tracking_error
+
 MAX_DELAY_TICKS = 50  # a loop delayed by more has other problems than its gain
 SATURATION_TOLERANCE = 1e-6  # relative shortfall of the achieved force that counts as saturated
 
@@ -186,7 +188,8 @@ PAPER_LOOP = LoopSpec(actuator_lag_s=0.0)  # the paper's idealisation: instant t
 class ControlLoop:
     """The loop as one controller sees it: (L1)-(L2), the state's age, and d of (L3)."""
 
-    def __init__(self, spec: LoopSpec, vehicle_lag_s: float) -> None:
+    def __init__(self, spec: LoopSpec | None, vehicle_lag_s: float) -> None:
+        spec = spec if spec is not None else LoopSpec()  # None: the default loop
         self.spec = spec
         lag = vehicle_lag_s if spec.actuator_lag_s is None else spec.actuator_lag_s
         self.compensator = LagCompensator(lag, spec.compensation_gain_max)
@@ -200,11 +203,36 @@ class ControlLoop:
         if self.spec.state_delay_ticks:
             e += (self.spec.state_delay_ticks * dt) * eta_dot
 
+    def errors(
+        self, state: VehicleState, ref: Reference, dt: float, x: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """e (wrapped, predicted over the state's age: `predict_error`) and ė for one sample, the
+        step's input checked first (ValueError naming a non-finite one, `check_step`). x (12,): the
+        controller's buffer, left holding [e; ė] (the RBF input); ė is its view x[6:]."""
+        e = tracking_error(state.eta, ref.eta_d)
+        x[:6] = e
+        e_dot = np.subtract(state.eta_dot, ref.eta_d_dot, out=x[6:])
+        if not inputs_finite(x, ref, state.t, dt):
+            check_step(state, ref, dt)  # raises ValueError naming the bad input
+        self.predict_error(e, state.eta_dot, dt)  # x[:6] is a copy, so set it again
+        x[:6] = e
+        return e, e_dot
+
     def reset(self) -> None:
         self.compensator.reset()
 
     def demand(self, tau_wanted: np.ndarray, dt: float) -> np.ndarray:
         return self.compensator.demand(tau_wanted, dt)
+
+    def command(self, tau_wanted: np.ndarray, dt: float, controller: str) -> np.ndarray:
+        """`demand`, refused (ValueError naming the controller) if the force came out non-finite
+        from the finite input `errors` checked."""
+        tau = self.compensator.demand(tau_wanted, dt)
+        if not math.isfinite(float(tau.sum())):
+            raise ValueError(
+                f"{controller} produced a non-finite force from finite input (error beyond float range?)"
+            )
+        return tau
 
     def actuated(self, achieved: np.ndarray) -> None:
         self.compensator.actuated(achieved)

@@ -25,9 +25,7 @@ from autopilot.control.types import (
     Reference,
     VehicleState,
     check_step,
-    inputs_finite,
     per_dof,
-    tracking_error,
 )
 from autopilot.vehicle.model import VehicleModel
 
@@ -39,9 +37,7 @@ class ATC:
         self, model: VehicleModel, gains: AdaptiveGains | None = None, loop: LoopSpec | None = None
     ) -> None:
         self.model = model
-        self.loop = ControlLoop(
-            loop if loop is not None else LoopSpec(), model.params.thruster.time_constant_s
-        )
+        self.loop = ControlLoop(loop, model.params.thruster.time_constant_s)
         self.gains = gains if gains is not None else AdaptiveGains()
         self._lam = np.array(self.gains.lam)
         self._k2 = np.array(self.gains.k2)
@@ -66,14 +62,8 @@ class ATC:
         """τ for this sample, then one exact step of laws (36), (37) over dt."""
         if not self.engaged:
             raise RuntimeError("ATC.update before reset: engage the controller first")
-        e = tracking_error(state.eta, ref.eta_d)
+        e, e_dot = self.loop.errors(state, ref, dt, self._x)  # e over the state's age (actuator.py)
         x = self._x  # RBF input [e; ė]
-        x[:6] = e
-        e_dot = np.subtract(state.eta_dot, ref.eta_d_dot, out=x[6:])
-        if not inputs_finite(x, ref, state.t, dt):
-            check_step(state, ref, dt)  # raises ValueError naming the bad input
-        self.loop.predict_error(e, state.eta_dot, dt)  # the state's age (actuator.LoopSpec)
-        x[:6] = e
         g = self.gains
         s_e = self._lam * e + e_dot
         s_norm = math.sqrt(float(s_e @ s_e))
@@ -87,9 +77,7 @@ class ATC:
             - self._k2 * s_e
         )  # eq. (35)
         A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = self.loop.demand(M_eta @ (a - A), dt)  # the thrusters' lag inverted (actuator.py)
-        if not math.isfinite(float(tau.sum())):
-            raise ValueError("ATC produced a non-finite force from finite input (error beyond float range?)")
+        tau = self.loop.command(M_eta @ (a - A), dt, "ATC")  # the thrusters' lag inverted (actuator.py)
         w_norm = self.rbf.norm
         self.rbf.adapt(h, s_e, dt)  # eq. (36)
         self.mu_hat = adapt_bound(mu, s_norm, g.tau_mu, g.gamma, dt)  # eq. (37)

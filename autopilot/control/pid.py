@@ -33,9 +33,7 @@ from autopilot.control.types import (
     Reference,
     VehicleState,
     check_step,
-    inputs_finite,
     per_dof,
-    tracking_error,
 )
 from autopilot.vehicle.model import VehicleModel
 
@@ -142,9 +140,7 @@ class PID:
         self, model: VehicleModel, gains: PIDGains | None = None, loop: LoopSpec | None = None
     ) -> None:
         self.model = model
-        self.loop = ControlLoop(
-            loop if loop is not None else LoopSpec(), model.params.thruster.time_constant_s
-        )
+        self.loop = ControlLoop(loop, model.params.thruster.time_constant_s)
         self.gains = gains if gains is not None else PIDGains()
         self._kp_pos = np.array(self.gains.kp_pos)
         self._kp_vel = np.array(self.gains.kp_vel)
@@ -169,20 +165,11 @@ class PID:
     def update(self, state: VehicleState, ref: Reference, dt: float) -> ControlOutput:
         if not self.engaged:
             raise RuntimeError("PID.update before reset: engage the controller first")
-        e = tracking_error(state.eta, ref.eta_d)
-        x = self._x
-        x[:6] = e
-        e_dot = np.subtract(state.eta_dot, ref.eta_d_dot, out=x[6:])
-        if not inputs_finite(x, ref, state.t, dt):
-            check_step(state, ref, dt)  # raises ValueError naming the bad input
-        self.loop.predict_error(e, state.eta_dot, dt)  # the state's age (actuator.LoopSpec)
-        x[:6] = e
+        e, e_dot = self.loop.errors(state, ref, dt, self._x)  # e over the state's age (actuator.py)
         vel_err = -(self._kp_pos * e) - e_dot  # v_t − η̇ = K_p,pos(η_d − η) + η̇_d − η̇
         integ = np.clip(self.integrator + self._ki_vel * vel_err * dt, -self._i_max, self._i_max)
         a = self._ff * ref.eta_d_ddot + self._kp_vel * vel_err + integ
         _, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = self.loop.demand(M_eta @ a, dt)  # the thrusters' lag inverted (actuator.py)
-        if not math.isfinite(float(tau.sum())):
-            raise ValueError("PID produced a non-finite force from finite input (error beyond float range?)")
+        tau = self.loop.command(M_eta @ a, dt, "PID")  # the thrusters' lag inverted (actuator.py)
         self.integrator = integ
         return ControlOutput(tau=tau, e=e)

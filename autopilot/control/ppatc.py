@@ -95,7 +95,6 @@ from autopilot.control.types import (
     Reference,
     VehicleState,
     check_step,
-    inputs_finite,
     per_dof,
     tracking_error,
 )
@@ -142,7 +141,7 @@ class PPATC:
         self.model = model
         self.gains = gains if gains is not None else PPATCGains()
         self.form = form
-        spec = PAPER_LOOP if form is RobustForm.PAPER else (loop if loop is not None else LoopSpec())
+        spec = PAPER_LOOP if form is RobustForm.PAPER else loop
         self.loop = ControlLoop(spec, model.params.thruster.time_constant_s)
         self._kappa = math.nan  # rule (v)'s κ for the sample period in _kappa_dt
         self._kappa_dt = math.nan
@@ -180,14 +179,8 @@ class PPATC:
         """τ for this sample, then one exact step of laws (21), (22) over dt."""
         if not self.funnel.engaged:
             raise RuntimeError("PPATC.update before reset: engage the controller first")
-        e = tracking_error(state.eta, ref.eta_d)
+        e, e_dot = self.loop.errors(state, ref, dt, self._x)  # e over the state's age (rule (vi))
         x = self._x  # RBF input [e; ė]
-        x[:6] = e
-        e_dot = np.subtract(state.eta_dot, ref.eta_d_dot, out=x[6:])
-        if not inputs_finite(x, ref, state.t, dt):
-            check_step(state, ref, dt)  # raises ValueError naming the bad input
-        self.loop.predict_error(e, state.eta_dot, dt)  # rule (vi); x[:6] is a copy, so set it again
-        x[:6] = e
         f = self.funnel.evaluate(state.t, e, e_dot, ref.eta_d_ddot, self._lam)
         s = f.s
         s_norm = math.sqrt(float(s @ s))
@@ -210,11 +203,7 @@ class PPATC:
         d_hat = self.rbf.estimate(h) if self._use_rbf else self._zero6
         a = -f.r_inv_L - d_hat - robust - k2 * s  # eq. (20), desired η̈
         A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = self.loop.demand(M_eta @ (a - A), dt)  # rule (iv)
-        if not math.isfinite(float(tau.sum())):
-            raise ValueError(
-                "PPATC produced a non-finite force from finite input (error beyond float range?)"
-            )
+        tau = self.loop.command(M_eta @ (a - A), dt, "PPATC")  # rule (iv)
         w_norm = self.rbf.norm
         s_adapt, s_adapt_norm = s, s_norm
         if self._anti_windup and self.loop.saturated.any():  # rule (vii): conditional integration
