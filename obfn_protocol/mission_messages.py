@@ -62,11 +62,12 @@ def item_from_message(msg: mavlink.MAVLink_message) -> MissionItem:
     return item_from_float(msg)
 
 
-def item_int_message(
-    it: MissionItem, system: int, component: int, seq: int, mission_type: int = MISSION
-) -> mavlink.MAVLink_mission_item_int_message:
-    """The stored item as MISSION_ITEM_INT number `seq` to (system, component)."""
-    return mavlink.MAVLink_mission_item_int_message(
+def _item_head(
+    it: MissionItem, system: int, component: int, seq: int
+) -> tuple[int, int, int, int, int, int, int, float, float, float, float]:
+    """The fields MISSION_ITEM and MISSION_ITEM_INT share before x, y, z (current = 0), in their
+    wire order: the two differ only in x, y (degE7 integers or degrees) and the type's name."""
+    return (
         system,
         component,
         seq,
@@ -78,10 +79,15 @@ def item_int_message(
         it.param2,
         it.param3,
         it.param4,
-        it.x,
-        it.y,
-        it.z,
-        mission_type,
+    )
+
+
+def item_int_message(
+    it: MissionItem, system: int, component: int, seq: int, mission_type: int = MISSION
+) -> mavlink.MAVLink_mission_item_int_message:
+    """The stored item as MISSION_ITEM_INT number `seq` to (system, component)."""
+    return mavlink.MAVLink_mission_item_int_message(
+        *_item_head(it, system, component, seq), it.x, it.y, it.z, mission_type
     )
 
 
@@ -91,19 +97,5 @@ def item_float_message(
     """The stored item as the deprecated float MISSION_ITEM (for a partner asking with MISSION_REQUEST)."""
     s = xy_scale(it.frame)
     return mavlink.MAVLink_mission_item_message(
-        system,
-        component,
-        seq,
-        it.frame,
-        it.command,
-        0,
-        int(it.autocontinue),
-        it.param1,
-        it.param2,
-        it.param3,
-        it.param4,
-        it.x / s,
-        it.y / s,
-        it.z,
-        MISSION,
+        *_item_head(it, system, component, seq), it.x / s, it.y / s, it.z, MISSION
     )

@@ -45,6 +45,32 @@ KNOWN_TYPES: dict[tuple[bool, int], DataTypeSpec] = {
 }
 
 
+def transfer_frames(
+    spec: DataTypeSpec,
+    payload: bytes,
+    tid: int,
+    source: int,
+    dest: int | None = None,
+    request: bool = False,
+    priority: int = 16,
+) -> list[can.Message]:
+    """A DroneCAN transfer as python-can messages (dronecan's framing: tail bytes, toggles, the
+    multi-frame CRC), the frames `CanTransport` sends; dest None: a broadcast message."""
+    t = Transfer(
+        transfer_id=tid,
+        source_node_id=source,
+        dest_node_id=dest,
+        transfer_priority=priority,
+        request_not_response=request,
+        service_not_message=spec.is_service,
+    )
+    t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
+    return [
+        can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False)
+        for f in t.to_frames()
+    ]
+
+
 class RxError(Enum):
     GARBAGE_FRAME = "not a DroneCAN frame (11-bit id, remote/error/FD frame, no tail byte, bad datagram)"
     UNKNOWN_DATA_TYPE = "data type id outside the DSDL set"
@@ -341,21 +367,9 @@ class Transport:
     ) -> bool:
         if not 1 <= source <= 127 or (dest is not None and not 1 <= dest <= 127):
             raise ValueError(f"node ids must be in 1..127 (source {source}, dest {dest})")
-        t = Transfer(
-            transfer_id=tid,
-            source_node_id=source,
-            dest_node_id=dest,
-            transfer_priority=priority,
-            request_not_response=request,
-            service_not_message=spec.is_service,
-        )
-        t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
         try:
-            for f in t.to_frames():
-                self.bus.send(
-                    can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False),
-                    timeout=0,
-                )
+            for m in transfer_frames(spec, payload, tid, source, dest, request, priority):
+                self.bus.send(m, timeout=0)
         except can.CanError:
             self.tx_failures += 1  # the rest of the transfer is not sent; receivers count it truncated
             return False

@@ -31,7 +31,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import can
-from dronecan.transport import Transfer
 
 from obfn_protocol import params as P
 from obfn_protocol.dialect import obfn as mavlink
@@ -50,6 +49,7 @@ from thruster_bus.messages import (
     encode_raw_command,
 )
 from thruster_bus.nodes import AUTOPILOT_NODE_ID, ESC_NODE_IDS
+from thruster_bus.transport import transfer_frames
 
 KEY = bytes(range(1, 33))  # the vehicle's signing key in signed runs
 WRONG_KEY = bytes(range(101, 133))
@@ -475,31 +475,6 @@ def sensor_datagram(rng: random.Random, inputs: MavlinkInputs) -> bytes:
 
 # --- CAN ---------------------------------------------------------------------------------------------
 UNKNOWN_DTID = 1999  # no DSDL message type has this id
-
-
-def transfer_frames(
-    spec: DataTypeSpec,
-    payload: bytes,
-    tid: int,
-    source: int,
-    dest: int | None = None,
-    request: bool = False,
-    priority: int = 16,
-) -> list[can.Message]:
-    """A DroneCAN transfer as python-can messages (dronecan's framing)."""
-    t = Transfer(
-        transfer_id=tid,
-        source_node_id=source,
-        dest_node_id=dest,
-        transfer_priority=priority,
-        request_not_response=request,
-        service_not_message=spec.is_service,
-    )
-    t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
-    return [
-        can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False)
-        for f in t.to_frames()
-    ]
 
 
 def random_can_frame(rng: random.Random) -> can.Message:
