@@ -15,8 +15,10 @@ MISSION = mavlink.MAV_MISSION_TYPE_MISSION
 NOT_INT32 = 2**31  # what a float x/y that does not fit becomes: outside int32, refused by the table
 
 
-def item_from_int(msg: mavlink.MAVLink_mission_item_int_message) -> MissionItem:
-    """MISSION_ITEM_INT → the stored item."""
+def _item(
+    msg: mavlink.MAVLink_mission_item_int_message | mavlink.MAVLink_mission_item_message, x: int, y: int
+) -> MissionItem:
+    """The stored item from either message's fields, with x and y as stored (degE7 or as given)."""
     return MissionItem(
         msg.command,
         msg.frame,
@@ -24,11 +26,16 @@ def item_from_int(msg: mavlink.MAVLink_mission_item_int_message) -> MissionItem:
         msg.param2,
         msg.param3,
         msg.param4,
-        msg.x,
-        msg.y,
+        x,
+        y,
         msg.z,
         bool(msg.autocontinue),
     )
+
+
+def item_from_int(msg: mavlink.MAVLink_mission_item_int_message) -> MissionItem:
+    """MISSION_ITEM_INT → the stored item."""
+    return _item(msg, msg.x, msg.y)
 
 
 def _xy_from_float(frame: int, value: float) -> int:
@@ -41,18 +48,7 @@ def _xy_from_float(frame: int, value: float) -> int:
 def item_from_float(msg: mavlink.MAVLink_mission_item_message) -> MissionItem:
     """The deprecated float MISSION_ITEM → the stored (integer) item; an x or y that is not finite
     or does not fit becomes NOT_INT32, which validation refuses (INVALID_PARAM5_X / 6_Y)."""
-    return MissionItem(
-        msg.command,
-        msg.frame,
-        msg.param1,
-        msg.param2,
-        msg.param3,
-        msg.param4,
-        _xy_from_float(msg.frame, msg.x),
-        _xy_from_float(msg.frame, msg.y),
-        msg.z,
-        bool(msg.autocontinue),
-    )
+    return _item(msg, _xy_from_float(msg.frame, msg.x), _xy_from_float(msg.frame, msg.y))
 
 
 def item_from_message(msg: mavlink.MAVLink_message) -> MissionItem:
