@@ -43,10 +43,7 @@ def plot_errors(runs: list[RunRecord], path: Path, title: str, zoom: float | Non
         ax.set_xlabel("t [s]")
     axes[0, 0].legend(fontsize=7, loc="upper right")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_trajectory(runs: list[RunRecord], path: Path, title: str) -> Path:
@@ -63,6 +60,22 @@ def plot_trajectory(runs: list[RunRecord], path: Path, title: str) -> Path:
     ax.invert_zaxis()
     ax.legend(fontsize=8)
     ax.set_title(title)
+    return _save(fig, path)
+
+
+def _command_axes(ax, run: RunRecord) -> None:
+    """The thruster commands against time on ax, one line per thruster, fault onsets marked."""
+    for j in range(run.commands.shape[1]):
+        ax.plot(run.t, run.commands[:, j], linewidth=0.8, label=f"T{j + 1}")
+    ax.set_ylabel("thruster command [-1, 1]")
+    ax.set_xlabel("t [s]")
+    ax.legend(fontsize=7, ncol=8)
+    ax.grid(True, alpha=0.3)
+    _mark_faults(ax, run)
+
+
+def _save(fig, path: Path) -> Path:
+    """Lay out, write (110 dpi) and close the figure: every plot here ends so."""
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -77,18 +90,9 @@ def plot_control(run: RunRecord, path: Path, title: str) -> Path:
     ax_tau.set_ylabel("τ delivered")
     ax_tau.legend(fontsize=7, ncol=3)
     ax_tau.grid(True, alpha=0.3)
-    for j in range(run.commands.shape[1]):
-        ax_cmd.plot(run.t, run.commands[:, j], linewidth=0.8, label=f"T{j + 1}")
-    ax_cmd.set_ylabel("thruster command [-1, 1]")
-    ax_cmd.set_xlabel("t [s]")
-    ax_cmd.legend(fontsize=7, ncol=8)
-    ax_cmd.grid(True, alpha=0.3)
-    _mark_faults(ax_cmd, run)
+    _command_axes(ax_cmd, run)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_sweep(
@@ -110,28 +114,16 @@ def plot_sweep(
     ax.set_yscale("symlog", linthresh=1e-3)
     ax.grid(True, alpha=0.3)
     ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_commands(run: RunRecord, path: Path, title: str) -> Path:
     """Thruster commands with fault onsets marked, for a run whose delivered τ is not known (a
     tlog: the vehicle streams commands, not forces)."""
     fig, ax = plt.subplots(figsize=(11, 4.5))
-    for j in range(run.commands.shape[1]):
-        ax.plot(run.t, run.commands[:, j], linewidth=0.8, label=f"T{j + 1}")
-    ax.set_ylabel("thruster command [-1, 1]")
-    ax.set_xlabel("t [s]")
-    ax.legend(fontsize=7, ncol=8)
-    ax.grid(True, alpha=0.3)
-    _mark_faults(ax, run)
+    _command_axes(ax, run)
     ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_feasibility(doc: dict, path: Path) -> Path:
@@ -181,7 +173,4 @@ def plot_feasibility(doc: dict, path: Path) -> Path:
         f"{b['loop_rate_hz']:g} Hz (× none held)",
         fontsize=10,
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
