@@ -13,6 +13,9 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from multiprocessing.context import SpawnProcess
+from multiprocessing.sharedctypes import Synchronized
+from multiprocessing.synchronize import Event
 from pathlib import Path
 
 import can
@@ -201,23 +204,42 @@ def tlog_kill(directory: Path, frames: int = 3000, timeout_s: float = 60.0) -> K
     return Kept(logged.value, len(lines), stamps == sorted(stamps), written.value, path.stat().st_size)
 
 
+@dataclass(frozen=True)
+class _Writer:
+    """`atomic_writer_process` running (spawned, daemon), with its write counter, its started event
+    and its between-fsync-and-rename event; held as one, so that none is collected (and unlinked)
+    before the child has opened it."""
+
+    process: SpawnProcess
+    writes: Synchronized[int]
+    started: Event
+    between: Event
+
+    @classmethod
+    def start(cls, directory: Path, stall_before_rename: bool) -> _Writer:
+        writes, started, between = SPAWN.Value("q", 0), SPAWN.Event(), SPAWN.Event()
+        process = SPAWN.Process(
+            target=atomic_writer_process,
+            args=(str(directory), writes, started, between, stall_before_rename),
+            daemon=True,
+        )
+        process.start()
+        return cls(process, writes, started, between)
+
+
 def rewrite_kill(directory: Path, kill_after: int, timeout_s: float = 60.0) -> bool:
     """A process rewriting a parameter file and a mission file atomically, killed after
     `kill_after` writes; True if both load, each as one of the two versions written."""
-    writes, started, between = SPAWN.Value("q", 0), SPAWN.Event(), SPAWN.Event()
-    child = SPAWN.Process(
-        target=atomic_writer_process, args=(str(directory), writes, started, between, False), daemon=True
-    )
-    child.start()
+    w = _Writer.start(directory, stall_before_rename=False)
     try:
-        if not started.wait(timeout_s):
+        if not w.started.wait(timeout_s):
             raise RuntimeError("the writer did not start")
         deadline = time.monotonic() + timeout_s
-        while writes.value < kill_after:  # the kill lands wherever the writer is then
-            if time.monotonic() > deadline or not child.is_alive() or between.wait(0.0001):
+        while w.writes.value < kill_after:  # the kill lands wherever the writer is then
+            if time.monotonic() > deadline or not w.process.is_alive() or w.between.wait(0.0001):
                 raise RuntimeError("the writer stalled")
     finally:
-        kill(child)
+        kill(w.process)
     store = ParamStore()
     try:
         store.load_file(directory / "vehicle.parm")
@@ -232,16 +254,12 @@ def rewrite_kill(directory: Path, kill_after: int, timeout_s: float = 60.0) -> b
 
 def stalled_rename_kill(directory: Path, timeout_s: float = 60.0) -> None:
     """A writer killed between the fsync of its temporary file and the rename."""
-    writes, started, between = SPAWN.Value("q", 0), SPAWN.Event(), SPAWN.Event()
-    child = SPAWN.Process(
-        target=atomic_writer_process, args=(str(directory), writes, started, between, True), daemon=True
-    )
-    child.start()
+    w = _Writer.start(directory, stall_before_rename=True)
     try:
-        if not between.wait(timeout_s):
+        if not w.between.wait(timeout_s):
             raise RuntimeError("the writer never reached its rename")
     finally:
-        kill(child)
+        kill(w.process)
 
 
 TLOG_BUFFER = io.DEFAULT_BUFFER_SIZE  # ground_tools' TlogWriter: a plain buffered binary file
