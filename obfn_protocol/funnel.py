@@ -78,6 +78,12 @@ def engaged_rho0(e: np.ndarray, z_engage: float, rho0_min: np.ndarray) -> np.nda
     return np.maximum(np.abs(e) / z_engage, rho0_min)
 
 
+def edge_product(width: np.ndarray, margin: float) -> np.ndarray:
+    """m(b − a)·(1 − m)(b − a) for width b − a and edge margin m: the (z − a)(b − z) at or below
+    which z = e/ρ counts as at the funnel's edge (the re-arm test of `Funnel.evaluate`)."""
+    return margin * (1.0 - margin) * width * width
+
+
 def engaged_bounds(spec: FunnelSpec, t_rel: np.ndarray, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(lower, upper) over t_rel (n,) → (n, 6) of the funnel engaged at t_rel = 0 from e0 (eqs. 5, 6)."""
     rho0 = engaged_rho0(e0, spec.z_engage, np.asarray(spec.rho0_min))

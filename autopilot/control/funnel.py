@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from obfn_protocol.funnel import FunnelSpec, branch_bounds, engaged_rho0, performance
+from obfn_protocol.funnel import FunnelSpec, branch_bounds, edge_product, engaged_rho0, performance
 
 _UNSET = math.nan
 
@@ -128,8 +128,7 @@ class Funnel:
         self._a[mask] = a
         self._b[mask] = b
         self._half_width[mask] = 0.5 * width
-        m = spec.edge_margin
-        self._edge[mask] = m * (1.0 - m) * width * width
+        self._edge[mask] = edge_product(width, spec.edge_margin)
 
     def retarget(self, t: float, rho_inf: np.ndarray) -> None:
         """ρ∞ moved to rho_inf from t on, ρ continuous (eq. 5 re-based on ρ(t)); not an event."""

@@ -50,6 +50,7 @@ from autopilot.allocation import _ONE as ALLOC_ONE
 from autopilot.allocation import ThrustAllocator
 from autopilot.control import ControllerKind, PIDGains, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
+from autopilot.control.funnel import branch_bounds, edge_product, engaged_rho0, performance
 from autopilot.control.rbf import RbfNetwork
 from autopilot.control.types import per_dof
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
@@ -551,19 +552,15 @@ class FleetKernel:
     def _engage(self, t: float, e: np.ndarray, mask: np.ndarray) -> None:
         """Funnel.engage for the (DOF, vehicle) entries in mask."""
         ea = e[mask]
-        delta = np.broadcast_to(self.f_delta, mask.shape)[mask]
-        rho0 = np.maximum(np.abs(ea) / self.z_engage, np.broadcast_to(self.f_rho0_min, mask.shape)[mask])
-        pos = ea >= 0.0
-        a = np.where(pos, -delta, -1.0)
-        b = np.where(pos, 1.0, delta)
+        rho0 = engaged_rho0(ea, self.z_engage, np.broadcast_to(self.f_rho0_min, mask.shape)[mask])
+        a, b = branch_bounds(np.broadcast_to(self.f_delta, mask.shape)[mask], ea)
         width = b - a
         self.t0[mask] = t
         self.rho0[mask] = rho0
         self.fa[mask] = a
         self.fb[mask] = b
         self.half_width[mask] = 0.5 * width
-        m = self.edge_margin
-        self.edge[mask] = m * (1.0 - m) * width * width
+        self.edge[mask] = edge_product(width, self.edge_margin)
 
     def _centres_dot(self, x: np.ndarray) -> np.ndarray:
         """(2 c_j/(2b²))·x for every node j, (7, B)."""
@@ -571,9 +568,9 @@ class FleetKernel:
             return self.rbf_c_scaled[:, :1] * _rowsum(x)
         return _matvec(self.rbf_c_scaled, x)
 
-    def _performance(self, t: float):
-        d = (self.rho0 - self.f_rho_inf) * np.exp(-self.f_k * (t - self.t0))
-        return d + self.f_rho_inf, -self.f_k * d, (self.f_k * self.f_k) * d
+    def _performance(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ρ, ρ̇, ρ̈ of eq. (5) per (DOF, vehicle) at t (`performance`, as `Funnel` evaluates it)."""
+        return performance(t - self.t0, self.rho0, self.f_rho_inf, self.f_k)
 
     def _errors(self, eta, eta_dot, eta_d, eta_d_dot) -> tuple[np.ndarray, np.ndarray]:
         """e (wrapped, predicted over the state's age: rule (vi), `ControlLoop.predict_error`), ė."""
@@ -835,7 +832,7 @@ class FleetKernel:
     def _metrics(self, t, eta, eta_d, f, scaled, u) -> None:
         e = eta - eta_d
         _wrap(e)
-        rho = (self.decl_rho0 - self.f_rho_inf) * np.exp(-self.f_k * t) + self.f_rho_inf
+        rho = performance(t, self.decl_rho0, self.f_rho_inf, self.f_k)[0]  # the declared funnel, eq. (5)
         bad = ~((e > self.decl_lo * rho) & (e < self.decl_hi * rho))
         nbad = bad.sum(axis=0)
         self.outside += nbad
