@@ -110,6 +110,16 @@ def _python_can_configured() -> bool:
     )
 
 
+def _multicast_args(port: int) -> tuple[list[str], str]:
+    """The CAN flags of a udp_multicast bus on port, and its description."""
+    return [
+        "--can-interface",
+        "udp_multicast",
+        "--can-port",
+        str(port),
+    ], f"udp_multicast {MULTICAST_GROUP}:{port}"
+
+
 def _bus_args(args: argparse.Namespace, instance: int = 0) -> tuple[list[str], str]:
     """The CAN flags both children of one vehicle get, and how to describe the bus. Vehicles of a
     fleet never share a bus: a named udp_multicast port is offset by 10 per instance, and any other
@@ -124,13 +134,7 @@ def _bus_args(args: argparse.Namespace, instance: int = 0) -> tuple[list[str], s
             raise ValueError(
                 "with --count > 1 name no bus, or a udp_multicast --can-port (offset per vehicle)"
             )
-        port = args.can_port + INSTANCE_PORT_OFFSET * instance
-        return [
-            "--can-interface",
-            "udp_multicast",
-            "--can-port",
-            str(port),
-        ], f"udp_multicast {MULTICAST_GROUP}:{port}"
+        return _multicast_args(args.can_port + INSTANCE_PORT_OFFSET * instance)
     if named:
         flags = []
         for flag, value in (
@@ -141,13 +145,7 @@ def _bus_args(args: argparse.Namespace, instance: int = 0) -> tuple[list[str], s
             if value is not None:
                 flags += [flag, str(value)]
         return flags, "as configured (" + (" ".join(flags) or "python-can environment") + ")"
-    port = free_udp_port()
-    return [
-        "--can-interface",
-        "udp_multicast",
-        "--can-port",
-        str(port),
-    ], f"udp_multicast {MULTICAST_GROUP}:{port}"
+    return _multicast_args(free_udp_port())
 
 
 def _wait_heartbeat(
