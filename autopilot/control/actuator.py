@@ -240,3 +240,14 @@ class ControlLoop:
     @property
     def saturated(self) -> np.ndarray:
         return self.compensator.saturated
+
+
+class LoopController:
+    """The part of a controller that its `ControlLoop` (`self.loop`) serves: the achieved force fed
+    back to it (the lag model's input; PPATC's rules (iv) and (vii)). ATC, PID and PPATC build on it."""
+
+    loop: ControlLoop
+
+    def actuated(self, achieved: np.ndarray) -> None:
+        """The body force the allocator achieved for the last command (the lag model's input)."""
+        self.loop.actuated(achieved)

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from autopilot.control.actuator import ControlLoop, LoopSpec
+from autopilot.control.actuator import ControlLoop, LoopController, LoopSpec
 from autopilot.control.rbf import AdaptiveGains, RbfNetwork, adapt_bound, robust_term
 from autopilot.control.types import (
     ControlOutput,
@@ -30,7 +30,7 @@ from autopilot.control.types import (
 from autopilot.vehicle.model import VehicleModel
 
 
-class ATC:
+class ATC(LoopController):
     """Eqs. (35)-(37) with the paper's gains (AdaptiveGains, as PPATC uses)."""
 
     def __init__(
@@ -53,10 +53,6 @@ class ATC:
         self.mu_hat = self.gains.mu0
         self.loop.reset()
         self.engaged = True
-
-    def actuated(self, achieved: np.ndarray) -> None:
-        """The body force the allocator achieved for the last command (the lag model's input)."""
-        self.loop.actuated(achieved)
 
     def update(self, state: VehicleState, ref: Reference, dt: float) -> ControlOutput:
         """τ for this sample, then one exact step of laws (36), (37) over dt."""

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from autopilot.control.actuator import ControlLoop, LoopSpec
+from autopilot.control.actuator import ControlLoop, LoopController, LoopSpec
 from autopilot.control.types import (
     ControlOutput,
     Reference,
@@ -133,7 +133,7 @@ class PIDGains:
         )
 
 
-class PID:
+class PID(LoopController):
     """The cascade of the module docstring; output via the nominal M_η of eq. (14)."""
 
     def __init__(
@@ -157,10 +157,6 @@ class PID:
         self.integrator[:] = 0.0
         self.loop.reset()
         self.engaged = True
-
-    def actuated(self, achieved: np.ndarray) -> None:
-        """The body force the allocator achieved for the last command (the lag model's input)."""
-        self.loop.actuated(achieved)
 
     def update(self, state: VehicleState, ref: Reference, dt: float) -> ControlOutput:
         if not self.engaged:

@@ -87,7 +87,7 @@ from enum import Enum
 
 import numpy as np
 
-from autopilot.control.actuator import PAPER_LOOP, ControlLoop, LoopSpec, loop_gain_limit
+from autopilot.control.actuator import PAPER_LOOP, ControlLoop, LoopController, LoopSpec, loop_gain_limit
 from autopilot.control.funnel import Funnel, FunnelSpec
 from autopilot.control.rbf import AdaptiveGains, RbfNetwork, adapt_bound, robust_term
 from autopilot.control.types import (
@@ -128,7 +128,7 @@ class PPATCGains:
             raise ValueError(f"mu_max must be positive and finite, got {self.mu_max!r}")
 
 
-class PPATC:
+class PPATC(LoopController):
     """Eqs. (5)-(22); `form` picks the literal robust term or the discrete-time-safe one."""
 
     def __init__(
@@ -170,10 +170,6 @@ class PPATC:
         self.rbf.reset()
         self.mu_hat = self.gains.adaptive.mu0
         self.loop.reset()
-
-    def actuated(self, achieved: np.ndarray) -> None:
-        """The body force the allocator achieved for the last command (rules (iv) and (vii))."""
-        self.loop.actuated(achieved)
 
     def update(self, state: VehicleState, ref: Reference, dt: float) -> ControlOutput:
         """τ for this sample, then one exact step of laws (21), (22) over dt."""
