@@ -110,13 +110,17 @@ def with_sensor_mode(scenario: Scenario, mode: SensorMode) -> Scenario:
     )
 
 
+def read_scenario_text(p: Path, error: type[Exception] = ScenarioError) -> str:
+    """The scenario file's text (UTF-8); `error` naming the file and why it cannot be read."""
+    try:
+        return p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise error(f"{p}: cannot read the scenario: {exc.strerror or exc}") from None
+
+
 def load_scenario(path: Path | str) -> Scenario:
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{p}: cannot read the scenario: {exc.strerror or exc}") from None
-    return parse_scenario(text, str(p))
+    return parse_scenario(read_scenario_text(p), str(p))
 
 
 def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:

@@ -80,7 +80,7 @@ from obfn_protocol.dof import DOF_NAMES
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import REGISTRY
 from obfn_protocol.thrusters import N_THRUSTERS
-from sil_plant.scenarios.scenario import Scenario, ScenarioError, scenario_from_dict
+from sil_plant.scenarios.scenario import Scenario, ScenarioError, read_scenario_text, scenario_from_dict
 from sil_plant.scenarios.scenario_metrics import METRICS, Metric
 from sil_plant.sil_launch import SensorChoice
 
@@ -271,11 +271,7 @@ _FUNNEL_KEYS = ("rho0", "k", "rho_inf", "delta", "engaged_at_s")
 
 def load_suite_scenario(path: Path | str) -> SuiteScenario:
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioFileError(f"{p}: cannot read the scenario: {exc.strerror or exc}") from None
-    return parse_suite_scenario(text, str(p), p.parent)
+    return parse_suite_scenario(read_scenario_text(p, ScenarioFileError), str(p), p.parent)
 
 
 def parse_suite_scenario(text: str, source: str = "<scenario>", base: Path = Path(".")) -> SuiteScenario:
