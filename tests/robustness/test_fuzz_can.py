@@ -10,7 +10,7 @@ import random
 import can
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from testkit.robustness.targets import CanTarget
@@ -18,14 +18,9 @@ from thruster_bus.commander import ThrusterCommander
 from thruster_bus.messages import COMMAND_SCALE, RAW_COMMAND, decode_raw_command
 from thruster_bus.transport import RxError
 
-CI = settings(
-    derandomize=True,
-    deadline=None,
-    database=None,
-    max_examples=80,
-    suppress_health_check=[HealthCheck.too_slow],
-)
-SEEDS = st.integers(0, 2**64 - 1).map(random.Random)  # one seeded run of inputs per example
+from .fuzzing import SEEDS, ci_settings
+
+CI = ci_settings(80)
 INPUTS_PER_EXAMPLE = 60
 CHANNELS = itertools.count()  # a virtual bus of its own per example
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import random
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from autopilot.mavlink.links import LinkSpec
@@ -19,14 +19,9 @@ from testkit.mavlink_harness import Gcs, StandInVehicle, mavlink
 from testkit.robustness.inputs import mission_text, param_text
 from testkit.robustness.targets import check_mission_text, check_param_text
 
-CI = settings(
-    derandomize=True,
-    deadline=None,
-    database=None,
-    max_examples=300,
-    suppress_health_check=[HealthCheck.too_slow],
-)
-SEEDS = st.integers(0, 2**64 - 1).map(random.Random)
+from .fuzzing import SEEDS, ci_settings
+
+CI = ci_settings(300)
 
 
 @CI

@@ -6,7 +6,7 @@ from __future__ import annotations
 import random
 import socket
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from autopilot.mavlink.codec import Refusal
@@ -14,16 +14,9 @@ from testkit.mavlink_harness import Bench, mavlink
 from testkit.robustness.inputs import random_message
 from testkit.robustness.targets import MavlinkTarget, Violation, count_heartbeats, drain
 
-CI = settings(
-    derandomize=True,
-    deadline=None,
-    database=None,
-    max_examples=150,
-    suppress_health_check=[HealthCheck.too_slow],
-)
-# Each example is a run of inputs drawn from one seeded RNG (a long sequence is more than
-# hypothesis's entropy buffer holds); hypothesis picks and reports the seeds.
-SEEDS = st.integers(0, 2**64 - 1).map(random.Random)
+from .fuzzing import SEEDS, ci_settings
+
+CI = ci_settings(150)
 INPUTS_PER_EXAMPLE = 40
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from autopilot.app import AutopilotConfig, EstimatorKind, estimator_funnel
@@ -24,16 +24,11 @@ from testkit.loopback import Loopback
 from testkit.robustness.inputs import SENSOR_IDS, MavlinkInputs, sensor_datagram
 from testkit.robustness.targets import SensorLinkTarget, Violation
 
+from .fuzzing import SEEDS, ci_settings
+
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 
-CI = settings(
-    derandomize=True,
-    deadline=None,
-    database=None,
-    max_examples=60,
-    suppress_health_check=[HealthCheck.too_slow],
-)
-SEEDS = st.integers(0, 2**64 - 1).map(random.Random)
+CI = ci_settings(60)
 
 
 @CI
