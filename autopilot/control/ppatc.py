@@ -87,7 +87,7 @@ from enum import Enum
 
 import numpy as np
 
-from autopilot.control.actuator import PAPER_LOOP, ControlLoop, LoopSpec, loop_gain_limit
+from autopilot.control.actuator import PAPER_LOOP, ControlLoop, LoopController, LoopSpec, loop_gain_limit
 from autopilot.control.funnel import Funnel, FunnelSpec
 from autopilot.control.rbf import AdaptiveGains, RbfNetwork, adapt_bound, robust_term
 from autopilot.control.types import (
@@ -95,7 +95,6 @@ from autopilot.control.types import (
     Reference,
     VehicleState,
     check_step,
-    inputs_finite,
     per_dof,
     tracking_error,
 )
@@ -129,7 +128,7 @@ class PPATCGains:
             raise ValueError(f"mu_max must be positive and finite, got {self.mu_max!r}")
 
 
-class PPATC:
+class PPATC(LoopController):
     """Eqs. (5)-(22); `form` picks the literal robust term or the discrete-time-safe one."""
 
     def __init__(
@@ -142,7 +141,7 @@ class PPATC:
         self.model = model
         self.gains = gains if gains is not None else PPATCGains()
         self.form = form
-        spec = PAPER_LOOP if form is RobustForm.PAPER else (loop if loop is not None else LoopSpec())
+        spec = PAPER_LOOP if form is RobustForm.PAPER else loop
         self.loop = ControlLoop(spec, model.params.thruster.time_constant_s)
         self._kappa = math.nan  # rule (v)'s κ for the sample period in _kappa_dt
         self._kappa_dt = math.nan
@@ -172,22 +171,12 @@ class PPATC:
         self.mu_hat = self.gains.adaptive.mu0
         self.loop.reset()
 
-    def actuated(self, achieved: np.ndarray) -> None:
-        """The body force the allocator achieved for the last command (rules (iv) and (vii))."""
-        self.loop.actuated(achieved)
-
     def update(self, state: VehicleState, ref: Reference, dt: float) -> ControlOutput:
         """τ for this sample, then one exact step of laws (21), (22) over dt."""
         if not self.funnel.engaged:
             raise RuntimeError("PPATC.update before reset: engage the controller first")
-        e = tracking_error(state.eta, ref.eta_d)
+        e, e_dot = self.loop.errors(state, ref, dt, self._x)  # e over the state's age (rule (vi))
         x = self._x  # RBF input [e; ė]
-        x[:6] = e
-        e_dot = np.subtract(state.eta_dot, ref.eta_d_dot, out=x[6:])
-        if not inputs_finite(x, ref, state.t, dt):
-            check_step(state, ref, dt)  # raises ValueError naming the bad input
-        self.loop.predict_error(e, state.eta_dot, dt)  # rule (vi); x[:6] is a copy, so set it again
-        x[:6] = e
         f = self.funnel.evaluate(state.t, e, e_dot, ref.eta_d_ddot, self._lam)
         s = f.s
         s_norm = math.sqrt(float(s @ s))
@@ -210,11 +199,7 @@ class PPATC:
         d_hat = self.rbf.estimate(h) if self._use_rbf else self._zero6
         a = -f.r_inv_L - d_hat - robust - k2 * s  # eq. (20), desired η̈
         A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = self.loop.demand(M_eta @ (a - A), dt)  # rule (iv)
-        if not math.isfinite(float(tau.sum())):
-            raise ValueError(
-                "PPATC produced a non-finite force from finite input (error beyond float range?)"
-            )
+        tau = self.loop.command(M_eta @ (a - A), dt, "PPATC")  # rule (iv)
         w_norm = self.rbf.norm
         s_adapt, s_adapt_norm = s, s_norm
         if self._anti_windup and self.loop.saturated.any():  # rule (vii): conditional integration

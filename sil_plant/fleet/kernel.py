@@ -50,11 +50,13 @@ from autopilot.allocation import _ONE as ALLOC_ONE
 from autopilot.allocation import ThrustAllocator
 from autopilot.control import ControllerKind, PIDGains, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
+from autopilot.control.funnel import branch_bounds, edge_product, engaged_rho0, performance
 from autopilot.control.rbf import RbfNetwork
+from autopilot.control.types import per_dof
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import VehicleParams
-from autopilot.vehicle.terms import COS_THETA_MIN
+from autopilot.vehicle.terms import COS_THETA_MIN, _earth_velocity, _euler_rate_entries, _rotation_entries
 from sil_plant.experiments.campaign import (
     INITIAL_OFFSET,
     PaperCase,
@@ -235,50 +237,23 @@ def _rowsum(a: np.ndarray) -> np.ndarray:
     return acc
 
 
-def _rotation(cphi, sphi, cth, sth, cpsi, spsi) -> tuple:
-    """R_b^n(Θ) row-major (Fossen eq. 2.18), as autopilot.vehicle.model._rotation_entries."""
-    return (
-        cpsi * cth,
-        -spsi * cphi + cpsi * sth * sphi,
-        spsi * sphi + cpsi * cphi * sth,
-        spsi * cth,
-        cpsi * cphi + sphi * sth * spsi,
-        -cpsi * sphi + sth * spsi * cphi,
-        -sth,
-        cth * sphi,
-        cth * cphi,
-    )
-
-
-def _euler_rate(cphi, sphi, c, sth) -> tuple:
-    """T_Θ's entries guarded at θ = ±90° (Fossen eq. 2.29), as model._euler_rate_entries, from
-    cos θ and sin θ (the same values it recomputes)."""
+def _safe_cos(c: np.ndarray) -> np.ndarray:
+    """cos θ kept at least COS_THETA_MIN in magnitude, per vehicle (`terms._safe_cos` on arrays)."""
     small = np.abs(c) < COS_THETA_MIN
-    cth = np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN) if small.all() else c
-    if small.any() and not small.all():
-        cth = np.where(small, np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN), c)
-    tth = sth / cth
-    sec = 1.0 / cth
-    return sphi * tth, cphi * tth, sphi * sec, cphi * sec, sec
+    if not small.any():
+        return c
+    return np.where(small, np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN), c)
 
 
 def _kinematics(x: np.ndarray) -> tuple:
-    """Angles' trig, R, T entries and η̇ = J(η)ν (Fossen eq. 2.40) for x (12, B)."""
+    """Angles' trig, R's entries and η̇ = J(η)ν (Fossen eq. 2.40) for x (12, B), by the vehicle
+    model's own `terms` functions on arrays (one entry per vehicle)."""
     phi, theta, psi = x[3], x[4], x[5]
-    u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
     cphi, sphi = np.cos(phi), np.sin(phi)
     cth, sth = np.cos(theta), np.sin(theta)
-    R = _rotation(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
-    t01, t02, t21, t22, _ = _euler_rate(cphi, sphi, cth, sth)
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
-    eta_dot = (
-        r00 * u + r01 * v + r02 * w,
-        r10 * u + r11 * v + r12 * w,
-        r20 * u + r21 * v + r22 * w,
-        p + t01 * q + t02 * r,
-        cphi * q - sphi * r,
-        t21 * q + t22 * r,
-    )
+    R = _rotation_entries(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
+    t = _euler_rate_entries(cphi, sphi, sth, _safe_cos(cth))
+    eta_dot = _earth_velocity(R, cphi, sphi, t, (x[6], x[7], x[8], x[9], x[10], x[11]))
     return (cphi, sphi, cth, sth), R, eta_dot
 
 
@@ -419,7 +394,7 @@ class FleetKernel:
         self.use_rbf = g.use_rbf
         self.anti_windup = g.anti_windup
         self.tau_mu, self.gamma, self.mu_max = ad.tau_mu, ad.gamma, g.mu_max
-        rbf = RbfNetwork(ad.rbf, ad.tau_w, ad.beta)
+        rbf = RbfNetwork(ad.rbf, per_dof("tau_w", ad.tau_w), ad.beta)  # as ATC and PPATC build it
         rbf.adapt(np.zeros(ad.rbf.n_nodes), np.zeros(6), self.dt)  # fills its decay and gain for dt
         self.rbf_c_scaled = rbf._c_scaled  # (7, 12)
         c = self.rbf_c_scaled
@@ -478,11 +453,13 @@ class FleetKernel:
         self.energy = np.zeros(B)
         self.sat_ticks = np.zeros(B, dtype=np.int64)
         self.last_e = np.zeros((6, B))
-        self._rec_eta = self._rec_eta_d = self._rec_u = None
+        self._rec: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # η, η_d, u per tick
         if cfg.record:
-            self._rec_eta = np.empty((self.n_ticks, B, 6))
-            self._rec_eta_d = np.empty((self.n_ticks, B, 6))
-            self._rec_u = np.empty((self.n_ticks, B, 8))
+            self._rec = (
+                np.empty((self.n_ticks, B, 6)),
+                np.empty((self.n_ticks, B, 6)),
+                np.empty((self.n_ticks, B, 8)),
+            )
         V = thr.supply_voltage_V
         self._esc = (V * thr.idle_current_A, V * thr.max_current_A)
         self.watch: FaultWatch | None = None
@@ -575,19 +552,15 @@ class FleetKernel:
     def _engage(self, t: float, e: np.ndarray, mask: np.ndarray) -> None:
         """Funnel.engage for the (DOF, vehicle) entries in mask."""
         ea = e[mask]
-        delta = np.broadcast_to(self.f_delta, mask.shape)[mask]
-        rho0 = np.maximum(np.abs(ea) / self.z_engage, np.broadcast_to(self.f_rho0_min, mask.shape)[mask])
-        pos = ea >= 0.0
-        a = np.where(pos, -delta, -1.0)
-        b = np.where(pos, 1.0, delta)
+        rho0 = engaged_rho0(ea, self.z_engage, np.broadcast_to(self.f_rho0_min, mask.shape)[mask])
+        a, b = branch_bounds(np.broadcast_to(self.f_delta, mask.shape)[mask], ea)
         width = b - a
         self.t0[mask] = t
         self.rho0[mask] = rho0
         self.fa[mask] = a
         self.fb[mask] = b
         self.half_width[mask] = 0.5 * width
-        m = self.edge_margin
-        self.edge[mask] = m * (1.0 - m) * width * width
+        self.edge[mask] = edge_product(width, self.edge_margin)
 
     def _centres_dot(self, x: np.ndarray) -> np.ndarray:
         """(2 c_j/(2b²))·x for every node j, (7, B)."""
@@ -595,9 +568,9 @@ class FleetKernel:
             return self.rbf_c_scaled[:, :1] * _rowsum(x)
         return _matvec(self.rbf_c_scaled, x)
 
-    def _performance(self, t: float):
-        d = (self.rho0 - self.f_rho_inf) * np.exp(-self.f_k * (t - self.t0))
-        return d + self.f_rho_inf, -self.f_k * d, (self.f_k * self.f_k) * d
+    def _performance(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ρ, ρ̇, ρ̈ of eq. (5) per (DOF, vehicle) at t (`performance`, as `Funnel` evaluates it)."""
+        return performance(t - self.t0, self.rho0, self.f_rho_inf, self.f_k)
 
     def _errors(self, eta, eta_dot, eta_d, eta_d_dot) -> tuple[np.ndarray, np.ndarray]:
         """e (wrapped, predicted over the state's age: rule (vi), `ControlLoop.predict_error`), ė."""
@@ -859,7 +832,7 @@ class FleetKernel:
     def _metrics(self, t, eta, eta_d, f, scaled, u) -> None:
         e = eta - eta_d
         _wrap(e)
-        rho = (self.decl_rho0 - self.f_rho_inf) * np.exp(-self.f_k * t) + self.f_rho_inf
+        rho = performance(t, self.decl_rho0, self.f_rho_inf, self.f_k)[0]  # the declared funnel, eq. (5)
         bad = ~((e > self.decl_lo * rho) & (e < self.decl_hi * rho))
         nbad = bad.sum(axis=0)
         self.outside += nbad
@@ -872,11 +845,12 @@ class FleetKernel:
         self.energy += (8 * idle + full * _rowsum(share**1.5)) * self.dt
         self.sat_ticks += scaled
         self.last_e = e
-        if self._rec_eta is not None:
+        if self._rec is not None:
             i = self.tick
-            self._rec_eta[i] = eta.T
-            self._rec_eta_d[i] = eta_d.T
-            self._rec_u[i] = u.T
+            rec_eta, rec_eta_d, rec_u = self._rec
+            rec_eta[i] = eta.T
+            rec_eta_d[i] = eta_d.T
+            rec_u[i] = u.T
 
     def run(self, progress=None) -> FleetResult:
         """Fly every tick of the configured duration; `progress(ticks_done)` called now and then."""
@@ -905,9 +879,9 @@ class FleetKernel:
             mu_hat=self.mu_hat.copy(),
             t_converged=conv.copy(),
             **self._detection(),
-            eta=self._rec_eta,
-            eta_d=self._rec_eta_d,
-            u=self._rec_u,
+            eta=None if self._rec is None else self._rec[0],
+            eta_d=None if self._rec is None else self._rec[1],
+            u=None if self._rec is None else self._rec[2],
         )
 
     def _detection(self) -> dict:

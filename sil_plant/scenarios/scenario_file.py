@@ -72,6 +72,7 @@ from typing import Any
 
 from autopilot.app import FaultAllocation
 from autopilot.control.funnel import FunnelSpec
+from autopilot.control.types import per_dof
 from autopilot.params_store import ParamStore
 from ground_tools.faults import FaultType
 from ground_tools.yardstick import DeclaredFunnel
@@ -79,14 +80,20 @@ from obfn_protocol.dof import DOF_NAMES
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import REGISTRY
 from obfn_protocol.thrusters import N_THRUSTERS
-from sil_plant.scenarios.scenario import Scenario, ScenarioError, scenario_from_dict
+from sil_plant.scenarios.scenario import Scenario, ScenarioError, read_scenario_text, scenario_from_dict
 from sil_plant.scenarios.scenario_metrics import METRICS, Metric
 from sil_plant.sil_launch import SensorChoice
 
 POSITION_DOFS = DOF_NAMES[:3]
 _SPEC = FunnelSpec()
 # the funnel the paper's targets declare (README, "funnel"): ρ0 = ρ0_min, engaged at t0
-DEFAULT_FUNNEL = DeclaredFunnel(_SPEC.rho0_min, _SPEC.k, _SPEC.rho_inf, _SPEC.delta, 0.0)
+DEFAULT_FUNNEL = DeclaredFunnel(
+    per_dof("rho0_min", _SPEC.rho0_min),
+    per_dof("k", _SPEC.k),
+    per_dof("rho_inf", _SPEC.rho_inf),
+    per_dof("delta", _SPEC.delta),
+    0.0,
+)
 
 
 class ScenarioFileError(ValueError):
@@ -264,11 +271,7 @@ _FUNNEL_KEYS = ("rho0", "k", "rho_inf", "delta", "engaged_at_s")
 
 def load_suite_scenario(path: Path | str) -> SuiteScenario:
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioFileError(f"{p}: cannot read the scenario: {exc.strerror or exc}") from None
-    return parse_suite_scenario(text, str(p), p.parent)
+    return parse_suite_scenario(read_scenario_text(p, ScenarioFileError), str(p), p.parent)
 
 
 def parse_suite_scenario(text: str, source: str = "<scenario>", base: Path = Path(".")) -> SuiteScenario:
@@ -688,7 +691,7 @@ def _expectation(t: dict, source: str, where: str) -> Expectation:
     if "dof" in t:
         dof = t["dof"]
         _check(
-            isinstance(dof, list) and dof and all(d in DOF_NAMES for d in dof),
+            isinstance(dof, list) and len(dof) > 0 and all(d in DOF_NAMES for d in dof),
             f"{w}.dof must be a list of {list(DOF_NAMES)}, got {dof!r}",
         )
         _check(spec.dofs, f"{w}: dof does not apply to {metric.value}")
