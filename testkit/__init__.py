@@ -7,6 +7,8 @@ root, where pytest (rootdir) and `python -m bench.run` run.
   real `MavlinkServer`, all on loopback.
 * `loopback`: the autopilot's app and the plant in one process, in lockstep over the real sensor
   link (`Loopback`).
+* `lockstep_sil`: one lockstep flight of the plant and the autopilot as two processes (the
+  end-to-end tests' `fly_lockstep`).
 * `robustness`: the fuzz inputs, the targets that check invariants, the child processes and the
   measured kill and fault runs (tests/robustness and bench/bench_robustness.py).
 """

@@ -8,7 +8,6 @@ through MAVLink: the tests here are about the loop, the links and the estimator.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import selectors
@@ -17,7 +16,7 @@ import socket
 import subprocess
 import sys
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -43,8 +42,8 @@ from sil_plant.experiments import campaign
 from sil_plant.io.sensor_link import LinkSensor, SensorOutage
 from sil_plant.scenarios.scenario import load_scenario
 from sil_plant.world.plant import Plant, PlantConfig
+from testkit.lockstep_sil import LockstepRun, fly_lockstep
 from testkit.loopback import Loopback
-from thruster_bus.bus import free_udp_port
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 PAPER = SCENARIOS / "paper_abrupt.toml"
@@ -61,21 +60,12 @@ OUTAGE_S = (12.0, 42.0)  # the scenario's USBL outage
 WALL_TIMEOUT_S = 240.0
 
 
-@dataclass
-class SilRun:
-    truth: np.ndarray  # the plant's record, one row per frame (sil_plant.cli.TRUTH_DTYPE)
-    log: np.ndarray  # the autopilot's tick log (autopilot.app.LOG_DTYPE)
-    plant_out: str
-    autopilot_out: str
-    stats: dict  # the plant's --stats-json
-
-
 class Sil:
-    """Starts the two processes on fresh ports; every child is killed at teardown."""
+    """Lockstep flights of the two processes (`testkit.lockstep_sil`), each in a run directory of
+    its own under workdir."""
 
     def __init__(self, workdir: Path) -> None:
         self.workdir = workdir
-        self.procs: list[subprocess.Popen] = []
         self.n = 0
 
     def run(
@@ -86,101 +76,29 @@ class Sil:
         rate: float,
         items: tuple,
         autopilot_args: tuple[str, ...] = (),
-    ) -> SilRun:
+    ) -> LockstepRun:
         self.n += 1
         d = self.workdir / f"run{self.n}"
         d.mkdir()
         mission = d / "mission.waypoints"
         mission.write_text(to_wpl(items), encoding="ascii")
-        can_port, sensor_port = free_udp_port(), free_udp_port()
-        common = [
-            "--can-interface",
-            "udp_multicast",
-            "--can-port",
-            str(can_port),
-            "--sensor-port",
-            str(sensor_port),
-            "--sensors",
-            sensors,
-            "--duration",
-            str(duration),
-            "--lockstep",
-        ]
-        autopilot = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "autopilot.cli",
-                *common,
-                "--rate",
-                str(rate),
-                "--mission",
-                str(mission),
-                "--arm",
-                "auto",
-                "--no-mavlink",
-                "--log",
-                str(d / "autopilot.bin"),
-                *autopilot_args,
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.procs.append(autopilot)
-        plant = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "sil_plant.cli",
-                *common,
-                "--scenario",
-                str(scenario),
-                "--rate",
-                str(rate),
-                "--truth-port",
-                "0",
-                "--record",
-                str(d / "truth.bin"),
-                "--stats-json",
-                str(d / "stats.json"),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.procs.append(plant)
-        plant_out, _ = plant.communicate(timeout=WALL_TIMEOUT_S)
-        autopilot_out, _ = autopilot.communicate(timeout=30.0)
-        assert plant.returncode == 0, plant_out
-        assert autopilot.returncode == 0, autopilot_out
-        truth, _ = read_record_log(d / "truth.bin")
-        log, _ = read_record_log(d / "autopilot.bin")
-        return SilRun(truth, log, plant_out, autopilot_out, json.loads((d / "stats.json").read_text()))
-
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
+        return fly_lockstep(d, scenario, mission, duration, rate, sensors, autopilot_args, WALL_TIMEOUT_S)
 
 
 @pytest.fixture(scope="module")
 def sil_module(tmp_path_factory):
-    sil = Sil(tmp_path_factory.mktemp("sil"))
-    yield sil
-    sil.close()
+    return Sil(tmp_path_factory.mktemp("sil"))
 
 
 @pytest.fixture(scope="module")
-def paper_run(sil_module: Sil) -> SilRun:
+def paper_run(sil_module: Sil) -> LockstepRun:
     return sil_module.run(
         PAPER, PAPER_DURATION_S, "perfect", RATE_HZ, paper_spiral_items(1.0), ("--fault-allocation", "paper")
     )
 
 
 @pytest.fixture(scope="module")
-def default_run(sil_module: Sil) -> SilRun:
+def default_run(sil_module: Sil) -> LockstepRun:
     return sil_module.run(
         DEFAULT_SUITE,
         DEFAULT_DURATION_S,
@@ -244,7 +162,7 @@ def test_the_paper_scenario_file_is_the_campaigns_initial_state() -> None:
 
 
 def test_perfect_sensors_give_the_in_process_ppatc_run_to_within_one_tick_of_latency(
-    paper_run: SilRun,
+    paper_run: LockstepRun,
 ) -> None:
     """One tick of latency moves the result two ways: it shifts the trajectory in time (by what the
     pose moves in one tick) and it delays the actuation through the closed loop (an in-process run
@@ -284,7 +202,7 @@ def _rms_error(eta: np.ndarray, eta_d: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean(e**2, axis=0))
 
 
-def test_same_seed_same_result_run_after_run(sil_module: Sil, paper_run: SilRun) -> None:
+def test_same_seed_same_result_run_after_run(sil_module: Sil, paper_run: LockstepRun) -> None:
     again = sil_module.run(
         PAPER, REPEAT_DURATION_S, "perfect", RATE_HZ, paper_spiral_items(1.0), ("--fault-allocation", "paper")
     )
@@ -294,7 +212,7 @@ def test_same_seed_same_result_run_after_run(sil_module: Sil, paper_run: SilRun)
     assert np.array_equal(again.log["commands"], paper_run.log["commands"][:n])
 
 
-def test_the_plant_reports_its_frames_and_its_own_work_per_frame(paper_run: SilRun) -> None:
+def test_the_plant_reports_its_frames_and_its_own_work_per_frame(paper_run: LockstepRun) -> None:
     stats = paper_run.stats
     assert stats["finished"] and stats["frames"] == int(PAPER_DURATION_S * RATE_HZ)
     work = stats["frame_work"]
@@ -304,7 +222,7 @@ def test_the_plant_reports_its_frames_and_its_own_work_per_frame(paper_run: SilR
 
 
 # -- the default sensor suite ---------------------------------------------------------------------------
-def _estimation(run: SilRun) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _estimation(run: LockstepRun) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per tick while armed: estimate error (η, η̇), the filter's σ of η, and the truth's tracking error."""
     log, truth = run.log, run.truth
     n = min(len(log), len(truth))
@@ -316,7 +234,7 @@ def _estimation(run: SilRun) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return log["t"][armed], err, true_e
 
 
-def _nees(run: SilRun, field: str) -> np.ndarray:
+def _nees(run: LockstepRun, field: str) -> np.ndarray:
     """NEES of the NED position ("eta") or its rate ("eta_dot") with the filter's own covariance,
     at 1 Hz while armed."""
     log, truth = run.log, run.truth
@@ -330,7 +248,7 @@ def _nees(run: SilRun, field: str) -> np.ndarray:
     return nees
 
 
-def test_default_sensors_the_position_estimate_is_consistent(default_run: SilRun) -> None:
+def test_default_sensors_the_position_estimate_is_consistent(default_run: LockstepRun) -> None:
     """Position NEES, sampled at 1 Hz while armed (the USBL outage included), falls inside the
     two-sided 95 % chi-square interval of 3 degrees of freedom (Bar-Shalom et al. 2001, §5.4) as
     often as 95 % allows for this many samples (its binomial 1 % quantile)."""
@@ -342,7 +260,7 @@ def test_default_sensors_the_position_estimate_is_consistent(default_run: SilRun
     assert inside >= need, why
 
 
-def test_default_sensors_the_velocity_estimate_is_not_overconfident(default_run: SilRun) -> None:
+def test_default_sensors_the_velocity_estimate_is_not_overconfident(default_run: LockstepRun) -> None:
     """Velocity NEES: no more samples above the 97.5 % point than chance allows. (It is
     conservative: the filter's acceleration noise is one number for all axes, sized for the
     current's push along x, so its y and z velocity variances are larger than their errors.)"""
@@ -354,7 +272,9 @@ def test_default_sensors_the_velocity_estimate_is_not_overconfident(default_run:
     )
 
 
-def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel(default_run: SilRun) -> None:
+def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel(
+    default_run: LockstepRun,
+) -> None:
     """The funnel is sized from the filter's own σ (autopilot.app: ρ∞ = max(PPA_RHO_INF, 3σ) per
     DOF, δ = 1, declared once the navigation settled, then following its newest 3σ through the
     30 s USBL outage, PPA_RHO_FOLLOW) and the true error stays inside it: the navigation is as good
@@ -376,11 +296,11 @@ def test_default_sensors_the_true_error_stays_inside_the_navigation_sized_funnel
     assert np.allclose(-lower[-1], upper[-1])
 
 
-def test_default_sensors_the_navigation_sized_funnel_never_rearms(default_run: SilRun) -> None:
+def test_default_sensors_the_navigation_sized_funnel_never_rearms(default_run: LockstepRun) -> None:
     assert int(default_run.log["funnel_events"][-1]) == 0
 
 
-def test_default_sensors_a_30_s_usbl_outage_degrades_gracefully(default_run: SilRun) -> None:
+def test_default_sensors_a_30_s_usbl_outage_degrades_gracefully(default_run: LockstepRun) -> None:
     """During the outage the horizontal σ grows (dead reckoning on the DVL) and the error stays
     within 3 σ; once fixes come back σ falls again; no failsafe, the mission goes on. (The fixes
     after it are weaker than before: 20 m down the USBL's σ is 0.05 + 0.5 % of the slant range.)"""

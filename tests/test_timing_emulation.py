@@ -15,9 +15,6 @@ the ESC nodes.
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import can
@@ -33,7 +30,7 @@ from sil_plant.io.command_timing import TIMING_STREAM, CommandTiming, DelayedCom
 from sil_plant.io.escs import plant_escs
 from sil_plant.scenarios.scenario import ScenarioError, parse_scenario
 from sil_plant.world.thrusters import ThrusterBank
-from thruster_bus.bus import free_udp_port
+from testkit.lockstep_sil import fly_lockstep
 from thruster_bus.commander import ThrusterCommander
 from thruster_bus.nodes import ESC_COMMAND_TIMEOUT_S
 
@@ -312,68 +309,8 @@ def sil_run(d: Path, world_text: str) -> tuple[np.ndarray, dict]:
     d.mkdir()
     (d / "world.toml").write_text(world_text, encoding="utf-8")
     (d / "mission.waypoints").write_text(to_wpl(paper_spiral_items(1.0)), encoding="ascii")
-    can_port, sensor_port = free_udp_port(), free_udp_port()
-    common = [
-        "--can-interface",
-        "udp_multicast",
-        "--can-port",
-        str(can_port),
-        "--sensor-port",
-        str(sensor_port),
-        "--sensors",
-        "perfect",
-        "--duration",
-        str(SIL_S),
-        "--lockstep",
-        "--rate",
-        str(RATE_HZ),
-    ]
-    ap = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "autopilot.cli",
-            *common,
-            "--mission",
-            str(d / "mission.waypoints"),
-            "--arm",
-            "auto",
-            "--no-mavlink",
-            "--log",
-            str(d / "autopilot.bin"),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        plant = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "sil_plant.cli",
-                *common,
-                "--scenario",
-                str(d / "world.toml"),
-                "--truth-port",
-                "0",
-                "--record",
-                str(d / "truth.bin"),
-                "--stats-json",
-                str(d / "stats.json"),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=180,
-        )
-        ap_out, _ = ap.communicate(timeout=30)
-    finally:
-        if ap.poll() is None:
-            ap.kill()
-            ap.communicate()
-    assert plant.returncode == 0, plant.stdout + plant.stderr
-    assert ap.returncode == 0, ap_out
-    return read_record_log(d / "truth.bin")[0], json.loads((d / "stats.json").read_text())
+    run = fly_lockstep(d, d / "world.toml", d / "mission.waypoints", SIL_S, RATE_HZ, plant_timeout_s=180.0)
+    return run.truth, run.stats
 
 
 @pytest.mark.slow
