@@ -32,6 +32,19 @@ class LockstepRun:
     stats: dict  # the plant's --stats-json
 
 
+def private_link_args() -> list[str]:
+    """The flags both processes of one SIL get for links of their own: the thruster bus on
+    udp_multicast at a free port, the sensor link at another."""
+    return [
+        "--can-interface",
+        "udp_multicast",
+        "--can-port",
+        str(free_udp_port()),
+        "--sensor-port",
+        str(free_udp_port()),
+    ]
+
+
 def _start(module: str, args: Sequence[str]) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", module, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
@@ -53,12 +66,7 @@ def fly_lockstep(
     `sensors`: the autopilot's and the plant's --sensors; autopilot_args: more autopilot flags.
     RuntimeError with the console of a process that exits other than 0."""
     common = [
-        "--can-interface",
-        "udp_multicast",
-        "--can-port",
-        str(free_udp_port()),
-        "--sensor-port",
-        str(free_udp_port()),
+        *private_link_args(),
         "--sensors",
         sensors,
         "--duration",

@@ -27,6 +27,7 @@ from autopilot.params_store import ParamStore
 from obfn_protocol.mission import from_wpl
 from obfn_protocol.params import ParamFileError
 from obfn_protocol.record_log import read_record_log
+from testkit.lockstep_sil import private_link_args
 from testkit.mavlink_harness import StandInVehicle
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
 from thruster_bus.messages import NODE_STATUS, NodeStatus
@@ -287,12 +288,7 @@ class Sil:
         to arm in HOLD as soon as it can, streaming MAVLink to this ground station."""
         gcs = mavutil.mavlink_connection("udpin:127.0.0.1:0", dialect="common")
         common = [
-            "--can-interface",
-            "udp_multicast",
-            "--can-port",
-            str(free_udp_port()),
-            "--sensor-port",
-            str(free_udp_port()),
+            *private_link_args(),
             "--realtime",
             "--sensors",
             "default",

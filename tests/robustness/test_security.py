@@ -26,6 +26,7 @@ from obfn_protocol import params as P
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.mission_messages import item_int_message
 from obfn_protocol.modes import FlightMode
+from testkit.lockstep_sil import private_link_args
 from testkit.mavlink_harness import Bench, Gcs, StandInVehicle, mavlink
 from testkit.robustness.inputs import KEY, WRONG_KEY
 from thruster_bus.bus import MULTICAST_GROUP, BusConfig, BusKind, free_udp_port, open_bus
@@ -288,12 +289,7 @@ def test_the_autopilot_process_listens_on_loopback_only():
     gcs.bind(("127.0.0.1", 0))
     gcs.settimeout(60.0)
     common = [
-        "--can-interface",
-        "udp_multicast",
-        "--can-port",
-        str(free_udp_port()),
-        "--sensor-port",
-        str(free_udp_port()),
+        *private_link_args(),
         "--realtime",
         "--duration",
         "60",
