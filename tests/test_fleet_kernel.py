@@ -7,8 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from autopilot.vehicle.model import VehicleModel
+from autopilot.vehicle.params import DEFAULT_VEHICLE
 from sil_plant.experiments import campaign
 from sil_plant.experiments.campaign import LOOPS, PaperCase, RunSpec
+from sil_plant.fleet import compiled
 from sil_plant.fleet.kernel import FleetConfig, FleetKernel, VehicleSpec
 from sil_plant.world.thrusters import FaultKind
 
@@ -40,6 +43,28 @@ def _differences(flight, fleet) -> tuple[float, float]:
     d_eta = float(np.abs(fleet.eta[:, 0] - flight.record.eta).max())
     d_u = float(np.abs(fleet.u[:, 0] - flight.record.commands).max())
     return d_eta, d_u
+
+
+def test_the_compiled_earth_frame_force_is_the_models_m_eta_times_a_minus_a():
+    """compiled.earth_frame_force (the fleet's τ = M_η(a − A), numba copies of the vehicle model's
+    `terms`) against VehicleModel.earth_frame_terms' M_η (a − A) and M_η a, per vehicle, pitch
+    within 1e-6 rad of ±90° included (the guarded cos θ): equal to 1e-12 of the force's size (the
+    two group the products differently: M (J⁻¹ y) against (M J⁻¹) y)."""
+    rng = np.random.default_rng(3)
+    B = 12
+    eta = np.ascontiguousarray(np.vstack([rng.normal(0, 5, (3, B)), rng.normal(0, 0.4, (3, B))]))
+    eta[4, :2] = (np.pi / 2 - 1e-6, -np.pi / 2 + 1e-7)
+    eta_dot = np.ascontiguousarray(rng.normal(0, 0.5, (6, B)))
+    a = np.ascontiguousarray(rng.normal(0, 0.2, (6, B)))
+    model = VehicleModel(DEFAULT_VEHICLE)
+    M = np.ascontiguousarray(model.M)
+    for with_A in (True, False):
+        tau = np.empty((6, B))
+        compiled.earth_frame_force(eta, eta_dot, a, model._kernel_params, M, with_A, tau)
+        for b in range(B):
+            A, M_eta = model.earth_frame_terms(eta[:, b], eta_dot[:, b])
+            expected = M_eta @ (a[:, b] - A) if with_A else M_eta @ a[:, b]
+            assert np.abs(tau[:, b] - expected).max() <= 1e-12 * np.abs(expected).max(), (with_A, b)
 
 
 @pytest.mark.parametrize("label", ["PPATC", "ATC", "PID"])
