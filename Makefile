@@ -11,7 +11,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 WARM   := $(VENV)/.compiled
 KERNELS := autopilot/vehicle/terms.py autopilot/vehicle/kernels.py autopilot/estimation/kernels.py \
-	autopilot/estimation/state_layout.py sil_plant/fleet/compiled.py
+	autopilot/estimation/state_layout.py autopilot/control/kernels.py obfn_protocol/funnel.py sil_plant/fleet/compiled.py
 
 # Test tiers (tests/conftest.py marks the tests; pyproject.toml declares the markers):
 #   test-fast  unit tests on simulated clocks: no SIL subprocess, no real-time wait, no long flight.
@@ -43,6 +43,7 @@ $(STAMP): pyproject.toml
 $(WARM): $(STAMP) $(KERNELS)
 	$(PY) -c 'from autopilot.vehicle import kernels; kernels.warm()'  # eq. (1)
 	$(PY) -c 'from autopilot.estimation import kernels; kernels.warm()'  # the navigation filter's tick
+	$(PY) -c 'from autopilot.control import kernels; kernels.warm()'  # the funnel
 	$(PY) -c 'from sil_plant.fleet import compiled; compiled.warm()'  # the fleet's batched plant
 	touch $(WARM)
 

@@ -103,6 +103,21 @@ def test_earth_frame_terms_match_the_matrix_form_of_eq_14():
         assert np.allclose(A + np.linalg.solve(M_eta, tau), eta_ddot, rtol=1e-8, atol=1e-8 * scale)
 
 
+def test_compiled_earth_frame_force_is_m_eta_times_a_minus_A():
+    """The controllers' τ = M_η (a − A) (compiled, without forming M_η) against earth_frame_terms'
+    matrices, at random states, at θ = ±90° (the guarded cθ) and on read-only inputs (a NavEstimate's)."""
+    m = VehicleModel(DEFAULT_VEHICLE)
+    rng = np.random.default_rng(11)
+    for theta in [*rng.normal(size=40), np.pi / 2, -np.pi / 2 + 1e-7]:
+        eta, eta_dot, a = rng.normal(scale=0.5, size=6), rng.normal(scale=0.5, size=6), rng.normal(size=6)
+        eta[4] = theta
+        eta.setflags(write=False)
+        A, M_eta = m.earth_frame_terms(eta, eta_dot)
+        for with_A, want in ((True, M_eta @ (a - A)), (False, M_eta @ a)):
+            got = m.earth_frame_force(eta, eta_dot, a, with_A=with_A)
+            assert np.allclose(got, want, rtol=0, atol=1e-12 * (1.0 + np.abs(want).max())), (theta, with_A)
+
+
 def test_restoring_is_zero_when_balanced_and_rights_the_vehicle_when_cg_below_cb():
     eta = np.array([0, 0, 0, 0.3, -0.2, 1.0])
     assert np.allclose(restoring(_balanced(), eta), 0.0)

@@ -72,8 +72,8 @@ class ATC(LoopController):
             - robust_term(s_e, s_norm, mu, g.sigma)
             - self._k2 * s_e
         )  # eq. (35)
-        A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = self.loop.command(M_eta @ (a - A), dt, "ATC")  # the thrusters' lag inverted (actuator.py)
+        tau_d = self.model.earth_frame_force(state.eta, state.eta_dot, a)  # M_η (a − A), eq. (14)
+        tau = self.loop.command(tau_d, dt, "ATC")  # the thrusters' lag inverted (actuator.py)
         w_norm = self.rbf.norm
         self.rbf.adapt(h, s_e, dt)  # eq. (36)
         self.mu_hat = adapt_bound(mu, s_norm, g.tau_mu, g.gamma, dt)  # eq. (37)

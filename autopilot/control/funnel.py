@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from autopilot.vehicle.kernels import as_kernel_array
 from obfn_protocol.funnel import FunnelSpec, branch_bounds, edge_product, engaged_rho0, performance
 
 _UNSET = math.nan
@@ -93,6 +94,11 @@ class Funnel:
         self.events = np.zeros(6, dtype=np.int64)  # funnel events per DOF since the last reset
         self.events_total = 0  # their sum
         self.engaged = False  # set by reset
+        from autopilot.control import kernels  # numba: loaded by a process that flies a funnel
+
+        kernels.load()
+        self._kernels = kernels
+        self._outside = np.zeros(6, dtype=bool)  # evaluate's edge test, per DOF
 
     @property
     def rho0(self) -> np.ndarray:
@@ -152,45 +158,18 @@ class Funnel:
     def evaluate(
         self, t: float, e: np.ndarray, e_dot: np.ndarray, eta_d_ddot: np.ndarray, lam: np.ndarray
     ) -> FunnelTerms:
-        """ρ, ε, ε̇, r, s and R⁻¹L at time t (eqs. 5, 10, 11, 13, 15); counts and re-arms edge events.
+        """ρ, ε, ε̇, r, s and R⁻¹L at time t (eqs. 5, 10, 11, 13, 15; compiled, `kernels.
+        funnel_terms`); counts and re-arms edge events.
 
         Edge test: p + q = b − a, so p, q > m(b − a) (z inside the margin) exactly when
         p q > m(1 − m)(b − a)²; the comparison is false for NaN, which never re-arms.
         """
-        rho, rho_d, rho_dd = performance(t - self._t0, self._rho0, self._rho_inf, self._k)  # eq. (5)
-        z = e / rho
-        p = z - self._a
-        q = self._b - z
-        pq = p * q
-        outside = pq <= self._edge
-        if outside.any():
-            self.rearm(t, e, outside)
-            rho, rho_d, rho_dd = performance(t - self._t0, self._rho0, self._rho_inf, self._k)
-            z = e / rho
-            p = z - self._a
-            q = self._b - z
-            pq = p * q
-        ratio = rho_d / rho  # ρ̇/ρ
-        v = e_dot - e * ratio  # ė − e ρ̇/ρ
-        pq_rho = pq * rho
-        r = self._half_width / pq_rho  # eq. (11)
-        eps_dot = r * v  # eq. (11)
-        eps = 0.5 * np.log(p / q)  # eq. (10)
-        # R⁻¹L with ṙ/r = (p − q) v/(p q ρ) − ρ̇/ρ and (ė ρ̇ + e ρ̈ − e ρ̇²/ρ)/ρ written as
-        # ė ρ̇/ρ + e (ρ̈/ρ − (ρ̇/ρ)²)
-        r_inv_L = (
-            (lam + (p - q) * v / pq_rho - ratio) * v
-            - e_dot * ratio
-            - e * (rho_dd / rho - ratio * ratio)
-            - eta_d_ddot
-        )
-        return FunnelTerms(
-            rho=rho,
-            lower=self._a * rho,
-            upper=self._b * rho,
-            eps=eps,
-            eps_dot=eps_dot,
-            r=r,
-            s=lam * eps + eps_dot,  # eq. (13)
-            r_inv_L=r_inv_L,
-        )
+        k, as_array = self._kernels, as_kernel_array
+        e, e_dot, eta_d_ddot = as_array(e), as_array(e_dot), as_array(eta_d_ddot)
+        out = np.empty((k.N_TERMS, 6))
+        args = (self._t0, self._rho0, self._rho_inf, self._k, self._a, self._b, self._half_width, self._edge)
+        if k.funnel_terms(t, *args, e, e_dot, eta_d_ddot, lam, self._outside, out):
+            self.rearm(t, e, self._outside.copy())  # back to |z| <= z_engage: inside on the next call
+            if k.funnel_terms(t, *args, e, e_dot, eta_d_ddot, lam, self._outside, out):
+                out.fill(math.nan)  # an error no funnel holds: the controller refuses a non-finite force
+        return FunnelTerms(*out)

@@ -165,7 +165,7 @@ class PID(LoopController):
         vel_err = -(self._kp_pos * e) - e_dot  # v_t − η̇ = K_p,pos(η_d − η) + η̇_d − η̇
         integ = np.clip(self.integrator + self._ki_vel * vel_err * dt, -self._i_max, self._i_max)
         a = self._ff * ref.eta_d_ddot + self._kp_vel * vel_err + integ
-        _, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = self.loop.command(M_eta @ a, dt, "PID")  # the thrusters' lag inverted (actuator.py)
+        tau_d = self.model.earth_frame_force(state.eta, state.eta_dot, a, with_A=False)  # M_η a
+        tau = self.loop.command(tau_d, dt, "PID")  # the thrusters' lag inverted (actuator.py)
         self.integrator = integ
         return ControlOutput(tau=tau, e=e)

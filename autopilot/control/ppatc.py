@@ -198,8 +198,8 @@ class PPATC(LoopController):
             robust = robust_term(s, s_norm, mu, self._sigma)
         d_hat = self.rbf.estimate(h) if self._use_rbf else self._zero6
         a = -f.r_inv_L - d_hat - robust - k2 * s  # eq. (20), desired η̈
-        A, M_eta = self.model.earth_frame_terms(state.eta, state.eta_dot)
-        tau = self.loop.command(M_eta @ (a - A), dt, "PPATC")  # rule (iv)
+        tau_d = self.model.earth_frame_force(state.eta, state.eta_dot, a)  # M_η (a − A), eq. (20)
+        tau = self.loop.command(tau_d, dt, "PPATC")  # rule (iv)
         w_norm = self.rbf.norm
         s_adapt, s_adapt_norm = s, s_norm
         if self._anti_windup and self.loop.saturated.any():  # rule (vii): conditional integration

@@ -50,6 +50,10 @@ def warm() -> None:
     state_derivative(x, tau, cur, params, np.empty(12))
     rk4_step(x, tau, cur, 0.001, params, work)
     rk4_step(x, tau, cur, 0.001, params, work, np.empty(SCRATCH))
+    for with_A in (True, False):
+        earth_frame_force(
+            tau, tau, tau, params, np.eye(6), with_A, np.zeros((4, 12)), np.empty(SCRATCH), np.empty(6)
+        )
 
 
 @_jit
@@ -144,3 +148,45 @@ def rk4_step(x, tau, cur, h, params, work, scratch=None) -> None:
     k1 += k2
     k1 *= h / 6.0
     x += k1
+
+
+@_jit
+def body_force_direction(eta, eta_dot, a, params, with_A, work, scratch, z) -> None:
+    """z ← J⁻¹(a − A) for one vehicle (with_A False: J⁻¹ a), the part of τ = M_η (a − A) = M J⁻¹(a − A)
+    that depends on the state (`VehicleModel.earth_frame_terms`; the nominal model, no current):
+    ν = J⁻¹ η̇, ν̇ = M⁻¹(−C(ν)ν − D(ν)ν − g(η)) from eq. (1) (`state_derivative`, τ = 0, no current),
+    A = J ν̇ + J̇ν (eq. 14), J⁻¹ = diag(Rᵀ, T⁻¹). eta, eta_dot, a: any (6,) float views; work:
+    a (3, 12) scratch; scratch: `state_derivative`'s (SCRATCH,)."""
+    phi, theta, psi = eta[3], eta[4], eta[5]
+    cphi, sphi = math.cos(phi), math.sin(phi)
+    cth, sth = math.cos(theta), math.sin(theta)
+    rot = _rotation_entries_c(cphi, sphi, cth, sth, math.cos(psi), math.sin(psi))
+    t = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
+    t_inv = _inverse_euler_rate_entries_c(cphi, sphi, sth, t[4])
+    if with_A:
+        x, xdot, zero = work[0], work[1], work[2]
+        ed = (eta_dot[0], eta_dot[1], eta_dot[2], eta_dot[3], eta_dot[4], eta_dot[5])
+        nu = _body_velocity_from_c(rot, cphi, sphi, t_inv, ed)
+        for i in range(6):
+            x[i] = eta[i]
+            x[6 + i] = nu[i]
+            zero[i] = 0.0
+        state_derivative(x, zero[:6], zero[6:9], params, xdot, scratch)
+        nu_dot = (xdot[6], xdot[7], xdot[8], xdot[9], xdot[10], xdot[11])
+        A = _earth_acceleration_c(rot, cphi, sphi, sth, t, nu, nu_dot)
+        y = (a[0] - A[0], a[1] - A[1], a[2] - A[2], a[3] - A[3], a[4] - A[4], a[5] - A[5])
+    else:
+        y = (a[0], a[1], a[2], a[3], a[4], a[5])
+    zb = _body_velocity_from_c(rot, cphi, sphi, t_inv, y)
+    for i in range(6):
+        z[i] = zb[i]
+
+
+@_jit
+def earth_frame_force(eta, eta_dot, a, params, M, with_A, work, scratch, out) -> None:
+    """out ← τ = M_η (a − A) = M J⁻¹(a − A) for one vehicle (with_A False: M J⁻¹ a, the PID's
+    M_η a): the body force a control law that asks η̈ = a needs (eq. 14, `VehicleModel.
+    earth_frame_terms`), M (6, 6) the model's mass matrix. work: (4, 12) scratch."""
+    z = work[3, :6]
+    body_force_direction(eta, eta_dot, a, params, with_A, work, scratch, z)
+    _matvec_into(M, z, out)

@@ -15,6 +15,7 @@ every quantity stays finite; the vehicle is not expected to fly there.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -170,6 +171,10 @@ class VehicleModel:
             for a in (self._momentum, self.M_inv, self._d_lin, self._d_quad, np.asarray(self._g_coeffs))
         )
         self._rk4_work = np.empty((5, 12))
+        self._force_M = np.ascontiguousarray(self.M, dtype=float)  # earth_frame_force's M
+        self._force_work = np.zeros((4, 12))
+        self._force_scratch = np.zeros(30)  # kernels.SCRATCH
+        self._force_kernels: Any = None  # autopilot.vehicle.kernels once loaded
 
     def damping_force(self, nu_r: np.ndarray) -> np.ndarray:
         """D(ν_r) ν_r with D = D_L + D_NL|ν_r| (diagonal, Table 1; Fossen 2011, §6.4)."""
@@ -232,6 +237,32 @@ class VehicleModel:
 
         c = _NO_CURRENT if current_ned is None else current_ned
         kernels.rk4_step(x, tau, c, h, self._kernel_params, self._rk4_work)
+
+    def earth_frame_force(
+        self, eta: np.ndarray, eta_dot: np.ndarray, a: np.ndarray, with_A: bool = True
+    ) -> np.ndarray:
+        """τ = M_η (a − A) for a desired η̈ = a (with_A False: M_η a), `earth_frame_terms`' A and
+        M_η applied without forming them (`kernels.earth_frame_force`, compiled from the same
+        `terms`); equal to M_η @ (a − A) to rounding (tests/test_model.py)."""
+        kernels = self._force_kernels
+        if kernels is None:  # numba, loaded by the first controller step
+            from autopilot.vehicle import kernels
+
+            self._force_kernels = kernels
+        k = kernels.as_kernel_array
+        out = np.empty(6)
+        kernels.earth_frame_force(
+            k(eta),
+            k(eta_dot),
+            k(a),
+            self._kernel_params,
+            self._force_M,
+            with_A,
+            self._force_work,
+            self._force_scratch,
+            out,
+        )
+        return out
 
     def earth_frame_terms(self, eta: np.ndarray, eta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A of eq. (14) and M_η = M J⁻¹, for the nominal model with no current.
