@@ -147,3 +147,64 @@ def test_fault_detection_the_vehicles_monitor_flags_a_fault_within_its_bound_and
     assert (CFG.trip_time_s <= r.detection_delay_s[:2]).all(), r.detection_delay_s
     assert (r.detection_delay_s[:2] <= DETECTION_BOUND_S).all(), r.detection_delay_s
     assert not r.false_alarm.any()
+
+
+def _watch_flight(compiled_round: bool):
+    """A FaultWatch over 6 vehicles fed 12 s of synthetic commands at 400 Hz (sines of either sign,
+    the intermittent thruster steady forward, one steady in reverse, one chattering at 100 Hz, one
+    vehicle stopping for a second) and their 50 ms lagged thrust; and whether a flag was cleared."""
+    from sil_plant.fleet.detect import FaultWatch
+    from sil_plant.world.thrusters import ThrusterFault, ThrusterSpec
+
+    spec, tc, dt, B = ThrusterSpec(), 0.05, 1.0 / 400.0, 6
+    faults = [
+        ThrusterFault(FaultKind.ABRUPT, 2.0, 0.5),
+        ThrusterFault(FaultKind.OFF, 1.0),
+        ThrusterFault(FaultKind.INTERMITTENT, 0.5, 1.0, period_s=4.0, duty=0.25),
+        ThrusterFault(FaultKind.INCIPIENT, 1.5, 0.8, tau_s=1.0),
+        None,
+        None,
+    ]
+    watch = FaultWatch(spec, tc, faults, [3, 5, 0, 7, 1, 2], compiled=compiled_round)
+    rng = np.random.default_rng(7)
+    amp, freq, phase = (
+        rng.uniform(0.3, 1.0, (8, B)),
+        rng.uniform(0.05, 0.4, (8, B)),
+        rng.uniform(0, 6.3, (8, B)),
+    )
+    response = np.zeros((B, 8))
+    cleared, under = False, watch.monitor._under.copy()
+    for i in range(round(12.0 / dt)):
+        t = i * dt
+        u = np.clip(amp * np.sin(2 * np.pi * freq * t + phase) + 0.3 * np.sign(amp - 0.6), -1.0, 1.0)
+        u[0, 2], u[1, 4] = 0.7, -0.7
+        u[4, 4] = 0.6 if i % 8 < 4 else -0.6  # chatter at 100 Hz: never judged
+        if 5.0 <= t < 6.0:
+            u[:, 5] = 0.0  # stopped: not judged
+        watch.tick(t, response, u, 1e-9 * dt)
+        cleared |= bool((under & ~watch.monitor._under).any())
+        under = watch.monitor._under.copy()
+        target = np.where(u >= 0.0, u * spec.max_forward_N, u * spec.max_reverse_N).T
+        response += (target - response) * (1.0 - np.exp(-dt / tc))
+    return watch, cleared
+
+
+def test_fault_watch_compiled_status_round_equals_the_monitor_fed_one_esc_status_at_a_time():
+    """`health_compiled.status_round` (telemetry + HealthMonitor.on_status, restated for speed) leaves
+    the monitor in the state the vehicle's own on_status gives it, bit for bit, over 12 s of an
+    abrupt, OFF, intermittent and incipient fault, both directions judged and a flag cleared."""
+    (ref, cleared), (fast, _) = _watch_flight(False), _watch_flight(True)
+    mr, mf = ref.monitor, fast.monitor
+    for name in ("_last_heard", "_last_status", "_ratio", "_estimate", "_published", "_under"):
+        assert np.array_equal(getattr(mr, name), getattr(mf, name), equal_nan=name != "_under"), name
+    for run in ("_deficit_run", "_good_run"):
+        for name in ("_since", "_last", "_count"):
+            a, b = getattr(getattr(mr, run), name), getattr(getattr(mf, run), name)
+            assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), (run, name)
+    assert np.array_equal(mr.judged, mf.judged) and np.array_equal(mr.deficits, mf.deficits)
+    for a, b in zip(ref.result(), fast.result()):
+        assert np.array_equal(a, b, equal_nan=True)
+    assert mr.first_flagged_at == mf.first_flagged_at
+    # the flight exercised what it claims: deficits, a flag set and cleared, both directions judged
+    assert mr.deficits.sum() > 0 and ref.result()[0][:4].all() and cleared
+    assert mr.judged[4 * 8 + 1] > 0 and mr.judged[4 * 8 + 4] == 0  # reverse judged, chatter not

@@ -12,8 +12,11 @@ per index, so vehicles do not mix). It sees what the vehicle's commander feeds i
   `ThrusterBank`'s own code), read at the tick it is sampled (no bus delay: the lockstep bound
   DETECTION_BOUND_S of tests/test_bus_health.py allows one tick for it).
 
-Cost: Status are judged in Python, one call per thruster per Status (8 B per 50 ms), so detection
-is on request (`FleetConfig.detect`).
+Each Status round runs compiled (`health_compiled.status_round`: the telemetry and `on_status`
+over all 8·B thrusters in one loop, on the monitor's own state arrays; a restatement of
+thruster_bus/health.py's scalar judgement, held to it bit for bit by tests/test_fleet_kernel.py);
+`compiled=False` feeds the monitor one `EscStatus` at a time instead (the reference). Detection is
+still on request (`FleetConfig.detect`).
 """
 
 from __future__ import annotations
@@ -23,18 +26,25 @@ import math
 import numpy as np
 
 from autopilot.cli import ESC_CURVE
+from sil_plant.fleet.health_compiled import status_round
 from sil_plant.world.thrusters import ThrusterBank, ThrusterFault, ThrusterSpec
-from thruster_bus.health import DetectorConfig, HealthMonitor
+from thruster_bus.health import _STEP_HYSTERESIS, STEADY_TOLERANCE, DetectorConfig, HealthMonitor
 from thruster_bus.messages import KELVIN_OFFSET, EscStatus
 from thruster_bus.nodes import ESC_STATUS_RATE_HZ
 
 
 class FaultWatch:
     """HealthMonitor over a batch's 8·B thrusters; `tick(t, response, commands)` once per loop tick.
-    faults: each vehicle's fault (None: healthy) on its thruster idx (0-based)."""
+    faults: each vehicle's fault (None: healthy) on its thruster idx (0-based); compiled: Status
+    judged by `status_round` (False: one `HealthMonitor.on_status` call per thruster)."""
 
     def __init__(
-        self, spec: ThrusterSpec, time_constant_s: float, faults: list[ThrusterFault | None], idx: list[int]
+        self,
+        spec: ThrusterSpec,
+        time_constant_s: float,
+        faults: list[ThrusterFault | None],
+        idx: list[int],
+        compiled: bool = True,
     ) -> None:
         B = len(faults)
         n = 8 * B
@@ -49,6 +59,35 @@ class FaultWatch:
         self.next_status = 0.0
         self.onset = np.array([math.inf if f is None else f.onset_s for f in faults])
         self.idx = np.asarray(idx, dtype=np.int64)
+        self.compiled = compiled
+        self.first_flagged = np.full(n, math.nan)  # the compiled round's first_flagged_at (NaN: None)
+        bank, cfg, c = self.bank, self.config, ESC_CURVE
+        self._esc = tuple(
+            float(v) for v in (*bank._rpm_k, *bank._limits, spec.idle_current_A, spec.max_current_A)
+        )
+        self._cfg = tuple(
+            float(v)
+            for v in (
+                cfg.sample_window_s,
+                cfg.command_timeout_s,
+                c.reverse_ratio,
+                cfg.command_threshold,
+                cfg.min_delivered_ratio,
+                STEADY_TOLERANCE,
+                cfg.effectiveness_time_s,
+                cfg.trip_time_s,
+                cfg.clear_time_s,
+                cfg.evidence_gap_s,
+                cfg.effectiveness_step,
+                cfg.min_effectiveness,
+                _STEP_HYSTERESIS,
+                c.rpm_full,
+                c.rpm_exponent,
+                c.current_idle_A,
+                c.current_full_A,
+                c.current_exponent,
+            )
+        )
 
     def tick(self, t: float, response: np.ndarray, commands: np.ndarray, eps: float) -> None:
         """At tick time t: the Status due (from `response`, (B, 8) N, before faults), then the
@@ -57,24 +96,67 @@ class FaultWatch:
             bank = self.bank
             bank._response[:] = response.ravel()
             bank._update_delivered(t)
-            mon = self.monitor
-            for k in range(8 * self.B):
-                tel = bank.telemetry(k)
-                status = EscStatus(
-                    esc_index=k,
-                    rpm=round(tel.rpm),
-                    current_A=tel.current_A,
-                    voltage_V=tel.voltage_V,
-                    temperature_K=tel.temperature_C + KELVIN_OFFSET,
-                    power_rating_pct=min(max(round(tel.power_pct), 0), 100),
-                )
-                mon.on_status(status, t)
+            if self.compiled:
+                self._status_round(t)
+            else:
+                self._status_python(t)
             self.next_status += self.period
         self.monitor.on_command(np.ascontiguousarray(commands.T).ravel(), t)
+
+    def _status_round(self, t: float) -> None:
+        """Every thruster's Status at t through `status_round`, on the monitor's state."""
+        m = self.monitor
+        d, g = m._deficit_run, m._good_run
+        status_round(
+            self.bank._delivered,
+            self._esc,
+            t,
+            m._seg_t,
+            m._seg_y,
+            m._seg_h,
+            m._head,
+            m._count,
+            tuple(float(v) for v in m._lags),
+            self._cfg,
+            self.config.min_evidence,
+            m._last_heard,
+            m._last_status,
+            m._ratio,
+            m._estimate,
+            m._published,
+            m._under,
+            d._since,
+            d._last,
+            d._count,
+            g._since,
+            g._last,
+            g._count,
+            m.judged,
+            m.deficits,
+            self.first_flagged,
+        )
+
+    def _status_python(self, t: float) -> None:
+        """Every thruster's Status at t as an `EscStatus` from `ThrusterBank.telemetry`, one
+        `HealthMonitor.on_status` call each (the reference the compiled round is held to)."""
+        bank, mon = self.bank, self.monitor
+        for k in range(8 * self.B):
+            tel = bank.telemetry(k)
+            status = EscStatus(
+                esc_index=k,
+                rpm=round(tel.rpm),
+                current_A=tel.current_A,
+                voltage_V=tel.voltage_V,
+                temperature_K=tel.temperature_C + KELVIN_OFFSET,
+                power_rating_pct=min(max(round(tel.power_pct), 0), 100),
+            )
+            mon.on_status(status, t)
 
     def result(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per vehicle: its faulted thruster flagged after onset (bool), the time from onset to the
         flag (NaN if none), and whether any other thruster (or the faulted one before onset) was."""
+        if self.compiled:  # the monitor's own record, as on_status keeps it
+            self.monitor.first_flagged_at = [None if math.isnan(f) else float(f) for f in self.first_flagged]
         flagged = np.array([math.nan if f is None else f for f in self.monitor.first_flagged_at]).reshape(
             self.B, 8
         )
