@@ -28,7 +28,7 @@ TITLE = "Fleet: batched kernel vs the single-vehicle loop (issue 18)"
 SIM_S = 2.0
 SIZES = (1, 16, 256, 1024, 4096)
 NODE_TICKS = 800
-DETECT_TICKS = 200
+DETECT_TICKS = NODE_TICKS  # the Status round compiled (health_compiled): as cheap to measure as without
 FULL_TICKS = 24001  # 60 s at 400 Hz
 TARGET = 100.0
 
