@@ -24,8 +24,8 @@ the grid).
 fault_detected: the vehicle's own ESC health monitor (`detect.FaultWatch`: thruster_bus.health's
 HealthMonitor fed the commands and the ESC Status the node's autopilot would get) flagged the
 faulted thruster after its onset (1) or not (0; always 0 for a healthy node); detection_s: onset
-to flag; false_alarm: another thruster flagged. `--no-detect` leaves the three empty (the monitor
-judges each Status in Python: 8 per node per 50 ms).
+to flag; false_alarm: another thruster flagged. `--no-detect` leaves the three empty (the Status
+rounds, 8 per node per 50 ms, are judged compiled: ~0.3 ms a tick at 1000 nodes, ~3 % of it).
 """
 
 from __future__ import annotations
