@@ -23,17 +23,7 @@ import math
 import numba
 import numpy as np
 
-from autopilot.vehicle.kernels import (
-    SCRATCH,
-    _body_velocity_from_c,
-    _earth_acceleration_c,
-    _euler_rate_entries_c,
-    _inverse_euler_rate_entries_c,
-    _rotation_entries_c,
-    _safe_cos_c,
-    rk4_step,
-    state_derivative,
-)
+from autopilot.vehicle.kernels import SCRATCH, body_force_direction, rk4_step
 from sil_plant.world.thrusters import FaultKind
 
 _jit = numba.njit(cache=True)
@@ -174,45 +164,18 @@ def sparse_matvec(M, v, out) -> None:
 @_jit
 def earth_frame_force(eta, eta_dot, a, params, M, with_A, out) -> None:
     """out[:, b] ← τ = M J⁻¹ (a − A) for every vehicle b (`VehicleModel.earth_frame_terms`, the
-    nominal model, no current, from the same `autopilot.vehicle.terms` functions compiled):
-    ν = J⁻¹ η̇, ν̇ = M⁻¹(−C(ν)ν − D(ν)ν − g(η)) from eq. (1) by `kernels.state_derivative` (τ = 0,
-    no current), A = J ν̇ + J̇ν (eq. 14), J⁻¹ = diag(Rᵀ, T⁻¹); M J⁻¹(a − A) as `sparse_matvec`.
+    nominal model, no current): J⁻¹(a − A) per vehicle by `kernels.body_force_direction` (the
+    single vehicle's own kernel, `VehicleModel.earth_frame_force`), then M times all of them as
+    `sparse_matvec`.
     eta, eta_dot, a: (6, B); params: the nominal model's `_kernel_params`; M (6, 6); with_A False:
     τ = M J⁻¹ a (the PID's M_η a)."""
     B = eta.shape[1]
-    x = np.empty(12)
-    xdot = np.empty(12)
+    work = np.zeros((3, 12))
     scratch = np.empty(SCRATCH)
-    zero6 = np.zeros(6)
-    zero3 = np.zeros(3)
     z = np.empty((6, B))  # J⁻¹(a − A) per vehicle
+    zb = np.empty(6)
     for b in range(B):
-        phi, theta, psi = eta[3, b], eta[4, b], eta[5, b]
-        cphi, sphi = math.cos(phi), math.sin(phi)
-        cth, sth = math.cos(theta), math.sin(theta)
-        rot = _rotation_entries_c(cphi, sphi, cth, sth, math.cos(psi), math.sin(psi))
-        t = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
-        t_inv = _inverse_euler_rate_entries_c(cphi, sphi, sth, t[4])
-        if with_A:
-            ed = (eta_dot[0, b], eta_dot[1, b], eta_dot[2, b], eta_dot[3, b], eta_dot[4, b], eta_dot[5, b])
-            nu = _body_velocity_from_c(rot, cphi, sphi, t_inv, ed)
-            for i in range(6):
-                x[i] = eta[i, b]
-                x[6 + i] = nu[i]
-            state_derivative(x, zero6, zero3, params, xdot, scratch)
-            nu_dot = (xdot[6], xdot[7], xdot[8], xdot[9], xdot[10], xdot[11])
-            A = _earth_acceleration_c(rot, cphi, sphi, sth, t, nu, nu_dot)
-            y = (
-                a[0, b] - A[0],
-                a[1, b] - A[1],
-                a[2, b] - A[2],
-                a[3, b] - A[3],
-                a[4, b] - A[4],
-                a[5, b] - A[5],
-            )
-        else:
-            y = (a[0, b], a[1, b], a[2, b], a[3, b], a[4, b], a[5, b])
-        zb = _body_velocity_from_c(rot, cphi, sphi, t_inv, y)
+        body_force_direction(eta[:, b], eta_dot[:, b], a[:, b], params, with_A, work, scratch, zb)
         for i in range(6):
             z[i, b] = zb[i]
     sparse_matvec(M, z, out)

@@ -217,7 +217,8 @@ def test_every_socket_the_vehicle_side_opens_in_process_is_on_loopback(tmp_path)
     commander = ThrusterCommander(open_bus(BusConfig(BusKind.UDP_MULTICAST, MULTICAST_GROUP, port)))
     try:
         opened = inet_sockets(_socket_inodes() - before)
-        assert len(opened) == 6  # two udpout, udpin, tcpin, the sensor link, the thruster bus
+        # two udpout, udpin, tcpin, the sensor link, the thruster bus (its group socket and its sending one)
+        assert len(opened) == 7
         assert {ip for _, ip, _ in opened} <= LOCAL, opened
         assert ("udp", MULTICAST_GROUP, port) in opened
     finally:
