@@ -11,8 +11,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 WARM   := $(VENV)/.compiled
 KERNELS := autopilot/vehicle/terms.py autopilot/vehicle/kernels.py autopilot/estimation/kernels.py \
-	autopilot/estimation/state_layout.py autopilot/control/kernels.py obfn_protocol/funnel.py sil_plant/fleet/compiled.py \
-	sil_plant/fleet/health_compiled.py
+	autopilot/estimation/state_layout.py autopilot/control/kernels.py obfn_protocol/funnel.py \
+	thruster_bus/health_kernel.py sil_plant/fleet/compiled.py sil_plant/fleet/health_compiled.py
 
 # Test tiers (tests/conftest.py marks the tests; pyproject.toml declares the markers):
 #   test-fast  unit tests on simulated clocks: no SIL subprocess, no real-time wait, no long flight.
@@ -45,6 +45,7 @@ $(WARM): $(STAMP) $(KERNELS)
 	$(PY) -c 'from autopilot.vehicle import kernels; kernels.warm()'  # eq. (1)
 	$(PY) -c 'from autopilot.estimation import kernels; kernels.warm()'  # the navigation filter's tick
 	$(PY) -c 'from autopilot.control import kernels; kernels.warm()'  # the funnel
+	$(PY) -c 'from thruster_bus import health_kernel; health_kernel.warm()'  # the ESC health monitor
 	$(PY) -c 'from sil_plant.fleet import compiled; compiled.warm()'  # the fleet's batched plant
 	$(PY) -c 'from sil_plant.fleet import health_compiled; health_compiled.warm()'  # the fleet's ESC Status round
 	touch $(WARM)

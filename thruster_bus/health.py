@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum, IntFlag
+from enum import IntFlag
 
 import numpy as np
 
@@ -89,14 +89,6 @@ _OFFLINE, _ERROR, _NO_TELEMETRY, _UNDER, _DROPPED_BITS = (
     int(ThrusterHealth.UNDERPERFORMING),
     int(_DROPPED),
 )
-
-
-class Evidence(Enum):
-    """What one Status says about a thruster's delivered thrust."""
-
-    NONE = 0  # not judged, or between the deficit and the good line
-    DEFICIT = 1
-    GOOD = 2
 
 
 @dataclass(frozen=True)
@@ -214,16 +206,6 @@ class _EvidenceRun:
     def end(self, i: int) -> None:
         self._since[i] = math.nan
 
-    def extend(self, i: int, now: float, duration_s: float) -> bool:
-        """One more Status in thruster i's run (a new run if it had none, or its last Status is
-        older than evidence_gap_s); True once it has lasted duration_s with min_evidence Status."""
-        cfg = self.config
-        if math.isnan(self._since[i]) or now - self._last[i] > cfg.evidence_gap_s:
-            self._since[i], self._count[i] = now, 0
-        self._last[i] = now
-        self._count[i] += 1
-        return bool(now - self._since[i] >= duration_s and self._count[i] >= cfg.min_evidence)
-
 
 class HealthMonitor:
     """Per-thruster health flags and allocator weights (effectiveness); fed by commands, Status and
@@ -242,7 +224,7 @@ class HealthMonitor:
         # The last HISTORY commands as segments: from _seg_t[j] the target _seg_h[j] is held and
         # the expected thrust of lag model m (0: τ, 1: τ_min) starts at _seg_y[m, j] (rows of a
         # ring, _head the latest).
-        self._lags = curve.lags_s
+        self._lags = tuple(float(v) for v in curve.lags_s)
         self._seg_t = np.full(HISTORY, -math.inf)
         self._seg_y = np.zeros((2, HISTORY, n))
         self._seg_h = np.zeros((HISTORY, n))
@@ -259,7 +241,35 @@ class HealthMonitor:
         self._published = np.ones(n)  # ê in steps, what an UNDERPERFORMING thruster's weight is
         self._flags = [ThrusterHealth.OK] * n
         self._weights = np.ones(n)
-        self.first_flagged_at: list[float | None] = [None] * n  # when UNDERPERFORMING first set
+        self._first_flagged = np.full(n, math.nan)  # when UNDERPERFORMING first set (NaN: never)
+        from thruster_bus import health_kernel  # numba: loaded by a process that monitors thrusters
+
+        self._kernel = health_kernel
+        self._window_out = np.empty(4)  # the kernel's scratch
+        cfg = config
+        self.kernel_config = tuple(  # what the compiled judgement reads, in its order
+            float(v)
+            for v in (
+                cfg.sample_window_s,
+                cfg.command_timeout_s,
+                curve.reverse_ratio,
+                cfg.command_threshold,
+                cfg.min_delivered_ratio,
+                STEADY_TOLERANCE,
+                cfg.effectiveness_time_s,
+                cfg.trip_time_s,
+                cfg.clear_time_s,
+                cfg.evidence_gap_s,
+                cfg.effectiveness_step,
+                cfg.min_effectiveness,
+                _STEP_HYSTERESIS,
+                curve.rpm_full,
+                curve.rpm_exponent,
+                curve.current_idle_A,
+                curve.current_full_A,
+                curve.current_exponent,
+            )
+        )
         self.judged = np.zeros(n, dtype=np.int64)  # Status judged (deficit, good or between), per thruster
         self.deficits = np.zeros(n, dtype=np.int64)  # of those, judged a deficit
 
@@ -272,7 +282,7 @@ class HealthMonitor:
             y = self._seg_y[model, new]
             if self._count:  # y(now) = y* + (y(t_j) − y*) e^{−(now − t_j)/τ}
                 np.subtract(self._seg_y[model, prev], self._seg_h[prev], out=y)
-                y *= self._decay(now - self._seg_t[prev], model)
+                y *= self._kernel.decay(now - self._seg_t[prev], self._lags[model])
                 y += self._seg_h[prev]
             else:
                 y.fill(0.0)
@@ -282,68 +292,13 @@ class HealthMonitor:
         self._head = new
         self._count = min(self._count + 1, HISTORY)
 
-    def _decay(self, dt: float, model: int = 0) -> float:
-        tc = self._lags[model]
-        return math.exp(-dt / tc) if tc > 0 else 0.0
-
     def expected(self, i: int, now: float) -> float:
         """y_i(now): the thrust a healthy thruster i delivers at `now`, over full forward thrust."""
-        j = self._segment_at(now)
-        if j is None:
+        k = self._kernel
+        j = k.segment_at(self._seg_t, self._head, self._count, now)
+        if j < 0:
             return 0.0
-        return self._value(j, i, now)
-
-    def _segment_at(self, t: float) -> int | None:
-        """The ring row whose segment holds time t (the latest starting at or before t)."""
-        j = self._head
-        for _ in range(self._count):
-            if self._seg_t[j] <= t:
-                return j
-            j = (j - 1) % HISTORY
-        return None
-
-    def _value(self, j: int, i: int, t: float, model: int = 0) -> float:
-        h = self._seg_h[j, i]
-        return float(h + (self._seg_y[model, j, i] - h) * self._decay(t - self._seg_t[j], model))
-
-    def _window(self, i: int, now: float) -> tuple[float, float, float, float] | None:
-        """Over [now − sample_window_s, now] (the history's part of it): the mean y_i of each lag
-        model (τ, τ_min) and the lowest and highest y_i of either; None before any command. A
-        segment's y is monotone, so its extremes are at its ends; its integral over
-        [t_j + a, t_j + b] is h (b − a) + (y_j − h) τ (e^{−a/τ} − e^{−b/τ})."""
-        j = self._segment_at(now)
-        if j is None:
-            return None
-        start = now - self.config.sample_window_s
-        lo, hi = math.inf, -math.inf
-        area = [0.0, 0.0]
-        end = now
-        for _ in range(self._count):
-            t_j = float(self._seg_t[j])
-            a = max(t_j, start)
-            h = float(self._seg_h[j, i])
-            for model in (0, 1):
-                y_end = self._value(j, i, end, model)
-                lo, hi = min(lo, y_end), max(hi, y_end)
-                if end > a:
-                    y_a = self._value(j, i, a, model)
-                    lo, hi = min(lo, y_a), max(hi, y_a)
-                    area[model] += h * (end - a)
-                    tc = self._lags[model]
-                    if tc > 0:
-                        y0 = float(self._seg_y[model, j, i])
-                        area[model] += (
-                            (y0 - h) * tc * (math.exp(-(a - t_j) / tc) - math.exp(-(end - t_j) / tc))
-                        )
-            end = a
-            if t_j <= start:
-                break
-            j = (j - 1) % HISTORY
-        span = now - end  # `end` is where the covered part of the window begins
-        if span <= 0:
-            j = self._segment_at(now)
-            return self._value(j, i, now, 0), self._value(j, i, now, 1), lo, hi
-        return area[0] / span, area[1] / span, lo, hi
+        return float(k.expected_thrust(self._seg_t, self._seg_y, self._seg_h, self._lags, j, i, now, 0))
 
     # --- telemetry: the delivered thrust ---------------------------------------------------
     def heard(self, i: int, now: float) -> None:
@@ -354,69 +309,43 @@ class HealthMonitor:
         self._node_error[i] = status.health >= NodeHealth.ERROR
 
     def on_status(self, status: EscStatus, now: float) -> None:
-        i = status.esc_index
-        since_last = now - self._last_status[i]
-        self._last_heard[i] = now
-        self._last_status[i] = now
-        evidence = self._judge(status, i, now, since_last)
-        cfg = self.config
-        if evidence is Evidence.DEFICIT:
-            self.deficits[i] += 1
-            self._good_run.end(i)
-            if self._deficit_run.extend(i, now, cfg.trip_time_s) and not self._under[i]:
-                self._under[i] = True
-                self._published[i] = self._step(self._estimate[i])
-                if self.first_flagged_at[i] is None:
-                    self.first_flagged_at[i] = now
-        elif evidence is Evidence.GOOD:
-            self._deficit_run.end(i)
-            if self._under[i] and self._good_run.extend(i, now, cfg.clear_time_s):
-                self._under[i] = False
-                self._good_run.end(i)
-        # no evidence: both runs hold (one whose last Status is older than evidence_gap_s is over,
-        # which its next extend() sees)
-        if (
-            self._under[i]
-            and abs(self._estimate[i] - self._published[i]) >= _STEP_HYSTERESIS * cfg.effectiveness_step
-        ):
-            self._published[i] = self._step(self._estimate[i])
+        """Judge one Status (module docstring; compiled, `health_kernel.judge_status`)."""
+        d, g = self._deficit_run, self._good_run
+        self._kernel.judge_status(
+            status.esc_index,
+            float(status.rpm),
+            float(status.current_A),
+            float(now),
+            self._seg_t,
+            self._seg_y,
+            self._seg_h,
+            self._head,
+            self._count,
+            self._lags,
+            self.kernel_config,
+            self.config.min_evidence,
+            self._last_heard,
+            self._last_status,
+            self._ratio,
+            self._estimate,
+            self._published,
+            self._under,
+            d._since,
+            d._last,
+            d._count,
+            g._since,
+            g._last,
+            g._count,
+            self.judged,
+            self.deficits,
+            self._first_flagged,
+            self._window_out,
+        )
 
-    def _judge(self, status: EscStatus, i: int, now: float, since_last: float) -> Evidence:
-        """The Status' evidence (module docstring), with the ratio m/s̄ and ê updated if judged."""
-        cfg, c = self.config, self.curve
-        window = self._window(i, now) if now - self._seg_t[self._head] <= cfg.command_timeout_s else None
-        if window is None:
-            self._ratio[i] = math.nan
-            return Evidence.NONE
-        mean, mean_fast, lo, hi = window
-        if lo * hi <= 0.0:  # at or through zero in the window: no direction to judge
-            self._ratio[i] = math.nan
-            return Evidence.NONE
-        direction = 1.0 if lo > 0.0 else -1.0
-        scale = 1.0 if lo > 0.0 else 1.0 / c.reverse_ratio  # reverse: share of full reverse thrust
-        s_mean, s_lo, s_hi = abs(mean) * scale, min(abs(lo), abs(hi)) * scale, max(abs(lo), abs(hi)) * scale
-        if s_lo < cfg.command_threshold:
-            self._ratio[i] = math.nan  # too small to judge: no evidence either way
-            return Evidence.NONE
-        self.judged[i] += 1
-        m = max(c.share_from_rpm(status.rpm, direction), c.share_from_current(status.current_A))
-        ratio = m / s_mean
-        self._ratio[i] = ratio
-        if abs(mean_fast - mean) <= STEADY_TOLERANCE * abs(mean):  # either lag: the same thrust
-            alpha = 1.0 - math.exp(-max(since_last, 0.0) / cfg.effectiveness_time_s)  # ê += α (r − ê)
-            self._estimate[i] += alpha * (min(ratio, 1.0) - self._estimate[i])
-        r_min = cfg.min_delivered_ratio
-        if m < r_min * s_lo:
-            return Evidence.DEFICIT
-        if m >= r_min * s_hi:
-            return Evidence.GOOD
-        return Evidence.NONE
-
-    def _step(self, estimate: float) -> float:
-        """ê to the nearest effectiveness step, within [min_effectiveness, 1]."""
-        cfg = self.config
-        stepped = round(estimate / cfg.effectiveness_step) * cfg.effectiveness_step
-        return min(max(stepped, cfg.min_effectiveness), 1.0)
+    @property
+    def first_flagged_at(self) -> list[float | None]:
+        """When each thruster was first flagged UNDERPERFORMING (None: never)."""
+        return [None if math.isnan(v) else v for v in self._first_flagged.tolist()]
 
     # --- flags and weights -------------------------------------------------------------------
     def update(self, now: float) -> None:

@@ -12,10 +12,10 @@ per index, so vehicles do not mix). It sees what the vehicle's commander feeds i
   `ThrusterBank`'s own code), read at the tick it is sampled (no bus delay: the lockstep bound
   DETECTION_BOUND_S of tests/test_bus_health.py allows one tick for it).
 
-Each Status round runs compiled (`health_compiled.status_round`: the telemetry and `on_status`
-over all 8·B thrusters in one loop, on the monitor's own state arrays; a restatement of
-thruster_bus/health.py's scalar judgement, held to it bit for bit by tests/test_fleet_kernel.py);
-`compiled=False` feeds the monitor one `EscStatus` at a time instead (the reference). Detection is
+Each Status round runs compiled (`health_compiled.status_round`: the telemetry and the monitor's
+own compiled judgement, `thruster_bus.health_kernel.judge_status`, over all 8·B thrusters in one
+loop, on the monitor's state arrays); `compiled=False` feeds the monitor one `EscStatus` at a time
+instead (the reference the round is held to, tests/test_fleet_kernel.py). Detection is
 still on request (`FleetConfig.detect`).
 """
 
@@ -28,7 +28,7 @@ import numpy as np
 from autopilot.cli import ESC_CURVE
 from sil_plant.fleet.health_compiled import status_round
 from sil_plant.world.thrusters import ThrusterBank, ThrusterFault, ThrusterSpec
-from thruster_bus.health import _STEP_HYSTERESIS, STEADY_TOLERANCE, DetectorConfig, HealthMonitor
+from thruster_bus.health import DetectorConfig, HealthMonitor
 from thruster_bus.messages import KELVIN_OFFSET, EscStatus
 from thruster_bus.nodes import ESC_STATUS_RATE_HZ
 
@@ -60,33 +60,9 @@ class FaultWatch:
         self.onset = np.array([math.inf if f is None else f.onset_s for f in faults])
         self.idx = np.asarray(idx, dtype=np.int64)
         self.compiled = compiled
-        self.first_flagged = np.full(n, math.nan)  # the compiled round's first_flagged_at (NaN: None)
-        bank, cfg, c = self.bank, self.config, ESC_CURVE
+        bank = self.bank
         self._esc = tuple(
             float(v) for v in (*bank._rpm_k, *bank._limits, spec.idle_current_A, spec.max_current_A)
-        )
-        self._cfg = tuple(
-            float(v)
-            for v in (
-                cfg.sample_window_s,
-                cfg.command_timeout_s,
-                c.reverse_ratio,
-                cfg.command_threshold,
-                cfg.min_delivered_ratio,
-                STEADY_TOLERANCE,
-                cfg.effectiveness_time_s,
-                cfg.trip_time_s,
-                cfg.clear_time_s,
-                cfg.evidence_gap_s,
-                cfg.effectiveness_step,
-                cfg.min_effectiveness,
-                _STEP_HYSTERESIS,
-                c.rpm_full,
-                c.rpm_exponent,
-                c.current_idle_A,
-                c.current_full_A,
-                c.current_exponent,
-            )
         )
 
     def tick(self, t: float, response: np.ndarray, commands: np.ndarray, eps: float) -> None:
@@ -116,8 +92,8 @@ class FaultWatch:
             m._seg_h,
             m._head,
             m._count,
-            tuple(float(v) for v in m._lags),
-            self._cfg,
+            m._lags,
+            m.kernel_config,
             self.config.min_evidence,
             m._last_heard,
             m._last_status,
@@ -133,7 +109,7 @@ class FaultWatch:
             g._count,
             m.judged,
             m.deficits,
-            self.first_flagged,
+            m._first_flagged,
         )
 
     def _status_python(self, t: float) -> None:
@@ -155,11 +131,7 @@ class FaultWatch:
     def result(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per vehicle: its faulted thruster flagged after onset (bool), the time from onset to the
         flag (NaN if none), and whether any other thruster (or the faulted one before onset) was."""
-        if self.compiled:  # the monitor's own record, as on_status keeps it
-            self.monitor.first_flagged_at = [None if math.isnan(f) else float(f) for f in self.first_flagged]
-        flagged = np.array([math.nan if f is None else f for f in self.monitor.first_flagged_at]).reshape(
-            self.B, 8
-        )
+        flagged = self.monitor._first_flagged.reshape(self.B, 8)  # NaN: never flagged
         mine = flagged[np.arange(self.B), self.idx] if self.B else np.zeros(0)
         detected = np.isfinite(mine) & (mine >= self.onset)
         delay = np.where(detected, mine - self.onset, math.nan)
