@@ -134,7 +134,10 @@ class TickTimer:
         self.clock = clock
         self._stage = np.zeros((capacity, N_STAGES))
         self._jitter = np.zeros(capacity)
-        self._row = self._stage[0]
+        # the tick in progress, as plain floats (indexing a float list costs a third of a numpy
+        # element's update); end() copies it into the ring
+        self._acc = [0.0] * N_STAGES
+        self._zero = (0.0,) * N_STAGES
         self._i = 0
         self._filled = 0
         self._t0 = 0.0
@@ -144,25 +147,24 @@ class TickTimer:
         self.missed = 0
 
     def begin(self, lateness_s: float = 0.0) -> None:
-        i = self._i
-        row = self._stage[i]
-        row.fill(0.0)
-        self._row = row
-        self._jitter[i] = lateness_s
+        self._acc[:] = self._zero
+        self._jitter[self._i] = lateness_s
         self._t0 = self._last = self.clock()
 
     def mark(self, stage: Stage) -> None:
         now = self.clock()
-        self._row[stage] += now - self._last
+        self._acc[stage] += now - self._last
         self._last = now
 
     @property
-    def current(self) -> np.ndarray:
-        """The stage times of the tick in progress, so far (a view into the ring)."""
-        return self._row
+    def current(self) -> list[float]:
+        """The stage times of the tick in progress, so far (indexed by Stage; the timer's own list,
+        changed by the next mark: copy it to keep it)."""
+        return self._acc
 
     def end(self) -> float:
-        """Close the tick; returns its compute time [s]."""
+        """Close the tick (its stage times into the ring); returns its compute time [s]."""
+        self._stage[self._i] = self._acc
         self._i = (self._i + 1) % self._jitter.shape[0]
         if self._filled < self._jitter.shape[0]:
             self._filled += 1
