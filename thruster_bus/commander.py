@@ -140,8 +140,7 @@ class ThrusterCommander:
         now = clock()
         self.started = now
         self.monitor = HealthMonitor(self.n, now, curve, detector)
-        self._u = np.zeros(self.n)
-        self._scaled = np.zeros(self.n)
+        self._u = np.zeros(self.n)  # the last command, clipped (the health monitor's)
         self._status: list[EscStatus | None] = [None] * self.n
         self._node_status: list[NodeStatus | None] = [None] * self.n
         self._injections: dict[int, FaultInjection] = {}
@@ -159,16 +158,21 @@ class ThrusterCommander:
         u = np.asarray(u, dtype=float)  # no copy for a float array
         if u.shape != (self.n,):
             raise ValueError(f"expected {self.n} thruster commands, got shape {u.shape}")
-        if not np.isfinite(u).all():
+        # eight numbers: Python floats are cheaper than numpy's calls on them (np.clip alone ~6 µs),
+        # and give the same values (clip, × COMMAND_SCALE, round half to even as np.rint)
+        values = u.tolist()
+        if not all(map(math.isfinite, values)):
             raise ValueError(f"thruster commands must be finite, got {u}")
         now = self.clock()
-        np.clip(u, -1.0, 1.0, out=self._u)
-        np.multiply(self._u, COMMAND_SCALE, out=self._scaled)
-        np.rint(self._scaled, out=self._scaled)
+        clipped = [-1.0 if x < -1.0 else 1.0 if x > 1.0 else x for x in values]
+        self._u[:] = clipped
         self.monitor.on_command(self._u, now)
         self.commands_sent += 1
         return self.transport.broadcast(
-            RAW_COMMAND, encode_raw_command(self._scaled.tolist()), self.node_id, PRIORITY_COMMAND
+            RAW_COMMAND,
+            encode_raw_command([round(x * COMMAND_SCALE) for x in clipped]),
+            self.node_id,
+            PRIORITY_COMMAND,
         )
 
     def poll(self, timeout: float = 0.0, defer_telemetry: bool = False) -> None:
