@@ -55,7 +55,20 @@ def transfer_frames(
     priority: int = 16,
 ) -> list[can.Message]:
     """A DroneCAN transfer as python-can messages (dronecan's framing: tail bytes, toggles, the
-    multi-frame CRC), the frames `CanTransport` sends; dest None: a broadcast message."""
+    multi-frame CRC), the frames `CanTransport` sends; dest None: a broadcast message.
+
+    The frames of a payload sent again are kept (`_FRAMES_MEMO`, from the second time a payload
+    is sent in a row: a disarmed or holding vehicle sends the same RawCommand with each of the 32
+    transfer ids over and over), and `to_frames` (its CRC computed bit by bit in Python) is most of
+    a send. A payload that changes every time costs a dictionary look-up more."""
+    payload = bytes(payload)
+    key = (spec.full_name, payload, tid, source, dest, request, priority)
+    kept = _FRAMES_MEMO.get(key)
+    if kept is not None:
+        return [
+            can.Message(arbitration_id=message_id, data=data, is_extended_id=True, check=False)
+            for message_id, data in kept
+        ]
     t = Transfer(
         transfer_id=tid,
         source_node_id=source,
@@ -65,10 +78,21 @@ def transfer_frames(
         service_not_message=spec.is_service,
     )
     t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
-    return [
+    frames = [
         can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False)
         for f in t.to_frames()
     ]
+    if _last_payload[0] == payload:  # sent again: keep its frames (copies: a receiver may change its own)
+        if len(_FRAMES_MEMO) >= FRAMES_MEMO_SIZE:
+            _FRAMES_MEMO.clear()
+        _FRAMES_MEMO[key] = tuple((m.arbitration_id, bytes(m.data)) for m in frames)
+    _last_payload[0] = payload
+    return frames
+
+
+FRAMES_MEMO_SIZE = 256  # transfers: the 32 transfer ids of a few repeated payloads
+_FRAMES_MEMO: dict[tuple, tuple[tuple[int, bytes], ...]] = {}
+_last_payload: list[bytes | None] = [None]
 
 
 class RxError(Enum):
