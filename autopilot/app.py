@@ -874,35 +874,39 @@ class Autopilot:
     def _log_row(self, now: float) -> None:
         assert self._log is not None
         pl = self.pipeline
-        r = self._log.row()
+        c, i = self._log.columns()  # each field's column, this row's index (cheaper than a row's fields)
         est = pl.estimate_
         guidance = self.guidance
-        r["t"] = now
-        r["armed"] = self.armed
-        r["mode"] = int(self.mode)
-        r["failsafe"] = int(self.failsafe)
-        r["leg"] = guidance.current.seq if guidance is not None else -1
+        c["t"][i] = now
+        c["armed"][i] = self.armed
+        c["mode"][i] = int(self.mode)
+        c["failsafe"][i] = int(self.failsafe)
+        c["leg"][i] = guidance.current.seq if guidance is not None else -1
         if est is not None:
-            r["eta"] = est.eta
-            r["eta_dot"] = est.eta_dot
-            r["sigma"] = np.sqrt(np.maximum(np.diag(est.covariance)[:6], 0.0))
-            r["cov_pos"] = est.covariance[:3, :3]
-            r["cov_vel"] = est.covariance[6:9, 6:9]
-        r["eta_d"] = pl.ref.eta_d
-        r["eta_d_dot"] = pl.ref.eta_d_dot
-        r["e"] = pl.e
-        r["lower"] = pl.lower
-        r["upper"] = pl.upper
-        r["tau"] = pl.tau
-        r["achieved_tau"] = pl.achieved
-        r["commands"] = pl.u
-        r["weights"] = self.bus.weights
-        r["mu_hat"] = pl.mu_hat
-        r["funnel_events"] = pl.rearms_total
-        r["rearms"] = pl.rearms
-        r["rho_inf"] = pl.rho_inf
-        r["stage_s"] = self.timer.current  # this tick's stage times so far
-        r["clock_offset"] = self.sensors.clock_offset_s
+            cov = est.covariance
+            c["eta"][i] = est.eta
+            c["eta_dot"][i] = est.eta_dot
+            # σ = √max(P_ii, 0) of η's six on Python floats, bit for bit np.sqrt(np.maximum(·, 0)):
+            # −0 and negatives give +0, NaN stays NaN
+            c["sigma"][i] = [math.sqrt(v) if v > 0.0 or v != v else 0.0 for v in cov.diagonal()[:6].tolist()]
+            c["cov_pos"][i] = cov[:3, :3]
+            c["cov_vel"][i] = cov[6:9, 6:9]
+        ref = pl.ref
+        c["eta_d"][i] = ref.eta_d
+        c["eta_d_dot"][i] = ref.eta_d_dot
+        c["e"][i] = pl.e
+        c["lower"][i] = pl.lower
+        c["upper"][i] = pl.upper
+        c["tau"][i] = pl.tau
+        c["achieved_tau"][i] = pl.achieved
+        c["commands"][i] = pl.u
+        c["weights"][i] = self.bus.weights
+        c["mu_hat"][i] = pl.mu_hat
+        c["funnel_events"][i] = pl.rearms_total
+        c["rearms"][i] = pl.rearms
+        c["rho_inf"][i] = pl.rho_inf
+        c["stage_s"][i] = self.timer.current  # this tick's stage times so far
+        c["clock_offset"][i] = self.sensors.clock_offset_s
         if self._df is not None:
             self._esc_log_k += 1
             if self._esc_log_k >= self._esc_log_every:  # ESC telemetry at ESC_LOG_HZ

@@ -57,6 +57,7 @@ from typing import Protocol
 import numpy as np
 
 from obfn_protocol.block_writer import BlockWriter
+from obfn_protocol.dataflash import RowColumns
 from obfn_protocol.record_log import HEADER_END
 
 DEFAULT_SPIN_S = 5e-5  # busy-wait this long before each deadline (the sleep's timer slack made 1 ns)
@@ -446,6 +447,7 @@ class RecordLog:
             self._free.put(np.zeros(block_rows, dtype=self.dtype))
         self._block = np.zeros(block_rows, dtype=self.dtype)
         self._n = 0
+        self._columns = RowColumns()
         self._closed = False
         self._writer: BlockWriter[tuple[np.ndarray, int]] = BlockWriter(
             self._file,
@@ -480,6 +482,12 @@ class RecordLog:
         r = self._block[self._n]
         self._n += 1
         return r
+
+    def columns(self) -> tuple[dict[str, np.ndarray], int]:
+        """The next row as (each field's column of its block, its index): fill it with
+        `columns[name][i] = value` (`obfn_protocol.dataflash.RowColumns`); advances as `row()`."""
+        self.row()
+        return self._columns.of(self._block), self._n - 1
 
     def flush(self) -> None:
         """Hand the partly filled block to the writer (a copy; not for every tick)."""

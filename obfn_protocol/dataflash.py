@@ -336,6 +336,24 @@ def _frame_dtype(messages: tuple[Message, ...]) -> tuple[np.dtype, list[tuple[st
     return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": off}), cols
 
 
+class RowColumns:
+    """Each field's column of a block of rows, made again when the block changes: a row filled as
+    `columns[name][i] = value` costs about a third of a structured row's `row[name] = value`
+    (0.5 µs a field against 1.4 here), for a loop that writes some 25 fields a tick."""
+
+    __slots__ = ("_rows", "columns")
+
+    def __init__(self) -> None:
+        self._rows: np.ndarray | None = None
+        self.columns: dict[str, np.ndarray] = {}
+
+    def of(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        if rows is not self._rows:
+            self._rows = rows
+            self.columns = {name: rows[name] for name in rows.dtype.names or ()}
+        return self.columns
+
+
 @dataclass
 class _Block:
     rows: np.ndarray
@@ -451,6 +469,7 @@ class DataFlashLog:
         for _ in range(spare_blocks):
             self._free.put(self._new_block())
         self._block = self._new_block()
+        self._columns = RowColumns()
         self._closed = False
         self._writer: BlockWriter[tuple[_Block, int]] = BlockWriter(
             self._file,
@@ -498,6 +517,17 @@ class DataFlashLog:
         r = b.rows[b.n]
         b.n += 1
         return r
+
+    def columns(self) -> tuple[dict[str, np.ndarray], int]:
+        """The next row as (each field's column of its block, its index): fill it with
+        `columns[name][i] = value` (`RowColumns`); advances as `row()` does."""
+        b = self._block
+        if b.n == self.block_rows:
+            self._hand_off()
+            b = self._block
+        i = b.n
+        b.n += 1
+        return self._columns.of(b.rows), i
 
     def event(self, name: str, t: float, *values) -> None:
         """One event message at time t (s), after the rows so far (no allocation but the call's)."""

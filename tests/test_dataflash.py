@@ -16,6 +16,7 @@ import pytest
 from pymavlink.DFReader import DFReader_binary
 
 from autopilot.app import LOG_DTYPE
+from autopilot.loop import open_log
 from obfn_protocol.dataflash import (
     AUTOPILOT_MESSAGES,
     TRUTH_MESSAGES,
@@ -44,6 +45,33 @@ def _fill(r: np.void, k: int, rate_hz: float, rng: np.random.Generator) -> None:
     r["clock_offset"] = 0.0  # lockstep: one clock
     r["commands"] = rng.uniform(-1.2, 1.2, 8)  # some beyond the PWM range: clipped
     r["commands"][7] = math.nan  # no finite command: PWM 0, as SERVO_OUTPUT_RAW
+
+
+@pytest.mark.parametrize("suffix", [".bin", ".log"])
+def test_columns_fill_the_same_rows_as_row(tmp_path: Path, suffix: str) -> None:
+    """`columns()` (the tick's cheaper way to fill a row) writes the file `row()` writes, byte for
+    byte, across block boundaries and, in a DataFlash log, with event messages between the rows."""
+    kwargs = {"start_time": 1.7e9} if suffix == ".bin" else {}
+    by_row, by_columns = (
+        open_log(tmp_path / f"{name}{suffix}", LOG_DTYPE, AUTOPILOT_MESSAGES, block_rows=4, **kwargs)
+        for name in ("row", "columns")
+    )
+    rng = np.random.default_rng(21)
+    staged = np.zeros(1, LOG_DTYPE)[0]
+    for k in range(23):
+        _fill(staged, k, 400.0, rng)
+        r = by_row.row()
+        c, i = by_columns.columns()
+        for name in LOG_DTYPE.names:
+            r[name] = staged[name]
+            c[name][i] = staged[name]
+        if suffix == ".bin" and k % 5 == 0:
+            for log in (by_row, by_columns):
+                log.event("MODE", k / 400.0, 3, 3, 0)
+    by_row.close()
+    by_columns.close()
+    assert (tmp_path / f"row{suffix}").read_bytes() == (tmp_path / f"columns{suffix}").read_bytes()
+    assert len(read_record_log(tmp_path / f"columns{suffix}")[0]) == 23
 
 
 def _flight(path: Path, ticks: int, rate_hz: float = 400.0, block_rows: int = 400) -> np.ndarray:
