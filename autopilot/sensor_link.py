@@ -181,6 +181,8 @@ class SensorLinkReceiver:
             raise
         self._sock.setblocking(False)
         self._buf = bytearray(MAX_DATAGRAM)
+        self._parser = mavlink.MAVLink(None)  # its parse state is reset for every datagram
+        self._parser.robust_parsing = True
         self._records: list[Measurement] = []
         self._spare: list[Measurement] = []
         self._pending_usbl: list[mavlink.MAVLink_vision_position_estimate_message] = []
@@ -234,8 +236,13 @@ class SensorLinkReceiver:
 
     def _datagram(self, data: bytes, received: float) -> int:
         """A datagram is parsed on its own (a fresh parse state), so a bad one costs only itself."""
-        p = mavlink.MAVLink(None)
-        p.robust_parsing = True
+        p = self._parser
+        # the parse state of a new parser (pymavlink's MAVLink.__init__), without building one (5 µs):
+        # whatever a truncated or bad datagram left behind is gone
+        p.buf = bytearray()
+        p.buf_index = 0
+        p.expected_length = mavlink.HEADER_LEN_V1 + 2
+        p.have_prefix_error = False
         try:
             msgs = p.parse_buffer(data) or []
         except mavlink.MAVError:
@@ -312,11 +319,12 @@ class SensorLinkReceiver:
         t = self._local(m.time_usec * 1e-6)
         if m.estimator_type == PERFECT_ESTIMATOR_TYPE:
             phi, theta, psi = quaternion_to_euler(*m.q)
-            eta = np.array((m.x, m.y, m.z, phi, theta, psi))
-            nu = np.array((m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed))
-            if not (np.isfinite(eta).all() and np.isfinite(nu).all()):
+            pose = (m.x, m.y, m.z, phi, theta, psi)
+            twist = (m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed)
+            if not (_finite(*pose) and _finite(*twist)):  # on floats: np.isfinite costs more on six
                 self.stats.bad += 1  # a perfect state that is not a state
                 return
+            eta, nu = np.array(pose), np.array(twist)
             self._records.append(PerfectState(t, eta, kinematics(eta) @ nu))  # η̇ = J(η)ν (Fossen eq. 2.40)
             self._last_perfect = math.inf
             self.stats.perfect += 1

@@ -303,6 +303,30 @@ def test_bad_datagrams_are_counted_and_cost_only_themselves() -> None:
     assert records[0].t == pytest.approx(1.0) and records[0].accel[2] == pytest.approx(-9.8, rel=F32)
 
 
+def test_a_datagram_cut_short_leaves_nothing_behind_for_the_next() -> None:
+    """Each datagram is parsed from a fresh state: the half message at the end of one is not
+    completed by the next datagram's bytes (which then arrive whole, both frames)."""
+    rx = SensorLinkReceiver(SensorLinkConfig(port=0))
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+    frames = [
+        mavlink.MAVLink_hil_sensor_message(
+            round(t * 1e6), 0.0, 0.0, -9.8, 0.01, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0x3F, 0
+        ).pack(mav)
+        + mavlink.MAVLink_timesync_message(0, round(t * 1e9)).pack(mav)
+        for t in (1.0, 1.0025)
+    ]
+    half = frames[0][: len(frames[0]) // 3]  # a HIL_SENSOR's header and part of its payload
+    try:
+        for datagram in (frames[0] + half, frames[1], half, frames[0]):
+            rx._datagram(datagram, math.nan)
+    finally:
+        rx.close()
+    records = rx.take()
+    assert [type(r) for r in records] == [ImuSample] * 3
+    assert [r.t for r in records] == pytest.approx([1.0, 1.0025, 1.0])
+    assert rx.stats.frames == 3 and rx.stats.imu == 3
+
+
 def _real_time_frames(frames: tuple[tuple[float, float], ...]) -> tuple[SensorLinkReceiver, list]:
     """A real-time receiver fed one IMU frame (HIL_SENSOR, then TIMESYNC) per (plant time, local
     arrival time, which the receiver's clock reads); the receiver (closed) and the records it made."""
