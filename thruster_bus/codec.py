@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from dronecan.dsdl import ArrayType, CompoundType, PrimitiveType, VoidType
@@ -97,41 +97,8 @@ class CompiledCodec:
         self.dtype = dtype
         self.fields: tuple[_Field, ...] = tuple(fields)
         self.names: tuple[str, ...] = tuple(f.name for f in fields if not f.name.startswith("_void_"))
-
-    # --- primitives -----------------------------------------------------------------------
-    @staticmethod
-    def _raw(t: PrimitiveType | VoidType, value: float | int | bool) -> int:
-        """The n-bit unsigned pattern of one value, after dronecan's cast (saturate/truncate)."""
-        if isinstance(t, VoidType):
-            return 0
-        n = t.bitlen
-        if t.kind == PrimitiveType.KIND_BOOLEAN:
-            return 1 if value else 0
-        if t.kind == PrimitiveType.KIND_FLOAT:
-            v = cast(float(value), t)
-            if n == 16:
-                return f16_from_f32(v)
-            if n == 32:
-                return struct.unpack("<L", struct.pack("<f", v))[0]
-            return struct.unpack("<Q", struct.pack("<d", v))[0]
-        v = cast(int(value), t)
-        return v + (1 << n) if v < 0 else v
-
-    @staticmethod
-    def _value(t: PrimitiveType | VoidType, raw: int) -> float | int | bool:
-        n = t.bitlen
-        kind = t.kind if isinstance(t, PrimitiveType) else None
-        if kind == PrimitiveType.KIND_BOOLEAN:
-            return bool(raw)
-        if kind == PrimitiveType.KIND_SIGNED_INT:
-            return raw - (1 << n) if raw >> (n - 1) else raw
-        if kind == PrimitiveType.KIND_FLOAT:
-            if n == 16:
-                return f32_from_f16(raw)
-            if n == 32:
-                return struct.unpack("<f", struct.pack("<L", raw))[0]
-            return struct.unpack("<d", struct.pack("<Q", raw))[0]
-        return raw
+        # each field with its item's encoder and decoder, chosen once here rather than per item
+        self._plan = tuple((f, _raw_of(f.type), _value_of(f.type)) for f in fields)
 
     # --- stream ---------------------------------------------------------------------------
     def encode(self, values: Sequence) -> bytes:
@@ -141,24 +108,24 @@ class CompiledCodec:
         acc = 0
         nbits = 0
         it = iter(values)
-        for f in self.fields:
-            if isinstance(f.type, VoidType):
+        for f, raw_of, _ in self._plan:
+            if raw_of is None:  # void padding
                 acc <<= f.bitlen
                 nbits += f.bitlen
                 continue
             value = next(it)
             if f.array_max == 0:
-                items: Sequence = (value,)
-            else:
-                items = value
-                if len(items) > f.array_max:
-                    raise ValueError(f"{self.dtype.full_name}.{f.name}: at most {f.array_max} items")
-                if f.static and len(items) != f.array_max:
-                    raise ValueError(f"{self.dtype.full_name}.{f.name}: exactly {f.array_max} items")
-                if not f.static and not f.tail:
-                    acc, nbits = _put(acc, nbits, len(items), _len_bits(f.array_max))
+                acc, nbits = _put(acc, nbits, raw_of(value), f.bitlen)
+                continue
+            items = value
+            if len(items) > f.array_max:
+                raise ValueError(f"{self.dtype.full_name}.{f.name}: at most {f.array_max} items")
+            if f.static and len(items) != f.array_max:
+                raise ValueError(f"{self.dtype.full_name}.{f.name}: exactly {f.array_max} items")
+            if not f.static and not f.tail:
+                acc, nbits = _put(acc, nbits, len(items), _len_bits(f.array_max))
             for item in items:
-                acc, nbits = _put(acc, nbits, self._raw(f.type, item), f.bitlen)
+                acc, nbits = _put(acc, nbits, raw_of(item), f.bitlen)
         pad = -nbits % 8
         return (acc << pad).to_bytes((nbits + pad) // 8, "big")
 
@@ -167,13 +134,13 @@ class CompiledCodec:
         stream = int.from_bytes(payload, "big")
         pos = 0
         out: list = []
-        for f in self.fields:
-            if isinstance(f.type, VoidType):
+        for f, raw_of, value_of in self._plan:
+            if raw_of is None:  # void padding
                 pos += f.bitlen
                 continue
             if f.array_max == 0:
                 raw, pos = _take(stream, total, pos, f.bitlen)
-                out.append(self._value(f.type, raw))
+                out.append(raw if value_of is None else value_of(raw))
                 continue
             if f.static:
                 count = f.array_max
@@ -188,9 +155,55 @@ class CompiledCodec:
                 if count < 0 and len(items) == f.array_max:
                     raise PayloadError(f"{self.dtype.full_name}.{f.name}: more than {f.array_max} items")
                 raw, pos = _take(stream, total, pos, f.bitlen)
-                items.append(self._value(f.type, raw))
+                items.append(raw if value_of is None else value_of(raw))
             out.append(items)
         return tuple(out)
+
+
+# --- primitives: one value's n-bit pattern and back, chosen once per field ---------------------
+_U32L, _F32L = struct.Struct("<L"), struct.Struct("<f")
+_U64L, _F64L = struct.Struct("<Q"), struct.Struct("<d")
+
+
+def _raw_of(t: PrimitiveType | VoidType) -> Callable[[float | int | bool], int] | None:
+    """The function from a value to its n-bit unsigned pattern, after dronecan's cast (saturate or
+    truncate); None for void padding."""
+    if isinstance(t, VoidType):
+        return None
+    n = t.bitlen
+    if t.kind == PrimitiveType.KIND_BOOLEAN:
+        return lambda value: 1 if value else 0
+    if t.kind == PrimitiveType.KIND_FLOAT:
+        if n == 16:
+            return lambda value: f16_from_f32(cast(float(value), t))
+        u, f = (_U32L, _F32L) if n == 32 else (_U64L, _F64L)
+        return lambda value: u.unpack(f.pack(cast(float(value), t)))[0]
+    wrap = 1 << n
+
+    def raw(value: float | int | bool) -> int:
+        v = cast(int(value), t)
+        return v + wrap if v < 0 else v
+
+    return raw
+
+
+def _value_of(t: PrimitiveType | VoidType) -> Callable[[int], float | int | bool] | None:
+    """The function from an n-bit pattern to its value; None where the pattern is the value
+    (unsigned integers, void)."""
+    if not isinstance(t, PrimitiveType):
+        return None
+    n = t.bitlen
+    if t.kind == PrimitiveType.KIND_BOOLEAN:
+        return bool
+    if t.kind == PrimitiveType.KIND_SIGNED_INT:
+        half, wrap = 1 << (n - 1), 1 << n
+        return lambda raw: raw - wrap if raw >= half else raw
+    if t.kind == PrimitiveType.KIND_FLOAT:
+        if n == 16:
+            return f32_from_f16
+        u, f = (_U32L, _F32L) if n == 32 else (_U64L, _F64L)
+        return lambda raw: f.unpack(u.pack(raw))[0]
+    return None
 
 
 def _put(acc: int, nbits: int, raw: int, n: int) -> tuple[int, int]:
