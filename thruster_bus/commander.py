@@ -208,13 +208,14 @@ class ThrusterCommander:
         return self.monitor.weights
 
     def state(self, esc_index: int) -> EscState:
-        k = self._check_index(esc_index)
+        # a plain int in range skips the checks (telemetry asks for all eight, many times a second)
+        k = esc_index if type(esc_index) is int and 0 <= esc_index < self.n else self._check_index(esc_index)
         m = self.monitor
         return EscState(
             k,
             self.esc_node_ids[k],
             m.flags(k),
-            float(m.weights[k]),
+            m.weight(k),
             m.ratio(k),
             self._status[k],
             self._node_status[k],

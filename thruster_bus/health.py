@@ -445,6 +445,10 @@ class HealthMonitor:
     def flags(self, i: int) -> ThrusterHealth:
         return self._flags[i]
 
+    def weight(self, i: int) -> float:
+        """Thruster i's entry of `weights` (without making the read-only view)."""
+        return float(self._weights[i])
+
     def ratio(self, i: int) -> float:
         """The last delivered/expected thrust ratio m/s̄ (NaN when not judged)."""
         return float(self._ratio[i])
