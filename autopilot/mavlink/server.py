@@ -350,10 +350,14 @@ class MavlinkServer:
         return Outcome.done(mavlink.MAV_RESULT_ACCEPTED)
 
     def _check_failsafe(self, now: float) -> None:
-        if not self.failsafe.seen:
+        fs = self.failsafe
+        if not fs.seen:
             return
+        timeout_s = self.params.get(P.FS_GCS_TIMEOUT)
+        if not fs.active and now - fs.last_heartbeat <= timeout_s:
+            return  # heard within the timeout and not in failsafe: check() has nothing to say, whatever the action
         action = GcsFailsafeAction(self.params.get(P.FS_GCS_ENABLE))
-        event = self.failsafe.check(now, action, self.params.get(P.FS_GCS_TIMEOUT))
+        event = fs.check(now, action, timeout_s)
         if event is None:
             return
         self.encoder.gcs_failsafe = Failsafe.GCS if event.active else Failsafe.NONE
