@@ -60,10 +60,12 @@ def transfer_frames(
     The frames of a payload sent again are kept (`_FRAMES_MEMO`, from the second time a payload
     is sent in a row: a disarmed or holding vehicle sends the same RawCommand with each of the 32
     transfer ids over and over), and `to_frames` (its CRC computed bit by bit in Python) is most of
-    a send. A payload that changes every time costs a dictionary look-up more."""
+    a send. A payload that changes every time costs one comparison more."""
     payload = bytes(payload)
-    key = (spec.full_name, payload, tid, source, dest, request, priority)
-    kept = _FRAMES_MEMO.get(key)
+    repeated = payload == _last_payload[0]
+    _last_payload[0] = payload
+    key = (spec.full_name, payload, tid, source, dest, request, priority) if repeated else None
+    kept = _FRAMES_MEMO.get(key) if repeated else None
     if kept is not None:
         return [
             can.Message(arbitration_id=message_id, data=data, is_extended_id=True, check=False)
@@ -82,11 +84,10 @@ def transfer_frames(
         can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False)
         for f in t.to_frames()
     ]
-    if _last_payload[0] == payload:  # sent again: keep its frames (copies: a receiver may change its own)
+    if key is not None:  # sent again: keep its frames (copies: a receiver may change its own)
         if len(_FRAMES_MEMO) >= FRAMES_MEMO_SIZE:
             _FRAMES_MEMO.clear()
         _FRAMES_MEMO[key] = tuple((m.arbitration_id, bytes(m.data)) for m in frames)
-    _last_payload[0] = payload
     return frames
 
 
