@@ -259,6 +259,8 @@ class HealthMonitor:
         self._published = np.ones(n)  # ê in steps, what an UNDERPERFORMING thruster's weight is
         self._flags = [ThrusterHealth.OK] * n
         self._weights = np.ones(n)
+        self._weights_view = self._weights.view()  # what `weights` gives: live, read-only
+        self._weights_view.flags.writeable = False
         self.first_flagged_at: list[float | None] = [None] * n  # when UNDERPERFORMING first set
         self.judged = np.zeros(n, dtype=np.int64)  # Status judged (deficit, good or between), per thruster
         self.deficits = np.zeros(n, dtype=np.int64)  # of those, judged a deficit
@@ -459,7 +461,6 @@ class HealthMonitor:
 
     @property
     def weights(self) -> np.ndarray:
-        """The allocator's health: each thruster's effectiveness (module docstring), read-only."""
-        view = self._weights.view()
-        view.flags.writeable = False
-        return view
+        """The allocator's health: each thruster's effectiveness (module docstring), read-only (a
+        view of the monitor's own array, made once: it follows every update)."""
+        return self._weights_view
