@@ -57,6 +57,7 @@ from typing import Protocol
 import numpy as np
 
 from obfn_protocol.block_writer import BlockWriter
+from obfn_protocol.dataflash import RowColumns
 from obfn_protocol.record_log import HEADER_END
 
 DEFAULT_SPIN_S = 5e-5  # busy-wait this long before each deadline (the sleep's timer slack made 1 ns)
@@ -134,7 +135,10 @@ class TickTimer:
         self.clock = clock
         self._stage = np.zeros((capacity, N_STAGES))
         self._jitter = np.zeros(capacity)
-        self._row = self._stage[0]
+        # the tick in progress, as plain floats (indexing a float list costs a third of a numpy
+        # element's update); end() copies it into the ring
+        self._acc = [0.0] * N_STAGES
+        self._zero = (0.0,) * N_STAGES
         self._i = 0
         self._filled = 0
         self._t0 = 0.0
@@ -144,25 +148,24 @@ class TickTimer:
         self.missed = 0
 
     def begin(self, lateness_s: float = 0.0) -> None:
-        i = self._i
-        row = self._stage[i]
-        row.fill(0.0)
-        self._row = row
-        self._jitter[i] = lateness_s
+        self._acc[:] = self._zero
+        self._jitter[self._i] = lateness_s
         self._t0 = self._last = self.clock()
 
     def mark(self, stage: Stage) -> None:
         now = self.clock()
-        self._row[stage] += now - self._last
+        self._acc[stage] += now - self._last
         self._last = now
 
     @property
-    def current(self) -> np.ndarray:
-        """The stage times of the tick in progress, so far (a view into the ring)."""
-        return self._row
+    def current(self) -> list[float]:
+        """The stage times of the tick in progress, so far (indexed by Stage; the timer's own list,
+        changed by the next mark: copy it to keep it)."""
+        return self._acc
 
     def end(self) -> float:
-        """Close the tick; returns its compute time [s]."""
+        """Close the tick (its stage times into the ring); returns its compute time [s]."""
+        self._stage[self._i] = self._acc
         self._i = (self._i + 1) % self._jitter.shape[0]
         if self._filled < self._jitter.shape[0]:
             self._filled += 1
@@ -444,6 +447,7 @@ class RecordLog:
             self._free.put(np.zeros(block_rows, dtype=self.dtype))
         self._block = np.zeros(block_rows, dtype=self.dtype)
         self._n = 0
+        self._columns = RowColumns()
         self._closed = False
         self._writer: BlockWriter[tuple[np.ndarray, int]] = BlockWriter(
             self._file,
@@ -478,6 +482,12 @@ class RecordLog:
         r = self._block[self._n]
         self._n += 1
         return r
+
+    def columns(self) -> tuple[dict[str, np.ndarray], int]:
+        """The next row as (each field's column of its block, its index): fill it with
+        `columns[name][i] = value` (`obfn_protocol.dataflash.RowColumns`); advances as `row()`."""
+        self.row()
+        return self._columns.of(self._block), self._n - 1
 
     def flush(self) -> None:
         """Hand the partly filled block to the writer (a copy; not for every tick)."""

@@ -241,6 +241,8 @@ class HealthMonitor:
         self._published = np.ones(n)  # ê in steps, what an UNDERPERFORMING thruster's weight is
         self._flags = [ThrusterHealth.OK] * n
         self._weights = np.ones(n)
+        self._weights_view = self._weights.view()  # what `weights` gives: live, read-only
+        self._weights_view.flags.writeable = False
         self._first_flagged = np.full(n, math.nan)  # when UNDERPERFORMING first set (NaN: never)
         from thruster_bus import health_kernel  # numba: loaded by a process that monitors thrusters
 
@@ -374,6 +376,10 @@ class HealthMonitor:
     def flags(self, i: int) -> ThrusterHealth:
         return self._flags[i]
 
+    def weight(self, i: int) -> float:
+        """Thruster i's entry of `weights` (without making the read-only view)."""
+        return float(self._weights[i])
+
     def ratio(self, i: int) -> float:
         """The last delivered/expected thrust ratio m/s̄ (NaN when not judged)."""
         return float(self._ratio[i])
@@ -384,7 +390,6 @@ class HealthMonitor:
 
     @property
     def weights(self) -> np.ndarray:
-        """The allocator's health: each thruster's effectiveness (module docstring), read-only."""
-        view = self._weights.view()
-        view.flags.writeable = False
-        return view
+        """The allocator's health: each thruster's effectiveness (module docstring), read-only (a
+        view of the monitor's own array, made once: it follows every update)."""
+        return self._weights_view

@@ -55,7 +55,22 @@ def transfer_frames(
     priority: int = 16,
 ) -> list[can.Message]:
     """A DroneCAN transfer as python-can messages (dronecan's framing: tail bytes, toggles, the
-    multi-frame CRC), the frames `CanTransport` sends; dest None: a broadcast message."""
+    multi-frame CRC), the frames `CanTransport` sends; dest None: a broadcast message.
+
+    The frames of a payload sent again are kept (`_FRAMES_MEMO`, from the second time a payload
+    is sent in a row: a disarmed or holding vehicle sends the same RawCommand with each of the 32
+    transfer ids over and over), and `to_frames` (its CRC computed bit by bit in Python) is most of
+    a send. A payload that changes every time costs one comparison more."""
+    payload = bytes(payload)
+    repeated = payload == _last_payload[0]
+    _last_payload[0] = payload
+    key = (spec.full_name, payload, tid, source, dest, request, priority) if repeated else None
+    kept = _FRAMES_MEMO.get(key) if repeated else None
+    if kept is not None:
+        return [
+            can.Message(arbitration_id=message_id, data=data, is_extended_id=True, check=False)
+            for message_id, data in kept
+        ]
     t = Transfer(
         transfer_id=tid,
         source_node_id=source,
@@ -65,10 +80,20 @@ def transfer_frames(
         service_not_message=spec.is_service,
     )
     t.payload, t.data_type_id, t.data_type_crc = payload, spec.dtid, spec.base_crc
-    return [
+    frames = [
         can.Message(arbitration_id=f.message_id, data=f.bytes, is_extended_id=True, check=False)
         for f in t.to_frames()
     ]
+    if key is not None:  # sent again: keep its frames (copies: a receiver may change its own)
+        if len(_FRAMES_MEMO) >= FRAMES_MEMO_SIZE:
+            _FRAMES_MEMO.clear()
+        _FRAMES_MEMO[key] = tuple((m.arbitration_id, bytes(m.data)) for m in frames)
+    return frames
+
+
+FRAMES_MEMO_SIZE = 256  # transfers: the 32 transfer ids of a few repeated payloads
+_FRAMES_MEMO: dict[tuple, tuple[tuple[int, bytes], ...]] = {}
+_last_payload: list[bytes | None] = [None]
 
 
 class RxError(Enum):
