@@ -243,6 +243,8 @@ class HealthMonitor:
         self._weights = np.ones(n)
         self._weights_view = self._weights.view()  # what `weights` gives: live, read-only
         self._weights_view.flags.writeable = False
+        self.judged = np.zeros(n, dtype=np.int64)  # Status judged (deficit, good or between), per thruster
+        self.deficits = np.zeros(n, dtype=np.int64)  # of those, judged a deficit
         self._first_flagged = np.full(n, math.nan)  # when UNDERPERFORMING first set (NaN: never)
         from thruster_bus import health_kernel  # numba: loaded by a process that monitors thrusters
 
@@ -270,10 +272,31 @@ class HealthMonitor:
                 curve.current_idle_A,
                 curve.current_full_A,
                 curve.current_exponent,
+                *self._lags,
+                config.min_evidence,
             )
         )
-        self.judged = np.zeros(n, dtype=np.int64)  # Status judged (deficit, good or between), per thruster
-        self.deficits = np.zeros(n, dtype=np.int64)  # of those, judged a deficit
+        d, g = self._deficit_run, self._good_run
+        self.kernel_state = (  # the arrays the compiled judgement reads and writes, in its order
+            self._seg_t,
+            self._seg_y,
+            self._seg_h,
+            self._last_heard,
+            self._last_status,
+            self._ratio,
+            self._estimate,
+            self._published,
+            self._under,
+            d._since,
+            d._last,
+            d._count,
+            g._since,
+            g._last,
+            g._count,
+            self.judged,
+            self.deficits,
+            self._first_flagged,
+        )
 
     # --- commands: the expected thrust -----------------------------------------------------
     def on_command(self, u: np.ndarray, now: float) -> None:
@@ -312,36 +335,10 @@ class HealthMonitor:
 
     def on_status(self, status: EscStatus, now: float) -> None:
         """Judge one Status (module docstring; compiled, `health_kernel.judge_status`)."""
-        d, g = self._deficit_run, self._good_run
+        rpm, current = float(status.rpm), float(status.current_A)
+        state, cfg = self.kernel_state, self.kernel_config
         self._kernel.judge_status(
-            status.esc_index,
-            float(status.rpm),
-            float(status.current_A),
-            float(now),
-            self._seg_t,
-            self._seg_y,
-            self._seg_h,
-            self._head,
-            self._count,
-            self._lags,
-            self.kernel_config,
-            self.config.min_evidence,
-            self._last_heard,
-            self._last_status,
-            self._ratio,
-            self._estimate,
-            self._published,
-            self._under,
-            d._since,
-            d._last,
-            d._count,
-            g._since,
-            g._last,
-            g._count,
-            self.judged,
-            self.deficits,
-            self._first_flagged,
-            self._window_out,
+            status.esc_index, rpm, current, now, self._head, self._count, state, cfg, self._window_out
         )
 
     @property

@@ -15,7 +15,6 @@ import numba
 import numpy as np
 
 _jit = numba.njit(cache=True)
-N_CONFIG = 18  # judge_status' cfg: HealthMonitor.kernel_config's figures
 
 
 @_jit
@@ -130,38 +129,32 @@ def _step(estimate, step, floor) -> float:
 
 
 @_jit
-def judge_status(
-    i,  # the thruster
-    rpm,  # the Status' readings
-    current,
-    now,
-    seg_t,  # the monitor's command segments (HealthMonitor.on_command)
-    seg_y,
-    seg_h,
-    head,
-    count,
-    lags,
-    cfg,  # HealthMonitor.kernel_config
-    min_evidence,
-    last_heard,
-    last_status,
-    ratio_out,
-    estimate,
-    published,
-    under,
-    def_since,
-    def_last,
-    def_count,
-    good_since,
-    good_last,
-    good_count,
-    judged,
-    deficits,
-    first_flagged,  # NaN until flagged
-    w,  # (4,) scratch
-) -> None:
-    """`HealthMonitor.on_status` for thruster i's Status (rpm, current) heard at `now`, on the
-    monitor's own state arrays (module docstring)."""
+def judge_status(i, rpm, current, now, head, count, state, cfg, w) -> None:
+    """`HealthMonitor.on_status` for thruster i's Status (rpm, current) heard at `now` (module
+    docstring), on the monitor's own arrays: state = `HealthMonitor.kernel_state` (the command
+    segments its `on_command` keeps, with the ring's head and count; what it has heard; ê and the
+    published steps; the two evidence runs; the counters), cfg = `HealthMonitor.kernel_config`.
+    w: a (4,) scratch."""
+    (
+        seg_t,
+        seg_y,
+        seg_h,
+        last_heard,
+        last_status,
+        ratio_out,
+        estimate,
+        published,
+        under,
+        def_since,
+        def_last,
+        def_count,
+        good_since,
+        good_last,
+        good_count,
+        judged,
+        deficits,
+        first_flagged,
+    ) = state
     (
         window_s,
         command_timeout_s,
@@ -181,7 +174,11 @@ def judge_status(
         cur_idle,
         cur_full,
         cur_exponent,
+        lag_slow,
+        lag_fast,
+        min_evidence,
     ) = cfg
+    lags = (lag_slow, lag_fast)
     fresh = now - seg_t[head] <= command_timeout_s
     since_last = now - last_status[i]
     last_heard[i] = now

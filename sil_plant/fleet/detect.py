@@ -82,35 +82,7 @@ class FaultWatch:
     def _status_round(self, t: float) -> None:
         """Every thruster's Status at t through `status_round`, on the monitor's state."""
         m = self.monitor
-        d, g = m._deficit_run, m._good_run
-        status_round(
-            self.bank._delivered,
-            self._esc,
-            t,
-            m._seg_t,
-            m._seg_y,
-            m._seg_h,
-            m._head,
-            m._count,
-            m._lags,
-            m.kernel_config,
-            self.config.min_evidence,
-            m._last_heard,
-            m._last_status,
-            m._ratio,
-            m._estimate,
-            m._published,
-            m._under,
-            d._since,
-            d._last,
-            d._count,
-            g._since,
-            g._last,
-            g._count,
-            m.judged,
-            m.deficits,
-            m._first_flagged,
-        )
+        status_round(self.bank._delivered, self._esc, t, m._head, m._count, m.kernel_state, m.kernel_config)
 
     def _status_python(self, t: float) -> None:
         """Every thruster's Status at t as an `EscStatus` from `ThrusterBank.telemetry`, one

@@ -22,35 +22,11 @@ _jit = numba.njit(cache=True)
 
 
 @_jit
-def status_round(
-    delivered,  # (n,) N, the bank's delivered thrust, faults applied
-    esc,  # (rpm_k forward, rpm_k reverse, T_max forward, T_max reverse, idle A, I_max A)
-    now,
-    seg_t,
-    seg_y,
-    seg_h,
-    head,
-    count,
-    lags,
-    cfg,  # HealthMonitor.kernel_config
-    min_evidence,
-    last_heard,
-    last_status,
-    ratio_out,
-    estimate,
-    published,
-    under,
-    def_since,
-    def_last,
-    def_count,
-    good_since,
-    good_last,
-    good_count,
-    judged,
-    deficits,
-    first_flagged,  # NaN until flagged (HealthMonitor.first_flagged_at's None)
-) -> None:
-    """One Status per thruster at `now` (ThrusterBank.telemetry → EscStatus → HealthMonitor.on_status)."""
+def status_round(delivered, esc, now, head, count, state, cfg) -> None:
+    """One Status per thruster at `now` (ThrusterBank.telemetry → EscStatus → HealthMonitor.on_status):
+    delivered (n,) N, the bank's delivered thrust, faults applied; esc = (rpm_k forward, rpm_k
+    reverse, T_max forward, T_max reverse, idle A, I_max A); head, count, state, cfg: the monitor's
+    (`HealthMonitor.kernel_state`, `kernel_config`)."""
     rpm_kf, rpm_kr, t_fwd, t_rev, idle_A, max_A = esc
     w = np.empty(4)
     for i in range(delivered.shape[0]):
@@ -61,36 +37,7 @@ def status_round(
         rpm_f = (rpm_kf if forward else rpm_kr) * math.sqrt(abs(thrust))
         rpm = np.rint(rpm_f if forward else -rpm_f)
         current = idle_A + max_A * share**1.5
-        judge_status(
-            i,
-            rpm,
-            current,
-            now,
-            seg_t,
-            seg_y,
-            seg_h,
-            head,
-            count,
-            lags,
-            cfg,
-            min_evidence,
-            last_heard,
-            last_status,
-            ratio_out,
-            estimate,
-            published,
-            under,
-            def_since,
-            def_last,
-            def_count,
-            good_since,
-            good_last,
-            good_count,
-            judged,
-            deficits,
-            first_flagged,
-            w,
-        )
+        judge_status(i, rpm, current, now, head, count, state, cfg, w)
 
 
 def warm() -> None:
