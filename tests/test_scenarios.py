@@ -47,6 +47,7 @@ from sil_plant.scenarios.scenario_runner import (
     on_vehicle_clock,
     rearm_times,
     run_scenario,
+    vehicle_mission_start,
 )
 from sil_plant.sil_launch import TimingMode
 from sil_plant.world.thrusters import ThrusterBank
@@ -598,3 +599,22 @@ def test_a_log_with_per_dof_rearms_says_which_dof_rearmed() -> None:
     assert _measure(Metric.REARMS, truth, full, dofs=(5,)) == 1.0
     assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, full) == 3.0
     assert _measure(Metric.TRUE_FUNNEL_VIOLATIONS, truth, full, dofs=(1, 2, 3, 4)) == 0.0
+
+
+def test_real_time_judging_starts_when_the_vehicle_itself_began_the_mission():
+    """In real time the ground station's t0 (the vehicle time it had heard when MISSION_START was
+    accepted) can precede the vehicle's switch to AUTO: the first armed AUTO row at or after t0 is
+    where the mission, its reference and its funnel began (t0 itself when there is none)."""
+    rows = [
+        (0.60, 1, int(FlightMode.HOLD)),
+        (0.68, 1, int(FlightMode.HOLD)),
+        (0.69, 1, int(FlightMode.AUTO)),
+        (0.71, 1, int(FlightMode.AUTO)),
+        (0.40, 1, int(FlightMode.AUTO)),
+    ]
+    log = np.array(rows, dtype=[("t", float), ("armed", np.int8), ("mode", np.int8)])
+    assert vehicle_mission_start(log, 0.676) == 0.69  # not 0.676, nor the AUTO row before t0
+    assert vehicle_mission_start(log, 0.70) == 0.71
+    assert vehicle_mission_start(log, 0.72) == 0.72  # none after: the ground station's
+    assert vehicle_mission_start(log[:2], 0.5) == 0.5  # never in AUTO (a hold scenario)
+    assert vehicle_mission_start(log[:0], 0.5) == 0.5

@@ -76,6 +76,7 @@ from ground_tools.yardstick import DeclaredFunnel, Verdict
 from obfn_protocol.dataflash import SCHEMAS, read_messages
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mission import MissionItem
+from obfn_protocol.modes import FlightMode
 from obfn_protocol.record_log import read_record_log
 from sil_plant.io.sim_gate import RunnerGate
 from sil_plant.scenarios.scenario_file import (
@@ -286,11 +287,12 @@ class _Runner:
             assert c.sil is not None
             log = read_record_log(c.sil.paths.autopilot_log)[0]
             truth = on_vehicle_clock(read_record_log(c.sil.paths.truth)[0], log)
+            t0_c = t0 if self._gates else vehicle_mission_start(log, t0)
             expectations = (*sc.expectations, *c.spec.expectations)
             if expectations:
                 tlog = _read_tlog(c.out / "gcs.tlog", sc.name)
-                self._evaluate(expectations, Flight(tlog, truth, log, c.watch, t0, sc.funnel), c.label)
-            verdict = judge_flight(truth, log, t0, sc.funnel, t_end - t0)
+                self._evaluate(expectations, Flight(tlog, truth, log, c.watch, t0_c, sc.funnel), c.label)
+            verdict = judge_flight(truth, log, t0_c, sc.funnel, t_end - t0_c)
             vehicles.append(
                 VehicleResult(
                     c.spec.sysid, c.out / "gcs.tlog", c.sil.paths, verdict if verdict.samples else None
@@ -585,6 +587,19 @@ def bound_text(x: Expectation) -> str:
         [f"<= {x.maximum:g}"] if math.isfinite(x.maximum) else []
     )
     return ", ".join(parts)
+
+
+def vehicle_mission_start(log: np.ndarray, t0: float) -> float:
+    """Real time: when the vehicle itself began the mission, its first armed AUTO row at or after
+    the ground station's t0 (the latest vehicle time it had heard once MISSION_START was accepted,
+    which can precede the vehicle's switch by the telemetry's delay: judged from there, the first
+    sample's reference was still the one held before, metres off, and the declared funnel's branch
+    came from that). t0 when the log has no such row (no mission flown). In lockstep the two are one
+    frame: the runner keeps t0."""
+    if not log.size:
+        return t0
+    rows = log[(log["armed"] == 1) & (log["mode"] == int(FlightMode.AUTO)) & (log["t"] >= t0)]
+    return float(rows["t"][0]) if rows.size else t0
 
 
 def on_vehicle_clock(truth: np.ndarray, log: np.ndarray) -> np.ndarray:
