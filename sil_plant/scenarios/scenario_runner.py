@@ -287,7 +287,7 @@ class _Runner:
             assert c.sil is not None
             log = read_record_log(c.sil.paths.autopilot_log)[0]
             truth = on_vehicle_clock(read_record_log(c.sil.paths.truth)[0], log)
-            t0_c = t0 if self._gates else vehicle_mission_start(log, t0)
+            t0_c = vehicle_mission_start(log, t0) if self.timing is TimingMode.REALTIME else t0
             expectations = (*sc.expectations, *c.spec.expectations)
             if expectations:
                 tlog = _read_tlog(c.out / "gcs.tlog", sc.name)
