@@ -167,42 +167,36 @@ def _flight(tmp: Path, realtime: bool, profile: bool) -> dict:
     )
     flag = "1" if profile else "0"
     me = [sys.executable, "-m", "bench.bench_profile", "child"]
-    ap = subprocess.Popen(
-        [
-            *me,
-            str(tmp / "ap.json"),
-            flag,
-            "autopilot.cli",
-            *common,
-            "--mission",
-            str(mission),
-            "--arm",
-            "auto",
-            *mav,
-            "--timing-json",
-            str(tmp / "timing.json"),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+
+    def spawn(out: str, module: str, *args: str) -> subprocess.Popen:
+        """One child under `_child`: its loop's clocks to tmp/out, profiled or not."""
+        return subprocess.Popen(
+            [*me, str(tmp / out), flag, module, *common, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+
+    ap = spawn(
+        "ap.json",
+        "autopilot.cli",
+        "--mission",
+        str(mission),
+        "--arm",
+        "auto",
+        *mav,
+        "--timing-json",
+        str(tmp / "timing.json"),
     )
-    plant = subprocess.Popen(
-        [
-            *me,
-            str(tmp / "plant.json"),
-            flag,
-            "sil_plant.cli",
-            *common,
-            "--scenario",
-            str(SCENARIO),
-            "--truth-port",
-            "0",
-            "--stats-json",
-            str(tmp / "stats.json"),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+    plant = spawn(
+        "plant.json",
+        "sil_plant.cli",
+        "--scenario",
+        str(SCENARIO),
+        "--truth-port",
+        "0",
+        "--stats-json",
+        str(tmp / "stats.json"),
     )
     finish_sil_pair(plant, ap, PROFILE_S * 200 + 120, 120)
     res = {

@@ -45,7 +45,8 @@ def private_link_args() -> list[str]:
     ]
 
 
-def _start(module: str, args: Sequence[str]) -> subprocess.Popen:
+def start_child(module: str, args: Sequence[str]) -> subprocess.Popen:
+    """`python -m module args`, its console (stdout and stderr) on one text pipe."""
     return subprocess.Popen(
         [sys.executable, "-m", module, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
@@ -78,13 +79,13 @@ def fly_lockstep(
     autopilot_log, truth, stats = d / "autopilot.bin", d / "truth.bin", d / "stats.json"
     procs: list[subprocess.Popen] = []
     try:
-        autopilot = _start(
+        autopilot = start_child(
             "autopilot.cli",
             [*common, "--mission", str(mission), "--arm", "auto", "--no-mavlink", "--log", str(autopilot_log)]
             + list(autopilot_args),
         )
         procs.append(autopilot)
-        plant = _start(
+        plant = start_child(
             "sil_plant.cli",
             [
                 *common,

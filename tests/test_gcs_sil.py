@@ -17,8 +17,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import subprocess
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +38,7 @@ from ground_tools.yardstick import DeclaredFunnel, judge
 from obfn_protocol import params as P
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.record_log import read_record_log
+from testkit.lockstep_sil import start_child
 from thruster_bus.bus import free_udp_port
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper_abrupt.toml"
@@ -109,11 +108,9 @@ class Sil:
             str(RATE_HZ),
         ]
         self.procs = [
-            subprocess.Popen(
+            start_child(
+                "autopilot.cli",
                 [
-                    sys.executable,
-                    "-m",
-                    "autopilot.cli",
                     *common,
                     "--no-default-links",
                     "--mavlink",
@@ -125,26 +122,10 @@ class Sil:
                     "--log",
                     str(self.log),
                 ],
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
             ),
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "sil_plant.cli",
-                    *common,
-                    "--scenario",
-                    str(scenario),
-                    "--truth-port",
-                    "0",
-                    "--record",
-                    str(self.truth),
-                ],
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
+            start_child(
+                "sil_plant.cli",
+                [*common, "--scenario", str(scenario), "--truth-port", "0", "--record", str(self.truth)],
             ),
         ]
 
