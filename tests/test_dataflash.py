@@ -53,7 +53,16 @@ def test_columns_fill_the_same_rows_as_row(tmp_path: Path, suffix: str) -> None:
     byte, across block boundaries and, in a DataFlash log, with event messages between the rows."""
     kwargs = {"start_time": 1.7e9} if suffix == ".bin" else {}
     by_row, by_columns = (
-        open_log(tmp_path / f"{name}{suffix}", LOG_DTYPE, AUTOPILOT_MESSAGES, block_rows=4, **kwargs)
+        # a spare block for each of the 6 blocks: a writer thread slowed by a loaded host must not
+        # drop a block from one log and not the other (that is the drop test's behaviour, below)
+        open_log(
+            tmp_path / f"{name}{suffix}",
+            LOG_DTYPE,
+            AUTOPILOT_MESSAGES,
+            block_rows=4,
+            spare_blocks=8,
+            **kwargs,
+        )
         for name in ("row", "columns")
     )
     rng = np.random.default_rng(21)
@@ -76,7 +85,15 @@ def test_columns_fill_the_same_rows_as_row(tmp_path: Path, suffix: str) -> None:
 
 def _flight(path: Path, ticks: int, rate_hz: float = 400.0, block_rows: int = 400) -> np.ndarray:
     rng = np.random.default_rng(20)
-    log = DataFlashLog(path, LOG_DTYPE, AUTOPILOT_MESSAGES, block_rows=block_rows, meta={"rate_hz": rate_hz})
+    spare = ticks // block_rows + 1  # never drops on a loaded host: every row is asserted below
+    log = DataFlashLog(
+        path,
+        LOG_DTYPE,
+        AUTOPILOT_MESSAGES,
+        block_rows=block_rows,
+        meta={"rate_hz": rate_hz},
+        spare_blocks=spare,
+    )
     rows = np.zeros(ticks, LOG_DTYPE)
     for k in range(ticks):
         r = log.row()
