@@ -62,6 +62,7 @@ from autopilot.params_store import ParamStore, estimator_params
 from autopilot.process import (
     add_process_arguments,
     configure_logging,
+    enter_realtime,
     freeze_heap,
     start_process,
 )
@@ -238,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"obfn-autopilot: {exc}")
         return 2
     lockstep = not args.realtime
-    stop = start_process(args, log)
+    stop = start_process()
 
     sim = SimClock()
     t_start = time.monotonic()
@@ -317,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
                 wait_frame, app.tick, lambda: stop.is_set() or sim.now >= duration, timer, between=between
             )
         else:  # between ticks: MAVLink answered as it arrives (a mission item per round trip, not per tick)
+            print(f"obfn-autopilot: loop under {enter_realtime(args, log)}", flush=True)
             FixedRateLoop(
                 rate, timer, clock=clock, between=SocketWait(server) if server is not None else None
             ).run(app.tick, lambda: stop.is_set() or app.now >= duration)

@@ -31,8 +31,10 @@ jitter and overruns have no meaning there and stay zero. With `between` (a `Sock
 watches the frame socket) it waits for a frame or input alike: input alone is serviced (on the last
 frame's time) and the wait resumes; a frame is ticked at once, its input left to the tick's poll.
 
-`set_realtime_priority` puts the process under SCHED_FIFO (PX4 and ArduPilot do so on Linux): on a
-machine shared with other work the scheduler's time slices (~4 ms) otherwise show up as jitter.
+`set_realtime_priority` puts the loop's thread under SCHED_FIFO (PX4 and ArduPilot do so on Linux):
+on a machine shared with other work the scheduler's time slices (~4 ms) otherwise show up as
+jitter, and in the two-process SIL as lost funnels (a flight of the paper's abrupt case on this
+two-core host: 45 071 violations under normal scheduling, 0 under SCHED_FIFO 12).
 
 `RecordLog`: fixed-dtype rows into a preallocated block; a full block is swapped for a spare and
 handed to a writer thread (`obfn_protocol.block_writer.BlockWriter`, shared with the DataFlash
@@ -355,12 +357,15 @@ def fine_timer_slack() -> bool:
 
 
 def set_realtime_priority(priority: int) -> str | None:
-    """Run this process under SCHED_FIFO at `priority` (1..99), as PX4 and ArduPilot do on Linux,
-    so that a busy machine cannot preempt the loop; returns why not, or None when it worked."""
+    """Run the calling thread under SCHED_FIFO at `priority` (1..99), as PX4 and ArduPilot do on
+    Linux, so that a busy machine cannot preempt the loop; returns why not, or None when it worked.
+    With SCHED_RESET_ON_FORK: threads and processes started later (a log writer) run under normal
+    scheduling and cannot take the loop's core."""
     if not 1 <= priority <= 99:
         return f"SCHED_FIFO priority must be 1..99, got {priority}"
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
     except (OSError, AttributeError) as exc:  # no permission (CAP_SYS_NICE), or not Linux
         return f"SCHED_FIFO {priority} refused: {exc}"
     return None

@@ -47,6 +47,7 @@ import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 import numpy as np
 
@@ -61,8 +62,16 @@ from autopilot.estimation.measurements import (
     UsblFix,
 )
 from autopilot.vehicle.model import kinematics
+from obfn_protocol.datagram_reader import DatagramReader
 from obfn_protocol.dialect import obfn as mavlink
 
+_LINK_MESSAGES = (
+    mavlink.MAVLink_hil_sensor_message,
+    mavlink.MAVLink_odometry_message,
+    mavlink.MAVLink_vision_position_estimate_message,
+    mavlink.MAVLink_timesync_message,
+)
+MSG_HIL_SENSOR, MSG_ODOMETRY, MSG_USBL, MSG_TIMESYNC = (cls.id for cls in _LINK_MESSAGES)
 DEFAULT_SENSOR_PORT = 4560  # PX4's simulator port number (UDP here)
 DEFAULT_TRUTH_PORT = 4561  # where the plant sends ground truth; the autopilot never opens it
 SENSOR_COMPONENT_ID = mavlink.MAV_COMP_ID_IMU  # the plant's sensors speak as this component
@@ -181,11 +190,12 @@ class SensorLinkReceiver:
             raise
         self._sock.setblocking(False)
         self._buf = bytearray(MAX_DATAGRAM)
-        self._parser = mavlink.MAVLink(None)  # its parse state is reset for every datagram
+        self._reader = DatagramReader(mavlink, _LINK_MESSAGES)
+        self._parser = mavlink.MAVLink(None)  # for datagrams that are not plain; reset for every one
         self._parser.robust_parsing = True
         self._records: list[Measurement] = []
         self._spare: list[Measurement] = []
-        self._pending_usbl: list[mavlink.MAVLink_vision_position_estimate_message] = []
+        self._pending_usbl: list = []  # VISION_POSITION_ESTIMATE (a message or its fields) of the open frame
         self._offset = 0.0 if mode is ClockMode.LOCKSTEP else math.inf
         self._last = dict.fromkeys(_KINDS, -math.inf)  # local arrival time of each kind's newest record
         self._last_perfect = -math.inf
@@ -235,7 +245,42 @@ class SensorLinkReceiver:
         return out
 
     def _datagram(self, data: bytes, received: float) -> int:
-        """A datagram is parsed on its own (a fresh parse state), so a bad one costs only itself."""
+        """A datagram is read on its own, so a bad one costs only itself: by the dialect's tables
+        when it is plain (`DatagramReader`), else by pymavlink's parser from a fresh state."""
+        msgs = self._reader.read(data)
+        if msgs is None:
+            msgs = self._parse(data)
+            if msgs is None:
+                self.stats.bad += 1
+                return 0
+        if math.isfinite(received):  # real time
+            for (
+                msgid,
+                m,
+            ) in msgs:  # the frame's TIMESYNC (its last message) sets the clock its records are read on
+                if msgid == MSG_TIMESYNC:
+                    self._measure_offset(m.ts1 * 1e-9, received)
+        frames = 0
+        for msgid, m in msgs:
+            if msgid < 0:
+                self.stats.bad += 1
+                continue
+            self.stats.messages += 1
+            if msgid == MSG_TIMESYNC:
+                frames += self._close_frame(m.ts1 * 1e-9)
+            elif msgid == MSG_HIL_SENSOR:
+                self._hil_sensor(m)
+            elif msgid == MSG_ODOMETRY:
+                self._odometry(m)
+            elif msgid == MSG_USBL:
+                self._pending_usbl.append(m)  # its arrival time is the frame's
+            else:
+                self.stats.ignored += 1
+        return frames
+
+    def _parse(self, data: bytes) -> list[tuple[int, Any]] | None:
+        """pymavlink's parser on a datagram that is not plain: (msgid, message) pairs, −1 for its
+        BAD_DATA; None if it refused the datagram."""
         p = self._parser
         # the parse state of a new parser (pymavlink's MAVLink.__init__), without building one (5 µs):
         # whatever a truncated or bad datagram left behind is gone
@@ -246,29 +291,8 @@ class SensorLinkReceiver:
         try:
             msgs = p.parse_buffer(data) or []
         except mavlink.MAVError:
-            self.stats.bad += 1
-            return 0
-        if math.isfinite(received):  # real time
-            for m in msgs:  # the frame's TIMESYNC (its last message) sets the clock its records are read on
-                if isinstance(m, mavlink.MAVLink_timesync_message):
-                    self._measure_offset(m.ts1 * 1e-9, received)
-        frames = 0
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                self.stats.bad += 1
-                continue
-            self.stats.messages += 1
-            if isinstance(m, mavlink.MAVLink_timesync_message):
-                frames += self._close_frame(m.ts1 * 1e-9)
-            elif isinstance(m, mavlink.MAVLink_hil_sensor_message):
-                self._hil_sensor(m)
-            elif isinstance(m, mavlink.MAVLink_odometry_message):
-                self._odometry(m)
-            elif isinstance(m, mavlink.MAVLink_vision_position_estimate_message):
-                self._pending_usbl.append(m)  # its arrival time is the frame's
-            else:
-                self.stats.ignored += 1
-        return frames
+            return None
+        return [(-1 if m.get_type() == "BAD_DATA" else m.get_msgId(), m) for m in msgs]
 
     def _measure_offset(self, t_plant: float, received: float) -> None:
         """Real time: local − plant from a frame read at `received` (the least seen)."""
@@ -297,7 +321,7 @@ class SensorLinkReceiver:
         off = self._offset
         return t_plant + off if math.isfinite(off) else t_plant
 
-    def _hil_sensor(self, m: mavlink.MAVLink_hil_sensor_message) -> None:
+    def _hil_sensor(self, m: Any) -> None:  # HIL_SENSOR: the message, or DatagramReader's fields
         t = self._local(m.time_usec * 1e-6)
         bits = m.fields_updated
         # a reading that is not a number is not a reading: it neither reaches the estimator nor
@@ -315,7 +339,7 @@ class SensorLinkReceiver:
             self._last[SensorKind.DEPTH] = math.inf
             self.stats.depth += 1
 
-    def _odometry(self, m: mavlink.MAVLink_odometry_message) -> None:
+    def _odometry(self, m: Any) -> None:  # ODOMETRY, as _hil_sensor's
         t = self._local(m.time_usec * 1e-6)
         if m.estimator_type == PERFECT_ESTIMATOR_TYPE:
             phi, theta, psi = quaternion_to_euler(*m.q)
@@ -337,7 +361,7 @@ class SensorLinkReceiver:
         self._last[SensorKind.DVL] = math.inf
         self.stats.dvl += 1
 
-    def _usbl(self, m: mavlink.MAVLink_vision_position_estimate_message, arrival: float) -> None:
+    def _usbl(self, m: Any, arrival: float) -> None:  # VISION_POSITION_ESTIMATE, as _hil_sensor's
         var = m.covariance[COV_XX] if len(m.covariance) > COV_XX else math.nan
         sigma = math.sqrt(var) if math.isfinite(var) and var > 0 else self.config.usbl_default_sigma_m
         self._records.append(UsblFix(self._local(m.usec * 1e-6), arrival, (m.x, m.y, m.z), sigma))

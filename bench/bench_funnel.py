@@ -28,6 +28,8 @@ import tempfile
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from bench.harness import Figure
 
 TITLE = "Prescribed performance in the realistic loop (issue 16)"
@@ -126,6 +128,9 @@ def _campaign_figures() -> list[Figure]:
 
 def _realtime_figure(out: Path, lockstep, floor) -> Figure:
     """REALTIME_FLIGHTS whole abrupt spirals in real time: violations per minute over all of them."""
+    from autopilot.process import PLANT_REALTIME_PRIORITY, REALTIME_PRIORITY
+    from obfn_protocol.record_log import read_record_log
+
     outside = rearms = violations = 0
     seconds = 0.0
     each = []
@@ -134,7 +139,10 @@ def _realtime_figure(out: Path, lockstep, floor) -> Figure:
         v = rt.verdict
         seconds += rt.t_end - rt.t0
         outside, rearms, violations = outside + v.outside, rearms + v.rearms, violations + v.violations
-        each.append(f"{v.violations}")
+        log = read_record_log(rt.paths.autopilot_log)[0]
+        work = log["stage_s"].sum(axis=1)  # the tick's own timer, every tick of the flight
+        late = float(np.mean(work > np.median(np.diff(log["t"])))) * 100.0  # ticks longer than the period
+        each.append(f"{v.violations} (tick p50 {np.median(work) * 1e6:.0f} µs, {late:.1f} % over the period)")
     minutes = seconds / 60.0
     rate = violations / minutes if minutes > 0 else math.nan
     bound = f", below {3.0 / minutes:.2f}/min at 95 %" if violations == 0 and minutes > 0 else ""
@@ -144,8 +152,10 @@ def _realtime_figure(out: Path, lockstep, floor) -> Figure:
         "/min",
         "",
         None,
-        f"two processes on their own clocks, perfect sensors, 50 ms lag, {REALTIME_FLIGHTS} whole spirals "
-        f"({seconds:.0f} s, the fault at 30 s in each): violations per flight {', '.join(each)}; "
+        f"two processes on their own clocks, each loop under SCHED_FIFO (--realtime's default: the autopilot "
+        f"{REALTIME_PRIORITY}, the plant {PLANT_REALTIME_PRIORITY}), perfect sensors, 50 ms lag, "
+        f"{REALTIME_FLIGHTS} whole spirals "
+        f"({seconds:.0f} s, the fault at 30 s in each): violations per flight {'; '.join(each)}; "
         f"{outside} samples×DOF outside the declared funnel and {rearms} re-arms in all{bound}; "
         f"lockstep's, same flight: {lockstep.violations / (FLIGHT_S / 60.0):.1f}/min; this host's floor just "
         f"before, an empty 400 Hz loop: {floor.overruns} overruns in {FLOOR_S:g} s, jitter p99 "

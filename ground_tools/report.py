@@ -83,7 +83,7 @@ def report(run: TlogRun, truth: np.ndarray | None = None) -> dict:
     e = rec.error if truth is None else true_error(run, truth)
     rearms = rearm_times(run)
     verdict = judge(rec.t, e, declared, rearms)
-    lower, upper = declared.bounds(rec.t, e[0])
+    lower, upper = declared.bounds(rec.t, np.asarray(verdict.branch, dtype=float))
     drawn = replace(
         rec,
         eta=rec.eta_d + e,

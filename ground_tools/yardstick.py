@@ -9,7 +9,12 @@ run's spec, never from anything the run does) and judged after it:
 
 (the formulas are `obfn_protocol.funnel`'s, the ones the vehicle flies)
 with e = η − η_d the TRUE error (the plant's pose against the reference the vehicle flew), angles
-wrapped. The branch of eq. (6) is the sign of the true error at the first sample at or after t_e.
+wrapped. The branch of eq. (6) is the sign of the true error at the first sample at or after t_e,
+except in its tie band |e_i(t_e)| < δ_i ρ∞_i: there e(t_e) lies inside both branches even at the
+funnel's final width and its sign is noise (0.1 µm for a vehicle started from rest or a hold), so
+eq. (6) admits both, and the DOF holds if its whole flight lies inside one of them (the verdict
+names which). Truth only: nothing the vehicle says picks the branch, and a vehicle whose error
+crosses from one branch's narrow side to the other's fails both.
 
 A re-arm (the vehicle moving its own funnel because its error reached the edge) is an event, not
 a pardon: `judge` counts the re-arms after t_e that it is handed, and `violations` adds them to the
@@ -111,6 +116,8 @@ class Verdict:
     first_violation_s: float | None  # first sample outside, or first re-arm, whichever is earlier
     max_true_error_after_convergence: tuple[float, ...]  # max |e_i| for t ≥ t_converged (m, rad)
     samples: int  # samples judged (t ≥ t_e)
+    branch: tuple[int, ...] = (0,) * N_DOF  # eq. (6)'s branch judged per DOF: +1, -1 (0: nothing judged)
+    tie_dofs: tuple[int, ...] = ()  # DOFs in the tie band |e(t_e)| < δρ∞: judged on the branch they held best
 
     @property
     def violations(self) -> int:
@@ -130,6 +137,8 @@ class Verdict:
             "first_violation_s": self.first_violation_s,
             "max_true_error_after_convergence": list(self.max_true_error_after_convergence),
             "samples_judged": self.samples,
+            "branch": list(self.branch),
+            "branch_tie_dofs": list(self.tie_dofs),
         }
 
 
@@ -140,8 +149,17 @@ def wrap_angles(e: np.ndarray) -> np.ndarray:
     return out
 
 
+def _outside(declared: DeclaredFunnel, t: np.ndarray, e: np.ndarray, sign: np.ndarray) -> np.ndarray:
+    """(N, 6): samples outside the declared funnel on the branches `sign` (NaN is outside)."""
+    lower, upper = declared.bounds(t, sign.astype(float))
+    return ~((e > lower) & (e < upper))
+
+
 def judge(
-    t: np.ndarray, e: np.ndarray, declared: DeclaredFunnel, rearm_times: np.ndarray | tuple[float, ...] = ()
+    t: np.ndarray,
+    e: np.ndarray,
+    declared: DeclaredFunnel,
+    rearm_times: np.ndarray | tuple[float, ...] = (),
 ) -> Verdict:
     """The true error e (N, 6) at times t (N,) against the declared funnel; re-arms at rearm_times."""
     t = np.asarray(t, dtype=float)
@@ -161,8 +179,14 @@ def judge(
             (math.nan,) * N_DOF,
             0,
         )
-    lower, upper = declared.bounds(tw, ew[0])
-    bad = ~((ew > lower) & (ew < upper))  # NaN is outside
+    sign = np.where(ew[0] >= 0.0, 1, -1)
+    bad = _outside(declared, tw, ew, sign)
+    tie = np.abs(ew[0]) < np.asarray(declared.delta) * np.asarray(declared.rho_inf)
+    if tie.any():  # eq. (6) admits both branches: each tied DOF on the one its flight held better
+        other = _outside(declared, tw, ew, -sign)
+        flip = tie & (other.sum(axis=0) < bad.sum(axis=0))
+        sign = np.where(flip, -sign, sign)
+        bad = np.where(flip, other, bad)
     rows = np.flatnonzero(bad.any(axis=1))
     firsts = ([float(tw[rows[0]])] if rows.size else []) + ([float(rearms.min())] if rearms.size else [])
     after = tw >= declared.t_converged
@@ -174,4 +198,6 @@ def judge(
         min(firsts) if firsts else None,
         tuple(float(v) for v in peak),
         int(tw.size),
+        tuple(int(b) for b in sign),
+        tuple(int(d) for d in np.flatnonzero(tie)),
     )

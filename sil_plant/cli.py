@@ -52,8 +52,10 @@ import numpy as np
 
 from autopilot.loop import DEFAULT_TIMING_CAPACITY, FixedRateLoop, Percentiles, open_log
 from autopilot.process import (
+    PLANT_REALTIME_PRIORITY,
     add_process_arguments,
     configure_logging,
+    enter_realtime,
     freeze_heap,
     start_process,
 )
@@ -336,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="seed of the delay and drop draws (default: the scenario's seed, own stream)",
     )
-    add_process_arguments(p)
+    add_process_arguments(p, PLANT_REALTIME_PRIORITY)
     add_bus_arguments(p)
     return p
 
@@ -389,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"obfn-plant: {exc}")
         return 2
-    stop = start_process(args, log)
+    stop = start_process()
     truth = ("127.0.0.1", args.truth_port) if args.truth_port else None
     sender = SensorLinkSender(
         ("127.0.0.1", args.sensor_port),
@@ -420,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     freeze_heap()
     try:
         if args.realtime:
+            print(f"obfn-plant: loop under {enter_realtime(args, log)}", flush=True)
             done = proc.run_realtime(args.duration, stop)
         else:
             done = proc.run_lockstep(args.duration, stop, args.speedup)

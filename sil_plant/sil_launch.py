@@ -180,8 +180,12 @@ class SilProcesses:
         return "\n".join(parts)
 
     def stop(self) -> tuple[int | None, ...]:
-        """SIGTERM to the plant then the autopilot; a kill after STOP_GRACE_S; the exit codes."""
-        for p in reversed(self.procs):
+        """SIGTERM to each process, a kill after STOP_GRACE_S; the exit codes. Lockstep: the plant
+        first (the autopilot waits on its frames). Real time: the autopilot first, so that it never
+        flies on the stale state of a world that has stopped (its funnel re-armed on the last
+        frame's pose in the 10-50 ms the plant took to exit)."""
+        order = self.procs if self.spec.timing is TimingMode.REALTIME else list(reversed(self.procs))
+        for p in order:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
                 try:

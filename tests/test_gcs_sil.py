@@ -396,7 +396,7 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     rearms = rearm_times(run)
     assert r["rearms"] == rearms.size and r["rearm_times_s"] == pytest.approx(rearms.tolist())
     expected = judge(rec.t, e_truth, declared, rearms)
-    lo, hi = declared.bounds(rec.t, e_truth[0])
+    lo, hi = declared.bounds(rec.t, np.asarray(expected.branch, dtype=float))  # the branches it judged
     e = e_truth
     surely, maybe = (e >= hi + tol) | (e <= lo - tol), (e >= hi - tol) | (e <= lo + tol)
     assert surely.sum() <= r["outside_samples"] <= maybe.sum()

@@ -457,12 +457,16 @@ def test_truth_goes_onto_the_vehicle_clock_by_the_logged_offset() -> None:
 
 
 def test_a_scenario_in_real_time_is_judged_on_one_clock(tmp_path: Path) -> None:
-    """`obfn-sil run --realtime`: both processes on their own clocks; the true error against the
-    reference at the same instant stays within real-time tracking (tests/data/realtime_spiral.toml)."""
+    """`obfn-sil run --realtime`: both processes on their own clocks, each loop under SCHED_FIFO;
+    the true error against the reference at the same instant holds the paper's declared funnel
+    through the abrupt fault (tests/data/realtime_spiral.toml)."""
     sc = load_suite_scenario(ROOT / "tests" / "data" / "realtime_spiral.toml")
     result = run_scenario(sc, tmp_path / sc.name, TimingMode.REALTIME)
     text = format_result(result)
     assert result.passed, text
+    for console, priority in ((result.paths.autopilot_console, 12), (result.paths.plant_console, 11)):
+        said = console.read_text(encoding="utf-8")
+        assert f"loop under SCHED_FIFO {priority}" in said or "refused" in said, said
     log = read_record_log(result.paths.autopilot_log)[0]
     offset = log["clock_offset"][-1]
     assert math.isfinite(offset) and offset != 0.0, offset  # two clocks, and the link measured them

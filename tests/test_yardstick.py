@@ -51,6 +51,26 @@ def test_the_branch_of_eq6_is_the_sign_of_the_error_at_engagement() -> None:
     assert judge(t, e_over, FUNNEL).outside == 401
 
 
+def test_in_the_tie_band_a_dof_holds_on_either_branch_but_never_on_both() -> None:
+    """A vehicle started from rest: e(t_e) in sway is -0.1 µm (noise, inside both branches even
+    at ρ∞) and the error then runs to +0.5 ρ: on the noise's sign it would fail every sample; eq.
+    (6) admits both branches and the + one holds. An error that then crosses to −0.5 ρ fails
+    both. Outside the band (e(t_e) = −1 mm, |e| > δρ∞ = 0.35 mm) the − branch alone is judged."""
+    t = np.linspace(1.0, 40.0, 3901)
+    e = 0.5 * FUNNEL.rho(t)
+    e[0, 1] = -1e-7
+    v = judge(t, e, FUNNEL)
+    assert v.held and v.tie_dofs == (1,) and v.branch == (1,) * 6
+    assert v.as_json()["branch_tie_dofs"] == [1]
+    crossing = e.copy()
+    crossing[2000:, 1] *= -1.0  # from t = 21 s on the other side, 5x beyond its δρ
+    v = judge(t, crossing, FUNNEL)
+    assert v.outside == min(2000, t.size - 2000) and v.tie_dofs == (1,)
+    e[0, 1] = -1e-3
+    v = judge(t, e, FUNNEL)
+    assert v.outside == t.size - 1 and v.tie_dofs == () and v.branch[1] == -1
+
+
 def test_nan_is_outside_and_bad_declarations_are_refused() -> None:
     t = np.linspace(1.0, 2.0, 11)
     e = _decaying(t, 0.2)

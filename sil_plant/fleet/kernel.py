@@ -430,8 +430,8 @@ class FleetKernel:
         self.first_rearm = np.full(B, np.nan)
         rho0_decl = np.maximum(np.abs(e0) / fun.z_engage, self.f_rho0_min)
         self.decl_rho0 = rho0_decl
-        self.decl_lo = np.where(e0 >= 0.0, -self.f_delta, -1.0)
-        self.decl_hi = np.where(e0 >= 0.0, 1.0, self.f_delta)
+        # eq. (6)'s branch: every start is INITIAL_OFFSET off, outside the yardstick's tie band
+        self.decl_lo, self.decl_hi = branch_bounds(np.broadcast_to(self.f_delta, e0.shape), e0)
         gap = np.maximum(rho0_decl - self.f_rho_inf, 1e-300) / (0.1 * self.f_rho_inf)
         wait = np.where(gap > 1.0, np.log(gap) / self.f_k, 0.0)
         self.t_conv = np.maximum(wait.max(axis=0), 0.0)

@@ -189,7 +189,12 @@ def describe_verdict(v: Verdict) -> str:
     first = f", first at {v.first_violation_s:.3f} s" if v.first_violation_s is not None else ""
     peak = max(v.max_true_error_after_convergence)
     after = f"; max |e| after conv. {peak:.3g}" if math.isfinite(peak) else ""
-    return f"{v.violations} ({v.outside} outside of {v.samples}x6, {v.rearms} re-arms{first}{after})"
+    tie = (
+        f"; tied start, judged on its better branch in DOF {', '.join(str(d + 1) for d in v.tie_dofs)}"
+        if v.tie_dofs
+        else ""
+    )
+    return f"{v.violations} ({v.outside} outside of {v.samples}x6, {v.rearms} re-arms{first}{after}{tie})"
 
 
 def _declared(f: Flight) -> DeclaredFunnel:
