@@ -254,10 +254,8 @@ class SensorLinkReceiver:
                 self.stats.bad += 1
                 return 0
         if math.isfinite(received):  # real time
-            for (
-                msgid,
-                m,
-            ) in msgs:  # the frame's TIMESYNC (its last message) sets the clock its records are read on
+            # the frame's TIMESYNC (its last message) sets the clock its records are read on
+            for msgid, m in msgs:
                 if msgid == MSG_TIMESYNC:
                     self._measure_offset(m.ts1 * 1e-9, received)
         frames = 0
