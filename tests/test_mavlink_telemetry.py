@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from autopilot.mavlink.codec import Codec, scan
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import CAPABILITIES
-from autopilot.mavlink.telemetry import GeoOrigin
+from autopilot.mavlink.telemetry import GeoOrigin, Schedule
 from autopilot.vehicle.model import euler_rate_matrix
 from obfn_protocol.modes import FlightMode
 from testkit.mavlink_harness import Bench, Gcs, mavlink
@@ -260,3 +260,19 @@ def test_tcp_server_link():
 def test_bad_link_urls_are_refused(url):
     with pytest.raises(ValueError, match="MAVLink URL"):
         LinkSpec.parse(url)
+
+
+@pytest.mark.parametrize("rate_hz", [400.0, 250.0, 100.0])
+def test_every_stream_keeps_its_tick_grid_over_a_long_flight(rate_hz):
+    """The streams fire every period on the tick clock k/rate (the lockstep's and the tick log's):
+    due times summed in floats drift from k/rate by ulps, and a stream that missed its tick by one ulp
+    would go out a tick late and stay there (a 10 Hz FUNNEL off its 0.1 s grid; test_gcs_sil)."""
+    hz = {1: 1.0, 30: 10.0, 32: 5.0, 50500: 10.0, 36: 2.0}
+    schedule = Schedule(hz, phase=0.5)
+    fired: dict[int, list[int]] = {mid: [] for mid in hz}
+    for k in range(int(600 * rate_hz)):  # ten minutes of ticks
+        for mid in schedule.due_now(k / rate_hz):
+            fired[mid].append(k)
+    for mid, f in hz.items():
+        gaps = np.diff(fired[mid])
+        assert gaps.size >= 600 * f - 2 and (gaps == round(rate_hz / f)).all(), (mid, np.unique(gaps))

@@ -38,6 +38,10 @@ INT16_MAX = 32767  # ESC_INFO.temperature: not supplied
 MIN_INTERVAL_S = 0.01  # 100 Hz: the fastest any stream may be asked for
 BASE_PERIOD_S = 0.1  # every default stream period is a multiple of this
 SLOTS = 4  # ticks per base period that carry telemetry
+# Due times are sums of float periods and the tick's clock is k·dt: the two drift apart by ulps, and a
+# stream due at 1.4250000000000003 s would go out one tick late at 1.425 s and stay a tick late. Due
+# times therefore compare with this slack (MAVLink's time resolution, far below any tick).
+DUE_SLACK_S = 1e-6
 LOOP_NAMES = (b"LOOP_HZ", b"LOOP_P50", b"LOOP_P99", b"LOOP_MAX", b"LOOP_JIT99", b"LOOP_OVRN")
 SENSORS = (
     mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
@@ -312,7 +316,8 @@ class Schedule:
 
     def due_now(self, now: float) -> list[int]:
         """Message ids due at `now`; advances their due times."""
-        if now < self.next_due:
+        reached = now + DUE_SLACK_S
+        if reached < self.next_due:
             return []
         out: list[int] = []
         earliest = math.inf
@@ -322,10 +327,10 @@ class Schedule:
             due = self.due[i]
             if due is None:
                 due = self.due[i] = now + self._offset[i]
-            if due <= now:
+            if due <= reached:
                 out.append(self.ids[i])
                 nxt = due + interval
-                due = self.due[i] = nxt if nxt > now else now + interval
+                due = self.due[i] = nxt if nxt > reached else now + interval
             earliest = min(earliest, due)
         self.next_due = earliest
         return out
