@@ -9,18 +9,24 @@ kernel flies B vehicles (seeds 0..B−1, the paper's abrupt fault on T-1 at 30 s
 these short flights) for `SIM_S` of simulated time at 400 Hz. Peak RSS is the child's
 ru_maxrss (interpreter, numpy and scipy included: B = 1 gives the baseline).
 
-The 1000-node figure is `obfn-sil fleet --grid 25x40`'s batch (deploy.plan: 60 s spirals to the
-grid, 10 % faulted) stepped for `NODE_TICKS` ticks after a first one (numba's cache loaded) and
-extrapolated to the 24 001 ticks of 60 s at 400 Hz, one process: without the ESC fault detector
-and, over `DETECT_TICKS`, with it (`detect.FaultWatch`, what `fault_detected` costs).
+The 1000-node figure against issue 18's target is the command itself, timed whole:
+`obfn-sil fleet --grid 25x40 --spacing 5 --duration 60 --workers 2` (deploy.plan: 60 s spirals
+to the grid, 10 % faulted, the ESC fault detector on; two Dask worker processes, one per core;
+start-up, the cluster, the flight, nodes.csv and the figures included). Beside it, the same batch
+in one process stepped for `NODE_TICKS` ticks after a first one (numba's cache loaded) and
+extrapolated to the 24 001 ticks of 60 s at 400 Hz: without the ESC fault detector and, over
+`DETECT_TICKS`, with it (`detect.FaultWatch`, what `fault_detected` costs).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import resource
 import subprocess
 import sys
+import tempfile
+import time
 
 from bench.harness import Figure
 
@@ -30,6 +36,7 @@ SIZES = (1, 16, 256, 1024, 4096)
 NODE_TICKS = 800
 DETECT_TICKS = NODE_TICKS  # the Status round compiled (health_compiled): as cheap to measure as without
 FULL_TICKS = 24001  # 60 s at 400 Hz
+DEPLOYMENT = ("--grid", "25x40", "--spacing", "5", "--duration", "60", "--workers", "2")
 TARGET = 100.0
 
 _SINGLE = """
@@ -78,6 +85,17 @@ def _child(code: str) -> dict:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
     ).stdout
     return json.loads(out.strip().splitlines()[-1])
+
+
+def _deployment() -> tuple[float, float, str]:
+    """(wall s, peak RSS MiB of its largest process, its summary line) of the 1000-node command."""
+    with tempfile.TemporaryDirectory() as out:
+        argv = [sys.executable, "-m", "sil_plant.sil_cli", "fleet", *DEPLOYMENT, "--out", out]
+        t0 = time.perf_counter()
+        done = subprocess.run(argv, capture_output=True, text=True, check=True)
+        wall = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    return wall, rss, done.stdout.strip().splitlines()[-1]
 
 
 def _load() -> str:
@@ -140,6 +158,29 @@ def run() -> list[Figure]:
                 else "whole process: the baseline",
             )
         )
+    wall, rss, summary = _deployment()
+    load_cmd = _load()
+    figures.append(
+        Figure(
+            "obfn-sil fleet, 1000 nodes, 60 s at 400 Hz: wall",
+            wall,
+            "s",
+            target="<= 90 s",
+            met=wall <= 90.0,
+            meaning=f"`obfn-sil fleet {' '.join(DEPLOYMENT)}` timed whole (start-up, cluster, flight, "
+            f"files); it printed: {summary}; loadavg {load_after} → {load_cmd}",
+        )
+    )
+    figures.append(
+        Figure(
+            "obfn-sil fleet, 1000 nodes: peak RSS of its largest process",
+            rss,
+            "MiB",
+            target="<= 2048 MiB",
+            met=rss <= 2048.0,
+            meaning="ru_maxrss of the largest of its processes (each worker holds half the nodes)",
+        )
+    )
     nodes = _child(_NODES.format(detect=False, ticks=NODE_TICKS))
     detect = _child(_NODES.format(detect=True, ticks=DETECT_TICKS))
     load_end = _load()
@@ -150,8 +191,6 @@ def run() -> list[Figure]:
                 f"1000 nodes, 60 s at 400 Hz{name}: projected wall",
                 projected,
                 "s",
-                target="<= 90 s" if not name else "",
-                met=(projected <= 90.0) if not name else None,
                 meaning=f"{ticks} ticks of the deployment's batch measured, x {FULL_TICKS} / {ticks}; one "
                 f"process; cpu {r['cpu_tick'] * FULL_TICKS:.0f} s; loadavg {load_after} → {load_end}",
             )
@@ -161,8 +200,6 @@ def run() -> list[Figure]:
                 f"1000 nodes{name}: peak RSS",
                 r["rss_kib"] / 1024.0,
                 "MiB",
-                target="<= 2048 MiB" if not name else "",
-                met=(r["rss_kib"] <= 2 * 1024 * 1024) if not name else None,
                 meaning="whole process after those ticks (metrics streamed: no histories kept)",
             )
         )

@@ -222,7 +222,7 @@ def _sensor_frames(n: int) -> list[bytes]:
         sender.close()
 
 
-def _lockstep_floor() -> tuple[float, float]:
+def lockstep_floor() -> tuple[float, float]:
     """Frames per wall second of the lockstep's traffic alone (the module docstring), and the
     sensor datagrams' median size in bytes."""
     frames = _sensor_frames(FLOOR_FRAMES)
@@ -319,7 +319,7 @@ def run() -> list[Figure]:
             ("--fault-allocation", "paper"),
         )
     speed = stats["ticks_per_wall_s"]
-    floor, datagram_bytes = _lockstep_floor()
+    floor, datagram_bytes = lockstep_floor()
     in_process = _in_process_speed()
     tick = timing["compute"]["p50"]
     plant_work = stats["frame_work"]["p50"]

@@ -8,6 +8,7 @@ import json
 import math
 import os
 import signal
+from pathlib import Path
 
 import pytest
 
@@ -41,6 +42,25 @@ def test_spec_seeds_come_from_the_index():
         }
     )[1]
     assert all(1.0 <= r.onset_s <= 2.0 and r.thruster in (1, 2, 3) for r in draws)
+
+
+SPECS = Path(__file__).resolve().parents[1] / "scenarios" / "montecarlo"
+
+
+@pytest.mark.parametrize(
+    ("name", "n_runs", "chunk", "duration_s"),
+    [("thrusters.toml", 32, 16, 10.0), ("ten_thousand.toml", 10000, 250, 60.0)],
+)
+def test_the_shipped_specs_load_as_their_headers_say(name, n_runs, chunk, duration_s):
+    """The campaign files in scenarios/montecarlo parse, with the runs their comments promise
+    (ten_thousand.toml: issue 18's 10 000 runs of the whole 60 s spiral, each fault in range)."""
+    camp, runs = mc.load_spec(SPECS / name)
+    assert (len(runs), camp.chunk_size, camp.duration_s) == (n_runs, chunk, duration_s)
+    assert {r.controller for r in runs} == {"PPATC"} and {r.thruster for r in runs} == set(range(1, 9))
+    if name == "ten_thousand.toml":
+        assert {r.fault for r in runs} == {"abrupt", "incipient"}
+        assert all(5.0 <= r.onset_s <= 50.0 and 0.2 <= r.severity <= 0.8 for r in runs)
+        assert len({(r.current_seed, r.model_seed) for r in runs}) == n_runs  # every run its own draw
 
 
 def test_chunking_does_not_change_results(tmp_path):
@@ -214,3 +234,19 @@ def test_fleet_split_over_two_workers_equals_one_batch_bit_for_bit():
     for name in ("outside", "rearms", "final_error", "energy_J", "mu_hat", "fault_detected", "false_alarm"):
         assert np.array_equal(getattr(one, name), getattr(two, name)), name
     assert np.array_equal(one.max_error_after_convergence, two.max_error_after_convergence, equal_nan=True)
+
+
+def _worker_env() -> dict:
+    return {
+        k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+    }
+
+
+@pytest.mark.slow  # a LocalCluster's start-up
+def test_local_workers_run_one_thread_on_glibcs_own_heap_thresholds():
+    """The embedded cluster's workers: one BLAS/OpenMP thread each, and no MALLOC_TRIM_THRESHOLD_
+    (Dask's default 65536 fixes glibc's thresholds, and a batch's per-tick temporaries were then
+    faulted in afresh every tick: 72.5 M page faults in the 10 000-run campaign)."""
+    with mc._client(1, None) as client:
+        (env,) = client.run(_worker_env).values()
+    assert env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}

@@ -383,8 +383,17 @@ def read_rows(path: str | Path) -> list[dict]:
     return pq.read_table(path).to_pylist()
 
 
+# Dask's nanny starts each worker with MALLOC_TRIM_THRESHOLD_=65536, which fixes glibc's heap
+# thresholds: every tick's temporaries of a 250-vehicle batch (a few hundred kB) are then returned
+# to the kernel and faulted in again. The 10 000-run campaign took 72.5 M page faults and 354 s of
+# system time (of 4 055 s of CPU) that way. The kernel's arrays are the same size every tick, so
+# glibc's own (dynamic) thresholds keep them; the threads stay at one per worker.
+WORKER_PRE_SPAWN_ENV = {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
+
+
 @contextlib.contextmanager
 def _client(workers: int, scheduler: str | None):
+    import dask.config
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
@@ -392,6 +401,7 @@ def _client(workers: int, scheduler: str | None):
             yield client
         return
     with (
+        dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_PRE_SPAWN_ENV}),
         LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
