@@ -22,11 +22,9 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
-import time
 
 from bench.harness import Figure
 
@@ -87,15 +85,30 @@ def _child(code: str) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+_DEPLOY = """
+import json, resource, subprocess, sys, time
+argv = json.loads(sys.argv[1])
+t0 = time.perf_counter()
+done = subprocess.run(argv, capture_output=True, text=True, check=True)
+wall = time.perf_counter() - t0
+print(json.dumps({{"wall": wall, "rss_kib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
+                  "summary": done.stdout.strip().splitlines()[-1]}}))
+"""
+
+
 def _deployment() -> tuple[float, float, str]:
-    """(wall s, peak RSS MiB of its largest process, its summary line) of the 1000-node command."""
+    """(wall s, peak RSS MiB of its largest process, its summary line) of the 1000-node command,
+    started from a child of its own so that no other process's peak counts."""
     with tempfile.TemporaryDirectory() as out:
         argv = [sys.executable, "-m", "sil_plant.sil_cli", "fleet", *DEPLOYMENT, "--out", out]
-        t0 = time.perf_counter()
-        done = subprocess.run(argv, capture_output=True, text=True, check=True)
-        wall = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
-    return wall, rss, done.stdout.strip().splitlines()[-1]
+        done = subprocess.run(
+            [sys.executable, "-c", _DEPLOY.format(), json.dumps(argv)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    r = json.loads(done.stdout.strip().splitlines()[-1])
+    return r["wall"], r["rss_kib"] / 1024.0, r["summary"]
 
 
 def _load() -> str:
