@@ -68,13 +68,13 @@ class _Stamp:
             self.n += 1
 
     def telemetry(self, index: int):
-        return _IDLE
+        return IDLE_TELEMETRY
 
     def set_fault(self, index, kind, loss, tau_s, period_s, duty) -> None:
         raise ValueError("no faults in the benchmark")
 
 
-class _Idle:
+class IdleTelemetry:
     rpm = 0.0
     current_A = 0.1
     voltage_V = 16.0
@@ -82,7 +82,7 @@ class _Idle:
     power_pct = 0.0
 
 
-_IDLE = _Idle()
+IDLE_TELEMETRY = IdleTelemetry()
 
 
 def _esc_process(config: BusConfig, capacity: int, ready, stop, conn, rt_priority: int = 0) -> None:

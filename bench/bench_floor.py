@@ -33,6 +33,7 @@ import time
 
 import numpy as np
 
+from bench.bench_bus import IDLE_TELEMETRY
 from bench.bench_runtime import lockstep_floor
 from bench.harness import Figure
 from obfn_protocol.datagram_reader import DatagramReader
@@ -62,21 +63,10 @@ class _Count:
             self.commands += 1
 
     def telemetry(self, index: int):
-        return _IDLE
+        return IDLE_TELEMETRY  # bench_bus's: an idle thruster's Status
 
     def set_fault(self, index, kind, loss, tau_s, period_s, duty) -> None:
         raise ValueError("no faults here")
-
-
-class _Idle:
-    rpm = 0.0
-    current_A = 0.1
-    voltage_V = 16.0
-    temperature_C = 10.0
-    power_pct = 0.0
-
-
-_IDLE = _Idle()
 
 
 def _plant(mode: str, config: BusConfig, port: int, warm: int, rounds: int, ready, conn) -> None:
