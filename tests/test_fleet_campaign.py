@@ -243,10 +243,13 @@ def _worker_env() -> dict:
 
 
 @pytest.mark.slow  # a LocalCluster's start-up
-def test_local_workers_run_one_thread_on_glibcs_own_heap_thresholds():
+def test_local_workers_run_one_thread_on_glibcs_own_heap_thresholds(monkeypatch):
     """The embedded cluster's workers: one BLAS/OpenMP thread each, and no MALLOC_TRIM_THRESHOLD_
     (Dask's default 65536 fixes glibc's thresholds, and a batch's per-tick temporaries were then
-    faulted in afresh every tick: 72.5 M page faults in the 10 000-run campaign)."""
+    faulted in afresh every tick: 72.5 M page faults in the 10 000-run campaign), even where a
+    nanny started earlier in this process has left Dask's value in its environment."""
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
     with mc._client(1, None) as client:
         (env,) = client.run(_worker_env).values()
     assert env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    assert os.environ["MALLOC_TRIM_THRESHOLD_"] == "65536"  # this process's own left as it was

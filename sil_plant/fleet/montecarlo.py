@@ -387,8 +387,11 @@ def read_rows(path: str | Path) -> list[dict]:
 # thresholds: every tick's temporaries of a 250-vehicle batch (a few hundred kB) are then returned
 # to the kernel and faulted in again. The 10 000-run campaign took 72.5 M page faults and 354 s of
 # system time (of 4 055 s of CPU) that way. The kernel's arrays are the same size every tick, so
-# glibc's own (dynamic) thresholds keep them; the threads stay at one per worker.
+# glibc's own (dynamic) thresholds keep them; the threads stay at one per worker. A nanny also
+# writes its pre-spawn variables into the environment of the process that runs it, which a worker
+# would inherit, so a cluster started earlier in this process (Dask's defaults) is undone here too.
 WORKER_PRE_SPAWN_ENV = {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
+_HEAP_VARIABLE = "MALLOC_TRIM_THRESHOLD_"
 
 
 @contextlib.contextmanager
@@ -400,19 +403,24 @@ def _client(workers: int, scheduler: str | None):
         with Client(scheduler) as client:
             yield client
         return
-    with (
-        dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_PRE_SPAWN_ENV}),
-        LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address=None,
-            env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
-        ) as cluster,
-        Client(cluster) as client,
-    ):
-        yield client
+    inherited = os.environ.pop(_HEAP_VARIABLE, None)
+    try:
+        with (
+            dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_PRE_SPAWN_ENV}),
+            LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address=None,
+                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
+            ) as cluster,
+            Client(cluster) as client,
+        ):
+            yield client
+    finally:
+        if inherited is not None:
+            os.environ[_HEAP_VARIABLE] = inherited
 
 
 def run_campaign(
