@@ -16,6 +16,10 @@ start-up, the cluster, the flight, nodes.csv and the figures included). Beside i
 in one process stepped for `NODE_TICKS` ticks after a first one (numba's cache loaded) and
 extrapolated to the 24 001 ticks of 60 s at 400 Hz: without the ESC fault detector and, over
 `DETECT_TICKS`, with it (`detect.FaultWatch`, what `fault_detected` costs).
+
+Where healthy nodes lose the funnel: the grid's first `SATURATION_NODES` nodes flown 60 s without
+faults, the allocator's saturation flag read every tick; for each node that lost the declared
+funnel, the time from its last saturated tick to its first violation.
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ import os
 import subprocess
 import sys
 import tempfile
+
+import numpy as np
 
 from bench.harness import Figure
 
@@ -83,6 +89,35 @@ def _child(code: str) -> dict:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
     ).stdout
     return json.loads(out.strip().splitlines()[-1])
+
+
+_SATURATION = """
+import json
+import numpy as np
+from sil_plant.experiments.campaign import LOOPS
+from sil_plant.fleet import deploy
+from sil_plant.fleet.kernel import FleetConfig, FleetKernel
+loop = LOOPS["realistic"]
+vehicles = deploy.plan(deploy.grid_targets(25, 40, 5.0, (0.0, 0.0, 0.0), 30.0), 0.0, 60.0, 0.0, 0)[:{n}]
+k = FleetKernel(vehicles, FleetConfig(duration_s=60.0, lag_s=loop.lag_s, delay_ticks=loop.delay_ticks))
+last_sat = np.full(k.B, -np.inf)
+lag = np.full(k.B, np.nan)
+speed = np.zeros(k.B)
+prev = k.sat_ticks.copy()
+while k.tick < k.n_ticks:
+    k.step()
+    t = (k.tick - 1) * k.dt
+    last_sat = np.where(k.sat_ticks != prev, t, last_sat)
+    prev = k.sat_ticks.copy()
+    speed = np.maximum(speed, np.abs(k.speed))
+    first = np.fmin(k.first_out, k.first_rearm)
+    new = np.isfinite(first) & np.isnan(lag)
+    lag[new] = first[new] - last_sat[new]
+lost = np.isfinite(lag)
+print(json.dumps({{"n": k.B, "lost": int(lost.sum()), "lags": sorted(lag[lost].tolist()),
+                  "speed_max": float(speed.max()), "speed_p50": float(np.median(speed))}}))
+"""
+SATURATION_NODES = 120
 
 
 _DEPLOY = """
@@ -192,6 +227,28 @@ def run() -> list[Figure]:
             target="<= 2048 MiB",
             met=rss <= 2048.0,
             meaning="ru_maxrss of the largest of its processes (each worker holds half the nodes)",
+        )
+    )
+    sat = _child(_SATURATION.format(n=SATURATION_NODES))
+    lags = np.asarray(sat["lags"])
+    figures.append(
+        Figure(
+            "healthy nodes that lost the funnel",
+            sat["lost"],
+            f"of {sat['n']}",
+            meaning=f"the first {sat['n']} nodes of the 25x40 grid flown 60 s without faults (perfect sensors, "
+            f"realistic loop, 3.5 mm funnel); the current's largest speed per node: median "
+            f"{sat['speed_p50']:.2f}, max {sat['speed_max']:.2f} m/s",
+        )
+    )
+    figures.append(
+        Figure(
+            "lost funnels: last saturated tick to the first violation, max",
+            float(lags.max() * 1e3) if lags.size else 0.0,
+            "ms",
+            meaning=f"per node that lost it, the time from the allocator's last saturated tick to its first "
+            f"violation: {int((lags == 0).sum())} at a saturated tick, {int(((lags > 0) & (lags <= 0.005)).sum())} "
+            f"within 5 ms, {int((lags > 0.005).sum())} later",
         )
     )
     nodes = _child(_NODES.format(detect=False, ticks=NODE_TICKS))
