@@ -126,8 +126,8 @@ argv = json.loads(sys.argv[1])
 t0 = time.perf_counter()
 done = subprocess.run(argv, capture_output=True, text=True, check=True)
 wall = time.perf_counter() - t0
-print(json.dumps({{"wall": wall, "rss_kib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
-                  "summary": done.stdout.strip().splitlines()[-1]}}))
+print(json.dumps({"wall": wall, "rss_kib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
+                  "summary": done.stdout.strip().splitlines()[-1]}))
 """
 
 
@@ -137,7 +137,7 @@ def _deployment() -> tuple[float, float, str]:
     with tempfile.TemporaryDirectory() as out:
         argv = [sys.executable, "-m", "sil_plant.sil_cli", "fleet", *DEPLOYMENT, "--out", out]
         done = subprocess.run(
-            [sys.executable, "-c", _DEPLOY.format(), json.dumps(argv)],
+            [sys.executable, "-c", _DEPLOY, json.dumps(argv)],
             capture_output=True,
             text=True,
             check=True,

@@ -413,7 +413,6 @@ def _client(workers: int, scheduler: str | None):
                 processes=True,
                 host="127.0.0.1",
                 dashboard_address=None,
-                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
             ) as cluster,
             Client(cluster) as client,
         ):
