@@ -364,15 +364,20 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     tol = truth.e_tolerance
     assert tol < 1e-6
 
-    # the samples: every FUNNEL from the controller's engagement to the end of the run, at 10 Hz,
-    # and off that grid at most the two marks of the accepted injections (T-1 from the CLI, T-3
-    # from this station; a mark on a scheduled tick is read once)
+    # the samples: every FUNNEL from the controller's engagement to the end of the run, on one 10 Hz
+    # grid with no gap, and off that grid at most the two marks of the accepted injections (T-1 from
+    # the CLI, T-3 from this station; a mark on a scheduled tick is read once), each within the
+    # window its command was sent in. (The two marks may fall in neighbouring tenths: the grid is
+    # found from the run's last sample, not from the neighbours of each sample.)
     armed = flight.log["t"][np.flatnonzero(flight.log["armed"])[0]]
     assert armed <= rec.t[0] <= armed + 0.1 + 1e-9 and rec.t[-1] >= DURATION_S - 0.1 - 1e-9
-    tenth = np.isclose(np.diff(rec.t), 0.1, atol=1.5 / RATE_HZ)
-    scheduled = np.concatenate((tenth, [False])) | np.concatenate(([False], tenth))  # 0.1 s from a neighbour
-    # (the first sample has one neighbour only: a mark within 0.1 s after it leaves it off the grid too)
-    assert np.allclose(np.diff(rec.t[scheduled]), 0.1, atol=1.5 / RATE_HZ) and (~scheduled[1:]).sum() <= 2
+    tenths = (rec.t - rec.t[-1]) / 0.1
+    on_grid = np.abs(tenths - np.round(tenths)) * 0.1 <= 1.5 / RATE_HZ
+    assert np.allclose(np.diff(rec.t[on_grid]), 0.1, atol=1.5 / RATE_HZ), "a scheduled FUNNEL is missing"
+    marks = rec.t[~on_grid]
+    dt = 1.0 / RATE_HZ
+    in_a_window = [any(w[0] - dt <= t <= w[1] for w in (flight.w1, flight.w3)) for t in marks]
+    assert marks.size <= 2 and all(in_a_window), (marks, flight.w1, flight.w3)
     assert r["samples"] == len(rec.t)
 
     # the error the tlog carries is the truth's: plant pose minus the reference flown
