@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.harness import Figure
+from sil_plant.experiments.campaign import NAV_SIGMA
 
 TITLE = "Prescribed performance in the realistic loop (issue 16)"
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,13 +40,12 @@ FLIGHT_S = 60.0  # the paper's spiral flown to 60 s (the campaign's duration)
 REALTIME_FLIGHTS = int(
     os.environ.get("OBFN_BENCH_RT_FLIGHTS", "3")
 )  # whole spirals in real time, one after another
-# The navigation filter's own steady σ on the spiral, m and rad: its largest σ per DOF over the
+# NAV_SIGMA, the navigation filter's own steady σ on the spiral, m and rad: its largest σ per DOF over the
 # spiral's second half (30-60 s: roll and pitch have stopped falling; x and y keep growing with the
 # USBL's slant range, 31 mm at 15 s to 50 mm at 60 s, so a constant funnel takes their largest),
 # measured on the world's seed 3 (`obfn-sil run bench/default_sensors_abrupt.toml`, autopilot log
 # column `sigma`; seeds 7 and 11 give the same to 0.3 mm). It was the median from 15 s (x 39.8 mm):
 # 3σ of that left seed 7's true x error, 135 mm at 49 s where σ was 43 mm, outside for 365 samples.
-NAV_SIGMA = (0.0496, 0.0487, 0.0029, 0.0050, 0.0054, 0.0090)
 DEFAULT_SENSORS = Path(__file__).resolve().parent / "default_sensors_abrupt.toml"  # declares ρ∞ = 3 NAV_SIGMA
 DEFAULT_SEEDS = (3, 7, 11)  # the world's own seed (3) and two more draws of noise, current and model error
 FLOOR_S = 10.0

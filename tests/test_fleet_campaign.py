@@ -146,7 +146,6 @@ def test_fleet_3x3(tmp_path):
     assert all(r["fault_detected"] == "0" for r in rows if r["fault"] == "none")
     for name in ("landing_error_map.png", "error_cdf.png", "funnel_lost.png", "summary.json"):
         assert (out / name).stat().st_size > 0
-    assert sil_main(["fleet", "--grid", "2x2", "--sensors", "default", "--out", str(out)]) == 2
 
 
 def test_batched_controllers_compare_in_one_campaign(tmp_path):

@@ -45,6 +45,7 @@ Choices the paper leaves open (its Table 3 of initial values is missing):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from enum import Enum
@@ -62,7 +63,7 @@ from autopilot.control import (
     Reference,
     make_controller,
 )
-from autopilot.control.actuator import MAX_DELAY_TICKS
+from autopilot.control.actuator import MAX_DELAY_TICKS, SATURATION_TOLERANCE
 from autopilot.control.funnel import branch_bounds, performance
 from autopilot.control.types import tracking_error
 from autopilot.estimation import (
@@ -74,13 +75,21 @@ from autopilot.estimation import (
     SensorProcessing,
     make_estimator,
 )
-from autopilot.guidance.helix import paper_spiral
-from autopilot.pipeline import ESTIMATED_STATE_LOOP, HEALTH_PERIOD_S, FixedPath, Pipeline, ReferenceSource
+from autopilot.guidance.helix import Helix, paper_spiral
+from autopilot.pipeline import (
+    ESTIMATED_STATE_LOOP,
+    HEALTH_PERIOD_S,
+    FixedPath,
+    Pipeline,
+    ReferenceSource,
+    TickResult,
+)
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import DEFAULT_VEHICLE, GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3, VehicleParams
 from ground_tools.run_record import RunRecord, RunRecorder
 from ground_tools.yardstick import DeclaredFunnel, Verdict, judge
 from sil_plant.world.measurement_records import RecordConverter
+from sil_plant.world.model_error import PAPER_MODEL_ERROR
 from sil_plant.world.plant import Plant, PlantConfig
 from sil_plant.world.sensors import ATMOSPHERE_PA, SensorMode, SensorSuiteConfig
 from sil_plant.world.thrusters import FaultKind, ThrusterFault
@@ -349,6 +358,10 @@ def observer_funnel(spec: FunnelSpec, e0: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 NAV_ENGAGE_S = 15.0  # default sensors: the declared funnel engages here (bench/default_sensors_abrupt.toml)
+# the navigation filter's steady σ of η on the paper's spiral with the default suite (m, rad),
+# measured once (bench/bench_funnel.py), and the funnel the fleet declares from it: ρ∞ = 3σ
+NAV_SIGMA = (0.0496, 0.0487, 0.0029, 0.0050, 0.0054, 0.0090)
+NAV_RHO_INF = tuple(round(3.0 * s, 6) for s in NAV_SIGMA)
 
 
 def declared_funnel(spec: RunSpec) -> DeclaredFunnel:
@@ -401,6 +414,25 @@ class NavTrace:
 
 
 @dataclass(frozen=True)
+class FlightSetup:
+    """What one node of a fleet flies beyond its `RunSpec` (the defaults are the paper's case):
+    its reference, its fault (None: the case's, `case_fault`; FaultKind.NONE: healthy) on its
+    thruster (0-based), and the plant's seeds and model error (`PlantConfig`; `RunSpec.seed` is
+    the plant's `seed`)."""
+
+    helix: Helix | None = None  # None: paper_spiral()
+    fault: ThrusterFault | None = None
+    thruster: int = FAULTED_THRUSTER
+    model_seed: int | None = None
+    current_seed: int | None = None
+    model_error: float = PAPER_MODEL_ERROR
+
+
+# observe(t, plant, tick): after the tick's commands reached the plant's thrusters, before it advances
+TickObserver = Callable[[float, Plant, TickResult], None]
+
+
+@dataclass(frozen=True)
 class Flight:
     """One run: its record, its verdict on the declared funnel and PPATC's re-arm times (s)."""
 
@@ -410,6 +442,7 @@ class Flight:
     rearm_times: tuple[float, ...]
     stopped_early: bool = False
     nav: NavTrace | None = None  # default sensors only
+    saturated_ticks: int = 0  # ticks where the allocator could not meet the demand
 
     def as_json(self) -> dict:
         """The yardstick's interface fields and what was flown."""
@@ -426,25 +459,31 @@ class Flight:
         return doc
 
 
-def fly(spec: RunSpec) -> Flight:
-    """One closed-loop run of the paper's spiral, judged on its declared funnel. Perfect sensors:
-    the exact state (delayed by the spec's ticks). Default sensors: the plant's suite, its records
-    made measurements (`RecordConverter`) for the vehicle's pipeline and navigation filter, whose
-    σ is sampled and whose funnel is declared at the app's health rate (HEALTH_PERIOD_S)."""
-    helix = paper_spiral()
+def fly(spec: RunSpec, setup: FlightSetup | None = None, observe: TickObserver | None = None) -> Flight:
+    """One closed-loop run of the paper's spiral (or `setup`'s reference, fault and seeds), judged
+    on its declared funnel. Perfect sensors: the exact state (delayed by the spec's ticks). Default
+    sensors: the plant's suite, its records made measurements (`RecordConverter`) for the vehicle's
+    pipeline and navigation filter, whose σ is sampled and whose funnel is declared at the app's
+    health rate (HEALTH_PERIOD_S). `observe` sees every tick (the fleet's fault detector)."""
+    setup = setup if setup is not None else FlightSetup()
+    helix = setup.helix if setup.helix is not None else paper_spiral()
     ref0 = helix.reference(0.0)
     eta0, nu0 = initial_state(ref0)
     vehicle = vehicle_for(spec)
-    fault = case_fault(spec.case)
+    fault = setup.fault if setup.fault is not None else case_fault(spec.case)
+    faults = () if fault.kind is FaultKind.NONE else ((setup.thruster, fault),)
     sensors = sensor_config(spec)
     plant = Plant(
         PlantConfig(
             seed=spec.seed,
+            model_seed=setup.model_seed,
+            current_seed=setup.current_seed,
             eta0=eta0,
             nu0=nu0,
+            model_error=setup.model_error,
             sensors=sensors,
             thruster_time_constant_s=float(spec.lag_s),
-            faults=((FAULTED_THRUSTER, fault),),
+            faults=faults,
             vehicle=vehicle,
         )
     )
@@ -472,6 +511,7 @@ def fly(spec: RunSpec) -> Flight:
     rearms: list[float] = []
     events_seen = 0
     stopped = False
+    saturated = 0
     for i in range(n):
         t = i * dt
         truth = plant.truth()
@@ -502,6 +542,12 @@ def fly(spec: RunSpec) -> Flight:
             rearms.extend([t] * (out.funnel_events - events_seen))
             events_seen = out.funnel_events
         plant.set_commands(out.u)
+        if observe is not None:
+            observe(t, plant, out)
+        demand = out.tau  # the allocator missed it: the kernel's test, autopilot/control/actuator.py
+        saturated += bool(
+            np.any(np.abs(demand - out.achieved_tau) > SATURATION_TOLERANCE * (1.0 + np.abs(demand)))
+        )
         ref = out.reference
         rho = performance(max(t - declared.engaged_at_s, 0.0), rho0, rho_inf, k)[0]
         lo, hi = lower_f * rho, upper_f * rho
@@ -513,13 +559,13 @@ def fly(spec: RunSpec) -> Flight:
                 break
         if i + 1 < n:
             plant.advance_to((i + 1) * dt)
-    record = rec.finish(fault_onsets=((fault.onset_s, FAULTED_THRUSTER),))
+    record = rec.finish(fault_onsets=tuple((f.onset_s, i) for i, f in faults))
     verdict = judge(record.t, record.error, declared, np.asarray(rearms))
     nav = None
     if default:
         m = record.t.size
         nav = NavTrace(record.t, nav_err[:m], nav_sig[:m], nav_cov[:m], nav_rate[:m])
-    return Flight(spec, record, verdict, tuple(rearms), stopped, nav)
+    return Flight(spec, record, verdict, tuple(rearms), stopped, nav, saturated)
 
 
 def run(spec: RunSpec) -> RunRecord:

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import itertools
 import json
 import math
@@ -46,6 +45,7 @@ import numpy as np
 from autopilot.guidance.helix import Helix
 from sil_plant.experiments.campaign import LOOPS
 from sil_plant.fleet.kernel import FleetConfig, FleetKernel, FleetResult, VehicleSpec
+from sil_plant.fleet.scalar import fly_vehicles
 from sil_plant.world.thrusters import FaultKind
 
 RADIUS_M = 2.0
@@ -168,29 +168,27 @@ def _figures(
     return names
 
 
-def fly_deployment(vehicles: list[VehicleSpec], duration_s: float, detect: bool = True):
+def deployment_config(duration_s: float, detect: bool = True, sensors: str = "perfect") -> FleetConfig:
+    """The realistic loop every node flies: 50 ms thruster lag and one tick of state delay with
+    perfect sensors; with the default sensors the estimate's own age instead of that tick."""
     loop = LOOPS["realistic"]
-    cfg = FleetConfig(duration_s=duration_s, lag_s=loop.lag_s, delay_ticks=loop.delay_ticks, detect=detect)
-    return FleetKernel(vehicles, cfg).run()
+    delay = loop.delay_ticks if sensors == "perfect" else 0
+    return FleetConfig(
+        duration_s=duration_s, lag_s=loop.lag_s, delay_ticks=delay, detect=detect, sensors=sensors
+    )
+
+
+def fly_deployment(
+    vehicles: list[VehicleSpec], duration_s: float, detect: bool = True, sensors: str = "perfect"
+):
+    """The nodes through the batched kernel, or one at a time where it does not fly their loop."""
+    cfg = deployment_config(duration_s, detect, sensors)
+    return FleetKernel(vehicles, cfg).run() if cfg.batched else fly_vehicles(vehicles, cfg)
 
 
 MIN_NODES_PER_WORKER = 100  # smaller batches fly in process: a worker's start-up would cost more
-_HISTORIES = ("eta", "eta_d", "u")
-
-
-def merge_results(parts: list[FleetResult]) -> FleetResult:
-    """The batches' results as one, in order (every per-vehicle array joined on its vehicle axis;
-    histories are not kept across batches)."""
-    kw = {}
-    for f in dataclasses.fields(FleetResult):
-        vals = [getattr(p, f.name) for p in parts]
-        if f.name in ("t_end", "ticks"):
-            kw[f.name] = vals[0]
-        elif f.name in _HISTORIES or vals[0] is None:
-            kw[f.name] = None
-        else:
-            kw[f.name] = np.concatenate(vals, axis=0)
-    return FleetResult(**kw)
+# one vehicle at a time (the default sensors) costs a single vehicle's loop: a node is worth a task
+MIN_NODES_PER_WORKER_SCALAR = 1
 
 
 def fly_batches(
@@ -199,24 +197,28 @@ def fly_batches(
     detect: bool,
     workers: int,
     scheduler: str | None = None,
-    min_per_worker: int = MIN_NODES_PER_WORKER,
+    min_per_worker: int | None = None,
+    sensors: str = "perfect",
 ) -> FleetResult:
     """The deployment split into consecutive batches, one Dask task each (an embedded LocalCluster
     of `workers` processes, or the cluster at `scheduler`), merged in order. Vehicles do not
     interact and each flies bit for bit as it would alone (tests/test_fleet_kernel.py), so the
     result is the one-batch result whatever the split. One batch without a scheduler: in process."""
+    if min_per_worker is None:
+        batched = deployment_config(duration_s, detect, sensors).batched
+        min_per_worker = MIN_NODES_PER_WORKER if batched else MIN_NODES_PER_WORKER_SCALAR
     n = max(1, min(workers, len(vehicles) // max(min_per_worker, 1)))
     if n == 1 and scheduler is None:
-        return fly_deployment(vehicles, duration_s, detect)
+        return fly_deployment(vehicles, duration_s, detect, sensors)
     from sil_plant.fleet.montecarlo import _client
 
     bounds = [len(vehicles) * k // n for k in range(n + 1)]
     with _client(n, scheduler) as client:
         futures = [
-            client.submit(fly_deployment, vehicles[a:b], duration_s, detect, pure=False)
+            client.submit(fly_deployment, vehicles[a:b], duration_s, detect, sensors, pure=False)
             for a, b in itertools.pairwise(bounds)
         ]
-        return merge_results(client.gather(futures))
+        return FleetResult.concat(client.gather(futures))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -249,13 +251,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.sensors != "perfect":
-        print(
-            "obfn-sil fleet: --sensors default needs the batched navigation filter, which is not built "
-            "yet; use --sensors perfect",
-            file=sys.stderr,
-        )
-        return 2
     try:
         drop = tuple(float(v) for v in args.drop.split(","))
         if len(drop) != 3:
@@ -276,7 +271,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     vehicles = plan(targets, drop[2], args.duration, args.fault_rate, args.seed)
     t0 = time.perf_counter()
-    res = fly_batches(vehicles, args.duration, args.detect, args.workers, args.scheduler)
+    res = fly_batches(
+        vehicles, args.duration, args.detect, args.workers, args.scheduler, sensors=args.sensors
+    )
     wall = time.perf_counter() - t0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -334,7 +331,10 @@ def main(args: argparse.Namespace) -> int:
         "nodes": len(vehicles),
         "duration_s": args.duration,
         "loop": "realistic",
-        "sensors": "perfect",
+        "sensors": args.sensors,
+        "engine": "kernel"
+        if deployment_config(args.duration, args.detect, args.sensors).batched
+        else "scalar",
         "wall_s": wall,
         "faulty_nodes": int(faulty_nodes.sum()),
         "held": int((~lost).sum()),

@@ -42,7 +42,7 @@ request, is the vehicle's own monitor (sil_plant/fleet/detect.py).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -59,6 +59,7 @@ from autopilot.vehicle.params import VehicleParams
 from autopilot.vehicle.terms import COS_THETA_MIN, _earth_velocity, _euler_rate_entries, _rotation_entries
 from sil_plant.experiments.campaign import (
     INITIAL_OFFSET,
+    NAV_RHO_INF,
     PaperCase,
     RunSpec,
     funnel_for,
@@ -70,6 +71,7 @@ from sil_plant.fleet import compiled
 from sil_plant.fleet.detect import FaultWatch
 from sil_plant.world.current import _BLOCK, CurrentConfig
 from sil_plant.world.model_error import PAPER_MODEL_ERROR, perturbed_params
+from sil_plant.world.plant import seed_streams
 from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
 _STEP_EPS = 1e-9  # as sil_plant/world/plant.py
@@ -136,24 +138,28 @@ class FleetConfig:
     detect: bool = False  # run the vehicle's ESC health monitor over the batch (detect.FaultWatch)
 
     def run_spec(self) -> RunSpec:
-        spec = RunSpec.for_label(
+        """The loop as one `RunSpec` (seed aside). Default sensors: the declared ρ∞ is
+        `NAV_RHO_INF` (3σ of the navigation filter on the spiral) unless `rho_inf` says otherwise."""
+        rho_inf = self.rho_inf
+        if rho_inf is None and self.sensors == "default":
+            rho_inf = NAV_RHO_INF
+        return RunSpec.for_label(
             self.label,
             self.case,
             loop_rate_hz=self.loop_rate_hz,
             duration_s=self.duration_s,
             lag_s=float(self.lag_s),
             delay_ticks=int(self.delay_ticks),
-            rho_inf=self.rho_inf,
+            rho_inf=rho_inf,
             thrust_scale=self.thrust_scale,
+            sensors=self.sensors,
         )
-        if spec.controller is ControllerKind.PPATC_PAPER:
-            raise ValueError(f"the batched kernel flies PPATC (and ablations), ATC and PID, not {self.label}")
-        if self.sensors != "perfect":
-            raise ValueError(
-                f"sensors={self.sensors!r}: the batched kernel has perfect sensors only "
-                "(the noisy sensors and the navigation filter are not batched yet)"
-            )
-        return spec
+
+    @property
+    def batched(self) -> bool:
+        """Whether the kernel flies this loop: perfect sensors and a controller it batches (the
+        others fly one vehicle at a time through `campaign.fly`, sil_plant/fleet/scalar.py)."""
+        return self.sensors == "perfect" and self.label != ControllerKind.PPATC_PAPER.value
 
 
 @dataclass
@@ -169,7 +175,7 @@ class FleetResult:
     final_error: np.ndarray  # (B, 6) true error at the last tick
     energy_J: np.ndarray  # (B,) electrical energy of the eight thrusters (ESC model, commanded thrust)
     saturated_ticks: np.ndarray  # (B,) ticks where the allocator could not meet the demand
-    mu_hat: np.ndarray  # (B,) μ̂ at the end
+    mu_hat: np.ndarray  # (B,) the μ̂ the last tick flew (the pipeline's TickResult.mu_hat; 0 for the PID)
     t_converged: np.ndarray  # (B,)
     fault_detected: np.ndarray | None = None  # (B,) bool: its faulted thruster flagged after onset
     detection_delay_s: np.ndarray | None = None  # (B,) onset to flag, NaN if not detected
@@ -186,13 +192,24 @@ class FleetResult:
     def held(self) -> np.ndarray:
         return self.violations == 0
 
+    @classmethod
+    def concat(cls, parts: list[FleetResult]) -> FleetResult:
+        """Batches' results as one, in order (every per-vehicle array joined on its vehicle axis;
+        histories are not kept across batches)."""
+        kw = {}
+        for f in fields(cls):
+            vals = [getattr(p, f.name) for p in parts]
+            if f.name in ("t_end", "ticks"):
+                kw[f.name] = vals[0]
+            elif f.name in ("eta", "eta_d", "u") or vals[0] is None:
+                kw[f.name] = None
+            else:
+                kw[f.name] = np.concatenate(vals, axis=0)
+        return cls(**kw)
+
 
 def _seeds(v: VehicleSpec) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
-    ss_model, ss_current, _ = np.random.SeedSequence(v.seed).spawn(3)
-    if v.model_seed is not None:
-        ss_model = np.random.SeedSequence(v.model_seed).spawn(3)[0]
-    if v.current_seed is not None:
-        ss_current = np.random.SeedSequence(v.current_seed).spawn(3)[1]
+    ss_model, ss_current, _ = seed_streams(v.seed, v.model_seed, v.current_seed)
     return ss_model, ss_current
 
 
@@ -273,6 +290,11 @@ class FleetKernel:
         if not vehicles:
             raise ValueError("a fleet needs at least one vehicle")
         self.config = cfg = config if config is not None else FleetConfig()
+        if not cfg.batched:
+            raise ValueError(
+                f"the batched kernel flies PPATC (and ablations), ATC and PID with perfect sensors, not "
+                f"{cfg.label} with sensors={cfg.sensors!r}: sil_plant.fleet.scalar flies those"
+            )
         self.spec = spec = cfg.run_spec()
         self.vehicles = list(vehicles)
         B = self.B = len(vehicles)
@@ -406,6 +428,7 @@ class FleetKernel:
         self.rbf_gain = rbf._gain[None, :, None]
         self.W = np.zeros((ad.rbf.n_nodes, 6, B))
         self.mu_hat = np.full(B, ad.mu0)
+        self.mu_flown = np.full(B, math.nan)  # the μ̂ the last tick flew (the pipeline's TickResult.mu_hat)
         self.mu0 = ad.mu0
         self.tau_del = np.zeros((6, B))
         self.demand = np.zeros((6, B))
@@ -629,7 +652,7 @@ class FleetKernel:
         s_e = lam * e + e_dot
         s_norm = np.sqrt(_rowsum(s_e * s_e))
         h = self._basis(e, e_dot)
-        mu = self.mu_hat
+        mu = self.mu_flown = self.mu_hat
         robust = (mu * mu / (mu * s_norm + self.sigma)) * s_e  # rbf.robust_term
         a = eta_d_ddot - lam * e_dot - self._d_hat(h) - robust - self.k2 * s_e  # eq. (35)
         tau = self._force(eta, eta_dot, a)
@@ -649,6 +672,7 @@ class FleetKernel:
         a = self.pid_ff * eta_d_ddot + self.pid_kp_vel * vel_err + integ
         tau = self._force(eta, eta_dot, a, with_A=False)
         self.integrator = integ
+        self.mu_flown = np.zeros(self.B)  # the PID has no adaptive bound: the pipeline reports 0
         return tau
 
     def _control(self, t: float, eta, eta_dot, eta_d, eta_d_dot, eta_d_ddot) -> np.ndarray:
@@ -696,6 +720,7 @@ class FleetKernel:
         s_norm = np.sqrt(_rowsum(s * s))
         h = self._basis(e, e_dot)
         mu = self.mu_hat if self.use_robust else np.zeros(self.B)
+        self.mu_flown = mu
         cap = self.kappa / (dt * r)  # rule (v)
         k2 = np.minimum(self.k2, cap) if self.limit_k2 else np.broadcast_to(self.k2, cap.shape)
         slope = (cap - k2).min(axis=0)  # rule (ii)
@@ -876,7 +901,7 @@ class FleetKernel:
             final_error=self.last_e.T.copy(),
             energy_J=self.energy.copy(),
             saturated_ticks=self.sat_ticks.copy(),
-            mu_hat=self.mu_hat.copy(),
+            mu_hat=self.mu_flown.copy(),
             t_converged=conv.copy(),
             **self._detection(),
             eta=None if self._rec is None else self._rec[0],

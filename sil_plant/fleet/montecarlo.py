@@ -8,14 +8,16 @@ vehicle the same result bit for bit whatever batch it flies in, so the results d
 how runs are chunked nor on how many workers run them.
 
 Tasks are chunks of `chunk_size` consecutive runs (one kernel batch per controller in the chunk;
-PPATC and its ablations, ATC and the stock PID are batched; PID-matched and PPATC-paper fly
-`campaign.fly` one run at a time). The engine is Dask distributed: an embedded `LocalCluster` (processes, one thread each,
-`--workers` of them) or the scheduler at `--scheduler ADDRESS`; a worker lost mid-run has its
-chunk redone by the scheduler. The client writes each finished chunk to DIR/chunks/NNNN.parquet
-(so workers need no shared file system) and skips chunks already there on a re-run (resume); at
-the end DIR/runs.parquet (one row per run, every yardstick metric) and DIR/summary.json (the
-probability of holding the declared funnel per controller, per thruster and per fault onset, with
-Wilson 95 % intervals). `--workers 0` runs the chunks in this process, without Dask.
+PPATC and its ablations, ATC and the stock PID are batched; PID-matched, PPATC-paper and every run
+with `sensors = "default"` fly `campaign.fly` one run at a time, sil_plant/fleet/scalar.py, with the
+same seeds, fault and metrics: the `engine` column says which). The engine is Dask distributed: an
+embedded `LocalCluster` (processes, one thread each, `--workers` of them) or the scheduler at
+`--scheduler ADDRESS`; a worker lost mid-run has its chunk redone by the scheduler. The client
+writes each finished chunk to DIR/chunks/NNNN.parquet (so workers need no shared file system) and
+skips chunks already there on a re-run (resume); at the end DIR/runs.parquet (one row per run, every
+yardstick metric) and DIR/summary.json (the probability of holding the declared funnel per
+controller, per thruster and per fault onset, with Wilson 95 % intervals). `--workers 0` runs the
+chunks in this process, without Dask.
 
 Spec (TOML):
 
@@ -25,6 +27,8 @@ Spec (TOML):
     gains = "abrupt"         # or "low-gain" (λ and K2 halved)
     chunk_size = 64
     seed = 2026              # the campaign's base seed
+    sensors = "perfect"      # or "default": IMU, compass, depth, DVL, USBL through the navigation
+                             # filter, judged on ρ∞ = 3σ of the filter (NAV_RHO_INF); ~1 ms a tick
     [grid]                   # any subset; a missing key keeps its default (first value shown)
     controller = ["PPATC", "PPATC-no-robust", "ATC"]
     fault = ["abrupt", "incipient", "off", "intermittent", "none"]
@@ -53,7 +57,6 @@ import json
 import math
 import os
 import sys
-import threading
 import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -61,8 +64,9 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.pipeline import DOF_AXES  # x, y, z, roll, pitch, yaw: η's components
-from sil_plant.experiments.campaign import LOOPS, PaperCase
+from sil_plant.experiments.campaign import LOOPS, SENSOR_MODES, PaperCase
 from sil_plant.fleet.kernel import FAULT_KINDS, FleetConfig, FleetKernel, VehicleSpec
+from sil_plant.fleet.scalar import fly_vehicles
 
 KERNEL_LABELS = ("PPATC", "PPATC-no-robust", "PPATC-no-rbf", "ATC", "PID")
 GRID_KEYS = ("controller", "fault", "thruster", "onset_s", "severity", "current_seed", "model_seed")
@@ -89,15 +93,19 @@ class Campaign:
     gains: str = "abrupt"
     chunk_size: int = 64
     seed: int = 0
+    sensors: str = "perfect"  # or "default": the sensor suite through the navigation filter
 
     def fleet_config(self, label: str) -> FleetConfig:
+        """The loop a run of `label` flies. Default sensors: no state delay on top of the sensors'
+        own (`RunSpec`), the funnel declared from the filter's σ (`FleetConfig.run_spec`)."""
         loop = LOOPS[self.loop]
         return FleetConfig(
             duration_s=self.duration_s,
             lag_s=loop.lag_s,
-            delay_ticks=loop.delay_ticks,
+            delay_ticks=0 if self.sensors == "default" else loop.delay_ticks,
             label=label,
             case=PaperCase(self.gains),
+            sensors=self.sensors,
         )
 
 
@@ -114,12 +122,14 @@ def load_spec(path: str | Path) -> tuple[Campaign, list[Run]]:
 
 def parse_spec(doc: dict) -> tuple[Campaign, list[Run]]:
     c = dict(doc.get("campaign", {}))
-    unknown = set(c) - {"duration_s", "loop", "gains", "chunk_size", "seed"}
+    unknown = set(c) - {"duration_s", "loop", "gains", "chunk_size", "seed", "sensors"}
     if unknown:
         raise ValueError(f"unknown [campaign] keys {sorted(unknown)}")
     camp = Campaign(**c)
     if camp.loop not in LOOPS:
         raise ValueError(f"loop must be one of {sorted(LOOPS)}, got {camp.loop!r}")
+    if camp.sensors not in SENSOR_MODES:
+        raise ValueError(f"sensors must be one of {SENSOR_MODES}, got {camp.sensors!r}")
     PaperCase(camp.gains)
     if camp.chunk_size < 1:
         raise ValueError("chunk_size must be at least 1")
@@ -238,73 +248,21 @@ def _row(
     return row
 
 
-_PATCH = threading.Lock()
-
-
-def _fly_scalar(r: Run, camp: Campaign) -> dict:
-    """A controller the kernel does not batch: `campaign.fly` with this run's fault on its thruster
-    (campaign's fault hooks swapped under a lock) and the Plant's single seed = current_seed (the
-    scalar plant draws its model error from that seed's own stream: model_seed is not applied)."""
-    from sil_plant.experiments import campaign
-    from sil_plant.world.thrusters import ThrusterFault
-
-    loop = LOOPS[camp.loop]
-    spec = campaign.RunSpec.for_label(
-        r.controller,
-        PaperCase(camp.gains),
-        duration_s=camp.duration_s,
-        lag_s=loop.lag_s,
-        delay_ticks=loop.delay_ticks,
-        seed=r.current_seed,
-    )
-    fault = ThrusterFault(FAULT_KINDS[r.fault], onset_s=r.onset_s, loss=r.severity)
-    with _PATCH:
-        saved = campaign.case_fault, campaign.FAULTED_THRUSTER
-        campaign.case_fault, campaign.FAULTED_THRUSTER = (lambda case: fault), r.thruster - 1
-        try:
-            flight = campaign.fly(spec)
-        finally:
-            campaign.case_fault, campaign.FAULTED_THRUSTER = saved
-    v, rec = flight.verdict, flight.record
-    thr = campaign.vehicle_for(spec).thruster
-    f = thr.thrust_N(rec.commands)
-    share = np.minimum(np.abs(f) / np.where(f >= 0.0, thr.max_forward_N, thr.max_reverse_N), 1.0)
-    V = thr.supply_voltage_V
-    energy = float(
-        (
-            (8 * V * thr.idle_current_A + V * thr.max_current_A * (share**1.5).sum(axis=1))
-            / spec.loop_rate_hz
-        ).sum()
-    )
-    return _row(
-        r,
-        "scalar",
-        v.violations,
-        v.outside,
-        v.rearms,
-        v.first_violation_s if v.first_violation_s is not None else math.nan,
-        v.max_true_error_after_convergence,
-        rec.error[-1],
-        energy,
-        rec.mu_hat[-1] if rec.mu_hat is not None else math.nan,  # None: the controller has no μ̂
-        0,
-    )
-
-
 def run_chunk(runs: list[Run], camp: Campaign) -> list[dict]:
-    """One task: the chunk's runs, one kernel batch per batched controller; rows in index order."""
+    """One task: the chunk's runs, one kernel batch per batched controller (the others, and every
+    run with the default sensors, one vehicle at a time: sil_plant/fleet/scalar.py); rows in
+    index order."""
     rows: dict[int, dict] = {}
     for label in sorted({r.controller for r in runs}):
         group = [r for r in runs if r.controller == label]
-        if label not in KERNEL_LABELS:
-            for r in group:
-                rows[r.index] = _fly_scalar(r, camp)
-            continue
-        res = FleetKernel([_vehicle(r) for r in group], camp.fleet_config(label)).run()
+        cfg = camp.fleet_config(label)
+        batched = cfg.batched and label in KERNEL_LABELS
+        vehicles = [_vehicle(r) for r in group]
+        res = FleetKernel(vehicles, cfg).run() if batched else fly_vehicles(vehicles, cfg)
         for b, r in enumerate(group):
             rows[r.index] = _row(
                 r,
-                "kernel",
+                "kernel" if batched else "scalar",
                 res.violations[b],
                 res.outside[b],
                 res.rearms[b],

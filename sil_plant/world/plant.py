@@ -50,9 +50,25 @@ def _six(name: str, values: tuple[float, ...]) -> tuple[float, ...]:
     return tuple(float(v) for v in a)
 
 
+def seed_streams(
+    seed: int, model_seed: int | None = None, current_seed: int | None = None
+) -> tuple[np.random.SeedSequence, np.random.SeedSequence, np.random.SeedSequence]:
+    """The plant's three streams, model error, current and sensors: SeedSequence(seed).spawn(3);
+    `model_seed` / `current_seed`, when given, replace the model-error or the current stream by
+    that seed's own (SeedSequence(that seed).spawn(3)[0] or [1]), so that a campaign can cross them."""
+    ss_model, ss_current, ss_sensors = np.random.SeedSequence(seed).spawn(3)
+    if model_seed is not None:
+        ss_model = np.random.SeedSequence(model_seed).spawn(3)[0]
+    if current_seed is not None:
+        ss_current = np.random.SeedSequence(current_seed).spawn(3)[1]
+    return ss_model, ss_current, ss_sensors
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     seed: int = 0
+    model_seed: int | None = None  # None: from `seed` (seed_streams)
+    current_seed: int | None = None
     internal_rate_hz: float = 1000.0
     eta0: tuple[float, ...] = (0.0,) * 6
     nu0: tuple[float, ...] = (0.0,) * 6
@@ -64,8 +80,10 @@ class PlantConfig:
     vehicle: VehicleParams = DEFAULT_VEHICLE  # the nominal parameters
 
     def __post_init__(self) -> None:
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        for name in ("seed", "model_seed", "current_seed"):
+            v = getattr(self, name)
+            if (v is not None or name == "seed") and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+                raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
         if not (
             isinstance(self.internal_rate_hz, float | int)
             and math.isfinite(self.internal_rate_hz)
@@ -102,7 +120,7 @@ class Plant:
 
     def __init__(self, config: PlantConfig | None = None) -> None:
         self.config = c = config if config is not None else PlantConfig()
-        ss_model, ss_current, ss_sensors = np.random.SeedSequence(c.seed).spawn(3)
+        ss_model, ss_current, ss_sensors = seed_streams(c.seed, c.model_seed, c.current_seed)
         self.nominal_params = c.vehicle
         self.truth_params = perturbed_params(c.vehicle, c.model_error, np.random.default_rng(ss_model))
         self.model = VehicleModel(self.truth_params)
