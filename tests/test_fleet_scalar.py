@@ -12,7 +12,7 @@ import pytest
 
 from sil_plant.experiments.campaign import NAV_RHO_INF
 from sil_plant.fleet import montecarlo as mc
-from sil_plant.fleet.deploy import deployment_config, plan, spiral_to
+from sil_plant.fleet.deploy import spiral_to
 from sil_plant.fleet.kernel import FleetConfig, FleetKernel, VehicleSpec
 from sil_plant.fleet.scalar import fly_vehicles
 from sil_plant.sil_cli import main as sil_main
@@ -73,9 +73,8 @@ def test_the_kernel_refuses_what_it_does_not_fly() -> None:
 @pytest.mark.slow
 def test_fleet_with_the_default_sensors_flies_the_navigation_filter(tmp_path) -> None:
     """`obfn-sil fleet --sensors default`: each node on its filter's estimate, judged on its truth
-    against ρ∞ = 3σ of the filter declared before the run (engaged at 15 s). Both healthy nodes hold
-    it, and they land farther from their targets than the same nodes with perfect sensors (the
-    estimate's error is the navigation's, tens of mm, not the controller's few)."""
+    against ρ∞ = 3σ of the filter declared before the run (engaged at 15 s): both healthy nodes
+    hold it, and the estimate they flew on is off the truth by the navigation's error."""
     out = tmp_path / "fleet"
     argv = ["fleet", "--grid", "1x2", "--spacing", "6", "--duration", "20", "--drop", "0,0,20"]
     argv += [
@@ -100,10 +99,10 @@ def test_fleet_with_the_default_sensors_flies_the_navigation_filter(tmp_path) ->
     assert [int(r["violations"]) for r in rows] == [0, 0]
     landed = np.array([float(r["landed_error_m"]) for r in rows])
     assert np.all(landed < np.linalg.norm(NAV_RHO_INF[:3]))  # inside the declared funnel's ρ∞ at landing
-
-    targets = np.array([[float(r[k]) for k in ("target_x", "target_y", "target_z")] for r in rows])
-    perfect = FleetKernel(plan(targets, 20.0, 20.0, 0.0, 4), deployment_config(20.0, False)).run()
-    assert np.all(landed > np.linalg.norm(perfect.final_error[:, :3], axis=1))
+    # the estimate the nodes flew on is the filter's, not the truth: off by the USBL's noise (5 cm σ
+    # at the surface), the filter's σ of 30-50 mm on this spiral (NAV_SIGMA)
+    nav = np.array([float(r["nav_error_m"]) for r in rows])
+    assert np.all((nav > 1e-3) & (nav < np.linalg.norm(NAV_RHO_INF[:3])))
 
 
 def _rows(path) -> list[dict]:
@@ -123,5 +122,6 @@ def test_a_default_sensor_campaign_flies_one_run_at_a_time_whatever_the_chunks(t
     one, two = _rows(tmp_path / "one" / "runs.parquet"), _rows(tmp_path / "two" / "runs.parquet")
     assert {r["engine"] for r in one} == {"scalar"} and [r["thruster"] for r in one] == [2, 5]
     assert one == two and one[0] != one[1]
+    assert all(0.0 < r["nav_error_m"] < 1.0 for r in one)  # the filter flew them
     with pytest.raises(ValueError, match="sensors must be one of"):
         mc.parse_spec({**spec, "campaign": {**spec["campaign"], "sensors": "noisy"}})

@@ -299,6 +299,7 @@ def main(args: argparse.Namespace) -> int:
                 "false_alarm",
                 "energy_J",
                 "held",
+                "nav_error_m",
             ]
         )
         detected, delays, alarms = res.fault_detected, res.detection_delay_s, res.false_alarm
@@ -323,6 +324,7 @@ def main(args: argparse.Namespace) -> int:
                     *det,
                     f"{res.energy_J[n]:.1f}",
                     int(not lost[n]),
+                    "" if res.nav_error_m is None else f"{res.nav_error_m[n]:.6g}",
                 ]
             )
     figures = _figures(out, targets, landed, lost, violations)

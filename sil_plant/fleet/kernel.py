@@ -180,6 +180,7 @@ class FleetResult:
     fault_detected: np.ndarray | None = None  # (B,) bool: its faulted thruster flagged after onset
     detection_delay_s: np.ndarray | None = None  # (B,) onset to flag, NaN if not detected
     false_alarm: np.ndarray | None = None  # (B,) another thruster flagged (or before onset)
+    nav_error_m: np.ndarray | None = None  # (B,) default sensors: |p̂ − p| at the last tick (scalar.py)
     eta: np.ndarray | None = None  # (ticks, B, 6)
     eta_d: np.ndarray | None = None
     u: np.ndarray | None = None  # (ticks, B, 8)

@@ -228,7 +228,7 @@ def _vehicle(r: Run) -> VehicleSpec:
 
 
 def _row(
-    r: Run, engine: str, violations, outside, rearms, first, max_err, final_err, energy, mu, sat
+    r: Run, engine: str, violations, outside, rearms, first, max_err, final_err, energy, mu, sat, nav
 ) -> dict:
     row = asdict(r)
     row.update(
@@ -245,6 +245,7 @@ def _row(
     row["energy_J"] = float(energy)
     row["mu_hat_end"] = float(mu)
     row["saturated_ticks"] = int(sat)
+    row["nav_error_m"] = float(nav)  # default sensors: the filter's position error at the end
     return row
 
 
@@ -272,6 +273,7 @@ def run_chunk(runs: list[Run], camp: Campaign) -> list[dict]:
                 res.energy_J[b],
                 res.mu_hat[b],
                 res.saturated_ticks[b],
+                math.nan if res.nav_error_m is None else res.nav_error_m[b],
             )
     return [rows[r.index] for r in sorted(runs, key=lambda r: r.index)]
 

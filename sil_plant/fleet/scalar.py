@@ -76,6 +76,9 @@ def fly_vehicle(v: VehicleSpec, cfg: FleetConfig) -> FleetResult:
         detected, delay, false_alarm = watch.result()
         detection = {"fault_detected": detected, "detection_delay_s": delay, "false_alarm": false_alarm}
     first = verdict.first_violation_s
+    nav = None
+    if flight.nav is not None:  # the navigation filter's own position error at the end
+        nav = np.array([float(np.linalg.norm(flight.nav.error[-1, :3]))])
     max_err = np.asarray(verdict.max_true_error_after_convergence, dtype=float)
     return FleetResult(
         t_end=float(rec.t[-1]),
@@ -89,6 +92,7 @@ def fly_vehicle(v: VehicleSpec, cfg: FleetConfig) -> FleetResult:
         saturated_ticks=np.array([flight.saturated_ticks]),
         mu_hat=np.array([math.nan if rec.mu_hat is None else float(rec.mu_hat[-1])]),
         t_converged=np.array([verdict.declared.t_converged]),
+        nav_error_m=nav,
         **detection,
     )
 
