@@ -17,6 +17,10 @@ in one process stepped for `NODE_TICKS` ticks after a first one (numba's cache l
 extrapolated to the 24 001 ticks of 60 s at 400 Hz: without the ESC fault detector and, over
 `DETECT_TICKS`, with it (`detect.FaultWatch`, what `fault_detected` costs).
 
+The default sensors and the navigation filter are not batched: `sil_plant.fleet.scalar` flies
+such nodes one at a time through `campaign.fly`; its vehicle-ticks per second over the single-vehicle
+loop's (perfect sensors) is the figure against issue 18's ≥ 30× target for the filter.
+
 Where healthy nodes lose the funnel: the grid's first `SATURATION_NODES` nodes flown 60 s without
 faults, the allocator's saturation flag read every tick; for each node that lost the declared
 funnel, the time from its last saturated tick to its first violation.
@@ -62,6 +66,21 @@ t0 = time.perf_counter(); k.run(); wall = time.perf_counter() - t0
 print(json.dumps({{"rate": {B} * k.n_ticks / wall, "wall": wall,
                   "rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
 """
+
+
+_NAV = """
+import json, time
+from sil_plant.fleet.kernel import FleetConfig, VehicleSpec
+from sil_plant.fleet.scalar import fly_vehicles
+cfg = FleetConfig(duration_s={sim}, delay_ticks=0, sensors="default")
+vehicles = [VehicleSpec(seed=s) for s in range({B})]
+t0 = time.perf_counter(); fly_vehicles(vehicles, cfg); wall = time.perf_counter() - t0
+n = round(cfg.duration_s * cfg.loop_rate_hz) + 1
+print(json.dumps({{"rate": {B} * n / wall, "wall": wall}}))
+"""
+NAV_SIM_S = 5.0
+NAV_B = 2
+NAV_TARGET = 30.0
 
 
 _NODES = """
@@ -206,6 +225,20 @@ def run() -> list[Figure]:
                 else "whole process: the baseline",
             )
         )
+    nav = _child(_NAV.format(sim=NAV_SIM_S, B=NAV_B))
+    nav_speedup = nav["rate"] / single
+    figures.append(
+        Figure(
+            "default sensors and navigation filter, one vehicle at a time: speed-up",
+            nav_speedup,
+            "x",
+            target=f">= {NAV_TARGET:g}x",
+            met=nav_speedup >= NAV_TARGET,
+            meaning=f"sil_plant.fleet.scalar ({NAV_B} vehicles, {NAV_SIM_S:g} s each: "
+            f"{nav['rate']:.0f} vehicle-ticks/s, {1e6 / nav['rate']:.0f} µs each) over the single-vehicle "
+            "loop with perfect sensors above: the filter is not batched, so a node costs a single vehicle's loop",
+        )
+    )
     wall, rss, summary = _deployment()
     load_cmd = _load()
     figures.append(

@@ -49,7 +49,7 @@ SPECS = Path(__file__).resolve().parents[1] / "scenarios" / "montecarlo"
 
 @pytest.mark.parametrize(
     ("name", "n_runs", "chunk", "duration_s"),
-    [("thrusters.toml", 32, 16, 10.0), ("ten_thousand.toml", 10000, 250, 60.0)],
+    [("thrusters.toml", 32, 16, 10.0), ("ten_thousand.toml", 10000, 1000, 60.0)],
 )
 def test_the_shipped_specs_load_as_their_headers_say(name, n_runs, chunk, duration_s):
     """The campaign files in scenarios/montecarlo parse, with the runs their comments promise

@@ -43,6 +43,7 @@ def _vehicles() -> list[VehicleSpec]:
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("label", ["PPATC", "ATC", "PID"])
 def test_one_at_a_time_equals_the_kernel_on_every_metric_with_perfect_sensors(label: str) -> None:
     """Each vehicle's own reference, fault, model-error and current seeds reach `campaign.fly`
@@ -110,6 +111,7 @@ def _rows(path) -> list[dict]:
     return [{k: "nan" if v != v else v for k, v in r.items()} for r in mc.read_rows(path)]
 
 
+@pytest.mark.slow
 def test_a_default_sensor_campaign_flies_one_run_at_a_time_whatever_the_chunks(tmp_path) -> None:
     spec = {
         "campaign": {"duration_s": 1.0, "seed": 3, "sensors": "default", "chunk_size": 1},

@@ -1,6 +1,6 @@
 """`obfn-sil fleet --grid RxC --spacing M [--targets FILE.csv] --duration S [--fault-rate P]
-[--sensors perfect] [--workers N] [--scheduler ADDRESS] --out DIR`: a survey deployment flown
-through the batched kernel (issue 18), split into `--workers` batches of at least
+[--sensors perfect|default] [--workers N] [--scheduler ADDRESS] --out DIR`: a survey deployment
+flown through the batched kernel (issue 18), split into `--workers` batches of at least
 MIN_NODES_PER_WORKER nodes flown in parallel on Dask (a local cluster, or `--scheduler`'s); the
 result does not depend on the split.
 
@@ -13,10 +13,15 @@ is released at its spiral's start, 2 cm off it, on its glide, as in the campaign
 node independently with probability `--fault-rate`, an abrupt (eq. 32) or incipient (eq. 33) 50 %
 loss of a random thruster at a random time in the middle 60 % of the flight (`--seed` seeds the
 draws and each node's own plant seed). All nodes fly together through the batched kernel in the
-realistic loop (50 ms thruster lag, one tick of state delay), perfect sensors.
+realistic loop (50 ms thruster lag, one tick of state delay), perfect sensors. `--sensors default`:
+each node's IMU, compass, depth, DVL and USBL through its own navigation filter, no extra tick of
+delay (the estimate's age is the sensors'), judged on its truth against ρ∞ = 3σ of the filter
+(`campaign.NAV_RHO_INF`, engaged at 15 s); the filter is not batched, so these nodes fly one at a
+time (sil_plant/fleet/scalar.py, about a millisecond per node-tick), one node per task.
 
 Writes DIR/nodes.csv (node, target_x, target_y, target_z, landed_error_m, violations, rearms,
-fault, fault_thruster, fault_onset_s, fault_detected, detection_s, false_alarm, energy_J, held),
+fault, fault_thruster, fault_onset_s, fault_detected, detection_s, false_alarm, energy_J, held,
+nav_error_m: the filter's position error at the end, default sensors only),
 DIR/summary.json and the figures: landing_error_map.png (each target coloured by its landed error,
 circled where the node lost its funnel), error_cdf.png, funnel_lost.png (violations per node over
 the grid).

@@ -31,7 +31,8 @@ component-major ((12, B)), so that each component is one contiguous vector of B 
 Controllers: PPATC (its ZOH-safe form, with the ablations and the low-gain case of
 `campaign.gains_for`), ATC (eqs. 35-37) and the PID (autopilot/control/pid.py), each held to
 `campaign.fly` at B = 1 (tests/test_fleet_kernel.py); not PPATC-paper. Perfect sensors only; the
-noisy sensors and the navigation filter are not batched (see `FleetConfig.sensors`).
+noisy sensors and the navigation filter are not batched: `FleetConfig.batched` says whether a loop
+is the kernel's, and sil_plant/fleet/scalar.py flies the others one vehicle at a time.
 
 Compiled parts (sil_plant/fleet/compiled.py, numba, cached): the plant (eq. 1 by
 `autopilot.vehicle.kernels.rk4_step`), M_η(a − A) with ν̇ from `kernels.state_derivative`, and the
