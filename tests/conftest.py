@@ -156,6 +156,23 @@ TEST_MARKS: dict[str, tuple[str, ...]] = {
     "test_ppatc.py::test_paper_gain_needs_f_above_r_k2_over_2_and_rule_i_removes_that_need": ("slow",),
     "test_ppatc.py::test_ppatc_holds_rho_inf_with_model_error_and_current": ("slow",),
     "test_ppatc.py::test_ppatc_holds_the_funnel_and_rho_inf_on_the_spiral_at_400_hz": ("slow",),
+    # 2-5 s each in `make test-fast --durations` (2026-12-21): seconds of CPU, so `slow`
+    "test_ppatc.py::test_rule_viii_lambda_floor_keeps_a_velocity_estimate_bias_from_riding_the_funnel": (
+        "slow",
+    ),
+    "test_funnel_follow.py::test_the_funnel_follows_a_growing_sigma_and_comes_back_no_lower_than_declared": (
+        "slow",
+    ),
+    "test_dataflash.py::test_mavlogdump_lists_every_message_type_of_a_60_s_flight": ("slow",),
+    "test_dataflash.py::test_the_merged_log_shows_estimate_truth_and_true_error_in_one_file": ("slow",),
+    "test_kernels.py::test_a_whole_trajectory_compiled_equals_the_same_code_run_as_python": ("slow",),
+    "test_gcs_protocol.py::test_status_shows_mode_funnel_thrusters_and_loop": ("slow",),
+    "robustness/test_fuzz_files.py::test_the_fuzzed_files_are_not_all_refused": ("slow",),
+    "test_fleet_kernel.py::test_fault_detection_the_vehicles_monitor_flags_a_fault_within_its_bound_and_a_healthy_node_never": (
+        "slow",
+    ),
+    "test_protocol.py::test_mavlogdump_reads_esc_info_esc_status_and_funnel_by_name": ("slow",),
+    "robustness/test_nothing_lost.py::test_the_can_log_keeps_every_frame_its_writer_handled": ("slow",),
     "test_scenarios.py::test_a_scenario_in_real_time_is_judged_on_one_clock": ("sil", "slow", "realtime"),
     "test_scenarios.py::test_an_esc_killed_over_getset_goes_silent_stops_its_thruster_and_is_flagged_offline": (
         "slow",
