@@ -8,7 +8,7 @@ import pytest
 
 from autopilot.vehicle.model import kinematics, rotation
 from autopilot.vehicle.params import GRAVITY_M_S2, SEA_WATER_DENSITY_KG_M3
-from sil_plant.world.plant import _STEP_EPS, PlantConfig, TruthState
+from sil_plant.world.plant import STEP_EPS, PlantConfig, TruthState
 from sil_plant.world.sensors import (
     ATMOSPHERE_PA,
     DvlConfig,
@@ -164,7 +164,7 @@ def test_perfect_mode_is_exact_without_latency_and_gives_the_pose():
 
 
 def test_the_exact_pose_is_the_frames_own_for_the_whole_paper_spiral():
-    """The plant polls its sensors when its time reaches next_event, to within _STEP_EPS of an
+    """The plant polls its sensors when its time reaches next_event, to within STEP_EPS of an
     internal step, and its frames are at k/rate exactly. A pose due at every 400 Hz frame must be
     sampled at that frame's instant for all 200 s of the paper's spiral. (next_due accumulated by
     `+= period` drifted ~1e-11 s off the frame grid by t = 20 s; from then every other frame sent
@@ -172,7 +172,7 @@ def test_the_exact_pose_is_the_frames_own_for_the_whole_paper_spiral():
     rate = 400.0
     suite = _suite(replace(PERFECT, pose_rate_hz=rate))
     truth = _truth()
-    dt, tol = 1.0 / rate, _STEP_EPS / PlantConfig().internal_rate_hz  # the plant's frame step and tolerance
+    dt, tol = 1.0 / rate, STEP_EPS / PlantConfig().internal_rate_hz  # the plant's frame step and tolerance
     stale = []
     for k in range(int(200 * rate) + 1):
         t = k * dt  # PlantProcess: plant.advance_to(k * dt)

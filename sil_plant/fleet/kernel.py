@@ -72,10 +72,9 @@ from sil_plant.fleet import compiled
 from sil_plant.fleet.detect import FaultWatch
 from sil_plant.world.current import _BLOCK, CurrentConfig
 from sil_plant.world.model_error import PAPER_MODEL_ERROR, perturbed_params
-from sil_plant.world.plant import seed_streams
+from sil_plant.world.plant import STEP_EPS, seed_streams
 from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
-_STEP_EPS = 1e-9  # as sil_plant/world/plant.py
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 FAULT_KINDS = {
@@ -520,7 +519,7 @@ class FleetKernel:
     def _advance_to(self, t: float) -> None:
         """Plant.advance_to for every vehicle (compiled.advance: the thrusters, the faults, eq. (1)
         by `kernels.rk4_step`, the current), after making sure the current's normals suffice."""
-        self._ensure_normals(int((t - self.t_plant) / self.h + _STEP_EPS) + 1)
+        self._ensure_normals(int((t - self.t_plant) / self.h + STEP_EPS) + 1)
         self._next = compiled.advance(  # type: ignore[call-arg]
             self.xb,
             self.response_b,
@@ -538,7 +537,7 @@ class FleetKernel:
             t,
             self.h,
             self.tc,
-            _STEP_EPS,
+            STEP_EPS,
         )
         self.t_plant = t
         if not np.isfinite(self.xb).all():
@@ -850,7 +849,7 @@ class FleetKernel:
         if self.tc == 0.0:
             self.response_b[:] = self.target.T
         if self.watch is not None:
-            self.watch.tick(t, self.response_b, self.command, _STEP_EPS * dt)
+            self.watch.tick(t, self.response_b, self.command, STEP_EPS * dt)
         self._metrics(t, eta, eta_d, f, scaled, u)
         if i + 1 < self.n_ticks:
             self._advance_to((i + 1) * dt)

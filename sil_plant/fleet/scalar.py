@@ -20,9 +20,8 @@ import numpy as np
 from sil_plant.experiments.campaign import FlightSetup, fly, vehicle_for
 from sil_plant.fleet.detect import FaultWatch
 from sil_plant.fleet.kernel import FleetConfig, FleetResult, VehicleSpec
+from sil_plant.world.plant import STEP_EPS
 from sil_plant.world.thrusters import FaultKind, ThrusterFault
-
-_STEP_EPS = 1e-9  # as the kernel's: a Status due at t is sent at a tick ≥ t − this · dt
 
 
 def vehicle_fault(v: VehicleSpec) -> ThrusterFault | None:
@@ -53,7 +52,7 @@ def fly_vehicle(v: VehicleSpec, cfg: FleetConfig) -> FleetResult:
     watch = None
     if cfg.detect:
         watch = FaultWatch(thr, float(spec.lag_s), [vehicle_fault(v)], [int(v.fault_thruster)])
-    eps = _STEP_EPS / spec.loop_rate_hz
+    eps = STEP_EPS / spec.loop_rate_hz  # as the kernel's: a Status due at t goes at a tick ≥ t − eps
     command = np.empty((8, 1))
     idle = thr.supply_voltage_V * thr.idle_current_A
     full = thr.supply_voltage_V * thr.max_current_A

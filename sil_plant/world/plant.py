@@ -25,7 +25,7 @@ from sil_plant.world.model_error import PAPER_MODEL_ERROR, perturbed_params
 from sil_plant.world.sensors import SensorFrame, SensorSuite, SensorSuiteConfig
 from sil_plant.world.thrusters import ThrusterBank, ThrusterFault
 
-_STEP_EPS = 1e-9  # a remainder below this fraction of a step is round-off, not a step
+STEP_EPS = 1e-9  # a remainder below this fraction of a step is round-off, not a step
 
 
 @dataclass(frozen=True)
@@ -162,19 +162,19 @@ class Plant:
         if not math.isfinite(t) or t < self._t:
             raise ValueError(f"cannot advance from t = {self._t!r} s to t = {t!r} s")
         h, t0, sensors = self.h, self._t, self.sensors
-        n = int((t - t0) / h + _STEP_EPS)
+        n = int((t - t0) / h + STEP_EPS)
         for k in range(1, n + 1):
             self._step(h)
             self._t = t0 + k * h
-            if self._t >= sensors.next_event - _STEP_EPS * h:
+            if self._t >= sensors.next_event - STEP_EPS * h:
                 sensors.poll(self.truth())
         rest = t - self._t
-        if rest > _STEP_EPS * h:
+        if rest > STEP_EPS * h:
             self._step(rest)
         self._t = t
         if not np.all(np.isfinite(self._x)):
             raise FloatingPointError(f"plant state became non-finite by t = {t} s: {self._x}")
-        if t >= sensors.next_event - _STEP_EPS * h:
+        if t >= sensors.next_event - STEP_EPS * h:
             sensors.poll(self.truth())
 
     def _step(self, h: float) -> None:
