@@ -174,6 +174,7 @@ class TickResult:
     progress: MissionProgress | None
     funnel_lost: np.ndarray | None  # bool (6,) when DOFs left the funnel this tick, else None
     events: tuple[Event, ...]
+    saturated: bool = False  # the allocator could not meet the demand (AllocationResult.saturated)
 
 
 class Pipeline:
@@ -215,6 +216,7 @@ class Pipeline:
         self.u = np.zeros(n_thrusters)
         self.tau = np.zeros(6)
         self.achieved = np.zeros(6)
+        self.saturated = False  # the last allocation fell short of the demand
         self.e = np.zeros(6)
         self.lower = np.zeros(6)
         self.upper = np.zeros(6)
@@ -388,6 +390,7 @@ class Pipeline:
             progress,
             lost,
             self.take_events(),
+            self.saturated,
         )
 
     def _reference(self, now: float, est: NavEstimate | None, armed: bool):
@@ -448,6 +451,7 @@ class Pipeline:
         if not armed:
             self.achieved[:] = 0.0
             self.u[:] = self._zero_u if idle_u is None else idle_u
+            self.saturated = False
             return
         if health is not None and not health.any():
             health = None  # every thruster dropped (e.g. before any ESC spoke): do not divide by zero
@@ -455,6 +459,7 @@ class Pipeline:
         self.controller.actuated(res.achieved_tau)  # the lag model and the anti-windup (control/actuator.py)
         self.u[:] = res.commands
         self.achieved[:] = res.achieved_tau
+        self.saturated = res.saturated
 
     # ------------------------------------------------------------------------ the funnel
     def steady_sigma(self) -> np.ndarray | None:

@@ -63,7 +63,7 @@ from autopilot.control import (
     Reference,
     make_controller,
 )
-from autopilot.control.actuator import MAX_DELAY_TICKS, SATURATION_TOLERANCE
+from autopilot.control.actuator import MAX_DELAY_TICKS
 from autopilot.control.funnel import branch_bounds, performance
 from autopilot.control.types import tracking_error
 from autopilot.estimation import (
@@ -544,10 +544,7 @@ def fly(spec: RunSpec, setup: FlightSetup | None = None, observe: TickObserver |
         plant.set_commands(out.u)
         if observe is not None:
             observe(t, plant, out)
-        demand = out.tau  # the allocator missed it: the kernel's test, autopilot/control/actuator.py
-        saturated += bool(
-            np.any(np.abs(demand - out.achieved_tau) > SATURATION_TOLERANCE * (1.0 + np.abs(demand)))
-        )
+        saturated += out.saturated
         ref = out.reference
         rho = performance(max(t - declared.engaged_at_s, 0.0), rho0, rho_inf, k)[0]
         lo, hi = lower_f * rho, upper_f * rho

@@ -56,7 +56,7 @@ from autopilot.control.rbf import RbfNetwork
 from autopilot.control.types import per_dof
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
 from autopilot.vehicle.model import VehicleModel, kinematics
-from autopilot.vehicle.params import VehicleParams
+from autopilot.vehicle.params import ThrusterSpec, VehicleParams
 from autopilot.vehicle.terms import COS_THETA_MIN, _earth_velocity, _euler_rate_entries, _rotation_entries
 from sil_plant.experiments.campaign import (
     INITIAL_OFFSET,
@@ -76,6 +76,9 @@ from sil_plant.world.plant import STEP_EPS, seed_streams
 from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
 _PI = math.pi
+# The controllers the kernel batches. Not PPATC-paper; not PID-matched either: its 310 s⁻¹ gain
+# takes the batched path's 1e-12 rounding to 1.7e-6 in u, so it flies one vehicle at a time.
+KERNEL_LABELS = ("PPATC", "PPATC-no-robust", "PPATC-no-rbf", "ATC", "PID")
 _TWO_PI = 2.0 * math.pi
 FAULT_KINDS = {
     "none": FaultKind.NONE,
@@ -119,6 +122,20 @@ class VehicleSpec:
         if not 0.0 <= self.fault_loss <= 1.0:
             raise ValueError(f"fault_loss must lie in [0, 1], got {self.fault_loss!r}")
 
+    @property
+    def fault(self) -> ThrusterFault | None:
+        """The vehicle's fault on `fault_thruster` (None: healthy)."""
+        if self.fault_kind is FaultKind.NONE:
+            return None
+        return ThrusterFault(
+            self.fault_kind,
+            self.fault_onset_s,
+            self.fault_loss,
+            self.fault_tau_s,
+            self.fault_period_s,
+            self.fault_duty,
+        )
+
 
 @dataclass(frozen=True)
 class FleetConfig:
@@ -128,7 +145,7 @@ class FleetConfig:
     loop_rate_hz: float = 400.0
     lag_s: float = 0.05
     delay_ticks: int = 1
-    label: str = "PPATC"  # PPATC, PPATC-no-robust, PPATC-no-rbf, ATC, PID, PID-matched
+    label: str = "PPATC"  # KERNEL_LABELS batched; any campaign label one vehicle at a time (scalar.py)
     case: PaperCase = PaperCase.ABRUPT  # LOW_GAIN halves λ and K2; the fault is each vehicle's
     rho_inf: float | tuple[float, ...] | None = None
     thrust_scale: float = 1.0
@@ -159,7 +176,7 @@ class FleetConfig:
     def batched(self) -> bool:
         """Whether the kernel flies this loop: perfect sensors and a controller it batches (the
         others fly one vehicle at a time through `campaign.fly`, sil_plant/fleet/scalar.py)."""
-        return self.sensors == "perfect" and self.label != ControllerKind.PPATC_PAPER.value
+        return self.sensors == "perfect" and self.label in KERNEL_LABELS
 
 
 @dataclass
@@ -244,6 +261,14 @@ class _Sparse:
         if out is not None and y is not out:
             out[...] = y
         return y
+
+
+def esc_power_W(f: np.ndarray, thr: ThrusterSpec) -> np.ndarray:
+    """Electrical power of the eight thrusters of each vehicle (W, (B,)) at thrusts f (8, B), N:
+    the ESC model's idle current and current ∝ (|T| / T_max)^{3/2} (`ThrusterBank.telemetry`)."""
+    share = np.minimum(np.abs(f) / np.where(f >= 0.0, thr.max_forward_N, thr.max_reverse_N), 1.0)
+    idle_W, full_W = thr.supply_voltage_V * thr.idle_current_A, thr.supply_voltage_V * thr.max_current_A
+    return f.shape[0] * idle_W + full_W * _rowsum(share**1.5)
 
 
 def _rowsum(a: np.ndarray) -> np.ndarray:
@@ -484,18 +509,9 @@ class FleetKernel:
                 np.empty((self.n_ticks, B, 6)),
                 np.empty((self.n_ticks, B, 8)),
             )
-        V = thr.supply_voltage_V
-        self._esc = (V * thr.idle_current_A, V * thr.max_current_A)
         self.watch: FaultWatch | None = None
         if cfg.detect:
-            faults = [
-                None
-                if v.fault_kind is FaultKind.NONE
-                else ThrusterFault(
-                    v.fault_kind, v.fault_onset_s, v.fault_loss, v.fault_tau_s, v.fault_period_s, v.fault_duty
-                )
-                for v in vehicles
-            ]
+            faults = [v.fault for v in vehicles]
             self.watch = FaultWatch(thr, self.tc, faults, [v.fault_thruster for v in vehicles])
 
     # ------------------------------------------------------------------ the current
@@ -866,9 +882,7 @@ class FleetKernel:
         after = t >= self.t_conv
         if after.any():
             np.maximum(self.max_err, np.where(after, np.abs(e), 0.0), out=self.max_err)
-        share = np.minimum(np.abs(f) / np.where(f >= 0.0, self.max_fwd, self.max_rev), 1.0)
-        idle, full = self._esc
-        self.energy += (8 * idle + full * _rowsum(share**1.5)) * self.dt
+        self.energy += esc_power_W(f, self.spec_thr) * self.dt
         self.sat_ticks += scaled
         self.last_e = e
         if self._rec is not None:

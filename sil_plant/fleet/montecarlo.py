@@ -68,7 +68,6 @@ from sil_plant.experiments.campaign import LOOPS, SENSOR_MODES, PaperCase
 from sil_plant.fleet.kernel import FAULT_KINDS, FleetConfig, FleetKernel, VehicleSpec
 from sil_plant.fleet.scalar import fly_vehicles
 
-KERNEL_LABELS = ("PPATC", "PPATC-no-robust", "PPATC-no-rbf", "ATC", "PID")
 GRID_KEYS = ("controller", "fault", "thruster", "onset_s", "severity", "current_seed", "model_seed")
 DEFAULTS = {"controller": "PPATC", "fault": "abrupt", "thruster": 1, "onset_s": 30.0, "severity": 0.5}
 Z95 = 1.959963984540054
@@ -257,7 +256,7 @@ def run_chunk(runs: list[Run], camp: Campaign) -> list[dict]:
     for label in sorted({r.controller for r in runs}):
         group = [r for r in runs if r.controller == label]
         cfg = camp.fleet_config(label)
-        batched = cfg.batched and label in KERNEL_LABELS
+        batched = cfg.batched
         vehicles = [_vehicle(r) for r in group]
         res = FleetKernel(vehicles, cfg).run() if batched else fly_vehicles(vehicles, cfg)
         for b, r in enumerate(group):

@@ -19,25 +19,15 @@ import numpy as np
 
 from sil_plant.experiments.campaign import FlightSetup, fly, vehicle_for
 from sil_plant.fleet.detect import FaultWatch
-from sil_plant.fleet.kernel import FleetConfig, FleetResult, VehicleSpec
+from sil_plant.fleet.kernel import FleetConfig, FleetResult, VehicleSpec, esc_power_W
 from sil_plant.world.plant import STEP_EPS
 from sil_plant.world.thrusters import FaultKind, ThrusterFault
 
 
-def vehicle_fault(v: VehicleSpec) -> ThrusterFault | None:
-    """The vehicle's fault (None: healthy), as the kernel builds it."""
-    if v.fault_kind is FaultKind.NONE:
-        return None
-    return ThrusterFault(
-        v.fault_kind, v.fault_onset_s, v.fault_loss, v.fault_tau_s, v.fault_period_s, v.fault_duty
-    )
-
-
 def _setup(v: VehicleSpec) -> FlightSetup:
-    fault = vehicle_fault(v)
     return FlightSetup(
         helix=v.helix,
-        fault=fault if fault is not None else ThrusterFault(FaultKind.NONE, 0.0),
+        fault=v.fault or ThrusterFault(FaultKind.NONE, 0.0),  # NONE: healthy (None: the case's)
         thruster=int(v.fault_thruster),
         model_seed=v.model_seed,
         current_seed=v.current_seed,
@@ -51,11 +41,9 @@ def fly_vehicle(v: VehicleSpec, cfg: FleetConfig) -> FleetResult:
     thr = vehicle_for(spec).thruster
     watch = None
     if cfg.detect:
-        watch = FaultWatch(thr, float(spec.lag_s), [vehicle_fault(v)], [int(v.fault_thruster)])
+        watch = FaultWatch(thr, float(spec.lag_s), [v.fault], [int(v.fault_thruster)])
     eps = STEP_EPS / spec.loop_rate_hz  # as the kernel's: a Status due at t goes at a tick ≥ t − eps
     command = np.empty((8, 1))
-    idle = thr.supply_voltage_V * thr.idle_current_A
-    full = thr.supply_voltage_V * thr.max_current_A
     energy = 0.0
     dt = 1.0 / spec.loop_rate_hz
 
@@ -64,9 +52,7 @@ def fly_vehicle(v: VehicleSpec, cfg: FleetConfig) -> FleetResult:
         np.clip(tick.u, -1.0, 1.0, out=command[:, 0])
         if watch is not None:
             watch.tick(t, plant.thrusters.response_N.reshape(1, 8), command, eps)
-        f = thr.thrust_N(tick.u)
-        share = np.minimum(np.abs(f) / np.where(f >= 0.0, thr.max_forward_N, thr.max_reverse_N), 1.0)
-        energy += (8 * idle + full * float((share**1.5).sum())) * dt
+        energy += float(esc_power_W(thr.thrust_N(tick.u).reshape(8, 1), thr)[0]) * dt
 
     flight = fly(spec, _setup(v), observe)
     verdict, rec = flight.verdict, flight.record
