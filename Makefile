@@ -40,8 +40,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# numba's kernels compiled once per machine and cached beside their sources (again when one changes)
+# numba's kernels compiled once per machine and cached beside their sources, all again when one
+# changes: numba checks a cached function against its own file only, so a kernel that inlines one
+# from another file (the fleet's plant inlines eq. (1)) would keep running the old code; the caches
+# of every kernel file are removed first.
 $(WARM): $(STAMP) $(KERNELS)
+	rm -f $(foreach k,$(KERNELS),$(dir $(k))__pycache__/$(basename $(notdir $(k))).*.nb[ic])
 	$(PY) -c 'from autopilot.vehicle import kernels; kernels.warm()'  # eq. (1)
 	$(PY) -c 'from autopilot.estimation import kernels; kernels.warm()'  # the navigation filter's tick
 	$(PY) -c 'from autopilot.control import kernels; kernels.warm()'  # the funnel

@@ -20,7 +20,7 @@ import numpy as np
 from autopilot.vehicle import terms
 
 _jit = numba.njit(cache=True)
-SCRATCH = 30  # floats of `state_derivative`'s optional scratch
+SCRATCH = 6  # floats of `state_derivative`'s optional scratch
 
 _safe_cos_c = _jit(terms._safe_cos)
 _rotation_entries_c = _jit(terms._rotation_entries)
@@ -75,42 +75,64 @@ def state_derivative(x, tau, cur, params, out, scratch=None) -> None:
     ur = u - (r00 * cx + r10 * cy + r20 * cz)
     vr = v - (r01 * cx + r11 * cy + r21 * cz)
     wr = w - (r02 * cx + r12 * cy + r22 * cz)
-    if scratch is None:
-        nus = np.empty(12)
-    else:
-        nus = scratch[0:12]
-    nus[0], nus[1], nus[2], nus[3], nus[4], nus[5] = u, v, w, p, q, r
-    nus[6], nus[7], nus[8], nus[9], nus[10], nus[11] = ur, vr, wr, p, q, r
+    nu = (u, v, w, p, q, r)
+    nu_r = (ur, vr, wr, p, q, r)
     momentum, M_inv, d_lin, d_quad, gc = params
     if scratch is None:
+        nus = np.empty(12)
+        nus[0], nus[1], nus[2], nus[3], nus[4], nus[5] = nu
+        nus[6], nus[7], nus[8], nus[9], nus[10], nus[11] = nu_r
         pm = momentum @ nus  # [M_RB ν; M_A ν_r]
-    else:
-        pm = scratch[12:24]
-        _matvec_into(momentum, nus, pm)
-    crb = _coriolis_terms_c((pm[0], pm[1], pm[2], pm[3], pm[4], pm[5]), (u, v, w, p, q, r))
-    ca = _coriolis_terms_c((pm[6], pm[7], pm[8], pm[9], pm[10], pm[11]), (ur, vr, wr, p, q, r))
+        a = (pm[0], pm[1], pm[2], pm[3], pm[4], pm[5])
+        b = (pm[6], pm[7], pm[8], pm[9], pm[10], pm[11])
+    else:  # [M_RB 0; 0 M_A] has zero off-diagonal blocks (VehicleModel): each half from its own
+        a = _block_times(momentum, 0, nu)  # block is the full row's value (its other six terms
+        b = _block_times(momentum, 6, nu_r)  # add zeros)
+    crb = _coriolis_terms_c(a, nu)
+    ca = _coriolis_terms_c(b, nu_r)
     g = _restoring_terms_c((gc[0], gc[1], gc[2], gc[3]), cphi, sphi, cth, sth)
-    rest = np.empty(6) if scratch is None else scratch[24:30]
+    rest = np.empty(6) if scratch is None else scratch[:6]
     for i in range(6):
-        nr = nus[6 + i]
+        nr = nu_r[i]
         lost = crb[i] + ca[i] + (d_lin[i] + d_quad[i] * abs(nr)) * nr + g[i]
         rest[i] = tau[i] - lost
-    out[0], out[1], out[2], out[3], out[4], out[5] = _earth_velocity_c(rot, cphi, sphi, t, (u, v, w, p, q, r))
+    out[0], out[1], out[2], out[3], out[4], out[5] = _earth_velocity_c(rot, cphi, sphi, t, nu)
     if scratch is None:
         out[6:] = M_inv @ rest
     else:
-        _matvec_into(M_inv, rest, out[6:])
+        out[6], out[7], out[8], out[9], out[10], out[11] = _block_times(
+            M_inv, 0, (rest[0], rest[1], rest[2], rest[3], rest[4], rest[5])
+        )
 
 
 @_jit
-def _matvec_into(M, v, out) -> None:
-    """out ← M v, each row summed over j in order (no BLAS call, nothing allocated)."""
-    n, m = M.shape
-    for i in range(n):
-        acc = 0.0
-        for j in range(m):
-            acc += M[i, j] * v[j]
-        out[i] = acc
+def _block_times(M, r0, v):
+    """(Σ_j M[r0 + i, r0 + j] v[j] for i = 0..5): the 6 x 6 diagonal block of M from row and
+    column r0 times the six floats v, each row summed over j in order from 0.0, written out term
+    by term (a loop over j compiles to one four times slower)."""
+    a0, a1, a2, a3, a4, a5 = v
+    return (
+        _row6(M, r0, r0, a0, a1, a2, a3, a4, a5),
+        _row6(M, r0 + 1, r0, a0, a1, a2, a3, a4, a5),
+        _row6(M, r0 + 2, r0, a0, a1, a2, a3, a4, a5),
+        _row6(M, r0 + 3, r0, a0, a1, a2, a3, a4, a5),
+        _row6(M, r0 + 4, r0, a0, a1, a2, a3, a4, a5),
+        _row6(M, r0 + 5, r0, a0, a1, a2, a3, a4, a5),
+    )
+
+
+@_jit
+def _row6(M, k, c, a0, a1, a2, a3, a4, a5) -> float:
+    """Σ_j M[k, c + j] a_j over j = 0..5 in order, from 0.0."""
+    return (
+        0.0
+        + M[k, c] * a0
+        + M[k, c + 1] * a1
+        + M[k, c + 2] * a2
+        + M[k, c + 3] * a3
+        + M[k, c + 4] * a4
+        + M[k, c + 5] * a5
+    )
 
 
 @_jit
@@ -142,12 +164,10 @@ def rk4_step(x, tau, cur, h, params, work, scratch=None) -> None:
         state_derivative(xs, tau, cur, params, k3, scratch)
         _axpy_into(x, h, k3, xs)
         state_derivative(xs, tau, cur, params, k4, scratch)
-    k2 += k3
-    k2 *= 2.0
-    k1 += k4
-    k1 += k2
-    k1 *= h / 6.0
-    x += k1
+    # k2 += k3, k2 *= 2, k1 += k4, k1 += k2, k1 *= h/6, x += k1: the same operations in one pass
+    sixth = h / 6.0
+    for i in range(x.shape[0]):
+        x[i] += ((k1[i] + k4[i]) + (k2[i] + k3[i]) * 2.0) * sixth
 
 
 @_jit
@@ -189,4 +209,4 @@ def earth_frame_force(eta, eta_dot, a, params, M, with_A, work, scratch, out) ->
     earth_frame_terms`), M (6, 6) the model's mass matrix. work: (4, 12) scratch."""
     z = work[3, :6]
     body_force_direction(eta, eta_dot, a, params, with_A, work, scratch, z)
-    _matvec_into(M, z, out)
+    out[0], out[1], out[2], out[3], out[4], out[5] = _block_times(M, 0, (z[0], z[1], z[2], z[3], z[4], z[5]))

@@ -173,7 +173,7 @@ class VehicleModel:
         self._rk4_work = np.empty((5, 12))
         self._force_M = np.ascontiguousarray(self.M, dtype=float)  # earth_frame_force's M
         self._force_work = np.zeros((4, 12))
-        self._force_scratch = np.zeros(30)  # kernels.SCRATCH
+        self._force_scratch = np.zeros(6)  # kernels.SCRATCH
         self._force_kernels: Any = None  # autopilot.vehicle.kernels once loaded
 
     def damping_force(self, nu_r: np.ndarray) -> np.ndarray:

@@ -99,6 +99,20 @@ def advance(
     tau = np.empty(6)
     c = np.zeros(3)
     mean = np.empty(8)
+    # the factors every vehicle's step s shares: the lag's decay and mean gain, the current's
+    # decay, drift and noise scale (the same expressions, evaluated once per step instead of per vehicle)
+    alphas, gains = np.empty(m), np.empty(m)
+    decays, drifts, sigmas = np.empty(m), np.empty(m), np.empty(m)
+    for s in range(m):
+        dt = steps[s]
+        if tc > 0.0:
+            alphas[s] = math.exp(-dt / tc)
+            gains[s] = tc / dt * (1.0 - alphas[s])
+        if enabled:
+            a = math.exp(-mu * dt)
+            decays[s] = a
+            drifts[s] = (1.0 - a) * mean_v
+            sigmas[s] = math.sqrt(noise_var * (1.0 - a * a) / (2.0 * mu))
     for b in range(B):
         xb = x[b]
         params = (mom[b], minv[b], dl[b], dq[b], gc[b])
@@ -107,8 +121,8 @@ def advance(
             ts = starts[s]
             # ThrusterBank.step: exact lag, the step's mean response, the fault at the midpoint
             if tc > 0.0:
-                alpha = math.exp(-dt / tc)
-                gain = tc / dt * (1.0 - alpha)
+                alpha = alphas[s]
+                gain = gains[s]
                 for i in range(8):
                     decay = response[b, i] - target[b, i]
                     mean[i] = decay * gain + target[b, i]
@@ -131,10 +145,7 @@ def advance(
                     c[r] = cur[r] * speed[b]
             rk4_step(xb, tau, c, dt, params, work, scratch)
             if enabled:  # CurrentModel.step: eq. (31) exact over dt
-                a = math.exp(-mu * dt)
-                drift = (1.0 - a) * mean_v
-                sigma = math.sqrt(noise_var * (1.0 - a * a) / (2.0 * mu))
-                v = a * speed[b] + drift + sigma * normals[b, nxt + s]
+                v = decays[s] * speed[b] + drifts[s] + sigmas[s] * normals[b, nxt + s]
                 speed[b] = -bound if v < -bound else (bound if v > bound else v)
     return nxt + (m if enabled else 0)
 
