@@ -87,7 +87,7 @@ from autopilot.estimation import (
     SensorProcessing,
     make_estimator,
 )
-from autopilot.events import Event, EventCode, Severity
+from autopilot.events import Event, EventCode, Severity, event
 from autopilot.guidance.mission import (
     GuidanceConfig,
     MissionGuidance,
@@ -128,6 +128,7 @@ from autopilot.vehicle.model import VehicleModel
 from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
 from obfn_protocol import params as P
 from obfn_protocol.dataflash import AUTOPILOT_MESSAGES, DataFlashLog
+from obfn_protocol.events import AIDING_SENSORS, EVENT_IDS, dof_bits
 from obfn_protocol.mission import MissionItem
 from obfn_protocol.modes import FlightMode
 from obfn_protocol.params import ParamDef
@@ -272,6 +273,7 @@ class Telemetry(Protocol):
 
     def poll(self, now: float) -> int: ...
     def announce(self, severity: int, text: str) -> None: ...
+    def report_event(self, code: EventCode, severity: int, data: tuple, t_s: float) -> None: ...
     def item_reached(self, seq: int) -> None: ...
 
 
@@ -309,7 +311,6 @@ LOG_DTYPE = np.dtype(
 
 
 ESC_LOG_HZ = 10.0  # ESC messages in the DataFlash log
-EVENT_IDS = {code: k for k, code in enumerate(EventCode)}  # EV Id: the code's place in EventCode
 MODE_EVENTS = frozenset(
     (
         EventCode.ARMED,
@@ -522,7 +523,7 @@ class Autopilot:
                     if code is EventCode.FUNNEL_EDGE_REARM
                     else "outside the funnel at a new leg"
                 )
-                self._rearm_text(ev.t, new, total, why)
+                self._rearm_text(ev.t, new, total, why, code)
                 continue
             self._announce_event(ev)
             if code is EventCode.ESTIMATOR_FAILED and self.modes.armed:
@@ -538,18 +539,22 @@ class Autopilot:
         if self._df is not None:
             self._log_event(ev)
         self._announce(ev.text, ev.severity)
+        if self.telemetry is not None:
+            self.telemetry.report_event(
+                ev.code, int(ev.severity), ev.data, ev.t if math.isfinite(ev.t) else self.now
+            )
 
     def _log_event(self, ev: Event) -> None:
         """EV (the code's index), and MODE, ERR or FEV where the event is one (DataFlash log)."""
         df, t, code = self._df, ev.t if math.isfinite(ev.t) else self.now, ev.code
-        df.event("EV", t, EVENT_IDS[code])
+        df.event("EV", t, EVENT_IDS[code])  # the EVENT id on the wire too
         if code in MODE_EVENTS:
             df.event("MODE", t, int(self.mode), int(self.mode), 0)  # Rsn 0: not logged
         elif code in (EventCode.FAILSAFE_RAISED, EventCode.FAILSAFE_CLEARED, EventCode.FUNNEL_LOST):
             df.event("ERR", t, int(self.failsafe) & 0xFF, 0 if code is EventCode.FAILSAFE_CLEARED else 1)
         elif code.value.startswith("funnel_"):
             total = int(self.pipeline.rearms_total)
-            mask = int(sum(1 << k for k in range(6) if self.pipeline.rearms[k]))
+            mask = dof_bits(self.pipeline.rearms)
             df.event("FEV", t, EVENT_IDS[code], total, mask)
 
     def _announce(self, text: str, severity: int = Severity.INFO) -> None:
@@ -560,7 +565,7 @@ class Autopilot:
         if self.telemetry is not None:
             self.telemetry.announce(int(severity), text)
 
-    def _rearm_text(self, now: float, new: np.ndarray, total: int, why: str) -> None:
+    def _rearm_text(self, now: float, new: np.ndarray, total: int, why: str, code: EventCode) -> None:
         """A re-arm announced at WARNING, at most one per REARM_TEXT_PERIOD_S (the others held back
         and counted in the next message, or in a summary once the period is over)."""
         n = int(new.sum())
@@ -579,6 +584,8 @@ class Autopilot:
             f"Funnel: {dof_list(new > 0)} {why} at t={now:.2f} s, re-armed ({total} since engagement{more})",
             Severity.WARNING,
         )
+        if self.telemetry is not None:
+            self.telemetry.report_event(code, Severity.WARNING, (dof_bits(new > 0),), now)
 
     def _flush_rearms(self, now: float) -> None:
         """The re-arms held back by the rate limit, once it allows (HEALTH_PERIOD_S)."""
@@ -588,9 +595,12 @@ class Autopilot:
                 f"Funnel: {self._rearm_held} more re-arms ({dof_list(self._rearm_held_mask)}), the last at "
                 f"t={self._rearm_held_t:.2f} s ({self.pipeline.rearms_total} since engagement)"
             )
+            bits = dof_bits(self._rearm_held_mask)
             self._rearm_held = 0
             self._rearm_held_mask[:] = False
             self._announce(text, Severity.WARNING)
+            if self.telemetry is not None:
+                self.telemetry.report_event(EventCode.FUNNEL_REARMS_HELD, Severity.WARNING, (bits,), now)
 
     # ------------------------------------------------------------------------ the mode manager's port
     def plan_auto(self, first: int) -> list[str]:
@@ -693,7 +703,9 @@ class Autopilot:
         for k in range(N_THRUSTERS):
             offline = bool(self.bus.state(k).health & ThrusterHealth.OFFLINE)
             if offline and not self._offline_announced[k]:
-                self._announce(f"ESC {k + 1} offline")
+                self._announce_event(
+                    event(EventCode.ESC_OFFLINE, f"ESC {k + 1} offline", t=now, data=(k + 1,))
+                )
             self._offline_announced[k] = offline
         est = pl.estimator
         if est.aligns and est.initialized:
@@ -701,7 +713,9 @@ class Autopilot:
                 stale = bool(self._stale_sensors(now, (kind,)))
                 if stale != self._aiding_lost[kind]:
                     self._aiding_lost[kind] = stale
-                    self._announce(f"{kind.value.upper()} " + ("lost: dead reckoning" if stale else "back"))
+                    text = f"{kind.value.upper()} " + ("lost: dead reckoning" if stale else "back")
+                    code = EventCode.AIDING_LOST if stale else EventCode.AIDING_BACK
+                    self._announce_event(event(code, text, t=now, data=(AIDING_SENSORS.index(kind.value),)))
         if not self.armed:
             return
         stale = self._stale_sensors(now, ESSENTIAL_SENSORS, self.config.sensor_timeout_s)

@@ -36,6 +36,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from ground_tools.events import EventReceiver
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.mavconn import mavutil_module, open_connection
 from obfn_protocol.modes import FlightMode
@@ -50,6 +51,7 @@ DEFAULT_TLOG_FLUSH_S = 1.0  # a kill -9 loses at most this much of the tlog
 _TLOG_STAMP = struct.Struct(">Q")
 
 Msg = mavlink.MAVLink_message
+_EVENT_MESSAGES = frozenset(("EVENT", "CURRENT_EVENT_SEQUENCE", "RESPONSE_EVENT_ERROR"))
 
 
 class ExitCode(IntEnum):
@@ -238,6 +240,7 @@ class Connection:
         self.heartbeats = heartbeats  # send a GCS heartbeat every second while polling
         self.vehicle: VehicleInfo | None = None
         self.statustexts: deque[StatusText] = deque(maxlen=STATUSTEXT_KEEP)
+        self.events = EventReceiver(self._request_events)  # the vehicle's typed events (EVENT)
         self.hooks: list[Callable[[Msg], None]] = []
         self.heard: Counter[tuple[int, int, str]] = Counter()  # (system, component, type) seen
         self._chunks: dict[tuple[int, int], list[str]] = {}
@@ -335,10 +338,16 @@ class Connection:
         self.heard[(m.get_srcSystem(), m.get_srcComponent(), kind)] += 1
         if kind == "STATUSTEXT" and self._from_vehicle(m):
             self._statustext(m)
+        elif kind in _EVENT_MESSAGES and self._from_vehicle(m):
+            self.events.on_message(m)
         elif kind == "HEARTBEAT" and self.vehicle is not None and self._from_vehicle(m):
             self.vehicle = VehicleInfo.from_heartbeat(m)
         for hook in self.hooks:
             hook(m)
+
+    def _request_events(self, first: int, last: int) -> None:
+        v = self.vehicle
+        self.mav.request_event_send(v.system if v else 0, v.component if v else 0, first, last)
 
     def _from_vehicle(self, m: Msg) -> bool:
         return self.vehicle is None or m.get_srcSystem() == self.vehicle.system

@@ -12,6 +12,7 @@ without a terminal:
     thrusters  T1 +0.25  T2 -0.10 ...     (SERVO_OUTPUT_RAW: 1500 + 400 u µs)
     ESC        T1 ok 1200 rpm 1.5 A 30 °C ...
     mission    item 3 of 4, ACTIVE
+    EVENT       (last five: sequence, code, arguments)
     STATUSTEXT  (last five)
 
 "use" is e / bound on the side the error is on: 100 % is the funnel's edge (paper eq. 6).
@@ -27,6 +28,7 @@ from typing import TextIO
 
 import numpy as np
 
+from obfn_protocol import events as wire
 from obfn_protocol.dialect import obfn as mavlink
 from obfn_protocol.dof import DOF_NAMES
 from obfn_protocol.modes import FlightMode
@@ -65,6 +67,7 @@ class WatchState:
         self.esc_info: dict[int, Msg] = {}
         self.loop: dict[str, float] = {}
         self.texts: deque[tuple[int, str]] = deque(maxlen=keep_texts)
+        self.events: deque[wire.WireEvent] = deque(maxlen=keep_texts)
         self.funnel: Msg | None = None
 
     def update(self, m: Msg) -> None:
@@ -82,6 +85,8 @@ class WatchState:
             self.loop[name.rstrip("\x00")] = float(m.value)
         elif kind == "STATUSTEXT":
             self.texts.append((m.severity, m.text))
+        elif kind == "EVENT":
+            self.events.append(wire.decode(m))
         self.latest[kind] = m
 
     # --- pieces ----------------------------------------------------------------------------------
@@ -183,6 +188,8 @@ class WatchState:
             *self._funnel(),
             *self._thrusters(),
             self._mission(),
+            "EVENT",
+            *(f"  #{e.sequence} {_event_name(e)}{_event_args(e)}" for e in self.events),
             "STATUSTEXT",
         ]
         lines += [
@@ -215,8 +222,27 @@ class WatchState:
             ]
         if self.loop:
             out["loop"] = dict(self.loop)
+        out["events"] = [
+            {"sequence": e.sequence, "code": _event_name(e), "severity": e.severity, "arguments": _used(e)}
+            for e in self.events
+        ]
         out["statustext"] = [t for _, t in self.texts]
         return out
+
+
+def _event_name(e: wire.WireEvent) -> str:
+    return e.code.value if e.code is not None else f"unknown id {e.event_id}"
+
+
+def _used(e: wire.WireEvent) -> list[int]:
+    """The arguments up to the last non-zero one."""
+    n = max((k + 1 for k, v in enumerate(e.arguments) if v), default=0)
+    return list(e.arguments[:n])
+
+
+def _event_args(e: wire.WireEvent) -> str:
+    used = _used(e)
+    return f" ({', '.join(map(str, used))})" if used else ""
 
 
 def run_watch(

@@ -278,7 +278,6 @@ TRUE = _msg(
 )
 
 SCHEMAS = {"autopilot": AUTOPILOT_MESSAGES, "truth": TRUTH_MESSAGES, "merged": (TRUE,)}
-EVENT_IDS = {}  # EventCode value → EV Id, filled by users (kept stable: order of the enum)
 
 
 def _fmt_struct() -> struct.Struct:

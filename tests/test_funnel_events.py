@@ -105,12 +105,16 @@ class Estimator:
 class Announcements:
     def __init__(self) -> None:
         self.texts: list[tuple[int, str]] = []
+        self.wire_events: list[tuple[EventCode, int, tuple]] = []
 
     def poll(self, now: float) -> int:
         return 0
 
     def announce(self, severity: int, text: str) -> None:
         self.texts.append((severity, text))
+
+    def report_event(self, code: EventCode, severity: int, data: tuple, t_s: float) -> None:
+        self.wire_events.append((code, severity, data))
 
     def item_reached(self, seq: int) -> None:
         pass
@@ -239,6 +243,7 @@ def test_fs_funnel_holds_or_surfaces_once_at_critical(fs, mode, word) -> None:
         1.0,
     )
     assert tel.containing("Failsafe")[-1] == (mavlink.MAV_SEVERITY_CRITICAL, lost.text)  # what is announced
+    assert tel.wire_events[-1] == (EventCode.FUNNEL_LOST, Severity.CRITICAL, (fs,))  # and its EVENT
     assert lost.text.endswith(word)
     assert app.mode is mode and app.failsafe & Failsafe.FUNNEL
     if mode is FlightMode.HOLD:  # at the pose it was at when it happened, levelled

@@ -12,6 +12,7 @@ from autopilot.mavlink.codec import Refusal
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.vehicle_api import Failsafe, GcsFailsafeAction
 from obfn_protocol import params as P
+from obfn_protocol.events import EventCode, decode
 from obfn_protocol.signing import signing_timestamp
 from testkit.mavlink_harness import Bench, Gcs, mavlink
 
@@ -147,14 +148,15 @@ def test_gcs_failsafe_only_after_a_heartbeat_fires_on_loss_and_clears():
         (event,) = vehicle.failsafe_events
         assert event.active and event.kind is Failsafe.GCS and event.action is GcsFailsafeAction.SURFACE
         assert b.now - heard > 2.0
-        assert any(
-            m.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT and "GCS heartbeat lost" in m.text for m in got
-        )
+        raised = [decode(m) for m in got if m.get_msgId() == mavlink.MAVLINK_MSG_ID_EVENT]
+        assert [(e.code, e.arguments[0]) for e in raised] == [(EventCode.FAILSAFE_RAISED, Failsafe.GCS)]
         hb = b.expect(g, mavlink.MAVLINK_MSG_ID_HEARTBEAT, sim_dt=0.1)
         assert hb.system_status == mavlink.MAV_STATE_CRITICAL
         g.heartbeat()
         b.until(lambda: len(vehicle.failsafe_events) == 2)
         assert not vehicle.failsafe_events[1].active
+        cleared = decode(b.expect(g, mavlink.MAVLINK_MSG_ID_EVENT))
+        assert (cleared.code, cleared.arguments[0]) == (EventCode.FAILSAFE_CLEARED, Failsafe.GCS)
         hb = b.expect(g, mavlink.MAVLINK_MSG_ID_HEARTBEAT, sim_dt=0.1)
         assert hb.system_status == mavlink.MAV_STATE_STANDBY
     finally:

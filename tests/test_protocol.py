@@ -38,8 +38,16 @@ def test_the_dialect_is_common_plus_the_obfn_messages() -> None:
     assert {k: v for k, v in ours.items() if k not in theirs} == {
         290: "ESC_INFO",
         291: "ESC_STATUS",
+        410: "EVENT",
+        411: "CURRENT_EVENT_SEQUENCE",
+        412: "REQUEST_EVENT",
+        413: "RESPONSE_EVENT_ERROR",
         50500: "FUNNEL",
     }
+    # the events interface as MAVLink's own generated C headers have it: (CRC extra, payload length)
+    for mid, (crc, length) in {410: (160, 53), 411: (106, 3), 412: (33, 6), 413: (77, 7)}.items():
+        cls = mavlink.mavlink_map[mid]
+        assert (cls.crc_extra, cls.unpacker.size) == (crc, length), cls.msgname
     for mid, cls in common.mavlink_map.items():
         assert mavlink.mavlink_map[mid].crc_extra == cls.crc_extra, cls.msgname
     assert "ESC_INFO" not in {

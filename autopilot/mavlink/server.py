@@ -31,6 +31,7 @@ import numpy as np
 from autopilot.mavlink.codec import Codec, Refusal, scan
 from autopilot.mavlink.command_handlers import VehicleCommands
 from autopilot.mavlink.commands import CommandService, Outcome
+from autopilot.mavlink.events import EventSender
 from autopilot.mavlink.failsafe import GcsFailsafe
 from autopilot.mavlink.links import DEFAULT_LINKS, Endpoint, Link, LinkSpec, Partner, UdpLink, open_link
 from autopilot.mavlink.mission_protocol import MissionService
@@ -40,6 +41,7 @@ from autopilot.mavlink.storage import BackgroundWriter, WriteDone
 from autopilot.mavlink.telemetry import Encoder, GeoOrigin, Schedule
 from autopilot.mavlink.vehicle_api import Failsafe, GcsFailsafeAction, VehicleInterface, VehicleSnapshot
 from autopilot.params_store import ParamStore
+from obfn_protocol import events as wire_events
 from obfn_protocol import mission as mission_file
 from obfn_protocol import params as P
 from obfn_protocol.dialect import obfn as mavlink
@@ -108,6 +110,7 @@ class MavlinkServer:
         self.stats = MavlinkStats()
         self._statustext: deque[tuple[int, str]] = deque(maxlen=64)
         self._statustext_id = 0
+        self.events = EventSender()
         self._once: deque[tuple[Endpoint, int]] = deque()
         self._later: deque[tuple[Endpoint, mavlink.MAVLink_message]] = deque()
         self._last_refusal_log = -1e9
@@ -185,6 +188,7 @@ class MavlinkServer:
             M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: lambda m, p, t: self.missions.clear_all(p, m, t),
             M.MAVLINK_MSG_ID_MISSION_SET_CURRENT: self._on_mission_set_current,
             M.MAVLINK_MSG_ID_SETUP_SIGNING: self._on_setup_signing,
+            M.MAVLINK_MSG_ID_REQUEST_EVENT: self._on_request_event,
         }
 
     # --- public ----------------------------------------------------------------------------------
@@ -201,6 +205,13 @@ class MavlinkServer:
         """Queue a STATUSTEXT for every link (sent at the next poll; long text is chunked)."""
         log.log(logging.WARNING if severity <= mavlink.MAV_SEVERITY_WARNING else logging.INFO, "%s", text)
         self._statustext.append((severity, text))
+
+    def report_event(self, code: wire_events.EventCode, severity: int, data: tuple, t_s: float) -> None:
+        """A typed event as an EVENT for every link (sent at the next poll; `obfn_protocol.events`:
+        the code's id, the severity, data's integers as arguments), t_s seconds since boot."""
+        self.events.emit(
+            wire_events.EVENT_IDS[code], severity, wire_events.arguments(data), int(t_s * 1000.0)
+        )
 
     def item_reached(self, seq: int) -> None:
         """The loop reached mission item `seq`: MISSION_ITEM_REACHED to every link."""
@@ -243,6 +254,8 @@ class MavlinkServer:
         self._flush_once()
         self._send_telemetry(now)
         self._flush_statustext()
+        for msg in self.events.due(now):
+            self.broadcast(msg)
         return handled
 
     def service(self, now: float) -> int:
@@ -317,6 +330,10 @@ class MavlinkServer:
         if msg.type == mavlink.MAV_TYPE_GCS:
             self.failsafe.heartbeat(now)
 
+    def _on_request_event(self, msg: mavlink.MAVLink_request_event_message, who: Partner, now: float) -> None:
+        for answer in self.events.answer(msg, who.system, who.component):
+            self.send(who.endpoint, answer)
+
     def _on_setup_signing(self, msg: mavlink.MAVLink_setup_signing_message, who: Partner, now: float) -> None:
         if not self.codecs[who.endpoint.link].trusted:
             self.announce(
@@ -361,9 +378,12 @@ class MavlinkServer:
         if event is None:
             return
         self.encoder.gcs_failsafe = Failsafe.GCS if event.active else Failsafe.NONE
-        self.announce(
-            mavlink.MAV_SEVERITY_CRITICAL if event.active else mavlink.MAV_SEVERITY_NOTICE, event.reason
+        severity = mavlink.MAV_SEVERITY_CRITICAL if event.active else mavlink.MAV_SEVERITY_NOTICE
+        self.announce(severity, event.reason)
+        code = (
+            wire_events.EventCode.FAILSAFE_RAISED if event.active else wire_events.EventCode.FAILSAFE_CLEARED
         )
+        self.report_event(code, severity, (Failsafe.GCS,), now)
         self.vehicle.on_failsafe(event)
 
     # --- send ------------------------------------------------------------------------------------

@@ -56,6 +56,21 @@
         <description>Generic ESC failure.</description>
       </entry>
     </enum>
+    <!-- The events interface's enums and messages (410-413) as MAVLink's common.xml defines them,
+         without their work-in-progress marks (pymavlink 2.4.50's copy of common.xml lacks them):
+         the vehicle's typed events on the wire (obfn_protocol/events.py). -->
+    <enum name="MAV_EVENT_ERROR_REASON">
+      <description>Reason for an event error response.</description>
+      <entry value="0" name="MAV_EVENT_ERROR_REASON_UNAVAILABLE">
+        <description>The requested event is not available (anymore).</description>
+      </entry>
+    </enum>
+    <enum name="MAV_EVENT_CURRENT_SEQUENCE_FLAGS" bitmask="true">
+      <description>Flags for CURRENT_EVENT_SEQUENCE.</description>
+      <entry value="1" name="MAV_EVENT_CURRENT_SEQUENCE_FLAGS_RESET">
+        <description>A sequence reset has happened (e.g. vehicle reboot).</description>
+      </entry>
+    </enum>
   </enums>
   <messages>
     <message id="290" name="ESC_INFO">
@@ -77,6 +92,36 @@
       <field type="int32_t[4]" name="rpm" units="rpm">Reported motor RPM from each ESC (negative for reverse rotation).</field>
       <field type="float[4]" name="voltage" units="V">Voltage measured from each ESC.</field>
       <field type="float[4]" name="current" units="A">Current measured from each ESC.</field>
+    </message>
+    <message id="410" name="EVENT">
+      <description>Event message. Each new event from a particular component gets a new sequence number. The same message might be sent multiple times if (re-)requested. Most events are broadcast, some can be specific to a target component (as receivers keep track of the sequence for missed events, all events need to be broadcast. Thus we use destination_component instead of target_component).</description>
+      <field type="uint8_t" name="destination_component">Component ID</field>
+      <field type="uint8_t" name="destination_system">System ID</field>
+      <field type="uint32_t" name="id">Event ID (as defined in the component metadata)</field>
+      <field type="uint32_t" name="event_time_boot_ms" units="ms">Timestamp (time since system boot when the event happened).</field>
+      <field type="uint16_t" name="sequence">Sequence number.</field>
+      <field type="uint8_t" name="log_levels">Log levels: 4 bits MSB: internal (for logging purposes), 4 bits LSB: external. Levels: Emergency = 0, Alert = 1, Critical = 2, Error = 3, Warning = 4, Notice = 5, Info = 6, Debug = 7, Protocol = 8, Disabled = 9</field>
+      <field type="uint8_t[40]" name="arguments">Arguments (depend on event ID).</field>
+    </message>
+    <message id="411" name="CURRENT_EVENT_SEQUENCE">
+      <description>Regular broadcast for the current latest event sequence number for a component. This is used to check for dropped events.</description>
+      <field type="uint16_t" name="sequence">Sequence number.</field>
+      <field type="uint8_t" name="flags" enum="MAV_EVENT_CURRENT_SEQUENCE_FLAGS">Flag bitset.</field>
+    </message>
+    <message id="412" name="REQUEST_EVENT">
+      <description>Request one or more events to be (re-)sent. If first_sequence==last_sequence, only a single event is requested. Note that first_sequence can be larger than last_sequence (because the sequence number can wrap). Each sequence will trigger an EVENT or EVENT_ERROR response.</description>
+      <field type="uint8_t" name="target_system">System ID</field>
+      <field type="uint8_t" name="target_component">Component ID</field>
+      <field type="uint16_t" name="first_sequence">First sequence number of the requested event.</field>
+      <field type="uint16_t" name="last_sequence">Last sequence number of the requested event.</field>
+    </message>
+    <message id="413" name="RESPONSE_EVENT_ERROR">
+      <description>Response to a REQUEST_EVENT in case of an error (e.g. the event is not available anymore).</description>
+      <field type="uint8_t" name="target_system">System ID</field>
+      <field type="uint8_t" name="target_component">Component ID</field>
+      <field type="uint16_t" name="sequence">Sequence number.</field>
+      <field type="uint16_t" name="sequence_oldest_available">Oldest Sequence number that is still available after the sequence set in REQUEST_EVENT.</field>
+      <field type="uint8_t" name="reason" enum="MAV_EVENT_ERROR_REASON">Error reason.</field>
     </message>
     <!-- 50000+ is where dialects put their own messages; 50500 is used by none of pymavlink's
          dialects (cubepilot 50001-50005, csAirLink 52000-52001). -->

@@ -24,6 +24,9 @@ import numpy as np
 from autopilot.mavlink.links import LinkSpec
 from autopilot.mavlink.server import MavlinkConfig, MavlinkServer
 from autopilot.params_store import ParamStore
+from obfn_protocol.events import WireEvent
+from obfn_protocol.events import decode as decode_event
+from obfn_protocol.mavconn import open_connection
 from obfn_protocol.mission import from_wpl
 from obfn_protocol.params import ParamFileError
 from obfn_protocol.record_log import read_record_log
@@ -286,7 +289,7 @@ class Sil:
     def start(cls, workdir: Path) -> Sil:
         """Plant and autopilot in real time (default sensors, 200 Hz) on fresh ports, the autopilot
         to arm in HOLD as soon as it can, streaming MAVLink to this ground station."""
-        gcs = mavutil.mavlink_connection("udpin:127.0.0.1:0", dialect="common")
+        gcs = open_connection("udpin:127.0.0.1:0")  # the OBFN dialect: EVENT and the rest of common
         common = [
             *private_link_args(),
             "--realtime",
@@ -356,6 +359,10 @@ class Sil:
 
     def texts(self, after: float = -1.0) -> list[tuple[float, str]]:
         return [(t, m.text) for t, m in self.heard if t > after and m.get_type() == "STATUSTEXT"]
+
+    def events(self, after: float = -1.0) -> list[tuple[float, WireEvent]]:
+        """The typed events heard (EVENT, decoded by `obfn_protocol.events`) after `after`."""
+        return [(t, decode_event(m)) for t, m in self.heard if t > after and m.get_type() == "EVENT"]
 
     def close(self) -> None:
         for p in (self.plant, self.autopilot):

@@ -12,8 +12,12 @@ import time
 
 import pytest
 
+from autopilot.mavlink.vehicle_api import Failsafe
+from obfn_protocol.events import EventCode, decode
 from obfn_protocol.modes import FlightMode
 from testkit.robustness.runs import DETECT_S, Sil, mavlink
+
+FAILSAFE_RAISED, FAILSAFE_CLEARED = EventCode.FAILSAFE_RAISED, EventCode.FAILSAFE_CLEARED
 
 
 @pytest.fixture
@@ -35,12 +39,12 @@ def test_killing_the_plant_mid_run_the_autopilot_surfaces_and_says_so(sil):
     sil.plant.wait(10)
     killed = time.monotonic()
     sil.listen(4.0)
-    failsafe = [(t, text) for t, text in sil.texts() if text.startswith("Failsafe")]
+    failsafe = [(t, e) for t, e in sil.events() if e.code in (FAILSAFE_RAISED, FAILSAFE_CLEARED)]
     # the state at the kill plus half a second: in failsafe (a stale-sensor one may already have
     # been raised by real-time jitter just before the kill; see the report), and it stays raised
-    upto = [text for t, text in failsafe if t <= killed + DETECT_S]
-    assert upto and upto[-1].startswith("Failsafe: ") and "stale" in upto[-1], failsafe
-    assert not any(text.startswith("Failsafe cleared") for t, text in failsafe if t > killed + DETECT_S)
+    upto = [e for t, e in failsafe if t <= killed + DETECT_S]
+    assert upto and (upto[-1].code, upto[-1].arguments[0]) == (FAILSAFE_RAISED, Failsafe.SENSORS), failsafe
+    assert not any(e.code is FAILSAFE_CLEARED for t, e in failsafe if t > killed + DETECT_S)
     beats = [
         m
         for t, m in sil.heard
@@ -50,8 +54,8 @@ def test_killing_the_plant_mid_run_the_autopilot_surfaces_and_says_so(sil):
     assert all(
         m.system_status == mavlink.MAV_STATE_CRITICAL and m.custom_mode == FlightMode.SURFACE for m in beats
     )
-    offline = {text for t, text in sil.texts(killed) if text.endswith("offline")}
-    assert offline == {f"ESC {k} offline" for k in range(1, 9)}  # a node silent 3 s is offline
+    offline = {e.arguments[0] for t, e in sil.events(killed) if e.code is EventCode.ESC_OFFLINE}
+    assert offline == set(range(1, 9))  # a node silent 3 s is offline: ESC_OFFLINE for thrusters 1-8
 
 
 def test_a_restarted_plant_is_picked_up_again(sil):
@@ -61,7 +65,5 @@ def test_a_restarted_plant_is_picked_up_again(sil):
     sil.listen(1.0)
     restarted = time.monotonic()
     sil.start_plant()
-    cleared = sil.listen(
-        10.0, lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("Failsafe cleared")
-    )
+    cleared = sil.listen(10.0, lambda m: m.get_type() == "EVENT" and decode(m).code is FAILSAFE_CLEARED)
     assert cleared is not None, sil.texts(restarted)
