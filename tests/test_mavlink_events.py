@@ -118,3 +118,10 @@ def test_an_event_argument_that_does_not_fit_a_byte_is_refused_before_anything_i
         wire.arguments((True, 2.5, "text", 3)) == [3] + [0] * 39
     )  # bools, floats and text stay in STATUSTEXT
     assert wire.code_of(len(wire.CODES)) is None and wire.code_of(0) is wire.CODES[0]
+
+
+def test_an_event_whose_data_does_not_fit_still_goes_out_without_arguments(bench):
+    g = bench.gcs[0]
+    bench.server.report_event(EventCode.ITEM_REACHED, mavlink.MAV_SEVERITY_INFO, (1000,), bench.now)
+    got = wire.decode(bench.expect(g, EVENT))
+    assert (got.code, got.arguments) == (EventCode.ITEM_REACHED, (0,) * 40)

@@ -209,9 +209,12 @@ class MavlinkServer:
     def report_event(self, code: wire_events.EventCode, severity: int, data: tuple, t_s: float) -> None:
         """A typed event as an EVENT for every link (sent at the next poll; `obfn_protocol.events`:
         the code's id, the severity, data's integers as arguments), t_s seconds since boot."""
-        self.events.emit(
-            wire_events.EVENT_IDS[code], severity, wire_events.arguments(data), int(t_s * 1000.0)
-        )
+        try:
+            args = wire_events.arguments(data)
+        except ValueError as exc:  # the event still goes out, its text in the STATUSTEXT beside it
+            log.warning("%s: %s; sent without arguments", code.value, exc)
+            args = wire_events.arguments(())
+        self.events.emit(wire_events.EVENT_IDS[code], severity, args, int(t_s * 1000.0))
 
     def item_reached(self, seq: int) -> None:
         """The loop reached mission item `seq`: MISSION_ITEM_REACHED to every link."""
