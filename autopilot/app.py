@@ -540,13 +540,15 @@ class Autopilot:
             self._log_event(ev)
         self._announce(ev.text, ev.severity)
         if self.telemetry is not None:
-            self.telemetry.report_event(
-                ev.code, int(ev.severity), ev.data, ev.t if math.isfinite(ev.t) else self.now
-            )
+            self.telemetry.report_event(ev.code, int(ev.severity), ev.data, self._event_time(ev))
+
+    def _event_time(self, ev: Event) -> float:
+        """When the event happened: its own time, or now for one that carries none."""
+        return ev.t if math.isfinite(ev.t) else self.now
 
     def _log_event(self, ev: Event) -> None:
         """EV (the code's index), and MODE, ERR or FEV where the event is one (DataFlash log)."""
-        df, t, code = self._df, ev.t if math.isfinite(ev.t) else self.now, ev.code
+        df, t, code = self._df, self._event_time(ev), ev.code
         df.event("EV", t, EVENT_IDS[code])  # the EVENT id on the wire too
         if code in MODE_EVENTS:
             df.event("MODE", t, int(self.mode), int(self.mode), 0)  # Rsn 0: not logged

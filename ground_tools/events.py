@@ -47,7 +47,7 @@ class EventReceiver:
             else:
                 self._ahead_to(int(m.sequence), int(m.sequence))
         elif msg_id == mavlink.MAVLINK_MSG_ID_RESPONSE_EVENT_ERROR:
-            gone = (int(m.sequence_oldest_available) - int(m.sequence)) % wire.SEQUENCE_MODULUS
+            gone = wire.seq_after(int(m.sequence), int(m.sequence_oldest_available))
             self.lost += gone if 0 < gone < MAX_GAP else 1
 
     def codes(self) -> list[wire.EventCode | None]:
@@ -59,12 +59,12 @@ class EventReceiver:
         if self._latest is None:
             self._latest = seq  # joined a running vehicle: its history is not asked for
             return
-        step = (seq - self._latest) % wire.SEQUENCE_MODULUS
+        step = wire.seq_after(self._latest, seq)
         if step == 0 or step >= MAX_GAP:
             return  # not newer: a re-sent or late one
-        first = (self._latest + 1) % wire.SEQUENCE_MODULUS
-        last = last_missing % wire.SEQUENCE_MODULUS
-        if (last - first) % wire.SEQUENCE_MODULUS < step:  # a gap of at least one
+        first = wire.seq_add(self._latest, 1)
+        last = wire.seq_add(last_missing, 0)
+        if wire.seq_after(first, last) < step:  # a gap of at least one
             self.requested += 1
             self._request(first, last)
         self._latest = seq

@@ -61,6 +61,16 @@ CODES: tuple[EventCode, ...] = tuple(EventCode)
 EVENT_IDS: dict[EventCode, int] = {code: k for k, code in enumerate(CODES)}  # EVENT.id, DataFlash EV Id
 
 
+def seq_after(first: int, seq: int) -> int:
+    """How many sequence numbers `seq` lies after `first`, across the wrap at 2^16."""
+    return (seq - first) % SEQUENCE_MODULUS
+
+
+def seq_add(seq: int, k: int) -> int:
+    """The sequence number k after `seq` (k may be negative), across the wrap."""
+    return (seq + k) % SEQUENCE_MODULUS
+
+
 def code_of(event_id: int) -> EventCode | None:
     """The code with this EVENT.id, None for an id this table does not know (a newer vehicle)."""
     return CODES[event_id] if 0 <= event_id < len(CODES) else None

@@ -19,11 +19,6 @@ EVENTS_KEPT = 64  # events kept to answer REQUEST_EVENT
 SEQUENCE_PERIOD_S = 1.0  # CURRENT_EVENT_SEQUENCE
 
 
-def _after(first: int, seq: int) -> int:
-    """How many sequence numbers seq lies after first, across the wrap."""
-    return (seq - first) % wire.SEQUENCE_MODULUS
-
-
 class EventSender:
     """EVENTs numbered and kept, CURRENT_EVENT_SEQUENCE when due, answers to REQUEST_EVENT."""
 
@@ -36,7 +31,7 @@ class EventSender:
     @property
     def latest(self) -> int:
         """The last event's sequence (0xFFFF before the first)."""
-        return (self._next - 1) % wire.SEQUENCE_MODULUS
+        return wire.seq_add(self._next, -1)
 
     def emit(self, event_id: int, severity: int, arguments: Sequence[int], time_boot_ms: int) -> None:
         """A new event: numbered, kept and queued for the next poll's broadcast (broadcast, as the
@@ -50,7 +45,7 @@ class EventSender:
             wire.log_levels(severity),
             list(arguments),
         )
-        self._next = (self._next + 1) % wire.SEQUENCE_MODULUS
+        self._next = wire.seq_add(self._next, 1)
         self._kept.append(msg)
         self._pending.append(msg)
 
@@ -70,16 +65,17 @@ class EventSender:
         in that order, and one RESPONSE_EVENT_ERROR (reason UNAVAILABLE, addressed to the requester
         system and component) for the first requested sequence not kept, with the oldest sequence
         still available. At most EVENTS_KEPT + 1 messages, whatever the range."""
-        first, span = int(request.first_sequence), _after(request.first_sequence, request.last_sequence)
+        first, span = (
+            int(request.first_sequence),
+            wire.seq_after(request.first_sequence, request.last_sequence),
+        )
         found = sorted(
-            (m for m in self._kept if _after(first, m.sequence) <= span),
-            key=lambda m: _after(first, m.sequence),
+            (m for m in self._kept if wire.seq_after(first, m.sequence) <= span),
+            key=lambda m: wire.seq_after(first, m.sequence),
         )
         out: list[mavlink.MAVLink_message] = list(found)
         have = {m.sequence for m in found}
-        missing = next(
-            (s for k in range(span + 1) if (s := (first + k) % wire.SEQUENCE_MODULUS) not in have), None
-        )
+        missing = next((s for k in range(span + 1) if (s := wire.seq_add(first, k)) not in have), None)
         if missing is not None:
             oldest = self._kept[0].sequence if self._kept else self._next
             out.append(
