@@ -354,6 +354,12 @@ def settles(t: np.ndarray, inside: np.ndarray) -> float:
     return math.inf if outside[-1] == t.size - 1 else float(t[outside[-1] + 1])
 
 
+def _scheduled_from(t: np.ndarray) -> np.ndarray:
+    """The FUNNEL times from the first scheduled one: the first FUNNEL is sent at the engagement,
+    and the schedule's own may follow it a tick later (then it is the engagement's, not a mark)."""
+    return t[1:] if t.size > 1 and t[1] - t[0] < 0.1 - 1.5 / RATE_HZ else t
+
+
 def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None:
     out, err = io.StringIO(), io.StringIO()
     assert cli.main(["report", str(flight.tlog), "--json"], out, err) == ExitCode.OK, err.getvalue()
@@ -371,10 +377,11 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     # found from the run's last sample, not from the neighbours of each sample.)
     armed = flight.log["t"][np.flatnonzero(flight.log["armed"])[0]]
     assert armed <= rec.t[0] <= armed + 0.1 + 1e-9 and rec.t[-1] >= DURATION_S - 0.1 - 1e-9
-    tenths = (rec.t - rec.t[-1]) / 0.1
+    t = _scheduled_from(rec.t)
+    tenths = (t - t[-1]) / 0.1
     on_grid = np.abs(tenths - np.round(tenths)) * 0.1 <= 1.5 / RATE_HZ
-    assert np.allclose(np.diff(rec.t[on_grid]), 0.1, atol=1.5 / RATE_HZ), "a scheduled FUNNEL is missing"
-    marks = rec.t[~on_grid]
+    assert np.allclose(np.diff(t[on_grid]), 0.1, atol=1.5 / RATE_HZ), ("a scheduled FUNNEL is missing", t[:4])
+    marks = t[~on_grid]
     dt = 1.0 / RATE_HZ
     in_a_window = [any(w[0] - dt <= t <= w[1] for w in (flight.w1, flight.w3)) for t in marks]
     assert marks.size <= 2 and all(in_a_window), (marks, flight.w1, flight.w3)
