@@ -36,10 +36,18 @@ print(json.dumps([float(v).hex() for v in x]))
 """
 
 
+def _body_current(x: np.ndarray) -> np.ndarray:
+    """Rᵀ v_c summed over i in order, as eq. (1)'s ν_r = ν − Rᵀ v_c is formed in the kernel. Not
+    numpy's `R.T @ v`: numpy 2.4 rounds that 3 x 3 product differently (28 of these 50 states
+    differed in the last bit), which is the test's arithmetic, not the model's."""
+    R = rotation(*x[3:6])
+    return np.array([R[0, j] * CURRENT[0] + R[1, j] * CURRENT[1] + R[2, j] * CURRENT[2] for j in range(3)])
+
+
 def test_the_compiled_body_acceleration_is_the_python_one_bit_for_bit() -> None:
     for x, tau in zip(STATES, TAUS):
         xdot = MODEL.state_derivative(x, tau, CURRENT)
-        nu_c = np.concatenate([rotation(*x[3:6]).T @ CURRENT, np.zeros(3)])
+        nu_c = np.concatenate([_body_current(x), np.zeros(3)])
         assert np.array_equal(xdot[6:], MODEL.body_acceleration(x[:6], x[6:], tau, nu_c))
         assert np.allclose(xdot[:6], kinematics(x[:6]) @ x[6:], rtol=0, atol=1e-14)  # eq. 2.40
 
