@@ -48,12 +48,31 @@ def warm() -> None:
     x, tau, cur, work = np.zeros(12), np.zeros(6), np.zeros(3), np.zeros((5, 12))
     params = (np.eye(12), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(4))  # VehicleModel's layout
     state_derivative(x, tau, cur, params, np.empty(12))
+    earth_velocity(x, np.empty(6))
     rk4_step(x, tau, cur, 0.001, params, work)
     rk4_step(x, tau, cur, 0.001, params, work, np.empty(SCRATCH))
     for with_A in (True, False):
         earth_frame_force(
             tau, tau, tau, params, np.eye(6), with_A, np.zeros((4, 12)), np.empty(SCRATCH), np.empty(6)
         )
+
+
+@_jit
+def _attitude(phi, theta, psi):
+    """The attitude's trig, R's entries and T's (Fossen 2011, eq. 2.40) that eq. (1)'s terms share:
+    (cos φ, sin φ, cos θ, sin θ, R, T), T from cos θ kept off zero (`terms._safe_cos`)."""
+    cphi, sphi = math.cos(phi), math.sin(phi)
+    cth, sth = math.cos(theta), math.sin(theta)
+    rot = _rotation_entries_c(cphi, sphi, cth, sth, math.cos(psi), math.sin(psi))
+    return cphi, sphi, cth, sth, rot, _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
+
+
+@_jit
+def earth_velocity(x, out) -> None:
+    """out[:6] ← η̇ = J(η)ν for x = [η; ν] (eq. 2.40), as `state_derivative` forms its out[:6]."""
+    cphi, sphi, _, _, rot, t = _attitude(x[3], x[4], x[5])
+    nu = (x[6], x[7], x[8], x[9], x[10], x[11])
+    out[0], out[1], out[2], out[3], out[4], out[5] = _earth_velocity_c(rot, cphi, sphi, t, nu)
 
 
 @_jit
@@ -64,13 +83,9 @@ def state_derivative(x, tau, cur, params, out, scratch=None) -> None:
     constants of g, as `VehicleModel` holds them. scratch: None (the products by BLAS, as the
     single-vehicle plant has them), or a (SCRATCH,) array for the batched kernel's loop over
     vehicles: then nothing is allocated and the two products are sums over j in order."""
-    phi, theta, psi = x[3], x[4], x[5]
     u, v, w, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
-    cphi, sphi = math.cos(phi), math.sin(phi)
-    cth, sth = math.cos(theta), math.sin(theta)
-    rot = _rotation_entries_c(cphi, sphi, cth, sth, math.cos(psi), math.sin(psi))
+    cphi, sphi, cth, sth, rot, t = _attitude(x[3], x[4], x[5])
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
-    t = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
     cx, cy, cz = cur[0], cur[1], cur[2]
     ur = u - (r00 * cx + r10 * cy + r20 * cz)
     vr = v - (r01 * cx + r11 * cy + r21 * cz)
@@ -177,11 +192,7 @@ def body_force_direction(eta, eta_dot, a, params, with_A, work, scratch, z) -> N
     ν = J⁻¹ η̇, ν̇ = M⁻¹(−C(ν)ν − D(ν)ν − g(η)) from eq. (1) (`state_derivative`, τ = 0, no current),
     A = J ν̇ + J̇ν (eq. 14), J⁻¹ = diag(Rᵀ, T⁻¹). eta, eta_dot, a: any (6,) float views; work:
     a (3, 12) scratch; scratch: `state_derivative`'s (SCRATCH,)."""
-    phi, theta, psi = eta[3], eta[4], eta[5]
-    cphi, sphi = math.cos(phi), math.sin(phi)
-    cth, sth = math.cos(theta), math.sin(theta)
-    rot = _rotation_entries_c(cphi, sphi, cth, sth, math.cos(psi), math.sin(psi))
-    t = _euler_rate_entries_c(cphi, sphi, sth, _safe_cos_c(theta))
+    cphi, sphi, _, sth, rot, t = _attitude(eta[3], eta[4], eta[5])
     t_inv = _inverse_euler_rate_entries_c(cphi, sphi, sth, t[4])
     if with_A:
         x, xdot, zero = work[0], work[1], work[2]

@@ -23,7 +23,7 @@ import math
 import numba
 import numpy as np
 
-from autopilot.vehicle.kernels import SCRATCH, body_force_direction, rk4_step
+from autopilot.vehicle.kernels import SCRATCH, body_force_direction, earth_velocity, rk4_step
 from sil_plant.world.thrusters import FaultKind
 
 _jit = numba.njit(cache=True)
@@ -151,10 +151,56 @@ def advance(
 
 
 @_jit
+def earth_rates(x, out) -> None:
+    """out[:, b] ← η̇ = J(η)ν of every vehicle's truth x[b] = [η; ν] (eq. 2.40, the vehicle's own
+    `kernels.earth_velocity`); x (B, 12), out (6, B)."""
+    row = np.empty(6)
+    for b in range(x.shape[0]):
+        earth_velocity(x[b], row)
+        for i in range(6):
+            out[i, b] = row[i]
+
+
+@_jit
+def dense_matvec(M, v, out) -> None:
+    """out[:, b] ← M v[:, b] for every vehicle b, M (n, m) shared: each row summed over j in order
+    from M[i, 0] v[0] (`kernel._matvec`'s arithmetic, written once here as a loop)."""
+    n, m = M.shape
+    for i in range(n):
+        for b in range(v.shape[1]):
+            acc = M[i, 0] * v[0, b]
+            for j in range(1, m):
+                acc += M[i, j] * v[j, b]
+            out[i, b] = acc
+
+
+@_jit
+def csr_matvec(starts, cols, vals, v, out) -> None:
+    """out[:, b] ← M v[:, b] for every vehicle b, M (n, m) shared, given by its non-zero entries
+    row by row (row i: vals[starts[i]:starts[i + 1]] at columns cols[...], in column order); each
+    row summed over them in order (the dense sum accumulated over j in order, a zero term adding
+    nothing); a row with none gives 0.0."""
+    for i in range(starts.shape[0] - 1):
+        lo, hi = starts[i], starts[i + 1]
+        for b in range(v.shape[1]):
+            acc = 0.0
+            if hi > lo:
+                acc = vals[lo] * v[cols[lo], b]
+                for k in range(lo + 1, hi):
+                    acc += vals[k] * v[cols[k], b]
+            out[i, b] = acc
+
+
+def csr(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """M's non-zero entries row by row, as `csr_matvec` takes them (starts, cols, vals)."""
+    rows, cols = np.nonzero(M)  # row-major: each row's columns in order
+    starts = np.searchsorted(rows, np.arange(M.shape[0] + 1)).astype(np.int64)
+    return starts, cols.astype(np.int64), np.ascontiguousarray(M[rows, cols], dtype=float)
+
+
+@_jit
 def sparse_matvec(M, v, out) -> None:
-    """out[:, b] ← M v[:, b] for every vehicle b, M (n, m) shared: each row summed over its
-    non-zero entries in column order (the dense product's sum accumulated over j in order, a zero
-    term adding nothing), per vehicle, so the result does not depend on the batch."""
+    """`csr_matvec` for a dense-stored M (n, m): its non-zero entries found as it goes."""
     n, m = M.shape
     B = v.shape[1]
     for b in range(B):
@@ -170,6 +216,63 @@ def sparse_matvec(M, v, out) -> None:
                     else:
                         acc += mij * v[j, b]
             out[i, b] = acc
+
+
+@_jit
+def rbf_output(W, h, out) -> None:
+    """out[i, b] ← D̂ = Ŵᵀh (eq. 19) for every vehicle: Σ_j h[j, b] W[j, i, b] over the nodes in
+    order from j = 0. W (J, 6, B), h (J, B), out (6, B)."""
+    J, n, B = W.shape
+    for i in range(n):
+        for b in range(B):
+            acc = h[0, b] * W[0, i, b]
+            for j in range(1, J):
+                acc += h[j, b] * W[j, i, b]
+            out[i, b] = acc
+
+
+@_jit
+def rbf_adapt(W, h, gain, decay, s) -> None:
+    """Ŵ ← Ŵ decay + h (gain s) elementwise (eqs. 21/36 exact over the tick, `RbfNetwork.adapt`):
+    W (J, 6, B), h (J, B), gain and decay (6,), s (6, B)."""
+    J, n, B = W.shape
+    for j in range(J):
+        for i in range(n):
+            g, d = gain[i], decay[i]
+            for b in range(B):
+                W[j, i, b] = W[j, i, b] * d + h[j, b] * (g * s[i, b])
+
+
+@_jit
+def helix_references(t, cn, ce, R, w, phase, z0, desc, t0, dur, psi, eta_d, dot, ddot) -> None:
+    """`Helix.reference(t)` (fixed heading) for every vehicle b: η_d, η̇_d, η̈_d into (6, B) each,
+    from each vehicle's helix parameters (B,). Before its start and after its duration a helix
+    holds its end point at rest."""
+    for b in range(cn.shape[0]):
+        tau = t - t0[b]
+        moving = True
+        if tau < 0.0:
+            tau, moving = 0.0, False
+        elif tau > dur[b]:
+            tau, moving = dur[b], False
+        bearing = phase[b] + w[b] * tau
+        c, s = math.cos(bearing), math.sin(bearing)
+        r = R[b]
+        eta_d[0, b] = cn[b] + r * c
+        eta_d[1, b] = ce[b] + r * s
+        eta_d[2, b] = z0[b] + desc[b] * tau
+        eta_d[3, b] = 0.0
+        eta_d[4, b] = 0.0
+        eta_d[5, b] = psi[b]
+        for i in range(6):
+            dot[i, b] = 0.0
+            ddot[i, b] = 0.0
+        if moving:
+            dot[0, b] = -r * w[b] * s
+            dot[1, b] = r * w[b] * c
+            dot[2, b] = desc[b]
+            ddot[0, b] = -r * w[b] * w[b] * c
+            ddot[1, b] = -r * w[b] * w[b] * s
 
 
 @_jit
@@ -193,9 +296,16 @@ def earth_frame_force(eta, eta_dot, a, params, M, with_A, out) -> None:
 
 
 def warm() -> None:
-    """Compile (or load from the cache) `advance` and `sparse_matvec` for the kernel's types."""
+    """Compile (or load from the cache) every loop here for the kernel's types."""
     B = 1
     sparse_matvec(np.eye(6), np.zeros((6, B)), np.empty((6, B)))
+    dense_matvec(np.eye(6), np.zeros((6, B)), np.empty((6, B)))
+    csr_matvec(*csr(np.eye(6)), np.zeros((6, B)), np.empty((6, B)))
+    rbf_output(np.zeros((7, 6, B)), np.zeros((7, B)), np.empty((6, B)))
+    one, six = np.zeros(B), np.empty((6, B))
+    helix_references(0.0, one, one, one, one, one, one, one, one, one, one, six, six.copy(), six.copy())
+    rbf_adapt(np.zeros((7, 6, B)), np.zeros((7, B)), np.zeros(6), np.zeros(6), np.zeros((6, B)))
+    earth_rates(np.zeros((B, 12)), np.empty((6, B)))
     params = (np.eye(12), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(4))  # VehicleModel's layout
     for with_A in (True, False):
         earth_frame_force(

@@ -34,9 +34,10 @@ Controllers: PPATC (its ZOH-safe form, with the ablations and the low-gain case 
 noisy sensors and the navigation filter are not batched: `FleetConfig.batched` says whether a loop
 is the kernel's, and sil_plant/fleet/scalar.py flies the others one vehicle at a time.
 
-Compiled parts (sil_plant/fleet/compiled.py, numba, cached): the plant (eq. 1 by
-`autopilot.vehicle.kernels.rk4_step`), M_η(a − A) with ν̇ from `kernels.state_derivative`, and the
-allocator's fixed products; each loops over the vehicles one at a time. ESC fault detection, on
+Compiled parts (sil_plant/fleet/compiled.py, numba, cached): the truth's η̇ (by
+`autopilot.vehicle.kernels.earth_velocity`), the plant (eq. 1 by `kernels.rk4_step`), M_η(a − A)
+with ν̇ from `kernels.state_derivative`, and the allocator's fixed products; each loops over the
+vehicles one at a time. ESC fault detection, on
 request, is the vehicle's own monitor (sil_plant/fleet/detect.py).
 """
 
@@ -57,7 +58,6 @@ from autopilot.control.types import per_dof
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import ThrusterSpec, VehicleParams
-from autopilot.vehicle.terms import COS_THETA_MIN, _earth_velocity, _euler_rate_entries, _rotation_entries
 from sil_plant.experiments.campaign import (
     INITIAL_OFFSET,
     NAV_RHO_INF,
@@ -236,9 +236,8 @@ def _matvec(M: np.ndarray, v: np.ndarray, out: np.ndarray | None = None) -> np.n
     order, elementwise along the vehicle axis (no BLAS: its blocking depends on B, and with it the
     rounding), so a vehicle's result does not depend on the batch it is in."""
     if M.ndim == 2:
-        acc = np.multiply(M[:, 0:1], v[0], out=out)
-        for j in range(1, M.shape[1]):
-            acc += M[:, j : j + 1] * v[j]
+        acc = np.empty((M.shape[0],) + v.shape[1:]) if out is None else out
+        compiled.dense_matvec(np.ascontiguousarray(M, dtype=float), np.ascontiguousarray(v, dtype=float), acc)
     else:
         acc = np.multiply(M[:, 0], v[0], out=out)
         for j in range(1, M.shape[1]):
@@ -247,17 +246,18 @@ def _matvec(M: np.ndarray, v: np.ndarray, out: np.ndarray | None = None) -> np.n
 
 
 class _Sparse:
-    """y = M v for a fixed M (n, m) shared by the vehicles, v (m, B): `compiled.sparse_matvec`
-    (each row over its non-zero entries in column order, vehicle by vehicle)."""
+    """y = M v for a fixed M (n, m) shared by the vehicles, v (m, B): `compiled.csr_matvec` on M's
+    non-zero entries (each row over them in column order, vehicle by vehicle)."""
 
     def __init__(self, M: np.ndarray) -> None:
         self.M = np.ascontiguousarray(M, dtype=float)
         self.n = M.shape[0]
+        self._csr = compiled.csr(self.M)
 
     def __call__(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         v = np.ascontiguousarray(v, dtype=float)
         y = np.empty((self.n,) + v.shape[1:]) if out is None or not out.flags.c_contiguous else out
-        compiled.sparse_matvec(self.M, v, y)
+        compiled.csr_matvec(*self._csr, v, y)
         if out is not None and y is not out:
             out[...] = y
         return y
@@ -278,26 +278,6 @@ def _rowsum(a: np.ndarray) -> np.ndarray:
     for i in range(1, a.shape[0]):
         acc += a[i]
     return acc
-
-
-def _safe_cos(c: np.ndarray) -> np.ndarray:
-    """cos θ kept at least COS_THETA_MIN in magnitude, per vehicle (`terms._safe_cos` on arrays)."""
-    small = np.abs(c) < COS_THETA_MIN
-    if not small.any():
-        return c
-    return np.where(small, np.where(c >= 0.0, COS_THETA_MIN, -COS_THETA_MIN), c)
-
-
-def _kinematics(x: np.ndarray) -> tuple:
-    """Angles' trig, R's entries and η̇ = J(η)ν (Fossen eq. 2.40) for x (12, B), by the vehicle
-    model's own `terms` functions on arrays (one entry per vehicle)."""
-    phi, theta, psi = x[3], x[4], x[5]
-    cphi, sphi = np.cos(phi), np.sin(phi)
-    cth, sth = np.cos(theta), np.sin(theta)
-    R = _rotation_entries(cphi, sphi, cth, sth, np.cos(psi), np.sin(psi))
-    t = _euler_rate_entries(cphi, sphi, sth, _safe_cos(cth))
-    eta_dot = _earth_velocity(R, cphi, sphi, t, (x[6], x[7], x[8], x[9], x[10], x[11]))
-    return (cphi, sphi, cth, sth), R, eta_dot
 
 
 def _wrap(e: np.ndarray) -> None:
@@ -450,8 +430,8 @@ class FleetKernel:
         self._centres_uniform = bool(np.all(c == c[:, :1]))
         self.rbf_c_sq = rbf._c_sq_scaled[:, None]
         self.rbf_inv2b2 = rbf._inv_two_b2
-        self.rbf_decay = rbf._decay[None, :, None]  # (1, 6, 1)
-        self.rbf_gain = rbf._gain[None, :, None]
+        self._rbf_decay = np.ascontiguousarray(rbf._decay, dtype=float)  # (6,)
+        self._rbf_gain = np.ascontiguousarray(rbf._gain, dtype=float)
         self.W = np.zeros((ad.rbf.n_nodes, 6, B))
         self.mu_hat = np.full(B, ad.mu0)
         self.mu_flown = np.full(B, math.nan)  # the μ̂ the last tick flew (the pipeline's TickResult.mu_hat)
@@ -556,36 +536,31 @@ class FleetKernel:
             STEP_EPS,
         )
         self.t_plant = t
-        if not np.isfinite(self.xb).all():
+        if not math.isfinite(float(self.xb.sum())):  # a NaN or inf anywhere reaches the sum
             bad = np.flatnonzero(~np.isfinite(self.xb).all(axis=1))
             raise FloatingPointError(f"plant state of vehicle(s) {bad[:10].tolist()} non-finite by t = {t} s")
 
     # ------------------------------------------------------------------ the reference
     def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Helix.reference(t) for every vehicle (fixed heading): η_d, η̇_d, η̈_d, each (6, B)."""
-        B = self.B
-        tau = t - self.hx_t0
-        moving = (tau >= 0.0) & (tau <= self.hx_dur)
-        tau = np.where(tau < 0.0, 0.0, np.where(tau > self.hx_dur, self.hx_dur, tau))
-        w = self.hx_w
-        bearing = self.hx_phase + w * tau
-        c, s = np.cos(bearing), np.sin(bearing)
-        R = self.hx_R
-        eta_d = np.zeros((6, B))
-        eta_d[0] = self.hx_cn + R * c
-        eta_d[1] = self.hx_ce + R * s
-        eta_d[2] = self.hx_z0 + self.hx_desc * tau
-        eta_d[5] = self.hx_psi
-        dot = np.zeros((6, B))
-        ddot = np.zeros((6, B))
-        dot[0] = -R * w * s
-        dot[1] = R * w * c
-        dot[2] = self.hx_desc
-        ddot[0] = -R * w * w * c
-        ddot[1] = -R * w * w * s
-        if not moving.all():
-            dot[:, ~moving] = 0.0
-            ddot[:, ~moving] = 0.0
+        """Helix.reference(t) for every vehicle (fixed heading): η_d, η̇_d, η̈_d, each (6, B)
+        (`compiled.helix_references`)."""
+        eta_d, dot, ddot = np.empty((6, self.B)), np.empty((6, self.B)), np.empty((6, self.B))
+        compiled.helix_references(
+            t,
+            self.hx_cn,
+            self.hx_ce,
+            self.hx_R,
+            self.hx_w,
+            self.hx_phase,
+            self.hx_z0,
+            self.hx_desc,
+            self.hx_t0,
+            self.hx_dur,
+            self.hx_psi,
+            eta_d,
+            dot,
+            ddot,
+        )
         return eta_d, dot, ddot
 
     # ------------------------------------------------------------------ the controller
@@ -628,12 +603,14 @@ class FleetKernel:
         return np.exp(np.minimum(arg, 0.0))
 
     def _d_hat(self, h: np.ndarray) -> np.ndarray:
-        """D̂ = Ŵᵀ h (eq. 19), accumulated over the nodes in order."""
-        W = self.W
-        d_hat = h[0] * W[0]
-        for j in range(1, W.shape[0]):
-            d_hat += h[j] * W[j]
+        """D̂ = Ŵᵀ h (eq. 19), accumulated over the nodes in order (`compiled.rbf_output`)."""
+        d_hat = np.empty((6, self.B))
+        compiled.rbf_output(self.W, h, d_hat)
         return d_hat
+
+    def _adapt_rbf(self, h: np.ndarray, s: np.ndarray) -> None:
+        """Ŵ ← Ŵ e^(−τ_w β dt) + h (1 − e^(−τ_w β dt))/β s (eqs. 21/36 exact over dt, `RbfNetwork.adapt`)."""
+        compiled.rbf_adapt(self.W, h, self._rbf_gain, self._rbf_decay, np.ascontiguousarray(s, dtype=float))
 
     def _force(self, eta, eta_dot, a: np.ndarray, with_A: bool = True) -> np.ndarray:
         """τ_c for the η̈ = a asked: M_η (a − A) (eq. 14; PID: M_η a), through the lag
@@ -673,8 +650,7 @@ class FleetKernel:
         robust = (mu * mu / (mu * s_norm + self.sigma)) * s_e  # rbf.robust_term
         a = eta_d_ddot - lam * e_dot - self._d_hat(h) - robust - self.k2 * s_e  # eq. (35)
         tau = self._force(eta, eta_dot, a)
-        self.W *= self.rbf_decay  # eq. (36), exact over dt
-        self.W += h[:, None, :] * (self.rbf_gain * s_e[None])
+        self._adapt_rbf(h, s_e)  # eq. (36), exact over dt
         decay = math.exp(-self.tau_mu * self.gamma * dt)  # eq. (37), rbf.adapt_bound
         self.mu_hat = decay * mu + (1.0 - decay) / self.gamma * s_norm
         return tau
@@ -757,8 +733,7 @@ class FleetKernel:
             s_adapt = np.where(self.saturated, 0.0, s)
             s_adapt_norm = np.sqrt(_rowsum(s_adapt * s_adapt))
         if self.use_rbf:  # eq. (21), exact over dt
-            self.W *= self.rbf_decay
-            self.W += h[:, None, :] * (self.rbf_gain * s_adapt[None])
+            self._adapt_rbf(h, s_adapt)
         if self.use_robust:  # eq. (22), exact, projected (iii)
             decay = math.exp(-self.tau_mu * self.gamma * dt)
             mu_next = decay * mu + (1.0 - decay) / self.gamma * s_adapt_norm
@@ -828,10 +803,9 @@ class FleetKernel:
         """Tick i: truth → delayed state → PPATC → allocation → plant to t_(i+1) (campaign.fly)."""
         i, dt, d = self.tick, self.dt, self.d
         t = i * dt
-        x = self.xb.T
-        _, _, eta_dot_t = _kinematics(x)
-        eta = x[:6].copy()
-        eta_dot = np.stack(eta_dot_t)
+        eta = self.xb.T[:6].copy()
+        eta_dot = np.empty((6, self.B))
+        compiled.earth_rates(self.xb, eta_dot)
         if i == 0:
             self.t_plant = 0.0
             for back in range(1, d + 1):
