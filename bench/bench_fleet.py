@@ -12,7 +12,9 @@ ru_maxrss (interpreter, numpy and scipy included: B = 1 gives the baseline).
 The 1000-node figure against issue 18's target is the command itself, timed whole:
 `obfn-sil fleet --grid 25x40 --spacing 5 --duration 60 --workers 2` (deploy.plan: 60 s spirals
 to the grid, 10 % faulted, the ESC fault detector on; two Dask worker processes, one per core;
-start-up, the cluster, the flight, nodes.csv and the figures included). Beside it, the same batch
+start-up, the cluster, the flight, nodes.csv and the figures included), with the CPU time of all
+its processes and the share of the host's CPU time the hypervisor stole meanwhile (/proc/stat):
+on this shared VM the wall includes the steal, the CPU time does not. Beside it, the same batch
 in one process stepped for `NODE_TICKS` ticks after a first one (numba's cache loaded) and
 extrapolated to the 24 001 ticks of 60 s at 400 Hz: without the ESC fault detector and, over
 `DETECT_TICKS`, with it (`detect.FaultWatch`, what `fault_detected` costs).
@@ -145,14 +147,30 @@ argv = json.loads(sys.argv[1])
 t0 = time.perf_counter()
 done = subprocess.run(argv, capture_output=True, text=True, check=True)
 wall = time.perf_counter() - t0
-print(json.dumps({"wall": wall, "rss_kib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
+use = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(json.dumps({"wall": wall, "rss_kib": use.ru_maxrss, "cpu": use.ru_utime + use.ru_stime,
                   "summary": done.stdout.strip().splitlines()[-1]}))
 """
 
 
-def _deployment() -> tuple[float, float, str]:
-    """(wall s, peak RSS MiB of its largest process, its summary line) of the 1000-node command,
-    started from a child of its own so that no other process's peak counts."""
+def _cpu_times() -> list[int]:
+    """The host's CPU time counters, all CPUs (/proc/stat: user nice system idle iowait irq softirq
+    steal ...), in clock ticks."""
+    with open("/proc/stat") as f:
+        return [int(v) for v in f.readline().split()[1:9]]
+
+
+def _steal_share(before: list[int], after: list[int]) -> float:
+    """The share of the CPUs' time the hypervisor gave to others between two `_cpu_times`."""
+    delta = [b - a for a, b in zip(before, after)]
+    return delta[7] / max(sum(delta), 1)
+
+
+def _deployment() -> dict:
+    """The 1000-node command run whole, from a child of its own so that no other process's peak
+    counts: wall s, peak RSS KiB of its largest process, CPU s of all its processes, its summary
+    line, and the share of the host's CPU time stolen by the hypervisor meanwhile."""
+    before = _cpu_times()
     with tempfile.TemporaryDirectory() as out:
         argv = [sys.executable, "-m", "sil_plant.sil_cli", "fleet", *DEPLOYMENT, "--out", out]
         done = subprocess.run(
@@ -162,7 +180,8 @@ def _deployment() -> tuple[float, float, str]:
             check=True,
         )
     r = json.loads(done.stdout.strip().splitlines()[-1])
-    return r["wall"], r["rss_kib"] / 1024.0, r["summary"]
+    r["steal"] = _steal_share(before, _cpu_times())
+    return r
 
 
 def _load() -> str:
@@ -239,7 +258,8 @@ def run() -> list[Figure]:
             "loop with perfect sensors above: the filter is not batched, so a node costs a single vehicle's loop",
         )
     )
-    wall, rss, summary = _deployment()
+    deployed = _deployment()
+    wall, rss, summary = deployed["wall"], deployed["rss_kib"] / 1024.0, deployed["summary"]
     load_cmd = _load()
     figures.append(
         Figure(
@@ -250,6 +270,24 @@ def run() -> list[Figure]:
             met=wall <= 90.0,
             meaning=f"`obfn-sil fleet {' '.join(DEPLOYMENT)}` timed whole (start-up, cluster, flight, "
             f"files); it printed: {summary}; loadavg {load_after} → {load_cmd}",
+        )
+    )
+    figures.append(
+        Figure(
+            "obfn-sil fleet, 1000 nodes: CPU time of its processes",
+            deployed["cpu"],
+            "s",
+            meaning=f"user + system of the command and every process it started (the two workers); half of "
+            f"it, {deployed['cpu'] / 2:.0f} s, is the wall two whole cores kept busy would take",
+        )
+    )
+    figures.append(
+        Figure(
+            "obfn-sil fleet, 1000 nodes: CPU time stolen by the host",
+            100.0 * deployed["steal"],
+            "% of the CPUs' time",
+            meaning="/proc/stat's steal over the run: time this VM's two vCPUs were ready but the hypervisor "
+            "ran others; the wall above includes it, the CPU time does not",
         )
     )
     figures.append(
