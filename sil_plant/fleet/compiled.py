@@ -164,14 +164,18 @@ def earth_rates(x, out) -> None:
 @_jit
 def dense_matvec(M, v, out) -> None:
     """out[:, b] ← M v[:, b] for every vehicle b, M (n, m) shared: each row summed over j in order
-    from M[i, 0] v[0] (`kernel._matvec`'s arithmetic, written once here as a loop)."""
+    from M[i, 0] v[0] (`kernel._matvec`'s arithmetic, written once here as a loop; the vehicle
+    loop innermost, contiguous, so that it vectorises)."""
     n, m = M.shape
+    B = v.shape[1]
     for i in range(n):
-        for b in range(v.shape[1]):
-            acc = M[i, 0] * v[0, b]
-            for j in range(1, m):
-                acc += M[i, j] * v[j, b]
-            out[i, b] = acc
+        a = M[i, 0]
+        for b in range(B):
+            out[i, b] = a * v[0, b]
+        for j in range(1, m):
+            a = M[i, j]
+            for b in range(B):
+                out[i, b] += a * v[j, b]
 
 
 @_jit
@@ -179,16 +183,21 @@ def csr_matvec(starts, cols, vals, v, out) -> None:
     """out[:, b] ← M v[:, b] for every vehicle b, M (n, m) shared, given by its non-zero entries
     row by row (row i: vals[starts[i]:starts[i + 1]] at columns cols[...], in column order); each
     row summed over them in order (the dense sum accumulated over j in order, a zero term adding
-    nothing); a row with none gives 0.0."""
+    nothing); a row with none gives 0.0. The vehicle loop innermost (it vectorises)."""
+    B = v.shape[1]
     for i in range(starts.shape[0] - 1):
         lo, hi = starts[i], starts[i + 1]
-        for b in range(v.shape[1]):
-            acc = 0.0
-            if hi > lo:
-                acc = vals[lo] * v[cols[lo], b]
-                for k in range(lo + 1, hi):
-                    acc += vals[k] * v[cols[k], b]
-            out[i, b] = acc
+        if hi == lo:
+            for b in range(B):
+                out[i, b] = 0.0
+            continue
+        a, c = vals[lo], cols[lo]
+        for b in range(B):
+            out[i, b] = a * v[c, b]
+        for k in range(lo + 1, hi):
+            a, c = vals[k], cols[k]
+            for b in range(B):
+                out[i, b] += a * v[c, b]
 
 
 def csr(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -203,32 +212,35 @@ def sparse_matvec(M, v, out) -> None:
     """`csr_matvec` for a dense-stored M (n, m): its non-zero entries found as it goes."""
     n, m = M.shape
     B = v.shape[1]
-    for b in range(B):
-        for i in range(n):
-            acc = 0.0
-            first = True
-            for j in range(m):
-                mij = M[i, j]
-                if mij != 0.0:
-                    if first:
-                        acc = mij * v[j, b]
-                        first = False
-                    else:
-                        acc += mij * v[j, b]
-            out[i, b] = acc
+    for i in range(n):
+        first = True
+        for j in range(m):
+            a = M[i, j]
+            if a == 0.0:
+                continue
+            if first:
+                for b in range(B):
+                    out[i, b] = a * v[j, b]
+                first = False
+            else:
+                for b in range(B):
+                    out[i, b] += a * v[j, b]
+        if first:
+            for b in range(B):
+                out[i, b] = 0.0
 
 
 @_jit
 def rbf_output(W, h, out) -> None:
     """out[i, b] ← D̂ = Ŵᵀh (eq. 19) for every vehicle: Σ_j h[j, b] W[j, i, b] over the nodes in
-    order from j = 0. W (J, 6, B), h (J, B), out (6, B)."""
+    order from j = 0 (the vehicle loop innermost). W (J, 6, B), h (J, B), out (6, B)."""
     J, n, B = W.shape
     for i in range(n):
         for b in range(B):
-            acc = h[0, b] * W[0, i, b]
-            for j in range(1, J):
-                acc += h[j, b] * W[j, i, b]
-            out[i, b] = acc
+            out[i, b] = h[0, b] * W[0, i, b]
+        for j in range(1, J):
+            for b in range(B):
+                out[i, b] += h[j, b] * W[j, i, b]
 
 
 @_jit
