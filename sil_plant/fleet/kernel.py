@@ -36,9 +36,9 @@ is the kernel's, and sil_plant/fleet/scalar.py flies the others one vehicle at a
 
 Compiled parts (sil_plant/fleet/compiled.py, numba, cached): the truth's η̇ (by
 `autopilot.vehicle.kernels.earth_velocity`), the plant (eq. 1 by `kernels.rk4_step`), M_η(a − A)
-with ν̇ from `kernels.state_derivative`, and the allocator's fixed products; each loops over the
-vehicles one at a time. ESC fault detection, on
-request, is the vehicle's own monitor (sil_plant/fleet/detect.py).
+with ν̇ from `kernels.state_derivative`, the helix references, the RBF network's output and update,
+and the fixed products; each vehicle's arithmetic on its own. ESC fault detection, on request, is
+the vehicle's own monitor (sil_plant/fleet/detect.py).
 """
 
 from __future__ import annotations
