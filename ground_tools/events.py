@@ -39,7 +39,7 @@ class EventReceiver:
             if ev.sequence not in self._seen:  # a re-sent one may come twice
                 self._seen.append(ev.sequence)
                 self.events.append(ev)
-                self._ahead_to(ev.sequence, ev.sequence - 1)
+                self._ahead_to(ev.sequence, wire.seq_add(ev.sequence, -1))
         elif msg_id == mavlink.MAVLINK_MSG_ID_CURRENT_EVENT_SEQUENCE:
             if m.flags & mavlink.MAV_EVENT_CURRENT_SEQUENCE_FLAGS_RESET:
                 self._latest = int(m.sequence)  # started again: nothing before this is missing
@@ -63,8 +63,7 @@ class EventReceiver:
         if step == 0 or step >= MAX_GAP:
             return  # not newer: a re-sent or late one
         first = wire.seq_add(self._latest, 1)
-        last = wire.seq_add(last_missing, 0)
-        if wire.seq_after(first, last) < step:  # a gap of at least one
+        if wire.seq_after(first, last_missing) < step:  # a gap of at least one
             self.requested += 1
-            self._request(first, last)
+            self._request(first, last_missing)
         self._latest = seq

@@ -60,7 +60,7 @@ def test_the_compiled_earth_frame_force_is_the_models_m_eta_times_a_minus_a():
     M = np.ascontiguousarray(model.M)
     for with_A in (True, False):
         tau = np.empty((6, B))
-        compiled.earth_frame_force(eta, eta_dot, a, model._kernel_params, M, with_A, tau)
+        compiled.earth_frame_force(eta, eta_dot, a, model._kernel_params, *compiled.csr(M), with_A, tau)
         for b in range(B):
             A, M_eta = model.earth_frame_terms(eta[:, b], eta_dot[:, b])
             expected = M_eta @ (a[:, b] - A) if with_A else M_eta @ a[:, b]

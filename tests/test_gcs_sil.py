@@ -377,11 +377,14 @@ def test_report_of_the_sil_tlog_matches_the_plants_truth(flight: Flight) -> None
     # found from the run's last sample, not from the neighbours of each sample.)
     armed = flight.log["t"][np.flatnonzero(flight.log["armed"])[0]]
     assert armed <= rec.t[0] <= armed + 0.1 + 1e-9 and rec.t[-1] >= DURATION_S - 0.1 - 1e-9
-    t = _scheduled_from(rec.t)
-    tenths = (t - t[-1]) / 0.1
+    sent = _scheduled_from(rec.t)
+    tenths = (sent - sent[-1]) / 0.1
     on_grid = np.abs(tenths - np.round(tenths)) * 0.1 <= 1.5 / RATE_HZ
-    assert np.allclose(np.diff(t[on_grid]), 0.1, atol=1.5 / RATE_HZ), ("a scheduled FUNNEL is missing", t[:4])
-    marks = t[~on_grid]
+    assert np.allclose(np.diff(sent[on_grid]), 0.1, atol=1.5 / RATE_HZ), (
+        "a scheduled FUNNEL is missing",
+        sent[:4],
+    )
+    marks = sent[~on_grid]
     dt = 1.0 / RATE_HZ
     in_a_window = [any(w[0] - dt <= t <= w[1] for w in (flight.w1, flight.w3)) for t in marks]
     assert marks.size <= 2 and all(in_a_window), (marks, flight.w1, flight.w3)

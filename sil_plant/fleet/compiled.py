@@ -208,29 +208,6 @@ def csr(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @_jit
-def sparse_matvec(M, v, out) -> None:
-    """`csr_matvec` for a dense-stored M (n, m): its non-zero entries found as it goes."""
-    n, m = M.shape
-    B = v.shape[1]
-    for i in range(n):
-        first = True
-        for j in range(m):
-            a = M[i, j]
-            if a == 0.0:
-                continue
-            if first:
-                for b in range(B):
-                    out[i, b] = a * v[j, b]
-                first = False
-            else:
-                for b in range(B):
-                    out[i, b] += a * v[j, b]
-        if first:
-            for b in range(B):
-                out[i, b] = 0.0
-
-
-@_jit
 def rbf_output(W, h, out) -> None:
     """out[i, b] ← D̂ = Ŵᵀh (eq. 19) for every vehicle: Σ_j h[j, b] W[j, i, b] over the nodes in
     order from j = 0 (the vehicle loop innermost). W (J, 6, B), h (J, B), out (6, B)."""
@@ -288,12 +265,13 @@ def helix_references(t, cn, ce, R, w, phase, z0, desc, t0, dur, psi, eta_d, dot,
 
 
 @_jit
-def earth_frame_force(eta, eta_dot, a, params, M, with_A, out) -> None:
+def earth_frame_force(eta, eta_dot, a, params, m_starts, m_cols, m_vals, with_A, out) -> None:
     """out[:, b] ← τ = M J⁻¹ (a − A) for every vehicle b (`VehicleModel.earth_frame_terms`, the
     nominal model, no current): J⁻¹(a − A) per vehicle by `kernels.body_force_direction` (the
-    single vehicle's own kernel, `VehicleModel.earth_frame_force`), then M times all of them as
-    `sparse_matvec`.
-    eta, eta_dot, a: (6, B); params: the nominal model's `_kernel_params`; M (6, 6); with_A False:
+    single vehicle's own kernel, `VehicleModel.earth_frame_force`), then M times all of them by
+    `csr_matvec`.
+    eta, eta_dot, a: (6, B); params: the nominal model's `_kernel_params`; m_*: M (6 x 6) as `csr`
+    gives it; with_A False:
     τ = M J⁻¹ a (the PID's M_η a)."""
     B = eta.shape[1]
     work = np.zeros((3, 12))
@@ -304,13 +282,12 @@ def earth_frame_force(eta, eta_dot, a, params, M, with_A, out) -> None:
         body_force_direction(eta[:, b], eta_dot[:, b], a[:, b], params, with_A, work, scratch, zb)
         for i in range(6):
             z[i, b] = zb[i]
-    sparse_matvec(M, z, out)
+    csr_matvec(m_starts, m_cols, m_vals, z, out)
 
 
 def warm() -> None:
     """Compile (or load from the cache) every loop here for the kernel's types."""
     B = 1
-    sparse_matvec(np.eye(6), np.zeros((6, B)), np.empty((6, B)))
     dense_matvec(np.eye(6), np.zeros((6, B)), np.empty((6, B)))
     csr_matvec(*csr(np.eye(6)), np.zeros((6, B)), np.empty((6, B)))
     rbf_output(np.zeros((7, 6, B)), np.zeros((7, B)), np.empty((6, B)))
@@ -321,7 +298,13 @@ def warm() -> None:
     params = (np.eye(12), np.eye(6), np.zeros(6), np.zeros(6), np.zeros(4))  # VehicleModel's layout
     for with_A in (True, False):
         earth_frame_force(
-            np.zeros((6, B)), np.zeros((6, B)), np.zeros((6, B)), params, np.eye(6), with_A, np.empty((6, B))
+            np.zeros((6, B)),
+            np.zeros((6, B)),
+            np.zeros((6, B)),
+            params,
+            *csr(np.eye(6)),
+            with_A,
+            np.empty((6, B)),
         )
     advance(
         np.zeros((B, 12)),

@@ -250,9 +250,8 @@ class _Sparse:
     non-zero entries (each row over them in column order, vehicle by vehicle)."""
 
     def __init__(self, M: np.ndarray) -> None:
-        self.M = np.ascontiguousarray(M, dtype=float)
         self.n = M.shape[0]
-        self._csr = compiled.csr(self.M)
+        self._csr = compiled.csr(np.ascontiguousarray(M, dtype=float))
 
     def __call__(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         v = np.ascontiguousarray(v, dtype=float)
@@ -441,7 +440,9 @@ class FleetKernel:
         self.saturated = np.zeros((6, B), dtype=bool)
         nominal_model = VehicleModel(nominal)
         self.nominal_params = nominal_model._kernel_params
-        self.M_nom = np.ascontiguousarray(nominal_model.M, dtype=float)
+        self.M_nom = compiled.csr(
+            np.ascontiguousarray(nominal_model.M, dtype=float)
+        )  # M, as csr_matvec takes it
         # the controller's funnel (per vehicle and DOF), the declared one (the yardstick's)
         self.f_rho_inf = np.array(fun.rho_inf)[:, None]
         self.f_k = np.array(fun.k)[:, None]
@@ -621,7 +622,7 @@ class FleetKernel:
             np.ascontiguousarray(eta_dot),
             a,
             self.nominal_params,
-            self.M_nom,
+            *self.M_nom,
             with_A,
             tau_w,
         )
