@@ -9,11 +9,13 @@ import math
 import numpy as np
 import pytest
 
+from autopilot.control.funnel import Funnel
 from autopilot.control.rbf import RbfNetwork, RbfSpec
 from autopilot.guidance.helix import Helix
 from autopilot.vehicle.model import VehicleModel, kinematics
 from autopilot.vehicle.params import DEFAULT_VEHICLE
 from sil_plant.fleet import compiled
+from sil_plant.fleet.kernel import FleetConfig, FleetKernel, VehicleSpec
 
 RNG = np.random.default_rng(11)
 HELICES = [
@@ -102,3 +104,67 @@ def test_the_rbf_output_and_update_are_the_networks_own() -> None:
     compiled.rbf_output(W, h, d_hat)
     for b, net in enumerate(nets):
         assert np.allclose(d_hat[:, b], net.estimate(h[:, b]), rtol=1e-13, atol=1e-15)  # eq. (19)
+
+
+def test_the_rbf_exponent_is_the_networks_basis_and_keeps_a_nan() -> None:
+    """compiled.rbf_exponent, then exp: each vehicle's h(x) of `RbfNetwork.basis` for x = [e; ė]
+    (eq. 18; the network forms c·x with BLAS, so to 1e-13), and bit for bit the ordered sums
+    c_j Σx − (c_sq_j + Σx²/(2b²)); a NaN in x gives NaN, never a node at its peak."""
+    B = 9
+    net = RbfNetwork(RbfSpec(), (2.0,) * 6, 0.01)
+    c = net._c_scaled
+    assert np.all(c == c[:, :1])  # the paper's centres: one value per node
+    e = np.ascontiguousarray(RNG.normal(0, 0.3, (6, B)))
+    e_dot = np.ascontiguousarray(RNG.normal(0, 0.1, (6, B)))
+    e[2, 7] = math.nan
+    arg = np.empty((c.shape[0], B))
+    compiled.rbf_exponent(
+        np.ascontiguousarray(c[:, 0]), net._c_sq_scaled, net._inv_two_b2, e, e_dot, np.empty((2, B)), arg
+    )
+    h = np.exp(arg)
+    x = np.vstack([e, e_dot])
+    sx, sxx = x[0].copy(), x[0] * x[0]
+    for i in range(1, 12):
+        sx += x[i]
+        sxx += x[i] * x[i]
+    ordered = np.minimum(c[:, :1] * sx - (net._c_sq_scaled[:, None] + net._inv_two_b2 * sxx), 0.0)
+    assert np.array_equal(arg, ordered, equal_nan=True)
+    for b in range(B):
+        if b == 7:
+            assert np.isnan(h[:, b]).all()
+        else:
+            np.testing.assert_allclose(h[:, b], net.basis(x[:, b]), rtol=1e-13, atol=0.0)
+
+
+def test_the_fleets_funnel_is_each_vehicles_own_and_re_arms_only_the_entry_at_its_edge() -> None:
+    """FleetKernel._funnel (the vehicle's compiled funnel_terms over all 6·B entries laid flat)
+    against each vehicle's own `Funnel.evaluate` from the same engagement: r, s and R⁻¹L bit for
+    bit; one entry driven to its edge is re-armed there and counted, in that vehicle only."""
+    B = 4
+    rho_inf = (0.003, 0.004, 0.005, 0.006, 0.007, 0.008)  # one per DOF: the flat layout shows
+    k = FleetKernel(
+        [VehicleSpec(seed=20 + b) for b in range(B)], FleetConfig(duration_s=1.0, rho_inf=rho_inf)
+    )
+    spec = k.gains.funnel
+    assert spec.rho_inf == rho_inf
+    e0 = np.ascontiguousarray(RNG.normal(0, 0.05, (6, B)))
+    k._engage(0.0, e0, np.ones((6, B), dtype=bool))
+    funnels = [Funnel(spec) for _ in range(B)]
+    for b, f in enumerate(funnels):
+        f.reset(0.0, e0[:, b])
+    t = 0.4
+    e = np.ascontiguousarray(0.3 * e0)
+    e[2, 1] = 50.0 * abs(e0[2, 1]) + 1.0  # far outside vehicle 1's heave funnel
+    e_dot = np.ascontiguousarray(RNG.normal(0, 0.01, (6, B)))
+    eta_d_ddot = np.ascontiguousarray(RNG.normal(0, 0.001, (6, B)))
+    r, s, r_inv_L = k._funnel(t, e, e_dot, eta_d_ddot)
+    lam = np.ascontiguousarray(k.lam[:, 0])
+    for b, f in enumerate(funnels):
+        terms = f.evaluate(t, e[:, b], e_dot[:, b], eta_d_ddot[:, b], lam)
+        assert np.array_equal(r[:, b], terms.r), b
+        assert np.array_equal(s[:, b], terms.s), b
+        assert np.array_equal(r_inv_L[:, b], terms.r_inv_L), b
+        assert np.array_equal(k.events[:, b], f.events), b
+    assert k.events.sum() == 1 and k.events[2, 1] == 1
+    assert k.t0[2, 1] == t and np.count_nonzero(k.t0) == 1
+    assert k.first_rearm[1] == t and np.isnan(k.first_rearm[[0, 2, 3]]).all()

@@ -208,6 +208,29 @@ def csr(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @_jit
+def rbf_exponent(c, c_sq, inv2b2, e, e_dot, sums, out) -> None:
+    """out[j, b] ← min(c_j Σx − (c_sq_j + inv2b2 Σx²), 0) for x = [e; ė] of every vehicle b: the
+    exponent of h(x) (eq. 18, `RbfNetwork.basis`) for centres that are one value per node
+    (c_j·x = c_j Σx), each sum over x's twelve rows in order (as `kernel._rowsum`); NaN stays NaN.
+    c, c_sq (J,), e and ė (6, B), sums (2, B) scratch, out (J, B)."""
+    n, B = e.shape
+    sx, sxx = sums[0], sums[1]
+    for b in range(B):
+        sx[b] = e[0, b]
+        sxx[b] = e[0, b] * e[0, b]
+    for i in range(1, 2 * n):
+        rows, r = (e, i) if i < n else (e_dot, i - n)
+        for b in range(B):
+            v = rows[r, b]
+            sx[b] += v
+            sxx[b] += v * v
+    for j in range(c.shape[0]):
+        for b in range(B):
+            a = c[j] * sx[b] - (c_sq[j] + inv2b2 * sxx[b])
+            out[j, b] = 0.0 if a > 0.0 else a
+
+
+@_jit
 def rbf_output(W, h, out) -> None:
     """out[i, b] ← D̂ = Ŵᵀh (eq. 19) for every vehicle: Σ_j h[j, b] W[j, i, b] over the nodes in
     order from j = 0 (the vehicle loop innermost). W (J, 6, B), h (J, B), out (6, B)."""
@@ -291,6 +314,9 @@ def warm() -> None:
     dense_matvec(np.eye(6), np.zeros((6, B)), np.empty((6, B)))
     csr_matvec(*csr(np.eye(6)), np.zeros((6, B)), np.empty((6, B)))
     rbf_output(np.zeros((7, 6, B)), np.zeros((7, B)), np.empty((6, B)))
+    rbf_exponent(
+        np.zeros(7), np.zeros(7), 1.0, np.zeros((6, B)), np.zeros((6, B)), np.empty((2, B)), np.empty((7, B))
+    )
     one, six = np.zeros(B), np.empty((6, B))
     helix_references(0.0, one, one, one, one, one, one, one, one, one, one, six, six.copy(), six.copy())
     rbf_adapt(np.zeros((7, 6, B)), np.zeros((7, B)), np.zeros(6), np.zeros(6), np.zeros((6, B)))

@@ -53,6 +53,7 @@ from autopilot.allocation import ThrustAllocator
 from autopilot.control import ControllerKind, PIDGains, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
 from autopilot.control.funnel import branch_bounds, edge_product, engaged_rho0, performance
+from autopilot.control.kernels import N_TERMS, funnel_terms
 from autopilot.control.rbf import RbfNetwork
 from autopilot.control.types import per_dof
 from autopilot.guidance.helix import HeadingPolicy, Helix, paper_spiral
@@ -281,11 +282,10 @@ def _rowsum(a: np.ndarray) -> np.ndarray:
 
 def _wrap(e: np.ndarray) -> None:
     """Angle errors (rows 3..5) wrapped to [−π, π) in place, only where outside (types.tracking_error)."""
-    for i in (3, 4, 5):
-        v = e[i]
-        bad = ~((v >= -_PI) & (v < _PI))
-        if bad.any():
-            v[bad] = (v[bad] + _PI) % _TWO_PI - _PI
+    v = e[3:6]
+    bad = ~((v >= -_PI) & (v < _PI))
+    if bad.any():
+        v[bad] = (v[bad] + _PI) % _TWO_PI - _PI
 
 
 class FleetKernel:
@@ -429,6 +429,10 @@ class FleetKernel:
         self._centres_uniform = bool(np.all(c == c[:, :1]))
         self.rbf_c_sq = rbf._c_sq_scaled[:, None]
         self.rbf_inv2b2 = rbf._inv_two_b2
+        self._rbf_c = np.ascontiguousarray(c[:, 0])  # the uniform case's c_j (rbf_exponent)
+        self._rbf_c_sq = np.ascontiguousarray(self.rbf_c_sq[:, 0])
+        self._rbf_sums = np.empty((2, B))
+        self._rbf_arg = np.empty((c.shape[0], B))
         self._rbf_decay = np.ascontiguousarray(rbf._decay, dtype=float)  # (6,)
         self._rbf_gain = np.ascontiguousarray(rbf._gain, dtype=float)
         self.W = np.zeros((ad.rbf.n_nodes, 6, B))
@@ -457,6 +461,25 @@ class FleetKernel:
         self.half_width = np.zeros((6, B))
         self.edge = np.zeros((6, B))
         self.events = np.zeros((6, B), dtype=np.int64)
+        # funnel_terms' arguments laid flat (6·B entries, DOF-major): views of the arrays above,
+        # which _engage updates in place, and the per-DOF constants repeated for every vehicle
+        full = (6, B)
+        self._lam_flat = np.ascontiguousarray(np.broadcast_to(self.lam, full)).reshape(-1)
+        self._funnel_flat = tuple(
+            a.reshape(-1)
+            for a in (
+                self.t0,
+                self.rho0,
+                np.ascontiguousarray(np.broadcast_to(self.f_rho_inf, full)),
+                np.ascontiguousarray(np.broadcast_to(self.f_k, full)),
+                self.fa,
+                self.fb,
+                self.half_width,
+                self.edge,
+            )
+        )
+        self._terms = np.empty((N_TERMS, 6 * B))
+        self._outside = np.zeros(full, dtype=np.bool_)
         self.first_rearm = np.full(B, np.nan)
         rho0_decl = np.maximum(np.abs(e0) / fun.z_engage, self.f_rho0_min)
         self.decl_rho0 = rho0_decl
@@ -578,15 +601,27 @@ class FleetKernel:
         self.half_width[mask] = 0.5 * width
         self.edge[mask] = edge_product(width, self.edge_margin)
 
-    def _centres_dot(self, x: np.ndarray) -> np.ndarray:
-        """(2 c_j/(2b²))·x for every node j, (7, B)."""
-        if self._centres_uniform:
-            return self.rbf_c_scaled[:, :1] * _rowsum(x)
-        return _matvec(self.rbf_c_scaled, x)
-
-    def _performance(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """ρ, ρ̇, ρ̈ of eq. (5) per (DOF, vehicle) at t (`performance`, as `Funnel` evaluates it)."""
-        return performance(t - self.t0, self.rho0, self.f_rho_inf, self.f_k)
+    def _funnel(self, t: float, e, e_dot, eta_d_ddot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """r, s and R⁻¹L (eqs. 5, 10, 11, 13, 15) per (DOF, vehicle), each (6, B): the vehicle's own
+        compiled `funnel_terms` (what `Funnel.evaluate` calls) in one call over all 6·B entries, its
+        per-DOF arrays laid flat. An entry at its funnel's edge re-arms it (`Funnel.rearm`: counted,
+        re-engaged at this instant) and the terms are evaluated again; an error that no funnel holds
+        then is refused (the vehicle's funnel gives NaN there, and its controller no force)."""
+        flat = self._funnel_flat
+        args = (t, *flat, e.reshape(-1), e_dot.reshape(-1), eta_d_ddot.reshape(-1), self._lam_flat)
+        out, outside = self._terms, self._outside
+        if funnel_terms(*args, outside.reshape(-1), out):  # type: ignore[call-arg]
+            self.events += outside
+            hit = outside.any(axis=0)
+            self.first_rearm = np.where(hit & np.isnan(self.first_rearm), t, self.first_rearm)
+            self._engage(t, e, outside.copy())
+            if funnel_terms(*args, outside.reshape(-1), out):  # type: ignore[call-arg]
+                bad = np.flatnonzero(outside.any(axis=0))
+                raise FloatingPointError(
+                    f"error outside any funnel for vehicle(s) {bad[:10].tolist()} at t = {t} s"
+                )
+        shape = (6, self.B)
+        return out[5].reshape(shape), out[6].reshape(shape), out[7].reshape(shape)
 
     def _errors(self, eta, eta_dot, eta_d, eta_d_dot) -> tuple[np.ndarray, np.ndarray]:
         """e (wrapped, predicted over the state's age: rule (vi), `ControlLoop.predict_error`), ė."""
@@ -598,9 +633,14 @@ class FleetKernel:
         return e, e_dot
 
     def _basis(self, e: np.ndarray, e_dot: np.ndarray) -> np.ndarray:
-        """h(x) of the RBF network for x = [e; ė] (eq. 18), (7, B)."""
+        """h(x) of the RBF network for x = [e; ė] (eq. 18), (7, B); its exponent by
+        `compiled.rbf_exponent` where the centres allow (the paper's), numpy's exp on it."""
+        if self._centres_uniform:
+            arg = self._rbf_arg
+            compiled.rbf_exponent(self._rbf_c, self._rbf_c_sq, self.rbf_inv2b2, e, e_dot, self._rbf_sums, arg)
+            return np.exp(arg)
         x = np.concatenate([e, e_dot])  # (12, B)
-        arg = self._centres_dot(x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
+        arg = _matvec(self.rbf_c_scaled, x) - (self.rbf_c_sq + self.rbf_inv2b2 * _rowsum(x * x))
         return np.exp(np.minimum(arg, 0.0))
 
     def _d_hat(self, h: np.ndarray) -> np.ndarray:
@@ -681,36 +721,7 @@ class FleetKernel:
         """PPATC.update (ZOH-safe) for every vehicle: τ_c (6, B) handed to the allocator."""
         dt = self.dt
         e, e_dot = self._errors(eta, eta_dot, eta_d, eta_d_dot)
-        rho, rho_d, rho_dd = self._performance(t)
-        z = e / rho
-        p = z - self.fa
-        q = self.fb - z
-        pq = p * q
-        outside = pq <= self.edge
-        if outside.any():  # Funnel.rearm: counted, re-engaged at this instant
-            self.events += outside
-            hit = outside.any(axis=0)
-            self.first_rearm = np.where(hit & np.isnan(self.first_rearm), t, self.first_rearm)
-            self._engage(t, e, outside)
-            rho, rho_d, rho_dd = self._performance(t)
-            z = e / rho
-            p = z - self.fa
-            q = self.fb - z
-            pq = p * q
-        ratio = rho_d / rho
-        v = e_dot - e * ratio
-        pq_rho = pq * rho
-        r = self.half_width / pq_rho
-        eps_dot = r * v
-        eps = 0.5 * np.log(p / q)
-        lam = self.lam
-        r_inv_L = (
-            (lam + (p - q) * v / pq_rho - ratio) * v
-            - e_dot * ratio
-            - e * (rho_dd / rho - ratio * ratio)
-            - eta_d_ddot
-        )
-        s = lam * eps + eps_dot
+        r, s, r_inv_L = self._funnel(t, e, e_dot, eta_d_ddot)
         s_norm = np.sqrt(_rowsum(s * s))
         h = self._basis(e, e_dot)
         mu = self.mu_hat if self.use_robust else np.zeros(self.B)
