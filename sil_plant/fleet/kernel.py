@@ -52,7 +52,7 @@ from autopilot.allocation import _ONE as ALLOC_ONE
 from autopilot.allocation import ThrustAllocator
 from autopilot.control import ControllerKind, PIDGains, PPATCGains
 from autopilot.control.actuator import SATURATION_TOLERANCE, ControlLoop, loop_gain_limit
-from autopilot.control.funnel import branch_bounds, edge_product, engaged_rho0, performance
+from autopilot.control.funnel import Engagement, branch_bounds, engaged_rho0, performance
 from autopilot.control.kernels import N_TERMS, funnel_terms
 from autopilot.control.rbf import RbfNetwork
 from autopilot.control.types import per_dof
@@ -460,6 +460,7 @@ class FleetKernel:
         self.fb = np.zeros((6, B))
         self.half_width = np.zeros((6, B))
         self.edge = np.zeros((6, B))
+        self._engagement = Engagement(self.t0, self.rho0, self.fa, self.fb, self.half_width, self.edge)
         self.events = np.zeros((6, B), dtype=np.int64)
         # funnel_terms' arguments laid flat (6·B entries, DOF-major): views of the arrays above,
         # which _engage updates in place, and the per-DOF constants repeated for every vehicle
@@ -481,7 +482,7 @@ class FleetKernel:
         self._terms = np.empty((N_TERMS, 6 * B))
         self._outside = np.zeros(full, dtype=np.bool_)
         self.first_rearm = np.full(B, np.nan)
-        rho0_decl = np.maximum(np.abs(e0) / fun.z_engage, self.f_rho0_min)
+        rho0_decl = engaged_rho0(e0, fun.z_engage, self.f_rho0_min)
         self.decl_rho0 = rho0_decl
         # eq. (6)'s branch: every start is INITIAL_OFFSET off, outside the yardstick's tie band
         self.decl_lo, self.decl_hi = branch_bounds(np.broadcast_to(self.f_delta, e0.shape), e0)
@@ -590,16 +591,7 @@ class FleetKernel:
     # ------------------------------------------------------------------ the controller
     def _engage(self, t: float, e: np.ndarray, mask: np.ndarray) -> None:
         """Funnel.engage for the (DOF, vehicle) entries in mask."""
-        ea = e[mask]
-        rho0 = engaged_rho0(ea, self.z_engage, np.broadcast_to(self.f_rho0_min, mask.shape)[mask])
-        a, b = branch_bounds(np.broadcast_to(self.f_delta, mask.shape)[mask], ea)
-        width = b - a
-        self.t0[mask] = t
-        self.rho0[mask] = rho0
-        self.fa[mask] = a
-        self.fb[mask] = b
-        self.half_width[mask] = 0.5 * width
-        self.edge[mask] = edge_product(width, self.edge_margin)
+        self._engagement.engage(t, e, mask, self.f_rho0_min, self.f_delta, self.z_engage, self.edge_margin)
 
     def _funnel(self, t: float, e, e_dot, eta_d_ddot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """r, s and R⁻¹L (eqs. 5, 10, 11, 13, 15) per (DOF, vehicle), each (6, B): the vehicle's own
