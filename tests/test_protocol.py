@@ -286,6 +286,29 @@ def test_the_ground_station_imports_nothing_of_the_vehicle_program() -> None:
     assert out.stdout.strip() == "[] []", out.stdout
 
 
+def test_the_plant_and_a_perfect_sensor_autopilot_start_without_the_navigation_filter() -> None:
+    """obfn-plant reads only the estimation package's records and obfn-autopilot loads the filter
+    when it builds one: neither imports filterpy or scipy.stats at start (they cost about half a
+    second of each process's start-up); making the filter does."""
+    code = (
+        "import sys, sil_plant.cli, autopilot.cli\n"
+        "names = ('autopilot.estimation.nav_filter', 'filterpy', 'scipy.stats')\n"
+        "def loaded(): return [m for m in names if m in sys.modules]\n"
+        "at_start = loaded()\n"
+        "from autopilot.estimation import EstimatorKind, make_estimator\n"
+        "make_estimator(EstimatorKind.PERFECT)\n"
+        "perfect = loaded()\n"
+        "make_estimator(EstimatorKind.NAV_FILTER)\n"
+        "print(at_start, perfect, loaded())\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    assert out.stdout.strip() == "[] [] ['autopilot.estimation.nav_filter', 'filterpy', 'scipy.stats']", (
+        out.stdout
+    )
+
+
 @pytest.mark.parametrize(
     ("command", "name", "text", "why"),
     [

@@ -6,7 +6,6 @@ from enum import Enum
 
 from autopilot.estimation.estimate import Estimator, PerfectStateEstimator
 from autopilot.estimation.front_end import SensorFrontEnd
-from autopilot.estimation.nav_filter import NavFilter
 from autopilot.estimation.params import DEFAULT_SUITE_ESTIMATOR, EstimatorParams
 from autopilot.vehicle.params import DEFAULT_VEHICLE, VehicleParams
 
@@ -29,5 +28,7 @@ def make_estimator(
     if kind is EstimatorKind.PERFECT:
         return PerfectStateEstimator()
     if kind is EstimatorKind.NAV_FILTER:
+        from autopilot.estimation.nav_filter import NavFilter  # filterpy, scipy: loaded when a filter is made
+
         return NavFilter(params, vehicle, front_end if front_end is not None else SensorFrontEnd())
     raise ValueError(f"kind must be an EstimatorKind, got {kind!r}")

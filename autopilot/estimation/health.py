@@ -13,7 +13,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from autopilot.estimation.measurements import SensorKind
 
@@ -86,6 +85,8 @@ class SensorStats:
         self.dim = dim
         self.max_consecutive_gated = max_consecutive_gated
         self._nis = np.zeros(window)
+        from scipy.stats import chi2  # not at import: the plant, which judges no filter, skips it
+
         self.nis_bound_per_dof = float(chi2.isf(alarm_probability, window * dim) / (window * dim))
         self.reset()
 

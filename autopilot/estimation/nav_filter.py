@@ -23,7 +23,6 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from autopilot.estimation.delay_line import DelayLine
 from autopilot.estimation.estimate import NavEstimate, Outcome
@@ -105,6 +104,8 @@ class _Channel:
         self.z, self.hx, self.y, self.Sinv_y = np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m)
         self.PHt, self.K, self.HA = np.zeros((N_STATE, m)), np.zeros((N_STATE, m)), np.zeros((m, N_STATE))
         self.S, self.Sinv = np.zeros((m, m)), np.zeros((m, m))
+        from scipy.stats import chi2  # as in health.SensorStats: loaded by a process that builds a filter
+
         self.gate = float(chi2.ppf(params.gate_probability, self.dim))
         self.wrap = wrap
         self.stats = SensorStats(
@@ -562,16 +563,3 @@ class NavFilter:
         """Estimated current [m/s] in NED (the vertical component is not estimated: 0)."""
         north, east = self._ekf.x[CUR].tolist()
         return np.array([north, east, 0.0])
-
-
-def coarse_alignment(imu: ImuSample, heading: HeadingSample, depth: DepthSample, usbl: UsblFix) -> np.ndarray:
-    """η from first measurements of a vehicle at rest: roll and pitch from the gravity the
-    accelerometer sees (f = g(sθ, −cθ sφ, −cθ cφ)), yaw from the heading, x, y from the USBL fix
-    and z from the depth sensor."""
-    f = imu.accel
-    values = np.concatenate([f, usbl.position, [heading.yaw, depth.z]])
-    if not np.isfinite(values).all() or np.linalg.norm(f) < 0.5 * GRAVITY_M_S2:
-        raise ValueError("coarse alignment needs finite samples and an accelerometer that sees gravity")
-    roll = math.atan2(-f[1], -f[2])
-    pitch = math.atan2(f[0], math.hypot(f[1], f[2]))
-    return np.array([usbl.position[0], usbl.position[1], depth.z, roll, pitch, wrap_angle(heading.yaw)])
