@@ -2,8 +2,8 @@
 and the perfect-sensor pass-through, behind one interface (`Estimator`).
 
 The filter and its factory load on first use (PEP 562): filterpy brings scipy.stats, scipy.linalg
-and scipy.ndimage, about half a second, which a process that only reads the records (the plant,
-through the sensor link) does not need."""
+and scipy.ndimage, about a second of a start here (`python -m bench.run startup`), which a process
+that only reads the records (the plant, through the sensor link) does not need."""
 
 from __future__ import annotations
 
