@@ -78,7 +78,8 @@ class FunnelTerms:
 
 @dataclass(frozen=True, slots=True)
 class Engagement:
-    """What an engagement sets, per entry: t0, ρ0, the branch (a, b), ½(b − a) and the edge product.
+    """What an engagement sets, per entry: t0, ρ0, the branch (a, b), ½(b − a) and the edge product,
+    from the spec's ρ0_min and δ (per DOF, broadcast to the entries), z_engage and edge margin.
     Any shape: (6,) for a vehicle's funnel, (6, B) for the fleet's (sil_plant.fleet.kernel)."""
 
     t0: np.ndarray
@@ -87,29 +88,24 @@ class Engagement:
     b: np.ndarray
     half_width: np.ndarray
     edge: np.ndarray
+    rho0_min: np.ndarray
+    delta: np.ndarray
+    z_engage: float
+    edge_margin: float
 
-    def engage(
-        self,
-        t: float,
-        e: np.ndarray,
-        mask: np.ndarray,
-        rho0_min: np.ndarray,
-        delta: np.ndarray,
-        z_engage: float,
-        edge_margin: float,
-    ) -> None:
+    def engage(self, t: float, e: np.ndarray, mask: np.ndarray) -> None:
         """(Re-)engage the entries in mask at t from e: branch from sign(e) (eq. 6), ρ0 =
-        max(|e|/z_engage, ρ0_min); rho0_min and delta broadcast to e's shape (per DOF)."""
+        max(|e|/z_engage, ρ0_min)."""
         em = e[mask]
-        rho0 = engaged_rho0(em, z_engage, np.broadcast_to(rho0_min, mask.shape)[mask])
-        a, b = branch_bounds(np.broadcast_to(delta, mask.shape)[mask], em)
+        rho0 = engaged_rho0(em, self.z_engage, np.broadcast_to(self.rho0_min, mask.shape)[mask])
+        a, b = branch_bounds(np.broadcast_to(self.delta, mask.shape)[mask], em)
         width = b - a
         self.t0[mask] = t
         self.rho0[mask] = rho0
         self.a[mask] = a
         self.b[mask] = b
         self.half_width[mask] = 0.5 * width
-        self.edge[mask] = edge_product(width, edge_margin)
+        self.edge[mask] = edge_product(width, self.edge_margin)
 
 
 class Funnel:
@@ -127,7 +123,18 @@ class Funnel:
         self._b = np.ones(6)
         self._half_width = np.ones(6)  # ½(b − a)
         self._edge = np.zeros(6)  # the edge test p q > m(b − a)·(1 − m)(b − a), see evaluate
-        self._engagement = Engagement(self._t0, self._rho0, self._a, self._b, self._half_width, self._edge)
+        self._engagement = Engagement(
+            self._t0,
+            self._rho0,
+            self._a,
+            self._b,
+            self._half_width,
+            self._edge,
+            self._rho0_min,
+            self._delta,
+            spec.z_engage,
+            spec.edge_margin,
+        )
         self.events = np.zeros(6, dtype=np.int64)  # funnel events per DOF since the last reset
         self.events_total = 0  # their sum
         self.engaged = False  # set by reset
@@ -162,8 +169,7 @@ class Funnel:
 
     def engage(self, t: float, e: np.ndarray, mask: np.ndarray) -> None:
         """(Re-)engage the DOFs in mask: t0 = t, branch from sign(e), ρ0 = max(|e|/z_engage, ρ0_min)."""
-        spec = self.spec
-        self._engagement.engage(t, e, mask, self._rho0_min, self._delta, spec.z_engage, spec.edge_margin)
+        self._engagement.engage(t, e, mask)
 
     def retarget(self, t: float, rho_inf: np.ndarray) -> None:
         """ρ∞ moved to rho_inf from t on, ρ continuous (eq. 5 re-based on ρ(t)); not an event."""

@@ -452,15 +452,24 @@ class FleetKernel:
         self.f_k = np.array(fun.k)[:, None]
         self.f_delta = np.array(fun.delta)[:, None]
         self.f_rho0_min = np.array(fun.rho0_min)[:, None]
-        self.z_engage = fun.z_engage
-        self.edge_margin = fun.edge_margin
         self.t0 = np.zeros((6, B))
         self.rho0 = np.zeros((6, B))
         self.fa = np.zeros((6, B))
         self.fb = np.zeros((6, B))
         self.half_width = np.zeros((6, B))
         self.edge = np.zeros((6, B))
-        self._engagement = Engagement(self.t0, self.rho0, self.fa, self.fb, self.half_width, self.edge)
+        self._engagement = Engagement(
+            self.t0,
+            self.rho0,
+            self.fa,
+            self.fb,
+            self.half_width,
+            self.edge,
+            self.f_rho0_min,
+            self.f_delta,
+            fun.z_engage,
+            fun.edge_margin,
+        )
         self.events = np.zeros((6, B), dtype=np.int64)
         # funnel_terms' arguments laid flat (6·B entries, DOF-major): views of the arrays above,
         # which _engage updates in place, and the per-DOF constants repeated for every vehicle
@@ -591,7 +600,7 @@ class FleetKernel:
     # ------------------------------------------------------------------ the controller
     def _engage(self, t: float, e: np.ndarray, mask: np.ndarray) -> None:
         """Funnel.engage for the (DOF, vehicle) entries in mask."""
-        self._engagement.engage(t, e, mask, self.f_rho0_min, self.f_delta, self.z_engage, self.edge_margin)
+        self._engagement.engage(t, e, mask)
 
     def _funnel(self, t: float, e, e_dot, eta_d_ddot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """r, s and R⁻¹L (eqs. 5, 10, 11, 13, 15) per (DOF, vehicle), each (6, B): the vehicle's own
